@@ -1,0 +1,420 @@
+//! The host side: loading a plugin library, checking it, and calling it safely.
+//!
+//! [`Library::load`] opens the file with `dlopen`, finds [`ENTRY_SYMBOL`], reads the ABI
+//! version before anything else, then compares the struct sizes. A loaded library is never
+//! unloaded (`dlclose` is unsound with Rust's thread-local destructors), so a
+//! [`Library`] is a cheap `'static` handle. [`Instance`] owns one model instance and turns
+//! every status code into a typed error; its per-tick call allocates nothing.
+
+use core::ffi::c_void;
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+
+use crate::abi::{
+    ABI_VERSION, ENTRY_SYMBOL, EntryFn, ModelContext, PluginDescriptor, StrRef, TickInput,
+    TickOutput, expected_sizes, model_flags, status,
+};
+
+/// Why a plugin library was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The file does not exist or cannot be read.
+    #[error("plugin {path}: cannot read the file: {reason}")]
+    Unreadable {
+        /// The path given.
+        path: PathBuf,
+        /// The OS's reason.
+        reason: String,
+    },
+    /// The file exists but the dynamic loader refused it (not a shared library, wrong
+    /// architecture, missing dependency).
+    #[error("plugin {path}: not a loadable shared library: {reason}")]
+    NotALibrary {
+        /// The path given.
+        path: PathBuf,
+        /// The dynamic loader's reason.
+        reason: String,
+    },
+    /// The library does not export the entry function.
+    #[error(
+        "plugin {path}: the library has no `{symbol}` entry symbol; is it a tribo plugin built with export_friction_model!?"
+    )]
+    MissingEntry {
+        /// The path given.
+        path: PathBuf,
+        /// The symbol looked for.
+        symbol: &'static str,
+    },
+    /// The entry function returned a null descriptor.
+    #[error("plugin {path}: the entry function returned no descriptor")]
+    NullDescriptor {
+        /// The path given.
+        path: PathBuf,
+    },
+    /// The plugin was built against another ABI version.
+    #[error("plugin {path}: ABI version {found}, but this tribod speaks ABI version {expected}; rebuild the plugin against this tribo-plugin-api")]
+    AbiMismatch {
+        /// The path given.
+        path: PathBuf,
+        /// The plugin's version.
+        found: u32,
+        /// This build's [`ABI_VERSION`].
+        expected: u32,
+    },
+    /// A struct crossing the boundary has another size in the plugin.
+    #[error("plugin {path}: {what} is {found} bytes in the plugin but {expected} bytes here; rebuild the plugin against this tribo-plugin-api")]
+    SizeMismatch {
+        /// The path given.
+        path: PathBuf,
+        /// Which struct.
+        what: &'static str,
+        /// Its size in the plugin.
+        found: u32,
+        /// Its size here.
+        expected: u32,
+    },
+    /// A descriptor string is not UTF-8.
+    #[error("plugin {path}: the descriptor's {field} is not UTF-8")]
+    BadString {
+        /// The path given.
+        path: PathBuf,
+        /// Which field.
+        field: &'static str,
+    },
+}
+
+/// Why an instance could not be created.
+#[derive(Debug, thiserror::Error)]
+pub enum CreateError {
+    /// The model refused its parameters.
+    #[error("model {model}: create failed: {message}")]
+    Refused {
+        /// Model name.
+        model: String,
+        /// The model's message.
+        message: String,
+    },
+    /// The model panicked while being created.
+    #[error("model {model}: panicked in create: {message}")]
+    Panicked {
+        /// Model name.
+        model: String,
+        /// The panic message.
+        message: String,
+    },
+}
+
+/// A per-tick failure. `Copy` and allocation-free so the real-time path can return it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum EstimateError {
+    /// The model panicked now or earlier; the instance is poisoned.
+    #[error("the model panicked")]
+    Panicked,
+    /// The model reported an error (see [`Instance::last_error`]).
+    #[error("the model reported an error")]
+    Failed,
+    /// The estimate was NaN or infinite.
+    #[error("the model returned a non-finite estimate")]
+    NonFinite,
+}
+
+/// A failure exporting or importing state.
+#[derive(Debug, thiserror::Error)]
+#[error("model {model}: {operation} failed: {message}")]
+pub struct StateError {
+    /// Model name.
+    pub model: String,
+    /// `export_state` or `import_state`.
+    pub operation: &'static str,
+    /// The model's message.
+    pub message: String,
+}
+
+/// A loaded, checked plugin library.
+#[derive(Debug, Clone)]
+pub struct Library {
+    descriptor: &'static PluginDescriptor,
+    path: PathBuf,
+    sha256: String,
+    name: String,
+    version: String,
+    state_format: String,
+}
+
+fn read_str(path: &Path, field: &'static str, s: StrRef) -> Result<String, LoadError> {
+    if s.ptr.is_null() {
+        return Ok(String::new());
+    }
+    // SAFETY: the descriptor's strings are static data of the loaded (never unloaded)
+    // library, `len` bytes long, per the ABI.
+    let bytes = unsafe { core::slice::from_raw_parts(s.ptr, s.len) };
+    core::str::from_utf8(bytes)
+        .map(str::to_owned)
+        .map_err(|_| LoadError::BadString {
+            path: path.to_owned(),
+            field,
+        })
+}
+
+impl Library {
+    /// Loads and checks the plugin at `path`.
+    pub fn load(path: &Path) -> Result<Self, LoadError> {
+        let bytes = std::fs::read(path).map_err(|e| LoadError::Unreadable {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+        let sha256 = format!("{:x}", Sha256::digest(&bytes));
+
+        // SAFETY: loading a library runs its initialisers. tribo plugins are Rust cdylibs
+        // whose initialisers are the standard library's; only configured files are loaded.
+        let lib = unsafe {
+            libloading::os::unix::Library::open(
+                Some(path),
+                libloading::os::unix::RTLD_NOW | libloading::os::unix::RTLD_LOCAL,
+            )
+        }
+        .map_err(|e| LoadError::NotALibrary {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+        // Never unloaded: see the module docs.
+        let lib: &'static libloading::os::unix::Library = Box::leak(Box::new(lib));
+
+        // SAFETY: the symbol is looked up with the signature every tribo plugin exports
+        // (`EntryFn`); a library exporting the name with another signature is not a plugin.
+        let entry = unsafe { lib.get::<EntryFn>(ENTRY_SYMBOL.as_bytes()) }.map_err(|_| {
+            LoadError::MissingEntry {
+                path: path.to_owned(),
+                symbol: ENTRY_SYMBOL,
+            }
+        })?;
+        // SAFETY: calling the entry function has no preconditions.
+        let descriptor = unsafe { entry() };
+        if descriptor.is_null() {
+            return Err(LoadError::NullDescriptor {
+                path: path.to_owned(),
+            });
+        }
+        // The version is the first field and read alone, before trusting any other field.
+        // SAFETY: every ABI version starts its descriptor with a u32 version.
+        let found = unsafe { *(descriptor as *const u32) };
+        if found != ABI_VERSION {
+            return Err(LoadError::AbiMismatch {
+                path: path.to_owned(),
+                found,
+                expected: ABI_VERSION,
+            });
+        }
+        // SAFETY: same ABI version, so the pointer is to a static PluginDescriptor of this
+        // layout; sizes are checked next.
+        let descriptor: &'static PluginDescriptor = unsafe { &*descriptor };
+        let found_sizes = [
+            descriptor.descriptor_size,
+            descriptor.context_size,
+            descriptor.input_size,
+            descriptor.output_size,
+        ];
+        for ((what, expected), found) in expected_sizes().into_iter().zip(found_sizes) {
+            if found != expected {
+                return Err(LoadError::SizeMismatch {
+                    path: path.to_owned(),
+                    what,
+                    found,
+                    expected,
+                });
+            }
+        }
+        Ok(Self {
+            descriptor,
+            path: path.to_owned(),
+            sha256,
+            name: read_str(path, "name", descriptor.name)?,
+            version: read_str(path, "version", descriptor.version)?,
+            state_format: read_str(path, "state_format", descriptor.state_format)?,
+        })
+    }
+
+    /// The model's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+    /// The model's version.
+    pub fn version(&self) -> &str {
+        &self.version
+    }
+    /// The exported state's format.
+    pub fn state_format(&self) -> &str {
+        &self.state_format
+    }
+    /// The file it was loaded from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+    /// SHA-256 of the file, hex.
+    pub fn sha256(&self) -> &str {
+        &self.sha256
+    }
+    /// True when the model declares itself passive (`F(v) v >= 0`).
+    pub fn is_passive(&self) -> bool {
+        self.descriptor.flags & model_flags::PASSIVE != 0
+    }
+
+    /// Creates an instance from a TOML parameter table (as text).
+    pub fn instantiate(&self, params_toml: &str, context: &ModelContext) -> Result<Instance, CreateError> {
+        let mut handle: *mut c_void = core::ptr::null_mut();
+        let mut err = vec![0u8; 4096];
+        let mut err_len = 0usize;
+        // SAFETY: all pointers are valid for the lengths passed; the descriptor was checked.
+        let rc = unsafe {
+            (self.descriptor.create)(
+                params_toml.as_ptr(),
+                params_toml.len(),
+                context,
+                &mut handle,
+                err.as_mut_ptr(),
+                err.len(),
+                &mut err_len,
+            )
+        };
+        err.truncate(err_len.min(err.len()));
+        let message = String::from_utf8_lossy(&err).into_owned();
+        let model = self.name.clone();
+        match rc {
+            status::OK if !handle.is_null() => Ok(Instance {
+                library: self.clone(),
+                handle,
+                poisoned: false,
+            }),
+            status::PANICKED => Err(CreateError::Panicked { model, message }),
+            status::OK => Err(CreateError::Refused {
+                model,
+                message: "create returned OK but no instance".to_owned(),
+            }),
+            _ => Err(CreateError::Refused { model, message }),
+        }
+    }
+}
+
+/// One live model instance. Destroyed on drop.
+#[derive(Debug)]
+pub struct Instance {
+    library: Library,
+    handle: *mut c_void,
+    poisoned: bool,
+}
+
+// SAFETY: FrictionModel requires Send, so the instance may move between threads; it is
+// used from one thread at a time (&mut self).
+unsafe impl Send for Instance {}
+
+impl Instance {
+    /// The library this instance came from.
+    pub fn library(&self) -> &Library {
+        &self.library
+    }
+
+    /// True after a panic: the instance is never called again.
+    pub fn is_poisoned(&self) -> bool {
+        self.poisoned
+    }
+
+    /// One tick. Allocation-free; a non-finite estimate is an error, never a value.
+    pub fn estimate(&mut self, input: &TickInput) -> Result<f64, EstimateError> {
+        if self.poisoned {
+            return Err(EstimateError::Panicked);
+        }
+        let mut output = TickOutput::default();
+        // SAFETY: the handle is live, input and output valid for their checked sizes.
+        let rc = unsafe { (self.library.descriptor.estimate)(self.handle, input, &mut output) };
+        match rc {
+            status::OK if output.friction_n.is_finite() => Ok(output.friction_n),
+            status::OK => Err(EstimateError::NonFinite),
+            status::PANICKED => {
+                self.poisoned = true;
+                Err(EstimateError::Panicked)
+            }
+            _ => Err(EstimateError::Failed),
+        }
+    }
+
+    /// Back to the state right after create.
+    pub fn reset(&mut self) -> Result<(), EstimateError> {
+        // SAFETY: the handle is live.
+        match unsafe { (self.library.descriptor.reset)(self.handle) } {
+            status::OK => Ok(()),
+            status::PANICKED => {
+                self.poisoned = true;
+                Err(EstimateError::Panicked)
+            }
+            _ => Err(EstimateError::Failed),
+        }
+    }
+
+    /// The text of the instance's last error or panic.
+    pub fn last_error(&self) -> String {
+        let mut buf = vec![0u8; 1024];
+        // SAFETY: the handle is live, `buf` valid for its length.
+        let len = unsafe { (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
+        if len > buf.len() {
+            buf.resize(len, 0);
+            // SAFETY: as above, with the larger buffer.
+            unsafe { (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
+        }
+        buf.truncate(len);
+        String::from_utf8_lossy(&buf).into_owned()
+    }
+
+    fn state_error(&self, operation: &'static str) -> StateError {
+        StateError {
+            model: self.library.name.clone(),
+            operation,
+            message: self.last_error(),
+        }
+    }
+
+    /// The model's state as bytes in its [`Library::state_format`].
+    pub fn export_state(&mut self) -> Result<Vec<u8>, StateError> {
+        let mut buf = vec![0u8; 256];
+        loop {
+            let mut len = 0usize;
+            // SAFETY: the handle is live, `buf` valid for its length.
+            let rc = unsafe {
+                (self.library.descriptor.export_state)(self.handle, buf.as_mut_ptr(), buf.len(), &mut len)
+            };
+            match rc {
+                status::OK => {
+                    buf.truncate(len);
+                    return Ok(buf);
+                }
+                status::BUFFER_TOO_SMALL if len > buf.len() => buf.resize(len, 0),
+                status::PANICKED => {
+                    self.poisoned = true;
+                    return Err(self.state_error("export_state"));
+                }
+                _ => return Err(self.state_error("export_state")),
+            }
+        }
+    }
+
+    /// Replaces the model's state with bytes from [`Instance::export_state`].
+    pub fn import_state(&mut self, state: &[u8]) -> Result<(), StateError> {
+        // SAFETY: the handle is live, `state` valid for its length.
+        let rc = unsafe { (self.library.descriptor.import_state)(self.handle, state.as_ptr(), state.len()) };
+        match rc {
+            status::OK => Ok(()),
+            status::PANICKED => {
+                self.poisoned = true;
+                Err(self.state_error("import_state"))
+            }
+            _ => Err(self.state_error("import_state")),
+        }
+    }
+}
+
+impl Drop for Instance {
+    fn drop(&mut self) {
+        // SAFETY: the handle is live and destroyed exactly once, here.
+        unsafe { (self.library.descriptor.destroy)(self.handle) };
+    }
+}

@@ -1,0 +1,384 @@
+//! Opening tribo's iceoryx2 services and the ports one side needs.
+//!
+//! Both processes call [`Endpoint::open`] with their [`PeerSide`]; services are opened or
+//! created with one set of settings, so start order does not matter. Ports are created in
+//! the order that makes the start-up handshake safe: the wake-up listener before the
+//! subscriber, so a peer that sees our subscriber can be sure its notification reaches us.
+
+use core::fmt::Debug;
+use core::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::{AttributeKey, AttributeVerifier};
+use iceoryx2::service::port_factory::PortFactory as _;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+use crate::{
+    ActuatorSample, InvalidInstance, PROTOCOL_ATTRIBUTE, PROTOCOL_VERSION, SensorSample,
+    ServiceNames,
+};
+
+/// Samples a subscriber can hold before the oldest is dropped.
+const SUBSCRIBER_BUFFER: usize = 8;
+
+/// Which process this endpoint belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeerSide {
+    /// Publishes sensor samples, subscribes to actuator samples.
+    Plant,
+    /// Publishes actuator samples, subscribes to sensor samples.
+    Daemon,
+}
+
+/// Why the services of an instance could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    /// The instance prefix cannot name services.
+    #[error(transparent)]
+    InvalidInstance(#[from] InvalidInstance),
+    /// The iceoryx2 node could not be created (shared memory or permissions).
+    #[error("cannot create the iceoryx2 node {node:?}: {reason}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// The service exists but was created by a peer speaking another protocol version.
+    #[error(
+        "protocol mismatch on service {service:?}: this build speaks tribo protocol {ours}, the peer that created the service speaks {theirs}; rebuild both sides from one tribo-protocol"
+    )]
+    ProtocolMismatch {
+        /// Service name.
+        service: String,
+        /// This build's [`PROTOCOL_VERSION`].
+        ours: u32,
+        /// What the service says, or a description when it cannot be read.
+        theirs: String,
+    },
+    /// The service could not be opened or created for another reason.
+    #[error("cannot open or create service {service:?}: {reason}")]
+    Service {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// A port (publisher, subscriber, notifier, listener) could not be created.
+    #[error("cannot create the {port} port on service {service:?}: {reason}")]
+    Port {
+        /// Service name.
+        service: String,
+        /// Which port.
+        port: &'static str,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+}
+
+/// A failure while exchanging samples.
+#[derive(Debug, thiserror::Error)]
+pub enum TransferError {
+    /// Loaning or sending a sample failed.
+    #[error("cannot send on {service:?}: {reason}")]
+    Send {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// Receiving failed.
+    #[error("cannot receive on {service:?}: {reason}")]
+    Receive {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// Waiting for a wake-up failed.
+    #[error("cannot wait on {service:?}: {reason}")]
+    Wait {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+}
+
+/// Everything one side needs: publisher of `Out`, subscriber of `In`, and the two wake-up
+/// ports used in lockstep.
+pub struct Endpoint<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> {
+    out_service: PortFactory<ipc::Service, Out, ()>,
+    out_name: String,
+    in_name: String,
+    publisher: Publisher<ipc::Service, Out, ()>,
+    subscriber: Subscriber<ipc::Service, In, ()>,
+    notifier: Notifier<ipc::Service>,
+    listener: Listener<ipc::Service>,
+    // Dropped last: every port above borrows resources the node owns.
+    _node: Node<ipc::Service>,
+}
+
+/// The plant's endpoint.
+pub type PlantEndpoint = Endpoint<SensorSample, ActuatorSample>;
+/// The daemon's endpoint.
+pub type DaemonEndpoint = Endpoint<ActuatorSample, SensorSample>;
+
+impl PlantEndpoint {
+    /// Opens (or creates) the services of `instance` for the plant side.
+    pub fn open_plant(instance: &str) -> Result<Self, OpenError> {
+        let names = ServiceNames::new(instance)?;
+        Self::open(
+            "tribo-plant",
+            (&names.sensor, &names.sensor_ready),
+            (&names.actuator, &names.actuator_ready),
+        )
+    }
+}
+
+impl DaemonEndpoint {
+    /// Opens (or creates) the services of `instance` for the daemon side.
+    pub fn open_daemon(instance: &str) -> Result<Self, OpenError> {
+        let names = ServiceNames::new(instance)?;
+        Self::open(
+            "tribod",
+            (&names.actuator, &names.actuator_ready),
+            (&names.sensor, &names.sensor_ready),
+        )
+    }
+}
+
+fn protocol_key() -> AttributeKey {
+    AttributeKey::new(PROTOCOL_ATTRIBUTE.as_bytes()).expect("the attribute key is a valid name")
+}
+
+fn verifier() -> AttributeVerifier {
+    let value = PROTOCOL_VERSION.to_string();
+    AttributeVerifier::new()
+        .require(
+            &protocol_key(),
+            &value.as_str().try_into().expect("a version number is a valid value"),
+        )
+        .expect("one attribute fits")
+}
+
+fn service_name(name: &str) -> Result<ServiceName, OpenError> {
+    ServiceName::new(name).map_err(|e| OpenError::Service {
+        service: name.to_owned(),
+        reason: format!("{e:?}"),
+    })
+}
+
+impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> Endpoint<Out, In> {
+    fn open(node_name: &str, out: (&str, &str), inp: (&str, &str)) -> Result<Self, OpenError> {
+        let node = NodeBuilder::new()
+            .name(&NodeName::new(node_name).map_err(|e| OpenError::Node {
+                node: node_name.to_owned(),
+                reason: format!("{e:?}"),
+            })?)
+            // tribo handles SIGINT/SIGTERM itself, so a stop is always a clean one.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| OpenError::Node {
+                node: node_name.to_owned(),
+                reason: format!("{e:?}"),
+            })?;
+
+        let out_service = open_pubsub::<Out>(&node, out.0)?;
+        let in_service = open_pubsub::<In>(&node, inp.0)?;
+        let out_event = open_event(&node, out.1)?;
+        let in_event = open_event(&node, inp.1)?;
+
+        let port_err = |service: &str, port: &'static str| {
+            let service = service.to_owned();
+            move |e: &dyn Debug| OpenError::Port {
+                service,
+                port,
+                reason: format!("{e:?}"),
+            }
+        };
+        let listener = in_event
+            .listener_builder()
+            .create()
+            .map_err(|e| port_err(inp.1, "listener")(&e))?;
+        let subscriber = in_service
+            .subscriber_builder()
+            .buffer_size(SUBSCRIBER_BUFFER)
+            .create()
+            .map_err(|e| port_err(inp.0, "subscriber")(&e))?;
+        let publisher = out_service
+            .publisher_builder()
+            .create()
+            .map_err(|e| port_err(out.0, "publisher")(&e))?;
+        let notifier = out_event
+            .notifier_builder()
+            .create()
+            .map_err(|e| port_err(out.1, "notifier")(&e))?;
+
+        Ok(Self {
+            out_service,
+            out_name: out.0.to_owned(),
+            in_name: inp.0.to_owned(),
+            publisher,
+            subscriber,
+            notifier,
+            listener,
+            _node: node,
+        })
+    }
+
+    /// True once the peer's subscriber to our samples exists (and so, by the port order of
+    /// [`Endpoint::open`], its wake-up listener too).
+    pub fn peer_connected(&self) -> bool {
+        self.out_service.dynamic_config().number_of_subscribers() > 0
+    }
+
+    /// Publishes one sample (zero-copy: written straight into shared memory).
+    pub fn send(&self, value: Out) -> Result<(), TransferError> {
+        let err = |e: &dyn Debug| TransferError::Send {
+            service: self.out_name.clone(),
+            reason: format!("{e:?}"),
+        };
+        let sample = self.publisher.loan_uninit().map_err(|e| err(&e))?;
+        sample.write_payload(value).send().map_err(|e| err(&e))?;
+        Ok(())
+    }
+
+    /// Wakes the peer if it waits in [`Endpoint::wait`] (lockstep).
+    pub fn notify(&self) -> Result<(), TransferError> {
+        self.notifier
+            .notify()
+            .map(|_| ())
+            .map_err(|e| TransferError::Send {
+                service: self.out_name.clone(),
+                reason: format!("{e:?}"),
+            })
+    }
+
+    /// The oldest unread sample, if any.
+    pub fn receive(&self) -> Result<Option<In>, TransferError>
+    where
+        In: Copy,
+    {
+        match self.subscriber.receive() {
+            Ok(sample) => Ok(sample.map(|s| *s)),
+            Err(e) => Err(TransferError::Receive {
+                service: self.in_name.clone(),
+                reason: format!("{e:?}"),
+            }),
+        }
+    }
+
+    /// The newest unread sample, if any; older unread samples are consumed and counted in
+    /// `skipped`.
+    pub fn receive_latest(&self, skipped: &mut u64) -> Result<Option<In>, TransferError>
+    where
+        In: Copy,
+    {
+        let mut latest = None;
+        while let Some(sample) = self.receive()? {
+            if latest.is_some() {
+                *skipped += 1;
+            }
+            latest = Some(sample);
+        }
+        Ok(latest)
+    }
+
+    /// Blocks until the peer notifies or `timeout` passes. Spurious returns are possible:
+    /// callers re-check [`Endpoint::receive`].
+    pub fn wait(&self, timeout: Duration) -> Result<(), TransferError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(|e| TransferError::Wait {
+                service: self.in_name.clone(),
+                reason: format!("{e:?}"),
+            })
+    }
+}
+
+fn open_pubsub<T: Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<PortFactory<ipc::Service, T, ()>, OpenError> {
+    let service = service_name(name)?;
+    let builder = || {
+        node.service_builder(&service)
+            .publish_subscribe::<T>()
+            .max_publishers(2)
+            .max_subscribers(4)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .history_size(0)
+            .enable_safe_overflow(true)
+    };
+    builder()
+        .open_or_create_with_attributes(&verifier())
+        .map_err(|e| {
+            use iceoryx2::service::builder::publish_subscribe::{
+                PublishSubscribeOpenError as O, PublishSubscribeOpenOrCreateError as E,
+            };
+            match e {
+                E::PublishSubscribeOpenError(O::IncompatibleAttributes) => {
+                    let theirs = builder()
+                        .open()
+                        .ok()
+                        .and_then(|f| peer_version(f.attributes()))
+                        .unwrap_or_else(|| "no or another version".to_owned());
+                    mismatch(name, theirs)
+                }
+                E::PublishSubscribeOpenError(O::IncompatibleTypes) => mismatch(
+                    name,
+                    "a different sample layout (another version of tribo-protocol)".to_owned(),
+                ),
+                other => OpenError::Service {
+                    service: name.to_owned(),
+                    reason: format!("{other:?}"),
+                },
+            }
+        })
+}
+
+fn open_event(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, OpenError> {
+    let service = service_name(name)?;
+    node.service_builder(&service)
+        .event()
+        .max_listeners(4)
+        .max_notifiers(4)
+        .open_or_create_with_attributes(&verifier())
+        .map_err(|e| {
+            use iceoryx2::service::builder::event::{
+                EventOpenError as O, EventOpenOrCreateError as E,
+            };
+            match e {
+                E::EventOpenError(O::IncompatibleAttributes) => {
+                    mismatch(name, "no or another version".to_owned())
+                }
+                other => OpenError::Service {
+                    service: name.to_owned(),
+                    reason: format!("{other:?}"),
+                },
+            }
+        })
+}
+
+fn peer_version(attributes: &iceoryx2::service::attribute::AttributeSet) -> Option<String> {
+    attributes
+        .key_value(&protocol_key(), 0)
+        .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned())
+}
+
+fn mismatch(service: &str, theirs: String) -> OpenError {
+    OpenError::ProtocolMismatch {
+        service: service.to_owned(),
+        ours: PROTOCOL_VERSION,
+        theirs,
+    }
+}

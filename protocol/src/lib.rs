@@ -1,0 +1,179 @@
+//! The wire contract between `tribo-plant` (or a real rig's I/O process) and `tribod`.
+//!
+//! Two fixed-size, `#[repr(C)]` sample types travel over iceoryx2 shared memory:
+//! [`SensorSample`] from the plant to the daemon and [`ActuatorSample`] back. Every
+//! service lives under an instance prefix ([`ServiceNames`]) so several rigs, or parallel
+//! tests, never see each other's samples. Every service carries the attribute
+//! [`PROTOCOL_ATTRIBUTE`] = [`PROTOCOL_VERSION`]; a peer built from another version fails
+//! when it opens the service, with [`OpenError::ProtocolMismatch`].
+//!
+//! Timestamps are nanoseconds of `CLOCK_MONOTONIC` ([`clock::now_ns`]), comparable between
+//! processes on one host.
+//!
+//! ```
+//! use tribo_protocol::{SensorSample, ServiceNames};
+//! let names = ServiceNames::new("rig1").unwrap();
+//! assert_eq!(names.sensor, "tribo/rig1/sensor");
+//! assert_eq!(std::mem::size_of::<SensorSample>(), 64);
+//! ```
+
+pub mod clock;
+pub mod ipc;
+
+use iceoryx2::prelude::*;
+
+pub use ipc::{Endpoint, OpenError, PeerSide};
+
+/// Version of this wire contract. Bump it on any change of a sample's layout or meaning.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// The iceoryx2 service attribute that carries [`PROTOCOL_VERSION`].
+pub const PROTOCOL_ATTRIBUTE: &str = "tribo.protocol";
+
+/// Bits of [`SensorSample::flags`].
+pub mod sensor_flags {
+    /// The plant has finished its run; no further samples follow. The daemon may exit.
+    pub const END_OF_RUN: u32 = 1 << 0;
+    /// `measured_friction_n` holds a force-sensor reading (else it is NaN).
+    pub const FORCE_SENSOR: u32 = 1 << 1;
+    /// The plant applied zero force for this period because the actuator was stale.
+    pub const ACTUATOR_STALE: u32 = 1 << 2;
+}
+
+/// Bits of [`ActuatorSample::flags`].
+pub mod actuator_flags {
+    /// No friction compensation in this command: the model is absent, faulted, or
+    /// returned a non-finite estimate, so the daemon fell back to PD only.
+    pub const PD_ONLY_FALLBACK: u32 = 1 << 0;
+    /// The command was clamped to `u_max`.
+    pub const SATURATED: u32 = 1 << 1;
+    /// The sensor sample was stale or invalid: the force is zero.
+    pub const SENSOR_STALE: u32 = 1 << 2;
+    /// Open-loop operation: the daemon commands zero force by configuration.
+    pub const OPEN_LOOP: u32 = 1 << 3;
+    /// The plugin panicked or reported an error; the instance is disabled.
+    pub const MODEL_FAULT: u32 = 1 << 4;
+}
+
+/// One measurement of the plant, published once per plant period.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("tribo::SensorSample")]
+pub struct SensorSample {
+    /// Sample number, starting at 0 and increasing by one per period.
+    pub sequence: u64,
+    /// `CLOCK_MONOTONIC` time the sample was taken, in ns.
+    pub timestamp_ns: u64,
+    /// Simulated (or rig) time of the sample since the start of the run, in s.
+    pub plant_time_s: f64,
+    /// Block position from the spring's rest position, in m.
+    pub position_m: f64,
+    /// Block velocity, in m/s.
+    pub velocity_m_per_s: f64,
+    /// Belt speed, in m/s.
+    pub belt_speed_m_per_s: f64,
+    /// Friction force from the force sensor, in N; NaN when the rig has none.
+    pub measured_friction_n: f64,
+    /// [`sensor_flags`] bits.
+    pub flags: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// One force command from the daemon, answering one [`SensorSample`].
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("tribo::ActuatorSample")]
+pub struct ActuatorSample {
+    /// The daemon's own command number, starting at 0.
+    pub sequence: u64,
+    /// [`SensorSample::sequence`] of the sample this command was computed from.
+    pub sensor_sequence: u64,
+    /// [`SensorSample::timestamp_ns`] of that sample.
+    pub sensor_timestamp_ns: u64,
+    /// `CLOCK_MONOTONIC` time this command was sent, in ns.
+    pub send_timestamp_ns: u64,
+    /// Actuator force to apply, in N.
+    pub force_n: f64,
+    /// Friction estimate subtracted in this command, in N (0 when none was used).
+    pub friction_estimate_n: f64,
+    /// Identifies the model instance that produced the estimate (0: none).
+    pub model_instance: u64,
+    /// [`actuator_flags`] bits.
+    pub flags: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+impl SensorSample {
+    /// True when every physical value that must be finite is.
+    pub fn is_finite(&self) -> bool {
+        self.plant_time_s.is_finite()
+            && self.position_m.is_finite()
+            && self.velocity_m_per_s.is_finite()
+            && self.belt_speed_m_per_s.is_finite()
+    }
+}
+
+/// The names of every service of one tribo instance.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceNames {
+    /// Sensor samples, plant to daemon (publish-subscribe).
+    pub sensor: String,
+    /// Actuator samples, daemon to plant (publish-subscribe).
+    pub actuator: String,
+    /// "A sensor sample was published" wake-ups (event), used in lockstep.
+    pub sensor_ready: String,
+    /// "An actuator sample was published" wake-ups (event), used in lockstep.
+    pub actuator_ready: String,
+}
+
+/// An instance prefix that cannot name services.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "instance name {0:?} is invalid: use 1 to 64 characters of [A-Za-z0-9_.-], '/' separating non-empty parts"
+)]
+pub struct InvalidInstance(pub String);
+
+impl ServiceNames {
+    /// The services of instance `instance` (for example `rig1`, or `test-4711-lockstep`).
+    pub fn new(instance: &str) -> Result<Self, InvalidInstance> {
+        let valid_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-');
+        let valid = !instance.is_empty()
+            && instance.len() <= 64
+            && instance
+                .split('/')
+                .all(|part| !part.is_empty() && part.chars().all(valid_char));
+        if !valid {
+            return Err(InvalidInstance(instance.to_owned()));
+        }
+        let name = |leaf: &str| format!("tribo/{instance}/{leaf}");
+        Ok(Self {
+            sensor: name("sensor"),
+            actuator: name("actuator"),
+            sensor_ready: name("sensor-ready"),
+            actuator_ready: name("actuator-ready"),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sample_layouts_are_fixed() {
+        assert_eq!(std::mem::size_of::<SensorSample>(), 64);
+        assert_eq!(std::mem::size_of::<ActuatorSample>(), 64);
+        assert_eq!(std::mem::align_of::<SensorSample>(), 8);
+    }
+
+    #[test]
+    fn instance_names_are_checked() {
+        assert!(ServiceNames::new("rig1").is_ok());
+        assert!(ServiceNames::new("lab/rig-2").is_ok());
+        for bad in ["", "a//b", "/a", "a b", "ü", &"x".repeat(65)] {
+            assert!(ServiceNames::new(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+}
