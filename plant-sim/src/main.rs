@@ -1,1 +1,96 @@
-fn main(){}
+//! `tribo-plant`: runs the simulated rig as a process. See `tribo-plant --help`.
+
+#![forbid(unsafe_code)]
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use clap::Parser;
+use tribo_plant::config::PlantConfig;
+use tribo_plant::run::{RunError, run};
+
+/// The tribo plant simulator: a mass on a spring on a moving belt, with true friction,
+/// stick-slip and sensor noise, exchanging samples with tribod over iceoryx2.
+///
+/// Exit codes: 0 run finished (or stopped by SIGINT/SIGTERM), 2 bad arguments or config,
+/// 3 shared-memory services could not be opened, 4 the run failed (no daemon, timeout,
+/// trace not writable).
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Args {
+    /// Config file (TOML).
+    #[arg(long, short)]
+    config: PathBuf,
+    /// Override `[ipc] instance`.
+    #[arg(long)]
+    instance: Option<String>,
+    /// Override `[trace] path`: write the ground-truth trace (CSV) here.
+    #[arg(long)]
+    trace: Option<PathBuf>,
+    /// Validate the config and exit.
+    #[arg(long)]
+    check: bool,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    let mut cfg = match PlantConfig::load(&args.config) {
+        Ok(cfg) => cfg,
+        Err(e) => {
+            eprintln!("tribo-plant: invalid config: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if let Some(instance) = args.instance {
+        if let Err(e) = tribo_protocol::ServiceNames::new(&instance) {
+            eprintln!("tribo-plant: --instance: {e}");
+            return ExitCode::from(2);
+        }
+        cfg.instance = instance;
+    }
+    if let Some(trace) = args.trace {
+        cfg.trace_path = Some(trace);
+    }
+    if args.check {
+        println!("{}: ok", args.config.display());
+        return ExitCode::SUCCESS;
+    }
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+            eprintln!("tribo-plant: cannot install the signal handler: {e}");
+            return ExitCode::from(4);
+        }
+    }
+    tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, periods = cfg.steps, "plant starting");
+    match run(&cfg, &stop) {
+        Ok(s) => {
+            println!(
+                "tribo-plant: {} periods{}, {} stale, {} invalid and {} discarded commands, {} overruns",
+                s.periods,
+                if s.interrupted { " (interrupted)" } else { "" },
+                s.stale_periods,
+                s.invalid_commands,
+                s.discarded_commands,
+                s.overruns
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("tribo-plant: {e}");
+            ExitCode::from(match e {
+                RunError::Open(_) => 3,
+                _ => 4,
+            })
+        }
+    }
+}

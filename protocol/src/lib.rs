@@ -18,6 +18,7 @@
 //! ```
 
 pub mod clock;
+pub mod config;
 pub mod ipc;
 
 use iceoryx2::prelude::*;

@@ -1,0 +1,242 @@
+//! One simulated rig: plant, belt-speed profile and sensors, stepped one period at a time.
+//!
+//! [`Simulation`] is what both the `tribo-plant` process and an in-process run use, so a
+//! lockstep run over IPC and an in-process run with the same config and seed produce the
+//! same trace bit for bit.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use tribo_protocol::{SensorSample, sensor_flags};
+
+use crate::dynamics::{Contact, Plant};
+
+/// Belt speed over time.
+#[derive(Debug, Clone, PartialEq)]
+pub enum BeltProfile {
+    /// One speed throughout, m/s.
+    Constant(f64),
+    /// Piecewise constant: `(from time s, speed m/s)`, sorted by time; before the first
+    /// step the first speed applies.
+    Steps(Vec<(f64, f64)>),
+    /// Linear from `from` to `to` m/s between `start_s` and `end_s`, constant outside.
+    Sweep {
+        /// Speed up to `start_s`, m/s.
+        from: f64,
+        /// Speed from `end_s` on, m/s.
+        to: f64,
+        /// Sweep start, s.
+        start_s: f64,
+        /// Sweep end, s.
+        end_s: f64,
+    },
+}
+
+impl BeltProfile {
+    /// Belt speed at time `t`, m/s.
+    pub fn speed_at(&self, t: f64) -> f64 {
+        match self {
+            Self::Constant(v) => *v,
+            Self::Steps(steps) => steps
+                .iter()
+                .take_while(|(at, _)| *at <= t)
+                .last()
+                .or(steps.first())
+                .map(|(_, v)| *v)
+                .unwrap_or(0.0),
+            Self::Sweep {
+                from,
+                to,
+                start_s,
+                end_s,
+            } => {
+                if t <= *start_s {
+                    *from
+                } else if t >= *end_s {
+                    *to
+                } else {
+                    from + (to - from) * (t - start_s) / (end_s - start_s)
+                }
+            }
+        }
+    }
+}
+
+/// Sensor noise (standard deviations) and the force-sensor channel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorModel {
+    /// Position noise, m.
+    pub position_noise_m: f64,
+    /// Velocity noise, m/s.
+    pub velocity_noise_m_per_s: f64,
+    /// Whether a force sensor measures the friction force.
+    pub force_sensor: bool,
+    /// Force-sensor noise, N.
+    pub force_noise_n: f64,
+    /// Seed of the noise generator.
+    pub seed: u64,
+}
+
+/// Ground truth of one period, as written to the plant's trace.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceRow {
+    /// Time at the start of the period, s.
+    pub time_s: f64,
+    /// True position, m.
+    pub position_m: f64,
+    /// True velocity, m/s.
+    pub velocity_m_per_s: f64,
+    /// Belt speed, m/s.
+    pub belt_speed_m_per_s: f64,
+    /// Actuator force applied over the period, N.
+    pub force_n: f64,
+    /// True friction at the start of the period under that force, N.
+    pub true_friction_n: f64,
+    /// Whether the block sticks to the belt.
+    pub stuck: bool,
+    /// Whether the force was zeroed because the actuator was stale.
+    pub actuator_stale: bool,
+}
+
+impl TraceRow {
+    /// CSV header matching [`TraceRow::write_csv`].
+    pub const CSV_HEADER: &'static str =
+        "time_s,position_m,velocity_m_per_s,belt_speed_m_per_s,force_n,true_friction_n,stuck,actuator_stale";
+
+    /// Writes the row as CSV. Floats use the shortest representation that reads back to
+    /// the same bits, so traces compare exactly.
+    pub fn write_csv(&self, out: &mut impl std::io::Write) -> std::io::Result<()> {
+        writeln!(
+            out,
+            "{},{},{},{},{},{},{},{}",
+            self.time_s,
+            self.position_m,
+            self.velocity_m_per_s,
+            self.belt_speed_m_per_s,
+            self.force_n,
+            self.true_friction_n,
+            u8::from(self.stuck),
+            u8::from(self.actuator_stale)
+        )
+    }
+}
+
+/// Plant, belt and sensors with a period counter.
+#[derive(Debug, Clone)]
+pub struct Simulation {
+    plant: Plant,
+    belt: BeltProfile,
+    sensor: SensorModel,
+    rng: ChaCha8Rng,
+    period_s: f64,
+    step: u64,
+    last_force_n: f64,
+}
+
+fn normal(std: f64) -> Normal<f64> {
+    Normal::new(0.0, std).expect("noise standard deviations are validated finite and >= 0")
+}
+
+impl Simulation {
+    /// A simulation at period `period_s`.
+    pub fn new(plant: Plant, belt: BeltProfile, sensor: SensorModel, period_s: f64) -> Self {
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(sensor.seed),
+            plant,
+            belt,
+            sensor,
+            period_s,
+            step: 0,
+            last_force_n: 0.0,
+        }
+    }
+
+    /// Periods stepped so far.
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    /// Simulated time, s.
+    pub fn time_s(&self) -> f64 {
+        self.step as f64 * self.period_s
+    }
+
+    /// The plant.
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// Belt speed now, m/s.
+    pub fn belt_speed(&self) -> f64 {
+        self.belt.speed_at(self.time_s())
+    }
+
+    /// Measures the plant now (adds noise; advances the noise generator).
+    pub fn measure(&mut self, timestamp_ns: u64) -> SensorSample {
+        let belt = self.belt_speed();
+        let mut noise = |std: f64| if std > 0.0 { normal(std).sample(&mut self.rng) } else { 0.0 };
+        let position = self.plant.x + noise(self.sensor.position_noise_m);
+        let velocity = self.plant.v + noise(self.sensor.velocity_noise_m_per_s);
+        let force_noise = noise(self.sensor.force_noise_n);
+        let (friction, flags) = if self.sensor.force_sensor {
+            (
+                self.plant.friction_force(self.last_force_n, belt) + force_noise,
+                sensor_flags::FORCE_SENSOR,
+            )
+        } else {
+            (f64::NAN, 0)
+        };
+        SensorSample {
+            sequence: self.step,
+            timestamp_ns,
+            plant_time_s: self.time_s(),
+            position_m: position,
+            velocity_m_per_s: velocity,
+            belt_speed_m_per_s: belt,
+            measured_friction_n: friction,
+            flags,
+            reserved: 0,
+        }
+    }
+
+    /// Applies `force_n` for one period and returns the ground truth of that period.
+    pub fn advance(&mut self, force_n: f64, actuator_stale: bool) -> TraceRow {
+        let belt = self.belt_speed();
+        let row = TraceRow {
+            time_s: self.time_s(),
+            position_m: self.plant.x,
+            velocity_m_per_s: self.plant.v,
+            belt_speed_m_per_s: belt,
+            force_n,
+            true_friction_n: self.plant.friction_force(force_n, belt),
+            stuck: self.plant.contact == Contact::Stick && !self.plant.friction().is_dynamic(),
+            actuator_stale,
+        };
+        self.plant.step(force_n, belt, self.period_s);
+        self.last_force_n = force_n;
+        self.step += 1;
+        row
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn belt_profiles() {
+        assert_eq!(BeltProfile::Constant(0.3).speed_at(7.0), 0.3);
+        let steps = BeltProfile::Steps(vec![(0.0, 0.1), (2.0, 0.3)]);
+        assert_eq!(steps.speed_at(1.9), 0.1);
+        assert_eq!(steps.speed_at(2.0), 0.3);
+        let sweep = BeltProfile::Sweep {
+            from: 0.0,
+            to: 1.0,
+            start_s: 1.0,
+            end_s: 3.0,
+        };
+        assert_eq!(sweep.speed_at(0.5), 0.0);
+        assert_eq!(sweep.speed_at(2.0), 0.5);
+        assert_eq!(sweep.speed_at(9.0), 1.0);
+    }
+}
