@@ -1,1 +1,119 @@
-fn main(){}
+//! `tribod`: the control daemon. See `tribod --help` and `docs/config.md`.
+
+#![forbid(unsafe_code)]
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use clap::Parser;
+use tribod::config::DaemonConfig;
+
+/// tribo's control daemon: PD control plus friction compensation from a plugin, exchanging
+/// samples with the plant over iceoryx2 shared memory.
+///
+/// Exit codes: 0 stopped cleanly (end of the plant's run, SIGINT or SIGTERM), 2 bad
+/// arguments or config, 3 plugin refused, 4 shared-memory services could not be opened,
+/// 5 the run failed (no plant, plant silent, trace not writable).
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Args {
+    /// Config file (TOML).
+    config: PathBuf,
+    /// Validate the config and load the plugin, then exit without starting the loop.
+    #[arg(long)]
+    check: bool,
+    /// Override `[ipc] instance`.
+    #[arg(long)]
+    instance: Option<String>,
+    /// Override `[trace] path`: write the daemon's trace (CSV) here.
+    #[arg(long)]
+    trace: Option<PathBuf>,
+    /// Override `[summary] json_path`: write the end-of-run summary as JSON here.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    let mut cfg = match DaemonConfig::load(&args.config) {
+        Ok(cfg) => cfg,
+        Err(e) => {
+            eprintln!("tribod: invalid config: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if let Some(instance) = args.instance {
+        if let Err(e) = tribo_protocol::ServiceNames::new(&instance) {
+            eprintln!("tribod: --instance: {e}");
+            return ExitCode::from(2);
+        }
+        cfg.instance = instance;
+    }
+    if let Some(trace) = args.trace {
+        cfg.trace_path = Some(trace);
+    }
+    if let Some(json) = args.summary_json {
+        cfg.summary_json = Some(json);
+    }
+
+    if args.check {
+        return match tribod::run::check(&cfg) {
+            Ok(report) => {
+                println!("{}: ok", args.config.display());
+                println!("  mode {:?}, law {:?}, rate {} Hz, instance {:?}", cfg.mode, cfg.control.law, cfg.rate_hz, cfg.instance);
+                match report.library {
+                    Some(lib) => println!(
+                        "  plugin {} {} from {} (sha256 {}), F_hat(v0) = {}",
+                        lib.name(),
+                        lib.version(),
+                        lib.path().display(),
+                        lib.sha256(),
+                        report.estimate_at_belt_speed_n.map_or("not finite".to_owned(), |f| format!("{f:.6} N"))
+                    ),
+                    None => println!("  no friction model"),
+                }
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("tribod: {e}");
+                ExitCode::from(3)
+            }
+        };
+    }
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+            eprintln!("tribod: cannot install the signal handler: {e}");
+            return ExitCode::from(5);
+        }
+    }
+    match tribod::run::run(&cfg, &stop) {
+        Ok(summary) => {
+            println!("{summary}");
+            if let Some(trace) = &cfg.trace_path {
+                println!("  trace                    {}", trace.display());
+            }
+            if let Some(path) = &cfg.summary_json {
+                let json = serde_json::to_string_pretty(&summary).expect("a summary serialises");
+                if let Err(e) = std::fs::write(path, json) {
+                    eprintln!("tribod: cannot write the summary {}: {e}", path.display());
+                    return ExitCode::from(5);
+                }
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("tribod: {e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
+}

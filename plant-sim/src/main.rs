@@ -21,7 +21,6 @@ use tribo_plant::run::{RunError, run};
 #[command(version)]
 struct Args {
     /// Config file (TOML).
-    #[arg(long, short)]
     config: PathBuf,
     /// Override `[ipc] instance`.
     #[arg(long)]

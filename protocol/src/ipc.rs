@@ -175,6 +175,9 @@ fn service_name(name: &str) -> Result<ServiceName, OpenError> {
 
 impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> Endpoint<Out, In> {
     fn open(node_name: &str, out: (&str, &str), inp: (&str, &str)) -> Result<Self, OpenError> {
+        // iceoryx2 warns on every start that no config file exists, which is the normal
+        // case here; IOX2_LOG_LEVEL still selects its level explicitly.
+        set_log_level_from_env_or(LogLevel::Error);
         let node = NodeBuilder::new()
             .name(&NodeName::new(node_name).map_err(|e| OpenError::Node {
                 node: node_name.to_owned(),

@@ -1,0 +1,382 @@
+//! `tribod`'s config file: raw TOML structs (`deny_unknown_fields`), then validated values
+//! whose problems name their key and line. Every key is described in `docs/config.md`.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use tribo_plugin_api::ModelContext;
+use tribo_protocol::config::{ConfigError, Validator, parse_file, parse_str};
+
+/// How the control loop is paced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LoopMode {
+    /// Answer every sensor sample as it arrives (with a lockstep plant: deterministic).
+    Lockstep,
+    /// Own fixed-rate timer; each tick uses the newest sensor sample.
+    Realtime,
+}
+
+/// Which control law runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Law {
+    /// Zero force always: the plant's own behaviour (the limit cycle).
+    OpenLoop,
+    /// PD on the position error minus the friction estimate, clamped (method section 3).
+    Pd,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct Raw {
+    ipc: RawIpc,
+    #[serde(rename = "loop")]
+    loop_: RawLoop,
+    plant: RawPlant,
+    control: RawControl,
+    friction_model: Option<RawModel>,
+    trace: RawTrace,
+    summary: RawSummary,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawIpc {
+    instance: String,
+}
+impl Default for RawIpc {
+    fn default() -> Self {
+        Self {
+            instance: "default".into(),
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawLoop {
+    mode: LoopMode,
+    rate_hz: f64,
+    max_sensor_age_ms: f64,
+    startup_timeout_ms: u64,
+    sensor_timeout_ms: u64,
+    exit_on_end_of_run: bool,
+}
+impl Default for RawLoop {
+    fn default() -> Self {
+        Self {
+            mode: LoopMode::Lockstep,
+            rate_hz: 1000.0,
+            max_sensor_age_ms: 5.0,
+            startup_timeout_ms: 10_000,
+            sensor_timeout_ms: 10_000,
+            exit_on_end_of_run: true,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawPlant {
+    mass_kg: f64,
+    stiffness_n_per_m: f64,
+    normal_force_n: f64,
+    belt_speed_m_per_s: f64,
+}
+impl Default for RawPlant {
+    fn default() -> Self {
+        Self {
+            mass_kg: 0.6,
+            stiffness_n_per_m: 763.0,
+            normal_force_n: 15.0,
+            belt_speed_m_per_s: 0.3,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawControl {
+    law: Law,
+    x_ref_m: f64,
+    kp_n_per_m: f64,
+    kd_n_s_per_m: f64,
+    u_max_n: f64,
+}
+impl Default for RawControl {
+    fn default() -> Self {
+        Self {
+            law: Law::Pd,
+            x_ref_m: 0.0,
+            kp_n_per_m: 763.0,
+            kd_n_s_per_m: 10.7,
+            u_max_n: 50.0,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawModel {
+    plugin: PathBuf,
+    #[serde(default)]
+    search_dirs: Vec<PathBuf>,
+    #[serde(default)]
+    params: toml::Table,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawTrace {
+    path: Option<PathBuf>,
+    queue_rows: usize,
+}
+impl Default for RawTrace {
+    fn default() -> Self {
+        Self {
+            path: None,
+            queue_rows: 65_536,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawSummary {
+    window_s: f64,
+    json_path: Option<PathBuf>,
+}
+impl Default for RawSummary {
+    fn default() -> Self {
+        Self {
+            window_s: 5.0,
+            json_path: None,
+        }
+    }
+}
+
+/// The controller's constants, validated.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ControlParams {
+    /// Law.
+    pub law: Law,
+    /// Position reference, m.
+    pub x_ref_m: f64,
+    /// Proportional gain, N/m.
+    pub kp_n_per_m: f64,
+    /// Derivative gain, N s/m.
+    pub kd_n_s_per_m: f64,
+    /// Actuator limit, N.
+    pub u_max_n: f64,
+    /// Nominal spring stiffness (for the `k x_ref` feed-forward), N/m.
+    pub stiffness_n_per_m: f64,
+}
+
+/// The friction-model plugin to load.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelConfig {
+    /// Resolved path of the library.
+    pub plugin: PathBuf,
+    /// The `[friction_model.params]` table as TOML text.
+    pub params_toml: String,
+}
+
+/// A validated daemon config.
+#[derive(Debug, Clone)]
+pub struct DaemonConfig {
+    /// The file it came from.
+    pub file: PathBuf,
+    /// Service instance prefix.
+    pub instance: String,
+    /// Pacing.
+    pub mode: LoopMode,
+    /// Tick rate (realtime) or nominal period (lockstep), Hz.
+    pub rate_hz: f64,
+    /// Realtime: oldest sensor sample still used, ns.
+    pub max_sensor_age_ns: u64,
+    /// How long to wait for the first sensor sample, ms.
+    pub startup_timeout_ms: u64,
+    /// Lockstep: how long the plant may stay silent mid-run, ms.
+    pub sensor_timeout_ms: u64,
+    /// Exit when the plant signals the end of its run.
+    pub exit_on_end_of_run: bool,
+    /// Constants handed to the model.
+    pub context: ModelContext,
+    /// The control law's constants.
+    pub control: ControlParams,
+    /// The plugin, if any.
+    pub model: Option<ModelConfig>,
+    /// Where the trace goes, if anywhere.
+    pub trace_path: Option<PathBuf>,
+    /// Capacity of the trace queue, rows.
+    pub trace_queue_rows: usize,
+    /// Window of the steady-state summary, s.
+    pub summary_window_s: f64,
+    /// Where the summary JSON goes, if anywhere.
+    pub summary_json: Option<PathBuf>,
+}
+
+impl DaemonConfig {
+    /// Reads and validates `file`.
+    pub fn load(file: &Path) -> Result<Self, ConfigError> {
+        let (raw, src) = parse_file::<Raw>(file)?;
+        validate(file, &src, raw)
+    }
+
+    /// Validates config text as if read from `file` (relative plugin paths resolve
+    /// against its directory).
+    pub fn from_str(file: &Path, src: &str) -> Result<Self, ConfigError> {
+        validate(file, src, parse_str::<Raw>(file, src)?)
+    }
+
+    /// Nominal period, s.
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.rate_hz
+    }
+}
+
+/// Where a plugin named without a directory is looked for: the configured search
+/// directories (relative to the config file), then the directory of the running `tribod`
+/// (where cargo puts the workspace's plugins).
+fn resolve_plugin(file: &Path, plugin: &Path, search_dirs: &[PathBuf]) -> Result<PathBuf, String> {
+    let base = file.parent().unwrap_or(Path::new("."));
+    if plugin.is_absolute() || plugin.components().count() > 1 {
+        let path = base.join(plugin);
+        return if path.is_file() {
+            Ok(path)
+        } else {
+            Err(format!("plugin file {} does not exist", path.display()))
+        };
+    }
+    let mut dirs: Vec<PathBuf> = search_dirs.iter().map(|d| base.join(d)).collect();
+    if let Some(exe_dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_owned)) {
+        dirs.push(exe_dir);
+    }
+    dirs.iter()
+        .map(|d| d.join(plugin))
+        .find(|p| p.is_file())
+        .ok_or_else(|| {
+            let looked: Vec<String> = dirs.iter().map(|d| d.display().to_string()).collect();
+            format!("plugin {} not found in {}", plugin.display(), looked.join(", "))
+        })
+}
+
+fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigError> {
+    let mut v = Validator::new(file, src);
+    if let Err(e) = tribo_protocol::ServiceNames::new(&raw.ipc.instance) {
+        v.problem("ipc.instance", e.to_string());
+    }
+    let l = &raw.loop_;
+    let rate_hz = v.in_range("loop.rate_hz", l.rate_hz, 1.0, 100_000.0);
+    let age_ms = v.positive("loop.max_sensor_age_ms", l.max_sensor_age_ms);
+    for (key, value) in [
+        ("loop.startup_timeout_ms", l.startup_timeout_ms),
+        ("loop.sensor_timeout_ms", l.sensor_timeout_ms),
+    ] {
+        if value == 0 {
+            v.problem(key, "must be > 0");
+        }
+    }
+    let p = &raw.plant;
+    let c = &raw.control;
+    let control = ControlParams {
+        law: c.law,
+        x_ref_m: v.finite("control.x_ref_m", c.x_ref_m),
+        kp_n_per_m: v.non_negative("control.kp_n_per_m", c.kp_n_per_m),
+        kd_n_s_per_m: v.non_negative("control.kd_n_s_per_m", c.kd_n_s_per_m),
+        u_max_n: v.positive("control.u_max_n", c.u_max_n),
+        stiffness_n_per_m: v.positive("plant.stiffness_n_per_m", p.stiffness_n_per_m),
+    };
+    let context = ModelContext {
+        mass_kg: v.positive("plant.mass_kg", p.mass_kg),
+        stiffness_n_per_m: control.stiffness_n_per_m,
+        normal_force_n: v.non_negative("plant.normal_force_n", p.normal_force_n),
+        belt_speed_m_per_s: v.finite("plant.belt_speed_m_per_s", p.belt_speed_m_per_s),
+        kp_n_per_m: control.kp_n_per_m,
+        kd_n_s_per_m: control.kd_n_s_per_m,
+        x_ref_m: control.x_ref_m,
+        u_max_n: control.u_max_n,
+        period_s: 1.0 / rate_hz,
+    };
+    let model = raw.friction_model.as_ref().and_then(|m| {
+        let params_toml = match toml::to_string(&m.params) {
+            Ok(s) => s,
+            Err(e) => {
+                v.problem("friction_model.params", e.to_string());
+                String::new()
+            }
+        };
+        match resolve_plugin(file, &m.plugin, &m.search_dirs) {
+            Ok(plugin) => Some(ModelConfig { plugin, params_toml }),
+            Err(message) => {
+                v.problem("friction_model.plugin", message);
+                None
+            }
+        }
+    });
+    if raw.trace.queue_rows < 16 {
+        v.problem("trace.queue_rows", format!("must be >= 16, got {}", raw.trace.queue_rows));
+    }
+    let window = v.positive("summary.window_s", raw.summary.window_s);
+    v.finish(DaemonConfig {
+        file: file.to_owned(),
+        instance: raw.ipc.instance,
+        mode: l.mode,
+        rate_hz,
+        max_sensor_age_ns: (age_ms * 1e6) as u64,
+        startup_timeout_ms: l.startup_timeout_ms,
+        sensor_timeout_ms: l.sensor_timeout_ms,
+        exit_on_end_of_run: l.exit_on_end_of_run,
+        context,
+        control,
+        model,
+        trace_path: raw.trace.path,
+        trace_queue_rows: raw.trace.queue_rows,
+        summary_window_s: window,
+        summary_json: raw.summary.json_path,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load(src: &str) -> Result<DaemonConfig, ConfigError> {
+        DaemonConfig::from_str(Path::new("/nonexistent/tribod.toml"), src)
+    }
+
+    #[test]
+    fn empty_config_is_pd_at_the_method_defaults() {
+        let c = load("").unwrap();
+        assert_eq!(c.control.law, Law::Pd);
+        assert_eq!(c.control.kd_n_s_per_m, 10.7);
+        assert!(c.model.is_none());
+    }
+
+    #[test]
+    fn every_problem_is_reported_with_key_and_line() {
+        let err = load("[loop]\nrate_hz = 0\n[control]\nkp_n_per_m = nan\n[plant]\nmass_kg = -0.6\n").unwrap_err();
+        let keys: Vec<_> = err.problems.iter().map(|p| (p.key.as_str(), p.line)).collect();
+        assert_eq!(
+            keys,
+            [("loop.rate_hz", Some(2)), ("control.kp_n_per_m", Some(4)), ("plant.mass_kg", Some(6))]
+        );
+    }
+
+    #[test]
+    fn missing_plugin_names_the_key_and_where_it_looked() {
+        let err = load("[friction_model]\nplugin = \"libnope.so\"\n").unwrap_err();
+        let p = &err.problems[0];
+        assert_eq!(p.key, "friction_model.plugin");
+        assert_eq!(p.line, Some(2));
+        assert!(p.message.contains("libnope.so not found in"), "{}", p.message);
+    }
+
+    #[test]
+    fn unknown_keys_are_refused() {
+        let err = load("[control]\nkp = 1.0\n").unwrap_err();
+        assert_eq!(err.problems[0].key, "control.kp");
+        assert_eq!(err.problems[0].line, Some(2));
+    }
+}

@@ -1,0 +1,183 @@
+//! The control law (method section 3), one tick at a time:
+//!
+//! ```text
+//! e = x - x_ref,  z = [e, e']
+//! u = k x_ref - [Kp, Kd] z - F_hat(v_r),   v_r = v0 - x'
+//! u = clamp(u, -u_max, u_max)
+//! ```
+//!
+//! [`Controller::tick`] is the real-time path: no allocation, no lock, no I/O, no logging.
+//! Time comes in with the sample; faults come out in the [`TickOutcome`] for the
+//! non-real-time side to report.
+
+use nalgebra::{RowVector2, Vector2};
+use tribo_plugin_api::TickInput;
+use tribo_plugin_api::host::{EstimateError, Instance};
+use tribo_protocol::{SensorSample, actuator_flags};
+
+use crate::config::{ControlParams, Law};
+
+/// The result of one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickOutcome {
+    /// Force to command, N.
+    pub force_n: f64,
+    /// Friction estimate subtracted, N (0 when none).
+    pub estimate_n: f64,
+    /// Position error, m.
+    pub error_m: f64,
+    /// [`actuator_flags`] bits.
+    pub flags: u32,
+    /// Set on the tick where the model first failed.
+    pub new_fault: Option<EstimateError>,
+}
+
+/// The PD law with a friction-compensation plugin.
+#[derive(Debug)]
+pub struct Controller {
+    params: ControlParams,
+    gains: RowVector2<f64>,
+    model: Option<Instance>,
+    model_id: u64,
+    /// Once a model failed it is never called again: PD only from then on.
+    model_fault: Option<EstimateError>,
+}
+
+impl Controller {
+    /// A controller with an optional model instance, identified by `model_id` in the
+    /// actuator samples.
+    pub fn new(params: ControlParams, model: Option<Instance>, model_id: u64) -> Self {
+        Self {
+            gains: RowVector2::new(params.kp_n_per_m, params.kd_n_s_per_m),
+            params,
+            model,
+            model_id: if model_id == 0 { 1 } else { model_id },
+            model_fault: None,
+        }
+    }
+
+    /// The model's failure, if it failed.
+    pub fn model_fault(&self) -> Option<EstimateError> {
+        self.model_fault
+    }
+
+    /// Identifies the model instance (0 when there is none).
+    pub fn model_id(&self) -> u64 {
+        if self.model.is_some() { self.model_id } else { 0 }
+    }
+
+    /// The model instance, if any (for its error text, off the real-time path).
+    pub fn model(&self) -> Option<&Instance> {
+        self.model.as_ref()
+    }
+
+    /// One control tick on `sample`, `period_s` after the previous one, at `time_s`.
+    pub fn tick(&mut self, sample: &SensorSample, time_s: f64, period_s: f64) -> TickOutcome {
+        let p = &self.params;
+        let z = Vector2::new(sample.position_m - p.x_ref_m, sample.velocity_m_per_s);
+        if p.law == Law::OpenLoop {
+            return TickOutcome {
+                force_n: 0.0,
+                estimate_n: 0.0,
+                error_m: z.x,
+                flags: actuator_flags::OPEN_LOOP,
+                new_fault: None,
+            };
+        }
+        let mut flags = 0;
+        let mut new_fault = None;
+        let mut estimate = 0.0;
+        if let Some(model) = self.model.as_mut() {
+            if self.model_fault.is_none() {
+                let input = TickInput {
+                    time_s,
+                    period_s,
+                    slip_velocity_m_per_s: sample.belt_speed_m_per_s - sample.velocity_m_per_s,
+                    position_m: sample.position_m,
+                    velocity_m_per_s: sample.velocity_m_per_s,
+                    error_m: z.x,
+                    error_rate_m_per_s: z.y,
+                    measured_friction_n: sample.measured_friction_n,
+                };
+                match model.estimate(&input) {
+                    Ok(f) => estimate = f,
+                    Err(e) => {
+                        self.model_fault = Some(e);
+                        new_fault = Some(e);
+                    }
+                }
+            }
+            if self.model_fault.is_some() {
+                flags |= actuator_flags::PD_ONLY_FALLBACK | actuator_flags::MODEL_FAULT;
+            }
+        }
+        let u = p.stiffness_n_per_m * p.x_ref_m - (self.gains * z).x - estimate;
+        let force = u.clamp(-p.u_max_n, p.u_max_n);
+        if force != u {
+            flags |= actuator_flags::SATURATED;
+        }
+        TickOutcome {
+            force_n: force,
+            estimate_n: estimate,
+            error_m: z.x,
+            flags,
+            new_fault,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(law: Law) -> ControlParams {
+        ControlParams {
+            law,
+            x_ref_m: 0.001,
+            kp_n_per_m: 763.0,
+            kd_n_s_per_m: 10.7,
+            u_max_n: 50.0,
+            stiffness_n_per_m: 763.0,
+        }
+    }
+
+    fn sample(x: f64, v: f64) -> SensorSample {
+        SensorSample {
+            sequence: 0,
+            timestamp_ns: 0,
+            plant_time_s: 0.0,
+            position_m: x,
+            velocity_m_per_s: v,
+            belt_speed_m_per_s: 0.3,
+            measured_friction_n: f64::NAN,
+            flags: 0,
+            reserved: 0,
+        }
+    }
+
+    #[test]
+    fn pd_law_with_feed_forward() {
+        let mut c = Controller::new(params(Law::Pd), None, 1);
+        let out = c.tick(&sample(0.003, 0.01), 0.0, 1e-3);
+        let expected = 763.0 * 0.001 - 763.0 * 0.002 - 10.7 * 0.01;
+        assert!((out.force_n - expected).abs() < 1e-12);
+        assert_eq!(out.flags, 0);
+        assert_eq!(c.model_id(), 0);
+    }
+
+    #[test]
+    fn output_is_clamped_and_flagged() {
+        let mut c = Controller::new(params(Law::Pd), None, 1);
+        let out = c.tick(&sample(1.0, 0.0), 0.0, 1e-3);
+        assert_eq!(out.force_n, -50.0);
+        assert_ne!(out.flags & actuator_flags::SATURATED, 0);
+    }
+
+    #[test]
+    fn open_loop_commands_nothing() {
+        let mut c = Controller::new(params(Law::OpenLoop), None, 1);
+        let out = c.tick(&sample(0.01, 0.2), 0.0, 1e-3);
+        assert_eq!(out.force_n, 0.0);
+        assert_eq!(out.flags, actuator_flags::OPEN_LOOP);
+    }
+}

@@ -1,0 +1,165 @@
+//! Run statistics kept by the control loop and the end-of-run summary.
+//!
+//! [`Stats::on_tick`] is on the real-time path: it writes into ring buffers allocated when
+//! the loop starts.
+
+use serde::Serialize;
+
+/// Counters and the recent-history window of one run.
+#[derive(Debug, Clone)]
+pub struct Stats {
+    /// Control ticks run.
+    pub ticks: u64,
+    /// Ticks with zero force because the sensor was stale.
+    pub stale_ticks: u64,
+    /// Sensor samples refused as invalid.
+    pub invalid_samples: u64,
+    /// Sensor samples missed (sequence gaps).
+    pub sequence_gaps: u64,
+    /// Sensor samples overtaken by newer ones before a tick used them (realtime).
+    pub skipped_samples: u64,
+    /// Realtime ticks released more than one period late.
+    pub deadline_misses: u64,
+    /// Ticks whose command was saturated.
+    pub saturated_ticks: u64,
+    sum_e2: f64,
+    n_e: u64,
+    x: Box<[f64]>,
+    e: Box<[f64]>,
+    next: usize,
+    filled: usize,
+}
+
+/// The summary printed when the daemon stops.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct Summary {
+    /// Control ticks run.
+    pub ticks: u64,
+    /// Ticks with zero force because the sensor was stale.
+    pub stale_ticks: u64,
+    /// Sensor samples refused as invalid.
+    pub invalid_samples: u64,
+    /// Sensor samples missed.
+    pub sequence_gaps: u64,
+    /// Sensor samples overtaken before use.
+    pub skipped_samples: u64,
+    /// Ticks released late.
+    pub deadline_misses: u64,
+    /// Saturated ticks.
+    pub saturated_ticks: u64,
+    /// Trace rows lost to a full queue.
+    pub dropped_trace_rows: u64,
+    /// The model's failure, if it failed.
+    pub model_fault: Option<String>,
+    /// Length of the window the next three figures cover, s.
+    pub window_s: f64,
+    /// Peak-to-peak position over the window: the limit-cycle amplitude, m.
+    pub limit_cycle_p2p_m: f64,
+    /// Mean position error over the window: the steady-state error, m.
+    pub steady_state_error_m: f64,
+    /// Largest |e| over the window, m.
+    pub max_abs_error_in_window_m: f64,
+    /// RMS position error over the whole run, m.
+    pub rms_error_m: f64,
+}
+
+impl Stats {
+    /// Stats with a window of `window_ticks` ticks.
+    pub fn new(window_ticks: usize) -> Self {
+        let n = window_ticks.max(1);
+        Self {
+            ticks: 0,
+            stale_ticks: 0,
+            invalid_samples: 0,
+            sequence_gaps: 0,
+            skipped_samples: 0,
+            deadline_misses: 0,
+            saturated_ticks: 0,
+            sum_e2: 0.0,
+            n_e: 0,
+            x: vec![0.0; n].into_boxed_slice(),
+            e: vec![0.0; n].into_boxed_slice(),
+            next: 0,
+            filled: 0,
+        }
+    }
+
+    /// Records one controlled tick's position and error.
+    pub fn on_tick(&mut self, x: f64, e: f64) {
+        self.sum_e2 += e * e;
+        self.n_e += 1;
+        self.x[self.next] = x;
+        self.e[self.next] = e;
+        self.next = (self.next + 1) % self.x.len();
+        self.filled = (self.filled + 1).min(self.x.len());
+    }
+
+    /// The summary so far.
+    pub fn summary(&self, window_s: f64, dropped_trace_rows: u64, model_fault: Option<String>) -> Summary {
+        let x = &self.x[..self.filled];
+        let e = &self.e[..self.filled];
+        let (lo, hi) = x
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let n = e.len().max(1) as f64;
+        Summary {
+            ticks: self.ticks,
+            stale_ticks: self.stale_ticks,
+            invalid_samples: self.invalid_samples,
+            sequence_gaps: self.sequence_gaps,
+            skipped_samples: self.skipped_samples,
+            deadline_misses: self.deadline_misses,
+            saturated_ticks: self.saturated_ticks,
+            dropped_trace_rows,
+            model_fault,
+            window_s,
+            limit_cycle_p2p_m: if x.is_empty() { 0.0 } else { hi - lo },
+            steady_state_error_m: e.iter().sum::<f64>() / n,
+            max_abs_error_in_window_m: e.iter().fold(0.0, |m: f64, v| m.max(v.abs())),
+            rms_error_m: (self.sum_e2 / self.n_e.max(1) as f64).sqrt(),
+        }
+    }
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "tribod summary")?;
+        writeln!(f, "  ticks                    {}", self.ticks)?;
+        writeln!(
+            f,
+            "  faults                   {} stale, {} invalid samples, {} sequence gaps, {} deadline misses",
+            self.stale_ticks, self.invalid_samples, self.sequence_gaps, self.deadline_misses
+        )?;
+        writeln!(
+            f,
+            "  friction model           {}",
+            self.model_fault.as_deref().unwrap_or("ok")
+        )?;
+        writeln!(f, "  saturated ticks          {}", self.saturated_ticks)?;
+        writeln!(f, "  dropped trace rows       {}", self.dropped_trace_rows)?;
+        writeln!(f, "  over the last {:.1} s:", self.window_s)?;
+        writeln!(f, "    limit cycle (p-p x)    {:.6e} m", self.limit_cycle_p2p_m)?;
+        writeln!(f, "    steady-state error     {:.6e} m", self.steady_state_error_m)?;
+        writeln!(f, "    max |e|                {:.6e} m", self.max_abs_error_in_window_m)?;
+        write!(f, "  RMS error (whole run)    {:.6e} m", self.rms_error_m)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn window_keeps_only_the_most_recent_ticks() {
+        let mut s = Stats::new(4);
+        for (i, x) in [10.0, -10.0, 1.0, 2.0, 3.0, 1.5].into_iter().enumerate() {
+            s.on_tick(x, x * 0.5);
+            s.ticks = i as u64 + 1;
+        }
+        let sum = s.summary(0.004, 0, None);
+        assert_eq!(sum.limit_cycle_p2p_m, 2.0);
+        assert_eq!(sum.steady_state_error_m, (1.0 + 2.0 + 3.0 + 1.5) * 0.5 / 4.0);
+        assert_eq!(sum.max_abs_error_in_window_m, 1.5);
+        assert!(sum.rms_error_m > 2.0, "whole-run RMS includes the early ticks");
+    }
+}

@@ -1,0 +1,190 @@
+//! Getting records off the real-time thread: a lock-free single-producer queue of fixed-size
+//! rows and events, drained by a writer thread that does the file I/O and the logging.
+//!
+//! The control tick only pushes into preallocated ring buffers (`rtrb`); when a queue is
+//! full the row is dropped and counted, never waited for.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use tribo_plugin_api::host::EstimateError;
+
+/// One row of the daemon's trace.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceRecord {
+    /// Plant time of the sample used, s.
+    pub time_s: f64,
+    /// Measured position, m.
+    pub position_m: f64,
+    /// Measured velocity, m/s.
+    pub velocity_m_per_s: f64,
+    /// Position error, m.
+    pub error_m: f64,
+    /// Commanded force, N.
+    pub force_n: f64,
+    /// Friction estimate, N.
+    pub estimate_n: f64,
+    /// Sequence of the sensor sample used.
+    pub sensor_sequence: u64,
+    /// Actuator flags.
+    pub flags: u32,
+}
+
+impl TraceRecord {
+    /// CSV header.
+    pub const CSV_HEADER: &'static str =
+        "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,sensor_sequence,flags";
+}
+
+/// Something the operator must hear about, raised on the real-time thread.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Event {
+    /// The friction model failed; the loop runs PD only from this tick on.
+    ModelFault {
+        /// Tick number.
+        tick: u64,
+        /// How it failed.
+        kind: EstimateError,
+    },
+    /// Realtime: the newest sensor sample is older than allowed; force is zero.
+    SensorStale {
+        /// Tick number.
+        tick: u64,
+    },
+    /// Realtime: fresh sensor samples again.
+    SensorRecovered {
+        /// Tick number.
+        tick: u64,
+    },
+    /// A sensor sample with non-finite values was refused.
+    InvalidSample {
+        /// Sequence of the refused sample.
+        sequence: u64,
+    },
+}
+
+/// The real-time side: pushes rows and events, never blocks.
+pub struct Recorder {
+    rows: Option<rtrb::Producer<TraceRecord>>,
+    events: rtrb::Producer<Event>,
+    /// Rows lost to a full queue.
+    pub dropped_rows: u64,
+    /// Events lost to a full queue.
+    pub dropped_events: u64,
+}
+
+impl Recorder {
+    /// Queues a trace row (if tracing is on).
+    pub fn row(&mut self, record: TraceRecord) {
+        if let Some(rows) = &mut self.rows
+            && rows.push(record).is_err()
+        {
+            self.dropped_rows += 1;
+        }
+    }
+
+    /// Queues an event.
+    pub fn event(&mut self, event: Event) {
+        if self.events.push(event).is_err() {
+            self.dropped_events += 1;
+        }
+    }
+}
+
+/// The writer thread.
+pub struct Writer {
+    done: Arc<AtomicBool>,
+    handle: JoinHandle<std::io::Result<u64>>,
+    path: Option<PathBuf>,
+}
+
+/// Starts the writer thread; the trace file is created before this returns, so a bad path
+/// fails start-up rather than the run.
+pub fn start(path: Option<PathBuf>, capacity: usize) -> std::io::Result<(Recorder, Writer)> {
+    let mut out = match &path {
+        Some(p) => {
+            let mut w = BufWriter::with_capacity(1 << 20, File::create(p)?);
+            writeln!(w, "{}", TraceRecord::CSV_HEADER)?;
+            Some(w)
+        }
+        None => None,
+    };
+    let (row_tx, mut row_rx) = rtrb::RingBuffer::<TraceRecord>::new(capacity);
+    let (event_tx, mut event_rx) = rtrb::RingBuffer::<Event>::new(256);
+    let done = Arc::new(AtomicBool::new(false));
+    let done_flag = Arc::clone(&done);
+    let handle = std::thread::Builder::new()
+        .name("tribod-writer".into())
+        .spawn(move || -> std::io::Result<u64> {
+            let mut written = 0u64;
+            loop {
+                // Read `done` before draining so nothing pushed before it was set is missed.
+                let finishing = done_flag.load(Ordering::Acquire);
+                while let Ok(event) = event_rx.pop() {
+                    log_event(event);
+                }
+                while let Ok(r) = row_rx.pop() {
+                    if let Some(w) = &mut out {
+                        writeln!(
+                            w,
+                            "{},{},{},{},{},{},{},{}",
+                            r.time_s, r.position_m, r.velocity_m_per_s, r.error_m, r.force_n,
+                            r.estimate_n, r.sensor_sequence, r.flags
+                        )?;
+                        written += 1;
+                    }
+                }
+                if finishing {
+                    if let Some(w) = &mut out {
+                        w.flush()?;
+                    }
+                    return Ok(written);
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        })?;
+    let tracing_on = path.is_some();
+    Ok((
+        Recorder {
+            rows: tracing_on.then_some(row_tx),
+            events: event_tx,
+            dropped_rows: 0,
+            dropped_events: 0,
+        },
+        Writer { done, handle, path },
+    ))
+}
+
+fn log_event(event: Event) {
+    match event {
+        Event::ModelFault { tick, kind } => {
+            tracing::error!(tick, "friction model failed ({kind}); running PD only from now on")
+        }
+        Event::SensorStale { tick } => {
+            tracing::warn!(tick, "sensor samples are stale; commanding zero force")
+        }
+        Event::SensorRecovered { tick } => tracing::info!(tick, "sensor samples are fresh again"),
+        Event::InvalidSample { sequence } => {
+            tracing::warn!(sequence, "refused a sensor sample with non-finite values")
+        }
+    }
+}
+
+impl Writer {
+    /// Drains what is queued, flushes and joins. Returns the rows written.
+    pub fn finish(self) -> std::io::Result<u64> {
+        self.done.store(true, Ordering::Release);
+        match self.handle.join() {
+            Ok(result) => result,
+            Err(_) => Err(std::io::Error::other(format!(
+                "the trace writer for {:?} panicked",
+                self.path
+            ))),
+        }
+    }
+}

@@ -1,0 +1,387 @@
+//! Start-up, the two loop modes, and shutdown.
+//!
+//! Start-up order matters for "nothing left half-running": the plugin is loaded and
+//! instantiated and the trace file created before any shared memory is touched, so a
+//! refused plugin or an unwritable trace leaves no iceoryx2 resources behind.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use tribo_plugin_api::TickInput;
+use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
+use tribo_protocol::clock::{now_ns, sleep_until_ns};
+use tribo_protocol::ipc::{DaemonEndpoint, TransferError};
+use tribo_protocol::{ActuatorSample, OpenError, SensorSample, actuator_flags, sensor_flags};
+
+use crate::config::{DaemonConfig, LoopMode};
+use crate::control::{Controller, TickOutcome};
+use crate::metrics::{Stats, Summary};
+use crate::recorder::{self, Event, Recorder, TraceRecord};
+
+/// Why the friction-model plugin could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum PluginError {
+    /// The library was refused.
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    /// The model refused to be created.
+    #[error(transparent)]
+    Create(#[from] CreateError),
+}
+
+/// Why the daemon stopped with an error. [`DaemonError::exit_code`] maps each to the
+/// documented exit code.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// The plugin was refused.
+    #[error(transparent)]
+    Plugin(#[from] PluginError),
+    /// The trace file could not be created or written.
+    #[error("cannot write the trace {path}: {source}")]
+    Trace {
+        /// The trace path.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The services could not be opened.
+    #[error(transparent)]
+    Open(#[from] OpenError),
+    /// Exchanging samples failed.
+    #[error(transparent)]
+    Transfer(#[from] TransferError),
+    /// No sensor sample arrived within the start-up timeout.
+    #[error("no sensor sample from instance {instance:?} within {timeout_ms} ms (is tribo-plant running with the same [ipc] instance?)")]
+    NoPlant {
+        /// The instance.
+        instance: String,
+        /// The timeout, ms.
+        timeout_ms: u64,
+    },
+    /// Lockstep: the plant went silent mid-run.
+    #[error("lockstep: no sensor sample for {timeout_ms} ms after sample {last_sequence}; the plant stopped")]
+    PlantSilent {
+        /// The last sample seen.
+        last_sequence: u64,
+        /// The timeout, ms.
+        timeout_ms: u64,
+    },
+}
+
+impl DaemonError {
+    /// The process exit code for this error (see `docs/config.md`).
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            Self::Plugin(_) => 3,
+            Self::Open(_) => 4,
+            Self::Trace { .. } | Self::Transfer(_) | Self::NoPlant { .. } | Self::PlantSilent { .. } => 5,
+        }
+    }
+}
+
+/// What `--check` found.
+#[derive(Debug, Clone)]
+pub struct CheckReport {
+    /// The loaded library, when a model is configured.
+    pub library: Option<Library>,
+    /// The model's estimate at the nominal belt speed, N.
+    pub estimate_at_belt_speed_n: Option<f64>,
+}
+
+/// Loads the configured plugin and creates its instance.
+pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
+    let Some(model) = &cfg.model else {
+        return Ok(None);
+    };
+    let library = Library::load(&model.plugin)?;
+    let instance = library.instantiate(&model.params_toml, &cfg.context)?;
+    tracing::info!(
+        model = library.name(),
+        version = library.version(),
+        path = %library.path().display(),
+        sha256 = library.sha256(),
+        "friction model loaded"
+    );
+    Ok(Some(instance))
+}
+
+/// Validates everything short of starting the loop: loads the plugin, creates an instance
+/// and evaluates it once at the nominal belt speed.
+pub fn check(cfg: &DaemonConfig) -> Result<CheckReport, PluginError> {
+    let Some(mut instance) = load_model(cfg)? else {
+        return Ok(CheckReport {
+            library: None,
+            estimate_at_belt_speed_n: None,
+        });
+    };
+    let v0 = cfg.context.belt_speed_m_per_s;
+    let estimate = instance
+        .estimate(&TickInput {
+            period_s: cfg.period_s(),
+            slip_velocity_m_per_s: v0,
+            measured_friction_n: f64::NAN,
+            ..TickInput::default()
+        })
+        .ok();
+    Ok(CheckReport {
+        library: Some(instance.library().clone()),
+        estimate_at_belt_speed_n: estimate,
+    })
+}
+
+/// The loop's working set: everything one tick touches, allocated before the first tick.
+struct Loop<'a> {
+    cfg: &'a DaemonConfig,
+    ep: DaemonEndpoint,
+    controller: Controller,
+    recorder: Recorder,
+    stats: Stats,
+    actuator_sequence: u64,
+    expected_sequence: Option<u64>,
+    previous_plant_time: Option<f64>,
+}
+
+impl Loop<'_> {
+    /// Counts gaps in the sensor sequence.
+    fn note_sequence(&mut self, sample: &SensorSample) {
+        if let Some(expected) = self.expected_sequence
+            && sample.sequence > expected
+        {
+            self.stats.sequence_gaps += sample.sequence - expected;
+        }
+        self.expected_sequence = Some(sample.sequence + 1);
+    }
+
+    /// One controlled tick on a valid sample; returns what was commanded.
+    fn control(&mut self, sample: &SensorSample, period_s: f64) -> TickOutcome {
+        let outcome = self.controller.tick(sample, sample.plant_time_s, period_s);
+        if let Some(kind) = outcome.new_fault {
+            self.recorder.event(Event::ModelFault {
+                tick: self.stats.ticks,
+                kind,
+            });
+        }
+        if outcome.flags & actuator_flags::SATURATED != 0 {
+            self.stats.saturated_ticks += 1;
+        }
+        self.stats.on_tick(sample.position_m, outcome.error_m);
+        outcome
+    }
+
+    fn zero_force(flags: u32) -> TickOutcome {
+        TickOutcome {
+            force_n: 0.0,
+            estimate_n: 0.0,
+            error_m: 0.0,
+            flags,
+            new_fault: None,
+        }
+    }
+
+    /// Publishes the command answering `sample` and records it.
+    fn answer(&mut self, sample: &SensorSample, outcome: &TickOutcome) -> Result<(), TransferError> {
+        self.ep.send(ActuatorSample {
+            sequence: self.actuator_sequence,
+            sensor_sequence: sample.sequence,
+            sensor_timestamp_ns: sample.timestamp_ns,
+            send_timestamp_ns: now_ns(),
+            force_n: outcome.force_n,
+            friction_estimate_n: outcome.estimate_n,
+            model_instance: self.controller.model_id(),
+            flags: outcome.flags,
+            reserved: 0,
+        })?;
+        self.actuator_sequence += 1;
+        self.stats.ticks += 1;
+        self.recorder.row(TraceRecord {
+            time_s: sample.plant_time_s,
+            position_m: sample.position_m,
+            velocity_m_per_s: sample.velocity_m_per_s,
+            error_m: outcome.error_m,
+            force_n: outcome.force_n,
+            estimate_n: outcome.estimate_n,
+            sensor_sequence: sample.sequence,
+            flags: outcome.flags,
+        });
+        Ok(())
+    }
+
+    /// The period to hand the law: the plant-time difference when known, else nominal.
+    fn period_for(&mut self, sample: &SensorSample) -> f64 {
+        let period = match self.previous_plant_time {
+            Some(prev) if sample.plant_time_s > prev => sample.plant_time_s - prev,
+            _ => self.cfg.period_s(),
+        };
+        self.previous_plant_time = Some(sample.plant_time_s);
+        period
+    }
+
+    fn lockstep(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
+        let mut last_seen = now_ns();
+        let mut started = false;
+        while !stop.load(Ordering::Relaxed) {
+            let Some(sample) = self.ep.receive()? else {
+                let (limit_ms, waited_ms) = if started {
+                    (self.cfg.sensor_timeout_ms, (now_ns() - last_seen) / 1_000_000)
+                } else {
+                    (self.cfg.startup_timeout_ms, (now_ns() - last_seen) / 1_000_000)
+                };
+                if waited_ms > limit_ms {
+                    return Err(match self.expected_sequence {
+                        Some(next) if started => DaemonError::PlantSilent {
+                            last_sequence: next.saturating_sub(1),
+                            timeout_ms: limit_ms,
+                        },
+                        _ => DaemonError::NoPlant {
+                            instance: self.cfg.instance.clone(),
+                            timeout_ms: limit_ms,
+                        },
+                    });
+                }
+                self.ep.wait(Duration::from_millis(10))?;
+                continue;
+            };
+            started = true;
+            last_seen = now_ns();
+            if sample.flags & sensor_flags::END_OF_RUN != 0 {
+                if self.cfg.exit_on_end_of_run {
+                    tracing::info!(sequence = sample.sequence, "the plant finished its run");
+                    return Ok(());
+                }
+                continue;
+            }
+            self.note_sequence(&sample);
+            let outcome = if sample.is_finite() {
+                let period = self.period_for(&sample);
+                self.control(&sample, period)
+            } else {
+                self.stats.invalid_samples += 1;
+                self.recorder.event(Event::InvalidSample {
+                    sequence: sample.sequence,
+                });
+                Self::zero_force(actuator_flags::SENSOR_STALE)
+            };
+            self.answer(&sample, &outcome)?;
+            self.ep.notify()?;
+        }
+        Ok(())
+    }
+
+    fn realtime(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
+        let period_ns = (1e9 / self.cfg.rate_hz).round() as u64;
+        let start = now_ns();
+        let mut next = start;
+        let mut previous_release = start;
+        let mut latest: Option<SensorSample> = None;
+        let mut stale = false;
+        let mut last_invalid: Option<u64> = None;
+        while !stop.load(Ordering::Relaxed) {
+            next += period_ns;
+            sleep_until_ns(next);
+            let now = now_ns();
+            if now > next + period_ns {
+                // Skip the ticks that can no longer be on time, and count them.
+                let missed = (now - next) / period_ns;
+                self.stats.deadline_misses += missed;
+                next += missed * period_ns;
+            }
+            let period_s = (now - previous_release) as f64 * 1e-9;
+            previous_release = now;
+
+            if let Some(sample) = self.ep.receive_latest(&mut self.stats.skipped_samples)? {
+                if sample.flags & sensor_flags::END_OF_RUN != 0 && self.cfg.exit_on_end_of_run {
+                    tracing::info!(sequence = sample.sequence, "the plant finished its run");
+                    return Ok(());
+                }
+                self.note_sequence(&sample);
+                latest = Some(sample);
+            }
+            let Some(sample) = latest else {
+                if now - start > self.cfg.startup_timeout_ms * 1_000_000 {
+                    return Err(DaemonError::NoPlant {
+                        instance: self.cfg.instance.clone(),
+                        timeout_ms: self.cfg.startup_timeout_ms,
+                    });
+                }
+                continue;
+            };
+            let fresh = now.saturating_sub(sample.timestamp_ns) <= self.cfg.max_sensor_age_ns;
+            let valid = sample.is_finite();
+            if !valid && last_invalid != Some(sample.sequence) {
+                last_invalid = Some(sample.sequence);
+                self.stats.invalid_samples += 1;
+                self.recorder.event(Event::InvalidSample {
+                    sequence: sample.sequence,
+                });
+            }
+            let outcome = if fresh && valid {
+                if stale {
+                    stale = false;
+                    self.recorder.event(Event::SensorRecovered {
+                        tick: self.stats.ticks,
+                    });
+                }
+                self.control(&sample, period_s)
+            } else {
+                // Log the transition into staleness, not every stale tick.
+                if !fresh && !stale {
+                    stale = true;
+                    self.recorder.event(Event::SensorStale {
+                        tick: self.stats.ticks,
+                    });
+                }
+                self.stats.stale_ticks += 1;
+                Self::zero_force(actuator_flags::SENSOR_STALE)
+            };
+            self.answer(&sample, &outcome)?;
+        }
+        Ok(())
+    }
+}
+
+/// Runs the daemon until the plant ends its run (when so configured), `stop` is set, or an
+/// error occurs. Prints nothing; returns the summary.
+pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError> {
+    let model = load_model(cfg)?;
+    let trace_err = |source| DaemonError::Trace {
+        path: cfg.trace_path.clone().unwrap_or_default(),
+        source,
+    };
+    let (recorder, writer) = recorder::start(cfg.trace_path.clone(), cfg.trace_queue_rows).map_err(trace_err)?;
+    let ep = match DaemonEndpoint::open_daemon(&cfg.instance) {
+        Ok(ep) => ep,
+        Err(e) => {
+            let _ = writer.finish();
+            return Err(e.into());
+        }
+    };
+    tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, rate_hz = cfg.rate_hz, "control loop starting");
+    let window_ticks = (cfg.summary_window_s * cfg.rate_hz).round() as usize;
+    let mut state = Loop {
+        cfg,
+        ep,
+        controller: Controller::new(cfg.control, model, 1),
+        recorder,
+        stats: Stats::new(window_ticks),
+        actuator_sequence: 0,
+        expected_sequence: None,
+        previous_plant_time: None,
+    };
+    let result = match cfg.mode {
+        LoopMode::Lockstep => state.lockstep(stop),
+        LoopMode::Realtime => state.realtime(stop),
+    };
+    let model_fault = state.controller.model_fault().map(|kind| {
+        let detail = state.controller.model().map(Instance::last_error).unwrap_or_default();
+        if detail.is_empty() { kind.to_string() } else { format!("{kind}: {detail}") }
+    });
+    let summary = state
+        .stats
+        .summary(cfg.summary_window_s, state.recorder.dropped_rows, model_fault);
+    drop(state);
+    let written = writer.finish().map_err(trace_err);
+    result?;
+    written?;
+    Ok(summary)
+}
