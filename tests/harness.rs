@@ -1,1 +1,271 @@
-//! placeholder
+//! Helpers for tribo's end-to-end tests: finding the built binaries and plugins, unique
+//! iceoryx2 instance names, child processes that are killed when a test fails, and trace
+//! parsing.
+//!
+//! The binaries and plugin libraries must be built first (`cargo build --workspace`, which
+//! `cargo xtask test` does); the helpers say so when they are missing.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+pub use tempfile::TempDir;
+
+/// The directory holding `tribod`, `tribo-plant` and the plugin `.so` files: the profile
+/// directory of the running test executable (`target/<profile>/deps/..`).
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("the test executable has a path");
+    let deps = exe.parent().expect("the test executable is in target/<profile>/deps");
+    deps.parent().expect("deps has a parent").to_owned()
+}
+
+fn built(name: &str) -> PathBuf {
+    let path = bin_dir().join(name);
+    assert!(
+        path.is_file(),
+        "{} is not built; run `cargo build --workspace` first (or `cargo xtask test`)",
+        path.display()
+    );
+    path
+}
+
+/// Path of the `tribod` binary.
+pub fn tribod() -> PathBuf {
+    built("tribod")
+}
+
+/// Path of the `tribo-plant` binary.
+pub fn tribo_plant() -> PathBuf {
+    built("tribo-plant")
+}
+
+/// Path of plugin `name` (`stribeck`, `coulomb`, `test_misbehave`, ...).
+pub fn plugin(name: &str) -> PathBuf {
+    built(&format!("libtribo_plugin_{name}.so"))
+}
+
+/// An instance name no other test (or test run) uses.
+pub fn unique_instance(tag: &str) -> String {
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+    format!("test-{}-{tag}-{}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
+}
+
+/// A child process that is killed when dropped, so a failing test leaves nothing running.
+pub struct Proc {
+    child: Option<Child>,
+    name: String,
+    stdout: PathBuf,
+    stderr: PathBuf,
+}
+
+/// How a process ended.
+#[derive(Debug)]
+pub struct Finished {
+    /// Exit status.
+    pub status: ExitStatus,
+    /// Everything it printed on stdout.
+    pub stdout: String,
+    /// Everything it printed on stderr.
+    pub stderr: String,
+}
+
+impl Finished {
+    /// The exit code (None when killed by a signal).
+    pub fn code(&self) -> Option<i32> {
+        self.status.code()
+    }
+}
+
+impl Proc {
+    /// Starts `program` with `args`, output captured into files in `dir`.
+    pub fn spawn(dir: &Path, name: &str, program: &Path, args: &[&str]) -> Self {
+        let stdout = dir.join(format!("{name}.stdout"));
+        let stderr = dir.join(format!("{name}.stderr"));
+        let child = Command::new(program)
+            .args(args)
+            .current_dir(dir)
+            .stdin(Stdio::null())
+            .stdout(std::fs::File::create(&stdout).expect("stdout file"))
+            .stderr(std::fs::File::create(&stderr).expect("stderr file"))
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
+        Self {
+            child: Some(child),
+            name: name.to_owned(),
+            stdout,
+            stderr,
+        }
+    }
+
+    /// The process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().expect("running").id()
+    }
+
+    /// Sends `signal` (for example `libc`'s SIGTERM number) with `kill(1)`.
+    pub fn signal(&self, signal: &str) {
+        let status = Command::new("kill")
+            .args([&format!("-{signal}"), &self.pid().to_string()])
+            .status()
+            .expect("kill runs");
+        assert!(status.success(), "kill -{signal} {} failed", self.name);
+    }
+
+    /// True while the process runs.
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.child.as_mut().expect("not waited for").try_wait(), Ok(None))
+    }
+
+    /// Waits for the process to end; kills it and panics with its output after `watchdog`.
+    pub fn wait(mut self, watchdog: Duration) -> Finished {
+        let start = Instant::now();
+        let mut child = self.child.take().expect("waited once");
+        loop {
+            if let Some(status) = child.try_wait().expect("try_wait") {
+                return Finished {
+                    status,
+                    stdout: std::fs::read_to_string(&self.stdout).unwrap_or_default(),
+                    stderr: std::fs::read_to_string(&self.stderr).unwrap_or_default(),
+                };
+            }
+            if start.elapsed() > watchdog {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!(
+                    "{} still running after the {watchdog:?} watchdog; stdout:\n{}\nstderr:\n{}",
+                    self.name,
+                    std::fs::read_to_string(&self.stdout).unwrap_or_default(),
+                    std::fs::read_to_string(&self.stderr).unwrap_or_default()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(child) = &mut self.child {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Runs a binary to completion (watchdog 60 s).
+pub fn run(dir: &Path, name: &str, program: &Path, args: &[&str]) -> Finished {
+    Proc::spawn(dir, name, program, args).wait(Duration::from_secs(60))
+}
+
+/// Writes `text` to `dir/name` and returns the path as a string.
+pub fn write(dir: &Path, name: &str, text: &str) -> String {
+    let path = dir.join(name);
+    std::fs::write(&path, text).expect("write test file");
+    path.to_str().expect("UTF-8 temp path").to_owned()
+}
+
+/// A parsed CSV trace: its header and rows of numbers.
+#[derive(Debug, Clone)]
+pub struct Trace {
+    /// Column names.
+    pub header: Vec<String>,
+    /// Rows, each value parsed as f64.
+    pub rows: Vec<Vec<f64>>,
+}
+
+impl Trace {
+    /// Reads a CSV trace.
+    pub fn read(path: &Path) -> Self {
+        let text = std::fs::read_to_string(path)
+            .unwrap_or_else(|e| panic!("cannot read trace {}: {e}", path.display()));
+        let mut lines = text.lines();
+        let header = lines
+            .next()
+            .expect("a header line")
+            .split(',')
+            .map(str::to_owned)
+            .collect();
+        let rows = lines
+            .map(|l| l.split(',').map(|v| v.parse().expect("numeric cell")).collect())
+            .collect();
+        Self { header, rows }
+    }
+
+    /// The values of column `name`.
+    pub fn column(&self, name: &str) -> Vec<f64> {
+        let i = self
+            .header
+            .iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column {name} in {:?}", self.header));
+        self.rows.iter().map(|r| r[i]).collect()
+    }
+
+    /// Rows whose `time_s` is at least `t`.
+    pub fn since(&self, t: f64) -> Self {
+        let i = self.header.iter().position(|h| h == "time_s").expect("a time_s column");
+        Self {
+            header: self.header.clone(),
+            rows: self.rows.iter().filter(|r| r[i] >= t).cloned().collect(),
+        }
+    }
+}
+
+/// A plant config for tests: the method defaults plus `extra` TOML sections, on `instance`.
+pub fn plant_config(instance: &str, duration_s: f64, extra: &str) -> String {
+    format!("[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {duration_s:?}\n{extra}\n")
+}
+
+/// A daemon config for tests: `body` plus the instance.
+pub fn daemon_config(instance: &str, body: &str) -> String {
+    format!("[ipc]\ninstance = \"{instance}\"\n{body}\n")
+}
+
+/// A lockstep run of one plant and one daemon process to completion.
+pub struct PairRun {
+    /// The plant's trace.
+    pub plant_trace: Trace,
+    /// The daemon's trace.
+    pub daemon_trace: Trace,
+    /// The daemon's summary.
+    pub summary: serde_json::Value,
+    /// The plant process.
+    pub plant: Finished,
+    /// The daemon process.
+    pub daemon: Finished,
+}
+
+/// Starts `tribo-plant` and `tribod` on the given configs (written into `dir`) and waits
+/// for both; panics with their output when either fails.
+pub fn run_pair(dir: &Path, plant_toml: &str, daemon_toml: &str) -> PairRun {
+    let plant_cfg = write(dir, "plant.toml", plant_toml);
+    let daemon_cfg = write(dir, "daemon.toml", daemon_toml);
+    let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg, "--trace", "plant.csv"]);
+    let daemon = Proc::spawn(
+        dir,
+        "daemon",
+        &tribod(),
+        &[&daemon_cfg, "--trace", "daemon.csv", "--summary-json", "summary.json"],
+    );
+    let daemon = daemon.wait(Duration::from_secs(120));
+    let plant = plant.wait(Duration::from_secs(30));
+    assert!(
+        daemon.status.success() && plant.status.success(),
+        "daemon: {:?}\n{}\n{}\nplant: {:?}\n{}\n{}",
+        daemon.status,
+        daemon.stdout,
+        daemon.stderr,
+        plant.status,
+        plant.stdout,
+        plant.stderr
+    );
+    let summary = std::fs::read_to_string(dir.join("summary.json")).expect("summary written");
+    PairRun {
+        plant_trace: Trace::read(&dir.join("plant.csv")),
+        daemon_trace: Trace::read(&dir.join("daemon.csv")),
+        summary: serde_json::from_str(&summary).expect("summary is JSON"),
+        plant,
+        daemon,
+    }
+}

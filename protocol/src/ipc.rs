@@ -385,3 +385,30 @@ fn mismatch(service: &str, theirs: String) -> OpenError {
         theirs,
     }
 }
+
+/// The services of `instance` that exist right now (any process may own them). Empty when
+/// nothing of the instance is left in shared memory.
+pub fn existing_services(instance: &str) -> Result<Vec<String>, OpenError> {
+    use iceoryx2::service::Service as _;
+    use iceoryx2::service::messaging_pattern::MessagingPattern;
+    let names = ServiceNames::new(instance)?;
+    let config = iceoryx2::config::Config::global_config();
+    let mut found = Vec::new();
+    for (name, pattern) in [
+        (&names.sensor, MessagingPattern::PublishSubscribe),
+        (&names.actuator, MessagingPattern::PublishSubscribe),
+        (&names.sensor_ready, MessagingPattern::Event),
+        (&names.actuator_ready, MessagingPattern::Event),
+    ] {
+        let exists = ipc::Service::does_exist(&service_name(name)?, config, pattern).map_err(|e| {
+            OpenError::Service {
+                service: name.clone(),
+                reason: format!("{e:?}"),
+            }
+        })?;
+        if exists {
+            found.push(name.clone());
+        }
+    }
+    Ok(found)
+}

@@ -1,0 +1,77 @@
+//! A test plugin that misbehaves on purpose, chosen by its parameters:
+//!
+//! ```toml
+//! fail_create = "some message"   # create fails with this message
+//! panic_after_calls = 100        # estimate panics on call 101
+//! nan_after_calls = 100          # estimate returns NaN from call 101 on
+//! sleep_after_calls = 100        # estimate sleeps sleep_us from call 101 on
+//! sleep_us = 5000
+//! ```
+//!
+//! Until then it behaves as Coulomb friction of 3.75 N.
+
+#![forbid(unsafe_code)]
+
+use serde::Deserialize;
+use tribo_plugin_api::{FrictionModel, ModelContext, TickInput, sgn};
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct Params {
+    fail_create: Option<String>,
+    panic_after_calls: Option<u64>,
+    nan_after_calls: Option<u64>,
+    sleep_after_calls: Option<u64>,
+    sleep_us: u64,
+}
+
+/// The misbehaving model.
+pub struct Misbehave {
+    params: Params,
+    calls: u64,
+}
+
+impl FrictionModel for Misbehave {
+    const NAME: &'static str = "misbehave";
+    const VERSION: &'static str = env!("CARGO_PKG_VERSION");
+    const STATE_FORMAT: &'static str = "misbehave-calls/1";
+
+    fn create(params: &str, _context: &ModelContext) -> Result<Self, String> {
+        let params: Params = toml::from_str(params).map_err(|e| e.message().to_owned())?;
+        if let Some(message) = &params.fail_create {
+            return Err(message.clone());
+        }
+        Ok(Self { params, calls: 0 })
+    }
+
+    fn estimate(&mut self, input: &TickInput) -> f64 {
+        self.calls += 1;
+        let past = |limit: Option<u64>| limit.is_some_and(|n| self.calls > n);
+        if past(self.params.panic_after_calls) {
+            panic!("misbehave: panicking on call {} as configured", self.calls);
+        }
+        if past(self.params.sleep_after_calls) {
+            std::thread::sleep(std::time::Duration::from_micros(self.params.sleep_us));
+        }
+        if past(self.params.nan_after_calls) {
+            return f64::NAN;
+        }
+        3.75 * sgn(input.slip_velocity_m_per_s)
+    }
+
+    fn reset(&mut self) {
+        self.calls = 0;
+    }
+
+    fn export_state(&self) -> Vec<u8> {
+        self.calls.to_le_bytes().to_vec()
+    }
+
+    fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
+        let bytes: [u8; 8] = state.try_into().map_err(|_| format!("expected 8 bytes, got {}", state.len()))?;
+        self.calls = u64::from_le_bytes(bytes);
+        Ok(())
+    }
+}
+
+tribo_plugin_api::export_friction_model!(Misbehave);

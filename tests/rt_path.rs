@@ -1,0 +1,100 @@
+//! The real-time path allocates nothing: one control tick (plugin call through the C ABI,
+//! PD law, trace push, statistics) runs under a counting global allocator.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use tribo_protocol::SensorSample;
+use tribo_tests::plugin;
+
+struct Counting;
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    // Only the thread under test counts: the writer thread's own start-up is not the tick.
+    static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn count() {
+    if COUNTING.with(|c| c.get()) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: forwards to the system allocator unchanged, only counting calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn a_control_tick_does_not_allocate() {
+    let cfg = tribod::config::DaemonConfig::from_str(
+        "daemon.toml".as_ref(),
+        &format!("[friction_model]\nplugin = {:?}", plugin("stribeck").display().to_string()),
+    )
+    .unwrap();
+    let model = tribod::run::load_model(&cfg).unwrap();
+    let mut controller = tribod::control::Controller::new(cfg.control, model, 1);
+    let (mut recorder, writer) = tribod::recorder::start(None, 1024).unwrap();
+    let mut stats = tribod::metrics::Stats::new(5000);
+    let mut sample = SensorSample {
+        sequence: 0,
+        timestamp_ns: 0,
+        plant_time_s: 0.0,
+        position_m: 0.001,
+        velocity_m_per_s: 0.01,
+        belt_speed_m_per_s: 0.3,
+        measured_friction_n: f64::NAN,
+        flags: 0,
+        reserved: 0,
+    };
+
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    COUNTING.with(|c| c.set(true));
+    let mut sum = 0.0;
+    for n in 0..100_000u64 {
+        sample.sequence = n;
+        sample.plant_time_s = n as f64 * 1e-3;
+        sample.velocity_m_per_s = (n as f64 * 1e-3).sin() * 0.5;
+        let out = controller.tick(&sample, sample.plant_time_s, 1e-3);
+        stats.on_tick(sample.position_m, out.error_m);
+        recorder.row(tribod::recorder::TraceRecord {
+            time_s: sample.plant_time_s,
+            position_m: sample.position_m,
+            velocity_m_per_s: sample.velocity_m_per_s,
+            error_m: out.error_m,
+            force_n: out.force_n,
+            estimate_n: out.estimate_n,
+            sensor_sequence: n,
+            flags: out.flags,
+        });
+        sum += out.force_n;
+    }
+    COUNTING.with(|c| c.set(false));
+    let after = ALLOCATIONS.load(Ordering::Relaxed);
+    assert!(sum.is_finite());
+    assert_eq!(after - before, 0, "allocations on the real-time path");
+    // The counter works: an allocation on this thread is seen.
+    COUNTING.with(|c| c.set(true));
+    let boxed = std::hint::black_box(Box::new(1u64));
+    COUNTING.with(|c| c.set(false));
+    drop(boxed);
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), after + 1);
+    writer.finish().unwrap();
+}
