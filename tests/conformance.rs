@@ -20,5 +20,8 @@ fn stribeck_library_conforms() {
 fn the_suite_catches_a_model_that_breaks_its_contract() {
     // The misbehaving plugin returns NaN from its 101st call: the suite must say so.
     let failures = check_library(&plugin("test_misbehave"), "nan_after_calls = 100").unwrap_err();
-    assert!(failures.iter().any(|f| f.contains("non-finite")), "{failures:?}");
+    assert!(
+        failures.iter().any(|f| f.contains("non-finite")),
+        "{failures:?}"
+    );
 }

@@ -41,7 +41,8 @@ fn coulomb_open_loop_ends_on_the_analytic_circle() {
         .fold(0.0, f64::max);
     assert!(worst < 1e-4, "off the analytic circle by {worst:e} m");
     // And it really cycles: the whole circle is swept (peak-to-peak 2 v0/w0).
-    let p2p = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - x.iter().cloned().fold(f64::INFINITY, f64::min);
+    let p2p = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+        - x.iter().cloned().fold(f64::INFINITY, f64::min);
     assert!((p2p - 2.0 * V0 / w0).abs() < 2e-4, "peak-to-peak {p2p}");
 }
 
@@ -57,10 +58,19 @@ fn pd_only_leaves_the_predicted_steady_state_error() {
     let expected = stribeck_at_v0() / (K + KP);
     let x = run.plant_trace.since(15.0).column("position_m");
     let mean = x.iter().sum::<f64>() / x.len() as f64;
-    assert!(((mean - expected) / expected).abs() < 1e-3, "e_ss = {mean}, predicted {expected}");
+    assert!(
+        ((mean - expected) / expected).abs() < 1e-3,
+        "e_ss = {mean}, predicted {expected}"
+    );
     let reported = run.summary["steady_state_error_m"].as_f64().unwrap();
-    assert!(((reported - expected) / expected).abs() < 1e-3, "summary says {reported}");
-    assert!(run.summary["limit_cycle_p2p_m"].as_f64().unwrap() < 1e-6, "no cycle left");
+    assert!(
+        ((reported - expected) / expected).abs() < 1e-3,
+        "summary says {reported}"
+    );
+    assert!(
+        run.summary["limit_cycle_p2p_m"].as_f64().unwrap() < 1e-6,
+        "no cycle left"
+    );
 }
 
 #[test]
@@ -73,7 +83,10 @@ fn pd_with_too_little_damping_keeps_the_stick_slip_cycle() {
         &daemon_config(&instance, "[control]\nlaw = \"pd\"\nkd_n_s_per_m = 2.0"),
     );
     let stuck = run.plant_trace.since(15.0).column("stuck");
-    assert!(stuck.iter().any(|&s| s == 1.0), "the block still sticks in every cycle");
+    assert!(
+        stuck.contains(&1.0),
+        "the block still sticks in every cycle"
+    );
     assert!(run.summary["limit_cycle_p2p_m"].as_f64().unwrap() > 1e-3);
 }
 
@@ -113,14 +126,18 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
     );
     let daemon_toml = daemon_config(
         &instance,
-        &format!("[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\nmu_static = 0.35"),
+        &format!(
+            "[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\nmu_static = 0.35"
+        ),
     );
     let run = run_pair(dir.path(), &plant_toml, &daemon_toml);
     let over_ipc = std::fs::read_to_string(dir.path().join("plant.csv")).unwrap();
 
     // The same simulation in this process, with the daemon's controller and the same .so.
-    let plant_cfg = tribo_plant::config::PlantConfig::from_str("plant.toml".as_ref(), &plant_toml).unwrap();
-    let daemon_cfg = tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), &daemon_toml).unwrap();
+    let plant_cfg =
+        tribo_plant::config::PlantConfig::from_str("plant.toml".as_ref(), &plant_toml).unwrap();
+    let daemon_cfg =
+        tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), &daemon_toml).unwrap();
     let model = tribod::run::load_model(&daemon_cfg).unwrap();
     let mut controller = tribod::control::Controller::new(daemon_cfg.control, model, 1);
     let mut sim = plant_cfg.simulation();
@@ -134,11 +151,16 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
         };
         previous_time = Some(sample.plant_time_s);
         let out = controller.tick(&sample, sample.plant_time_s, period);
-        sim.advance(out.force_n, false).write_csv(&mut in_process).unwrap();
+        sim.advance(out.force_n, false)
+            .write_csv(&mut in_process)
+            .unwrap();
     }
     let in_process = String::from_utf8(in_process).unwrap();
     assert_eq!(over_ipc.lines().count(), 3001);
-    let first_difference = over_ipc.lines().zip(in_process.lines()).position(|(a, b)| a != b);
+    let first_difference = over_ipc
+        .lines()
+        .zip(in_process.lines())
+        .position(|(a, b)| a != b);
     assert_eq!(first_difference, None, "traces differ");
     assert_eq!(over_ipc, in_process);
     assert_eq!(run.summary["ticks"].as_u64(), Some(3000));
@@ -153,7 +175,11 @@ fn the_same_seed_gives_the_same_trace_and_another_seed_does_not() {
             let instance = unique_instance("seed");
             run_pair(
                 dir.path(),
-                &plant_config(&instance, 1.0, &format!("[sensor]\nposition_noise_m = 1e-5\nseed = {seed}")),
+                &plant_config(
+                    &instance,
+                    1.0,
+                    &format!("[sensor]\nposition_noise_m = 1e-5\nseed = {seed}"),
+                ),
                 &daemon_config(&instance, ""),
             );
             std::fs::read_to_string(dir.path().join("plant.csv")).unwrap()

@@ -16,7 +16,9 @@ pub use tempfile::TempDir;
 /// directory of the running test executable (`target/<profile>/deps/..`).
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("the test executable has a path");
-    let deps = exe.parent().expect("the test executable is in target/<profile>/deps");
+    let deps = exe
+        .parent()
+        .expect("the test executable is in target/<profile>/deps");
     deps.parent().expect("deps has a parent").to_owned()
 }
 
@@ -48,7 +50,11 @@ pub fn plugin(name: &str) -> PathBuf {
 /// An instance name no other test (or test run) uses.
 pub fn unique_instance(tag: &str) -> String {
     static COUNTER: AtomicU32 = AtomicU32::new(0);
-    format!("test-{}-{tag}-{}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
+    format!(
+        "test-{}-{tag}-{}",
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    )
 }
 
 /// A child process that is killed when dropped, so a failing test leaves nothing running.
@@ -114,7 +120,10 @@ impl Proc {
 
     /// True while the process runs.
     pub fn is_running(&mut self) -> bool {
-        matches!(self.child.as_mut().expect("not waited for").try_wait(), Ok(None))
+        matches!(
+            self.child.as_mut().expect("not waited for").try_wait(),
+            Ok(None)
+        )
     }
 
     /// Waits for the process to end; kills it and panics with its output after `watchdog`.
@@ -187,7 +196,11 @@ impl Trace {
             .map(str::to_owned)
             .collect();
         let rows = lines
-            .map(|l| l.split(',').map(|v| v.parse().expect("numeric cell")).collect())
+            .map(|l| {
+                l.split(',')
+                    .map(|v| v.parse().expect("numeric cell"))
+                    .collect()
+            })
             .collect();
         Self { header, rows }
     }
@@ -204,7 +217,11 @@ impl Trace {
 
     /// Rows whose `time_s` is at least `t`.
     pub fn since(&self, t: f64) -> Self {
-        let i = self.header.iter().position(|h| h == "time_s").expect("a time_s column");
+        let i = self
+            .header
+            .iter()
+            .position(|h| h == "time_s")
+            .expect("a time_s column");
         Self {
             header: self.header.clone(),
             rows: self.rows.iter().filter(|r| r[i] >= t).cloned().collect(),
@@ -241,12 +258,23 @@ pub struct PairRun {
 pub fn run_pair(dir: &Path, plant_toml: &str, daemon_toml: &str) -> PairRun {
     let plant_cfg = write(dir, "plant.toml", plant_toml);
     let daemon_cfg = write(dir, "daemon.toml", daemon_toml);
-    let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg, "--trace", "plant.csv"]);
+    let plant = Proc::spawn(
+        dir,
+        "plant",
+        &tribo_plant(),
+        &[&plant_cfg, "--trace", "plant.csv"],
+    );
     let daemon = Proc::spawn(
         dir,
         "daemon",
         &tribod(),
-        &[&daemon_cfg, "--trace", "daemon.csv", "--summary-json", "summary.json"],
+        &[
+            &daemon_cfg,
+            "--trace",
+            "daemon.csv",
+            "--summary-json",
+            "summary.json",
+        ],
     );
     let daemon = daemon.wait(Duration::from_secs(120));
     let plant = plant.wait(Duration::from_secs(30));

@@ -11,7 +11,9 @@ fn daemon_with_plugin(dir: &std::path::Path, instance: &str, plugin: &str, param
         "daemon.toml",
         &daemon_config(
             instance,
-            &format!("[loop]\nstartup_timeout_ms = 20000\n[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\n{params}"),
+            &format!(
+                "[loop]\nstartup_timeout_ms = 20000\n[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\n{params}"
+            ),
         ),
     )
 }
@@ -22,28 +24,56 @@ fn refused(tag: &str, plugin: &str, params: &str) -> String {
     let instance = unique_instance(tag);
     let cfg = daemon_with_plugin(dir.path(), &instance, plugin, params);
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
-    assert_eq!(out.code(), Some(3), "stdout: {}\nstderr: {}", out.stdout, out.stderr);
-    assert_eq!(existing_services(&instance).unwrap(), Vec::<String>::new(), "shared memory left behind");
+    assert_eq!(
+        out.code(),
+        Some(3),
+        "stdout: {}\nstderr: {}",
+        out.stdout,
+        out.stderr
+    );
+    assert_eq!(
+        existing_services(&instance).unwrap(),
+        Vec::<String>::new(),
+        "shared memory left behind"
+    );
     assert!(!dir.path().join("daemon.csv").exists());
     out.stderr
 }
 
 #[test]
 fn a_plugin_with_the_wrong_abi_version_is_refused() {
-    let stderr = refused("wrong-abi", &plugin("test_wrong_abi").display().to_string(), "");
-    assert!(stderr.contains("ABI version 999, but this tribod speaks ABI version 1"), "{stderr}");
+    let stderr = refused(
+        "wrong-abi",
+        &plugin("test_wrong_abi").display().to_string(),
+        "",
+    );
+    assert!(
+        stderr.contains("ABI version 999, but this tribod speaks ABI version 1"),
+        "{stderr}"
+    );
 }
 
 #[test]
 fn a_library_without_the_entry_symbol_is_refused() {
-    let stderr = refused("no-entry", &plugin("test_no_entry").display().to_string(), "");
-    assert!(stderr.contains("has no `tribo_plugin_entry` entry symbol"), "{stderr}");
+    let stderr = refused(
+        "no-entry",
+        &plugin("test_no_entry").display().to_string(),
+        "",
+    );
+    assert!(
+        stderr.contains("has no `tribo_plugin_entry` entry symbol"),
+        "{stderr}"
+    );
 }
 
 #[test]
 fn a_file_that_is_not_a_library_is_refused() {
     let dir = TempDir::new().unwrap();
-    let fake = write(dir.path(), "libtribo_plugin_fake.so", "#!/bin/sh\necho not a library\n");
+    let fake = write(
+        dir.path(),
+        "libtribo_plugin_fake.so",
+        "#!/bin/sh\necho not a library\n",
+    );
     let stderr = refused("not-a-library", &fake, "");
     assert!(stderr.contains("not a loadable shared library"), "{stderr}");
 }
@@ -55,17 +85,29 @@ fn a_model_whose_create_fails_is_refused_with_its_message() {
         &plugin("test_misbehave").display().to_string(),
         "fail_create = \"the rulebase file is missing\"",
     );
-    assert!(stderr.contains("create failed: the rulebase file is missing"), "{stderr}");
+    assert!(
+        stderr.contains("create failed: the rulebase file is missing"),
+        "{stderr}"
+    );
 }
 
 #[test]
 fn check_loads_the_plugin_without_starting_the_loop() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("check");
-    let cfg = daemon_with_plugin(dir.path(), &instance, &plugin("stribeck").display().to_string(), "");
+    let cfg = daemon_with_plugin(
+        dir.path(),
+        &instance,
+        &plugin("stribeck").display().to_string(),
+        "",
+    );
     let out = run(dir.path(), "tribod", &tribod(), &["--check", &cfg]);
     assert!(out.status.success(), "{}", out.stderr);
-    assert!(out.stdout.contains("plugin stribeck 0.1.0"), "{}", out.stdout);
+    assert!(
+        out.stdout.contains("plugin stribeck 0.1.0"),
+        "{}",
+        out.stdout
+    );
     assert!(out.stdout.contains("sha256"), "{}", out.stdout);
     assert!(out.stdout.contains("F_hat(v0) = 3.862"), "{}", out.stdout);
     assert!(existing_services(&instance).unwrap().is_empty());
@@ -79,7 +121,10 @@ fn failing_model(tag: &str, params: &str) -> PairRun {
     let run = run_pair(
         dir.path(),
         &plant_config(&instance, 1.0, ""),
-        &daemon_config(&instance, &format!("[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\n{params}")),
+        &daemon_config(
+            &instance,
+            &format!("[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\n{params}"),
+        ),
     );
     let failures = run.daemon.stderr.matches("friction model failed").count();
     assert_eq!(failures, 1, "logged once:\n{}", run.daemon.stderr);
@@ -89,10 +134,23 @@ fn failing_model(tag: &str, params: &str) -> PairRun {
     // Ticks 0..100 use the model; from tick 100 on PD only, and never a non-finite value.
     assert!(flags[..100].iter().all(|&f| f == 0.0));
     assert!(estimate[..100].iter().all(|&e| e.abs() == 3.75));
-    assert!(flags[100..].iter().all(|&f| f == fallback), "fallback flagged on every later tick");
+    assert!(
+        flags[100..].iter().all(|&f| f == fallback),
+        "fallback flagged on every later tick"
+    );
     assert!(estimate[100..].iter().all(|&e| e == 0.0));
-    assert!(run.daemon_trace.column("force_n").iter().all(|f| f.is_finite()));
-    assert!(run.plant_trace.column("force_n").iter().all(|f| f.is_finite()));
+    assert!(
+        run.daemon_trace
+            .column("force_n")
+            .iter()
+            .all(|f| f.is_finite())
+    );
+    assert!(
+        run.plant_trace
+            .column("force_n")
+            .iter()
+            .all(|f| f.is_finite())
+    );
     run
 }
 
@@ -100,12 +158,20 @@ fn failing_model(tag: &str, params: &str) -> PairRun {
 fn a_panicking_model_is_caught_and_the_loop_falls_back_to_pd() {
     let run = failing_model("panics", "panic_after_calls = 100");
     let fault = run.summary["model_fault"].as_str().unwrap();
-    assert!(fault.contains("panicking on call 101 as configured"), "{fault}");
+    assert!(
+        fault.contains("panicking on call 101 as configured"),
+        "{fault}"
+    );
     assert_eq!(run.summary["ticks"].as_u64(), Some(1000));
 }
 
 #[test]
 fn a_non_finite_estimate_never_reaches_the_actuator() {
     let run = failing_model("nan", "nan_after_calls = 100");
-    assert!(run.summary["model_fault"].as_str().unwrap().contains("non-finite"));
+    assert!(
+        run.summary["model_fault"]
+            .as_str()
+            .unwrap()
+            .contains("non-finite")
+    );
 }

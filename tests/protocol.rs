@@ -35,7 +35,9 @@ fn a_peer_of_another_protocol_version_is_refused_at_open() {
     assert_eq!(out.code(), Some(4), "{}", out.stderr);
     assert!(
         out.stderr.contains("protocol mismatch")
-            && out.stderr.contains("this build speaks tribo protocol 1, the peer that created the service speaks 0"),
+            && out.stderr.contains(
+                "this build speaks tribo protocol 1, the peer that created the service speaks 0"
+            ),
         "{}",
         out.stderr
     );

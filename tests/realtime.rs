@@ -8,8 +8,16 @@ use tribo_tests::*;
 
 fn wait_for_rows(path: &std::path::Path, rows: usize) {
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    while std::fs::read_to_string(path).map(|t| t.lines().count()).unwrap_or(0) < rows {
-        assert!(std::time::Instant::now() < deadline, "{} never reached {rows} rows", path.display());
+    while std::fs::read_to_string(path)
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+        < rows
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{} never reached {rows} rows",
+            path.display()
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -21,25 +29,59 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     let plant_cfg = write(
         dir.path(),
         "plant.toml",
-        &plant_config(&instance, 600.0, "mode = \"realtime\"\nstale_after_periods = 5"),
+        &plant_config(
+            &instance,
+            600.0,
+            "mode = \"realtime\"\nstale_after_periods = 5",
+        ),
     );
     let daemon_cfg = write(
         dir.path(),
         "daemon.toml",
-        &daemon_config(&instance, "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50"),
+        &daemon_config(
+            &instance,
+            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50",
+        ),
     );
-    let plant = Proc::spawn(dir.path(), "plant", &tribo_plant(), &[&plant_cfg, "--trace", "plant.csv"]);
-    let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&daemon_cfg, "--trace", "daemon.csv", "--summary-json", "summary.json"]);
+    let plant = Proc::spawn(
+        dir.path(),
+        "plant",
+        &tribo_plant(),
+        &[&plant_cfg, "--trace", "plant.csv"],
+    );
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[
+            &daemon_cfg,
+            "--trace",
+            "daemon.csv",
+            "--summary-json",
+            "summary.json",
+        ],
+    );
     // The trace is written in large blocks, so this waits for well over a second of ticks.
     wait_for_rows(&dir.path().join("daemon.csv"), 2);
     std::thread::sleep(Duration::from_millis(1500));
 
     daemon.signal("TERM");
     let daemon = daemon.wait(Duration::from_secs(20));
-    assert_eq!(daemon.code(), Some(0), "{}\n{}", daemon.stdout, daemon.stderr);
-    assert!(daemon.stdout.contains("tribod summary"), "{}", daemon.stdout);
+    assert_eq!(
+        daemon.code(),
+        Some(0),
+        "{}\n{}",
+        daemon.stdout,
+        daemon.stderr
+    );
+    assert!(
+        daemon.stdout.contains("tribod summary"),
+        "{}",
+        daemon.stdout
+    );
     let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
     let ticks = summary["ticks"].as_u64().unwrap();
     assert!(ticks > 1000, "only {ticks} ticks in > 1.5 s at 1 kHz");
     // Every tick reached the trace: flushed on shutdown, nothing dropped.
@@ -58,10 +100,19 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     let stale = trace.column("actuator_stale");
     let force = trace.column("force_n");
     let last_stale_run: Vec<_> = stale.iter().zip(&force).rev().take(200).collect();
-    assert!(last_stale_run.iter().all(|(s, f)| **s == 1.0 && **f == 0.0), "zero force once stale");
-    assert!(stale.iter().filter(|s| **s == 0.0).count() > 1000, "fresh commands while the daemon ran");
+    assert!(
+        last_stale_run.iter().all(|(s, f)| **s == 1.0 && **f == 0.0),
+        "zero force once stale"
+    );
+    assert!(
+        stale.iter().filter(|s| **s == 0.0).count() > 1000,
+        "fresh commands while the daemon ran"
+    );
 
-    assert!(existing_services(&instance).unwrap().is_empty(), "shared memory left behind");
+    assert!(
+        existing_services(&instance).unwrap().is_empty(),
+        "shared memory left behind"
+    );
 }
 
 #[test]
@@ -71,11 +122,18 @@ fn a_daemon_without_a_plant_gives_up_after_its_startup_timeout() {
     let cfg = write(
         dir.path(),
         "daemon.toml",
-        &daemon_config(&instance, "[loop]\nmode = \"realtime\"\nstartup_timeout_ms = 300"),
+        &daemon_config(
+            &instance,
+            "[loop]\nmode = \"realtime\"\nstartup_timeout_ms = 300",
+        ),
     );
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
     assert_eq!(out.code(), Some(5), "{}", out.stderr);
-    assert!(out.stderr.contains("no sensor sample from instance"), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("no sensor sample from instance"),
+        "{}",
+        out.stderr
+    );
     assert!(existing_services(&instance).unwrap().is_empty());
 }
 
@@ -83,7 +141,11 @@ fn a_daemon_without_a_plant_gives_up_after_its_startup_timeout() {
 fn a_plant_without_a_daemon_gives_up_after_its_startup_timeout() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("no-daemon");
-    let cfg = write(dir.path(), "plant.toml", &plant_config(&instance, 1.0, "startup_timeout_ms = 300"));
+    let cfg = write(
+        dir.path(),
+        "plant.toml",
+        &plant_config(&instance, 1.0, "startup_timeout_ms = 300"),
+    );
     let out = run(dir.path(), "plant", &tribo_plant(), &[&cfg]);
     assert_eq!(out.code(), Some(4), "{}", out.stderr);
     assert!(out.stderr.contains("no daemon connected"), "{}", out.stderr);

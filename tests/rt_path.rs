@@ -46,7 +46,10 @@ static GLOBAL: Counting = Counting;
 fn a_control_tick_does_not_allocate() {
     let cfg = tribod::config::DaemonConfig::from_str(
         "daemon.toml".as_ref(),
-        &format!("[friction_model]\nplugin = {:?}", plugin("stribeck").display().to_string()),
+        &format!(
+            "[friction_model]\nplugin = {:?}",
+            plugin("stribeck").display().to_string()
+        ),
     )
     .unwrap();
     let model = tribod::run::load_model(&cfg).unwrap();

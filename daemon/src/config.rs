@@ -250,7 +250,10 @@ fn resolve_plugin(file: &Path, plugin: &Path, search_dirs: &[PathBuf]) -> Result
         };
     }
     let mut dirs: Vec<PathBuf> = search_dirs.iter().map(|d| base.join(d)).collect();
-    if let Some(exe_dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_owned)) {
+    if let Some(exe_dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_owned))
+    {
         dirs.push(exe_dir);
     }
     dirs.iter()
@@ -258,7 +261,11 @@ fn resolve_plugin(file: &Path, plugin: &Path, search_dirs: &[PathBuf]) -> Result
         .find(|p| p.is_file())
         .ok_or_else(|| {
             let looked: Vec<String> = dirs.iter().map(|d| d.display().to_string()).collect();
-            format!("plugin {} not found in {}", plugin.display(), looked.join(", "))
+            format!(
+                "plugin {} not found in {}",
+                plugin.display(),
+                looked.join(", ")
+            )
         })
 }
 
@@ -308,7 +315,10 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             }
         };
         match resolve_plugin(file, &m.plugin, &m.search_dirs) {
-            Ok(plugin) => Some(ModelConfig { plugin, params_toml }),
+            Ok(plugin) => Some(ModelConfig {
+                plugin,
+                params_toml,
+            }),
             Err(message) => {
                 v.problem("friction_model.plugin", message);
                 None
@@ -316,7 +326,10 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         }
     });
     if raw.trace.queue_rows < 16 {
-        v.problem("trace.queue_rows", format!("must be >= 16, got {}", raw.trace.queue_rows));
+        v.problem(
+            "trace.queue_rows",
+            format!("must be >= 16, got {}", raw.trace.queue_rows),
+        );
     }
     let window = v.positive("summary.window_s", raw.summary.window_s);
     v.finish(DaemonConfig {
@@ -356,11 +369,21 @@ mod tests {
 
     #[test]
     fn every_problem_is_reported_with_key_and_line() {
-        let err = load("[loop]\nrate_hz = 0\n[control]\nkp_n_per_m = nan\n[plant]\nmass_kg = -0.6\n").unwrap_err();
-        let keys: Vec<_> = err.problems.iter().map(|p| (p.key.as_str(), p.line)).collect();
+        let err =
+            load("[loop]\nrate_hz = 0\n[control]\nkp_n_per_m = nan\n[plant]\nmass_kg = -0.6\n")
+                .unwrap_err();
+        let keys: Vec<_> = err
+            .problems
+            .iter()
+            .map(|p| (p.key.as_str(), p.line))
+            .collect();
         assert_eq!(
             keys,
-            [("loop.rate_hz", Some(2)), ("control.kp_n_per_m", Some(4)), ("plant.mass_kg", Some(6))]
+            [
+                ("loop.rate_hz", Some(2)),
+                ("control.kp_n_per_m", Some(4)),
+                ("plant.mass_kg", Some(6))
+            ]
         );
     }
 
@@ -370,7 +393,11 @@ mod tests {
         let p = &err.problems[0];
         assert_eq!(p.key, "friction_model.plugin");
         assert_eq!(p.line, Some(2));
-        assert!(p.message.contains("libnope.so not found in"), "{}", p.message);
+        assert!(
+            p.message.contains("libnope.so not found in"),
+            "{}",
+            p.message
+        );
     }
 
     #[test]

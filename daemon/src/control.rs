@@ -63,7 +63,11 @@ impl Controller {
 
     /// Identifies the model instance (0 when there is none).
     pub fn model_id(&self) -> u64 {
-        if self.model.is_some() { self.model_id } else { 0 }
+        if self.model.is_some() {
+            self.model_id
+        } else {
+            0
+        }
     }
 
     /// The model instance, if any (for its error text, off the real-time path).

@@ -68,7 +68,10 @@ fn main() -> ExitCode {
         return match tribod::run::check(&cfg) {
             Ok(report) => {
                 println!("{}: ok", args.config.display());
-                println!("  mode {:?}, law {:?}, rate {} Hz, instance {:?}", cfg.mode, cfg.control.law, cfg.rate_hz, cfg.instance);
+                println!(
+                    "  mode {:?}, law {:?}, rate {} Hz, instance {:?}",
+                    cfg.mode, cfg.control.law, cfg.rate_hz, cfg.instance
+                );
                 match report.library {
                     Some(lib) => println!(
                         "  plugin {} {} from {} (sha256 {}), F_hat(v0) = {}",
@@ -76,7 +79,9 @@ fn main() -> ExitCode {
                         lib.version(),
                         lib.path().display(),
                         lib.sha256(),
-                        report.estimate_at_belt_speed_n.map_or("not finite".to_owned(), |f| format!("{f:.6} N"))
+                        report
+                            .estimate_at_belt_speed_n
+                            .map_or("not finite".to_owned(), |f| format!("{f:.6} N"))
                     ),
                     None => println!("  no friction model"),
                 }

@@ -95,12 +95,19 @@ impl Stats {
     }
 
     /// The summary so far.
-    pub fn summary(&self, window_s: f64, dropped_trace_rows: u64, model_fault: Option<String>) -> Summary {
+    pub fn summary(
+        &self,
+        window_s: f64,
+        dropped_trace_rows: u64,
+        model_fault: Option<String>,
+    ) -> Summary {
         let x = &self.x[..self.filled];
         let e = &self.e[..self.filled];
         let (lo, hi) = x
             .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+                (lo.min(v), hi.max(v))
+            });
         let n = e.len().max(1) as f64;
         Summary {
             ticks: self.ticks,
@@ -138,9 +145,21 @@ impl std::fmt::Display for Summary {
         writeln!(f, "  saturated ticks          {}", self.saturated_ticks)?;
         writeln!(f, "  dropped trace rows       {}", self.dropped_trace_rows)?;
         writeln!(f, "  over the last {:.1} s:", self.window_s)?;
-        writeln!(f, "    limit cycle (p-p x)    {:.6e} m", self.limit_cycle_p2p_m)?;
-        writeln!(f, "    steady-state error     {:.6e} m", self.steady_state_error_m)?;
-        writeln!(f, "    max |e|                {:.6e} m", self.max_abs_error_in_window_m)?;
+        writeln!(
+            f,
+            "    limit cycle (p-p x)    {:.6e} m",
+            self.limit_cycle_p2p_m
+        )?;
+        writeln!(
+            f,
+            "    steady-state error     {:.6e} m",
+            self.steady_state_error_m
+        )?;
+        writeln!(
+            f,
+            "    max |e|                {:.6e} m",
+            self.max_abs_error_in_window_m
+        )?;
         write!(f, "  RMS error (whole run)    {:.6e} m", self.rms_error_m)
     }
 }
@@ -158,8 +177,14 @@ mod tests {
         }
         let sum = s.summary(0.004, 0, None);
         assert_eq!(sum.limit_cycle_p2p_m, 2.0);
-        assert_eq!(sum.steady_state_error_m, (1.0 + 2.0 + 3.0 + 1.5) * 0.5 / 4.0);
+        assert_eq!(
+            sum.steady_state_error_m,
+            (1.0 + 2.0 + 3.0 + 1.5) * 0.5 / 4.0
+        );
         assert_eq!(sum.max_abs_error_in_window_m, 1.5);
-        assert!(sum.rms_error_m > 2.0, "whole-run RMS includes the early ticks");
+        assert!(
+            sum.rms_error_m > 2.0,
+            "whole-run RMS includes the early ticks"
+        );
     }
 }

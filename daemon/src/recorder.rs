@@ -37,8 +37,7 @@ pub struct TraceRecord {
 
 impl TraceRecord {
     /// CSV header.
-    pub const CSV_HEADER: &'static str =
-        "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,sensor_sequence,flags";
+    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,sensor_sequence,flags";
 }
 
 /// Something the operator must hear about, raised on the real-time thread.
@@ -133,8 +132,14 @@ pub fn start(path: Option<PathBuf>, capacity: usize) -> std::io::Result<(Recorde
                         writeln!(
                             w,
                             "{},{},{},{},{},{},{},{}",
-                            r.time_s, r.position_m, r.velocity_m_per_s, r.error_m, r.force_n,
-                            r.estimate_n, r.sensor_sequence, r.flags
+                            r.time_s,
+                            r.position_m,
+                            r.velocity_m_per_s,
+                            r.error_m,
+                            r.force_n,
+                            r.estimate_n,
+                            r.sensor_sequence,
+                            r.flags
                         )?;
                         written += 1;
                     }
@@ -163,7 +168,10 @@ pub fn start(path: Option<PathBuf>, capacity: usize) -> std::io::Result<(Recorde
 fn log_event(event: Event) {
     match event {
         Event::ModelFault { tick, kind } => {
-            tracing::error!(tick, "friction model failed ({kind}); running PD only from now on")
+            tracing::error!(
+                tick,
+                "friction model failed ({kind}); running PD only from now on"
+            )
         }
         Event::SensorStale { tick } => {
             tracing::warn!(tick, "sensor samples are stale; commanding zero force")

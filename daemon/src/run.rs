@@ -52,7 +52,9 @@ pub enum DaemonError {
     #[error(transparent)]
     Transfer(#[from] TransferError),
     /// No sensor sample arrived within the start-up timeout.
-    #[error("no sensor sample from instance {instance:?} within {timeout_ms} ms (is tribo-plant running with the same [ipc] instance?)")]
+    #[error(
+        "no sensor sample from instance {instance:?} within {timeout_ms} ms (is tribo-plant running with the same [ipc] instance?)"
+    )]
     NoPlant {
         /// The instance.
         instance: String,
@@ -60,7 +62,9 @@ pub enum DaemonError {
         timeout_ms: u64,
     },
     /// Lockstep: the plant went silent mid-run.
-    #[error("lockstep: no sensor sample for {timeout_ms} ms after sample {last_sequence}; the plant stopped")]
+    #[error(
+        "lockstep: no sensor sample for {timeout_ms} ms after sample {last_sequence}; the plant stopped"
+    )]
     PlantSilent {
         /// The last sample seen.
         last_sequence: u64,
@@ -75,7 +79,10 @@ impl DaemonError {
         match self {
             Self::Plugin(_) => 3,
             Self::Open(_) => 4,
-            Self::Trace { .. } | Self::Transfer(_) | Self::NoPlant { .. } | Self::PlantSilent { .. } => 5,
+            Self::Trace { .. }
+            | Self::Transfer(_)
+            | Self::NoPlant { .. }
+            | Self::PlantSilent { .. } => 5,
         }
     }
 }
@@ -180,7 +187,11 @@ impl Loop<'_> {
     }
 
     /// Publishes the command answering `sample` and records it.
-    fn answer(&mut self, sample: &SensorSample, outcome: &TickOutcome) -> Result<(), TransferError> {
+    fn answer(
+        &mut self,
+        sample: &SensorSample,
+        outcome: &TickOutcome,
+    ) -> Result<(), TransferError> {
         self.ep.send(ActuatorSample {
             sequence: self.actuator_sequence,
             sensor_sequence: sample.sequence,
@@ -223,9 +234,15 @@ impl Loop<'_> {
         while !stop.load(Ordering::Relaxed) {
             let Some(sample) = self.ep.receive()? else {
                 let (limit_ms, waited_ms) = if started {
-                    (self.cfg.sensor_timeout_ms, (now_ns() - last_seen) / 1_000_000)
+                    (
+                        self.cfg.sensor_timeout_ms,
+                        (now_ns() - last_seen) / 1_000_000,
+                    )
                 } else {
-                    (self.cfg.startup_timeout_ms, (now_ns() - last_seen) / 1_000_000)
+                    (
+                        self.cfg.startup_timeout_ms,
+                        (now_ns() - last_seen) / 1_000_000,
+                    )
                 };
                 if waited_ms > limit_ms {
                     return Err(match self.expected_sequence {
@@ -348,7 +365,8 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
         path: cfg.trace_path.clone().unwrap_or_default(),
         source,
     };
-    let (recorder, writer) = recorder::start(cfg.trace_path.clone(), cfg.trace_queue_rows).map_err(trace_err)?;
+    let (recorder, writer) =
+        recorder::start(cfg.trace_path.clone(), cfg.trace_queue_rows).map_err(trace_err)?;
     let ep = match DaemonEndpoint::open_daemon(&cfg.instance) {
         Ok(ep) => ep,
         Err(e) => {
@@ -373,12 +391,22 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
         LoopMode::Realtime => state.realtime(stop),
     };
     let model_fault = state.controller.model_fault().map(|kind| {
-        let detail = state.controller.model().map(Instance::last_error).unwrap_or_default();
-        if detail.is_empty() { kind.to_string() } else { format!("{kind}: {detail}") }
+        let detail = state
+            .controller
+            .model()
+            .map(Instance::last_error)
+            .unwrap_or_default();
+        if detail.is_empty() {
+            kind.to_string()
+        } else {
+            format!("{kind}: {detail}")
+        }
     });
-    let summary = state
-        .stats
-        .summary(cfg.summary_window_s, state.recorder.dropped_rows, model_fault);
+    let summary = state.stats.summary(
+        cfg.summary_window_s,
+        state.recorder.dropped_rows,
+        model_fault,
+    );
     drop(state);
     let written = writer.finish().map_err(trace_err);
     result?;

@@ -269,7 +269,10 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
     let normal = v.non_negative("friction.normal_force_n", f.normal_force_n);
     let mu_s = v.non_negative("friction.mu_static", f.mu_static);
     let mu_c = v.non_negative("friction.mu_coulomb", f.mu_coulomb);
-    let vs = v.positive("friction.stribeck_velocity_m_per_s", f.stribeck_velocity_m_per_s);
+    let vs = v.positive(
+        "friction.stribeck_velocity_m_per_s",
+        f.stribeck_velocity_m_per_s,
+    );
     let viscous = v.non_negative("friction.viscous_n_s_per_m", f.viscous_n_s_per_m);
     let friction = match f.model.as_str() {
         "coulomb" => TrueFriction::Coulomb {
@@ -277,7 +280,10 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
         },
         "stribeck" => {
             if mu_s < mu_c {
-                v.problem("friction.mu_static", format!("must be >= mu_coulomb ({mu_c}), got {mu_s}"));
+                v.problem(
+                    "friction.mu_static",
+                    format!("must be >= mu_coulomb ({mu_c}), got {mu_s}"),
+                );
             }
             TrueFriction::Stribeck {
                 static_n: mu_s * normal,
@@ -304,14 +310,18 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
         }
     };
     if matches!(friction, TrueFriction::LuGre { .. }) && mu_c <= 0.0 {
-        v.problem("friction.mu_coulomb", "must be > 0 for LuGre (g(v) divides)");
+        v.problem(
+            "friction.mu_coulomb",
+            "must be > 0 for LuGre (g(v) divides)",
+        );
     }
 
     let belt = belt_profile(&mut v, &raw.belt);
     let s = &raw.sensor;
     let sensor = SensorModel {
         position_noise_m: v.non_negative("sensor.position_noise_m", s.position_noise_m),
-        velocity_noise_m_per_s: v.non_negative("sensor.velocity_noise_m_per_s", s.velocity_noise_m_per_s),
+        velocity_noise_m_per_s: v
+            .non_negative("sensor.velocity_noise_m_per_s", s.velocity_noise_m_per_s),
         force_sensor: s.force_sensor,
         force_noise_n: v.non_negative("sensor.force_noise_n", s.force_noise_n),
         seed: s.seed,
@@ -347,23 +357,47 @@ fn belt_profile(v: &mut Validator, b: &RawBelt) -> BeltProfile {
     let unused = |v: &mut Validator, keys: &[(&str, bool)]| {
         for (key, present) in keys {
             if *present {
-                v.problem(&format!("belt.{key}"), format!("is not used by profile {:?}", b.profile));
+                v.problem(
+                    &format!("belt.{key}"),
+                    format!("is not used by profile {:?}", b.profile),
+                );
             }
         }
     };
     match b.profile.as_str() {
         "constant" => {
-            unused(v, &[("steps", b.steps.is_some()), ("from_m_per_s", b.from_m_per_s.is_some()), ("to_m_per_s", b.to_m_per_s.is_some()), ("start_s", b.start_s.is_some()), ("end_s", b.end_s.is_some())]);
+            unused(
+                v,
+                &[
+                    ("steps", b.steps.is_some()),
+                    ("from_m_per_s", b.from_m_per_s.is_some()),
+                    ("to_m_per_s", b.to_m_per_s.is_some()),
+                    ("start_s", b.start_s.is_some()),
+                    ("end_s", b.end_s.is_some()),
+                ],
+            );
             BeltProfile::Constant(match b.speed_m_per_s {
                 Some(s) => v.in_range("belt.speed_m_per_s", s, -10.0, 10.0),
                 None => 0.3,
             })
         }
         "steps" => {
-            unused(v, &[("speed_m_per_s", b.speed_m_per_s.is_some()), ("from_m_per_s", b.from_m_per_s.is_some()), ("to_m_per_s", b.to_m_per_s.is_some()), ("start_s", b.start_s.is_some()), ("end_s", b.end_s.is_some())]);
+            unused(
+                v,
+                &[
+                    ("speed_m_per_s", b.speed_m_per_s.is_some()),
+                    ("from_m_per_s", b.from_m_per_s.is_some()),
+                    ("to_m_per_s", b.to_m_per_s.is_some()),
+                    ("start_s", b.start_s.is_some()),
+                    ("end_s", b.end_s.is_some()),
+                ],
+            );
             let steps = b.steps.as_deref().unwrap_or_default();
             if steps.is_empty() {
-                v.problem("belt.steps", "profile \"steps\" needs at least one [[belt.steps]] entry");
+                v.problem(
+                    "belt.steps",
+                    "profile \"steps\" needs at least one [[belt.steps]] entry",
+                );
             }
             let mut last = f64::NEG_INFINITY;
             let out = steps
@@ -372,16 +406,32 @@ fn belt_profile(v: &mut Validator, b: &RawBelt) -> BeltProfile {
                 .map(|(i, s)| {
                     let at = v.non_negative(&format!("belt.steps[{i}].at_s"), s.at_s);
                     if at <= last {
-                        v.problem(&format!("belt.steps[{i}].at_s"), "steps must be in increasing time order");
+                        v.problem(
+                            &format!("belt.steps[{i}].at_s"),
+                            "steps must be in increasing time order",
+                        );
                     }
                     last = at;
-                    (at, speed(v, &format!("belt.steps[{i}].speed_m_per_s"), Some(s.speed_m_per_s)))
+                    (
+                        at,
+                        speed(
+                            v,
+                            &format!("belt.steps[{i}].speed_m_per_s"),
+                            Some(s.speed_m_per_s),
+                        ),
+                    )
                 })
                 .collect();
             BeltProfile::Steps(out)
         }
         "sweep" => {
-            unused(v, &[("speed_m_per_s", b.speed_m_per_s.is_some()), ("steps", b.steps.is_some())]);
+            unused(
+                v,
+                &[
+                    ("speed_m_per_s", b.speed_m_per_s.is_some()),
+                    ("steps", b.steps.is_some()),
+                ],
+            );
             let from = speed(v, "belt.from_m_per_s", b.from_m_per_s);
             let to = speed(v, "belt.to_m_per_s", b.to_m_per_s);
             let start_s = v.non_negative("belt.start_s", b.start_s.unwrap_or(0.0));
@@ -393,7 +443,10 @@ fn belt_profile(v: &mut Validator, b: &RawBelt) -> BeltProfile {
                 }
             };
             if end_s <= start_s {
-                v.problem("belt.end_s", format!("must be after start_s ({start_s}), got {end_s}"));
+                v.problem(
+                    "belt.end_s",
+                    format!("must be after start_s ({start_s}), got {end_s}"),
+                );
             }
             BeltProfile::Sweep {
                 from,
@@ -432,8 +485,14 @@ mod tests {
     fn problems_name_their_keys() {
         let err = load("[plant]\nmass_kg = -1.0\n[friction]\nmodel = \"luGre\"\n[belt]\nprofile = \"sweep\"\nfrom_m_per_s = 0.0\n").unwrap_err();
         let text = err.to_string();
-        assert!(text.contains("line 2, plant.mass_kg: must be > 0"), "{text}");
-        assert!(text.contains("line 4, friction.model: unknown model \"luGre\""), "{text}");
+        assert!(
+            text.contains("line 2, plant.mass_kg: must be > 0"),
+            "{text}"
+        );
+        assert!(
+            text.contains("line 4, friction.model: unknown model \"luGre\""),
+            "{text}"
+        );
         assert!(text.contains("belt.to_m_per_s: is required"), "{text}");
         assert!(text.contains("belt.end_s: is required"), "{text}");
     }

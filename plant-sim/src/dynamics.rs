@@ -296,7 +296,11 @@ mod tests {
         let r = ((x0 - xc) * w).hypot(v0);
         let phi = (-(x0 - xc) * w).atan2(v0);
         let t_stick = (phi - (V0 / r).acos()) / w;
-        let t_stick = if t_stick > 0.0 { t_stick } else { t_stick + 2.0 * std::f64::consts::PI / w };
+        let t_stick = if t_stick > 0.0 {
+            t_stick
+        } else {
+            t_stick + 2.0 * std::f64::consts::PI / w
+        };
 
         let mut plant = coulomb(x0, v0);
         let dt = 1e-3;
@@ -306,9 +310,14 @@ mod tests {
             plant.step(0.0, V0, dt);
             t += dt;
             let (xa, va) = analytic(t);
-            worst = worst.max((plant.x - xa).abs()).max((plant.v - va).abs() / w);
+            worst = worst
+                .max((plant.x - xa).abs())
+                .max((plant.v - va).abs() / w);
         }
-        assert!(worst < 1e-11, "slip phase off the analytic solution by {worst:e} m");
+        assert!(
+            worst < 1e-11,
+            "slip phase off the analytic solution by {worst:e} m"
+        );
         assert_eq!(plant.contact, Contact::Slip(1.0));
 
         // Far from the stick zone (|k x| > F_c at the crossing) the block passes through
@@ -322,7 +331,11 @@ mod tests {
         let tau = t - t_stick;
         let x_expected = -xc + (x_cross + xc) * (w * tau).cos() + V0 / w * (w * tau).sin();
         let v_expected = -(x_cross + xc) * w * (w * tau).sin() + V0 * (w * tau).cos();
-        assert!((plant.x - x_expected).abs() < 1e-10, "crossing located off by {:e} m", plant.x - x_expected);
+        assert!(
+            (plant.x - x_expected).abs() < 1e-10,
+            "crossing located off by {:e} m",
+            plant.x - x_expected
+        );
         assert!((plant.v - v_expected).abs() < 1e-8);
         assert_eq!(plant.events, 1);
     }
@@ -384,6 +397,10 @@ mod tests {
             let u = -10.0 * plant.v;
             plant.step(u, V0, 1e-3);
         }
-        assert!((plant.x - expected).abs() < 1e-6, "x = {}, expected {expected}", plant.x);
+        assert!(
+            (plant.x - expected).abs() < 1e-6,
+            "x = {}, expected {expected}",
+            plant.x
+        );
     }
 }

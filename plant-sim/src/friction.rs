@@ -84,9 +84,7 @@ impl TrueFriction {
     /// The steady-state curve `F(v)` (for LuGre: `g(v) sgn(v) + F_v v`).
     pub fn steady_state(&self, v: f64) -> f64 {
         match *self {
-            Self::LuGre {
-                viscous, ..
-            } => self.lugre_g(v) * sgn(v) + viscous * v,
+            Self::LuGre { viscous, .. } => self.lugre_g(v) * sgn(v) + viscous * v,
             _ => self.slip_force(sgn(v), v),
         }
     }

@@ -40,7 +40,9 @@ pub enum RunError {
     #[error(transparent)]
     Transfer(#[from] TransferError),
     /// No daemon subscribed within the start-up timeout.
-    #[error("no daemon connected to instance {instance:?} within {timeout_ms} ms (is tribod running with the same [ipc] instance?)")]
+    #[error(
+        "no daemon connected to instance {instance:?} within {timeout_ms} ms (is tribod running with the same [ipc] instance?)"
+    )]
     NoDaemon {
         /// The instance prefix.
         instance: String,
@@ -111,7 +113,11 @@ impl Trace {
     }
 }
 
-fn wait_for_daemon(ep: &PlantEndpoint, cfg: &PlantConfig, stop: &AtomicBool) -> Result<bool, RunError> {
+fn wait_for_daemon(
+    ep: &PlantEndpoint,
+    cfg: &PlantConfig,
+    stop: &AtomicBool,
+) -> Result<bool, RunError> {
     let deadline = now_ns() + cfg.startup_timeout_ms * 1_000_000;
     while !ep.peer_connected() {
         if stop.load(Ordering::Relaxed) {

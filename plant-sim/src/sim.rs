@@ -100,8 +100,7 @@ pub struct TraceRow {
 
 impl TraceRow {
     /// CSV header matching [`TraceRow::write_csv`].
-    pub const CSV_HEADER: &'static str =
-        "time_s,position_m,velocity_m_per_s,belt_speed_m_per_s,force_n,true_friction_n,stuck,actuator_stale";
+    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,belt_speed_m_per_s,force_n,true_friction_n,stuck,actuator_stale";
 
     /// Writes the row as CSV. Floats use the shortest representation that reads back to
     /// the same bits, so traces compare exactly.
@@ -174,7 +173,13 @@ impl Simulation {
     /// Measures the plant now (adds noise; advances the noise generator).
     pub fn measure(&mut self, timestamp_ns: u64) -> SensorSample {
         let belt = self.belt_speed();
-        let mut noise = |std: f64| if std > 0.0 { normal(std).sample(&mut self.rng) } else { 0.0 };
+        let mut noise = |std: f64| {
+            if std > 0.0 {
+                normal(std).sample(&mut self.rng)
+            } else {
+                0.0
+            }
+        };
         let position = self.plant.x + noise(self.sensor.position_noise_m);
         let velocity = self.plant.v + noise(self.sensor.velocity_noise_m_per_s);
         let force_noise = noise(self.sensor.force_noise_n);

@@ -38,7 +38,12 @@ pub struct ConfigError {
 impl fmt::Display for ConfigError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let n = self.problems.len();
-        write!(f, "{}: {n} problem{}", self.file.display(), if n == 1 { "" } else { "s" })?;
+        write!(
+            f,
+            "{}: {n} problem{}",
+            self.file.display(),
+            if n == 1 { "" } else { "s" }
+        )?;
         for p in &self.problems {
             write!(f, "\n  ")?;
             if let Some(line) = p.line {
@@ -68,7 +73,11 @@ impl ConfigError {
 }
 
 fn line_of(src: &str, offset: usize) -> usize {
-    src[..offset.min(src.len())].bytes().filter(|&b| b == b'\n').count() + 1
+    src[..offset.min(src.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
 }
 
 /// Line of dotted `key` (parts like `steps[1]` index arrays of tables) in the document; the
@@ -81,7 +90,9 @@ fn locate(doc: Option<&toml_edit::Document<String>>, src: &str, key: &str) -> Op
             Some((name, rest)) => (name, rest.trim_end_matches(']').parse::<usize>().ok()),
             None => (part, None),
         };
-        let Some((k, item)) = table.get_key_value(name) else { break };
+        let Some((k, item)) = table.get_key_value(name) else {
+            break;
+        };
         span = k.span().or(span);
         let next = match (item, index) {
             (toml_edit::Item::ArrayOfTables(array), Some(i)) => match array.get(i) {
@@ -159,7 +170,13 @@ impl<'a> Validator<'a> {
     }
 
     /// `value` must lie in `[min, max]`.
-    pub fn in_range<T: PartialOrd + fmt::Display + Copy>(&mut self, key: &str, value: T, min: T, max: T) -> T {
+    pub fn in_range<T: PartialOrd + fmt::Display + Copy>(
+        &mut self,
+        key: &str,
+        value: T,
+        min: T,
+        max: T,
+    ) -> T {
         // Written so that NaN fails too.
         if !(value >= min && value <= max) {
             self.problem(key, format!("must be in [{min}, {max}], got {value}"));
@@ -212,7 +229,10 @@ pub fn parse_str<T: DeserializeOwned>(file: &Path, src: &str) -> Result<T, Confi
 /// The dotted key whose entry starts on the line of `offset`, from the table headers above
 /// it: good enough to name the key a parse error points at.
 fn key_at(src: &str, offset: usize) -> Option<String> {
-    let line_start = src[..offset.min(src.len())].rfind('\n').map(|i| i + 1).unwrap_or(0);
+    let line_start = src[..offset.min(src.len())]
+        .rfind('\n')
+        .map(|i| i + 1)
+        .unwrap_or(0);
     let line = src[line_start..].lines().next()?.trim();
     let mut table = String::new();
     for l in src[..line_start].lines() {
@@ -222,13 +242,21 @@ fn key_at(src: &str, offset: usize) -> Option<String> {
         }
     }
     if line.starts_with('[') {
-        return Some(line.trim_matches(|c| c == '[' || c == ']').trim().to_owned());
+        return Some(
+            line.trim_matches(|c| c == '[' || c == ']')
+                .trim()
+                .to_owned(),
+        );
     }
     let name = line.split('=').next()?.trim();
     if name.is_empty() {
         return None;
     }
-    Some(if table.is_empty() { name.to_owned() } else { format!("{table}.{name}") })
+    Some(if table.is_empty() {
+        name.to_owned()
+    } else {
+        format!("{table}.{name}")
+    })
 }
 
 #[cfg(test)]
@@ -270,13 +298,17 @@ mod tests {
         assert_eq!(err.problems[0].line, Some(1));
         assert_eq!(err.problems[1].line, Some(3));
         let text = err.to_string();
-        assert!(text.contains("line 3, plant.mass_kg: must be > 0, got -0.6"), "{text}");
+        assert!(
+            text.contains("line 3, plant.mass_kg: must be > 0, got -0.6"),
+            "{text}"
+        );
         assert!(text.contains("plant.absent: must be finite"), "{text}");
     }
 
     #[test]
     fn keys_in_arrays_of_tables_are_located() {
-        let src = "[belt]\nprofile = \"steps\"\n[[belt.steps]]\nat_s = 0\n[[belt.steps]]\nat_s = -1\n";
+        let src =
+            "[belt]\nprofile = \"steps\"\n[[belt.steps]]\nat_s = 0\n[[belt.steps]]\nat_s = -1\n";
         let mut v = Validator::new(Path::new("p.toml"), src);
         v.non_negative("belt.steps[1].at_s", -1.0);
         assert_eq!(v.finish(()).unwrap_err().problems[0].line, Some(6));

@@ -1,7 +1,7 @@
 //! Opening tribo's iceoryx2 services and the ports one side needs.
 //!
-//! Both processes call [`Endpoint::open`] with their [`PeerSide`]; services are opened or
-//! created with one set of settings, so start order does not matter. Ports are created in
+//! The plant calls [`PlantEndpoint::open_plant`], the daemon [`DaemonEndpoint::open_daemon`];
+//! services are opened or created with one set of settings, so start order does not matter. Ports are created in
 //! the order that makes the start-up handshake safe: the wake-up listener before the
 //! subscriber, so a peer that sees our subscriber can be sure its notification reaches us.
 
@@ -24,15 +24,6 @@ use crate::{
 
 /// Samples a subscriber can hold before the oldest is dropped.
 const SUBSCRIBER_BUFFER: usize = 8;
-
-/// Which process this endpoint belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PeerSide {
-    /// Publishes sensor samples, subscribes to actuator samples.
-    Plant,
-    /// Publishes actuator samples, subscribes to sensor samples.
-    Daemon,
-}
 
 /// Why the services of an instance could not be opened.
 #[derive(Debug, thiserror::Error)]
@@ -161,7 +152,10 @@ fn verifier() -> AttributeVerifier {
     AttributeVerifier::new()
         .require(
             &protocol_key(),
-            &value.as_str().try_into().expect("a version number is a valid value"),
+            &value
+                .as_str()
+                .try_into()
+                .expect("a version number is a valid value"),
         )
         .expect("one attribute fits")
 }
@@ -235,7 +229,7 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
     }
 
     /// True once the peer's subscriber to our samples exists (and so, by the port order of
-    /// [`Endpoint::open`], its wake-up listener too).
+    /// the endpoint, its wake-up listener too).
     pub fn peer_connected(&self) -> bool {
         self.out_service.dynamic_config().number_of_subscribers() > 0
     }
@@ -400,12 +394,13 @@ pub fn existing_services(instance: &str) -> Result<Vec<String>, OpenError> {
         (&names.sensor_ready, MessagingPattern::Event),
         (&names.actuator_ready, MessagingPattern::Event),
     ] {
-        let exists = ipc::Service::does_exist(&service_name(name)?, config, pattern).map_err(|e| {
-            OpenError::Service {
-                service: name.clone(),
-                reason: format!("{e:?}"),
-            }
-        })?;
+        let exists =
+            ipc::Service::does_exist(&service_name(name)?, config, pattern).map_err(|e| {
+                OpenError::Service {
+                    service: name.clone(),
+                    reason: format!("{e:?}"),
+                }
+            })?;
         if exists {
             found.push(name.clone());
         }

@@ -23,7 +23,7 @@ pub mod ipc;
 
 use iceoryx2::prelude::*;
 
-pub use ipc::{Endpoint, OpenError, PeerSide};
+pub use ipc::{Endpoint, OpenError};
 
 /// Version of this wire contract. Bump it on any change of a sample's layout or meaning.
 pub const PROTOCOL_VERSION: u32 = 1;

@@ -134,8 +134,11 @@ pub type CreateFn = unsafe extern "C" fn(
 pub type DestroyFn = unsafe extern "C" fn(instance: *mut c_void);
 
 /// `estimate(instance, input, output) -> status`: one tick. Must not allocate or block.
-pub type EstimateFn =
-    unsafe extern "C" fn(instance: *mut c_void, input: *const TickInput, output: *mut TickOutput) -> i32;
+pub type EstimateFn = unsafe extern "C" fn(
+    instance: *mut c_void,
+    input: *const TickInput,
+    output: *mut TickOutput,
+) -> i32;
 
 /// `reset(instance) -> status`: back to the state right after `create`.
 pub type ResetFn = unsafe extern "C" fn(instance: *mut c_void) -> i32;
@@ -146,10 +149,12 @@ pub type ExportStateFn =
     unsafe extern "C" fn(instance: *mut c_void, buf: *mut u8, cap: usize, len: *mut usize) -> i32;
 
 /// `import_state(instance, buf, len) -> status`: replaces the state with exported bytes.
-pub type ImportStateFn = unsafe extern "C" fn(instance: *mut c_void, buf: *const u8, len: usize) -> i32;
+pub type ImportStateFn =
+    unsafe extern "C" fn(instance: *mut c_void, buf: *const u8, len: usize) -> i32;
 
 /// `last_error(instance, buf, cap) -> full length`: the text of the instance's last error.
-pub type LastErrorFn = unsafe extern "C" fn(instance: *mut c_void, buf: *mut u8, cap: usize) -> usize;
+pub type LastErrorFn =
+    unsafe extern "C" fn(instance: *mut c_void, buf: *mut u8, cap: usize) -> usize;
 
 /// The static table a plugin's entry function points to.
 #[repr(C)]

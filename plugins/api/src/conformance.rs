@@ -39,7 +39,8 @@ impl<T: FrictionModel> ModelUnderTest for T {
 #[cfg(feature = "host")]
 impl ModelUnderTest for crate::host::Instance {
     fn tick(&mut self, input: &TickInput) -> Result<f64, String> {
-        self.estimate(input).map_err(|e| format!("{e}: {}", self.last_error()))
+        self.estimate(input)
+            .map_err(|e| format!("{e}: {}", self.last_error()))
     }
     fn reset_model(&mut self) -> Result<(), String> {
         self.reset().map_err(|e| e.to_string())
@@ -72,7 +73,9 @@ pub fn default_context() -> ModelContext {
 pub fn input_sequence(n: usize) -> Vec<TickInput> {
     let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
     let mut unit = move || {
-        state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
         (state >> 11) as f64 / (1u64 << 53) as f64
     };
     (0..n)
@@ -112,7 +115,10 @@ fn same_bits(a: &[f64], b: &[f64]) -> bool {
 }
 
 /// Runs every check on instances made by `make`. Returns every failure, not just the first.
-pub fn check<M: ModelUnderTest>(mut make: impl FnMut() -> M, passive: bool) -> Result<Report, Vec<String>> {
+pub fn check<M: ModelUnderTest>(
+    mut make: impl FnMut() -> M,
+    passive: bool,
+) -> Result<Report, Vec<String>> {
     let mut failures = Vec::new();
     let mut evaluations = 0;
     let mut max_abs: f64 = 0.0;
@@ -174,9 +180,8 @@ pub fn check<M: ModelUnderTest>(mut make: impl FnMut() -> M, passive: bool) -> R
         .and_then(|state| copy.import(&state))
         .and_then(|()| Ok((run(&mut original, tail)?, run(&mut copy, tail)?)));
     match round_trip {
-        Ok((a, b)) if !same_bits(&a, &b) => {
-            failures.push("an instance importing exported state does not continue identically".to_owned())
-        }
+        Ok((a, b)) if !same_bits(&a, &b) => failures
+            .push("an instance importing exported state does not continue identically".to_owned()),
         Err(e) => failures.push(format!("state round trip failed: {e}")),
         _ => {}
     }
@@ -205,7 +210,11 @@ pub fn check_library(path: &std::path::Path, params_toml: &str) -> Result<Report
         .map_err(|e| vec![e.to_string()])?;
     let passive = library.is_passive();
     check(
-        || library.instantiate(params_toml, &context).expect("created once already"),
+        || {
+            library
+                .instantiate(params_toml, &context)
+                .expect("created once already")
+        },
         passive,
     )
 }

@@ -53,7 +53,9 @@ pub enum LoadError {
         path: PathBuf,
     },
     /// The plugin was built against another ABI version.
-    #[error("plugin {path}: ABI version {found}, but this tribod speaks ABI version {expected}; rebuild the plugin against this tribo-plugin-api")]
+    #[error(
+        "plugin {path}: ABI version {found}, but this tribod speaks ABI version {expected}; rebuild the plugin against this tribo-plugin-api"
+    )]
     AbiMismatch {
         /// The path given.
         path: PathBuf,
@@ -63,7 +65,9 @@ pub enum LoadError {
         expected: u32,
     },
     /// A struct crossing the boundary has another size in the plugin.
-    #[error("plugin {path}: {what} is {found} bytes in the plugin but {expected} bytes here; rebuild the plugin against this tribo-plugin-api")]
+    #[error(
+        "plugin {path}: {what} is {found} bytes in the plugin but {expected} bytes here; rebuild the plugin against this tribo-plugin-api"
+    )]
     SizeMismatch {
         /// The path given.
         path: PathBuf,
@@ -261,7 +265,11 @@ impl Library {
     }
 
     /// Creates an instance from a TOML parameter table (as text).
-    pub fn instantiate(&self, params_toml: &str, context: &ModelContext) -> Result<Instance, CreateError> {
+    pub fn instantiate(
+        &self,
+        params_toml: &str,
+        context: &ModelContext,
+    ) -> Result<Instance, CreateError> {
         let mut handle: *mut c_void = core::ptr::null_mut();
         let mut err = vec![0u8; 4096];
         let mut err_len = 0usize;
@@ -355,11 +363,15 @@ impl Instance {
     pub fn last_error(&self) -> String {
         let mut buf = vec![0u8; 1024];
         // SAFETY: the handle is live, `buf` valid for its length.
-        let len = unsafe { (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
+        let len = unsafe {
+            (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len())
+        };
         if len > buf.len() {
             buf.resize(len, 0);
             // SAFETY: as above, with the larger buffer.
-            unsafe { (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
+            unsafe {
+                (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len())
+            };
         }
         buf.truncate(len);
         String::from_utf8_lossy(&buf).into_owned()
@@ -380,7 +392,12 @@ impl Instance {
             let mut len = 0usize;
             // SAFETY: the handle is live, `buf` valid for its length.
             let rc = unsafe {
-                (self.library.descriptor.export_state)(self.handle, buf.as_mut_ptr(), buf.len(), &mut len)
+                (self.library.descriptor.export_state)(
+                    self.handle,
+                    buf.as_mut_ptr(),
+                    buf.len(),
+                    &mut len,
+                )
             };
             match rc {
                 status::OK => {
@@ -400,7 +417,9 @@ impl Instance {
     /// Replaces the model's state with bytes from [`Instance::export_state`].
     pub fn import_state(&mut self, state: &[u8]) -> Result<(), StateError> {
         // SAFETY: the handle is live, `state` valid for its length.
-        let rc = unsafe { (self.library.descriptor.import_state)(self.handle, state.as_ptr(), state.len()) };
+        let rc = unsafe {
+            (self.library.descriptor.import_state)(self.handle, state.as_ptr(), state.len())
+        };
         match rc {
             status::OK => Ok(()),
             status::PANICKED => {

@@ -85,8 +85,7 @@ macro_rules! export_friction_model {
         /// The tribo plugin entry point.
         #[unsafe(no_mangle)]
         pub extern "C" fn tribo_plugin_entry() -> *const $crate::abi::PluginDescriptor {
-            static DESCRIPTOR: $crate::abi::PluginDescriptor =
-                $crate::shim::descriptor::<$model>();
+            static DESCRIPTOR: $crate::abi::PluginDescriptor = $crate::shim::descriptor::<$model>();
             &DESCRIPTOR
         }
     };

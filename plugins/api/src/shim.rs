@@ -8,8 +8,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use crate::FrictionModel;
 use crate::abi::{
-    ABI_VERSION, ModelContext, PluginDescriptor, StrRef, TickInput, TickOutput, model_flags,
-    status,
+    ABI_VERSION, ModelContext, PluginDescriptor, StrRef, TickInput, TickOutput, model_flags, status,
 };
 
 /// The heap object behind an instance pointer.

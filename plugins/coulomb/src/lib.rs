@@ -58,9 +58,13 @@ impl FrictionModel for Coulomb {
     const STATE_FORMAT: &'static str = "stateless/1";
 
     fn create(params: &str, context: &ModelContext) -> Result<Self, String> {
-        let p: Params = toml::from_str(params).map_err(|e| format!("coulomb parameters: {}", e.message()))?;
+        let p: Params =
+            toml::from_str(params).map_err(|e| format!("coulomb parameters: {}", e.message()))?;
         if !(p.mu_coulomb.is_finite() && p.mu_coulomb >= 0.0) {
-            return Err(format!("parameter `mu_coulomb` = {} is out of range", p.mu_coulomb));
+            return Err(format!(
+                "parameter `mu_coulomb` = {} is out of range",
+                p.mu_coulomb
+            ));
         }
         if !(p.smoothing_velocity_m_per_s.is_finite() && p.smoothing_velocity_m_per_s >= 0.0) {
             return Err(format!(
@@ -69,7 +73,10 @@ impl FrictionModel for Coulomb {
             ));
         }
         if !(context.normal_force_n.is_finite() && context.normal_force_n >= 0.0) {
-            return Err(format!("context normal_force_n = {} is out of range", context.normal_force_n));
+            return Err(format!(
+                "context normal_force_n = {} is out of range",
+                context.normal_force_n
+            ));
         }
         Ok(Self {
             coulomb_n: p.mu_coulomb * context.normal_force_n,
@@ -87,7 +94,10 @@ impl FrictionModel for Coulomb {
         if state.is_empty() {
             Ok(())
         } else {
-            Err(format!("the coulomb model has no state, got {} bytes", state.len()))
+            Err(format!(
+                "the coulomb model has no state, got {} bytes",
+                state.len()
+            ))
         }
     }
 }
@@ -119,7 +129,11 @@ mod tests {
 
     #[test]
     fn bad_parameters_are_named() {
-        assert!(model("mu_coulomb = nan").unwrap_err().contains("mu_coulomb"));
+        assert!(
+            model("mu_coulomb = nan")
+                .unwrap_err()
+                .contains("mu_coulomb")
+        );
         assert!(model("speed = 1.0").unwrap_err().contains("speed"));
     }
 }

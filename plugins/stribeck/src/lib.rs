@@ -62,9 +62,17 @@ impl Stribeck {
         let checks = [
             ("mu_static", p.mu_static, p.mu_static >= 0.0),
             ("mu_coulomb", p.mu_coulomb, p.mu_coulomb >= 0.0),
-            ("stribeck_velocity_m_per_s", p.stribeck_velocity_m_per_s, p.stribeck_velocity_m_per_s > 0.0),
+            (
+                "stribeck_velocity_m_per_s",
+                p.stribeck_velocity_m_per_s,
+                p.stribeck_velocity_m_per_s > 0.0,
+            ),
             ("exponent", p.exponent, p.exponent > 0.0),
-            ("viscous_n_s_per_m", p.viscous_n_s_per_m, p.viscous_n_s_per_m >= 0.0),
+            (
+                "viscous_n_s_per_m",
+                p.viscous_n_s_per_m,
+                p.viscous_n_s_per_m >= 0.0,
+            ),
         ];
         for (name, value, ok) in checks {
             if !value.is_finite() || !ok {
@@ -72,7 +80,9 @@ impl Stribeck {
             }
         }
         if !(normal_force_n.is_finite() && normal_force_n >= 0.0) {
-            return Err(format!("context normal_force_n = {normal_force_n} is out of range"));
+            return Err(format!(
+                "context normal_force_n = {normal_force_n} is out of range"
+            ));
         }
         Ok(Self {
             static_n: p.mu_static * normal_force_n,
@@ -96,7 +106,8 @@ impl FrictionModel for Stribeck {
     const STATE_FORMAT: &'static str = "stateless/1";
 
     fn create(params: &str, context: &ModelContext) -> Result<Self, String> {
-        let p: Params = toml::from_str(params).map_err(|e| format!("stribeck parameters: {}", e.message()))?;
+        let p: Params =
+            toml::from_str(params).map_err(|e| format!("stribeck parameters: {}", e.message()))?;
         Self::from_params(&p, context.normal_force_n)
     }
     fn estimate(&mut self, input: &TickInput) -> f64 {
@@ -110,7 +121,10 @@ impl FrictionModel for Stribeck {
         if state.is_empty() {
             Ok(())
         } else {
-            Err(format!("the stribeck model has no state, got {} bytes", state.len()))
+            Err(format!(
+                "the stribeck model has no state, got {} bytes",
+                state.len()
+            ))
         }
     }
 }
@@ -129,7 +143,11 @@ mod tests {
     #[test]
     fn passes_conformance() {
         conformance::check(|| model("").unwrap(), true).unwrap();
-        conformance::check(|| model("exponent = 2.0\nviscous_n_s_per_m = 0.5").unwrap(), true).unwrap();
+        conformance::check(
+            || model("exponent = 2.0\nviscous_n_s_per_m = 0.5").unwrap(),
+            true,
+        )
+        .unwrap();
     }
 
     #[test]
@@ -145,7 +163,11 @@ mod tests {
     #[test]
     fn bad_parameters_are_named() {
         assert!(model("mu_static = -1.0").unwrap_err().contains("mu_static"));
-        assert!(model("stribeck_velocity_m_per_s = 0.0").unwrap_err().contains("stribeck_velocity"));
+        assert!(
+            model("stribeck_velocity_m_per_s = 0.0")
+                .unwrap_err()
+                .contains("stribeck_velocity")
+        );
         assert!(model("mu_statik = 0.4").unwrap_err().contains("mu_statik"));
         assert!(model("exponent = \"two\"").is_err());
     }

@@ -68,7 +68,9 @@ impl FrictionModel for Misbehave {
     }
 
     fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
-        let bytes: [u8; 8] = state.try_into().map_err(|_| format!("expected 8 bytes, got {}", state.len()))?;
+        let bytes: [u8; 8] = state
+            .try_into()
+            .map_err(|_| format!("expected 8 bytes, got {}", state.len()))?;
         self.calls = u64::from_le_bytes(bytes);
         Ok(())
     }
