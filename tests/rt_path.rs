@@ -54,7 +54,7 @@ fn a_control_tick_does_not_allocate() {
     .unwrap();
     let model = tribod::run::load_model(&cfg).unwrap();
     let mut controller = tribod::control::Controller::new(cfg.control, model, 1);
-    let (mut recorder, writer) = tribod::recorder::start(None, 1024).unwrap();
+    let (mut recorder, writer) = tribod::recorder::start(None, None, 1024).unwrap();
     let mut stats = tribod::metrics::Stats::new(5000);
     let mut sample = SensorSample {
         sequence: 0,
@@ -84,6 +84,8 @@ fn a_control_tick_does_not_allocate() {
             error_m: out.error_m,
             force_n: out.force_n,
             estimate_n: out.estimate_n,
+            belt_speed_m_per_s: sample.belt_speed_m_per_s,
+            measured_friction_n: sample.measured_friction_n,
             sensor_sequence: n,
             flags: out.flags,
         });

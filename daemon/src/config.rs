@@ -131,12 +131,16 @@ struct RawModel {
 struct RawTrace {
     path: Option<PathBuf>,
     queue_rows: usize,
+    weights_path: Option<PathBuf>,
+    weights_every_ticks: u64,
 }
 impl Default for RawTrace {
     fn default() -> Self {
         Self {
             path: None,
             queue_rows: 65_536,
+            weights_path: None,
+            weights_every_ticks: 10,
         }
     }
 }
@@ -211,6 +215,10 @@ pub struct DaemonConfig {
     pub trace_path: Option<PathBuf>,
     /// Capacity of the trace queue, rows.
     pub trace_queue_rows: usize,
+    /// Where the model's weights go, if anywhere.
+    pub weights_path: Option<PathBuf>,
+    /// A weight snapshot every this many ticks.
+    pub weights_every_ticks: u64,
     /// Window of the steady-state summary, s.
     pub summary_window_s: f64,
     /// Where the summary JSON goes, if anywhere.
@@ -331,6 +339,9 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             format!("must be >= 16, got {}", raw.trace.queue_rows),
         );
     }
+    if raw.trace.weights_every_ticks == 0 {
+        v.problem("trace.weights_every_ticks", "must be >= 1");
+    }
     let window = v.positive("summary.window_s", raw.summary.window_s);
     v.finish(DaemonConfig {
         file: file.to_owned(),
@@ -346,6 +357,8 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         model,
         trace_path: raw.trace.path,
         trace_queue_rows: raw.trace.queue_rows,
+        weights_path: raw.trace.weights_path,
+        weights_every_ticks: raw.trace.weights_every_ticks.max(1),
         summary_window_s: window,
         summary_json: raw.summary.json_path,
     })

@@ -30,6 +30,9 @@ struct Args {
     /// Override `[trace] path`: write the daemon's trace (CSV) here.
     #[arg(long)]
     trace: Option<PathBuf>,
+    /// Override `[trace] weights_path`: write the model's weights (CSV) here.
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// Override `[summary] json_path`: write the end-of-run summary as JSON here.
     #[arg(long)]
     summary_json: Option<PathBuf>,
@@ -59,6 +62,9 @@ fn main() -> ExitCode {
     }
     if let Some(trace) = args.trace {
         cfg.trace_path = Some(trace);
+    }
+    if let Some(weights) = args.weights {
+        cfg.weights_path = Some(weights);
     }
     if let Some(json) = args.summary_json {
         cfg.summary_json = Some(json);

@@ -29,6 +29,10 @@ pub struct TraceRecord {
     pub force_n: f64,
     /// Friction estimate, N.
     pub estimate_n: f64,
+    /// Belt speed of the sample, m/s.
+    pub belt_speed_m_per_s: f64,
+    /// Force-sensor reading of the sample, N (NaN without one).
+    pub measured_friction_n: f64,
     /// Sequence of the sensor sample used.
     pub sensor_sequence: u64,
     /// Actuator flags.
@@ -37,7 +41,21 @@ pub struct TraceRecord {
 
 impl TraceRecord {
     /// CSV header.
-    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,sensor_sequence,flags";
+    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,belt_speed_m_per_s,measured_friction_n,sensor_sequence,flags";
+}
+
+/// Most model values (weights) one [`WeightsRecord`] holds.
+pub const MAX_WEIGHTS: usize = 128;
+
+/// A snapshot of the model's internal values (for the neuro-fuzzy model: its weights).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WeightsRecord {
+    /// Plant time, s.
+    pub time_s: f64,
+    /// How many of `values` are valid.
+    pub len: usize,
+    /// The values.
+    pub values: [f64; MAX_WEIGHTS],
 }
 
 /// Something the operator must hear about, raised on the real-time thread.
@@ -70,6 +88,7 @@ pub enum Event {
 /// The real-time side: pushes rows and events, never blocks.
 pub struct Recorder {
     rows: Option<rtrb::Producer<TraceRecord>>,
+    weights: Option<rtrb::Producer<WeightsRecord>>,
     events: rtrb::Producer<Event>,
     /// Rows lost to a full queue.
     pub dropped_rows: u64,
@@ -82,6 +101,20 @@ impl Recorder {
     pub fn row(&mut self, record: TraceRecord) {
         if let Some(rows) = &mut self.rows
             && rows.push(record).is_err()
+        {
+            self.dropped_rows += 1;
+        }
+    }
+
+    /// True when weight snapshots are recorded.
+    pub fn records_weights(&self) -> bool {
+        self.weights.is_some()
+    }
+
+    /// Queues a weight snapshot (if recording them).
+    pub fn weights(&mut self, record: &WeightsRecord) {
+        if let Some(weights) = &mut self.weights
+            && weights.push(*record).is_err()
         {
             self.dropped_rows += 1;
         }
@@ -102,9 +135,13 @@ pub struct Writer {
     path: Option<PathBuf>,
 }
 
-/// Starts the writer thread; the trace file is created before this returns, so a bad path
-/// fails start-up rather than the run.
-pub fn start(path: Option<PathBuf>, capacity: usize) -> std::io::Result<(Recorder, Writer)> {
+/// Starts the writer thread; the trace files are created before this returns, so a bad
+/// path fails start-up rather than the run.
+pub fn start(
+    path: Option<PathBuf>,
+    weights_path: Option<PathBuf>,
+    capacity: usize,
+) -> std::io::Result<(Recorder, Writer)> {
     let mut out = match &path {
         Some(p) => {
             let mut w = BufWriter::with_capacity(1 << 20, File::create(p)?);
@@ -113,6 +150,12 @@ pub fn start(path: Option<PathBuf>, capacity: usize) -> std::io::Result<(Recorde
         }
         None => None,
     };
+    let mut weights_out = match &weights_path {
+        Some(p) => Some(BufWriter::with_capacity(1 << 18, File::create(p)?)),
+        None => None,
+    };
+    let (weights_tx, mut weights_rx) = rtrb::RingBuffer::<WeightsRecord>::new(1024);
+    let mut weights_header = false;
     let (row_tx, mut row_rx) = rtrb::RingBuffer::<TraceRecord>::new(capacity);
     let (event_tx, mut event_rx) = rtrb::RingBuffer::<Event>::new(256);
     let done = Arc::new(AtomicBool::new(false));
@@ -144,8 +187,28 @@ pub fn start(path: Option<PathBuf>, capacity: usize) -> std::io::Result<(Recorde
                         written += 1;
                     }
                 }
+                while let Ok(r) = weights_rx.pop() {
+                    if let Some(w) = &mut weights_out {
+                        if !weights_header {
+                            write!(w, "time_s")?;
+                            for l in 0..r.len {
+                                write!(w, ",theta_{l}")?;
+                            }
+                            writeln!(w)?;
+                            weights_header = true;
+                        }
+                        write!(w, "{}", r.time_s)?;
+                        for v in &r.values[..r.len] {
+                            write!(w, ",{v}")?;
+                        }
+                        writeln!(w)?;
+                    }
+                }
                 if finishing {
                     if let Some(w) = &mut out {
+                        w.flush()?;
+                    }
+                    if let Some(w) = &mut weights_out {
                         w.flush()?;
                     }
                     return Ok(written);
@@ -157,6 +220,7 @@ pub fn start(path: Option<PathBuf>, capacity: usize) -> std::io::Result<(Recorde
     Ok((
         Recorder {
             rows: tracing_on.then_some(row_tx),
+            weights: weights_path.is_some().then_some(weights_tx),
             events: event_tx,
             dropped_rows: 0,
             dropped_events: 0,

@@ -17,7 +17,7 @@ use tribo_protocol::{ActuatorSample, OpenError, SensorSample, actuator_flags, se
 use crate::config::{DaemonConfig, LoopMode};
 use crate::control::{Controller, TickOutcome};
 use crate::metrics::{Stats, Summary};
-use crate::recorder::{self, Event, Recorder, TraceRecord};
+use crate::recorder::{self, Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 
 /// Why the friction-model plugin could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -103,6 +103,9 @@ pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
     };
     let library = Library::load(&model.plugin)?;
     let instance = library.instantiate(&model.params_toml, &cfg.context)?;
+    for warning in instance.warnings() {
+        tracing::warn!(model = library.name(), "{warning}");
+    }
     tracing::info!(
         model = library.name(),
         version = library.version(),
@@ -147,6 +150,7 @@ struct Loop<'a> {
     actuator_sequence: u64,
     expected_sequence: Option<u64>,
     previous_plant_time: Option<f64>,
+    weights: WeightsRecord,
 }
 
 impl Loop<'_> {
@@ -173,6 +177,15 @@ impl Loop<'_> {
             self.stats.saturated_ticks += 1;
         }
         self.stats.on_tick(sample.position_m, outcome.error_m);
+        if self.recorder.records_weights()
+            && self.stats.ticks % self.cfg.weights_every_ticks == 0
+            && let Some(model) = self.controller.model()
+        {
+            let n = model.diagnostics(&mut self.weights.values);
+            self.weights.len = n.min(MAX_WEIGHTS);
+            self.weights.time_s = sample.plant_time_s;
+            self.recorder.weights(&self.weights);
+        }
         outcome
     }
 
@@ -212,6 +225,8 @@ impl Loop<'_> {
             error_m: outcome.error_m,
             force_n: outcome.force_n,
             estimate_n: outcome.estimate_n,
+            belt_speed_m_per_s: sample.belt_speed_m_per_s,
+            measured_friction_n: sample.measured_friction_n,
             sensor_sequence: sample.sequence,
             flags: outcome.flags,
         });
@@ -366,7 +381,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
         source,
     };
     let (recorder, writer) =
-        recorder::start(cfg.trace_path.clone(), cfg.trace_queue_rows).map_err(trace_err)?;
+        recorder::start(cfg.trace_path.clone(), cfg.weights_path.clone(), cfg.trace_queue_rows).map_err(trace_err)?;
     let ep = match DaemonEndpoint::open_daemon(&cfg.instance) {
         Ok(ep) => ep,
         Err(e) => {
@@ -385,6 +400,11 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
         actuator_sequence: 0,
         expected_sequence: None,
         previous_plant_time: None,
+        weights: WeightsRecord {
+            time_s: 0.0,
+            len: 0,
+            values: [0.0; MAX_WEIGHTS],
+        },
     };
     let result = match cfg.mode {
         LoopMode::Lockstep => state.lockstep(stop),

@@ -92,6 +92,8 @@ pub struct TraceRow {
     pub force_n: f64,
     /// True friction at the start of the period under that force, N.
     pub true_friction_n: f64,
+    /// What the force sensor reported at the start of the period, N (NaN without one).
+    pub measured_friction_n: f64,
     /// Whether the block sticks to the belt.
     pub stuck: bool,
     /// Whether the force was zeroed because the actuator was stale.
@@ -100,20 +102,21 @@ pub struct TraceRow {
 
 impl TraceRow {
     /// CSV header matching [`TraceRow::write_csv`].
-    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,belt_speed_m_per_s,force_n,true_friction_n,stuck,actuator_stale";
+    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,belt_speed_m_per_s,force_n,true_friction_n,measured_friction_n,stuck,actuator_stale";
 
     /// Writes the row as CSV. Floats use the shortest representation that reads back to
     /// the same bits, so traces compare exactly.
     pub fn write_csv(&self, out: &mut impl std::io::Write) -> std::io::Result<()> {
         writeln!(
             out,
-            "{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{}",
             self.time_s,
             self.position_m,
             self.velocity_m_per_s,
             self.belt_speed_m_per_s,
             self.force_n,
             self.true_friction_n,
+            self.measured_friction_n,
             u8::from(self.stuck),
             u8::from(self.actuator_stale)
         )
@@ -130,6 +133,7 @@ pub struct Simulation {
     period_s: f64,
     step: u64,
     last_force_n: f64,
+    last_measured_friction_n: f64,
 }
 
 fn normal(std: f64) -> Normal<f64> {
@@ -147,6 +151,7 @@ impl Simulation {
             period_s,
             step: 0,
             last_force_n: 0.0,
+            last_measured_friction_n: f64::NAN,
         }
     }
 
@@ -191,6 +196,7 @@ impl Simulation {
         } else {
             (f64::NAN, 0)
         };
+        self.last_measured_friction_n = friction;
         SensorSample {
             sequence: self.step,
             timestamp_ns,
@@ -214,6 +220,7 @@ impl Simulation {
             belt_speed_m_per_s: belt,
             force_n,
             true_friction_n: self.plant.friction_force(force_n, belt),
+            measured_friction_n: self.last_measured_friction_n,
             stuck: self.plant.contact == Contact::Stick && !self.plant.friction().is_dynamic(),
             actuator_stale,
         };

@@ -119,7 +119,8 @@ pub struct TickOutput {
 
 /// `create(params, params_len, context, out_instance, err, err_cap, err_len) -> status`.
 /// `params` is a TOML table as UTF-8 text. On failure the error text is written to `err`
-/// (truncated to `err_cap`) and its full length to `err_len`.
+/// (truncated to `err_cap`) and its full length to `err_len`. On success `err` may hold
+/// warnings for the operator (one per line; `err_len` 0 when there are none).
 pub type CreateFn = unsafe extern "C" fn(
     params: *const u8,
     params_len: usize,
@@ -155,6 +156,11 @@ pub type ImportStateFn =
 /// `last_error(instance, buf, cap) -> full length`: the text of the instance's last error.
 pub type LastErrorFn =
     unsafe extern "C" fn(instance: *mut c_void, buf: *mut u8, cap: usize) -> usize;
+
+/// `diagnostics(instance, out, cap) -> count`: writes up to `cap` of the model's internal
+/// values (for an adaptive model its weights) into `out` and returns how many it has.
+/// Real-time safe: no allocation. Returns 0 for a model without such values.
+pub type DiagnosticsFn = unsafe extern "C" fn(instance: *mut c_void, out: *mut f64, cap: usize) -> usize;
 
 /// The static table a plugin's entry function points to.
 #[repr(C)]
@@ -193,6 +199,8 @@ pub struct PluginDescriptor {
     pub import_state: ImportStateFn,
     /// See [`LastErrorFn`].
     pub last_error: LastErrorFn,
+    /// See [`DiagnosticsFn`].
+    pub diagnostics: DiagnosticsFn,
 }
 
 // SAFETY: a descriptor is immutable static data; its pointers refer to static strings.

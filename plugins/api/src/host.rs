@@ -293,6 +293,7 @@ impl Library {
                 library: self.clone(),
                 handle,
                 poisoned: false,
+                warnings: message.lines().map(str::to_owned).collect(),
             }),
             status::PANICKED => Err(CreateError::Panicked { model, message }),
             status::OK => Err(CreateError::Refused {
@@ -310,6 +311,7 @@ pub struct Instance {
     library: Library,
     handle: *mut c_void,
     poisoned: bool,
+    warnings: Vec<String>,
 }
 
 // SAFETY: FrictionModel requires Send, so the instance may move between threads; it is
@@ -320,6 +322,21 @@ impl Instance {
     /// The library this instance came from.
     pub fn library(&self) -> &Library {
         &self.library
+    }
+
+    /// Warnings the model gave when it was created.
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
+    }
+
+    /// Copies the model's internal values (weights) into `out`; returns how many it has.
+    /// Allocation-free.
+    pub fn diagnostics(&self, out: &mut [f64]) -> usize {
+        if self.poisoned {
+            return 0;
+        }
+        // SAFETY: the handle is live, `out` valid for its length.
+        unsafe { (self.library.descriptor.diagnostics)(self.handle, out.as_mut_ptr(), out.len()) }
     }
 
     /// True after a panic: the instance is never called again.

@@ -75,6 +75,18 @@ pub trait FrictionModel: Send + Sized + 'static {
     fn export_state(&self) -> Vec<u8>;
     /// Replaces the state with bytes from `export_state`, or says why it cannot.
     fn import_state(&mut self, state: &[u8]) -> Result<(), String>;
+    /// Warnings about a configuration that was accepted but looks wrong; reported by the
+    /// host when the instance is created.
+    fn warnings(&self) -> Vec<String> {
+        Vec::new()
+    }
+    /// Writes internal values (for an adaptive model its weights) into `out`, returns how
+    /// many the model has (it may be more than `out.len()`). Runs on the real-time thread:
+    /// no allocation.
+    fn diagnostics(&self, out: &mut [f64]) -> usize {
+        let _ = out;
+        0
+    }
 }
 
 /// Exports `$model` (a [`FrictionModel`]) as this library's tribo plugin: generates the

@@ -45,6 +45,7 @@ pub const fn descriptor<T: FrictionModel>() -> PluginDescriptor {
         export_state: export_state::<T>,
         import_state: import_state::<T>,
         last_error: last_error::<T>,
+        diagnostics: diagnostics::<T>,
     }
 }
 
@@ -141,6 +142,15 @@ unsafe extern "C" fn create<T: FrictionModel>(
     let context = unsafe { &*context };
     match catch_unwind(|| T::create(params, context)) {
         Ok(Ok(model)) => {
+            let warnings = catch_unwind(AssertUnwindSafe(|| model.warnings().join("\n"))).unwrap_or_default();
+            if warnings.is_empty() {
+                if !err_len.is_null() {
+                    // SAFETY: non-null `err_len` points to a writable usize (ABI contract).
+                    unsafe { *err_len = 0 };
+                }
+            } else {
+                fail(&warnings);
+            }
             let boxed = Box::new(Instance {
                 model,
                 poisoned: false,
@@ -262,4 +272,22 @@ unsafe extern "C" fn last_error<T: FrictionModel>(
     let instance = unsafe { &*(instance as *const Instance<T>) };
     // SAFETY: `buf` is null or valid for `cap` bytes (ABI contract).
     unsafe { write_text(&instance.last_error, buf, cap) }
+}
+
+unsafe extern "C" fn diagnostics<T: FrictionModel>(instance: *mut c_void, out: *mut f64, cap: usize) -> usize {
+    if instance.is_null() || (out.is_null() && cap > 0) {
+        return 0;
+    }
+    // SAFETY: `instance` comes from `create::<T>` (ABI contract); only read here.
+    let instance = unsafe { &*(instance as *const Instance<T>) };
+    if instance.poisoned {
+        return 0;
+    }
+    let out = if cap == 0 {
+        &mut [][..]
+    } else {
+        // SAFETY: `out` is valid for `cap` f64 writes (ABI contract).
+        unsafe { core::slice::from_raw_parts_mut(out, cap) }
+    };
+    catch_unwind(AssertUnwindSafe(|| instance.model.diagnostics(out))).unwrap_or(0)
 }
