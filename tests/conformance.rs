@@ -17,6 +17,16 @@ fn stribeck_library_conforms() {
 }
 
 #[test]
+fn neuro_fuzzy_library_conforms() {
+    check_library(&plugin("neuro_fuzzy"), "").unwrap();
+    check_library(
+        &plugin("neuro_fuzzy"),
+        "law = \"velocity-error\"\nrules = 50",
+    )
+    .unwrap();
+}
+
+#[test]
 fn the_suite_catches_a_model_that_breaks_its_contract() {
     // The misbehaving plugin returns NaN from its 101st call: the suite must say so.
     let failures = check_library(&plugin("test_misbehave"), "nan_after_calls = 100").unwrap_err();

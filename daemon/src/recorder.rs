@@ -40,8 +40,26 @@ pub struct TraceRecord {
 }
 
 impl TraceRecord {
-    /// CSV header.
+    /// CSV header matching [`TraceRecord::write_csv`].
     pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,belt_speed_m_per_s,measured_friction_n,sensor_sequence,flags";
+
+    /// Writes the row as CSV (shortest round-trip float formatting).
+    pub fn write_csv(&self, w: &mut impl Write) -> std::io::Result<()> {
+        writeln!(
+            w,
+            "{},{},{},{},{},{},{},{},{},{}",
+            self.time_s,
+            self.position_m,
+            self.velocity_m_per_s,
+            self.error_m,
+            self.force_n,
+            self.estimate_n,
+            self.belt_speed_m_per_s,
+            self.measured_friction_n,
+            self.sensor_sequence,
+            self.flags
+        )
+    }
 }
 
 /// Most model values (weights) one [`WeightsRecord`] holds.
@@ -172,18 +190,7 @@ pub fn start(
                 }
                 while let Ok(r) = row_rx.pop() {
                     if let Some(w) = &mut out {
-                        writeln!(
-                            w,
-                            "{},{},{},{},{},{},{},{}",
-                            r.time_s,
-                            r.position_m,
-                            r.velocity_m_per_s,
-                            r.error_m,
-                            r.force_n,
-                            r.estimate_n,
-                            r.sensor_sequence,
-                            r.flags
-                        )?;
+                        r.write_csv(w)?;
                         written += 1;
                     }
                 }
@@ -258,5 +265,34 @@ impl Writer {
                 self.path
             ))),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_trace_row_has_a_value_for_every_header_column() {
+        let record = TraceRecord {
+            time_s: 0.5,
+            position_m: 1e-3,
+            velocity_m_per_s: 0.1,
+            error_m: 1e-3,
+            force_n: -2.0,
+            estimate_n: 3.9,
+            belt_speed_m_per_s: 0.3,
+            measured_friction_n: f64::NAN,
+            sensor_sequence: 7,
+            flags: 1,
+        };
+        let mut out = Vec::new();
+        record.write_csv(&mut out).unwrap();
+        let row = String::from_utf8(out).unwrap();
+        assert_eq!(
+            row.trim_end().split(',').count(),
+            TraceRecord::CSV_HEADER.split(',').count()
+        );
+        assert_eq!(row, "0.5,0.001,0.1,0.001,-2,3.9,0.3,NaN,7,1\n");
     }
 }

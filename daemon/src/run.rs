@@ -178,7 +178,10 @@ impl Loop<'_> {
         }
         self.stats.on_tick(sample.position_m, outcome.error_m);
         if self.recorder.records_weights()
-            && self.stats.ticks % self.cfg.weights_every_ticks == 0
+            && self
+                .stats
+                .ticks
+                .is_multiple_of(self.cfg.weights_every_ticks)
             && let Some(model) = self.controller.model()
         {
             let n = model.diagnostics(&mut self.weights.values);
@@ -380,8 +383,12 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
         path: cfg.trace_path.clone().unwrap_or_default(),
         source,
     };
-    let (recorder, writer) =
-        recorder::start(cfg.trace_path.clone(), cfg.weights_path.clone(), cfg.trace_queue_rows).map_err(trace_err)?;
+    let (recorder, writer) = recorder::start(
+        cfg.trace_path.clone(),
+        cfg.weights_path.clone(),
+        cfg.trace_queue_rows,
+    )
+    .map_err(trace_err)?;
     let ep = match DaemonEndpoint::open_daemon(&cfg.instance) {
         Ok(ep) => ep,
         Err(e) => {

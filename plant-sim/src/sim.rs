@@ -236,6 +236,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_trace_row_has_a_value_for_every_header_column() {
+        let row = TraceRow {
+            time_s: 0.0,
+            position_m: -0.02,
+            velocity_m_per_s: 0.02,
+            belt_speed_m_per_s: 0.3,
+            force_n: 1.0,
+            true_friction_n: 4.0,
+            measured_friction_n: f64::NAN,
+            stuck: true,
+            actuator_stale: false,
+        };
+        let mut out = Vec::new();
+        row.write_csv(&mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert_eq!(
+            text.trim_end().split(',').count(),
+            TraceRow::CSV_HEADER.split(',').count()
+        );
+    }
+
+    #[test]
     fn belt_profiles() {
         assert_eq!(BeltProfile::Constant(0.3).speed_at(7.0), 0.3);
         let steps = BeltProfile::Steps(vec![(0.0, 0.1), (2.0, 0.3)]);

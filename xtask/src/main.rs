@@ -1,57 +1,20 @@
 //! Project tasks, run as `cargo xtask <task>`:
 //!
-//! - `demo [--out DIR]`: builds everything (release) and runs the demo cases, each as a real
-//!   `tribo-plant` and a real `tribod` process over iceoryx2 in lockstep, then prints the
-//!   results table and where the traces are.
+//! - `demo [--out DIR]`: builds everything (release) and runs the experiment set of
+//!   `configs/experiments/`, each case as a real `tribo-plant` and a real `tribod` process
+//!   over iceoryx2 in lockstep (the identification run first, then `tribo-mine` on its
+//!   trace), and writes `report.md` with plots; prints the summary table.
 //! - `test [ARGS..]`: builds every binary and plugin, then runs the whole test suite
 //!   (`cargo test --workspace ARGS..`).
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, ExitCode};
+use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 
-/// One demo case: a plant config and a daemon config from `configs/`.
-struct Case {
-    name: &'static str,
-    title: &'static str,
-    plant: &'static str,
-    daemon: &'static str,
-}
-
-const CASES: &[Case] = &[
-    Case {
-        name: "open-loop",
-        title: "open loop, Stribeck truth",
-        plant: "configs/plant/stribeck.toml",
-        daemon: "configs/demo/open-loop.toml",
-    },
-    Case {
-        name: "pd-kd2",
-        title: "PD only, Kd = 2 N s/m",
-        plant: "configs/plant/stribeck.toml",
-        daemon: "configs/demo/pd-kd2.toml",
-    },
-    Case {
-        name: "pd",
-        title: "PD only, Kd = 10.7 N s/m",
-        plant: "configs/plant/stribeck.toml",
-        daemon: "configs/demo/pd.toml",
-    },
-    Case {
-        name: "pd-coulomb",
-        title: "PD + Coulomb plugin",
-        plant: "configs/plant/stribeck.toml",
-        daemon: "configs/demo/pd-coulomb.toml",
-    },
-    Case {
-        name: "pd-stribeck",
-        title: "PD + Stribeck plugin (true constants)",
-        plant: "configs/plant/stribeck.toml",
-        daemon: "configs/demo/pd-stribeck.toml",
-    },
-];
+mod experiments;
+mod report;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -76,23 +39,12 @@ fn status(mut cmd: Command) -> Result<()> {
     Ok(())
 }
 
-/// Waits for `child`, killing it after `watchdog`.
-fn wait(mut child: Child, what: &str, watchdog: Duration) -> Result<()> {
-    let start = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait()? {
-            if !status.success() {
-                bail!("{what} failed: {status} (see its log)");
-            }
-            return Ok(());
-        }
-        if start.elapsed() > watchdog {
-            let _ = child.kill();
-            let _ = child.wait();
-            bail!("{what} did not finish within {watchdog:?}");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
+fn x_ref(exp: &experiments::Experiment) -> f64 {
+    exp.daemon
+        .get("control")
+        .and_then(|c| c.get("x_ref_m"))
+        .and_then(|v| v.as_float())
+        .unwrap_or(0.0)
 }
 
 fn demo(out: &Path) -> Result<()> {
@@ -102,73 +54,76 @@ fn demo(out: &Path) -> Result<()> {
     status(build)?;
     let bin = root().join("target/release");
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let out = out.canonicalize()?;
+    let all = experiments::load_all(&root().join("configs/experiments"))?;
 
-    let mut results = Vec::new();
-    for (i, case) in CASES.iter().enumerate() {
-        let dir = out.join(case.name);
-        std::fs::create_dir_all(&dir)?;
-        let instance = format!("demo-{}-{}", std::process::id(), case.name);
-        let log =
-            |name: &str| -> Result<Stdio> { Ok(std::fs::File::create(dir.join(name))?.into()) };
-        let started = Instant::now();
-        print!("[{}/{}] {:<40}", i + 1, CASES.len(), case.title);
-        let plant = Command::new(bin.join("tribo-plant"))
-            .arg(root().join(case.plant))
-            .args(["--instance", &instance, "--trace"])
-            .arg(dir.join("plant.csv"))
-            .stdout(log("plant.log")?)
-            .stderr(log("plant.stderr")?)
-            .spawn()
-            .context("cannot start tribo-plant")?;
-        let daemon = Command::new(bin.join("tribod"))
-            .arg(root().join(case.daemon))
-            .args(["--instance", &instance, "--trace"])
-            .arg(dir.join("daemon.csv"))
-            .arg("--summary-json")
-            .arg(dir.join("summary.json"))
-            .stdout(log("daemon.log")?)
-            .stderr(log("daemon.stderr")?)
-            .spawn()
-            .context("cannot start tribod")?;
-        let daemon_done = wait(daemon, "tribod", Duration::from_secs(120));
-        let plant_done = wait(plant, "tribo-plant", Duration::from_secs(30));
-        daemon_done
-            .and(plant_done)
-            .with_context(|| format!("case {} (logs in {})", case.name, dir.display()))?;
-        let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json"))?)?;
-        println!(" done in {:.1} s", started.elapsed().as_secs_f64());
-        results.push((case, summary));
+    let bar = indicatif::ProgressBar::new(all.len() as u64 + 1);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} [{elapsed}] {msg}")
+            .expect("a valid template"),
+    );
+    let started = Instant::now();
+    let mut rulebase = None;
+    let mut mining_report = String::new();
+    let mut cases = Vec::new();
+    for exp in &all {
+        bar.set_message(exp.title.clone());
+        let files = experiments::run(exp, &bin, &out, rulebase.as_deref())?;
+        if exp.identification {
+            bar.set_message("mining rules from the identification trace");
+            let (rules, text) = experiments::mine(&bin, &files, &out)?;
+            rulebase = Some(rules);
+            mining_report = text;
+        } else {
+            let metrics = report::metrics(&files, x_ref(exp))?;
+            cases.push(report::Case {
+                exp,
+                files,
+                metrics,
+            });
+        }
+        bar.inc(1);
     }
+    bar.set_message("plots and report");
+    let mut learning = Vec::new();
+    for case in &cases {
+        report::plot_case(case, &out.join(format!("{}.svg", case.exp.name)))?;
+        if case.exp.is_neuro_fuzzy() {
+            let plant_cfg = tribo_plant::config::PlantConfig::load(&case.files.plant_toml)
+                .map_err(anyhow::Error::msg)?;
+            let partition = report::partition(case.exp, rulebase.as_deref())?;
+            let svg = format!("{}-learning.svg", case.exp.name);
+            report::plot_learning(case, &plant_cfg, &partition, &out.join(&svg))?;
+            learning.push((case.exp.title.clone(), svg));
+        }
+    }
+    report::write(&out, &cases, &mining_report, &learning)?;
+    bar.inc(1);
+    bar.finish_with_message(format!("done in {:.1} s", started.elapsed().as_secs_f64()));
 
-    let mm = |v: &serde_json::Value, key: &str| v[key].as_f64().unwrap_or(f64::NAN) * 1e3;
     println!();
     println!(
-        "{:<40} {:>16} {:>16} {:>14}",
-        "case", "cycle p-p [mm]", "mean e_ss [mm]", "RMS e [mm]"
+        "{:<50} {:>14} {:>14} {:>12} {:>14}",
+        "case", "cycle p-p [mm]", "mean e [mm]", "RMS e [mm]", "to 10 um [s]"
     );
-    println!("{}", "-".repeat(89));
-    for (case, s) in &results {
+    println!("{}", "-".repeat(108));
+    for c in &cases {
+        let m = &c.metrics;
         println!(
-            "{:<40} {:>16.6} {:>16.6} {:>14.6}",
-            case.title,
-            mm(s, "limit_cycle_p2p_m"),
-            mm(s, "steady_state_error_m"),
-            mm(s, "rms_error_m")
+            "{:<50} {:>14.6} {:>14.6} {:>12.6} {:>14}",
+            c.exp.title,
+            m.cycle_p2p_m * 1e3,
+            m.mean_error_m * 1e3,
+            m.rms_error_m * 1e3,
+            m.time_to_10um_s
+                .map_or("never".to_owned(), |t| format!("{t:.3}"))
         );
     }
-    let f_v0 = 3.75 + 2.25 * (-3.0f64).exp();
-    println!("{}", "-".repeat(89));
-    println!("cycle and e_ss over the last 5 s of a 20 s run; RMS over the whole run.");
+    println!("{}", "-".repeat(108));
     println!(
-        "PD-only prediction: e_ss = F(v0) / (k + Kp) = {:.4} N / 1526 N/m = {:.6} mm",
-        f_v0,
-        f_v0 / 1526.0 * 1e3
+        "cycle and mean e over the last 5 s of each run, RMS over the whole run (plant ground truth)."
     );
-    println!(
-        "traces (plant ground truth and daemon view): {}/<case>/{{plant,daemon}}.csv",
-        out.display()
-    );
+    println!("report: {}", out.join("report.md").display());
     Ok(())
 }
 
@@ -198,7 +153,7 @@ fn main() -> ExitCode {
                     eprintln!("xtask demo: unknown argument {other:?}");
                     return ExitCode::from(2);
                 }
-                None => root().join("out/demo"),
+                None => root().join("out/report"),
             };
             demo(&out)
         }

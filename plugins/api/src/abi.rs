@@ -160,7 +160,8 @@ pub type LastErrorFn =
 /// `diagnostics(instance, out, cap) -> count`: writes up to `cap` of the model's internal
 /// values (for an adaptive model its weights) into `out` and returns how many it has.
 /// Real-time safe: no allocation. Returns 0 for a model without such values.
-pub type DiagnosticsFn = unsafe extern "C" fn(instance: *mut c_void, out: *mut f64, cap: usize) -> usize;
+pub type DiagnosticsFn =
+    unsafe extern "C" fn(instance: *mut c_void, out: *mut f64, cap: usize) -> usize;
 
 /// The static table a plugin's entry function points to.
 #[repr(C)]

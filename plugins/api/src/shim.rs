@@ -142,7 +142,8 @@ unsafe extern "C" fn create<T: FrictionModel>(
     let context = unsafe { &*context };
     match catch_unwind(|| T::create(params, context)) {
         Ok(Ok(model)) => {
-            let warnings = catch_unwind(AssertUnwindSafe(|| model.warnings().join("\n"))).unwrap_or_default();
+            let warnings =
+                catch_unwind(AssertUnwindSafe(|| model.warnings().join("\n"))).unwrap_or_default();
             if warnings.is_empty() {
                 if !err_len.is_null() {
                     // SAFETY: non-null `err_len` points to a writable usize (ABI contract).
@@ -274,7 +275,11 @@ unsafe extern "C" fn last_error<T: FrictionModel>(
     unsafe { write_text(&instance.last_error, buf, cap) }
 }
 
-unsafe extern "C" fn diagnostics<T: FrictionModel>(instance: *mut c_void, out: *mut f64, cap: usize) -> usize {
+unsafe extern "C" fn diagnostics<T: FrictionModel>(
+    instance: *mut c_void,
+    out: *mut f64,
+    cap: usize,
+) -> usize {
     if instance.is_null() || (out.is_null() && cap > 0) {
         return 0;
     }

@@ -77,6 +77,33 @@ impl Partition {
     }
 }
 
+impl Partition {
+    /// The best weights theta* for `curve` on `[lo, hi]`: least squares over `points`
+    /// evenly spaced samples (the reference of the Lyapunov function V).
+    pub fn best_weights(
+        &self,
+        curve: impl Fn(f64) -> f64,
+        lo: f64,
+        hi: f64,
+        points: usize,
+    ) -> DVector<f64> {
+        let m = self.len();
+        let mut gram = nalgebra::DMatrix::<f64>::zeros(m, m);
+        let mut rhs = DVector::<f64>::zeros(m);
+        let mut xi = DVector::zeros(m);
+        for i in 0..points.max(2) {
+            let v = lo + (hi - lo) * i as f64 / (points.max(2) - 1) as f64;
+            self.basis_into(v, &mut xi);
+            gram.ger(1.0, &xi, &xi, 1.0);
+            rhs.axpy(curve(v), &xi, 1.0);
+        }
+        for l in 0..m {
+            gram[(l, l)] += 1e-9;
+        }
+        gram.cholesky().map(|c| c.solve(&rhs)).unwrap_or(rhs)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -168,31 +168,64 @@ impl FrictionModel for NeuroFuzzy {
     const ADAPTIVE: bool = true;
 
     fn create(params: &str, ctx: &ModelContext) -> Result<Self, String> {
-        let p: Params = toml::from_str(params).map_err(|e| format!("neuro-fuzzy parameters: {}", e.message()))?;
+        let p: Params = toml::from_str(params)
+            .map_err(|e| format!("neuro-fuzzy parameters: {}", e.message()))?;
         let gamma = check("gamma", p.gamma, p.gamma >= 0.0)?;
         check("q[0]", p.q[0], p.q[0] > 0.0)?;
         check("q[1]", p.q[1], p.q[1] > 0.0)?;
         check("dead_zone", p.dead_zone, p.dead_zone >= 0.0)?;
-        check("sigma_modification", p.sigma_modification, p.sigma_modification >= 0.0)?;
-        let lo = check("theta_min_n", p.theta_min_n.unwrap_or(-ctx.normal_force_n), true)?;
-        let hi = check("theta_max_n", p.theta_max_n.unwrap_or(ctx.normal_force_n), true)?;
+        check(
+            "sigma_modification",
+            p.sigma_modification,
+            p.sigma_modification >= 0.0,
+        )?;
+        let lo = check(
+            "theta_min_n",
+            p.theta_min_n.unwrap_or(-ctx.normal_force_n),
+            true,
+        )?;
+        let hi = check(
+            "theta_max_n",
+            p.theta_max_n.unwrap_or(ctx.normal_force_n),
+            true,
+        )?;
         if lo >= hi {
-            return Err(format!("the projection box [theta_min_n, theta_max_n] = [{lo}, {hi}] is empty"));
+            return Err(format!(
+                "the projection box [theta_min_n, theta_max_n] = [{lo}, {hi}] is empty"
+            ));
         }
-        let lyapunov = Lyapunov::solve(ctx.mass_kg, ctx.stiffness_n_per_m, ctx.kp_n_per_m, ctx.kd_n_s_per_m, p.q[0], p.q[1])
-            .map_err(|e| format!("adaptation law: {e}"))?;
+        let lyapunov = Lyapunov::solve(
+            ctx.mass_kg,
+            ctx.stiffness_n_per_m,
+            ctx.kp_n_per_m,
+            ctx.kd_n_s_per_m,
+            p.q[0],
+            p.q[1],
+        )
+        .map_err(|e| format!("adaptation law: {e}"))?;
         let (partition, theta, range) = match &p.rulebase {
             Some(path) => {
                 let rb = Rulebase::load(path)?;
                 let (partition, theta) = rb.to_model();
-                (partition, theta, (rb.input.v_min_m_per_s, rb.input.v_max_m_per_s))
+                (
+                    partition,
+                    theta,
+                    (rb.input.v_min_m_per_s, rb.input.v_max_m_per_s),
+                )
             }
             None => {
                 if p.rules < 2 || p.rules > 10_000 {
-                    return Err(format!("parameter `rules` = {} must be in [2, 10000]", p.rules));
+                    return Err(format!(
+                        "parameter `rules` = {} must be in [2, 10000]",
+                        p.rules
+                    ));
                 }
                 check("v_min_m_per_s", p.v_min_m_per_s, true)?;
-                check("v_max_m_per_s", p.v_max_m_per_s, p.v_max_m_per_s > p.v_min_m_per_s)?;
+                check(
+                    "v_max_m_per_s",
+                    p.v_max_m_per_s,
+                    p.v_max_m_per_s > p.v_min_m_per_s,
+                )?;
                 let partition = Partition::uniform(p.rules, p.v_min_m_per_s, p.v_max_m_per_s);
                 let theta = DVector::zeros(p.rules);
                 (partition, theta, (p.v_min_m_per_s, p.v_max_m_per_s))
@@ -233,10 +266,16 @@ impl FrictionModel for NeuroFuzzy {
     }
 
     fn estimate(&mut self, input: &TickInput) -> f64 {
-        self.partition.basis_into(input.slip_velocity_m_per_s, &mut self.xi);
+        self.partition
+            .basis_into(input.slip_velocity_m_per_s, &mut self.xi);
         let estimate = self.theta.dot(&self.xi);
         let dt = input.period_s;
-        if self.adapt && dt > 0.0 && dt.is_finite() && input.error_m.is_finite() && input.error_rate_m_per_s.is_finite() {
+        if self.adapt
+            && dt > 0.0
+            && dt.is_finite()
+            && input.error_m.is_finite()
+            && input.error_rate_m_per_s.is_finite()
+        {
             let pb = self.lyapunov.pb;
             let mut s = match self.law {
                 Law::Lyapunov => pb[0] * input.error_m + pb[1] * input.error_rate_m_per_s,
@@ -267,9 +306,13 @@ impl FrictionModel for NeuroFuzzy {
 
     fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
         let text = std::str::from_utf8(state).map_err(|_| "state is not UTF-8 TOML".to_owned())?;
-        let mut rb: Rulebase = toml::from_str(text).map_err(|e| format!("state: {}", e.message()))?;
+        let mut rb: Rulebase =
+            toml::from_str(text).map_err(|e| format!("state: {}", e.message()))?;
         if rb.format != STATE_FORMAT {
-            return Err(format!("state format {:?}, expected {STATE_FORMAT:?}", rb.format));
+            return Err(format!(
+                "state format {:?}, expected {STATE_FORMAT:?}",
+                rb.format
+            ));
         }
         rb.format = rulebase::FORMAT.to_owned();
         rb.validate()?;
@@ -304,7 +347,10 @@ impl Drop for NeuroFuzzy {
             // Off the real-time thread (instances are destroyed by the host's control side);
             // a failure here has no one to report to but stderr.
             if let Err(e) = std::fs::write(path, self.to_rulebase().to_toml()) {
-                eprintln!("neuro-fuzzy: cannot save the learnt rulebase to {}: {e}", path.display());
+                eprintln!(
+                    "neuro-fuzzy: cannot save the learnt rulebase to {}: {e}",
+                    path.display()
+                );
             }
         }
     }
@@ -324,7 +370,11 @@ mod tests {
     #[test]
     fn passes_conformance() {
         conformance::check(|| model(""), false).unwrap();
-        conformance::check(|| model("law = \"velocity-error\"\ndead_zone = 1e-4\nsigma_modification = 0.1"), false).unwrap();
+        conformance::check(
+            || model("law = \"velocity-error\"\ndead_zone = 1e-4\nsigma_modification = 0.1"),
+            false,
+        )
+        .unwrap();
         conformance::check(|| model("adapt = false"), false).unwrap();
     }
 
@@ -335,7 +385,10 @@ mod tests {
             m.estimate(&input);
             assert!(m.theta().iter().all(|t| (-2.0..=3.0).contains(t)));
         }
-        assert!(m.theta().iter().any(|t| *t == 3.0 || *t == -2.0), "the gain drives theta to the bounds");
+        assert!(
+            m.theta().iter().any(|t| *t == 3.0 || *t == -2.0),
+            "the gain drives theta to the bounds"
+        );
         assert!(m.warnings().iter().any(|w| w.contains("projection bounds")));
     }
 

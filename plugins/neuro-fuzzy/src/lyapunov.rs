@@ -11,7 +11,9 @@ use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LyapunovError {
     /// The closed-loop matrix has an eigenvalue with non-negative real part.
-    #[error("the closed loop A = [[0, 1], [-(k + Kp)/m, -Kd/m]] = {a:?} is not Hurwitz (needs k + Kp > 0 and Kd > 0)")]
+    #[error(
+        "the closed loop A = [[0, 1], [-(k + Kp)/m, -Kd/m]] = {a:?} is not Hurwitz (needs k + Kp > 0 and Kd > 0)"
+    )]
     NotHurwitz {
         /// A, row-major.
         a: [f64; 4],
@@ -47,7 +49,14 @@ pub struct Lyapunov {
 
 impl Lyapunov {
     /// Solves for the plant `m`, `k` and gains `kp`, `kd`, with `Q = diag(q0, q1)`.
-    pub fn solve(m: f64, k: f64, kp: f64, kd: f64, q0: f64, q1: f64) -> Result<Self, LyapunovError> {
+    pub fn solve(
+        m: f64,
+        k: f64,
+        kp: f64,
+        kd: f64,
+        q0: f64,
+        q1: f64,
+    ) -> Result<Self, LyapunovError> {
         let a = Matrix2::new(0.0, 1.0, -(k + kp) / m, -kd / m);
         let b = Vector2::new(0.0, 1.0 / m);
         // A 2x2 matrix is Hurwitz iff trace < 0 and det > 0.
@@ -79,6 +88,16 @@ impl Lyapunov {
             });
         }
         Ok(Self { a, b, p, pb: p * b })
+    }
+
+    /// The Lyapunov function `V = 1/2 z^T P z + 1/(2 gamma) |theta* - theta|^2`.
+    pub fn v(&self, e: f64, e_dot: f64, theta: &[f64], theta_star: &[f64], gamma: f64) -> f64 {
+        let mismatch: f64 = theta
+            .iter()
+            .zip(theta_star)
+            .map(|(t, s)| (s - t).powi(2))
+            .sum();
+        self.tracking_energy(e, e_dot) + mismatch / (2.0 * gamma)
     }
 
     /// `1/2 z^T P z`, the tracking part of V.

@@ -15,7 +15,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use crate::dnfis::Partition;
-use crate::rulebase::{Fit, Input, Provenance, Rule, Rulebase, FORMAT};
+use crate::rulebase::{FORMAT, Fit, Input, Provenance, Rule, Rulebase};
 
 /// One recorded pair.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -77,7 +77,9 @@ impl Default for Options {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MineError {
     /// Nothing left after cleaning.
-    #[error("no usable samples: {rows} rows read, {non_finite} non-finite and {stick} stick samples (|v_r| < threshold) dropped")]
+    #[error(
+        "no usable samples: {rows} rows read, {non_finite} non-finite and {stick} stick samples (|v_r| < threshold) dropped"
+    )]
     Empty {
         /// Rows read.
         rows: usize,
@@ -90,7 +92,9 @@ pub enum MineError {
     #[error("{0}")]
     BadOption(String),
     /// The range cannot hold that many rules.
-    #[error("the range [{v_min}, {v_max}] m/s is too narrow for {rules} rules (spacing {spacing:.3e} m/s < {min_spacing:.3e} m/s); use fewer rules or data over a wider range")]
+    #[error(
+        "the range [{v_min}, {v_max}] m/s is too narrow for {rules} rules (spacing {spacing:.3e} m/s < {min_spacing:.3e} m/s); use fewer rules or data over a wider range"
+    )]
     RangeTooNarrow {
         /// Lower end.
         v_min: f64,
@@ -124,7 +128,12 @@ pub struct Mined {
     pub dropped_stick: usize,
 }
 
-fn rmse(partition: &Partition, theta: &DVector<f64>, data: &[Sample], target: impl Fn(&Sample) -> f64) -> f64 {
+fn rmse(
+    partition: &Partition,
+    theta: &DVector<f64>,
+    data: &[Sample],
+    target: impl Fn(&Sample) -> f64,
+) -> f64 {
     let mut xi = DVector::zeros(partition.len());
     let sum: f64 = data
         .iter()
@@ -144,24 +153,48 @@ fn quantile_partition(sorted_v: &[f64], rules: usize) -> Partition {
     });
     // Each width makes the set cross its neighbours (on average) at membership 0.5.
     let sigmas = DVector::from_fn(rules, |l, _| {
-        let left = if l > 0 { centres[l] - centres[l - 1] } else { centres[1] - centres[0] };
-        let right = if l + 1 < rules { centres[l + 1] - centres[l] } else { left };
+        let left = if l > 0 {
+            centres[l] - centres[l - 1]
+        } else {
+            centres[1] - centres[0]
+        };
+        let right = if l + 1 < rules {
+            centres[l + 1] - centres[l]
+        } else {
+            left
+        };
         (0.25 * (left + right) / std::f64::consts::LN_2.sqrt()).max(1e-9)
     });
     Partition { centres, sigmas }
 }
 
 /// Mines a rulebase from `samples` (in recording order).
-pub fn mine(samples: &[Sample], options: &Options, provenance: Provenance) -> Result<Mined, MineError> {
+pub fn mine(
+    samples: &[Sample],
+    options: &Options,
+    provenance: Provenance,
+) -> Result<Mined, MineError> {
     if options.rules < 2 {
-        return Err(MineError::BadOption(format!("at least 2 rules are needed, got {}", options.rules)));
+        return Err(MineError::BadOption(format!(
+            "at least 2 rules are needed, got {}",
+            options.rules
+        )));
     }
     if options.smooth == 0 {
-        return Err(MineError::BadOption("the smoothing window must be >= 1".to_owned()));
+        return Err(MineError::BadOption(
+            "the smoothing window must be >= 1".to_owned(),
+        ));
     }
     // 1. Clean.
-    let non_finite = samples.iter().filter(|s| !(s.v.is_finite() && s.f.is_finite())).count();
-    let finite: Vec<Sample> = samples.iter().copied().filter(|s| s.v.is_finite() && s.f.is_finite()).collect();
+    let non_finite = samples
+        .iter()
+        .filter(|s| !(s.v.is_finite() && s.f.is_finite()))
+        .count();
+    let finite: Vec<Sample> = samples
+        .iter()
+        .copied()
+        .filter(|s| s.v.is_finite() && s.f.is_finite())
+        .collect();
     let mut data: Vec<Sample> = finite
         .iter()
         .copied()
@@ -188,10 +221,12 @@ pub fn mine(samples: &[Sample], options: &Options, provenance: Provenance) -> Re
     // 2. Partition.
     let (v_min, v_max) = options.range.unwrap_or_else(|| {
         data.iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| (lo.min(s.v), hi.max(s.v)))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                (lo.min(s.v), hi.max(s.v))
+            })
     });
     let spacing = (v_max - v_min) / (options.rules - 1) as f64;
-    if !(spacing >= options.min_spacing_m_per_s) {
+    if spacing.is_nan() || spacing < options.min_spacing_m_per_s {
         return Err(MineError::RangeTooNarrow {
             v_min,
             v_max,
@@ -228,7 +263,15 @@ pub fn mine(samples: &[Sample], options: &Options, provenance: Provenance) -> Re
             weighted[l] += mu * s.f;
         }
     }
-    let mut theta: Vec<f64> = (0..m).map(|l| if support[l] > 0.0 { weighted[l] / support[l] } else { 0.0 }).collect();
+    let mut theta: Vec<f64> = (0..m)
+        .map(|l| {
+            if support[l] > 0.0 {
+                weighted[l] / support[l]
+            } else {
+                0.0
+            }
+        })
+        .collect();
     let mut spread2 = vec![0.0; m];
     for s in &data {
         for l in 0..m {
@@ -237,7 +280,9 @@ pub fn mine(samples: &[Sample], options: &Options, provenance: Provenance) -> Re
     }
 
     // 4. Prune and complete.
-    let supported: Vec<usize> = (0..m).filter(|&l| support[l] >= options.min_support).collect();
+    let supported: Vec<usize> = (0..m)
+        .filter(|&l| support[l] >= options.min_support)
+        .collect();
     if supported.is_empty() {
         return Err(MineError::NoSupportedRule {
             min_support: options.min_support,
@@ -253,7 +298,8 @@ pub fn mine(samples: &[Sample], options: &Options, provenance: Provenance) -> Re
         let right = supported.iter().find(|&&j| j > l).copied();
         theta[l] = match (left, right) {
             (Some(a), Some(b)) => {
-                let t = (partition.centres[l] - partition.centres[a]) / (partition.centres[b] - partition.centres[a]);
+                let t = (partition.centres[l] - partition.centres[a])
+                    / (partition.centres[b] - partition.centres[a]);
                 theta[a] + t * (theta[b] - theta[a])
             }
             (Some(a), None) => theta[a],
@@ -268,7 +314,9 @@ pub fn mine(samples: &[Sample], options: &Options, provenance: Provenance) -> Re
     let refined = match options.ridge {
         Some(lambda) => {
             if !(lambda >= 0.0 && lambda.is_finite()) {
-                return Err(MineError::BadOption(format!("the ridge parameter must be >= 0, got {lambda}")));
+                return Err(MineError::BadOption(format!(
+                    "the ridge parameter must be >= 0, got {lambda}"
+                )));
             }
             let mut gram = DMatrix::<f64>::zeros(m, m);
             let mut rhs = DVector::<f64>::zeros(m);
@@ -314,7 +362,11 @@ pub fn mine(samples: &[Sample], options: &Options, provenance: Provenance) -> Re
                 sigma_m_per_s: partition.sigmas[l],
                 theta_n: theta[l],
                 support: support[l],
-                spread_n: if support[l] > 0.0 { (spread2[l] / support[l]).sqrt() } else { 0.0 },
+                spread_n: if support[l] > 0.0 {
+                    (spread2[l] / support[l]).sqrt()
+                } else {
+                    0.0
+                },
                 completed: completed[l],
             })
             .collect(),
@@ -342,7 +394,9 @@ mod tests {
             // Sum of 12 uniforms minus 6: close enough to N(0, 1) for these checks.
             (0..12)
                 .map(|_| {
-                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    state = state
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
                     (state >> 11) as f64 / (1u64 << 53) as f64
                 })
                 .sum::<f64>()
@@ -351,7 +405,11 @@ mod tests {
         (0..n)
             .map(|i| {
                 let v = lo + (hi - lo) * i as f64 / (n - 1) as f64;
-                Sample { v, f: stribeck(v) + s * gauss(), truth: stribeck(v) }
+                Sample {
+                    v,
+                    f: stribeck(v) + s * gauss(),
+                    truth: stribeck(v),
+                }
             })
             .collect()
     }
@@ -366,7 +424,10 @@ mod tests {
         // (sgn) and a normalised Gaussian basis cannot follow a steep slope at the edge of
         // its range, so identification data start above the stick band.
         let data = sweep(20_000, 0.05, 1.0, 0.0);
-        let options = Options { ridge: Some(1e-6), ..Options::default() };
+        let options = Options {
+            ridge: Some(1e-6),
+            ..Options::default()
+        };
         let mined = mine(&data, &options, Provenance::default()).unwrap();
         let (p, theta) = model(&mined);
         let worst = data
@@ -377,7 +438,9 @@ mod tests {
         assert!(worst < 0.02 * 6.0, "worst deviation {worst} N");
         // Every v in the range fires some rule noticeably.
         for s in &data {
-            let strongest = (0..p.len()).map(|l| p.membership(l, s.v)).fold(0.0, f64::max);
+            let strongest = (0..p.len())
+                .map(|l| p.membership(l, s.v))
+                .fold(0.0, f64::max);
             assert!(strongest >= 0.5, "v = {} fires no rule", s.v);
         }
         assert!(mined.rulebase.fit.rmse_true_n.unwrap() < 0.05);
@@ -385,18 +448,48 @@ mod tests {
 
     #[test]
     fn noise_moves_the_consequents_by_about_sigma_over_root_n() {
-        let clean = mine(&sweep(13_000, 0.05, 1.0, 0.0), &Options::default(), Provenance::default()).unwrap();
-        let noisy = mine(&sweep(13_000, 0.05, 1.0, 0.5), &Options::default(), Provenance::default()).unwrap();
+        let clean = mine(
+            &sweep(13_000, 0.05, 1.0, 0.0),
+            &Options::default(),
+            Provenance::default(),
+        )
+        .unwrap();
+        let noisy = mine(
+            &sweep(13_000, 0.05, 1.0, 0.5),
+            &Options::default(),
+            Provenance::default(),
+        )
+        .unwrap();
         for (a, b) in clean.rulebase.rules.iter().zip(&noisy.rulebase.rules) {
             // The effective number of points per rule is its support.
             let expected = 0.5 / a.support.sqrt();
             let moved = (a.theta_n - b.theta_n).abs();
-            assert!(moved < 4.0 * expected, "moved {moved}, expected about {expected}");
+            assert!(
+                moved < 4.0 * expected,
+                "moved {moved}, expected about {expected}"
+            );
         }
-        let rms_moved = (clean.rulebase.rules.iter().zip(&noisy.rulebase.rules)
-            .map(|(a, b)| (a.theta_n - b.theta_n).powi(2)).sum::<f64>() / 13.0).sqrt();
-        let rms_expected = (clean.rulebase.rules.iter().map(|r| 0.25 / r.support).sum::<f64>() / 13.0).sqrt();
-        assert!(rms_moved > 0.3 * rms_expected && rms_moved < 3.0 * rms_expected, "{rms_moved} vs {rms_expected}");
+        let rms_moved = (clean
+            .rulebase
+            .rules
+            .iter()
+            .zip(&noisy.rulebase.rules)
+            .map(|(a, b)| (a.theta_n - b.theta_n).powi(2))
+            .sum::<f64>()
+            / 13.0)
+            .sqrt();
+        let rms_expected = (clean
+            .rulebase
+            .rules
+            .iter()
+            .map(|r| 0.25 / r.support)
+            .sum::<f64>()
+            / 13.0)
+            .sqrt();
+        assert!(
+            rms_moved > 0.3 * rms_expected && rms_moved < 3.0 * rms_expected,
+            "{rms_moved} vs {rms_expected}"
+        );
         // The spread reports the noise.
         let spread = noisy.rulebase.rules[6].spread_n;
         assert!((spread - 0.5).abs() < 0.1, "spread {spread}");
@@ -405,33 +498,63 @@ mod tests {
     #[test]
     fn cleaning_drops_non_finite_and_stick_samples() {
         let mut data = sweep(1000, 0.1, 1.0, 0.0);
-        data.push(Sample { v: f64::NAN, f: 1.0, truth: f64::NAN });
-        data.push(Sample { v: 0.0, f: 5.0, truth: 5.0 });
+        data.push(Sample {
+            v: f64::NAN,
+            f: 1.0,
+            truth: f64::NAN,
+        });
+        data.push(Sample {
+            v: 0.0,
+            f: 5.0,
+            truth: 5.0,
+        });
         let mined = mine(&data, &Options::default(), Provenance::default()).unwrap();
-        assert_eq!((mined.dropped_non_finite, mined.dropped_stick, mined.used), (1, 1, 1000));
+        assert_eq!(
+            (mined.dropped_non_finite, mined.dropped_stick, mined.used),
+            (1, 1, 1000)
+        );
     }
 
     #[test]
     fn gaps_are_completed_from_neighbours() {
         let mut data = sweep(2000, -0.2, -0.05, 0.0);
         data.extend(sweep(2000, 0.5, 1.0, 0.0));
-        let options = Options { range: Some((-0.2, 1.0)), ..Options::default() };
+        let options = Options {
+            range: Some((-0.2, 1.0)),
+            ..Options::default()
+        };
         let mined = mine(&data, &options, Provenance::default()).unwrap();
         let rules = &mined.rulebase.rules;
         let completed: Vec<bool> = rules.iter().map(|r| r.completed).collect();
         assert!(completed[3] && completed[4], "{completed:?}");
         assert!(!completed[0] && !completed[12]);
         // Interpolated between the nearest supported rules on either side.
-        let (a, b) = (rules.iter().rposition(|r| !r.completed && r.centre_m_per_s < 0.1).unwrap(),
-                      rules.iter().position(|r| !r.completed && r.centre_m_per_s > 0.1).unwrap());
+        let (a, b) = (
+            rules
+                .iter()
+                .rposition(|r| !r.completed && r.centre_m_per_s < 0.1)
+                .unwrap(),
+            rules
+                .iter()
+                .position(|r| !r.completed && r.centre_m_per_s > 0.1)
+                .unwrap(),
+        );
         let l = 4;
-        let t = (rules[l].centre_m_per_s - rules[a].centre_m_per_s) / (rules[b].centre_m_per_s - rules[a].centre_m_per_s);
-        assert!((rules[l].theta_n - (rules[a].theta_n + t * (rules[b].theta_n - rules[a].theta_n))).abs() < 1e-12);
+        let t = (rules[l].centre_m_per_s - rules[a].centre_m_per_s)
+            / (rules[b].centre_m_per_s - rules[a].centre_m_per_s);
+        assert!(
+            (rules[l].theta_n - (rules[a].theta_n + t * (rules[b].theta_n - rules[a].theta_n)))
+                .abs()
+                < 1e-12
+        );
     }
 
     #[test]
     fn clear_errors() {
-        assert!(matches!(mine(&[], &Options::default(), Provenance::default()), Err(MineError::Empty { .. })));
+        assert!(matches!(
+            mine(&[], &Options::default(), Provenance::default()),
+            Err(MineError::Empty { .. })
+        ));
         let narrow = sweep(100, 0.3, 0.301, 0.0);
         let err = mine(&narrow, &Options::default(), Provenance::default()).unwrap_err();
         assert!(matches!(err, MineError::RangeTooNarrow { .. }), "{err}");
@@ -442,9 +565,20 @@ mod tests {
     fn quantile_centres_follow_the_data() {
         let mut data = sweep(9000, 0.1, 0.4, 0.0);
         data.extend(sweep(1000, 0.4, 1.0, 0.0));
-        let options = Options { centres: Centres::Quantile, ..Options::default() };
+        let options = Options {
+            centres: Centres::Quantile,
+            ..Options::default()
+        };
         let mined = mine(&data, &options, Provenance::default()).unwrap();
-        let below = mined.rulebase.rules.iter().filter(|r| r.centre_m_per_s < 0.4).count();
-        assert!(below >= 10, "{below} of 13 centres where 90 % of the data is");
+        let below = mined
+            .rulebase
+            .rules
+            .iter()
+            .filter(|r| r.centre_m_per_s < 0.4)
+            .count();
+        assert!(
+            below >= 10,
+            "{below} of 13 centres where 90 % of the data is"
+        );
     }
 }

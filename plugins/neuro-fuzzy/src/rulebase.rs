@@ -166,7 +166,10 @@ impl Rulebase {
                 return Err(format!("rules[{i}]: centre and theta must be finite"));
             }
             if !(r.sigma_m_per_s.is_finite() && r.sigma_m_per_s > 0.0) {
-                return Err(format!("rules[{i}].sigma_m_per_s = {} must be > 0", r.sigma_m_per_s));
+                return Err(format!(
+                    "rules[{i}].sigma_m_per_s = {} must be > 0",
+                    r.sigma_m_per_s
+                ));
             }
         }
         Ok(())
@@ -181,7 +184,8 @@ impl Rulebase {
 
     /// Reads and validates a rulebase file.
     pub fn load(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read rulebase {}: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read rulebase {}: {e}", path.display()))?;
         Self::from_toml(&text).map_err(|e| format!("rulebase {}: {e}", path.display()))
     }
 

@@ -64,7 +64,8 @@ struct Table {
 fn read(path: &Path, force_column: &str) -> Result<(Table, String), String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
     let sha = format!("{:x}", Sha256::digest(&bytes));
-    let text = String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8 text", path.display()))?;
+    let text =
+        String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8 text", path.display()))?;
     let mut lines = text.lines().enumerate();
     let header: Vec<&str> = match lines.next() {
         Some((_, h)) if !h.trim().is_empty() => h.split(',').map(str::trim).collect(),
@@ -72,12 +73,24 @@ fn read(path: &Path, force_column: &str) -> Result<(Table, String), String> {
     };
     let col = |name: &str| header.iter().position(|h| *h == name);
     let missing = |what: &str| {
-        format!("{}: missing column {what}; the header has: {}", path.display(), header.join(", "))
+        format!(
+            "{}: missing column {what}; the header has: {}",
+            path.display(),
+            header.join(", ")
+        )
     };
-    let velocity = match (col("slip_velocity_m_per_s"), col("belt_speed_m_per_s"), col("velocity_m_per_s")) {
+    let velocity = match (
+        col("slip_velocity_m_per_s"),
+        col("belt_speed_m_per_s"),
+        col("velocity_m_per_s"),
+    ) {
         (Some(v), _, _) => (v, None),
         (None, Some(b), Some(x)) => (b, Some(x)),
-        _ => return Err(missing("slip_velocity_m_per_s (or belt_speed_m_per_s and velocity_m_per_s)")),
+        _ => {
+            return Err(missing(
+                "slip_velocity_m_per_s (or belt_speed_m_per_s and velocity_m_per_s)",
+            ));
+        }
     };
     let force = col(force_column).ok_or_else(|| missing(force_column))?;
     let truth = col("true_friction_n");
@@ -90,10 +103,16 @@ fn read(path: &Path, force_column: &str) -> Result<(Table, String), String> {
         rows += 1;
         let cells: Vec<&str> = line.split(',').collect();
         let cell = |c: usize, name: &str| -> Result<f64, String> {
-            let raw = cells.get(c).ok_or_else(|| format!("{}:{}: too few cells (no {name})", path.display(), i + 1))?;
-            raw.trim()
-                .parse::<f64>()
-                .map_err(|_| format!("{}:{}: column {name}: {raw:?} is not a number", path.display(), i + 1))
+            let raw = cells.get(c).ok_or_else(|| {
+                format!("{}:{}: too few cells (no {name})", path.display(), i + 1)
+            })?;
+            raw.trim().parse::<f64>().map_err(|_| {
+                format!(
+                    "{}:{}: column {name}: {raw:?} is not a number",
+                    path.display(),
+                    i + 1
+                )
+            })
         };
         let v = match velocity {
             (v, None) => cell(v, "slip_velocity_m_per_s")?,
@@ -136,13 +155,21 @@ fn main() -> ExitCode {
         range,
         stick_threshold_m_per_s: args.stick_threshold,
         smooth: args.smooth,
-        centres: if args.quantile_centres { Centres::Quantile } else { Centres::Uniform },
+        centres: if args.quantile_centres {
+            Centres::Quantile
+        } else {
+            Centres::Uniform
+        },
         min_support: args.min_support,
         ridge: args.ridge,
         ..Options::default()
     };
     let provenance = Provenance {
-        file: args.input.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default(),
+        file: args
+            .input
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default(),
         rows: table.rows,
         used_rows: 0,
         sha256,
@@ -157,9 +184,17 @@ fn main() -> ExitCode {
     let rb = &mined.rulebase;
     println!(
         "{} rows, {} used ({} non-finite, {} stick samples dropped); range [{}, {}] m/s",
-        table.rows, mined.used, mined.dropped_non_finite, mined.dropped_stick, rb.input.v_min_m_per_s, rb.input.v_max_m_per_s
+        table.rows,
+        mined.used,
+        mined.dropped_non_finite,
+        mined.dropped_stick,
+        rb.input.v_min_m_per_s,
+        rb.input.v_max_m_per_s
     );
-    println!("{:>4} {:>12} {:>10} {:>11} {:>10} {:>10}", "rule", "centre m/s", "sigma m/s", "theta N", "support", "spread N");
+    println!(
+        "{:>4} {:>12} {:>10} {:>11} {:>10} {:>10}",
+        "rule", "centre m/s", "sigma m/s", "theta N", "support", "spread N"
+    );
     for (l, r) in rb.rules.iter().enumerate() {
         println!(
             "{:>4} {:>12.4} {:>10.4} {:>11.5} {:>10.1} {:>10.4}{}",
@@ -173,7 +208,10 @@ fn main() -> ExitCode {
         );
     }
     if let Some(wm) = rb.fit.rmse_weighted_mean_n {
-        println!("RMSE against the data: weighted means {wm:.5} N, after ridge refinement {:.5} N", rb.fit.rmse_data_n);
+        println!(
+            "RMSE against the data: weighted means {wm:.5} N, after ridge refinement {:.5} N",
+            rb.fit.rmse_data_n
+        );
     } else {
         println!("RMSE against the data: {:.5} N", rb.fit.rmse_data_n);
     }

@@ -1,0 +1,436 @@
+//! Metrics from the ground-truth traces, SVG plots, and `report.md`.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use plotters::prelude::*;
+use tribo_plant::config::PlantConfig;
+use tribo_plugin_neuro_fuzzy::dnfis::Partition;
+use tribo_plugin_neuro_fuzzy::lyapunov::Lyapunov;
+use tribo_plugin_neuro_fuzzy::rulebase::Rulebase;
+
+use crate::experiments::{CaseFiles, Experiment};
+
+/// A CSV file as named columns.
+pub struct Csv {
+    header: Vec<String>,
+    rows: Vec<Vec<f64>>,
+}
+
+impl Csv {
+    /// Reads `path`; an empty file gives no columns.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let mut lines = text.lines();
+        let header = lines
+            .next()
+            .unwrap_or("")
+            .split(',')
+            .map(str::to_owned)
+            .collect();
+        let rows = lines
+            .map(|l| {
+                l.split(',')
+                    .map(|v| v.parse().unwrap_or(f64::NAN))
+                    .collect()
+            })
+            .collect();
+        Ok(Self { header, rows })
+    }
+
+    /// Column `name` (empty when absent).
+    pub fn col(&self, name: &str) -> Vec<f64> {
+        match self.header.iter().position(|h| h == name) {
+            Some(i) => self.rows.iter().map(|r| r[i]).collect(),
+            None => Vec::new(),
+        }
+    }
+
+    /// Columns whose name starts with `prefix`.
+    pub fn cols_with_prefix(&self, prefix: &str) -> Vec<Vec<f64>> {
+        self.header
+            .iter()
+            .enumerate()
+            .filter(|(_, h)| h.starts_with(prefix))
+            .map(|(i, _)| self.rows.iter().map(|r| r[i]).collect())
+            .collect()
+    }
+}
+
+/// The figures of one case.
+#[derive(Debug, Clone)]
+pub struct Metrics {
+    /// Peak-to-peak x over the last 5 s, m.
+    pub cycle_p2p_m: f64,
+    /// Mean e over the last 5 s, m.
+    pub mean_error_m: f64,
+    /// RMS e over the whole run, m.
+    pub rms_error_m: f64,
+    /// RMS e over the last 5 s, m.
+    pub rms_tail_m: f64,
+    /// Time after which |e| stays below 10 um, s.
+    pub time_to_10um_s: Option<f64>,
+    /// |theta| at the end, N.
+    pub final_weights_norm: Option<f64>,
+}
+
+/// What the report needs of one case.
+pub struct Case<'a> {
+    /// The experiment.
+    pub exp: &'a Experiment,
+    /// Its files.
+    pub files: CaseFiles,
+    /// Its figures.
+    pub metrics: Metrics,
+}
+
+fn tail_from(t: &[f64], seconds: f64) -> usize {
+    let end = t.last().copied().unwrap_or(0.0);
+    t.iter().position(|&x| x >= end - seconds).unwrap_or(0)
+}
+
+/// The figures of a case from its plant trace and weights.
+pub fn metrics(files: &CaseFiles, x_ref: f64) -> Result<Metrics> {
+    let plant = Csv::read(&files.plant_csv)?;
+    let t = plant.col("time_s");
+    let x = plant.col("position_m");
+    let e: Vec<f64> = x.iter().map(|x| x - x_ref).collect();
+    let i5 = tail_from(&t, 5.0);
+    let tail = &x[i5..];
+    let p2p = tail.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+        - tail.iter().cloned().fold(f64::INFINITY, f64::min);
+    let mean_tail = e[i5..].iter().sum::<f64>() / e[i5..].len().max(1) as f64;
+    let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let time_to_10um = match e.iter().rposition(|e| e.abs() >= 1e-5) {
+        None => Some(0.0),
+        Some(i) if i + 1 < e.len() => Some(t[i + 1]),
+        Some(_) => None,
+    };
+    let weights = if files.weights_csv.exists() {
+        Csv::read(&files.weights_csv)?.cols_with_prefix("theta_")
+    } else {
+        Vec::new()
+    };
+    let final_norm = (!weights.is_empty() && !weights[0].is_empty()).then(|| {
+        weights
+            .iter()
+            .map(|w| w.last().unwrap().powi(2))
+            .sum::<f64>()
+            .sqrt()
+    });
+    Ok(Metrics {
+        cycle_p2p_m: p2p,
+        mean_error_m: mean_tail,
+        rms_error_m: rms(&e),
+        rms_tail_m: rms(&e[i5..]),
+        time_to_10um_s: time_to_10um,
+        final_weights_norm: final_norm,
+    })
+}
+
+type Area<'a> = DrawingArea<SVGBackend<'a>, plotters::coord::Shift>;
+
+fn range(values: &[f64]) -> (f64, f64) {
+    let lo = values
+        .iter()
+        .cloned()
+        .filter(|v| v.is_finite())
+        .fold(f64::INFINITY, f64::min);
+    let hi = values
+        .iter()
+        .cloned()
+        .filter(|v| v.is_finite())
+        .fold(f64::NEG_INFINITY, f64::max);
+    if !(lo.is_finite() && hi.is_finite()) {
+        return (-1.0, 1.0);
+    }
+    // A constant signal still gets a readable axis.
+    let pad = if hi - lo > 1e-9 * (1.0 + lo.abs()) {
+        (hi - lo) * 0.05
+    } else {
+        0.1 * lo.abs().max(1.0)
+    };
+    (lo - pad, hi + pad)
+}
+
+fn line_plot(
+    area: &Area,
+    title: &str,
+    xlabel: &str,
+    ylabel: &str,
+    series: &[(&[f64], &[f64], RGBColor, &str)],
+) -> Result<()> {
+    let all_x: Vec<f64> = series.iter().flat_map(|s| s.0.iter().copied()).collect();
+    let all_y: Vec<f64> = series.iter().flat_map(|s| s.1.iter().copied()).collect();
+    let (x0, x1) = range(&all_x);
+    let (y0, y1) = range(&all_y);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 16))
+        .margin(8)
+        .x_label_area_size(32)
+        .y_label_area_size(64)
+        .build_cartesian_2d(x0..x1, y0..y1)?;
+    chart
+        .configure_mesh()
+        .x_desc(xlabel)
+        .y_desc(ylabel)
+        .light_line_style(WHITE.mix(0.0))
+        .draw()?;
+    for (xs, ys, color, label) in series {
+        // Thin the series to at most 4000 points: the plots stay small and legible.
+        let step = (xs.len() / 4000).max(1);
+        let points: Vec<(f64, f64)> = xs
+            .iter()
+            .zip(ys.iter())
+            .step_by(step)
+            .map(|(x, y)| (*x, *y))
+            .collect();
+        let style = color.stroke_width(1);
+        let drawn = chart.draw_series(LineSeries::new(points, style))?;
+        if !label.is_empty() {
+            drawn
+                .label(*label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], style));
+        }
+    }
+    if series.iter().any(|s| !s.3.is_empty()) {
+        chart
+            .configure_series_labels()
+            .border_style(BLACK)
+            .background_style(WHITE.mix(0.8))
+            .draw()?;
+    }
+    Ok(())
+}
+
+/// x(t), the phase portrait and u(t) of one case, as one SVG.
+pub fn plot_case(case: &Case, path: &Path) -> Result<()> {
+    let plant = Csv::read(&case.files.plant_csv)?;
+    let (t, x, v, u) = (
+        plant.col("time_s"),
+        plant.col("position_m"),
+        plant.col("velocity_m_per_s"),
+        plant.col("force_n"),
+    );
+    let x_mm: Vec<f64> = x.iter().map(|x| x * 1e3).collect();
+    let root = SVGBackend::new(path, (1500, 380)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((1, 3));
+    line_plot(
+        &panels[0],
+        "position x(t)",
+        "t [s]",
+        "x [mm]",
+        &[(&t, &x_mm, BLUE, "")],
+    )?;
+    line_plot(
+        &panels[1],
+        "phase portrait",
+        "x [mm]",
+        "x' [m/s]",
+        &[(&x_mm, &v, RED, "")],
+    )?;
+    line_plot(
+        &panels[2],
+        "actuator force u(t)",
+        "t [s]",
+        "u [N]",
+        &[(&t, &u, BLACK, "")],
+    )?;
+    root.present()?;
+    Ok(())
+}
+
+/// The model's rules: mined ones or the uniform default of the case's parameters.
+pub fn partition(exp: &Experiment, rulebase: Option<&Path>) -> Result<Partition> {
+    if exp.mined_rules {
+        let rb =
+            Rulebase::load(rulebase.context("no mined rulebase")?).map_err(anyhow::Error::msg)?;
+        return Ok(rb.to_model().0);
+    }
+    let p = exp.model_params();
+    let get = |k: &str, d: f64| {
+        p.and_then(|p| p.get(k))
+            .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)))
+            .unwrap_or(d)
+    };
+    Ok(Partition::uniform(
+        get("rules", 13.0) as usize,
+        get("v_min_m_per_s", -0.2),
+        get("v_max_m_per_s", 1.0),
+    ))
+}
+
+/// The learnt curve against the truth, the weights over time and V(t).
+pub fn plot_learning(
+    case: &Case,
+    plant_cfg: &PlantConfig,
+    partition: &Partition,
+    path: &Path,
+) -> Result<()> {
+    let weights = Csv::read(&case.files.weights_csv)?;
+    let wt = weights.col("time_s");
+    let theta = weights.cols_with_prefix("theta_");
+    let truth = |v: f64| plant_cfg.friction.steady_state(v);
+    let (lo, hi) = (partition.centres.min(), partition.centres.max());
+    let vs: Vec<f64> = (0..=400)
+        .map(|i| lo + (hi - lo) * i as f64 / 400.0)
+        .collect();
+    let final_theta = nalgebra::DVector::from_iterator(
+        theta.len(),
+        theta.iter().map(|c| *c.last().unwrap_or(&0.0)),
+    );
+    let learnt: Vec<f64> = vs
+        .iter()
+        .map(|&v| partition.basis(v).dot(&final_theta))
+        .collect();
+    let true_curve: Vec<f64> = vs.iter().map(|&v| truth(v)).collect();
+
+    // V(t) = 1/2 z^T P z + |theta* - theta|^2 / (2 gamma) on the plant's true error.
+    let p = case.exp.model_params();
+    let num = |k: &str, d: f64| {
+        p.and_then(|p| p.get(k))
+            .and_then(|v| v.as_float())
+            .unwrap_or(d)
+    };
+    let q: Vec<f64> = p
+        .and_then(|p| p.get("q"))
+        .and_then(|q| q.as_array())
+        .map(|a| a.iter().filter_map(|v| v.as_float()).collect())
+        .unwrap_or_else(|| vec![1e4, 1.0]);
+    let control = case.exp.daemon.get("control");
+    let gain = |k: &str, d: f64| {
+        control
+            .and_then(|c| c.get(k))
+            .and_then(|v| v.as_float())
+            .unwrap_or(d)
+    };
+    let lyap = Lyapunov::solve(
+        0.6,
+        763.0,
+        gain("kp_n_per_m", 763.0),
+        gain("kd_n_s_per_m", 10.7),
+        q[0],
+        q[1],
+    )
+    .map_err(anyhow::Error::msg)?;
+    let gamma = num("gamma", 1e4);
+    let theta_star = partition.best_weights(truth, lo, hi, 2000);
+    let plant = Csv::read(&case.files.plant_csv)?;
+    let (x, xd) = (plant.col("position_m"), plant.col("velocity_m_per_s"));
+    let v_of_t: Vec<f64> = (0..wt.len())
+        .filter_map(|k| {
+            let i = (wt[k] * 1000.0).round() as usize;
+            let th: Vec<f64> = theta.iter().map(|c| c[k]).collect();
+            (i < x.len()).then(|| {
+                lyap.v(x[i], xd[i], &th, theta_star.as_slice(), gamma)
+                    .max(1e-30)
+                    .log10()
+            })
+        })
+        .collect();
+
+    let root = SVGBackend::new(path, (1500, 380)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((1, 3));
+    line_plot(
+        &panels[0],
+        "learnt F_hat(v) and the true curve",
+        "v_r [m/s]",
+        "F [N]",
+        &[
+            (&vs, &true_curve, BLACK, "true"),
+            (&vs, &learnt, RED, "learnt"),
+        ],
+    )?;
+    let colors = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+    let series: Vec<(&[f64], &[f64], RGBColor, &str)> = theta
+        .iter()
+        .enumerate()
+        .map(|(l, c)| (wt.as_slice(), c.as_slice(), colors[l % colors.len()], ""))
+        .collect();
+    line_plot(
+        &panels[1],
+        "weights theta_l(t)",
+        "t [s]",
+        "theta [N]",
+        &series,
+    )?;
+    line_plot(
+        &panels[2],
+        "Lyapunov function",
+        "t [s]",
+        "log10 V",
+        &[(&wt[..v_of_t.len()], &v_of_t, BLUE, "")],
+    )?;
+    root.present()?;
+    Ok(())
+}
+
+fn fmt_mm(v: f64) -> String {
+    format!("{:.4}", v * 1e3)
+}
+
+/// Writes `report.md` with the summary table and every plot.
+pub fn write(
+    out: &Path,
+    cases: &[Case],
+    mining_report: &str,
+    learning_plots: &[(String, String)],
+) -> Result<()> {
+    let mut md = String::new();
+    writeln!(md, "# tribo experiments\n")?;
+    writeln!(
+        md,
+        "Each case ran as a real `tribo-plant` and a real `tribod` process over iceoryx2 in lockstep at 1 kHz; every figure comes from the plant's ground-truth trace. Configs: `configs/experiments/`.\n"
+    )?;
+    writeln!(
+        md,
+        "| case | cycle p-p [mm] | mean e, last 5 s [mm] | RMS e [mm] | RMS e, last 5 s [mm] | time to 10 um [s] | final norm of theta [N] |"
+    )?;
+    writeln!(md, "|---|---:|---:|---:|---:|---:|---:|")?;
+    for c in cases {
+        let m = &c.metrics;
+        writeln!(
+            md,
+            "| {} | {} | {} | {} | {:.3e} | {} | {} |",
+            c.exp.title,
+            fmt_mm(m.cycle_p2p_m),
+            fmt_mm(m.mean_error_m),
+            fmt_mm(m.rms_error_m),
+            m.rms_tail_m * 1e3,
+            m.time_to_10um_s
+                .map_or("never".to_owned(), |t| format!("{t:.3}")),
+            m.final_weights_norm
+                .map_or("-".to_owned(), |n| format!("{n:.3}")),
+        )?;
+    }
+    let f_v0 = 3.75 + 2.25 * (-3.0f64).exp();
+    writeln!(
+        md,
+        "\nPD-only prediction: e_ss = F(v0)/(k + Kp) = {:.4} N / 1526 N/m = {:.4} mm.\n",
+        f_v0,
+        f_v0 / 1526.0 * 1e3
+    )?;
+    writeln!(
+        md,
+        "## Rules mined from the identification run\n\n```text\n{}```\n",
+        mining_report
+    )?;
+    writeln!(md, "## Learning (neuro-fuzzy cases)\n")?;
+    for (title, svg) in learning_plots {
+        writeln!(md, "### {title}\n\n![{title}]({svg})\n")?;
+    }
+    writeln!(md, "## Every case: x(t), phase portrait, u(t)\n")?;
+    for c in cases {
+        writeln!(
+            md,
+            "### {}\n\n![{}]({}.svg)\n",
+            c.exp.title, c.exp.title, c.exp.name
+        )?;
+    }
+    std::fs::write(out.join("report.md"), md)?;
+    Ok(())
+}
