@@ -54,7 +54,7 @@ fn a_control_tick_does_not_allocate() {
     .unwrap();
     let model = tribod::run::load_model(&cfg).unwrap();
     let mut controller = tribod::control::Controller::new(cfg.control, model, 1);
-    let (mut recorder, writer) = tribod::recorder::start(None, None, 1024).unwrap();
+    let (mut recorder, writer) = tribod::recorder::start(None, None, None, 1024).unwrap();
     let mut stats = tribod::metrics::Stats::new(5000);
     let mut sample = SensorSample {
         sequence: 0,

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 use tribo_plugin_api::ModelContext;
+use tribo_protocol::clock::Overrun;
 use tribo_protocol::config::{ConfigError, Validator, parse_file, parse_str};
 
 /// How the control loop is paced.
@@ -15,6 +16,19 @@ pub enum LoopMode {
     Lockstep,
     /// Own fixed-rate timer; each tick uses the newest sensor sample.
     Realtime,
+    /// The same absolute-deadline loop with no IPC and no model: the timer baseline of a
+    /// measurement run (what cyclictest measures).
+    Timer,
+}
+
+/// How lockstep waits for the next sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Wait {
+    /// Block on the peer's wake-up event (cheap on CPU, tens of us per wake-up on a VM).
+    Event,
+    /// Busy-poll for the sample (one core spins; about a microsecond per round trip).
+    Spin,
 }
 
 /// Which control law runs.
@@ -38,6 +52,7 @@ struct Raw {
     friction_model: Option<RawModel>,
     trace: RawTrace,
     summary: RawSummary,
+    realtime: tribo_protocol::rt::RawRealtime,
 }
 
 #[derive(Debug, Deserialize)]
@@ -62,6 +77,10 @@ struct RawLoop {
     startup_timeout_ms: u64,
     sensor_timeout_ms: u64,
     exit_on_end_of_run: bool,
+    overrun: Overrun,
+    duration_s: Option<f64>,
+    phase_lock_offset_us: Option<f64>,
+    wait: Wait,
 }
 impl Default for RawLoop {
     fn default() -> Self {
@@ -72,6 +91,10 @@ impl Default for RawLoop {
             startup_timeout_ms: 10_000,
             sensor_timeout_ms: 10_000,
             exit_on_end_of_run: true,
+            overrun: Overrun::Skip,
+            duration_s: None,
+            phase_lock_offset_us: None,
+            wait: Wait::Event,
         }
     }
 }
@@ -150,12 +173,14 @@ impl Default for RawTrace {
 struct RawSummary {
     window_s: f64,
     json_path: Option<PathBuf>,
+    stats_path: Option<PathBuf>,
 }
 impl Default for RawSummary {
     fn default() -> Self {
         Self {
             window_s: 5.0,
             json_path: None,
+            stats_path: None,
         }
     }
 }
@@ -205,6 +230,16 @@ pub struct DaemonConfig {
     pub sensor_timeout_ms: u64,
     /// Exit when the plant signals the end of its run.
     pub exit_on_end_of_run: bool,
+    /// Overrun policy of the realtime and timer loops.
+    pub overrun: Overrun,
+    /// Stop after this long, s (None: until a signal or the plant's end of run).
+    pub duration_s: Option<f64>,
+    /// Realtime: phase-lock the tick to the plant's sample timestamps plus this, ns.
+    pub phase_lock_offset_ns: Option<i64>,
+    /// Lockstep wait strategy.
+    pub wait: Wait,
+    /// Real-time settings of the loop thread.
+    pub realtime: tribo_protocol::rt::Request,
     /// Constants handed to the model.
     pub context: ModelContext,
     /// The control law's constants.
@@ -223,6 +258,8 @@ pub struct DaemonConfig {
     pub summary_window_s: f64,
     /// Where the summary JSON goes, if anywhere.
     pub summary_json: Option<PathBuf>,
+    /// Where live statistics are rewritten every second, if anywhere.
+    pub stats_path: Option<PathBuf>,
 }
 
 impl DaemonConfig {
@@ -343,6 +380,24 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         v.problem("trace.weights_every_ticks", "must be >= 1");
     }
     let window = v.positive("summary.window_s", raw.summary.window_s);
+    if let Some(d) = l.duration_s {
+        v.positive("loop.duration_s", d);
+    }
+    if let Some(offset) = l.phase_lock_offset_us {
+        v.in_range(
+            "loop.phase_lock_offset_us",
+            offset,
+            0.0,
+            1e6 / rate_hz.max(1.0),
+        );
+        if l.mode != LoopMode::Realtime {
+            v.problem(
+                "loop.phase_lock_offset_us",
+                "only applies to mode = \"realtime\"",
+            );
+        }
+    }
+    let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
     v.finish(DaemonConfig {
         file: file.to_owned(),
         instance: raw.ipc.instance,
@@ -352,6 +407,11 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         startup_timeout_ms: l.startup_timeout_ms,
         sensor_timeout_ms: l.sensor_timeout_ms,
         exit_on_end_of_run: l.exit_on_end_of_run,
+        overrun: l.overrun,
+        duration_s: l.duration_s,
+        phase_lock_offset_ns: l.phase_lock_offset_us.map(|us| (us * 1e3) as i64),
+        wait: l.wait,
+        realtime,
         context,
         control,
         model,
@@ -361,6 +421,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         weights_every_ticks: raw.trace.weights_every_ticks.max(1),
         summary_window_s: window,
         summary_json: raw.summary.json_path,
+        stats_path: raw.summary.stats_path,
     })
 }
 

@@ -17,6 +17,7 @@
 
 pub mod config;
 pub mod control;
+pub mod measure;
 pub mod metrics;
 pub mod recorder;
 pub mod run;

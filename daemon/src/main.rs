@@ -15,7 +15,8 @@ use tribod::config::DaemonConfig;
 ///
 /// Exit codes: 0 stopped cleanly (end of the plant's run, SIGINT or SIGTERM), 2 bad
 /// arguments or config, 3 plugin refused, 4 shared-memory services could not be opened,
-/// 5 the run failed (no plant, plant silent, trace not writable).
+/// 5 the run failed (no plant, plant silent, trace not writable), 6 a real-time setting
+/// was not granted and `require_rt = true`.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -24,6 +25,10 @@ struct Args {
     /// Validate the config and load the plugin, then exit without starting the loop.
     #[arg(long)]
     check: bool,
+    /// Report what matters for latency on this host and whether the config's real-time
+    /// requests can be granted, then exit.
+    #[arg(long)]
+    doctor: bool,
     /// Override `[ipc] instance`.
     #[arg(long)]
     instance: Option<String>,
@@ -70,6 +75,16 @@ fn main() -> ExitCode {
         cfg.summary_json = Some(json);
     }
 
+    if args.doctor {
+        let facts = tribo_protocol::rt::HostFacts::gather(&cfg.realtime);
+        println!("{facts}");
+        let refused = facts.can_grant.iter().any(|g| g.refused.is_some());
+        return if refused && cfg.realtime.require_rt {
+            ExitCode::from(6)
+        } else {
+            ExitCode::SUCCESS
+        };
+    }
     if args.check {
         return match tribod::run::check(&cfg) {
             Ok(report) => {

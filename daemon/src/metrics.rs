@@ -3,7 +3,112 @@
 //! [`Stats::on_tick`] is on the real-time path: it writes into ring buffers allocated when
 //! the loop starts.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use serde::Serialize;
+use tribo_protocol::stats::{Latency, Percentiles};
+
+/// The loop's latency histograms, ns.
+#[derive(Debug, Clone, Default)]
+pub struct LoopLatency {
+    /// Wake-up latency: actual minus scheduled release.
+    pub wake_up: Latency,
+    /// |actual interval between releases - nominal period|.
+    pub period_error: Latency,
+    /// Control compute time (PD + the model's estimate and update) of the active instance.
+    pub compute: Latency,
+    /// Age of the sensor sample when the tick used it.
+    pub sensor_age: Latency,
+}
+
+/// Percentiles of the loop's histograms.
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+pub struct LatencySummary {
+    /// Wake-up latency.
+    pub wake_up_ns: Percentiles,
+    /// Period error.
+    pub period_error_ns: Percentiles,
+    /// Compute time.
+    pub compute_ns: Percentiles,
+    /// Sensor age at use.
+    pub sensor_age_ns: Percentiles,
+    /// Every recorded wake-up latency (value ns, count), for histograms and plots.
+    pub wake_up_recorded: Vec<(u64, u64)>,
+}
+
+impl LoopLatency {
+    /// Their percentiles.
+    pub fn summary(&self) -> LatencySummary {
+        LatencySummary {
+            wake_up_ns: self.wake_up.percentiles(),
+            period_error_ns: self.period_error.percentiles(),
+            compute_ns: self.compute.percentiles(),
+            sensor_age_ns: self.sensor_age.percentiles(),
+            wake_up_recorded: self.wake_up.recorded(),
+        }
+    }
+}
+
+/// Figures the loop publishes while it runs, read by the writer thread for the live
+/// stats file. Relaxed atomics: the real-time thread only stores.
+#[derive(Debug, Default)]
+pub struct Live {
+    /// Ticks run.
+    pub ticks: AtomicU64,
+    /// Deadline misses.
+    pub deadline_misses: AtomicU64,
+    /// Stale ticks.
+    pub stale_ticks: AtomicU64,
+    /// Invalid samples.
+    pub invalid_samples: AtomicU64,
+    /// Sequence gaps.
+    pub sequence_gaps: AtomicU64,
+    /// Wake-up latency p50, p99 and max so far, ns.
+    pub wake_up_p50_ns: AtomicU64,
+    /// See above.
+    pub wake_up_p99_ns: AtomicU64,
+    /// See above.
+    pub wake_up_max_ns: AtomicU64,
+    /// Compute time p99 so far, ns.
+    pub compute_p99_ns: AtomicU64,
+}
+
+impl Live {
+    /// Publishes the counters of `stats`; percentiles too when `with_percentiles`.
+    pub fn publish(&self, stats: &Stats, with_percentiles: bool) {
+        let r = Ordering::Relaxed;
+        self.ticks.store(stats.ticks, r);
+        self.deadline_misses.store(stats.deadline_misses, r);
+        self.stale_ticks.store(stats.stale_ticks, r);
+        self.invalid_samples.store(stats.invalid_samples, r);
+        self.sequence_gaps.store(stats.sequence_gaps, r);
+        if with_percentiles {
+            let w = stats.latency.wake_up.percentiles();
+            self.wake_up_p50_ns.store(w.p50, r);
+            self.wake_up_p99_ns.store(w.p99, r);
+            self.wake_up_max_ns.store(w.max, r);
+            self.compute_p99_ns
+                .store(stats.latency.compute.percentiles().p99, r);
+        }
+    }
+
+    /// The figures as JSON (off the real-time thread).
+    pub fn to_json(&self) -> String {
+        let r = Ordering::Relaxed;
+        format!(
+            "{{\"ticks\":{},\"deadline_misses\":{},\"stale_ticks\":{},\"invalid_samples\":{},\"sequence_gaps\":{},\"wake_up_p50_ns\":{},\"wake_up_p99_ns\":{},\"wake_up_max_ns\":{},\"compute_p99_ns\":{}}}\n",
+            self.ticks.load(r),
+            self.deadline_misses.load(r),
+            self.stale_ticks.load(r),
+            self.invalid_samples.load(r),
+            self.sequence_gaps.load(r),
+            self.wake_up_p50_ns.load(r),
+            self.wake_up_p99_ns.load(r),
+            self.wake_up_max_ns.load(r),
+            self.compute_p99_ns.load(r)
+        )
+    }
+}
 
 /// Counters and the recent-history window of one run.
 #[derive(Debug, Clone)]
@@ -22,6 +127,8 @@ pub struct Stats {
     pub deadline_misses: u64,
     /// Ticks whose command was saturated.
     pub saturated_ticks: u64,
+    /// Latency histograms.
+    pub latency: LoopLatency,
     sum_e2: f64,
     n_e: u64,
     x: Box<[f64]>,
@@ -31,7 +138,7 @@ pub struct Stats {
 }
 
 /// The summary printed when the daemon stops.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
     /// Control ticks run.
     pub ticks: u64,
@@ -61,6 +168,10 @@ pub struct Summary {
     pub max_abs_error_in_window_m: f64,
     /// RMS position error over the whole run, m.
     pub rms_error_m: f64,
+    /// Latency figures.
+    pub latency: LatencySummary,
+    /// Real-time settings and whether each was granted.
+    pub realtime: Vec<tribo_protocol::rt::Granted>,
 }
 
 impl Stats {
@@ -75,6 +186,7 @@ impl Stats {
             skipped_samples: 0,
             deadline_misses: 0,
             saturated_ticks: 0,
+            latency: LoopLatency::default(),
             sum_e2: 0.0,
             n_e: 0,
             x: vec![0.0; n].into_boxed_slice(),
@@ -124,6 +236,8 @@ impl Stats {
             steady_state_error_m: e.iter().sum::<f64>() / n,
             max_abs_error_in_window_m: e.iter().fold(0.0, |m: f64, v| m.max(v.abs())),
             rms_error_m: (self.sum_e2 / self.n_e.max(1) as f64).sqrt(),
+            latency: self.latency.summary(),
+            realtime: Vec::new(),
         }
     }
 }
@@ -160,7 +274,30 @@ impl std::fmt::Display for Summary {
             "    max |e|                {:.6e} m",
             self.max_abs_error_in_window_m
         )?;
-        write!(f, "  RMS error (whole run)    {:.6e} m", self.rms_error_m)
+        writeln!(f, "  RMS error (whole run)    {:.6e} m", self.rms_error_m)?;
+        let us = |p: &Percentiles| {
+            format!(
+                "p50 {:.1} us, p99 {:.1} us, max {:.1} us",
+                p.p50 as f64 / 1e3,
+                p.p99 as f64 / 1e3,
+                p.max as f64 / 1e3
+            )
+        };
+        writeln!(
+            f,
+            "  wake-up latency          {}",
+            us(&self.latency.wake_up_ns)
+        )?;
+        writeln!(
+            f,
+            "  compute time             {}",
+            us(&self.latency.compute_ns)
+        )?;
+        write!(
+            f,
+            "  sensor age at use        {}",
+            us(&self.latency.sensor_age_ns)
+        )
     }
 }
 

@@ -14,6 +14,8 @@ use std::time::Duration;
 
 use tribo_plugin_api::host::EstimateError;
 
+use crate::metrics::Live;
+
 /// One row of the daemon's trace.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TraceRecord {
@@ -158,6 +160,7 @@ pub struct Writer {
 pub fn start(
     path: Option<PathBuf>,
     weights_path: Option<PathBuf>,
+    live_stats: Option<(PathBuf, Arc<Live>)>,
     capacity: usize,
 ) -> std::io::Result<(Recorder, Writer)> {
     let mut out = match &path {
@@ -182,7 +185,14 @@ pub fn start(
         .name("tribod-writer".into())
         .spawn(move || -> std::io::Result<u64> {
             let mut written = 0u64;
+            let mut last_stats = std::time::Instant::now();
             loop {
+                if let Some((stats_path, live)) = &live_stats
+                    && last_stats.elapsed() >= Duration::from_secs(1)
+                {
+                    last_stats = std::time::Instant::now();
+                    write_atomically(stats_path, &live.to_json());
+                }
                 // Read `done` before draining so nothing pushed before it was set is missed.
                 let finishing = done_flag.load(Ordering::Acquire);
                 while let Ok(event) = event_rx.pop() {
@@ -212,6 +222,9 @@ pub fn start(
                     }
                 }
                 if finishing {
+                    if let Some((stats_path, live)) = &live_stats {
+                        write_atomically(stats_path, &live.to_json());
+                    }
                     if let Some(w) = &mut out {
                         w.flush()?;
                     }
@@ -234,6 +247,15 @@ pub fn start(
         },
         Writer { done, handle, path },
     ))
+}
+
+/// Replaces `path` by writing a sibling and renaming it, so a reader never sees half a
+/// file. A failure is logged, not fatal: the loop must not depend on the stats file.
+fn write_atomically(path: &std::path::Path, text: &str) {
+    let tmp = path.with_extension("tmp");
+    if let Err(e) = std::fs::write(&tmp, text).and_then(|()| std::fs::rename(&tmp, path)) {
+        tracing::warn!(path = %path.display(), "cannot write the stats file: {e}");
+    }
 }
 
 fn log_event(event: Event) {

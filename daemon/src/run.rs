@@ -5,18 +5,20 @@
 //! refused plugin or an unwritable trace leaves no iceoryx2 resources behind.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use tribo_plugin_api::TickInput;
 use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
-use tribo_protocol::clock::{now_ns, sleep_until_ns};
+use tribo_protocol::clock::{Pacer, now_ns};
 use tribo_protocol::ipc::{DaemonEndpoint, TransferError};
+use tribo_protocol::rt;
 use tribo_protocol::{ActuatorSample, OpenError, SensorSample, actuator_flags, sensor_flags};
 
-use crate::config::{DaemonConfig, LoopMode};
+use crate::config::{DaemonConfig, LoopMode, Wait};
 use crate::control::{Controller, TickOutcome};
-use crate::metrics::{Stats, Summary};
+use crate::metrics::{Live, Stats, Summary};
 use crate::recorder::{self, Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 
 /// Why the friction-model plugin could not be used.
@@ -61,6 +63,9 @@ pub enum DaemonError {
         /// The timeout, ms.
         timeout_ms: u64,
     },
+    /// A real-time setting was refused and `require_rt` is set.
+    #[error(transparent)]
+    NotGranted(rt::NotGranted),
     /// Lockstep: the plant went silent mid-run.
     #[error(
         "lockstep: no sensor sample for {timeout_ms} ms after sample {last_sequence}; the plant stopped"
@@ -79,6 +84,7 @@ impl DaemonError {
         match self {
             Self::Plugin(_) => 3,
             Self::Open(_) => 4,
+            Self::NotGranted(_) => 6,
             Self::Trace { .. }
             | Self::Transfer(_)
             | Self::NoPlant { .. }
@@ -166,7 +172,12 @@ impl Loop<'_> {
 
     /// One controlled tick on a valid sample; returns what was commanded.
     fn control(&mut self, sample: &SensorSample, period_s: f64) -> TickOutcome {
+        let started = now_ns();
         let outcome = self.controller.tick(sample, sample.plant_time_s, period_s);
+        self.stats
+            .latency
+            .compute
+            .record(now_ns().saturating_sub(started));
         if let Some(kind) = outcome.new_fault {
             self.recorder.event(Event::ModelFault {
                 tick: self.stats.ticks,
@@ -246,39 +257,65 @@ impl Loop<'_> {
         period
     }
 
-    fn lockstep(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
-        let mut last_seen = now_ns();
-        let mut started = false;
-        while !stop.load(Ordering::Relaxed) {
-            let Some(sample) = self.ep.receive()? else {
-                let (limit_ms, waited_ms) = if started {
-                    (
-                        self.cfg.sensor_timeout_ms,
-                        (now_ns() - last_seen) / 1_000_000,
-                    )
-                } else {
-                    (
-                        self.cfg.startup_timeout_ms,
-                        (now_ns() - last_seen) / 1_000_000,
-                    )
-                };
-                if waited_ms > limit_ms {
-                    return Err(match self.expected_sequence {
-                        Some(next) if started => DaemonError::PlantSilent {
-                            last_sequence: next.saturating_sub(1),
-                            timeout_ms: limit_ms,
-                        },
-                        _ => DaemonError::NoPlant {
-                            instance: self.cfg.instance.clone(),
-                            timeout_ms: limit_ms,
-                        },
-                    });
-                }
-                self.ep.wait(Duration::from_millis(10))?;
+    /// True when the configured duration has passed.
+    fn past_duration(&self, start_ns: u64, now: u64) -> bool {
+        self.cfg
+            .duration_s
+            .is_some_and(|d| now.saturating_sub(start_ns) as f64 * 1e-9 >= d)
+    }
+
+    /// The next sensor sample, busy-polling or blocking on the wake-up event; `None` when
+    /// `stop` was set or the duration passed.
+    fn next_sample(
+        &mut self,
+        stop: &AtomicBool,
+        start_ns: u64,
+        started: bool,
+    ) -> Result<Option<SensorSample>, DaemonError> {
+        let waiting_since = now_ns();
+        let mut spins = 0u32;
+        loop {
+            if let Some(sample) = self.ep.receive()? {
+                return Ok(Some(sample));
+            }
+            spins = spins.wrapping_add(1);
+            // Spinning checks the clock only now and then; blocking after every wait.
+            if self.cfg.wait == Wait::Spin && !spins.is_multiple_of(1024) {
+                std::hint::spin_loop();
                 continue;
+            }
+            let now = now_ns();
+            if stop.load(Ordering::Relaxed) || self.past_duration(start_ns, now) {
+                return Ok(None);
+            }
+            let limit_ms = if started {
+                self.cfg.sensor_timeout_ms
+            } else {
+                self.cfg.startup_timeout_ms
             };
+            if (now - waiting_since) / 1_000_000 > limit_ms {
+                return Err(match self.expected_sequence {
+                    Some(next) if started => DaemonError::PlantSilent {
+                        last_sequence: next.saturating_sub(1),
+                        timeout_ms: limit_ms,
+                    },
+                    _ => DaemonError::NoPlant {
+                        instance: self.cfg.instance.clone(),
+                        timeout_ms: limit_ms,
+                    },
+                });
+            }
+            if self.cfg.wait == Wait::Event {
+                self.ep.wait(Duration::from_millis(10))?;
+            }
+        }
+    }
+
+    fn lockstep(&mut self, stop: &AtomicBool, live: &Live) -> Result<(), DaemonError> {
+        let start = now_ns();
+        let mut started = false;
+        while let Some(sample) = self.next_sample(stop, start, started)? {
             started = true;
-            last_seen = now_ns();
             if sample.flags & sensor_flags::END_OF_RUN != 0 {
                 if self.cfg.exit_on_end_of_run {
                     tracing::info!(sequence = sample.sequence, "the plant finished its run");
@@ -289,6 +326,10 @@ impl Loop<'_> {
             self.note_sequence(&sample);
             let outcome = if sample.is_finite() {
                 let period = self.period_for(&sample);
+                self.stats
+                    .latency
+                    .sensor_age
+                    .record(now_ns().saturating_sub(sample.timestamp_ns));
                 self.control(&sample, period)
             } else {
                 self.stats.invalid_samples += 1;
@@ -298,31 +339,29 @@ impl Loop<'_> {
                 Self::zero_force(actuator_flags::SENSOR_STALE)
             };
             self.answer(&sample, &outcome)?;
-            self.ep.notify()?;
+            if self.cfg.wait == Wait::Event {
+                self.ep.notify()?;
+            }
+            live.publish(&self.stats, self.stats.ticks.is_multiple_of(1000));
         }
         Ok(())
     }
 
-    fn realtime(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
+    fn realtime(&mut self, stop: &AtomicBool, live: &Live) -> Result<(), DaemonError> {
         let period_ns = (1e9 / self.cfg.rate_hz).round() as u64;
         let start = now_ns();
-        let mut next = start;
-        let mut previous_release = start;
+        let mut pacer = Pacer::new(period_ns, self.cfg.overrun, start);
         let mut latest: Option<SensorSample> = None;
+        let mut fresh_sequence: Option<u64> = None;
         let mut stale = false;
         let mut last_invalid: Option<u64> = None;
         while !stop.load(Ordering::Relaxed) {
-            next += period_ns;
-            sleep_until_ns(next);
-            let now = now_ns();
-            if now > next + period_ns {
-                // Skip the ticks that can no longer be on time, and count them.
-                let missed = (now - next) / period_ns;
-                self.stats.deadline_misses += missed;
-                next += missed * period_ns;
+            let release = pacer.wait();
+            if self.past_duration(start, release.wake_ns) {
+                break;
             }
-            let period_s = (now - previous_release) as f64 * 1e-9;
-            previous_release = now;
+            self.stats.deadline_misses = pacer.missed;
+            let period_s = release.interval_ns.unwrap_or(period_ns) as f64 * 1e-9;
 
             if let Some(sample) = self.ep.receive_latest(&mut self.stats.skipped_samples)? {
                 if sample.flags & sensor_flags::END_OF_RUN != 0 && self.cfg.exit_on_end_of_run {
@@ -333,7 +372,7 @@ impl Loop<'_> {
                 latest = Some(sample);
             }
             let Some(sample) = latest else {
-                if now - start > self.cfg.startup_timeout_ms * 1_000_000 {
+                if release.wake_ns - start > self.cfg.startup_timeout_ms * 1_000_000 {
                     return Err(DaemonError::NoPlant {
                         instance: self.cfg.instance.clone(),
                         timeout_ms: self.cfg.startup_timeout_ms,
@@ -341,7 +380,17 @@ impl Loop<'_> {
                 }
                 continue;
             };
-            let fresh = now.saturating_sub(sample.timestamp_ns) <= self.cfg.max_sensor_age_ns;
+            // Every release from the first sample on is a tick and is measured.
+            self.stats.latency.wake_up.record(release.latency_ns);
+            if let Some(interval) = release.interval_ns {
+                self.stats
+                    .latency
+                    .period_error
+                    .record(interval.abs_diff(period_ns));
+            }
+            let now = now_ns();
+            let age = now.saturating_sub(sample.timestamp_ns);
+            let fresh = age <= self.cfg.max_sensor_age_ns;
             let valid = sample.is_finite();
             if !valid && last_invalid != Some(sample.sequence) {
                 last_invalid = Some(sample.sequence);
@@ -357,6 +406,7 @@ impl Loop<'_> {
                         tick: self.stats.ticks,
                     });
                 }
+                self.stats.latency.sensor_age.record(age);
                 self.control(&sample, period_s)
             } else {
                 // Log the transition into staleness, not every stale tick.
@@ -370,71 +420,147 @@ impl Loop<'_> {
                 Self::zero_force(actuator_flags::SENSOR_STALE)
             };
             self.answer(&sample, &outcome)?;
+            // Phase lock: move the releases so that each falls `offset` after the plant's
+            // sample time, correcting an eighth of the phase error per new sample.
+            if let Some(offset) = self.cfg.phase_lock_offset_ns
+                && fresh
+                && fresh_sequence != Some(sample.sequence)
+            {
+                fresh_sequence = Some(sample.sequence);
+                let target = sample.timestamp_ns as i64 + offset;
+                let p = period_ns as i64;
+                let error = (release.scheduled_ns as i64 - target).rem_euclid(p);
+                let error = if error > p / 2 { error - p } else { error };
+                pacer.shift(-error / 8);
+            }
+            live.publish(&self.stats, self.stats.ticks.is_multiple_of(1000));
         }
         Ok(())
     }
 }
 
-/// Runs the daemon until the plant ends its run (when so configured), `stop` is set, or an
-/// error occurs. Prints nothing; returns the summary.
+/// The timer baseline: the realtime loop's pacing with no IPC and no model.
+fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live: &Live) {
+    let period_ns = (1e9 / cfg.rate_hz).round() as u64;
+    let start = now_ns();
+    let mut pacer = Pacer::new(period_ns, cfg.overrun, start);
+    while !stop.load(Ordering::Relaxed) {
+        let release = pacer.wait();
+        if cfg
+            .duration_s
+            .is_some_and(|d| (release.wake_ns - start) as f64 * 1e-9 >= d)
+        {
+            break;
+        }
+        stats.ticks += 1;
+        stats.deadline_misses = pacer.missed;
+        stats.latency.wake_up.record(release.latency_ns);
+        if let Some(interval) = release.interval_ns {
+            stats
+                .latency
+                .period_error
+                .record(interval.abs_diff(period_ns));
+        }
+        live.publish(stats, stats.ticks.is_multiple_of(1000));
+    }
+}
+
+/// Runs the daemon until the plant ends its run (when so configured), the duration passes,
+/// `stop` is set, or an error occurs. Prints nothing; returns the summary.
 pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError> {
     let model = load_model(cfg)?;
     let trace_err = |source| DaemonError::Trace {
         path: cfg.trace_path.clone().unwrap_or_default(),
         source,
     };
+    let live = Arc::new(Live::default());
     let (recorder, writer) = recorder::start(
         cfg.trace_path.clone(),
         cfg.weights_path.clone(),
+        cfg.stats_path.clone().map(|p| (p, Arc::clone(&live))),
         cfg.trace_queue_rows,
     )
     .map_err(trace_err)?;
-    let ep = match DaemonEndpoint::open_daemon(&cfg.instance) {
-        Ok(ep) => ep,
-        Err(e) => {
-            let _ = writer.finish();
-            return Err(e.into());
-        }
-    };
-    tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, rate_hz = cfg.rate_hz, "control loop starting");
     let window_ticks = (cfg.summary_window_s * cfg.rate_hz).round() as usize;
-    let mut state = Loop {
-        cfg,
-        ep,
-        controller: Controller::new(cfg.control, model, 1),
-        recorder,
-        stats: Stats::new(window_ticks),
-        actuator_sequence: 0,
-        expected_sequence: None,
-        previous_plant_time: None,
-        weights: WeightsRecord {
-            time_s: 0.0,
-            len: 0,
-            values: [0.0; MAX_WEIGHTS],
-        },
-    };
-    let result = match cfg.mode {
-        LoopMode::Lockstep => state.lockstep(stop),
-        LoopMode::Realtime => state.realtime(stop),
-    };
-    let model_fault = state.controller.model_fault().map(|kind| {
-        let detail = state
-            .controller
-            .model()
-            .map(Instance::last_error)
-            .unwrap_or_default();
-        if detail.is_empty() {
-            kind.to_string()
-        } else {
-            format!("{kind}: {detail}")
+    let mut stats = Stats::new(window_ticks);
+
+    let ep = if cfg.mode == LoopMode::Timer {
+        None
+    } else {
+        match DaemonEndpoint::open_daemon(&cfg.instance) {
+            Ok(ep) => Some(ep),
+            Err(e) => {
+                let _ = writer.finish();
+                return Err(e.into());
+            }
         }
-    });
-    let summary = state.stats.summary(
-        cfg.summary_window_s,
-        state.recorder.dropped_rows,
-        model_fault,
-    );
-    drop(state);
+    };
+    // Real-time settings last, on the loop thread itself: the writer thread keeps the
+    // default policy.
+    let (_rt_guard, granted) = match rt::apply(&cfg.realtime) {
+        Ok(applied) => applied,
+        Err(e) => {
+            drop(ep);
+            let _ = writer.finish();
+            return Err(DaemonError::NotGranted(e));
+        }
+    };
+    for g in &granted {
+        match &g.refused {
+            None => {
+                tracing::info!(setting = g.setting, requested = %g.requested, "real-time setting granted")
+            }
+            Some(why) => {
+                tracing::warn!(setting = g.setting, requested = %g.requested, "real-time setting NOT granted: {why}")
+            }
+        }
+    }
+    tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, rate_hz = cfg.rate_hz, "control loop starting");
+
+    let (result, model_fault, dropped) = match ep {
+        None => {
+            timer_baseline(cfg, &mut stats, stop, &live);
+            (Ok(()), None, 0)
+        }
+        Some(ep) => {
+            let mut state = Loop {
+                cfg,
+                ep,
+                controller: Controller::new(cfg.control, model, 1),
+                recorder,
+                stats,
+                actuator_sequence: 0,
+                expected_sequence: None,
+                previous_plant_time: None,
+                weights: WeightsRecord {
+                    time_s: 0.0,
+                    len: 0,
+                    values: [0.0; MAX_WEIGHTS],
+                },
+            };
+            let result = match cfg.mode {
+                LoopMode::Lockstep => state.lockstep(stop, &live),
+                LoopMode::Realtime | LoopMode::Timer => state.realtime(stop, &live),
+            };
+            let model_fault = state.controller.model_fault().map(|kind| {
+                let detail = state
+                    .controller
+                    .model()
+                    .map(Instance::last_error)
+                    .unwrap_or_default();
+                if detail.is_empty() {
+                    kind.to_string()
+                } else {
+                    format!("{kind}: {detail}")
+                }
+            });
+            stats = state.stats;
+            (result, model_fault, state.recorder.dropped_rows)
+        }
+    };
+    let mut summary = stats.summary(cfg.summary_window_s, dropped, model_fault);
+    summary.realtime = granted;
+    live.publish(&stats, true);
     let written = writer.finish().map_err(trace_err);
     result?;
     written?;

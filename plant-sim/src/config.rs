@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
+use tribo_protocol::clock::Overrun;
 use tribo_protocol::config::{ConfigError, Validator, parse_file, parse_str};
 
 use crate::dynamics::{Plant, PlantParams};
@@ -22,6 +23,16 @@ pub enum Mode {
     Realtime,
 }
 
+/// How lockstep waits for the daemon's answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Wait {
+    /// Block on the daemon's wake-up event.
+    Event,
+    /// Busy-poll (use the same on both sides).
+    Spin,
+}
+
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct Raw {
@@ -32,6 +43,7 @@ struct Raw {
     belt: RawBelt,
     sensor: RawSensor,
     trace: RawTrace,
+    realtime: tribo_protocol::rt::RawRealtime,
 }
 
 #[derive(Debug, Deserialize)]
@@ -56,6 +68,8 @@ struct RawRun {
     startup_timeout_ms: u64,
     answer_timeout_ms: u64,
     stale_after_periods: u64,
+    wait: Wait,
+    overrun: Overrun,
 }
 impl Default for RawRun {
     fn default() -> Self {
@@ -66,6 +80,8 @@ impl Default for RawRun {
             startup_timeout_ms: 10_000,
             answer_timeout_ms: 5_000,
             stale_after_periods: 3,
+            wait: Wait::Event,
+            overrun: Overrun::Skip,
         }
     }
 }
@@ -198,6 +214,12 @@ pub struct PlantConfig {
     pub answer_timeout_ms: u64,
     /// Realtime: periods without a fresh actuator sample before zero force is applied.
     pub stale_after_periods: u64,
+    /// Lockstep wait strategy.
+    pub wait: Wait,
+    /// Realtime overrun policy.
+    pub overrun: Overrun,
+    /// Real-time settings of the loop thread.
+    pub realtime: tribo_protocol::rt::Request,
     /// Mechanics.
     pub plant: PlantParams,
     /// Initial position, m.
@@ -326,6 +348,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
         force_noise_n: v.non_negative("sensor.force_noise_n", s.force_noise_n),
         seed: s.seed,
     };
+    let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
     let period_s = 1.0 / rate;
     let steps = (duration * rate).round().max(0.0) as u64;
     v.finish(PlantConfig {
@@ -336,6 +359,9 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
         startup_timeout_ms: raw.run.startup_timeout_ms,
         answer_timeout_ms: raw.run.answer_timeout_ms,
         stale_after_periods: raw.run.stale_after_periods,
+        wait: raw.run.wait,
+        overrun: raw.run.overrun,
+        realtime,
         plant,
         initial_position_m: p.initial_position_m,
         initial_velocity_m_per_s: p.initial_velocity_m_per_s,

@@ -16,7 +16,7 @@ use tribo_plant::run::{RunError, run};
 ///
 /// Exit codes: 0 run finished (or stopped by SIGINT/SIGTERM), 2 bad arguments or config,
 /// 3 shared-memory services could not be opened, 4 the run failed (no daemon, timeout,
-/// trace not writable).
+/// trace not writable), 6 a real-time setting was not granted and `require_rt = true`.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -28,9 +28,16 @@ struct Args {
     /// Override `[trace] path`: write the ground-truth trace (CSV) here.
     #[arg(long)]
     trace: Option<PathBuf>,
+    /// Write the run's summary (counts, round-trip and wake-up latency) as JSON here.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
     /// Validate the config and exit.
     #[arg(long)]
     check: bool,
+    /// Report what matters for latency on this host and whether the config's real-time
+    /// requests can be granted, then exit.
+    #[arg(long)]
+    doctor: bool,
 }
 
 fn main() -> ExitCode {
@@ -58,6 +65,10 @@ fn main() -> ExitCode {
     if let Some(trace) = args.trace {
         cfg.trace_path = Some(trace);
     }
+    if args.doctor {
+        println!("{}", tribo_protocol::rt::HostFacts::gather(&cfg.realtime));
+        return ExitCode::SUCCESS;
+    }
     if args.check {
         println!("{}: ok", args.config.display());
         return ExitCode::SUCCESS;
@@ -82,12 +93,31 @@ fn main() -> ExitCode {
                 s.discarded_commands,
                 s.overruns
             );
+            if s.round_trip_ns.count > 0 {
+                println!(
+                    "tribo-plant: round trip p50 {:.1} us, p99 {:.1} us, max {:.1} us",
+                    s.round_trip_ns.p50 as f64 / 1e3,
+                    s.round_trip_ns.p99 as f64 / 1e3,
+                    s.round_trip_ns.max as f64 / 1e3
+                );
+            }
+            if let Some(path) = &args.summary_json {
+                let json = serde_json::to_string_pretty(&s).expect("a summary serialises");
+                if let Err(e) = std::fs::write(path, json) {
+                    eprintln!(
+                        "tribo-plant: cannot write the summary {}: {e}",
+                        path.display()
+                    );
+                    return ExitCode::from(4);
+                }
+            }
             ExitCode::SUCCESS
         }
         Err(e) => {
             eprintln!("tribo-plant: {e}");
             ExitCode::from(match e {
                 RunError::Open(_) => 3,
+                RunError::NotGranted(_) => 6,
                 _ => 4,
             })
         }

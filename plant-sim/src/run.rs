@@ -6,15 +6,16 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use tribo_protocol::clock::{now_ns, sleep_until_ns};
+use tribo_protocol::clock::{Pacer, now_ns};
 use tribo_protocol::ipc::{PlantEndpoint, TransferError};
+use tribo_protocol::stats::{Latency, Percentiles};
 use tribo_protocol::{OpenError, SensorSample, sensor_flags};
 
-use crate::config::{Mode, PlantConfig};
+use crate::config::{Mode, PlantConfig, Wait};
 use crate::sim::{Simulation, TraceRow};
 
 /// What a run did.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct RunSummary {
     /// Periods simulated.
     pub periods: u64,
@@ -24,10 +25,26 @@ pub struct RunSummary {
     pub invalid_commands: u64,
     /// Actuator samples that answered an older sensor sample or were overtaken.
     pub discarded_commands: u64,
-    /// Realtime periods that started more than one period late.
+    /// Realtime releases missed under the overrun policy.
     pub overruns: u64,
     /// True when a signal ended the run early.
     pub interrupted: bool,
+    /// Sensor timestamp to the arrival (lockstep) or the read (realtime) of the actuator
+    /// sample that answers it, ns.
+    pub round_trip_ns: Percentiles,
+    /// Realtime: wake-up latency of the plant's own loop, ns.
+    pub wake_up_ns: Percentiles,
+    /// Every recorded round trip (value ns, count).
+    pub round_trip_recorded: Vec<(u64, u64)>,
+    /// Real-time settings and whether each was granted.
+    pub realtime: Vec<tribo_protocol::rt::Granted>,
+}
+
+/// Histograms kept while running.
+#[derive(Default)]
+struct Histograms {
+    round_trip: Latency,
+    wake_up: Latency,
 }
 
 /// Why a run failed.
@@ -57,6 +74,9 @@ pub enum RunError {
         /// The timeout, ms.
         timeout_ms: u64,
     },
+    /// A real-time setting was refused and `require_rt` is set.
+    #[error(transparent)]
+    NotGranted(#[from] tribo_protocol::rt::NotGranted),
     /// The trace file could not be written.
     #[error("cannot write the trace {path}: {source}")]
     Trace {
@@ -148,14 +168,46 @@ pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError>
     let ep = PlantEndpoint::open_plant(&cfg.instance)?;
     let mut sim = cfg.simulation();
     let mut summary = RunSummary::default();
+    let (_rt_guard, granted) = tribo_protocol::rt::apply(&cfg.realtime)?;
+    for g in &granted {
+        match &g.refused {
+            None => {
+                tracing::info!(setting = g.setting, requested = %g.requested, "real-time setting granted")
+            }
+            Some(why) => {
+                tracing::warn!(setting = g.setting, requested = %g.requested, "real-time setting NOT granted: {why}")
+            }
+        }
+    }
+    summary.realtime = granted;
     if !wait_for_daemon(&ep, cfg, stop)? {
         summary.interrupted = true;
         return Ok(summary);
     }
+    let mut hist = Histograms::default();
     match cfg.mode {
-        Mode::Lockstep => lockstep(cfg, &ep, &mut sim, &mut trace, &mut summary, stop)?,
-        Mode::Realtime => realtime(cfg, &ep, &mut sim, &mut trace, &mut summary, stop)?,
+        Mode::Lockstep => lockstep(
+            cfg,
+            &ep,
+            &mut sim,
+            &mut trace,
+            &mut summary,
+            &mut hist,
+            stop,
+        )?,
+        Mode::Realtime => realtime(
+            cfg,
+            &ep,
+            &mut sim,
+            &mut trace,
+            &mut summary,
+            &mut hist,
+            stop,
+        )?,
     }
+    summary.round_trip_ns = hist.round_trip.percentiles();
+    summary.round_trip_recorded = hist.round_trip.recorded();
+    summary.wake_up_ns = hist.wake_up.percentiles();
     end_of_run(&ep, &mut sim)?;
     trace.finish()?;
     Ok(summary)
@@ -167,18 +219,30 @@ fn lockstep(
     sim: &mut Simulation,
     trace: &mut Trace,
     summary: &mut RunSummary,
+    hist: &mut Histograms,
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
+    let spin = cfg.wait == Wait::Spin;
     for n in 0..cfg.steps {
         ep.send(sim.measure(now_ns()))?;
-        ep.notify()?;
+        if !spin {
+            ep.notify()?;
+        }
         let deadline = now_ns() + cfg.answer_timeout_ms * 1_000_000;
+        let mut spins = 0u32;
         let answer = 'wait: loop {
             while let Some(a) = ep.receive()? {
                 if a.sensor_sequence == n {
+                    hist.round_trip
+                        .record(now_ns().saturating_sub(a.sensor_timestamp_ns));
                     break 'wait a;
                 }
                 summary.discarded_commands += 1;
+            }
+            spins = spins.wrapping_add(1);
+            if spin && !spins.is_multiple_of(1024) {
+                std::hint::spin_loop();
+                continue;
             }
             if stop.load(Ordering::Relaxed) {
                 summary.interrupted = true;
@@ -191,7 +255,9 @@ fn lockstep(
                 });
             }
             // Short slices: a lost wake-up costs at most this much, and stop is seen.
-            ep.wait(Duration::from_millis(10))?;
+            if !spin {
+                ep.wait(Duration::from_millis(10))?;
+            }
         };
         let force = if answer.force_n.is_finite() {
             answer.force_n
@@ -211,6 +277,7 @@ fn realtime(
     sim: &mut Simulation,
     trace: &mut Trace,
     summary: &mut RunSummary,
+    hist: &mut Histograms,
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
     let period_ns = (cfg.period_s * 1e9).round() as u64;
@@ -222,20 +289,24 @@ fn realtime(
         ep.send(sample)
     };
     publish(sim, true)?;
-    let mut next = now_ns();
+    let mut pacer = Pacer::new(period_ns, cfg.overrun, now_ns());
     let mut held_force = 0.0;
     let mut last_fresh: Option<u64> = None;
+    let mut last_answered: Option<u64> = None;
     for n in 0..cfg.steps {
         if stop.load(Ordering::Relaxed) {
             summary.interrupted = true;
             return Ok(());
         }
-        next += period_ns;
-        sleep_until_ns(next);
-        if now_ns() > next + period_ns {
-            summary.overruns += 1;
-        }
+        let release = pacer.wait();
+        summary.overruns = pacer.missed;
+        hist.wake_up.record(release.latency_ns);
         if let Some(a) = ep.receive_latest(&mut summary.discarded_commands)? {
+            if last_answered != Some(a.sensor_sequence) {
+                last_answered = Some(a.sensor_sequence);
+                hist.round_trip
+                    .record(release.wake_ns.saturating_sub(a.sensor_timestamp_ns));
+            }
             if a.force_n.is_finite() {
                 held_force = a.force_n;
                 last_fresh = Some(n);

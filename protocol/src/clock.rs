@@ -40,9 +40,117 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// What to do with ticks whose release time has passed before the previous tick finished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Overrun {
+    /// Run the late tick, drop the releases that have passed meanwhile and count each
+    /// dropped release as a miss: ticks run + misses = releases elapsed.
+    Skip,
+    /// Run every release, late if need be; count each tick released after the next
+    /// release time as a miss.
+    Late,
+}
+
+/// One release of a periodic loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Release {
+    /// When the tick was due, ns.
+    pub scheduled_ns: u64,
+    /// When the thread actually woke, ns.
+    pub wake_ns: u64,
+    /// `wake - scheduled`, ns.
+    pub latency_ns: u64,
+    /// Time since the previous wake-up, ns (None on the first release).
+    pub interval_ns: Option<u64>,
+    /// Misses this release accounts for (see [`Overrun`]).
+    pub missed: u64,
+}
+
+/// An absolute-deadline periodic release on `CLOCK_MONOTONIC`, with an explicit overrun
+/// policy. No allocation, one `clock_nanosleep` and one `clock_gettime` per release.
+#[derive(Debug, Clone)]
+pub struct Pacer {
+    period_ns: u64,
+    next_ns: u64,
+    policy: Overrun,
+    previous_wake: Option<u64>,
+    /// Misses so far.
+    pub missed: u64,
+}
+
+impl Pacer {
+    /// A pacer whose first release is one period after `start_ns`.
+    pub fn new(period_ns: u64, policy: Overrun, start_ns: u64) -> Self {
+        Self {
+            period_ns,
+            next_ns: start_ns + period_ns,
+            policy,
+            previous_wake: None,
+            missed: 0,
+        }
+    }
+
+    /// The period, ns.
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Sleeps until the next release and returns it.
+    pub fn wait(&mut self) -> Release {
+        let scheduled = self.next_ns;
+        sleep_until_ns(scheduled);
+        let wake = now_ns();
+        let mut missed = 0;
+        if wake >= scheduled + self.period_ns {
+            match self.policy {
+                Overrun::Skip => {
+                    missed = (wake - scheduled) / self.period_ns;
+                    self.next_ns += missed * self.period_ns;
+                }
+                Overrun::Late => missed = 1,
+            }
+        }
+        self.next_ns += self.period_ns;
+        self.missed += missed;
+        let interval = self.previous_wake.map(|p| wake - p);
+        self.previous_wake = Some(wake);
+        Release {
+            scheduled_ns: scheduled,
+            wake_ns: wake,
+            latency_ns: wake.saturating_sub(scheduled),
+            interval_ns: interval,
+            missed,
+        }
+    }
+
+    /// Moves every later release by `delta_ns` (phase locking).
+    pub fn shift(&mut self, delta_ns: i64) {
+        self.next_ns = self.next_ns.saturating_add_signed(delta_ns);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn skip_accounts_for_every_elapsed_release() {
+        let period = 1_000_000;
+        let start = now_ns();
+        let mut pacer = Pacer::new(period, Overrun::Skip, start);
+        let mut ticks = 0;
+        for i in 0..20 {
+            pacer.wait();
+            ticks += 1;
+            if i % 5 == 0 {
+                std::thread::sleep(std::time::Duration::from_micros(3_500));
+            }
+        }
+        let elapsed = (pacer.next_ns - start) / period - 1;
+        assert_eq!(ticks + pacer.missed, elapsed);
+        assert!(pacer.missed >= 8, "{} misses", pacer.missed);
+    }
 
     #[test]
     fn monotonic_and_sleep_reaches_deadline() {

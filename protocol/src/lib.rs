@@ -20,6 +20,8 @@
 pub mod clock;
 pub mod config;
 pub mod ipc;
+pub mod rt;
+pub mod stats;
 
 use iceoryx2::prelude::*;
 

@@ -1,0 +1,83 @@
+//! `tribo-measure`: the latency and jitter measurement run. See `docs/performance.md`.
+
+#![forbid(unsafe_code)]
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use tribod::measure::{Options, measure};
+
+/// Measures the control loop's wake-up latency, compute time and round trip: the timer
+/// baseline, the IPC loop, the full loop with Stribeck and with neuro-fuzzy, and cyclictest
+/// when installed; writes DIR/report.json, DIR/histogram.txt and a plot.
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Args {
+    /// Loop rate, Hz.
+    #[arg(long, default_value_t = 1000.0)]
+    rate: f64,
+    /// Length of each run, s.
+    #[arg(long, default_value_t = 10.0)]
+    duration: f64,
+    /// Output folder.
+    #[arg(long, default_value = "out/measure")]
+    out: PathBuf,
+    /// Do not ask for SCHED_FIFO, pinning, locked memory, timer slack or cpu_dma_latency.
+    #[arg(long)]
+    no_rt: bool,
+    /// SCHED_FIFO priority of the daemon (the plant gets one less).
+    #[arg(long, default_value_t = 80)]
+    priority: i32,
+    /// CPU of the daemon's loop (and of cyclictest).
+    #[arg(long)]
+    daemon_cpu: Option<usize>,
+    /// CPU of the plant's loop.
+    #[arg(long)]
+    plant_cpu: Option<usize>,
+    /// Skip cyclictest even when it is installed.
+    #[arg(long)]
+    no_cyclictest: bool,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let valid =
+        (1.0..=100_000.0).contains(&args.rate) && args.duration > 0.0 && args.duration.is_finite();
+    if !valid {
+        eprintln!("tribo-measure: --rate must be in [1, 100000] Hz and --duration > 0 s");
+        return ExitCode::from(2);
+    }
+    let bin_dir = match std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(PathBuf::from))
+    {
+        Some(d) => d,
+        None => {
+            eprintln!("tribo-measure: cannot find the directory of this binary");
+            return ExitCode::from(2);
+        }
+    };
+    let options = Options {
+        rate_hz: args.rate,
+        duration_s: args.duration,
+        out: args.out.clone(),
+        bin_dir,
+        realtime: !args.no_rt,
+        priority: args.priority,
+        daemon_cpu: args.daemon_cpu,
+        plant_cpu: args.plant_cpu,
+        cyclictest: !args.no_cyclictest,
+    };
+    match measure(&options, |step| eprintln!("{step}")) {
+        Ok(report) => {
+            println!("{report}");
+            println!("report: {}", args.out.join("report.json").display());
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("tribo-measure: {e:#}");
+            ExitCode::from(5)
+        }
+    }
+}

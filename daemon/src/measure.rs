@@ -1,0 +1,588 @@
+//! The measurement run behind `tribo-measure`: how late is the control loop, and whose
+//! fault is it, the OS, the IPC, or the model?
+//!
+//! One after the other, on the same machine and with the same real-time settings:
+//! 1. **timer**: `tribod` in `mode = "timer"`: the absolute-deadline loop alone;
+//! 2. **ipc**: `tribo-plant` and `tribod` in realtime mode, PD only;
+//! 3. **full-stribeck** and **full-neuro-fuzzy**: the same with a friction model;
+//! 4. **cyclictest** with matching interval, priority and affinity, when it is installed.
+//!
+//! Writes `report.json` (percentiles, counts, host facts, the exact configs), a
+//! cyclictest-style `histogram.txt`, and `latency.png` (or `latency.svg` when no font is
+//! found), and returns a one-screen summary.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tribo_protocol::rt::{HostFacts, Policy, Request};
+use tribo_protocol::stats::Percentiles;
+
+/// What to measure and how.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Length of each run, s.
+    pub duration_s: f64,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Where `tribod`, `tribo-plant` and the plugins are.
+    pub bin_dir: PathBuf,
+    /// Ask for SCHED_FIFO, pinning, locked memory, timer slack and cpu_dma_latency.
+    pub realtime: bool,
+    /// FIFO priority of the daemon (the plant gets one less).
+    pub priority: i32,
+    /// CPU of the daemon's loop.
+    pub daemon_cpu: Option<usize>,
+    /// CPU of the plant's loop.
+    pub plant_cpu: Option<usize>,
+    /// Run cyclictest too when it is installed.
+    pub cyclictest: bool,
+}
+
+/// One run's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct Run {
+    /// Run name.
+    pub name: String,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Releases the run's duration holds.
+    pub expected_ticks: u64,
+    /// Deadline misses.
+    pub deadline_misses: u64,
+    /// Wake-up latency, ns.
+    pub wake_up_ns: Percentiles,
+    /// Period error, ns.
+    pub period_error_ns: Percentiles,
+    /// Control compute time, ns.
+    pub compute_ns: Percentiles,
+    /// Sensor age at use, ns.
+    pub sensor_age_ns: Percentiles,
+    /// Round trip seen by the plant, ns (IPC runs).
+    pub round_trip_ns: Option<Percentiles>,
+    /// Wake-up latency histogram: (value ns, count).
+    pub wake_up_recorded: Vec<(u64, u64)>,
+    /// The daemon's config as run.
+    pub daemon_config: String,
+    /// The plant's config as run (IPC runs).
+    pub plant_config: Option<String>,
+    /// The daemon's real-time settings and whether each was granted.
+    pub realtime_granted: serde_json::Value,
+}
+
+/// The whole measurement.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// Host facts (the preflight).
+    pub host: HostFacts,
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Length of each run, s.
+    pub duration_s: f64,
+    /// The runs in order.
+    pub runs: Vec<Run>,
+    /// Full loop (Stribeck) wake-up p99 over the timer baseline's.
+    pub full_over_timer_p99: Option<f64>,
+    /// Timer baseline wake-up p99 over cyclictest's.
+    pub timer_over_cyclictest_p99: Option<f64>,
+    /// The plot file, if one was written.
+    pub plot: Option<String>,
+}
+
+fn realtime_toml(opts: &Options, priority: i32, cpu: Option<usize>) -> String {
+    if !opts.realtime {
+        return String::new();
+    }
+    let mut s = format!(
+        "[realtime]\npolicy = \"fifo\"\npriority = {priority}\nlock_memory = true\ntimer_slack_ns = 1\ncpu_dma_latency_us = 0\n"
+    );
+    if let Some(cpu) = cpu {
+        let _ = writeln!(s, "cpu = {cpu}");
+    }
+    s
+}
+
+fn run_process(cmd: &mut Command, what: &str, watchdog: Duration) -> anyhow::Result<()> {
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .spawn()
+        .map_err(|e| anyhow::anyhow!("cannot start {what}: {e}"))?;
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait()? {
+            anyhow::ensure!(status.success(), "{what} failed: {status}");
+            return Ok(());
+        }
+        if start.elapsed() > watchdog {
+            let _ = child.kill();
+            let _ = child.wait();
+            anyhow::bail!("{what} did not finish within {watchdog:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn log(dir: &Path, name: &str) -> anyhow::Result<Stdio> {
+    Ok(std::fs::File::create(dir.join(name))?.into())
+}
+
+fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Run> {
+    let dir = opts.out.join(name);
+    std::fs::create_dir_all(&dir)?;
+    let instance = format!("measure-{}-{name}", std::process::id());
+    let mode = if model.is_none() && name == "timer" {
+        "timer"
+    } else {
+        "realtime"
+    };
+    let period_ms = 1e3 / opts.rate_hz;
+    let mut daemon_cfg = format!(
+        "[ipc]\ninstance = \"{instance}\"\n[loop]\nmode = \"{mode}\"\nrate_hz = {:?}\nduration_s = {:?}\nmax_sensor_age_ms = {:?}\nexit_on_end_of_run = false\n[summary]\njson_path = \"summary.json\"\n{}",
+        opts.rate_hz,
+        opts.duration_s,
+        (3.0 * period_ms).max(0.2),
+        realtime_toml(opts, opts.priority, opts.daemon_cpu)
+    );
+    if let Some(model) = model {
+        let _ = write!(
+            daemon_cfg,
+            "[friction_model]\nplugin = {:?}\n",
+            opts.bin_dir.join(model).display().to_string()
+        );
+    }
+    std::fs::write(dir.join("daemon.toml"), &daemon_cfg)?;
+    let mut plant_cfg = None;
+    let mut plant = None;
+    if mode == "realtime" {
+        let cfg = format!(
+            "[ipc]\ninstance = \"{instance}\"\n[run]\nmode = \"realtime\"\nrate_hz = {:?}\nduration_s = {:?}\n{}",
+            opts.rate_hz,
+            opts.duration_s + 1.0,
+            realtime_toml(opts, opts.priority - 1, opts.plant_cpu)
+        );
+        std::fs::write(dir.join("plant.toml"), &cfg)?;
+        plant = Some(
+            Command::new(opts.bin_dir.join("tribo-plant"))
+                .arg("plant.toml")
+                .args(["--summary-json", "plant-summary.json"])
+                .current_dir(&dir)
+                .stdout(log(&dir, "plant.log")?)
+                .stderr(log(&dir, "plant.stderr")?)
+                .spawn()?,
+        );
+        plant_cfg = Some(cfg);
+    }
+    let watchdog = Duration::from_secs_f64(opts.duration_s + 60.0);
+    let daemon = run_process(
+        Command::new(opts.bin_dir.join("tribod"))
+            .arg("daemon.toml")
+            .current_dir(&dir)
+            .stdout(log(&dir, "daemon.log")?)
+            .stderr(log(&dir, "daemon.stderr")?),
+        "tribod",
+        watchdog,
+    );
+    if let Some(mut plant) = plant {
+        let start = Instant::now();
+        while plant.try_wait()?.is_none() {
+            if start.elapsed() > watchdog {
+                let _ = plant.kill();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    daemon.map_err(|e| anyhow::anyhow!("{e} (logs in {})", dir.display()))?;
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json"))?)?;
+    let pct = |v: &serde_json::Value| {
+        serde_json::from_value::<Percentiles>(v.clone()).unwrap_or_default()
+    };
+    let latency = &summary["latency"];
+    let round_trip = if mode == "realtime" {
+        std::fs::read_to_string(dir.join("plant-summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .map(|p| pct(&p["round_trip_ns"]))
+    } else {
+        None
+    };
+    Ok(Run {
+        name: name.to_owned(),
+        ticks: summary["ticks"].as_u64().unwrap_or(0),
+        expected_ticks: (opts.duration_s * opts.rate_hz).round() as u64,
+        deadline_misses: summary["deadline_misses"].as_u64().unwrap_or(0),
+        wake_up_ns: pct(&latency["wake_up_ns"]),
+        period_error_ns: pct(&latency["period_error_ns"]),
+        compute_ns: pct(&latency["compute_ns"]),
+        sensor_age_ns: pct(&latency["sensor_age_ns"]),
+        round_trip_ns: round_trip,
+        wake_up_recorded: serde_json::from_value(latency["wake_up_recorded"].clone())
+            .unwrap_or_default(),
+        daemon_config: daemon_cfg,
+        plant_config: plant_cfg,
+        realtime_granted: summary["realtime"].clone(),
+    })
+}
+
+/// Percentiles from a histogram of (value ns, count) pairs.
+fn percentiles_of(hist: &[(u64, u64)]) -> Percentiles {
+    let count: u64 = hist.iter().map(|h| h.1).sum();
+    if count == 0 {
+        return Percentiles::default();
+    }
+    let at = |q: f64| {
+        let target = (q * count as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for &(v, c) in hist {
+            seen += c;
+            if seen >= target {
+                return v;
+            }
+        }
+        hist.last().map(|h| h.0).unwrap_or(0)
+    };
+    Percentiles {
+        count,
+        min: hist.iter().find(|h| h.1 > 0).map(|h| h.0).unwrap_or(0),
+        mean: hist.iter().map(|&(v, c)| v as f64 * c as f64).sum::<f64>() / count as f64,
+        p50: at(0.5),
+        p90: at(0.9),
+        p99: at(0.99),
+        p99_9: at(0.999),
+        p99_99: at(0.9999),
+        max: hist
+            .iter()
+            .rev()
+            .find(|h| h.1 > 0)
+            .map(|h| h.0)
+            .unwrap_or(0),
+    }
+}
+
+fn cyclictest(opts: &Options) -> Option<Run> {
+    let interval_us = (1e6 / opts.rate_hz).round() as u64;
+    let loops = (opts.duration_s * opts.rate_hz).round() as u64;
+    let mut cmd = Command::new("cyclictest");
+    cmd.args(["-m", "-q", "-t", "1", "-h", "5000"])
+        .args(["-p", &opts.priority.to_string()])
+        .args(["-i", &interval_us.to_string()])
+        .args(["-l", &loops.to_string()]);
+    if let Some(cpu) = opts.daemon_cpu {
+        cmd.args(["-a", &cpu.to_string()]);
+    }
+    let output = cmd.output().ok()?;
+    if !output.status.success() {
+        return None;
+    }
+    let text = String::from_utf8_lossy(&output.stdout);
+    // Histogram lines are "<us> <count>"; the overflow count comes in "# Histogram Overflows".
+    let hist: Vec<(u64, u64)> = text
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| {
+            let mut it = l.split_whitespace();
+            Some((
+                it.next()?.parse::<u64>().ok()? * 1000,
+                it.next()?.parse::<u64>().ok()?,
+            ))
+        })
+        .filter(|h| h.1 > 0)
+        .collect();
+    let p = percentiles_of(&hist);
+    Some(Run {
+        name: "cyclictest".into(),
+        ticks: p.count,
+        expected_ticks: loops,
+        deadline_misses: 0,
+        wake_up_ns: p,
+        period_error_ns: Percentiles::default(),
+        compute_ns: Percentiles::default(),
+        sensor_age_ns: Percentiles::default(),
+        round_trip_ns: None,
+        wake_up_recorded: hist,
+        daemon_config: format!("{cmd:?}"),
+        plant_config: None,
+        realtime_granted: serde_json::Value::Null,
+    })
+}
+
+/// A cyclictest-style histogram: one row per microsecond, one column per run.
+fn text_histogram(runs: &[Run]) -> String {
+    let mut rows = std::collections::BTreeMap::<u64, Vec<u64>>::new();
+    for (i, run) in runs.iter().enumerate() {
+        for &(ns, count) in &run.wake_up_recorded {
+            rows.entry(ns / 1000).or_insert_with(|| vec![0; runs.len()])[i] += count;
+        }
+    }
+    let mut s = String::from("# Histogram of wake-up latency, 1 us buckets\n# us");
+    for run in runs {
+        let _ = write!(s, " {:>16}", run.name);
+    }
+    s.push('\n');
+    for (us, counts) in &rows {
+        let _ = write!(s, "{us:06}");
+        for c in counts {
+            let _ = write!(s, " {c:>16}");
+        }
+        s.push('\n');
+    }
+    for run in runs {
+        let p = &run.wake_up_ns;
+        let _ = writeln!(
+            s,
+            "# {:<18} count {:>9}  min {:>7} us  p50 {:>7} us  p99 {:>7} us  p99.9 {:>7} us  max {:>7} us",
+            run.name,
+            p.count,
+            p.min / 1000,
+            p.p50 / 1000,
+            p.p99 / 1000,
+            p.p99_9 / 1000,
+            p.max / 1000
+        );
+    }
+    s
+}
+
+fn find_font() -> Option<&'static [u8]> {
+    let candidates = [
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+        "/usr/share/fonts/TTF/DejaVuSans.ttf",
+        "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    ];
+    let bytes = candidates.iter().find_map(|p| std::fs::read(p).ok())?;
+    Some(Box::leak(bytes.into_boxed_slice()))
+}
+
+fn plot<DB: plotters::prelude::DrawingBackend>(
+    root: plotters::prelude::DrawingArea<DB, plotters::coord::Shift>,
+    runs: &[Run],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    use plotters::prelude::*;
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let max_us = runs
+        .iter()
+        .map(|r| r.wake_up_ns.max as f64 / 1000.0)
+        .fold(10.0, f64::max)
+        * 1.5;
+    let max_count = runs
+        .iter()
+        .flat_map(|r| r.wake_up_recorded.iter().map(|h| h.1))
+        .max()
+        .unwrap_or(10) as f64
+        * 2.0;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("wake-up latency (1 us buckets)", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d((0.5..max_us).log_scale(), (0.5..max_count).log_scale())
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("latency [us]")
+        .y_desc("count")
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let colors = [BLUE, RED, GREEN, MAGENTA, BLACK];
+    for (i, run) in runs.iter().enumerate() {
+        let mut buckets = std::collections::BTreeMap::<u64, u64>::new();
+        for &(ns, c) in &run.wake_up_recorded {
+            *buckets.entry(ns / 1000).or_default() += c;
+        }
+        let color = colors[i % colors.len()];
+        // Points, not lines: the buckets of the tail are sparse.
+        chart
+            .draw_series(
+                buckets
+                    .iter()
+                    .map(|(us, c)| Circle::new((*us as f64 + 0.5, *c as f64), 3, color.filled())),
+            )
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?
+            .label(format!(
+                "{} (p99 {:.1} us)",
+                run.name,
+                run.wake_up_ns.p99 as f64 / 1e3
+            ))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.85))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    Ok(())
+}
+
+/// Runs the whole measurement; `progress` is told each step.
+pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result<Report> {
+    std::fs::create_dir_all(&opts.out)?;
+    let request = Request {
+        policy: if opts.realtime {
+            Policy::Fifo
+        } else {
+            Policy::Other
+        },
+        priority: opts.priority,
+        cpu: opts.daemon_cpu,
+        lock_memory: opts.realtime,
+        stack_prefault_bytes: 256 * 1024,
+        timer_slack_ns: opts.realtime.then_some(1),
+        cpu_dma_latency_us: opts.realtime.then_some(0),
+        require_rt: false,
+    };
+    let host = HostFacts::gather(&request);
+    let plan: [(&str, Option<&str>); 4] = [
+        ("timer", None),
+        ("ipc", None),
+        ("full-stribeck", Some("libtribo_plugin_stribeck.so")),
+        ("full-neuro-fuzzy", Some("libtribo_plugin_neuro_fuzzy.so")),
+    ];
+    let mut runs = Vec::new();
+    for (i, (name, model)) in plan.iter().enumerate() {
+        progress(&format!(
+            "[{}/{}] {name}: {} s at {} Hz",
+            i + 1,
+            plan.len() + 1,
+            opts.duration_s,
+            opts.rate_hz
+        ));
+        runs.push(one_run(opts, name, *model)?);
+    }
+    if opts.cyclictest {
+        progress(&format!(
+            "[{}/{}] cyclictest",
+            plan.len() + 1,
+            plan.len() + 1
+        ));
+        if let Some(run) = cyclictest(opts) {
+            runs.push(run);
+        } else {
+            progress("cyclictest is not installed or failed; skipped");
+        }
+    }
+    let p99 = |name: &str| {
+        runs.iter()
+            .find(|r| r.name == name)
+            .map(|r| r.wake_up_ns.p99 as f64)
+    };
+    let ratio = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) if b > 0.0 => Some(a / b),
+        _ => None,
+    };
+    std::fs::write(opts.out.join("histogram.txt"), text_histogram(&runs))?;
+    let plot_file = match find_font() {
+        Some(font) => {
+            plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, font)
+                .map_err(|_| anyhow::anyhow!("cannot use the font"))?;
+            let path = opts.out.join("latency.png");
+            plot(
+                plotters::prelude::IntoDrawingArea::into_drawing_area(
+                    plotters::prelude::BitMapBackend::new(&path, (1200, 700)),
+                ),
+                &runs,
+            )?;
+            "latency.png"
+        }
+        None => {
+            let path = opts.out.join("latency.svg");
+            plot(
+                plotters::prelude::IntoDrawingArea::into_drawing_area(
+                    plotters::prelude::SVGBackend::new(&path, (1200, 700)),
+                ),
+                &runs,
+            )?;
+            "latency.svg"
+        }
+    };
+    let report = Report {
+        host,
+        rate_hz: opts.rate_hz,
+        duration_s: opts.duration_s,
+        full_over_timer_p99: ratio(p99("full-stribeck"), p99("timer")),
+        timer_over_cyclictest_p99: ratio(p99("timer"), p99("cyclictest")),
+        plot: Some(plot_file.to_owned()),
+        runs,
+    };
+    std::fs::write(
+        opts.out.join("report.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    Ok(report)
+}
+
+impl std::fmt::Display for Report {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "{} Hz, {} s per run; preemption {}",
+            self.rate_hz, self.duration_s, self.host.preemption
+        )?;
+        writeln!(
+            f,
+            "{:<18} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10} {:>11}",
+            "run",
+            "ticks",
+            "misses",
+            "p50 us",
+            "p99 us",
+            "p99.9 us",
+            "max us",
+            "compute99",
+            "roundtrip99"
+        )?;
+        for r in &self.runs {
+            let w = &r.wake_up_ns;
+            writeln!(
+                f,
+                "{:<18} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2} {:>11}",
+                r.name,
+                r.ticks,
+                r.deadline_misses,
+                w.p50 as f64 / 1e3,
+                w.p99 as f64 / 1e3,
+                w.p99_9 as f64 / 1e3,
+                w.max as f64 / 1e3,
+                r.compute_ns.p99 as f64 / 1e3,
+                r.round_trip_ns
+                    .map_or("-".to_owned(), |p| format!("{:.1}", p.p99 as f64 / 1e3))
+            )?;
+        }
+        let fmt_ratio = |r: Option<f64>| r.map_or("n/a".to_owned(), |r| format!("{r:.2}"));
+        writeln!(
+            f,
+            "full loop / timer baseline, wake-up p99: {}",
+            fmt_ratio(self.full_over_timer_p99)
+        )?;
+        write!(
+            f,
+            "timer baseline / cyclictest, wake-up p99: {}",
+            fmt_ratio(self.timer_over_cyclictest_p99)
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_from_a_histogram() {
+        let hist = [(1000, 50), (2000, 40), (9000, 9), (50_000, 1)];
+        let p = percentiles_of(&hist);
+        assert_eq!(
+            (p.count, p.min, p.p50, p.p90, p.p99, p.max),
+            (100, 1000, 1000, 2000, 9000, 50_000)
+        );
+    }
+}

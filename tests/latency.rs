@@ -1,0 +1,196 @@
+//! The real-time loop and its measurement through real processes: a short measurement run
+//! writes a consistent report, `require_rt` refuses what cannot be granted, and the
+//! overrun policy counts misses as documented.
+
+use std::time::Duration;
+
+use tribo_protocol::ipc::existing_services;
+use tribo_tests::*;
+
+fn ordered(p: &serde_json::Value) -> bool {
+    let keys = ["min", "p50", "p90", "p99", "p99_9", "p99_99", "max"];
+    let values: Vec<u64> = keys.iter().map(|k| p[*k].as_u64().unwrap()).collect();
+    values.windows(2).all(|w| w[0] <= w[1])
+}
+
+#[test]
+fn a_short_measurement_run_writes_a_consistent_report() {
+    let dir = TempDir::new().unwrap();
+    let out = dir.path().join("measure");
+    let run = Proc::spawn(
+        dir.path(),
+        "measure",
+        &bin_dir().join("tribo-measure"),
+        &[
+            "--duration",
+            "1.5",
+            "--no-rt",
+            "--no-cyclictest",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    )
+    .wait(Duration::from_secs(120));
+    assert!(run.status.success(), "{}\n{}", run.stdout, run.stderr);
+    assert!(
+        run.stdout
+            .contains("full loop / timer baseline, wake-up p99"),
+        "{}",
+        run.stdout
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let runs = report["runs"].as_array().unwrap();
+    let names: Vec<&str> = runs.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["timer", "ipc", "full-stribeck", "full-neuro-fuzzy"]);
+    for r in runs {
+        let name = r["name"].as_str().unwrap();
+        let ticks = r["ticks"].as_u64().unwrap();
+        let expected = r["expected_ticks"].as_u64().unwrap();
+        let misses = r["deadline_misses"].as_u64().unwrap();
+        // Every tick recorded exactly one wake-up latency.
+        assert_eq!(r["wake_up_ns"]["count"].as_u64(), Some(ticks), "{name}");
+        let recorded: u64 = r["wake_up_recorded"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p[1].as_u64().unwrap())
+            .sum();
+        assert_eq!(recorded, ticks, "{name}: histogram total");
+        // The IPC runs start ticking with the plant's first sample, a few ms in.
+        let startup = if name == "timer" { 2 } else { 150 };
+        assert!(
+            ticks + misses + startup >= expected && ticks <= expected,
+            "{name}: {ticks} ticks + {misses} misses vs {expected}"
+        );
+        assert!(
+            ordered(&r["wake_up_ns"]),
+            "{name}: percentiles out of order"
+        );
+        assert!(ordered(&r["period_error_ns"]), "{name}");
+        if name != "timer" {
+            assert!(
+                ordered(&r["compute_ns"]) && r["compute_ns"]["count"].as_u64().unwrap() > 0,
+                "{name}"
+            );
+            assert!(ordered(&r["round_trip_ns"]), "{name}");
+        }
+        assert!(r["daemon_config"].as_str().unwrap().contains("[loop]"));
+    }
+    assert!(report["host"]["kernel_release"].as_str().is_some());
+    assert!(report["full_over_timer_p99"].as_f64().unwrap() > 0.0);
+    let histogram = std::fs::read_to_string(out.join("histogram.txt")).unwrap();
+    assert!(histogram.starts_with("# Histogram of wake-up latency"));
+    assert!(out.join(report["plot"].as_str().unwrap()).is_file());
+}
+
+#[test]
+fn require_rt_refuses_a_setting_that_cannot_be_granted() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("require-rt");
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(
+            &instance,
+            "[loop]\nmode = \"realtime\"\n[realtime]\ncpu = 999\nrequire_rt = true",
+        ),
+    );
+    let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
+    assert_eq!(out.code(), Some(6), "{}", out.stderr);
+    assert!(
+        out.stderr
+            .contains("real-time settings not granted and require_rt = true: cpu affinity CPU 999"),
+        "{}",
+        out.stderr
+    );
+    assert!(
+        existing_services(&instance).unwrap().is_empty(),
+        "nothing left half-running"
+    );
+    // The preflight says so too, before anything starts.
+    let doctor = run(dir.path(), "doctor", &tribod(), &["--doctor", &cfg]);
+    assert_eq!(doctor.code(), Some(6));
+    assert!(
+        doctor.stdout.contains("CPU 999: NOT grantable"),
+        "{}",
+        doctor.stdout
+    );
+
+    let plant_cfg = write(
+        dir.path(),
+        "plant.toml",
+        &plant_config(&instance, 1.0, "[realtime]\ncpu = 999\nrequire_rt = true"),
+    );
+    let plant = run(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
+    assert_eq!(plant.code(), Some(6), "{}", plant.stderr);
+}
+
+/// Runs a realtime pair for 2 s whose model sleeps 2.5 ms per call from call 200 on.
+fn overrun(policy: &str) -> (u64, u64) {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance(&format!("overrun-{policy}"));
+    let plugin = plugin("test_misbehave").display().to_string();
+    let plant = Proc::spawn(
+        dir.path(),
+        "plant",
+        &tribo_plant(),
+        &[&write(
+            dir.path(),
+            "plant.toml",
+            &plant_config(&instance, 4.0, "mode = \"realtime\""),
+        )],
+    );
+    let daemon = run(
+        dir.path(),
+        "tribod",
+        &tribod(),
+        &[
+            &write(
+                dir.path(),
+                "daemon.toml",
+                &daemon_config(
+                    &instance,
+                    &format!(
+                        "[loop]\nmode = \"realtime\"\nduration_s = 2.0\nmax_sensor_age_ms = 50\noverrun = {policy:?}\n\
+                         [friction_model]\nplugin = {plugin:?}\n[friction_model.params]\nsleep_after_calls = 200\nsleep_us = 2500"
+                    ),
+                ),
+            ),
+            "--summary-json",
+            "summary.json",
+        ],
+    );
+    assert!(daemon.status.success(), "{}", daemon.stderr);
+    drop(plant);
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    (
+        s["ticks"].as_u64().unwrap(),
+        s["deadline_misses"].as_u64().unwrap(),
+    )
+}
+
+#[test]
+fn the_overrun_policy_counts_misses_as_documented() {
+    // skip: each late tick drops the releases that passed; ticks + misses = releases.
+    let (ticks, misses) = overrun("skip");
+    assert!(
+        ticks < 1500,
+        "the sleeping model slowed the loop: {ticks} ticks"
+    );
+    assert!(
+        ticks + misses >= 1995 && ticks + misses <= 2001,
+        "skip: {ticks} ticks + {misses} misses != 2000 releases"
+    );
+    // late: every release runs; each tick after the model starts sleeping starts after the
+    // next release time and counts once.
+    let (ticks, misses) = overrun("late");
+    assert!(ticks < 1500, "{ticks} ticks");
+    let sleeping = ticks - 200;
+    assert!(
+        misses + 3 >= sleeping && misses <= sleeping,
+        "late: {misses} misses for {sleeping} late ticks"
+    );
+}
