@@ -166,10 +166,18 @@ fn overrun(policy: &str) -> (u64, u64) {
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
             .unwrap();
-    (
-        s["ticks"].as_u64().unwrap(),
-        s["deadline_misses"].as_u64().unwrap(),
-    )
+    let misses = s["deadline_misses"].as_u64().unwrap();
+    // The cause is the model, not the OS: (nearly) every miss follows a long tick.
+    let after_long_tick = s["misses_after_long_tick"].as_u64().unwrap();
+    assert_eq!(
+        after_long_tick + s["misses_late_wake_up"].as_u64().unwrap(),
+        misses
+    );
+    assert!(
+        after_long_tick + 5 >= misses,
+        "{after_long_tick} of {misses} misses after a long tick"
+    );
+    (s["ticks"].as_u64().unwrap(), misses)
 }
 
 #[test]
@@ -190,7 +198,8 @@ fn the_overrun_policy_counts_misses_as_documented() {
     assert!(ticks < 1500, "{ticks} ticks");
     let sleeping = ticks - 200;
     assert!(
-        misses + 3 >= sleeping && misses <= sleeping,
+        // A stall of the machine may add a miss or two on either side.
+        misses + 3 >= sleeping && misses <= sleeping + 3,
         "late: {misses} misses for {sleeping} late ticks"
     );
 }

@@ -16,10 +16,17 @@ fn run_pair(bin: &Path, dir: &Path, wait: &str, round: u64) -> Duration {
     let instance = format!("bench-{}-{wait}-{round}", std::process::id());
     std::fs::write(
         dir.join("plant.toml"),
-        format!("[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {:?}\nwait = \"{wait}\"\n", STEPS as f64 / 1000.0),
+        format!(
+            "[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {:?}\nwait = \"{wait}\"\n",
+            STEPS as f64 / 1000.0
+        ),
     )
     .unwrap();
-    std::fs::write(dir.join("daemon.toml"), format!("[ipc]\ninstance = \"{instance}\"\n[loop]\nwait = \"{wait}\"\n")).unwrap();
+    std::fs::write(
+        dir.join("daemon.toml"),
+        format!("[ipc]\ninstance = \"{instance}\"\n[loop]\nwait = \"{wait}\"\n"),
+    )
+    .unwrap();
     let start = Instant::now();
     let mut plant = Command::new(bin.join("tribo-plant"))
         .arg(dir.join("plant.toml"))
@@ -27,19 +34,35 @@ fn run_pair(bin: &Path, dir: &Path, wait: &str, round: u64) -> Duration {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let daemon = Command::new(bin.join("tribod")).arg(dir.join("daemon.toml")).stdout(Stdio::null()).stderr(Stdio::null()).status().unwrap();
+    let daemon = Command::new(bin.join("tribod"))
+        .arg(dir.join("daemon.toml"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
     let elapsed = start.elapsed();
     assert!(daemon.success() && plant.wait().unwrap().success());
     elapsed
 }
 
 fn lockstep(c: &mut Criterion) {
-    let bin = std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().to_owned();
-    assert!(bin.join("tribo-plant").is_file(), "cargo build --release --workspace first");
+    let bin = std::env::current_exe()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .to_owned();
+    assert!(
+        bin.join("tribo-plant").is_file(),
+        "cargo build --release --workspace first"
+    );
     let dir = std::env::temp_dir().join(format!("tribo-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let mut group = c.benchmark_group("lockstep_closed_loop");
-    group.sample_size(10).throughput(Throughput::Elements(STEPS));
+    group
+        .sample_size(10)
+        .throughput(Throughput::Elements(STEPS));
     for wait in ["spin", "event"] {
         let mut round = 0;
         group.bench_function(wait, |b| {

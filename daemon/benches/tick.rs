@@ -14,7 +14,11 @@ use tribod::control::Controller;
 fn controller(so: Option<&Path>) -> Controller {
     let src = match so {
         Some(so) => {
-            assert!(so.is_file(), "{} is missing: cargo build --release --workspace first", so.display());
+            assert!(
+                so.is_file(),
+                "{} is missing: cargo build --release --workspace first",
+                so.display()
+            );
             format!("[friction_model]\nplugin = {:?}", so.display().to_string())
         }
         None => String::new(),
@@ -25,13 +29,22 @@ fn controller(so: Option<&Path>) -> Controller {
 }
 
 fn tick(c: &mut Criterion) {
-    let dir = std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().to_owned();
+    let dir = std::env::current_exe()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .to_owned();
     let mut group = c.benchmark_group("control_tick");
     let cases = [
         ("pd_only", None),
         ("coulomb", Some(dir.join("libtribo_plugin_coulomb.so"))),
         ("stribeck", Some(dir.join("libtribo_plugin_stribeck.so"))),
-        ("neuro_fuzzy_13", Some(dir.join("libtribo_plugin_neuro_fuzzy.so"))),
+        (
+            "neuro_fuzzy_13",
+            Some(dir.join("libtribo_plugin_neuro_fuzzy.so")),
+        ),
     ];
     for (name, so) in cases {
         let mut controller = controller(so.as_deref());

@@ -17,7 +17,6 @@
 
 pub mod config;
 pub mod control;
-pub mod measure;
 pub mod metrics;
 pub mod recorder;
 pub mod run;

@@ -123,8 +123,13 @@ pub struct Stats {
     pub sequence_gaps: u64,
     /// Sensor samples overtaken by newer ones before a tick used them (realtime).
     pub skipped_samples: u64,
-    /// Realtime ticks released more than one period late.
+    /// Deadline misses under the overrun policy.
     pub deadline_misses: u64,
+    /// Misses because the previous tick ran past this release (compute, IPC, the model).
+    pub misses_after_long_tick: u64,
+    /// Misses because the thread woke up late although the previous tick had finished (the
+    /// OS: scheduling, interrupts, the hypervisor).
+    pub misses_late_wake_up: u64,
     /// Ticks whose command was saturated.
     pub saturated_ticks: u64,
     /// Latency histograms.
@@ -150,8 +155,12 @@ pub struct Summary {
     pub sequence_gaps: u64,
     /// Sensor samples overtaken before use.
     pub skipped_samples: u64,
-    /// Ticks released late.
+    /// Deadline misses under the overrun policy.
     pub deadline_misses: u64,
+    /// Of those, after a tick that ran long.
+    pub misses_after_long_tick: u64,
+    /// Of those, after a late wake-up.
+    pub misses_late_wake_up: u64,
     /// Saturated ticks.
     pub saturated_ticks: u64,
     /// Trace rows lost to a full queue.
@@ -185,6 +194,8 @@ impl Stats {
             sequence_gaps: 0,
             skipped_samples: 0,
             deadline_misses: 0,
+            misses_after_long_tick: 0,
+            misses_late_wake_up: 0,
             saturated_ticks: 0,
             latency: LoopLatency::default(),
             sum_e2: 0.0,
@@ -193,6 +204,23 @@ impl Stats {
             e: vec![0.0; n].into_boxed_slice(),
             next: 0,
             filled: 0,
+        }
+    }
+
+    /// Attributes the misses of `release` to their cause: the previous tick, which ended at
+    /// `previous_end_ns`, ran past the release, or the wake-up itself was late.
+    pub fn count_miss_cause(
+        &mut self,
+        release: &tribo_protocol::clock::Release,
+        previous_end_ns: u64,
+    ) {
+        if release.missed == 0 {
+            return;
+        }
+        if previous_end_ns > release.scheduled_ns {
+            self.misses_after_long_tick += release.missed;
+        } else {
+            self.misses_late_wake_up += release.missed;
         }
     }
 
@@ -228,6 +256,8 @@ impl Stats {
             sequence_gaps: self.sequence_gaps,
             skipped_samples: self.skipped_samples,
             deadline_misses: self.deadline_misses,
+            misses_after_long_tick: self.misses_after_long_tick,
+            misses_late_wake_up: self.misses_late_wake_up,
             saturated_ticks: self.saturated_ticks,
             dropped_trace_rows,
             model_fault,
@@ -248,8 +278,13 @@ impl std::fmt::Display for Summary {
         writeln!(f, "  ticks                    {}", self.ticks)?;
         writeln!(
             f,
-            "  faults                   {} stale, {} invalid samples, {} sequence gaps, {} deadline misses",
-            self.stale_ticks, self.invalid_samples, self.sequence_gaps, self.deadline_misses
+            "  faults                   {} stale, {} invalid samples, {} sequence gaps",
+            self.stale_ticks, self.invalid_samples, self.sequence_gaps
+        )?;
+        writeln!(
+            f,
+            "  deadline misses          {} ({} after a long tick, {} late wake-ups)",
+            self.deadline_misses, self.misses_after_long_tick, self.misses_late_wake_up
         )?;
         writeln!(
             f,

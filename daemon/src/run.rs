@@ -356,11 +356,13 @@ impl Loop<'_> {
         let mut stale = false;
         let mut last_invalid: Option<u64> = None;
         while !stop.load(Ordering::Relaxed) {
+            let previous_end = now_ns();
             let release = pacer.wait();
             if self.past_duration(start, release.wake_ns) {
                 break;
             }
             self.stats.deadline_misses = pacer.missed;
+            self.stats.count_miss_cause(&release, previous_end);
             let period_s = release.interval_ns.unwrap_or(period_ns) as f64 * 1e-9;
 
             if let Some(sample) = self.ep.receive_latest(&mut self.stats.skipped_samples)? {
@@ -445,6 +447,7 @@ fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live
     let start = now_ns();
     let mut pacer = Pacer::new(period_ns, cfg.overrun, start);
     while !stop.load(Ordering::Relaxed) {
+        let previous_end = now_ns();
         let release = pacer.wait();
         if cfg
             .duration_s
@@ -454,6 +457,7 @@ fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live
         }
         stats.ticks += 1;
         stats.deadline_misses = pacer.missed;
+        stats.count_miss_cause(&release, previous_end);
         stats.latency.wake_up.record(release.latency_ns);
         if let Some(interval) = release.interval_ns {
             stats

@@ -132,10 +132,15 @@ fn bare(prefix: &str, out: &str, inp: &str) -> Bare {
             .unwrap()
     };
     let event = |name: &str| {
-        node.service_builder(&format!("{prefix}/{name}-event").as_str().try_into().unwrap())
-            .event()
-            .open_or_create()
-            .unwrap()
+        node.service_builder(
+            &format!("{prefix}/{name}-event")
+                .as_str()
+                .try_into()
+                .unwrap(),
+        )
+        .event()
+        .open_or_create()
+        .unwrap()
     };
     let listener = event(inp).listener_builder().create().unwrap();
     let subscriber = pubsub(inp).subscriber_builder().create().unwrap();
@@ -161,13 +166,20 @@ fn bare_round_trips(wait: Wait, tag: &str) -> impl FnMut(u64) -> Duration {
             match b.subscriber.receive().unwrap() {
                 Some(s) => {
                     let v = *s;
-                    b.publisher.loan_uninit().unwrap().write_payload(v).send().unwrap();
+                    b.publisher
+                        .loan_uninit()
+                        .unwrap()
+                        .write_payload(v)
+                        .send()
+                        .unwrap();
                     if wait == Wait::Event {
                         b.notifier.notify().unwrap();
                     }
                 }
                 None if wait == Wait::Event => {
-                    b.listener.timed_wait(|_| {}, Duration::from_millis(10)).unwrap();
+                    b.listener
+                        .timed_wait(|_| {}, Duration::from_millis(10))
+                        .unwrap();
                 }
                 None => std::hint::spin_loop(),
             }
@@ -182,7 +194,12 @@ fn bare_round_trips(wait: Wait, tag: &str) -> impl FnMut(u64) -> Duration {
         let start = Instant::now();
         for _ in 0..iters {
             n += 1;
-            b.publisher.loan_uninit().unwrap().write_payload(Payload64 { words: [n; 8] }).send().unwrap();
+            b.publisher
+                .loan_uninit()
+                .unwrap()
+                .write_payload(Payload64 { words: [n; 8] })
+                .send()
+                .unwrap();
             if wait == Wait::Event {
                 b.notifier.notify().unwrap();
             }
@@ -193,7 +210,9 @@ fn bare_round_trips(wait: Wait, tag: &str) -> impl FnMut(u64) -> Duration {
                     break;
                 }
                 if wait == Wait::Event {
-                    b.listener.timed_wait(|_| {}, Duration::from_millis(10)).unwrap();
+                    b.listener
+                        .timed_wait(|_| {}, Duration::from_millis(10))
+                        .unwrap();
                 } else {
                     std::hint::spin_loop();
                 }

@@ -6,14 +6,24 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_main};
+use tribo_plugin_api::FrictionModel;
 use tribo_plugin_api::conformance::{default_context, input_sequence};
 use tribo_plugin_api::host::Library;
-use tribo_plugin_api::FrictionModel;
 use tribo_plugin_stribeck::Stribeck;
 
 fn abi_vs_direct(c: &mut Criterion) {
-    let so = std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().join("libtribo_plugin_stribeck.so");
-    assert!(so.is_file(), "{} is missing: cargo build --release --workspace first", so.display());
+    let so = std::env::current_exe()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .join("libtribo_plugin_stribeck.so");
+    assert!(
+        so.is_file(),
+        "{} is missing: cargo build --release --workspace first",
+        so.display()
+    );
     let library = Library::load(&so).unwrap();
     let mut through_abi = library.instantiate("", &default_context()).unwrap();
     let mut direct = Stribeck::create("", &default_context()).unwrap();

@@ -112,7 +112,14 @@ fn run_process(cmd: &mut Command, what: &str, watchdog: Duration) -> anyhow::Res
         .spawn()
         .map_err(|e| anyhow::anyhow!("cannot start {what}: {e}"))?;
     let start = Instant::now();
+    let mut reported = 0;
     loop {
+        // Long runs show progress every 5 s.
+        let elapsed = start.elapsed().as_secs();
+        if elapsed >= reported + 5 {
+            reported = elapsed;
+            eprintln!("    ... {elapsed} s");
+        }
         if let Some(status) = child.try_wait()? {
             anyhow::ensure!(status.success(), "{what} failed: {status}");
             return Ok(());

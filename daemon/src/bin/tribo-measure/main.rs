@@ -6,7 +6,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use tribod::measure::{Options, measure};
+
+mod measure;
+
+use measure::{Options, measure};
 
 /// Measures the control loop's wake-up latency, compute time and round trip: the timer
 /// baseline, the IPC loop, the full loop with Stribeck and with neuro-fuzzy, and cyclictest
