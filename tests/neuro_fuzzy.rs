@@ -67,10 +67,19 @@ fn from_zero_weights_the_error_vanishes_theta_stays_bounded_and_v_never_grows() 
     let (run, weights) = run_with_weights(
         dir.path(),
         &plant_config(&instance, 10.0, ""),
-        &nf_daemon(&instance, ""),
+        &nf_daemon(&instance, "save_to = \"learnt.toml\""),
     );
     let settle = settling_time(&run.plant_trace, 1e-5).expect("|e| ends below 10 um");
     assert!(settle < 2.0, "|e| below 10 um only after {settle} s");
+    // The learnt rulebase was saved at shutdown, with the final weights.
+    let learnt = Rulebase::load(&dir.path().join("learnt.toml")).unwrap();
+    let last_row = weights.rows.last().unwrap();
+    let saved: Vec<f64> = learnt.rules.iter().map(|r| r.theta_n).collect();
+    assert_eq!(
+        saved.as_slice(),
+        &last_row[1..],
+        "saved weights are the final ones"
+    );
     assert!(
         run.summary["limit_cycle_p2p_m"].as_f64().unwrap() < 1e-9,
         "no cycle"

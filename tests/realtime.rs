@@ -40,7 +40,7 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
         "daemon.toml",
         &daemon_config(
             &instance,
-            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50",
+            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n[summary]\nstats_path = \"stats.json\"",
         ),
     );
     let plant = Proc::spawn(
@@ -64,6 +64,12 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     // The trace is written in large blocks, so this waits for well over a second of ticks.
     wait_for_rows(&dir.path().join("daemon.csv"), 2);
     std::thread::sleep(Duration::from_millis(1500));
+    // The live stats file is rewritten every second while the loop runs.
+    let live: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("stats.json")).unwrap())
+            .unwrap();
+    assert!(live["ticks"].as_u64().unwrap() > 500, "{live}");
+    assert!(live["wake_up_p99_ns"].as_u64().unwrap() > 0, "{live}");
 
     daemon.signal("TERM");
     let daemon = daemon.wait(Duration::from_secs(20));
