@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use tribo_plugin_api::ModelContext;
 use tribo_protocol::clock::Overrun;
-use tribo_protocol::config::{ConfigError, Validator, parse_file, parse_str};
+use tribo_protocol::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
 
 /// How the control loop is paced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
@@ -44,7 +44,7 @@ pub enum Law {
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct Raw {
-    ipc: RawIpc,
+    ipc: IpcSection,
     #[serde(rename = "loop")]
     loop_: RawLoop,
     plant: RawPlant,
@@ -53,19 +53,6 @@ struct Raw {
     trace: RawTrace,
     summary: RawSummary,
     realtime: tribo_protocol::rt::RawRealtime,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-struct RawIpc {
-    instance: String,
-}
-impl Default for RawIpc {
-    fn default() -> Self {
-        Self {
-            instance: "default".into(),
-        }
-    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -316,9 +303,7 @@ fn resolve_plugin(file: &Path, plugin: &Path, search_dirs: &[PathBuf]) -> Result
 
 fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigError> {
     let mut v = Validator::new(file, src);
-    if let Err(e) = tribo_protocol::ServiceNames::new(&raw.ipc.instance) {
-        v.problem("ipc.instance", e.to_string());
-    }
+    let instance = raw.ipc.validate(&mut v);
     let l = &raw.loop_;
     let rate_hz = v.in_range("loop.rate_hz", l.rate_hz, 1.0, 100_000.0);
     let age_ms = v.positive("loop.max_sensor_age_ms", l.max_sensor_age_ms);
@@ -400,7 +385,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
     let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
     v.finish(DaemonConfig {
         file: file.to_owned(),
-        instance: raw.ipc.instance,
+        instance,
         mode: l.mode,
         rate_hz,
         max_sensor_age_ns: (age_ms * 1e6) as u64,

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 use tribo_protocol::clock::Overrun;
-use tribo_protocol::config::{ConfigError, Validator, parse_file, parse_str};
+use tribo_protocol::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
 
 use crate::dynamics::{Plant, PlantParams};
 use crate::friction::TrueFriction;
@@ -36,7 +36,7 @@ pub enum Wait {
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct Raw {
-    ipc: RawIpc,
+    ipc: IpcSection,
     run: RawRun,
     plant: RawPlant,
     friction: RawFriction,
@@ -44,19 +44,6 @@ struct Raw {
     sensor: RawSensor,
     trace: RawTrace,
     realtime: tribo_protocol::rt::RawRealtime,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-struct RawIpc {
-    instance: String,
-}
-impl Default for RawIpc {
-    fn default() -> Self {
-        Self {
-            instance: "default".into(),
-        }
-    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -263,9 +250,7 @@ impl PlantConfig {
 
 fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError> {
     let mut v = Validator::new(file, src);
-    if let Err(e) = tribo_protocol::ServiceNames::new(&raw.ipc.instance) {
-        v.problem("ipc.instance", e.to_string());
-    }
+    let instance = raw.ipc.validate(&mut v);
     let rate = v.in_range("run.rate_hz", raw.run.rate_hz, 1.0, 100_000.0);
     let duration = v.positive("run.duration_s", raw.run.duration_s);
     if raw.run.startup_timeout_ms == 0 {
@@ -352,7 +337,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
     let period_s = 1.0 / rate;
     let steps = (duration * rate).round().max(0.0) as u64;
     v.finish(PlantConfig {
-        instance: raw.ipc.instance,
+        instance,
         mode: raw.run.mode,
         period_s,
         steps,

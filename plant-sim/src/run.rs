@@ -185,26 +185,19 @@ pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError>
         return Ok(summary);
     }
     let mut hist = Histograms::default();
-    match cfg.mode {
-        Mode::Lockstep => lockstep(
-            cfg,
-            &ep,
-            &mut sim,
-            &mut trace,
-            &mut summary,
-            &mut hist,
-            stop,
-        )?,
-        Mode::Realtime => realtime(
-            cfg,
-            &ep,
-            &mut sim,
-            &mut trace,
-            &mut summary,
-            &mut hist,
-            stop,
-        )?,
-    }
+    let pace = match cfg.mode {
+        Mode::Lockstep => lockstep,
+        Mode::Realtime => realtime,
+    };
+    pace(
+        cfg,
+        &ep,
+        &mut sim,
+        &mut trace,
+        &mut summary,
+        &mut hist,
+        stop,
+    )?;
     summary.round_trip_ns = hist.round_trip.percentiles();
     summary.round_trip_recorded = hist.round_trip.recorded();
     summary.wake_up_ns = hist.wake_up.percentiles();

@@ -112,6 +112,32 @@ fn locate(doc: Option<&toml_edit::Document<String>>, src: &str, key: &str) -> Op
     span.map(|s| line_of(src, s.start))
 }
 
+/// The `[ipc]` section both processes share: which instance's services to use.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IpcSection {
+    /// The instance prefix (see [`crate::ServiceNames`]).
+    pub instance: String,
+}
+
+impl Default for IpcSection {
+    fn default() -> Self {
+        Self {
+            instance: "default".into(),
+        }
+    }
+}
+
+impl IpcSection {
+    /// The validated instance name.
+    pub fn validate(self, v: &mut Validator) -> String {
+        if let Err(e) = crate::ServiceNames::new(&self.instance) {
+            v.problem("ipc.instance", e.to_string());
+        }
+        self.instance
+    }
+}
+
 /// Collects the problems of one file while its raw values are turned into validated ones.
 pub struct Validator<'a> {
     file: PathBuf,

@@ -103,6 +103,19 @@ macro_rules! export_friction_model {
     };
 }
 
+/// `import_state` for a model without state (whose `export_state` is empty): accepts only
+/// the empty state, and names `model` when refusing anything else.
+pub fn import_no_state(model: &str, state: &[u8]) -> Result<(), String> {
+    if state.is_empty() {
+        Ok(())
+    } else {
+        Err(format!(
+            "the {model} model has no state, got {} bytes",
+            state.len()
+        ))
+    }
+}
+
 /// The sign function of the friction laws: `sgn(0) = 0`.
 pub fn sgn(v: f64) -> f64 {
     if v > 0.0 {

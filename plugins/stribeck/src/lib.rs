@@ -118,14 +118,7 @@ impl FrictionModel for Stribeck {
         Vec::new()
     }
     fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
-        if state.is_empty() {
-            Ok(())
-        } else {
-            Err(format!(
-                "the stribeck model has no state, got {} bytes",
-                state.len()
-            ))
-        }
+        tribo_plugin_api::import_no_state(Self::NAME, state)
     }
 }
 
