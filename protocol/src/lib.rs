@@ -1,4 +1,6 @@
-//! The wire contract between `tribo-plant` (or a real rig's I/O process) and `tribod`.
+//! The wire contract between `tribo-plant` (or a real rig's I/O process) and `tribod`, and
+//! the conventions both processes share: the clock and its pacer ([`clock`]), config files
+//! ([`config`]), real-time setup ([`rt`]) and latency histograms ([`stats`]).
 //!
 //! Two fixed-size, `#[repr(C)]` sample types travel over iceoryx2 shared memory:
 //! [`SensorSample`] from the plant to the daemon and [`ActuatorSample`] back. Every
