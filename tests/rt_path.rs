@@ -1,5 +1,6 @@
 //! The real-time path allocates nothing: one control tick (plugin call through the C ABI,
-//! PD law, trace push, statistics) runs under a counting global allocator.
+//! PD law, trace push, statistics, latency histograms, the live figures, and the pacer's
+//! release) runs under a counting global allocator.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -56,6 +57,13 @@ fn a_control_tick_does_not_allocate() {
     let mut controller = tribod::control::Controller::new(cfg.control, model, 1);
     let (mut recorder, writer) = tribod::recorder::start(None, None, None, 1024).unwrap();
     let mut stats = tribod::metrics::Stats::new(5000);
+    let live = tribod::metrics::Live::default();
+    // A fast pacer so the releases themselves are part of the measured path.
+    let mut pacer = tribo_protocol::clock::Pacer::new(
+        10_000,
+        tribo_protocol::clock::Overrun::Skip,
+        tribo_protocol::clock::now_ns(),
+    );
     let mut sample = SensorSample {
         sequence: 0,
         timestamp_ns: 0,
@@ -77,6 +85,14 @@ fn a_control_tick_does_not_allocate() {
         sample.velocity_m_per_s = (n as f64 * 1e-3).sin() * 0.5;
         let out = controller.tick(&sample, sample.plant_time_s, 1e-3);
         stats.on_tick(sample.position_m, out.error_m);
+        if n % 100 == 0 {
+            let release = pacer.wait();
+            stats.count_miss_cause(&release, release.wake_ns);
+            stats.latency.wake_up.record(release.latency_ns);
+        }
+        stats.latency.compute.record(n % 977 + 50);
+        stats.latency.sensor_age.record(n % 1013 + 1000);
+        live.publish(&stats, n % 1000 == 0);
         recorder.row(tribod::recorder::TraceRecord {
             time_s: sample.plant_time_s,
             position_m: sample.position_m,
