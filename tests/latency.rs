@@ -127,7 +127,8 @@ fn require_rt_refuses_a_setting_that_cannot_be_granted() {
 }
 
 /// Runs a realtime pair for 2 s whose model sleeps 2.5 ms per call from call 200 on.
-fn overrun(policy: &str) -> (u64, u64) {
+/// Returns ticks, misses, and the misses that followed a long tick.
+fn overrun(policy: &str) -> (u64, u64, u64) {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance(&format!("overrun-{policy}"));
     let plugin = plugin("test_misbehave").display().to_string();
@@ -167,23 +168,20 @@ fn overrun(policy: &str) -> (u64, u64) {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
             .unwrap();
     let misses = s["deadline_misses"].as_u64().unwrap();
-    // The cause is the model, not the OS: (nearly) every miss follows a long tick.
+    // Every miss has one cause: the previous tick ran long (the model) or the wake-up was
+    // late (the OS; a loaded machine adds some of those).
     let after_long_tick = s["misses_after_long_tick"].as_u64().unwrap();
     assert_eq!(
         after_long_tick + s["misses_late_wake_up"].as_u64().unwrap(),
         misses
     );
-    assert!(
-        after_long_tick + 5 >= misses,
-        "{after_long_tick} of {misses} misses after a long tick"
-    );
-    (s["ticks"].as_u64().unwrap(), misses)
+    (s["ticks"].as_u64().unwrap(), misses, after_long_tick)
 }
 
 #[test]
 fn the_overrun_policy_counts_misses_as_documented() {
     // skip: each late tick drops the releases that passed; ticks + misses = releases.
-    let (ticks, misses) = overrun("skip");
+    let (ticks, misses, after_long_tick) = overrun("skip");
     assert!(
         ticks < 1500,
         "the sleeping model slowed the loop: {ticks} ticks"
@@ -192,14 +190,19 @@ fn the_overrun_policy_counts_misses_as_documented() {
         ticks + misses >= 1995 && ticks + misses <= 2001,
         "skip: {ticks} ticks + {misses} misses != 2000 releases"
     );
+    // Each sleeping tick drops the one or two releases that passed during it.
+    assert!(
+        after_long_tick >= ticks - 200 - 2,
+        "{after_long_tick} misses after a long tick"
+    );
     // late: every release runs; each tick after the model starts sleeping starts after the
     // next release time and counts once.
-    let (ticks, misses) = overrun("late");
+    let (ticks, misses, after_long_tick) = overrun("late");
     assert!(ticks < 1500, "{ticks} ticks");
     let sleeping = ticks - 200;
     assert!(
-        // A stall of the machine may add a miss or two on either side.
-        misses + 3 >= sleeping && misses <= sleeping + 3,
-        "late: {misses} misses for {sleeping} late ticks"
+        after_long_tick + 3 >= sleeping && after_long_tick <= sleeping,
+        "late: {after_long_tick} misses after a long tick for {sleeping} late ticks"
     );
+    assert!(misses >= after_long_tick);
 }

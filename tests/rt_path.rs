@@ -92,7 +92,9 @@ fn a_control_tick_does_not_allocate() {
         }
         stats.latency.compute.record(n % 977 + 50);
         stats.latency.sensor_age.record(n % 1013 + 1000);
-        live.publish(&stats, n % 1000 == 0);
+        live.wake_up.record(n % 5000);
+        live.compute.record(n % 977 + 50);
+        live.publish(&stats);
         recorder.row(tribod::recorder::TraceRecord {
             time_s: sample.plant_time_s,
             position_m: sample.position_m,

@@ -49,9 +49,57 @@ impl LoopLatency {
     }
 }
 
-/// Figures the loop publishes while it runs, read by the writer thread for the live
-/// stats file. Relaxed atomics: the real-time thread only stores.
-#[derive(Debug, Default)]
+/// A histogram of fixed linear buckets of atomics, shared between the loop (which records
+/// with one relaxed add) and the writer thread (which reads percentiles off the real-time
+/// path). Values past the last bucket land in the last one.
+#[derive(Debug)]
+pub struct SharedHistogram {
+    width_ns: u64,
+    buckets: Box<[AtomicU64]>,
+}
+
+impl SharedHistogram {
+    /// `count` buckets of `width_ns`.
+    pub fn new(width_ns: u64, count: usize) -> Self {
+        Self {
+            width_ns,
+            buckets: (0..count).map(|_| AtomicU64::new(0)).collect(),
+        }
+    }
+
+    /// Records `ns`. Allocation- and lock-free.
+    pub fn record(&self, ns: u64) {
+        let i = ((ns / self.width_ns) as usize).min(self.buckets.len() - 1);
+        self.buckets[i].fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// The upper edge of the bucket holding quantile `q`, ns (0 when empty).
+    pub fn quantile(&self, q: f64) -> u64 {
+        let counts: Vec<u64> = self
+            .buckets
+            .iter()
+            .map(|b| b.load(Ordering::Relaxed))
+            .collect();
+        let total: u64 = counts.iter().sum();
+        if total == 0 {
+            return 0;
+        }
+        let target = (q * total as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (i, c) in counts.iter().enumerate() {
+            seen += c;
+            if seen >= target {
+                return (i as u64 + 1) * self.width_ns;
+            }
+        }
+        counts.len() as u64 * self.width_ns
+    }
+}
+
+/// Figures the loop publishes while it runs, read by the writer thread for the live stats
+/// file. The loop only does relaxed stores and adds; every percentile is computed by the
+/// reader.
+#[derive(Debug)]
 pub struct Live {
     /// Ticks run.
     pub ticks: AtomicU64,
@@ -63,49 +111,52 @@ pub struct Live {
     pub invalid_samples: AtomicU64,
     /// Sequence gaps.
     pub sequence_gaps: AtomicU64,
-    /// Wake-up latency p50, p99 and max so far, ns.
-    pub wake_up_p50_ns: AtomicU64,
-    /// See above.
-    pub wake_up_p99_ns: AtomicU64,
-    /// See above.
-    pub wake_up_max_ns: AtomicU64,
-    /// Compute time p99 so far, ns.
-    pub compute_p99_ns: AtomicU64,
+    /// Wake-up latency, 1 us buckets up to 10 ms.
+    pub wake_up: SharedHistogram,
+    /// Compute time, 10 ns buckets up to 100 us.
+    pub compute: SharedHistogram,
+}
+
+impl Default for Live {
+    fn default() -> Self {
+        Self {
+            ticks: AtomicU64::new(0),
+            deadline_misses: AtomicU64::new(0),
+            stale_ticks: AtomicU64::new(0),
+            invalid_samples: AtomicU64::new(0),
+            sequence_gaps: AtomicU64::new(0),
+            wake_up: SharedHistogram::new(1_000, 10_000),
+            compute: SharedHistogram::new(10, 10_000),
+        }
+    }
 }
 
 impl Live {
-    /// Publishes the counters of `stats`; percentiles too when `with_percentiles`.
-    pub fn publish(&self, stats: &Stats, with_percentiles: bool) {
+    /// Publishes the counters of `stats`.
+    pub fn publish(&self, stats: &Stats) {
         let r = Ordering::Relaxed;
         self.ticks.store(stats.ticks, r);
         self.deadline_misses.store(stats.deadline_misses, r);
         self.stale_ticks.store(stats.stale_ticks, r);
         self.invalid_samples.store(stats.invalid_samples, r);
         self.sequence_gaps.store(stats.sequence_gaps, r);
-        if with_percentiles {
-            let w = stats.latency.wake_up.percentiles();
-            self.wake_up_p50_ns.store(w.p50, r);
-            self.wake_up_p99_ns.store(w.p99, r);
-            self.wake_up_max_ns.store(w.max, r);
-            self.compute_p99_ns
-                .store(stats.latency.compute.percentiles().p99, r);
-        }
     }
 
     /// The figures as JSON (off the real-time thread).
     pub fn to_json(&self) -> String {
         let r = Ordering::Relaxed;
         format!(
-            "{{\"ticks\":{},\"deadline_misses\":{},\"stale_ticks\":{},\"invalid_samples\":{},\"sequence_gaps\":{},\"wake_up_p50_ns\":{},\"wake_up_p99_ns\":{},\"wake_up_max_ns\":{},\"compute_p99_ns\":{}}}\n",
+            "{{\"ticks\":{},\"deadline_misses\":{},\"stale_ticks\":{},\"invalid_samples\":{},\"sequence_gaps\":{},\"wake_up_p50_ns\":{},\"wake_up_p99_ns\":{},\"wake_up_p99_9_ns\":{},\"compute_p50_ns\":{},\"compute_p99_ns\":{}}}\n",
             self.ticks.load(r),
             self.deadline_misses.load(r),
             self.stale_ticks.load(r),
             self.invalid_samples.load(r),
             self.sequence_gaps.load(r),
-            self.wake_up_p50_ns.load(r),
-            self.wake_up_p99_ns.load(r),
-            self.wake_up_max_ns.load(r),
-            self.compute_p99_ns.load(r)
+            self.wake_up.quantile(0.5),
+            self.wake_up.quantile(0.99),
+            self.wake_up.quantile(0.999),
+            self.compute.quantile(0.5),
+            self.compute.quantile(0.99)
         )
     }
 }

@@ -157,6 +157,7 @@ struct Loop<'a> {
     expected_sequence: Option<u64>,
     previous_plant_time: Option<f64>,
     weights: WeightsRecord,
+    live: Arc<Live>,
 }
 
 impl Loop<'_> {
@@ -174,10 +175,9 @@ impl Loop<'_> {
     fn control(&mut self, sample: &SensorSample, period_s: f64) -> TickOutcome {
         let started = now_ns();
         let outcome = self.controller.tick(sample, sample.plant_time_s, period_s);
-        self.stats
-            .latency
-            .compute
-            .record(now_ns().saturating_sub(started));
+        let compute = now_ns().saturating_sub(started);
+        self.stats.latency.compute.record(compute);
+        self.live.compute.record(compute);
         if let Some(kind) = outcome.new_fault {
             self.recorder.event(Event::ModelFault {
                 tick: self.stats.ticks,
@@ -311,7 +311,7 @@ impl Loop<'_> {
         }
     }
 
-    fn lockstep(&mut self, stop: &AtomicBool, live: &Live) -> Result<(), DaemonError> {
+    fn lockstep(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
         let start = now_ns();
         let mut started = false;
         while let Some(sample) = self.next_sample(stop, start, started)? {
@@ -342,12 +342,12 @@ impl Loop<'_> {
             if self.cfg.wait == Wait::Event {
                 self.ep.notify()?;
             }
-            live.publish(&self.stats, self.stats.ticks.is_multiple_of(1000));
+            self.live.publish(&self.stats);
         }
         Ok(())
     }
 
-    fn realtime(&mut self, stop: &AtomicBool, live: &Live) -> Result<(), DaemonError> {
+    fn realtime(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
         let period_ns = (1e9 / self.cfg.rate_hz).round() as u64;
         let start = now_ns();
         let mut pacer = Pacer::new(period_ns, self.cfg.overrun, start);
@@ -384,6 +384,7 @@ impl Loop<'_> {
             };
             // Every release from the first sample on is a tick and is measured.
             self.stats.latency.wake_up.record(release.latency_ns);
+            self.live.wake_up.record(release.latency_ns);
             if let Some(interval) = release.interval_ns {
                 self.stats
                     .latency
@@ -435,7 +436,7 @@ impl Loop<'_> {
                 let error = if error > p / 2 { error - p } else { error };
                 pacer.shift(-error / 8);
             }
-            live.publish(&self.stats, self.stats.ticks.is_multiple_of(1000));
+            self.live.publish(&self.stats);
         }
         Ok(())
     }
@@ -459,13 +460,14 @@ fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live
         stats.deadline_misses = pacer.missed;
         stats.count_miss_cause(&release, previous_end);
         stats.latency.wake_up.record(release.latency_ns);
+        live.wake_up.record(release.latency_ns);
         if let Some(interval) = release.interval_ns {
             stats
                 .latency
                 .period_error
                 .record(interval.abs_diff(period_ns));
         }
-        live.publish(stats, stats.ticks.is_multiple_of(1000));
+        live.publish(stats);
     }
 }
 
@@ -541,10 +543,11 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
                     len: 0,
                     values: [0.0; MAX_WEIGHTS],
                 },
+                live: Arc::clone(&live),
             };
             let result = match cfg.mode {
-                LoopMode::Lockstep => state.lockstep(stop, &live),
-                LoopMode::Realtime | LoopMode::Timer => state.realtime(stop, &live),
+                LoopMode::Lockstep => state.lockstep(stop),
+                LoopMode::Realtime | LoopMode::Timer => state.realtime(stop),
             };
             let model_fault = state.controller.model_fault().map(|kind| {
                 let detail = state
@@ -564,7 +567,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
     };
     let mut summary = stats.summary(cfg.summary_window_s, dropped, model_fault);
     summary.realtime = granted;
-    live.publish(&stats, true);
+    live.publish(&stats);
     let written = writer.finish().map_err(trace_err);
     result?;
     written?;
