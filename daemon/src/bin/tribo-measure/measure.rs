@@ -8,8 +8,8 @@
 //! 4. **cyclictest** with matching interval, priority and affinity, when it is installed.
 //!
 //! Writes `report.json` (percentiles, counts, host facts, the exact configs), a
-//! cyclictest-style `histogram.txt`, and `latency.png` (or `latency.svg` when no font is
-//! found), and returns a one-screen summary.
+//! cyclictest-style `histogram.txt`, and `latency.png` (when a TrueType font is installed),
+//! and returns a one-screen summary.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -488,6 +488,8 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
         _ => None,
     };
     std::fs::write(opts.out.join("histogram.txt"), text_histogram(&runs))?;
+    // Text in the plot needs a TrueType font (Debian: fonts-dejavu-core); without one the
+    // report says so instead of failing.
     let plot_file = match find_font() {
         Some(font) => {
             plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, font)
@@ -499,17 +501,11 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
                 ),
                 &runs,
             )?;
-            "latency.png"
+            Some("latency.png".to_owned())
         }
         None => {
-            let path = opts.out.join("latency.svg");
-            plot(
-                plotters::prelude::IntoDrawingArea::into_drawing_area(
-                    plotters::prelude::SVGBackend::new(&path, (1200, 700)),
-                ),
-                &runs,
-            )?;
-            "latency.svg"
+            progress("no TrueType font found (install fonts-dejavu-core): no plot written");
+            None
         }
     };
     let report = Report {
@@ -518,7 +514,7 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
         duration_s: opts.duration_s,
         full_over_timer_p99: ratio(p99("full-stribeck"), p99("timer")),
         timer_over_cyclictest_p99: ratio(p99("timer"), p99("cyclictest")),
-        plot: Some(plot_file.to_owned()),
+        plot: plot_file,
         runs,
     };
     std::fs::write(
