@@ -17,6 +17,7 @@
 
 pub mod config;
 pub mod control;
+pub mod control_plane;
 pub mod metrics;
 pub mod recorder;
 pub mod run;

@@ -111,6 +111,8 @@ pub struct Live {
     pub invalid_samples: AtomicU64,
     /// Sequence gaps.
     pub sequence_gaps: AtomicU64,
+    /// The model's fault: 0 none, 1 panicked, 2 reported an error, 3 non-finite estimate.
+    pub model_fault: AtomicU64,
     /// Wake-up latency, 1 us buckets up to 10 ms.
     pub wake_up: SharedHistogram,
     /// Compute time, 10 ns buckets up to 100 us.
@@ -125,6 +127,7 @@ impl Default for Live {
             stale_ticks: AtomicU64::new(0),
             invalid_samples: AtomicU64::new(0),
             sequence_gaps: AtomicU64::new(0),
+            model_fault: AtomicU64::new(0),
             wake_up: SharedHistogram::new(1_000, 10_000),
             compute: SharedHistogram::new(10, 10_000),
         }
@@ -140,6 +143,16 @@ impl Live {
         self.stale_ticks.store(stats.stale_ticks, r);
         self.invalid_samples.store(stats.invalid_samples, r);
         self.sequence_gaps.store(stats.sequence_gaps, r);
+    }
+
+    /// The model's fault as text, if any.
+    pub fn model_fault(&self) -> Option<&'static str> {
+        match self.model_fault.load(Ordering::Relaxed) {
+            0 => None,
+            1 => Some("the model panicked"),
+            2 => Some("the model reported an error"),
+            _ => Some("the model returned a non-finite estimate"),
+        }
     }
 
     /// The figures as JSON (off the real-time thread).

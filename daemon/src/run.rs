@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use tribo_plugin_api::TickInput;
-use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
+use tribo_plugin_api::host::{CreateError, EstimateError, Instance, Library, LoadError};
 use tribo_protocol::clock::{Pacer, now_ns};
 use tribo_protocol::ipc::{DaemonEndpoint, TransferError};
 use tribo_protocol::rt;
@@ -18,6 +18,7 @@ use tribo_protocol::{ActuatorSample, OpenError, SensorSample, actuator_flags, se
 
 use crate::config::{DaemonConfig, LoopMode, Wait};
 use crate::control::{Controller, TickOutcome};
+use crate::control_plane;
 use crate::metrics::{Live, Stats, Summary};
 use crate::recorder::{self, Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 
@@ -66,6 +67,9 @@ pub enum DaemonError {
     /// A real-time setting was refused and `require_rt` is set.
     #[error(transparent)]
     NotGranted(rt::NotGranted),
+    /// The control service could not be opened.
+    #[error("control service: {0}")]
+    Control(tribo_protocol::control::ControlError),
     /// Lockstep: the plant went silent mid-run.
     #[error(
         "lockstep: no sensor sample for {timeout_ms} ms after sample {last_sequence}; the plant stopped"
@@ -83,7 +87,7 @@ impl DaemonError {
     pub fn exit_code(&self) -> u8 {
         match self {
             Self::Plugin(_) => 3,
-            Self::Open(_) => 4,
+            Self::Open(_) | Self::Control(_) => 4,
             Self::NotGranted(_) => 6,
             Self::Trace { .. }
             | Self::Transfer(_)
@@ -179,6 +183,12 @@ impl Loop<'_> {
         self.stats.latency.compute.record(compute);
         self.live.compute.record(compute);
         if let Some(kind) = outcome.new_fault {
+            let code = match kind {
+                EstimateError::Panicked => 1,
+                EstimateError::Failed => 2,
+                EstimateError::NonFinite => 3,
+            };
+            self.live.model_fault.store(code, Ordering::Relaxed);
             self.recorder.event(Event::ModelFault {
                 tick: self.stats.ticks,
                 kind,
@@ -442,6 +452,28 @@ impl Loop<'_> {
     }
 }
 
+/// What `triboctl status` reports that does not change while running.
+fn status_json(cfg: &DaemonConfig, model: Option<&Instance>) -> serde_json::Value {
+    let model = model.map(|m| {
+        let lib = m.library();
+        serde_json::json!({
+            "name": lib.name(),
+            "version": lib.version(),
+            "path": lib.path().display().to_string(),
+            "sha256": lib.sha256(),
+            "generation": 1,
+        })
+    });
+    serde_json::json!({
+        "instance": cfg.instance,
+        "mode": cfg.mode,
+        "rate_hz": cfg.rate_hz,
+        "law": cfg.control.law,
+        "model": model,
+        "libraries_mapped": usize::from(model.is_some()),
+    })
+}
+
 /// The timer baseline: the realtime loop's pacing with no IPC and no model.
 fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live: &Live) {
     let period_ns = (1e9 / cfg.rate_hz).round() as u64;
@@ -501,12 +533,30 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
             }
         }
     };
-    // Real-time settings last, on the loop thread itself: the writer thread keeps the
-    // default policy.
+    let control = match &ep {
+        None => None,
+        Some(_) => match control_plane::start(
+            &cfg.instance,
+            status_json(cfg, model.as_ref()),
+            Arc::clone(&live),
+        ) {
+            Ok(control) => Some(control),
+            Err(e) => {
+                drop(ep);
+                let _ = writer.finish();
+                return Err(DaemonError::Control(e));
+            }
+        },
+    };
+    // Real-time settings last, on the loop thread itself: the writer and control threads
+    // keep the default policy.
     let (_rt_guard, granted) = match rt::apply(&cfg.realtime) {
         Ok(applied) => applied,
         Err(e) => {
             drop(ep);
+            if let Some(control) = control {
+                control.finish();
+            }
             let _ = writer.finish();
             return Err(DaemonError::NotGranted(e));
         }
@@ -565,6 +615,9 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
             (result, model_fault, state.recorder.dropped_rows)
         }
     };
+    if let Some(control) = control {
+        control.finish();
+    }
     let mut summary = stats.summary(cfg.summary_window_s, dropped, model_fault);
     summary.realtime = granted;
     live.publish(&stats);

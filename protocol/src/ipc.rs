@@ -147,7 +147,8 @@ fn protocol_key() -> AttributeKey {
     AttributeKey::new(PROTOCOL_ATTRIBUTE.as_bytes()).expect("the attribute key is a valid name")
 }
 
-fn verifier() -> AttributeVerifier {
+/// The attribute requirement every tribo service is opened with.
+pub(crate) fn protocol_verifier() -> AttributeVerifier {
     let value = PROTOCOL_VERSION.to_string();
     AttributeVerifier::new()
         .require(
@@ -160,7 +161,7 @@ fn verifier() -> AttributeVerifier {
         .expect("one attribute fits")
 }
 
-fn service_name(name: &str) -> Result<ServiceName, OpenError> {
+pub(crate) fn service_name(name: &str) -> Result<ServiceName, OpenError> {
     ServiceName::new(name).map_err(|e| OpenError::Service {
         service: name.to_owned(),
         reason: format!("{e:?}"),
@@ -314,7 +315,7 @@ fn open_pubsub<T: Debug + ZeroCopySend + 'static>(
             .enable_safe_overflow(true)
     };
     builder()
-        .open_or_create_with_attributes(&verifier())
+        .open_or_create_with_attributes(&protocol_verifier())
         .map_err(|e| {
             use iceoryx2::service::builder::publish_subscribe::{
                 PublishSubscribeOpenError as O, PublishSubscribeOpenOrCreateError as E,
@@ -349,7 +350,7 @@ fn open_event(
         .event()
         .max_listeners(4)
         .max_notifiers(4)
-        .open_or_create_with_attributes(&verifier())
+        .open_or_create_with_attributes(&protocol_verifier())
         .map_err(|e| {
             use iceoryx2::service::builder::event::{
                 EventOpenError as O, EventOpenOrCreateError as E,
@@ -393,6 +394,7 @@ pub fn existing_services(instance: &str) -> Result<Vec<String>, OpenError> {
         (&names.actuator, MessagingPattern::PublishSubscribe),
         (&names.sensor_ready, MessagingPattern::Event),
         (&names.actuator_ready, MessagingPattern::Event),
+        (&names.control, MessagingPattern::RequestResponse),
     ] {
         let exists =
             ipc::Service::does_exist(&service_name(name)?, config, pattern).map_err(|e| {

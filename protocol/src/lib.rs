@@ -21,6 +21,7 @@
 
 pub mod clock;
 pub mod config;
+pub mod control;
 pub mod ipc;
 pub mod rt;
 pub mod stats;
@@ -131,6 +132,8 @@ pub struct ServiceNames {
     pub sensor_ready: String,
     /// "An actuator sample was published" wake-ups (event), used in lockstep.
     pub actuator_ready: String,
+    /// The control service (request-response) of `tribod`.
+    pub control: String,
 }
 
 /// An instance prefix that cannot name services.
@@ -158,6 +161,7 @@ impl ServiceNames {
             actuator: name("actuator"),
             sensor_ready: name("sensor-ready"),
             actuator_ready: name("actuator-ready"),
+            control: name("control"),
         })
     }
 }

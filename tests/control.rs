@@ -1,0 +1,183 @@
+//! `triboctl` against a running `tribod`, through real processes: status and live
+//! statistics over the control service, a fault shown as it happens, a clear answer when no
+//! daemon runs, and clients killed mid-request that never disturb the loop.
+
+use std::time::{Duration, Instant};
+
+use tribo_tests::*;
+
+fn triboctl(dir: &std::path::Path, args: &[&str]) -> Finished {
+    run(dir, "triboctl", &bin_dir().join("triboctl"), args)
+}
+
+/// Starts a realtime plant and daemon on `instance` with `model` (TOML) and waits until
+/// the daemon answers `status`.
+fn running_pair(dir: &std::path::Path, instance: &str, model: &str) -> (Proc, Proc) {
+    let plant = Proc::spawn(
+        dir,
+        "plant",
+        &tribo_plant(),
+        &[&write(
+            dir,
+            "plant.toml",
+            &plant_config(instance, 600.0, "mode = \"realtime\""),
+        )],
+    );
+    let daemon = Proc::spawn(
+        dir,
+        "daemon",
+        &tribod(),
+        &[&write(
+            dir,
+            "daemon.toml",
+            &daemon_config(
+                instance,
+                &format!("[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{model}"),
+            ),
+        )],
+    );
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !triboctl(dir, &["--instance", instance, "--json", "status"])
+        .status
+        .success()
+    {
+        assert!(Instant::now() < deadline, "tribod never answered status");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    (plant, daemon)
+}
+
+fn json(out: &Finished) -> serde_json::Value {
+    assert!(out.status.success(), "{}\n{}", out.stdout, out.stderr);
+    serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", out.stdout))
+}
+
+#[test]
+fn status_and_stats_come_from_the_running_loop() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("ctl-status");
+    let so = plugin("stribeck").display().to_string();
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        &format!("[friction_model]\nplugin = {so:?}"),
+    );
+
+    let status = json(&triboctl(
+        dir.path(),
+        &["--instance", &instance, "--json", "status"],
+    ));
+    assert_eq!(status["mode"], "realtime");
+    assert_eq!(status["rate_hz"], 1000.0);
+    assert_eq!(status["model"]["name"], "stribeck");
+    assert_eq!(status["model"]["generation"], 1);
+    assert_eq!(status["model"]["sha256"].as_str().unwrap().len(), 64);
+    assert!(status["fault"].is_null());
+
+    let first = json(&triboctl(
+        dir.path(),
+        &["--instance", &instance, "--json", "stats"],
+    ));
+    std::thread::sleep(Duration::from_millis(300));
+    let second = json(&triboctl(
+        dir.path(),
+        &["--instance", &instance, "--json", "stats"],
+    ));
+    let (a, b) = (
+        first["ticks"].as_u64().unwrap(),
+        second["ticks"].as_u64().unwrap(),
+    );
+    assert!(b >= a + 200, "ticks went from {a} to {b} in 300 ms");
+    assert!(second["wake_up_p50_ns"].as_u64().unwrap() > 0);
+
+    // Human output names the same things.
+    let human = triboctl(dir.path(), &["--instance", &instance, "status"]);
+    assert!(
+        human.stdout.contains("stribeck") && human.stdout.contains("realtime"),
+        "{}",
+        human.stdout
+    );
+
+    daemon.signal("TERM");
+    assert!(daemon.wait(Duration::from_secs(20)).status.success());
+}
+
+#[test]
+fn a_model_fault_shows_in_status() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("ctl-fault");
+    let so = plugin("test_misbehave").display().to_string();
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        &format!(
+            "[friction_model]\nplugin = {so:?}\n[friction_model.params]\nnan_after_calls = 500"
+        ),
+    );
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let status = json(&triboctl(
+            dir.path(),
+            &["--instance", &instance, "--json", "status"],
+        ));
+        if status["fault"] == "the model returned a non-finite estimate" {
+            break;
+        }
+        assert!(status["fault"].is_null(), "{status}");
+        assert!(Instant::now() < deadline, "the fault never showed");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    daemon.signal("TERM");
+    assert!(daemon.wait(Duration::from_secs(20)).status.success());
+}
+
+#[test]
+fn without_a_daemon_triboctl_says_so() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("ctl-none");
+    let out = triboctl(dir.path(), &["--instance", &instance, "status"]);
+    assert_eq!(out.code(), Some(3));
+    assert!(
+        out.stderr
+            .contains(&format!("no tribod answers on instance \"{instance}\"")),
+        "{}",
+        out.stderr
+    );
+    let bad = triboctl(dir.path(), &["--instance", &instance, "teleport"]);
+    assert_eq!(bad.code(), Some(2));
+}
+
+#[test]
+fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("ctl-kill");
+    let (_plant, daemon) = running_pair(dir.path(), &instance, "");
+    let before = json(&triboctl(
+        dir.path(),
+        &["--instance", &instance, "--json", "stats"],
+    ));
+    for round in 0..20 {
+        let client = Proc::spawn(
+            dir.path(),
+            &format!("killed-{round}"),
+            &bin_dir().join("triboctl"),
+            &["--instance", &instance, "stats"],
+        );
+        std::thread::sleep(Duration::from_millis(round % 5));
+        client.signal("KILL");
+        let _ = client.wait(Duration::from_secs(10));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let after = json(&triboctl(
+        dir.path(),
+        &["--instance", &instance, "--json", "stats"],
+    ));
+    assert!(after["ticks"].as_u64().unwrap() > before["ticks"].as_u64().unwrap() + 100);
+    assert_eq!(
+        after["stale_ticks"], before["stale_ticks"],
+        "the loop kept fresh samples"
+    );
+    daemon.signal("TERM");
+    let daemon = daemon.wait(Duration::from_secs(20));
+    assert!(daemon.status.success(), "{}", daemon.stderr);
+}
