@@ -138,11 +138,13 @@ impl Live {
     /// Publishes the counters of `stats`.
     pub fn publish(&self, stats: &Stats) {
         let r = Ordering::Relaxed;
-        self.ticks.store(stats.ticks, r);
-        self.deadline_misses.store(stats.deadline_misses, r);
-        self.stale_ticks.store(stats.stale_ticks, r);
-        self.invalid_samples.store(stats.invalid_samples, r);
-        self.sequence_gaps.store(stats.sequence_gaps, r);
+        self.ticks.store(stats.counters.ticks, r);
+        self.deadline_misses
+            .store(stats.counters.deadline_misses, r);
+        self.stale_ticks.store(stats.counters.stale_ticks, r);
+        self.invalid_samples
+            .store(stats.counters.invalid_samples, r);
+        self.sequence_gaps.store(stats.counters.sequence_gaps, r);
     }
 
     /// The model's fault as text, if any.
@@ -174,9 +176,9 @@ impl Live {
     }
 }
 
-/// Counters and the recent-history window of one run.
-#[derive(Debug, Clone)]
-pub struct Stats {
+/// The counts of one run, kept by the loop and reported in the summary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct Counters {
     /// Control ticks run.
     pub ticks: u64,
     /// Ticks with zero force because the sensor was stale.
@@ -196,6 +198,13 @@ pub struct Stats {
     pub misses_late_wake_up: u64,
     /// Ticks whose command was saturated.
     pub saturated_ticks: u64,
+}
+
+/// Counters and the recent-history window of one run.
+#[derive(Debug, Clone)]
+pub struct Stats {
+    /// The counts.
+    pub counters: Counters,
     /// Latency histograms.
     pub latency: LoopLatency,
     sum_e2: f64,
@@ -209,24 +218,9 @@ pub struct Stats {
 /// The summary printed when the daemon stops.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
-    /// Control ticks run.
-    pub ticks: u64,
-    /// Ticks with zero force because the sensor was stale.
-    pub stale_ticks: u64,
-    /// Sensor samples refused as invalid.
-    pub invalid_samples: u64,
-    /// Sensor samples missed.
-    pub sequence_gaps: u64,
-    /// Sensor samples overtaken before use.
-    pub skipped_samples: u64,
-    /// Deadline misses under the overrun policy.
-    pub deadline_misses: u64,
-    /// Of those, after a tick that ran long.
-    pub misses_after_long_tick: u64,
-    /// Of those, after a late wake-up.
-    pub misses_late_wake_up: u64,
-    /// Saturated ticks.
-    pub saturated_ticks: u64,
+    /// The counts (flattened into the JSON).
+    #[serde(flatten)]
+    pub counters: Counters,
     /// Trace rows lost to a full queue.
     pub dropped_trace_rows: u64,
     /// The model's failure, if it failed.
@@ -252,15 +246,7 @@ impl Stats {
     pub fn new(window_ticks: usize) -> Self {
         let n = window_ticks.max(1);
         Self {
-            ticks: 0,
-            stale_ticks: 0,
-            invalid_samples: 0,
-            sequence_gaps: 0,
-            skipped_samples: 0,
-            deadline_misses: 0,
-            misses_after_long_tick: 0,
-            misses_late_wake_up: 0,
-            saturated_ticks: 0,
+            counters: Counters::default(),
             latency: LoopLatency::default(),
             sum_e2: 0.0,
             n_e: 0,
@@ -282,9 +268,9 @@ impl Stats {
             return;
         }
         if previous_end_ns > release.scheduled_ns {
-            self.misses_after_long_tick += release.missed;
+            self.counters.misses_after_long_tick += release.missed;
         } else {
-            self.misses_late_wake_up += release.missed;
+            self.counters.misses_late_wake_up += release.missed;
         }
     }
 
@@ -314,15 +300,7 @@ impl Stats {
             });
         let n = e.len().max(1) as f64;
         Summary {
-            ticks: self.ticks,
-            stale_ticks: self.stale_ticks,
-            invalid_samples: self.invalid_samples,
-            sequence_gaps: self.sequence_gaps,
-            skipped_samples: self.skipped_samples,
-            deadline_misses: self.deadline_misses,
-            misses_after_long_tick: self.misses_after_long_tick,
-            misses_late_wake_up: self.misses_late_wake_up,
-            saturated_ticks: self.saturated_ticks,
+            counters: self.counters,
             dropped_trace_rows,
             model_fault,
             window_s,
@@ -339,23 +317,29 @@ impl Stats {
 impl std::fmt::Display for Summary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(f, "tribod summary")?;
-        writeln!(f, "  ticks                    {}", self.ticks)?;
+        writeln!(f, "  ticks                    {}", self.counters.ticks)?;
         writeln!(
             f,
             "  faults                   {} stale, {} invalid samples, {} sequence gaps",
-            self.stale_ticks, self.invalid_samples, self.sequence_gaps
+            self.counters.stale_ticks, self.counters.invalid_samples, self.counters.sequence_gaps
         )?;
         writeln!(
             f,
             "  deadline misses          {} ({} after a long tick, {} late wake-ups)",
-            self.deadline_misses, self.misses_after_long_tick, self.misses_late_wake_up
+            self.counters.deadline_misses,
+            self.counters.misses_after_long_tick,
+            self.counters.misses_late_wake_up
         )?;
         writeln!(
             f,
             "  friction model           {}",
             self.model_fault.as_deref().unwrap_or("ok")
         )?;
-        writeln!(f, "  saturated ticks          {}", self.saturated_ticks)?;
+        writeln!(
+            f,
+            "  saturated ticks          {}",
+            self.counters.saturated_ticks
+        )?;
         writeln!(f, "  dropped trace rows       {}", self.dropped_trace_rows)?;
         writeln!(f, "  over the last {:.1} s:", self.window_s)?;
         writeln!(
@@ -409,7 +393,7 @@ mod tests {
         let mut s = Stats::new(4);
         for (i, x) in [10.0, -10.0, 1.0, 2.0, 3.0, 1.5].into_iter().enumerate() {
             s.on_tick(x, x * 0.5);
-            s.ticks = i as u64 + 1;
+            s.counters.ticks = i as u64 + 1;
         }
         let sum = s.summary(0.004, 0, None);
         assert_eq!(sum.limit_cycle_p2p_m, 2.0);

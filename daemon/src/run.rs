@@ -170,7 +170,7 @@ impl Loop<'_> {
         if let Some(expected) = self.expected_sequence
             && sample.sequence > expected
         {
-            self.stats.sequence_gaps += sample.sequence - expected;
+            self.stats.counters.sequence_gaps += sample.sequence - expected;
         }
         self.expected_sequence = Some(sample.sequence + 1);
     }
@@ -190,17 +190,18 @@ impl Loop<'_> {
             };
             self.live.model_fault.store(code, Ordering::Relaxed);
             self.recorder.event(Event::ModelFault {
-                tick: self.stats.ticks,
+                tick: self.stats.counters.ticks,
                 kind,
             });
         }
         if outcome.flags & actuator_flags::SATURATED != 0 {
-            self.stats.saturated_ticks += 1;
+            self.stats.counters.saturated_ticks += 1;
         }
         self.stats.on_tick(sample.position_m, outcome.error_m);
         if self.recorder.records_weights()
             && self
                 .stats
+                .counters
                 .ticks
                 .is_multiple_of(self.cfg.weights_every_ticks)
             && let Some(model) = self.controller.model()
@@ -241,7 +242,7 @@ impl Loop<'_> {
             reserved: 0,
         })?;
         self.actuator_sequence += 1;
-        self.stats.ticks += 1;
+        self.stats.counters.ticks += 1;
         self.recorder.row(TraceRecord {
             time_s: sample.plant_time_s,
             position_m: sample.position_m,
@@ -342,7 +343,7 @@ impl Loop<'_> {
                     .record(now_ns().saturating_sub(sample.timestamp_ns));
                 self.control(&sample, period)
             } else {
-                self.stats.invalid_samples += 1;
+                self.stats.counters.invalid_samples += 1;
                 self.recorder.event(Event::InvalidSample {
                     sequence: sample.sequence,
                 });
@@ -371,11 +372,14 @@ impl Loop<'_> {
             if self.past_duration(start, release.wake_ns) {
                 break;
             }
-            self.stats.deadline_misses = pacer.missed;
+            self.stats.counters.deadline_misses = pacer.missed;
             self.stats.count_miss_cause(&release, previous_end);
             let period_s = release.interval_ns.unwrap_or(period_ns) as f64 * 1e-9;
 
-            if let Some(sample) = self.ep.receive_latest(&mut self.stats.skipped_samples)? {
+            if let Some(sample) = self
+                .ep
+                .receive_latest(&mut self.stats.counters.skipped_samples)?
+            {
                 if sample.flags & sensor_flags::END_OF_RUN != 0 && self.cfg.exit_on_end_of_run {
                     tracing::info!(sequence = sample.sequence, "the plant finished its run");
                     return Ok(());
@@ -407,7 +411,7 @@ impl Loop<'_> {
             let valid = sample.is_finite();
             if !valid && last_invalid != Some(sample.sequence) {
                 last_invalid = Some(sample.sequence);
-                self.stats.invalid_samples += 1;
+                self.stats.counters.invalid_samples += 1;
                 self.recorder.event(Event::InvalidSample {
                     sequence: sample.sequence,
                 });
@@ -416,7 +420,7 @@ impl Loop<'_> {
                 if stale {
                     stale = false;
                     self.recorder.event(Event::SensorRecovered {
-                        tick: self.stats.ticks,
+                        tick: self.stats.counters.ticks,
                     });
                 }
                 self.stats.latency.sensor_age.record(age);
@@ -426,10 +430,10 @@ impl Loop<'_> {
                 if !fresh && !stale {
                     stale = true;
                     self.recorder.event(Event::SensorStale {
-                        tick: self.stats.ticks,
+                        tick: self.stats.counters.ticks,
                     });
                 }
-                self.stats.stale_ticks += 1;
+                self.stats.counters.stale_ticks += 1;
                 Self::zero_force(actuator_flags::SENSOR_STALE)
             };
             self.answer(&sample, &outcome)?;
@@ -488,8 +492,8 @@ fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live
         {
             break;
         }
-        stats.ticks += 1;
-        stats.deadline_misses = pacer.missed;
+        stats.counters.ticks += 1;
+        stats.counters.deadline_misses = pacer.missed;
         stats.count_miss_cause(&release, previous_end);
         stats.latency.wake_up.record(release.latency_ns);
         live.wake_up.record(release.latency_ns);
