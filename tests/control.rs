@@ -6,52 +6,6 @@ use std::time::{Duration, Instant};
 
 use tribo_tests::*;
 
-fn triboctl(dir: &std::path::Path, args: &[&str]) -> Finished {
-    run(dir, "triboctl", &bin_dir().join("triboctl"), args)
-}
-
-/// Starts a realtime plant and daemon on `instance` with `model` (TOML) and waits until
-/// the daemon answers `status`.
-fn running_pair(dir: &std::path::Path, instance: &str, model: &str) -> (Proc, Proc) {
-    let plant = Proc::spawn(
-        dir,
-        "plant",
-        &tribo_plant(),
-        &[&write(
-            dir,
-            "plant.toml",
-            &plant_config(instance, 600.0, "mode = \"realtime\""),
-        )],
-    );
-    let daemon = Proc::spawn(
-        dir,
-        "daemon",
-        &tribod(),
-        &[&write(
-            dir,
-            "daemon.toml",
-            &daemon_config(
-                instance,
-                &format!("[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{model}"),
-            ),
-        )],
-    );
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while !triboctl(dir, &["--instance", instance, "--json", "status"])
-        .status
-        .success()
-    {
-        assert!(Instant::now() < deadline, "tribod never answered status");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    (plant, daemon)
-}
-
-fn json(out: &Finished) -> serde_json::Value {
-    assert!(out.status.success(), "{}\n{}", out.stdout, out.stderr);
-    serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", out.stdout))
-}
-
 #[test]
 fn status_and_stats_come_from_the_running_loop() {
     let dir = TempDir::new().unwrap();
@@ -60,6 +14,9 @@ fn status_and_stats_come_from_the_running_loop() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
+        600.0,
+        "",
+        "",
         &format!("[friction_model]\nplugin = {so:?}"),
     );
 
@@ -111,6 +68,9 @@ fn a_model_fault_shows_in_status() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
+        600.0,
+        "",
+        "",
         &format!(
             "[friction_model]\nplugin = {so:?}\n[friction_model.params]\nnan_after_calls = 500"
         ),
@@ -152,7 +112,7 @@ fn without_a_daemon_triboctl_says_so() {
 fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("ctl-kill");
-    let (_plant, daemon) = running_pair(dir.path(), &instance, "");
+    let (_plant, daemon) = running_pair(dir.path(), &instance, 600.0, "", "", "");
     let before = json(&triboctl(
         dir.path(),
         &["--instance", &instance, "--json", "stats"],

@@ -139,7 +139,7 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
     let daemon_cfg =
         tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), &daemon_toml).unwrap();
     let model = tribod::run::load_model(&daemon_cfg).unwrap();
-    let mut controller = tribod::control::Controller::new(daemon_cfg.control, model, 1);
+    let mut controller = tribod::control::Controller::new(daemon_cfg.control, model);
     let mut sim = plant_cfg.simulation();
     let mut in_process = format!("{}\n", tribo_plant::sim::TraceRow::CSV_HEADER).into_bytes();
     let mut previous_time: Option<f64> = None;

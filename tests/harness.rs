@@ -297,3 +297,65 @@ pub fn run_pair(dir: &Path, plant_toml: &str, daemon_toml: &str) -> PairRun {
         daemon,
     }
 }
+
+/// Runs `triboctl` with `args` to completion.
+pub fn triboctl(dir: &Path, args: &[&str]) -> Finished {
+    run(dir, "triboctl", &bin_dir().join("triboctl"), args)
+}
+
+/// The JSON a successful `triboctl --json` printed; panics with its output otherwise.
+pub fn json(out: &Finished) -> serde_json::Value {
+    assert!(out.status.success(), "{}\n{}", out.stdout, out.stderr);
+    serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", out.stdout))
+}
+
+/// Starts a realtime plant (running `plant_s` seconds, with `plant_extra` TOML) and a
+/// realtime daemon on `instance` with `daemon_body` (TOML: the `[loop]` section is given
+/// here, so `daemon_body` must not repeat it) and waits until the daemon answers `status`.
+pub fn running_pair(
+    dir: &Path,
+    instance: &str,
+    plant_s: f64,
+    plant_extra: &str,
+    loop_extra: &str,
+    daemon_body: &str,
+) -> (Proc, Proc) {
+    let plant = Proc::spawn(
+        dir,
+        "plant",
+        &tribo_plant(),
+        &[&write(
+            dir,
+            "plant.toml",
+            &plant_config(
+                instance,
+                plant_s,
+                &format!("mode = \"realtime\"\n{plant_extra}"),
+            ),
+        )],
+    );
+    let daemon = Proc::spawn(
+        dir,
+        "daemon",
+        &tribod(),
+        &[&write(
+            dir,
+            "daemon.toml",
+            &daemon_config(
+                instance,
+                &format!(
+                    "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{loop_extra}\n{daemon_body}"
+                ),
+            ),
+        )],
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !triboctl(dir, &["--instance", instance, "--json", "status"])
+        .status
+        .success()
+    {
+        assert!(Instant::now() < deadline, "tribod never answered status");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    (plant, daemon)
+}

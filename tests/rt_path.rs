@@ -1,6 +1,7 @@
 //! The real-time path allocates nothing: one control tick (plugin call through the C ABI,
 //! PD law, trace push, statistics, latency histograms, the live figures, and the pacer's
-//! release) runs under a counting global allocator.
+//! release) runs under a counting global allocator. So do ticks that take a swap, a shadow
+//! trial, a rollback and a `set` from the command queue: they neither allocate nor free.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -10,6 +11,7 @@ use tribo_tests::plugin;
 
 struct Counting;
 static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static FREES: AtomicU64 = AtomicU64::new(0);
 
 thread_local! {
     // Only the thread under test counts: the writer thread's own start-up is not the tick.
@@ -30,6 +32,9 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if COUNTING.with(|c| c.get()) {
+            FREES.fetch_add(1, Ordering::Relaxed);
+        }
         // SAFETY: same contract as the caller's.
         unsafe { System.dealloc(ptr, layout) }
     }
@@ -54,8 +59,8 @@ fn a_control_tick_does_not_allocate() {
     )
     .unwrap();
     let model = tribod::run::load_model(&cfg).unwrap();
-    let mut controller = tribod::control::Controller::new(cfg.control, model, 1);
-    let (mut recorder, writer) = tribod::recorder::start(None, None, None, 1024).unwrap();
+    let mut controller = tribod::control::Controller::new(cfg.control, model);
+    let (mut recorder, writer) = tribod::recorder::start(None, None, None, 1024, None).unwrap();
     let mut stats = tribod::metrics::Stats::new(5000);
     let live = tribod::metrics::Live::default();
     // A fast pacer so the releases themselves are part of the measured path.
@@ -106,6 +111,7 @@ fn a_control_tick_does_not_allocate() {
             measured_friction_n: sample.measured_friction_n,
             sensor_sequence: n,
             flags: out.flags,
+            model_generation: controller.model_id(),
         });
         sum += out.force_n;
     }
@@ -120,4 +126,102 @@ fn a_control_tick_does_not_allocate() {
     drop(boxed);
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), after + 1);
     writer.finish().unwrap();
+}
+
+fn stribeck(params: &str) -> tribo_plugin_api::host::Instance {
+    let lib = tribo_plugin_api::host::Library::load(&plugin("stribeck")).unwrap();
+    let ctx = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "")
+        .unwrap()
+        .context;
+    lib.instantiate(params, &ctx).unwrap()
+}
+
+#[test]
+fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
+    use tribod::models::{Command, Models, Report, Slot};
+    let cfg = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "").unwrap();
+    let (mut commands, command_queue) = rtrb::RingBuffer::new(16);
+    let (report_queue, mut reports) = rtrb::RingBuffer::new(256);
+    let models = Models::new(
+        Some(Slot::new(stribeck(""), 1)),
+        Some(report_queue),
+        50,
+        200,
+        u64::MAX,
+    );
+    let mut controller =
+        tribod::control::Controller::with_models(cfg.control, models, Some(command_queue));
+    let mut sample = SensorSample {
+        sequence: 0,
+        timestamp_ns: 0,
+        plant_time_s: 0.0,
+        position_m: 0.001,
+        velocity_m_per_s: 0.01,
+        belt_speed_m_per_s: 0.3,
+        measured_friction_n: f64::NAN,
+        flags: 0,
+        reserved: 0,
+    };
+    let mut generation = 1;
+    let (mut allocations, mut frees) = (0, 0);
+    let mut retired = 0;
+    for n in 0..20_000u64 {
+        // The control thread's part, not counted: prepare a command, collect reports.
+        if n % 1000 == 500 {
+            generation += 1;
+            let command = match (n / 1000) % 4 {
+                0 => Command::Swap {
+                    model: Slot::new(stribeck("mu_coulomb = 0.2"), generation),
+                    handover: false,
+                    shadow_ticks: 0,
+                    expect_active: 0,
+                    state_buffer: Vec::new(),
+                },
+                1 => Command::Swap {
+                    model: Slot::new(stribeck(""), generation),
+                    handover: false,
+                    shadow_ticks: 100,
+                    expect_active: 0,
+                    state_buffer: Vec::new(),
+                },
+                2 => Command::Rollback,
+                _ => Command::Set {
+                    params: tribod::config::ControlParams {
+                        kp_n_per_m: 700.0 + n as f64 * 1e-3,
+                        ..cfg.control
+                    },
+                    replacement: None,
+                    expect_active: 0,
+                    state_buffer: Vec::new(),
+                },
+            };
+            commands.push(command).unwrap();
+        }
+        while let Ok(report) = reports.pop() {
+            retired += u64::from(matches!(report, Report::Retired(_)));
+            drop(report);
+        }
+        sample.sequence = n;
+        sample.plant_time_s = n as f64 * 1e-3;
+        sample.velocity_m_per_s = (n as f64 * 1e-3).sin() * 0.5;
+        let (a0, f0) = (
+            ALLOCATIONS.load(Ordering::Relaxed),
+            FREES.load(Ordering::Relaxed),
+        );
+        COUNTING.with(|c| c.set(true));
+        let out = controller.tick(&sample, sample.plant_time_s, 1e-3);
+        controller.after_tick();
+        COUNTING.with(|c| c.set(false));
+        allocations += ALLOCATIONS.load(Ordering::Relaxed) - a0;
+        frees += FREES.load(Ordering::Relaxed) - f0;
+        assert!(out.force_n.is_finite());
+    }
+    assert_eq!(
+        (allocations, frees),
+        (0, 0),
+        "(allocations, frees) on the loop"
+    );
+    // The commands did take effect: instances were retired (to be freed off the loop).
+    assert!(retired >= 5, "only {retired} instances retired");
+    assert!(controller.model_id() > 1);
 }

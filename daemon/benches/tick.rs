@@ -25,7 +25,7 @@ fn controller(so: Option<&Path>) -> Controller {
     };
     let cfg = DaemonConfig::from_str("bench.toml".as_ref(), &src).unwrap();
     let model = tribod::run::load_model(&cfg).unwrap();
-    Controller::new(cfg.control, model, 1)
+    Controller::new(cfg.control, model)
 }
 
 fn tick(c: &mut Criterion) {

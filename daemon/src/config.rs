@@ -53,6 +53,50 @@ struct Raw {
     trace: RawTrace,
     summary: RawSummary,
     realtime: tribo_protocol::rt::RawRealtime,
+    swap: RawSwap,
+    limits: RawLimits,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawSwap {
+    stage_dir: Option<PathBuf>,
+    slew_ticks: u32,
+    probation_ms: f64,
+    budget_us: Option<f64>,
+    activation_timeout_ms: u64,
+    state_buffer_kib: usize,
+}
+impl Default for RawSwap {
+    fn default() -> Self {
+        Self {
+            stage_dir: None,
+            slew_ticks: 100,
+            probation_ms: 2000.0,
+            budget_us: None,
+            activation_timeout_ms: 2000,
+            state_buffer_kib: 1024,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawLimits {
+    x_ref_m: [f64; 2],
+    kp_n_per_m: [f64; 2],
+    kd_n_s_per_m: [f64; 2],
+    u_max_n: [f64; 2],
+}
+impl Default for RawLimits {
+    fn default() -> Self {
+        Self {
+            x_ref_m: [-0.02, 0.02],
+            kp_n_per_m: [0.0, 5000.0],
+            kd_n_s_per_m: [0.0, 100.0],
+            u_max_n: [1.0, 100.0],
+        }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -189,6 +233,70 @@ pub struct ControlParams {
     pub stiffness_n_per_m: f64,
 }
 
+/// How hot swaps are prepared and watched (`[swap]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SwapConfig {
+    /// Where private copies of plugin libraries are written before loading.
+    pub stage_dir: PathBuf,
+    /// Ticks over which the change of the compensation term is spread (bumpless transfer).
+    pub slew_ticks: u32,
+    /// Ticks after a swap in which a failing or slow model is rolled back by itself.
+    pub probation_ticks: u64,
+    /// Time budget of one estimate, ns.
+    pub budget_ns: u64,
+    /// How long the control thread waits for the loop to take a command, ms.
+    pub activation_timeout_ms: u64,
+    /// Capacity of the buffer a state hand-over goes through, bytes.
+    pub state_buffer_bytes: usize,
+}
+
+/// Bounds of the values `triboctl set` may change (`[limits]`); `set` cannot change them.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Limits {
+    /// Position reference, m.
+    pub x_ref_m: [f64; 2],
+    /// Proportional gain, N/m.
+    pub kp_n_per_m: [f64; 2],
+    /// Derivative gain, N s/m.
+    pub kd_n_s_per_m: [f64; 2],
+    /// Actuator limit, N.
+    pub u_max_n: [f64; 2],
+}
+
+impl Limits {
+    /// The live values of `params` with their keys and bounds.
+    pub fn bounds(&self, params: &ControlParams) -> [(&'static str, f64, [f64; 2]); 4] {
+        [
+            ("x_ref_m", params.x_ref_m, self.x_ref_m),
+            ("kp_n_per_m", params.kp_n_per_m, self.kp_n_per_m),
+            ("kd_n_s_per_m", params.kd_n_s_per_m, self.kd_n_s_per_m),
+            ("u_max_n", params.u_max_n, self.u_max_n),
+        ]
+    }
+
+    /// Every live value of `params` outside its bounds, as `key = value` and the bounds.
+    pub fn violations(&self, params: &ControlParams) -> Vec<String> {
+        self.bounds(params)
+            .into_iter()
+            .filter(|(_, v, [lo, hi])| !(v.is_finite() && *lo <= *v && *v <= *hi))
+            .map(|(key, v, [lo, hi])| format!("{key} = {v} is outside [limits] [{lo}, {hi}]"))
+            .collect()
+    }
+}
+
+impl ControlParams {
+    /// The model context of `base` with these gains, reference and limit.
+    pub fn context(&self, base: &ModelContext) -> ModelContext {
+        ModelContext {
+            kp_n_per_m: self.kp_n_per_m,
+            kd_n_s_per_m: self.kd_n_s_per_m,
+            x_ref_m: self.x_ref_m,
+            u_max_n: self.u_max_n,
+            ..*base
+        }
+    }
+}
+
 /// The friction-model plugin to load.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelConfig {
@@ -247,6 +355,41 @@ pub struct DaemonConfig {
     pub summary_json: Option<PathBuf>,
     /// Where live statistics are rewritten every second, if anywhere.
     pub stats_path: Option<PathBuf>,
+    /// Hot swaps.
+    pub swap: SwapConfig,
+    /// Bounds of the live values.
+    pub limits: Limits,
+}
+
+/// What the command line overrides in the config file; re-applied when SIGHUP reloads it.
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    /// `--instance`.
+    pub instance: Option<String>,
+    /// `--trace`.
+    pub trace: Option<PathBuf>,
+    /// `--weights`.
+    pub weights: Option<PathBuf>,
+    /// `--summary-json`.
+    pub summary_json: Option<PathBuf>,
+}
+
+impl Overrides {
+    /// Applies the overrides to `cfg`.
+    pub fn apply(&self, cfg: &mut DaemonConfig) {
+        if let Some(instance) = &self.instance {
+            cfg.instance.clone_from(instance);
+        }
+        if let Some(trace) = &self.trace {
+            cfg.trace_path = Some(trace.clone());
+        }
+        if let Some(weights) = &self.weights {
+            cfg.weights_path = Some(weights.clone());
+        }
+        if let Some(json) = &self.summary_json {
+            cfg.summary_json = Some(json.clone());
+        }
+    }
 }
 
 impl DaemonConfig {
@@ -383,6 +526,8 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         }
     }
     let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
+    let swap = validate_swap(&mut v, &raw.swap, rate_hz);
+    let limits = validate_limits(&mut v, &raw.limits, &control);
     v.finish(DaemonConfig {
         file: file.to_owned(),
         instance,
@@ -407,7 +552,93 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         summary_window_s: window,
         summary_json: raw.summary.json_path,
         stats_path: raw.summary.stats_path,
+        swap,
+        limits,
     })
+}
+
+/// The default staging directory: systemd's `RuntimeDirectory=` when set, else the
+/// temporary directory.
+fn default_stage_dir() -> PathBuf {
+    std::env::var_os("RUNTIME_DIRECTORY")
+        .and_then(|dirs| {
+            std::env::split_paths(&dirs)
+                .next()
+                .filter(|d| !d.as_os_str().is_empty())
+        })
+        .unwrap_or_else(std::env::temp_dir)
+}
+
+fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
+    let period_us = 1e6 / rate_hz.max(1.0);
+    if raw.slew_ticks == 0 {
+        v.problem("swap.slew_ticks", "must be >= 1 (1 means no slew)");
+    }
+    let probation_ms = v.non_negative("swap.probation_ms", raw.probation_ms);
+    let budget_us = match raw.budget_us {
+        Some(b) => v.in_range("swap.budget_us", b, 0.1, period_us),
+        None => 0.2 * period_us,
+    };
+    if raw.activation_timeout_ms == 0 {
+        v.problem("swap.activation_timeout_ms", "must be > 0");
+    }
+    if raw.state_buffer_kib == 0 || raw.state_buffer_kib > 65_536 {
+        v.problem(
+            "swap.state_buffer_kib",
+            format!("must be in [1, 65536], got {}", raw.state_buffer_kib),
+        );
+    }
+    let stage_dir = raw.stage_dir.clone().unwrap_or_else(default_stage_dir);
+    if !stage_dir.is_dir() {
+        v.problem(
+            "swap.stage_dir",
+            format!("{} is not a directory", stage_dir.display()),
+        );
+    }
+    SwapConfig {
+        stage_dir,
+        slew_ticks: raw.slew_ticks.max(1),
+        probation_ticks: (probation_ms * 1e-3 * rate_hz).round() as u64,
+        budget_ns: (budget_us * 1e3) as u64,
+        activation_timeout_ms: raw.activation_timeout_ms,
+        state_buffer_bytes: raw.state_buffer_kib * 1024,
+    }
+}
+
+fn validate_limits(v: &mut Validator, raw: &RawLimits, control: &ControlParams) -> Limits {
+    let limits = Limits {
+        x_ref_m: raw.x_ref_m,
+        kp_n_per_m: raw.kp_n_per_m,
+        kd_n_s_per_m: raw.kd_n_s_per_m,
+        u_max_n: raw.u_max_n,
+    };
+    let mut sound = true;
+    for (key, _, [lo, hi]) in limits.bounds(control) {
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+            sound = false;
+            v.problem(
+                &format!("limits.{key}"),
+                format!("must be [low, high] with finite low <= high, got [{lo}, {hi}]"),
+            );
+        }
+    }
+    if limits.kp_n_per_m[0] < 0.0 || limits.kd_n_s_per_m[0] < 0.0 || limits.u_max_n[0] <= 0.0 {
+        v.problem(
+            "limits",
+            "gains must stay >= 0 and u_max_n > 0: the low bounds of kp_n_per_m and kd_n_s_per_m must be >= 0, that of u_max_n > 0",
+        );
+    }
+    if sound {
+        for (key, value, [lo, hi]) in limits.bounds(control) {
+            if value.is_finite() && !(lo <= value && value <= hi) {
+                v.problem(
+                    &format!("control.{key}"),
+                    format!("{value} is outside [limits] {key} = [{lo}, {hi}]"),
+                );
+            }
+        }
+    }
+    limits
 }
 
 #[cfg(test)]

@@ -8,7 +8,8 @@
 //!
 //! [`Controller::tick`] is the real-time path: no allocation, no lock, no I/O, no logging.
 //! Time comes in with the sample; faults come out in the [`TickOutcome`] for the
-//! non-real-time side to report.
+//! non-real-time side to report. The friction model's instances, and how they are swapped
+//! while the loop runs, are [`crate::models`]'s.
 
 use nalgebra::{RowVector2, Vector2};
 use tribo_plugin_api::TickInput;
@@ -16,6 +17,7 @@ use tribo_plugin_api::host::{EstimateError, Instance};
 use tribo_protocol::{SensorSample, actuator_flags};
 
 use crate::config::{ControlParams, Law};
+use crate::models::{Command, Models, Slot};
 
 /// The result of one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,46 +39,79 @@ pub struct TickOutcome {
 pub struct Controller {
     params: ControlParams,
     gains: RowVector2<f64>,
-    model: Option<Instance>,
-    model_id: u64,
-    /// Once a model failed it is never called again: PD only from then on.
-    model_fault: Option<EstimateError>,
+    models: Models,
+    commands: Option<rtrb::Consumer<Command>>,
+    ticks: u64,
+    last_input: Option<TickInput>,
 }
 
 impl Controller {
-    /// A controller with an optional model instance, identified by `model_id` in the
-    /// actuator samples.
-    pub fn new(params: ControlParams, model: Option<Instance>, model_id: u64) -> Self {
+    /// A controller with an optional model instance (generation 1) and no way to change it.
+    pub fn new(params: ControlParams, model: Option<Instance>) -> Self {
+        let models = Models::new(model.map(|m| Slot::new(m, 1)), None, 1, 0, u64::MAX);
+        Self::with_models(params, models, None)
+    }
+
+    /// A controller whose models change by the `commands` the control thread sends.
+    pub fn with_models(
+        params: ControlParams,
+        models: Models,
+        commands: Option<rtrb::Consumer<Command>>,
+    ) -> Self {
         Self {
             gains: RowVector2::new(params.kp_n_per_m, params.kd_n_s_per_m),
             params,
-            model,
-            model_id: if model_id == 0 { 1 } else { model_id },
-            model_fault: None,
+            models,
+            commands,
+            ticks: 0,
+            last_input: None,
         }
     }
 
-    /// The model's failure, if it failed.
+    /// The live values in use.
+    pub fn params(&self) -> &ControlParams {
+        &self.params
+    }
+
+    /// The models.
+    pub fn models(&self) -> &Models {
+        &self.models
+    }
+
+    /// The active model's latched failure, if it failed.
     pub fn model_fault(&self) -> Option<EstimateError> {
-        self.model_fault
+        self.models.active().and_then(|s| s.fault)
     }
 
-    /// Identifies the model instance (0 when there is none).
+    /// Generation of the active model instance (0 when there is none).
     pub fn model_id(&self) -> u64 {
-        if self.model.is_some() {
-            self.model_id
-        } else {
-            0
-        }
+        self.models.generation()
     }
 
-    /// The model instance, if any (for its error text, off the real-time path).
+    /// The active model instance, if any (for its error text, off the real-time path).
     pub fn model(&self) -> Option<&Instance> {
-        self.model.as_ref()
+        self.models.active().map(|s| &s.instance)
+    }
+
+    /// The tick boundary: takes at most one command and promotes a finished shadow.
+    fn boundary(&mut self) {
+        if let Some(command) = self.commands.as_mut().and_then(|c| c.pop().ok())
+            && let Some(params) = self.models.apply(command, self.ticks)
+        {
+            self.gains = RowVector2::new(params.kp_n_per_m, params.kd_n_s_per_m);
+            self.params = ControlParams {
+                law: self.params.law,
+                stiffness_n_per_m: self.params.stiffness_n_per_m,
+                ..params
+            };
+        }
+        self.models.boundary(self.ticks);
     }
 
     /// One control tick on `sample`, `period_s` after the previous one, at `time_s`.
     pub fn tick(&mut self, sample: &SensorSample, time_s: f64, period_s: f64) -> TickOutcome {
+        self.boundary();
+        self.ticks += 1;
         let p = &self.params;
         let z = Vector2::new(sample.position_m - p.x_ref_m, sample.velocity_m_per_s);
         if p.law == Law::OpenLoop {
@@ -88,44 +123,44 @@ impl Controller {
                 new_fault: None,
             };
         }
+        let input = TickInput {
+            time_s,
+            period_s,
+            slip_velocity_m_per_s: sample.belt_speed_m_per_s - sample.velocity_m_per_s,
+            position_m: sample.position_m,
+            velocity_m_per_s: sample.velocity_m_per_s,
+            error_m: z.x,
+            error_rate_m_per_s: z.y,
+            measured_friction_n: sample.measured_friction_n,
+        };
+        self.last_input = Some(input);
+        let estimate = self.models.estimate(&input, self.ticks);
         let mut flags = 0;
-        let mut new_fault = None;
-        let mut estimate = 0.0;
-        if let Some(model) = self.model.as_mut() {
-            if self.model_fault.is_none() {
-                let input = TickInput {
-                    time_s,
-                    period_s,
-                    slip_velocity_m_per_s: sample.belt_speed_m_per_s - sample.velocity_m_per_s,
-                    position_m: sample.position_m,
-                    velocity_m_per_s: sample.velocity_m_per_s,
-                    error_m: z.x,
-                    error_rate_m_per_s: z.y,
-                    measured_friction_n: sample.measured_friction_n,
-                };
-                match model.estimate(&input) {
-                    Ok(f) => estimate = f,
-                    Err(e) => {
-                        self.model_fault = Some(e);
-                        new_fault = Some(e);
-                    }
-                }
-            }
-            if self.model_fault.is_some() {
-                flags |= actuator_flags::PD_ONLY_FALLBACK | actuator_flags::MODEL_FAULT;
-            }
+        if estimate.fallback {
+            flags |= actuator_flags::PD_ONLY_FALLBACK | actuator_flags::MODEL_FAULT;
         }
-        let u = p.stiffness_n_per_m * p.x_ref_m - (self.gains * z).x - estimate;
+        if self.models.in_transfer() {
+            flags |= actuator_flags::MODEL_TRANSFER;
+        }
+        let p = &self.params;
+        let u = p.stiffness_n_per_m * p.x_ref_m - (self.gains * z).x - estimate.value_n;
         let force = u.clamp(-p.u_max_n, p.u_max_n);
         if force != u {
             flags |= actuator_flags::SATURATED;
         }
         TickOutcome {
             force_n: force,
-            estimate_n: estimate,
+            estimate_n: estimate.value_n,
             error_m: z.x,
             flags,
-            new_fault,
+            new_fault: estimate.new_fault,
+        }
+    }
+
+    /// After the command went out: a shadow on trial runs on the same input.
+    pub fn after_tick(&mut self) {
+        if let Some(input) = self.last_input.take() {
+            self.models.shadow_tick(&input);
         }
     }
 }
@@ -161,7 +196,7 @@ mod tests {
 
     #[test]
     fn pd_law_with_feed_forward() {
-        let mut c = Controller::new(params(Law::Pd), None, 1);
+        let mut c = Controller::new(params(Law::Pd), None);
         let out = c.tick(&sample(0.003, 0.01), 0.0, 1e-3);
         let expected = 763.0 * 0.001 - 763.0 * 0.002 - 10.7 * 0.01;
         assert!((out.force_n - expected).abs() < 1e-12);
@@ -171,7 +206,7 @@ mod tests {
 
     #[test]
     fn output_is_clamped_and_flagged() {
-        let mut c = Controller::new(params(Law::Pd), None, 1);
+        let mut c = Controller::new(params(Law::Pd), None);
         let out = c.tick(&sample(1.0, 0.0), 0.0, 1e-3);
         assert_eq!(out.force_n, -50.0);
         assert_ne!(out.flags & actuator_flags::SATURATED, 0);
@@ -179,7 +214,7 @@ mod tests {
 
     #[test]
     fn open_loop_commands_nothing() {
-        let mut c = Controller::new(params(Law::OpenLoop), None, 1);
+        let mut c = Controller::new(params(Law::OpenLoop), None);
         let out = c.tick(&sample(0.01, 0.2), 0.0, 1e-3);
         assert_eq!(out.force_n, 0.0);
         assert_eq!(out.flags, actuator_flags::OPEN_LOOP);

@@ -1,19 +1,819 @@
-//! The control thread: answers `triboctl` on the instance's control service, off the
-//! real-time thread.
+//! The control thread: answers `triboctl` on the instance's control service and does all
+//! the slow work of changing models and live values, off the real-time thread.
 //!
 //! It polls the request-response server every millisecond and never waits on a client, so
-//! a slow or dead `triboctl` cannot stall anything. What it reports comes from start-up
-//! facts and from the loop's relaxed atomics ([`Live`]).
+//! a slow or dead `triboctl` cannot stall anything. A swap is prepared here entirely
+//! (private copy of the library, load, ABI check, instance created with its parameters),
+//! then handed to the loop as a [`Command`] on a lock-free queue; the loop's [`Report`]s
+//! come back on another, and every instance the loop retires is destroyed here. The
+//! bookkeeping `status` shows is this thread's: what it sent and what the loop reported.
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
+use tribo_plugin_api::host::{self, Library};
+use tribo_protocol::clock::now_ns;
 use tribo_protocol::control::{ControlError, ControlServer};
 
+use crate::config::{ControlParams, DaemonConfig, ModelConfig, Overrides};
 use crate::metrics::Live;
+use crate::models::{Command, Report, ShadowReport, Slot};
+use crate::recorder::Recording;
+
+/// Capacity of the command queue to the loop.
+pub const COMMAND_QUEUE: usize = 16;
+/// Capacity of the report queue from the loop.
+pub const REPORT_QUEUE: usize = 256;
+/// Rollbacks kept for `status`.
+const ROLLBACKS_KEPT: usize = 16;
+
+/// A model instance the daemon created, as `status` describes it.
+#[derive(Debug, Clone)]
+struct ModelRecord {
+    library: Library,
+    params_toml: String,
+    /// How it came: `config`, `swap`, `set`, `reload`.
+    origin: &'static str,
+}
+
+impl ModelRecord {
+    fn to_json(&self, generation: u64) -> Value {
+        let lib = &self.library;
+        json!({
+            "generation": generation,
+            "name": lib.name(),
+            "version": lib.version(),
+            "path": lib.path().display().to_string(),
+            "loaded_from": lib.loaded_from().display().to_string(),
+            "sha256": lib.sha256(),
+            "state_format": lib.state_format(),
+            "params": self.params_toml,
+            "origin": self.origin,
+        })
+    }
+}
+
+/// What the loop started with, from [`crate::run`].
+pub struct Start {
+    /// The config in force.
+    pub cfg: DaemonConfig,
+    /// How the command line overrode it (re-applied on reload).
+    pub overrides: Overrides,
+    /// The start-up model's library, if any (generation 1).
+    pub library: Option<Library>,
+    /// The loop's figures.
+    pub live: Arc<Live>,
+    /// Commands to the loop.
+    pub commands: rtrb::Producer<Command>,
+    /// Reports from the loop.
+    pub reports: rtrb::Consumer<Report>,
+    /// `record start|stop` to the writer thread.
+    pub recording: mpsc::Sender<Recording>,
+    /// Set by SIGHUP: reload the config file.
+    pub reload: Arc<AtomicBool>,
+}
+
+/// The control thread's state.
+struct Manager {
+    cfg: DaemonConfig,
+    overrides: Overrides,
+    live: Arc<Live>,
+    commands: rtrb::Producer<Command>,
+    reports: rtrb::Consumer<Report>,
+    recording: mpsc::Sender<Recording>,
+    started: Instant,
+    models: BTreeMap<u64, ModelRecord>,
+    active: Option<u64>,
+    previous: Option<u64>,
+    next_generation: u64,
+    params: ControlParams,
+    /// The active model's latched fault: cause, generation, tick.
+    fault: Option<(String, u64, u64)>,
+    rollbacks: Vec<Value>,
+    swaps_done: u64,
+    swaps_refused: u64,
+    recording_path: Option<PathBuf>,
+}
+
+/// A request, parsed.
+#[derive(Debug, serde::Deserialize)]
+#[serde(tag = "command", rename_all = "kebab-case", deny_unknown_fields)]
+enum Request {
+    Status,
+    Stats,
+    Swap {
+        plugin: PathBuf,
+        #[serde(default)]
+        params: Option<String>,
+        #[serde(default)]
+        handover: bool,
+        #[serde(default)]
+        shadow_ticks: u64,
+    },
+    Rollback,
+    Set {
+        values: BTreeMap<String, f64>,
+    },
+    FaultReset,
+    RecordStart {
+        path: PathBuf,
+    },
+    RecordStop,
+}
+
+const LIVE_KEYS: [&str; 4] = ["x_ref_m", "kp_n_per_m", "kd_n_s_per_m", "u_max_n"];
+
+fn ms(ns: u64) -> f64 {
+    ns as f64 * 1e-6
+}
+
+impl Manager {
+    fn new(start: Start) -> Self {
+        let mut models = BTreeMap::new();
+        let mut active = None;
+        if let (Some(library), Some(model)) = (start.library, &start.cfg.model) {
+            models.insert(
+                1,
+                ModelRecord {
+                    library,
+                    params_toml: model.params_toml.clone(),
+                    origin: "config",
+                },
+            );
+            active = Some(1);
+        }
+        Self {
+            params: start.cfg.control,
+            cfg: start.cfg,
+            overrides: start.overrides,
+            live: start.live,
+            commands: start.commands,
+            reports: start.reports,
+            recording: start.recording,
+            started: Instant::now(),
+            models,
+            active,
+            previous: None,
+            next_generation: 2,
+            fault: None,
+            rollbacks: Vec::new(),
+            swaps_done: 0,
+            swaps_refused: 0,
+            recording_path: None,
+        }
+    }
+
+    /// Takes in one report from the loop: bookkeeping, logging, and destroying what the
+    /// loop let go of.
+    fn absorb(&mut self, report: Report) {
+        match report {
+            Report::Activated {
+                generation,
+                tick,
+                handover,
+                ..
+            } => {
+                if self.active != Some(generation) {
+                    self.previous = self.active;
+                }
+                self.active = Some(generation);
+                self.fault = None;
+                self.live.model_fault.store(0, Ordering::Relaxed);
+                self.swaps_done += 1;
+                tracing::info!(generation, tick, handover, "model swapped in");
+            }
+            Report::ShadowRefused { generation, report } => {
+                self.swaps_refused += 1;
+                tracing::warn!(
+                    generation,
+                    "swap refused after its shadow trial: {}",
+                    shadow_text(&report)
+                );
+            }
+            Report::Refused { generation, why } => {
+                if generation != 0 {
+                    self.swaps_refused += 1;
+                }
+                tracing::warn!(generation, "the loop refused a command: {why}");
+            }
+            Report::RolledBack {
+                from,
+                to,
+                tick,
+                cause,
+                ..
+            } => {
+                self.active = Some(to);
+                self.previous = if cause.is_some() { None } else { Some(from) };
+                self.fault = None;
+                self.live.model_fault.store(0, Ordering::Relaxed);
+                let cause_text = cause.map(|c| c.to_string());
+                match &cause_text {
+                    Some(why) => tracing::error!(
+                        from,
+                        to,
+                        tick,
+                        "model generation {from} rolled back on probation: {why}"
+                    ),
+                    None => tracing::info!(from, to, tick, "rolled back on request"),
+                }
+                if self.rollbacks.len() == ROLLBACKS_KEPT {
+                    self.rollbacks.remove(0);
+                }
+                self.rollbacks.push(json!({
+                    "from_generation": from,
+                    "to_generation": to,
+                    "tick": tick,
+                    "automatic": cause.is_some(),
+                    "cause": cause_text,
+                    "uptime_s": self.started.elapsed().as_secs_f64(),
+                }));
+            }
+            Report::Faulted {
+                generation,
+                tick,
+                cause,
+            } => {
+                tracing::error!(
+                    generation,
+                    tick,
+                    "friction model failed ({cause}); PD only until `triboctl fault reset` or a swap"
+                );
+                self.fault = Some((cause.to_string(), generation, tick));
+            }
+            Report::SetApplied {
+                tick,
+                params,
+                replaced_by,
+                ..
+            } => {
+                self.params = params;
+                if let Some(generation) = replaced_by {
+                    self.active = Some(generation);
+                }
+                tracing::info!(
+                    tick,
+                    x_ref_m = params.x_ref_m,
+                    kp_n_per_m = params.kp_n_per_m,
+                    kd_n_s_per_m = params.kd_n_s_per_m,
+                    u_max_n = params.u_max_n,
+                    "live values set"
+                );
+            }
+            Report::FaultCleared { generation, tick } => {
+                self.fault = None;
+                self.live.model_fault.store(0, Ordering::Relaxed);
+                tracing::info!(
+                    generation,
+                    tick,
+                    "model fault cleared; compensation resumes"
+                );
+            }
+            // Destroyed here, off the real-time thread.
+            Report::Retired(slot) => drop(slot),
+            Report::Buffer(buffer) => drop(buffer),
+        }
+    }
+
+    /// Absorbs every pending report.
+    fn drain(&mut self) {
+        while let Ok(report) = self.reports.pop() {
+            self.absorb(report);
+        }
+    }
+
+    /// Absorbs reports until `pick` recognises one (returning what it made of it) or the
+    /// timeout passes.
+    fn wait_for<T>(
+        &mut self,
+        timeout: Duration,
+        mut pick: impl FnMut(&Report) -> Option<T>,
+    ) -> Option<T> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            while let Ok(report) = self.reports.pop() {
+                let picked = pick(&report);
+                self.absorb(report);
+                if picked.is_some() {
+                    return picked;
+                }
+            }
+            if Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+
+    fn send(&mut self, command: Command) -> Result<(), String> {
+        self.commands.push(command).map_err(|_| {
+            "the loop's command queue is full (is the loop running?); nothing was changed"
+                .to_owned()
+        })
+    }
+
+    fn timeout(&self, extra_ticks: u64) -> Duration {
+        Duration::from_millis(self.cfg.swap.activation_timeout_ms)
+            + Duration::from_secs_f64(extra_ticks as f64 * 2.0 / self.cfg.rate_hz)
+    }
+
+    fn not_taken(&self) -> String {
+        format!(
+            "the loop did not take the command within {} ms (it takes commands on controlled ticks only: is the plant running?); it stays queued and takes effect at the loop's next controlled tick",
+            self.cfg.swap.activation_timeout_ms
+        )
+    }
+
+    fn status(&self) -> Value {
+        let model = |g: Option<u64>| {
+            g.and_then(|g| self.models.get(&g).map(|m| m.to_json(g)))
+                .unwrap_or(Value::Null)
+        };
+        json!({
+            "instance": self.cfg.instance,
+            "mode": self.cfg.mode,
+            "rate_hz": self.cfg.rate_hz,
+            "law": self.cfg.control.law,
+            "uptime_s": self.started.elapsed().as_secs_f64(),
+            "generation": self.active.unwrap_or(0),
+            "model": model(self.active),
+            "previous_model": model(self.previous),
+            "libraries_mapped": host::mapped_libraries(),
+            "fault": self.fault.as_ref().map(|f| f.0.clone()).or_else(|| self.live.model_fault().map(str::to_owned)),
+            "fault_since": self.fault.as_ref().map(|(_, generation, tick)| json!({"generation": generation, "tick": tick})),
+            "live": {
+                "x_ref_m": self.params.x_ref_m,
+                "kp_n_per_m": self.params.kp_n_per_m,
+                "kd_n_s_per_m": self.params.kd_n_s_per_m,
+                "u_max_n": self.params.u_max_n,
+            },
+            "limits": self.cfg.limits,
+            "swaps": {"done": self.swaps_done, "refused": self.swaps_refused},
+            "last_rollback": self.rollbacks.last().cloned(),
+            "rollbacks": self.rollbacks,
+            "recording": self.recording_path.as_ref().map(|p| p.display().to_string()),
+        })
+    }
+
+    /// Loads `plugin` from a private copy and creates an instance for the live values.
+    fn prepare(
+        &self,
+        plugin: &Path,
+        params: Option<String>,
+    ) -> Result<(Library, String, tribo_plugin_api::host::Instance), String> {
+        if !plugin.is_absolute() {
+            return Err(format!(
+                "the plugin path {} is not absolute (triboctl makes it so)",
+                plugin.display()
+            ));
+        }
+        let library = Library::load_staged(plugin, &self.cfg.swap.stage_dir)
+            .map_err(|e| format!("refused before anything changed: {e}"))?;
+        // Without --params a new build of the active model keeps the active parameters.
+        let params_toml = params.unwrap_or_else(|| {
+            self.active
+                .and_then(|g| self.models.get(&g))
+                .filter(|m| m.library.name() == library.name())
+                .map(|m| m.params_toml.clone())
+                .unwrap_or_default()
+        });
+        let context = self.params.context(&self.cfg.context);
+        let instance = library
+            .instantiate(&params_toml, &context)
+            .map_err(|e| format!("refused before anything changed: {e}"))?;
+        for warning in instance.warnings() {
+            tracing::warn!(model = library.name(), "{warning}");
+        }
+        Ok((library, params_toml, instance))
+    }
+
+    fn swap(
+        &mut self,
+        plugin: &Path,
+        params: Option<String>,
+        handover: bool,
+        shadow_ticks: u64,
+        origin: &'static str,
+    ) -> Result<Value, String> {
+        let received = now_ns();
+        self.drain();
+        let refuse = |this: &mut Self, why: String| {
+            this.swaps_refused += 1;
+            Err(why)
+        };
+        let (library, params_toml, instance) = match self.prepare(plugin, params) {
+            Ok(prepared) => prepared,
+            Err(why) => return refuse(self, why),
+        };
+        let expect_active = self.active.unwrap_or(0);
+        if handover {
+            let Some(active) = self.active.and_then(|g| self.models.get(&g)) else {
+                return refuse(
+                    self,
+                    "--handover: there is no active model to take state from".into(),
+                );
+            };
+            let (from, to) = (active.library.state_format(), library.state_format());
+            if from != to {
+                return refuse(
+                    self,
+                    format!(
+                        "--handover: the active {} exports state format {from:?}, the new {} reads {to:?}; they differ, so the state cannot be handed over (swap without --handover)",
+                        active.library.name(),
+                        library.name()
+                    ),
+                );
+            }
+        }
+        let generation = self.next_generation;
+        self.next_generation += 1;
+        let warnings = instance.warnings().to_vec();
+        self.models.insert(
+            generation,
+            ModelRecord {
+                library,
+                params_toml,
+                origin,
+            },
+        );
+        let prepared = now_ns();
+        self.send(Command::Swap {
+            model: Slot::new(instance, generation),
+            handover,
+            shadow_ticks,
+            expect_active,
+            state_buffer: if handover {
+                vec![0; self.cfg.swap.state_buffer_bytes]
+            } else {
+                Vec::new()
+            },
+        })?;
+        let sent = now_ns();
+        enum Outcome {
+            Active(u64, Option<ShadowReport>),
+            Shadow(ShadowReport),
+            Refused(String),
+        }
+        let outcome = self.wait_for(self.timeout(shadow_ticks), |r| match r {
+            Report::Activated {
+                generation: g,
+                at_ns,
+                shadow,
+                ..
+            } if *g == generation => Some(Outcome::Active(*at_ns, *shadow)),
+            Report::ShadowRefused {
+                generation: g,
+                report,
+            } if *g == generation => Some(Outcome::Shadow(*report)),
+            Report::Refused { generation: g, why } if *g == generation => {
+                Some(Outcome::Refused(why.to_string()))
+            }
+            _ => None,
+        });
+        let shadow_json = |s: &Option<ShadowReport>| {
+            s.map(|s| {
+                json!({
+                    "ticks": s.ticks,
+                    "max_difference_n": s.max_difference_n,
+                    "mean_difference_n": s.mean_difference_n,
+                    "max_estimate_us": s.max_estimate_ns as f64 * 1e-3,
+                })
+            })
+        };
+        match outcome {
+            None => Err(self.not_taken()),
+            Some(Outcome::Refused(why)) => Err(format!("the loop refused the swap: {why}")),
+            Some(Outcome::Shadow(report)) => Err(format!(
+                "refused after its shadow trial; the active model is unchanged: {}",
+                shadow_text(&report)
+            )),
+            Some(Outcome::Active(at_ns, shadow)) => Ok(json!({
+                "generation": generation,
+                "model": self.models[&generation].to_json(generation),
+                "handover": handover,
+                "shadow": shadow_json(&shadow),
+                "prepare_ms": ms(prepared - received),
+                "switch_ms": ms(at_ns.saturating_sub(sent)),
+                "total_ms": ms(at_ns.saturating_sub(received)),
+                "warnings": warnings,
+            })),
+        }
+    }
+
+    fn rollback(&mut self) -> Result<Value, String> {
+        let received = now_ns();
+        self.drain();
+        self.send(Command::Rollback)?;
+        let outcome = self.wait_for(self.timeout(0), |r| match r {
+            Report::RolledBack {
+                from,
+                to,
+                at_ns,
+                cause: None,
+                ..
+            } => Some(Ok((*from, *to, *at_ns))),
+            Report::Refused { generation: 0, why } => Some(Err(why.to_string())),
+            _ => None,
+        });
+        match outcome {
+            None => Err(self.not_taken()),
+            Some(Err(why)) => Err(why),
+            Some(Ok((from, to, at_ns))) => Ok(json!({
+                "from_generation": from,
+                "generation": to,
+                "model": self.models.get(&to).map(|m| m.to_json(to)),
+                "total_ms": ms(at_ns.saturating_sub(received)),
+            })),
+        }
+    }
+
+    /// Validates new live values against `[limits]`: every problem is named.
+    fn merge(&self, values: &BTreeMap<String, f64>) -> Result<ControlParams, String> {
+        let mut params = self.params;
+        let mut problems = Vec::new();
+        if values.is_empty() {
+            problems.push(format!(
+                "nothing to set; the live values are {}",
+                LIVE_KEYS.join(", ")
+            ));
+        }
+        for (key, &value) in values {
+            match key.as_str() {
+                "x_ref_m" => params.x_ref_m = value,
+                "kp_n_per_m" => params.kp_n_per_m = value,
+                "kd_n_s_per_m" => params.kd_n_s_per_m = value,
+                "u_max_n" => params.u_max_n = value,
+                other => problems.push(format!(
+                    "{other:?} is not a live value; they are {}",
+                    LIVE_KEYS.join(", ")
+                )),
+            }
+        }
+        problems.extend(self.cfg.limits.violations(&params));
+        if problems.is_empty() {
+            Ok(params)
+        } else {
+            Err(format!("refused, nothing changed: {}", problems.join("; ")))
+        }
+    }
+
+    fn set(&mut self, values: &BTreeMap<String, f64>) -> Result<Value, String> {
+        let received = now_ns();
+        self.drain();
+        let params = self.merge(values)?;
+        // A model whose law depends on the values is re-created for them here, and takes
+        // over the active instance's state at the same tick.
+        let mut replacement = None;
+        let expect_active = self.active.unwrap_or(0);
+        if let Some(record) = self
+            .active
+            .and_then(|g| self.models.get(&g))
+            .filter(|m| m.library.uses_gains())
+            .cloned()
+        {
+            let context = params.context(&self.cfg.context);
+            let instance = record
+                .library
+                .instantiate(&record.params_toml, &context)
+                .map_err(|e| format!("refused, nothing changed: re-creating the model for the new values failed: {e}"))?;
+            let generation = self.next_generation;
+            self.next_generation += 1;
+            self.models.insert(
+                generation,
+                ModelRecord {
+                    origin: "set",
+                    ..record
+                },
+            );
+            replacement = Some(Slot::new(instance, generation));
+        }
+        let replaced = replacement.as_ref().map(|s| s.generation);
+        self.send(Command::Set {
+            params,
+            state_buffer: if replacement.is_some() {
+                vec![0; self.cfg.swap.state_buffer_bytes]
+            } else {
+                Vec::new()
+            },
+            replacement,
+            expect_active,
+        })?;
+        let outcome = self.wait_for(self.timeout(0), |r| match r {
+            Report::SetApplied { tick, at_ns, .. } => Some(Ok((*tick, *at_ns))),
+            Report::Refused { generation, why } if *generation == replaced.unwrap_or(0) => {
+                Some(Err(why.to_string()))
+            }
+            _ => None,
+        });
+        match outcome {
+            None => Err(self.not_taken()),
+            Some(Err(why)) => Err(format!("the loop refused the set: {why}")),
+            Some(Ok((tick, at_ns))) => Ok(json!({
+                "tick": tick,
+                "live": {
+                    "x_ref_m": params.x_ref_m,
+                    "kp_n_per_m": params.kp_n_per_m,
+                    "kd_n_s_per_m": params.kd_n_s_per_m,
+                    "u_max_n": params.u_max_n,
+                },
+                "model_recreated_as_generation": replaced,
+                "total_ms": ms(at_ns.saturating_sub(received)),
+            })),
+        }
+    }
+
+    fn fault_reset(&mut self) -> Result<Value, String> {
+        self.drain();
+        self.send(Command::FaultReset)?;
+        let outcome = self.wait_for(self.timeout(0), |r| match r {
+            Report::FaultCleared { generation, tick } => Some(Ok((*generation, *tick))),
+            Report::Refused { generation: 0, why } => Some(Err(why.to_string())),
+            _ => None,
+        });
+        match outcome {
+            None => Err(self.not_taken()),
+            Some(Err(why)) => Err(format!("fault reset refused: {why}")),
+            Some(Ok((generation, tick))) => Ok(json!({"generation": generation, "tick": tick})),
+        }
+    }
+
+    fn record(&mut self, path: Option<PathBuf>) -> Result<Value, String> {
+        let gone = || "the trace writer is gone".to_owned();
+        match path {
+            Some(path) => {
+                let (reply, answer) = mpsc::channel();
+                self.recording
+                    .send(Recording::Start {
+                        path: path.clone(),
+                        reply,
+                    })
+                    .map_err(|_| gone())?;
+                answer
+                    .recv_timeout(Duration::from_secs(5))
+                    .map_err(|_| gone())??;
+                self.recording_path = Some(path.clone());
+                Ok(json!({"recording": path.display().to_string()}))
+            }
+            None => {
+                let (reply, answer) = mpsc::channel();
+                self.recording
+                    .send(Recording::Stop { reply })
+                    .map_err(|_| gone())?;
+                let (path, rows) = answer
+                    .recv_timeout(Duration::from_secs(5))
+                    .map_err(|_| gone())??;
+                self.recording_path = None;
+                Ok(json!({"stopped": path.display().to_string(), "rows": rows}))
+            }
+        }
+    }
+
+    /// Answers one request text.
+    fn answer(&mut self, text: &str) -> Result<String, String> {
+        let request: Request = serde_json::from_str(text).map_err(|e| {
+            format!("bad request: {e}; this tribod answers status, stats, swap, rollback, set, fault-reset, record-start, record-stop")
+        })?;
+        let answer = match request {
+            Request::Status => Ok(self.status()),
+            Request::Stats => serde_json::from_str(&self.live.to_json()).map_err(|e| e.to_string()),
+            Request::Swap {
+                plugin,
+                params,
+                handover,
+                shadow_ticks,
+            } => self.swap(&plugin, params, handover, shadow_ticks, "swap"),
+            Request::Rollback => self.rollback(),
+            Request::Set { values } => self.set(&values),
+            Request::FaultReset => self.fault_reset(),
+            Request::RecordStart { path } => self.record(Some(path)),
+            Request::RecordStop => self.record(None),
+        };
+        answer.map(|v| v.to_string())
+    }
+
+    /// SIGHUP: re-reads the config file. A changed `[friction_model]` is swapped in, changed
+    /// live values are set; an invalid file is refused and the running configuration stays.
+    fn reload(&mut self) {
+        let file = self.cfg.file.clone();
+        let mut new = match DaemonConfig::load(&file) {
+            Ok(new) => new,
+            Err(e) => {
+                tracing::error!(
+                    file = %file.display(),
+                    "SIGHUP: the config is invalid; the running configuration stays: {e}"
+                );
+                return;
+            }
+        };
+        self.overrides.apply(&mut new);
+        tracing::info!(file = %file.display(), "SIGHUP: reloading the config");
+        let restart_only = differs_beyond_live(&self.cfg, &new);
+        if !restart_only.is_empty() {
+            tracing::warn!(
+                "SIGHUP: {} changed; that takes a restart, not applied",
+                restart_only.join(", ")
+            );
+        }
+        let old = self.cfg.control;
+        let live_changed = LIVE_KEYS
+            .iter()
+            .zip(live_values(&new.control))
+            .zip(live_values(&old))
+            .filter(|((_, n), o)| n != o)
+            .map(|((k, n), _)| ((*k).to_owned(), n))
+            .collect::<BTreeMap<_, _>>();
+        if !live_changed.is_empty() {
+            match self.set(&live_changed) {
+                Ok(_) => self.cfg.control = new.control,
+                Err(why) => tracing::error!("SIGHUP: [control] not applied: {why}"),
+            }
+        }
+        if new.model != self.cfg.model {
+            match &new.model {
+                None => tracing::warn!(
+                    "SIGHUP: [friction_model] was removed; running without a model takes a restart, not applied"
+                ),
+                Some(ModelConfig {
+                    plugin,
+                    params_toml,
+                }) => {
+                    let plugin = std::path::absolute(plugin).unwrap_or_else(|_| plugin.clone());
+                    match self.swap(&plugin, Some(params_toml.clone()), false, 0, "reload") {
+                        Ok(answer) => {
+                            tracing::info!("SIGHUP: [friction_model] swapped in: {answer}");
+                            self.cfg.model = new.model.clone();
+                        }
+                        Err(why) => {
+                            tracing::error!("SIGHUP: [friction_model] not swapped in: {why}")
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn live_values(p: &ControlParams) -> [f64; 4] {
+    [p.x_ref_m, p.kp_n_per_m, p.kd_n_s_per_m, p.u_max_n]
+}
+
+/// The sections of `new` that differ from `old` other than the live values and the model.
+fn differs_beyond_live(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
+    let mut changed = Vec::new();
+    let mut check = |what: &'static str, same: bool| {
+        if !same {
+            changed.push(what);
+        }
+    };
+    check("[ipc]", old.instance == new.instance);
+    check(
+        "[loop]",
+        old.mode == new.mode
+            && old.rate_hz == new.rate_hz
+            && old.max_sensor_age_ns == new.max_sensor_age_ns
+            && old.duration_s == new.duration_s
+            && old.wait == new.wait
+            && old.phase_lock_offset_ns == new.phase_lock_offset_ns,
+    );
+    check(
+        "[plant]",
+        old.context.mass_kg == new.context.mass_kg
+            && old.context.stiffness_n_per_m == new.context.stiffness_n_per_m
+            && old.context.normal_force_n == new.context.normal_force_n
+            && old.context.belt_speed_m_per_s == new.context.belt_speed_m_per_s,
+    );
+    check("[control] law", old.control.law == new.control.law);
+    check("[limits]", old.limits == new.limits);
+    check("[swap]", old.swap == new.swap);
+    check(
+        "[trace]",
+        old.trace_path == new.trace_path && old.weights_path == new.weights_path,
+    );
+    check(
+        "[realtime]",
+        format!("{:?}", old.realtime) == format!("{:?}", new.realtime),
+    );
+    changed
+}
+
+fn shadow_text(report: &ShadowReport) -> String {
+    let cause = report
+        .refused
+        .map_or_else(|| "replaced by another swap".to_owned(), |c| c.to_string());
+    format!(
+        "{cause} (after {} ticks; largest difference to the active estimate {:.4} N, mean {:.4} N, slowest estimate {:.1} us)",
+        report.ticks,
+        report.max_difference_n,
+        report.mean_difference_n,
+        report.max_estimate_ns as f64 * 1e-3
+    )
+}
 
 /// The running control thread.
 pub struct ControlPlane {
@@ -21,39 +821,16 @@ pub struct ControlPlane {
     handle: JoinHandle<()>,
 }
 
-/// Answers one request text.
-fn answer(request: &str, status: &Value, live: &Live, started: Instant) -> Result<String, String> {
-    let request: Value =
-        serde_json::from_str(request).map_err(|e| format!("the request is not JSON: {e}"))?;
-    let command = request["command"]
-        .as_str()
-        .ok_or("the request has no \"command\"")?;
-    match command {
-        "status" => {
-            let mut s = status.clone();
-            s["uptime_s"] = json!(started.elapsed().as_secs_f64());
-            s["fault"] = json!(live.model_fault());
-            Ok(s.to_string())
-        }
-        "stats" => Ok(live.to_json()),
-        other => Err(format!(
-            "unknown command {other:?}; this tribod answers \"status\" and \"stats\""
-        )),
-    }
-}
-
-/// Starts the control thread on `instance`; fails when the service cannot be opened.
-pub fn start(instance: &str, status: Value, live: Arc<Live>) -> Result<ControlPlane, ControlError> {
+/// Starts the control thread; fails when the service cannot be opened.
+pub fn start(start: Start) -> Result<ControlPlane, ControlError> {
     let stop = Arc::new(AtomicBool::new(false));
     let thread_stop = Arc::clone(&stop);
-    let instance = instance.to_owned();
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-    let started = Instant::now();
+    let (ready_tx, ready_rx) = mpsc::channel();
     let handle = std::thread::Builder::new()
         .name("tribod-control".into())
         .spawn(move || {
             // The server's node lives on this thread: iceoryx2 ports are not shared.
-            let server = match ControlServer::open(&instance) {
+            let server = match ControlServer::open(&start.cfg.instance) {
                 Ok(server) => {
                     let _ = ready_tx.send(Ok(()));
                     server
@@ -63,12 +840,28 @@ pub fn start(instance: &str, status: Value, live: Arc<Live>) -> Result<ControlPl
                     return;
                 }
             };
+            // Its bursts (hashing, copying and loading a library) must yield to the loop.
+            if let Err(e) = tribo_protocol::rt::lower_this_thread(10) {
+                tracing::warn!("control thread: cannot lower its priority: {e}");
+            }
+            if let Some(cpu) = start.cfg.realtime.cpu
+                && let Err(e) = tribo_protocol::rt::avoid_cpu(cpu)
+            {
+                tracing::warn!("control thread: cannot keep off the loop's CPU {cpu}: {e}");
+            }
+            let reload = Arc::clone(&start.reload);
+            let mut manager = Manager::new(start);
             while !thread_stop.load(Ordering::Relaxed) {
-                if let Err(e) = server.poll(|text| answer(text, &status, &live, started)) {
+                manager.drain();
+                if reload.swap(false, Ordering::Relaxed) {
+                    manager.reload();
+                }
+                if let Err(e) = server.poll(|text| manager.answer(text)) {
                     tracing::warn!("control service: {e}");
                 }
                 std::thread::sleep(Duration::from_millis(1));
             }
+            manager.drain();
         })
         .map_err(|e| ControlError::Transfer(e.to_string()))?;
     match ready_rx.recv() {
@@ -88,37 +881,5 @@ impl ControlPlane {
     pub fn finish(self) {
         self.stop.store(true, Ordering::Relaxed);
         let _ = self.handle.join();
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn answers_status_stats_and_refuses_the_rest() {
-        let live = Live::default();
-        live.ticks.store(42, Ordering::Relaxed);
-        let status = json!({"mode": "realtime"});
-        let now = Instant::now();
-        let s: Value =
-            serde_json::from_str(&answer(r#"{"command":"status"}"#, &status, &live, now).unwrap())
-                .unwrap();
-        assert_eq!(s["mode"], "realtime");
-        assert!(s["fault"].is_null());
-        let stats: Value =
-            serde_json::from_str(&answer(r#"{"command":"stats"}"#, &status, &live, now).unwrap())
-                .unwrap();
-        assert_eq!(stats["ticks"], 42);
-        assert!(
-            answer(r#"{"command":"swap"}"#, &status, &live, now)
-                .unwrap_err()
-                .contains("unknown command")
-        );
-        assert!(
-            answer("status", &status, &live, now)
-                .unwrap_err()
-                .contains("not JSON")
-        );
     }
 }

@@ -19,5 +19,6 @@ pub mod config;
 pub mod control;
 pub mod control_plane;
 pub mod metrics;
+pub mod models;
 pub mod recorder;
 pub mod run;

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use clap::Parser;
-use tribod::config::DaemonConfig;
+use tribod::config::{DaemonConfig, Overrides};
 
 /// tribo's control daemon: PD control plus friction compensation from a plugin, exchanging
 /// samples with the plant over iceoryx2 shared memory.
@@ -17,6 +17,10 @@ use tribod::config::DaemonConfig;
 /// arguments or config, 3 plugin refused, 4 shared-memory services could not be opened,
 /// 5 the run failed (no plant, plant silent, trace not writable), 6 a real-time setting
 /// was not granted and `require_rt = true`.
+///
+/// SIGHUP reloads the config file: a changed `[friction_model]` is hot-swapped in, changed
+/// live values (`[control]` x_ref_m, kp_n_per_m, kd_n_s_per_m, u_max_n) are set; an invalid
+/// file is refused and the running configuration stays.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -58,22 +62,19 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    if let Some(instance) = args.instance {
-        if let Err(e) = tribo_protocol::ServiceNames::new(&instance) {
-            eprintln!("tribod: --instance: {e}");
-            return ExitCode::from(2);
-        }
-        cfg.instance = instance;
+    if let Some(instance) = &args.instance
+        && let Err(e) = tribo_protocol::ServiceNames::new(instance)
+    {
+        eprintln!("tribod: --instance: {e}");
+        return ExitCode::from(2);
     }
-    if let Some(trace) = args.trace {
-        cfg.trace_path = Some(trace);
-    }
-    if let Some(weights) = args.weights {
-        cfg.weights_path = Some(weights);
-    }
-    if let Some(json) = args.summary_json {
-        cfg.summary_json = Some(json);
-    }
+    let overrides = Overrides {
+        instance: args.instance,
+        trace: args.trace,
+        weights: args.weights,
+        summary_json: args.summary_json,
+    };
+    overrides.apply(&mut cfg);
 
     if args.doctor {
         let facts = tribo_protocol::rt::HostFacts::gather(&cfg.realtime);
@@ -116,13 +117,18 @@ fn main() -> ExitCode {
     }
 
     let stop = Arc::new(AtomicBool::new(false));
-    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+    let reload = Arc::new(AtomicBool::new(false));
+    for (signal, flag) in [
+        (signal_hook::consts::SIGINT, &stop),
+        (signal_hook::consts::SIGTERM, &stop),
+        (signal_hook::consts::SIGHUP, &reload),
+    ] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(flag)) {
             eprintln!("tribod: cannot install the signal handler: {e}");
             return ExitCode::from(5);
         }
     }
-    match tribod::run::run(&cfg, &stop) {
+    match tribod::run::run_with(&cfg, &overrides, &stop, &reload) {
         Ok(summary) => {
             println!("{summary}");
             if let Some(trace) = &cfg.trace_path {

@@ -105,6 +105,10 @@ pub struct Live {
     pub ticks: AtomicU64,
     /// Deadline misses.
     pub deadline_misses: AtomicU64,
+    /// Misses after a tick that ran past the next release.
+    pub misses_after_long_tick: AtomicU64,
+    /// Misses with a late wake-up.
+    pub misses_late_wake_up: AtomicU64,
     /// Stale ticks.
     pub stale_ticks: AtomicU64,
     /// Invalid samples.
@@ -113,6 +117,8 @@ pub struct Live {
     pub sequence_gaps: AtomicU64,
     /// The model's fault: 0 none, 1 panicked, 2 reported an error, 3 non-finite estimate.
     pub model_fault: AtomicU64,
+    /// Estimates that ran over the swap budget.
+    pub model_overruns: AtomicU64,
     /// Wake-up latency, 1 us buckets up to 10 ms.
     pub wake_up: SharedHistogram,
     /// Compute time, 10 ns buckets up to 100 us.
@@ -124,10 +130,13 @@ impl Default for Live {
         Self {
             ticks: AtomicU64::new(0),
             deadline_misses: AtomicU64::new(0),
+            misses_after_long_tick: AtomicU64::new(0),
+            misses_late_wake_up: AtomicU64::new(0),
             stale_ticks: AtomicU64::new(0),
             invalid_samples: AtomicU64::new(0),
             sequence_gaps: AtomicU64::new(0),
             model_fault: AtomicU64::new(0),
+            model_overruns: AtomicU64::new(0),
             wake_up: SharedHistogram::new(1_000, 10_000),
             compute: SharedHistogram::new(10, 10_000),
         }
@@ -141,6 +150,10 @@ impl Live {
         self.ticks.store(stats.counters.ticks, r);
         self.deadline_misses
             .store(stats.counters.deadline_misses, r);
+        self.misses_after_long_tick
+            .store(stats.counters.misses_after_long_tick, r);
+        self.misses_late_wake_up
+            .store(stats.counters.misses_late_wake_up, r);
         self.stale_ticks.store(stats.counters.stale_ticks, r);
         self.invalid_samples
             .store(stats.counters.invalid_samples, r);
@@ -161,12 +174,15 @@ impl Live {
     pub fn to_json(&self) -> String {
         let r = Ordering::Relaxed;
         format!(
-            "{{\"ticks\":{},\"deadline_misses\":{},\"stale_ticks\":{},\"invalid_samples\":{},\"sequence_gaps\":{},\"wake_up_p50_ns\":{},\"wake_up_p99_ns\":{},\"wake_up_p99_9_ns\":{},\"compute_p50_ns\":{},\"compute_p99_ns\":{}}}\n",
+            "{{\"ticks\":{},\"deadline_misses\":{},\"misses_after_long_tick\":{},\"misses_late_wake_up\":{},\"stale_ticks\":{},\"invalid_samples\":{},\"sequence_gaps\":{},\"model_overruns\":{},\"wake_up_p50_ns\":{},\"wake_up_p99_ns\":{},\"wake_up_p99_9_ns\":{},\"compute_p50_ns\":{},\"compute_p99_ns\":{}}}\n",
             self.ticks.load(r),
             self.deadline_misses.load(r),
+            self.misses_after_long_tick.load(r),
+            self.misses_late_wake_up.load(r),
             self.stale_ticks.load(r),
             self.invalid_samples.load(r),
             self.sequence_gaps.load(r),
+            self.model_overruns.load(r),
             self.wake_up.quantile(0.5),
             self.wake_up.quantile(0.99),
             self.wake_up.quantile(0.999),

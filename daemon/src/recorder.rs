@@ -39,17 +39,19 @@ pub struct TraceRecord {
     pub sensor_sequence: u64,
     /// Actuator flags.
     pub flags: u32,
+    /// Generation of the model instance that made the estimate (0: none).
+    pub model_generation: u64,
 }
 
 impl TraceRecord {
     /// CSV header matching [`TraceRecord::write_csv`].
-    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,belt_speed_m_per_s,measured_friction_n,sensor_sequence,flags";
+    pub const CSV_HEADER: &'static str = "time_s,position_m,velocity_m_per_s,error_m,force_n,friction_estimate_n,belt_speed_m_per_s,measured_friction_n,sensor_sequence,flags,model_generation";
 
     /// Writes the row as CSV (shortest round-trip float formatting).
     pub fn write_csv(&self, w: &mut impl Write) -> std::io::Result<()> {
         writeln!(
             w,
-            "{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{}",
             self.time_s,
             self.position_m,
             self.velocity_m_per_s,
@@ -59,7 +61,8 @@ impl TraceRecord {
             self.belt_speed_m_per_s,
             self.measured_friction_n,
             self.sensor_sequence,
-            self.flags
+            self.flags,
+            self.model_generation
         )
     }
 }
@@ -105,9 +108,10 @@ pub enum Event {
     },
 }
 
-/// The real-time side: pushes rows and events, never blocks.
+/// The real-time side: pushes rows and events, never blocks. Rows are always pushed, so
+/// that `triboctl record start` can begin a recording at any time.
 pub struct Recorder {
-    rows: Option<rtrb::Producer<TraceRecord>>,
+    rows: rtrb::Producer<TraceRecord>,
     weights: Option<rtrb::Producer<WeightsRecord>>,
     events: rtrb::Producer<Event>,
     /// Rows lost to a full queue.
@@ -117,11 +121,9 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Queues a trace row (if tracing is on).
+    /// Queues a trace row.
     pub fn row(&mut self, record: TraceRecord) {
-        if let Some(rows) = &mut self.rows
-            && rows.push(record).is_err()
-        {
+        if self.rows.push(record).is_err() {
             self.dropped_rows += 1;
         }
     }
@@ -153,24 +155,88 @@ pub struct Writer {
     done: Arc<AtomicBool>,
     handle: JoinHandle<std::io::Result<u64>>,
     path: Option<PathBuf>,
+    control: std::sync::mpsc::Sender<Recording>,
 }
 
-/// Starts the writer thread; the trace files are created before this returns, so a bad
-/// path fails start-up rather than the run.
+/// `record start|stop`, sent to the writer thread; the answer comes back on `reply`.
+#[derive(Debug)]
+pub enum Recording {
+    /// Start writing the trace to `path` (created, or truncated).
+    Start {
+        /// The file.
+        path: PathBuf,
+        /// Ok, or why not.
+        reply: std::sync::mpsc::Sender<Result<(), String>>,
+    },
+    /// Stop the current recording; the answer gives its path and rows written.
+    Stop {
+        /// Ok((path, rows)), or why not.
+        reply: std::sync::mpsc::Sender<Result<(PathBuf, u64), String>>,
+    },
+}
+
+/// The trace file being written.
+struct TraceFile {
+    path: PathBuf,
+    out: BufWriter<File>,
+    rows: u64,
+}
+
+impl TraceFile {
+    fn create(path: PathBuf) -> std::io::Result<Self> {
+        let mut out = BufWriter::with_capacity(1 << 20, File::create(&path)?);
+        writeln!(out, "{}", TraceRecord::CSV_HEADER)?;
+        Ok(Self { path, out, rows: 0 })
+    }
+}
+
+fn handle_recording(request: Recording, trace: &mut Option<TraceFile>) {
+    match request {
+        Recording::Start { path, reply } => {
+            let result = match trace {
+                Some(t) => Err(format!(
+                    "already recording to {}; record stop first",
+                    t.path.display()
+                )),
+                None => TraceFile::create(path.clone())
+                    .map(|t| {
+                        tracing::info!(path = %path.display(), "recording the trace");
+                        *trace = Some(t);
+                    })
+                    .map_err(|e| format!("cannot create {}: {e}", path.display())),
+            };
+            let _ = reply.send(result);
+        }
+        Recording::Stop { reply } => {
+            let result = match trace.take() {
+                None => Err("no recording is running".to_owned()),
+                Some(mut t) => match t.out.flush() {
+                    Ok(()) => {
+                        tracing::info!(path = %t.path.display(), rows = t.rows, "recording stopped");
+                        Ok((t.path, t.rows))
+                    }
+                    Err(e) => Err(format!("flushing {}: {e}", t.path.display())),
+                },
+            };
+            let _ = reply.send(result);
+        }
+    }
+}
+
+/// Starts the writer thread, kept off `loop_cpu` when given; the trace files are created
+/// before this returns, so a bad path fails start-up rather than the run.
 pub fn start(
     path: Option<PathBuf>,
     weights_path: Option<PathBuf>,
     live_stats: Option<(PathBuf, Arc<Live>)>,
     capacity: usize,
+    loop_cpu: Option<usize>,
 ) -> std::io::Result<(Recorder, Writer)> {
-    let mut out = match &path {
-        Some(p) => {
-            let mut w = BufWriter::with_capacity(1 << 20, File::create(p)?);
-            writeln!(w, "{}", TraceRecord::CSV_HEADER)?;
-            Some(w)
-        }
+    let mut trace = match &path {
+        Some(p) => Some(TraceFile::create(p.clone())?),
         None => None,
     };
+    let (control, control_rx) = std::sync::mpsc::channel::<Recording>();
     let mut weights_out = match &weights_path {
         Some(p) => Some(BufWriter::with_capacity(1 << 18, File::create(p)?)),
         None => None,
@@ -184,6 +250,11 @@ pub fn start(
     let handle = std::thread::Builder::new()
         .name("tribod-writer".into())
         .spawn(move || -> std::io::Result<u64> {
+            if let Some(cpu) = loop_cpu
+                && let Err(e) = tribo_protocol::rt::avoid_cpu(cpu)
+            {
+                tracing::warn!("trace writer: cannot keep off the loop's CPU {cpu}: {e}");
+            }
             let mut written = 0u64;
             let mut last_stats = std::time::Instant::now();
             loop {
@@ -198,9 +269,13 @@ pub fn start(
                 while let Ok(event) = event_rx.pop() {
                     log_event(event);
                 }
+                while let Ok(request) = control_rx.try_recv() {
+                    handle_recording(request, &mut trace);
+                }
                 while let Ok(r) = row_rx.pop() {
-                    if let Some(w) = &mut out {
-                        r.write_csv(w)?;
+                    if let Some(t) = &mut trace {
+                        r.write_csv(&mut t.out)?;
+                        t.rows += 1;
                         written += 1;
                     }
                 }
@@ -225,8 +300,8 @@ pub fn start(
                     if let Some((stats_path, live)) = &live_stats {
                         write_atomically(stats_path, &live.to_json());
                     }
-                    if let Some(w) = &mut out {
-                        w.flush()?;
+                    if let Some(t) = &mut trace {
+                        t.out.flush()?;
                     }
                     if let Some(w) = &mut weights_out {
                         w.flush()?;
@@ -236,16 +311,20 @@ pub fn start(
                 std::thread::sleep(Duration::from_millis(2));
             }
         })?;
-    let tracing_on = path.is_some();
     Ok((
         Recorder {
-            rows: tracing_on.then_some(row_tx),
+            rows: row_tx,
             weights: weights_path.is_some().then_some(weights_tx),
             events: event_tx,
             dropped_rows: 0,
             dropped_events: 0,
         },
-        Writer { done, handle, path },
+        Writer {
+            done,
+            handle,
+            path,
+            control,
+        },
     ))
 }
 
@@ -277,6 +356,11 @@ fn log_event(event: Event) {
 }
 
 impl Writer {
+    /// The channel for `record start|stop`.
+    pub fn recording(&self) -> std::sync::mpsc::Sender<Recording> {
+        self.control.clone()
+    }
+
     /// Drains what is queued, flushes and joins. Returns the rows written.
     pub fn finish(self) -> std::io::Result<u64> {
         self.done.store(true, Ordering::Release);
@@ -307,6 +391,7 @@ mod tests {
             measured_friction_n: f64::NAN,
             sensor_sequence: 7,
             flags: 1,
+            model_generation: 2,
         };
         let mut out = Vec::new();
         record.write_csv(&mut out).unwrap();
@@ -315,6 +400,6 @@ mod tests {
             row.trim_end().split(',').count(),
             TraceRecord::CSV_HEADER.split(',').count()
         );
-        assert_eq!(row, "0.5,0.001,0.1,0.001,-2,3.9,0.3,NaN,7,1\n");
+        assert_eq!(row, "0.5,0.001,0.1,0.001,-2,3.9,0.3,NaN,7,1,2\n");
     }
 }

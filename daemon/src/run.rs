@@ -16,10 +16,11 @@ use tribo_protocol::ipc::{DaemonEndpoint, TransferError};
 use tribo_protocol::rt;
 use tribo_protocol::{ActuatorSample, OpenError, SensorSample, actuator_flags, sensor_flags};
 
-use crate::config::{DaemonConfig, LoopMode, Wait};
+use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
 use crate::control::{Controller, TickOutcome};
 use crate::control_plane;
 use crate::metrics::{Live, Stats, Summary};
+use crate::models::{Models, Slot};
 use crate::recorder::{self, Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 
 /// Why the friction-model plugin could not be used.
@@ -106,12 +107,13 @@ pub struct CheckReport {
     pub estimate_at_belt_speed_n: Option<f64>,
 }
 
-/// Loads the configured plugin and creates its instance.
+/// Loads the configured plugin (from a private copy, so that the file may be replaced on
+/// disk while it runs) and creates its instance.
 pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
     let Some(model) = &cfg.model else {
         return Ok(None);
     };
-    let library = Library::load(&model.plugin)?;
+    let library = Library::load_staged(&model.plugin, &cfg.swap.stage_dir)?;
     let instance = library.instantiate(&model.params_toml, &cfg.context)?;
     for warning in instance.warnings() {
         tracing::warn!(model = library.name(), "{warning}");
@@ -254,6 +256,7 @@ impl Loop<'_> {
             measured_friction_n: sample.measured_friction_n,
             sensor_sequence: sample.sequence,
             flags: outcome.flags,
+            model_generation: self.controller.model_id(),
         });
         Ok(())
     }
@@ -350,12 +353,21 @@ impl Loop<'_> {
                 Self::zero_force(actuator_flags::SENSOR_STALE)
             };
             self.answer(&sample, &outcome)?;
+            self.controller.after_tick();
             if self.cfg.wait == Wait::Event {
                 self.ep.notify()?;
             }
-            self.live.publish(&self.stats);
+            self.publish();
         }
         Ok(())
+    }
+
+    /// Publishes the live figures.
+    fn publish(&self) {
+        self.live.publish(&self.stats);
+        self.live
+            .model_overruns
+            .store(self.controller.models().overruns, Ordering::Relaxed);
     }
 
     fn realtime(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
@@ -437,6 +449,7 @@ impl Loop<'_> {
                 Self::zero_force(actuator_flags::SENSOR_STALE)
             };
             self.answer(&sample, &outcome)?;
+            self.controller.after_tick();
             // Phase lock: move the releases so that each falls `offset` after the plant's
             // sample time, correcting an eighth of the phase error per new sample.
             if let Some(offset) = self.cfg.phase_lock_offset_ns
@@ -450,32 +463,10 @@ impl Loop<'_> {
                 let error = if error > p / 2 { error - p } else { error };
                 pacer.shift(-error / 8);
             }
-            self.live.publish(&self.stats);
+            self.publish();
         }
         Ok(())
     }
-}
-
-/// What `triboctl status` reports that does not change while running.
-fn status_json(cfg: &DaemonConfig, model: Option<&Instance>) -> serde_json::Value {
-    let model = model.map(|m| {
-        let lib = m.library();
-        serde_json::json!({
-            "name": lib.name(),
-            "version": lib.version(),
-            "path": lib.path().display().to_string(),
-            "sha256": lib.sha256(),
-            "generation": 1,
-        })
-    });
-    serde_json::json!({
-        "instance": cfg.instance,
-        "mode": cfg.mode,
-        "rate_hz": cfg.rate_hz,
-        "law": cfg.control.law,
-        "model": model,
-        "libraries_mapped": usize::from(model.is_some()),
-    })
 }
 
 /// The timer baseline: the realtime loop's pacing with no IPC and no model.
@@ -510,6 +501,22 @@ fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live
 /// Runs the daemon until the plant ends its run (when so configured), the duration passes,
 /// `stop` is set, or an error occurs. Prints nothing; returns the summary.
 pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError> {
+    run_with(
+        cfg,
+        &Overrides::default(),
+        stop,
+        &Arc::new(AtomicBool::new(false)),
+    )
+}
+
+/// [`run`], with the command line's `overrides` (re-applied when the config is reloaded)
+/// and a `reload` flag that SIGHUP sets.
+pub fn run_with(
+    cfg: &DaemonConfig,
+    overrides: &Overrides,
+    stop: &AtomicBool,
+    reload: &Arc<AtomicBool>,
+) -> Result<Summary, DaemonError> {
     let model = load_model(cfg)?;
     let trace_err = |source| DaemonError::Trace {
         path: cfg.trace_path.clone().unwrap_or_default(),
@@ -521,6 +528,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
         cfg.weights_path.clone(),
         cfg.stats_path.clone().map(|p| (p, Arc::clone(&live))),
         cfg.trace_queue_rows,
+        cfg.realtime.cpu,
     )
     .map_err(trace_err)?;
     let window_ticks = (cfg.summary_window_s * cfg.rate_hz).round() as usize;
@@ -537,13 +545,20 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
             }
         }
     };
+    let (commands, command_queue) = rtrb::RingBuffer::new(control_plane::COMMAND_QUEUE);
+    let (report_queue, reports) = rtrb::RingBuffer::new(control_plane::REPORT_QUEUE);
     let control = match &ep {
         None => None,
-        Some(_) => match control_plane::start(
-            &cfg.instance,
-            status_json(cfg, model.as_ref()),
-            Arc::clone(&live),
-        ) {
+        Some(_) => match control_plane::start(control_plane::Start {
+            cfg: cfg.clone(),
+            overrides: overrides.clone(),
+            library: model.as_ref().map(|m| m.library().clone()),
+            live: Arc::clone(&live),
+            commands,
+            reports,
+            recording: writer.recording(),
+            reload: Arc::clone(reload),
+        }) {
             Ok(control) => Some(control),
             Err(e) => {
                 drop(ep);
@@ -586,7 +601,17 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<Summary, DaemonError
             let mut state = Loop {
                 cfg,
                 ep,
-                controller: Controller::new(cfg.control, model, 1),
+                controller: Controller::with_models(
+                    cfg.control,
+                    Models::new(
+                        model.map(|m| Slot::new(m, 1)),
+                        Some(report_queue),
+                        cfg.swap.slew_ticks,
+                        cfg.swap.probation_ticks,
+                        cfg.swap.budget_ns,
+                    ),
+                    Some(command_queue),
+                ),
                 recorder,
                 stats,
                 actuator_sequence: 0,

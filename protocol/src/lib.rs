@@ -59,6 +59,9 @@ pub mod actuator_flags {
     pub const OPEN_LOOP: u32 = 1 << 3;
     /// The plugin panicked or reported an error; the instance is disabled.
     pub const MODEL_FAULT: u32 = 1 << 4;
+    /// A bumpless transfer after a model change is under way: the compensation term is
+    /// moving from the old model's value to the new one's.
+    pub const MODEL_TRANSFER: u32 = 1 << 5;
 }
 
 /// One measurement of the plant, published once per plant period.

@@ -470,3 +470,47 @@ impl std::fmt::Display for HostFacts {
         Ok(())
     }
 }
+
+/// Lowers the calling thread's scheduling weight to `nice` (0 to 19) so that its bursts
+/// of work (loading a plugin, hashing and copying it) yield to the loop thread on a shared
+/// CPU. Returns the OS's error when refused; the thread then keeps its weight.
+pub fn lower_this_thread(nice: i32) -> std::io::Result<()> {
+    // SAFETY: gettid has no preconditions.
+    let tid = unsafe { libc::gettid() };
+    // SAFETY: setpriority on this thread's id (Linux applies nice per thread).
+    let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice.clamp(0, 19)) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// Keeps the calling thread off `cpu` (the loop's), on every other CPU it may use: a
+/// housekeeping thread's work in the kernel (mapping and locking a plugin's pages, file
+/// I/O) then never delays the loop's wake-up on its CPU. Refused when no other CPU is left.
+pub fn avoid_cpu(cpu: usize) -> std::io::Result<()> {
+    if cpu >= libc::CPU_SETSIZE as usize {
+        return Err(std::io::Error::other(format!(
+            "CPU {cpu} is beyond CPU_SETSIZE"
+        )));
+    }
+    // SAFETY: a zeroed cpu_set_t is valid; the CPU_* macros stay within it (cpu checked
+    // above); sched_{get,set}affinity read and write exactly size_of::<cpu_set_t>() bytes.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        libc::CPU_CLR(cpu, &mut set);
+        if libc::CPU_COUNT(&set) == 0 {
+            return Err(std::io::Error::other(format!(
+                "CPU {cpu} is the only CPU this thread may use"
+            )));
+        }
+        if libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+    }
+    Ok(())
+}

@@ -2,16 +2,18 @@
 
 #![forbid(unsafe_code)]
 
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
+use serde_json::{Value, json};
 use tribo_protocol::control::ControlClient;
 
 /// Talks to a running tribod over its control service (iceoryx2 request-response).
 ///
-/// Exit codes: 0 answered, 1 tribod refused the request, 2 bad arguments, 3 no tribod on
-/// the instance or no answer in time.
+/// Exit codes: 0 done, 1 tribod refused the request (nothing changed), 2 bad arguments,
+/// 3 no tribod on the instance or no answer in time.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -21,8 +23,8 @@ struct Args {
     /// Print the answer as JSON.
     #[arg(long)]
     json: bool,
-    /// How long to wait for the answer, ms.
-    #[arg(long, default_value_t = 2000)]
+    /// How long to wait for the answer, ms (a swap with a long shadow trial needs more).
+    #[arg(long, default_value_t = 10_000)]
     timeout_ms: u64,
     #[command(subcommand)]
     command: Command,
@@ -34,9 +36,61 @@ enum Command {
     Status,
     /// Tick count, deadline misses, faults by kind, latency so far.
     Stats,
+    /// Hot-swap the friction model for the plugin library PLUGIN.
+    Swap {
+        /// The plugin library (.so).
+        plugin: PathBuf,
+        /// The model's parameters (a TOML table); without it a new build of the active
+        /// model keeps the active parameters, another model gets its defaults.
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Hand the active instance's state (learnt weights) over to the new one.
+        #[arg(long)]
+        handover: bool,
+        /// Run the new instance beside the active one for TICKS ticks first; it is swapped
+        /// in only if it stayed finite and within its time budget.
+        #[arg(long, value_name = "TICKS", default_value_t = 0)]
+        shadow: u64,
+    },
+    /// Return to the previous model instance.
+    Rollback,
+    /// Set live values at one tick, all together: KEY=VALUE with KEY one of x_ref_m,
+    /// kp_n_per_m, kd_n_s_per_m, u_max_n (or x_ref, kp, kd, u_max).
+    Set {
+        /// KEY=VALUE pairs.
+        #[arg(required = true, value_name = "KEY=VALUE")]
+        values: Vec<String>,
+    },
+    /// Fault handling.
+    Fault {
+        #[command(subcommand)]
+        action: FaultAction,
+    },
+    /// Start or stop recording the loop's trace (CSV).
+    Record {
+        #[command(subcommand)]
+        action: RecordAction,
+    },
 }
 
-fn human(value: &serde_json::Value, indent: usize, out: &mut String) {
+#[derive(Debug, Subcommand)]
+enum FaultAction {
+    /// Clear a latched model fault: the model is called again, bumplessly.
+    Reset,
+}
+
+#[derive(Debug, Subcommand)]
+enum RecordAction {
+    /// Start writing the trace to PATH.
+    Start {
+        /// The CSV file (created or truncated by tribod).
+        path: PathBuf,
+    },
+    /// Stop the recording.
+    Stop,
+}
+
+fn human(value: &Value, indent: usize, out: &mut String) {
     if let Some(map) = value.as_object() {
         for (k, v) in map {
             if v.is_object() {
@@ -44,22 +98,101 @@ fn human(value: &serde_json::Value, indent: usize, out: &mut String) {
                 human(v, indent + 2, out);
             } else {
                 let text = match v {
-                    serde_json::Value::String(s) => s.clone(),
-                    serde_json::Value::Null => "-".to_owned(),
+                    Value::String(s) => s.clone(),
+                    Value::Null => "-".to_owned(),
                     other => other.to_string(),
                 };
-                out.push_str(&format!("{:indent$}{k:<18} {text}\n", ""));
+                out.push_str(&format!("{:indent$}{k:<22} {}\n", "", text.trim_end()));
             }
         }
     }
 }
 
+fn absolute(path: &Path, what: &str) -> Result<PathBuf, String> {
+    std::path::absolute(path).map_err(|e| format!("{what} {}: {e}", path.display()))
+}
+
+/// The request for `command`, or why the arguments are wrong.
+fn request(command: &Command) -> Result<Value, String> {
+    Ok(match command {
+        Command::Status => json!({"command": "status"}),
+        Command::Stats => json!({"command": "stats"}),
+        Command::Swap {
+            plugin,
+            params,
+            handover,
+            shadow,
+        } => {
+            let params = match params {
+                Some(file) => {
+                    let text = std::fs::read_to_string(file)
+                        .map_err(|e| format!("--params {}: {e}", file.display()))?;
+                    text.parse::<toml::Table>().map_err(|e| {
+                        format!(
+                            "--params {}: not a TOML table: {}",
+                            file.display(),
+                            e.message()
+                        )
+                    })?;
+                    Some(text)
+                }
+                None => None,
+            };
+            json!({
+                "command": "swap",
+                "plugin": absolute(plugin, "plugin")?,
+                "params": params,
+                "handover": handover,
+                "shadow_ticks": shadow,
+            })
+        }
+        Command::Rollback => json!({"command": "rollback"}),
+        Command::Set { values } => {
+            let mut map = serde_json::Map::new();
+            for pair in values {
+                let (key, value) = pair
+                    .split_once('=')
+                    .ok_or_else(|| format!("set: {pair:?} is not KEY=VALUE"))?;
+                let key = match key.trim() {
+                    "x_ref" => "x_ref_m",
+                    "kp" => "kp_n_per_m",
+                    "kd" => "kd_n_s_per_m",
+                    "u_max" => "u_max_n",
+                    other => other,
+                };
+                let value: f64 = value
+                    .trim()
+                    .parse()
+                    .map_err(|_| format!("set: {key} = {value:?} is not a number"))?;
+                if !value.is_finite() {
+                    return Err(format!("set: {key} = {value} is not finite"));
+                }
+                map.insert(key.to_owned(), json!(value));
+            }
+            json!({"command": "set", "values": map})
+        }
+        Command::Fault {
+            action: FaultAction::Reset,
+        } => json!({"command": "fault-reset"}),
+        Command::Record {
+            action: RecordAction::Start { path },
+        } => json!({"command": "record-start", "path": absolute(path, "record")?}),
+        Command::Record {
+            action: RecordAction::Stop,
+        } => json!({"command": "record-stop"}),
+    })
+}
+
 fn main() -> ExitCode {
     let args = Args::parse();
-    let command = match args.command {
-        Command::Status => "status",
-        Command::Stats => "stats",
+    let request = match request(&args.command) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("triboctl: {e}");
+            return ExitCode::from(2);
+        }
     };
+    let name = request["command"].as_str().unwrap_or_default().to_owned();
     let client = match ControlClient::connect(&args.instance) {
         Ok(c) => c,
         Err(e) => {
@@ -70,14 +203,12 @@ fn main() -> ExitCode {
             return ExitCode::from(3);
         }
     };
-    let request = serde_json::json!({ "command": command }).to_string();
-    match client.request(&request, Duration::from_millis(args.timeout_ms)) {
+    match client.request(&request.to_string(), Duration::from_millis(args.timeout_ms)) {
         Ok(Ok(answer)) => {
             if args.json {
                 println!("{answer}");
             } else {
-                let value: serde_json::Value =
-                    serde_json::from_str(&answer).unwrap_or(serde_json::Value::String(answer));
+                let value: Value = serde_json::from_str(&answer).unwrap_or(Value::String(answer));
                 let mut out = String::new();
                 human(&value, 0, &mut out);
                 print!("{out}");
@@ -85,7 +216,7 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }
         Ok(Err(reason)) => {
-            eprintln!("triboctl: tribod refused {command}: {reason}");
+            eprintln!("triboctl: tribod refused {name}: {reason}");
             ExitCode::from(1)
         }
         Err(e) => {

@@ -37,6 +37,12 @@ pub mod model_flags {
     pub const PASSIVE: u32 = 1 << 0;
     /// The model adapts on-line (its output depends on the tick history).
     pub const ADAPTIVE: u32 = 1 << 1;
+    /// The law depends on the controller's gains or reference in [`ModelContext`]: when
+    /// they change the host re-creates the instance with the new context and hands the
+    /// state over.
+    ///
+    /// [`ModelContext`]: super::ModelContext
+    pub const USES_GAINS: u32 = 1 << 2;
 }
 
 /// A borrowed UTF-8 string: pointer and length, no terminator.

@@ -8,6 +8,7 @@
 
 use core::ffi::c_void;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use sha2::{Digest, Sha256};
 
@@ -86,6 +87,16 @@ pub enum LoadError {
         /// Which field.
         field: &'static str,
     },
+    /// The private copy for [`Library::load_staged`] could not be written.
+    #[error("plugin {path}: cannot stage a private copy in {dir}: {reason}")]
+    Staging {
+        /// The path given.
+        path: PathBuf,
+        /// The staging directory.
+        dir: PathBuf,
+        /// The OS's reason.
+        reason: String,
+    },
 }
 
 /// Why an instance could not be created.
@@ -123,6 +134,27 @@ pub enum EstimateError {
     NonFinite,
 }
 
+/// A failure of [`Instance::export_state_into`] or [`Instance::import_state_from`]: `Copy`
+/// and allocation-free, for a hand-over at a tick boundary. The model's message is in
+/// [`Instance::last_error`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum TransferError {
+    /// The state needs more room than the buffer has.
+    #[error("the state needs {needed} bytes, the buffer holds {capacity}")]
+    TooSmall {
+        /// Bytes the state needs.
+        needed: usize,
+        /// Bytes the buffer holds.
+        capacity: usize,
+    },
+    /// The model refused (see [`Instance::last_error`]).
+    #[error("the model refused")]
+    Refused,
+    /// The model panicked; the instance is poisoned.
+    #[error("the model panicked")]
+    Panicked,
+}
+
 /// A failure exporting or importing state.
 #[derive(Debug, thiserror::Error)]
 #[error("model {model}: {operation} failed: {message}")]
@@ -140,6 +172,7 @@ pub struct StateError {
 pub struct Library {
     descriptor: &'static PluginDescriptor,
     path: PathBuf,
+    loaded_from: PathBuf,
     sha256: String,
     name: String,
     version: String,
@@ -161,20 +194,84 @@ fn read_str(path: &Path, field: &'static str, s: StrRef) -> Result<String, LoadE
         })
 }
 
-impl Library {
-    /// Loads and checks the plugin at `path`.
-    pub fn load(path: &Path) -> Result<Self, LoadError> {
-        let bytes = std::fs::read(path).map_err(|e| LoadError::Unreadable {
-            path: path.to_owned(),
-            reason: e.to_string(),
-        })?;
-        let sha256 = format!("{:x}", Sha256::digest(&bytes));
+/// Libraries this process has mapped; none is ever unmapped.
+static MAPPED: AtomicUsize = AtomicUsize::new(0);
+/// Distinguishes the staged copies of one process.
+static STAGED: AtomicUsize = AtomicUsize::new(0);
 
+/// How many plugin libraries this process has mapped (each staged copy counts: they are
+/// distinct mappings, and none is ever unloaded).
+pub fn mapped_libraries() -> usize {
+    MAPPED.load(Ordering::Relaxed)
+}
+
+fn read_plugin(path: &Path) -> Result<(Vec<u8>, String), LoadError> {
+    let bytes = std::fs::read(path).map_err(|e| LoadError::Unreadable {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })?;
+    let sha256 = format!("{:x}", Sha256::digest(&bytes));
+    Ok((bytes, sha256))
+}
+
+impl Library {
+    /// Loads and checks the plugin at `path`, mapping the file itself.
+    pub fn load(path: &Path) -> Result<Self, LoadError> {
+        let (_, sha256) = read_plugin(path)?;
+        Self::open(path, path, sha256)
+    }
+
+    /// Loads and checks the plugin at `path` from a private copy in `stage_dir`.
+    ///
+    /// The bytes are read once, hashed, written to a file of a name unique to this process
+    /// and load, mapped, and the copy is unlinked again. The process then maps a file nobody
+    /// else can touch: the original may be replaced on disk while loaded (rewriting a mapped
+    /// library in place crashes the process that maps it), and the same path can be loaded
+    /// twice as two libraries with separate statics (`dlopen` of a path or inode already
+    /// loaded would return the old one).
+    pub fn load_staged(path: &Path, stage_dir: &Path) -> Result<Self, LoadError> {
+        let (bytes, sha256) = read_plugin(path)?;
+        let stem = path
+            .file_name()
+            .map_or("plugin.so".into(), |n| n.to_string_lossy().into_owned());
+        let staged = stage_dir.join(format!(
+            "tribo-{}-{}-{stem}",
+            std::process::id(),
+            STAGED.fetch_add(1, Ordering::Relaxed)
+        ));
+        let staging = |e: std::io::Error| LoadError::Staging {
+            path: path.to_owned(),
+            dir: stage_dir.to_owned(),
+            reason: e.to_string(),
+        };
+        {
+            use std::io::Write;
+            use std::os::unix::fs::OpenOptionsExt;
+            let mut file = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .mode(0o500)
+                .open(&staged)
+                .map_err(staging)?;
+            // No fsync: the copy only has to outlive the dlopen below, from the page cache.
+            file.write_all(&bytes).map_err(|e| {
+                let _ = std::fs::remove_file(&staged);
+                staging(e)
+            })?;
+        }
+        let loaded = Self::open(path, &staged, sha256);
+        // The mapping outlives the name.
+        let _ = std::fs::remove_file(&staged);
+        loaded
+    }
+
+    /// Maps `file` (the original `path` or its staged copy) and checks it.
+    fn open(path: &Path, file: &Path, sha256: String) -> Result<Self, LoadError> {
         // SAFETY: loading a library runs its initialisers. tribo plugins are Rust cdylibs
         // whose initialisers are the standard library's; only configured files are loaded.
         let lib = unsafe {
             libloading::os::unix::Library::open(
-                Some(path),
+                Some(file),
                 libloading::os::unix::RTLD_NOW | libloading::os::unix::RTLD_LOCAL,
             )
         }
@@ -182,6 +279,7 @@ impl Library {
             path: path.to_owned(),
             reason: e.to_string(),
         })?;
+        MAPPED.fetch_add(1, Ordering::Relaxed);
         // Never unloaded: see the module docs.
         let lib: &'static libloading::os::unix::Library = Box::leak(Box::new(lib));
 
@@ -195,6 +293,26 @@ impl Library {
         })?;
         // SAFETY: calling the entry function has no preconditions.
         let descriptor = unsafe { entry() };
+        Self::check(path, file, sha256, descriptor)
+    }
+
+    /// A plugin linked into this binary (tests and benchmarks of the host side), given its
+    /// descriptor (`tribo_plugin_api::shim::descriptor::<Model>()` in a `static`). Checked
+    /// like a loaded one; `label` stands for its path.
+    pub fn in_process(
+        descriptor: &'static PluginDescriptor,
+        label: &str,
+    ) -> Result<Self, LoadError> {
+        let path = Path::new(label);
+        Self::check(path, path, String::new(), descriptor)
+    }
+
+    fn check(
+        path: &Path,
+        file: &Path,
+        sha256: String,
+        descriptor: *const PluginDescriptor,
+    ) -> Result<Self, LoadError> {
         if descriptor.is_null() {
             return Err(LoadError::NullDescriptor {
                 path: path.to_owned(),
@@ -232,6 +350,7 @@ impl Library {
         Ok(Self {
             descriptor,
             path: path.to_owned(),
+            loaded_from: file.to_owned(),
             sha256,
             name: read_str(path, "name", descriptor.name)?,
             version: read_str(path, "version", descriptor.version)?,
@@ -251,9 +370,22 @@ impl Library {
     pub fn state_format(&self) -> &str {
         &self.state_format
     }
-    /// The file it was loaded from.
+    /// The file it was loaded from (for a staged library: the original).
     pub fn path(&self) -> &Path {
         &self.path
+    }
+    /// The file actually mapped: [`Library::path`], or the staged copy (unlinked since).
+    pub fn loaded_from(&self) -> &Path {
+        &self.loaded_from
+    }
+    /// True when the model's law depends on the controller's gains and reference (it must
+    /// be re-created with the new [`ModelContext`] when they change).
+    pub fn uses_gains(&self) -> bool {
+        self.descriptor.flags & model_flags::USES_GAINS != 0
+    }
+    /// True when the model adapts on-line.
+    pub fn is_adaptive(&self) -> bool {
+        self.descriptor.flags & model_flags::ADAPTIVE != 0
     }
     /// SHA-256 of the file, hex.
     pub fn sha256(&self) -> &str {
@@ -428,6 +560,57 @@ impl Instance {
                 }
                 _ => return Err(self.state_error("export_state")),
             }
+        }
+    }
+
+    /// Writes the model's state into `buf`, returns its length. The host side allocates
+    /// nothing; whether the model does is up to the plugin (see `docs/hot-swap.md`).
+    pub fn export_state_into(&mut self, buf: &mut [u8]) -> Result<usize, TransferError> {
+        if self.poisoned {
+            return Err(TransferError::Panicked);
+        }
+        let mut len = 0usize;
+        // SAFETY: the handle is live, `buf` valid for its length.
+        let rc = unsafe {
+            (self.library.descriptor.export_state)(
+                self.handle,
+                buf.as_mut_ptr(),
+                buf.len(),
+                &mut len,
+            )
+        };
+        self.transfer_status(rc, len, buf.len())
+    }
+
+    /// Replaces the model's state with `state`; the host side allocates nothing.
+    pub fn import_state_from(&mut self, state: &[u8]) -> Result<(), TransferError> {
+        if self.poisoned {
+            return Err(TransferError::Panicked);
+        }
+        // SAFETY: the handle is live, `state` valid for its length.
+        let rc = unsafe {
+            (self.library.descriptor.import_state)(self.handle, state.as_ptr(), state.len())
+        };
+        self.transfer_status(rc, 0, 0).map(|_| ())
+    }
+
+    fn transfer_status(
+        &mut self,
+        rc: i32,
+        len: usize,
+        capacity: usize,
+    ) -> Result<usize, TransferError> {
+        match rc {
+            status::OK => Ok(len),
+            status::BUFFER_TOO_SMALL => Err(TransferError::TooSmall {
+                needed: len,
+                capacity,
+            }),
+            status::PANICKED => {
+                self.poisoned = true;
+                Err(TransferError::Panicked)
+            }
+            _ => Err(TransferError::Refused),
         }
     }
 

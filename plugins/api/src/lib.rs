@@ -63,6 +63,9 @@ pub trait FrictionModel: Send + Sized + 'static {
     const PASSIVE: bool = true;
     /// True when the estimate depends on the tick history (on-line adaptation).
     const ADAPTIVE: bool = false;
+    /// True when the law depends on the controller's gains or reference (the context's
+    /// `kp_n_per_m`, `kd_n_s_per_m`, `x_ref_m`, `u_max_n`); see `model_flags::USES_GAINS`.
+    const USES_GAINS: bool = false;
 
     /// Creates the model from its TOML parameter table (as text; may be empty) and the
     /// plant and controller constants. The error names the offending parameter.

@@ -28,6 +28,9 @@ pub const fn descriptor<T: FrictionModel>() -> PluginDescriptor {
     if T::ADAPTIVE {
         flags |= model_flags::ADAPTIVE;
     }
+    if T::USES_GAINS {
+        flags |= model_flags::USES_GAINS;
+    }
     PluginDescriptor {
         abi_version: ABI_VERSION,
         descriptor_size: size_of::<PluginDescriptor>() as u32,

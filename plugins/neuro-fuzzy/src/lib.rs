@@ -166,6 +166,8 @@ impl FrictionModel for NeuroFuzzy {
     // Its weights are learnt, so nothing bounds the sign of F v.
     const PASSIVE: bool = false;
     const ADAPTIVE: bool = true;
+    // The Lyapunov law's P solves A^T P + P A = -Q for the closed loop of Kp and Kd.
+    const USES_GAINS: bool = true;
 
     fn create(params: &str, ctx: &ModelContext) -> Result<Self, String> {
         let p: Params = toml::from_str(params)

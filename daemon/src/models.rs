@@ -1,0 +1,708 @@
+//! The loop's model instances and how they change while it runs: the active instance, the
+//! previous one (kept for a rollback), and a shadow on trial.
+//!
+//! Everything that changes them arrives as a [`Command`] on a lock-free queue, prepared
+//! off the real-time thread (library loaded, instance created, buffers allocated) and
+//! applied by [`Models`] at a tick boundary. What happened goes back as a [`Report`], and
+//! so does everything the loop lets go of: a retired instance is destroyed by the control
+//! thread, never on the loop. Nothing here allocates, locks or logs.
+//!
+//! A switch without hand-over is bumpless: the compensation term starts from the value
+//! it had on the previous tick and moves to the new model's estimate in a straight line
+//! over `slew_ticks`. With hand-over the new instance takes over the old one's state at
+//! the switching tick, so it continues from the same value by itself.
+//!
+//! For a probation window after a swap, a new instance that fails (panics, reports an
+//! error, returns a non-finite value) or runs past its time budget is replaced by the
+//! previous one within the same tick: its output never reaches the actuator. Past the
+//! window a failure latches the loop into PD-only until `fault reset`.
+
+use tribo_plugin_api::TickInput;
+use tribo_plugin_api::host::{EstimateError, Instance, TransferError};
+use tribo_protocol::clock::now_ns;
+
+use crate::config::ControlParams;
+
+/// One model instance and its generation number (1 for the one configured at start-up).
+#[derive(Debug)]
+pub struct Slot {
+    /// The instance.
+    pub instance: Instance,
+    /// Its generation: every instance the daemon creates gets the next number.
+    pub generation: u64,
+    /// Set once it failed outside probation; it is not called again until `fault reset`.
+    pub fault: Option<EstimateError>,
+}
+
+impl Slot {
+    /// A fresh slot.
+    pub fn new(instance: Instance, generation: u64) -> Self {
+        Self {
+            instance,
+            generation,
+            fault: None,
+        }
+    }
+}
+
+/// What the control thread asks of the loop.
+#[derive(Debug)]
+pub enum Command {
+    /// Make `model` active (after `shadow_ticks` of trial beside the active one, if any).
+    Swap {
+        /// The prepared instance.
+        model: Slot,
+        /// Import the active instance's state at the switching tick.
+        handover: bool,
+        /// Ticks of shadow trial before the switch (0: switch at the next tick).
+        shadow_ticks: u64,
+        /// The generation the hand-over was prepared against; the swap is refused when
+        /// another is active by then (0: any).
+        expect_active: u64,
+        /// The hand-over's buffer.
+        state_buffer: Vec<u8>,
+    },
+    /// Return to the previous instance.
+    Rollback,
+    /// New live values, all at one tick; with the model re-created for them when its law
+    /// depends on them.
+    Set {
+        /// The new values.
+        params: ControlParams,
+        /// The active model re-created with the new context (state handed over).
+        replacement: Option<Slot>,
+        /// The generation the replacement was made from.
+        expect_active: u64,
+        /// The hand-over's buffer.
+        state_buffer: Vec<u8>,
+    },
+    /// Clear a latched model fault: the active model is called again, bumplessly.
+    FaultReset,
+}
+
+/// Why a model was taken off the actuator, or kept off it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cause {
+    /// It failed.
+    Fault(EstimateError),
+    /// One estimate took longer than the budget.
+    Overrun {
+        /// How long it took, ns.
+        took_ns: u64,
+        /// The budget, ns.
+        budget_ns: u64,
+    },
+}
+
+impl std::fmt::Display for Cause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Fault(e) => write!(f, "{e}"),
+            Self::Overrun { took_ns, budget_ns } => write!(
+                f,
+                "one estimate took {:.1} us, over its budget of {:.1} us",
+                *took_ns as f64 * 1e-3,
+                *budget_ns as f64 * 1e-3
+            ),
+        }
+    }
+}
+
+/// How a shadow trial went.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ShadowReport {
+    /// Ticks it ran.
+    pub ticks: u64,
+    /// Largest |new - active| estimate, N.
+    pub max_difference_n: f64,
+    /// Mean |new - active| estimate, N.
+    pub mean_difference_n: f64,
+    /// Longest estimate of the new instance, ns.
+    pub max_estimate_ns: u64,
+    /// Why it was refused, if it was.
+    pub refused: Option<Cause>,
+}
+
+/// Why the loop refused a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// The active generation changed after the command was prepared.
+    ActiveChanged {
+        /// The generation expected.
+        expected: u64,
+        /// The one active (0: none).
+        found: u64,
+    },
+    /// Exporting the active state or importing it failed.
+    Handover(TransferError),
+    /// There is no active model to hand over from.
+    NoActiveModel,
+    /// There is no previous instance to roll back to, or it failed.
+    NothingToRollBackTo,
+    /// `fault reset` with no fault latched.
+    NoFault,
+    /// `fault reset` of an instance that panicked: its state cannot be trusted.
+    Poisoned,
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::ActiveChanged { expected, found } => write!(
+                f,
+                "generation {found} became active while the command was prepared for generation {expected}; try again"
+            ),
+            Self::Handover(e) => write!(f, "the state hand-over failed: {e}"),
+            Self::NoActiveModel => write!(f, "there is no active model to hand state over from"),
+            Self::NothingToRollBackTo => {
+                write!(f, "there is no previous model instance to roll back to")
+            }
+            Self::NoFault => write!(f, "no model fault is latched"),
+            Self::Poisoned => write!(
+                f,
+                "the active instance panicked and cannot be trusted again; swap in a new one or roll back"
+            ),
+        }
+    }
+}
+
+/// What the loop tells the control thread. Tick numbers count the loop's ticks.
+#[derive(Debug)]
+pub enum Report {
+    /// A swap took effect at `tick`.
+    Activated {
+        /// The new active generation.
+        generation: u64,
+        /// The tick it first acted on.
+        tick: u64,
+        /// When, on the daemon's clock, ns.
+        at_ns: u64,
+        /// The state was handed over.
+        handover: bool,
+        /// The shadow trial that preceded it, if any.
+        shadow: Option<ShadowReport>,
+    },
+    /// The shadow trial of `generation` failed; the active model is unchanged.
+    ShadowRefused {
+        /// The refused generation.
+        generation: u64,
+        /// How the trial went.
+        report: ShadowReport,
+    },
+    /// A command was refused; nothing changed.
+    Refused {
+        /// The generation the command carried (0: none).
+        generation: u64,
+        /// Why.
+        why: Refusal,
+    },
+    /// The loop went back to the previous instance.
+    RolledBack {
+        /// The generation taken off.
+        from: u64,
+        /// The generation now active.
+        to: u64,
+        /// The tick.
+        tick: u64,
+        /// When, ns.
+        at_ns: u64,
+        /// Why, when the loop did it by itself (None: `triboctl rollback`).
+        cause: Option<Cause>,
+    },
+    /// The active model failed outside probation (or with nothing to roll back to): PD
+    /// only from `tick` on.
+    Faulted {
+        /// The generation.
+        generation: u64,
+        /// The tick.
+        tick: u64,
+        /// How.
+        cause: Cause,
+    },
+    /// New live values took effect at `tick`.
+    SetApplied {
+        /// The tick.
+        tick: u64,
+        /// When, ns.
+        at_ns: u64,
+        /// The values.
+        params: ControlParams,
+        /// The generation that replaced the active one, when the model was re-created.
+        replaced_by: Option<u64>,
+    },
+    /// A latched fault was cleared at `tick`.
+    FaultCleared {
+        /// The generation.
+        generation: u64,
+        /// The tick.
+        tick: u64,
+    },
+    /// An instance the loop no longer holds: destroy it off the real-time thread.
+    Retired(Slot),
+    /// A buffer the loop no longer needs: free it off the real-time thread.
+    Buffer(Vec<u8>),
+}
+
+/// A shadow on trial.
+#[derive(Debug)]
+struct Shadow {
+    slot: Slot,
+    handover: bool,
+    expect_active: u64,
+    state_buffer: Vec<u8>,
+    ticks_left: u64,
+    report: ShadowReport,
+    sum_difference_n: f64,
+}
+
+/// The result of [`Models::estimate`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Estimate {
+    /// The compensation term to subtract, N (0 without a model or in PD-only).
+    pub value_n: f64,
+    /// The active model is latched off: PD only.
+    pub fallback: bool,
+    /// The model failed on this tick (for the event log).
+    pub new_fault: Option<EstimateError>,
+}
+
+/// The loop's instances. Lives on the loop thread.
+#[derive(Debug)]
+pub struct Models {
+    active: Option<Slot>,
+    previous: Option<Slot>,
+    shadow: Option<Shadow>,
+    reports: Option<rtrb::Producer<Report>>,
+    slew_ticks: u32,
+    probation_ticks: u64,
+    budget_ns: u64,
+    probation_left: u64,
+    /// The transfer: the offset added to the model's estimate, shrinking to 0.
+    offset_n: f64,
+    offset_step_n: f64,
+    offset_ticks_left: u32,
+    transfer_pending: bool,
+    /// The compensation term applied on the last tick, N.
+    last_applied_n: f64,
+    /// The active model's own estimate on the last tick (for the shadow's comparison).
+    last_raw_n: f64,
+    /// Estimates over budget (counted always; acted on only in probation).
+    pub overruns: u64,
+    /// Reports lost to a full queue (their instances leaked, never destroyed here).
+    pub lost_reports: u64,
+}
+
+impl Models {
+    /// `active` as generation 1's slot; `reports` goes to the control thread (None: reports
+    /// are dropped, and what they carry is leaked: only for runs without a control thread).
+    pub fn new(
+        active: Option<Slot>,
+        reports: Option<rtrb::Producer<Report>>,
+        slew_ticks: u32,
+        probation_ticks: u64,
+        budget_ns: u64,
+    ) -> Self {
+        Self {
+            active,
+            previous: None,
+            shadow: None,
+            reports,
+            slew_ticks: slew_ticks.max(1),
+            probation_ticks,
+            budget_ns,
+            probation_left: 0,
+            offset_n: 0.0,
+            offset_step_n: 0.0,
+            offset_ticks_left: 0,
+            transfer_pending: false,
+            last_applied_n: 0.0,
+            last_raw_n: 0.0,
+            overruns: 0,
+            lost_reports: 0,
+        }
+    }
+
+    /// The active instance.
+    pub fn active(&self) -> Option<&Slot> {
+        self.active.as_ref()
+    }
+
+    /// Generation of the active instance (0: none).
+    pub fn generation(&self) -> u64 {
+        self.active.as_ref().map_or(0, |s| s.generation)
+    }
+
+    /// True while a bumpless transfer is under way.
+    pub fn in_transfer(&self) -> bool {
+        self.offset_ticks_left > 0 || self.transfer_pending
+    }
+
+    /// True in the probation window after a swap.
+    pub fn on_probation(&self) -> bool {
+        self.probation_left > 0
+    }
+
+    fn report(&mut self, report: Report) {
+        match &mut self.reports {
+            Some(queue) => {
+                if let Err(rtrb::PushError::Full(report)) = queue.push(report) {
+                    self.lost_reports += 1;
+                    // Destroying here would run plugin code and free memory on the loop.
+                    std::mem::forget(report);
+                }
+            }
+            None => std::mem::forget(report),
+        }
+    }
+
+    fn retire(&mut self, slot: Slot) {
+        self.report(Report::Retired(slot));
+    }
+
+    fn give_back(&mut self, buffer: Vec<u8>) {
+        if buffer.capacity() > 0 {
+            self.report(Report::Buffer(buffer));
+        }
+    }
+
+    /// Copies the active instance's state into `to` through `buffer`.
+    fn hand_over(&mut self, to: &mut Slot, buffer: &mut [u8]) -> Result<(), Refusal> {
+        let Some(from) = self.active.as_mut() else {
+            return Err(Refusal::NoActiveModel);
+        };
+        let len = from
+            .instance
+            .export_state_into(buffer)
+            .map_err(Refusal::Handover)?;
+        to.instance
+            .import_state_from(&buffer[..len])
+            .map_err(Refusal::Handover)
+    }
+
+    /// Starts a bumpless transfer from the last applied value to whatever the model gives
+    /// on this tick.
+    fn start_transfer(&mut self) {
+        self.transfer_pending = true;
+    }
+
+    /// Makes `new` active at `tick`: the old active becomes the previous one.
+    fn switch(
+        &mut self,
+        mut new: Slot,
+        handover: bool,
+        expect_active: u64,
+        mut buffer: Vec<u8>,
+        tick: u64,
+        shadow: Option<ShadowReport>,
+    ) {
+        if handover {
+            let found = self.generation();
+            let result = if expect_active != 0 && expect_active != found {
+                Err(Refusal::ActiveChanged {
+                    expected: expect_active,
+                    found,
+                })
+            } else {
+                self.hand_over(&mut new, &mut buffer)
+            };
+            self.give_back(buffer);
+            if let Err(why) = result {
+                let generation = new.generation;
+                self.retire(new);
+                self.report(Report::Refused { generation, why });
+                return;
+            }
+        } else {
+            self.give_back(buffer);
+        }
+        let generation = new.generation;
+        if let Some(older) = self.previous.take() {
+            self.retire(older);
+        }
+        self.previous = self.active.replace(new);
+        self.probation_left = self.probation_ticks;
+        self.offset_ticks_left = 0;
+        self.transfer_pending = false;
+        if !handover {
+            self.start_transfer();
+        }
+        self.report(Report::Activated {
+            generation,
+            tick,
+            at_ns: now_ns(),
+            handover,
+            shadow,
+        });
+    }
+
+    /// Goes back to the previous instance at `tick`; the active one is kept as the next
+    /// rollback's target unless it failed.
+    fn roll_back(&mut self, tick: u64, cause: Option<Cause>) -> Result<(), Refusal> {
+        if self.previous.as_ref().is_none_or(|p| p.fault.is_some()) {
+            return Err(Refusal::NothingToRollBackTo);
+        }
+        let restored = self.previous.take().expect("checked above");
+        let to = restored.generation;
+        let left = self.active.replace(restored);
+        let from = left.as_ref().map_or(0, |s| s.generation);
+        match (left, cause) {
+            (Some(failed), Some(_)) => self.retire(failed),
+            (left, None) => self.previous = left,
+            (None, Some(_)) => {}
+        }
+        self.probation_left = 0;
+        self.offset_ticks_left = 0;
+        self.start_transfer();
+        self.report(Report::RolledBack {
+            from,
+            to,
+            tick,
+            at_ns: now_ns(),
+            cause,
+        });
+        Ok(())
+    }
+
+    /// Applies one command at the boundary before `tick`. Returns new live values to use
+    /// from this tick on, if the command set them.
+    pub fn apply(&mut self, command: Command, tick: u64) -> Option<ControlParams> {
+        match command {
+            Command::Swap {
+                model,
+                handover,
+                shadow_ticks: 0,
+                expect_active,
+                state_buffer,
+            } => self.switch(model, handover, expect_active, state_buffer, tick, None),
+            Command::Swap {
+                model,
+                handover,
+                shadow_ticks,
+                expect_active,
+                state_buffer,
+            } => {
+                if let Some(old) = self.shadow.take() {
+                    let generation = old.slot.generation;
+                    self.give_back(old.state_buffer);
+                    self.retire(old.slot);
+                    self.report(Report::ShadowRefused {
+                        generation,
+                        report: old.report,
+                    });
+                }
+                self.shadow = Some(Shadow {
+                    slot: model,
+                    handover,
+                    expect_active,
+                    state_buffer,
+                    ticks_left: shadow_ticks,
+                    report: ShadowReport::default(),
+                    sum_difference_n: 0.0,
+                });
+            }
+            Command::Rollback => {
+                if let Err(why) = self.roll_back(tick, None) {
+                    self.report(Report::Refused { generation: 0, why });
+                }
+            }
+            Command::Set {
+                params,
+                replacement,
+                expect_active,
+                mut state_buffer,
+            } => {
+                let replaced_by = replacement.as_ref().map(|r| r.generation);
+                if let Some(mut replacement) = replacement {
+                    let found = self.generation();
+                    let result = if expect_active != found {
+                        Err(Refusal::ActiveChanged {
+                            expected: expect_active,
+                            found,
+                        })
+                    } else {
+                        self.hand_over(&mut replacement, &mut state_buffer)
+                    };
+                    self.give_back(state_buffer);
+                    if let Err(why) = result {
+                        let generation = replacement.generation;
+                        self.retire(replacement);
+                        self.report(Report::Refused { generation, why });
+                        return None;
+                    }
+                    replacement.fault = self.active.as_ref().and_then(|a| a.fault);
+                    if let Some(old) = self.active.replace(replacement) {
+                        self.retire(old);
+                    }
+                } else {
+                    self.give_back(state_buffer);
+                }
+                self.report(Report::SetApplied {
+                    tick,
+                    at_ns: now_ns(),
+                    params,
+                    replaced_by,
+                });
+                return Some(params);
+            }
+            Command::FaultReset => {
+                let result = match self.active.as_mut() {
+                    None => Err(Refusal::NoFault),
+                    Some(slot) if slot.fault.is_none() => Err(Refusal::NoFault),
+                    Some(slot) if slot.instance.is_poisoned() => Err(Refusal::Poisoned),
+                    Some(slot) => {
+                        slot.fault = None;
+                        Ok(slot.generation)
+                    }
+                };
+                match result {
+                    Ok(generation) => {
+                        self.start_transfer();
+                        self.report(Report::FaultCleared { generation, tick });
+                    }
+                    Err(why) => self.report(Report::Refused { generation: 0, why }),
+                }
+            }
+        }
+        None
+    }
+
+    /// Promotes a shadow whose trial ended well; call at the tick boundary.
+    pub fn boundary(&mut self, tick: u64) {
+        if self.shadow.as_ref().is_some_and(|s| s.ticks_left == 0) {
+            let shadow = self.shadow.take().expect("checked above");
+            let mut report = shadow.report;
+            report.mean_difference_n = shadow.sum_difference_n / report.ticks.max(1) as f64;
+            self.switch(
+                shadow.slot,
+                shadow.handover,
+                shadow.expect_active,
+                shadow.state_buffer,
+                tick,
+                Some(report),
+            );
+        }
+    }
+
+    /// Calls the active model, timing it.
+    fn call_active(&mut self, input: &TickInput) -> Option<(Result<f64, EstimateError>, u64)> {
+        let slot = self.active.as_mut()?;
+        if slot.fault.is_some() {
+            return None;
+        }
+        let started = now_ns();
+        let result = slot.instance.estimate(input);
+        Some((result, now_ns().saturating_sub(started)))
+    }
+
+    /// This tick's compensation term.
+    pub fn estimate(&mut self, input: &TickInput, tick: u64) -> Estimate {
+        let mut out = Estimate::default();
+        let mut raw = None;
+        // At most two rounds: the active model, and the previous one if probation rolls
+        // back to it.
+        for _ in 0..2 {
+            let Some((result, took_ns)) = self.call_active(input) else {
+                break;
+            };
+            if took_ns > self.budget_ns {
+                self.overruns += 1;
+            }
+            let cause = match result {
+                Err(e) => Some(Cause::Fault(e)),
+                Ok(_) if self.probation_left > 0 && took_ns > self.budget_ns => {
+                    Some(Cause::Overrun {
+                        took_ns,
+                        budget_ns: self.budget_ns,
+                    })
+                }
+                Ok(_) => None,
+            };
+            let Some(cause) = cause else {
+                raw = result.ok();
+                break;
+            };
+            if self.probation_left > 0 && self.roll_back(tick, Some(cause)).is_ok() {
+                continue;
+            }
+            if let Cause::Fault(e) = cause {
+                let slot = self.active.as_mut().expect("it was just called");
+                slot.fault = Some(e);
+                out.new_fault = Some(e);
+                let generation = slot.generation;
+                self.probation_left = 0;
+                self.report(Report::Faulted {
+                    generation,
+                    tick,
+                    cause,
+                });
+                break;
+            }
+            // An overrun with nothing to roll back to: the value is finite; use it.
+            raw = result.ok();
+            break;
+        }
+        self.probation_left = self.probation_left.saturating_sub(1);
+        out.fallback = self.active.as_ref().is_some_and(|s| s.fault.is_some());
+        let Some(raw) = raw else {
+            self.last_applied_n = 0.0;
+            self.offset_ticks_left = 0;
+            self.transfer_pending = false;
+            return out;
+        };
+        self.last_raw_n = raw;
+        let mut value = raw;
+        if self.transfer_pending {
+            self.transfer_pending = false;
+            self.offset_n = self.last_applied_n - raw;
+            self.offset_step_n = self.offset_n / f64::from(self.slew_ticks);
+            self.offset_ticks_left = self.slew_ticks;
+        }
+        if self.offset_ticks_left > 0 {
+            // Tick j of the transfer applies (1 - j/slew) of the offset: the first tick
+            // continues from the last value, the last one is the model's own.
+            self.offset_ticks_left -= 1;
+            value += self.offset_step_n * f64::from(self.offset_ticks_left);
+        }
+        self.last_applied_n = value;
+        out.value_n = value;
+        out
+    }
+
+    /// Runs the shadow on this tick's input, after the actuator was served.
+    pub fn shadow_tick(&mut self, input: &TickInput) {
+        let Some(shadow) = self.shadow.as_mut() else {
+            return;
+        };
+        let started = now_ns();
+        let result = shadow.slot.instance.estimate(input);
+        let took_ns = now_ns().saturating_sub(started);
+        let r = &mut shadow.report;
+        r.ticks += 1;
+        r.max_estimate_ns = r.max_estimate_ns.max(took_ns);
+        let refused = match result {
+            Err(e) => Some(Cause::Fault(e)),
+            Ok(_) if took_ns > self.budget_ns => Some(Cause::Overrun {
+                took_ns,
+                budget_ns: self.budget_ns,
+            }),
+            Ok(f) => {
+                let d = (f - self.last_raw_n).abs();
+                r.max_difference_n = r.max_difference_n.max(d);
+                shadow.sum_difference_n += d;
+                None
+            }
+        };
+        shadow.ticks_left = shadow.ticks_left.saturating_sub(1);
+        if let Some(cause) = refused {
+            let mut shadow = self.shadow.take().expect("it is running");
+            shadow.report.refused = Some(cause);
+            shadow.report.mean_difference_n =
+                shadow.sum_difference_n / shadow.report.ticks.max(1) as f64;
+            let generation = shadow.slot.generation;
+            let report = shadow.report;
+            self.give_back(shadow.state_buffer);
+            self.retire(shadow.slot);
+            self.report(Report::ShadowRefused { generation, report });
+        }
+    }
+}

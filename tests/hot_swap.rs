@@ -1,0 +1,609 @@
+//! Hot swaps of the friction model in a running `tribod`, through real processes and real
+//! `.so` files: bumpless swaps back and forth at 1 kHz without extra deadline misses, a
+//! hand-over that leaves the trace bit-identical, misbehaving models rolled back on
+//! probation, refused swaps that change nothing, `set` applied at one tick, a client killed
+//! mid-swap, SIGHUP reloads, and recordings started and stopped.
+//!
+//! The tests of this file take turns (a lock): each runs a realtime plant and daemon, and
+//! on a 2-core machine two such pairs at once would measure each other.
+
+use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use tribo_tests::*;
+
+fn serial() -> MutexGuard<'static, ()> {
+    static SERIAL: Mutex<()> = Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn ctl(dir: &Path, instance: &str, args: &[&str]) -> Finished {
+    let mut all = vec!["--instance", instance, "--json"];
+    all.extend_from_slice(args);
+    triboctl(dir, &all)
+}
+
+fn status(dir: &Path, instance: &str) -> serde_json::Value {
+    json(&ctl(dir, instance, &["status"]))
+}
+
+fn stats(dir: &Path, instance: &str) -> serde_json::Value {
+    json(&ctl(dir, instance, &["stats"]))
+}
+
+fn so(name: &str) -> String {
+    plugin(name).display().to_string()
+}
+
+/// Polls `status` until `done` holds (watchdog 20 s).
+fn wait_status(
+    dir: &Path,
+    instance: &str,
+    what: &str,
+    done: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let s = status(dir, instance);
+        if done(&s) {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "never saw {what}: {s}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn stop(daemon: Proc) -> Finished {
+    daemon.signal("TERM");
+    let out = daemon.wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}\n{}", out.stdout, out.stderr);
+    out
+}
+
+fn count(v: &serde_json::Value, key: &str) -> u64 {
+    v[key].as_u64().unwrap_or_else(|| panic!("no {key} in {v}"))
+}
+
+/// The row indices where the model generation changes.
+fn switches(generation: &[f64]) -> Vec<usize> {
+    (1..generation.len())
+        .filter(|&i| generation[i] != generation[i - 1])
+        .collect()
+}
+
+/// What a rig gives the loop: SCHED_FIFO, locked memory, and a CPU of its own that the
+/// control and writer threads keep off (granted here when the tests run as root; when
+/// not, the loop runs without and the daemon says so).
+const RIG: &str = "[realtime]\npolicy = \"fifo\"\npriority = 80\nlock_memory = true\ncpu = 1";
+
+#[test]
+fn ten_swaps_at_1_khz_are_bumpless_and_cost_no_deadline_misses() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-ten");
+    let slew = 50;
+    let coulomb_params = write(dir.path(), "coulomb.toml", "mu_coulomb = 0.1\n");
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        600.0,
+        "",
+        "",
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[swap]\nslew_ticks = {slew}\n[trace]\npath = \"daemon.csv\"\n{RIG}",
+            so("stribeck")
+        ),
+    );
+    std::thread::sleep(Duration::from_millis(1000));
+    // Phase A: no swaps. Phase B, as long: ten swaps.
+    let a0 = stats(dir.path(), &instance);
+    let started = Instant::now();
+    std::thread::sleep(Duration::from_millis(3000));
+    let a1 = stats(dir.path(), &instance);
+    let phase_a = started.elapsed();
+    let started = Instant::now();
+    let mut totals = Vec::new();
+    for i in 0..10 {
+        let answer = if i % 2 == 0 {
+            json(&ctl(
+                dir.path(),
+                &instance,
+                &["swap", &so("coulomb"), "--params", &coulomb_params],
+            ))
+        } else {
+            json(&ctl(dir.path(), &instance, &["swap", &so("stribeck")]))
+        };
+        assert_eq!(answer["generation"], i + 2, "{answer}");
+        totals.push(answer["total_ms"].as_f64().unwrap());
+        std::thread::sleep(Duration::from_millis(250));
+    }
+    while started.elapsed() < phase_a {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let b1 = stats(dir.path(), &instance);
+    let s = status(dir.path(), &instance);
+    assert_eq!(s["generation"], 11);
+    assert_eq!(s["model"]["name"], "stribeck");
+    assert_eq!(s["previous_model"]["name"], "coulomb");
+    assert_eq!(s["swaps"]["done"], 10);
+    // Eleven staged copies: the start-up model's and ten swaps'.
+    assert_eq!(s["libraries_mapped"], 11);
+    stop(daemon);
+
+    let misses = |x: &serde_json::Value, y: &serde_json::Value| {
+        count(y, "deadline_misses") - count(x, "deadline_misses")
+    };
+    let (without, with) = (misses(&a0, &a1), misses(&a1, &b1));
+    eprintln!(
+        "deadline misses: {without} in {phase_a:?} without swaps, {with} with ten; swap totals {totals:?} ms"
+    );
+    // A stall of this VM costs a few misses now and then in either phase; a swap that
+    // stalled the loop would cost some in each of the ten.
+    assert!(
+        with <= without + 5,
+        "{with} misses with swaps, {without} without"
+    );
+
+    let trace = Trace::read(&dir.path().join("daemon.csv"));
+    let generation = trace.column("model_generation");
+    let comp = trace.column("friction_estimate_n");
+    let changes = switches(&generation);
+    assert_eq!(changes.len(), 10, "{changes:?}");
+    let delta = |i: usize| (comp[i] - comp[i - 1]).abs();
+    // The natural tick-to-tick change of the compensation, away from any swap.
+    let natural = (changes[0].saturating_sub(2500).max(1)..changes[0] - 10)
+        .map(delta)
+        .fold(0.0, f64::max);
+    for &i in &changes {
+        let step = (comp[i + slew + 5] - comp[i - 1]).abs();
+        assert!(step > 1.0, "the models differ by {step} N only at row {i}");
+        let limit = natural + 1.05 * step / slew as f64 + 1e-9;
+        for j in i..i + slew + 5 {
+            assert!(
+                delta(j) <= limit,
+                "row {j}: the compensation moved {} N in one tick across a swap (limit {limit} N, step {step} N)",
+                delta(j)
+            );
+        }
+        let flags = trace.column("flags");
+        assert_eq!(
+            flags[i] as u32 & 32,
+            32,
+            "MODEL_TRANSFER flag missing at {i}"
+        );
+    }
+}
+
+#[test]
+fn a_handover_between_identical_models_leaves_the_trace_identical() {
+    let _serial = serial();
+    let plant = |instance: &str| plant_config(instance, 60.0, "");
+    let daemon = |instance: &str| {
+        daemon_config(
+            instance,
+            &format!(
+                "[friction_model]\nplugin = {:?}\n[trace]\npath = \"daemon.csv\"",
+                so("stribeck")
+            ),
+        )
+    };
+    // Without a swap.
+    let plain = TempDir::new().unwrap();
+    let instance = unique_instance("handover-plain");
+    let reference = run_pair(plain.path(), &plant(&instance), &daemon(&instance));
+
+    // The same run, with a swap mid-way.
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("handover-swap");
+    let plant_proc = Proc::spawn(
+        dir.path(),
+        "plant",
+        &tribo_plant(),
+        &[&write(dir.path(), "plant.toml", &plant(&instance))],
+    );
+    let daemon_proc = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[&write(dir.path(), "daemon.toml", &daemon(&instance))],
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let out = ctl(dir.path(), &instance, &["stats"]);
+        if out.status.success() && count(&json(&out), "ticks") > 5000 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the run never got going");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let answer = json(&ctl(
+        dir.path(),
+        &instance,
+        &["swap", &so("stribeck"), "--handover"],
+    ));
+    assert_eq!(answer["handover"], true);
+    let daemon_out = daemon_proc.wait(Duration::from_secs(120));
+    assert!(daemon_out.status.success(), "{}", daemon_out.stderr);
+    let _ = plant_proc.wait(Duration::from_secs(30));
+
+    let swapped = Trace::read(&dir.path().join("daemon.csv"));
+    let changes = switches(&swapped.column("model_generation"));
+    assert_eq!(changes.len(), 1, "{changes:?}");
+    assert!(
+        changes[0] > 5000 && changes[0] + 1000 < swapped.rows.len(),
+        "the swap happened at row {} of {}",
+        changes[0],
+        swapped.rows.len()
+    );
+    let (a, b) = (
+        reference.daemon_trace.column("force_n"),
+        swapped.column("force_n"),
+    );
+    assert_eq!(a.len(), b.len());
+    let first_difference = a
+        .iter()
+        .zip(&b)
+        .position(|(x, y)| x.to_bits() != y.to_bits());
+    assert_eq!(
+        first_difference, None,
+        "the actuator trace differs (swap at row {})",
+        changes[0]
+    );
+}
+
+#[test]
+fn misbehaving_models_are_rolled_back_on_probation() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-misbehave");
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        600.0,
+        "",
+        "",
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[swap]\nprobation_ms = 3000\nbudget_us = 500\n[trace]\npath = \"daemon.csv\"",
+            so("stribeck")
+        ),
+    );
+    let cases = [
+        ("panic_after_calls = 300", "panicked"),
+        ("nan_after_calls = 300", "non-finite"),
+        (
+            "sleep_after_calls = 300\nsleep_us = 3000",
+            "over its budget",
+        ),
+    ];
+    for (n, (params, cause)) in cases.iter().enumerate() {
+        let file = write(dir.path(), &format!("misbehave-{n}.toml"), params);
+        let answer = json(&ctl(
+            dir.path(),
+            &instance,
+            &["swap", &so("test_misbehave"), "--params", &file],
+        ));
+        let bad = answer["generation"].as_u64().unwrap();
+        let s = wait_status(dir.path(), &instance, "the rollback", |s| {
+            s["last_rollback"]["from_generation"] == bad
+        });
+        let rollback = &s["last_rollback"];
+        assert_eq!(rollback["automatic"], true, "{s}");
+        assert_eq!(rollback["to_generation"], 1, "{s}");
+        assert!(
+            rollback["cause"].as_str().unwrap().contains(cause),
+            "{cause}: {s}"
+        );
+        assert_eq!(s["generation"], 1);
+        assert_eq!(s["model"]["name"], "stribeck");
+        assert!(s["fault"].is_null(), "{s}");
+    }
+    let ticks = count(&stats(dir.path(), &instance), "ticks");
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(count(&stats(dir.path(), &instance), "ticks") > ticks + 100);
+    stop(daemon);
+
+    // The actuator never carried a bad value: every estimate is finite, and each
+    // misbehaving generation acted on exactly its 300 good calls (the 301st was replaced
+    // by the previous model's estimate within its tick).
+    let trace = Trace::read(&dir.path().join("daemon.csv"));
+    let generation = trace.column("model_generation");
+    let flags = trace.column("flags");
+    let estimate = trace.column("friction_estimate_n");
+    let force = trace.column("force_n");
+    assert!(estimate.iter().chain(&force).all(|v| v.is_finite()));
+    for bad in 2..=4 {
+        let rows = generation
+            .iter()
+            .zip(&flags)
+            .filter(|&(&g, &f)| g == f64::from(bad) && f as u32 & 4 == 0)
+            .count();
+        assert_eq!(rows, 300, "generation {bad} acted on {rows} ticks");
+    }
+}
+
+#[test]
+fn refused_swaps_change_nothing() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-refused");
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        600.0,
+        "",
+        "",
+        &format!("[friction_model]\nplugin = {:?}", so("stribeck")),
+    );
+    let before = status(dir.path(), &instance);
+    let text = write(dir.path(), "libnot.so", "not a library\n");
+    let missing = dir.path().join("libmissing.so").display().to_string();
+    let cases: [(&[&str], &str); 5] = [
+        (&["swap", &missing], "cannot read the file"),
+        (&["swap", &text], "not a loadable shared library"),
+        (&["swap", &so("test_wrong_abi")], "ABI version"),
+        (&["swap", &so("test_no_entry")], "entry symbol"),
+        (
+            &["swap", &so("test_misbehave"), "--handover"],
+            "cannot be handed over",
+        ),
+    ];
+    for (args, message) in cases {
+        let out = ctl(dir.path(), &instance, args);
+        assert_eq!(out.code(), Some(1), "{args:?}: {}", out.stderr);
+        assert!(out.stderr.contains(message), "{args:?}: {}", out.stderr);
+    }
+    let create = write(dir.path(), "fail.toml", "fail_create = \"no such rig\"");
+    let out = ctl(
+        dir.path(),
+        &instance,
+        &["swap", &so("test_misbehave"), "--params", &create],
+    );
+    assert_eq!(out.code(), Some(1));
+    assert!(out.stderr.contains("no such rig"), "{}", out.stderr);
+    // Bad arguments are the client's: exit 2, nothing sent.
+    let bad = write(dir.path(), "bad.toml", "= nope");
+    let out = ctl(
+        dir.path(),
+        &instance,
+        &["swap", &so("coulomb"), "--params", &bad],
+    );
+    assert_eq!(out.code(), Some(2), "{}", out.stderr);
+
+    let after = status(dir.path(), &instance);
+    for key in ["generation", "model", "previous_model"] {
+        assert_eq!(before[key], after[key], "{key} changed");
+    }
+    assert_eq!(after["swaps"]["done"], 0);
+    assert_eq!(after["swaps"]["refused"], 6);
+    stop(daemon);
+}
+
+/// `x_ref` and `kp` implied by one trace row: x_ref = x - e, and from the law
+/// u = k x_ref - kp e - kd v - F_hat.
+fn implied(row: &[f64], k: f64, kd: f64) -> (f64, Option<f64>) {
+    let (x, v, e, u, f) = (row[1], row[2], row[3], row[4], row[5]);
+    let x_ref = x - e;
+    let kp = (e.abs() > 1e-6).then(|| (k * x_ref - kd * v - f - u) / e);
+    (x_ref, kp)
+}
+
+#[test]
+fn set_is_validated_and_applied_at_one_tick() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-set");
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        600.0,
+        "",
+        "",
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[limits]\nkp_n_per_m = [100.0, 2000.0]\n[trace]\npath = \"daemon.csv\"",
+            so("stribeck")
+        ),
+    );
+    let before = status(dir.path(), &instance);
+    for (args, code, message) in [
+        (&["set", "kp=5000"][..], 1, "outside [limits]"),
+        (
+            &["set", "x_ref=0.002", "kp=5000"][..],
+            1,
+            "kp_n_per_m = 5000",
+        ),
+        (&["set", "stiffness=1"][..], 1, "not a live value"),
+        (&["set", "kp=abc"][..], 2, "not a number"),
+        (&["set", "kp"][..], 2, "not KEY=VALUE"),
+    ] {
+        let out = ctl(dir.path(), &instance, args);
+        assert_eq!(out.code(), Some(code), "{args:?}: {}", out.stderr);
+        assert!(out.stderr.contains(message), "{args:?}: {}", out.stderr);
+    }
+    assert_eq!(status(dir.path(), &instance)["live"], before["live"]);
+    std::thread::sleep(Duration::from_millis(500));
+    let answer = json(&ctl(
+        dir.path(),
+        &instance,
+        &["set", "x_ref=0.002", "kp=900"],
+    ));
+    assert_eq!(answer["live"]["kp_n_per_m"], 900.0);
+    let s = status(dir.path(), &instance);
+    assert_eq!(s["live"]["x_ref_m"], 0.002);
+    assert_eq!(s["live"]["kp_n_per_m"], 900.0);
+    std::thread::sleep(Duration::from_millis(500));
+    stop(daemon);
+
+    // Every row is either all old values or all new ones, and the switch is one row.
+    let trace = Trace::read(&dir.path().join("daemon.csv"));
+    let mut switch = None;
+    for (i, row) in trace.rows.iter().enumerate() {
+        if row[9] as u32 & 0b110 != 0 {
+            continue; // saturated or stale: the law's output is not u
+        }
+        let (x_ref, kp) = implied(row, 763.0, 10.7);
+        let new = (x_ref - 0.002).abs() < 1e-12;
+        assert!(new || x_ref.abs() < 1e-12, "row {i}: x_ref {x_ref}");
+        if new && switch.is_none() {
+            switch = Some(i);
+        }
+        assert!(
+            new == switch.is_some(),
+            "row {i}: x_ref back to the old value"
+        );
+        if let Some(kp) = kp {
+            let expected = if new { 900.0 } else { 763.0 };
+            assert!(
+                (kp - expected).abs() < 1e-3,
+                "row {i}: kp {kp}, expected {expected} (x_ref {x_ref})"
+            );
+        }
+    }
+    assert!(switch.is_some(), "the set never showed in the trace");
+}
+
+#[test]
+fn set_recreates_a_model_whose_law_depends_on_the_gains() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-set-nf");
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        600.0,
+        "",
+        "",
+        &format!("[friction_model]\nplugin = {:?}", so("neuro_fuzzy")),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let answer = json(&ctl(dir.path(), &instance, &["set", "kd=12"]));
+    assert_eq!(answer["model_recreated_as_generation"], 2, "{answer}");
+    let s = status(dir.path(), &instance);
+    assert_eq!(s["generation"], 2);
+    assert_eq!(s["model"]["name"], "neuro-fuzzy");
+    assert_eq!(s["model"]["origin"], "set");
+    assert!(s["fault"].is_null());
+    stop(daemon);
+}
+
+#[test]
+fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-kill");
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        600.0,
+        "",
+        "",
+        &format!("[friction_model]\nplugin = {:?}", so("stribeck")),
+    );
+    let before = stats(dir.path(), &instance);
+    let client = Proc::spawn(
+        dir.path(),
+        "killed",
+        &bin_dir().join("triboctl"),
+        &[
+            "--instance",
+            &instance,
+            "swap",
+            &so("coulomb"),
+            "--shadow",
+            "1500",
+        ],
+    );
+    std::thread::sleep(Duration::from_millis(400));
+    client.signal("KILL");
+    let _ = client.wait(Duration::from_secs(10));
+    let s = wait_status(dir.path(), &instance, "the shadowed swap", |s| {
+        s["generation"] == 2
+    });
+    assert_eq!(s["model"]["name"], "coulomb");
+    let after = stats(dir.path(), &instance);
+    assert!(count(&after, "ticks") > count(&before, "ticks") + 1000);
+    let stale = count(&after, "stale_ticks") - count(&before, "stale_ticks");
+    assert!(stale < 250, "{stale} stale ticks around the killed client");
+    // The daemon still answers everything.
+    json(&ctl(dir.path(), &instance, &["rollback"]));
+    assert_eq!(status(dir.path(), &instance)["model"]["name"], "stribeck");
+    stop(daemon);
+}
+
+#[test]
+fn sighup_reloads_the_config_and_refuses_a_bad_one() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-hup");
+    let (_plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        600.0,
+        "",
+        "",
+        &format!("[friction_model]\nplugin = {:?}", so("stribeck")),
+    );
+    let loop_section = "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n";
+    write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(
+            &instance,
+            &format!(
+                "{loop_section}[control]\nkp_n_per_m = 800.0\n[friction_model]\nplugin = {:?}",
+                so("coulomb")
+            ),
+        ),
+    );
+    daemon.signal("HUP");
+    let s = wait_status(dir.path(), &instance, "the reload", |s| {
+        s["model"]["name"] == "coulomb" && s["live"]["kp_n_per_m"] == 800.0
+    });
+    assert_eq!(s["model"]["origin"], "reload");
+
+    write(dir.path(), "daemon.toml", "[loop]\nrate_hz = 0\n");
+    daemon.signal("HUP");
+    std::thread::sleep(Duration::from_millis(500));
+    let after = status(dir.path(), &instance);
+    assert_eq!(after["generation"], s["generation"]);
+    assert_eq!(after["live"], s["live"]);
+    let out = stop(daemon);
+    assert!(
+        out.stderr
+            .contains("the config is invalid; the running configuration stays")
+            && out.stderr.contains("loop.rate_hz"),
+        "{}",
+        out.stderr
+    );
+}
+
+#[test]
+fn recordings_start_and_stop_while_running() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-record");
+    let (_plant, daemon) = running_pair(dir.path(), &instance, 600.0, "", "", "");
+    let out = ctl(dir.path(), &instance, &["record", "stop"]);
+    assert_eq!(out.code(), Some(1));
+    assert!(out.stderr.contains("no recording"), "{}", out.stderr);
+    let path = dir.path().join("rec.csv");
+    json(&ctl(
+        dir.path(),
+        &instance,
+        &["record", "start", path.to_str().unwrap()],
+    ));
+    assert!(status(dir.path(), &instance)["recording"].is_string());
+    let again = ctl(
+        dir.path(),
+        &instance,
+        &["record", "start", path.to_str().unwrap()],
+    );
+    assert_eq!(again.code(), Some(1));
+    std::thread::sleep(Duration::from_millis(600));
+    let stopped = json(&ctl(dir.path(), &instance, &["record", "stop"]));
+    let rows = count(&stopped, "rows");
+    assert!(rows > 300, "{stopped}");
+    let trace = Trace::read(&path);
+    assert_eq!(trace.rows.len() as u64, rows);
+    stop(daemon);
+}
