@@ -10,17 +10,18 @@ use tribo_protocol::SensorSample;
 use tribo_tests::plugin;
 
 struct Counting;
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-static FREES: AtomicU64 = AtomicU64::new(0);
 
 thread_local! {
-    // Only the thread under test counts: the writer thread's own start-up is not the tick.
+    // Only the thread under test counts, into its own counters: the writer thread's
+    // start-up is not the tick, and the other test runs in parallel.
     static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    static ALLOCATIONS: AtomicU64 = const { AtomicU64::new(0) };
+    static FREES: AtomicU64 = const { AtomicU64::new(0) };
 }
 
 fn count() {
     if COUNTING.with(|c| c.get()) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        ALLOCATIONS.with(|a| a.fetch_add(1, Ordering::Relaxed));
     }
 }
 
@@ -33,7 +34,7 @@ unsafe impl GlobalAlloc for Counting {
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         if COUNTING.with(|c| c.get()) {
-            FREES.fetch_add(1, Ordering::Relaxed);
+            FREES.with(|f| f.fetch_add(1, Ordering::Relaxed));
         }
         // SAFETY: same contract as the caller's.
         unsafe { System.dealloc(ptr, layout) }
@@ -81,7 +82,7 @@ fn a_control_tick_does_not_allocate() {
         reserved: 0,
     };
 
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = ALLOCATIONS.with(|a| a.load(Ordering::Relaxed));
     COUNTING.with(|c| c.set(true));
     let mut sum = 0.0;
     for n in 0..100_000u64 {
@@ -116,7 +117,7 @@ fn a_control_tick_does_not_allocate() {
         sum += out.force_n;
     }
     COUNTING.with(|c| c.set(false));
-    let after = ALLOCATIONS.load(Ordering::Relaxed);
+    let after = ALLOCATIONS.with(|a| a.load(Ordering::Relaxed));
     assert!(sum.is_finite());
     assert_eq!(after - before, 0, "allocations on the real-time path");
     // The counter works: an allocation on this thread is seen.
@@ -124,7 +125,7 @@ fn a_control_tick_does_not_allocate() {
     let boxed = std::hint::black_box(Box::new(1u64));
     COUNTING.with(|c| c.set(false));
     drop(boxed);
-    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), after + 1);
+    assert_eq!(ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)), after + 1);
     writer.finish().unwrap();
 }
 
@@ -169,7 +170,7 @@ fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
         // The control thread's part, not counted: prepare a command, collect reports.
         if n % 1000 == 500 {
             generation += 1;
-            let command = match (n / 1000) % 4 {
+            let command = match (n / 1000) % 5 {
                 0 => Command::Swap {
                     model: Slot::new(stribeck("mu_coulomb = 0.2"), generation),
                     handover: false,
@@ -185,6 +186,15 @@ fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
                     state_buffer: Vec::new(),
                 },
                 2 => Command::Rollback,
+                // A hand-over between stateless models: the host side of export and import
+                // uses the buffer prepared here.
+                3 => Command::Swap {
+                    model: Slot::new(stribeck(""), generation),
+                    handover: true,
+                    shadow_ticks: 0,
+                    expect_active: 0,
+                    state_buffer: vec![0; 4096],
+                },
                 _ => Command::Set {
                     params: tribod::config::ControlParams {
                         kp_n_per_m: 700.0 + n as f64 * 1e-3,
@@ -205,15 +215,15 @@ fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
         sample.plant_time_s = n as f64 * 1e-3;
         sample.velocity_m_per_s = (n as f64 * 1e-3).sin() * 0.5;
         let (a0, f0) = (
-            ALLOCATIONS.load(Ordering::Relaxed),
-            FREES.load(Ordering::Relaxed),
+            ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)),
+            FREES.with(|f| f.load(Ordering::Relaxed)),
         );
         COUNTING.with(|c| c.set(true));
         let out = controller.tick(&sample, sample.plant_time_s, 1e-3);
         controller.after_tick();
         COUNTING.with(|c| c.set(false));
-        allocations += ALLOCATIONS.load(Ordering::Relaxed) - a0;
-        frees += FREES.load(Ordering::Relaxed) - f0;
+        allocations += ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)) - a0;
+        frees += FREES.with(|f| f.load(Ordering::Relaxed)) - f0;
         assert!(out.force_n.is_finite());
     }
     assert_eq!(

@@ -630,7 +630,13 @@ fn validate_limits(v: &mut Validator, raw: &RawLimits, control: &ControlParams) 
     }
     if sound {
         for (key, value, [lo, hi]) in limits.bounds(control) {
-            if value.is_finite() && !(lo <= value && value <= hi) {
+            // A value already refused on its own is not reported twice.
+            let refused = match key {
+                "u_max_n" => value <= 0.0,
+                "kp_n_per_m" | "kd_n_s_per_m" => value < 0.0,
+                _ => false,
+            };
+            if value.is_finite() && !refused && !(lo <= value && value <= hi) {
                 v.problem(
                     &format!("control.{key}"),
                     format!("{value} is outside [limits] {key} = [{lo}, {hi}]"),

@@ -240,11 +240,8 @@ impl Manager {
                 tick,
                 cause,
             } => {
-                tracing::error!(
-                    generation,
-                    tick,
-                    "friction model failed ({cause}); PD only until `triboctl fault reset` or a swap"
-                );
+                // The loop's event log (the writer thread) says it once, as it happens.
+                tracing::debug!(generation, tick, "fault latched: {cause}");
                 self.fault = Some((cause.to_string(), generation, tick));
             }
             Report::SetApplied {

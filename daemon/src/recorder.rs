@@ -342,7 +342,7 @@ fn log_event(event: Event) {
         Event::ModelFault { tick, kind } => {
             tracing::error!(
                 tick,
-                "friction model failed ({kind}); running PD only from now on"
+                "friction model failed ({kind}); PD only until `triboctl fault reset` or a swap"
             )
         }
         Event::SensorStale { tick } => {
