@@ -706,3 +706,303 @@ impl Models {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use tribo_plugin_api::abi::PluginDescriptor;
+    use tribo_plugin_api::host::Library;
+    use tribo_plugin_api::{FrictionModel, ModelContext};
+
+    use super::*;
+
+    /// `value + calls * per_call`, NaN from call `nan_after + 1` on; its state is `calls`.
+    struct Probe {
+        value: f64,
+        per_call: f64,
+        nan_after: u64,
+        calls: u64,
+    }
+
+    impl FrictionModel for Probe {
+        const NAME: &'static str = "probe";
+        const VERSION: &'static str = "1";
+        const STATE_FORMAT: &'static str = "probe-calls/1";
+
+        fn create(params: &str, _: &ModelContext) -> Result<Self, String> {
+            let t: toml::Table = params.parse().map_err(|e| format!("{e}"))?;
+            let get = |k: &str, d: f64| t.get(k).and_then(toml::Value::as_float).unwrap_or(d);
+            Ok(Self {
+                value: get("value", 1.0),
+                per_call: get("per_call", 0.0),
+                nan_after: get("nan_after", 1e18) as u64,
+                calls: 0,
+            })
+        }
+        fn estimate(&mut self, _: &TickInput) -> f64 {
+            self.calls += 1;
+            if self.calls > self.nan_after {
+                return f64::NAN;
+            }
+            self.value + self.calls as f64 * self.per_call
+        }
+        fn reset(&mut self) {
+            self.calls = 0;
+        }
+        fn export_state(&self) -> Vec<u8> {
+            self.calls.to_le_bytes().to_vec()
+        }
+        fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
+            self.calls = u64::from_le_bytes(state.try_into().map_err(|_| "8 bytes")?);
+            Ok(())
+        }
+    }
+
+    static PROBE: PluginDescriptor = tribo_plugin_api::shim::descriptor::<Probe>();
+
+    fn slot(params: &str, generation: u64) -> Slot {
+        let lib = Library::in_process(&PROBE, "probe").unwrap();
+        Slot::new(
+            lib.instantiate(
+                params,
+                &crate::config::DaemonConfig::from_str("t.toml".as_ref(), "")
+                    .unwrap()
+                    .context,
+            )
+            .unwrap(),
+            generation,
+        )
+    }
+
+    fn models(probation: u64, slew: u32) -> (Models, rtrb::Consumer<Report>) {
+        let (tx, rx) = rtrb::RingBuffer::new(64);
+        let m = Models::new(
+            Some(slot("value = 1.0", 1)),
+            Some(tx),
+            slew,
+            probation,
+            u64::MAX,
+        );
+        (m, rx)
+    }
+
+    fn swap(model: Slot, handover: bool, shadow_ticks: u64) -> Command {
+        Command::Swap {
+            model,
+            handover,
+            shadow_ticks,
+            expect_active: 0,
+            state_buffer: vec![0; 64],
+        }
+    }
+
+    /// Runs `n` ticks from `tick`, returning the values.
+    fn ticks(m: &mut Models, tick: &mut u64, n: usize) -> Vec<f64> {
+        (0..n)
+            .map(|_| {
+                *tick += 1;
+                m.boundary(*tick);
+                let v = m.estimate(&TickInput::default(), *tick).value_n;
+                m.shadow_tick(&TickInput::default());
+                v
+            })
+            .collect()
+    }
+
+    fn drain(rx: &mut rtrb::Consumer<Report>) -> Vec<Report> {
+        std::iter::from_fn(|| rx.pop().ok()).collect()
+    }
+
+    #[test]
+    fn a_swap_moves_the_compensation_in_a_straight_line() {
+        let (mut m, mut rx) = models(0, 4);
+        let mut t = 0;
+        assert_eq!(ticks(&mut m, &mut t, 2), [1.0, 1.0]);
+        m.apply(swap(slot("value = 3.0", 2), false, 0), t);
+        assert_eq!(ticks(&mut m, &mut t, 5), [1.5, 2.0, 2.5, 3.0, 3.0]);
+        assert_eq!(m.generation(), 2);
+        let reports = drain(&mut rx);
+        assert!(reports.iter().any(|r| matches!(
+            r,
+            Report::Activated {
+                generation: 2,
+                handover: false,
+                tick: 2,
+                ..
+            }
+        )));
+    }
+
+    #[test]
+    fn a_handover_carries_the_state_and_needs_no_slew() {
+        let (mut m, _rx) = models(0, 100);
+        m.apply(swap(slot("value = 0.0\nper_call = 1.0", 2), false, 0), 0);
+        let mut t = 0;
+        ticks(&mut m, &mut t, 200);
+        assert_eq!(ticks(&mut m, &mut t, 1), [201.0]);
+        m.apply(swap(slot("value = 0.0\nper_call = 1.0", 3), true, 0), t);
+        // The new instance continues the count: no jump, no transfer.
+        assert_eq!(ticks(&mut m, &mut t, 2), [202.0, 203.0]);
+        assert!(!m.in_transfer());
+    }
+
+    #[test]
+    fn on_probation_a_failing_model_is_replaced_within_its_tick() {
+        let (mut m, mut rx) = models(100, 1);
+        let mut t = 0;
+        ticks(&mut m, &mut t, 3);
+        m.apply(swap(slot("value = 5.0\nnan_after = 2.0", 2), false, 0), t);
+        let values = ticks(&mut m, &mut t, 4);
+        assert!(values.iter().all(|v| v.is_finite()), "{values:?}");
+        assert_eq!(values, [5.0, 5.0, 1.0, 1.0]);
+        assert_eq!(m.generation(), 1);
+        let reports = drain(&mut rx);
+        assert!(reports.iter().any(|r| matches!(
+            r,
+            Report::RolledBack {
+                from: 2,
+                to: 1,
+                cause: Some(Cause::Fault(EstimateError::NonFinite)),
+                ..
+            }
+        )));
+        assert!(
+            reports
+                .iter()
+                .any(|r| matches!(r, Report::Retired(s) if s.generation == 2))
+        );
+    }
+
+    #[test]
+    fn past_probation_a_fault_latches_until_fault_reset() {
+        let (mut m, mut rx) = models(2, 2);
+        let mut t = 0;
+        m.apply(swap(slot("value = 2.0\nnan_after = 5.0", 2), false, 0), t);
+        let values = ticks(&mut m, &mut t, 8);
+        // Ticks 1..5 are the model's (the transfer starts from 0: nothing was applied
+        // before), then PD only.
+        assert_eq!(values, [1.0, 2.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0]);
+        assert_eq!(m.generation(), 2);
+        assert!(m.active().unwrap().fault.is_some());
+        assert!(
+            drain(&mut rx)
+                .iter()
+                .any(|r| matches!(r, Report::Faulted { generation: 2, .. }))
+        );
+        m.apply(Command::FaultReset, t);
+        assert!(matches!(
+            drain(&mut rx)[..],
+            [Report::FaultCleared { generation: 2, .. }]
+        ));
+        // Still NaN: faults again at once, the actuator gets 0, never NaN.
+        assert_eq!(ticks(&mut m, &mut t, 1), [0.0]);
+        assert!(matches!(
+            drain(&mut rx)[..],
+            [Report::Faulted { generation: 2, .. }]
+        ));
+        m.apply(Command::FaultReset, t);
+        m.apply(Command::FaultReset, t);
+        assert!(matches!(
+            drain(&mut rx)[..],
+            [
+                Report::FaultCleared { .. },
+                Report::Refused {
+                    why: Refusal::NoFault,
+                    ..
+                }
+            ]
+        ));
+    }
+
+    #[test]
+    fn a_shadow_that_fails_its_trial_never_becomes_active() {
+        let (mut m, mut rx) = models(0, 1);
+        let mut t = 0;
+        m.apply(swap(slot("value = 7.0\nnan_after = 3.0", 2), false, 10), t);
+        let values = ticks(&mut m, &mut t, 12);
+        assert!(values.iter().all(|&v| v == 1.0), "{values:?}");
+        let reports = drain(&mut rx);
+        let refused = reports.iter().find_map(|r| match r {
+            Report::ShadowRefused {
+                generation: 2,
+                report,
+            } => Some(*report),
+            _ => None,
+        });
+        let refused = refused.expect("a shadow refusal");
+        assert_eq!(refused.ticks, 4);
+        assert_eq!(refused.max_difference_n, 6.0);
+        assert_eq!(
+            refused.refused,
+            Some(Cause::Fault(EstimateError::NonFinite))
+        );
+    }
+
+    #[test]
+    fn a_shadow_that_passes_is_swapped_in_with_its_report() {
+        let (mut m, mut rx) = models(0, 1);
+        let mut t = 0;
+        m.apply(swap(slot("value = 1.5", 2), false, 10), t);
+        ticks(&mut m, &mut t, 12);
+        assert_eq!(m.generation(), 2);
+        let shadow = drain(&mut rx).into_iter().find_map(|r| match r {
+            Report::Activated {
+                generation: 2,
+                shadow,
+                ..
+            } => shadow,
+            _ => None,
+        });
+        let shadow = shadow.expect("activated with a shadow report");
+        assert_eq!(
+            (
+                shadow.ticks,
+                shadow.max_difference_n,
+                shadow.mean_difference_n
+            ),
+            (10, 0.5, 0.5)
+        );
+    }
+
+    #[test]
+    fn a_command_prepared_for_another_generation_is_refused() {
+        let (mut m, mut rx) = models(0, 1);
+        let params = ControlParams {
+            law: crate::config::Law::Pd,
+            x_ref_m: 0.0,
+            kp_n_per_m: 1.0,
+            kd_n_s_per_m: 1.0,
+            u_max_n: 1.0,
+            stiffness_n_per_m: 1.0,
+        };
+        let applied = m.apply(
+            Command::Set {
+                params,
+                replacement: Some(slot("", 3)),
+                expect_active: 2,
+                state_buffer: vec![0; 64],
+            },
+            0,
+        );
+        assert_eq!(applied, None);
+        assert_eq!(m.generation(), 1);
+        let reports = drain(&mut rx);
+        assert!(reports.iter().any(|r| matches!(
+            r,
+            Report::Refused {
+                generation: 3,
+                why: Refusal::ActiveChanged {
+                    expected: 2,
+                    found: 1
+                }
+            }
+        )));
+        m.apply(Command::Rollback, 0);
+        assert!(matches!(
+            drain(&mut rx)[..],
+            [Report::Refused {
+                why: Refusal::NothingToRollBackTo,
+                ..
+            }]
+        ));
+    }
+}

@@ -8,6 +8,7 @@ use std::process::ExitCode;
 use clap::Parser;
 
 mod measure;
+mod swap;
 
 use measure::{Options, measure};
 
@@ -41,6 +42,10 @@ struct Args {
     /// Skip cyclictest even when it is installed.
     #[arg(long)]
     no_cyclictest: bool,
+    /// Measure hot swaps instead: a run without swaps, then one with N swaps between
+    /// Stribeck and Coulomb (each swap timed), side by side.
+    #[arg(long, value_name = "N")]
+    swaps: Option<u32>,
 }
 
 fn main() -> ExitCode {
@@ -71,6 +76,7 @@ fn main() -> ExitCode {
         daemon_cpu: args.daemon_cpu,
         plant_cpu: args.plant_cpu,
         cyclictest: !args.no_cyclictest,
+        swaps: args.swaps.filter(|&n| n > 0),
     };
     match measure(&options, |step| eprintln!("{step}")) {
         Ok(report) => {

@@ -41,6 +41,8 @@ pub struct Options {
     pub plant_cpu: Option<usize>,
     /// Run cyclictest too when it is installed.
     pub cyclictest: bool,
+    /// Instead of the latency runs: a run without swaps and one with this many.
+    pub swaps: Option<u32>,
 }
 
 /// One run's figures.
@@ -91,9 +93,11 @@ pub struct Report {
     pub timer_over_cyclictest_p99: Option<f64>,
     /// The plot file, if one was written.
     pub plot: Option<String>,
+    /// Hot-swap timings (`--swaps`).
+    pub swaps: Option<crate::swap::SwapTimes>,
 }
 
-fn realtime_toml(opts: &Options, priority: i32, cpu: Option<usize>) -> String {
+pub fn realtime_toml(opts: &Options, priority: i32, cpu: Option<usize>) -> String {
     if !opts.realtime {
         return String::new();
     }
@@ -106,11 +110,11 @@ fn realtime_toml(opts: &Options, priority: i32, cpu: Option<usize>) -> String {
     s
 }
 
-fn run_process(cmd: &mut Command, what: &str, watchdog: Duration) -> anyhow::Result<()> {
-    let mut child = cmd
-        .stdin(Stdio::null())
-        .spawn()
-        .map_err(|e| anyhow::anyhow!("cannot start {what}: {e}"))?;
+fn wait_process(
+    child: &mut std::process::Child,
+    what: &str,
+    watchdog: Duration,
+) -> anyhow::Result<()> {
     let start = Instant::now();
     let mut reported = 0;
     loop {
@@ -138,6 +142,16 @@ fn log(dir: &Path, name: &str) -> anyhow::Result<Stdio> {
 }
 
 fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Run> {
+    one_run_with(opts, name, model, |_| Ok(())).map(|(run, ())| run)
+}
+
+/// One run, with `during(instance)` called while the daemon runs.
+pub fn one_run_with<T>(
+    opts: &Options,
+    name: &str,
+    model: Option<&str>,
+    during: impl FnOnce(&str) -> anyhow::Result<T>,
+) -> anyhow::Result<(Run, T)> {
     let dir = opts.out.join(name);
     std::fs::create_dir_all(&dir)?;
     let instance = format!("measure-{}-{name}", std::process::id());
@@ -184,15 +198,16 @@ fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Ru
         plant_cfg = Some(cfg);
     }
     let watchdog = Duration::from_secs_f64(opts.duration_s + 60.0);
-    let daemon = run_process(
-        Command::new(opts.bin_dir.join("tribod"))
-            .arg("daemon.toml")
-            .current_dir(&dir)
-            .stdout(log(&dir, "daemon.log")?)
-            .stderr(log(&dir, "daemon.stderr")?),
-        "tribod",
-        watchdog,
-    );
+    let mut daemon_child = Command::new(opts.bin_dir.join("tribod"))
+        .arg("daemon.toml")
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(log(&dir, "daemon.log")?)
+        .stderr(log(&dir, "daemon.stderr")?)
+        .spawn()
+        .map_err(|e| anyhow::anyhow!("cannot start tribod: {e}"))?;
+    let during = during(&instance);
+    let daemon = wait_process(&mut daemon_child, "tribod", watchdog);
     if let Some(mut plant) = plant {
         let start = Instant::now();
         while plant.try_wait()?.is_none() {
@@ -203,6 +218,7 @@ fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Ru
         }
     }
     daemon.map_err(|e| anyhow::anyhow!("{e} (logs in {})", dir.display()))?;
+    let during = during.map_err(|e| anyhow::anyhow!("{e:#} (logs in {})", dir.display()))?;
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json"))?)?;
     let pct = |v: &serde_json::Value| {
@@ -217,7 +233,7 @@ fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Ru
     } else {
         None
     };
-    Ok(Run {
+    let run = Run {
         name: name.to_owned(),
         ticks: summary["ticks"].as_u64().unwrap_or(0),
         expected_ticks: (opts.duration_s * opts.rate_hz).round() as u64,
@@ -232,7 +248,8 @@ fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Ru
         daemon_config: daemon_cfg,
         plant_config: plant_cfg,
         realtime_granted: summary["realtime"].clone(),
-    })
+    };
+    Ok((run, during))
 }
 
 /// Percentiles from a histogram of (value ns, count) pairs.
@@ -449,6 +466,9 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
         require_rt: false,
     };
     let host = HostFacts::gather(&request);
+    if let Some(count) = opts.swaps {
+        return crate::swap::measure(opts, count, host, progress);
+    }
     let plan: [(&str, Option<&str>); 4] = [
         ("timer", None),
         ("ipc", None),
@@ -516,6 +536,7 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
         timer_over_cyclictest_p99: ratio(p99("timer"), p99("cyclictest")),
         plot: plot_file,
         runs,
+        swaps: None,
     };
     std::fs::write(
         opts.out.join("report.json"),
@@ -531,6 +552,9 @@ impl std::fmt::Display for Report {
             "{} Hz, {} s per run; preemption {}",
             self.rate_hz, self.duration_s, self.host.preemption
         )?;
+        if let Some(s) = &self.swaps {
+            return write!(f, "{s}");
+        }
         writeln!(
             f,
             "{:<18} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10} {:>11}",
