@@ -537,6 +537,7 @@ pub fn run_with(
     let ep = if cfg.mode == LoopMode::Timer {
         None
     } else {
+        tribo_protocol::cleanup::remove_stale_and_log(&cfg.instance);
         match DaemonEndpoint::open_daemon(&cfg.instance) {
             Ok(ep) => Some(ep),
             Err(e) => {

@@ -165,6 +165,7 @@ fn end_of_run(ep: &PlantEndpoint, sim: &mut Simulation) -> Result<(), RunError> 
 /// Runs the plant until its duration has passed or `stop` is set.
 pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError> {
     let mut trace = Trace::open(cfg.trace_path.as_ref())?;
+    tribo_protocol::cleanup::remove_stale_and_log(&cfg.instance);
     let ep = PlantEndpoint::open_plant(&cfg.instance)?;
     let mut sim = cfg.simulation();
     let mut summary = RunSummary::default();

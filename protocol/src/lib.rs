@@ -19,6 +19,7 @@
 //! assert_eq!(std::mem::size_of::<SensorSample>(), 64);
 //! ```
 
+pub mod cleanup;
 pub mod clock;
 pub mod config;
 pub mod control;
