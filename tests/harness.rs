@@ -86,10 +86,22 @@ impl Finished {
 impl Proc {
     /// Starts `program` with `args`, output captured into files in `dir`.
     pub fn spawn(dir: &Path, name: &str, program: &Path, args: &[&str]) -> Self {
+        Self::spawn_env(dir, name, program, args, &[])
+    }
+
+    /// [`Proc::spawn`] with extra environment variables.
+    pub fn spawn_env(
+        dir: &Path,
+        name: &str,
+        program: &Path,
+        args: &[&str],
+        env: &[(&str, &str)],
+    ) -> Self {
         let stdout = dir.join(format!("{name}.stdout"));
         let stderr = dir.join(format!("{name}.stderr"));
         let child = Command::new(program)
             .args(args)
+            .envs(env.iter().copied())
             .current_dir(dir)
             .stdin(Stdio::null())
             .stdout(std::fs::File::create(&stdout).expect("stdout file"))

@@ -20,5 +20,6 @@ pub mod control;
 pub mod control_plane;
 pub mod metrics;
 pub mod models;
+pub mod notify;
 pub mod recorder;
 pub mod run;

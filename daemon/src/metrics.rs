@@ -103,6 +103,9 @@ impl SharedHistogram {
 pub struct Live {
     /// Ticks run.
     pub ticks: AtomicU64,
+    /// Bumped on every iteration of the loop, ticking or waiting: the watchdog's evidence
+    /// that the loop is alive.
+    pub heartbeat: AtomicU64,
     /// Deadline misses.
     pub deadline_misses: AtomicU64,
     /// Misses after a tick that ran past the next release.
@@ -129,6 +132,7 @@ impl Default for Live {
     fn default() -> Self {
         Self {
             ticks: AtomicU64::new(0),
+            heartbeat: AtomicU64::new(0),
             deadline_misses: AtomicU64::new(0),
             misses_after_long_tick: AtomicU64::new(0),
             misses_late_wake_up: AtomicU64::new(0),
@@ -144,9 +148,15 @@ impl Default for Live {
 }
 
 impl Live {
+    /// Bumps the heartbeat.
+    pub fn beat(&self) {
+        self.heartbeat.fetch_add(1, Ordering::Relaxed);
+    }
+
     /// Publishes the counters of `stats`.
     pub fn publish(&self, stats: &Stats) {
         let r = Ordering::Relaxed;
+        self.beat();
         self.ticks.store(stats.counters.ticks, r);
         self.deadline_misses
             .store(stats.counters.deadline_misses, r);

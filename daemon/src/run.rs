@@ -21,6 +21,7 @@ use crate::control::{Controller, TickOutcome};
 use crate::control_plane;
 use crate::metrics::{Live, Stats, Summary};
 use crate::models::{Models, Slot};
+use crate::notify;
 use crate::recorder::{self, Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 
 /// Why the friction-model plugin could not be used.
@@ -299,6 +300,7 @@ impl Loop<'_> {
                 continue;
             }
             let now = now_ns();
+            self.live.beat();
             if stop.load(Ordering::Relaxed) || self.past_duration(start_ns, now) {
                 return Ok(None);
             }
@@ -381,6 +383,7 @@ impl Loop<'_> {
         while !stop.load(Ordering::Relaxed) {
             let previous_end = now_ns();
             let release = pacer.wait();
+            self.live.beat();
             if self.past_duration(start, release.wake_ns) {
                 break;
             }
@@ -467,6 +470,19 @@ impl Loop<'_> {
         }
         Ok(())
     }
+}
+
+/// The one-line `STATUS=` for systemd.
+fn status_line(live: &Live) -> String {
+    let r = Ordering::Relaxed;
+    format!(
+        "ticks {}, misses {}, stale {}, invalid samples {}, model fault: {}",
+        live.ticks.load(r),
+        live.deadline_misses.load(r),
+        live.stale_ticks.load(r),
+        live.invalid_samples.load(r),
+        live.model_fault().unwrap_or("none")
+    )
 }
 
 /// The timer baseline: the realtime loop's pacing with no IPC and no model.
@@ -592,6 +608,12 @@ pub fn run_with(
         }
     }
     tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, rate_hz = cfg.rate_hz, "control loop starting");
+    // Services exist and the real-time settings are in force: systemd may call it ready.
+    let watchdog = notify::Watchdog::start(Arc::clone(&live), status_line);
+    notify::ready(&format!(
+        "{:?} at {} Hz on instance {}",
+        cfg.mode, cfg.rate_hz, cfg.instance
+    ));
 
     let (result, model_fault, dropped) = match ep {
         None => {
@@ -645,6 +667,8 @@ pub fn run_with(
             (result, model_fault, state.recorder.dropped_rows)
         }
     };
+    notify::stopping();
+    watchdog.finish();
     if let Some(control) = control {
         control.finish();
     }

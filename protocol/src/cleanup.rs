@@ -113,10 +113,9 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
     let timeout = global.creation_timeout.max(Duration::from_millis(500));
     for (service, pattern) in ours {
         let name = ServiceName::new(&service).map_err(|e| format!("{service}: {e:?}"))?;
-        let hash =
-            ServiceHash::new::<<ipc::Service as iceoryx2::service::Service>::ServiceNameHasher>(
-                &name, pattern,
-            );
+        let hash = ServiceHash::new::<
+            <ipc::Service as iceoryx2::service::Service>::ServiceNameHasher,
+        >(&name, pattern);
         let stem = format!("{}{}", global.prefix, hash.as_str());
         let file = service_dir.join(format!("{stem}{service_suffix}"));
         // A finished static config is read-only; its creator makes it so last. One that
