@@ -126,7 +126,7 @@ fn a_control_tick_does_not_allocate() {
     COUNTING.with(|c| c.set(false));
     drop(boxed);
     assert_eq!(ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)), after + 1);
-    writer.finish().unwrap();
+    assert_eq!(writer.finish(std::time::Duration::from_secs(5)).error, None);
 }
 
 fn stribeck(params: &str) -> tribo_plugin_api::host::Instance {

@@ -55,6 +55,41 @@ struct Raw {
     realtime: tribo_protocol::rt::RawRealtime,
     swap: RawSwap,
     limits: RawLimits,
+    faults: RawFaults,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawFaults {
+    max_belt_speed_m_per_s: f64,
+    sensor_recovery: SensorRecovery,
+}
+impl Default for RawFaults {
+    fn default() -> Self {
+        Self {
+            max_belt_speed_m_per_s: 5.0,
+            sensor_recovery: SensorRecovery::Automatic,
+        }
+    }
+}
+
+/// What ends a latched sensor fault once fresh samples come again.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SensorRecovery {
+    /// Fresh samples alone.
+    Automatic,
+    /// Fresh samples and `triboctl fault reset`.
+    Manual,
+}
+
+/// Fault handling (`[faults]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaultConfig {
+    /// A sample with a larger |belt speed| is refused, m/s.
+    pub max_belt_speed_m_per_s: f64,
+    /// How a sensor fault ends.
+    pub sensor_recovery: SensorRecovery,
 }
 
 #[derive(Debug, Deserialize)]
@@ -359,6 +394,8 @@ pub struct DaemonConfig {
     pub swap: SwapConfig,
     /// Bounds of the live values.
     pub limits: Limits,
+    /// Fault handling.
+    pub faults: FaultConfig,
 }
 
 /// What the command line overrides in the config file; re-applied when SIGHUP reloads it.
@@ -528,6 +565,13 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
     let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
     let swap = validate_swap(&mut v, &raw.swap, rate_hz);
     let limits = validate_limits(&mut v, &raw.limits, &control);
+    let faults = FaultConfig {
+        max_belt_speed_m_per_s: v.positive(
+            "faults.max_belt_speed_m_per_s",
+            raw.faults.max_belt_speed_m_per_s,
+        ),
+        sensor_recovery: raw.faults.sensor_recovery,
+    };
     v.finish(DaemonConfig {
         file: file.to_owned(),
         instance,
@@ -554,6 +598,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         stats_path: raw.summary.stats_path,
         swap,
         limits,
+        faults,
     })
 }
 

@@ -343,6 +343,7 @@ impl Manager {
             "previous_model": model(self.previous),
             "libraries_mapped": host::mapped_libraries(),
             "fault": self.fault.as_ref().map(|f| f.0.clone()).or_else(|| self.live.model_fault().map(str::to_owned)),
+            "sensor_fault": self.live.sensor_fault.load(Ordering::Relaxed),
             "fault_since": self.fault.as_ref().map(|(_, generation, tick)| json!({"generation": generation, "tick": tick})),
             "live": {
                 "x_ref_m": self.params.x_ref_m,
@@ -627,6 +628,31 @@ impl Manager {
 
     fn fault_reset(&mut self) -> Result<Value, String> {
         self.drain();
+        let sensor = self.live.sensor_fault.load(Ordering::Relaxed);
+        if !sensor && self.fault.is_none() {
+            return Err("fault reset refused: no fault is latched".into());
+        }
+        let mut answer = json!({});
+        if sensor {
+            self.live.sensor_reset.store(true, Ordering::Relaxed);
+            let deadline = Instant::now() + self.timeout(0);
+            while self.live.sensor_fault.load(Ordering::Relaxed) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            if self.live.sensor_fault.load(Ordering::Relaxed) {
+                // Not left pending: a reset applies when asked, not whenever samples return.
+                self.live.sensor_reset.store(false, Ordering::Relaxed);
+                return Err(
+                    "fault reset refused: the sensor samples are still stale (is the plant running?); the sensor fault stays latched"
+                        .into(),
+                );
+            }
+            answer["sensor_fault_cleared"] = json!(true);
+            tracing::info!("sensor fault cleared by fault reset");
+        }
+        if self.fault.is_none() {
+            return Ok(answer);
+        }
         self.send(Command::FaultReset)?;
         let outcome = self.wait_for(self.timeout(0), |r| match r {
             Report::FaultCleared { generation, tick } => Some(Ok((*generation, *tick))),
@@ -636,7 +662,10 @@ impl Manager {
         match outcome {
             None => Err(self.not_taken()),
             Some(Err(why)) => Err(format!("fault reset refused: {why}")),
-            Some(Ok((generation, tick))) => Ok(json!({"generation": generation, "tick": tick})),
+            Some(Ok((generation, tick))) => {
+                answer["model_fault_cleared"] = json!({"generation": generation, "tick": tick});
+                Ok(answer)
+            }
         }
     }
 

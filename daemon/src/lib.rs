@@ -23,3 +23,4 @@ pub mod models;
 pub mod notify;
 pub mod recorder;
 pub mod run;
+pub mod samples;

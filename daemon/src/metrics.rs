@@ -3,7 +3,7 @@
 //! [`Stats::on_tick`] is on the real-time path: it writes into ring buffers allocated when
 //! the loop starts.
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::Serialize;
 use tribo_protocol::stats::{Latency, Percentiles};
@@ -122,6 +122,22 @@ pub struct Live {
     pub model_fault: AtomicU64,
     /// Estimates that ran over the swap budget.
     pub model_overruns: AtomicU64,
+    /// The sensor fault is latched.
+    pub sensor_fault: AtomicBool,
+    /// `triboctl fault reset` asks the loop to clear a latched sensor fault.
+    pub sensor_reset: AtomicBool,
+    /// Refused samples by kind, plant restarts, sensor faults.
+    pub refused_non_finite: AtomicU64,
+    /// See [`Counters::refused_time`].
+    pub refused_time: AtomicU64,
+    /// See [`Counters::refused_belt_speed`].
+    pub refused_belt_speed: AtomicU64,
+    /// See [`Counters::plant_restarts`].
+    pub plant_restarts: AtomicU64,
+    /// See [`Counters::sensor_faults`].
+    pub sensor_faults: AtomicU64,
+    /// Trace rows lost (queue full or the file not writable).
+    pub lost_trace_rows: AtomicU64,
     /// Wake-up latency, 1 us buckets up to 10 ms.
     pub wake_up: SharedHistogram,
     /// Compute time, 10 ns buckets up to 100 us.
@@ -141,6 +157,14 @@ impl Default for Live {
             sequence_gaps: AtomicU64::new(0),
             model_fault: AtomicU64::new(0),
             model_overruns: AtomicU64::new(0),
+            sensor_fault: AtomicBool::new(false),
+            sensor_reset: AtomicBool::new(false),
+            refused_non_finite: AtomicU64::new(0),
+            refused_time: AtomicU64::new(0),
+            refused_belt_speed: AtomicU64::new(0),
+            plant_restarts: AtomicU64::new(0),
+            sensor_faults: AtomicU64::new(0),
+            lost_trace_rows: AtomicU64::new(0),
             wake_up: SharedHistogram::new(1_000, 10_000),
             compute: SharedHistogram::new(10, 10_000),
         }
@@ -168,6 +192,12 @@ impl Live {
         self.invalid_samples
             .store(stats.counters.invalid_samples, r);
         self.sequence_gaps.store(stats.counters.sequence_gaps, r);
+        let c = &stats.counters;
+        self.refused_non_finite.store(c.refused_non_finite, r);
+        self.refused_time.store(c.refused_time, r);
+        self.refused_belt_speed.store(c.refused_belt_speed, r);
+        self.plant_restarts.store(c.plant_restarts, r);
+        self.sensor_faults.store(c.sensor_faults, r);
     }
 
     /// The model's fault as text, if any.
@@ -183,22 +213,31 @@ impl Live {
     /// The figures as JSON (off the real-time thread).
     pub fn to_json(&self) -> String {
         let r = Ordering::Relaxed;
-        format!(
-            "{{\"ticks\":{},\"deadline_misses\":{},\"misses_after_long_tick\":{},\"misses_late_wake_up\":{},\"stale_ticks\":{},\"invalid_samples\":{},\"sequence_gaps\":{},\"model_overruns\":{},\"wake_up_p50_ns\":{},\"wake_up_p99_ns\":{},\"wake_up_p99_9_ns\":{},\"compute_p50_ns\":{},\"compute_p99_ns\":{}}}\n",
-            self.ticks.load(r),
-            self.deadline_misses.load(r),
-            self.misses_after_long_tick.load(r),
-            self.misses_late_wake_up.load(r),
-            self.stale_ticks.load(r),
-            self.invalid_samples.load(r),
-            self.sequence_gaps.load(r),
-            self.model_overruns.load(r),
-            self.wake_up.quantile(0.5),
-            self.wake_up.quantile(0.99),
-            self.wake_up.quantile(0.999),
-            self.compute.quantile(0.5),
-            self.compute.quantile(0.99)
-        )
+        let mut v = serde_json::json!({
+            "ticks": self.ticks.load(r),
+            "deadline_misses": self.deadline_misses.load(r),
+            "misses_after_long_tick": self.misses_after_long_tick.load(r),
+            "misses_late_wake_up": self.misses_late_wake_up.load(r),
+            "stale_ticks": self.stale_ticks.load(r),
+            "sensor_fault": self.sensor_fault.load(r),
+            "sensor_faults": self.sensor_faults.load(r),
+            "invalid_samples": self.invalid_samples.load(r),
+            "refused_non_finite": self.refused_non_finite.load(r),
+            "refused_time": self.refused_time.load(r),
+            "refused_belt_speed": self.refused_belt_speed.load(r),
+            "plant_restarts": self.plant_restarts.load(r),
+            "sequence_gaps": self.sequence_gaps.load(r),
+            "model_overruns": self.model_overruns.load(r),
+            "lost_trace_rows": self.lost_trace_rows.load(r),
+            "wake_up_p50_ns": self.wake_up.quantile(0.5),
+            "wake_up_p99_ns": self.wake_up.quantile(0.99),
+            "wake_up_p99_9_ns": self.wake_up.quantile(0.999),
+            "compute_p50_ns": self.compute.quantile(0.5),
+            "compute_p99_ns": self.compute.quantile(0.99),
+        })
+        .to_string();
+        v.push('\n');
+        v
     }
 }
 
@@ -209,8 +248,18 @@ pub struct Counters {
     pub ticks: u64,
     /// Ticks with zero force because the sensor was stale.
     pub stale_ticks: u64,
-    /// Sensor samples refused as invalid.
+    /// Sensor samples refused, all kinds.
     pub invalid_samples: u64,
+    /// ... for a non-finite value.
+    pub refused_non_finite: u64,
+    /// ... for a timestamp not after the previous sample's (repeated or backwards).
+    pub refused_time: u64,
+    /// ... for a belt speed out of range.
+    pub refused_belt_speed: u64,
+    /// New plant runs seen (the sequence started over).
+    pub plant_restarts: u64,
+    /// Times the sensor fault latched (samples went stale).
+    pub sensor_faults: u64,
     /// Sensor samples missed (sequence gaps).
     pub sequence_gaps: u64,
     /// Sensor samples overtaken by newer ones before a tick used them (realtime).
@@ -247,8 +296,11 @@ pub struct Summary {
     /// The counts (flattened into the JSON).
     #[serde(flatten)]
     pub counters: Counters,
-    /// Trace rows lost to a full queue.
+    /// Trace rows lost: dropped from a full queue, or given up when the file could not be
+    /// written.
     pub dropped_trace_rows: u64,
+    /// Why the trace could not be written, if it could not.
+    pub trace_error: Option<String>,
     /// The model's failure, if it failed.
     pub model_fault: Option<String>,
     /// Length of the window the next three figures cover, s.
@@ -328,6 +380,7 @@ impl Stats {
         Summary {
             counters: self.counters,
             dropped_trace_rows,
+            trace_error: None,
             model_fault,
             window_s,
             limit_cycle_p2p_m: if x.is_empty() { 0.0 } else { hi - lo },
@@ -367,6 +420,9 @@ impl std::fmt::Display for Summary {
             self.counters.saturated_ticks
         )?;
         writeln!(f, "  dropped trace rows       {}", self.dropped_trace_rows)?;
+        if let Some(e) = &self.trace_error {
+            writeln!(f, "  trace error              {e}")?;
+        }
         writeln!(f, "  over the last {:.1} s:", self.window_s)?;
         writeln!(
             f,

@@ -8,8 +8,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::thread::JoinHandle;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use tribo_plugin_api::host::EstimateError;
@@ -101,9 +100,16 @@ pub enum Event {
         /// Tick number.
         tick: u64,
     },
-    /// A sensor sample with non-finite values was refused.
+    /// A sensor sample was refused (the first of a run of refusals).
     InvalidSample {
         /// Sequence of the refused sample.
+        sequence: u64,
+        /// Why.
+        kind: crate::samples::Refusal,
+    },
+    /// The sensor sequence went back while time advanced: a new plant run.
+    PlantRestarted {
+        /// The new run's first sequence seen.
         sequence: u64,
     },
 }
@@ -118,6 +124,8 @@ pub struct Recorder {
     pub dropped_rows: u64,
     /// Events lost to a full queue.
     pub dropped_events: u64,
+    /// Rows the writer gave up (a file that could not be written).
+    lost: Arc<AtomicU64>,
 }
 
 impl Recorder {
@@ -126,6 +134,11 @@ impl Recorder {
         if self.rows.push(record).is_err() {
             self.dropped_rows += 1;
         }
+    }
+
+    /// Trace rows lost so far: dropped from a full queue, or given up by the writer.
+    pub fn lost_rows(&self) -> u64 {
+        self.dropped_rows + self.lost.load(Ordering::Relaxed)
     }
 
     /// True when weight snapshots are recorded.
@@ -150,10 +163,21 @@ impl Recorder {
     }
 }
 
+/// What the writer thread did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct WriterReport {
+    /// Trace rows written.
+    pub rows_written: u64,
+    /// Trace rows given up because the file could not be written.
+    pub rows_lost: u64,
+    /// The first write error, if any.
+    pub error: Option<String>,
+}
+
 /// The writer thread.
 pub struct Writer {
     done: Arc<AtomicBool>,
-    handle: JoinHandle<std::io::Result<u64>>,
+    report: std::sync::mpsc::Receiver<WriterReport>,
     path: Option<PathBuf>,
     control: std::sync::mpsc::Sender<Recording>,
 }
@@ -247,15 +271,26 @@ pub fn start(
     let (event_tx, mut event_rx) = rtrb::RingBuffer::<Event>::new(256);
     let done = Arc::new(AtomicBool::new(false));
     let done_flag = Arc::clone(&done);
-    let handle = std::thread::Builder::new()
+    let lost = Arc::new(AtomicU64::new(0));
+    let thread_lost = Arc::clone(&lost);
+    let (report_tx, report_rx) = std::sync::mpsc::channel();
+    std::thread::Builder::new()
         .name("tribod-writer".into())
-        .spawn(move || -> std::io::Result<u64> {
+        .spawn(move || {
             if let Some(cpu) = loop_cpu
                 && let Err(e) = tribo_protocol::rt::avoid_cpu(cpu)
             {
                 tracing::warn!("trace writer: cannot keep off the loop's CPU {cpu}: {e}");
             }
-            let mut written = 0u64;
+            let mut report = WriterReport::default();
+            // A file that failed is given up: its rows are counted as lost from then on,
+            // and the loop never notices (full disk, removed medium).
+            let mut broken = false;
+            let fail = |what: &str, e: std::io::Error, report: &mut WriterReport| {
+                let message = format!("cannot write {what}: {e}; its rows are lost from now on");
+                tracing::error!("{message}");
+                report.error.get_or_insert(message);
+            };
             let mut last_stats = std::time::Instant::now();
             loop {
                 if let Some((stats_path, live)) = &live_stats
@@ -270,43 +305,58 @@ pub fn start(
                     log_event(event);
                 }
                 while let Ok(request) = control_rx.try_recv() {
+                    if matches!(request, Recording::Start { .. }) {
+                        broken = false;
+                    }
                     handle_recording(request, &mut trace);
                 }
                 while let Ok(r) = row_rx.pop() {
-                    if let Some(t) = &mut trace {
-                        r.write_csv(&mut t.out)?;
-                        t.rows += 1;
-                        written += 1;
+                    match &mut trace {
+                        Some(t) => match r.write_csv(&mut t.out) {
+                            Ok(()) => {
+                                t.rows += 1;
+                                report.rows_written += 1;
+                            }
+                            Err(e) => {
+                                let what = format!("the trace {}", t.path.display());
+                                fail(&what, e, &mut report);
+                                trace = None;
+                                broken = true;
+                                thread_lost.fetch_add(1, Ordering::Relaxed);
+                            }
+                        },
+                        None if broken => {
+                            thread_lost.fetch_add(1, Ordering::Relaxed);
+                        }
+                        None => {}
                     }
                 }
                 while let Ok(r) = weights_rx.pop() {
-                    if let Some(w) = &mut weights_out {
-                        if !weights_header {
-                            write!(w, "time_s")?;
-                            for l in 0..r.len {
-                                write!(w, ",theta_{l}")?;
-                            }
-                            writeln!(w)?;
-                            weights_header = true;
-                        }
-                        write!(w, "{}", r.time_s)?;
-                        for v in &r.values[..r.len] {
-                            write!(w, ",{v}")?;
-                        }
-                        writeln!(w)?;
+                    if let Some(w) = &mut weights_out
+                        && let Err(e) = write_weights(w, &r, &mut weights_header)
+                    {
+                        fail("the weights file", e, &mut report);
+                        weights_out = None;
                     }
                 }
                 if finishing {
                     if let Some((stats_path, live)) = &live_stats {
                         write_atomically(stats_path, &live.to_json());
                     }
-                    if let Some(t) = &mut trace {
-                        t.out.flush()?;
+                    if let Some(t) = &mut trace
+                        && let Err(e) = t.out.flush()
+                    {
+                        let what = format!("the trace {}", t.path.display());
+                        fail(&what, e, &mut report);
                     }
-                    if let Some(w) = &mut weights_out {
-                        w.flush()?;
+                    if let Some(w) = &mut weights_out
+                        && let Err(e) = w.flush()
+                    {
+                        fail("the weights file", e, &mut report);
                     }
-                    return Ok(written);
+                    report.rows_lost = thread_lost.load(Ordering::Relaxed);
+                    let _ = report_tx.send(report);
+                    return;
                 }
                 std::thread::sleep(Duration::from_millis(2));
             }
@@ -318,14 +368,35 @@ pub fn start(
             events: event_tx,
             dropped_rows: 0,
             dropped_events: 0,
+            lost: Arc::clone(&lost),
         },
         Writer {
             done,
-            handle,
+            report: report_rx,
             path,
             control,
         },
     ))
+}
+
+fn write_weights(
+    w: &mut BufWriter<File>,
+    r: &WeightsRecord,
+    header: &mut bool,
+) -> std::io::Result<()> {
+    if !*header {
+        write!(w, "time_s")?;
+        for l in 0..r.len {
+            write!(w, ",theta_{l}")?;
+        }
+        writeln!(w)?;
+        *header = true;
+    }
+    write!(w, "{}", r.time_s)?;
+    for v in &r.values[..r.len] {
+        write!(w, ",{v}")?;
+    }
+    writeln!(w)
 }
 
 /// Replaces `path` by writing a sibling and renaming it, so a reader never sees half a
@@ -346,11 +417,26 @@ fn log_event(event: Event) {
             )
         }
         Event::SensorStale { tick } => {
-            tracing::warn!(tick, "sensor samples are stale; commanding zero force")
+            tracing::error!(
+                tick,
+                "sensor samples are stale: sensor fault latched, commanding zero force"
+            )
         }
-        Event::SensorRecovered { tick } => tracing::info!(tick, "sensor samples are fresh again"),
-        Event::InvalidSample { sequence } => {
-            tracing::warn!(sequence, "refused a sensor sample with non-finite values")
+        Event::SensorRecovered { tick } => {
+            tracing::info!(tick, "sensor samples are fresh again: sensor fault cleared")
+        }
+        Event::InvalidSample { sequence, kind } => {
+            tracing::warn!(
+                sequence,
+                "refusing sensor samples: {} (counted by kind in stats)",
+                kind.name()
+            )
+        }
+        Event::PlantRestarted { sequence } => {
+            tracing::warn!(
+                sequence,
+                "the sensor sequence started over: a new plant run"
+            )
         }
     }
 }
@@ -361,15 +447,21 @@ impl Writer {
         self.control.clone()
     }
 
-    /// Drains what is queued, flushes and joins. Returns the rows written.
-    pub fn finish(self) -> std::io::Result<u64> {
+    /// Drains what is queued, flushes and stops the thread, waiting at most `timeout`: a
+    /// writer stuck in a blocked file is left behind (it goes with the process), and the
+    /// report says so.
+    pub fn finish(self, timeout: Duration) -> WriterReport {
         self.done.store(true, Ordering::Release);
-        match self.handle.join() {
-            Ok(result) => result,
-            Err(_) => Err(std::io::Error::other(format!(
-                "the trace writer for {:?} panicked",
-                self.path
-            ))),
+        match self.report.recv_timeout(timeout) {
+            Ok(report) => report,
+            Err(_) => WriterReport {
+                rows_written: 0,
+                rows_lost: 0,
+                error: Some(format!(
+                    "the trace writer for {:?} did not finish within {timeout:?} (a blocked file?); rows still queued are lost",
+                    self.path
+                )),
+            },
         }
     }
 }

@@ -16,6 +16,7 @@ use tribo_protocol::ipc::{DaemonEndpoint, TransferError};
 use tribo_protocol::rt;
 use tribo_protocol::{ActuatorSample, OpenError, SensorSample, actuator_flags, sensor_flags};
 
+use crate::config::SensorRecovery;
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
 use crate::control::{Controller, TickOutcome};
 use crate::control_plane;
@@ -23,6 +24,7 @@ use crate::metrics::{Live, Stats, Summary};
 use crate::models::{Models, Slot};
 use crate::notify;
 use crate::recorder::{self, Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
+use crate::samples::{Refusal, SampleGate, Verdict};
 
 /// Why the friction-model plugin could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -99,6 +101,9 @@ impl DaemonError {
     }
 }
 
+/// How long shutdown waits for the writer thread to flush.
+const WRITER_TIMEOUT: Duration = Duration::from_secs(5);
+
 /// What `--check` found.
 #[derive(Debug, Clone)]
 pub struct CheckReport {
@@ -161,21 +166,55 @@ struct Loop<'a> {
     recorder: Recorder,
     stats: Stats,
     actuator_sequence: u64,
-    expected_sequence: Option<u64>,
+    gate: SampleGate,
+    /// The last accepted sensor sequence.
+    last_sequence: Option<u64>,
+    /// The last sample was refused (refusals are logged when they start).
+    refusing: bool,
+    /// The sensor fault is latched: zero force until fresh samples (and, with
+    /// `sensor_recovery = "manual"`, `triboctl fault reset`).
+    sensor_latched: bool,
     previous_plant_time: Option<f64>,
     weights: WeightsRecord,
     live: Arc<Live>,
 }
 
 impl Loop<'_> {
-    /// Counts gaps in the sensor sequence.
-    fn note_sequence(&mut self, sample: &SensorSample) {
-        if let Some(expected) = self.expected_sequence
-            && sample.sequence > expected
-        {
-            self.stats.counters.sequence_gaps += sample.sequence - expected;
+    /// Runs `sample` through the gate: counts what it finds and says whether to use it.
+    fn admit(&mut self, sample: &SensorSample) -> bool {
+        match self.gate.check(sample) {
+            Verdict::Accepted { gap, restarted } => {
+                self.stats.counters.sequence_gaps += gap;
+                if restarted {
+                    self.stats.counters.plant_restarts += 1;
+                    self.previous_plant_time = None;
+                    self.recorder.event(Event::PlantRestarted {
+                        sequence: sample.sequence,
+                    });
+                }
+                self.last_sequence = Some(sample.sequence);
+                self.refusing = false;
+                true
+            }
+            Verdict::Refused(kind) => {
+                let c = &mut self.stats.counters;
+                c.invalid_samples += 1;
+                match kind {
+                    Refusal::NonFinite => c.refused_non_finite += 1,
+                    Refusal::TimeNotAdvancing => c.refused_time += 1,
+                    Refusal::BeltSpeedOutOfRange => c.refused_belt_speed += 1,
+                }
+                // Logged when refusals start, not for each of a run of them.
+                if !self.refusing {
+                    self.refusing = true;
+                    self.recorder.event(Event::InvalidSample {
+                        sequence: sample.sequence,
+                        kind,
+                    });
+                }
+                false
+            }
         }
-        self.expected_sequence = Some(sample.sequence + 1);
     }
 
     /// One controlled tick on a valid sample; returns what was commanded.
@@ -310,9 +349,9 @@ impl Loop<'_> {
                 self.cfg.startup_timeout_ms
             };
             if (now - waiting_since) / 1_000_000 > limit_ms {
-                return Err(match self.expected_sequence {
-                    Some(next) if started => DaemonError::PlantSilent {
-                        last_sequence: next.saturating_sub(1),
+                return Err(match self.last_sequence {
+                    Some(last) if started => DaemonError::PlantSilent {
+                        last_sequence: last,
                         timeout_ms: limit_ms,
                     },
                     _ => DaemonError::NoPlant {
@@ -339,8 +378,7 @@ impl Loop<'_> {
                 }
                 continue;
             }
-            self.note_sequence(&sample);
-            let outcome = if sample.is_finite() {
+            let outcome = if self.admit(&sample) {
                 let period = self.period_for(&sample);
                 self.stats
                     .latency
@@ -348,10 +386,7 @@ impl Loop<'_> {
                     .record(now_ns().saturating_sub(sample.timestamp_ns));
                 self.control(&sample, period)
             } else {
-                self.stats.counters.invalid_samples += 1;
-                self.recorder.event(Event::InvalidSample {
-                    sequence: sample.sequence,
-                });
+                // Lockstep answers every sample: a refused one gets zero force.
                 Self::zero_force(actuator_flags::SENSOR_STALE)
             };
             self.answer(&sample, &outcome)?;
@@ -364,9 +399,34 @@ impl Loop<'_> {
         Ok(())
     }
 
+    /// The sensor fault: latched when the newest good sample gets too old (logged once),
+    /// cleared when samples are fresh again, by itself or, with `sensor_recovery =
+    /// "manual"`, once `triboctl fault reset` asked for it.
+    fn sensor_fault(&mut self, fresh: bool) {
+        let tick = self.stats.counters.ticks;
+        if !fresh && !self.sensor_latched {
+            self.sensor_latched = true;
+            self.stats.counters.sensor_faults += 1;
+            self.live.sensor_fault.store(true, Ordering::Relaxed);
+            self.recorder.event(Event::SensorStale { tick });
+        }
+        let reset = self.live.sensor_reset.swap(false, Ordering::Relaxed);
+        if fresh
+            && self.sensor_latched
+            && (self.cfg.faults.sensor_recovery == SensorRecovery::Automatic || reset)
+        {
+            self.sensor_latched = false;
+            self.live.sensor_fault.store(false, Ordering::Relaxed);
+            self.recorder.event(Event::SensorRecovered { tick });
+        }
+    }
+
     /// Publishes the live figures.
     fn publish(&self) {
         self.live.publish(&self.stats);
+        self.live
+            .lost_trace_rows
+            .store(self.recorder.lost_rows(), Ordering::Relaxed);
         self.live
             .model_overruns
             .store(self.controller.models().overruns, Ordering::Relaxed);
@@ -378,8 +438,6 @@ impl Loop<'_> {
         let mut pacer = Pacer::new(period_ns, self.cfg.overrun, start);
         let mut latest: Option<SensorSample> = None;
         let mut fresh_sequence: Option<u64> = None;
-        let mut stale = false;
-        let mut last_invalid: Option<u64> = None;
         while !stop.load(Ordering::Relaxed) {
             let previous_end = now_ns();
             let release = pacer.wait();
@@ -399,8 +457,9 @@ impl Loop<'_> {
                     tracing::info!(sequence = sample.sequence, "the plant finished its run");
                     return Ok(());
                 }
-                self.note_sequence(&sample);
-                latest = Some(sample);
+                if self.admit(&sample) {
+                    latest = Some(sample);
+                }
             }
             let Some(sample) = latest else {
                 if release.wake_ns - start > self.cfg.startup_timeout_ms * 1_000_000 {
@@ -423,31 +482,11 @@ impl Loop<'_> {
             let now = now_ns();
             let age = now.saturating_sub(sample.timestamp_ns);
             let fresh = age <= self.cfg.max_sensor_age_ns;
-            let valid = sample.is_finite();
-            if !valid && last_invalid != Some(sample.sequence) {
-                last_invalid = Some(sample.sequence);
-                self.stats.counters.invalid_samples += 1;
-                self.recorder.event(Event::InvalidSample {
-                    sequence: sample.sequence,
-                });
-            }
-            let outcome = if fresh && valid {
-                if stale {
-                    stale = false;
-                    self.recorder.event(Event::SensorRecovered {
-                        tick: self.stats.counters.ticks,
-                    });
-                }
+            self.sensor_fault(fresh);
+            let outcome = if fresh && !self.sensor_latched {
                 self.stats.latency.sensor_age.record(age);
                 self.control(&sample, period_s)
             } else {
-                // Log the transition into staleness, not every stale tick.
-                if !fresh && !stale {
-                    stale = true;
-                    self.recorder.event(Event::SensorStale {
-                        tick: self.stats.counters.ticks,
-                    });
-                }
                 self.stats.counters.stale_ticks += 1;
                 Self::zero_force(actuator_flags::SENSOR_STALE)
             };
@@ -557,7 +596,7 @@ pub fn run_with(
         match DaemonEndpoint::open_daemon(&cfg.instance) {
             Ok(ep) => Some(ep),
             Err(e) => {
-                let _ = writer.finish();
+                let _ = writer.finish(WRITER_TIMEOUT);
                 return Err(e.into());
             }
         }
@@ -579,7 +618,7 @@ pub fn run_with(
             Ok(control) => Some(control),
             Err(e) => {
                 drop(ep);
-                let _ = writer.finish();
+                let _ = writer.finish(WRITER_TIMEOUT);
                 return Err(DaemonError::Control(e));
             }
         },
@@ -593,7 +632,7 @@ pub fn run_with(
             if let Some(control) = control {
                 control.finish();
             }
-            let _ = writer.finish();
+            let _ = writer.finish(WRITER_TIMEOUT);
             return Err(DaemonError::NotGranted(e));
         }
     };
@@ -638,7 +677,10 @@ pub fn run_with(
                 recorder,
                 stats,
                 actuator_sequence: 0,
-                expected_sequence: None,
+                gate: SampleGate::new(cfg.faults.max_belt_speed_m_per_s),
+                last_sequence: None,
+                refusing: false,
+                sensor_latched: false,
                 previous_plant_time: None,
                 weights: WeightsRecord {
                     time_s: 0.0,
@@ -672,11 +714,17 @@ pub fn run_with(
     if let Some(control) = control {
         control.finish();
     }
-    let mut summary = stats.summary(cfg.summary_window_s, dropped, model_fault);
-    summary.realtime = granted;
     live.publish(&stats);
-    let written = writer.finish().map_err(trace_err);
+    // A trace that could not be written mid-run costs rows, never the run: the summary
+    // and the log say how many and why.
+    let report = writer.finish(WRITER_TIMEOUT);
+    let mut summary = stats.summary(
+        cfg.summary_window_s,
+        dropped + report.rows_lost,
+        model_fault,
+    );
+    summary.realtime = granted;
+    summary.trace_error = report.error;
     result?;
-    written?;
     Ok(summary)
 }

@@ -1,0 +1,142 @@
+//! What the loop accepts from the plant: [`SampleGate`] checks every sensor sample before
+//! the law, the model or the actuator sees it. A refused sample is counted by kind and
+//! otherwise ignored; the loop keeps running on the last good one (while it is fresh).
+//!
+//! Allocation-free: it runs on the real-time path.
+
+use tribo_protocol::SensorSample;
+
+/// Why a sample was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// A value is NaN or infinite.
+    NonFinite,
+    /// Its timestamp is not after the last accepted one (repeated or backwards).
+    TimeNotAdvancing,
+    /// The belt speed is beyond `[faults] max_belt_speed_m_per_s`.
+    BeltSpeedOutOfRange,
+}
+
+impl Refusal {
+    /// A short name, for logs and counters.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::NonFinite => "non-finite value",
+            Self::TimeNotAdvancing => "timestamp not after the previous sample's",
+            Self::BeltSpeedOutOfRange => "belt speed out of range",
+        }
+    }
+}
+
+/// What [`SampleGate::check`] decided.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// Use it.
+    Accepted {
+        /// Samples missing before it (a sequence gap).
+        gap: u64,
+        /// Its sequence went backwards while time advanced: a new plant run began.
+        restarted: bool,
+    },
+    /// Do not use it.
+    Refused(Refusal),
+}
+
+/// The checks, and what they remember of the last accepted sample.
+#[derive(Debug, Clone)]
+pub struct SampleGate {
+    max_belt_speed_m_per_s: f64,
+    last: Option<(u64, u64)>,
+}
+
+impl SampleGate {
+    /// A gate refusing belt speeds beyond `max_belt_speed_m_per_s`.
+    pub fn new(max_belt_speed_m_per_s: f64) -> Self {
+        Self {
+            max_belt_speed_m_per_s,
+            last: None,
+        }
+    }
+
+    /// Checks `sample`; an accepted one becomes the reference for the next.
+    pub fn check(&mut self, sample: &SensorSample) -> Verdict {
+        if !sample.is_finite() {
+            return Verdict::Refused(Refusal::NonFinite);
+        }
+        if sample.belt_speed_m_per_s.abs() > self.max_belt_speed_m_per_s {
+            return Verdict::Refused(Refusal::BeltSpeedOutOfRange);
+        }
+        let (gap, restarted) = match self.last {
+            Some((_, timestamp)) if sample.timestamp_ns <= timestamp => {
+                return Verdict::Refused(Refusal::TimeNotAdvancing);
+            }
+            Some((sequence, _)) if sample.sequence <= sequence => (0, true),
+            Some((sequence, _)) => (sample.sequence - sequence - 1, false),
+            None => (0, false),
+        };
+        self.last = Some((sample.sequence, sample.timestamp_ns));
+        Verdict::Accepted { gap, restarted }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn sample(sequence: u64, timestamp_ns: u64) -> SensorSample {
+        SensorSample {
+            sequence,
+            timestamp_ns,
+            plant_time_s: sequence as f64 * 1e-3,
+            position_m: 0.001,
+            velocity_m_per_s: 0.0,
+            belt_speed_m_per_s: 0.3,
+            measured_friction_n: f64::NAN,
+            flags: 0,
+            reserved: 0,
+        }
+    }
+
+    #[test]
+    fn each_kind_is_refused_and_leaves_the_reference_alone() {
+        let mut g = SampleGate::new(2.0);
+        let ok = Verdict::Accepted {
+            gap: 0,
+            restarted: false,
+        };
+        assert_eq!(g.check(&sample(0, 100)), ok);
+        let mut nan = sample(1, 200);
+        nan.position_m = f64::NAN;
+        assert_eq!(g.check(&nan), Verdict::Refused(Refusal::NonFinite));
+        let mut fast = sample(1, 200);
+        fast.belt_speed_m_per_s = -2.5;
+        assert_eq!(
+            g.check(&fast),
+            Verdict::Refused(Refusal::BeltSpeedOutOfRange)
+        );
+        assert_eq!(
+            g.check(&sample(1, 100)),
+            Verdict::Refused(Refusal::TimeNotAdvancing)
+        );
+        assert_eq!(
+            g.check(&sample(1, 50)),
+            Verdict::Refused(Refusal::TimeNotAdvancing)
+        );
+        assert_eq!(g.check(&sample(1, 200)), ok);
+        assert_eq!(
+            g.check(&sample(5, 300)),
+            Verdict::Accepted {
+                gap: 3,
+                restarted: false
+            }
+        );
+        // A new plant run: sequence from 0 again, time still advancing.
+        assert_eq!(
+            g.check(&sample(0, 400)),
+            Verdict::Accepted {
+                gap: 0,
+                restarted: true
+            }
+        );
+    }
+}
