@@ -73,6 +73,7 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
         (names.actuator_ready, MessagingPattern::Event),
         (names.control, MessagingPattern::RequestResponse),
     ];
+    set_log_level_from_env_or(LogLevel::Error);
     let config = Config::global_config();
     let mut removed = Vec::new();
     let mut alive = BTreeSet::new();
