@@ -1,11 +1,19 @@
 //! Running as a service: systemd's notification protocol against a real socket, and the
 //! faults a rig service must survive, each through real processes.
 
+use std::os::unix::fs::OpenOptionsExt;
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
 use tribo_tests::*;
+
+/// The realtime tests of this file take turns: two plant-daemon pairs at once on a 2-core
+/// machine would measure each other's scheduling.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// A notify socket like systemd's: what `tribod` sends, with when it arrived.
 struct NotifySocket {
@@ -45,6 +53,7 @@ impl NotifySocket {
 
 #[test]
 fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
+    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("notify");
     let notify = NotifySocket::bind(dir.path());
@@ -123,6 +132,7 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
 
 #[test]
 fn stopping_is_sent_on_sigterm() {
+    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("notify-stop");
     let notify = NotifySocket::bind(dir.path());
@@ -234,6 +244,7 @@ fn plant_dies_and_comes_back(recovery: &str) -> (TempDir, String, Proc, Proc) {
 
 #[test]
 fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
+    let _serial = serial();
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("automatic");
     wait_until("automatic recovery", || {
         let s = stats_of(dir.path(), &instance);
@@ -282,6 +293,7 @@ fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
 
 #[test]
 fn with_manual_recovery_the_fault_stays_until_fault_reset() {
+    let _serial = serial();
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("manual");
     wait_until("the new plant's samples", || {
         stats_of(dir.path(), &instance)["plant_restarts"] == 1
@@ -322,6 +334,7 @@ fn count_stale(v: &serde_json::Value) -> u64 {
 
 #[test]
 fn the_daemon_dies_the_plant_applies_zero_and_a_new_daemon_takes_over() {
+    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("daemon-dies");
     let plant = spawn_plant(dir.path(), &instance, "plant");
@@ -390,4 +403,385 @@ fn the_daemon_dies_the_plant_applies_zero_and_a_new_daemon_takes_over() {
         gap_end - gap_start
     );
     assert!(held <= 4, "the last command was held for {held} periods");
+}
+
+#[test]
+fn sigkill_at_any_moment_of_start_up_never_wedges_the_next_start() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("startup-kill");
+    // PD only: the daemon creates its services a few milliseconds in.
+    let daemon_cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(
+            &instance,
+            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 5.0",
+        ),
+    );
+    let plant_cfg = write(
+        dir.path(),
+        "plant.toml",
+        &plant_config(&instance, 600.0, "mode = \"realtime\""),
+    );
+    // Kills at 0 to 30 ms into start-up, daemon and plant alternately: a kill in the
+    // first milliseconds of creating a service leaves it unfinished.
+    for round in 0..60u64 {
+        let (program, cfg) = if round % 2 == 0 {
+            (tribod(), &daemon_cfg)
+        } else {
+            (tribo_plant(), &plant_cfg)
+        };
+        let p = Proc::spawn(dir.path(), &format!("killed-{round}"), &program, &[cfg]);
+        std::thread::sleep(Duration::from_micros(round * 500));
+        p.signal("KILL");
+        let _ = p.wait(Duration::from_secs(10));
+    }
+    let plant = Proc::spawn(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
+    let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&daemon_cfg]);
+    wait_until("the loop ticking after the kills", || {
+        let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
+        out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 200
+    });
+    daemon.signal("TERM");
+    plant.signal("TERM");
+    let out = daemon.wait(Duration::from_secs(20));
+    assert!(out.status.success(), "{}", out.stderr);
+    let plant_out = plant.wait(Duration::from_secs(20));
+    let removed: Vec<&str> = out
+        .stderr
+        .lines()
+        .chain(plant_out.stderr.lines())
+        .filter(|l| l.contains("start-up cleanup removed unfinished"))
+        .collect();
+    eprintln!("start-up cleanup of unfinished services: {removed:#?}");
+}
+
+#[test]
+fn sigterm_at_any_moment_stops_cleanly_and_leaves_nothing_behind() {
+    let _serial = serial();
+    for delay_ms in [0u64, 2, 5, 10, 20, 40, 80, 160, 320] {
+        let dir = TempDir::new().unwrap();
+        let instance = unique_instance(&format!("sigterm-{delay_ms}"));
+        // No plant: the daemon is alone on its services, so "nothing left" is checkable.
+        let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
+        let daemon = Proc::spawn(
+            dir.path(),
+            "daemon",
+            &tribod(),
+            &[&cfg, "--summary-json", "summary.json"],
+        );
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        daemon.signal("TERM");
+        let out = daemon.wait(Duration::from_secs(20));
+        // Before its handler is installed (the first millisecond) SIGTERM ends the
+        // process as the default action does; nothing exists yet then.
+        let by_signal = out.code().is_none();
+        assert!(
+            out.status.success() || (by_signal && delay_ms == 0),
+            "SIGTERM after {delay_ms} ms: {:?}\n{}",
+            out.status,
+            out.stderr
+        );
+        if out.status.success() {
+            let summary: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(dir.path().join("summary.json")).unwrap(),
+            )
+            .unwrap();
+            assert_eq!(summary["ticks"], 0);
+            let trace = std::fs::read_to_string(dir.path().join("daemon.csv")).unwrap();
+            assert!(trace.starts_with("time_s,"), "SIGTERM after {delay_ms} ms");
+        }
+        let left = tribo_protocol::ipc::existing_services(&instance).unwrap();
+        assert!(left.is_empty(), "SIGTERM after {delay_ms} ms left {left:?}");
+    }
+}
+
+#[test]
+fn sigterm_mid_run_flushes_every_trace_row() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("sigterm-run");
+    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
+    for (n, signal) in ["TERM", "INT"].iter().enumerate() {
+        let daemon = Proc::spawn(
+            dir.path(),
+            &format!("daemon-{n}"),
+            &tribod(),
+            &[&cfg, "--summary-json", "summary.json"],
+        );
+        wait_until("the loop ticking", || {
+            let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
+            out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 300 + 97 * n as u64
+        });
+        daemon.signal(signal);
+        let out = daemon.wait(Duration::from_secs(20));
+        assert!(out.status.success(), "SIG{signal}: {}", out.stderr);
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join("summary.json")).unwrap(),
+        )
+        .unwrap();
+        let rows = Trace::read(&dir.path().join("daemon.csv")).rows.len() as u64;
+        assert_eq!(rows, summary["ticks"].as_u64().unwrap(), "SIG{signal}");
+        assert_eq!(summary["dropped_trace_rows"], 0);
+    }
+}
+
+/// A stand-in plant in this process, in lockstep: publishes `samples` one by one and
+/// waits for each answer.
+fn feed(instance: &str, samples: &[tribo_protocol::SensorSample]) {
+    let ep = tribo_protocol::ipc::PlantEndpoint::open_plant(instance).unwrap();
+    wait_until("the daemon's subscriber", || ep.peer_connected());
+    for s in samples {
+        ep.send(*s).unwrap();
+        ep.notify().unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        'answer: loop {
+            while let Some(a) = ep.receive().unwrap() {
+                if a.sensor_sequence == s.sequence {
+                    assert!(a.force_n.is_finite());
+                    break 'answer;
+                }
+            }
+            assert!(Instant::now() < deadline, "no answer to {}", s.sequence);
+            ep.wait(Duration::from_millis(10)).unwrap();
+        }
+    }
+}
+
+#[test]
+fn bad_samples_are_counted_by_kind_and_never_used() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("bad-samples");
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(
+            &instance,
+            &format!(
+                "[friction_model]\nplugin = {:?}\n[trace]\npath = \"daemon.csv\"\n[faults]\nmax_belt_speed_m_per_s = 2.0",
+                plugin("stribeck").display().to_string()
+            ),
+        ),
+    );
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[&cfg, "--summary-json", "summary.json"],
+    );
+    let t0 = tribo_protocol::clock::now_ns();
+    let good = |sequence: u64| tribo_protocol::SensorSample {
+        sequence,
+        timestamp_ns: t0 + sequence * 1_000_000,
+        plant_time_s: sequence as f64 * 1e-3,
+        position_m: 0.002,
+        velocity_m_per_s: 0.01,
+        belt_speed_m_per_s: 0.3,
+        measured_friction_n: f64::NAN,
+        flags: 0,
+        reserved: 0,
+    };
+    let mut samples: Vec<_> = (0..100).map(good).collect();
+    let mut nan = good(100);
+    nan.velocity_m_per_s = f64::NAN;
+    let mut inf = good(101);
+    inf.position_m = f64::INFINITY;
+    let mut repeated = good(102);
+    repeated.timestamp_ns = good(99).timestamp_ns;
+    let mut backwards = good(103);
+    backwards.timestamp_ns = good(50).timestamp_ns;
+    let mut fast = good(104);
+    fast.belt_speed_m_per_s = 7.0;
+    samples.extend([nan, inf, repeated, backwards, fast]);
+    // Then a gap of five lost samples, and good ones again.
+    samples.extend((110..200).map(good));
+    let mut end = good(200);
+    end.flags = tribo_protocol::sensor_flags::END_OF_RUN;
+    feed(&instance, &samples);
+    let ep = tribo_protocol::ipc::PlantEndpoint::open_plant(&instance).unwrap();
+    ep.send(end).unwrap();
+    ep.notify().unwrap();
+    let out = daemon.wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}", out.stderr);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    for (key, expected) in [
+        ("invalid_samples", 5),
+        ("refused_non_finite", 2),
+        ("refused_time", 2),
+        ("refused_belt_speed", 1),
+        ("sequence_gaps", 10),
+        ("plant_restarts", 0),
+    ] {
+        assert_eq!(summary[key], expected, "{key}: {summary}");
+    }
+    // Logged when the refusals began, once.
+    assert_eq!(
+        out.stderr.matches("refusing sensor samples").count(),
+        1,
+        "{}",
+        out.stderr
+    );
+    // The refused samples got zero force and no estimate; every other one was controlled.
+    let trace = Trace::read(&dir.path().join("daemon.csv"));
+    let seq = trace.column("sensor_sequence");
+    let force = trace.column("force_n");
+    let estimate = trace.column("friction_estimate_n");
+    let flags = trace.column("flags");
+    assert_eq!(seq.len(), samples.len());
+    for i in 0..seq.len() {
+        let refused = (100.0..=104.0).contains(&seq[i]);
+        assert_eq!(
+            flags[i] as u32 & 4 != 0,
+            refused,
+            "row {i} (sequence {})",
+            seq[i]
+        );
+        if refused {
+            assert_eq!((force[i], estimate[i]), (0.0, 0.0), "row {i}");
+        } else {
+            assert!(estimate[i] > 0.0 && force[i].is_finite(), "row {i}");
+        }
+    }
+}
+
+#[test]
+fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("full-disk");
+    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
+    // /dev/full: every write fails with ENOSPC, like a full disk.
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[
+            &cfg,
+            "--trace",
+            "/dev/full",
+            "--summary-json",
+            "summary.json",
+        ],
+    );
+    wait_until("rows lost while the loop ticks", || {
+        let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
+        out.status.success() && {
+            let s = json(&out);
+            s["lost_trace_rows"].as_u64().unwrap() > 500 && s["ticks"].as_u64().unwrap() > 1500
+        }
+    });
+    let s = stats_of(dir.path(), &instance);
+    daemon.signal("TERM");
+    let out = daemon.wait(Duration::from_secs(20));
+    assert!(out.status.success(), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("cannot write the trace /dev/full"),
+        "{}",
+        out.stderr
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert!(
+        summary["trace_error"]
+            .as_str()
+            .unwrap()
+            .contains("No space left")
+    );
+    let ticks = summary["ticks"].as_u64().unwrap();
+    let lost = summary["dropped_trace_rows"].as_u64().unwrap();
+    // Nearly every row lost (a first buffer's worth may be in flight), and the loop never
+    // waited for the disk: a tick that ran into the next release would count here (late
+    // wake-ups are the VM's own).
+    assert!(
+        lost + 20_000 >= ticks && lost > 0,
+        "{lost} of {ticks} rows lost"
+    );
+    assert!(s["misses_after_long_tick"].as_u64().unwrap() < 10, "{s}");
+}
+
+#[test]
+fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
+    let _serial = serial();
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("blocked-trace");
+    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    // A FIFO that is opened for reading and never read: the writer blocks once the pipe
+    // is full, like a hung network mount.
+    let fifo = dir.path().join("trace.fifo");
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    let reader = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc_o_nonblock())
+        .open(&fifo)
+        .unwrap();
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &realtime_daemon(&instance, "[trace]\nqueue_rows = 1024"),
+    );
+    let cfg_text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("[trace]\npath = \"daemon.csv\"\n", "");
+    std::fs::write(&cfg, cfg_text).unwrap();
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[
+            &cfg,
+            "--trace",
+            fifo.to_str().unwrap(),
+            "--summary-json",
+            "summary.json",
+        ],
+    );
+    wait_until(
+        "rows dropped from the full queue while the loop ticks",
+        || {
+            let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
+            out.status.success() && {
+                let s = json(&out);
+                s["lost_trace_rows"].as_u64().unwrap() > 1000 && s["ticks"].as_u64().unwrap() > 3000
+            }
+        },
+    );
+    let s = stats_of(dir.path(), &instance);
+    assert!(s["misses_after_long_tick"].as_u64().unwrap() < 10, "{s}");
+    let stopped = Instant::now();
+    daemon.signal("TERM");
+    let out = daemon.wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}", out.stderr);
+    assert!(stopped.elapsed() < Duration::from_secs(15));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert!(
+        summary["dropped_trace_rows"].as_u64().unwrap() > 1000,
+        "{summary}"
+    );
+    assert!(
+        summary["trace_error"]
+            .as_str()
+            .unwrap()
+            .contains("did not finish"),
+        "{summary}"
+    );
+    drop(reader);
+}
+
+fn libc_o_nonblock() -> i32 {
+    0o4000
 }
