@@ -340,20 +340,38 @@ fn refused_swaps_change_nothing() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-refused");
+    // Plugins from the build directory and from this test's own.
+    let plugins = dir.path().join("plugins");
+    std::fs::create_dir(&plugins).unwrap();
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
         600.0,
         "",
         "",
-        &format!("[friction_model]\nplugin = {:?}", so("stribeck")),
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[security]\nplugin_dirs = [{:?}, {:?}]",
+            so("stribeck"),
+            bin_dir().display().to_string(),
+            plugins.display().to_string()
+        ),
     );
     let before = status(dir.path(), &instance);
-    let text = write(dir.path(), "libnot.so", "not a library\n");
-    let missing = dir.path().join("libmissing.so").display().to_string();
-    let cases: [(&[&str], &str); 5] = [
+    let text = write(&plugins, "libnot.so", "not a library\n");
+    let missing = plugins.join("libmissing.so").display().to_string();
+    // A good library, but outside the plugin directories.
+    let outside = dir.path().join("libtribo_plugin_coulomb.so");
+    std::fs::copy(plugin("coulomb"), &outside).unwrap();
+    let outside = outside.display().to_string();
+    let wrong_pin = "0".repeat(64);
+    let cases: [(&[&str], &str); 7] = [
         (&["swap", &missing], "cannot read the file"),
         (&["swap", &text], "not a loadable shared library"),
+        (&["swap", &outside], "not in a plugin directory"),
+        (
+            &["swap", &so("coulomb"), "--sha256", &wrong_pin],
+            "is not the pinned",
+        ),
         (&["swap", &so("test_wrong_abi")], "ABI version"),
         (&["swap", &so("test_no_entry")], "entry symbol"),
         (
@@ -388,7 +406,7 @@ fn refused_swaps_change_nothing() {
         assert_eq!(before[key], after[key], "{key} changed");
     }
     assert_eq!(after["swaps"]["done"], 0);
-    assert_eq!(after["swaps"]["refused"], 6);
+    assert_eq!(after["swaps"]["refused"], 8);
     stop(daemon);
 }
 

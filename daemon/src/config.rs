@@ -56,6 +56,13 @@ struct Raw {
     swap: RawSwap,
     limits: RawLimits,
     faults: RawFaults,
+    security: RawSecurity,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawSecurity {
+    plugin_dirs: Option<Vec<PathBuf>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -213,6 +220,8 @@ struct RawModel {
     search_dirs: Vec<PathBuf>,
     #[serde(default)]
     params: toml::Table,
+    #[serde(default)]
+    sha256: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -339,6 +348,8 @@ pub struct ModelConfig {
     pub plugin: PathBuf,
     /// The `[friction_model.params]` table as TOML text.
     pub params_toml: String,
+    /// The pinned SHA-256 of the library, if any.
+    pub sha256: Option<String>,
 }
 
 /// A validated daemon config.
@@ -396,6 +407,8 @@ pub struct DaemonConfig {
     pub limits: Limits,
     /// Fault handling.
     pub faults: FaultConfig,
+    /// Where plugins may be loaded from, and by whom they must be owned.
+    pub plugin_policy: crate::policy::PluginPolicy,
 }
 
 /// What the command line overrides in the config file; re-applied when SIGHUP reloads it.
@@ -528,6 +541,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             Ok(plugin) => Some(ModelConfig {
                 plugin,
                 params_toml,
+                sha256: m.sha256.clone(),
             }),
             Err(message) => {
                 v.problem("friction_model.plugin", message);
@@ -565,6 +579,48 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
     let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
     let swap = validate_swap(&mut v, &raw.swap, rate_hz);
     let limits = validate_limits(&mut v, &raw.limits, &control);
+    let base = file.parent().unwrap_or(Path::new("."));
+    let plugin_dirs: Vec<PathBuf> = match &raw.security.plugin_dirs {
+        Some(dirs) => {
+            for d in dirs {
+                if !base.join(d).is_dir() {
+                    v.problem(
+                        "security.plugin_dirs",
+                        format!("{} is not a directory", base.join(d).display()),
+                    );
+                }
+            }
+            dirs.iter().map(|d| base.join(d)).collect()
+        }
+        // Without the key: where the config looks for plugins, the directory of the
+        // configured plugin, and the tribod binary's.
+        None => {
+            let mut dirs: Vec<PathBuf> = raw
+                .friction_model
+                .iter()
+                .flat_map(|m| m.search_dirs.iter().map(|d| base.join(d)))
+                .collect();
+            if let Some(parent) = model.as_ref().and_then(|m| m.plugin.parent()) {
+                dirs.push(parent.to_owned());
+            }
+            if let Some(exe_dir) = std::env::current_exe()
+                .ok()
+                .and_then(|e| e.parent().map(Path::to_owned))
+            {
+                dirs.push(exe_dir);
+            }
+            dirs
+        }
+    };
+    let plugin_policy = crate::policy::PluginPolicy::new(&plugin_dirs);
+    if let Some(pin) = model.as_ref().and_then(|m| m.sha256.as_ref())
+        && !(pin.len() == 64 && pin.chars().all(|c| c.is_ascii_hexdigit()))
+    {
+        v.problem(
+            "friction_model.sha256",
+            format!("must be 64 hex digits, got {pin:?}"),
+        );
+    }
     let faults = FaultConfig {
         max_belt_speed_m_per_s: v.positive(
             "faults.max_belt_speed_m_per_s",
@@ -599,6 +655,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         swap,
         limits,
         faults,
+        plugin_policy,
     })
 }
 

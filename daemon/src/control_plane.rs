@@ -112,6 +112,8 @@ enum Request {
         #[serde(default)]
         params: Option<String>,
         #[serde(default)]
+        sha256: Option<String>,
+        #[serde(default)]
         handover: bool,
         #[serde(default)]
         shadow_ticks: u64,
@@ -364,6 +366,7 @@ impl Manager {
         &self,
         plugin: &Path,
         params: Option<String>,
+        pin: Option<&str>,
     ) -> Result<(Library, String, tribo_plugin_api::host::Instance), String> {
         if !plugin.is_absolute() {
             return Err(format!(
@@ -371,7 +374,13 @@ impl Manager {
                 plugin.display()
             ));
         }
-        let library = Library::load_staged(plugin, &self.cfg.swap.stage_dir)
+        let file = self.cfg.plugin_policy.check(plugin).map_err(|reason| {
+            format!(
+                "refused before anything changed: plugin {}: {reason}",
+                plugin.display()
+            )
+        })?;
+        let library = Library::load_staged(&file, &self.cfg.swap.stage_dir, pin)
             .map_err(|e| format!("refused before anything changed: {e}"))?;
         // Without --params a new build of the active model keeps the active parameters.
         let params_toml = params.unwrap_or_else(|| {
@@ -395,6 +404,7 @@ impl Manager {
         &mut self,
         plugin: &Path,
         params: Option<String>,
+        pin: Option<&str>,
         handover: bool,
         shadow_ticks: u64,
         origin: &'static str,
@@ -405,7 +415,7 @@ impl Manager {
             this.swaps_refused += 1;
             Err(why)
         };
-        let (library, params_toml, instance) = match self.prepare(plugin, params) {
+        let (library, params_toml, instance) = match self.prepare(plugin, params, pin) {
             Ok(prepared) => prepared,
             Err(why) => return refuse(self, why),
         };
@@ -711,9 +721,17 @@ impl Manager {
             Request::Swap {
                 plugin,
                 params,
+                sha256,
                 handover,
                 shadow_ticks,
-            } => self.swap(&plugin, params, handover, shadow_ticks, "swap"),
+            } => self.swap(
+                &plugin,
+                params,
+                sha256.as_deref(),
+                handover,
+                shadow_ticks,
+                "swap",
+            ),
             Request::Rollback => self.rollback(),
             Request::Set { values } => self.set(&values),
             Request::FaultReset => self.fault_reset(),
@@ -768,9 +786,17 @@ impl Manager {
                 Some(ModelConfig {
                     plugin,
                     params_toml,
+                    sha256,
                 }) => {
                     let plugin = std::path::absolute(plugin).unwrap_or_else(|_| plugin.clone());
-                    match self.swap(&plugin, Some(params_toml.clone()), false, 0, "reload") {
+                    match self.swap(
+                        &plugin,
+                        Some(params_toml.clone()),
+                        sha256.as_deref(),
+                        false,
+                        0,
+                        "reload",
+                    ) {
                         Ok(answer) => {
                             tracing::info!("SIGHUP: [friction_model] swapped in: {answer}");
                             self.cfg.model = new.model.clone();

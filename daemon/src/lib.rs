@@ -21,6 +21,7 @@ pub mod control_plane;
 pub mod metrics;
 pub mod models;
 pub mod notify;
+pub mod policy;
 pub mod recorder;
 pub mod run;
 pub mod samples;

@@ -35,6 +35,14 @@ pub enum PluginError {
     /// The model refused to be created.
     #[error(transparent)]
     Create(#[from] CreateError),
+    /// The file is not one `tribod` may load (see [`crate::policy`]).
+    #[error("plugin {path}: {reason}")]
+    Refused {
+        /// The path configured.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
 }
 
 /// Why the daemon stopped with an error. [`DaemonError::exit_code`] maps each to the
@@ -119,7 +127,14 @@ pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
     let Some(model) = &cfg.model else {
         return Ok(None);
     };
-    let library = Library::load_staged(&model.plugin, &cfg.swap.stage_dir)?;
+    let file = cfg
+        .plugin_policy
+        .check(&model.plugin)
+        .map_err(|reason| PluginError::Refused {
+            path: model.plugin.clone(),
+            reason,
+        })?;
+    let library = Library::load_staged(&file, &cfg.swap.stage_dir, model.sha256.as_deref())?;
     let instance = library.instantiate(&model.params_toml, &cfg.context)?;
     for warning in instance.warnings() {
         tracing::warn!(model = library.name(), "{warning}");

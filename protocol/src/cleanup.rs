@@ -63,16 +63,30 @@ fn path(p: &impl std::fmt::Display) -> PathBuf {
     PathBuf::from(p.to_string())
 }
 
-/// Cleans up what dead nodes left that would stop `instance`'s services from opening.
-pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
+/// The services of `instance` with the hash iceoryx2 names their files by (the static
+/// config `iox2_<hash>.service`, shared-memory segments `iox2_<hash>_...`).
+pub fn service_hashes(instance: &str) -> Result<Vec<(String, String)>, String> {
     let names = ServiceNames::new(instance).map_err(|e| e.to_string())?;
-    let ours = [
+    [
         (names.sensor, MessagingPattern::PublishSubscribe),
         (names.actuator, MessagingPattern::PublishSubscribe),
         (names.sensor_ready, MessagingPattern::Event),
         (names.actuator_ready, MessagingPattern::Event),
         (names.control, MessagingPattern::RequestResponse),
-    ];
+    ]
+    .into_iter()
+    .map(|(service, pattern)| {
+        let name = ServiceName::new(&service).map_err(|e| format!("{service}: {e:?}"))?;
+        let hash = ServiceHash::new::<
+            <ipc::Service as iceoryx2::service::Service>::ServiceNameHasher,
+        >(&name, pattern);
+        Ok((service, hash.as_str().to_owned()))
+    })
+    .collect()
+}
+
+/// Cleans up what dead nodes left that would stop `instance`'s services from opening.
+pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
     set_log_level_from_env_or(LogLevel::Error);
     let config = Config::global_config();
     let mut removed = Vec::new();
@@ -112,12 +126,8 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
     let service_suffix = global.service.static_config_storage_suffix.to_string();
     let tag_suffix = global.node.service_tag_suffix.to_string();
     let timeout = global.creation_timeout.max(Duration::from_millis(500));
-    for (service, pattern) in ours {
-        let name = ServiceName::new(&service).map_err(|e| format!("{service}: {e:?}"))?;
-        let hash = ServiceHash::new::<
-            <ipc::Service as iceoryx2::service::Service>::ServiceNameHasher,
-        >(&name, pattern);
-        let stem = format!("{}{}", global.prefix, hash.as_str());
+    for (service, hash) in service_hashes(instance)? {
+        let stem = format!("{}{hash}", global.prefix);
         let file = service_dir.join(format!("{stem}{service_suffix}"));
         // A finished static config is read-only; its creator makes it so last. One that
         // is still writable is given the creation timeout to finish.

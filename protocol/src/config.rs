@@ -226,7 +226,23 @@ impl<'a> Validator<'a> {
 
 /// Reads and parses `file` into the raw struct `T`, mapping TOML and serde errors (unknown
 /// keys, wrong types) to a [`ConfigError`] with the line. Returns the text for validation.
+///
+/// A file that others may write (mode `o+w`) is refused: whoever can edit it controls
+/// what the process loads and commands.
 pub fn parse_file<T: DeserializeOwned>(file: &Path) -> Result<(T, String), ConfigError> {
+    use std::os::unix::fs::PermissionsExt;
+    if let Ok(meta) = std::fs::metadata(file)
+        && meta.is_file()
+        && meta.permissions().mode() & 0o002 != 0
+    {
+        return Err(ConfigError::file(
+            file,
+            format!(
+                "the config file is writable by others (mode {:04o}); refused (chmod o-w)",
+                meta.permissions().mode() & 0o7777
+            ),
+        ));
+    }
     let src = std::fs::read_to_string(file)
         .map_err(|e| ConfigError::file(file, format!("cannot read the config file: {e}")))?;
     let raw = parse_str(file, &src)?;

@@ -514,3 +514,9 @@ pub fn avoid_cpu(cpu: usize) -> std::io::Result<()> {
     }
     Ok(())
 }
+
+/// The effective user id of this process.
+pub fn effective_uid() -> u32 {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
+}

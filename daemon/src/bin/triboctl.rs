@@ -44,6 +44,9 @@ enum Command {
         /// model keeps the active parameters, another model gets its defaults.
         #[arg(long)]
         params: Option<PathBuf>,
+        /// Refuse the library unless its SHA-256 is this (64 hex digits).
+        #[arg(long, value_name = "HEX")]
+        sha256: Option<String>,
         /// Hand the active instance's state (learnt weights) over to the new one.
         #[arg(long)]
         handover: bool,
@@ -120,9 +123,15 @@ fn request(command: &Command) -> Result<Value, String> {
         Command::Swap {
             plugin,
             params,
+            sha256,
             handover,
             shadow,
         } => {
+            if let Some(pin) = sha256
+                && !(pin.len() == 64 && pin.chars().all(|c| c.is_ascii_hexdigit()))
+            {
+                return Err(format!("--sha256 must be 64 hex digits, got {pin:?}"));
+            }
             let params = match params {
                 Some(file) => {
                     let text = std::fs::read_to_string(file)
@@ -142,6 +151,7 @@ fn request(command: &Command) -> Result<Value, String> {
                 "command": "swap",
                 "plugin": absolute(plugin, "plugin")?,
                 "params": params,
+                "sha256": sha256,
                 "handover": handover,
                 "shadow_ticks": shadow,
             })

@@ -87,6 +87,16 @@ pub enum LoadError {
         /// Which field.
         field: &'static str,
     },
+    /// The file's SHA-256 is not the one pinned.
+    #[error("plugin {path}: SHA-256 {found} is not the pinned {expected}; refused before loading")]
+    HashMismatch {
+        /// The path given.
+        path: PathBuf,
+        /// The file's hash.
+        found: String,
+        /// The pinned hash.
+        expected: String,
+    },
     /// The private copy for [`Library::load_staged`] could not be written.
     #[error("plugin {path}: cannot stage a private copy in {dir}: {reason}")]
     Staging {
@@ -229,8 +239,24 @@ impl Library {
     /// library in place crashes the process that maps it), and the same path can be loaded
     /// twice as two libraries with separate statics (`dlopen` of a path or inode already
     /// loaded would return the old one).
-    pub fn load_staged(path: &Path, stage_dir: &Path) -> Result<Self, LoadError> {
+    ///
+    /// With `pin`, the bytes must hash to it (hex, any case), checked before anything of
+    /// the file runs.
+    pub fn load_staged(
+        path: &Path,
+        stage_dir: &Path,
+        pin: Option<&str>,
+    ) -> Result<Self, LoadError> {
         let (bytes, sha256) = read_plugin(path)?;
+        if let Some(expected) = pin
+            && !expected.eq_ignore_ascii_case(&sha256)
+        {
+            return Err(LoadError::HashMismatch {
+                path: path.to_owned(),
+                found: sha256,
+                expected: expected.to_owned(),
+            });
+        }
         let stem = path
             .file_name()
             .map_or("plugin.so".into(), |n| n.to_string_lossy().into_owned());

@@ -1,0 +1,133 @@
+//! What a plugin library must be before `tribod` maps it: a regular file in one of the
+//! configured plugin directories, neither it nor a directory above it (up to the configured
+//! one) writable by group or others, each owned by root or by the user `tribod` runs as,
+//! and, when the config pins it, with the pinned SHA-256.
+//!
+//! Loading a library runs its code, so a file that someone else could have replaced is
+//! refused before it is read, let alone mapped.
+
+use std::os::unix::fs::MetadataExt;
+use std::path::{Path, PathBuf};
+
+/// The plugin directories and the owners trusted.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PluginPolicy {
+    /// Canonical directories a plugin may come from (or from below).
+    pub dirs: Vec<PathBuf>,
+    /// Owners trusted besides root: the effective user.
+    pub service_uid: u32,
+}
+
+impl PluginPolicy {
+    /// A policy for `dirs` (those that exist; canonicalised).
+    pub fn new(dirs: &[PathBuf]) -> Self {
+        let mut canonical: Vec<PathBuf> =
+            dirs.iter().filter_map(|d| d.canonicalize().ok()).collect();
+        canonical.sort();
+        canonical.dedup();
+        Self {
+            dirs: canonical,
+            service_uid: tribo_protocol::rt::effective_uid(),
+        }
+    }
+
+    fn owner_and_mode(&self, path: &Path, what: &str) -> Result<(), String> {
+        let meta = std::fs::metadata(path)
+            .map_err(|e| format!("cannot inspect {}: {e}", path.display()))?;
+        let mode = meta.mode() & 0o7777;
+        if mode & 0o022 != 0 {
+            return Err(format!(
+                "{what} {} is writable by {} (mode {mode:04o}); refused",
+                path.display(),
+                if mode & 0o002 != 0 {
+                    "others"
+                } else {
+                    "its group"
+                }
+            ));
+        }
+        let uid = meta.uid();
+        if uid != 0 && uid != self.service_uid {
+            return Err(format!(
+                "{what} {} is owned by uid {uid}, neither root nor the service user (uid {}); refused",
+                path.display(),
+                self.service_uid
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks `path`; returns its canonical form, the file to load.
+    pub fn check(&self, path: &Path) -> Result<PathBuf, String> {
+        let file = path
+            .canonicalize()
+            .map_err(|e| format!("cannot read the file: {e}"))?;
+        if !file.is_file() {
+            return Err(format!("{} is not a regular file", file.display()));
+        }
+        let Some(dir) = self.dirs.iter().find(|d| file.starts_with(d)) else {
+            let dirs: Vec<String> = self.dirs.iter().map(|d| d.display().to_string()).collect();
+            return Err(format!(
+                "{} is not in a plugin directory ([security] plugin_dirs: {})",
+                file.display(),
+                dirs.join(", ")
+            ));
+        };
+        self.owner_and_mode(&file, "the file")?;
+        let mut at = file.parent();
+        while let Some(d) = at {
+            self.owner_and_mode(d, "the directory")?;
+            if d == dir.as_path() {
+                break;
+            }
+            at = d.parent();
+        }
+        Ok(file)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::os::unix::fs::PermissionsExt;
+
+    use super::*;
+
+    #[test]
+    fn files_outside_or_writable_by_others_are_refused() {
+        let root = std::env::temp_dir().join(format!("tribo-policy-{}", std::process::id()));
+        let dir = root.join("plugins");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::set_permissions(&root, std::fs::Permissions::from_mode(0o755)).unwrap();
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let lib = dir.join("libx.so");
+        std::fs::write(&lib, b"x").unwrap();
+        std::fs::set_permissions(&lib, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let outside = root.join("liby.so");
+        std::fs::write(&outside, b"y").unwrap();
+        let policy = PluginPolicy::new(std::slice::from_ref(&dir));
+        assert_eq!(policy.check(&lib).unwrap(), lib.canonicalize().unwrap());
+        assert!(
+            policy
+                .check(&outside)
+                .unwrap_err()
+                .contains("not in a plugin directory")
+        );
+        assert!(
+            policy
+                .check(&dir.join("nope.so"))
+                .unwrap_err()
+                .contains("cannot read")
+        );
+        std::fs::set_permissions(&lib, std::fs::Permissions::from_mode(0o666)).unwrap();
+        assert!(
+            policy
+                .check(&lib)
+                .unwrap_err()
+                .contains("writable by others")
+        );
+        std::fs::set_permissions(&lib, std::fs::Permissions::from_mode(0o644)).unwrap();
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o775)).unwrap();
+        assert!(policy.check(&lib).unwrap_err().contains("the directory"));
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}

@@ -1,0 +1,206 @@
+//! What `tribod` refuses for safety, through the real binary: plugins from outside the
+//! plugin directories, replaceable by others, owned by a stranger, or not matching their
+//! pinned SHA-256; a config file others may write; and shared memory that only the
+//! service user can reach.
+
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use tribo_tests::*;
+
+fn chmod(path: &Path, mode: u32) {
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).unwrap();
+}
+
+/// A plugin directory of this test's own holding a copy of the Stribeck plugin.
+fn plugin_dir(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let plugins = dir.join("plugins");
+    std::fs::create_dir(&plugins).unwrap();
+    chmod(dir, 0o755);
+    chmod(&plugins, 0o755);
+    let so = plugins.join("libtribo_plugin_stribeck.so");
+    std::fs::copy(plugin("stribeck"), &so).unwrap();
+    chmod(&so, 0o755);
+    (plugins, so)
+}
+
+fn check(dir: &Path, body: &str) -> Finished {
+    let cfg = write(
+        dir,
+        "daemon.toml",
+        &daemon_config(&unique_instance("sec"), body),
+    );
+    chmod(Path::new(&cfg), 0o644);
+    run(dir, "tribod", &tribod(), &["--check", &cfg])
+}
+
+fn model(so: &Path, plugins: &Path, extra: &str) -> String {
+    format!(
+        "[friction_model]\nplugin = {:?}\n{extra}\n[security]\nplugin_dirs = [{:?}]",
+        so.display().to_string(),
+        plugins.display().to_string()
+    )
+}
+
+#[test]
+fn a_plugin_from_a_plugin_directory_is_loaded() {
+    let dir = TempDir::new().unwrap();
+    let (plugins, so) = plugin_dir(dir.path());
+    let out = check(dir.path(), &model(&so, &plugins, ""));
+    assert!(out.status.success(), "{}", out.stderr);
+}
+
+#[test]
+fn plugins_outside_the_plugin_directories_are_refused() {
+    let dir = TempDir::new().unwrap();
+    let (plugins, _) = plugin_dir(dir.path());
+    let elsewhere = dir.path().join("libtribo_plugin_stribeck.so");
+    std::fs::copy(plugin("stribeck"), &elsewhere).unwrap();
+    let out = check(dir.path(), &model(&elsewhere, &plugins, ""));
+    assert_eq!(out.code(), Some(3), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("is not in a plugin directory"),
+        "{}",
+        out.stderr
+    );
+    // A symbolic link from inside to outside is judged by where it leads.
+    let link = plugins.join("liblink.so");
+    std::os::unix::fs::symlink(&elsewhere, &link).unwrap();
+    let out = check(dir.path(), &model(&link, &plugins, ""));
+    assert_eq!(out.code(), Some(3), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("is not in a plugin directory"),
+        "{}",
+        out.stderr
+    );
+}
+
+#[test]
+fn plugins_that_others_could_replace_are_refused() {
+    let dir = TempDir::new().unwrap();
+    let (plugins, so) = plugin_dir(dir.path());
+    chmod(&so, 0o777);
+    let out = check(dir.path(), &model(&so, &plugins, ""));
+    assert_eq!(out.code(), Some(3), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("the file") && out.stderr.contains("writable by others"),
+        "{}",
+        out.stderr
+    );
+    chmod(&so, 0o775);
+    let out = check(dir.path(), &model(&so, &plugins, ""));
+    assert!(
+        out.stderr.contains("writable by its group"),
+        "{}",
+        out.stderr
+    );
+    chmod(&so, 0o755);
+    chmod(&plugins, 0o777);
+    let out = check(dir.path(), &model(&so, &plugins, ""));
+    assert_eq!(out.code(), Some(3), "{}", out.stderr);
+    assert!(out.stderr.contains("the directory"), "{}", out.stderr);
+    chmod(&plugins, 0o755);
+    // Owned by another user (only root can give a file away).
+    if std::fs::metadata(&so).unwrap().uid() == 0 {
+        assert!(
+            std::process::Command::new("chown")
+                .args(["65534", so.to_str().unwrap()])
+                .status()
+                .unwrap()
+                .success()
+        );
+        let out = check(dir.path(), &model(&so, &plugins, ""));
+        assert_eq!(out.code(), Some(3), "{}", out.stderr);
+        assert!(out.stderr.contains("owned by uid 65534"), "{}", out.stderr);
+    } else {
+        eprintln!("not root: the owner check is left to the unit test");
+    }
+}
+
+#[test]
+fn a_pinned_sha256_must_match() {
+    let dir = TempDir::new().unwrap();
+    let (plugins, so) = plugin_dir(dir.path());
+    let hash = std::process::Command::new("sha256sum")
+        .arg(&so)
+        .output()
+        .unwrap();
+    let hash = String::from_utf8(hash.stdout).unwrap()[..64].to_owned();
+    let out = check(
+        dir.path(),
+        &model(&so, &plugins, &format!("sha256 = {hash:?}")),
+    );
+    assert!(out.status.success(), "{}", out.stderr);
+    // The same hash with its last digit changed.
+    let last = if hash.ends_with('0') { '1' } else { '0' };
+    let wrong = format!("{}{last}", &hash[..63]);
+    let out = check(
+        dir.path(),
+        &model(&so, &plugins, &format!("sha256 = {wrong:?}")),
+    );
+    assert_eq!(out.code(), Some(3), "{}", out.stderr);
+    assert!(out.stderr.contains("is not the pinned"), "{}", out.stderr);
+    let out = check(dir.path(), &model(&so, &plugins, "sha256 = \"abc\""));
+    assert_eq!(out.code(), Some(2), "{}", out.stderr);
+    assert!(
+        out.stderr
+            .contains("friction_model.sha256: must be 64 hex digits"),
+        "{}",
+        out.stderr
+    );
+}
+
+#[test]
+fn a_config_file_others_may_write_is_refused() {
+    let dir = TempDir::new().unwrap();
+    let cfg = write(dir.path(), "daemon.toml", "[loop]\nmode = \"realtime\"\n");
+    chmod(Path::new(&cfg), 0o666);
+    for program in [tribod(), tribo_plant()] {
+        let out = run(dir.path(), "p", &program, &["--check", &cfg]);
+        assert_eq!(out.code(), Some(2), "{}", out.stderr);
+        assert!(
+            out.stderr.contains("writable by others (mode 0666)"),
+            "{}",
+            out.stderr
+        );
+    }
+}
+
+#[test]
+fn shared_memory_and_the_control_service_are_the_service_users_alone() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("sec-shm");
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(
+            &instance,
+            "[loop]\nmode = \"realtime\"\nstartup_timeout_ms = 60000",
+        ),
+    );
+    let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&cfg]);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !triboctl(dir.path(), &["--instance", &instance, "status"])
+        .status
+        .success()
+    {
+        assert!(Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let hashes = tribo_protocol::cleanup::service_hashes(&instance).unwrap();
+    let mut seen = 0;
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services"] {
+        for entry in std::fs::read_dir(dir).unwrap().flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if hashes.iter().any(|(_, h)| name.contains(h.as_str())) {
+                seen += 1;
+                let mode = entry.metadata().unwrap().mode() & 0o777;
+                assert_eq!(mode & 0o077, 0, "{dir}/{name} has mode {mode:04o}");
+            }
+        }
+    }
+    assert!(seen >= 5, "only {seen} files of the instance found");
+    daemon.signal("TERM");
+    assert!(daemon.wait(Duration::from_secs(20)).status.success());
+}
