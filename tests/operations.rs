@@ -785,3 +785,55 @@ fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
 fn libc_o_nonblock() -> i32 {
     0o4000
 }
+
+#[test]
+fn the_rig_configs_check_in_an_installed_layout() {
+    let dir = TempDir::new().unwrap();
+    let root = dir.path();
+    for d in ["plugins", "state/stage", "run"] {
+        std::fs::create_dir_all(root.join(d)).unwrap();
+    }
+    std::fs::copy(
+        plugin("neuro_fuzzy"),
+        root.join("plugins/libtribo_plugin_neuro_fuzzy.so"),
+    )
+    .unwrap();
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let installed = |text: String| {
+        text.replace(
+            "/usr/local/lib/tribo/plugins",
+            &root.join("plugins").display().to_string(),
+        )
+        .replace("/var/lib/tribod", &root.join("state").display().to_string())
+        .replace("/run/tribod", &root.join("run").display().to_string())
+    };
+    let daemon = installed(std::fs::read_to_string(repo.join("configs/rig/tribod.toml")).unwrap());
+    let plant =
+        installed(std::fs::read_to_string(repo.join("configs/rig/tribo-plant.toml")).unwrap());
+    let out = run(
+        root,
+        "tribod",
+        &tribod(),
+        &["--check", &write(root, "tribod.toml", &daemon)],
+    );
+    assert!(out.status.success(), "{}", out.stderr);
+    assert!(out.stdout.contains("plugin neuro-fuzzy"), "{}", out.stdout);
+    let out = run(
+        root,
+        "plant",
+        &tribo_plant(),
+        &["--check", &write(root, "plant.toml", &plant)],
+    );
+    assert!(out.status.success(), "{}", out.stderr);
+    // The units start what the configs describe.
+    let unit = std::fs::read_to_string(repo.join("configs/systemd/tribod.service")).unwrap();
+    for line in [
+        "Type=notify",
+        "WatchdogSec=",
+        "RemoveIPC=no",
+        "ExecReload=/bin/kill -HUP $MAINPID",
+        "StateDirectory=tribod tribod/stage",
+    ] {
+        assert!(unit.contains(line), "tribod.service lacks {line}");
+    }
+}
