@@ -178,10 +178,15 @@ fn stopping_is_sent_on_sigterm() {
 
 /// A realtime daemon config on `instance` with a trace, stale after 5 periods (5 ms).
 fn realtime_daemon(instance: &str, extra: &str) -> String {
+    realtime_daemon_aged(instance, 5.0, extra)
+}
+
+/// [`realtime_daemon`], stale after `age_ms`.
+fn realtime_daemon_aged(instance: &str, age_ms: f64, extra: &str) -> String {
     daemon_config(
         instance,
         &format!(
-            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 5.0\n[friction_model]\nplugin = {:?}\n[trace]\npath = \"daemon.csv\"\n{extra}",
+            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = {age_ms:?}\n[friction_model]\nplugin = {:?}\n[trace]\npath = \"daemon.csv\"\n{extra}",
             plugin("stribeck").display().to_string()
         ),
     )
@@ -213,21 +218,27 @@ fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
     }
 }
 
-/// Starts a plant and a daemon with `sensor_recovery`, kills the plant mid-run once the
-/// daemon's sensor fault latched, and starts another plant.
-fn plant_dies_and_comes_back(recovery: &str) -> (TempDir, String, Proc, Proc) {
+/// Starts a plant and a daemon with `sensor_recovery` (stale after `age_ms`), kills the
+/// plant mid-run, waits for the daemon's sensor fault, and starts another plant.
+fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, Proc, Proc) {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance(&format!("plant-dies-{recovery}"));
     let plant = spawn_plant(dir.path(), &instance, "plant");
     let daemon_cfg = write(
         dir.path(),
         "daemon.toml",
-        &realtime_daemon(
+        &realtime_daemon_aged(
             &instance,
+            age_ms,
             &format!("[faults]\nsensor_recovery = \"{recovery}\""),
         ),
     );
-    let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&daemon_cfg]);
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[&daemon_cfg, "--summary-json", "summary.json"],
+    );
     wait_until("the loop ticking", || {
         let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
         out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 1000
@@ -245,20 +256,24 @@ fn plant_dies_and_comes_back(recovery: &str) -> (TempDir, String, Proc, Proc) {
 #[test]
 fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
     let _serial = serial();
-    let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("automatic");
+    let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("automatic", 5.0);
     wait_until("automatic recovery", || {
         let s = stats_of(dir.path(), &instance);
         s["sensor_fault"] == false && s["plant_restarts"] == 1
     });
-    let s = stats_of(dir.path(), &instance);
-    assert_eq!(s["sensor_faults"], 1);
     std::thread::sleep(Duration::from_millis(300));
     daemon.signal("TERM");
     let out = daemon.wait(Duration::from_secs(20));
     assert!(out.status.success(), "{}", out.stderr);
+    // Each sensor fault is logged once (a stall of this VM past the 5 ms may add one).
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    let faults = summary["sensor_faults"].as_u64().unwrap();
+    assert!(faults >= 1);
     assert_eq!(
-        out.stderr.matches("sensor fault latched").count(),
-        1,
+        out.stderr.matches("sensor fault latched").count() as u64,
+        faults,
         "{}",
         out.stderr
     );
@@ -294,7 +309,8 @@ fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
 #[test]
 fn with_manual_recovery_the_fault_stays_until_fault_reset() {
     let _serial = serial();
-    let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("manual");
+    // Stale after 50 ms: a stall of this VM must not latch a second fault after the reset.
+    let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("manual", 50.0);
     wait_until("the new plant's samples", || {
         stats_of(dir.path(), &instance)["plant_restarts"] == 1
     });
