@@ -36,6 +36,18 @@ fn so(name: &str) -> String {
     plugin(name).display().to_string()
 }
 
+/// A realtime plant and daemon on `instance`, the daemon with plugin `model`.
+fn with_model(dir: &Path, instance: &str, model: &str) -> (Proc, Proc) {
+    running_pair(
+        dir,
+        instance,
+        600.0,
+        "",
+        "",
+        &format!("[friction_model]\nplugin = {:?}", so(model)),
+    )
+}
+
 /// Polls `status` until `done` holds (watchdog 20 s).
 fn wait_status(
     dir: &Path,
@@ -498,14 +510,7 @@ fn set_recreates_a_model_whose_law_depends_on_the_gains() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-set-nf");
-    let (_plant, daemon) = running_pair(
-        dir.path(),
-        &instance,
-        600.0,
-        "",
-        "",
-        &format!("[friction_model]\nplugin = {:?}", so("neuro_fuzzy")),
-    );
+    let (_plant, daemon) = with_model(dir.path(), &instance, "neuro_fuzzy");
     std::thread::sleep(Duration::from_millis(500));
     let answer = json(&ctl(dir.path(), &instance, &["set", "kd=12"]));
     assert_eq!(answer["model_recreated_as_generation"], 2, "{answer}");
@@ -522,14 +527,7 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-kill");
-    let (_plant, daemon) = running_pair(
-        dir.path(),
-        &instance,
-        600.0,
-        "",
-        "",
-        &format!("[friction_model]\nplugin = {:?}", so("stribeck")),
-    );
+    let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
     let before = stats(dir.path(), &instance);
     let client = Proc::spawn(
         dir.path(),
@@ -566,14 +564,7 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-hup");
-    let (_plant, daemon) = running_pair(
-        dir.path(),
-        &instance,
-        600.0,
-        "",
-        "",
-        &format!("[friction_model]\nplugin = {:?}", so("stribeck")),
-    );
+    let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
     let loop_section = "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n";
     write(
         dir.path(),

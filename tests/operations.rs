@@ -57,16 +57,7 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("notify");
     let notify = NotifySocket::bind(dir.path());
-    let _plant = Proc::spawn(
-        dir.path(),
-        "plant",
-        &tribo_plant(),
-        &[&write(
-            dir.path(),
-            "plant.toml",
-            &plant_config(&instance, 600.0, "mode = \"realtime\""),
-        )],
-    );
+    let _plant = spawn_plant(dir.path(), &instance, "plant");
     // The model stalls the loop from its 1500th call on: 5 s inside one estimate.
     let so = plugin("test_misbehave").display().to_string();
     let daemon = Proc::spawn_env(
@@ -136,16 +127,7 @@ fn stopping_is_sent_on_sigterm() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("notify-stop");
     let notify = NotifySocket::bind(dir.path());
-    let _plant = Proc::spawn(
-        dir.path(),
-        "plant",
-        &tribo_plant(),
-        &[&write(
-            dir.path(),
-            "plant.toml",
-            &plant_config(&instance, 600.0, "mode = \"realtime\""),
-        )],
-    );
+    let _plant = spawn_plant(dir.path(), &instance, "plant");
     let daemon = Proc::spawn_env(
         dir.path(),
         "daemon",

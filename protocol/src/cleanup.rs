@@ -6,11 +6,17 @@
 //! (still writable by its owner; a finished one is read-only), and from then on every open
 //! fails with `HangsInCreation` and iceoryx2's own cleanup cannot remove it.
 //!
-//! [`remove_stale`] runs before a process opens its services. It has iceoryx2 clean up every
-//! dead node, then removes an unfinished service file of this instance only when it belongs
-//! to no living node: the creating node's service tag (written before the service file) is
-//! in a dead node's directory, or in none at all, and the file is older than iceoryx2's
-//! creation timeout. It returns what it removed, for the caller to log.
+//! A kill a moment later can leave an empty shared-memory segment (created, not yet sized)
+//! on which iceoryx2's dead-node cleanup then waits forever, in whichever process runs it:
+//! by default every node creation, node destruction and service open does.
+//!
+//! [`remove_stale`] runs before a process opens its services. It removes empty segments
+//! older than iceoryx2's creation timeout, has iceoryx2 clean up every dead node (each with
+//! a deadline), then removes an unfinished service file of this instance only when it
+//! belongs to no living node: the creating node's service tag (written before the service
+//! file) is in a dead node's directory, or in none at all, and the file is older than the
+//! creation timeout. It returns what it removed, for the caller to log. tribo's nodes use
+//! [`node_config`], without iceoryx2's automatic cleanup.
 
 use std::collections::BTreeSet;
 use std::os::unix::fs::PermissionsExt;
@@ -25,6 +31,21 @@ use iceoryx2::service::service_hash::ServiceHash;
 
 use crate::ServiceNames;
 
+/// Where POSIX shared memory lives on Linux.
+const SHM_DIR: &str = "/dev/shm";
+
+/// The iceoryx2 config tribo's nodes use: the global one without iceoryx2's automatic
+/// dead-node cleanup (on node creation and destruction and on service open), which can
+/// hang on a segment a process died creating. [`remove_stale`] does that cleanup at
+/// start-up instead, with a deadline.
+pub fn node_config() -> Config {
+    let mut config = Config::global_config().clone();
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
+    config
+}
+
 /// Something [`remove_stale`] removed.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Removed {
@@ -34,6 +55,17 @@ pub enum Removed {
         id: u128,
         /// Its name, when its details were readable.
         name: String,
+    },
+    /// An empty shared-memory segment a process died creating: opening it waits for an
+    /// initialisation that never comes, and iceoryx2's own cleanup with it.
+    EmptySegment {
+        /// The file removed.
+        file: PathBuf,
+    },
+    /// iceoryx2's cleanup of a dead node did not finish in time and was left behind.
+    CleanupHung {
+        /// The node's id.
+        id: u128,
     },
     /// An unfinished service file no living node was creating.
     UnfinishedService {
@@ -50,6 +82,15 @@ impl std::fmt::Display for Removed {
             Self::DeadNode { id, name } => {
                 write!(f, "resources of dead iceoryx2 node {name:?} ({id})")
             }
+            Self::EmptySegment { file } => write!(
+                f,
+                "empty shared-memory segment left by a process that died creating it ({})",
+                file.display()
+            ),
+            Self::CleanupHung { id } => write!(
+                f,
+                "nothing for dead iceoryx2 node {id}: its cleanup hung and was abandoned"
+            ),
             Self::UnfinishedService { service, file } => write!(
                 f,
                 "unfinished service {service:?} left by a process that died creating it ({})",
@@ -106,6 +147,29 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
         CallbackProgression::Continue
     })
     .map_err(|e| format!("cannot list iceoryx2 nodes: {e:?}"))?;
+    let global = &config.global;
+    let timeout = global.creation_timeout.max(Duration::from_millis(500));
+    // First the empty segments: iceoryx2's dead-node cleanup would wait on them forever.
+    // Empty means its creator died between creating and sizing it; nobody can use it.
+    for entry in std::fs::read_dir(SHM_DIR).into_iter().flatten().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Ok(meta) = entry.metadata() else {
+            continue;
+        };
+        let age = meta
+            .modified()
+            .ok()
+            .and_then(|m| SystemTime::now().duration_since(m).ok())
+            .unwrap_or_default();
+        if name.starts_with(global.prefix.as_str())
+            && meta.is_file()
+            && meta.len() == 0
+            && age > timeout
+            && std::fs::remove_file(entry.path()).is_ok()
+        {
+            removed.push(Removed::EmptySegment { file: entry.path() });
+        }
+    }
     let mut dead_ids = BTreeSet::new();
     for view in dead {
         let id = view.id().value();
@@ -115,17 +179,25 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
             .as_ref()
             .map(|d| d.name().to_string())
             .unwrap_or_default();
-        if view.try_remove_stale_resources().is_ok() {
-            removed.push(Removed::DeadNode { id, name });
+        // On its own thread with a deadline: a segment wedged in another way would hold
+        // it forever, and start-up must go on.
+        let (done, result) = std::sync::mpsc::channel();
+        let cleaner = std::thread::Builder::new()
+            .name("iox2-cleanup".into())
+            .spawn(move || {
+                let _ = done.send(view.try_remove_stale_resources().is_ok());
+            });
+        match cleaner.map(|_| result.recv_timeout(Duration::from_secs(3))) {
+            Ok(Ok(true)) => removed.push(Removed::DeadNode { id, name }),
+            Ok(Err(_)) => removed.push(Removed::CleanupHung { id }),
+            _ => {}
         }
     }
 
-    let global = &config.global;
     let node_dir = path(&global.node_dir());
     let service_dir = path(&global.service_dir());
     let service_suffix = global.service.static_config_storage_suffix.to_string();
     let tag_suffix = global.node.service_tag_suffix.to_string();
-    let timeout = global.creation_timeout.max(Duration::from_millis(500));
     for (service, hash) in service_hashes(instance)? {
         let stem = format!("{}{hash}", global.prefix);
         let file = service_dir.join(format!("{stem}{service_suffix}"));

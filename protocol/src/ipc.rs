@@ -174,6 +174,7 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
         // case here; IOX2_LOG_LEVEL still selects its level explicitly.
         set_log_level_from_env_or(LogLevel::Error);
         let node = NodeBuilder::new()
+            .config(&crate::cleanup::node_config())
             .name(&NodeName::new(node_name).map_err(|e| OpenError::Node {
                 node: node_name.to_owned(),
                 reason: format!("{e:?}"),

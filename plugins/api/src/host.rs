@@ -564,27 +564,15 @@ impl Instance {
     pub fn export_state(&mut self) -> Result<Vec<u8>, StateError> {
         let mut buf = vec![0u8; 256];
         loop {
-            let mut len = 0usize;
-            // SAFETY: the handle is live, `buf` valid for its length.
-            let rc = unsafe {
-                (self.library.descriptor.export_state)(
-                    self.handle,
-                    buf.as_mut_ptr(),
-                    buf.len(),
-                    &mut len,
-                )
-            };
-            match rc {
-                status::OK => {
+            match self.export_state_into(&mut buf) {
+                Ok(len) => {
                     buf.truncate(len);
                     return Ok(buf);
                 }
-                status::BUFFER_TOO_SMALL if len > buf.len() => buf.resize(len, 0),
-                status::PANICKED => {
-                    self.poisoned = true;
-                    return Err(self.state_error("export_state"));
+                Err(TransferError::TooSmall { needed, .. }) if needed > buf.len() => {
+                    buf.resize(needed, 0);
                 }
-                _ => return Err(self.state_error("export_state")),
+                Err(_) => return Err(self.state_error("export_state")),
             }
         }
     }
@@ -642,18 +630,8 @@ impl Instance {
 
     /// Replaces the model's state with bytes from [`Instance::export_state`].
     pub fn import_state(&mut self, state: &[u8]) -> Result<(), StateError> {
-        // SAFETY: the handle is live, `state` valid for its length.
-        let rc = unsafe {
-            (self.library.descriptor.import_state)(self.handle, state.as_ptr(), state.len())
-        };
-        match rc {
-            status::OK => Ok(()),
-            status::PANICKED => {
-                self.poisoned = true;
-                Err(self.state_error("import_state"))
-            }
-            _ => Err(self.state_error("import_state")),
-        }
+        self.import_state_from(state)
+            .map_err(|_| self.state_error("import_state"))
     }
 }
 
