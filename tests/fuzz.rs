@@ -20,6 +20,7 @@ const KEYS: &[(&str, &[&str])] = &[
             "rate_hz",
             "max_sensor_age_ms",
             "startup_timeout_ms",
+            "sensor_timeout_ms",
             "overrun",
             "duration_s",
             "phase_lock_offset_us",
@@ -47,6 +48,7 @@ const KEYS: &[(&str, &[&str])] = &[
             "budget_us",
             "activation_timeout_ms",
             "state_buffer_kib",
+            "stage_dir",
         ],
     ),
     (
@@ -69,7 +71,14 @@ const KEYS: &[(&str, &[&str])] = &[
     ("summary", &["window_s"]),
     (
         "run",
-        &["mode", "duration_s", "period_s", "stale_after_periods"],
+        &[
+            "mode",
+            "duration_s",
+            "period_s",
+            "stale_after_periods",
+            "startup_timeout_ms",
+            "answer_timeout_ms",
+        ],
     ),
     ("friction", &["model", "mu_static", "mu_coulomb"]),
     ("sensor", &["position_noise_m", "seed", "force_sensor"]),

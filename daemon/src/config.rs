@@ -8,6 +8,9 @@ use tribo_plugin_api::ModelContext;
 use tribo_protocol::clock::Overrun;
 use tribo_protocol::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
 
+/// The longest timeout a config may set, ms (a day).
+const MAX_TIMEOUT_MS: u64 = 86_400_000;
+
 /// How the control loop is paced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -503,9 +506,13 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
     for (key, value) in [
         ("loop.startup_timeout_ms", l.startup_timeout_ms),
         ("loop.sensor_timeout_ms", l.sensor_timeout_ms),
+        ("swap.activation_timeout_ms", raw.swap.activation_timeout_ms),
     ] {
-        if value == 0 {
-            v.problem(key, "must be > 0");
+        if value == 0 || value > MAX_TIMEOUT_MS {
+            v.problem(
+                key,
+                format!("must be in [1, {MAX_TIMEOUT_MS}] (a day), got {value}"),
+            );
         }
     }
     let p = &raw.plant;
@@ -681,9 +688,6 @@ fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
         Some(b) => v.in_range("swap.budget_us", b, 0.1, period_us),
         None => 0.2 * period_us,
     };
-    if raw.activation_timeout_ms == 0 {
-        v.problem("swap.activation_timeout_ms", "must be > 0");
-    }
     if raw.state_buffer_kib == 0 || raw.state_buffer_kib > 65_536 {
         v.problem(
             "swap.state_buffer_kib",
@@ -703,7 +707,7 @@ fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
         probation_ticks: (probation_ms * 1e-3 * rate_hz).round() as u64,
         budget_ns: (budget_us * 1e3) as u64,
         activation_timeout_ms: raw.activation_timeout_ms,
-        state_buffer_bytes: raw.state_buffer_kib * 1024,
+        state_buffer_bytes: raw.state_buffer_kib.saturating_mul(1024),
     }
 }
 

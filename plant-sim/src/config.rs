@@ -248,11 +248,25 @@ impl PlantConfig {
     }
 }
 
+/// The longest timeout a config may set, ms (a day).
+const MAX_TIMEOUT_MS: u64 = 86_400_000;
+
 fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError> {
     let mut v = Validator::new(file, src);
     let instance = raw.ipc.validate(&mut v);
     let rate = v.in_range("run.rate_hz", raw.run.rate_hz, 1.0, 100_000.0);
     let duration = v.positive("run.duration_s", raw.run.duration_s);
+    for (key, value) in [
+        ("run.startup_timeout_ms", raw.run.startup_timeout_ms),
+        ("run.answer_timeout_ms", raw.run.answer_timeout_ms),
+    ] {
+        if value > MAX_TIMEOUT_MS {
+            v.problem(
+                key,
+                format!("must be at most {MAX_TIMEOUT_MS} (a day), got {value}"),
+            );
+        }
+    }
     if raw.run.startup_timeout_ms == 0 {
         v.problem("run.startup_timeout_ms", "must be > 0");
     }
