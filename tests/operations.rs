@@ -622,7 +622,7 @@ fn bad_samples_are_counted_by_kind_and_never_used() {
         ("refused_non_finite", 2),
         ("refused_time", 2),
         ("refused_belt_speed", 1),
-        ("sequence_gaps", 10),
+        ("sequence_gaps", 5),
         ("plant_restarts", 0),
     ] {
         assert_eq!(summary[key], expected, "{key}: {summary}");

@@ -260,7 +260,8 @@ pub struct Counters {
     pub plant_restarts: u64,
     /// Times the sensor fault latched (samples went stale).
     pub sensor_faults: u64,
-    /// Sensor samples missed (sequence gaps).
+    /// Sensor samples that never arrived (sequence numbers skipped; refused ones did
+    /// arrive).
     pub sequence_gaps: u64,
     /// Sensor samples overtaken by newer ones before a tick used them (realtime).
     pub skipped_samples: u64,

@@ -197,9 +197,13 @@ struct Loop<'a> {
 impl Loop<'_> {
     /// Runs `sample` through the gate: counts what it finds and says whether to use it.
     fn admit(&mut self, sample: &SensorSample) -> bool {
-        match self.gate.check(sample) {
-            Verdict::Accepted { gap, restarted } => {
-                self.stats.counters.sequence_gaps += gap;
+        let verdict = self.gate.check(sample);
+        // Samples a realtime tick drained unused (overtaken by a newer one) arrived: they
+        // are counted as skipped, not as gaps.
+        let c = &mut self.stats.counters;
+        c.sequence_gaps = self.gate.lost().saturating_sub(c.skipped_samples);
+        match verdict {
+            Verdict::Accepted { restarted } => {
                 if restarted {
                     self.stats.counters.plant_restarts += 1;
                     self.previous_plant_time = None;

@@ -33,8 +33,6 @@ impl Refusal {
 pub enum Verdict {
     /// Use it.
     Accepted {
-        /// Samples missing before it (a sequence gap).
-        gap: u64,
         /// Its sequence went backwards while time advanced: a new plant run began.
         restarted: bool,
     },
@@ -46,7 +44,12 @@ pub enum Verdict {
 #[derive(Debug, Clone)]
 pub struct SampleGate {
     max_belt_speed_m_per_s: f64,
+    /// Sequence and timestamp of the last accepted sample.
     last: Option<(u64, u64)>,
+    /// The highest sequence seen, accepted or not.
+    seen: Option<u64>,
+    /// Sequence numbers never seen (samples lost on the way).
+    lost: u64,
 }
 
 impl SampleGate {
@@ -55,27 +58,44 @@ impl SampleGate {
         Self {
             max_belt_speed_m_per_s,
             last: None,
+            seen: None,
+            lost: 0,
         }
+    }
+
+    /// Sequence numbers that never arrived so far (a refused sample did arrive).
+    pub fn lost(&self) -> u64 {
+        self.lost
     }
 
     /// Checks `sample`; an accepted one becomes the reference for the next.
     pub fn check(&mut self, sample: &SensorSample) -> Verdict {
+        match self.seen {
+            Some(seen) if sample.sequence > seen => {
+                self.lost += sample.sequence - seen - 1;
+                self.seen = Some(sample.sequence);
+            }
+            Some(_) => {}
+            None => self.seen = Some(sample.sequence),
+        }
         if !sample.is_finite() {
             return Verdict::Refused(Refusal::NonFinite);
         }
         if sample.belt_speed_m_per_s.abs() > self.max_belt_speed_m_per_s {
             return Verdict::Refused(Refusal::BeltSpeedOutOfRange);
         }
-        let (gap, restarted) = match self.last {
+        let restarted = match self.last {
             Some((_, timestamp)) if sample.timestamp_ns <= timestamp => {
                 return Verdict::Refused(Refusal::TimeNotAdvancing);
             }
-            Some((sequence, _)) if sample.sequence <= sequence => (0, true),
-            Some((sequence, _)) => (sample.sequence - sequence - 1, false),
-            None => (0, false),
+            Some((sequence, _)) => sample.sequence <= sequence,
+            None => false,
         };
+        if restarted {
+            self.seen = Some(sample.sequence);
+        }
         self.last = Some((sample.sequence, sample.timestamp_ns));
-        Verdict::Accepted { gap, restarted }
+        Verdict::Accepted { restarted }
     }
 }
 
@@ -100,10 +120,7 @@ mod tests {
     #[test]
     fn each_kind_is_refused_and_leaves_the_reference_alone() {
         let mut g = SampleGate::new(2.0);
-        let ok = Verdict::Accepted {
-            gap: 0,
-            restarted: false,
-        };
+        let ok = Verdict::Accepted { restarted: false };
         assert_eq!(g.check(&sample(0, 100)), ok);
         let mut nan = sample(1, 200);
         nan.position_m = f64::NAN;
@@ -123,20 +140,16 @@ mod tests {
             Verdict::Refused(Refusal::TimeNotAdvancing)
         );
         assert_eq!(g.check(&sample(1, 200)), ok);
-        assert_eq!(
-            g.check(&sample(5, 300)),
-            Verdict::Accepted {
-                gap: 3,
-                restarted: false
-            }
-        );
+        // The refused samples arrived: no sequence number was lost so far.
+        assert_eq!(g.lost(), 0);
+        assert_eq!(g.check(&sample(5, 300)), ok);
+        assert_eq!(g.lost(), 3);
         // A new plant run: sequence from 0 again, time still advancing.
         assert_eq!(
             g.check(&sample(0, 400)),
-            Verdict::Accepted {
-                gap: 0,
-                restarted: true
-            }
+            Verdict::Accepted { restarted: true }
         );
+        assert_eq!(g.check(&sample(1, 500)), ok);
+        assert_eq!(g.lost(), 3);
     }
 }
