@@ -803,6 +803,22 @@ mod tests {
     }
 
     #[test]
+    fn a_huge_state_buffer_or_timeout_is_refused_not_overflowed() {
+        let err = load(
+            "[swap]\nstate_buffer_kib = 9223372036854775807\nactivation_timeout_ms = 9223372036854775807\n[loop]\nstartup_timeout_ms = 9223372036854775807\n",
+        )
+        .unwrap_err();
+        let keys: Vec<_> = err.problems.iter().map(|p| p.key.as_str()).collect();
+        for key in [
+            "swap.state_buffer_kib",
+            "swap.activation_timeout_ms",
+            "loop.startup_timeout_ms",
+        ] {
+            assert!(keys.contains(&key), "{key} not refused: {err}");
+        }
+    }
+
+    #[test]
     fn unknown_keys_are_refused() {
         let err = load("[control]\nkp = 1.0\n").unwrap_err();
         assert_eq!(err.problems[0].key, "control.kp");
