@@ -1,5 +1,6 @@
 //! One control tick (PD + the model's estimate, and its adaptation when it has one) for
-//! each shipped model, through the real `.so` files.
+//! each shipped model, through the real `.so` files; and the state hand-over a
+//! `swap --handover` does on its switching tick (export into the prepared buffer, import).
 //!
 //! `cargo build --release --workspace && cargo bench -p tribod --bench tick`
 
@@ -71,9 +72,39 @@ fn tick(c: &mut Criterion) {
     group.finish();
 }
 
+/// The switching tick's extra work with `--handover`: export into the buffer the control
+/// thread prepared, import into the new instance.
+fn handover(c: &mut Criterion) {
+    let dir = std::env::current_exe()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .to_owned();
+    let mut group = c.benchmark_group("handover");
+    for (name, so) in [
+        ("stribeck", "libtribo_plugin_stribeck.so"),
+        ("neuro_fuzzy_13", "libtribo_plugin_neuro_fuzzy.so"),
+    ] {
+        let cfg = DaemonConfig::from_str("bench.toml".as_ref(), "").unwrap();
+        let lib = tribo_plugin_api::host::Library::load(&dir.join(so)).unwrap();
+        let mut old = lib.instantiate("", &cfg.context).unwrap();
+        let mut new = lib.instantiate("", &cfg.context).unwrap();
+        let mut buffer = vec![0u8; 1 << 20];
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let len = old.export_state_into(&mut buffer).unwrap();
+                new.import_state_from(black_box(&buffer[..len])).unwrap();
+            })
+        });
+    }
+    group.finish();
+}
+
 #[allow(missing_docs)]
 mod group {
-    criterion::criterion_group!(benches, super::tick);
+    criterion::criterion_group!(benches, super::tick, super::handover);
 }
 use group::benches;
 criterion_main!(benches);
