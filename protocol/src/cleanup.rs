@@ -14,8 +14,8 @@
 //! older than iceoryx2's creation timeout, has iceoryx2 clean up every dead node (each with
 //! a deadline), then removes an unfinished service file of this instance only when it
 //! belongs to no living node: the creating node's service tag (written before the service
-//! file) is in a dead node's directory, or in none at all, and the file is older than the
-//! creation timeout. It returns what it removed, for the caller to log. tribo's nodes use
+//! file) is in a dead node's directory, or in none at all. It returns what it removed, for
+//! the caller to log. tribo's nodes use
 //! [`node_config`], without iceoryx2's automatic cleanup.
 
 use std::collections::BTreeSet;
@@ -201,28 +201,16 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
     for (service, hash) in service_hashes(instance)? {
         let stem = format!("{}{hash}", global.prefix);
         let file = service_dir.join(format!("{stem}{service_suffix}"));
-        // A finished static config is read-only; its creator makes it so last. One that
-        // is still writable is given the creation timeout to finish.
-        let unfinished = |file: &PathBuf| {
-            let meta = std::fs::metadata(file).ok()?;
-            let age = meta
-                .modified()
-                .ok()
-                .and_then(|m| SystemTime::now().duration_since(m).ok())
-                .unwrap_or_default();
-            (meta.permissions().mode() & 0o200 != 0).then_some(age)
-        };
-        match unfinished(&file) {
-            None => continue,
-            Some(age) if age < timeout => {
-                std::thread::sleep(timeout - age);
-                if unfinished(&file).is_none() {
-                    continue;
-                }
-            }
-            Some(_) => {}
+        // A finished static config is read-only; its creator makes it so last.
+        let unfinished =
+            std::fs::metadata(&file).is_ok_and(|meta| meta.permissions().mode() & 0o200 != 0);
+        if !unfinished {
+            continue;
         }
-        // Who claims it: every node directory with this service's tag.
+        // Who claims it: every node directory with this service's tag. The creator writes
+        // its tag before the service file, so a creator still at work always claims it
+        // (a node that appeared after the listing above counts as living), and nothing
+        // needs to wait for it.
         let tag = format!("{stem}{tag_suffix}");
         let claimed_by_living = std::fs::read_dir(&node_dir)
             .into_iter()
