@@ -136,8 +136,21 @@ fn check_refusal(err: &tribo_protocol::config::ConfigError) {
     }
 }
 
+/// 400 cases from a fixed seed, so that CI is reproducible; `PROPTEST_RNG_SEED` and
+/// `PROPTEST_CASES` explore further (`PROPTEST_RNG_SEED=$RANDOM PROPTEST_CASES=20000`).
+fn config() -> ProptestConfig {
+    let mut config = ProptestConfig::default();
+    if std::env::var_os("PROPTEST_CASES").is_none() {
+        config.cases = 400;
+    }
+    if config.rng_seed == proptest::test_runner::RngSeed::Random {
+        config.rng_seed = proptest::test_runner::RngSeed::Fixed(0x7121_0001);
+    }
+    config
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(400))]
+    #![proptest_config(config())]
 
     #[test]
     fn any_text_is_a_config_or_a_clear_refusal(text in "\\PC{0,300}") {
