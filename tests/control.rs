@@ -14,16 +14,10 @@ fn status_and_stats_come_from_the_running_loop() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        600.0,
-        "",
-        "",
         &format!("[friction_model]\nplugin = {so:?}"),
     );
 
-    let status = json(&triboctl(
-        dir.path(),
-        &["--instance", &instance, "--json", "status"],
-    ));
+    let status = status(dir.path(), &instance);
     assert_eq!(status["mode"], "realtime");
     assert_eq!(status["rate_hz"], 1000.0);
     assert_eq!(status["model"]["name"], "stribeck");
@@ -31,15 +25,9 @@ fn status_and_stats_come_from_the_running_loop() {
     assert_eq!(status["model"]["sha256"].as_str().unwrap().len(), 64);
     assert!(status["fault"].is_null());
 
-    let first = json(&triboctl(
-        dir.path(),
-        &["--instance", &instance, "--json", "stats"],
-    ));
+    let first = stats(dir.path(), &instance);
     std::thread::sleep(Duration::from_millis(1000));
-    let second = json(&triboctl(
-        dir.path(),
-        &["--instance", &instance, "--json", "stats"],
-    ));
+    let second = stats(dir.path(), &instance);
     let (a, b) = (
         first["ticks"].as_u64().unwrap(),
         second["ticks"].as_u64().unwrap(),
@@ -68,19 +56,13 @@ fn a_model_fault_shows_in_status() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        600.0,
-        "",
-        "",
         &format!(
             "[friction_model]\nplugin = {so:?}\n[friction_model.params]\nnan_after_calls = 500"
         ),
     );
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
-        let status = json(&triboctl(
-            dir.path(),
-            &["--instance", &instance, "--json", "status"],
-        ));
+        let status = status(dir.path(), &instance);
         if status["fault"] == "the model returned a non-finite estimate" {
             break;
         }
@@ -112,11 +94,8 @@ fn without_a_daemon_triboctl_says_so() {
 fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("ctl-kill");
-    let (_plant, daemon) = running_pair(dir.path(), &instance, 600.0, "", "", "");
-    let before = json(&triboctl(
-        dir.path(),
-        &["--instance", &instance, "--json", "stats"],
-    ));
+    let (_plant, daemon) = running_pair(dir.path(), &instance, "");
+    let before = stats(dir.path(), &instance);
     for round in 0..20 {
         let client = Proc::spawn(
             dir.path(),
@@ -129,10 +108,7 @@ fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
         let _ = client.wait(Duration::from_secs(10));
     }
     std::thread::sleep(Duration::from_millis(200));
-    let after = json(&triboctl(
-        dir.path(),
-        &["--instance", &instance, "--json", "stats"],
-    ));
+    let after = stats(dir.path(), &instance);
     assert!(after["ticks"].as_u64().unwrap() > before["ticks"].as_u64().unwrap() + 100);
     // A client that stalled the loop would stop the ticks and make the sensor stale for as
     // long as it held on; a stall of the VM itself (up to ~200 ms seen) may add a few.

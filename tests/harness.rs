@@ -321,31 +321,60 @@ pub fn json(out: &Finished) -> serde_json::Value {
     serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", out.stdout))
 }
 
-/// Starts a realtime plant (running `plant_s` seconds, with `plant_extra` TOML) and a
-/// realtime daemon on `instance` with `daemon_body` (TOML: the `[loop]` section is given
-/// here, so `daemon_body` must not repeat it) and waits until the daemon answers `status`.
-pub fn running_pair(
-    dir: &Path,
-    instance: &str,
-    plant_s: f64,
-    plant_extra: &str,
-    loop_extra: &str,
-    daemon_body: &str,
-) -> (Proc, Proc) {
-    let plant = Proc::spawn(
+/// `triboctl --instance INSTANCE --json ARGS...`, run to completion.
+pub fn ctl(dir: &Path, instance: &str, args: &[&str]) -> Finished {
+    let mut all = vec!["--instance", instance, "--json"];
+    all.extend_from_slice(args);
+    triboctl(dir, &all)
+}
+
+/// The running daemon's `status`.
+pub fn status(dir: &Path, instance: &str) -> serde_json::Value {
+    json(&ctl(dir, instance, &["status"]))
+}
+
+/// The running daemon's `stats`.
+pub fn stats(dir: &Path, instance: &str) -> serde_json::Value {
+    json(&ctl(dir, instance, &["stats"]))
+}
+
+/// Reads a JSON file (a summary, a report).
+pub fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Polls `done` every 20 ms until it holds; panics naming `what` after `watchdog`.
+pub fn wait_until(what: &str, watchdog: Duration, mut done: impl FnMut() -> bool) {
+    let deadline = Instant::now() + watchdog;
+    while !done() {
+        assert!(Instant::now() < deadline, "never saw {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Starts a realtime `tribo-plant` on `instance` for 600 s, config and ground-truth trace
+/// in `dir` as `NAME.toml` and `NAME.csv`.
+pub fn spawn_realtime_plant(dir: &Path, instance: &str, name: &str) -> Proc {
+    let cfg = write(
         dir,
-        "plant",
-        &tribo_plant(),
-        &[&write(
-            dir,
-            "plant.toml",
-            &plant_config(
-                instance,
-                plant_s,
-                &format!("mode = \"realtime\"\n{plant_extra}"),
-            ),
-        )],
+        &format!("{name}.toml"),
+        &plant_config(instance, 600.0, "mode = \"realtime\""),
     );
+    Proc::spawn(
+        dir,
+        name,
+        &tribo_plant(),
+        &[&cfg, "--trace", &format!("{name}.csv")],
+    )
+}
+
+/// Starts a realtime plant and a realtime daemon on `instance` with `daemon_body` (TOML;
+/// the `[loop]` section is given here, so `daemon_body` must not repeat it) and waits until
+/// the daemon answers `status`.
+pub fn running_pair(dir: &Path, instance: &str, daemon_body: &str) -> (Proc, Proc) {
+    let plant = spawn_realtime_plant(dir, instance, "plant");
     let daemon = Proc::spawn(
         dir,
         "daemon",
@@ -355,19 +384,12 @@ pub fn running_pair(
             "daemon.toml",
             &daemon_config(
                 instance,
-                &format!(
-                    "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{loop_extra}\n{daemon_body}"
-                ),
+                &format!("[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{daemon_body}"),
             ),
         )],
     );
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while !triboctl(dir, &["--instance", instance, "--json", "status"])
-        .status
-        .success()
-    {
-        assert!(Instant::now() < deadline, "tribod never answered status");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until("tribod answering status", Duration::from_secs(30), || {
+        ctl(dir, instance, &["status"]).status.success()
+    });
     (plant, daemon)
 }

@@ -18,20 +18,6 @@ fn serial() -> MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-fn ctl(dir: &Path, instance: &str, args: &[&str]) -> Finished {
-    let mut all = vec!["--instance", instance, "--json"];
-    all.extend_from_slice(args);
-    triboctl(dir, &all)
-}
-
-fn status(dir: &Path, instance: &str) -> serde_json::Value {
-    json(&ctl(dir, instance, &["status"]))
-}
-
-fn stats(dir: &Path, instance: &str) -> serde_json::Value {
-    json(&ctl(dir, instance, &["stats"]))
-}
-
 fn so(name: &str) -> String {
     plugin(name).display().to_string()
 }
@@ -41,9 +27,6 @@ fn with_model(dir: &Path, instance: &str, model: &str) -> (Proc, Proc) {
     running_pair(
         dir,
         instance,
-        600.0,
-        "",
-        "",
         &format!("[friction_model]\nplugin = {:?}", so(model)),
     )
 }
@@ -99,9 +82,6 @@ fn ten_swaps_at_1_khz_are_bumpless_and_cost_no_deadline_misses() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        600.0,
-        "",
-        "",
         &format!(
             "[friction_model]\nplugin = {:?}\n[swap]\nslew_ticks = {slew}\n[trace]\npath = \"daemon.csv\"\n{RIG}",
             so("stribeck")
@@ -285,9 +265,6 @@ fn misbehaving_models_are_rolled_back_on_probation() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        600.0,
-        "",
-        "",
         &format!(
             "[friction_model]\nplugin = {:?}\n[swap]\nprobation_ms = 3000\nbudget_us = 500\n[trace]\npath = \"daemon.csv\"",
             so("stribeck")
@@ -358,9 +335,6 @@ fn refused_swaps_change_nothing() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        600.0,
-        "",
-        "",
         &format!(
             "[friction_model]\nplugin = {:?}\n[security]\nplugin_dirs = [{:?}, {:?}]",
             so("stribeck"),
@@ -439,9 +413,6 @@ fn set_is_validated_and_applied_at_one_tick() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        600.0,
-        "",
-        "",
         &format!(
             "[friction_model]\nplugin = {:?}\n[limits]\nkp_n_per_m = [100.0, 2000.0]\n[trace]\npath = \"daemon.csv\"",
             so("stribeck")
@@ -604,7 +575,7 @@ fn recordings_start_and_stop_while_running() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-record");
-    let (_plant, daemon) = running_pair(dir.path(), &instance, 600.0, "", "", "");
+    let (_plant, daemon) = running_pair(dir.path(), &instance, "");
     let out = ctl(dir.path(), &instance, &["record", "stop"]);
     assert_eq!(out.code(), Some(1));
     assert!(out.stderr.contains("no recording"), "{}", out.stderr);

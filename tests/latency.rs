@@ -164,9 +164,7 @@ fn overrun(policy: &str) -> (u64, u64, u64) {
     );
     assert!(daemon.status.success(), "{}", daemon.stderr);
     drop(plant);
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
-            .unwrap();
+    let s = read_json(&dir.path().join("summary.json"));
     let misses = s["deadline_misses"].as_u64().unwrap();
     // Every miss has one cause: the previous tick ran long (the model) or the wake-up was
     // late (the OS; a loaded machine adds some of those).

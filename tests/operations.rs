@@ -57,7 +57,7 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("notify");
     let notify = NotifySocket::bind(dir.path());
-    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     // The model stalls the loop from its 1500th call on: 5 s inside one estimate.
     let so = plugin("test_misbehave").display().to_string();
     let daemon = Proc::spawn_env(
@@ -86,13 +86,7 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
         .position(|(_, m)| m.contains("READY=1"))
         .unwrap_or_else(|| panic!("no READY=1 in {messages:?}"));
     // READY comes once the services exist: the control service answers by then.
-    assert!(
-        json(&triboctl(
-            dir.path(),
-            &["--instance", &instance, "--json", "status"]
-        ))
-        .is_object()
-    );
+    assert!(status(dir.path(), &instance).is_object());
     let pings: Vec<Instant> = messages
         .iter()
         .filter(|(_, m)| m.contains("WATCHDOG=1"))
@@ -127,7 +121,7 @@ fn stopping_is_sent_on_sigterm() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("notify-stop");
     let notify = NotifySocket::bind(dir.path());
-    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     let daemon = Proc::spawn_env(
         dir.path(),
         "daemon",
@@ -174,30 +168,17 @@ fn realtime_daemon_aged(instance: &str, age_ms: f64, extra: &str) -> String {
     )
 }
 
-fn spawn_plant(dir: &Path, instance: &str, name: &str) -> Proc {
-    let cfg = write(
-        dir,
-        &format!("{name}.toml"),
-        &plant_config(instance, 600.0, "mode = \"realtime\""),
-    );
-    Proc::spawn(
-        dir,
-        name,
-        &tribo_plant(),
-        &[&cfg, "--trace", &format!("{name}.csv")],
-    )
+/// Waits (watchdog 20 s) until the daemon on `instance` answers with more than `ticks`.
+fn wait_for_ticks(dir: &Path, instance: &str, what: &str, ticks: u64) {
+    wait_until(what, Duration::from_secs(20), || {
+        let out = ctl(dir, instance, &["stats"]);
+        out.status.success() && json(&out)["ticks"].as_u64().unwrap() > ticks
+    });
 }
 
-fn stats_of(dir: &Path, instance: &str) -> serde_json::Value {
-    json(&triboctl(dir, &["--instance", instance, "--json", "stats"]))
-}
-
-fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while !done() {
-        assert!(Instant::now() < deadline, "never saw {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+/// `wait_until` with this file's watchdog, 20 s.
+fn wait_20s(what: &str, done: impl FnMut() -> bool) {
+    wait_until(what, Duration::from_secs(20), done);
 }
 
 /// Starts a plant and a daemon with `sensor_recovery` (stale after `age_ms`), kills the
@@ -205,7 +186,7 @@ fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
 fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, Proc, Proc) {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance(&format!("plant-dies-{recovery}"));
-    let plant = spawn_plant(dir.path(), &instance, "plant");
+    let plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     let daemon_cfg = write(
         dir.path(),
         "daemon.toml",
@@ -221,17 +202,14 @@ fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, P
         &tribod(),
         &[&daemon_cfg, "--summary-json", "summary.json"],
     );
-    wait_until("the loop ticking", || {
-        let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
-        out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 1000
-    });
+    wait_for_ticks(dir.path(), &instance, "the loop ticking", 1000);
     plant.signal("KILL");
     let _ = plant.wait(Duration::from_secs(10));
-    wait_until("the sensor fault", || {
-        stats_of(dir.path(), &instance)["sensor_fault"] == true
+    wait_20s("the sensor fault", || {
+        stats(dir.path(), &instance)["sensor_fault"] == true
     });
     std::thread::sleep(Duration::from_millis(300));
-    let again = spawn_plant(dir.path(), &instance, "plant2");
+    let again = spawn_realtime_plant(dir.path(), &instance, "plant2");
     (dir, instance, daemon, again)
 }
 
@@ -239,8 +217,8 @@ fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, P
 fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
     let _serial = serial();
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("automatic", 5.0);
-    wait_until("automatic recovery", || {
-        let s = stats_of(dir.path(), &instance);
+    wait_20s("automatic recovery", || {
+        let s = stats(dir.path(), &instance);
         s["sensor_fault"] == false && s["plant_restarts"] == 1
     });
     std::thread::sleep(Duration::from_millis(300));
@@ -248,9 +226,7 @@ fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
     let out = daemon.wait(Duration::from_secs(20));
     assert!(out.status.success(), "{}", out.stderr);
     // Each sensor fault is logged once (a stall of this VM past the 5 ms may add one).
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
-            .unwrap();
+    let summary = read_json(&dir.path().join("summary.json"));
     let faults = summary["sensor_faults"].as_u64().unwrap();
     assert!(faults >= 1);
     assert_eq!(
@@ -303,30 +279,27 @@ fn with_manual_recovery_the_fault_stays_until_fault_reset() {
     let _serial = serial();
     // Stale after 50 ms: a stall of this VM must not latch a second fault after the reset.
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("manual", 50.0);
-    wait_until("the new plant's samples", || {
-        stats_of(dir.path(), &instance)["plant_restarts"] == 1
+    wait_20s("the new plant's samples", || {
+        stats(dir.path(), &instance)["plant_restarts"] == 1
     });
     std::thread::sleep(Duration::from_millis(500));
-    let before = stats_of(dir.path(), &instance);
+    let before = stats(dir.path(), &instance);
     assert_eq!(before["sensor_fault"], true, "{before}");
-    let status = json(&triboctl(
-        dir.path(),
-        &["--instance", &instance, "--json", "status"],
-    ));
+    let status = status(dir.path(), &instance);
     assert_eq!(status["sensor_fault"], true);
     let reset = json(&triboctl(
         dir.path(),
         &["--instance", &instance, "--json", "fault", "reset"],
     ));
     assert_eq!(reset["sensor_fault_cleared"], true, "{reset}");
-    let after = stats_of(dir.path(), &instance);
+    let after = stats(dir.path(), &instance);
     assert_eq!(after["sensor_fault"], false);
     // Nothing left to reset.
     let again = triboctl(dir.path(), &["--instance", &instance, "fault", "reset"]);
     assert_eq!(again.code(), Some(1));
     std::thread::sleep(Duration::from_millis(300));
     let stale_then = count_stale(&after);
-    let later = stats_of(dir.path(), &instance);
+    let later = stats(dir.path(), &instance);
     assert_eq!(
         count_stale(&later),
         stale_then,
@@ -345,21 +318,15 @@ fn the_daemon_dies_the_plant_applies_zero_and_a_new_daemon_takes_over() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("daemon-dies");
-    let plant = spawn_plant(dir.path(), &instance, "plant");
+    let plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
     let first = Proc::spawn(dir.path(), "daemon1", &tribod(), &[&cfg]);
-    wait_until("the first daemon ticking", || {
-        let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
-        out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 1000
-    });
+    wait_for_ticks(dir.path(), &instance, "the first daemon ticking", 1000);
     first.signal("KILL");
     let _ = first.wait(Duration::from_secs(10));
     std::thread::sleep(Duration::from_millis(500));
     let second = Proc::spawn(dir.path(), "daemon2", &tribod(), &[&cfg]);
-    wait_until("the second daemon ticking", || {
-        let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
-        out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 500
-    });
+    wait_for_ticks(dir.path(), &instance, "the second daemon ticking", 500);
     second.signal("TERM");
     let out = second.wait(Duration::from_secs(20));
     assert!(out.status.success(), "{}", out.stderr);
@@ -447,10 +414,12 @@ fn sigkill_at_any_moment_of_start_up_never_wedges_the_next_start() {
     }
     let plant = Proc::spawn(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
     let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&daemon_cfg]);
-    wait_until("the loop ticking after the kills", || {
-        let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
-        out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 200
-    });
+    wait_for_ticks(
+        dir.path(),
+        &instance,
+        "the loop ticking after the kills",
+        200,
+    );
     daemon.signal("TERM");
     plant.signal("TERM");
     let out = daemon.wait(Duration::from_secs(20));
@@ -492,10 +461,7 @@ fn sigterm_at_any_moment_stops_cleanly_and_leaves_nothing_behind() {
             out.stderr
         );
         if out.status.success() {
-            let summary: serde_json::Value = serde_json::from_str(
-                &std::fs::read_to_string(dir.path().join("summary.json")).unwrap(),
-            )
-            .unwrap();
+            let summary = read_json(&dir.path().join("summary.json"));
             assert_eq!(summary["ticks"], 0);
             let trace = std::fs::read_to_string(dir.path().join("daemon.csv")).unwrap();
             assert!(trace.starts_with("time_s,"), "SIGTERM after {delay_ms} ms");
@@ -510,7 +476,7 @@ fn sigterm_mid_run_flushes_every_trace_row() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("sigterm-run");
-    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
     for (n, signal) in ["TERM", "INT"].iter().enumerate() {
         let daemon = Proc::spawn(
@@ -519,17 +485,16 @@ fn sigterm_mid_run_flushes_every_trace_row() {
             &tribod(),
             &[&cfg, "--summary-json", "summary.json"],
         );
-        wait_until("the loop ticking", || {
-            let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
-            out.status.success() && json(&out)["ticks"].as_u64().unwrap() > 300 + 97 * n as u64
-        });
+        wait_for_ticks(
+            dir.path(),
+            &instance,
+            "the loop ticking",
+            300 + 97 * n as u64,
+        );
         daemon.signal(signal);
         let out = daemon.wait(Duration::from_secs(20));
         assert!(out.status.success(), "SIG{signal}: {}", out.stderr);
-        let summary: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(dir.path().join("summary.json")).unwrap(),
-        )
-        .unwrap();
+        let summary = read_json(&dir.path().join("summary.json"));
         let rows = Trace::read(&dir.path().join("daemon.csv")).rows.len() as u64;
         assert_eq!(rows, summary["ticks"].as_u64().unwrap(), "SIG{signal}");
         assert_eq!(summary["dropped_trace_rows"], 0);
@@ -540,7 +505,7 @@ fn sigterm_mid_run_flushes_every_trace_row() {
 /// waits for each answer.
 fn feed(instance: &str, samples: &[tribo_protocol::SensorSample]) {
     let ep = tribo_protocol::ipc::PlantEndpoint::open_plant(instance).unwrap();
-    wait_until("the daemon's subscriber", || ep.peer_connected());
+    wait_20s("the daemon's subscriber", || ep.peer_connected());
     for s in samples {
         ep.send(*s).unwrap();
         ep.notify().unwrap();
@@ -614,9 +579,7 @@ fn bad_samples_are_counted_by_kind_and_never_used() {
     ep.notify().unwrap();
     let out = daemon.wait(Duration::from_secs(30));
     assert!(out.status.success(), "{}", out.stderr);
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
-            .unwrap();
+    let summary = read_json(&dir.path().join("summary.json"));
     for (key, expected) in [
         ("invalid_samples", 5),
         ("refused_non_finite", 2),
@@ -662,7 +625,7 @@ fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("full-disk");
-    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
     // /dev/full: every write fails with ENOSPC, like a full disk.
     let daemon = Proc::spawn(
@@ -677,14 +640,14 @@ fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
             "summary.json",
         ],
     );
-    wait_until("rows lost while the loop ticks", || {
-        let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
+    wait_20s("rows lost while the loop ticks", || {
+        let out = ctl(dir.path(), &instance, &["stats"]);
         out.status.success() && {
             let s = json(&out);
             s["lost_trace_rows"].as_u64().unwrap() > 500 && s["ticks"].as_u64().unwrap() > 1500
         }
     });
-    let s = stats_of(dir.path(), &instance);
+    let s = stats(dir.path(), &instance);
     daemon.signal("TERM");
     let out = daemon.wait(Duration::from_secs(20));
     assert!(out.status.success(), "{}", out.stderr);
@@ -693,9 +656,7 @@ fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
         "{}",
         out.stderr
     );
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
-            .unwrap();
+    let summary = read_json(&dir.path().join("summary.json"));
     assert!(
         summary["trace_error"]
             .as_str()
@@ -719,7 +680,7 @@ fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
     let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("blocked-trace");
-    let _plant = spawn_plant(dir.path(), &instance, "plant");
+    let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     // A FIFO that is opened for reading and never read: the writer blocks once the pipe
     // is full, like a hung network mount.
     let fifo = dir.path().join("trace.fifo");
@@ -756,25 +717,23 @@ fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
             "summary.json",
         ],
     );
-    wait_until(
+    wait_20s(
         "rows dropped from the full queue while the loop ticks",
         || {
-            let out = triboctl(dir.path(), &["--instance", &instance, "--json", "stats"]);
+            let out = ctl(dir.path(), &instance, &["stats"]);
             out.status.success() && {
                 let s = json(&out);
                 s["lost_trace_rows"].as_u64().unwrap() > 1000 && s["ticks"].as_u64().unwrap() > 3000
             }
         },
     );
-    let s = stats_of(dir.path(), &instance);
+    let s = stats(dir.path(), &instance);
     assert!(s["misses_after_long_tick"].as_u64().unwrap() < 10, "{s}");
     // The watchdog of `wait` is the check that shutdown is not held by the writer.
     daemon.signal("TERM");
     let out = daemon.wait(Duration::from_secs(30));
     assert!(out.status.success(), "{}", out.stderr);
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
-            .unwrap();
+    let summary = read_json(&dir.path().join("summary.json"));
     assert!(
         summary["dropped_trace_rows"].as_u64().unwrap() > 1000,
         "{summary}"

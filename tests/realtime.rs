@@ -85,9 +85,7 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
         "{}",
         daemon.stdout
     );
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
-            .unwrap();
+    let summary = read_json(&dir.path().join("summary.json"));
     let ticks = summary["ticks"].as_u64().unwrap();
     assert!(ticks > 1000, "only {ticks} ticks in > 1.5 s at 1 kHz");
     // Every tick reached the trace: flushed on shutdown, nothing dropped.
