@@ -379,6 +379,36 @@ impl Models {
             .map_err(Refusal::Handover)
     }
 
+    /// Hands the active instance's state to `new` through `buffer` (given back either way),
+    /// once `expect_active` (0: any) is still the active generation. Returns `new`, or
+    /// retires it and reports the refusal.
+    fn take_state(
+        &mut self,
+        mut new: Slot,
+        expect_active: u64,
+        mut buffer: Vec<u8>,
+    ) -> Option<Slot> {
+        let found = self.generation();
+        let result = if expect_active != 0 && expect_active != found {
+            Err(Refusal::ActiveChanged {
+                expected: expect_active,
+                found,
+            })
+        } else {
+            self.hand_over(&mut new, &mut buffer)
+        };
+        self.give_back(buffer);
+        match result {
+            Ok(()) => Some(new),
+            Err(why) => {
+                let generation = new.generation;
+                self.retire(new);
+                self.report(Report::Refused { generation, why });
+                None
+            }
+        }
+    }
+
     /// Starts a bumpless transfer from the last applied value to whatever the model gives
     /// on this tick.
     fn start_transfer(&mut self) {
@@ -388,33 +418,22 @@ impl Models {
     /// Makes `new` active at `tick`: the old active becomes the previous one.
     fn switch(
         &mut self,
-        mut new: Slot,
+        new: Slot,
         handover: bool,
         expect_active: u64,
-        mut buffer: Vec<u8>,
+        buffer: Vec<u8>,
         tick: u64,
         shadow: Option<ShadowReport>,
     ) {
-        if handover {
-            let found = self.generation();
-            let result = if expect_active != 0 && expect_active != found {
-                Err(Refusal::ActiveChanged {
-                    expected: expect_active,
-                    found,
-                })
-            } else {
-                self.hand_over(&mut new, &mut buffer)
-            };
-            self.give_back(buffer);
-            if let Err(why) = result {
-                let generation = new.generation;
-                self.retire(new);
-                self.report(Report::Refused { generation, why });
-                return;
+        let new = if handover {
+            match self.take_state(new, expect_active, buffer) {
+                Some(new) => new,
+                None => return,
             }
         } else {
             self.give_back(buffer);
-        }
+            new
+        };
         let generation = new.generation;
         if let Some(older) = self.previous.take() {
             self.retire(older);
@@ -509,26 +528,12 @@ impl Models {
                 params,
                 replacement,
                 expect_active,
-                mut state_buffer,
+                state_buffer,
             } => {
                 let replaced_by = replacement.as_ref().map(|r| r.generation);
-                if let Some(mut replacement) = replacement {
-                    let found = self.generation();
-                    let result = if expect_active != found {
-                        Err(Refusal::ActiveChanged {
-                            expected: expect_active,
-                            found,
-                        })
-                    } else {
-                        self.hand_over(&mut replacement, &mut state_buffer)
-                    };
-                    self.give_back(state_buffer);
-                    if let Err(why) = result {
-                        let generation = replacement.generation;
-                        self.retire(replacement);
-                        self.report(Report::Refused { generation, why });
-                        return None;
-                    }
+                if let Some(replacement) = replacement {
+                    let mut replacement =
+                        self.take_state(replacement, expect_active, state_buffer)?;
                     replacement.fault = self.active.as_ref().and_then(|a| a.fault);
                     if let Some(old) = self.active.replace(replacement) {
                         self.retire(old);
