@@ -5,7 +5,7 @@
 //! `cargo build --release --workspace && cargo bench -p tribod --bench tick`
 
 use std::hint::black_box;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use criterion::{Criterion, criterion_main};
 use tribo_protocol::SensorSample;
@@ -29,14 +29,19 @@ fn controller(so: Option<&Path>) -> Controller {
     Controller::new(cfg.control, model)
 }
 
+/// `target/release`, where the plugins are (the bench runs from `target/release/deps`).
+fn target_dir() -> PathBuf {
+    std::env::current_exe()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .to_owned()
+}
+
 fn tick(c: &mut Criterion) {
-    let dir = std::env::current_exe()
-        .unwrap()
-        .parent()
-        .unwrap()
-        .parent()
-        .unwrap()
-        .to_owned();
+    let dir = target_dir();
     let mut group = c.benchmark_group("control_tick");
     let cases = [
         ("pd_only", None),
@@ -75,13 +80,7 @@ fn tick(c: &mut Criterion) {
 /// The switching tick's extra work with `--handover`: export into the buffer the control
 /// thread prepared, import into the new instance.
 fn handover(c: &mut Criterion) {
-    let dir = std::env::current_exe()
-        .unwrap()
-        .parent()
-        .unwrap()
-        .parent()
-        .unwrap()
-        .to_owned();
+    let dir = target_dir();
     let mut group = c.benchmark_group("handover");
     for (name, so) in [
         ("stribeck", "libtribo_plugin_stribeck.so"),

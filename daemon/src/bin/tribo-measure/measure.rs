@@ -545,6 +545,41 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
     Ok(report)
 }
 
+/// The table of runs: ticks, misses, wake-up latency, compute and round-trip p99.
+pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Result {
+    writeln!(
+        f,
+        "{:<18} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10} {:>11}",
+        "run",
+        "ticks",
+        "misses",
+        "p50 us",
+        "p99 us",
+        "p99.9 us",
+        "max us",
+        "compute99",
+        "roundtrip99"
+    )?;
+    for r in runs {
+        let w = &r.wake_up_ns;
+        writeln!(
+            f,
+            "{:<18} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2} {:>11}",
+            r.name,
+            r.ticks,
+            r.deadline_misses,
+            w.p50 as f64 / 1e3,
+            w.p99 as f64 / 1e3,
+            w.p99_9 as f64 / 1e3,
+            w.max as f64 / 1e3,
+            r.compute_ns.p99 as f64 / 1e3,
+            r.round_trip_ns
+                .map_or("-".to_owned(), |p| format!("{:.1}", p.p99 as f64 / 1e3))
+        )?;
+    }
+    Ok(())
+}
+
 impl std::fmt::Display for Report {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
@@ -555,36 +590,7 @@ impl std::fmt::Display for Report {
         if let Some(s) = &self.swaps {
             return write!(f, "{s}");
         }
-        writeln!(
-            f,
-            "{:<18} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10} {:>11}",
-            "run",
-            "ticks",
-            "misses",
-            "p50 us",
-            "p99 us",
-            "p99.9 us",
-            "max us",
-            "compute99",
-            "roundtrip99"
-        )?;
-        for r in &self.runs {
-            let w = &r.wake_up_ns;
-            writeln!(
-                f,
-                "{:<18} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2} {:>11}",
-                r.name,
-                r.ticks,
-                r.deadline_misses,
-                w.p50 as f64 / 1e3,
-                w.p99 as f64 / 1e3,
-                w.p99_9 as f64 / 1e3,
-                w.max as f64 / 1e3,
-                r.compute_ns.p99 as f64 / 1e3,
-                r.round_trip_ns
-                    .map_or("-".to_owned(), |p| format!("{:.1}", p.p99 as f64 / 1e3))
-            )?;
-        }
+        write_runs(f, &self.runs)?;
         let fmt_ratio = |r: Option<f64>| r.map_or("n/a".to_owned(), |r| format!("{r:.2}"));
         writeln!(
             f,

@@ -10,7 +10,7 @@ use serde::Serialize;
 use tribo_protocol::control::ControlClient;
 use tribo_protocol::rt::HostFacts;
 
-use crate::measure::{Options, Report, Run, one_run_with};
+use crate::measure::{Options, Report, Run, one_run_with, write_runs};
 
 /// Median, 90th percentile and maximum of one swap phase, ms.
 #[derive(Debug, Clone, Copy, Serialize, Default)]
@@ -70,26 +70,7 @@ impl std::fmt::Display for SwapTimes {
                 s.median, s.p90, s.max
             )?;
         }
-        writeln!(
-            f,
-            "{:<12} {:>8} {:>7} {:>9} {:>9} {:>9} {:>9} {:>12}",
-            "run", "ticks", "misses", "p50 us", "p99 us", "p99.9 us", "max us", "period99 us"
-        )?;
-        for r in &self.runs {
-            let w = &r.wake_up_ns;
-            writeln!(
-                f,
-                "{:<12} {:>8} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>12.1}",
-                r.name,
-                r.ticks,
-                r.deadline_misses,
-                w.p50 as f64 / 1e3,
-                w.p99 as f64 / 1e3,
-                w.p99_9 as f64 / 1e3,
-                w.max as f64 / 1e3,
-                r.period_error_ns.p99 as f64 / 1e3
-            )?;
-        }
+        write_runs(f, &self.runs)?;
         let [a, b] = &self.runs;
         let ratio = |x: u64, y: u64| if y > 0 { x as f64 / y as f64 } else { f64::NAN };
         write!(
