@@ -180,7 +180,6 @@ impl Live {
     /// Publishes the counters of `stats`.
     pub fn publish(&self, stats: &Stats) {
         let r = Ordering::Relaxed;
-        self.beat();
         self.ticks.store(stats.counters.ticks, r);
         self.deadline_misses
             .store(stats.counters.deadline_misses, r);

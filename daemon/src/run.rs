@@ -389,6 +389,7 @@ impl Loop<'_> {
         let start = now_ns();
         let mut started = false;
         while let Some(sample) = self.next_sample(stop, start, started)? {
+            self.live.beat();
             started = true;
             if sample.flags & sensor_flags::END_OF_RUN != 0 {
                 if self.cfg.exit_on_end_of_run {
@@ -551,6 +552,7 @@ fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live
     while !stop.load(Ordering::Relaxed) {
         let previous_end = now_ns();
         let release = pacer.wait();
+        live.beat();
         if cfg
             .duration_s
             .is_some_and(|d| (release.wake_ns - start) as f64 * 1e-9 >= d)
@@ -655,16 +657,7 @@ pub fn run_with(
             return Err(DaemonError::NotGranted(e));
         }
     };
-    for g in &granted {
-        match &g.refused {
-            None => {
-                tracing::info!(setting = g.setting, requested = %g.requested, "real-time setting granted")
-            }
-            Some(why) => {
-                tracing::warn!(setting = g.setting, requested = %g.requested, "real-time setting NOT granted: {why}")
-            }
-        }
-    }
+    rt::log_granted(&granted);
     tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, rate_hz = cfg.rate_hz, "control loop starting");
     // Services exist and the real-time settings are in force: systemd may call it ready.
     let watchdog = notify::Watchdog::start(Arc::clone(&live), status_line);

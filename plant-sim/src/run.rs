@@ -170,16 +170,7 @@ pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError>
     let mut sim = cfg.simulation();
     let mut summary = RunSummary::default();
     let (_rt_guard, granted) = tribo_protocol::rt::apply(&cfg.realtime)?;
-    for g in &granted {
-        match &g.refused {
-            None => {
-                tracing::info!(setting = g.setting, requested = %g.requested, "real-time setting granted")
-            }
-            Some(why) => {
-                tracing::warn!(setting = g.setting, requested = %g.requested, "real-time setting NOT granted: {why}")
-            }
-        }
-    }
+    tribo_protocol::rt::log_granted(&granted);
     summary.realtime = granted;
     if !wait_for_daemon(&ep, cfg, stop)? {
         summary.interrupted = true;

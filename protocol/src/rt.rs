@@ -520,3 +520,17 @@ pub fn effective_uid() -> u32 {
     // SAFETY: geteuid has no preconditions and cannot fail.
     unsafe { libc::geteuid() }
 }
+
+/// Logs each setting of an [`apply`] as granted (info) or not (warning, with the reason).
+pub fn log_granted(granted: &[Granted]) {
+    for g in granted {
+        match &g.refused {
+            None => {
+                tracing::info!(setting = g.setting, requested = %g.requested, "real-time setting granted")
+            }
+            Some(why) => {
+                tracing::warn!(setting = g.setting, requested = %g.requested, "real-time setting NOT granted: {why}")
+            }
+        }
+    }
+}
