@@ -5,6 +5,7 @@
 //! The binaries and plugin libraries must be built first (`cargo build --workspace`, which
 //! `cargo xtask test` does); the helpers say so when they are missing.
 
+use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -57,7 +58,7 @@ pub fn unique_instance(tag: &str) -> String {
     )
 }
 
-/// A child process that is killed when dropped, so a failing test leaves nothing running.
+/// A child process that is stopped when dropped, so a failing test leaves nothing running.
 pub struct Proc {
     child: Option<Child>,
     name: String,
@@ -166,8 +167,19 @@ impl Proc {
 }
 
 impl Drop for Proc {
+    /// SIGTERM first, so the process removes its iceoryx2 nodes (a killed one leaves a dead
+    /// node that every later start-up cleans up), SIGKILL after 5 s.
     fn drop(&mut self) {
         if let Some(child) = &mut self.child {
+            if matches!(child.try_wait(), Ok(None)) {
+                let _ = Command::new("kill")
+                    .args(["-TERM", &child.id().to_string()])
+                    .status();
+                let deadline = Instant::now() + Duration::from_secs(5);
+                while matches!(child.try_wait(), Ok(None)) && Instant::now() < deadline {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
             let _ = child.kill();
             let _ = child.wait();
         }
@@ -392,4 +404,103 @@ pub fn running_pair(dir: &Path, instance: &str, daemon_body: &str) -> (Proc, Pro
         ctl(dir, instance, &["status"]).status.success()
     });
     (plant, daemon)
+}
+
+/// A `[swap]` budget no stall of a VM reaches (stalls of up to 190 ms have been measured):
+/// tests that swap use it unless the budget itself is under test, so a stall during a
+/// shadow trial or a probation never looks like a slow model.
+pub const CALM_BUDGET: &str = "budget_us = 5000000.0";
+
+/// Starts a lockstep plant (an hour of simulated time: the test ends it) and a lockstep
+/// daemon on `instance` with `daemon_body` (TOML; the `[loop]` section is given here), and
+/// waits until the daemon has controlled `ticks` samples. In lockstep every sample is
+/// answered and time is the plant's: what the trace shows does not depend on the host's
+/// scheduling, only where a command from outside lands does.
+pub fn lockstep_pair(dir: &Path, instance: &str, daemon_body: &str, ticks: u64) -> (Proc, Proc) {
+    let plant_cfg = write(dir, "plant.toml", &plant_config(instance, 3600.0, ""));
+    let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg]);
+    let daemon = Proc::spawn(
+        dir,
+        "daemon",
+        &tribod(),
+        &[&write(
+            dir,
+            "daemon.toml",
+            &daemon_config(
+                instance,
+                &format!("[loop]\nmode = \"lockstep\"\n{daemon_body}"),
+            ),
+        )],
+    );
+    wait_for_ticks(dir, instance, ticks);
+    (plant, daemon)
+}
+
+/// The daemon's tick count (its `stats`).
+pub fn ticks(dir: &Path, instance: &str) -> u64 {
+    stats(dir, instance)["ticks"]
+        .as_u64()
+        .expect("stats has ticks")
+}
+
+/// Waits (watchdog 60 s) until the daemon on `instance` has run `ticks` ticks; on the
+/// watchdog, the panic shows the end of every process log in `dir`.
+pub fn wait_for_ticks(dir: &Path, instance: &str, ticks: u64) {
+    let ran = catch_unwind(AssertUnwindSafe(|| {
+        wait_until(
+            &format!("{ticks} ticks on {instance}"),
+            Duration::from_secs(60),
+            || {
+                let out = ctl(dir, instance, &["stats"]);
+                out.status.success()
+                    && serde_json::from_str::<serde_json::Value>(&out.stdout)
+                        .ok()
+                        .and_then(|s| s["ticks"].as_u64())
+                        .is_some_and(|t| t >= ticks)
+            },
+        )
+    }));
+    if let Err(panic) = ran {
+        eprintln!("{}", logs(dir));
+        resume_unwind(panic);
+    }
+}
+
+/// The last 40 lines of every `*.stderr` file in `dir`, for a failing test's message.
+pub fn logs(dir: &Path) -> String {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "stderr"))
+        .collect();
+    files.sort();
+    let mut out = String::new();
+    for file in files {
+        let text = std::fs::read_to_string(&file).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        out += &format!("==> {} <==\n", file.display());
+        for line in &lines[lines.len().saturating_sub(40)..] {
+            out += line;
+            out.push('\n');
+        }
+    }
+    out
+}
+
+/// Waits (watchdog 60 s) until the text a process wrote to `dir/NAME.stderr` contains
+/// `needle`, and returns that text.
+pub fn wait_for_log(dir: &Path, name: &str, needle: &str) -> String {
+    let path = dir.join(format!("{name}.stderr"));
+    let mut text = String::new();
+    wait_until(
+        &format!("{needle:?} in {}", path.display()),
+        Duration::from_secs(60),
+        || {
+            text = std::fs::read_to_string(&path).unwrap_or_default();
+            text.contains(needle)
+        },
+    );
+    text
 }

@@ -1,52 +1,51 @@
 //! Hot swaps of the friction model in a running `tribod`, through real processes and real
-//! `.so` files: bumpless swaps back and forth at 1 kHz without extra deadline misses, a
-//! hand-over that leaves the trace bit-identical, misbehaving models rolled back on
-//! probation, refused swaps that change nothing, `set` applied at one tick, a client killed
-//! mid-swap, SIGHUP reloads, and recordings started and stopped.
+//! `.so` files: bumpless swaps back and forth, a hand-over that leaves the trace
+//! bit-identical, misbehaving models rolled back on probation, refused swaps that change
+//! nothing, `set` applied at one tick, a client killed mid-swap, SIGHUP reloads, and
+//! recordings started and stopped.
 //!
-//! The tests of this file take turns (a lock): each runs a realtime plant and daemon, and
-//! on a 2-core machine two such pairs at once would measure each other.
+//! Every behaviour here is asserted in lockstep, on trace rows: the plant's clock is the
+//! loop's, so a stall of the host delays a run but changes none of its rows. Only where a
+//! command lands depends on the host, and the assertions hold wherever it lands. What a
+//! swap costs in deadline misses is a timing verdict: `tribo-measure --swaps` measures it
+//! beside a run without swaps and the host's own timer baseline.
 
 use std::path::Path;
-use std::sync::{Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use tribo_tests::*;
-
-fn serial() -> MutexGuard<'static, ()> {
-    static SERIAL: Mutex<()> = Mutex::new(());
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 fn so(name: &str) -> String {
     plugin(name).display().to_string()
 }
 
-/// A realtime plant and daemon on `instance`, the daemon with plugin `model`.
+/// A lockstep plant and daemon on `instance`, the daemon with plugin `model` and a calm
+/// budget, once the loop has run 1000 ticks.
 fn with_model(dir: &Path, instance: &str, model: &str) -> (Proc, Proc) {
-    running_pair(
+    lockstep_pair(
         dir,
         instance,
-        &format!("[friction_model]\nplugin = {:?}", so(model)),
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}",
+            so(model)
+        ),
+        1000,
     )
 }
 
-/// Polls `status` until `done` holds (watchdog 20 s).
+/// Polls `status` until `done` holds (watchdog 60 s).
 fn wait_status(
     dir: &Path,
     instance: &str,
     what: &str,
     done: impl Fn(&serde_json::Value) -> bool,
 ) -> serde_json::Value {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let s = status(dir, instance);
-        if done(&s) {
-            return s;
-        }
-        assert!(Instant::now() < deadline, "never saw {what}: {s}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let mut last = serde_json::Value::Null;
+    wait_until(what, Duration::from_secs(60), || {
+        last = status(dir, instance);
+        done(&last)
+    });
+    last
 }
 
 fn stop(daemon: Proc) -> Finished {
@@ -67,80 +66,38 @@ fn switches(generation: &[f64]) -> Vec<usize> {
         .collect()
 }
 
-/// What a rig gives the loop: SCHED_FIFO, locked memory, and a CPU of its own that the
-/// control and writer threads keep off (granted here when the tests run as root; when
-/// not, the loop runs without and the daemon says so).
-const RIG: &str = "[realtime]\npolicy = \"fifo\"\npriority = 80\nlock_memory = true\ncpu = 1";
-
 #[test]
-fn ten_swaps_at_1_khz_are_bumpless_and_cost_no_deadline_misses() {
-    let _serial = serial();
+fn ten_swaps_back_and_forth_are_bumpless() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-ten");
-    let slew = 50;
+    let slew: usize = 50;
     let coulomb_params = write(dir.path(), "coulomb.toml", "mu_coulomb = 0.1\n");
-    let (_plant, daemon) = running_pair(
+    // 5 s of simulated time first: the start-up transient is over before the first swap.
+    let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
         &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\nslew_ticks = {slew}\n[trace]\npath = \"daemon.csv\"\n{RIG}",
+            "[friction_model]\nplugin = {:?}\n[swap]\nslew_ticks = {slew}\n{CALM_BUDGET}\n[trace]\npath = \"daemon.csv\"",
             so("stribeck")
         ),
+        5000,
     );
-    std::thread::sleep(Duration::from_millis(1000));
-    let misses = |x: &serde_json::Value, y: &serde_json::Value| {
-        count(y, "deadline_misses") - count(x, "deadline_misses")
-    };
-    // Ten windows without swaps, then ten as long, each around one swap. A swap that
-    // disturbed the loop costs misses in its windows; a stall of this VM (up to ~100 ms,
-    // now and then) can too, so a round that looks bad is measured once more: a real
-    // disturbance shows in both rounds, a stall of the VM rarely twice.
-    let mut swaps = 0;
-    let mut rounds = Vec::new();
-    let mut passed = false;
-    for _round in 0..2 {
-        let mut quiet = Vec::new();
-        for _ in 0..10 {
-            let before = stats(dir.path(), &instance);
-            std::thread::sleep(Duration::from_millis(40));
-            quiet.push(misses(&before, &stats(dir.path(), &instance)));
-            std::thread::sleep(Duration::from_millis(200));
-        }
-        let mut busy = Vec::new();
-        let mut totals = Vec::new();
-        for _ in 0..10 {
-            let before = stats(dir.path(), &instance);
-            let answer = if swaps % 2 == 0 {
-                json(&ctl(
-                    dir.path(),
-                    &instance,
-                    &["swap", &so("coulomb"), "--params", &coulomb_params],
-                ))
-            } else {
-                json(&ctl(dir.path(), &instance, &["swap", &so("stribeck")]))
-            };
-            busy.push(misses(&before, &stats(dir.path(), &instance)));
-            swaps += 1;
-            assert_eq!(answer["generation"], swaps + 1, "{answer}");
-            totals.push(answer["total_ms"].as_f64().unwrap());
-            std::thread::sleep(Duration::from_millis(200));
-        }
-        eprintln!(
-            "deadline misses per window: {quiet:?} without swaps, {busy:?} around swaps; swap totals {totals:?} ms"
-        );
-        let hit = |w: &[u64]| w.iter().filter(|&&m| m > 0).count();
-        let sum = |w: &[u64]| w.iter().sum::<u64>();
-        let good = hit(&busy) <= hit(&quiet) + 3 && sum(&busy) <= sum(&quiet) + 5;
-        rounds.push((quiet, busy));
-        if good {
-            passed = true;
-            break;
-        }
+    let swaps = 10;
+    for n in 0..swaps {
+        let answer = if n % 2 == 0 {
+            json(&ctl(
+                dir.path(),
+                &instance,
+                &["swap", &so("coulomb"), "--params", &coulomb_params],
+            ))
+        } else {
+            json(&ctl(dir.path(), &instance, &["swap", &so("stribeck")]))
+        };
+        assert_eq!(answer["generation"], n + 2, "{answer}");
+        // The next swap comes after this one's slew is over and the loop is calm again.
+        let at = ticks(dir.path(), &instance);
+        wait_for_ticks(dir.path(), &instance, at + 10 * slew as u64);
     }
-    assert!(
-        passed,
-        "swaps cost deadline misses in both rounds (without swaps, around swaps): {rounds:?}"
-    );
     let s = status(dir.path(), &instance);
     assert_eq!(s["generation"], swaps + 1);
     assert_eq!(s["model"]["name"], "stribeck");
@@ -148,16 +105,21 @@ fn ten_swaps_at_1_khz_are_bumpless_and_cost_no_deadline_misses() {
     assert_eq!(s["swaps"]["done"], swaps);
     // The staged copies: the start-up model's and one per swap.
     assert_eq!(s["libraries_mapped"], swaps + 1);
-    stop(daemon);
+    let out = stop(daemon);
+    assert!(!out.stderr.contains("rolled back"), "{}", out.stderr);
 
     let trace = Trace::read(&dir.path().join("daemon.csv"));
     let generation = trace.column("model_generation");
     let comp = trace.column("friction_estimate_n");
+    let flags = trace.column("flags");
     let changes = switches(&generation);
     assert_eq!(changes.len() as u64, swaps, "{changes:?}");
+    for (n, &i) in changes.iter().enumerate() {
+        assert_eq!(generation[i], (n + 2) as f64, "row {i}");
+    }
     let delta = |i: usize| (comp[i] - comp[i - 1]).abs();
     // The natural tick-to-tick change of the compensation, away from any swap.
-    let natural = (changes[0].saturating_sub(2500).max(1)..changes[0] - 10)
+    let natural = (changes[0] - 2500..changes[0] - 10)
         .map(delta)
         .fold(0.0, f64::max);
     for &i in &changes {
@@ -171,19 +133,23 @@ fn ten_swaps_at_1_khz_are_bumpless_and_cost_no_deadline_misses() {
                 delta(j)
             );
         }
-        let flags = trace.column("flags");
-        assert_eq!(
-            flags[i] as u32 & 32,
-            32,
-            "MODEL_TRANSFER flag missing at {i}"
-        );
+        // The transfer is flagged from the switching tick until the last tick that still
+        // applies part of the offset.
+        for (j, f) in flags.iter().enumerate().take(i + slew + 2).skip(i - 1) {
+            let transfer = *f as u32 & 32 != 0;
+            assert_eq!(
+                transfer,
+                (i..i + slew - 1).contains(&j),
+                "MODEL_TRANSFER at row {j}, swap at {i}"
+            );
+        }
     }
 }
 
 #[test]
 fn a_handover_between_identical_models_leaves_the_trace_identical() {
-    let _serial = serial();
-    let plant = |instance: &str| plant_config(instance, 60.0, "");
+    // Two minutes of simulated time: the swap lands well inside however slowly the host runs.
+    let plant = |instance: &str| plant_config(instance, 120.0, "");
     let daemon = |instance: &str| {
         daemon_config(
             instance,
@@ -213,15 +179,7 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
         &tribod(),
         &[&write(dir.path(), "daemon.toml", &daemon(&instance))],
     );
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        let out = ctl(dir.path(), &instance, &["stats"]);
-        if out.status.success() && count(&json(&out), "ticks") > 5000 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the run never got going");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_ticks(dir.path(), &instance, 5001);
     let answer = json(&ctl(
         dir.path(),
         &instance,
@@ -259,22 +217,23 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
 
 #[test]
 fn misbehaving_models_are_rolled_back_on_probation() {
-    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-misbehave");
-    let (_plant, daemon) = running_pair(
+    // The budget is half a second, past any stall of the host; the slow model takes three.
+    let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
         &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\nprobation_ms = 3000\nbudget_us = 500\n[trace]\npath = \"daemon.csv\"",
+            "[friction_model]\nplugin = {:?}\n[swap]\nprobation_ms = 3000\nbudget_us = 500000.0\n[trace]\npath = \"daemon.csv\"",
             so("stribeck")
         ),
+        1000,
     );
     let cases = [
         ("panic_after_calls = 300", "panicked"),
         ("nan_after_calls = 300", "non-finite"),
         (
-            "sleep_after_calls = 300\nsleep_us = 3000",
+            "sleep_after_calls = 300\nsleep_us = 3000000",
             "over its budget",
         ),
     ];
@@ -300,9 +259,9 @@ fn misbehaving_models_are_rolled_back_on_probation() {
         assert_eq!(s["model"]["name"], "stribeck");
         assert!(s["fault"].is_null(), "{s}");
     }
-    let ticks = count(&stats(dir.path(), &instance), "ticks");
-    std::thread::sleep(Duration::from_millis(300));
-    assert!(count(&stats(dir.path(), &instance), "ticks") > ticks + 100);
+    // The loop goes on with the model it rolled back to.
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 1000);
     stop(daemon);
 
     // The actuator never carried a bad value: every estimate is finite, and each
@@ -326,13 +285,12 @@ fn misbehaving_models_are_rolled_back_on_probation() {
 
 #[test]
 fn refused_swaps_change_nothing() {
-    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-refused");
     // Plugins from the build directory and from this test's own.
     let plugins = dir.path().join("plugins");
     std::fs::create_dir(&plugins).unwrap();
-    let (_plant, daemon) = running_pair(
+    let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
         &format!(
@@ -341,6 +299,7 @@ fn refused_swaps_change_nothing() {
             bin_dir().display().to_string(),
             plugins.display().to_string()
         ),
+        1000,
     );
     let before = status(dir.path(), &instance);
     let text = write(&plugins, "libnot.so", "not a library\n");
@@ -407,16 +366,16 @@ fn implied(row: &[f64], k: f64, kd: f64) -> (f64, Option<f64>) {
 
 #[test]
 fn set_is_validated_and_applied_at_one_tick() {
-    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-set");
-    let (_plant, daemon) = running_pair(
+    let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
         &format!(
             "[friction_model]\nplugin = {:?}\n[limits]\nkp_n_per_m = [100.0, 2000.0]\n[trace]\npath = \"daemon.csv\"",
             so("stribeck")
         ),
+        1000,
     );
     let before = status(dir.path(), &instance);
     for (args, code, message) in [
@@ -435,7 +394,6 @@ fn set_is_validated_and_applied_at_one_tick() {
         assert!(out.stderr.contains(message), "{args:?}: {}", out.stderr);
     }
     assert_eq!(status(dir.path(), &instance)["live"], before["live"]);
-    std::thread::sleep(Duration::from_millis(500));
     let answer = json(&ctl(
         dir.path(),
         &instance,
@@ -445,7 +403,8 @@ fn set_is_validated_and_applied_at_one_tick() {
     let s = status(dir.path(), &instance);
     assert_eq!(s["live"]["x_ref_m"], 0.002);
     assert_eq!(s["live"]["kp_n_per_m"], 900.0);
-    std::thread::sleep(Duration::from_millis(500));
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 1000);
     stop(daemon);
 
     // Every row is either all old values or all new ones, and the switch is one row.
@@ -478,11 +437,9 @@ fn set_is_validated_and_applied_at_one_tick() {
 
 #[test]
 fn set_recreates_a_model_whose_law_depends_on_the_gains() {
-    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-set-nf");
     let (_plant, daemon) = with_model(dir.path(), &instance, "neuro_fuzzy");
-    std::thread::sleep(Duration::from_millis(500));
     let answer = json(&ctl(dir.path(), &instance, &["set", "kd=12"]));
     assert_eq!(answer["model_recreated_as_generation"], 2, "{answer}");
     let s = status(dir.path(), &instance);
@@ -495,11 +452,12 @@ fn set_recreates_a_model_whose_law_depends_on_the_gains() {
 
 #[test]
 fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
-    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-kill");
     let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
     let before = stats(dir.path(), &instance);
+    // A shadow trial of 100 000 ticks: seconds in lockstep on any host, so the client is
+    // killed while the daemon is still working on its swap.
     let client = Proc::spawn(
         dir.path(),
         "killed",
@@ -510,20 +468,25 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
             "swap",
             &so("coulomb"),
             "--shadow",
-            "1500",
+            "100000",
         ],
     );
     std::thread::sleep(Duration::from_millis(400));
     client.signal("KILL");
-    let _ = client.wait(Duration::from_secs(10));
+    let killed = client.wait(Duration::from_secs(10));
+    assert!(
+        killed.stdout.is_empty(),
+        "the swap was over before the client was killed: {}",
+        killed.stdout
+    );
     let s = wait_status(dir.path(), &instance, "the shadowed swap", |s| {
         s["generation"] == 2
     });
     assert_eq!(s["model"]["name"], "coulomb");
     let after = stats(dir.path(), &instance);
-    assert!(count(&after, "ticks") > count(&before, "ticks") + 1000);
-    let stale = count(&after, "stale_ticks") - count(&before, "stale_ticks");
-    assert!(stale < 250, "{stale} stale ticks around the killed client");
+    assert!(count(&after, "ticks") >= count(&before, "ticks") + 100_000);
+    // Lockstep answers every sample: nothing went stale around the killed client.
+    assert_eq!(count(&after, "stale_ticks"), count(&before, "stale_ticks"));
     // The daemon still answers everything.
     json(&ctl(dir.path(), &instance, &["rollback"]));
     assert_eq!(status(dir.path(), &instance)["model"]["name"], "stribeck");
@@ -532,18 +495,17 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
 
 #[test]
 fn sighup_reloads_the_config_and_refuses_a_bad_one() {
-    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-hup");
     let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
-    let loop_section = "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n";
+    let loop_section = "[loop]\nmode = \"lockstep\"\n";
     write(
         dir.path(),
         "daemon.toml",
         &daemon_config(
             &instance,
             &format!(
-                "{loop_section}[control]\nkp_n_per_m = 800.0\n[friction_model]\nplugin = {:?}",
+                "{loop_section}[control]\nkp_n_per_m = 800.0\n[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}",
                 so("coulomb")
             ),
         ),
@@ -556,26 +518,42 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
 
     write(dir.path(), "daemon.toml", "[loop]\nrate_hz = 0\n");
     daemon.signal("HUP");
-    std::thread::sleep(Duration::from_millis(500));
+    let log = wait_for_log(
+        dir.path(),
+        "daemon",
+        "the config is invalid; the running configuration stays",
+    );
+    assert!(log.contains("loop.rate_hz"), "{log}");
     let after = status(dir.path(), &instance);
     assert_eq!(after["generation"], s["generation"]);
     assert_eq!(after["live"], s["live"]);
+    assert_eq!(after["model"], s["model"]);
+    stop(daemon);
+}
+
+/// A signal that arrived while the lockstep loop waited for a sample ended the run with
+/// "cannot wait on ...: InterruptSignal" (one SIGHUP reload in ten).
+#[test]
+fn signals_during_a_lockstep_wait_never_end_the_run() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-hup-storm");
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, "", 1000);
+    // Each reload finds the config unchanged and changes nothing.
+    for _ in 0..100 {
+        daemon.signal("HUP");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 1000);
     let out = stop(daemon);
-    assert!(
-        out.stderr
-            .contains("the config is invalid; the running configuration stays")
-            && out.stderr.contains("loop.rate_hz"),
-        "{}",
-        out.stderr
-    );
+    assert!(!out.stderr.contains("InterruptSignal"), "{}", out.stderr);
 }
 
 #[test]
 fn recordings_start_and_stop_while_running() {
-    let _serial = serial();
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-record");
-    let (_plant, daemon) = running_pair(dir.path(), &instance, "");
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, "", 1000);
     let out = ctl(dir.path(), &instance, &["record", "stop"]);
     assert_eq!(out.code(), Some(1));
     assert!(out.stderr.contains("no recording"), "{}", out.stderr);
@@ -592,10 +570,11 @@ fn recordings_start_and_stop_while_running() {
         &["record", "start", path.to_str().unwrap()],
     );
     assert_eq!(again.code(), Some(1));
-    std::thread::sleep(Duration::from_millis(600));
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 1000);
     let stopped = json(&ctl(dir.path(), &instance, &["record", "stop"]));
     let rows = count(&stopped, "rows");
-    assert!(rows > 300, "{stopped}");
+    assert!(rows >= 1000, "{stopped}");
     let trace = Trace::read(&path);
     assert_eq!(trace.rows.len() as u64, rows);
     stop(daemon);

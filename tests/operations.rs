@@ -168,14 +168,6 @@ fn realtime_daemon_aged(instance: &str, age_ms: f64, extra: &str) -> String {
     )
 }
 
-/// Waits (watchdog 20 s) until the daemon on `instance` answers with more than `ticks`.
-fn wait_for_ticks(dir: &Path, instance: &str, what: &str, ticks: u64) {
-    wait_until(what, Duration::from_secs(20), || {
-        let out = ctl(dir, instance, &["stats"]);
-        out.status.success() && json(&out)["ticks"].as_u64().unwrap() > ticks
-    });
-}
-
 /// `wait_until` with this file's watchdog, 20 s.
 fn wait_20s(what: &str, done: impl FnMut() -> bool) {
     wait_until(what, Duration::from_secs(20), done);
@@ -202,7 +194,7 @@ fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, P
         &tribod(),
         &[&daemon_cfg, "--summary-json", "summary.json"],
     );
-    wait_for_ticks(dir.path(), &instance, "the loop ticking", 1000);
+    wait_for_ticks(dir.path(), &instance, 1001);
     plant.signal("KILL");
     let _ = plant.wait(Duration::from_secs(10));
     wait_20s("the sensor fault", || {
@@ -321,12 +313,12 @@ fn the_daemon_dies_the_plant_applies_zero_and_a_new_daemon_takes_over() {
     let plant = spawn_realtime_plant(dir.path(), &instance, "plant");
     let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
     let first = Proc::spawn(dir.path(), "daemon1", &tribod(), &[&cfg]);
-    wait_for_ticks(dir.path(), &instance, "the first daemon ticking", 1000);
+    wait_for_ticks(dir.path(), &instance, 1001);
     first.signal("KILL");
     let _ = first.wait(Duration::from_secs(10));
     std::thread::sleep(Duration::from_millis(500));
     let second = Proc::spawn(dir.path(), "daemon2", &tribod(), &[&cfg]);
-    wait_for_ticks(dir.path(), &instance, "the second daemon ticking", 500);
+    wait_for_ticks(dir.path(), &instance, 501);
     second.signal("TERM");
     let out = second.wait(Duration::from_secs(20));
     assert!(out.status.success(), "{}", out.stderr);
@@ -414,12 +406,7 @@ fn sigkill_at_any_moment_of_start_up_never_wedges_the_next_start() {
     }
     let plant = Proc::spawn(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
     let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&daemon_cfg]);
-    wait_for_ticks(
-        dir.path(),
-        &instance,
-        "the loop ticking after the kills",
-        200,
-    );
+    wait_for_ticks(dir.path(), &instance, 201);
     daemon.signal("TERM");
     plant.signal("TERM");
     let out = daemon.wait(Duration::from_secs(20));
@@ -485,12 +472,7 @@ fn sigterm_mid_run_flushes_every_trace_row() {
             &tribod(),
             &[&cfg, "--summary-json", "summary.json"],
         );
-        wait_for_ticks(
-            dir.path(),
-            &instance,
-            "the loop ticking",
-            300 + 97 * n as u64,
-        );
+        wait_for_ticks(dir.path(), &instance, 301 + 97 * n as u64);
         daemon.signal(signal);
         let out = daemon.wait(Duration::from_secs(20));
         assert!(out.status.success(), "SIG{signal}: {}", out.stderr);

@@ -678,6 +678,9 @@ fn default_stage_dir() -> PathBuf {
         .unwrap_or_else(std::env::temp_dir)
 }
 
+/// The largest `[swap] budget_us`, 10 s.
+const MAX_BUDGET_US: f64 = 1e7;
+
 fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
     let period_us = 1e6 / rate_hz.max(1.0);
     if raw.slew_ticks == 0 {
@@ -685,7 +688,9 @@ fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
     }
     let probation_ms = v.non_negative("swap.probation_ms", raw.probation_ms);
     let budget_us = match raw.budget_us {
-        Some(b) => v.in_range("swap.budget_us", b, 0.1, period_us),
+        // Up to 10 s: a budget past the period tolerates late ticks and refuses only a
+        // model that hangs (what a host whose scheduler stalls for 100 ms and more needs).
+        Some(b) => v.in_range("swap.budget_us", b, 0.1, MAX_BUDGET_US),
         None => 0.2 * period_us,
     };
     if raw.state_buffer_kib == 0 || raw.state_buffer_kib > 65_536 {

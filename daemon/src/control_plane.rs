@@ -367,7 +367,7 @@ impl Manager {
         plugin: &Path,
         params: Option<String>,
         pin: Option<&str>,
-    ) -> Result<(Library, String, tribo_plugin_api::host::Instance), String> {
+    ) -> Result<(Library, String, tribo_plugin_api::host::Instance, Duration), String> {
         if !plugin.is_absolute() {
             return Err(format!(
                 "the plugin path {} is not absolute (triboctl makes it so)",
@@ -391,13 +391,15 @@ impl Manager {
                 .unwrap_or_default()
         });
         let context = self.params.context(&self.cfg.context);
+        let created = Instant::now();
         let instance = library
             .instantiate(&params_toml, &context)
             .map_err(|e| format!("refused before anything changed: {e}"))?;
+        let create = created.elapsed();
         for warning in instance.warnings() {
             tracing::warn!(model = library.name(), "{warning}");
         }
-        Ok((library, params_toml, instance))
+        Ok((library, params_toml, instance, create))
     }
 
     fn swap(
@@ -415,7 +417,7 @@ impl Manager {
             this.swaps_refused += 1;
             Err(why)
         };
-        let (library, params_toml, instance) = match self.prepare(plugin, params, pin) {
+        let (library, params_toml, instance, create) = match self.prepare(plugin, params, pin) {
             Ok(prepared) => prepared,
             Err(why) => return refuse(self, why),
         };
@@ -442,6 +444,7 @@ impl Manager {
         let generation = self.next_generation;
         self.next_generation += 1;
         let warnings = instance.warnings().to_vec();
+        let cost = library.load_cost();
         self.models.insert(
             generation,
             ModelRecord {
@@ -507,6 +510,11 @@ impl Manager {
                 "handover": handover,
                 "shadow": shadow_json(&shadow),
                 "prepare_ms": ms(prepared - received),
+                "stages_ms": {
+                    "copy_and_hash": cost.copy_and_hash.as_secs_f64() * 1e3,
+                    "map_and_check": cost.map_and_check.as_secs_f64() * 1e3,
+                    "create": create.as_secs_f64() * 1e3,
+                },
                 "switch_ms": ms(at_ns.saturating_sub(sent)),
                 "total_ms": ms(at_ns.saturating_sub(received)),
                 "warnings": warnings,

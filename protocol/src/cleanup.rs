@@ -11,8 +11,8 @@
 //! by default every node creation, node destruction and service open does.
 //!
 //! [`remove_stale`] runs before a process opens its services. It removes empty segments
-//! older than iceoryx2's creation timeout, has iceoryx2 clean up every dead node (each with
-//! a deadline), then removes an unfinished service file of this instance only when it
+//! older than iceoryx2's creation timeout, has iceoryx2 clean up every dead node (all within
+//! one deadline of 3 s), then removes an unfinished service file of this instance only when it
 //! belongs to no living node: the creating node's service tag (written before the service
 //! file) is in a dead node's directory, or in none at all. It returns what it removed, for
 //! the caller to log. tribo's nodes use
@@ -30,6 +30,9 @@ use iceoryx2::service::messaging_pattern::MessagingPattern;
 use iceoryx2::service::service_hash::ServiceHash;
 
 use crate::ServiceNames;
+
+/// How long start-up waits for iceoryx2's cleanup of every dead node, all together.
+const CLEANUP_DEADLINE: Duration = Duration::from_secs(3);
 
 /// Where POSIX shared memory lives on Linux.
 const SHM_DIR: &str = "/dev/shm";
@@ -170,7 +173,11 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
             removed.push(Removed::EmptySegment { file: entry.path() });
         }
     }
+    // Each dead node on its own thread, all against one deadline: a segment wedged in
+    // another way would hold a cleanup forever, and start-up must go on within a bound
+    // however many dead nodes (of any instance) the machine holds.
     let mut dead_ids = BTreeSet::new();
+    let mut cleaners = Vec::new();
     for view in dead {
         let id = view.id().value();
         dead_ids.insert(id);
@@ -179,17 +186,24 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
             .as_ref()
             .map(|d| d.name().to_string())
             .unwrap_or_default();
-        // On its own thread with a deadline: a segment wedged in another way would hold
-        // it forever, and start-up must go on.
         let (done, result) = std::sync::mpsc::channel();
-        let cleaner = std::thread::Builder::new()
+        let spawned = std::thread::Builder::new()
             .name("iox2-cleanup".into())
             .spawn(move || {
                 let _ = done.send(view.try_remove_stale_resources().is_ok());
             });
-        match cleaner.map(|_| result.recv_timeout(Duration::from_secs(3))) {
-            Ok(Ok(true)) => removed.push(Removed::DeadNode { id, name }),
-            Ok(Err(_)) => removed.push(Removed::CleanupHung { id }),
+        if spawned.is_ok() {
+            cleaners.push((id, name, result));
+        }
+    }
+    let deadline = std::time::Instant::now() + CLEANUP_DEADLINE;
+    for (id, name, result) in cleaners {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        match result.recv_timeout(left) {
+            Ok(true) => removed.push(Removed::DeadNode { id, name }),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                removed.push(Removed::CleanupHung { id });
+            }
             _ => {}
         }
     }

@@ -8,7 +8,7 @@
 use core::fmt::Debug;
 use core::time::Duration;
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -288,16 +288,18 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
         Ok(latest)
     }
 
-    /// Blocks until the peer notifies or `timeout` passes. Spurious returns are possible:
-    /// callers re-check [`Endpoint::receive`].
+    /// Blocks until the peer notifies, `timeout` passes or a signal arrives. Spurious returns
+    /// are possible: callers re-check [`Endpoint::receive`] (and their stop flags).
     pub fn wait(&self, timeout: Duration) -> Result<(), TransferError> {
-        self.listener
-            .timed_wait(|_| {}, timeout)
-            .map(|_| ())
-            .map_err(|e| TransferError::Wait {
+        match self.listener.timed_wait(|_| {}, timeout) {
+            // A signal (SIGHUP for a reload, SIGTERM for a stop) ends the wait early; the
+            // caller's loop sees what the handler set.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(TransferError::Wait {
                 service: self.in_name.clone(),
                 reason: format!("{e:?}"),
-            })
+            }),
+        }
     }
 }
 

@@ -5,7 +5,8 @@
 //!   over iceoryx2 in lockstep (the identification run first, then `tribo-mine` on its
 //!   trace), and writes `report.md` with plots; prints the summary table.
 //! - `test [ARGS..]`: builds every binary and plugin, then runs the whole test suite
-//!   (`cargo test --workspace ARGS..`).
+//!   (`cargo test --workspace --no-fail-fast ARGS..`): every test binary runs even after
+//!   one fails, and the run ends with a list of every failed test.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
@@ -127,14 +128,112 @@ fn demo(out: &Path) -> Result<()> {
     Ok(())
 }
 
+/// What one `cargo test` run showed, read from its output as it streams past.
+#[derive(Debug, Default)]
+struct TestTally {
+    passed: u64,
+    failed: u64,
+    ignored: u64,
+    /// The test binary being run (`Running tests/hot_swap.rs (...)`).
+    current: String,
+    /// Each failed test, with the binary it is in.
+    failures: Vec<String>,
+    /// Test binaries that ended without a result line (a crash, a build error).
+    broken: Vec<String>,
+    /// The current binary printed its result line.
+    saw_result: bool,
+}
+
+impl TestTally {
+    fn line(&mut self, line: &str) {
+        let trimmed = line.trim();
+        if let Some(rest) = trimmed
+            .strip_prefix("Running ")
+            .or_else(|| trimmed.strip_prefix("Doc-tests "))
+        {
+            self.end_binary();
+            self.current = rest.split(" (").next().unwrap_or(rest).to_owned();
+            self.saw_result = false;
+        } else if let Some(name) = trimmed
+            .strip_prefix("test ")
+            .and_then(|t| t.strip_suffix(" ... FAILED"))
+        {
+            self.failures.push(format!("{}: {name}", self.current));
+        } else if let Some(result) = trimmed.strip_prefix("test result: ") {
+            self.saw_result = true;
+            let count = |word: &str| {
+                result
+                    .split(';')
+                    .find_map(|part| {
+                        part.trim()
+                            .strip_suffix(word)?
+                            .trim()
+                            .rsplit(' ')
+                            .next()?
+                            .parse::<u64>()
+                            .ok()
+                    })
+                    .unwrap_or(0)
+            };
+            self.passed += count("passed");
+            self.failed += count("failed");
+            self.ignored += count("ignored");
+        }
+    }
+
+    fn end_binary(&mut self) {
+        if !self.current.is_empty() && !self.saw_result {
+            self.broken.push(self.current.clone());
+        }
+        self.current.clear();
+    }
+}
+
 fn test(extra: &[String]) -> Result<()> {
     // The end-to-end tests start the binaries and load the plugin libraries: build them.
     let mut build = cargo();
     build.args(["build", "--workspace"]);
     status(build)?;
+    // Every test binary runs even after one fails, so one run shows every failure; the
+    // output streams through (stderr folded into stdout, in order) and is tallied.
+    let (reader, writer) = std::io::pipe().context("cannot make a pipe")?;
     let mut tests = cargo();
-    tests.args(["test", "--workspace"]).args(extra);
-    status(tests)
+    tests
+        .args(["test", "--workspace", "--no-fail-fast"])
+        .args(extra)
+        .stdout(writer.try_clone().context("cannot duplicate a pipe")?)
+        .stderr(writer);
+    let mut child = tests.spawn().context("cannot run cargo test")?;
+    // The parent's copies of the writing end must go, or the reader never sees the end.
+    drop(tests);
+    let mut tally = TestTally::default();
+    for line in std::io::BufRead::lines(std::io::BufReader::new(reader)) {
+        let line = line.context("cannot read cargo test's output")?;
+        println!("{line}");
+        tally.line(&line);
+    }
+    tally.end_binary();
+    let exit = child.wait().context("cannot wait for cargo test")?;
+    println!();
+    println!("== summary of every test binary that ran");
+    for failure in &tally.failures {
+        println!("FAILED  {failure}");
+    }
+    for binary in &tally.broken {
+        println!("BROKEN  {binary} (ended without a result line)");
+    }
+    println!(
+        "tests: {} passed, {} failed, {} skipped",
+        tally.passed, tally.failed, tally.ignored
+    );
+    if !exit.success() {
+        bail!(
+            "cargo test failed ({exit}): {} failed tests, {} broken test binaries",
+            tally.failures.len(),
+            tally.broken.len()
+        );
+    }
+    Ok(())
 }
 
 fn main() -> ExitCode {

@@ -177,10 +177,21 @@ pub struct StateError {
     pub message: String,
 }
 
+/// What loading a library cost, stage by stage (zero for a library not staged).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LoadCost {
+    /// Reading the file, hashing it and writing the private copy, in one pass.
+    pub copy_and_hash: std::time::Duration,
+    /// `dlopen` of the copy (mapping it, its relocations and initialisers, and, under
+    /// `mlockall`, locking its pages) and the descriptor's checks.
+    pub map_and_check: std::time::Duration,
+}
+
 /// A loaded, checked plugin library.
 #[derive(Debug, Clone)]
 pub struct Library {
     descriptor: &'static PluginDescriptor,
+    load_cost: LoadCost,
     path: PathBuf,
     loaded_from: PathBuf,
     sha256: String,
@@ -215,26 +226,30 @@ pub fn mapped_libraries() -> usize {
     MAPPED.load(Ordering::Relaxed)
 }
 
-fn read_plugin(path: &Path) -> Result<(Vec<u8>, String), LoadError> {
-    let bytes = std::fs::read(path).map_err(|e| LoadError::Unreadable {
+/// SHA-256 of the file at `path`, hex, read in chunks.
+fn hash_file(path: &Path) -> Result<String, LoadError> {
+    let unreadable = |e: std::io::Error| LoadError::Unreadable {
         path: path.to_owned(),
         reason: e.to_string(),
-    })?;
-    let sha256 = format!("{:x}", Sha256::digest(&bytes));
-    Ok((bytes, sha256))
+    };
+    let mut file = std::fs::File::open(path).map_err(unreadable)?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher).map_err(unreadable)?;
+    Ok(format!("{:x}", hasher.finalize()))
 }
 
 impl Library {
     /// Loads and checks the plugin at `path`, mapping the file itself.
     pub fn load(path: &Path) -> Result<Self, LoadError> {
-        let (_, sha256) = read_plugin(path)?;
+        let sha256 = hash_file(path)?;
         Self::open(path, path, sha256)
     }
 
     /// Loads and checks the plugin at `path` from a private copy in `stage_dir`.
     ///
-    /// The bytes are read once, hashed, written to a file of a name unique to this process
-    /// and load, mapped, and the copy is unlinked again. The process then maps a file nobody
+    /// The bytes are read once, hashed as they are copied to a file of a name unique to this
+    /// process and load, mapped, and the copy is unlinked again ([`Library::load_cost`] says
+    /// what each stage took). The process then maps a file nobody
     /// else can touch: the original may be replaced on disk while loaded (rewriting a mapped
     /// library in place crashes the process that maps it), and the same path can be loaded
     /// twice as two libraries with separate statics (`dlopen` of a path or inode already
@@ -247,16 +262,14 @@ impl Library {
         stage_dir: &Path,
         pin: Option<&str>,
     ) -> Result<Self, LoadError> {
-        let (bytes, sha256) = read_plugin(path)?;
-        if let Some(expected) = pin
-            && !expected.eq_ignore_ascii_case(&sha256)
-        {
-            return Err(LoadError::HashMismatch {
-                path: path.to_owned(),
-                found: sha256,
-                expected: expected.to_owned(),
-            });
-        }
+        use std::io::{Read, Write};
+        use std::os::unix::fs::OpenOptionsExt;
+        let started = std::time::Instant::now();
+        let unreadable = |e: std::io::Error| LoadError::Unreadable {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        };
+        let mut source = std::fs::File::open(path).map_err(unreadable)?;
         let stem = path
             .file_name()
             .map_or("plugin.so".into(), |n| n.to_string_lossy().into_owned());
@@ -270,25 +283,56 @@ impl Library {
             dir: stage_dir.to_owned(),
             reason: e.to_string(),
         };
-        {
-            use std::io::Write;
-            use std::os::unix::fs::OpenOptionsExt;
-            let mut file = std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .mode(0o500)
-                .open(&staged)
-                .map_err(staging)?;
-            // No fsync: the copy only has to outlive the dlopen below, from the page cache.
-            file.write_all(&bytes).map_err(|e| {
-                let _ = std::fs::remove_file(&staged);
-                staging(e)
-            })?;
+        let mut copy = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o500)
+            .open(&staged)
+            .map_err(staging)?;
+        // One pass: each chunk is hashed as it is copied, so the hash is of the very bytes
+        // that will be mapped, and the file is read once. No fsync: the copy only has to
+        // outlive the dlopen below, from the page cache.
+        let mut hasher = Sha256::new();
+        let mut chunk = vec![0u8; 64 * 1024];
+        let copied = loop {
+            match source.read(&mut chunk) {
+                Ok(0) => break Ok(()),
+                Ok(n) => {
+                    hasher.update(&chunk[..n]);
+                    if let Err(e) = copy.write_all(&chunk[..n]) {
+                        break Err(staging(e));
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => break Err(unreadable(e)),
+            }
+        };
+        drop(copy);
+        let sha256 = format!("{:x}", hasher.finalize());
+        let pinned = match pin {
+            Some(expected) if !expected.eq_ignore_ascii_case(&sha256) => {
+                Err(LoadError::HashMismatch {
+                    path: path.to_owned(),
+                    found: sha256.clone(),
+                    expected: expected.to_owned(),
+                })
+            }
+            _ => Ok(()),
+        };
+        if let Err(e) = copied.and(pinned) {
+            let _ = std::fs::remove_file(&staged);
+            return Err(e);
         }
+        let copy_and_hash = started.elapsed();
         let loaded = Self::open(path, &staged, sha256);
         // The mapping outlives the name.
         let _ = std::fs::remove_file(&staged);
-        loaded
+        let mut library = loaded?;
+        library.load_cost = LoadCost {
+            copy_and_hash,
+            map_and_check: started.elapsed().saturating_sub(copy_and_hash),
+        };
+        Ok(library)
     }
 
     /// Maps `file` (the original `path` or its staged copy) and checks it.
@@ -375,6 +419,7 @@ impl Library {
         }
         Ok(Self {
             descriptor,
+            load_cost: LoadCost::default(),
             path: path.to_owned(),
             loaded_from: file.to_owned(),
             sha256,
@@ -412,6 +457,10 @@ impl Library {
     /// True when the model adapts on-line.
     pub fn is_adaptive(&self) -> bool {
         self.descriptor.flags & model_flags::ADAPTIVE != 0
+    }
+    /// What loading it cost ([`Library::load_staged`] measures it).
+    pub fn load_cost(&self) -> LoadCost {
+        self.load_cost
     }
     /// SHA-256 of the file, hex.
     pub fn sha256(&self) -> &str {

@@ -56,6 +56,8 @@ pub struct Run {
     pub expected_ticks: u64,
     /// Deadline misses.
     pub deadline_misses: u64,
+    /// Ticks whose sensor sample was stale (IPC runs).
+    pub stale_ticks: u64,
     /// Wake-up latency, ns.
     pub wake_up_ns: Percentiles,
     /// Period error, ns.
@@ -141,7 +143,7 @@ fn log(dir: &Path, name: &str) -> anyhow::Result<Stdio> {
     Ok(std::fs::File::create(dir.join(name))?.into())
 }
 
-fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Run> {
+pub fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Run> {
     one_run_with(opts, name, model, |_| Ok(())).map(|(run, ())| run)
 }
 
@@ -238,6 +240,7 @@ pub fn one_run_with<T>(
         ticks: summary["ticks"].as_u64().unwrap_or(0),
         expected_ticks: (opts.duration_s * opts.rate_hz).round() as u64,
         deadline_misses: summary["deadline_misses"].as_u64().unwrap_or(0),
+        stale_ticks: summary["stale_ticks"].as_u64().unwrap_or(0),
         wake_up_ns: pct(&latency["wake_up_ns"]),
         period_error_ns: pct(&latency["period_error_ns"]),
         compute_ns: pct(&latency["compute_ns"]),
@@ -322,6 +325,7 @@ fn cyclictest(opts: &Options) -> Option<Run> {
         ticks: p.count,
         expected_ticks: loops,
         deadline_misses: 0,
+        stale_ticks: 0,
         wake_up_ns: p,
         period_error_ns: Percentiles::default(),
         compute_ns: Percentiles::default(),
