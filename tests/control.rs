@@ -1,6 +1,6 @@
 //! `triboctl` against a running `tribod`, through real processes: status and live
 //! statistics over the control service, a fault shown as it happens, a clear answer when no
-//! daemon runs, and clients killed mid-request that never disturb the loop.
+//! daemon runs, and clients killed mid-request that never hold up the loop.
 
 use std::time::{Duration, Instant};
 
@@ -25,15 +25,10 @@ fn status_and_stats_come_from_the_running_loop() {
     assert_eq!(status["model"]["sha256"].as_str().unwrap().len(), 64);
     assert!(status["fault"].is_null());
 
-    let first = stats(dir.path(), &instance);
-    std::thread::sleep(Duration::from_millis(1000));
+    // The figures move with the loop.
+    let first = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, first + 300);
     let second = stats(dir.path(), &instance);
-    let (a, b) = (
-        first["ticks"].as_u64().unwrap(),
-        second["ticks"].as_u64().unwrap(),
-    );
-    // Generous: this VM stalls for up to ~200 ms now and then.
-    assert!(b >= a + 300, "ticks went from {a} to {b} in 1 s");
     assert!(second["wake_up_p50_ns"].as_u64().unwrap() > 0);
 
     // Human output names the same things.
@@ -94,7 +89,9 @@ fn without_a_daemon_triboctl_says_so() {
 fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("ctl-kill");
-    let (_plant, daemon) = running_pair(dir.path(), &instance, "");
+    // In lockstep every sample is answered at once: a loop held up by the control thread
+    // would show as ticks that stop, never as stale ones.
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, "", 1000);
     let before = stats(dir.path(), &instance);
     for round in 0..20 {
         let client = Proc::spawn(
@@ -107,13 +104,14 @@ fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
         client.signal("KILL");
         let _ = client.wait(Duration::from_secs(10));
     }
-    std::thread::sleep(Duration::from_millis(200));
+    wait_for_ticks(
+        dir.path(),
+        &instance,
+        before["ticks"].as_u64().unwrap() + 1000,
+    );
     let after = stats(dir.path(), &instance);
-    assert!(after["ticks"].as_u64().unwrap() > before["ticks"].as_u64().unwrap() + 100);
-    // A client that stalled the loop would stop the ticks and make the sensor stale for as
-    // long as it held on; a stall of the VM itself (up to ~200 ms seen) may add a few.
-    let stale = after["stale_ticks"].as_u64().unwrap() - before["stale_ticks"].as_u64().unwrap();
-    assert!(stale < 250, "{stale} stale ticks while clients were killed");
+    assert_eq!(after["stale_ticks"], before["stale_ticks"]);
+    assert_eq!(after["deadline_misses"], before["deadline_misses"]);
     daemon.signal("TERM");
     let daemon = daemon.wait(Duration::from_secs(20));
     assert!(daemon.status.success(), "{}", daemon.stderr);

@@ -154,7 +154,7 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
         daemon_config(
             instance,
             &format!(
-                "[friction_model]\nplugin = {:?}\n[trace]\npath = \"daemon.csv\"",
+                "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[trace]\npath = \"daemon.csv\"",
                 so("stribeck")
             ),
         )
@@ -456,7 +456,7 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
     let instance = unique_instance("swap-kill");
     let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
     let before = stats(dir.path(), &instance);
-    // A shadow trial of 100 000 ticks: seconds in lockstep on any host, so the client is
+    // A shadow trial of 30 000 ticks: a second or more in lockstep on any host, so the client is
     // killed while the daemon is still working on its swap.
     let client = Proc::spawn(
         dir.path(),
@@ -468,7 +468,7 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
             "swap",
             &so("coulomb"),
             "--shadow",
-            "100000",
+            "30000",
         ],
     );
     std::thread::sleep(Duration::from_millis(400));
@@ -484,7 +484,7 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
     });
     assert_eq!(s["model"]["name"], "coulomb");
     let after = stats(dir.path(), &instance);
-    assert!(count(&after, "ticks") >= count(&before, "ticks") + 100_000);
+    assert!(count(&after, "ticks") >= count(&before, "ticks") + 30_000);
     // Lockstep answers every sample: nothing went stale around the killed client.
     assert_eq!(count(&after, "stale_ticks"), count(&before, "stale_ticks"));
     // The daemon still answers everything.

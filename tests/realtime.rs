@@ -61,14 +61,22 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
             "summary.json",
         ],
     );
-    // The trace is written in large blocks, so this waits for well over a second of ticks.
+    // The trace is written in large blocks: rows in the file mean the loop is well under way.
     wait_for_rows(&dir.path().join("daemon.csv"), 2);
-    std::thread::sleep(Duration::from_millis(1500));
+    wait_for_ticks(dir.path(), &instance, 1001);
     // The live stats file is rewritten every second while the loop runs.
-    let live: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("stats.json")).unwrap())
-            .unwrap();
-    assert!(live["ticks"].as_u64().unwrap() > 500, "{live}");
+    let mut live = serde_json::Value::Null;
+    wait_until(
+        "the live stats file past 500 ticks",
+        Duration::from_secs(60),
+        || {
+            live = std::fs::read_to_string(dir.path().join("stats.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok())
+                .unwrap_or_default();
+            live["ticks"].as_u64().is_some_and(|t| t > 500)
+        },
+    );
     assert!(live["wake_up_p99_ns"].as_u64().unwrap() > 0, "{live}");
 
     daemon.signal("TERM");
@@ -87,7 +95,7 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     );
     let summary = read_json(&dir.path().join("summary.json"));
     let ticks = summary["ticks"].as_u64().unwrap();
-    assert!(ticks > 1000, "only {ticks} ticks in > 1.5 s at 1 kHz");
+    assert!(ticks > 1000, "only {ticks} ticks");
     // Every tick reached the trace: flushed on shutdown, nothing dropped.
     let rows = Trace::read(&dir.path().join("daemon.csv")).rows.len() as u64;
     assert_eq!(rows, ticks);
@@ -103,11 +111,16 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     let trace = Trace::read(&dir.path().join("plant.csv"));
     let stale = trace.column("actuator_stale");
     let force = trace.column("force_n");
-    let last_stale_run: Vec<_> = stale.iter().zip(&force).rev().take(200).collect();
+    // Zero force on every stale period, and the periods after the daemon's last command
+    // are all stale.
     assert!(
-        last_stale_run.iter().all(|(s, f)| **s == 1.0 && **f == 0.0),
-        "zero force once stale"
+        stale
+            .iter()
+            .zip(&force)
+            .all(|(s, f)| *s == 0.0 || *f == 0.0)
     );
+    let last_fresh = stale.iter().rposition(|s| *s == 0.0).unwrap();
+    assert!(last_fresh + 1 < stale.len(), "no stale period at the end");
     assert!(
         stale.iter().filter(|s| **s == 0.0).count() > 1000,
         "fresh commands while the daemon ran"

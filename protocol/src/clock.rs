@@ -98,9 +98,14 @@ impl Pacer {
 
     /// Sleeps until the next release and returns it.
     pub fn wait(&mut self) -> Release {
+        sleep_until_ns(self.next_ns);
+        self.release(now_ns())
+    }
+
+    /// The next release, woken at `wake` ns: the overrun policy's accounting, apart from
+    /// the clock so that it can be driven with any wake-up times.
+    pub fn release(&mut self, wake: u64) -> Release {
         let scheduled = self.next_ns;
-        sleep_until_ns(scheduled);
-        let wake = now_ns();
         let mut missed = 0;
         if wake >= scheduled + self.period_ns {
             match self.policy {
@@ -150,6 +155,47 @@ mod tests {
         let elapsed = (pacer.next_ns - start) / period - 1;
         assert_eq!(ticks + pacer.missed, elapsed);
         assert!(pacer.missed >= 8, "{} misses", pacer.missed);
+    }
+
+    /// Wake-ups of a loop whose ticks take `work(n)` ns, woken `jitter(n)` ns late.
+    fn drive(
+        policy: Overrun,
+        releases: u64,
+        work: impl Fn(u64) -> u64,
+        jitter: impl Fn(u64) -> u64,
+    ) -> (u64, Pacer) {
+        let period = 1_000_000;
+        let mut pacer = Pacer::new(period, policy, 0);
+        let mut now = 0;
+        let mut ticks = 0;
+        while pacer.next_ns <= releases * period {
+            let wake = now.max(pacer.next_ns) + jitter(ticks);
+            pacer.release(wake);
+            now = wake + work(ticks);
+            ticks += 1;
+        }
+        (ticks, pacer)
+    }
+
+    #[test]
+    fn skip_runs_or_counts_every_release_whatever_the_wake_ups() {
+        // Ticks of 2.5 periods from tick 200 on, and a stall of 190 periods at tick 50.
+        let work = |n: u64| if n >= 200 { 2_500_000 } else { 10_000 };
+        let stall = |n: u64| if n == 50 { 190_000_000 } else { 0 };
+        let (ticks, pacer) = drive(Overrun::Skip, 2000, work, stall);
+        let released = pacer.next_ns / 1_000_000 - 1;
+        assert_eq!(ticks + pacer.missed, released);
+        assert!(ticks < 1000, "{ticks} ticks");
+    }
+
+    #[test]
+    fn late_runs_every_release_and_counts_each_late_one_once() {
+        let work = |n: u64| if n >= 200 { 2_500_000 } else { 10_000 };
+        let (ticks, pacer) = drive(Overrun::Late, 2000, work, |_| 0);
+        // Every release ran.
+        assert_eq!(ticks, pacer.next_ns / 1_000_000 - 1);
+        // From the first long tick on, every tick started a period or more late.
+        assert_eq!(pacer.missed, ticks - 201);
     }
 
     #[test]
