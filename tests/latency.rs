@@ -86,6 +86,62 @@ fn a_short_measurement_run_writes_a_consistent_report() {
 }
 
 #[test]
+fn a_swap_measurement_accounts_for_every_swap_and_runs_beside_the_timer_baseline() {
+    let dir = TempDir::new().unwrap();
+    let out = dir.path().join("measure");
+    let run = Proc::spawn(
+        dir.path(),
+        "measure",
+        &bin_dir().join("tribo-measure"),
+        &[
+            "--swaps",
+            "6",
+            "--duration",
+            "4",
+            "--no-rt",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    )
+    .wait(Duration::from_secs(180));
+    assert!(run.status.success(), "{}\n{}", run.stdout, run.stderr);
+    assert!(
+        run.stdout.contains("host noise (timer baseline)"),
+        "{}",
+        run.stdout
+    );
+    let report = read_json(&out.join("report.json"));
+    let swaps = &report["swaps"];
+    let runs: Vec<&str> = swaps["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(runs, ["timer", "no-swaps", "swaps"]);
+    // Every swap asked for is accounted for, whatever the host did to it.
+    let n = |key: &str| swaps[key].as_u64().unwrap();
+    assert_eq!(
+        n("done") + n("refused") + n("late") + n("not_tried"),
+        6,
+        "{swaps}"
+    );
+    let records = swaps["swaps"].as_array().unwrap();
+    assert_eq!(records.len() as u64, 6 - n("not_tried"));
+    for record in records {
+        if record["outcome"] == "done" {
+            let stages = &record["daemon_ms"]["stages_ms"];
+            assert!(stages["copy_and_hash"].as_f64().unwrap() > 0.0, "{record}");
+        } else {
+            assert!(record["reason"].is_string(), "{record}");
+        }
+    }
+    let windows = swaps["misses_per_window"].as_array().unwrap();
+    assert_eq!(windows[0].as_array().unwrap().len(), records.len());
+    assert_eq!(windows[1].as_array().unwrap().len(), records.len());
+}
+
+#[test]
 fn require_rt_refuses_a_setting_that_cannot_be_granted() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("require-rt");
