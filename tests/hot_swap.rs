@@ -531,6 +531,129 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
     stop(daemon);
 }
 
+/// A reload once compared a few sections by hand: changes to `[faults]`, `[security]`,
+/// `[summary]`, the timeouts and more were neither applied nor logged.
+#[test]
+fn sighup_names_every_section_that_takes_a_restart_and_applies_security() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-hup-sections");
+    let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
+    let model = format!("[friction_model]\nplugin = {:?}\n", so("stribeck"));
+    let calm = format!("[swap]\n{CALM_BUDGET}\n");
+    let lockstep = "[loop]\nmode = \"lockstep\"\n";
+    let config =
+        |instance: &str, sections: &str| daemon_config(instance, &format!("{model}{sections}"));
+    let changes = [
+        ("[ipc]", config("elsewhere", &format!("{lockstep}{calm}"))),
+        (
+            "[loop]",
+            config(
+                &instance,
+                &format!("{lockstep}sensor_timeout_ms = 9000\n{calm}"),
+            ),
+        ),
+        (
+            "[realtime]",
+            config(
+                &instance,
+                &format!("{lockstep}{calm}[realtime]\ntimer_slack_ns = 1000\n"),
+            ),
+        ),
+        (
+            "[plant]",
+            config(
+                &instance,
+                &format!("{lockstep}{calm}[plant]\nmass_kg = 0.7\n"),
+            ),
+        ),
+        (
+            "[control] law",
+            config(
+                &instance,
+                &format!("{lockstep}{calm}[control]\nlaw = \"open-loop\"\n"),
+            ),
+        ),
+        (
+            "[trace]",
+            config(
+                &instance,
+                &format!("{lockstep}{calm}[trace]\nqueue_rows = 4096\n"),
+            ),
+        ),
+        (
+            "[summary]",
+            config(
+                &instance,
+                &format!("{lockstep}{calm}[summary]\nwindow_s = 3.0\n"),
+            ),
+        ),
+        (
+            "[swap]",
+            config(
+                &instance,
+                &format!("{lockstep}[swap]\nbudget_us = 4000000.0\n"),
+            ),
+        ),
+        (
+            "[limits]",
+            config(
+                &instance,
+                &format!("{lockstep}{calm}[limits]\nkp_n_per_m = [0.0, 4000.0]\n"),
+            ),
+        ),
+        (
+            "[faults]",
+            config(
+                &instance,
+                &format!("{lockstep}{calm}[faults]\nsensor_recovery = \"manual\"\n"),
+            ),
+        ),
+    ];
+    for (n, (section, text)) in changes.iter().enumerate() {
+        write(dir.path(), "daemon.toml", text);
+        daemon.signal("HUP");
+        // Reloads are logged in order: this one's line is the (n + 1)th.
+        let needle = format!("SIGHUP: {section} changed; that takes a restart, not applied");
+        wait_until(&needle, Duration::from_secs(60), || {
+            let log = std::fs::read_to_string(dir.path().join("daemon.stderr")).unwrap();
+            log.matches("changed; that takes a restart").count() > n
+        });
+        let log = std::fs::read_to_string(dir.path().join("daemon.stderr")).unwrap();
+        let line = log
+            .lines()
+            .filter(|l| l.contains("changed; that takes a restart"))
+            .nth(n)
+            .unwrap();
+        assert!(line.contains(&needle), "{section}: {line}");
+    }
+    // [security] applies at once: narrowed to a directory without the build's plugins, a
+    // swap from the build directory is refused.
+    let plugins = dir.path().join("plugins");
+    std::fs::create_dir(&plugins).unwrap();
+    write(
+        dir.path(),
+        "daemon.toml",
+        &config(
+            &instance,
+            &format!(
+                "{lockstep}{calm}[security]\nplugin_dirs = [{:?}]\n",
+                plugins.display().to_string()
+            ),
+        ),
+    );
+    daemon.signal("HUP");
+    wait_for_log(dir.path(), "daemon", "SIGHUP: [security] applied");
+    let out = ctl(dir.path(), &instance, &["swap", &so("coulomb")]);
+    assert_eq!(out.code(), Some(1), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("not in a plugin directory"),
+        "{}",
+        out.stderr
+    );
+    assert_eq!(status(dir.path(), &instance)["generation"], 1);
+    stop(daemon);
+}
+
 /// A signal that arrived while the lockstep loop waited for a sample ended the run with
 /// "cannot wait on ...: InterruptSignal" (one SIGHUP reload in ten).
 #[test]

@@ -765,11 +765,17 @@ impl Manager {
         };
         self.overrides.apply(&mut new);
         tracing::info!(file = %file.display(), "SIGHUP: reloading the config");
-        let restart_only = differs_beyond_live(&self.cfg, &new);
+        let restart_only = needs_restart(&self.cfg, &new);
         if !restart_only.is_empty() {
             tracing::warn!(
                 "SIGHUP: {} changed; that takes a restart, not applied",
                 restart_only.join(", ")
+            );
+        }
+        if new.plugin_policy != self.cfg.plugin_policy {
+            self.cfg.plugin_policy = new.plugin_policy.clone();
+            tracing::info!(
+                "SIGHUP: [security] applied: every later swap and reload is checked against it"
             );
         }
         let old = self.cfg.control;
@@ -823,43 +829,100 @@ fn live_values(p: &ControlParams) -> [f64; 4] {
     [p.x_ref_m, p.kp_n_per_m, p.kd_n_s_per_m, p.u_max_n]
 }
 
-/// The sections of `new` that differ from `old` other than the live values and the model.
-fn differs_beyond_live(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
-    let mut changed = Vec::new();
-    let mut check = |what: &'static str, same: bool| {
-        if !same {
-            changed.push(what);
-        }
-    };
-    check("[ipc]", old.instance == new.instance);
-    check(
-        "[loop]",
-        old.mode == new.mode
-            && old.rate_hz == new.rate_hz
-            && old.max_sensor_age_ns == new.max_sensor_age_ns
-            && old.duration_s == new.duration_s
-            && old.wait == new.wait
-            && old.phase_lock_offset_ns == new.phase_lock_offset_ns,
-    );
-    check(
-        "[plant]",
-        old.context.mass_kg == new.context.mass_kg
-            && old.context.stiffness_n_per_m == new.context.stiffness_n_per_m
-            && old.context.normal_force_n == new.context.normal_force_n
-            && old.context.belt_speed_m_per_s == new.context.belt_speed_m_per_s,
-    );
-    check("[control] law", old.control.law == new.control.law);
-    check("[limits]", old.limits == new.limits);
-    check("[swap]", old.swap == new.swap);
-    check(
-        "[trace]",
-        old.trace_path == new.trace_path && old.weights_path == new.weights_path,
-    );
-    check(
-        "[realtime]",
-        format!("{:?}", old.realtime) == format!("{:?}", new.realtime),
-    );
-    changed
+/// The sections of `new` that differ from `old` and take a restart: every section but the
+/// live values of `[control]`, `[friction_model]` and `[security]`, which a reload applies.
+/// Every field is named here (the destructuring is exhaustive), so a new config field
+/// cannot be left out of a reload without a word.
+fn needs_restart(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
+    let DaemonConfig {
+        file: _,
+        instance,
+        mode,
+        rate_hz,
+        max_sensor_age_ns,
+        startup_timeout_ms,
+        sensor_timeout_ms,
+        exit_on_end_of_run,
+        overrun,
+        duration_s,
+        phase_lock_offset_ns,
+        wait,
+        realtime,
+        context,
+        control,
+        model: _,
+        trace_path,
+        trace_queue_rows,
+        weights_path,
+        weights_every_ticks,
+        summary_window_s,
+        summary_json,
+        stats_path,
+        swap,
+        limits,
+        faults,
+        plugin_policy: _,
+    } = new;
+    let sections = [
+        ("[ipc]", *instance == old.instance),
+        (
+            "[loop]",
+            (
+                mode,
+                rate_hz,
+                max_sensor_age_ns,
+                startup_timeout_ms,
+                sensor_timeout_ms,
+                exit_on_end_of_run,
+                overrun,
+                duration_s,
+                phase_lock_offset_ns,
+                wait,
+            ) == (
+                &old.mode,
+                &old.rate_hz,
+                &old.max_sensor_age_ns,
+                &old.startup_timeout_ms,
+                &old.sensor_timeout_ms,
+                &old.exit_on_end_of_run,
+                &old.overrun,
+                &old.duration_s,
+                &old.phase_lock_offset_ns,
+                &old.wait,
+            ),
+        ),
+        ("[realtime]", *realtime == old.realtime),
+        ("[plant]", *context == old.context),
+        // Its other values are live; its stiffness is [plant]'s.
+        ("[control] law", control.law == old.control.law),
+        (
+            "[trace]",
+            (
+                trace_path,
+                trace_queue_rows,
+                weights_path,
+                weights_every_ticks,
+            ) == (
+                &old.trace_path,
+                &old.trace_queue_rows,
+                &old.weights_path,
+                &old.weights_every_ticks,
+            ),
+        ),
+        (
+            "[summary]",
+            (summary_window_s, summary_json, stats_path)
+                == (&old.summary_window_s, &old.summary_json, &old.stats_path),
+        ),
+        ("[swap]", *swap == old.swap),
+        ("[limits]", *limits == old.limits),
+        ("[faults]", *faults == old.faults),
+    ];
+    sections
+        .into_iter()
+        .filter(|(_, same)| !same)
+        .map(|(name, _)| name)
+        .collect()
 }
 
 fn shadow_text(report: &ShadowReport) -> String {
