@@ -531,6 +531,47 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
     stop(daemon);
 }
 
+/// The control thread once cleared the published model fault when it took in a "fault
+/// cleared" report, after the loop had latched the fault again: `status` (and systemd's
+/// STATUS line) then said "none" while the loop ran PD only.
+#[test]
+fn a_fault_reset_on_a_model_still_failing_shows_the_fault_again() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-fault-owner");
+    let (_plant, daemon) = lockstep_pair(
+        dir.path(),
+        &instance,
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[friction_model.params]\nnan_after_calls = 500\n[swap]\n{CALM_BUDGET}",
+            so("test_misbehave")
+        ),
+        1000,
+    );
+    for round in 0..10 {
+        wait_status(dir.path(), &instance, "the fault latched", |s| {
+            s["fault"] == "the model returned a non-finite estimate"
+        });
+        // The model goes on returning NaN: the loop latches the fault again at once.
+        let out = ctl(dir.path(), &instance, &["fault", "reset"]);
+        assert!(out.status.success(), "round {round}: {}", out.stderr);
+    }
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 1000);
+    let s = status(dir.path(), &instance);
+    assert_eq!(
+        s["fault"], "the model returned a non-finite estimate",
+        "{s}"
+    );
+    assert!(s["fault_since"].is_object(), "{s}");
+    // The live figures (what systemd's STATUS line shows) say the same.
+    let live = stats(dir.path(), &instance);
+    assert_eq!(
+        live["model_fault"], "the model returned a non-finite estimate",
+        "{live}"
+    );
+    stop(daemon);
+}
+
 /// A reload once compared a few sections by hand: changes to `[faults]`, `[security]`,
 /// `[summary]`, the timeouts and more were neither applied nor logged.
 #[test]

@@ -186,7 +186,6 @@ impl Manager {
                 }
                 self.active = Some(generation);
                 self.fault = None;
-                self.live.model_fault.store(0, Ordering::Relaxed);
                 self.swaps_done += 1;
                 tracing::info!(generation, tick, handover, "model swapped in");
             }
@@ -214,7 +213,6 @@ impl Manager {
                 self.active = Some(to);
                 self.previous = if cause.is_some() { None } else { Some(from) };
                 self.fault = None;
-                self.live.model_fault.store(0, Ordering::Relaxed);
                 let cause_text = cause.map(|c| c.to_string());
                 match &cause_text {
                     Some(why) => tracing::error!(
@@ -267,7 +265,6 @@ impl Manager {
             }
             Report::FaultCleared { generation, tick } => {
                 self.fault = None;
-                self.live.model_fault.store(0, Ordering::Relaxed);
                 tracing::info!(
                     generation,
                     tick,
@@ -344,9 +341,12 @@ impl Manager {
             "model": model(self.active),
             "previous_model": model(self.previous),
             "libraries_mapped": host::mapped_libraries(),
-            "fault": self.fault.as_ref().map(|f| f.0.clone()).or_else(|| self.live.model_fault().map(str::to_owned)),
+            // Whether a fault is latched is the loop's word; the report gives its cause.
+            "fault": self.live.model_fault().map(|kind| {
+                self.fault.as_ref().map_or_else(|| kind.to_string(), |f| f.0.clone())
+            }),
             "sensor_fault": self.live.sensor_fault.load(Ordering::Relaxed),
-            "fault_since": self.fault.as_ref().map(|(_, generation, tick)| json!({"generation": generation, "tick": tick})),
+            "fault_since": self.live.model_fault().and(self.fault.as_ref()).map(|(_, generation, tick)| json!({"generation": generation, "tick": tick})),
             "live": {
                 "x_ref_m": self.params.x_ref_m,
                 "kp_n_per_m": self.params.kp_n_per_m,

@@ -6,6 +6,7 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::Serialize;
+use tribo_plugin_api::host::EstimateError;
 use tribo_protocol::stats::{Latency, Percentiles};
 
 /// The loop's latency histograms, ns.
@@ -118,8 +119,8 @@ pub struct Live {
     pub invalid_samples: AtomicU64,
     /// Sequence gaps.
     pub sequence_gaps: AtomicU64,
-    /// The model's fault: 0 none, 1 panicked, 2 reported an error, 3 non-finite estimate.
-    pub model_fault: AtomicU64,
+    /// The active model's fault, written by the loop alone ([`Live::publish_model_fault`]).
+    model_fault: AtomicU64,
     /// Estimates that ran over the swap budget.
     pub model_overruns: AtomicU64,
     /// The sensor fault is latched.
@@ -199,14 +200,26 @@ impl Live {
         self.sensor_faults.store(c.sensor_faults, r);
     }
 
-    /// The model's fault as text, if any.
-    pub fn model_fault(&self) -> Option<&'static str> {
+    /// The active model's latched fault, as the loop last published it.
+    pub fn model_fault(&self) -> Option<EstimateError> {
         match self.model_fault.load(Ordering::Relaxed) {
-            0 => None,
-            1 => Some("the model panicked"),
-            2 => Some("the model reported an error"),
-            _ => Some("the model returned a non-finite estimate"),
+            1 => Some(EstimateError::Panicked),
+            2 => Some(EstimateError::Failed),
+            3 => Some(EstimateError::NonFinite),
+            _ => None,
         }
+    }
+
+    /// Publishes the active model's fault: the loop's alone to call, once per tick (one
+    /// relaxed store), so that what others read is what the loop holds.
+    pub fn publish_model_fault(&self, fault: Option<EstimateError>) {
+        let code = match fault {
+            None => 0,
+            Some(EstimateError::Panicked) => 1,
+            Some(EstimateError::Failed) => 2,
+            Some(EstimateError::NonFinite) => 3,
+        };
+        self.model_fault.store(code, Ordering::Relaxed);
     }
 
     /// The figures as JSON (off the real-time thread).
@@ -226,6 +239,7 @@ impl Live {
             "refused_belt_speed": self.refused_belt_speed.load(r),
             "plant_restarts": self.plant_restarts.load(r),
             "sequence_gaps": self.sequence_gaps.load(r),
+            "model_fault": self.model_fault().map(|e| e.to_string()),
             "model_overruns": self.model_overruns.load(r),
             "lost_trace_rows": self.lost_trace_rows.load(r),
             "wake_up_p50_ns": self.wake_up.quantile(0.5),

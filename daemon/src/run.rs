@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use tribo_plugin_api::TickInput;
-use tribo_plugin_api::host::{CreateError, EstimateError, Instance, Library, LoadError};
+use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
 use tribo_protocol::clock::{Pacer, now_ns};
 use tribo_protocol::ipc::{DaemonEndpoint, TransferError};
 use tribo_protocol::rt;
@@ -244,12 +244,6 @@ impl Loop<'_> {
         self.stats.latency.compute.record(compute);
         self.live.compute.record(compute);
         if let Some(kind) = outcome.new_fault {
-            let code = match kind {
-                EstimateError::Panicked => 1,
-                EstimateError::Failed => 2,
-                EstimateError::NonFinite => 3,
-            };
-            self.live.model_fault.store(code, Ordering::Relaxed);
             self.recorder.event(Event::ModelFault {
                 tick: self.stats.counters.ticks,
                 kind,
@@ -441,9 +435,12 @@ impl Loop<'_> {
         }
     }
 
-    /// Publishes the live figures.
+    /// Publishes the live figures, the model's fault among them: the loop is the only
+    /// writer of what it holds (a swap, rollback or reset clears a fault by changing what
+    /// the loop holds, never by a write from another thread).
     fn publish(&self) {
         self.live.publish(&self.stats);
+        self.live.publish_model_fault(self.controller.model_fault());
         self.live
             .lost_trace_rows
             .store(self.recorder.lost_rows(), Ordering::Relaxed);
@@ -540,7 +537,8 @@ fn status_line(live: &Live) -> String {
         live.deadline_misses.load(r),
         live.stale_ticks.load(r),
         live.invalid_samples.load(r),
-        live.model_fault().unwrap_or("none")
+        live.model_fault()
+            .map_or_else(|| "none".to_owned(), |e| e.to_string())
     )
 }
 
