@@ -387,23 +387,22 @@ pub fn spawn_realtime_plant(dir: &Path, instance: &str, name: &str) -> Proc {
 /// the daemon answers `status`.
 pub fn running_pair(dir: &Path, instance: &str, daemon_body: &str) -> (Proc, Proc) {
     let plant = spawn_realtime_plant(dir, instance, "plant");
-    let daemon = Proc::spawn(
+    let daemon = spawn_daemon(
         dir,
-        "daemon",
-        &tribod(),
-        &[&write(
-            dir,
-            "daemon.toml",
-            &daemon_config(
-                instance,
-                &format!("[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{daemon_body}"),
-            ),
-        )],
+        instance,
+        &format!("[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{daemon_body}"),
     );
     wait_until("tribod answering status", Duration::from_secs(30), || {
         ctl(dir, instance, &["status"]).status.success()
     });
     (plant, daemon)
+}
+
+/// Starts `tribod` as "daemon" in `dir` on `instance`, its config `daemon.toml` holding
+/// `body`.
+fn spawn_daemon(dir: &Path, instance: &str, body: &str) -> Proc {
+    let cfg = write(dir, "daemon.toml", &daemon_config(instance, body));
+    Proc::spawn(dir, "daemon", &tribod(), &[&cfg])
 }
 
 /// A `[swap]` budget no stall of a VM reaches (stalls of up to 190 ms have been measured):
@@ -419,18 +418,10 @@ pub const CALM_BUDGET: &str = "budget_us = 5000000.0";
 pub fn lockstep_pair(dir: &Path, instance: &str, daemon_body: &str, ticks: u64) -> (Proc, Proc) {
     let plant_cfg = write(dir, "plant.toml", &plant_config(instance, 3600.0, ""));
     let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg]);
-    let daemon = Proc::spawn(
+    let daemon = spawn_daemon(
         dir,
-        "daemon",
-        &tribod(),
-        &[&write(
-            dir,
-            "daemon.toml",
-            &daemon_config(
-                instance,
-                &format!("[loop]\nmode = \"lockstep\"\n{daemon_body}"),
-            ),
-        )],
+        instance,
+        &format!("[loop]\nmode = \"lockstep\"\n{daemon_body}"),
     );
     wait_for_ticks(dir, instance, ticks);
     (plant, daemon)

@@ -13,25 +13,21 @@ fn ordered(p: &serde_json::Value) -> bool {
     values.windows(2).all(|w| w[0] <= w[1])
 }
 
+/// Runs `tribo-measure ARGS --no-rt --out DIR/measure` to success; its output and folder.
+fn measure(dir: &std::path::Path, args: &[&str]) -> (Finished, std::path::PathBuf) {
+    let out = dir.join("measure");
+    let mut all = args.to_vec();
+    all.extend(["--no-rt", "--out", out.to_str().unwrap()]);
+    let run = Proc::spawn(dir, "measure", &bin_dir().join("tribo-measure"), &all)
+        .wait(Duration::from_secs(180));
+    assert!(run.status.success(), "{}\n{}", run.stdout, run.stderr);
+    (run, out)
+}
+
 #[test]
 fn a_short_measurement_run_writes_a_consistent_report() {
     let dir = TempDir::new().unwrap();
-    let out = dir.path().join("measure");
-    let run = Proc::spawn(
-        dir.path(),
-        "measure",
-        &bin_dir().join("tribo-measure"),
-        &[
-            "--duration",
-            "1.5",
-            "--no-rt",
-            "--no-cyclictest",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    )
-    .wait(Duration::from_secs(120));
-    assert!(run.status.success(), "{}\n{}", run.stdout, run.stderr);
+    let (run, out) = measure(dir.path(), &["--duration", "1.5", "--no-cyclictest"]);
     assert!(
         run.stdout
             .contains("full loop / timer baseline, wake-up p99"),
@@ -88,23 +84,7 @@ fn a_short_measurement_run_writes_a_consistent_report() {
 #[test]
 fn a_swap_measurement_accounts_for_every_swap_and_runs_beside_the_timer_baseline() {
     let dir = TempDir::new().unwrap();
-    let out = dir.path().join("measure");
-    let run = Proc::spawn(
-        dir.path(),
-        "measure",
-        &bin_dir().join("tribo-measure"),
-        &[
-            "--swaps",
-            "6",
-            "--duration",
-            "4",
-            "--no-rt",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    )
-    .wait(Duration::from_secs(180));
-    assert!(run.status.success(), "{}\n{}", run.stdout, run.stderr);
+    let (run, out) = measure(dir.path(), &["--swaps", "6", "--duration", "4"]);
     assert!(
         run.stdout.contains("host noise (timer baseline)"),
         "{}",
