@@ -68,11 +68,6 @@ impl Controller {
         }
     }
 
-    /// The live values in use.
-    pub fn params(&self) -> &ControlParams {
-        &self.params
-    }
-
     /// The models.
     pub fn models(&self) -> &Models {
         &self.models

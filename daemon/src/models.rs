@@ -337,11 +337,6 @@ impl Models {
         self.offset_ticks_left > 0 || self.transfer_pending
     }
 
-    /// True in the probation window after a swap.
-    pub fn on_probation(&self) -> bool {
-        self.probation_left > 0
-    }
-
     fn report(&mut self, report: Report) {
         match &mut self.reports {
             Some(queue) => {

@@ -454,10 +454,6 @@ impl Library {
     pub fn uses_gains(&self) -> bool {
         self.descriptor.flags & model_flags::USES_GAINS != 0
     }
-    /// True when the model adapts on-line.
-    pub fn is_adaptive(&self) -> bool {
-        self.descriptor.flags & model_flags::ADAPTIVE != 0
-    }
     /// What loading it cost ([`Library::load_staged`] measures it).
     pub fn load_cost(&self) -> LoadCost {
         self.load_cost
