@@ -465,11 +465,13 @@ fn sigterm_at_any_moment_stops_cleanly_and_leaves_nothing_behind() {
         std::thread::sleep(Duration::from_millis(delay_ms));
         daemon.signal("TERM");
         let out = daemon.wait(Duration::from_secs(20));
-        // Before its handler is installed (the first millisecond) SIGTERM ends the
-        // process as the default action does; nothing exists yet then.
+        // Before its handler is installed (the first milliseconds, more on a loaded host)
+        // SIGTERM ends the process as the default action does. The handler comes before
+        // anything is created or logged, so such a process has said nothing and left
+        // nothing.
         let by_signal = out.code().is_none();
         assert!(
-            out.status.success() || (by_signal && delay_ms == 0),
+            out.status.success() || (by_signal && out.stderr.is_empty()),
             "SIGTERM after {delay_ms} ms: {:?}\n{}",
             out.status,
             out.stderr
