@@ -173,12 +173,15 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
             removed.push(Removed::EmptySegment { file: entry.path() });
         }
     }
-    // Each dead node on its own thread, all against one deadline: a segment wedged in
-    // another way would hold a cleanup forever, and start-up must go on within a bound
-    // however many dead nodes (of any instance) the machine holds.
+    // One cleaner thread for every dead node, one after the other (iceoryx2 lets one
+    // thread of a process clean at a time), each waiting for a cleanup another process has
+    // begun, and all against one deadline: a segment wedged in another way would hold a
+    // cleanup forever, and start-up must go on within a bound however many dead nodes (of
+    // any instance) the machine holds.
+    let deadline = std::time::Instant::now() + CLEANUP_DEADLINE;
     let mut dead_ids = BTreeSet::new();
-    let mut cleaners = Vec::new();
-    for view in dead {
+    let mut names = Vec::new();
+    for view in &dead {
         let id = view.id().value();
         dead_ids.insert(id);
         let name = view
@@ -186,25 +189,34 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
             .as_ref()
             .map(|d| d.name().to_string())
             .unwrap_or_default();
-        let (done, result) = std::sync::mpsc::channel();
-        let spawned = std::thread::Builder::new()
-            .name("iox2-cleanup".into())
-            .spawn(move || {
-                let _ = done.send(view.try_remove_stale_resources().is_ok());
-            });
-        if spawned.is_ok() {
-            cleaners.push((id, name, result));
-        }
+        names.push((id, name));
     }
-    let deadline = std::time::Instant::now() + CLEANUP_DEADLINE;
-    for (id, name, result) in cleaners {
-        let left = deadline.saturating_duration_since(std::time::Instant::now());
-        match result.recv_timeout(left) {
-            Ok(true) => removed.push(Removed::DeadNode { id, name }),
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
-                removed.push(Removed::CleanupHung { id });
+    let (done, results) = std::sync::mpsc::channel();
+    let spawned = std::thread::Builder::new()
+        .name("iox2-cleanup".into())
+        .spawn(move || {
+            for view in dead {
+                let left = deadline.saturating_duration_since(std::time::Instant::now());
+                if done
+                    .send(view.blocking_remove_stale_resources(left).is_ok())
+                    .is_err()
+                {
+                    return;
+                }
             }
-            _ => {}
+        });
+    if spawned.is_ok() {
+        for (id, name) in names {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            match results.recv_timeout(left) {
+                Ok(true) => removed.push(Removed::DeadNode { id, name }),
+                Ok(false) => {}
+                // This node's cleanup hangs; the ones after it wait for a later start.
+                Err(_) => {
+                    removed.push(Removed::CleanupHung { id });
+                    break;
+                }
+            }
         }
     }
 

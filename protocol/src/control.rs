@@ -122,9 +122,6 @@ fn open(node: &Node<ipc::Service>, instance: &str, create: bool) -> Result<Servi
     })
 }
 
-/// How long [`ControlServer::open`] waits for a dead daemon's server slot to be freed.
-pub const SERVER_SLOT_WAIT: Duration = Duration::from_secs(5);
-
 /// The daemon's side.
 pub struct ControlServer {
     server: Server<ipc::Service, ControlMessage, (), ControlMessage, ()>,
@@ -134,33 +131,16 @@ pub struct ControlServer {
 
 impl ControlServer {
     /// Opens (or creates) the control service of `instance` and its server port.
-    ///
-    /// The service has room for one server. A daemon killed a moment ago may still hold it
-    /// while another process's start-up cleanup is removing what it left (a dead node that
-    /// is being cleaned up is skipped by everyone else), so a full service is cleaned up
-    /// and tried again for up to [`SERVER_SLOT_WAIT`] before it counts as another living
-    /// daemon's.
     pub fn open(instance: &str) -> Result<Self, ControlError> {
         let node = node("tribod-control")?;
         let service = open(&node, instance, true)?;
-        let deadline = std::time::Instant::now() + SERVER_SLOT_WAIT;
-        let server = loop {
-            match service.server_builder().create() {
-                Ok(server) => break server,
-                Err(ServerCreateError::ExceedsMaxSupportedServers)
-                    if std::time::Instant::now() < deadline =>
-                {
-                    crate::cleanup::remove_stale_and_log(instance);
-                    std::thread::sleep(Duration::from_millis(50));
-                }
-                Err(ServerCreateError::ExceedsMaxSupportedServers) => {
-                    return Err(ControlError::Transfer(format!(
-                        "another tribod serves instance {instance:?} (its control service has room for one)"
-                    )));
-                }
-                Err(e) => return Err(ControlError::Transfer(format!("{e:?}"))),
-            }
-        };
+        let server = service.server_builder().create().map_err(|e| match e {
+            // The start-up cleanup has removed what dead daemons held: this one lives.
+            ServerCreateError::ExceedsMaxSupportedServers => ControlError::Transfer(format!(
+                "another tribod serves instance {instance:?} (its control service has room for one)"
+            )),
+            e => ControlError::Transfer(format!("{e:?}")),
+        })?;
         Ok(Self {
             server,
             _service: service,
