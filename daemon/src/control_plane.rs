@@ -331,6 +331,9 @@ impl Manager {
             g.and_then(|g| self.models.get(&g).map(|m| m.to_json(g)))
                 .unwrap_or(Value::Null)
         };
+        // Whether a fault is latched is the loop's word, read once; the report gives its
+        // cause and since when.
+        let latched = self.live.model_fault();
         json!({
             "instance": self.cfg.instance,
             "mode": self.cfg.mode,
@@ -341,12 +344,11 @@ impl Manager {
             "model": model(self.active),
             "previous_model": model(self.previous),
             "libraries_mapped": host::mapped_libraries(),
-            // Whether a fault is latched is the loop's word; the report gives its cause.
-            "fault": self.live.model_fault().map(|kind| {
+            "fault": latched.map(|kind| {
                 self.fault.as_ref().map_or_else(|| kind.to_string(), |f| f.0.clone())
             }),
             "sensor_fault": self.live.sensor_fault.load(Ordering::Relaxed),
-            "fault_since": self.live.model_fault().and(self.fault.as_ref()).map(|(_, generation, tick)| json!({"generation": generation, "tick": tick})),
+            "fault_since": latched.and(self.fault.as_ref()).map(|(_, generation, tick)| json!({"generation": generation, "tick": tick})),
             "live": {
                 "x_ref_m": self.params.x_ref_m,
                 "kp_n_per_m": self.params.kp_n_per_m,
