@@ -74,7 +74,7 @@ fn without_a_daemon_triboctl_says_so() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("ctl-none");
     let out = triboctl(dir.path(), &["--instance", &instance, "status"]);
-    assert_eq!(out.code(), Some(3));
+    assert_eq!(out.code(), Some(4));
     assert!(
         out.stderr
             .contains(&format!("no tribod answers on instance \"{instance}\"")),

@@ -127,7 +127,7 @@ fn config_text() -> impl Strategy<Value = String> {
     })
 }
 
-fn check_refusal(err: &tribo_protocol::config::ConfigError) {
+fn check_refusal(err: &tribo_rt::config::ConfigError) {
     let shown = err.to_string();
     assert!(shown.contains(FILE), "the file is not named: {shown}");
     assert!(!err.problems.is_empty());

@@ -385,7 +385,8 @@ fn set_is_validated_and_applied_at_one_tick() {
             1,
             "kp_n_per_m = 5000",
         ),
-        (&["set", "stiffness=1"][..], 1, "not a live value"),
+        // triboctl knows the live values: an unknown one is a bad argument, never sent.
+        (&["set", "stiffness=1"][..], 2, "not a live value"),
         (&["set", "kp=abc"][..], 2, "not a number"),
         (&["set", "kp"][..], 2, "not KEY=VALUE"),
     ] {
@@ -393,6 +394,19 @@ fn set_is_validated_and_applied_at_one_tick() {
         assert_eq!(out.code(), Some(code), "{args:?}: {}", out.stderr);
         assert!(out.stderr.contains(message), "{args:?}: {}", out.stderr);
     }
+    // A client of another build that sends one anyway is refused by the daemon, by name.
+    let client = tribo_rt::control::ControlClient::connect(&instance).unwrap();
+    let refused = client
+        .request(
+            r#"{"command":"set","values":{"stiffness":1.0}}"#,
+            std::time::Duration::from_secs(20),
+        )
+        .unwrap()
+        .unwrap_err();
+    assert!(
+        refused.contains("bad request") && refused.contains("stiffness"),
+        "{refused}"
+    );
     assert_eq!(status(dir.path(), &instance)["live"], before["live"]);
     let answer = json(&ctl(
         dir.path(),

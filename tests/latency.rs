@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use tribo_protocol::ipc::existing_services;
+use tribo_rt::ipc::existing_services;
 use tribo_tests::*;
 
 fn ordered(p: &serde_json::Value) -> bool {

@@ -482,7 +482,7 @@ fn sigterm_at_any_moment_stops_cleanly_and_leaves_nothing_behind() {
             let trace = std::fs::read_to_string(dir.path().join("daemon.csv")).unwrap();
             assert!(trace.starts_with("time_s,"), "SIGTERM after {delay_ms} ms");
         }
-        let left = tribo_protocol::ipc::existing_services(&instance).unwrap();
+        let left = tribo_rt::ipc::existing_services(&instance).unwrap();
         assert!(left.is_empty(), "SIGTERM after {delay_ms} ms left {left:?}");
     }
 }
@@ -515,7 +515,7 @@ fn sigterm_mid_run_flushes_every_trace_row() {
 /// A stand-in plant in this process, in lockstep: publishes `samples` one by one and
 /// waits for each answer.
 fn feed(instance: &str, samples: &[tribo_protocol::SensorSample]) {
-    let ep = tribo_protocol::ipc::PlantEndpoint::open_plant(instance).unwrap();
+    let ep = tribo_rt::ipc::PlantEndpoint::open_plant(instance).unwrap();
     wait_60s("the daemon's subscriber", || ep.peer_connected());
     for s in samples {
         ep.send(*s).unwrap();
@@ -556,7 +556,7 @@ fn bad_samples_are_counted_by_kind_and_never_used() {
         &tribod(),
         &[&cfg, "--summary-json", "summary.json"],
     );
-    let t0 = tribo_protocol::clock::now_ns();
+    let t0 = tribo_rt::clock::now_ns();
     let good = |sequence: u64| tribo_protocol::SensorSample {
         sequence,
         timestamp_ns: t0 + sequence * 1_000_000,
@@ -585,7 +585,7 @@ fn bad_samples_are_counted_by_kind_and_never_used() {
     let mut end = good(200);
     end.flags = tribo_protocol::sensor_flags::END_OF_RUN;
     feed(&instance, &samples);
-    let ep = tribo_protocol::ipc::PlantEndpoint::open_plant(&instance).unwrap();
+    let ep = tribo_rt::ipc::PlantEndpoint::open_plant(&instance).unwrap();
     ep.send(end).unwrap();
     ep.notify().unwrap();
     let out = daemon.wait(Duration::from_secs(30));

@@ -2,7 +2,7 @@
 //! model that fails mid-run is caught at the boundary and never reaches the actuator.
 
 use tribo_protocol::actuator_flags;
-use tribo_protocol::ipc::existing_services;
+use tribo_rt::ipc::existing_services;
 use tribo_tests::*;
 
 fn daemon_with_plugin(dir: &std::path::Path, instance: &str, plugin: &str, params: &str) -> String {

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use tribo_protocol::ipc::existing_services;
+use tribo_rt::ipc::existing_services;
 use tribo_tests::*;
 
 fn wait_for_rows(path: &std::path::Path, rows: usize) {
@@ -164,6 +164,7 @@ fn a_plant_without_a_daemon_gives_up_after_its_startup_timeout() {
         &plant_config(&instance, 1.0, "startup_timeout_ms = 300"),
     );
     let out = run(dir.path(), "plant", &tribo_plant(), &[&cfg]);
-    assert_eq!(out.code(), Some(4), "{}", out.stderr);
+    // A failed run is 5 for every binary.
+    assert_eq!(out.code(), Some(5), "{}", out.stderr);
     assert!(out.stderr.contains("no daemon connected"), "{}", out.stderr);
 }

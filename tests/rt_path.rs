@@ -65,10 +65,10 @@ fn a_control_tick_does_not_allocate() {
     let mut stats = tribod::metrics::Stats::new(5000);
     let live = tribod::metrics::Live::default();
     // A fast pacer so the releases themselves are part of the measured path.
-    let mut pacer = tribo_protocol::clock::Pacer::new(
+    let mut pacer = tribo_rt::clock::Pacer::new(
         10_000,
-        tribo_protocol::clock::Overrun::Skip,
-        tribo_protocol::clock::now_ns(),
+        tribo_rt::clock::Overrun::Skip,
+        tribo_rt::clock::now_ns(),
     );
     let mut sample = SensorSample {
         sequence: 0,

@@ -188,7 +188,7 @@ fn shared_memory_and_the_control_service_are_the_service_users_alone() {
         assert!(Instant::now() < deadline);
         std::thread::sleep(Duration::from_millis(50));
     }
-    let hashes = tribo_protocol::cleanup::service_hashes(&instance).unwrap();
+    let hashes = tribo_rt::cleanup::service_hashes(&instance).unwrap();
     let mut seen = 0;
     for dir in ["/dev/shm", "/tmp/iceoryx2/services"] {
         for entry in std::fs::read_dir(dir).unwrap().flatten() {

@@ -1,12 +1,14 @@
 //! `tribod`'s config file: raw TOML structs (`deny_unknown_fields`), then validated values
 //! whose problems name their key and line. Every key is described in `docs/config.md`.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 use tribo_plugin_api::ModelContext;
-use tribo_protocol::clock::Overrun;
-use tribo_protocol::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
+use tribo_protocol::control::{LiveKey, LiveValues};
+use tribo_rt::clock::Overrun;
+use tribo_rt::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
 
 /// The longest timeout a config may set, ms (a day).
 const MAX_TIMEOUT_MS: u64 = 86_400_000;
@@ -55,7 +57,7 @@ struct Raw {
     friction_model: Option<RawModel>,
     trace: RawTrace,
     summary: RawSummary,
-    realtime: tribo_protocol::rt::RawRealtime,
+    realtime: tribo_rt::realtime::RawRealtime,
     swap: RawSwap,
     limits: RawLimits,
     faults: RawFaults,
@@ -311,14 +313,25 @@ pub struct Limits {
 }
 
 impl Limits {
+    /// The bounds of `key`.
+    pub fn bound(&self, key: LiveKey) -> [f64; 2] {
+        match key {
+            LiveKey::XRefM => self.x_ref_m,
+            LiveKey::KpNPerM => self.kp_n_per_m,
+            LiveKey::KdNSPerM => self.kd_n_s_per_m,
+            LiveKey::UMaxN => self.u_max_n,
+        }
+    }
+
+    /// Every bound, by key (as `status` shows them).
+    pub fn by_key(&self) -> BTreeMap<LiveKey, [f64; 2]> {
+        LiveKey::ALL.map(|k| (k, self.bound(k))).into()
+    }
+
     /// The live values of `params` with their keys and bounds.
     pub fn bounds(&self, params: &ControlParams) -> [(&'static str, f64, [f64; 2]); 4] {
-        [
-            ("x_ref_m", params.x_ref_m, self.x_ref_m),
-            ("kp_n_per_m", params.kp_n_per_m, self.kp_n_per_m),
-            ("kd_n_s_per_m", params.kd_n_s_per_m, self.kd_n_s_per_m),
-            ("u_max_n", params.u_max_n, self.u_max_n),
-        ]
+        let live = params.live();
+        LiveKey::ALL.map(|k| (k.name(), live.get(k), self.bound(k)))
     }
 
     /// Every live value of `params` outside its bounds, as `key = value` and the bounds.
@@ -332,6 +345,27 @@ impl Limits {
 }
 
 impl ControlParams {
+    /// The values `triboctl set` may change.
+    pub fn live(&self) -> LiveValues {
+        LiveValues {
+            x_ref_m: self.x_ref_m,
+            kp_n_per_m: self.kp_n_per_m,
+            kd_n_s_per_m: self.kd_n_s_per_m,
+            u_max_n: self.u_max_n,
+        }
+    }
+
+    /// These parameters with the live values `live`.
+    pub fn with_live(&self, live: LiveValues) -> Self {
+        Self {
+            x_ref_m: live.x_ref_m,
+            kp_n_per_m: live.kp_n_per_m,
+            kd_n_s_per_m: live.kd_n_s_per_m,
+            u_max_n: live.u_max_n,
+            ..*self
+        }
+    }
+
     /// The model context of `base` with these gains, reference and limit.
     pub fn context(&self, base: &ModelContext) -> ModelContext {
         ModelContext {
@@ -383,7 +417,7 @@ pub struct DaemonConfig {
     /// Lockstep wait strategy.
     pub wait: Wait,
     /// Real-time settings of the loop thread.
-    pub realtime: tribo_protocol::rt::Request,
+    pub realtime: tribo_rt::realtime::Request,
     /// Constants handed to the model.
     pub context: ModelContext,
     /// The control law's constants.
@@ -583,7 +617,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             );
         }
     }
-    let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
+    let realtime = tribo_rt::realtime::Request::validate(&mut v, "realtime", &raw.realtime);
     let swap = validate_swap(&mut v, &raw.swap, rate_hz);
     let limits = validate_limits(&mut v, &raw.limits, &control);
     let base = file.parent().unwrap_or(Path::new("."));

@@ -16,10 +16,14 @@ use std::sync::mpsc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use serde_json::{Value, json};
 use tribo_plugin_api::host::{self, Library};
-use tribo_protocol::clock::now_ns;
-use tribo_protocol::control::{ControlError, ControlServer};
+use tribo_protocol::control::{
+    FaultResetAnswer, FaultSince, LiveKey, ModelInfo, RecordAnswer, Request, Response,
+    RollbackAnswer, RollbackRecord, SetAnswer, ShadowSummary, StageCosts, StatusAnswer, SwapAnswer,
+    SwapCounts,
+};
+use tribo_rt::clock::now_ns;
+use tribo_rt::control::{ControlError, ControlServer};
 
 use crate::config::{ControlParams, DaemonConfig, ModelConfig, Overrides};
 use crate::metrics::Live;
@@ -43,19 +47,19 @@ struct ModelRecord {
 }
 
 impl ModelRecord {
-    fn to_json(&self, generation: u64) -> Value {
+    fn info(&self, generation: u64) -> ModelInfo {
         let lib = &self.library;
-        json!({
-            "generation": generation,
-            "name": lib.name(),
-            "version": lib.version(),
-            "path": lib.path().display().to_string(),
-            "loaded_from": lib.loaded_from().display().to_string(),
-            "sha256": lib.sha256(),
-            "state_format": lib.state_format(),
-            "params": self.params_toml,
-            "origin": self.origin,
-        })
+        ModelInfo {
+            generation,
+            name: lib.name().to_owned(),
+            version: lib.version().to_owned(),
+            path: lib.path().display().to_string(),
+            loaded_from: lib.loaded_from().display().to_string(),
+            sha256: lib.sha256().to_owned(),
+            state_format: lib.state_format().to_owned(),
+            params: self.params_toml.clone(),
+            origin: self.origin.to_owned(),
+        }
     }
 }
 
@@ -95,41 +99,11 @@ struct Manager {
     params: ControlParams,
     /// The active model's latched fault: cause, generation, tick.
     fault: Option<(String, u64, u64)>,
-    rollbacks: Vec<Value>,
+    rollbacks: Vec<RollbackRecord>,
     swaps_done: u64,
     swaps_refused: u64,
     recording_path: Option<PathBuf>,
 }
-
-/// A request, parsed.
-#[derive(Debug, serde::Deserialize)]
-#[serde(tag = "command", rename_all = "kebab-case", deny_unknown_fields)]
-enum Request {
-    Status,
-    Stats,
-    Swap {
-        plugin: PathBuf,
-        #[serde(default)]
-        params: Option<String>,
-        #[serde(default)]
-        sha256: Option<String>,
-        #[serde(default)]
-        handover: bool,
-        #[serde(default)]
-        shadow_ticks: u64,
-    },
-    Rollback,
-    Set {
-        values: BTreeMap<String, f64>,
-    },
-    FaultReset,
-    RecordStart {
-        path: PathBuf,
-    },
-    RecordStop,
-}
-
-const LIVE_KEYS: [&str; 4] = ["x_ref_m", "kp_n_per_m", "kd_n_s_per_m", "u_max_n"];
 
 fn ms(ns: u64) -> f64 {
     ns as f64 * 1e-6
@@ -226,14 +200,14 @@ impl Manager {
                 if self.rollbacks.len() == ROLLBACKS_KEPT {
                     self.rollbacks.remove(0);
                 }
-                self.rollbacks.push(json!({
-                    "from_generation": from,
-                    "to_generation": to,
-                    "tick": tick,
-                    "automatic": cause.is_some(),
-                    "cause": cause_text,
-                    "uptime_s": self.started.elapsed().as_secs_f64(),
-                }));
+                self.rollbacks.push(RollbackRecord {
+                    from_generation: from,
+                    to_generation: to,
+                    tick,
+                    automatic: cause.is_some(),
+                    cause: cause_text,
+                    uptime_s: self.started.elapsed().as_secs_f64(),
+                });
             }
             Report::Faulted {
                 generation,
@@ -326,41 +300,44 @@ impl Manager {
         )
     }
 
-    fn status(&self) -> Value {
-        let model = |g: Option<u64>| {
-            g.and_then(|g| self.models.get(&g).map(|m| m.to_json(g)))
-                .unwrap_or(Value::Null)
-        };
+    fn status(&self) -> StatusAnswer {
+        let model = |g: Option<u64>| g.and_then(|g| self.models.get(&g).map(|m| m.info(g)));
         // Whether a fault is latched is the loop's word, read once; the report gives its
         // cause and since when.
         let latched = self.live.model_fault();
-        json!({
-            "instance": self.cfg.instance,
-            "mode": self.cfg.mode,
-            "rate_hz": self.cfg.rate_hz,
-            "law": self.cfg.control.law,
-            "uptime_s": self.started.elapsed().as_secs_f64(),
-            "generation": self.active.unwrap_or(0),
-            "model": model(self.active),
-            "previous_model": model(self.previous),
-            "libraries_mapped": host::mapped_libraries(),
-            "fault": latched.map(|kind| {
-                self.fault.as_ref().map_or_else(|| kind.to_string(), |f| f.0.clone())
+        let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_owned();
+        StatusAnswer {
+            instance: self.cfg.instance.clone(),
+            mode: name(serde_json::json!(self.cfg.mode)),
+            rate_hz: self.cfg.rate_hz,
+            law: name(serde_json::json!(self.cfg.control.law)),
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            generation: self.active.unwrap_or(0),
+            model: model(self.active),
+            previous_model: model(self.previous),
+            libraries_mapped: host::mapped_libraries(),
+            fault: latched.map(|kind| {
+                self.fault
+                    .as_ref()
+                    .map_or_else(|| kind.to_string(), |f| f.0.clone())
             }),
-            "sensor_fault": self.live.sensor_fault.load(Ordering::Relaxed),
-            "fault_since": latched.and(self.fault.as_ref()).map(|(_, generation, tick)| json!({"generation": generation, "tick": tick})),
-            "live": {
-                "x_ref_m": self.params.x_ref_m,
-                "kp_n_per_m": self.params.kp_n_per_m,
-                "kd_n_s_per_m": self.params.kd_n_s_per_m,
-                "u_max_n": self.params.u_max_n,
+            sensor_fault: self.live.sensor_fault.load(Ordering::Relaxed),
+            fault_since: latched
+                .and(self.fault.as_ref())
+                .map(|&(_, generation, tick)| FaultSince { generation, tick }),
+            live: self.params.live(),
+            limits: self.cfg.limits.by_key(),
+            swaps: SwapCounts {
+                done: self.swaps_done,
+                refused: self.swaps_refused,
             },
-            "limits": self.cfg.limits,
-            "swaps": {"done": self.swaps_done, "refused": self.swaps_refused},
-            "last_rollback": self.rollbacks.last().cloned(),
-            "rollbacks": self.rollbacks,
-            "recording": self.recording_path.as_ref().map(|p| p.display().to_string()),
-        })
+            last_rollback: self.rollbacks.last().cloned(),
+            rollbacks: self.rollbacks.clone(),
+            recording: self
+                .recording_path
+                .as_ref()
+                .map(|p| p.display().to_string()),
+        }
     }
 
     /// Loads `plugin` from a private copy and creates an instance for the live values.
@@ -412,7 +389,7 @@ impl Manager {
         handover: bool,
         shadow_ticks: u64,
         origin: &'static str,
-    ) -> Result<Value, String> {
+    ) -> Result<SwapAnswer, String> {
         let received = now_ns();
         self.drain();
         let refuse = |this: &mut Self, why: String| {
@@ -489,15 +466,11 @@ impl Manager {
             }
             _ => None,
         });
-        let shadow_json = |s: &Option<ShadowReport>| {
-            s.map(|s| {
-                json!({
-                    "ticks": s.ticks,
-                    "max_difference_n": s.max_difference_n,
-                    "mean_difference_n": s.mean_difference_n,
-                    "max_estimate_us": s.max_estimate_ns as f64 * 1e-3,
-                })
-            })
+        let shadow_summary = |s: ShadowReport| ShadowSummary {
+            ticks: s.ticks,
+            max_difference_n: s.max_difference_n,
+            mean_difference_n: s.mean_difference_n,
+            max_estimate_us: s.max_estimate_ns as f64 * 1e-3,
         };
         match outcome {
             None => Err(self.not_taken()),
@@ -506,25 +479,25 @@ impl Manager {
                 "refused after its shadow trial; the active model is unchanged: {}",
                 shadow_text(&report)
             )),
-            Some(Outcome::Active(at_ns, shadow)) => Ok(json!({
-                "generation": generation,
-                "model": self.models[&generation].to_json(generation),
-                "handover": handover,
-                "shadow": shadow_json(&shadow),
-                "prepare_ms": ms(prepared - received),
-                "stages_ms": {
-                    "copy_and_hash": cost.copy_and_hash.as_secs_f64() * 1e3,
-                    "map_and_check": cost.map_and_check.as_secs_f64() * 1e3,
-                    "create": create.as_secs_f64() * 1e3,
+            Some(Outcome::Active(at_ns, shadow)) => Ok(SwapAnswer {
+                generation,
+                model: self.models[&generation].info(generation),
+                handover,
+                shadow: shadow.map(shadow_summary),
+                prepare_ms: ms(prepared - received),
+                stages_ms: StageCosts {
+                    copy_and_hash: cost.copy_and_hash.as_secs_f64() * 1e3,
+                    map_and_check: cost.map_and_check.as_secs_f64() * 1e3,
+                    create: create.as_secs_f64() * 1e3,
                 },
-                "switch_ms": ms(at_ns.saturating_sub(sent)),
-                "total_ms": ms(at_ns.saturating_sub(received)),
-                "warnings": warnings,
-            })),
+                switch_ms: ms(at_ns.saturating_sub(sent)),
+                total_ms: ms(at_ns.saturating_sub(received)),
+                warnings,
+            }),
         }
     }
 
-    fn rollback(&mut self) -> Result<Value, String> {
+    fn rollback(&mut self) -> Result<RollbackAnswer, String> {
         let received = now_ns();
         self.drain();
         self.send(Command::Rollback)?;
@@ -542,38 +515,29 @@ impl Manager {
         match outcome {
             None => Err(self.not_taken()),
             Some(Err(why)) => Err(why),
-            Some(Ok((from, to, at_ns))) => Ok(json!({
-                "from_generation": from,
-                "generation": to,
-                "model": self.models.get(&to).map(|m| m.to_json(to)),
-                "total_ms": ms(at_ns.saturating_sub(received)),
-            })),
+            Some(Ok((from, to, at_ns))) => Ok(RollbackAnswer {
+                from_generation: from,
+                generation: to,
+                model: self.models.get(&to).map(|m| m.info(to)),
+                total_ms: ms(at_ns.saturating_sub(received)),
+            }),
         }
     }
 
     /// Validates new live values against `[limits]`: every problem is named.
-    fn merge(&self, values: &BTreeMap<String, f64>) -> Result<ControlParams, String> {
-        let mut params = self.params;
-        let mut problems = Vec::new();
+    fn merge(&self, values: &BTreeMap<LiveKey, f64>) -> Result<ControlParams, String> {
         if values.is_empty() {
-            problems.push(format!(
-                "nothing to set; the live values are {}",
-                LIVE_KEYS.join(", ")
+            return Err(format!(
+                "refused, nothing changed: nothing to set; the live values are {}",
+                LiveKey::list()
             ));
         }
-        for (key, &value) in values {
-            match key.as_str() {
-                "x_ref_m" => params.x_ref_m = value,
-                "kp_n_per_m" => params.kp_n_per_m = value,
-                "kd_n_s_per_m" => params.kd_n_s_per_m = value,
-                "u_max_n" => params.u_max_n = value,
-                other => problems.push(format!(
-                    "{other:?} is not a live value; they are {}",
-                    LIVE_KEYS.join(", ")
-                )),
-            }
+        let mut live = self.params.live();
+        for (&key, &value) in values {
+            live.set(key, value);
         }
-        problems.extend(self.cfg.limits.violations(&params));
+        let params = self.params.with_live(live);
+        let problems = self.cfg.limits.violations(&params);
         if problems.is_empty() {
             Ok(params)
         } else {
@@ -581,7 +545,7 @@ impl Manager {
         }
     }
 
-    fn set(&mut self, values: &BTreeMap<String, f64>) -> Result<Value, String> {
+    fn set(&mut self, values: &BTreeMap<LiveKey, f64>) -> Result<SetAnswer, String> {
         let received = now_ns();
         self.drain();
         let params = self.merge(values)?;
@@ -632,27 +596,22 @@ impl Manager {
         match outcome {
             None => Err(self.not_taken()),
             Some(Err(why)) => Err(format!("the loop refused the set: {why}")),
-            Some(Ok((tick, at_ns))) => Ok(json!({
-                "tick": tick,
-                "live": {
-                    "x_ref_m": params.x_ref_m,
-                    "kp_n_per_m": params.kp_n_per_m,
-                    "kd_n_s_per_m": params.kd_n_s_per_m,
-                    "u_max_n": params.u_max_n,
-                },
-                "model_recreated_as_generation": replaced,
-                "total_ms": ms(at_ns.saturating_sub(received)),
-            })),
+            Some(Ok((tick, at_ns))) => Ok(SetAnswer {
+                tick,
+                live: params.live(),
+                model_recreated_as_generation: replaced,
+                total_ms: ms(at_ns.saturating_sub(received)),
+            }),
         }
     }
 
-    fn fault_reset(&mut self) -> Result<Value, String> {
+    fn fault_reset(&mut self) -> Result<FaultResetAnswer, String> {
         self.drain();
         let sensor = self.live.sensor_fault.load(Ordering::Relaxed);
         if !sensor && self.fault.is_none() {
             return Err("fault reset refused: no fault is latched".into());
         }
-        let mut answer = json!({});
+        let mut answer = FaultResetAnswer::default();
         if sensor {
             self.live.sensor_reset.store(true, Ordering::Relaxed);
             let deadline = Instant::now() + self.timeout(0);
@@ -667,7 +626,7 @@ impl Manager {
                         .into(),
                 );
             }
-            answer["sensor_fault_cleared"] = json!(true);
+            answer.sensor_fault_cleared = true;
             tracing::info!("sensor fault cleared by fault reset");
         }
         if self.fault.is_none() {
@@ -683,13 +642,13 @@ impl Manager {
             None => Err(self.not_taken()),
             Some(Err(why)) => Err(format!("fault reset refused: {why}")),
             Some(Ok((generation, tick))) => {
-                answer["model_fault_cleared"] = json!({"generation": generation, "tick": tick});
+                answer.model_fault_cleared = Some(FaultSince { generation, tick });
                 Ok(answer)
             }
         }
     }
 
-    fn record(&mut self, path: Option<PathBuf>) -> Result<Value, String> {
+    fn record(&mut self, path: Option<PathBuf>) -> Result<RecordAnswer, String> {
         let gone = || "the trace writer is gone".to_owned();
         match path {
             Some(path) => {
@@ -704,7 +663,9 @@ impl Manager {
                     .recv_timeout(Duration::from_secs(5))
                     .map_err(|_| gone())??;
                 self.recording_path = Some(path.clone());
-                Ok(json!({"recording": path.display().to_string()}))
+                Ok(RecordAnswer::Started {
+                    recording: path.display().to_string(),
+                })
             }
             None => {
                 let (reply, answer) = mpsc::channel();
@@ -715,7 +676,10 @@ impl Manager {
                     .recv_timeout(Duration::from_secs(5))
                     .map_err(|_| gone())??;
                 self.recording_path = None;
-                Ok(json!({"stopped": path.display().to_string(), "rows": rows}))
+                Ok(RecordAnswer::Stopped {
+                    stopped: path.display().to_string(),
+                    rows,
+                })
             }
         }
     }
@@ -723,32 +687,35 @@ impl Manager {
     /// Answers one request text.
     fn answer(&mut self, text: &str) -> Result<String, String> {
         let request: Request = serde_json::from_str(text).map_err(|e| {
-            format!("bad request: {e}; this tribod answers status, stats, swap, rollback, set, fault-reset, record-start, record-stop")
+            format!(
+                "bad request: {e}; this tribod answers {}",
+                Request::COMMANDS
+            )
         })?;
         let answer = match request {
-            Request::Status => Ok(self.status()),
-            Request::Stats => serde_json::from_str(&self.live.to_json()).map_err(|e| e.to_string()),
+            Request::Status => Response::Status(Box::new(self.status())),
+            Request::Stats => Response::Stats(Box::new(self.live.snapshot())),
             Request::Swap {
                 plugin,
                 params,
                 sha256,
                 handover,
                 shadow_ticks,
-            } => self.swap(
+            } => Response::Swap(Box::new(self.swap(
                 &plugin,
                 params,
                 sha256.as_deref(),
                 handover,
                 shadow_ticks,
                 "swap",
-            ),
-            Request::Rollback => self.rollback(),
-            Request::Set { values } => self.set(&values),
-            Request::FaultReset => self.fault_reset(),
-            Request::RecordStart { path } => self.record(Some(path)),
-            Request::RecordStop => self.record(None),
+            )?)),
+            Request::Rollback => Response::Rollback(Box::new(self.rollback()?)),
+            Request::Set { values } => Response::Set(self.set(&values)?),
+            Request::FaultReset => Response::FaultReset(self.fault_reset()?),
+            Request::RecordStart { path } => Response::Record(self.record(Some(path))?),
+            Request::RecordStop => Response::Record(self.record(None)?),
         };
-        answer.map(|v| v.to_string())
+        Ok(answer.to_json())
     }
 
     /// SIGHUP: re-reads the config file. A changed `[friction_model]` is swapped in, changed
@@ -780,13 +747,11 @@ impl Manager {
                 "SIGHUP: [security] applied: every later swap and reload is checked against it"
             );
         }
-        let old = self.cfg.control;
-        let live_changed = LIVE_KEYS
-            .iter()
-            .zip(live_values(&new.control))
-            .zip(live_values(&old))
-            .filter(|((_, n), o)| n != o)
-            .map(|((k, n), _)| ((*k).to_owned(), n))
+        let (old, wanted) = (self.cfg.control.live(), new.control.live());
+        let live_changed = LiveKey::ALL
+            .into_iter()
+            .filter(|&k| wanted.get(k) != old.get(k))
+            .map(|k| (k, wanted.get(k)))
             .collect::<BTreeMap<_, _>>();
         if !live_changed.is_empty() {
             match self.set(&live_changed) {
@@ -814,7 +779,10 @@ impl Manager {
                         "reload",
                     ) {
                         Ok(answer) => {
-                            tracing::info!("SIGHUP: [friction_model] swapped in: {answer}");
+                            tracing::info!(
+                                "SIGHUP: [friction_model] swapped in: {}",
+                                Response::Swap(Box::new(answer)).to_json()
+                            );
                             self.cfg.model = new.model.clone();
                         }
                         Err(why) => {
@@ -825,10 +793,6 @@ impl Manager {
             }
         }
     }
-}
-
-fn live_values(p: &ControlParams) -> [f64; 4] {
-    [p.x_ref_m, p.kp_n_per_m, p.kd_n_s_per_m, p.u_max_n]
 }
 
 /// The sections of `new` that differ from `old` and take a restart: every section but the
@@ -946,8 +910,22 @@ pub struct ControlPlane {
     handle: JoinHandle<()>,
 }
 
+/// Why the control thread did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// Its service could not be opened.
+    #[error("control service: {0}")]
+    Service(ControlError),
+    /// The thread could not be created.
+    #[error("cannot start the control thread: {0}")]
+    Thread(std::io::Error),
+    /// It ended before it said it was ready.
+    #[error("the control thread died at start")]
+    Died,
+}
+
 /// Starts the control thread; fails when the service cannot be opened.
-pub fn start(start: Start) -> Result<ControlPlane, ControlError> {
+pub fn start(start: Start) -> Result<ControlPlane, StartError> {
     let stop = Arc::new(AtomicBool::new(false));
     let thread_stop = Arc::clone(&stop);
     let (ready_tx, ready_rx) = mpsc::channel();
@@ -966,11 +944,11 @@ pub fn start(start: Start) -> Result<ControlPlane, ControlError> {
                 }
             };
             // Its bursts (hashing, copying and loading a library) must yield to the loop.
-            if let Err(e) = tribo_protocol::rt::lower_this_thread(10) {
+            if let Err(e) = tribo_rt::realtime::lower_this_thread(10) {
                 tracing::warn!("control thread: cannot lower its priority: {e}");
             }
             if let Some(cpu) = start.cfg.realtime.cpu
-                && let Err(e) = tribo_protocol::rt::avoid_cpu(cpu)
+                && let Err(e) = tribo_rt::realtime::avoid_cpu(cpu)
             {
                 tracing::warn!("control thread: cannot keep off the loop's CPU {cpu}: {e}");
             }
@@ -988,16 +966,14 @@ pub fn start(start: Start) -> Result<ControlPlane, ControlError> {
             }
             manager.drain();
         })
-        .map_err(|e| ControlError::Transfer(e.to_string()))?;
+        .map_err(StartError::Thread)?;
     match ready_rx.recv() {
         Ok(Ok(())) => Ok(ControlPlane { stop, handle }),
         Ok(Err(e)) => {
             let _ = handle.join();
-            Err(e)
+            Err(StartError::Service(e))
         }
-        Err(_) => Err(ControlError::Transfer(
-            "the control thread died at start".into(),
-        )),
+        Err(_) => Err(StartError::Died),
     }
 }
 

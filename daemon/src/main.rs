@@ -3,20 +3,20 @@
 #![forbid(unsafe_code)]
 
 use std::path::PathBuf;
-use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use clap::Parser;
+use tribo_rt::ExitCode;
 use tribod::config::{DaemonConfig, Overrides};
 
 /// tribo's control daemon: PD control plus friction compensation from a plugin, exchanging
 /// samples with the plant over iceoryx2 shared memory.
 ///
-/// Exit codes: 0 stopped cleanly (end of the plant's run, SIGINT or SIGTERM), 2 bad
-/// arguments or config, 3 plugin refused, 4 shared-memory services could not be opened,
-/// 5 the run failed (no plant, plant silent, trace not writable), 6 a real-time setting
-/// was not granted and `require_rt = true`.
+/// Exit codes (the same for every tribo binary): 0 stopped cleanly (end of the plant's
+/// run, SIGINT or SIGTERM), 2 bad arguments or config, 3 plugin refused, 4 shared-memory
+/// services could not be opened, 5 the run failed (no plant, plant silent, trace not
+/// writable), 6 a real-time setting was not granted and `require_rt = true`.
 ///
 /// SIGHUP reloads the config file: a changed `[friction_model]` is hot-swapped in, changed
 /// live values (`[control]` x_ref_m, kp_n_per_m, kd_n_s_per_m, u_max_n) are set; an invalid
@@ -47,28 +47,25 @@ struct Args {
     summary_json: Option<PathBuf>,
 }
 
-fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only for a terminal: journald and log files get plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+fn main() -> std::process::ExitCode {
+    cli().into()
+}
+
+fn cli() -> ExitCode {
+    tribo_rt::init_logging();
     let args = Args::parse();
     let mut cfg = match DaemonConfig::load(&args.config) {
         Ok(cfg) => cfg,
         Err(e) => {
             eprintln!("tribod: invalid config: {e}");
-            return ExitCode::from(2);
+            return ExitCode::Usage;
         }
     };
     if let Some(instance) = &args.instance
         && let Err(e) = tribo_protocol::ServiceNames::new(instance)
     {
         eprintln!("tribod: --instance: {e}");
-        return ExitCode::from(2);
+        return ExitCode::Usage;
     }
     let overrides = Overrides {
         instance: args.instance,
@@ -79,13 +76,13 @@ fn main() -> ExitCode {
     overrides.apply(&mut cfg);
 
     if args.doctor {
-        let facts = tribo_protocol::rt::HostFacts::gather(&cfg.realtime);
+        let facts = tribo_rt::realtime::HostFacts::gather(&cfg.realtime);
         println!("{facts}");
         let refused = facts.can_grant.iter().any(|g| g.refused.is_some());
         return if refused && cfg.realtime.require_rt {
-            ExitCode::from(6)
+            ExitCode::NotGranted
         } else {
-            ExitCode::SUCCESS
+            ExitCode::Ok
         };
     }
     if args.check {
@@ -109,11 +106,11 @@ fn main() -> ExitCode {
                     ),
                     None => println!("  no friction model"),
                 }
-                ExitCode::SUCCESS
+                ExitCode::Ok
             }
             Err(e) => {
                 eprintln!("tribod: {e}");
-                ExitCode::from(3)
+                ExitCode::Plugin
             }
         };
     }
@@ -127,7 +124,7 @@ fn main() -> ExitCode {
     ] {
         if let Err(e) = signal_hook::flag::register(signal, Arc::clone(flag)) {
             eprintln!("tribod: cannot install the signal handler: {e}");
-            return ExitCode::from(5);
+            return ExitCode::Failed;
         }
     }
     match tribod::run::run_with(&cfg, &overrides, &stop, &reload) {
@@ -140,14 +137,14 @@ fn main() -> ExitCode {
                 let json = serde_json::to_string_pretty(&summary).expect("a summary serialises");
                 if let Err(e) = std::fs::write(path, json) {
                     eprintln!("tribod: cannot write the summary {}: {e}", path.display());
-                    return ExitCode::from(5);
+                    return ExitCode::Failed;
                 }
             }
-            ExitCode::SUCCESS
+            ExitCode::Ok
         }
         Err(e) => {
             eprintln!("tribod: {e}");
-            ExitCode::from(e.exit_code())
+            e.exit_code()
         }
     }
 }

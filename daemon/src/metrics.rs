@@ -7,7 +7,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::Serialize;
 use tribo_plugin_api::host::EstimateError;
-use tribo_protocol::stats::{Latency, Percentiles};
+use tribo_protocol::control::StatsAnswer;
+use tribo_rt::stats::{Latency, Percentiles};
 
 /// The loop's latency histograms, ns.
 #[derive(Debug, Clone, Default)]
@@ -222,35 +223,39 @@ impl Live {
         self.model_fault.store(code, Ordering::Relaxed);
     }
 
-    /// The figures as JSON (off the real-time thread).
-    pub fn to_json(&self) -> String {
+    /// The figures, as `stats` answers them (off the real-time thread).
+    pub fn snapshot(&self) -> StatsAnswer {
         let r = Ordering::Relaxed;
-        let mut v = serde_json::json!({
-            "ticks": self.ticks.load(r),
-            "deadline_misses": self.deadline_misses.load(r),
-            "misses_after_long_tick": self.misses_after_long_tick.load(r),
-            "misses_late_wake_up": self.misses_late_wake_up.load(r),
-            "stale_ticks": self.stale_ticks.load(r),
-            "sensor_fault": self.sensor_fault.load(r),
-            "sensor_faults": self.sensor_faults.load(r),
-            "invalid_samples": self.invalid_samples.load(r),
-            "refused_non_finite": self.refused_non_finite.load(r),
-            "refused_time": self.refused_time.load(r),
-            "refused_belt_speed": self.refused_belt_speed.load(r),
-            "plant_restarts": self.plant_restarts.load(r),
-            "sequence_gaps": self.sequence_gaps.load(r),
-            "model_fault": self.model_fault().map(|e| e.to_string()),
-            "model_overruns": self.model_overruns.load(r),
-            "lost_trace_rows": self.lost_trace_rows.load(r),
-            "wake_up_p50_ns": self.wake_up.quantile(0.5),
-            "wake_up_p99_ns": self.wake_up.quantile(0.99),
-            "wake_up_p99_9_ns": self.wake_up.quantile(0.999),
-            "compute_p50_ns": self.compute.quantile(0.5),
-            "compute_p99_ns": self.compute.quantile(0.99),
-        })
-        .to_string();
-        v.push('\n');
-        v
+        StatsAnswer {
+            ticks: self.ticks.load(r),
+            deadline_misses: self.deadline_misses.load(r),
+            misses_after_long_tick: self.misses_after_long_tick.load(r),
+            misses_late_wake_up: self.misses_late_wake_up.load(r),
+            stale_ticks: self.stale_ticks.load(r),
+            sensor_fault: self.sensor_fault.load(r),
+            sensor_faults: self.sensor_faults.load(r),
+            invalid_samples: self.invalid_samples.load(r),
+            refused_non_finite: self.refused_non_finite.load(r),
+            refused_time: self.refused_time.load(r),
+            refused_belt_speed: self.refused_belt_speed.load(r),
+            plant_restarts: self.plant_restarts.load(r),
+            sequence_gaps: self.sequence_gaps.load(r),
+            model_fault: self.model_fault().map(|e| e.to_string()),
+            model_overruns: self.model_overruns.load(r),
+            lost_trace_rows: self.lost_trace_rows.load(r),
+            wake_up_p50_ns: self.wake_up.quantile(0.5),
+            wake_up_p99_ns: self.wake_up.quantile(0.99),
+            wake_up_p99_9_ns: self.wake_up.quantile(0.999),
+            compute_p50_ns: self.compute.quantile(0.5),
+            compute_p99_ns: self.compute.quantile(0.99),
+        }
+    }
+
+    /// [`Live::snapshot`] as one line of JSON.
+    pub fn to_json(&self) -> String {
+        let mut line = serde_json::to_string(&self.snapshot()).expect("stats are plain data");
+        line.push('\n');
+        line
     }
 }
 
@@ -330,7 +335,7 @@ pub struct Summary {
     /// Latency figures.
     pub latency: LatencySummary,
     /// Real-time settings and whether each was granted.
-    pub realtime: Vec<tribo_protocol::rt::Granted>,
+    pub realtime: Vec<tribo_rt::realtime::Granted>,
 }
 
 impl Stats {
@@ -351,11 +356,7 @@ impl Stats {
 
     /// Attributes the misses of `release` to their cause: the previous tick, which ended at
     /// `previous_end_ns`, ran past the release, or the wake-up itself was late.
-    pub fn count_miss_cause(
-        &mut self,
-        release: &tribo_protocol::clock::Release,
-        previous_end_ns: u64,
-    ) {
+    pub fn count_miss_cause(&mut self, release: &tribo_rt::clock::Release, previous_end_ns: u64) {
         if release.missed == 0 {
             return;
         }

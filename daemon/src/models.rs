@@ -19,7 +19,7 @@
 
 use tribo_plugin_api::TickInput;
 use tribo_plugin_api::host::{EstimateError, Instance, TransferError};
-use tribo_protocol::clock::now_ns;
+use tribo_rt::clock::now_ns;
 
 use crate::config::ControlParams;
 

@@ -27,7 +27,7 @@ impl PluginPolicy {
         canonical.dedup();
         Self {
             dirs: canonical,
-            service_uid: tribo_protocol::rt::effective_uid(),
+            service_uid: tribo_rt::realtime::effective_uid(),
         }
     }
 

@@ -278,7 +278,7 @@ pub fn start(
         .name("tribod-writer".into())
         .spawn(move || {
             if let Some(cpu) = loop_cpu
-                && let Err(e) = tribo_protocol::rt::avoid_cpu(cpu)
+                && let Err(e) = tribo_rt::realtime::avoid_cpu(cpu)
             {
                 tracing::warn!("trace writer: cannot keep off the loop's CPU {cpu}: {e}");
             }

@@ -11,10 +11,11 @@ use std::time::Duration;
 
 use tribo_plugin_api::TickInput;
 use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
-use tribo_protocol::clock::{Pacer, now_ns};
-use tribo_protocol::ipc::{DaemonEndpoint, TransferError};
-use tribo_protocol::rt;
-use tribo_protocol::{ActuatorSample, OpenError, SensorSample, actuator_flags, sensor_flags};
+use tribo_protocol::{ActuatorSample, SensorSample, actuator_flags, sensor_flags};
+use tribo_rt::OpenError;
+use tribo_rt::clock::{Pacer, now_ns};
+use tribo_rt::ipc::{DaemonEndpoint, TransferError};
+use tribo_rt::realtime;
 
 use crate::config::SensorRecovery;
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
@@ -78,10 +79,10 @@ pub enum DaemonError {
     },
     /// A real-time setting was refused and `require_rt` is set.
     #[error(transparent)]
-    NotGranted(rt::NotGranted),
+    NotGranted(realtime::NotGranted),
     /// The control service could not be opened.
-    #[error("control service: {0}")]
-    Control(tribo_protocol::control::ControlError),
+    #[error(transparent)]
+    Control(control_plane::StartError),
     /// Lockstep: the plant went silent mid-run.
     #[error(
         "lockstep: no sensor sample for {timeout_ms} ms after sample {last_sequence}; the plant stopped"
@@ -96,15 +97,16 @@ pub enum DaemonError {
 
 impl DaemonError {
     /// The process exit code for this error (see `docs/config.md`).
-    pub fn exit_code(&self) -> u8 {
+    pub fn exit_code(&self) -> tribo_rt::ExitCode {
+        use tribo_rt::ExitCode;
         match self {
-            Self::Plugin(_) => 3,
-            Self::Open(_) | Self::Control(_) => 4,
-            Self::NotGranted(_) => 6,
+            Self::Plugin(_) => ExitCode::Plugin,
+            Self::Open(_) | Self::Control(_) => ExitCode::Ipc,
+            Self::NotGranted(_) => ExitCode::NotGranted,
             Self::Trace { .. }
             | Self::Transfer(_)
             | Self::NoPlant { .. }
-            | Self::PlantSilent { .. } => 5,
+            | Self::PlantSilent { .. } => ExitCode::Failed,
         }
     }
 }
@@ -611,7 +613,7 @@ pub fn run_with(
     let ep = if cfg.mode == LoopMode::Timer {
         None
     } else {
-        tribo_protocol::cleanup::remove_stale_and_log(&cfg.instance);
+        tribo_rt::cleanup::remove_stale_and_log(&cfg.instance);
         match DaemonEndpoint::open_daemon(&cfg.instance) {
             Ok(ep) => Some(ep),
             Err(e) => {
@@ -644,7 +646,7 @@ pub fn run_with(
     };
     // Real-time settings last, on the loop thread itself: the writer and control threads
     // keep the default policy.
-    let (_rt_guard, granted) = match rt::apply(&cfg.realtime) {
+    let (_rt_guard, granted) = match realtime::apply(&cfg.realtime) {
         Ok(applied) => applied,
         Err(e) => {
             drop(ep);
@@ -655,7 +657,7 @@ pub fn run_with(
             return Err(DaemonError::NotGranted(e));
         }
     };
-    rt::log_granted(&granted);
+    realtime::log_granted(&granted);
     tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, rate_hz = cfg.rate_hz, "control loop starting");
     // Services exist and the real-time settings are in force: systemd may call it ready.
     let watchdog = notify::Watchdog::start(Arc::clone(&live), status_line);

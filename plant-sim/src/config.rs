@@ -6,8 +6,8 @@
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
-use tribo_protocol::clock::Overrun;
-use tribo_protocol::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
+use tribo_rt::clock::Overrun;
+use tribo_rt::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
 
 use crate::dynamics::{Plant, PlantParams};
 use crate::friction::TrueFriction;
@@ -43,7 +43,7 @@ struct Raw {
     belt: RawBelt,
     sensor: RawSensor,
     trace: RawTrace,
-    realtime: tribo_protocol::rt::RawRealtime,
+    realtime: tribo_rt::realtime::RawRealtime,
 }
 
 #[derive(Debug, Deserialize)]
@@ -206,7 +206,7 @@ pub struct PlantConfig {
     /// Realtime overrun policy.
     pub overrun: Overrun,
     /// Real-time settings of the loop thread.
-    pub realtime: tribo_protocol::rt::Request,
+    pub realtime: tribo_rt::realtime::Request,
     /// Mechanics.
     pub plant: PlantParams,
     /// Initial position, m.
@@ -347,7 +347,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
         force_noise_n: v.non_negative("sensor.force_noise_n", s.force_noise_n),
         seed: s.seed,
     };
-    let realtime = tribo_protocol::rt::Request::validate(&mut v, "realtime", &raw.realtime);
+    let realtime = tribo_rt::realtime::Request::validate(&mut v, "realtime", &raw.realtime);
     let period_s = 1.0 / rate;
     let steps = (duration * rate).round().max(0.0) as u64;
     v.finish(PlantConfig {

@@ -3,20 +3,21 @@
 #![forbid(unsafe_code)]
 
 use std::path::PathBuf;
-use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use clap::Parser;
 use tribo_plant::config::PlantConfig;
 use tribo_plant::run::{RunError, run};
+use tribo_rt::ExitCode;
 
 /// The tribo plant simulator: a mass on a spring on a moving belt, with true friction,
 /// stick-slip and sensor noise, exchanging samples with tribod over iceoryx2.
 ///
-/// Exit codes: 0 run finished (or stopped by SIGINT/SIGTERM), 2 bad arguments or config,
-/// 3 shared-memory services could not be opened, 4 the run failed (no daemon, timeout,
-/// trace not writable), 6 a real-time setting was not granted and `require_rt = true`.
+/// Exit codes (the same for every tribo binary): 0 run finished (or stopped by
+/// SIGINT/SIGTERM), 2 bad arguments or config, 4 shared-memory services could not be
+/// opened, 5 the run failed (no daemon, timeout, trace not writable), 6 a real-time setting
+/// was not granted and `require_rt = true` (also from `--doctor`).
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -40,27 +41,24 @@ struct Args {
     doctor: bool,
 }
 
-fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only for a terminal: journald and log files get plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+fn main() -> std::process::ExitCode {
+    cli().into()
+}
+
+fn cli() -> ExitCode {
+    tribo_rt::init_logging();
     let args = Args::parse();
     let mut cfg = match PlantConfig::load(&args.config) {
         Ok(cfg) => cfg,
         Err(e) => {
             eprintln!("tribo-plant: invalid config: {e}");
-            return ExitCode::from(2);
+            return ExitCode::Usage;
         }
     };
     if let Some(instance) = args.instance {
         if let Err(e) = tribo_protocol::ServiceNames::new(&instance) {
             eprintln!("tribo-plant: --instance: {e}");
-            return ExitCode::from(2);
+            return ExitCode::Usage;
         }
         cfg.instance = instance;
     }
@@ -68,19 +66,25 @@ fn main() -> ExitCode {
         cfg.trace_path = Some(trace);
     }
     if args.doctor {
-        println!("{}", tribo_protocol::rt::HostFacts::gather(&cfg.realtime));
-        return ExitCode::SUCCESS;
+        let facts = tribo_rt::realtime::HostFacts::gather(&cfg.realtime);
+        println!("{facts}");
+        let refused = facts.can_grant.iter().any(|g| g.refused.is_some());
+        return if refused && cfg.realtime.require_rt {
+            ExitCode::NotGranted
+        } else {
+            ExitCode::Ok
+        };
     }
     if args.check {
         println!("{}: ok", args.config.display());
-        return ExitCode::SUCCESS;
+        return ExitCode::Ok;
     }
 
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
             eprintln!("tribo-plant: cannot install the signal handler: {e}");
-            return ExitCode::from(4);
+            return ExitCode::Failed;
         }
     }
     tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, periods = cfg.steps, "plant starting");
@@ -110,18 +114,18 @@ fn main() -> ExitCode {
                         "tribo-plant: cannot write the summary {}: {e}",
                         path.display()
                     );
-                    return ExitCode::from(4);
+                    return ExitCode::Failed;
                 }
             }
-            ExitCode::SUCCESS
+            ExitCode::Ok
         }
         Err(e) => {
             eprintln!("tribo-plant: {e}");
-            ExitCode::from(match e {
-                RunError::Open(_) => 3,
-                RunError::NotGranted(_) => 6,
-                _ => 4,
-            })
+            match e {
+                RunError::Open(_) => ExitCode::Ipc,
+                RunError::NotGranted(_) => ExitCode::NotGranted,
+                _ => ExitCode::Failed,
+            }
         }
     }
 }

@@ -6,10 +6,11 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use tribo_protocol::clock::{Pacer, now_ns};
-use tribo_protocol::ipc::{PlantEndpoint, TransferError};
-use tribo_protocol::stats::{Latency, Percentiles};
-use tribo_protocol::{OpenError, SensorSample, sensor_flags};
+use tribo_protocol::{SensorSample, sensor_flags};
+use tribo_rt::OpenError;
+use tribo_rt::clock::{Pacer, now_ns};
+use tribo_rt::ipc::{PlantEndpoint, TransferError};
+use tribo_rt::stats::{Latency, Percentiles};
 
 use crate::config::{Mode, PlantConfig, Wait};
 use crate::sim::{Simulation, TraceRow};
@@ -37,7 +38,7 @@ pub struct RunSummary {
     /// Every recorded round trip (value ns, count).
     pub round_trip_recorded: Vec<(u64, u64)>,
     /// Real-time settings and whether each was granted.
-    pub realtime: Vec<tribo_protocol::rt::Granted>,
+    pub realtime: Vec<tribo_rt::realtime::Granted>,
 }
 
 /// Histograms kept while running.
@@ -76,7 +77,7 @@ pub enum RunError {
     },
     /// A real-time setting was refused and `require_rt` is set.
     #[error(transparent)]
-    NotGranted(#[from] tribo_protocol::rt::NotGranted),
+    NotGranted(#[from] tribo_rt::realtime::NotGranted),
     /// The trace file could not be written.
     #[error("cannot write the trace {path}: {source}")]
     Trace {
@@ -165,12 +166,12 @@ fn end_of_run(ep: &PlantEndpoint, sim: &mut Simulation) -> Result<(), RunError> 
 /// Runs the plant until its duration has passed or `stop` is set.
 pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError> {
     let mut trace = Trace::open(cfg.trace_path.as_ref())?;
-    tribo_protocol::cleanup::remove_stale_and_log(&cfg.instance);
+    tribo_rt::cleanup::remove_stale_and_log(&cfg.instance);
     let ep = PlantEndpoint::open_plant(&cfg.instance)?;
     let mut sim = cfg.simulation();
     let mut summary = RunSummary::default();
-    let (_rt_guard, granted) = tribo_protocol::rt::apply(&cfg.realtime)?;
-    tribo_protocol::rt::log_granted(&granted);
+    let (_rt_guard, granted) = tribo_rt::realtime::apply(&cfg.realtime)?;
+    tribo_rt::realtime::log_granted(&granted);
     summary.realtime = granted;
     if !wait_for_daemon(&ep, cfg, stop)? {
         summary.interrupted = true;

@@ -1,22 +1,24 @@
-//! The control service: `tribo/<instance>/control`, iceoryx2 request-response, through
-//! which `triboctl` talks to a running `tribod`.
+//! The control protocol: what `triboctl` asks a running `tribod`, and what it answers.
 //!
-//! Requests and responses are one fixed-size [`ControlMessage`] each, carrying UTF-8 JSON.
-//! The server side is polled without blocking, so a slow or dead client can never stall
-//! whoever polls it; the client waits with a timeout.
+//! On the wire a request and its response are one fixed-size [`ControlMessage`] each,
+//! carrying UTF-8 JSON: a [`Request`] (tagged by `"command"`), and back either the answer
+//! to it (status 0, one of the answer types below) or the reason the daemon refused it
+//! (status 1, plain text; nothing changed). [`Response::parse`] reads an answer as the
+//! type its request calls for.
 
-use core::time::Duration;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
 
-use iceoryx2::port::client::Client;
-use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::server::ServerCreateError;
-
-use crate::ipc::{OpenError, protocol_verifier, service_name};
-use crate::{InvalidInstance, ServiceNames};
+use serde::{Deserialize, Serialize};
 
 /// Bytes of text one message holds.
 pub const BODY_BYTES: usize = 8184;
+
+/// [`ControlMessage::status`] of a request or an answer.
+pub const STATUS_OK: u32 = 0;
+/// [`ControlMessage::status`] of a refusal.
+pub const STATUS_REFUSED: u32 = 1;
 
 /// One request or response: a status and UTF-8 text (JSON).
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -25,40 +27,28 @@ pub const BODY_BYTES: usize = 8184;
 pub struct ControlMessage {
     /// Length of the text in `body`.
     pub len: u32,
-    /// 0 for a request or a successful response, 1 for an error response.
+    /// [`STATUS_OK`] for a request or an answer, [`STATUS_REFUSED`] for a refusal.
     pub status: u32,
     /// The text.
     pub body: [u8; BODY_BYTES],
 }
 
-/// Why a control exchange failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ControlError {
-    /// The instance name is invalid.
-    #[error(transparent)]
-    InvalidInstance(#[from] InvalidInstance),
-    /// The service could not be opened (no daemon, or another protocol version).
-    #[error(transparent)]
-    Open(#[from] OpenError),
+/// A message that cannot be built or read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum MessageError {
     /// The text does not fit one message.
     #[error("the message is {0} bytes, more than the {BODY_BYTES} one message holds")]
     TooLong(usize),
     /// The text is not UTF-8.
     #[error("the message is not UTF-8")]
     NotUtf8,
-    /// Sending or receiving failed.
-    #[error("control transfer failed: {0}")]
-    Transfer(String),
-    /// No answer in time.
-    #[error("no answer from tribod within {0:?}")]
-    Timeout(Duration),
 }
 
 impl ControlMessage {
     /// A message holding `text`.
-    pub fn new(status: u32, text: &str) -> Result<Self, ControlError> {
+    pub fn new(status: u32, text: &str) -> Result<Self, MessageError> {
         if text.len() > BODY_BYTES {
-            return Err(ControlError::TooLong(text.len()));
+            return Err(MessageError::TooLong(text.len()));
         }
         let mut body = [0u8; BODY_BYTES];
         body[..text.len()].copy_from_slice(text.as_bytes());
@@ -70,164 +60,525 @@ impl ControlMessage {
     }
 
     /// The text.
-    pub fn text(&self) -> Result<&str, ControlError> {
+    pub fn text(&self) -> Result<&str, MessageError> {
         let len = (self.len as usize).min(BODY_BYTES);
-        core::str::from_utf8(&self.body[..len]).map_err(|_| ControlError::NotUtf8)
+        core::str::from_utf8(&self.body[..len]).map_err(|_| MessageError::NotUtf8)
     }
 }
 
-type Service = iceoryx2::service::port_factory::request_response::PortFactory<
-    ipc::Service,
-    ControlMessage,
-    (),
-    ControlMessage,
-    (),
->;
-
-fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
-    set_log_level_from_env_or(LogLevel::Error);
-    let err = |e: &dyn core::fmt::Debug| OpenError::Node {
-        node: name.to_owned(),
-        reason: format!("{e:?}"),
-    };
-    NodeBuilder::new()
-        .config(&crate::cleanup::node_config())
-        .name(&NodeName::new(name).map_err(|e| err(&e))?)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| err(&e))
+/// The values an operator may change on a running loop (`triboctl set`), all at one tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LiveKey {
+    /// The position set-point, m.
+    XRefM,
+    /// The proportional gain, N/m.
+    KpNPerM,
+    /// The derivative gain, N s/m.
+    KdNSPerM,
+    /// The actuator limit, N.
+    UMaxN,
 }
 
-fn open(node: &Node<ipc::Service>, instance: &str, create: bool) -> Result<Service, ControlError> {
-    let name = ServiceNames::new(instance)?.control;
-    let builder = node
-        .service_builder(&service_name(&name)?)
-        .request_response::<ControlMessage, ControlMessage>()
-        .max_clients(8)
-        .max_servers(1);
-    let result = if create {
-        builder
-            .open_or_create_with_attributes(&protocol_verifier())
-            .map_err(|e| format!("{e:?}"))
-    } else {
-        builder
-            .open_with_attributes(&protocol_verifier())
-            .map_err(|e| format!("{e:?}"))
-    };
-    result.map_err(|reason| {
-        ControlError::Open(OpenError::Service {
-            service: name,
-            reason,
-        })
-    })
-}
+impl LiveKey {
+    /// Every live value, in the order they are shown.
+    pub const ALL: [LiveKey; 4] = [Self::XRefM, Self::KpNPerM, Self::KdNSPerM, Self::UMaxN];
 
-/// The daemon's side.
-pub struct ControlServer {
-    server: Server<ipc::Service, ControlMessage, (), ControlMessage, ()>,
-    _service: Service,
-    _node: Node<ipc::Service>,
-}
-
-impl ControlServer {
-    /// Opens (or creates) the control service of `instance` and its server port.
-    pub fn open(instance: &str) -> Result<Self, ControlError> {
-        let node = node("tribod-control")?;
-        let service = open(&node, instance, true)?;
-        let server = service.server_builder().create().map_err(|e| match e {
-            // The start-up cleanup has removed what dead daemons held: this one lives.
-            ServerCreateError::ExceedsMaxSupportedServers => ControlError::Transfer(format!(
-                "another tribod serves instance {instance:?} (its control service has room for one)"
-            )),
-            e => ControlError::Transfer(format!("{e:?}")),
-        })?;
-        Ok(Self {
-            server,
-            _service: service,
-            _node: node,
-        })
-    }
-
-    /// Answers every pending request with `handle(text) -> Ok(answer) | Err(error)`.
-    /// Never blocks. Returns how many requests were answered.
-    pub fn poll(
-        &self,
-        mut handle: impl FnMut(&str) -> Result<String, String>,
-    ) -> Result<usize, ControlError> {
-        let mut answered = 0;
-        while let Some(request) = self
-            .server
-            .receive()
-            .map_err(|e| ControlError::Transfer(format!("{e:?}")))?
-        {
-            let reply = match request.payload().text() {
-                Ok(text) => handle(text),
-                Err(e) => Err(e.to_string()),
-            };
-            let message = match &reply {
-                Ok(text) => ControlMessage::new(0, text),
-                Err(text) => ControlMessage::new(1, text),
-            }
-            .or_else(|e| ControlMessage::new(1, &e.to_string()))?;
-            // A client that went away meanwhile is no error of ours.
-            let _ = request.send_copy(message);
-            answered += 1;
+    /// The key's name on the wire and in the config (`x_ref_m`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::XRefM => "x_ref_m",
+            Self::KpNPerM => "kp_n_per_m",
+            Self::KdNSPerM => "kd_n_s_per_m",
+            Self::UMaxN => "u_max_n",
         }
-        Ok(answered)
+    }
+
+    /// The short name `triboctl set` also takes (`x_ref`, `kp`, `kd`, `u_max`).
+    pub fn short_name(self) -> &'static str {
+        match self {
+            Self::XRefM => "x_ref",
+            Self::KpNPerM => "kp",
+            Self::KdNSPerM => "kd",
+            Self::UMaxN => "u_max",
+        }
+    }
+
+    /// The key named `name` (long or short), if there is one.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == name || k.short_name() == name)
+    }
+
+    /// "x_ref_m, kp_n_per_m, kd_n_s_per_m, u_max_n", for messages.
+    pub fn list() -> String {
+        Self::ALL.map(Self::name).join(", ")
     }
 }
 
-/// `triboctl`'s side.
-pub struct ControlClient {
-    client: Client<ipc::Service, ControlMessage, (), ControlMessage, ()>,
-    _service: Service,
-    _node: Node<ipc::Service>,
+/// The live values, all four.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LiveValues {
+    /// Position set-point, m.
+    pub x_ref_m: f64,
+    /// Proportional gain, N/m.
+    pub kp_n_per_m: f64,
+    /// Derivative gain, N s/m.
+    pub kd_n_s_per_m: f64,
+    /// Actuator limit, N.
+    pub u_max_n: f64,
 }
 
-impl ControlClient {
-    /// Connects to the control service of a running `tribod` on `instance`.
-    pub fn connect(instance: &str) -> Result<Self, ControlError> {
-        let node = node("triboctl")?;
-        let service = open(&node, instance, false)?;
-        let client = service
-            .client_builder()
-            .create()
-            .map_err(|e| ControlError::Transfer(format!("{e:?}")))?;
-        Ok(Self {
-            client,
-            _service: service,
-            _node: node,
+impl LiveValues {
+    /// The value of `key`.
+    pub fn get(&self, key: LiveKey) -> f64 {
+        match key {
+            LiveKey::XRefM => self.x_ref_m,
+            LiveKey::KpNPerM => self.kp_n_per_m,
+            LiveKey::KdNSPerM => self.kd_n_s_per_m,
+            LiveKey::UMaxN => self.u_max_n,
+        }
+    }
+
+    /// Sets `key` to `value`.
+    pub fn set(&mut self, key: LiveKey, value: f64) {
+        match key {
+            LiveKey::XRefM => self.x_ref_m = value,
+            LiveKey::KpNPerM => self.kp_n_per_m = value,
+            LiveKey::KdNSPerM => self.kd_n_s_per_m = value,
+            LiveKey::UMaxN => self.u_max_n = value,
+        }
+    }
+}
+
+/// A request to `tribod`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "command", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Request {
+    /// Mode, rate, uptime, the active model and the fault state: a [`StatusAnswer`].
+    Status,
+    /// The loop's counters and latency so far: a [`StatsAnswer`].
+    Stats,
+    /// Hot-swap the friction model: a [`SwapAnswer`].
+    Swap {
+        /// The plugin library, an absolute path.
+        plugin: PathBuf,
+        /// The model's parameters (a TOML table); none: a new build of the active model
+        /// keeps the active parameters, another model gets its defaults.
+        #[serde(default)]
+        params: Option<String>,
+        /// Refuse the library unless its SHA-256 is this (64 hex digits).
+        #[serde(default)]
+        sha256: Option<String>,
+        /// Hand the active instance's state over to the new one.
+        #[serde(default)]
+        handover: bool,
+        /// Run the new instance beside the active one for this many ticks first.
+        #[serde(default)]
+        shadow_ticks: u64,
+    },
+    /// Return to the previous model instance: a [`RollbackAnswer`].
+    Rollback,
+    /// Set live values at one tick, all together: a [`SetAnswer`].
+    Set {
+        /// The new values.
+        values: BTreeMap<LiveKey, f64>,
+    },
+    /// Clear a latched sensor or model fault: a [`FaultResetAnswer`].
+    FaultReset,
+    /// Start writing the trace to `path`: a [`RecordAnswer`].
+    RecordStart {
+        /// The CSV file, an absolute path.
+        path: PathBuf,
+    },
+    /// Stop the recording: a [`RecordAnswer`].
+    RecordStop,
+}
+
+impl Request {
+    /// Every command's name, for messages.
+    pub const COMMANDS: &str =
+        "status, stats, swap, rollback, set, fault-reset, record-start, record-stop";
+
+    /// The command's name on the wire.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Status => "status",
+            Self::Stats => "stats",
+            Self::Swap { .. } => "swap",
+            Self::Rollback => "rollback",
+            Self::Set { .. } => "set",
+            Self::FaultReset => "fault-reset",
+            Self::RecordStart { .. } => "record-start",
+            Self::RecordStop => "record-stop",
+        }
+    }
+}
+
+/// One model instance, as `status` and the answers describe it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    /// Its generation (1 for the model the daemon started with).
+    pub generation: u64,
+    /// The plugin's model name.
+    pub name: String,
+    /// The plugin's version.
+    pub version: String,
+    /// The library file asked for.
+    pub path: String,
+    /// The private copy actually mapped.
+    pub loaded_from: String,
+    /// SHA-256 of the library, hex.
+    pub sha256: String,
+    /// The format of the state it exports and imports (empty: stateless).
+    pub state_format: String,
+    /// Its parameters, TOML.
+    pub params: String,
+    /// How it came: `config`, `swap`, `set`, `reload`.
+    pub origin: String,
+}
+
+/// Where a latched model fault began.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FaultSince {
+    /// The model generation that faulted.
+    pub generation: u64,
+    /// The loop's tick.
+    pub tick: u64,
+}
+
+/// A rollback, on request or after a failed probation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RollbackRecord {
+    /// The generation rolled back from.
+    pub from_generation: u64,
+    /// The generation active again.
+    pub to_generation: u64,
+    /// The loop's tick.
+    pub tick: u64,
+    /// True when probation rolled it back, false on request.
+    pub automatic: bool,
+    /// Why probation rolled it back.
+    pub cause: Option<String>,
+    /// The daemon's uptime then, s.
+    pub uptime_s: f64,
+}
+
+/// Swaps since start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SwapCounts {
+    /// Swaps that went active.
+    pub done: u64,
+    /// Swaps refused.
+    pub refused: u64,
+}
+
+/// The answer to [`Request::Status`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StatusAnswer {
+    /// The instance.
+    pub instance: String,
+    /// `lockstep`, `realtime` or `timer`.
+    pub mode: String,
+    /// The loop rate, Hz.
+    pub rate_hz: f64,
+    /// The control law.
+    pub law: String,
+    /// Seconds since start.
+    pub uptime_s: f64,
+    /// The active model's generation (0: none).
+    pub generation: u64,
+    /// The active model.
+    pub model: Option<ModelInfo>,
+    /// The model a rollback returns to.
+    pub previous_model: Option<ModelInfo>,
+    /// Plugin libraries mapped in the process.
+    pub libraries_mapped: usize,
+    /// The latched model fault, if any.
+    pub fault: Option<String>,
+    /// True while the sensor fault is latched.
+    pub sensor_fault: bool,
+    /// Where the latched model fault began.
+    pub fault_since: Option<FaultSince>,
+    /// The live values in force.
+    pub live: LiveValues,
+    /// The `[limits]` a `set` must keep: `[lowest, highest]` of each live value.
+    pub limits: BTreeMap<LiveKey, [f64; 2]>,
+    /// Swaps since start.
+    pub swaps: SwapCounts,
+    /// The newest rollback.
+    pub last_rollback: Option<RollbackRecord>,
+    /// The latest rollbacks, oldest first.
+    pub rollbacks: Vec<RollbackRecord>,
+    /// The trace file being recorded.
+    pub recording: Option<String>,
+}
+
+/// The answer to [`Request::Stats`]: the loop's figures so far.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StatsAnswer {
+    /// Control ticks run.
+    pub ticks: u64,
+    /// Deadline misses.
+    pub deadline_misses: u64,
+    /// ... because the previous tick ran long.
+    pub misses_after_long_tick: u64,
+    /// ... because the thread woke up late.
+    pub misses_late_wake_up: u64,
+    /// Ticks with zero force on a stale sensor.
+    pub stale_ticks: u64,
+    /// True while the sensor fault is latched.
+    pub sensor_fault: bool,
+    /// Times the sensor fault latched.
+    pub sensor_faults: u64,
+    /// Sensor samples refused, all kinds.
+    pub invalid_samples: u64,
+    /// ... for a non-finite value.
+    pub refused_non_finite: u64,
+    /// ... for a timestamp not after the previous one.
+    pub refused_time: u64,
+    /// ... for a belt speed out of range.
+    pub refused_belt_speed: u64,
+    /// New plant runs seen.
+    pub plant_restarts: u64,
+    /// Sensor samples that never arrived.
+    pub sequence_gaps: u64,
+    /// The active model's latched fault.
+    pub model_fault: Option<String>,
+    /// Model calls over their time budget.
+    pub model_overruns: u64,
+    /// Trace rows lost (queue full or file failed).
+    pub lost_trace_rows: u64,
+    /// Wake-up latency, median, ns.
+    pub wake_up_p50_ns: u64,
+    /// ... p99.
+    pub wake_up_p99_ns: u64,
+    /// ... p99.9.
+    pub wake_up_p99_9_ns: u64,
+    /// Compute time of a tick, median, ns.
+    pub compute_p50_ns: u64,
+    /// ... p99.
+    pub compute_p99_ns: u64,
+}
+
+/// How a shadow trial went.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ShadowSummary {
+    /// Ticks the shadow ran.
+    pub ticks: u64,
+    /// Largest |new - active| estimate, N.
+    pub max_difference_n: f64,
+    /// Mean |new - active| estimate, N.
+    pub mean_difference_n: f64,
+    /// The slowest estimate of the shadow, µs.
+    pub max_estimate_us: f64,
+}
+
+/// What the stages of preparing a swap cost, ms.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StageCosts {
+    /// Copying the library to the stage directory while hashing it.
+    pub copy_and_hash: f64,
+    /// Mapping it and checking its ABI.
+    pub map_and_check: f64,
+    /// Creating the instance.
+    pub create: f64,
+}
+
+/// The answer to [`Request::Swap`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SwapAnswer {
+    /// The new model's generation.
+    pub generation: u64,
+    /// The new model.
+    pub model: ModelInfo,
+    /// Whether the active instance's state was handed over.
+    pub handover: bool,
+    /// The shadow trial, when one ran.
+    pub shadow: Option<ShadowSummary>,
+    /// Request to command sent, ms.
+    pub prepare_ms: f64,
+    /// The stages of the preparation.
+    pub stages_ms: StageCosts,
+    /// Command sent to the switching tick, ms.
+    pub switch_ms: f64,
+    /// Request to the switching tick, ms.
+    pub total_ms: f64,
+    /// What the model warned of when created.
+    pub warnings: Vec<String>,
+}
+
+/// The answer to [`Request::Rollback`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RollbackAnswer {
+    /// The generation rolled back from.
+    pub from_generation: u64,
+    /// The generation active now.
+    pub generation: u64,
+    /// The model active now.
+    pub model: Option<ModelInfo>,
+    /// Request to the switching tick, ms.
+    pub total_ms: f64,
+}
+
+/// The answer to [`Request::Set`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SetAnswer {
+    /// The tick at which all values changed.
+    pub tick: u64,
+    /// The live values now in force.
+    pub live: LiveValues,
+    /// The generation of the model re-created for the new values, if one was.
+    pub model_recreated_as_generation: Option<u64>,
+    /// Request to the switching tick, ms.
+    pub total_ms: f64,
+}
+
+/// The answer to [`Request::FaultReset`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct FaultResetAnswer {
+    /// The sensor fault was latched and is cleared.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub sensor_fault_cleared: bool,
+    /// The model fault that was cleared.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_fault_cleared: Option<FaultSince>,
+}
+
+/// The answer to [`Request::RecordStart`] and [`Request::RecordStop`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum RecordAnswer {
+    /// Recording began.
+    Started {
+        /// The file.
+        recording: String,
+    },
+    /// Recording ended.
+    Stopped {
+        /// The file.
+        stopped: String,
+        /// Rows written.
+        rows: u64,
+    },
+}
+
+/// Any answer, as the request it answers calls for.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum Response {
+    /// To [`Request::Status`].
+    Status(Box<StatusAnswer>),
+    /// To [`Request::Stats`].
+    Stats(Box<StatsAnswer>),
+    /// To [`Request::Swap`].
+    Swap(Box<SwapAnswer>),
+    /// To [`Request::Rollback`].
+    Rollback(Box<RollbackAnswer>),
+    /// To [`Request::Set`].
+    Set(SetAnswer),
+    /// To [`Request::FaultReset`].
+    FaultReset(FaultResetAnswer),
+    /// To [`Request::RecordStart`] and [`Request::RecordStop`].
+    Record(RecordAnswer),
+}
+
+impl Response {
+    /// Reads `text` as the answer to `request`.
+    pub fn parse(request: &Request, text: &str) -> Result<Self, serde_json::Error> {
+        Ok(match request {
+            Request::Status => Self::Status(serde_json::from_str(text)?),
+            Request::Stats => Self::Stats(serde_json::from_str(text)?),
+            Request::Swap { .. } => Self::Swap(serde_json::from_str(text)?),
+            Request::Rollback => Self::Rollback(serde_json::from_str(text)?),
+            Request::Set { .. } => Self::Set(serde_json::from_str(text)?),
+            Request::FaultReset => Self::FaultReset(serde_json::from_str(text)?),
+            Request::RecordStart { .. } | Request::RecordStop => {
+                Self::Record(serde_json::from_str(text)?)
+            }
         })
     }
 
-    /// Sends `text` and waits up to `timeout` for the answer: `Ok(answer)` or, when the
-    /// daemon refused the request, `Err(Ok(reason))`.
-    pub fn request(
-        &self,
-        text: &str,
-        timeout: Duration,
-    ) -> Result<Result<String, String>, ControlError> {
-        let pending = self
-            .client
-            .send_copy(ControlMessage::new(0, text)?)
-            .map_err(|e| ControlError::Transfer(format!("{e:?}")))?;
-        let start = std::time::Instant::now();
-        loop {
-            if let Some(response) = pending
-                .receive()
-                .map_err(|e| ControlError::Transfer(format!("{e:?}")))?
-            {
-                let text = response.payload().text()?.to_owned();
-                return Ok(if response.payload().status == 0 {
-                    Ok(text)
-                } else {
-                    Err(text)
-                });
-            }
-            if start.elapsed() > timeout {
-                return Err(ControlError::Timeout(timeout));
-            }
-            std::thread::sleep(Duration::from_micros(200));
+    /// The answer as JSON text.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("answers are plain data")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_keep_their_wire_form() {
+        let set = Request::Set {
+            values: [(LiveKey::KpNPerM, 900.0)].into(),
+        };
+        let text = serde_json::to_string(&set).unwrap();
+        assert_eq!(text, r#"{"command":"set","values":{"kp_n_per_m":900.0}}"#);
+        assert_eq!(serde_json::from_str::<Request>(&text).unwrap(), set);
+        let swap: Request = serde_json::from_str(r#"{"command":"swap","plugin":"/p.so"}"#).unwrap();
+        assert_eq!(swap.name(), "swap");
+        for bad in [
+            r#"{"command":"launch"}"#,
+            r#"{"command":"swap","plugin":"/p.so","force":true}"#,
+            r#"{"command":"set","values":{"kq":1.0}}"#,
+        ] {
+            assert!(
+                serde_json::from_str::<Request>(bad).is_err(),
+                "{bad} accepted"
+            );
         }
+    }
+
+    #[test]
+    fn live_keys_have_one_list() {
+        for key in LiveKey::ALL {
+            assert_eq!(LiveKey::from_name(key.name()), Some(key));
+            assert_eq!(LiveKey::from_name(key.short_name()), Some(key));
+            let json = serde_json::to_string(&key).unwrap();
+            assert_eq!(json, format!("\"{}\"", key.name()));
+        }
+        assert_eq!(LiveKey::from_name("kq"), None);
+        let mut v = LiveValues {
+            x_ref_m: 0.0,
+            kp_n_per_m: 1.0,
+            kd_n_s_per_m: 2.0,
+            u_max_n: 3.0,
+        };
+        v.set(LiveKey::UMaxN, 4.0);
+        assert_eq!(v.get(LiveKey::UMaxN), 4.0);
+    }
+
+    #[test]
+    fn answers_read_back_as_their_request_calls_for() {
+        let record = Response::Record(RecordAnswer::Stopped {
+            stopped: "/t.csv".into(),
+            rows: 7,
+        });
+        let text = record.to_json();
+        assert_eq!(text, r#"{"stopped":"/t.csv","rows":7}"#);
+        assert_eq!(
+            Response::parse(&Request::RecordStop, &text).unwrap(),
+            record
+        );
+        let reset = Response::FaultReset(FaultResetAnswer {
+            sensor_fault_cleared: true,
+            model_fault_cleared: None,
+        });
+        assert_eq!(reset.to_json(), r#"{"sensor_fault_cleared":true}"#);
+        assert!(Response::parse(&Request::Status, &reset.to_json()).is_err());
+    }
+
+    #[test]
+    fn messages_hold_what_fits() {
+        let m = ControlMessage::new(STATUS_OK, "{}").unwrap();
+        assert_eq!(m.text().unwrap(), "{}");
+        let long = "x".repeat(BODY_BYTES + 1);
+        assert_eq!(
+            ControlMessage::new(STATUS_OK, &long).unwrap_err(),
+            MessageError::TooLong(BODY_BYTES + 1)
+        );
     }
 }

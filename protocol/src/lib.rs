@@ -1,6 +1,6 @@
-//! The wire contract between `tribo-plant` (or a real rig's I/O process) and `tribod`, and
-//! the conventions both processes share: the clock and its pacer ([`clock`]), config files
-//! ([`config`]), real-time setup ([`rt`]) and latency histograms ([`stats`]).
+//! The wire contract between `tribo-plant` (or a real rig's I/O process), `tribod` and
+//! `triboctl`: what crosses a process boundary, and nothing else. The runtime both
+//! processes share (the iceoryx2 ports, the clock, real-time setup) is `tribo-rt`'s.
 //!
 //! Two fixed-size, `#[repr(C)]` sample types travel over iceoryx2 shared memory:
 //! [`SensorSample`] from the plant to the daemon and [`ActuatorSample`] back. Every
@@ -9,8 +9,11 @@
 //! [`PROTOCOL_ATTRIBUTE`] = [`PROTOCOL_VERSION`]; a peer built from another version fails
 //! when it opens the service, with [`OpenError::ProtocolMismatch`].
 //!
-//! Timestamps are nanoseconds of `CLOCK_MONOTONIC` ([`clock::now_ns`]), comparable between
-//! processes on one host.
+//! Timestamps are nanoseconds of `CLOCK_MONOTONIC`, comparable between processes on one
+//! host.
+//!
+//! The control service carries the typed [`control::Request`]s of `triboctl` and the
+//! daemon's [`control::Response`]s, as JSON in one fixed-size [`control::ControlMessage`].
 //!
 //! ```
 //! use tribo_protocol::{SensorSample, ServiceNames};
@@ -19,17 +22,11 @@
 //! assert_eq!(std::mem::size_of::<SensorSample>(), 64);
 //! ```
 
-pub mod cleanup;
-pub mod clock;
-pub mod config;
+#![forbid(unsafe_code)]
+
 pub mod control;
-pub mod ipc;
-pub mod rt;
-pub mod stats;
 
 use iceoryx2::prelude::*;
-
-pub use ipc::{Endpoint, OpenError};
 
 /// Version of this wire contract. Bump it on any change of a sample's layout or meaning.
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -140,6 +137,17 @@ pub struct ServiceNames {
     pub control: String,
 }
 
+/// How a service's peers talk (iceoryx2's messaging patterns, as far as tribo uses them).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pattern {
+    /// Samples, one publisher to its subscribers.
+    PublishSubscribe,
+    /// Wake-ups without data.
+    Event,
+    /// Requests and their responses.
+    RequestResponse,
+}
+
 /// An instance prefix that cannot name services.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error(
@@ -167,6 +175,18 @@ impl ServiceNames {
             actuator_ready: name("actuator-ready"),
             control: name("control"),
         })
+    }
+
+    /// Every service of the instance with its pattern: the one list that opening, listing
+    /// and cleaning up the services go by.
+    pub fn all(&self) -> [(&str, Pattern); 5] {
+        [
+            (&self.sensor, Pattern::PublishSubscribe),
+            (&self.actuator, Pattern::PublishSubscribe),
+            (&self.sensor_ready, Pattern::Event),
+            (&self.actuator_ready, Pattern::Event),
+            (&self.control, Pattern::RequestResponse),
+        ]
     }
 }
 

@@ -2,18 +2,20 @@
 
 #![forbid(unsafe_code)]
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use serde_json::{Value, json};
-use tribo_protocol::control::ControlClient;
+use serde_json::Value;
+use tribo_protocol::control::{LiveKey, Request};
+use tribo_rt::ExitCode;
+use tribo_rt::control::ControlClient;
 
 /// Talks to a running tribod over its control service (iceoryx2 request-response).
 ///
-/// Exit codes: 0 done, 1 tribod refused the request (nothing changed), 2 bad arguments,
-/// 3 no tribod on the instance or no answer in time.
+/// Exit codes (the same for every tribo binary): 0 done, 1 tribod refused the request
+/// (nothing changed), 2 bad arguments, 4 no tribod on the instance, 5 no answer in time.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -116,10 +118,10 @@ fn absolute(path: &Path, what: &str) -> Result<PathBuf, String> {
 }
 
 /// The request for `command`, or why the arguments are wrong.
-fn request(command: &Command) -> Result<Value, String> {
+fn request(command: &Command) -> Result<Request, String> {
     Ok(match command {
-        Command::Status => json!({"command": "status"}),
-        Command::Stats => json!({"command": "stats"}),
+        Command::Status => Request::Status,
+        Command::Stats => Request::Stats,
         Command::Swap {
             plugin,
             params,
@@ -147,62 +149,66 @@ fn request(command: &Command) -> Result<Value, String> {
                 }
                 None => None,
             };
-            json!({
-                "command": "swap",
-                "plugin": absolute(plugin, "plugin")?,
-                "params": params,
-                "sha256": sha256,
-                "handover": handover,
-                "shadow_ticks": shadow,
-            })
+            Request::Swap {
+                plugin: absolute(plugin, "plugin")?,
+                params,
+                sha256: sha256.clone(),
+                handover: *handover,
+                shadow_ticks: *shadow,
+            }
         }
-        Command::Rollback => json!({"command": "rollback"}),
+        Command::Rollback => Request::Rollback,
         Command::Set { values } => {
-            let mut map = serde_json::Map::new();
+            let mut map = BTreeMap::new();
             for pair in values {
                 let (key, value) = pair
                     .split_once('=')
                     .ok_or_else(|| format!("set: {pair:?} is not KEY=VALUE"))?;
-                let key = match key.trim() {
-                    "x_ref" => "x_ref_m",
-                    "kp" => "kp_n_per_m",
-                    "kd" => "kd_n_s_per_m",
-                    "u_max" => "u_max_n",
-                    other => other,
-                };
+                let key = LiveKey::from_name(key.trim()).ok_or_else(|| {
+                    format!(
+                        "set: {:?} is not a live value; they are {}",
+                        key.trim(),
+                        LiveKey::list()
+                    )
+                })?;
                 let value: f64 = value
                     .trim()
                     .parse()
-                    .map_err(|_| format!("set: {key} = {value:?} is not a number"))?;
+                    .map_err(|_| format!("set: {} = {value:?} is not a number", key.name()))?;
                 if !value.is_finite() {
-                    return Err(format!("set: {key} = {value} is not finite"));
+                    return Err(format!("set: {} = {value} is not finite", key.name()));
                 }
-                map.insert(key.to_owned(), json!(value));
+                map.insert(key, value);
             }
-            json!({"command": "set", "values": map})
+            Request::Set { values: map }
         }
         Command::Fault {
             action: FaultAction::Reset,
-        } => json!({"command": "fault-reset"}),
+        } => Request::FaultReset,
         Command::Record {
             action: RecordAction::Start { path },
-        } => json!({"command": "record-start", "path": absolute(path, "record")?}),
+        } => Request::RecordStart {
+            path: absolute(path, "record")?,
+        },
         Command::Record {
             action: RecordAction::Stop,
-        } => json!({"command": "record-stop"}),
+        } => Request::RecordStop,
     })
 }
 
-fn main() -> ExitCode {
+fn main() -> std::process::ExitCode {
+    cli().into()
+}
+
+fn cli() -> ExitCode {
     let args = Args::parse();
     let request = match request(&args.command) {
         Ok(r) => r,
         Err(e) => {
             eprintln!("triboctl: {e}");
-            return ExitCode::from(2);
+            return ExitCode::Usage;
         }
     };
-    let name = request["command"].as_str().unwrap_or_default().to_owned();
     let client = match ControlClient::connect(&args.instance) {
         Ok(c) => c,
         Err(e) => {
@@ -210,28 +216,28 @@ fn main() -> ExitCode {
                 "triboctl: no tribod answers on instance {:?}: {e}",
                 args.instance
             );
-            return ExitCode::from(3);
+            return ExitCode::Ipc;
         }
     };
-    match client.request(&request.to_string(), Duration::from_millis(args.timeout_ms)) {
+    match client.call(&request, Duration::from_millis(args.timeout_ms)) {
         Ok(Ok(answer)) => {
             if args.json {
-                println!("{answer}");
+                println!("{}", answer.to_json());
             } else {
-                let value: Value = serde_json::from_str(&answer).unwrap_or(Value::String(answer));
+                let value = serde_json::to_value(&answer).expect("answers are plain data");
                 let mut out = String::new();
                 human(&value, 0, &mut out);
                 print!("{out}");
             }
-            ExitCode::SUCCESS
+            ExitCode::Ok
         }
         Ok(Err(reason)) => {
-            eprintln!("triboctl: tribod refused {name}: {reason}");
-            ExitCode::from(1)
+            eprintln!("triboctl: tribod refused {}: {reason}", request.name());
+            ExitCode::Refused
         }
         Err(e) => {
             eprintln!("triboctl: {e}");
-            ExitCode::from(3)
+            ExitCode::Failed
         }
     }
 }

@@ -17,8 +17,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tribo_protocol::rt::{HostFacts, Policy, Request};
-use tribo_protocol::stats::Percentiles;
+use tribo_rt::realtime::{HostFacts, Policy, Request};
+use tribo_rt::stats::Percentiles;
 
 /// What to measure and how.
 #[derive(Debug, Clone)]

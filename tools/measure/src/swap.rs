@@ -9,11 +9,13 @@
 //! The burst never aborts: a swap that is refused, or that the loop takes later than the
 //! daemon's activation timeout, is recorded with its reason and the burst goes on.
 
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tribo_protocol::control::ControlClient;
-use tribo_protocol::rt::HostFacts;
+use tribo_protocol::control::{Request, Response};
+use tribo_rt::control::ControlClient;
+use tribo_rt::realtime::HostFacts;
 
 use crate::measure::{Options, Report, Run, one_run, one_run_with, write_runs};
 
@@ -189,45 +191,44 @@ impl std::fmt::Display for SwapTimes {
 
 /// The loop's deadline misses and stale ticks so far.
 fn counts(client: &ControlClient) -> (u64, u64) {
-    let stats = client
-        .request(r#"{"command":"stats"}"#, Duration::from_secs(5))
-        .ok()
-        .and_then(Result::ok)
-        .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok());
-    let get = |key: &str| {
-        stats
-            .as_ref()
-            .and_then(|s| s[key].as_u64())
-            .unwrap_or_default()
-    };
-    (get("deadline_misses"), get("stale_ticks"))
+    match client.call(&Request::Stats, Duration::from_secs(5)) {
+        Ok(Ok(Response::Stats(stats))) => (stats.deadline_misses, stats.stale_ticks),
+        _ => (0, 0),
+    }
 }
 
 /// The active generation, when the daemon answers.
 fn generation(client: &ControlClient) -> Option<u64> {
-    let text = client
-        .request(r#"{"command":"status"}"#, Duration::from_secs(5))
-        .ok()?
-        .ok()?;
-    serde_json::from_str::<serde_json::Value>(&text).ok()?["generation"].as_u64()
+    match client.call(&Request::Status, Duration::from_secs(5)) {
+        Ok(Ok(Response::Status(status))) => Some(status.generation),
+        _ => None,
+    }
 }
 
 /// One swap and what it ended with.
-fn one_swap(client: &ControlClient, plugin: &str) -> (Outcome, Option<serde_json::Value>) {
+fn one_swap(client: &ControlClient, plugin: &Path) -> (Outcome, Option<serde_json::Value>) {
     let before = generation(client);
-    let request = serde_json::json!({"command": "swap", "plugin": plugin});
-    let answer = client.request(&request.to_string(), Duration::from_secs(20));
-    let (reason, late) = match answer {
-        Ok(Ok(text)) => {
-            let answer: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+    let request = Request::Swap {
+        plugin: plugin.to_owned(),
+        params: None,
+        sha256: None,
+        handover: false,
+        shadow_ticks: 0,
+    };
+    let (reason, late) = match client.call(&request, Duration::from_secs(20)) {
+        Ok(Ok(Response::Swap(answer))) => {
             let times = serde_json::json!({
-                "prepare_ms": answer["prepare_ms"],
-                "switch_ms": answer["switch_ms"],
-                "total_ms": answer["total_ms"],
-                "stages_ms": answer["stages_ms"],
+                "prepare_ms": answer.prepare_ms,
+                "switch_ms": answer.switch_ms,
+                "total_ms": answer.total_ms,
+                "stages_ms": answer.stages_ms,
             });
             return (Outcome::Done, Some(times));
         }
+        Ok(Ok(other)) => (
+            format!("an answer of another kind: {}", other.to_json()),
+            false,
+        ),
         // The daemon's words for a command the loop has not taken yet.
         Ok(Err(why)) => {
             let late = why.contains("did not take the command");
@@ -287,9 +288,7 @@ fn burst(opts: &Options, instance: &str, count: u32) -> anyhow::Result<Vec<SwapR
         } else {
             "libtribo_plugin_stribeck.so"
         };
-        let plugin = std::path::absolute(opts.bin_dir.join(so))?
-            .display()
-            .to_string();
+        let plugin = std::path::absolute(opts.bin_dir.join(so))?;
         let quiet_start = counts(&client);
         std::thread::sleep(window);
         let start = counts(&client);
@@ -298,7 +297,7 @@ fn burst(opts: &Options, instance: &str, count: u32) -> anyhow::Result<Vec<SwapR
         let took = sent.elapsed();
         let end = counts(&client);
         records.push(SwapRecord {
-            plugin,
+            plugin: plugin.display().to_string(),
             outcome,
             daemon_ms,
             client_ms: took.as_secs_f64() * 1e3,

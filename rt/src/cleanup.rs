@@ -26,10 +26,9 @@ use std::time::{Duration, SystemTime};
 use iceoryx2::config::Config;
 use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
-use iceoryx2::service::messaging_pattern::MessagingPattern;
 use iceoryx2::service::service_hash::ServiceHash;
 
-use crate::ServiceNames;
+use tribo_protocol::ServiceNames;
 
 /// How long start-up waits for iceoryx2's cleanup of every dead node, all together.
 const CLEANUP_DEADLINE: Duration = Duration::from_secs(3);
@@ -111,22 +110,17 @@ fn path(p: &impl std::fmt::Display) -> PathBuf {
 /// config `iox2_<hash>.service`, shared-memory segments `iox2_<hash>_...`).
 pub fn service_hashes(instance: &str) -> Result<Vec<(String, String)>, String> {
     let names = ServiceNames::new(instance).map_err(|e| e.to_string())?;
-    [
-        (names.sensor, MessagingPattern::PublishSubscribe),
-        (names.actuator, MessagingPattern::PublishSubscribe),
-        (names.sensor_ready, MessagingPattern::Event),
-        (names.actuator_ready, MessagingPattern::Event),
-        (names.control, MessagingPattern::RequestResponse),
-    ]
-    .into_iter()
-    .map(|(service, pattern)| {
-        let name = ServiceName::new(&service).map_err(|e| format!("{service}: {e:?}"))?;
-        let hash = ServiceHash::new::<
-            <ipc::Service as iceoryx2::service::Service>::ServiceNameHasher,
-        >(&name, pattern);
-        Ok((service, hash.as_str().to_owned()))
-    })
-    .collect()
+    names
+        .all()
+        .into_iter()
+        .map(|(service, pattern)| {
+            let name = ServiceName::new(service).map_err(|e| format!("{service}: {e:?}"))?;
+            let hash = ServiceHash::new::<
+                <ipc::Service as iceoryx2::service::Service>::ServiceNameHasher,
+            >(&name, crate::ipc::messaging(pattern));
+            Ok((service.to_owned(), hash.as_str().to_owned()))
+        })
+        .collect()
 }
 
 /// Cleans up what dead nodes left that would stop `instance`'s services from opening.

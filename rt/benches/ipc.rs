@@ -3,7 +3,7 @@
 //! in the same run, with busy-polling and with blocking wake-ups. The echoing peer is a
 //! thread with its own iceoryx2 node.
 //!
-//! `cargo bench -p tribo-protocol --bench ipc`
+//! `cargo bench -p tribo-rt --bench ipc`
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use criterion::{Criterion, criterion_main};
 use iceoryx2::prelude::*;
-use tribo_protocol::ipc::{DaemonEndpoint, PlantEndpoint};
 use tribo_protocol::{ActuatorSample, SensorSample};
+use tribo_rt::ipc::{DaemonEndpoint, PlantEndpoint};
 
 /// A bare payload of the same size as tribo's samples.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]

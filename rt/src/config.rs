@@ -116,7 +116,7 @@ fn locate(doc: Option<&toml_edit::Document<String>>, src: &str, key: &str) -> Op
 #[derive(Debug, Clone, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IpcSection {
-    /// The instance prefix (see [`crate::ServiceNames`]).
+    /// The instance prefix (see [`tribo_protocol::ServiceNames`]).
     pub instance: String,
 }
 
@@ -131,7 +131,7 @@ impl Default for IpcSection {
 impl IpcSection {
     /// The validated instance name.
     pub fn validate(self, v: &mut Validator) -> String {
-        if let Err(e) = crate::ServiceNames::new(&self.instance) {
+        if let Err(e) = tribo_protocol::ServiceNames::new(&self.instance) {
             v.problem("ipc.instance", e.to_string());
         }
         self.instance

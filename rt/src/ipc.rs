@@ -17,8 +17,8 @@ use iceoryx2::service::attribute::{AttributeKey, AttributeVerifier};
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
-use crate::{
-    ActuatorSample, InvalidInstance, PROTOCOL_ATTRIBUTE, PROTOCOL_VERSION, SensorSample,
+use tribo_protocol::{
+    ActuatorSample, InvalidInstance, PROTOCOL_ATTRIBUTE, PROTOCOL_VERSION, Pattern, SensorSample,
     ServiceNames,
 };
 
@@ -388,27 +388,30 @@ fn mismatch(service: &str, theirs: String) -> OpenError {
 /// nothing of the instance is left in shared memory.
 pub fn existing_services(instance: &str) -> Result<Vec<String>, OpenError> {
     use iceoryx2::service::Service as _;
-    use iceoryx2::service::messaging_pattern::MessagingPattern;
     let names = ServiceNames::new(instance)?;
     let config = iceoryx2::config::Config::global_config();
     let mut found = Vec::new();
-    for (name, pattern) in [
-        (&names.sensor, MessagingPattern::PublishSubscribe),
-        (&names.actuator, MessagingPattern::PublishSubscribe),
-        (&names.sensor_ready, MessagingPattern::Event),
-        (&names.actuator_ready, MessagingPattern::Event),
-        (&names.control, MessagingPattern::RequestResponse),
-    ] {
-        let exists =
-            ipc::Service::does_exist(&service_name(name)?, config, pattern).map_err(|e| {
-                OpenError::Service {
-                    service: name.clone(),
-                    reason: format!("{e:?}"),
-                }
+    for (name, pattern) in names.all() {
+        let exists = ipc::Service::does_exist(&service_name(name)?, config, messaging(pattern))
+            .map_err(|e| OpenError::Service {
+                service: name.to_owned(),
+                reason: format!("{e:?}"),
             })?;
         if exists {
-            found.push(name.clone());
+            found.push(name.to_owned());
         }
     }
     Ok(found)
+}
+
+/// iceoryx2's name for a [`Pattern`].
+pub(crate) fn messaging(
+    pattern: Pattern,
+) -> iceoryx2::service::messaging_pattern::MessagingPattern {
+    use iceoryx2::service::messaging_pattern::MessagingPattern as M;
+    match pattern {
+        Pattern::PublishSubscribe => M::PublishSubscribe,
+        Pattern::Event => M::Event,
+        Pattern::RequestResponse => M::RequestResponse,
+    }
 }

@@ -1,0 +1,239 @@
+//! The control service's ports: `tribo/<instance>/control`, iceoryx2 request-response,
+//! through which `triboctl` talks to a running `tribod`.
+//!
+//! What travels is [`tribo_protocol::control`]'s. The server side is polled without
+//! blocking, so a slow or dead client can never stall whoever polls it; the client waits
+//! with a timeout.
+
+use core::time::Duration;
+
+use iceoryx2::port::client::Client;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::server::ServerCreateError;
+use tribo_protocol::control::{
+    ControlMessage, MessageError, Request, Response, STATUS_OK, STATUS_REFUSED,
+};
+use tribo_protocol::{InvalidInstance, ServiceNames};
+
+use crate::ipc::{OpenError, protocol_verifier, service_name};
+
+/// Why a control exchange failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    /// The instance name is invalid.
+    #[error(transparent)]
+    InvalidInstance(#[from] InvalidInstance),
+    /// The service could not be opened (no daemon, or another protocol version).
+    #[error(transparent)]
+    Open(#[from] OpenError),
+    /// Another daemon serves the instance.
+    #[error("another tribod serves instance {0:?} (its control service has room for one)")]
+    Taken(String),
+    /// A message could not be built or read.
+    #[error(transparent)]
+    Message(#[from] MessageError),
+    /// Sending or receiving failed.
+    #[error("control transfer failed ({what}): {reason}")]
+    Transfer {
+        /// What was being done.
+        what: &'static str,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// No answer in time.
+    #[error("no answer from tribod within {0:?}")]
+    Timeout(Duration),
+    /// The answer is not what the request calls for (another tribo version?).
+    #[error("tribod's answer to {command} is not one this build reads: {reason}")]
+    Answer {
+        /// The request's command.
+        command: &'static str,
+        /// What serde found.
+        reason: String,
+    },
+}
+
+fn transfer(what: &'static str) -> impl Fn(&dyn core::fmt::Debug) -> ControlError {
+    move |e| ControlError::Transfer {
+        what,
+        reason: format!("{e:?}"),
+    }
+}
+
+type Service = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    ControlMessage,
+    (),
+    ControlMessage,
+    (),
+>;
+
+fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
+    set_log_level_from_env_or(LogLevel::Error);
+    let err = |e: &dyn core::fmt::Debug| OpenError::Node {
+        node: name.to_owned(),
+        reason: format!("{e:?}"),
+    };
+    NodeBuilder::new()
+        .config(&crate::cleanup::node_config())
+        .name(&NodeName::new(name).map_err(|e| err(&e))?)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| err(&e))
+}
+
+fn open(node: &Node<ipc::Service>, instance: &str, create: bool) -> Result<Service, ControlError> {
+    let name = ServiceNames::new(instance)?.control;
+    let builder = node
+        .service_builder(&service_name(&name)?)
+        .request_response::<ControlMessage, ControlMessage>()
+        .max_clients(8)
+        .max_servers(1);
+    let result = if create {
+        builder
+            .open_or_create_with_attributes(&protocol_verifier())
+            .map_err(|e| format!("{e:?}"))
+    } else {
+        builder
+            .open_with_attributes(&protocol_verifier())
+            .map_err(|e| format!("{e:?}"))
+    };
+    result.map_err(|reason| {
+        ControlError::Open(OpenError::Service {
+            service: name,
+            reason,
+        })
+    })
+}
+
+/// The daemon's side.
+pub struct ControlServer {
+    server: Server<ipc::Service, ControlMessage, (), ControlMessage, ()>,
+    _service: Service,
+    _node: Node<ipc::Service>,
+}
+
+impl ControlServer {
+    /// Opens (or creates) the control service of `instance` and its server port.
+    pub fn open(instance: &str) -> Result<Self, ControlError> {
+        let node = node("tribod-control")?;
+        let service = open(&node, instance, true)?;
+        let server = service.server_builder().create().map_err(|e| match e {
+            // The start-up cleanup has removed what dead daemons held: this one lives.
+            ServerCreateError::ExceedsMaxSupportedServers => {
+                ControlError::Taken(instance.to_owned())
+            }
+            e => transfer("creating the server port")(&e),
+        })?;
+        Ok(Self {
+            server,
+            _service: service,
+            _node: node,
+        })
+    }
+
+    /// Answers every pending request with `handle(text) -> Ok(answer) | Err(error)`.
+    /// Never blocks. Returns how many requests were answered.
+    pub fn poll(
+        &self,
+        mut handle: impl FnMut(&str) -> Result<String, String>,
+    ) -> Result<usize, ControlError> {
+        let mut answered = 0;
+        while let Some(request) = self
+            .server
+            .receive()
+            .map_err(|e| transfer("receiving a request")(&e))?
+        {
+            let reply = match request.payload().text() {
+                Ok(text) => handle(text),
+                Err(e) => Err(e.to_string()),
+            };
+            let message = match &reply {
+                Ok(text) => ControlMessage::new(STATUS_OK, text),
+                Err(text) => ControlMessage::new(STATUS_REFUSED, text),
+            }
+            .or_else(|e| ControlMessage::new(STATUS_REFUSED, &e.to_string()))?;
+            // A client that went away meanwhile is no error of ours.
+            let _ = request.send_copy(message);
+            answered += 1;
+        }
+        Ok(answered)
+    }
+}
+
+/// `triboctl`'s side.
+pub struct ControlClient {
+    client: Client<ipc::Service, ControlMessage, (), ControlMessage, ()>,
+    _service: Service,
+    _node: Node<ipc::Service>,
+}
+
+impl ControlClient {
+    /// Connects to the control service of a running `tribod` on `instance`.
+    pub fn connect(instance: &str) -> Result<Self, ControlError> {
+        let node = node("triboctl")?;
+        let service = open(&node, instance, false)?;
+        let client = service
+            .client_builder()
+            .create()
+            .map_err(|e| transfer("creating the client port")(&e))?;
+        Ok(Self {
+            client,
+            _service: service,
+            _node: node,
+        })
+    }
+
+    /// Sends `text` and waits up to `timeout` for the answer: `Ok(answer)` or, when the
+    /// daemon refused the request, `Err(Ok(reason))`.
+    pub fn request(
+        &self,
+        text: &str,
+        timeout: Duration,
+    ) -> Result<Result<String, String>, ControlError> {
+        let pending = self
+            .client
+            .send_copy(ControlMessage::new(STATUS_OK, text)?)
+            .map_err(|e| transfer("sending the request")(&e))?;
+        let start = std::time::Instant::now();
+        loop {
+            if let Some(response) = pending
+                .receive()
+                .map_err(|e| transfer("receiving the answer")(&e))?
+            {
+                let text = response.payload().text()?.to_owned();
+                return Ok(if response.payload().status == STATUS_OK {
+                    Ok(text)
+                } else {
+                    Err(text)
+                });
+            }
+            if start.elapsed() > timeout {
+                return Err(ControlError::Timeout(timeout));
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+
+    /// Sends `request` and waits up to `timeout`: `Ok(answer)`, read as the type the
+    /// request calls for, or, when the daemon refused it, `Err(reason)`.
+    pub fn call(
+        &self,
+        request: &Request,
+        timeout: Duration,
+    ) -> Result<Result<Response, String>, ControlError> {
+        let text = serde_json::to_string(request).expect("requests are plain data");
+        Ok(match self.request(&text, timeout)? {
+            Ok(answer) => {
+                Ok(
+                    Response::parse(request, &answer).map_err(|e| ControlError::Answer {
+                        command: request.name(),
+                        reason: e.to_string(),
+                    })?,
+                )
+            }
+            Err(reason) => Err(reason),
+        })
+    }
+}

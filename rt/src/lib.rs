@@ -1,0 +1,61 @@
+//! What `tribod` and `tribo-plant` share at run time, beside the wire contract
+//! ([`tribo_protocol`]): the iceoryx2 ports of both sides ([`ipc`], [`control`]) and the
+//! start-up cleanup of what dead processes left ([`cleanup`]), the clock and its pacer
+//! ([`clock`]), real-time setup and the doctor ([`realtime`]), latency histograms
+//! ([`stats`]), config-file conventions ([`config`]), logging set-up ([`init_logging`])
+//! and the one set of exit codes every binary uses ([`ExitCode`]).
+//!
+//! Unsafe code is denied here and allowed only in the modules that call the C library
+//! (`clock`, `realtime`), each block with its SAFETY comment.
+
+#![deny(unsafe_code)]
+
+pub mod cleanup;
+pub mod clock;
+pub mod config;
+pub mod control;
+pub mod ipc;
+pub mod realtime;
+pub mod stats;
+
+pub use ipc::{Endpoint, OpenError};
+
+/// The exit codes of every tribo binary: one meaning per number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum ExitCode {
+    /// Done, or stopped cleanly (the plant's end of run, SIGINT, SIGTERM).
+    Ok = 0,
+    /// The daemon refused the request; nothing changed (`triboctl`).
+    Refused = 1,
+    /// Bad arguments or config.
+    Usage = 2,
+    /// A plugin library was refused.
+    Plugin = 3,
+    /// The shared-memory services could not be opened: a protocol mismatch, or (for
+    /// `triboctl`) no daemon on the instance.
+    Ipc = 4,
+    /// The run failed: no peer, the peer went silent, a file could not be written, or
+    /// (for `triboctl`) no answer in time.
+    Failed = 5,
+    /// A real-time setting was not granted and `require_rt = true`.
+    NotGranted = 6,
+}
+
+impl From<ExitCode> for std::process::ExitCode {
+    fn from(code: ExitCode) -> Self {
+        Self::from(code as u8)
+    }
+}
+
+/// Logs to stderr at `RUST_LOG` (default `info`), with colours only on a terminal:
+/// journald and log files get plain text.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
