@@ -139,22 +139,37 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
     let daemon_cfg =
         tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), &daemon_toml).unwrap();
     let model = tribod::run::load_model(&daemon_cfg).unwrap();
-    let mut controller = tribod::control::Controller::new(daemon_cfg.control, model);
+    let controller = tribod::control::Controller::new(daemon_cfg.control, model);
+    let (recorder, writer) = tribod::recorder::start(None, None, None, 16, None).unwrap();
+    // The daemon's own tick, as its lockstep mode runs it.
+    let mut tick = tribod::tick::Tick::new(
+        &daemon_cfg,
+        controller,
+        None,
+        recorder,
+        tribod::metrics::Stats::new(10),
+        std::sync::Arc::new(tribod::metrics::Live::default()),
+    );
     let mut sim = plant_cfg.simulation();
     let mut in_process = format!("{}\n", tribo_plant::sim::TraceRow::CSV_HEADER).into_bytes();
-    let mut previous_time: Option<f64> = None;
-    for _ in 0..plant_cfg.steps {
-        let sample = sim.measure(0);
-        let period = match previous_time {
-            Some(p) if sample.plant_time_s > p => sample.plant_time_s - p,
-            _ => daemon_cfg.period_s(),
-        };
-        previous_time = Some(sample.plant_time_s);
-        let out = controller.tick(&sample, sample.plant_time_s, period);
+    for n in 0..plant_cfg.steps {
+        // Stamped as the plant stamps them: later each time (the gate checks it).
+        let sample = sim.measure(1_000_000 * (n as u64 + 1));
+        assert!(tick.admit(&sample));
+        let period_s = tick.plant_period(&sample);
+        let out = tick.run(&tribod::tick::Arrival {
+            sample,
+            admitted: true,
+            age_ns: None,
+            period_s,
+        });
+        tick.finish();
         sim.advance(out.force_n, false)
             .write_csv(&mut in_process)
             .unwrap();
     }
+    drop(tick);
+    writer.finish(std::time::Duration::from_secs(5));
     let in_process = String::from_utf8(in_process).unwrap();
     assert_eq!(over_ipc.lines().count(), 3001);
     let first_difference = over_ipc

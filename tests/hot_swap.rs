@@ -77,7 +77,7 @@ fn ten_swaps_back_and_forth_are_bumpless() {
         dir.path(),
         &instance,
         &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\nslew_ticks = {slew}\n{CALM_BUDGET}\n[trace]\npath = \"daemon.csv\"",
+            "[friction_model]\nplugin = {:?}\n[swap]\nslew_ticks = {slew}\n{CALM_BUDGET}\n[trace]\npath = \"daemon.csv\"\n[summary]\njson_path = \"summary.json\"",
             so("stribeck")
         ),
         5000,
@@ -107,6 +107,14 @@ fn ten_swaps_back_and_forth_are_bumpless() {
     assert_eq!(s["libraries_mapped"], swaps + 1);
     let out = stop(daemon);
     assert!(!out.stderr.contains("rolled back"), "{}", out.stderr);
+    // The real binary's allocation audit: its loop thread allocated nothing, swaps and
+    // all (the counter itself is shown to count in `tests/rt_path.rs`).
+    let summary = read_json(&dir.path().join("summary.json"));
+    assert_eq!(summary["loop_allocations"], 0, "{summary}");
+    // iceoryx2's own, apart: one per actuator sample it loaned, and a few more when a
+    // connection to the plant's ports is set up inside the loop.
+    let ipc = summary["ipc_allocations"].as_u64().unwrap();
+    assert!(ipc >= summary["ticks"].as_u64().unwrap(), "{summary}");
 
     let trace = Trace::read(&dir.path().join("daemon.csv"));
     let generation = trace.column("model_generation");

@@ -100,6 +100,12 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     let rows = Trace::read(&dir.path().join("daemon.csv")).rows.len() as u64;
     assert_eq!(rows, ticks);
     assert_eq!(summary["dropped_trace_rows"].as_u64(), Some(0));
+    // The real binary's allocation audit of the realtime loop (IPC included).
+    assert_eq!(summary["loop_allocations"], 0, "{summary}");
+    // iceoryx2's own, apart: one per actuator sample it loaned, and a few more when a
+    // connection to the plant's ports is set up inside the loop.
+    let ipc = summary["ipc_allocations"].as_u64().unwrap();
+    assert!(ipc >= summary["ticks"].as_u64().unwrap(), "{summary}");
 
     // With the daemon gone the plant applies zero force after the stale limit.
     let mut plant = plant;

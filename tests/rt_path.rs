@@ -1,13 +1,19 @@
-//! The real-time path allocates nothing: one control tick (plugin call through the C ABI,
-//! PD law, trace push, statistics, latency histograms, the live figures, and the pacer's
-//! release) runs under a counting global allocator. So do ticks that take a swap, a shadow
+//! The real-time path allocates nothing: the daemon's own tick ([`tribod::tick::Tick`], the
+//! function both loop modes call) runs under a counting global allocator, through the
+//! sample gate (refused samples), the sensor-fault path (stale samples, a latched fault, a
+//! reset from the command queue), the plugin call through the C ABI, the PD law, the
+//! actuator sample, the trace row, the weights snapshot, the statistics and the live
+//! figures, and the pacer's release accounting. So do ticks that take a swap, a shadow
 //! trial, a rollback and a `set` from the command queue: they neither allocate nor free.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use tribo_protocol::SensorSample;
+use tempfile::TempDir;
+use tribo_protocol::{SensorSample, actuator_flags};
 use tribo_tests::plugin;
+use tribod::models::{Command, Models, Report, Slot};
+use tribod::tick::{Arrival, LoopCommand, Tick};
 
 struct Counting;
 
@@ -49,84 +55,169 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-#[test]
-fn a_control_tick_does_not_allocate() {
-    let cfg = tribod::config::DaemonConfig::from_str(
-        "daemon.toml".as_ref(),
-        &format!(
-            "[friction_model]\nplugin = {:?}",
-            plugin("stribeck").display().to_string()
-        ),
+fn counted<T>(f: impl FnOnce() -> T) -> (T, u64, u64) {
+    let (a0, f0) = (
+        ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)),
+        FREES.with(|f| f.load(Ordering::Relaxed)),
+    );
+    COUNTING.with(|c| c.set(true));
+    let out = f();
+    COUNTING.with(|c| c.set(false));
+    (
+        out,
+        ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)) - a0,
+        FREES.with(|f| f.load(Ordering::Relaxed)) - f0,
+    )
+}
+
+fn sample(n: u64) -> SensorSample {
+    SensorSample {
+        sequence: n,
+        timestamp_ns: 1_000_000 * (n + 1),
+        plant_time_s: n as f64 * 1e-3,
+        position_m: 0.001,
+        velocity_m_per_s: (n as f64 * 1e-3).sin() * 0.5,
+        belt_speed_m_per_s: 0.3,
+        measured_friction_n: f64::NAN,
+        flags: 0,
+        reserved: 0,
+    }
+}
+
+/// The daemon's tick for `extra` config lines, with a command queue and a report queue,
+/// recording its trace and weights into `dir`.
+fn tick_for(
+    dir: &std::path::Path,
+    extra: &str,
+    model: Option<Slot>,
+) -> (
+    Tick,
+    rtrb::Producer<LoopCommand>,
+    rtrb::Consumer<Report>,
+    tribod::recorder::Writer,
+    tribod::config::DaemonConfig,
+) {
+    let cfg = tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), extra).unwrap();
+    let (commands, command_queue) = rtrb::RingBuffer::new(16);
+    let (report_queue, reports) = rtrb::RingBuffer::new(256);
+    let controller = tribod::control::Controller::with_models(
+        cfg.control,
+        Models::new(model, Some(report_queue), 50, 200, u64::MAX),
+    );
+    let (recorder, writer) = tribod::recorder::start(
+        Some(dir.join("trace.csv")),
+        Some(dir.join("weights.csv")),
+        None,
+        1 << 17,
+        None,
     )
     .unwrap();
-    let model = tribod::run::load_model(&cfg).unwrap();
-    let mut controller = tribod::control::Controller::new(cfg.control, model);
-    let (mut recorder, writer) = tribod::recorder::start(None, None, None, 1024, None).unwrap();
-    let mut stats = tribod::metrics::Stats::new(5000);
-    let live = tribod::metrics::Live::default();
+    let tick = Tick::new(
+        &cfg,
+        controller,
+        Some(command_queue),
+        recorder,
+        tribod::metrics::Stats::new(5000),
+        std::sync::Arc::new(tribod::metrics::Live::default()),
+    );
+    (tick, commands, reports, writer, cfg)
+}
+
+#[test]
+fn a_control_tick_does_not_allocate() {
+    let dir = TempDir::new().unwrap();
+    let lib = tribo_plugin_api::host::Library::load(&plugin("neuro_fuzzy")).unwrap();
+    let cfg = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "").unwrap();
+    let model = lib.instantiate("", &cfg.context).unwrap();
+    let (mut tick, mut commands, mut reports, writer, cfg) = tick_for(
+        dir.path(),
+        "[loop]\nmax_sensor_age_ms = 5\n[faults]\nsensor_recovery = \"manual\"\n[trace]\nweights_every_ticks = 10",
+        Some(Slot::new(model, 1)),
+    );
     // A fast pacer so the releases themselves are part of the measured path.
     let mut pacer = tribo_rt::clock::Pacer::new(
         10_000,
         tribo_rt::clock::Overrun::Skip,
         tribo_rt::clock::now_ns(),
     );
-    let mut sample = SensorSample {
-        sequence: 0,
-        timestamp_ns: 0,
-        plant_time_s: 0.0,
-        position_m: 0.001,
-        velocity_m_per_s: 0.01,
-        belt_speed_m_per_s: 0.3,
-        measured_friction_n: f64::NAN,
-        flags: 0,
-        reserved: 0,
-    };
-
-    let before = ALLOCATIONS.with(|a| a.load(Ordering::Relaxed));
-    COUNTING.with(|c| c.set(true));
-    let mut sum = 0.0;
-    for n in 0..100_000u64 {
-        sample.sequence = n;
-        sample.plant_time_s = n as f64 * 1e-3;
-        sample.velocity_m_per_s = (n as f64 * 1e-3).sin() * 0.5;
-        let out = controller.tick(&sample, sample.plant_time_s, 1e-3);
-        stats.on_tick(sample.position_m, out.error_m);
-        if n % 100 == 0 {
-            let release = pacer.wait();
-            stats.count_miss_cause(&release, release.wake_ns);
-            stats.latency.wake_up.record(release.latency_ns);
+    let max_age = cfg.max_sensor_age_ns;
+    let (mut allocations, mut sum, mut stale, mut controlled) = (0, 0.0, 0, 0);
+    let mut reset_answers = Vec::new();
+    for n in 0..50_000u64 {
+        let mut s = sample(n);
+        // Every 1000th sample is not finite: the gate refuses it.
+        if n % 1000 == 999 {
+            s.position_m = f64::NAN;
         }
-        stats.latency.compute.record(n % 977 + 50);
-        stats.latency.sensor_age.record(n % 1013 + 1000);
-        live.wake_up.record(n % 5000);
-        live.compute.record(n % 977 + 50);
-        live.publish(&stats);
-        recorder.row(tribod::recorder::TraceRecord {
-            time_s: sample.plant_time_s,
-            position_m: sample.position_m,
-            velocity_m_per_s: sample.velocity_m_per_s,
-            error_m: out.error_m,
-            force_n: out.force_n,
-            estimate_n: out.estimate_n,
-            belt_speed_m_per_s: sample.belt_speed_m_per_s,
-            measured_friction_n: sample.measured_friction_n,
-            sensor_sequence: n,
-            flags: out.flags,
-            model_generation: controller.model_id(),
+        // Samples 20000..21000 are too old: the sensor fault latches; it is reset from
+        // the queue once they are fresh again (and refused while they are not).
+        let age = if (20_000..21_000).contains(&n) {
+            max_age + 1
+        } else {
+            1000
+        };
+        if n == 20_500 || n == 21_500 {
+            commands.push(LoopCommand::SensorReset).unwrap();
+        }
+        let (out, a, _) = counted(|| {
+            let admitted = tick.admit(&s);
+            if n % 100 == 0 {
+                let release = pacer.wait();
+                tick.release(&release, pacer.missed, release.wake_ns);
+                tick.measure_release(&release, 10_000);
+            }
+            let period_s = if admitted {
+                tick.plant_period(&s)
+            } else {
+                1e-3
+            };
+            let out = tick.run(&Arrival {
+                sample: s,
+                admitted,
+                age_ns: Some(age),
+                period_s,
+            });
+            tick.finish();
+            out
         });
+        allocations += a;
         sum += out.force_n;
+        if out.flags & actuator_flags::SENSOR_STALE != 0 {
+            stale += 1;
+        } else {
+            controlled += 1;
+        }
+        while let Ok(report) = reports.pop() {
+            reset_answers.push(matches!(report, Report::SensorCleared { .. }));
+        }
     }
-    COUNTING.with(|c| c.set(false));
-    let after = ALLOCATIONS.with(|a| a.load(Ordering::Relaxed));
     assert!(sum.is_finite());
-    assert_eq!(after - before, 0, "allocations on the real-time path");
-    // The counter works: an allocation on this thread is seen.
-    COUNTING.with(|c| c.set(true));
-    let boxed = std::hint::black_box(Box::new(1u64));
-    COUNTING.with(|c| c.set(false));
-    drop(boxed);
-    assert_eq!(ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)), after + 1);
+    assert_eq!(allocations, 0, "allocations on the real-time path");
+    // Every path ran: refusals, 1000 stale samples and the manual latch until the reset,
+    // the reset refused while stale and taken once fresh, and the weights snapshots.
+    assert_eq!(reset_answers, [false, true]);
+    let stats = tick.stats().counters;
+    assert_eq!(stats.invalid_samples, 50);
+    assert_eq!(stats.sensor_faults, 1);
+    assert_eq!(stats.ticks, 50_000);
+    // Stale: the 1500 ticks from the first old sample to the reset, and the 49 refused
+    // samples outside them.
+    assert_eq!((stale, stats.stale_ticks), (1549, 1549));
+    assert_eq!(controlled, 50_000 - 1549);
+    drop(tick);
     assert_eq!(writer.finish(std::time::Duration::from_secs(5)).error, None);
+    let weights = std::fs::read_to_string(dir.path().join("weights.csv")).unwrap();
+    assert!(
+        weights.lines().count() > 1000,
+        "{} weight rows",
+        weights.lines().count()
+    );
+    let trace = std::fs::read_to_string(dir.path().join("trace.csv")).unwrap();
+    assert_eq!(trace.lines().count(), 50_001);
+    // The counter works: an allocation on this thread is seen.
+    let (boxed, a, _) = counted(|| std::hint::black_box(Box::new(1u64)));
+    drop(boxed);
+    assert_eq!(a, 1);
 }
 
 fn stribeck(params: &str) -> tribo_plugin_api::host::Instance {
@@ -139,33 +230,13 @@ fn stribeck(params: &str) -> tribo_plugin_api::host::Instance {
 
 #[test]
 fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
-    use tribod::models::{Command, Models, Report, Slot};
-    let cfg = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "").unwrap();
-    let (mut commands, command_queue) = rtrb::RingBuffer::new(16);
-    let (report_queue, mut reports) = rtrb::RingBuffer::new(256);
-    let models = Models::new(
-        Some(Slot::new(stribeck(""), 1)),
-        Some(report_queue),
-        50,
-        200,
-        u64::MAX,
-    );
-    let mut controller =
-        tribod::control::Controller::with_models(cfg.control, models, Some(command_queue));
-    let mut sample = SensorSample {
-        sequence: 0,
-        timestamp_ns: 0,
-        plant_time_s: 0.0,
-        position_m: 0.001,
-        velocity_m_per_s: 0.01,
-        belt_speed_m_per_s: 0.3,
-        measured_friction_n: f64::NAN,
-        flags: 0,
-        reserved: 0,
-    };
+    let dir = TempDir::new().unwrap();
+    let (mut tick, mut commands, mut reports, writer, cfg) =
+        tick_for(dir.path(), "", Some(Slot::new(stribeck(""), 1)));
     let mut generation = 1;
     let (mut allocations, mut frees) = (0, 0);
     let mut retired = 0;
+    let mut last_generation = 0;
     for n in 0..20_000u64 {
         // The control thread's part, not counted: prepare a command, collect reports.
         if n % 1000 == 500 {
@@ -205,26 +276,29 @@ fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
                     state_buffer: Vec::new(),
                 },
             };
-            commands.push(command).unwrap();
+            commands.push(LoopCommand::Model(command)).unwrap();
         }
         while let Ok(report) = reports.pop() {
             retired += u64::from(matches!(report, Report::Retired(_)));
             drop(report);
         }
-        sample.sequence = n;
-        sample.plant_time_s = n as f64 * 1e-3;
-        sample.velocity_m_per_s = (n as f64 * 1e-3).sin() * 0.5;
-        let (a0, f0) = (
-            ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)),
-            FREES.with(|f| f.load(Ordering::Relaxed)),
-        );
-        COUNTING.with(|c| c.set(true));
-        let out = controller.tick(&sample, sample.plant_time_s, 1e-3);
-        controller.after_tick();
-        COUNTING.with(|c| c.set(false));
-        allocations += ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)) - a0;
-        frees += FREES.with(|f| f.load(Ordering::Relaxed)) - f0;
+        let s = sample(n);
+        let (out, a, f) = counted(|| {
+            let admitted = tick.admit(&s);
+            let period_s = tick.plant_period(&s);
+            let out = tick.run(&Arrival {
+                sample: s,
+                admitted,
+                age_ns: None,
+                period_s,
+            });
+            tick.finish();
+            out
+        });
+        allocations += a;
+        frees += f;
         assert!(out.force_n.is_finite());
+        last_generation = out.model_instance;
     }
     assert_eq!(
         (allocations, frees),
@@ -233,5 +307,7 @@ fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
     );
     // The commands did take effect: instances were retired (to be freed off the loop).
     assert!(retired >= 5, "only {retired} instances retired");
-    assert!(controller.model_id() > 1);
+    assert!(last_generation > 1);
+    drop(tick);
+    assert_eq!(writer.finish(std::time::Duration::from_secs(5)).error, None);
 }

@@ -70,7 +70,7 @@ fn tick(c: &mut Criterion) {
             b.iter(|| {
                 n += 1;
                 sample.velocity_m_per_s = (n & 63) as f64 * 1e-3;
-                black_box(controller.tick(black_box(&sample), n as f64 * 1e-3, 1e-3))
+                black_box(controller.tick(black_box(&sample), n as f64 * 1e-3, 1e-3, None))
             })
         });
     }

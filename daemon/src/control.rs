@@ -17,7 +17,7 @@ use tribo_plugin_api::host::{EstimateError, Instance};
 use tribo_protocol::{SensorSample, actuator_flags};
 
 use crate::config::{ControlParams, Law};
-use crate::models::{Command, Models, Slot};
+use crate::models::{Command, Models, Report, Slot};
 
 /// The result of one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -40,32 +40,31 @@ pub struct Controller {
     params: ControlParams,
     gains: RowVector2<f64>,
     models: Models,
-    commands: Option<rtrb::Consumer<Command>>,
     ticks: u64,
     last_input: Option<TickInput>,
 }
 
 impl Controller {
-    /// A controller with an optional model instance (generation 1) and no way to change it.
+    /// A controller with an optional model instance (generation 1) and no reports.
     pub fn new(params: ControlParams, model: Option<Instance>) -> Self {
         let models = Models::new(model.map(|m| Slot::new(m, 1)), None, 1, 0, u64::MAX);
-        Self::with_models(params, models, None)
+        Self::with_models(params, models)
     }
 
-    /// A controller whose models change by the `commands` the control thread sends.
-    pub fn with_models(
-        params: ControlParams,
-        models: Models,
-        commands: Option<rtrb::Consumer<Command>>,
-    ) -> Self {
+    /// A controller over `models`, whose commands [`Controller::tick`] takes.
+    pub fn with_models(params: ControlParams, models: Models) -> Self {
         Self {
             gains: RowVector2::new(params.kp_n_per_m, params.kd_n_s_per_m),
             params,
             models,
-            commands,
             ticks: 0,
             last_input: None,
         }
+    }
+
+    /// Sends `report` to the control thread (never blocks; a full queue counts it lost).
+    pub fn report(&mut self, report: Report) {
+        self.models.report(report);
     }
 
     /// The models.
@@ -88,9 +87,9 @@ impl Controller {
         self.models.active().map(|s| &s.instance)
     }
 
-    /// The tick boundary: takes at most one command and promotes a finished shadow.
-    fn boundary(&mut self) {
-        if let Some(command) = self.commands.as_mut().and_then(|c| c.pop().ok())
+    /// The tick boundary: applies `command`, if any, and promotes a finished shadow.
+    fn boundary(&mut self, command: Option<Command>) {
+        if let Some(command) = command
             && let Some(params) = self.models.apply(command, self.ticks)
         {
             self.gains = RowVector2::new(params.kp_n_per_m, params.kd_n_s_per_m);
@@ -103,9 +102,16 @@ impl Controller {
         self.models.boundary(self.ticks);
     }
 
-    /// One control tick on `sample`, `period_s` after the previous one, at `time_s`.
-    pub fn tick(&mut self, sample: &SensorSample, time_s: f64, period_s: f64) -> TickOutcome {
-        self.boundary();
+    /// One control tick on `sample`, `period_s` after the previous one, at `time_s`,
+    /// taking `command` (from the control thread) at its boundary.
+    pub fn tick(
+        &mut self,
+        sample: &SensorSample,
+        time_s: f64,
+        period_s: f64,
+        command: Option<Command>,
+    ) -> TickOutcome {
+        self.boundary(command);
         self.ticks += 1;
         let p = &self.params;
         let z = Vector2::new(sample.position_m - p.x_ref_m, sample.velocity_m_per_s);
@@ -192,7 +198,7 @@ mod tests {
     #[test]
     fn pd_law_with_feed_forward() {
         let mut c = Controller::new(params(Law::Pd), None);
-        let out = c.tick(&sample(0.003, 0.01), 0.0, 1e-3);
+        let out = c.tick(&sample(0.003, 0.01), 0.0, 1e-3, None);
         let expected = 763.0 * 0.001 - 763.0 * 0.002 - 10.7 * 0.01;
         assert!((out.force_n - expected).abs() < 1e-12);
         assert_eq!(out.flags, 0);
@@ -202,7 +208,7 @@ mod tests {
     #[test]
     fn output_is_clamped_and_flagged() {
         let mut c = Controller::new(params(Law::Pd), None);
-        let out = c.tick(&sample(1.0, 0.0), 0.0, 1e-3);
+        let out = c.tick(&sample(1.0, 0.0), 0.0, 1e-3, None);
         assert_eq!(out.force_n, -50.0);
         assert_ne!(out.flags & actuator_flags::SATURATED, 0);
     }
@@ -210,7 +216,7 @@ mod tests {
     #[test]
     fn open_loop_commands_nothing() {
         let mut c = Controller::new(params(Law::OpenLoop), None);
-        let out = c.tick(&sample(0.01, 0.2), 0.0, 1e-3);
+        let out = c.tick(&sample(0.01, 0.2), 0.0, 1e-3, None);
         assert_eq!(out.force_n, 0.0);
         assert_eq!(out.flags, actuator_flags::OPEN_LOOP);
     }

@@ -29,6 +29,7 @@ use crate::config::{ControlParams, DaemonConfig, ModelConfig, Overrides};
 use crate::metrics::Live;
 use crate::models::{Command, Report, ShadowReport, Slot};
 use crate::recorder::Recording;
+use crate::tick::LoopCommand;
 
 /// Capacity of the command queue to the loop.
 pub const COMMAND_QUEUE: usize = 16;
@@ -74,7 +75,7 @@ pub struct Start {
     /// The loop's figures.
     pub live: Arc<Live>,
     /// Commands to the loop.
-    pub commands: rtrb::Producer<Command>,
+    pub commands: rtrb::Producer<LoopCommand>,
     /// Reports from the loop.
     pub reports: rtrb::Consumer<Report>,
     /// `record start|stop` to the writer thread.
@@ -88,7 +89,7 @@ struct Manager {
     cfg: DaemonConfig,
     overrides: Overrides,
     live: Arc<Live>,
-    commands: rtrb::Producer<Command>,
+    commands: rtrb::Producer<LoopCommand>,
     reports: rtrb::Consumer<Report>,
     recording: mpsc::Sender<Recording>,
     started: Instant,
@@ -245,6 +246,8 @@ impl Manager {
                     "model fault cleared; compensation resumes"
                 );
             }
+            // Answered where the reset waits for them.
+            Report::SensorCleared { .. } | Report::SensorStillStale { .. } => {}
             // Destroyed here, off the real-time thread.
             Report::Retired(slot) => drop(slot),
             Report::Buffer(buffer) => drop(buffer),
@@ -282,6 +285,10 @@ impl Manager {
     }
 
     fn send(&mut self, command: Command) -> Result<(), String> {
+        self.send_loop(LoopCommand::Model(command))
+    }
+
+    fn send_loop(&mut self, command: LoopCommand) -> Result<(), String> {
         self.commands.push(command).map_err(|_| {
             "the loop's command queue is full (is the loop running?); nothing was changed"
                 .to_owned()
@@ -613,18 +620,24 @@ impl Manager {
         }
         let mut answer = FaultResetAnswer::default();
         if sensor {
-            self.live.sensor_reset.store(true, Ordering::Relaxed);
-            let deadline = Instant::now() + self.timeout(0);
-            while self.live.sensor_fault.load(Ordering::Relaxed) && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            if self.live.sensor_fault.load(Ordering::Relaxed) {
+            self.send_loop(LoopCommand::SensorReset)?;
+            let outcome = self.wait_for(self.timeout(0), |r| match r {
+                Report::SensorCleared { .. } => Some(true),
+                Report::SensorStillStale { .. } => Some(false),
+                _ => None,
+            });
+            match outcome {
+                // The loop takes it on every tick, controlled or not: no answer means no
+                // tick.
+                None => return Err(self.not_taken()),
                 // Not left pending: a reset applies when asked, not whenever samples return.
-                self.live.sensor_reset.store(false, Ordering::Relaxed);
-                return Err(
-                    "fault reset refused: the sensor samples are still stale (is the plant running?); the sensor fault stays latched"
-                        .into(),
-                );
+                Some(false) => {
+                    return Err(
+                        "fault reset refused: the sensor samples are still stale (is the plant running?); the sensor fault stays latched"
+                            .into(),
+                    );
+                }
+                Some(true) => {}
             }
             answer.sensor_fault_cleared = true;
             tracing::info!("sensor fault cleared by fault reset");

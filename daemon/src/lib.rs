@@ -25,3 +25,4 @@ pub mod policy;
 pub mod recorder;
 pub mod run;
 pub mod samples;
+pub mod tick;

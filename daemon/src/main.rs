@@ -8,6 +8,11 @@ use std::sync::atomic::AtomicBool;
 
 use clap::Parser;
 use tribo_rt::ExitCode;
+
+/// The loop thread's allocations are counted and reported in the summary
+/// (`loop_allocations`); other threads only pass through.
+#[global_allocator]
+static ALLOCATOR: tribo_rt::audit::Counting = tribo_rt::audit::Counting;
 use tribod::config::{DaemonConfig, Overrides};
 
 /// tribo's control daemon: PD control plus friction compensation from a plugin, exchanging

@@ -126,8 +126,6 @@ pub struct Live {
     pub model_overruns: AtomicU64,
     /// The sensor fault is latched.
     pub sensor_fault: AtomicBool,
-    /// `triboctl fault reset` asks the loop to clear a latched sensor fault.
-    pub sensor_reset: AtomicBool,
     /// Refused samples by kind, plant restarts, sensor faults.
     pub refused_non_finite: AtomicU64,
     /// See [`Counters::refused_time`].
@@ -160,7 +158,6 @@ impl Default for Live {
             model_fault: AtomicU64::new(0),
             model_overruns: AtomicU64::new(0),
             sensor_fault: AtomicBool::new(false),
-            sensor_reset: AtomicBool::new(false),
             refused_non_finite: AtomicU64::new(0),
             refused_time: AtomicU64::new(0),
             refused_belt_speed: AtomicU64::new(0),
@@ -283,6 +280,14 @@ pub struct Counters {
     pub sequence_gaps: u64,
     /// Sensor samples overtaken by newer ones before a tick used them (realtime).
     pub skipped_samples: u64,
+    /// Events (to the log) and reports (to the control thread) lost to a full queue.
+    pub lost_events: u64,
+    /// Allocations of tribo's code on the loop thread while the loop ran (none is the
+    /// claim; `None` when the binary does not audit them).
+    pub loop_allocations: Option<u64>,
+    /// Allocations inside iceoryx2's calls on the loop thread (one per sent sample with
+    /// iceoryx2 0.10, and connection set-ups).
+    pub ipc_allocations: Option<u64>,
     /// Deadline misses under the overrun policy.
     pub deadline_misses: u64,
     /// Misses because the previous tick ran past this release (compute, IPC, the model).
@@ -435,6 +440,14 @@ impl std::fmt::Display for Summary {
             self.counters.saturated_ticks
         )?;
         writeln!(f, "  dropped trace rows       {}", self.dropped_trace_rows)?;
+        if self.counters.lost_events > 0 {
+            writeln!(f, "  lost events              {}", self.counters.lost_events)?;
+        }
+        if let (Some(ours), Some(ipc)) =
+            (self.counters.loop_allocations, self.counters.ipc_allocations)
+        {
+            writeln!(f, "  loop allocations         {ours} (iceoryx2's calls: {ipc})")?;
+        }
         if let Some(e) = &self.trace_error {
             writeln!(f, "  trace error              {e}")?;
         }

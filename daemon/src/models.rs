@@ -169,6 +169,16 @@ impl std::fmt::Display for Refusal {
 /// What the loop tells the control thread. Tick numbers count the loop's ticks.
 #[derive(Debug)]
 pub enum Report {
+    /// `fault reset`: the sensor fault is cleared (or was no longer latched).
+    SensorCleared {
+        /// The loop's tick.
+        tick: u64,
+    },
+    /// `fault reset`: refused, the sensor samples are still stale; the fault stays latched.
+    SensorStillStale {
+        /// The loop's tick.
+        tick: u64,
+    },
     /// A swap took effect at `tick`.
     Activated {
         /// The new active generation.
@@ -337,7 +347,9 @@ impl Models {
         self.offset_ticks_left > 0 || self.transfer_pending
     }
 
-    fn report(&mut self, report: Report) {
+    /// Sends `report` to the control thread; a full queue counts it in `lost_reports`
+    /// (never destroyed here: that would run plugin code and free memory on the loop).
+    pub fn report(&mut self, report: Report) {
         match &mut self.reports {
             Some(queue) => {
                 if let Err(rtrb::PushError::Full(report)) = queue.push(report) {

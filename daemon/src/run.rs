@@ -11,21 +11,20 @@ use std::time::Duration;
 
 use tribo_plugin_api::TickInput;
 use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
-use tribo_protocol::{ActuatorSample, SensorSample, actuator_flags, sensor_flags};
+use tribo_protocol::{SensorSample, sensor_flags};
 use tribo_rt::OpenError;
 use tribo_rt::clock::{Pacer, now_ns};
 use tribo_rt::ipc::{DaemonEndpoint, TransferError};
 use tribo_rt::realtime;
 
-use crate::config::SensorRecovery;
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
-use crate::control::{Controller, TickOutcome};
+use crate::control::Controller;
 use crate::control_plane;
 use crate::metrics::{Live, Stats, Summary};
 use crate::models::{Models, Slot};
 use crate::notify;
-use crate::recorder::{self, Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
-use crate::samples::{Refusal, SampleGate, Verdict};
+use crate::recorder;
+use crate::tick::{Arrival, Tick};
 
 /// Why the friction-model plugin could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -175,162 +174,20 @@ pub fn check(cfg: &DaemonConfig) -> Result<CheckReport, PluginError> {
     })
 }
 
-/// The loop's working set: everything one tick touches, allocated before the first tick.
+/// A loop mode: the endpoint, the config, and the one [`Tick`] both modes run.
 struct Loop<'a> {
     cfg: &'a DaemonConfig,
     ep: DaemonEndpoint,
-    controller: Controller,
-    recorder: Recorder,
-    stats: Stats,
-    actuator_sequence: u64,
-    gate: SampleGate,
-    /// The last accepted sensor sequence.
-    last_sequence: Option<u64>,
-    /// The last sample was refused (refusals are logged when they start).
-    refusing: bool,
-    /// The sensor fault is latched: zero force until fresh samples (and, with
-    /// `sensor_recovery = "manual"`, `triboctl fault reset`).
-    sensor_latched: bool,
-    previous_plant_time: Option<f64>,
-    weights: WeightsRecord,
+    tick: Tick,
     live: Arc<Live>,
+    /// The last admitted sensor sequence (for the "plant went silent" error).
+    last_sequence: Option<u64>,
 }
 
 impl Loop<'_> {
-    /// Runs `sample` through the gate: counts what it finds and says whether to use it.
-    fn admit(&mut self, sample: &SensorSample) -> bool {
-        let verdict = self.gate.check(sample);
-        // Samples a realtime tick drained unused (overtaken by a newer one) arrived: they
-        // are counted as skipped, not as gaps.
-        let c = &mut self.stats.counters;
-        c.sequence_gaps = self.gate.lost().saturating_sub(c.skipped_samples);
-        match verdict {
-            Verdict::Accepted { restarted } => {
-                if restarted {
-                    self.stats.counters.plant_restarts += 1;
-                    self.previous_plant_time = None;
-                    self.recorder.event(Event::PlantRestarted {
-                        sequence: sample.sequence,
-                    });
-                }
-                self.last_sequence = Some(sample.sequence);
-                self.refusing = false;
-                true
-            }
-            Verdict::Refused(kind) => {
-                let c = &mut self.stats.counters;
-                c.invalid_samples += 1;
-                match kind {
-                    Refusal::NonFinite => c.refused_non_finite += 1,
-                    Refusal::TimeNotAdvancing => c.refused_time += 1,
-                    Refusal::BeltSpeedOutOfRange => c.refused_belt_speed += 1,
-                }
-                // Logged when refusals start, not for each of a run of them.
-                if !self.refusing {
-                    self.refusing = true;
-                    self.recorder.event(Event::InvalidSample {
-                        sequence: sample.sequence,
-                        kind,
-                    });
-                }
-                false
-            }
-        }
-    }
-
-    /// One controlled tick on a valid sample; returns what was commanded.
-    fn control(&mut self, sample: &SensorSample, period_s: f64) -> TickOutcome {
-        let started = now_ns();
-        let outcome = self.controller.tick(sample, sample.plant_time_s, period_s);
-        let compute = now_ns().saturating_sub(started);
-        self.stats.latency.compute.record(compute);
-        self.live.compute.record(compute);
-        if let Some(kind) = outcome.new_fault {
-            self.recorder.event(Event::ModelFault {
-                tick: self.stats.counters.ticks,
-                kind,
-            });
-        }
-        if outcome.flags & actuator_flags::SATURATED != 0 {
-            self.stats.counters.saturated_ticks += 1;
-        }
-        self.stats.on_tick(sample.position_m, outcome.error_m);
-        if self.recorder.records_weights()
-            && self
-                .stats
-                .counters
-                .ticks
-                .is_multiple_of(self.cfg.weights_every_ticks)
-            && let Some(model) = self.controller.model()
-        {
-            let n = model.diagnostics(&mut self.weights.values);
-            self.weights.len = n.min(MAX_WEIGHTS);
-            self.weights.time_s = sample.plant_time_s;
-            self.recorder.weights(&self.weights);
-        }
-        outcome
-    }
-
-    fn zero_force(flags: u32) -> TickOutcome {
-        TickOutcome {
-            force_n: 0.0,
-            estimate_n: 0.0,
-            error_m: 0.0,
-            flags,
-            new_fault: None,
-        }
-    }
-
-    /// Publishes the command answering `sample` and records it.
-    fn answer(
-        &mut self,
-        sample: &SensorSample,
-        outcome: &TickOutcome,
-    ) -> Result<(), TransferError> {
-        self.ep.send(ActuatorSample {
-            sequence: self.actuator_sequence,
-            sensor_sequence: sample.sequence,
-            sensor_timestamp_ns: sample.timestamp_ns,
-            send_timestamp_ns: now_ns(),
-            force_n: outcome.force_n,
-            friction_estimate_n: outcome.estimate_n,
-            model_instance: self.controller.model_id(),
-            flags: outcome.flags,
-            reserved: 0,
-        })?;
-        self.actuator_sequence += 1;
-        self.stats.counters.ticks += 1;
-        self.recorder.row(TraceRecord {
-            time_s: sample.plant_time_s,
-            position_m: sample.position_m,
-            velocity_m_per_s: sample.velocity_m_per_s,
-            error_m: outcome.error_m,
-            force_n: outcome.force_n,
-            estimate_n: outcome.estimate_n,
-            belt_speed_m_per_s: sample.belt_speed_m_per_s,
-            measured_friction_n: sample.measured_friction_n,
-            sensor_sequence: sample.sequence,
-            flags: outcome.flags,
-            model_generation: self.controller.model_id(),
-        });
-        Ok(())
-    }
-
-    /// The period to hand the law: the plant-time difference when known, else nominal.
-    fn period_for(&mut self, sample: &SensorSample) -> f64 {
-        let period = match self.previous_plant_time {
-            Some(prev) if sample.plant_time_s > prev => sample.plant_time_s - prev,
-            _ => self.cfg.period_s(),
-        };
-        self.previous_plant_time = Some(sample.plant_time_s);
-        period
-    }
-
     /// True when the configured duration has passed.
     fn past_duration(&self, start_ns: u64, now: u64) -> bool {
-        self.cfg
-            .duration_s
-            .is_some_and(|d| now.saturating_sub(start_ns) as f64 * 1e-9 >= d)
+        past_duration(self.cfg, start_ns, now)
     }
 
     /// The next sensor sample, busy-polling or blocking on the wake-up event; `None` when
@@ -381,7 +238,9 @@ impl Loop<'_> {
         }
     }
 
-    fn lockstep(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
+    /// Lockstep: every sample is answered as it comes, a refused one with zero force.
+    /// Returns the plant's end-of-run sequence when that ended it.
+    fn lockstep(&mut self, stop: &AtomicBool) -> Result<Option<u64>, DaemonError> {
         let start = now_ns();
         let mut started = false;
         while let Some(sample) = self.next_sample(stop, start, started)? {
@@ -389,69 +248,38 @@ impl Loop<'_> {
             started = true;
             if sample.flags & sensor_flags::END_OF_RUN != 0 {
                 if self.cfg.exit_on_end_of_run {
-                    tracing::info!(sequence = sample.sequence, "the plant finished its run");
-                    return Ok(());
+                    return Ok(Some(sample.sequence));
                 }
                 continue;
             }
-            let outcome = if self.admit(&sample) {
-                let period = self.period_for(&sample);
-                self.stats
-                    .latency
-                    .sensor_age
-                    .record(now_ns().saturating_sub(sample.timestamp_ns));
-                self.control(&sample, period)
+            let admitted = self.tick.admit(&sample);
+            if admitted {
+                self.last_sequence = Some(sample.sequence);
+            }
+            let period_s = if admitted {
+                self.tick.plant_period(&sample)
             } else {
-                // Lockstep answers every sample: a refused one gets zero force.
-                Self::zero_force(actuator_flags::SENSOR_STALE)
+                self.cfg.period_s()
             };
-            self.answer(&sample, &outcome)?;
-            self.controller.after_tick();
+            let command = self.tick.run(&Arrival {
+                sample,
+                admitted,
+                age_ns: None,
+                period_s,
+            });
+            self.ep.send(command)?;
+            self.tick.finish();
             if self.cfg.wait == Wait::Event {
                 self.ep.notify()?;
             }
-            self.publish();
         }
-        Ok(())
+        Ok(None)
     }
 
-    /// The sensor fault: latched when the newest good sample gets too old (logged once),
-    /// cleared when samples are fresh again, by itself or, with `sensor_recovery =
-    /// "manual"`, once `triboctl fault reset` asked for it.
-    fn sensor_fault(&mut self, fresh: bool) {
-        let tick = self.stats.counters.ticks;
-        if !fresh && !self.sensor_latched {
-            self.sensor_latched = true;
-            self.stats.counters.sensor_faults += 1;
-            self.live.sensor_fault.store(true, Ordering::Relaxed);
-            self.recorder.event(Event::SensorStale { tick });
-        }
-        let reset = self.live.sensor_reset.swap(false, Ordering::Relaxed);
-        if fresh
-            && self.sensor_latched
-            && (self.cfg.faults.sensor_recovery == SensorRecovery::Automatic || reset)
-        {
-            self.sensor_latched = false;
-            self.live.sensor_fault.store(false, Ordering::Relaxed);
-            self.recorder.event(Event::SensorRecovered { tick });
-        }
-    }
-
-    /// Publishes the live figures, the model's fault among them: the loop is the only
-    /// writer of what it holds (a swap, rollback or reset clears a fault by changing what
-    /// the loop holds, never by a write from another thread).
-    fn publish(&self) {
-        self.live.publish(&self.stats);
-        self.live.publish_model_fault(self.controller.model_fault());
-        self.live
-            .lost_trace_rows
-            .store(self.recorder.lost_rows(), Ordering::Relaxed);
-        self.live
-            .model_overruns
-            .store(self.controller.models().overruns, Ordering::Relaxed);
-    }
-
-    fn realtime(&mut self, stop: &AtomicBool) -> Result<(), DaemonError> {
+    /// Realtime: the pacer releases each tick, which answers the newest admitted sample
+    /// (zero force once it is older than `max_sensor_age_ms`). Returns the plant's
+    /// end-of-run sequence when that ended it.
+    fn realtime(&mut self, stop: &AtomicBool) -> Result<Option<u64>, DaemonError> {
         let period_ns = (1e9 / self.cfg.rate_hz).round() as u64;
         let start = now_ns();
         let mut pacer = Pacer::new(period_ns, self.cfg.overrun, start);
@@ -464,19 +292,15 @@ impl Loop<'_> {
             if self.past_duration(start, release.wake_ns) {
                 break;
             }
-            self.stats.counters.deadline_misses = pacer.missed;
-            self.stats.count_miss_cause(&release, previous_end);
-            let period_s = release.interval_ns.unwrap_or(period_ns) as f64 * 1e-9;
-
-            if let Some(sample) = self
-                .ep
-                .receive_latest(&mut self.stats.counters.skipped_samples)?
-            {
+            self.tick.release(&release, pacer.missed, previous_end);
+            let mut skipped = 0;
+            let received = self.ep.receive_latest(&mut skipped)?;
+            self.tick.skipped(skipped);
+            if let Some(sample) = received {
                 if sample.flags & sensor_flags::END_OF_RUN != 0 && self.cfg.exit_on_end_of_run {
-                    tracing::info!(sequence = sample.sequence, "the plant finished its run");
-                    return Ok(());
+                    return Ok(Some(sample.sequence));
                 }
-                if self.admit(&sample) {
+                if self.tick.admit(&sample) {
                     latest = Some(sample);
                 }
             }
@@ -490,44 +314,48 @@ impl Loop<'_> {
                 continue;
             };
             // Every release from the first sample on is a tick and is measured.
-            self.stats.latency.wake_up.record(release.latency_ns);
-            self.live.wake_up.record(release.latency_ns);
-            if let Some(interval) = release.interval_ns {
-                self.stats
-                    .latency
-                    .period_error
-                    .record(interval.abs_diff(period_ns));
-            }
-            let now = now_ns();
-            let age = now.saturating_sub(sample.timestamp_ns);
-            let fresh = age <= self.cfg.max_sensor_age_ns;
-            self.sensor_fault(fresh);
-            let outcome = if fresh && !self.sensor_latched {
-                self.stats.latency.sensor_age.record(age);
-                self.control(&sample, period_s)
-            } else {
-                self.stats.counters.stale_ticks += 1;
-                Self::zero_force(actuator_flags::SENSOR_STALE)
-            };
-            self.answer(&sample, &outcome)?;
-            self.controller.after_tick();
-            // Phase lock: move the releases so that each falls `offset` after the plant's
-            // sample time, correcting an eighth of the phase error per new sample.
+            self.tick.measure_release(&release, period_ns);
+            let age_ns = now_ns().saturating_sub(sample.timestamp_ns);
+            let command = self.tick.run(&Arrival {
+                sample,
+                admitted: true,
+                age_ns: Some(age_ns),
+                period_s: release.interval_ns.unwrap_or(period_ns) as f64 * 1e-9,
+            });
+            self.ep.send(command)?;
+            self.tick.finish();
             if let Some(offset) = self.cfg.phase_lock_offset_ns
-                && fresh
+                && age_ns <= self.cfg.max_sensor_age_ns
                 && fresh_sequence != Some(sample.sequence)
             {
                 fresh_sequence = Some(sample.sequence);
-                let target = sample.timestamp_ns as i64 + offset;
-                let p = period_ns as i64;
-                let error = (release.scheduled_ns as i64 - target).rem_euclid(p);
-                let error = if error > p / 2 { error - p } else { error };
-                pacer.shift(-error / 8);
+                pacer.shift(phase_correction(
+                    release.scheduled_ns,
+                    sample.timestamp_ns,
+                    offset,
+                    period_ns,
+                ));
             }
-            self.publish();
         }
-        Ok(())
+        Ok(None)
     }
+}
+
+/// Phase lock: the shift that moves the releases toward `offset_ns` after the plant's
+/// sample time, an eighth of the phase error per new sample (the error taken modulo the
+/// period, into (-period/2, period/2]).
+fn phase_correction(scheduled_ns: u64, sample_ns: u64, offset_ns: i64, period_ns: u64) -> i64 {
+    let target = sample_ns as i64 + offset_ns;
+    let p = period_ns as i64;
+    let error = (scheduled_ns as i64 - target).rem_euclid(p);
+    let error = if error > p / 2 { error - p } else { error };
+    -error / 8
+}
+
+/// True when `cfg`'s duration has passed since `start_ns`.
+fn past_duration(cfg: &DaemonConfig, start_ns: u64, now: u64) -> bool {
+    cfg.duration_s
+        .is_some_and(|d| now.saturating_sub(start_ns) as f64 * 1e-9 >= d)
 }
 
 /// The one-line `STATUS=` for systemd.
@@ -545,7 +373,7 @@ fn status_line(live: &Live) -> String {
 }
 
 /// The timer baseline: the realtime loop's pacing with no IPC and no model.
-fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live: &Live) {
+fn timer_baseline(cfg: &DaemonConfig, tick: &mut Tick, stop: &AtomicBool, live: &Live) {
     let period_ns = (1e9 / cfg.rate_hz).round() as u64;
     let start = now_ns();
     let mut pacer = Pacer::new(period_ns, cfg.overrun, start);
@@ -553,24 +381,36 @@ fn timer_baseline(cfg: &DaemonConfig, stats: &mut Stats, stop: &AtomicBool, live
         let previous_end = now_ns();
         let release = pacer.wait();
         live.beat();
-        if cfg
-            .duration_s
-            .is_some_and(|d| (release.wake_ns - start) as f64 * 1e-9 >= d)
-        {
+        if past_duration(cfg, start, release.wake_ns) {
             break;
         }
-        stats.counters.ticks += 1;
-        stats.counters.deadline_misses = pacer.missed;
-        stats.count_miss_cause(&release, previous_end);
-        stats.latency.wake_up.record(release.latency_ns);
-        live.wake_up.record(release.latency_ns);
-        if let Some(interval) = release.interval_ns {
-            stats
-                .latency
-                .period_error
-                .record(interval.abs_diff(period_ns));
-        }
-        live.publish(stats);
+        tick.release(&release, pacer.missed, previous_end);
+        tick.measure_release(&release, period_ns);
+        tick.idle();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::phase_correction;
+
+    #[test]
+    fn phase_lock_moves_an_eighth_of_the_error_the_short_way() {
+        // Release 80 us after the wanted phase: pull it 10 us earlier.
+        assert_eq!(
+            phase_correction(1_000_080_000, 1_000_000_000, 0, 1_000_000),
+            -10_000
+        );
+        // 900 us late is 100 us early, modulo the period: push it 12.5 us later.
+        assert_eq!(
+            phase_correction(1_000_900_000, 1_000_000_000, 0, 1_000_000),
+            12_500
+        );
+        // On phase (with the offset): no shift.
+        assert_eq!(
+            phase_correction(1_000_200_000, 1_000_000_000, 200_000, 1_000_000),
+            0
+        );
     }
 }
 
@@ -608,7 +448,7 @@ pub fn run_with(
     )
     .map_err(trace_err)?;
     let window_ticks = (cfg.summary_window_s * cfg.rate_hz).round() as usize;
-    let mut stats = Stats::new(window_ticks);
+    let stats = Stats::new(window_ticks);
 
     let ep = if cfg.mode == LoopMode::Timer {
         None
@@ -666,61 +506,54 @@ pub fn run_with(
         cfg.mode, cfg.rate_hz, cfg.instance
     ));
 
-    let (result, model_fault, dropped) = match ep {
+    let controller = Controller::with_models(
+        cfg.control,
+        Models::new(
+            model.map(|m| Slot::new(m, 1)),
+            Some(report_queue),
+            cfg.swap.slew_ticks,
+            cfg.swap.probation_ticks,
+            cfg.swap.budget_ns,
+        ),
+    );
+    let mut tick = Tick::new(
+        cfg,
+        controller,
+        Some(command_queue),
+        recorder,
+        stats,
+        Arc::clone(&live),
+    );
+    // The audit covers the loop, not the endpoint's teardown after it.
+    let audit = tribo_rt::audit::Scope::begin();
+    // No endpoint: the timer baseline.
+    let (result, loop_allocations, tick) = match ep {
         None => {
-            timer_baseline(cfg, &mut stats, stop, &live);
-            (Ok(()), None, 0)
+            timer_baseline(cfg, &mut tick, stop, &live);
+            (Ok(None), audit.end(), tick)
         }
         Some(ep) => {
-            let mut state = Loop {
+            let mut mode = Loop {
                 cfg,
                 ep,
-                controller: Controller::with_models(
-                    cfg.control,
-                    Models::new(
-                        model.map(|m| Slot::new(m, 1)),
-                        Some(report_queue),
-                        cfg.swap.slew_ticks,
-                        cfg.swap.probation_ticks,
-                        cfg.swap.budget_ns,
-                    ),
-                    Some(command_queue),
-                ),
-                recorder,
-                stats,
-                actuator_sequence: 0,
-                gate: SampleGate::new(cfg.faults.max_belt_speed_m_per_s),
-                last_sequence: None,
-                refusing: false,
-                sensor_latched: false,
-                previous_plant_time: None,
-                weights: WeightsRecord {
-                    time_s: 0.0,
-                    len: 0,
-                    values: [0.0; MAX_WEIGHTS],
-                },
+                tick,
                 live: Arc::clone(&live),
+                last_sequence: None,
             };
-            let result = match cfg.mode {
-                LoopMode::Lockstep => state.lockstep(stop),
-                LoopMode::Realtime | LoopMode::Timer => state.realtime(stop),
+            let result = if cfg.mode == LoopMode::Lockstep {
+                mode.lockstep(stop)
+            } else {
+                mode.realtime(stop)
             };
-            let model_fault = state.controller.model_fault().map(|kind| {
-                let detail = state
-                    .controller
-                    .model()
-                    .map(Instance::last_error)
-                    .unwrap_or_default();
-                if detail.is_empty() {
-                    kind.to_string()
-                } else {
-                    format!("{kind}: {detail}")
-                }
-            });
-            stats = state.stats;
-            (result, model_fault, state.recorder.dropped_rows)
+            (result, audit.end(), mode.tick)
         }
     };
+    if let Ok(Some(sequence)) = result {
+        tracing::info!(sequence, "the plant finished its run");
+    }
+    let (mut stats, model_fault, dropped) = tick.into_parts();
+    stats.counters.loop_allocations = loop_allocations.map(|a| a.tribo);
+    stats.counters.ipc_allocations = loop_allocations.map(|a| a.ipc);
     notify::stopping();
     watchdog.finish();
     if let Some(control) = control {

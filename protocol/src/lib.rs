@@ -46,8 +46,9 @@ pub mod sensor_flags {
 
 /// Bits of [`ActuatorSample::flags`].
 pub mod actuator_flags {
-    /// No friction compensation in this command: the model is absent, faulted, or
-    /// returned a non-finite estimate, so the daemon fell back to PD only.
+    /// No friction compensation in this command although a model is configured: it
+    /// faulted or returned a non-finite estimate, so the daemon fell back to PD only. (A
+    /// config without a model is PD by choice, not a fallback: the bit stays clear.)
     pub const PD_ONLY_FALLBACK: u32 = 1 << 0;
     /// The command was clamped to `u_max`.
     pub const SATURATED: u32 = 1 << 1;

@@ -236,15 +236,18 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
         self.out_service.dynamic_config().number_of_subscribers() > 0
     }
 
-    /// Publishes one sample (zero-copy: written straight into shared memory).
+    /// Publishes one sample (zero-copy: written straight into shared memory). What it
+    /// allocates is iceoryx2's (see [`crate::audit`]).
     pub fn send(&self, value: Out) -> Result<(), TransferError> {
         let err = |e: &dyn Debug| TransferError::Send {
             service: self.out_name.clone(),
             reason: format!("{e:?}"),
         };
-        let sample = self.publisher.loan_uninit().map_err(|e| err(&e))?;
-        sample.write_payload(value).send().map_err(|e| err(&e))?;
-        Ok(())
+        let sent = crate::audit::in_ipc(|| {
+            let sample = self.publisher.loan_uninit()?;
+            sample.write_payload(value).send().map(|_| ())
+        });
+        sent.map_err(|e| err(&e))
     }
 
     /// Wakes the peer if it waits in [`Endpoint::wait`] (lockstep).
@@ -263,8 +266,9 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
     where
         In: Copy,
     {
-        match self.subscriber.receive() {
-            Ok(sample) => Ok(sample.map(|s| *s)),
+        // A peer's port that appeared since is connected inside this call.
+        match crate::audit::in_ipc(|| self.subscriber.receive().map(|s| s.map(|s| *s))) {
+            Ok(sample) => Ok(sample),
             Err(e) => Err(TransferError::Receive {
                 service: self.in_name.clone(),
                 reason: format!("{e:?}"),

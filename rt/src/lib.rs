@@ -6,10 +6,12 @@
 //! and the one set of exit codes every binary uses ([`ExitCode`]).
 //!
 //! Unsafe code is denied here and allowed only in the modules that call the C library
-//! (`clock`, `realtime`), each block with its SAFETY comment.
+//! (`clock`, `realtime`) and in the counting allocator (`audit`), each block with its
+//! SAFETY comment.
 
 #![deny(unsafe_code)]
 
+pub mod audit;
 pub mod cleanup;
 pub mod clock;
 pub mod config;

@@ -117,7 +117,8 @@ pub struct TickInput {
 pub struct TickOutput {
     /// Friction estimate `F_hat(v_r)`, N, acting on the block along the belt's relative motion.
     pub friction_n: f64,
-    /// Model-defined flags (diagnostics), passed through to logs.
+    /// Model-defined flags. The host reads none of them today: write zero (the field
+    /// keeps the layout of ABI version 1).
     pub flags: u32,
     /// Reserved, zero.
     pub reserved: u32,
