@@ -441,12 +441,20 @@ impl std::fmt::Display for Summary {
         )?;
         writeln!(f, "  dropped trace rows       {}", self.dropped_trace_rows)?;
         if self.counters.lost_events > 0 {
-            writeln!(f, "  lost events              {}", self.counters.lost_events)?;
+            writeln!(
+                f,
+                "  lost events              {}",
+                self.counters.lost_events
+            )?;
         }
-        if let (Some(ours), Some(ipc)) =
-            (self.counters.loop_allocations, self.counters.ipc_allocations)
-        {
-            writeln!(f, "  loop allocations         {ours} (iceoryx2's calls: {ipc})")?;
+        if let (Some(ours), Some(ipc)) = (
+            self.counters.loop_allocations,
+            self.counters.ipc_allocations,
+        ) {
+            writeln!(
+                f,
+                "  loop allocations         {ours} (iceoryx2's calls: {ipc})"
+            )?;
         }
         if let Some(e) = &self.trace_error {
             writeln!(f, "  trace error              {e}")?;
