@@ -167,7 +167,7 @@ proptest! {
         match tribod::config::DaemonConfig::from_str(Path::new(FILE), &text) {
             Ok(cfg) => {
                 // What validation let through is usable.
-                prop_assert!(cfg.rate_hz >= 1.0 && cfg.rate_hz.is_finite());
+                prop_assert!(cfg.loop_.rate_hz >= 1.0 && cfg.loop_.rate_hz.is_finite());
                 prop_assert!(cfg.control.u_max_n > 0.0);
                 prop_assert!(cfg.limits.violations(&cfg.control).is_empty());
                 prop_assert!(cfg.context.mass_kg > 0.0);

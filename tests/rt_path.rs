@@ -140,7 +140,7 @@ fn a_control_tick_does_not_allocate() {
         tribo_rt::clock::Overrun::Skip,
         tribo_rt::clock::now_ns(),
     );
-    let max_age = cfg.max_sensor_age_ns;
+    let max_age = cfg.loop_.max_sensor_age_ns;
     let (mut allocations, mut sum, mut stale, mut controlled) = (0, 0.0, 0, 0);
     let mut reset_answers = Vec::new();
     for n in 0..50_000u64 {

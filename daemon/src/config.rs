@@ -389,13 +389,9 @@ pub struct ModelConfig {
     pub sha256: Option<String>,
 }
 
-/// A validated daemon config.
-#[derive(Debug, Clone)]
-pub struct DaemonConfig {
-    /// The file it came from.
-    pub file: PathBuf,
-    /// Service instance prefix.
-    pub instance: String,
+/// How the loop runs (`[loop]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopConfig {
     /// Pacing.
     pub mode: LoopMode,
     /// Tick rate (realtime) or nominal period (lockstep), Hz.
@@ -416,6 +412,42 @@ pub struct DaemonConfig {
     pub phase_lock_offset_ns: Option<i64>,
     /// Lockstep wait strategy.
     pub wait: Wait,
+}
+
+/// What the daemon records (`[trace]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TraceConfig {
+    /// Where the trace goes, if anywhere.
+    pub path: Option<PathBuf>,
+    /// Capacity of the trace queue, rows.
+    pub queue_rows: usize,
+    /// Where the model's weights go, if anywhere.
+    pub weights_path: Option<PathBuf>,
+    /// A weight snapshot every this many ticks.
+    pub weights_every_ticks: u64,
+}
+
+/// How the run is summarised (`[summary]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SummaryConfig {
+    /// Window of the steady-state summary, s.
+    pub window_s: f64,
+    /// Where the summary JSON goes, if anywhere.
+    pub json_path: Option<PathBuf>,
+    /// Where live statistics are rewritten every second, if anywhere.
+    pub stats_path: Option<PathBuf>,
+}
+
+/// A validated daemon config: one value per section, each comparable, so that a reload
+/// can tell section by section what changed.
+#[derive(Debug, Clone)]
+pub struct DaemonConfig {
+    /// The file it came from.
+    pub file: PathBuf,
+    /// `[ipc] instance`: the service instance prefix.
+    pub instance: String,
+    /// `[loop]` (`loop` is a keyword).
+    pub loop_: LoopConfig,
     /// Real-time settings of the loop thread.
     pub realtime: tribo_rt::realtime::Request,
     /// Constants handed to the model.
@@ -424,20 +456,10 @@ pub struct DaemonConfig {
     pub control: ControlParams,
     /// The plugin, if any.
     pub model: Option<ModelConfig>,
-    /// Where the trace goes, if anywhere.
-    pub trace_path: Option<PathBuf>,
-    /// Capacity of the trace queue, rows.
-    pub trace_queue_rows: usize,
-    /// Where the model's weights go, if anywhere.
-    pub weights_path: Option<PathBuf>,
-    /// A weight snapshot every this many ticks.
-    pub weights_every_ticks: u64,
-    /// Window of the steady-state summary, s.
-    pub summary_window_s: f64,
-    /// Where the summary JSON goes, if anywhere.
-    pub summary_json: Option<PathBuf>,
-    /// Where live statistics are rewritten every second, if anywhere.
-    pub stats_path: Option<PathBuf>,
+    /// `[trace]`.
+    pub trace: TraceConfig,
+    /// `[summary]`.
+    pub summary: SummaryConfig,
     /// Hot swaps.
     pub swap: SwapConfig,
     /// Bounds of the live values.
@@ -468,13 +490,13 @@ impl Overrides {
             cfg.instance.clone_from(instance);
         }
         if let Some(trace) = &self.trace {
-            cfg.trace_path = Some(trace.clone());
+            cfg.trace.path = Some(trace.clone());
         }
         if let Some(weights) = &self.weights {
-            cfg.weights_path = Some(weights.clone());
+            cfg.trace.weights_path = Some(weights.clone());
         }
         if let Some(json) = &self.summary_json {
-            cfg.summary_json = Some(json.clone());
+            cfg.summary.json_path = Some(json.clone());
         }
     }
 }
@@ -494,7 +516,7 @@ impl DaemonConfig {
 
     /// Nominal period, s.
     pub fn period_s(&self) -> f64 {
-        1.0 / self.rate_hz
+        1.0 / self.loop_.rate_hz
     }
 }
 
@@ -672,27 +694,33 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
     v.finish(DaemonConfig {
         file: file.to_owned(),
         instance,
-        mode: l.mode,
-        rate_hz,
-        max_sensor_age_ns: (age_ms * 1e6) as u64,
-        startup_timeout_ms: l.startup_timeout_ms,
-        sensor_timeout_ms: l.sensor_timeout_ms,
-        exit_on_end_of_run: l.exit_on_end_of_run,
-        overrun: l.overrun,
-        duration_s: l.duration_s,
-        phase_lock_offset_ns: l.phase_lock_offset_us.map(|us| (us * 1e3) as i64),
-        wait: l.wait,
+        loop_: LoopConfig {
+            mode: l.mode,
+            rate_hz,
+            max_sensor_age_ns: (age_ms * 1e6) as u64,
+            startup_timeout_ms: l.startup_timeout_ms,
+            sensor_timeout_ms: l.sensor_timeout_ms,
+            exit_on_end_of_run: l.exit_on_end_of_run,
+            overrun: l.overrun,
+            duration_s: l.duration_s,
+            phase_lock_offset_ns: l.phase_lock_offset_us.map(|us| (us * 1e3) as i64),
+            wait: l.wait,
+        },
         realtime,
         context,
         control,
         model,
-        trace_path: raw.trace.path,
-        trace_queue_rows: raw.trace.queue_rows,
-        weights_path: raw.trace.weights_path,
-        weights_every_ticks: raw.trace.weights_every_ticks.max(1),
-        summary_window_s: window,
-        summary_json: raw.summary.json_path,
-        stats_path: raw.summary.stats_path,
+        trace: TraceConfig {
+            path: raw.trace.path,
+            queue_rows: raw.trace.queue_rows,
+            weights_path: raw.trace.weights_path,
+            weights_every_ticks: raw.trace.weights_every_ticks.max(1),
+        },
+        summary: SummaryConfig {
+            window_s: window,
+            json_path: raw.summary.json_path,
+            stats_path: raw.summary.stats_path,
+        },
         swap,
         limits,
         faults,

@@ -297,7 +297,7 @@ impl Manager {
 
     fn timeout(&self, extra_ticks: u64) -> Duration {
         Duration::from_millis(self.cfg.swap.activation_timeout_ms)
-            + Duration::from_secs_f64(extra_ticks as f64 * 2.0 / self.cfg.rate_hz)
+            + Duration::from_secs_f64(extra_ticks as f64 * 2.0 / self.cfg.loop_.rate_hz)
     }
 
     fn not_taken(&self) -> String {
@@ -315,8 +315,8 @@ impl Manager {
         let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_owned();
         StatusAnswer {
             instance: self.cfg.instance.clone(),
-            mode: name(serde_json::json!(self.cfg.mode)),
-            rate_hz: self.cfg.rate_hz,
+            mode: name(serde_json::json!(self.cfg.loop_.mode)),
+            rate_hz: self.cfg.loop_.rate_hz,
             law: name(serde_json::json!(self.cfg.control.law)),
             uptime_s: self.started.elapsed().as_secs_f64(),
             generation: self.active.unwrap_or(0),
@@ -810,98 +810,41 @@ impl Manager {
 
 /// The sections of `new` that differ from `old` and take a restart: every section but the
 /// live values of `[control]`, `[friction_model]` and `[security]`, which a reload applies.
-/// Every field is named here (the destructuring is exhaustive), so a new config field
-/// cannot be left out of a reload without a word.
+/// Each section is one value compared whole; the destructuring is exhaustive, so a new
+/// section cannot be left out of a reload without a word.
 fn needs_restart(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
     let DaemonConfig {
         file: _,
         instance,
-        mode,
-        rate_hz,
-        max_sensor_age_ns,
-        startup_timeout_ms,
-        sensor_timeout_ms,
-        exit_on_end_of_run,
-        overrun,
-        duration_s,
-        phase_lock_offset_ns,
-        wait,
+        loop_,
         realtime,
         context,
         control,
         model: _,
-        trace_path,
-        trace_queue_rows,
-        weights_path,
-        weights_every_ticks,
-        summary_window_s,
-        summary_json,
-        stats_path,
+        trace,
+        summary,
         swap,
         limits,
         faults,
         plugin_policy: _,
     } = new;
-    let sections = [
+    [
         ("[ipc]", *instance == old.instance),
-        (
-            "[loop]",
-            (
-                mode,
-                rate_hz,
-                max_sensor_age_ns,
-                startup_timeout_ms,
-                sensor_timeout_ms,
-                exit_on_end_of_run,
-                overrun,
-                duration_s,
-                phase_lock_offset_ns,
-                wait,
-            ) == (
-                &old.mode,
-                &old.rate_hz,
-                &old.max_sensor_age_ns,
-                &old.startup_timeout_ms,
-                &old.sensor_timeout_ms,
-                &old.exit_on_end_of_run,
-                &old.overrun,
-                &old.duration_s,
-                &old.phase_lock_offset_ns,
-                &old.wait,
-            ),
-        ),
+        ("[loop]", *loop_ == old.loop_),
         ("[realtime]", *realtime == old.realtime),
         ("[plant]", *context == old.context),
         // Its other values are live; its stiffness is [plant]'s.
         ("[control] law", control.law == old.control.law),
-        (
-            "[trace]",
-            (
-                trace_path,
-                trace_queue_rows,
-                weights_path,
-                weights_every_ticks,
-            ) == (
-                &old.trace_path,
-                &old.trace_queue_rows,
-                &old.weights_path,
-                &old.weights_every_ticks,
-            ),
-        ),
-        (
-            "[summary]",
-            (summary_window_s, summary_json, stats_path)
-                == (&old.summary_window_s, &old.summary_json, &old.stats_path),
-        ),
+        ("[trace]", *trace == old.trace),
+        ("[summary]", *summary == old.summary),
         ("[swap]", *swap == old.swap),
         ("[limits]", *limits == old.limits),
         ("[faults]", *faults == old.faults),
-    ];
-    sections
-        .into_iter()
-        .filter(|(_, same)| !same)
-        .map(|(name, _)| name)
-        .collect()
+    ]
+    .into_iter()
+    .filter(|(_, same)| !same)
+    .map(|(name, _)| name)
+    .collect()
 }
 
 fn shadow_text(report: &ShadowReport) -> String {

@@ -96,7 +96,7 @@ fn cli() -> ExitCode {
                 println!("{}: ok", args.config.display());
                 println!(
                     "  mode {:?}, law {:?}, rate {} Hz, instance {:?}",
-                    cfg.mode, cfg.control.law, cfg.rate_hz, cfg.instance
+                    cfg.loop_.mode, cfg.control.law, cfg.loop_.rate_hz, cfg.instance
                 );
                 match report.library {
                     Some(lib) => println!(
@@ -135,10 +135,10 @@ fn cli() -> ExitCode {
     match tribod::run::run_with(&cfg, &overrides, &stop, &reload) {
         Ok(summary) => {
             println!("{summary}");
-            if let Some(trace) = &cfg.trace_path {
+            if let Some(trace) = &cfg.trace.path {
                 println!("  trace                    {}", trace.display());
             }
-            if let Some(path) = &cfg.summary_json {
+            if let Some(path) = &cfg.summary.json_path {
                 let json = serde_json::to_string_pretty(&summary).expect("a summary serialises");
                 if let Err(e) = std::fs::write(path, json) {
                     eprintln!("tribod: cannot write the summary {}: {e}", path.display());

@@ -206,7 +206,7 @@ impl Loop<'_> {
             }
             spins = spins.wrapping_add(1);
             // Spinning checks the clock only now and then; blocking after every wait.
-            if self.cfg.wait == Wait::Spin && !spins.is_multiple_of(1024) {
+            if self.cfg.loop_.wait == Wait::Spin && !spins.is_multiple_of(1024) {
                 std::hint::spin_loop();
                 continue;
             }
@@ -216,9 +216,9 @@ impl Loop<'_> {
                 return Ok(None);
             }
             let limit_ms = if started {
-                self.cfg.sensor_timeout_ms
+                self.cfg.loop_.sensor_timeout_ms
             } else {
-                self.cfg.startup_timeout_ms
+                self.cfg.loop_.startup_timeout_ms
             };
             if (now - waiting_since) / 1_000_000 > limit_ms {
                 return Err(match self.last_sequence {
@@ -232,7 +232,7 @@ impl Loop<'_> {
                     },
                 });
             }
-            if self.cfg.wait == Wait::Event {
+            if self.cfg.loop_.wait == Wait::Event {
                 self.ep.wait(Duration::from_millis(10))?;
             }
         }
@@ -247,7 +247,7 @@ impl Loop<'_> {
             self.live.beat();
             started = true;
             if sample.flags & sensor_flags::END_OF_RUN != 0 {
-                if self.cfg.exit_on_end_of_run {
+                if self.cfg.loop_.exit_on_end_of_run {
                     return Ok(Some(sample.sequence));
                 }
                 continue;
@@ -269,7 +269,7 @@ impl Loop<'_> {
             });
             self.ep.send(command)?;
             self.tick.finish();
-            if self.cfg.wait == Wait::Event {
+            if self.cfg.loop_.wait == Wait::Event {
                 self.ep.notify()?;
             }
         }
@@ -280,9 +280,9 @@ impl Loop<'_> {
     /// (zero force once it is older than `max_sensor_age_ms`). Returns the plant's
     /// end-of-run sequence when that ended it.
     fn realtime(&mut self, stop: &AtomicBool) -> Result<Option<u64>, DaemonError> {
-        let period_ns = (1e9 / self.cfg.rate_hz).round() as u64;
+        let period_ns = (1e9 / self.cfg.loop_.rate_hz).round() as u64;
         let start = now_ns();
-        let mut pacer = Pacer::new(period_ns, self.cfg.overrun, start);
+        let mut pacer = Pacer::new(period_ns, self.cfg.loop_.overrun, start);
         let mut latest: Option<SensorSample> = None;
         let mut fresh_sequence: Option<u64> = None;
         while !stop.load(Ordering::Relaxed) {
@@ -297,7 +297,8 @@ impl Loop<'_> {
             let received = self.ep.receive_latest(&mut skipped)?;
             self.tick.skipped(skipped);
             if let Some(sample) = received {
-                if sample.flags & sensor_flags::END_OF_RUN != 0 && self.cfg.exit_on_end_of_run {
+                if sample.flags & sensor_flags::END_OF_RUN != 0 && self.cfg.loop_.exit_on_end_of_run
+                {
                     return Ok(Some(sample.sequence));
                 }
                 if self.tick.admit(&sample) {
@@ -305,10 +306,10 @@ impl Loop<'_> {
                 }
             }
             let Some(sample) = latest else {
-                if release.wake_ns - start > self.cfg.startup_timeout_ms * 1_000_000 {
+                if release.wake_ns - start > self.cfg.loop_.startup_timeout_ms * 1_000_000 {
                     return Err(DaemonError::NoPlant {
                         instance: self.cfg.instance.clone(),
-                        timeout_ms: self.cfg.startup_timeout_ms,
+                        timeout_ms: self.cfg.loop_.startup_timeout_ms,
                     });
                 }
                 continue;
@@ -324,8 +325,8 @@ impl Loop<'_> {
             });
             self.ep.send(command)?;
             self.tick.finish();
-            if let Some(offset) = self.cfg.phase_lock_offset_ns
-                && age_ns <= self.cfg.max_sensor_age_ns
+            if let Some(offset) = self.cfg.loop_.phase_lock_offset_ns
+                && age_ns <= self.cfg.loop_.max_sensor_age_ns
                 && fresh_sequence != Some(sample.sequence)
             {
                 fresh_sequence = Some(sample.sequence);
@@ -354,7 +355,8 @@ fn phase_correction(scheduled_ns: u64, sample_ns: u64, offset_ns: i64, period_ns
 
 /// True when `cfg`'s duration has passed since `start_ns`.
 fn past_duration(cfg: &DaemonConfig, start_ns: u64, now: u64) -> bool {
-    cfg.duration_s
+    cfg.loop_
+        .duration_s
         .is_some_and(|d| now.saturating_sub(start_ns) as f64 * 1e-9 >= d)
 }
 
@@ -374,9 +376,9 @@ fn status_line(live: &Live) -> String {
 
 /// The timer baseline: the realtime loop's pacing with no IPC and no model.
 fn timer_baseline(cfg: &DaemonConfig, tick: &mut Tick, stop: &AtomicBool, live: &Live) {
-    let period_ns = (1e9 / cfg.rate_hz).round() as u64;
+    let period_ns = (1e9 / cfg.loop_.rate_hz).round() as u64;
     let start = now_ns();
-    let mut pacer = Pacer::new(period_ns, cfg.overrun, start);
+    let mut pacer = Pacer::new(period_ns, cfg.loop_.overrun, start);
     while !stop.load(Ordering::Relaxed) {
         let previous_end = now_ns();
         let release = pacer.wait();
@@ -387,30 +389,6 @@ fn timer_baseline(cfg: &DaemonConfig, tick: &mut Tick, stop: &AtomicBool, live: 
         tick.release(&release, pacer.missed, previous_end);
         tick.measure_release(&release, period_ns);
         tick.idle();
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::phase_correction;
-
-    #[test]
-    fn phase_lock_moves_an_eighth_of_the_error_the_short_way() {
-        // Release 80 us after the wanted phase: pull it 10 us earlier.
-        assert_eq!(
-            phase_correction(1_000_080_000, 1_000_000_000, 0, 1_000_000),
-            -10_000
-        );
-        // 900 us late is 100 us early, modulo the period: push it 12.5 us later.
-        assert_eq!(
-            phase_correction(1_000_900_000, 1_000_000_000, 0, 1_000_000),
-            12_500
-        );
-        // On phase (with the offset): no shift.
-        assert_eq!(
-            phase_correction(1_000_200_000, 1_000_000_000, 200_000, 1_000_000),
-            0
-        );
     }
 }
 
@@ -435,22 +413,25 @@ pub fn run_with(
 ) -> Result<Summary, DaemonError> {
     let model = load_model(cfg)?;
     let trace_err = |source| DaemonError::Trace {
-        path: cfg.trace_path.clone().unwrap_or_default(),
+        path: cfg.trace.path.clone().unwrap_or_default(),
         source,
     };
     let live = Arc::new(Live::default());
     let (recorder, writer) = recorder::start(
-        cfg.trace_path.clone(),
-        cfg.weights_path.clone(),
-        cfg.stats_path.clone().map(|p| (p, Arc::clone(&live))),
-        cfg.trace_queue_rows,
+        cfg.trace.path.clone(),
+        cfg.trace.weights_path.clone(),
+        cfg.summary
+            .stats_path
+            .clone()
+            .map(|p| (p, Arc::clone(&live))),
+        cfg.trace.queue_rows,
         cfg.realtime.cpu,
     )
     .map_err(trace_err)?;
-    let window_ticks = (cfg.summary_window_s * cfg.rate_hz).round() as usize;
+    let window_ticks = (cfg.summary.window_s * cfg.loop_.rate_hz).round() as usize;
     let stats = Stats::new(window_ticks);
 
-    let ep = if cfg.mode == LoopMode::Timer {
+    let ep = if cfg.loop_.mode == LoopMode::Timer {
         None
     } else {
         tribo_rt::cleanup::remove_stale_and_log(&cfg.instance);
@@ -498,12 +479,12 @@ pub fn run_with(
         }
     };
     realtime::log_granted(&granted);
-    tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, rate_hz = cfg.rate_hz, "control loop starting");
+    tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, rate_hz = cfg.loop_.rate_hz, "control loop starting");
     // Services exist and the real-time settings are in force: systemd may call it ready.
     let watchdog = notify::Watchdog::start(Arc::clone(&live), status_line);
     notify::ready(&format!(
         "{:?} at {} Hz on instance {}",
-        cfg.mode, cfg.rate_hz, cfg.instance
+        cfg.loop_.mode, cfg.loop_.rate_hz, cfg.instance
     ));
 
     let controller = Controller::with_models(
@@ -540,7 +521,7 @@ pub fn run_with(
                 live: Arc::clone(&live),
                 last_sequence: None,
             };
-            let result = if cfg.mode == LoopMode::Lockstep {
+            let result = if cfg.loop_.mode == LoopMode::Lockstep {
                 mode.lockstep(stop)
             } else {
                 mode.realtime(stop)
@@ -564,7 +545,7 @@ pub fn run_with(
     // and the log say how many and why.
     let report = writer.finish(WRITER_TIMEOUT);
     let mut summary = stats.summary(
-        cfg.summary_window_s,
+        cfg.summary.window_s,
         dropped + report.rows_lost,
         model_fault,
     );
@@ -572,4 +553,28 @@ pub fn run_with(
     summary.trace_error = report.error;
     result?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::phase_correction;
+
+    #[test]
+    fn phase_lock_moves_an_eighth_of_the_error_the_short_way() {
+        // Release 80 us after the wanted phase: pull it 10 us earlier.
+        assert_eq!(
+            phase_correction(1_000_080_000, 1_000_000_000, 0, 1_000_000),
+            -10_000
+        );
+        // 900 us late is 100 us early, modulo the period: push it 12.5 us later.
+        assert_eq!(
+            phase_correction(1_000_900_000, 1_000_000_000, 0, 1_000_000),
+            12_500
+        );
+        // On phase (with the offset): no shift.
+        assert_eq!(
+            phase_correction(1_000_200_000, 1_000_000_000, 200_000, 1_000_000),
+            0
+        );
+    }
 }

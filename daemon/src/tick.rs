@@ -32,6 +32,8 @@ use crate::recorder::{Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 use crate::samples::{Refusal, SampleGate, Verdict};
 
 /// What the control thread asks of the loop.
+// Held inline in the queue's preallocated slots: a box would be freed on the loop.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum LoopCommand {
     /// A change of model or live values, taken at the next controlled tick.
@@ -97,9 +99,9 @@ impl Tick {
     ) -> Self {
         Self {
             settings: Settings {
-                max_sensor_age_ns: cfg.max_sensor_age_ns,
+                max_sensor_age_ns: cfg.loop_.max_sensor_age_ns,
                 sensor_recovery: cfg.faults.sensor_recovery,
-                weights_every_ticks: cfg.weights_every_ticks,
+                weights_every_ticks: cfg.trace.weights_every_ticks,
                 nominal_period_s: cfg.period_s(),
             },
             controller,
