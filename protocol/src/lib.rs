@@ -7,7 +7,7 @@
 //! service lives under an instance prefix ([`ServiceNames`]) so several rigs, or parallel
 //! tests, never see each other's samples. Every service carries the attribute
 //! [`PROTOCOL_ATTRIBUTE`] = [`PROTOCOL_VERSION`]; a peer built from another version fails
-//! when it opens the service, with [`OpenError::ProtocolMismatch`].
+//! when it opens the service (`tribo_rt::OpenError::ProtocolMismatch`).
 //!
 //! Timestamps are nanoseconds of `CLOCK_MONOTONIC`, comparable between processes on one
 //! host.
