@@ -9,6 +9,59 @@
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 
+/// Why a plugin file is refused before it is read.
+#[derive(Debug, thiserror::Error)]
+pub enum Refusal {
+    /// The path cannot be resolved or read.
+    #[error("cannot read the file: {0}")]
+    Unreadable(std::io::Error),
+    /// Its metadata cannot be read.
+    #[error("cannot inspect {path}: {source}")]
+    Uninspectable {
+        /// The file or directory.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Not a regular file.
+    #[error("{0} is not a regular file")]
+    NotAFile(PathBuf),
+    /// Outside every plugin directory.
+    #[error("{file} is not in a plugin directory ([security] plugin_dirs: {dirs})")]
+    OutsideDirs {
+        /// The file.
+        file: PathBuf,
+        /// The directories, listed.
+        dirs: String,
+    },
+    /// Someone besides its owner could replace it.
+    #[error("{what} {path} is writable by {by} (mode {mode:04o}); refused")]
+    Writable {
+        /// "the file" or "the directory".
+        what: &'static str,
+        /// The file or directory.
+        path: PathBuf,
+        /// "others" or "its group".
+        by: &'static str,
+        /// Its permission bits.
+        mode: u32,
+    },
+    /// Owned by someone untrusted.
+    #[error(
+        "{what} {path} is owned by uid {uid}, neither root nor the service user (uid {service_uid}); refused"
+    )]
+    Owner {
+        /// "the file" or "the directory".
+        what: &'static str,
+        /// The file or directory.
+        path: PathBuf,
+        /// Its owner.
+        uid: u32,
+        /// The service user.
+        service_uid: u32,
+    },
+}
+
 /// The plugin directories and the owners trusted.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PluginPolicy {
@@ -31,47 +84,48 @@ impl PluginPolicy {
         }
     }
 
-    fn owner_and_mode(&self, path: &Path, what: &str) -> Result<(), String> {
-        let meta = std::fs::metadata(path)
-            .map_err(|e| format!("cannot inspect {}: {e}", path.display()))?;
+    fn owner_and_mode(&self, path: &Path, what: &'static str) -> Result<(), Refusal> {
+        let meta = std::fs::metadata(path).map_err(|source| Refusal::Uninspectable {
+            path: path.to_owned(),
+            source,
+        })?;
         let mode = meta.mode() & 0o7777;
         if mode & 0o022 != 0 {
-            return Err(format!(
-                "{what} {} is writable by {} (mode {mode:04o}); refused",
-                path.display(),
-                if mode & 0o002 != 0 {
+            return Err(Refusal::Writable {
+                what,
+                path: path.to_owned(),
+                by: if mode & 0o002 != 0 {
                     "others"
                 } else {
                     "its group"
-                }
-            ));
+                },
+                mode,
+            });
         }
         let uid = meta.uid();
         if uid != 0 && uid != self.service_uid {
-            return Err(format!(
-                "{what} {} is owned by uid {uid}, neither root nor the service user (uid {}); refused",
-                path.display(),
-                self.service_uid
-            ));
+            return Err(Refusal::Owner {
+                what,
+                path: path.to_owned(),
+                uid,
+                service_uid: self.service_uid,
+            });
         }
         Ok(())
     }
 
     /// Checks `path`; returns its canonical form, the file to load.
-    pub fn check(&self, path: &Path) -> Result<PathBuf, String> {
-        let file = path
-            .canonicalize()
-            .map_err(|e| format!("cannot read the file: {e}"))?;
+    pub fn check(&self, path: &Path) -> Result<PathBuf, Refusal> {
+        let file = path.canonicalize().map_err(Refusal::Unreadable)?;
         if !file.is_file() {
-            return Err(format!("{} is not a regular file", file.display()));
+            return Err(Refusal::NotAFile(file));
         }
         let Some(dir) = self.dirs.iter().find(|d| file.starts_with(d)) else {
             let dirs: Vec<String> = self.dirs.iter().map(|d| d.display().to_string()).collect();
-            return Err(format!(
-                "{} is not in a plugin directory ([security] plugin_dirs: {})",
-                file.display(),
-                dirs.join(", ")
-            ));
+            return Err(Refusal::OutsideDirs {
+                file,
+                dirs: dirs.join(", "),
+            });
         };
         self.owner_and_mode(&file, "the file")?;
         let mut at = file.parent();
@@ -110,12 +164,14 @@ mod tests {
             policy
                 .check(&outside)
                 .unwrap_err()
+                .to_string()
                 .contains("not in a plugin directory")
         );
         assert!(
             policy
                 .check(&dir.join("nope.so"))
                 .unwrap_err()
+                .to_string()
                 .contains("cannot read")
         );
         std::fs::set_permissions(&lib, std::fs::Permissions::from_mode(0o666)).unwrap();
@@ -123,11 +179,18 @@ mod tests {
             policy
                 .check(&lib)
                 .unwrap_err()
+                .to_string()
                 .contains("writable by others")
         );
         std::fs::set_permissions(&lib, std::fs::Permissions::from_mode(0o644)).unwrap();
         std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o775)).unwrap();
-        assert!(policy.check(&lib).unwrap_err().contains("the directory"));
+        assert!(
+            policy
+                .check(&lib)
+                .unwrap_err()
+                .to_string()
+                .contains("the directory")
+        );
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -41,7 +41,7 @@ pub enum PluginError {
         /// The path configured.
         path: PathBuf,
         /// Why.
-        reason: String,
+        reason: crate::policy::Refusal,
     },
 }
 

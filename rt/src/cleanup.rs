@@ -30,6 +30,25 @@ use iceoryx2::service::service_hash::ServiceHash;
 
 use tribo_protocol::ServiceNames;
 
+/// Why the start-up cleanup could not look at the instance's services.
+#[derive(Debug, thiserror::Error)]
+pub enum CleanupError {
+    /// The instance cannot name services.
+    #[error(transparent)]
+    InvalidInstance(#[from] tribo_protocol::InvalidInstance),
+    /// A service name iceoryx2 refuses.
+    #[error("service {service}: {reason}")]
+    ServiceName {
+        /// The name.
+        service: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// iceoryx2 could not list the nodes.
+    #[error("cannot list iceoryx2 nodes: {0}")]
+    ListNodes(String),
+}
+
 /// How long start-up waits for iceoryx2's cleanup of every dead node, all together.
 const CLEANUP_DEADLINE: Duration = Duration::from_secs(3);
 
@@ -108,13 +127,16 @@ fn path(p: &impl std::fmt::Display) -> PathBuf {
 
 /// The services of `instance` with the hash iceoryx2 names their files by (the static
 /// config `iox2_<hash>.service`, shared-memory segments `iox2_<hash>_...`).
-pub fn service_hashes(instance: &str) -> Result<Vec<(String, String)>, String> {
-    let names = ServiceNames::new(instance).map_err(|e| e.to_string())?;
+pub fn service_hashes(instance: &str) -> Result<Vec<(String, String)>, CleanupError> {
+    let names = ServiceNames::new(instance)?;
     names
         .all()
         .into_iter()
         .map(|(service, pattern)| {
-            let name = ServiceName::new(service).map_err(|e| format!("{service}: {e:?}"))?;
+            let name = ServiceName::new(service).map_err(|e| CleanupError::ServiceName {
+                service: service.to_owned(),
+                reason: format!("{e:?}"),
+            })?;
             let hash = ServiceHash::new::<
                 <ipc::Service as iceoryx2::service::Service>::ServiceNameHasher,
             >(&name, crate::ipc::messaging(pattern));
@@ -124,7 +146,7 @@ pub fn service_hashes(instance: &str) -> Result<Vec<(String, String)>, String> {
 }
 
 /// Cleans up what dead nodes left that would stop `instance`'s services from opening.
-pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
+pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
     set_log_level_from_env_or(LogLevel::Error);
     let config = Config::global_config();
     let mut removed = Vec::new();
@@ -143,7 +165,7 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, String> {
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| format!("cannot list iceoryx2 nodes: {e:?}"))?;
+    .map_err(|e| CleanupError::ListNodes(format!("{e:?}")))?;
     let global = &config.global;
     let timeout = global.creation_timeout.max(Duration::from_millis(500));
     // First the empty segments: iceoryx2's dead-node cleanup would wait on them forever.
