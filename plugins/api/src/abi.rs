@@ -45,6 +45,10 @@ pub mod model_flags {
     pub const USES_GAINS: u32 = 1 << 2;
 }
 
+/// The longest descriptor string (`name`, `version`, `state_format`) a host reads, bytes:
+/// a longer one is refused before a byte of it is touched.
+pub const MAX_DESCRIPTOR_STRING: usize = 4096;
+
 /// A borrowed UTF-8 string: pointer and length, no terminator.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]

@@ -13,8 +13,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use sha2::{Digest, Sha256};
 
 use crate::abi::{
-    ABI_VERSION, ENTRY_SYMBOL, EntryFn, ModelContext, PluginDescriptor, StrRef, TickInput,
-    TickOutput, expected_sizes, model_flags, status,
+    ABI_VERSION, ENTRY_SYMBOL, EntryFn, MAX_DESCRIPTOR_STRING, ModelContext, PluginDescriptor,
+    StrRef, TickInput, TickOutput, expected_sizes, model_flags, status,
 };
 
 /// Why a plugin library was refused.
@@ -78,6 +78,18 @@ pub enum LoadError {
         found: u32,
         /// Its size here.
         expected: u32,
+    },
+    /// A descriptor string is longer than the ABI allows.
+    #[error(
+        "plugin {path}: the descriptor's {field} claims {len} bytes, more than the {MAX_DESCRIPTOR_STRING} a descriptor string may have"
+    )]
+    StringTooLong {
+        /// The path given.
+        path: PathBuf,
+        /// Which field.
+        field: &'static str,
+        /// The length claimed.
+        len: usize,
     },
     /// A descriptor string is not UTF-8.
     #[error("plugin {path}: the descriptor's {field} is not UTF-8")]
@@ -204,8 +216,17 @@ fn read_str(path: &Path, field: &'static str, s: StrRef) -> Result<String, LoadE
     if s.ptr.is_null() {
         return Ok(String::new());
     }
+    // Bounded before the slice is formed: a length the library does not hold would make
+    // even the UTF-8 check read past its mapping.
+    if s.len > MAX_DESCRIPTOR_STRING {
+        return Err(LoadError::StringTooLong {
+            path: path.to_owned(),
+            field,
+            len: s.len,
+        });
+    }
     // SAFETY: the descriptor's strings are static data of the loaded (never unloaded)
-    // library, `len` bytes long, per the ABI.
+    // library, `len` bytes long (at most MAX_DESCRIPTOR_STRING), per the ABI.
     let bytes = unsafe { core::slice::from_raw_parts(s.ptr, s.len) };
     core::str::from_utf8(bytes)
         .map(str::to_owned)
@@ -684,5 +705,36 @@ impl Drop for Instance {
     fn drop(&mut self) {
         // SAFETY: the handle is live and destroyed exactly once, here.
         unsafe { (self.library.descriptor.destroy)(self.handle) };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn descriptor_strings_are_bounded_before_they_are_read() {
+        static NAME: [u8; 4] = *b"nfis";
+        static NOT_UTF8: [u8; 2] = [0xff, 0xfe];
+        let file = Path::new("lib.so");
+        let at = |bytes: &'static [u8], len| StrRef {
+            ptr: bytes.as_ptr(),
+            len,
+        };
+        // A length of 2^40 behind four bytes: refused without reading them.
+        let err = read_str(file, "name", at(&NAME, 1 << 40)).unwrap_err();
+        assert!(
+            matches!(err, LoadError::StringTooLong { len, .. } if len == 1 << 40),
+            "{err}"
+        );
+        assert!(err.to_string().contains("name claims 1099511627776 bytes"));
+        assert_eq!(read_str(file, "name", at(&NAME, 4)).unwrap(), "nfis");
+        assert!(matches!(
+            read_str(file, "version", at(&NOT_UTF8, 2)),
+            Err(LoadError::BadString {
+                field: "version",
+                ..
+            })
+        ));
     }
 }
