@@ -197,22 +197,22 @@ pub struct PluginDescriptor {
     /// Name and version of the exported state's format; two instances can hand state
     /// over only when these are equal.
     pub state_format: StrRef,
-    /// See [`CreateFn`].
-    pub create: CreateFn,
-    /// See [`DestroyFn`].
-    pub destroy: DestroyFn,
-    /// See [`EstimateFn`].
-    pub estimate: EstimateFn,
-    /// See [`ResetFn`].
-    pub reset: ResetFn,
-    /// See [`ExportStateFn`].
-    pub export_state: ExportStateFn,
-    /// See [`ImportStateFn`].
-    pub import_state: ImportStateFn,
-    /// See [`LastErrorFn`].
-    pub last_error: LastErrorFn,
-    /// See [`DiagnosticsFn`].
-    pub diagnostics: DiagnosticsFn,
+    /// See [`CreateFn`]; null (`None`) is refused at load.
+    pub create: Option<CreateFn>,
+    /// See [`DestroyFn`]; null (`None`) is refused at load.
+    pub destroy: Option<DestroyFn>,
+    /// See [`EstimateFn`]; null (`None`) is refused at load.
+    pub estimate: Option<EstimateFn>,
+    /// See [`ResetFn`]; null (`None`) is refused at load.
+    pub reset: Option<ResetFn>,
+    /// See [`ExportStateFn`]; null (`None`) is refused at load.
+    pub export_state: Option<ExportStateFn>,
+    /// See [`ImportStateFn`]; null (`None`) is refused at load.
+    pub import_state: Option<ImportStateFn>,
+    /// See [`LastErrorFn`]; null (`None`) is refused at load.
+    pub last_error: Option<LastErrorFn>,
+    /// See [`DiagnosticsFn`]; null (`None`) is refused at load.
+    pub diagnostics: Option<DiagnosticsFn>,
 }
 
 // SAFETY: a descriptor is immutable static data; its pointers refer to static strings.

@@ -79,6 +79,14 @@ pub enum LoadError {
         /// Its size here.
         expected: u32,
     },
+    /// A function pointer of the descriptor is null.
+    #[error("plugin {path}: the descriptor's {field} function is null")]
+    NullFunction {
+        /// The path given.
+        path: PathBuf,
+        /// Which function.
+        field: &'static str,
+    },
     /// A descriptor string is longer than the ABI allows.
     #[error(
         "plugin {path}: the descriptor's {field} claims {len} bytes, more than the {MAX_DESCRIPTOR_STRING} a descriptor string may have"
@@ -203,6 +211,7 @@ pub struct LoadCost {
 #[derive(Debug, Clone)]
 pub struct Library {
     descriptor: &'static PluginDescriptor,
+    fns: Functions,
     load_cost: LoadCost,
     path: PathBuf,
     loaded_from: PathBuf,
@@ -234,6 +243,41 @@ fn read_str(path: &Path, field: &'static str, s: StrRef) -> Result<String, LoadE
             path: path.to_owned(),
             field,
         })
+}
+
+/// The descriptor's functions, each checked non-null at load.
+#[derive(Debug, Clone, Copy)]
+struct Functions {
+    create: crate::abi::CreateFn,
+    destroy: crate::abi::DestroyFn,
+    estimate: crate::abi::EstimateFn,
+    reset: crate::abi::ResetFn,
+    export_state: crate::abi::ExportStateFn,
+    import_state: crate::abi::ImportStateFn,
+    last_error: crate::abi::LastErrorFn,
+    diagnostics: crate::abi::DiagnosticsFn,
+}
+
+impl Functions {
+    /// Every function of `d`, or the first that is null.
+    fn of(path: &Path, d: &PluginDescriptor) -> Result<Self, LoadError> {
+        fn get<F>(path: &Path, field: &'static str, f: Option<F>) -> Result<F, LoadError> {
+            f.ok_or_else(|| LoadError::NullFunction {
+                path: path.to_owned(),
+                field,
+            })
+        }
+        Ok(Self {
+            create: get(path, "create", d.create)?,
+            destroy: get(path, "destroy", d.destroy)?,
+            estimate: get(path, "estimate", d.estimate)?,
+            reset: get(path, "reset", d.reset)?,
+            export_state: get(path, "export_state", d.export_state)?,
+            import_state: get(path, "import_state", d.import_state)?,
+            last_error: get(path, "last_error", d.last_error)?,
+            diagnostics: get(path, "diagnostics", d.diagnostics)?,
+        })
+    }
 }
 
 /// Libraries this process has mapped; none is ever unmapped.
@@ -440,6 +484,7 @@ impl Library {
         }
         Ok(Self {
             descriptor,
+            fns: Functions::of(path, descriptor)?,
             load_cost: LoadCost::default(),
             path: path.to_owned(),
             loaded_from: file.to_owned(),
@@ -499,7 +544,7 @@ impl Library {
         let mut err_len = 0usize;
         // SAFETY: all pointers are valid for the lengths passed; the descriptor was checked.
         let rc = unsafe {
-            (self.descriptor.create)(
+            (self.fns.create)(
                 params_toml.as_ptr(),
                 params_toml.len(),
                 context,
@@ -560,7 +605,7 @@ impl Instance {
             return 0;
         }
         // SAFETY: the handle is live, `out` valid for its length.
-        unsafe { (self.library.descriptor.diagnostics)(self.handle, out.as_mut_ptr(), out.len()) }
+        unsafe { (self.library.fns.diagnostics)(self.handle, out.as_mut_ptr(), out.len()) }
     }
 
     /// True after a panic: the instance is never called again.
@@ -575,7 +620,7 @@ impl Instance {
         }
         let mut output = TickOutput::default();
         // SAFETY: the handle is live, input and output valid for their checked sizes.
-        let rc = unsafe { (self.library.descriptor.estimate)(self.handle, input, &mut output) };
+        let rc = unsafe { (self.library.fns.estimate)(self.handle, input, &mut output) };
         match rc {
             status::OK if output.friction_n.is_finite() => Ok(output.friction_n),
             status::OK => Err(EstimateError::NonFinite),
@@ -590,7 +635,7 @@ impl Instance {
     /// Back to the state right after create.
     pub fn reset(&mut self) -> Result<(), EstimateError> {
         // SAFETY: the handle is live.
-        match unsafe { (self.library.descriptor.reset)(self.handle) } {
+        match unsafe { (self.library.fns.reset)(self.handle) } {
             status::OK => Ok(()),
             status::PANICKED => {
                 self.poisoned = true;
@@ -604,15 +649,12 @@ impl Instance {
     pub fn last_error(&self) -> String {
         let mut buf = vec![0u8; 1024];
         // SAFETY: the handle is live, `buf` valid for its length.
-        let len = unsafe {
-            (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len())
-        };
+        let len =
+            unsafe { (self.library.fns.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
         if len > buf.len() {
             buf.resize(len, 0);
             // SAFETY: as above, with the larger buffer.
-            unsafe {
-                (self.library.descriptor.last_error)(self.handle, buf.as_mut_ptr(), buf.len())
-            };
+            unsafe { (self.library.fns.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
         }
         buf.truncate(len);
         String::from_utf8_lossy(&buf).into_owned()
@@ -652,12 +694,7 @@ impl Instance {
         let mut len = 0usize;
         // SAFETY: the handle is live, `buf` valid for its length.
         let rc = unsafe {
-            (self.library.descriptor.export_state)(
-                self.handle,
-                buf.as_mut_ptr(),
-                buf.len(),
-                &mut len,
-            )
+            (self.library.fns.export_state)(self.handle, buf.as_mut_ptr(), buf.len(), &mut len)
         };
         self.transfer_status(rc, len, buf.len())
     }
@@ -668,9 +705,8 @@ impl Instance {
             return Err(TransferError::Panicked);
         }
         // SAFETY: the handle is live, `state` valid for its length.
-        let rc = unsafe {
-            (self.library.descriptor.import_state)(self.handle, state.as_ptr(), state.len())
-        };
+        let rc =
+            unsafe { (self.library.fns.import_state)(self.handle, state.as_ptr(), state.len()) };
         self.transfer_status(rc, 0, 0).map(|_| ())
     }
 
@@ -704,13 +740,61 @@ impl Instance {
 impl Drop for Instance {
     fn drop(&mut self) {
         // SAFETY: the handle is live and destroyed exactly once, here.
-        unsafe { (self.library.descriptor.destroy)(self.handle) };
+        unsafe { (self.library.fns.destroy)(self.handle) };
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::{FrictionModel, shim};
+
+    struct Zero;
+
+    impl FrictionModel for Zero {
+        const NAME: &'static str = "zero";
+        const VERSION: &'static str = "1";
+        const STATE_FORMAT: &'static str = "none/1";
+        fn create(_params: &str, _context: &ModelContext) -> Result<Self, String> {
+            Ok(Self)
+        }
+        fn estimate(&mut self, _input: &TickInput) -> f64 {
+            0.0
+        }
+        fn reset(&mut self) {}
+        fn export_state(&self) -> Vec<u8> {
+            Vec::new()
+        }
+        fn import_state(&mut self, _state: &[u8]) -> Result<(), String> {
+            Ok(())
+        }
+    }
+
+    static WHOLE: PluginDescriptor = shim::descriptor::<Zero>();
+    static NO_RESET: PluginDescriptor = PluginDescriptor {
+        reset: None,
+        ..shim::descriptor::<Zero>()
+    };
+    static NO_DIAGNOSTICS: PluginDescriptor = PluginDescriptor {
+        diagnostics: None,
+        ..shim::descriptor::<Zero>()
+    };
+
+    #[test]
+    fn a_null_function_is_refused_at_load_by_name() {
+        assert!(Library::in_process(&WHOLE, "zero.so").is_ok());
+        for (descriptor, field) in [(&NO_RESET, "reset"), (&NO_DIAGNOSTICS, "diagnostics")] {
+            let err = Library::in_process(descriptor, "zero.so").unwrap_err();
+            assert!(
+                matches!(err, LoadError::NullFunction { field: f, .. } if f == field),
+                "{err}"
+            );
+            assert_eq!(
+                err.to_string(),
+                format!("plugin zero.so: the descriptor's {field} function is null")
+            );
+        }
+    }
 
     #[test]
     fn descriptor_strings_are_bounded_before_they_are_read() {

@@ -41,14 +41,14 @@ pub const fn descriptor<T: FrictionModel>() -> PluginDescriptor {
         name: StrRef::from_static(T::NAME),
         version: StrRef::from_static(T::VERSION),
         state_format: StrRef::from_static(T::STATE_FORMAT),
-        create: create::<T>,
-        destroy: destroy::<T>,
-        estimate: estimate::<T>,
-        reset: reset::<T>,
-        export_state: export_state::<T>,
-        import_state: import_state::<T>,
-        last_error: last_error::<T>,
-        diagnostics: diagnostics::<T>,
+        create: Some(create::<T>),
+        destroy: Some(destroy::<T>),
+        estimate: Some(estimate::<T>),
+        reset: Some(reset::<T>),
+        export_state: Some(export_state::<T>),
+        import_state: Some(import_state::<T>),
+        last_error: Some(last_error::<T>),
+        diagnostics: Some(diagnostics::<T>),
     }
 }
 
