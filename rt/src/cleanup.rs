@@ -16,7 +16,7 @@
 //! belongs to no living node: the creating node's service tag (written before the service
 //! file) is in a dead node's directory, or in none at all. It returns what it removed, for
 //! the caller to log. tribo's nodes use
-//! [`node_config`], without iceoryx2's automatic cleanup.
+//! [`crate::ipc::node_config`], without iceoryx2's automatic cleanup.
 
 use std::collections::BTreeSet;
 use std::os::unix::fs::PermissionsExt;
@@ -54,18 +54,6 @@ const CLEANUP_DEADLINE: Duration = Duration::from_secs(3);
 
 /// Where POSIX shared memory lives on Linux.
 const SHM_DIR: &str = "/dev/shm";
-
-/// The iceoryx2 config tribo's nodes use: the global one without iceoryx2's automatic
-/// dead-node cleanup (on node creation and destruction and on service open), which can
-/// hang on a segment a process died creating. [`remove_stale`] does that cleanup at
-/// start-up instead, with a deadline.
-pub fn node_config() -> Config {
-    let mut config = Config::global_config().clone();
-    config.global.node.cleanup_dead_nodes_on_creation = false;
-    config.global.node.cleanup_dead_nodes_on_destruction = false;
-    config.global.service.cleanup_dead_nodes_on_open = false;
-    config
-}
 
 /// Something [`remove_stale`] removed.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -76,7 +76,7 @@ fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
         reason: format!("{e:?}"),
     };
     NodeBuilder::new()
-        .config(&crate::cleanup::node_config())
+        .config(&crate::ipc::node_config())
         .name(&NodeName::new(name).map_err(|e| err(&e))?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()

@@ -22,6 +22,18 @@ use tribo_protocol::{
     ServiceNames,
 };
 
+/// The iceoryx2 config tribo's nodes use: the global one without iceoryx2's automatic
+/// dead-node cleanup (on node creation and destruction and on service open), which can
+/// hang on a segment a process died creating. [`crate::cleanup::remove_stale`] does that cleanup at
+/// start-up instead, with a deadline.
+pub fn node_config() -> Config {
+    let mut config = Config::global_config().clone();
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
+    config
+}
+
 /// Samples a subscriber can hold before the oldest is dropped.
 const SUBSCRIBER_BUFFER: usize = 8;
 
@@ -174,7 +186,7 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
         // case here; IOX2_LOG_LEVEL still selects its level explicitly.
         set_log_level_from_env_or(LogLevel::Error);
         let node = NodeBuilder::new()
-            .config(&crate::cleanup::node_config())
+            .config(&node_config())
             .name(&NodeName::new(node_name).map_err(|e| OpenError::Node {
                 node: node_name.to_owned(),
                 reason: format!("{e:?}"),

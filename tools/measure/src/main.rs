@@ -3,9 +3,9 @@
 #![forbid(unsafe_code)]
 
 use std::path::PathBuf;
-use std::process::ExitCode;
 
 use clap::Parser;
+use tribo_rt::ExitCode;
 
 mod measure;
 mod swap;
@@ -48,13 +48,17 @@ struct Args {
     swaps: Option<u32>,
 }
 
-fn main() -> ExitCode {
+fn main() -> std::process::ExitCode {
+    cli().into()
+}
+
+fn cli() -> ExitCode {
     let args = Args::parse();
     let valid =
         (1.0..=100_000.0).contains(&args.rate) && args.duration > 0.0 && args.duration.is_finite();
     if !valid {
         eprintln!("tribo-measure: --rate must be in [1, 100000] Hz and --duration > 0 s");
-        return ExitCode::from(2);
+        return ExitCode::Usage;
     }
     let bin_dir = match std::env::current_exe()
         .ok()
@@ -63,7 +67,7 @@ fn main() -> ExitCode {
         Some(d) => d,
         None => {
             eprintln!("tribo-measure: cannot find the directory of this binary");
-            return ExitCode::from(2);
+            return ExitCode::Usage;
         }
     };
     let options = Options {
@@ -82,11 +86,11 @@ fn main() -> ExitCode {
         Ok(report) => {
             println!("{report}");
             println!("report: {}", args.out.join("report.json").display());
-            ExitCode::SUCCESS
+            ExitCode::Ok
         }
         Err(e) => {
             eprintln!("tribo-measure: {e:#}");
-            ExitCode::from(5)
+            ExitCode::Failed
         }
     }
 }
