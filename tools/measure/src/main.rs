@@ -82,7 +82,19 @@ fn cli() -> ExitCode {
         cyclictest: !args.no_cyclictest,
         swaps: args.swaps.filter(|&n| n > 0),
     };
-    match measure(&options, |step| eprintln!("{step}")) {
+    let progress = |step: &str| eprintln!("{step}");
+    let result = std::fs::create_dir_all(&options.out)
+        .map_err(anyhow::Error::from)
+        .and_then(|()| {
+            let host = measure::host_facts(&options);
+            match options.swaps {
+                Some(count) => {
+                    swap::measure(&options, count, host, progress).map(|r| r.to_string())
+                }
+                None => measure(&options, host, progress).map(|r| r.to_string()),
+            }
+        });
+    match result {
         Ok(report) => {
             println!("{report}");
             println!("report: {}", args.out.join("report.json").display());

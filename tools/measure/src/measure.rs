@@ -95,8 +95,6 @@ pub struct Report {
     pub timer_over_cyclictest_p99: Option<f64>,
     /// The plot file, if one was written.
     pub plot: Option<String>,
-    /// Hot-swap timings (`--swaps`).
-    pub swaps: Option<crate::swap::SwapTimes>,
 }
 
 pub fn realtime_toml(opts: &Options, priority: i32, cpu: Option<usize>) -> String {
@@ -453,8 +451,8 @@ where
 }
 
 /// Runs the whole measurement; `progress` is told each step.
-pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result<Report> {
-    std::fs::create_dir_all(&opts.out)?;
+/// The host's facts for the real-time settings `opts` asks for.
+pub fn host_facts(opts: &Options) -> HostFacts {
     let request = Request {
         policy: if opts.realtime {
             Policy::Fifo
@@ -469,10 +467,15 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
         cpu_dma_latency_us: opts.realtime.then_some(0),
         require_rt: false,
     };
-    let host = HostFacts::gather(&request);
-    if let Some(count) = opts.swaps {
-        return crate::swap::measure(opts, count, host, progress);
-    }
+    HostFacts::gather(&request)
+}
+
+/// The latency measurement: the runs one after the other on `host`.
+pub fn measure(
+    opts: &Options,
+    host: HostFacts,
+    mut progress: impl FnMut(&str),
+) -> anyhow::Result<Report> {
     let plan: [(&str, Option<&str>); 4] = [
         ("timer", None),
         ("ipc", None),
@@ -540,7 +543,6 @@ pub fn measure(opts: &Options, mut progress: impl FnMut(&str)) -> anyhow::Result
         timer_over_cyclictest_p99: ratio(p99("timer"), p99("cyclictest")),
         plot: plot_file,
         runs,
-        swaps: None,
     };
     std::fs::write(
         opts.out.join("report.json"),
@@ -584,16 +586,20 @@ pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Re
     Ok(())
 }
 
-impl std::fmt::Display for Report {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+impl Report {
+    /// The first line: rate, run length, preemption model.
+    pub fn write_header(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
             "{} Hz, {} s per run; preemption {}",
             self.rate_hz, self.duration_s, self.host.preemption
-        )?;
-        if let Some(s) = &self.swaps {
-            return write!(f, "{s}");
-        }
+        )
+    }
+}
+
+impl std::fmt::Display for Report {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.write_header(f)?;
         write_runs(f, &self.runs)?;
         let fmt_ratio = |r: Option<f64>| r.map_or("n/a".to_owned(), |r| format!("{r:.2}"));
         writeln!(

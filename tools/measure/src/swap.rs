@@ -19,6 +19,24 @@ use tribo_rt::realtime::HostFacts;
 
 use crate::measure::{Options, Report, Run, one_run, one_run_with, write_runs};
 
+/// The swap measurement: the host and run settings of a latency report, and the burst's
+/// verdict (the runs are the verdict's).
+#[derive(Debug, Clone, Serialize)]
+pub struct SwapReport {
+    /// Host facts and settings.
+    #[serde(flatten)]
+    pub report: Report,
+    /// Hot-swap timings.
+    pub swaps: SwapTimes,
+}
+
+impl std::fmt::Display for SwapReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.report.write_header(f)?;
+        write!(f, "{}", self.swaps)
+    }
+}
+
 /// Median, 90th percentile and maximum of one figure.
 #[derive(Debug, Clone, Copy, Serialize, Default)]
 pub struct Spread {
@@ -319,7 +337,7 @@ pub fn measure(
     count: u32,
     host: HostFacts,
     mut progress: impl FnMut(&str),
-) -> anyhow::Result<Report> {
+) -> anyhow::Result<SwapReport> {
     let model = Some("libtribo_plugin_stribeck.so");
     progress(&format!(
         "[1/3] timer baseline: {} s at {} Hz",
@@ -379,15 +397,17 @@ pub fn measure(
         swaps,
         runs: [timer, quiet, busy],
     };
-    let report = Report {
-        host,
-        rate_hz: opts.rate_hz,
-        duration_s: opts.duration_s,
-        runs: Vec::new(),
-        full_over_timer_p99: None,
-        timer_over_cyclictest_p99: None,
-        plot: None,
-        swaps: Some(times),
+    let report = SwapReport {
+        report: Report {
+            host,
+            rate_hz: opts.rate_hz,
+            duration_s: opts.duration_s,
+            runs: Vec::new(),
+            full_over_timer_p99: None,
+            timer_over_cyclictest_p99: None,
+            plot: None,
+        },
+        swaps: times,
     };
     std::fs::write(
         opts.out.join("report.json"),
