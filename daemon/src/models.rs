@@ -167,6 +167,8 @@ impl std::fmt::Display for Refusal {
 }
 
 /// What the loop tells the control thread. Tick numbers count the loop's ticks.
+// Held inline in the queue's preallocated slots: a box would be allocated on the loop.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum Report {
     /// `fault reset`: the sensor fault is cleared (or was no longer latched).
