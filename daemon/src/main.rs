@@ -81,14 +81,7 @@ fn cli() -> ExitCode {
     overrides.apply(&mut cfg);
 
     if args.doctor {
-        let facts = tribo_rt::realtime::HostFacts::gather(&cfg.realtime);
-        println!("{facts}");
-        let refused = facts.can_grant.iter().any(|g| g.refused.is_some());
-        return if refused && cfg.realtime.require_rt {
-            ExitCode::NotGranted
-        } else {
-            ExitCode::Ok
-        };
+        return tribo_rt::realtime::doctor(&cfg.realtime);
     }
     if args.check {
         return match tribod::run::check(&cfg) {

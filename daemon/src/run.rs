@@ -179,7 +179,6 @@ struct Loop<'a> {
     cfg: &'a DaemonConfig,
     ep: DaemonEndpoint,
     tick: Tick,
-    live: Arc<Live>,
     /// The last admitted sensor sequence (for the "plant went silent" error).
     last_sequence: Option<u64>,
 }
@@ -211,7 +210,7 @@ impl Loop<'_> {
                 continue;
             }
             let now = now_ns();
-            self.live.beat();
+            self.tick.beat();
             if stop.load(Ordering::Relaxed) || self.past_duration(start_ns, now) {
                 return Ok(None);
             }
@@ -244,7 +243,7 @@ impl Loop<'_> {
         let start = now_ns();
         let mut started = false;
         while let Some(sample) = self.next_sample(stop, start, started)? {
-            self.live.beat();
+            self.tick.beat();
             started = true;
             if sample.flags & sensor_flags::END_OF_RUN != 0 {
                 if self.cfg.loop_.exit_on_end_of_run {
@@ -288,7 +287,7 @@ impl Loop<'_> {
         while !stop.load(Ordering::Relaxed) {
             let previous_end = now_ns();
             let release = pacer.wait();
-            self.live.beat();
+            self.tick.beat();
             if self.past_duration(start, release.wake_ns) {
                 break;
             }
@@ -375,14 +374,14 @@ fn status_line(live: &Live) -> String {
 }
 
 /// The timer baseline: the realtime loop's pacing with no IPC and no model.
-fn timer_baseline(cfg: &DaemonConfig, tick: &mut Tick, stop: &AtomicBool, live: &Live) {
+fn timer_baseline(cfg: &DaemonConfig, tick: &mut Tick, stop: &AtomicBool) {
     let period_ns = (1e9 / cfg.loop_.rate_hz).round() as u64;
     let start = now_ns();
     let mut pacer = Pacer::new(period_ns, cfg.loop_.overrun, start);
     while !stop.load(Ordering::Relaxed) {
         let previous_end = now_ns();
         let release = pacer.wait();
-        live.beat();
+        tick.beat();
         if past_duration(cfg, start, release.wake_ns) {
             break;
         }
@@ -510,7 +509,7 @@ pub fn run_with(
     // No endpoint: the timer baseline.
     let (result, loop_allocations, tick) = match ep {
         None => {
-            timer_baseline(cfg, &mut tick, stop, &live);
+            timer_baseline(cfg, &mut tick, stop);
             (Ok(None), audit.end(), tick)
         }
         Some(ep) => {
@@ -518,7 +517,6 @@ pub fn run_with(
                 cfg,
                 ep,
                 tick,
-                live: Arc::clone(&live),
                 last_sequence: None,
             };
             let result = if cfg.loop_.mode == LoopMode::Lockstep {

@@ -194,6 +194,11 @@ impl Tick {
         }
     }
 
+    /// The loop's heartbeat (the systemd watchdog pings only while it moves).
+    pub fn beat(&self) {
+        self.live.beat();
+    }
+
     /// Counts `n` samples a realtime tick drained unused (overtaken by a newer one).
     pub fn skipped(&mut self, n: u64) {
         self.stats.counters.skipped_samples += n;

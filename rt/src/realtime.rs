@@ -317,6 +317,19 @@ fn uname() -> (String, String) {
     (field(&u.release), field(&u.version))
 }
 
+/// `--doctor`: prints the host facts for `request`; [`crate::ExitCode::NotGranted`] when a
+/// setting cannot be granted and `require_rt` is set.
+pub fn doctor(request: &Request) -> crate::ExitCode {
+    let facts = HostFacts::gather(request);
+    println!("{facts}");
+    let refused = facts.can_grant.iter().any(|g| g.refused.is_some());
+    if refused && request.require_rt {
+        crate::ExitCode::NotGranted
+    } else {
+        crate::ExitCode::Ok
+    }
+}
+
 impl HostFacts {
     /// Reads the host facts and checks whether `request` can be granted.
     pub fn gather(request: &Request) -> Self {
