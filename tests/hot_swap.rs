@@ -493,7 +493,9 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
             "30000",
         ],
     );
-    std::thread::sleep(Duration::from_millis(400));
+    // Killed once the daemon has the request (a loaded host may take longer than any fixed
+    // sleep to start triboctl and send it).
+    wait_for_log(dir.path(), "daemon", "swap requested");
     client.signal("KILL");
     let killed = client.wait(Duration::from_secs(10));
     assert!(

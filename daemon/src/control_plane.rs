@@ -398,6 +398,13 @@ impl Manager {
         origin: &'static str,
     ) -> Result<SwapAnswer, String> {
         let received = now_ns();
+        tracing::info!(
+            plugin = %plugin.display(),
+            handover,
+            shadow_ticks,
+            origin,
+            "swap requested"
+        );
         self.drain();
         let refuse = |this: &mut Self, why: String| {
             this.swaps_refused += 1;
