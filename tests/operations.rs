@@ -285,8 +285,12 @@ fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
         .filter(|&i| flags[i] as u32 & 4 != 0)
         .collect();
     assert!(stale.iter().all(|&i| force[i] == 0.0));
-    let resumed = *stale.last().unwrap() + 1;
-    assert!(resumed < force.len() && force[resumed..].iter().any(|&f| f != 0.0));
+    // Control again after the kill's stale stretch: from the new plant's first fresh
+    // sample on (a stall of this VM just before the stop may add a stretch at the end).
+    let resumed = (restart..flags.len())
+        .find(|&i| !stale_row(i))
+        .expect("fresh rows after the restart");
+    assert!(force[resumed..].iter().any(|&f| f != 0.0));
 }
 
 #[test]
