@@ -90,7 +90,9 @@ impl Proc {
         Self::spawn_env(dir, name, program, args, &[])
     }
 
-    /// [`Proc::spawn`] with extra environment variables.
+    /// [`Proc::spawn`] with extra environment variables. `STATE_DIRECTORY` is `dir`
+    /// unless `env` says otherwise, as systemd's `StateDirectory=` would set it: each
+    /// test's crash memory and quarantine stay in its own directory.
     pub fn spawn_env(
         dir: &Path,
         name: &str,
@@ -102,6 +104,7 @@ impl Proc {
         let stderr = dir.join(format!("{name}.stderr"));
         let child = Command::new(program)
             .args(args)
+            .env("STATE_DIRECTORY", dir)
             .envs(env.iter().copied())
             .current_dir(dir)
             .stdin(Stdio::null())

@@ -227,12 +227,13 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
 fn misbehaving_models_are_rolled_back_on_probation() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-misbehave");
-    // The budget is half a second, past any stall of the host; the slow model takes three.
+    // The budget is half a second, past any stall of the host; the slow model takes three
+    // (the supervisor, which would end a loop that stands still for 2 s, waits a minute).
     let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
         &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\nprobation_ms = 3000\nbudget_us = 500000.0\n[trace]\npath = \"daemon.csv\"",
+            "[friction_model]\nplugin = {:?}\n[swap]\nprobation_ms = 3000\nbudget_us = 500000.0\n[faults]\nloop_stall_ms = 60000\n[trace]\npath = \"daemon.csv\"",
             so("stribeck")
         ),
         1000,

@@ -80,7 +80,9 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
     let instance = unique_instance("notify");
     let notify = NotifySocket::bind(dir.path());
     let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
-    // The model stalls the loop after its 1500th call: a minute inside one estimate.
+    // The model stalls the loop after its 1500th call: a minute inside one estimate. The
+    // supervisor would end the process first; here it waits ten minutes, so the pings'
+    // end can be seen on its own.
     let so = plugin("test_misbehave").display().to_string();
     let daemon = Proc::spawn_env(
         dir.path(),
@@ -92,7 +94,7 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
             &daemon_config(
                 &instance,
                 &format!(
-                    "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n[friction_model]\nplugin = {so:?}\n[friction_model.params]\nsleep_after_calls = 1500\nsleep_us = 60000000"
+                    "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n[friction_model]\nplugin = {so:?}\n[friction_model.params]\nsleep_after_calls = 1500\nsleep_us = 60000000\n[faults]\nloop_stall_ms = 600000"
                 ),
             ),
         )],

@@ -75,12 +75,16 @@ struct RawSecurity {
 struct RawFaults {
     max_belt_speed_m_per_s: f64,
     sensor_recovery: SensorRecovery,
+    loop_stall_ms: u64,
+    state_dir: Option<PathBuf>,
 }
 impl Default for RawFaults {
     fn default() -> Self {
         Self {
             max_belt_speed_m_per_s: 5.0,
             sensor_recovery: SensorRecovery::Automatic,
+            loop_stall_ms: 2000,
+            state_dir: None,
         }
     }
 }
@@ -96,12 +100,16 @@ pub enum SensorRecovery {
 }
 
 /// Fault handling (`[faults]`).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct FaultConfig {
     /// A sample with a larger |belt speed| is refused, m/s.
     pub max_belt_speed_m_per_s: f64,
     /// How a sensor fault ends.
     pub sensor_recovery: SensorRecovery,
+    /// The supervisor ends the process when the loop has not moved for this long.
+    pub loop_stall: std::time::Duration,
+    /// Where the crash memory and the quarantine are kept (`crate::crash`).
+    pub state_dir: PathBuf,
 }
 
 #[derive(Debug, Deserialize)]
@@ -113,6 +121,7 @@ struct RawSwap {
     budget_us: Option<f64>,
     activation_timeout_ms: u64,
     state_buffer_kib: usize,
+    trial_step_ms: u64,
 }
 impl Default for RawSwap {
     fn default() -> Self {
@@ -123,6 +132,7 @@ impl Default for RawSwap {
             budget_us: None,
             activation_timeout_ms: 2000,
             state_buffer_kib: 1024,
+            trial_step_ms: 1000,
         }
     }
 }
@@ -297,6 +307,8 @@ pub struct SwapConfig {
     pub activation_timeout_ms: u64,
     /// Capacity of the buffer a state hand-over goes through, bytes.
     pub state_buffer_bytes: usize,
+    /// The longest one step of a library's pre-flight may take (`crate::preflight`).
+    pub trial_step: std::time::Duration,
 }
 
 /// Bounds of the values `triboctl set` may change (`[limits]`); `set` cannot change them.
@@ -563,6 +575,8 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         ("loop.startup_timeout_ms", l.startup_timeout_ms),
         ("loop.sensor_timeout_ms", l.sensor_timeout_ms),
         ("swap.activation_timeout_ms", raw.swap.activation_timeout_ms),
+        ("swap.trial_step_ms", raw.swap.trial_step_ms),
+        ("faults.loop_stall_ms", raw.faults.loop_stall_ms),
     ] {
         if value == 0 || value > MAX_TIMEOUT_MS {
             v.problem(
@@ -684,12 +698,25 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             format!("must be 64 hex digits, got {pin:?}"),
         );
     }
+    let state_dir = raw
+        .faults
+        .state_dir
+        .clone()
+        .unwrap_or_else(default_state_dir);
+    if !state_dir.is_dir() {
+        v.problem(
+            "faults.state_dir",
+            format!("{} is not a directory", state_dir.display()),
+        );
+    }
     let faults = FaultConfig {
         max_belt_speed_m_per_s: v.positive(
             "faults.max_belt_speed_m_per_s",
             raw.faults.max_belt_speed_m_per_s,
         ),
         sensor_recovery: raw.faults.sensor_recovery,
+        loop_stall: std::time::Duration::from_millis(raw.faults.loop_stall_ms),
+        state_dir,
     };
     v.finish(DaemonConfig {
         file: file.to_owned(),
@@ -731,7 +758,19 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
 /// The default staging directory: systemd's `RuntimeDirectory=` when set, else the
 /// temporary directory.
 fn default_stage_dir() -> PathBuf {
-    std::env::var_os("RUNTIME_DIRECTORY")
+    first_of("RUNTIME_DIRECTORY")
+}
+
+/// The default state directory: systemd's `StateDirectory=` when set, else the temporary
+/// directory.
+fn default_state_dir() -> PathBuf {
+    first_of("STATE_DIRECTORY")
+}
+
+/// The first directory of the list in the environment variable `var`, else the temporary
+/// directory.
+fn first_of(var: &str) -> PathBuf {
+    std::env::var_os(var)
         .and_then(|dirs| {
             std::env::split_paths(&dirs)
                 .next()
@@ -775,6 +814,7 @@ fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
         budget_ns: (budget_us * 1e3) as u64,
         activation_timeout_ms: raw.activation_timeout_ms,
         state_buffer_bytes: raw.state_buffer_kib.saturating_mul(1024),
+        trial_step: std::time::Duration::from_millis(raw.trial_step_ms),
     }
 }
 

@@ -18,16 +18,18 @@ use std::time::{Duration, Instant};
 
 use tribo_plugin_api::host::{self, Library};
 use tribo_protocol::control::{
-    FaultResetAnswer, FaultSince, LiveKey, ModelInfo, RecordAnswer, Request, Response,
-    RollbackAnswer, RollbackRecord, SetAnswer, ShadowSummary, StageCosts, StatusAnswer, SwapAnswer,
-    SwapCounts,
+    FaultResetAnswer, FaultSince, LiveKey, ModelInfo, QuarantineAnswer, RecordAnswer, Request,
+    Response, RollbackAnswer, RollbackRecord, SetAnswer, ShadowSummary, StageCosts, StatusAnswer,
+    SwapAnswer, SwapCounts,
 };
 use tribo_rt::clock::now_ns;
 use tribo_rt::control::{ControlError, ControlServer};
 
 use crate::config::{ControlParams, DaemonConfig, ModelConfig, Overrides};
+use crate::crash::{ActiveModel, CrashMemory};
 use crate::metrics::Live;
 use crate::models::{Command, Report, ShadowReport, Slot};
+use crate::preflight;
 use crate::recorder::Recording;
 use crate::tick::LoopCommand;
 
@@ -72,6 +74,10 @@ pub struct Start {
     pub overrides: Overrides,
     /// The start-up model's library, if any (generation 1).
     pub library: Option<Library>,
+    /// Why the configured model was not loaded: it is quarantined (a latched fault).
+    pub quarantined: Option<String>,
+    /// The crash memory: written before each switch, read by `quarantine`.
+    pub crash: Arc<CrashMemory>,
     /// The loop's figures.
     pub live: Arc<Live>,
     /// Commands to the loop.
@@ -104,6 +110,12 @@ struct Manager {
     swaps_done: u64,
     swaps_refused: u64,
     recording_path: Option<PathBuf>,
+    crash: Arc<CrashMemory>,
+    /// Why the configured model did not start (quarantined): a fault shown in `status`
+    /// until a model is swapped in.
+    quarantined: Option<String>,
+    /// How libraries are tried before they are mapped (found once, at start).
+    preflight: Result<preflight::Settings, preflight::TrialError>,
 }
 
 fn ms(ns: u64) -> f64 {
@@ -126,6 +138,10 @@ impl Manager {
             active = Some(1);
         }
         Self {
+            fault: None,
+            quarantined: start.quarantined,
+            crash: start.crash,
+            preflight: preflight::Settings::locate(start.cfg.swap.trial_step),
             params: start.cfg.control,
             cfg: start.cfg,
             overrides: start.overrides,
@@ -138,7 +154,6 @@ impl Manager {
             active,
             previous: None,
             next_generation: 2,
-            fault: None,
             rollbacks: Vec::new(),
             swaps_done: 0,
             swaps_refused: 0,
@@ -146,9 +161,37 @@ impl Manager {
         }
     }
 
+    /// Tells the crash memory which model is active now.
+    fn record_active(&self) {
+        let active = self.active.and_then(|g| {
+            self.models
+                .get(&g)
+                .map(|m| ActiveModel::of(&m.library, g, m.origin))
+        });
+        self.crash.activate(active);
+    }
+
     /// Takes in one report from the loop: bookkeeping, logging, and destroying what the
     /// loop let go of.
     fn absorb(&mut self, report: Report) {
+        // What changes (or confirms) the active model: the crash memory follows.
+        let switches = matches!(
+            report,
+            Report::Activated { .. }
+                | Report::ShadowRefused { .. }
+                | Report::RolledBack { .. }
+                | Report::SetApplied {
+                    replaced_by: Some(_),
+                    ..
+                }
+        ) || matches!(report, Report::Refused { generation, .. } if generation != 0);
+        self.absorb_report(report);
+        if switches {
+            self.record_active();
+        }
+    }
+
+    fn absorb_report(&mut self, report: Report) {
         match report {
             Report::Activated {
                 generation,
@@ -161,6 +204,7 @@ impl Manager {
                 }
                 self.active = Some(generation);
                 self.fault = None;
+                self.quarantined = None;
                 self.swaps_done += 1;
                 tracing::info!(generation, tick, handover, "model swapped in");
             }
@@ -323,11 +367,13 @@ impl Manager {
             model: model(self.active),
             previous_model: model(self.previous),
             libraries_mapped: host::mapped_libraries(),
-            fault: latched.map(|kind| {
-                self.fault
-                    .as_ref()
-                    .map_or_else(|| kind.to_string(), |f| f.0.clone())
-            }),
+            fault: latched
+                .map(|kind| {
+                    self.fault
+                        .as_ref()
+                        .map_or_else(|| kind.to_string(), |f| f.0.clone())
+                })
+                .or_else(|| self.quarantined.clone()),
             sensor_fault: self.live.sensor_fault.load(Ordering::Relaxed),
             fault_since: latched
                 .and(self.fault.as_ref())
@@ -344,6 +390,9 @@ impl Manager {
                 .recording_path
                 .as_ref()
                 .map(|p| p.display().to_string()),
+            heartbeat_age_ms: self.live.heartbeat_age_ms(),
+            previous_crash: self.crash.previous_crash().cloned(),
+            quarantined: self.crash.quarantine().list().map_or(0, |q| q.len()),
         }
     }
 
@@ -353,7 +402,16 @@ impl Manager {
         plugin: &Path,
         params: Option<String>,
         pin: Option<&str>,
-    ) -> Result<(Library, String, tribo_plugin_api::host::Instance, Duration), String> {
+    ) -> Result<
+        (
+            Library,
+            String,
+            tribo_plugin_api::host::Instance,
+            Duration,
+            Duration,
+        ),
+        String,
+    > {
         if !plugin.is_absolute() {
             return Err(format!(
                 "the plugin path {} is not absolute (triboctl makes it so)",
@@ -366,17 +424,35 @@ impl Manager {
                 plugin.display()
             )
         })?;
-        let library = Library::load_staged(&file, &self.cfg.swap.stage_dir, pin)
-            .map_err(|e| format!("refused before anything changed: {e}"))?;
         // Without --params a new build of the active model keeps the active parameters.
-        let params_toml = params.unwrap_or_else(|| {
-            self.active
-                .and_then(|g| self.models.get(&g))
-                .filter(|m| m.library.name() == library.name())
-                .map(|m| m.params_toml.clone())
-                .unwrap_or_default()
-        });
+        let active_params = self
+            .active
+            .and_then(|g| self.models.get(&g))
+            .map(|m| (m.library.name().to_owned(), m.params_toml.clone()));
+        let params_for = |name: &str| {
+            params.unwrap_or_else(|| {
+                active_params
+                    .filter(|(active, _)| active == name)
+                    .map(|(_, p)| p)
+                    .unwrap_or_default()
+            })
+        };
         let context = self.params.context(&self.cfg.context);
+        let settings = self
+            .preflight
+            .as_ref()
+            .map_err(|e| format!("refused before anything changed: {e}"))?;
+        let (library, trial) = preflight::load(
+            settings,
+            &file,
+            &self.cfg.swap.stage_dir,
+            pin,
+            params_for,
+            &context,
+            |staged| self.crash.quarantine().gate(staged.sha256()),
+        )
+        .map_err(|e| format!("refused before anything changed: {e}"))?;
+        let params_toml = trial.params.clone();
         let created = Instant::now();
         let instance = library
             .instantiate(&params_toml, &context)
@@ -385,7 +461,7 @@ impl Manager {
         for warning in instance.warnings() {
             tracing::warn!(model = library.name(), "{warning}");
         }
-        Ok((library, params_toml, instance, create))
+        Ok((library, params_toml, instance, create, trial.cost))
     }
 
     fn swap(
@@ -410,10 +486,11 @@ impl Manager {
             this.swaps_refused += 1;
             Err(why)
         };
-        let (library, params_toml, instance, create) = match self.prepare(plugin, params, pin) {
-            Ok(prepared) => prepared,
-            Err(why) => return refuse(self, why),
-        };
+        let (library, params_toml, instance, create, trial) =
+            match self.prepare(plugin, params, pin) {
+                Ok(prepared) => prepared,
+                Err(why) => return refuse(self, why),
+            };
         let expect_active = self.active.unwrap_or(0);
         if handover {
             let Some(active) = self.active.and_then(|g| self.models.get(&g)) else {
@@ -446,8 +523,14 @@ impl Manager {
                 origin,
             },
         );
+        // Before the switching tick: a death from here on is blamed on the new model.
+        self.crash.activate(Some(ActiveModel::of(
+            &self.models[&generation].library,
+            generation,
+            origin,
+        )));
         let prepared = now_ns();
-        self.send(Command::Swap {
+        let sent = self.send(Command::Swap {
             model: Slot::new(instance, generation),
             handover,
             shadow_ticks,
@@ -457,7 +540,11 @@ impl Manager {
             } else {
                 Vec::new()
             },
-        })?;
+        });
+        if let Err(why) = sent {
+            self.record_active();
+            return Err(why);
+        }
         let sent = now_ns();
         enum Outcome {
             Active(u64, Option<ShadowReport>),
@@ -501,6 +588,7 @@ impl Manager {
                 prepare_ms: ms(prepared - received),
                 stages_ms: StageCosts {
                     copy_and_hash: cost.copy_and_hash.as_secs_f64() * 1e3,
+                    preflight: trial.as_secs_f64() * 1e3,
                     map_and_check: cost.map_and_check.as_secs_f64() * 1e3,
                     create: create.as_secs_f64() * 1e3,
                 },
@@ -704,6 +792,16 @@ impl Manager {
         }
     }
 
+    /// `quarantine list` (`None`) or `quarantine clear SHA`.
+    fn quarantine(&self, clear: Option<&str>) -> Result<QuarantineAnswer, String> {
+        let quarantine = self.crash.quarantine();
+        let cleared = clear.map(|sha| quarantine.clear(sha)).transpose()?;
+        Ok(QuarantineAnswer {
+            cleared,
+            quarantined: quarantine.list()?,
+        })
+    }
+
     /// Answers one request text.
     fn answer(&mut self, text: &str) -> Result<String, String> {
         let request: Request = serde_json::from_str(text).map_err(|e| {
@@ -734,6 +832,10 @@ impl Manager {
             Request::FaultReset => Response::FaultReset(self.fault_reset()?),
             Request::RecordStart { path } => Response::Record(self.record(Some(path))?),
             Request::RecordStop => Response::Record(self.record(None)?),
+            Request::QuarantineList => Response::Quarantine(self.quarantine(None)?),
+            Request::QuarantineClear { sha256 } => {
+                Response::Quarantine(self.quarantine(Some(&sha256))?)
+            }
         };
         Ok(answer.to_json())
     }

@@ -18,11 +18,14 @@
 pub mod config;
 pub mod control;
 pub mod control_plane;
+pub mod crash;
 pub mod metrics;
 pub mod models;
 pub mod notify;
 pub mod policy;
+pub mod preflight;
 pub mod recorder;
 pub mod run;
 pub mod samples;
+pub mod supervisor;
 pub mod tick;

@@ -30,7 +30,8 @@ use tribod::config::{DaemonConfig, Overrides};
 #[command(version)]
 struct Args {
     /// Config file (TOML).
-    config: PathBuf,
+    #[arg(required_unless_present = "probe")]
+    config: Option<PathBuf>,
     /// Validate the config and load the plugin, then exit without starting the loop.
     #[arg(long)]
     check: bool,
@@ -50,6 +51,13 @@ struct Args {
     /// Override `[summary] json_path`: write the end-of-run summary as JSON here.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+    /// The pre-flight's child: map this staged library and call every function of it
+    /// (parameters on stdin). Run by tribod itself before it maps a library.
+    #[arg(long, hide = true, requires = "probe_context")]
+    probe: Option<PathBuf>,
+    /// The model context for `--probe`: nine comma-separated numbers.
+    #[arg(long, hide = true)]
+    probe_context: Option<String>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -59,7 +67,17 @@ fn main() -> std::process::ExitCode {
 fn cli() -> ExitCode {
     tribo_rt::init_logging();
     let args = Args::parse();
-    let mut cfg = match DaemonConfig::load(&args.config) {
+    if let (Some(file), Some(context)) = (&args.probe, &args.probe_context) {
+        return match tribod::preflight::parse_context(context) {
+            Ok(context) => tribod::preflight::probe(file, &context),
+            Err(e) => {
+                eprintln!("tribod: --probe-context: {e}");
+                ExitCode::Usage
+            }
+        };
+    }
+    let config = args.config.expect("clap requires a config without --probe");
+    let mut cfg = match DaemonConfig::load(&config) {
         Ok(cfg) => cfg,
         Err(e) => {
             eprintln!("tribod: invalid config: {e}");
@@ -86,7 +104,7 @@ fn cli() -> ExitCode {
     if args.check {
         return match tribod::run::check(&cfg) {
             Ok(report) => {
-                println!("{}: ok", args.config.display());
+                println!("{}: ok", config.display());
                 println!(
                     "  mode {:?}, law {:?}, rate {} Hz, instance {:?}",
                     cfg.loop_.mode, cfg.control.law, cfg.loop_.rate_hz, cfg.instance

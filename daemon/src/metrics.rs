@@ -108,6 +108,8 @@ pub struct Live {
     /// Bumped on every iteration of the loop, ticking or waiting: the watchdog's evidence
     /// that the loop is alive.
     pub heartbeat: AtomicU64,
+    /// Microseconds since the heartbeat last moved, as the supervisor last saw it.
+    pub heartbeat_age_us: AtomicU64,
     /// Deadline misses.
     pub deadline_misses: AtomicU64,
     /// Misses after a tick that ran past the next release.
@@ -149,6 +151,7 @@ impl Default for Live {
         Self {
             ticks: AtomicU64::new(0),
             heartbeat: AtomicU64::new(0),
+            heartbeat_age_us: AtomicU64::new(0),
             deadline_misses: AtomicU64::new(0),
             misses_after_long_tick: AtomicU64::new(0),
             misses_late_wake_up: AtomicU64::new(0),
@@ -171,6 +174,11 @@ impl Default for Live {
 }
 
 impl Live {
+    /// Milliseconds since the loop last moved (the supervisor's figure).
+    pub fn heartbeat_age_ms(&self) -> f64 {
+        self.heartbeat_age_us.load(Ordering::Relaxed) as f64 * 1e-3
+    }
+
     /// Bumps the heartbeat.
     pub fn beat(&self) {
         self.heartbeat.fetch_add(1, Ordering::Relaxed);
@@ -245,6 +253,7 @@ impl Live {
             wake_up_p99_9_ns: self.wake_up.quantile(0.999),
             compute_p50_ns: self.compute.quantile(0.5),
             compute_p99_ns: self.compute.quantile(0.99),
+            heartbeat_age_ms: self.heartbeat_age_ms(),
         }
     }
 

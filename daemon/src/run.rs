@@ -20,10 +20,13 @@ use tribo_rt::realtime;
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
 use crate::control::Controller;
 use crate::control_plane;
+use crate::crash::{ActiveModel, CrashMemory, Quarantine};
 use crate::metrics::{Live, Stats, Summary};
 use crate::models::{Models, Slot};
 use crate::notify;
+use crate::preflight;
 use crate::recorder;
+use crate::supervisor;
 use crate::tick::{Arrival, Tick};
 
 /// Why the friction-model plugin could not be used.
@@ -35,6 +38,9 @@ pub enum PluginError {
     /// The model refused to be created.
     #[error(transparent)]
     Create(#[from] CreateError),
+    /// The pre-flight refused the library (see [`crate::preflight`]).
+    #[error(transparent)]
+    Preflight(#[from] crate::preflight::PreflightError),
     /// The file is not one `tribod` may load (see [`crate::policy`]).
     #[error("plugin {path}: {reason}")]
     Refused {
@@ -82,6 +88,9 @@ pub enum DaemonError {
     /// The control service could not be opened.
     #[error(transparent)]
     Control(control_plane::StartError),
+    /// The crash memory in `[faults] state_dir` cannot be read or written.
+    #[error("crash memory: {0}")]
+    CrashMemory(String),
     /// Lockstep: the plant went silent mid-run.
     #[error(
         "lockstep: no sensor sample for {timeout_ms} ms after sample {last_sequence}; the plant stopped"
@@ -103,6 +112,7 @@ impl DaemonError {
             Self::Open(_) | Self::Control(_) => ExitCode::Ipc,
             Self::NotGranted(_) => ExitCode::NotGranted,
             Self::Trace { .. }
+            | Self::CrashMemory(_)
             | Self::Transfer(_)
             | Self::NoPlant { .. }
             | Self::PlantSilent { .. } => ExitCode::Failed,
@@ -123,7 +133,8 @@ pub struct CheckReport {
 }
 
 /// Loads the configured plugin (from a private copy, so that the file may be replaced on
-/// disk while it runs) and creates its instance.
+/// disk while it runs, after its pre-flight, unless it is quarantined) and creates its
+/// instance.
 pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
     let Some(model) = &cfg.model else {
         return Ok(None);
@@ -135,7 +146,21 @@ pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
             path: model.plugin.clone(),
             reason,
         })?;
-    let library = Library::load_staged(&file, &cfg.swap.stage_dir, model.sha256.as_deref())?;
+    let settings = preflight::Settings::locate(cfg.swap.trial_step).map_err(|reason| {
+        preflight::PreflightError::Trial {
+            path: file.clone(),
+            reason,
+        }
+    })?;
+    let (library, trial) = preflight::load(
+        &settings,
+        &file,
+        &cfg.swap.stage_dir,
+        model.sha256.as_deref(),
+        |_| model.params_toml.clone(),
+        &cfg.context,
+        |staged| Quarantine::in_dir(&cfg.faults.state_dir).gate(staged.sha256()),
+    )?;
     let instance = library.instantiate(&model.params_toml, &cfg.context)?;
     for warning in instance.warnings() {
         tracing::warn!(model = library.name(), "{warning}");
@@ -145,6 +170,7 @@ pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
         version = library.version(),
         path = %library.path().display(),
         sha256 = library.sha256(),
+        preflight_ms = trial.cost.as_secs_f64() * 1e3,
         "friction model loaded"
     );
     Ok(Some(instance))
@@ -410,7 +436,44 @@ pub fn run_with(
     stop: &AtomicBool,
     reload: &Arc<AtomicBool>,
 ) -> Result<Summary, DaemonError> {
-    let model = load_model(cfg)?;
+    let crash = Arc::new(
+        CrashMemory::open(&cfg.faults.state_dir, &cfg.instance)
+            .map_err(DaemonError::CrashMemory)?,
+    );
+    // A quarantined configured model: PD only, the fault latched and saying why; never a
+    // restart loop.
+    let (model, quarantined) = match load_model(cfg) {
+        Ok(model) => (model, None),
+        Err(PluginError::Preflight(e @ preflight::PreflightError::Gate { .. })) => {
+            let why = format!("{e}; running PD only");
+            tracing::error!("{why}");
+            (None, Some(why))
+        }
+        Err(e) => {
+            crash.ended_cleanly();
+            return Err(e.into());
+        }
+    };
+    crash.activate(
+        model
+            .as_ref()
+            .map(|m| ActiveModel::of(m.library(), 1, "config")),
+    );
+    let result = run_loaded(cfg, overrides, stop, reload, model, quarantined, &crash);
+    // Every return is of the daemon's own making; only a death skips this.
+    crash.ended_cleanly();
+    result
+}
+
+fn run_loaded(
+    cfg: &DaemonConfig,
+    overrides: &Overrides,
+    stop: &AtomicBool,
+    reload: &Arc<AtomicBool>,
+    model: Option<Instance>,
+    quarantined: Option<String>,
+    crash: &Arc<CrashMemory>,
+) -> Result<Summary, DaemonError> {
     let trace_err = |source| DaemonError::Trace {
         path: cfg.trace.path.clone().unwrap_or_default(),
         source,
@@ -450,6 +513,8 @@ pub fn run_with(
             cfg: cfg.clone(),
             overrides: overrides.clone(),
             library: model.as_ref().map(|m| m.library().clone()),
+            quarantined,
+            crash: Arc::clone(crash),
             live: Arc::clone(&live),
             commands,
             reports,
@@ -479,8 +544,16 @@ pub fn run_with(
     };
     realtime::log_granted(&granted);
     tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, rate_hz = cfg.loop_.rate_hz, "control loop starting");
+    if let Some(watchdog) = notify::watchdog_interval()
+        && cfg.faults.loop_stall >= watchdog
+    {
+        tracing::warn!(
+            "[faults] loop_stall_ms = {} is not below the watchdog's {} ms: systemd will kill a stuck loop before the supervisor can name its model",
+            cfg.faults.loop_stall.as_millis(),
+            watchdog.as_millis()
+        );
+    }
     // Services exist and the real-time settings are in force: systemd may call it ready.
-    let watchdog = notify::Watchdog::start(Arc::clone(&live), status_line);
     notify::ready(&format!(
         "{:?} at {} Hz on instance {}",
         cfg.loop_.mode, cfg.loop_.rate_hz, cfg.instance
@@ -504,29 +577,40 @@ pub fn run_with(
         stats,
         Arc::clone(&live),
     );
-    // The audit covers the loop, not the endpoint's teardown after it.
-    let audit = tribo_rt::audit::Scope::begin();
-    // No endpoint: the timer baseline.
-    let (result, loop_allocations, tick) = match ep {
-        None => {
-            timer_baseline(cfg, &mut tick, stop);
-            (Ok(None), audit.end(), tick)
-        }
-        Some(ep) => {
-            let mut mode = Loop {
-                cfg,
-                ep,
-                tick,
-                last_sequence: None,
-            };
-            let result = if cfg.loop_.mode == LoopMode::Lockstep {
-                mode.lockstep(stop)
-            } else {
-                mode.realtime(stop)
-            };
-            (result, audit.end(), mode.tick)
-        }
+    let watch = supervisor::Watch {
+        live: &live,
+        stop,
+        stall: cfg.faults.loop_stall,
+        crash: Some(crash),
+        loop_cpu: cfg.realtime.cpu,
+        status: status_line,
     };
+    // No endpoint: the timer baseline.
+    let (result, loop_allocations, tick) = supervisor::supervise(watch, || {
+        // The audit covers the loop: not the supervisor's start before it, nor the
+        // endpoint's teardown after it.
+        let audit = tribo_rt::audit::Scope::begin();
+        match ep {
+            None => {
+                timer_baseline(cfg, &mut tick, stop);
+                (Ok(None), audit.end(), tick)
+            }
+            Some(ep) => {
+                let mut mode = Loop {
+                    cfg,
+                    ep,
+                    tick,
+                    last_sequence: None,
+                };
+                let result = if cfg.loop_.mode == LoopMode::Lockstep {
+                    mode.lockstep(stop)
+                } else {
+                    mode.realtime(stop)
+                };
+                (result, audit.end(), mode.tick)
+            }
+        }
+    });
     if let Ok(Some(sequence)) = result {
         tracing::info!(sequence, "the plant finished its run");
     }
@@ -534,7 +618,6 @@ pub fn run_with(
     stats.counters.loop_allocations = loop_allocations.map(|a| a.tribo);
     stats.counters.ipc_allocations = loop_allocations.map(|a| a.ipc);
     notify::stopping();
-    watchdog.finish();
     if let Some(control) = control {
         control.finish();
     }

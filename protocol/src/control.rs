@@ -194,12 +194,18 @@ pub enum Request {
     },
     /// Stop the recording: a [`RecordAnswer`].
     RecordStop,
+    /// The libraries quarantined after a crash: a [`QuarantineAnswer`].
+    QuarantineList,
+    /// Lift the quarantine of one library: a [`QuarantineAnswer`].
+    QuarantineClear {
+        /// The library's SHA-256, hex.
+        sha256: String,
+    },
 }
 
 impl Request {
     /// Every command's name, for messages.
-    pub const COMMANDS: &str =
-        "status, stats, swap, rollback, set, fault-reset, record-start, record-stop";
+    pub const COMMANDS: &str = "status, stats, swap, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear";
 
     /// The command's name on the wire.
     pub fn name(&self) -> &'static str {
@@ -212,6 +218,8 @@ impl Request {
             Self::FaultReset => "fault-reset",
             Self::RecordStart { .. } => "record-start",
             Self::RecordStop => "record-stop",
+            Self::QuarantineList => "quarantine-list",
+            Self::QuarantineClear { .. } => "quarantine-clear",
         }
     }
 }
@@ -313,6 +321,16 @@ pub struct StatusAnswer {
     pub rollbacks: Vec<RollbackRecord>,
     /// The trace file being recorded.
     pub recording: Option<String>,
+    /// Milliseconds since the loop last moved (the supervisor's view; a healthy loop
+    /// shows a few).
+    #[serde(default)]
+    pub heartbeat_age_ms: f64,
+    /// The previous run, when it ended abnormally: which model was active then.
+    #[serde(default)]
+    pub previous_crash: Option<CrashRecord>,
+    /// Libraries quarantined.
+    #[serde(default)]
+    pub quarantined: usize,
 }
 
 /// The answer to [`Request::Stats`]: the loop's figures so far.
@@ -360,6 +378,9 @@ pub struct StatsAnswer {
     pub compute_p50_ns: u64,
     /// ... p99.
     pub compute_p99_ns: u64,
+    /// Milliseconds since the loop last moved (see [`StatusAnswer::heartbeat_age_ms`]).
+    #[serde(default)]
+    pub heartbeat_age_ms: f64,
 }
 
 /// How a shadow trial went.
@@ -378,8 +399,11 @@ pub struct ShadowSummary {
 /// What the stages of preparing a swap cost, ms.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StageCosts {
-    /// Copying the library to the stage directory while hashing it.
+    /// Copying the library to the stage directory while hashing it and checking its headers.
     pub copy_and_hash: f64,
+    /// The pre-flight: the copy tried in a child process.
+    #[serde(default)]
+    pub preflight: f64,
     /// Mapping it and checking its ABI.
     pub map_and_check: f64,
     /// Creating the instance.
@@ -464,6 +488,49 @@ pub enum RecordAnswer {
     },
 }
 
+/// A library refused until an operator clears it: it was active when `tribod` died.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QuarantineEntry {
+    /// SHA-256 of the library, hex.
+    pub sha256: String,
+    /// The plugin's model name.
+    pub model: String,
+    /// The library file it was loaded from.
+    pub path: String,
+    /// What happened.
+    pub reason: String,
+    /// When it was quarantined, seconds since 1970.
+    pub since_unix_s: u64,
+}
+
+/// What the previous run's crash memory said, when that run did not end cleanly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CrashRecord {
+    /// The process that died.
+    pub pid: u32,
+    /// When it started, seconds since 1970.
+    pub started_unix_s: u64,
+    /// True when the supervisor ended it because its loop stalled.
+    pub stalled: bool,
+    /// The generation of the model active then (0: none).
+    pub generation: u64,
+    /// That model's name.
+    pub model: Option<String>,
+    /// Its library file.
+    pub path: Option<String>,
+    /// Its SHA-256, now quarantined.
+    pub sha256: Option<String>,
+}
+
+/// The answer to [`Request::QuarantineList`] and [`Request::QuarantineClear`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QuarantineAnswer {
+    /// The entry just cleared, for `quarantine-clear`.
+    pub cleared: Option<QuarantineEntry>,
+    /// Every library still quarantined, oldest first.
+    pub quarantined: Vec<QuarantineEntry>,
+}
+
 /// Any answer, as the request it answers calls for.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
@@ -482,6 +549,8 @@ pub enum Response {
     FaultReset(FaultResetAnswer),
     /// To [`Request::RecordStart`] and [`Request::RecordStop`].
     Record(RecordAnswer),
+    /// To [`Request::QuarantineList`] and [`Request::QuarantineClear`].
+    Quarantine(QuarantineAnswer),
 }
 
 impl Response {
@@ -496,6 +565,9 @@ impl Response {
             Request::FaultReset => Self::FaultReset(serde_json::from_str(text)?),
             Request::RecordStart { .. } | Request::RecordStop => {
                 Self::Record(serde_json::from_str(text)?)
+            }
+            Request::QuarantineList | Request::QuarantineClear { .. } => {
+                Self::Quarantine(serde_json::from_str(text)?)
             }
         })
     }

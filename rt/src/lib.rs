@@ -1,12 +1,13 @@
 //! What `tribod` and `tribo-plant` share at run time, beside the wire contract
 //! ([`tribo_protocol`]): the iceoryx2 ports of both sides ([`ipc`], [`control`]) and the
 //! start-up cleanup of what dead processes left ([`cleanup`]), the clock and its pacer
-//! ([`clock`]), real-time setup and the doctor ([`realtime`]), latency histograms
+//! ([`clock`]), real-time setup and the doctor ([`realtime`]), limits for a child that runs untrusted
+//! code ([`confine`]), latency histograms
 //! ([`stats`]), config-file conventions ([`config`]), logging set-up ([`init_logging`])
 //! and the one set of exit codes every binary uses ([`ExitCode`]).
 //!
 //! Unsafe code is denied here and allowed only in the modules that call the C library
-//! (`clock`, `realtime`) and in the counting allocator (`audit`), each block with its
+//! (`clock`, `realtime`, `confine`) and in the counting allocator (`audit`), each block with its
 //! SAFETY comment.
 
 #![deny(unsafe_code)]
@@ -15,6 +16,7 @@ pub mod audit;
 pub mod cleanup;
 pub mod clock;
 pub mod config;
+pub mod confine;
 pub mod control;
 pub mod ipc;
 pub mod realtime;
@@ -42,6 +44,9 @@ pub enum ExitCode {
     Failed = 5,
     /// A real-time setting was not granted and `require_rt = true`.
     NotGranted = 6,
+    /// The control loop stalled (a model stuck in a call) and the daemon's supervisor
+    /// ended the process; the model is quarantined at the next start.
+    Stalled = 7,
 }
 
 impl From<ExitCode> for std::process::ExitCode {

@@ -76,6 +76,22 @@ enum Command {
         #[command(subcommand)]
         action: RecordAction,
     },
+    /// Libraries refused because tribod died while they were active.
+    Quarantine {
+        #[command(subcommand)]
+        action: QuarantineAction,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum QuarantineAction {
+    /// List them, with what happened.
+    List,
+    /// Lift the quarantine of the library with this SHA-256: it may be loaded again.
+    Clear {
+        /// The library's SHA-256 (64 hex digits).
+        sha256: String,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -193,6 +209,21 @@ fn request(command: &Command) -> Result<Request, String> {
         Command::Record {
             action: RecordAction::Stop,
         } => Request::RecordStop,
+        Command::Quarantine {
+            action: QuarantineAction::List,
+        } => Request::QuarantineList,
+        Command::Quarantine {
+            action: QuarantineAction::Clear { sha256 },
+        } => {
+            if !(sha256.len() == 64 && sha256.chars().all(|c| c.is_ascii_hexdigit())) {
+                return Err(format!(
+                    "quarantine clear: the SHA-256 must be 64 hex digits, got {sha256:?}"
+                ));
+            }
+            Request::QuarantineClear {
+                sha256: sha256.clone(),
+            }
+        }
     })
 }
 

@@ -117,6 +117,14 @@ pub enum LoadError {
         /// The pinned hash.
         expected: String,
     },
+    /// The file's headers show it cannot be mapped safely (see [`crate::elf`]).
+    #[error("plugin {path}: {defect}")]
+    Elf {
+        /// The path given.
+        path: PathBuf,
+        /// What is wrong.
+        defect: crate::elf::ElfDefect,
+    },
     /// The private copy for [`Library::load_staged`] could not be written.
     #[error("plugin {path}: cannot stage a private copy in {dir}: {reason}")]
     Staging {
@@ -291,54 +299,73 @@ pub fn mapped_libraries() -> usize {
     MAPPED.load(Ordering::Relaxed)
 }
 
-/// SHA-256 of the file at `path`, hex, read in chunks.
-fn hash_file(path: &Path) -> Result<String, LoadError> {
-    let unreadable = |e: std::io::Error| LoadError::Unreadable {
-        path: path.to_owned(),
-        reason: e.to_string(),
-    };
-    let mut file = std::fs::File::open(path).map_err(unreadable)?;
-    let mut hasher = Sha256::new();
-    std::io::copy(&mut file, &mut hasher).map_err(unreadable)?;
-    Ok(format!("{:x}", hasher.finalize()))
+/// The steps of mapping a library, in order, for an observer of [`Library::load_observed`]
+/// (the pre-flight child reports each before it starts, so that a death names its step).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoadStep {
+    /// `dlopen`: the file is mapped and its constructors run.
+    Map,
+    /// The entry function is called.
+    Entry,
+    /// The descriptor is read and checked.
+    Descriptor,
 }
 
-impl Library {
-    /// Loads and checks the plugin at `path`, mapping the file itself.
-    pub fn load(path: &Path) -> Result<Self, LoadError> {
-        let sha256 = hash_file(path)?;
-        Self::open(path, path, sha256)
-    }
+/// Reads the whole file at `path`, hashes it and checks its headers.
+fn read_checked(path: &Path) -> Result<(Vec<u8>, String), LoadError> {
+    let bytes = std::fs::read(path).map_err(|e| LoadError::Unreadable {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })?;
+    crate::elf::check(&bytes).map_err(|defect| LoadError::Elf {
+        path: path.to_owned(),
+        defect,
+    })?;
+    let sha256 = format!("{:x}", Sha256::digest(&bytes));
+    Ok((bytes, sha256))
+}
 
-    /// Loads and checks the plugin at `path` from a private copy in `stage_dir`.
-    ///
-    /// The bytes are read once, hashed as they are copied to a file of a name unique to this
-    /// process and load, mapped, and the copy is unlinked again ([`Library::load_cost`] says
-    /// what each stage took). The process then maps a file nobody
-    /// else can touch: the original may be replaced on disk while loaded (rewriting a mapped
-    /// library in place crashes the process that maps it), and the same path can be loaded
-    /// twice as two libraries with separate statics (`dlopen` of a path or inode already
-    /// loaded would return the old one).
-    ///
-    /// With `pin`, the bytes must hash to it (hex, any case), checked before anything of
-    /// the file runs.
-    pub fn load_staged(
-        path: &Path,
-        stage_dir: &Path,
-        pin: Option<&str>,
-    ) -> Result<Self, LoadError> {
-        use std::io::{Read, Write};
+/// A private copy of a plugin file, hashed and its headers checked, not yet mapped: what
+/// a pre-flight examines and then [`Staged::map`]s, so that the bytes checked are the
+/// bytes loaded. The copy is unlinked when this is dropped (a mapping outlives its name).
+#[derive(Debug)]
+pub struct Staged {
+    path: PathBuf,
+    file: PathBuf,
+    sha256: String,
+    copy_and_hash: std::time::Duration,
+}
+
+impl Staged {
+    /// Copies `path` into `stage_dir` under a name unique to this process and load, hashes
+    /// the bytes as read, checks them against `pin` (hex, any case) and checks the ELF
+    /// headers ([`crate::elf::check`]). Nothing of the file runs.
+    pub fn copy(path: &Path, stage_dir: &Path, pin: Option<&str>) -> Result<Self, LoadError> {
+        use std::io::Write;
         use std::os::unix::fs::OpenOptionsExt;
         let started = std::time::Instant::now();
-        let unreadable = |e: std::io::Error| LoadError::Unreadable {
+        let bytes = std::fs::read(path).map_err(|e| LoadError::Unreadable {
             path: path.to_owned(),
             reason: e.to_string(),
-        };
-        let mut source = std::fs::File::open(path).map_err(unreadable)?;
+        })?;
+        let sha256 = format!("{:x}", Sha256::digest(&bytes));
+        if let Some(expected) = pin
+            && !expected.eq_ignore_ascii_case(&sha256)
+        {
+            return Err(LoadError::HashMismatch {
+                path: path.to_owned(),
+                found: sha256,
+                expected: expected.to_owned(),
+            });
+        }
+        crate::elf::check(&bytes).map_err(|defect| LoadError::Elf {
+            path: path.to_owned(),
+            defect,
+        })?;
         let stem = path
             .file_name()
             .map_or("plugin.so".into(), |n| n.to_string_lossy().into_owned());
-        let staged = stage_dir.join(format!(
+        let file = stage_dir.join(format!(
             "tribo-{}-{}-{stem}",
             std::process::id(),
             STAGED.fetch_add(1, Ordering::Relaxed)
@@ -352,56 +379,96 @@ impl Library {
             .write(true)
             .create_new(true)
             .mode(0o500)
-            .open(&staged)
+            .open(&file)
             .map_err(staging)?;
-        // One pass: each chunk is hashed as it is copied, so the hash is of the very bytes
-        // that will be mapped, and the file is read once. No fsync: the copy only has to
-        // outlive the dlopen below, from the page cache.
-        let mut hasher = Sha256::new();
-        let mut chunk = vec![0u8; 64 * 1024];
-        let copied = loop {
-            match source.read(&mut chunk) {
-                Ok(0) => break Ok(()),
-                Ok(n) => {
-                    hasher.update(&chunk[..n]);
-                    if let Err(e) = copy.write_all(&chunk[..n]) {
-                        break Err(staging(e));
-                    }
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) => break Err(unreadable(e)),
-            }
+        // From here the copy exists: a failure unlinks it (drop).
+        let mut staged = Self {
+            path: path.to_owned(),
+            file,
+            sha256,
+            copy_and_hash: std::time::Duration::ZERO,
         };
-        drop(copy);
-        let sha256 = format!("{:x}", hasher.finalize());
-        let pinned = match pin {
-            Some(expected) if !expected.eq_ignore_ascii_case(&sha256) => {
-                Err(LoadError::HashMismatch {
-                    path: path.to_owned(),
-                    found: sha256.clone(),
-                    expected: expected.to_owned(),
-                })
-            }
-            _ => Ok(()),
-        };
-        if let Err(e) = copied.and(pinned) {
-            let _ = std::fs::remove_file(&staged);
-            return Err(e);
-        }
-        let copy_and_hash = started.elapsed();
-        let loaded = Self::open(path, &staged, sha256);
-        // The mapping outlives the name.
-        let _ = std::fs::remove_file(&staged);
-        let mut library = loaded?;
+        // No fsync: the copy only has to outlive the dlopen, from the page cache.
+        copy.write_all(&bytes).map_err(staging)?;
+        staged.copy_and_hash = started.elapsed();
+        Ok(staged)
+    }
+
+    /// The file the copy was made from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The private copy: what a pre-flight examines.
+    pub fn file(&self) -> &Path {
+        &self.file
+    }
+
+    /// SHA-256 of the copied bytes, hex.
+    pub fn sha256(&self) -> &str {
+        &self.sha256
+    }
+
+    /// Maps the copy into this process and checks it; the copy is unlinked after.
+    pub fn map(self) -> Result<Library, LoadError> {
+        let mapping = std::time::Instant::now();
+        let mut library = Library::open(&self.path, &self.file, self.sha256.clone(), &mut |_| {})?;
         library.load_cost = LoadCost {
-            copy_and_hash,
-            map_and_check: started.elapsed().saturating_sub(copy_and_hash),
+            copy_and_hash: self.copy_and_hash,
+            map_and_check: mapping.elapsed(),
         };
         Ok(library)
     }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.file);
+    }
+}
+
+impl Library {
+    /// Loads and checks the plugin at `path`, mapping the file itself.
+    pub fn load(path: &Path) -> Result<Self, LoadError> {
+        Self::load_observed(path, &mut |_| {})
+    }
+
+    /// [`Library::load`], telling `on_step` each step before it starts.
+    pub fn load_observed(
+        path: &Path,
+        on_step: &mut dyn FnMut(LoadStep),
+    ) -> Result<Self, LoadError> {
+        let (_, sha256) = read_checked(path)?;
+        Self::open(path, path, sha256, on_step)
+    }
+
+    /// Loads and checks the plugin at `path` from a private copy in `stage_dir`
+    /// ([`Staged::copy`], then [`Staged::map`]).
+    ///
+    /// The process then maps a file nobody else can touch: the original may be replaced
+    /// on disk while loaded (rewriting a mapped library in place crashes the process that
+    /// maps it), and the same path can be loaded twice as two libraries with separate
+    /// statics (`dlopen` of a path or inode already loaded would return the old one).
+    /// [`Library::load_cost`] says what each stage took.
+    ///
+    /// With `pin`, the bytes must hash to it (hex, any case), checked before anything of
+    /// the file runs.
+    pub fn load_staged(
+        path: &Path,
+        stage_dir: &Path,
+        pin: Option<&str>,
+    ) -> Result<Self, LoadError> {
+        Staged::copy(path, stage_dir, pin)?.map()
+    }
 
     /// Maps `file` (the original `path` or its staged copy) and checks it.
-    fn open(path: &Path, file: &Path, sha256: String) -> Result<Self, LoadError> {
+    fn open(
+        path: &Path,
+        file: &Path,
+        sha256: String,
+        on_step: &mut dyn FnMut(LoadStep),
+    ) -> Result<Self, LoadError> {
+        on_step(LoadStep::Map);
         // SAFETY: loading a library runs its initialisers. tribo plugins are Rust cdylibs
         // whose initialisers are the standard library's; only configured files are loaded.
         let lib = unsafe {
@@ -426,8 +493,11 @@ impl Library {
                 symbol: ENTRY_SYMBOL,
             }
         })?;
-        // SAFETY: calling the entry function has no preconditions.
+        on_step(LoadStep::Entry);
+        // SAFETY: calling the entry function has no preconditions (the file's headers say
+        // the symbol is a function: `elf::check`).
         let descriptor = unsafe { entry() };
+        on_step(LoadStep::Descriptor);
         Self::check(path, file, sha256, descriptor)
     }
 

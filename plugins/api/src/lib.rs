@@ -42,6 +42,8 @@
 pub mod abi;
 pub mod conformance;
 #[cfg(feature = "host")]
+pub mod elf;
+#[cfg(feature = "host")]
 pub mod host;
 #[doc(hidden)]
 pub mod shim;

@@ -6,11 +6,14 @@
 //! nan_after_calls = 100          # estimate returns NaN from call 101 on
 //! sleep_after_calls = 100        # estimate sleeps sleep_us from call 101 on
 //! sleep_us = 5000
+//! segfault_after_calls = 1500    # estimate writes to address 16 on call 1501
+//! exit_after_calls = 1500        # estimate ends the process on call 1501 ...
+//! exit_status = 0                # ... with this status
 //! ```
 //!
 //! Until then it behaves as Coulomb friction of 3.75 N.
 
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 
 use serde::Deserialize;
 use tribo_plugin_api::{FrictionModel, ModelContext, TickInput, sgn};
@@ -23,6 +26,9 @@ struct Params {
     nan_after_calls: Option<u64>,
     sleep_after_calls: Option<u64>,
     sleep_us: u64,
+    segfault_after_calls: Option<u64>,
+    exit_after_calls: Option<u64>,
+    exit_status: i32,
 }
 
 /// The misbehaving model.
@@ -47,6 +53,12 @@ impl FrictionModel for Misbehave {
     fn estimate(&mut self, input: &TickInput) -> f64 {
         self.calls += 1;
         let past = |limit: Option<u64>| limit.is_some_and(|n| self.calls > n);
+        if past(self.params.segfault_after_calls) {
+            segfault();
+        }
+        if past(self.params.exit_after_calls) {
+            std::process::exit(self.params.exit_status);
+        }
         if past(self.params.panic_after_calls) {
             panic!("misbehave: panicking on call {} as configured", self.calls);
         }
@@ -74,6 +86,14 @@ impl FrictionModel for Misbehave {
         self.calls = u64::from_le_bytes(bytes);
         Ok(())
     }
+}
+
+/// A write to an unmapped page (address 16, aligned and non-null, so that no debug
+/// check turns it into a panic): the SIGSEGV a buggy C model would raise.
+#[allow(unsafe_code)]
+fn segfault() {
+    // SAFETY: none; this is the defect the test plugin exists to have.
+    unsafe { core::ptr::without_provenance_mut::<u64>(16).write_volatile(1) };
 }
 
 tribo_plugin_api::export_friction_model!(Misbehave);

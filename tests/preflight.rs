@@ -1,0 +1,163 @@
+//! The pre-flight, through the real `tribod`: every library that would kill the daemon
+//! the moment it is mapped or first called is refused with a reason that names what
+//! happened, by `--check` (exit 3) and by a live swap while the loop keeps ticking, and
+//! nothing is left in the stage directory or in shared memory.
+
+use std::path::{Path, PathBuf};
+
+use tribo_rt::ipc::existing_services;
+use tribo_tests::*;
+
+/// A step limit short enough to keep the hanging case quick, long enough for any step of
+/// a sound library on a loaded host.
+const STEP_MS: u64 = 700;
+
+/// A library that dies or hangs in the pre-flight, with the parameters that make it do
+/// so and what the refusal must say.
+struct Defect {
+    what: &'static str,
+    library: PathBuf,
+    params: &'static str,
+    reason: String,
+}
+
+/// Every defect of this kind, in files under `dir`.
+fn defects(dir: &Path) -> Vec<Defect> {
+    // An interrupted copy: a real plugin cut to its first 4 KiB.
+    let truncated = dir.join("libtribo_plugin_cut.so");
+    let whole = std::fs::read(plugin("coulomb")).unwrap();
+    std::fs::write(&truncated, &whole[..4096]).unwrap();
+    let misbehave = plugin("test_misbehave");
+    vec![
+        Defect {
+            what: "truncated",
+            library: truncated,
+            params: "",
+            reason: "the file is truncated".into(),
+        },
+        Defect {
+            what: "data-entry",
+            library: plugin("test_data_entry"),
+            params: "",
+            reason: "the entry symbol `tribo_plugin_entry` is a data object, not a function".into(),
+        },
+        Defect {
+            what: "constructor-exits",
+            library: plugin("test_exit_in_init"),
+            params: "",
+            reason: "the library's constructor exited with status 7".into(),
+        },
+        Defect {
+            what: "estimate-segfaults",
+            library: misbehave.clone(),
+            params: "segfault_after_calls = 10",
+            reason: "refused by the pre-flight: SIGSEGV in estimate".into(),
+        },
+        Defect {
+            what: "estimate-exits-0",
+            library: misbehave.clone(),
+            params: "exit_after_calls = 10\nexit_status = 0",
+            reason: "the library ended the process with status 0 in estimate".into(),
+        },
+        Defect {
+            what: "estimate-hangs",
+            library: misbehave,
+            params: "sleep_after_calls = 10\nsleep_us = 60000000",
+            reason: format!("estimate did not return within {STEP_MS} ms"),
+        },
+    ]
+}
+
+fn stage_dir(dir: &Path) -> PathBuf {
+    let stage = dir.join("stage");
+    std::fs::create_dir_all(&stage).unwrap();
+    stage
+}
+
+fn assert_empty(dir: &Path) {
+    let left: Vec<_> = std::fs::read_dir(dir).unwrap().collect();
+    assert!(left.is_empty(), "left in {}: {left:?}", dir.display());
+}
+
+#[test]
+fn check_refuses_each_load_time_defect_naming_what_happened() {
+    let dir = TempDir::new().unwrap();
+    let stage = stage_dir(dir.path());
+    for defect in defects(dir.path()) {
+        let instance = unique_instance(defect.what);
+        let cfg = write(
+            dir.path(),
+            &format!("{}.toml", defect.what),
+            &daemon_config(
+                &instance,
+                &format!(
+                    "[swap]\nstage_dir = {stage:?}\ntrial_step_ms = {STEP_MS}\n[friction_model]\nplugin = {:?}\n[friction_model.params]\n{}",
+                    defect.library, defect.params
+                ),
+            ),
+        );
+        let out = run(dir.path(), defect.what, &tribod(), &["--check", &cfg]);
+        assert_eq!(out.code(), Some(3), "{}: {}", defect.what, out.stderr);
+        assert!(
+            out.stderr.contains(&defect.reason),
+            "{}: expected {:?} in\n{}",
+            defect.what,
+            defect.reason,
+            out.stderr
+        );
+        assert!(existing_services(&instance).unwrap().is_empty());
+    }
+    assert_empty(&stage);
+}
+
+#[test]
+fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("preflight-swap");
+    let stage = stage_dir(dir.path());
+    let (plant, daemon) = lockstep_pair(
+        dir.path(),
+        &instance,
+        &format!(
+            "[swap]\nstage_dir = {stage:?}\ntrial_step_ms = {STEP_MS}\n[friction_model]\nplugin = {:?}\n[security]\nplugin_dirs = [{:?}, {:?}]\n[trace]\npath = \"daemon.csv\"",
+            plugin("stribeck"),
+            bin_dir(),
+            dir.path()
+        ),
+        500,
+    );
+    let before = status(dir.path(), &instance);
+    for defect in defects(dir.path()) {
+        let ticks_before = ticks(dir.path(), &instance);
+        let params = write(dir.path(), "params.toml", defect.params);
+        let library = defect.library.display().to_string();
+        let out = ctl(
+            dir.path(),
+            &instance,
+            &["swap", &library, "--params", &params],
+        );
+        assert_eq!(out.code(), Some(1), "{}: {}", defect.what, out.stderr);
+        assert!(
+            out.stderr.contains(&defect.reason),
+            "{}: expected {:?} in\n{}",
+            defect.what,
+            defect.reason,
+            out.stderr
+        );
+        // The loop went on through the refusal.
+        wait_for_ticks(dir.path(), &instance, ticks_before + 200);
+    }
+    let after = status(dir.path(), &instance);
+    for key in ["generation", "model"] {
+        assert_eq!(before[key], after[key], "{key} changed");
+    }
+    assert_eq!(after["swaps"]["refused"], 6);
+    daemon.signal("TERM");
+    let out = daemon.wait(std::time::Duration::from_secs(30));
+    assert!(out.status.success(), "{}", out.stderr);
+    drop(plant);
+    // The actuator only ever saw the start-up model.
+    let trace = Trace::read(&dir.path().join("daemon.csv"));
+    assert!(trace.column("model_generation").iter().all(|&g| g == 1.0));
+    assert_empty(&stage);
+}

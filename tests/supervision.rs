@@ -1,0 +1,208 @@
+//! What happens when a model that passed its pre-flight takes the daemon down after going
+//! live, through real processes: the crash memory names it at the restart and
+//! quarantines it, the restarted daemon runs the config's model and refuses the library
+//! until an operator clears it; a model stuck in a call is ended by the supervisor (exit
+//! 7), and SIGTERM ends a stuck daemon too. The realtime plant applies zero force
+//! whenever the commands are stale, throughout.
+
+use std::path::Path;
+use std::time::Duration;
+
+use tribo_rt::ipc::existing_services;
+use tribo_tests::*;
+
+fn so(name: &str) -> String {
+    plugin(name).display().to_string()
+}
+
+/// A realtime pair with Stribeck from the config, `faults` the `[faults]` body, and a
+/// budget no stall of the host reaches (else probation could roll the model back before
+/// it misbehaves).
+fn pair(dir: &Path, instance: &str, faults: &str) -> (Proc, Proc) {
+    running_pair(
+        dir,
+        instance,
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[faults]\n{faults}",
+            so("stribeck")
+        ),
+    )
+}
+
+/// Swaps in the misbehaving model with `params`; returns its SHA-256.
+fn swap_misbehave(dir: &Path, instance: &str, params: &str) -> String {
+    let file = write(dir, "misbehave.toml", params);
+    let answer = json(&ctl(
+        dir,
+        instance,
+        &["swap", &so("test_misbehave"), "--params", &file],
+    ));
+    answer["model"]["sha256"].as_str().unwrap().to_owned()
+}
+
+/// Starts the daemon again on the config `running_pair` wrote, as systemd would.
+fn restart(dir: &Path, instance: &str) -> Proc {
+    let daemon = Proc::spawn(dir, "daemon-again", &tribod(), &["daemon.toml"]);
+    wait_until(
+        "the restarted tribod answering",
+        Duration::from_secs(30),
+        || ctl(dir, instance, &["status"]).status.success(),
+    );
+    daemon
+}
+
+/// Stops the plant and checks its trace: zero force on every stale row, and stale rows
+/// there were (the daemon was gone for a while).
+fn stop_plant_and_check(dir: &Path, plant: Proc) {
+    plant.signal("TERM");
+    let out = plant.wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}", out.stderr);
+    let trace = Trace::read(&dir.join("plant.csv"));
+    let stale = trace.column("actuator_stale");
+    let force = trace.column("force_n");
+    assert!(stale.contains(&1.0), "the daemon was never missed");
+    for (i, (&s, &f)) in stale.iter().zip(&force).enumerate() {
+        assert!(
+            s == 0.0 || f == 0.0,
+            "row {i}: force {f} N on a stale command"
+        );
+    }
+}
+
+/// The restarted daemon's account of the crash, and the quarantine it keeps.
+fn assert_quarantined(dir: &Path, instance: &str, sha256: &str, stalled: bool) {
+    let status = status(dir, instance);
+    let crash = &status["previous_crash"];
+    assert_eq!(crash["model"], "misbehave", "{status}");
+    assert_eq!(crash["sha256"], sha256, "{status}");
+    assert_eq!(crash["generation"], 2, "{status}");
+    assert_eq!(crash["stalled"], stalled, "{status}");
+    // The config's model runs again.
+    assert_eq!(status["model"]["name"], "stribeck", "{status}");
+    assert_eq!(status["quarantined"], 1, "{status}");
+    let log = std::fs::read_to_string(dir.join("daemon-again.stderr")).unwrap();
+    assert!(log.contains("the previous run ended abnormally"), "{log}");
+    // The same file again: refused, naming the crash.
+    let out = ctl(dir, instance, &["swap", &so("test_misbehave")]);
+    assert_eq!(out.code(), Some(1), "{}", out.stderr);
+    assert!(out.stderr.contains("is quarantined"), "{}", out.stderr);
+    assert!(out.stderr.contains("ended abnormally"), "{}", out.stderr);
+    let listed = json(&ctl(dir, instance, &["quarantine", "list"]));
+    assert_eq!(listed["quarantined"][0]["sha256"], sha256, "{listed}");
+    // Cleared by an operator: loadable again.
+    let cleared = json(&ctl(dir, instance, &["quarantine", "clear", sha256]));
+    assert_eq!(cleared["cleared"]["model"], "misbehave", "{cleared}");
+    assert_eq!(cleared["quarantined"], serde_json::json!([]), "{cleared}");
+    let not_there = ctl(dir, instance, &["quarantine", "clear", sha256]);
+    assert_eq!(not_there.code(), Some(1), "{}", not_there.stderr);
+}
+
+fn stop(daemon: Proc) {
+    daemon.signal("TERM");
+    let out = daemon.wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}", out.stderr);
+}
+
+#[test]
+fn a_model_that_crashes_the_daemon_is_quarantined_at_the_restart() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("crash-quarantine");
+    let (plant, daemon) = pair(dir.path(), &instance, "");
+    // It passes the pre-flight (a hundred calls), and segfaults on its 1501st live tick.
+    let sha256 = swap_misbehave(dir.path(), &instance, "segfault_after_calls = 1500");
+    let died = daemon.wait(Duration::from_secs(60));
+    assert_eq!(died.code(), None, "killed by a signal: {}", died.stderr);
+
+    let again = restart(dir.path(), &instance);
+    assert_quarantined(dir.path(), &instance, &sha256, false);
+    stop(again);
+    stop_plant_and_check(dir.path(), plant);
+    assert!(existing_services(&instance).unwrap().is_empty());
+}
+
+#[test]
+fn a_model_that_ends_the_process_with_status_0_is_quarantined_too() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("exit0-quarantine");
+    let (plant, daemon) = pair(dir.path(), &instance, "");
+    let sha256 = swap_misbehave(
+        dir.path(),
+        &instance,
+        "exit_after_calls = 1500\nexit_status = 0",
+    );
+    let died = daemon.wait(Duration::from_secs(60));
+    assert_eq!(died.code(), Some(0), "{}", died.stderr);
+
+    let again = restart(dir.path(), &instance);
+    assert_quarantined(dir.path(), &instance, &sha256, false);
+    stop(again);
+    stop_plant_and_check(dir.path(), plant);
+}
+
+#[test]
+fn a_stuck_model_is_ended_by_the_supervisor_and_quarantined() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("stall");
+    let (plant, daemon) = pair(dir.path(), &instance, "loop_stall_ms = 500");
+    // A healthy loop's heartbeat is young.
+    let age = stats(dir.path(), &instance)["heartbeat_age_ms"]
+        .as_f64()
+        .unwrap();
+    assert!(age < 500.0, "{age} ms while healthy");
+    let sha256 = swap_misbehave(
+        dir.path(),
+        &instance,
+        "sleep_after_calls = 1500\nsleep_us = 60000000",
+    );
+    let ended = daemon.wait(Duration::from_secs(60));
+    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
+    assert!(
+        ended.stderr.contains("it is stuck in this model") && ended.stderr.contains("misbehave"),
+        "{}",
+        ended.stderr
+    );
+
+    let again = restart(dir.path(), &instance);
+    assert_quarantined(dir.path(), &instance, &sha256, true);
+    stop(again);
+    stop_plant_and_check(dir.path(), plant);
+}
+
+#[test]
+fn sigterm_ends_a_daemon_whose_loop_is_stuck() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("stuck-term");
+    // The supervisor would wait ten minutes: only the stop signal ends it.
+    let (plant, daemon) = pair(dir.path(), &instance, "loop_stall_ms = 600000");
+    swap_misbehave(
+        dir.path(),
+        &instance,
+        "sleep_after_calls = 1500\nsleep_us = 60000000",
+    );
+    // Stuck, and seen to be: the heartbeat ages while status still answers.
+    wait_until("the heartbeat to age", Duration::from_secs(60), || {
+        let out = ctl(dir.path(), &instance, &["stats"]);
+        out.status.success()
+            && serde_json::from_str::<serde_json::Value>(&out.stdout)
+                .ok()
+                .and_then(|s| s["heartbeat_age_ms"].as_f64())
+                .is_some_and(|age| age > 1000.0)
+    });
+    let status = status(dir.path(), &instance);
+    assert!(
+        status["heartbeat_age_ms"].as_f64().unwrap() > 1000.0,
+        "{status}"
+    );
+    daemon.signal("TERM");
+    let ended = daemon.wait(Duration::from_secs(30));
+    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
+    assert!(
+        ended.stderr.contains("did not stop within"),
+        "{}",
+        ended.stderr
+    );
+    stop_plant_and_check(dir.path(), plant);
+    // What the next start does first: the dead daemon's services go.
+    tribo_rt::cleanup::remove_stale_and_log(&instance);
+    assert!(existing_services(&instance).unwrap().is_empty());
+}
