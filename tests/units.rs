@@ -1,0 +1,83 @@
+//! The systemd units as shipped: every line is one systemd understands, and both are
+//! contained (`systemd-analyze security` rates each at 2.5 or below). Neither check needs a
+//! running systemd; both need `systemd-analyze`, which `.ci/run` installs.
+
+use std::path::Path;
+use std::process::Command;
+
+use tribo_tests::*;
+
+/// `systemd-analyze ARGS`, its status and stderr; a missing tool is a failure that says
+/// what to install.
+fn analyze(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new("systemd-analyze")
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("systemd-analyze: {e} (install the systemd package)"));
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The unit `name` as shipped, its binary path pointed at this build's (verify checks that
+/// the program exists), written into `dir`.
+fn unit(dir: &Path, name: &str, binary: &str) -> String {
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../configs/systemd")
+        .join(name);
+    let text = std::fs::read_to_string(&shipped).unwrap();
+    let installed = format!("/usr/local/bin/{binary}");
+    assert!(text.contains(&installed), "{name} runs {installed}");
+    let built = bin_dir().join(binary).display().to_string();
+    write(dir, name, &text.replace(&installed, &built))
+}
+
+#[test]
+fn both_units_verify_and_are_rated_safe() {
+    let dir = TempDir::new().unwrap();
+    for (name, binary) in [
+        ("tribod.service", "tribod"),
+        ("tribo-plant.service", "tribo-plant"),
+    ] {
+        let file = unit(dir.path(), name, binary);
+        // verify exits 0 on an unknown or malformed line, but says so on stderr.
+        let (ok, _, stderr) = analyze(&["verify", &file]);
+        assert!(ok && stderr.trim().is_empty(), "{name}: {stderr}");
+        let (_, stdout, stderr) = analyze(&["security", "--offline=true", &file]);
+        let rating: f64 = stdout
+            .lines()
+            .find_map(|l| l.split("Overall exposure level for ").nth(1))
+            .and_then(|l| l.split(": ").nth(1))
+            .and_then(|l| l.split_whitespace().next())
+            .and_then(|x| x.parse().ok())
+            .unwrap_or_else(|| panic!("{name}: no rating in\n{stdout}\n{stderr}"));
+        assert!(rating <= 2.5, "{name}: exposure {rating}\n{stdout}");
+    }
+}
+
+#[test]
+fn the_daemon_unit_keeps_what_the_loop_needs() {
+    // Containment must not take away what the daemon runs on: a line each, by name.
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/systemd/tribod.service"),
+    )
+    .unwrap();
+    let has = |line: &str| text.lines().any(|l| l.trim() == line);
+    for line in [
+        "LimitRTPRIO=99",
+        "LimitMEMLOCK=infinity",
+        "ReadWritePaths=/dev/shm /tmp/iceoryx2",
+        "PrivateTmp=no",
+        "RemoveIPC=no",
+        "Restart=always",
+        "RestartPreventExitStatus=2 3 6",
+        "StateDirectory=tribod tribod/stage",
+        "SystemCallFilter=@system-service",
+    ] {
+        assert!(has(line), "tribod.service lacks {line:?}");
+    }
+    // SCHED_FIFO: realtime scheduling must not be restricted.
+    assert!(!has("RestrictRealtime=yes"));
+}
