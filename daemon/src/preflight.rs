@@ -502,6 +502,15 @@ pub fn load(
         reason,
     })?;
     let report = trial(settings, staged.file(), params_for, context).map_err(|reason| {
+        // The child names the file it mapped, the staged copy; the operator knows the
+        // original.
+        let reason = match reason {
+            TrialError::Refused(text) => TrialError::Refused(text.replace(
+                &staged.file().display().to_string(),
+                &path.display().to_string(),
+            )),
+            other => other,
+        };
         PreflightError::Trial {
             path: path.to_owned(),
             reason,
