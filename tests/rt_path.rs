@@ -311,3 +311,81 @@ fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
     drop(tick);
     assert_eq!(writer.finish(std::time::Duration::from_secs(5)).error, None);
 }
+
+fn neuro_fuzzy() -> tribo_plugin_api::host::Instance {
+    let lib = tribo_plugin_api::host::Library::load(&plugin("neuro_fuzzy")).unwrap();
+    let ctx = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "")
+        .unwrap()
+        .context;
+    lib.instantiate("", &ctx).unwrap()
+}
+
+#[test]
+fn a_neuro_fuzzy_handover_neither_allocates_nor_frees() {
+    // The learnt weights move from one instance of the real .so to the next on the
+    // switching tick, through the buffer the control thread prepared: export straight into
+    // it, import in place.
+    let dir = TempDir::new().unwrap();
+    let (mut tick, mut commands, mut reports, writer, _) =
+        tick_for(dir.path(), "", Some(Slot::new(neuro_fuzzy(), 1)));
+    let (mut allocations, mut frees) = (0, 0);
+    let mut handovers = 0;
+    let mut generation = 1;
+    let mut estimates = Vec::new();
+    for n in 0..6_000u64 {
+        if n % 1000 == 999 {
+            generation += 1;
+            let command = Command::Swap {
+                model: Slot::new(neuro_fuzzy(), generation),
+                handover: true,
+                shadow_ticks: 0,
+                expect_active: 0,
+                state_buffer: vec![0; 4096],
+            };
+            commands.push(LoopCommand::Model(command)).unwrap();
+        }
+        while let Ok(report) = reports.pop() {
+            handovers += u64::from(matches!(report, Report::Activated { handover: true, .. }));
+            drop(report);
+        }
+        let s = sample(n);
+        let (out, a, f) = counted(|| {
+            let admitted = tick.admit(&s);
+            let period_s = tick.plant_period(&s);
+            let out = tick.run(&Arrival {
+                sample: s,
+                admitted,
+                age_ns: None,
+                period_s,
+            });
+            tick.finish();
+            out
+        });
+        allocations += a;
+        frees += f;
+        estimates.push((out.model_instance, out.friction_estimate_n));
+    }
+    while let Ok(report) = reports.pop() {
+        handovers += u64::from(matches!(report, Report::Activated { handover: true, .. }));
+    }
+    assert_eq!(
+        (allocations, frees),
+        (0, 0),
+        "(allocations, frees) on the loop"
+    );
+    assert_eq!(handovers, 6, "every swap handed the weights over");
+    // A learnt model carried on: at each switch the new generation's first estimate is
+    // within the adaptation of one tick of the old one's last (a fresh instance would
+    // start from its prior).
+    for w in estimates.windows(2) {
+        let ((g0, f0), (g1, f1)) = (w[0], w[1]);
+        if g1 != g0 {
+            assert!(
+                (f1 - f0).abs() < 0.05,
+                "jump {f0} -> {f1} at generation {g1}"
+            );
+        }
+    }
+    drop(tick);
+    assert_eq!(writer.finish(std::time::Duration::from_secs(5)).error, None);
+}

@@ -78,7 +78,19 @@ pub trait FrictionModel: Send + Sized + 'static {
     fn reset(&mut self);
     /// The state (for example learnt weights) as bytes in [`FrictionModel::STATE_FORMAT`].
     fn export_state(&self) -> Vec<u8>;
-    /// Replaces the state with bytes from `export_state`, or says why it cannot.
+    /// Writes the state of [`FrictionModel::export_state`] straight into the host's `buf`:
+    /// `Ok(len)`, or `Err(needed)` when `buf` is too short. The hand-over calls it on the
+    /// switching tick, so a model whose state may be handed over should implement it
+    /// without allocating; the default calls `export_state` and copies.
+    fn export_state_into(&self, buf: &mut [u8]) -> Result<usize, usize> {
+        let state = self.export_state();
+        let out = buf.get_mut(..state.len()).ok_or(state.len())?;
+        out.copy_from_slice(&state);
+        Ok(state.len())
+    }
+    /// Replaces the state with bytes from `export_state`, or says why it cannot. Called on
+    /// the switching tick of a hand-over: keep it free of allocation where the state fits
+    /// the instance (only a refusal's message may allocate).
     fn import_state(&mut self, state: &[u8]) -> Result<(), String>;
     /// Warnings about a configuration that was accepted but looks wrong; reported by the
     /// host when the instance is created.

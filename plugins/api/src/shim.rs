@@ -225,16 +225,20 @@ unsafe extern "C" fn export_state<T: FrictionModel>(
         return status::INVALID_ARGUMENT;
     }
     let mut too_small = false;
+    let out = if buf.is_null() || cap == 0 {
+        &mut [][..]
+    } else {
+        // SAFETY: `buf` is valid for `cap` bytes of writes (ABI contract).
+        unsafe { core::slice::from_raw_parts_mut(buf, cap) }
+    };
     let copy_out = |model: &mut T| {
-        let state = model.export_state();
-        // SAFETY: `len` is non-null (checked above) and writable (ABI contract).
-        unsafe { *len = state.len() };
-        if state.len() > cap || (buf.is_null() && !state.is_empty()) {
+        // Straight into the host's buffer: the model decides whether that allocates.
+        let written = model.export_state_into(out).unwrap_or_else(|needed| {
             too_small = true;
-        } else if !state.is_empty() {
-            // SAFETY: `buf` is valid for `cap >= state.len()` bytes (ABI contract).
-            unsafe { core::ptr::copy_nonoverlapping(state.as_ptr(), buf, state.len()) };
-        }
+            needed
+        });
+        // SAFETY: `len` is non-null (checked above) and writable (ABI contract).
+        unsafe { *len = written };
         Ok(())
     };
     // SAFETY: `instance` comes from `create::<T>` (ABI contract).

@@ -90,8 +90,30 @@ impl Default for Params {
     }
 }
 
-/// The exported state's format.
-pub const STATE_FORMAT: &str = "tribo-nf-state/1";
+/// The exported state's format: little-endian binary, written into the host's buffer and
+/// read back in place, so that a hand-over allocates nothing. A 32-byte header (`TNFS`,
+/// format version 2 as `u32`, the rule count as `u32`, a zero `u32`, the input range
+/// `v_min`, `v_max` as `f64`), then per rule its centre, width and weight (`f64` each).
+/// (Version 1 was the TOML rulebase; rulebase files stay TOML.)
+pub const STATE_FORMAT: &str = "tribo-nf-state/2";
+
+const STATE_MAGIC: &[u8; 4] = b"TNFS";
+const STATE_VERSION: u32 = 2;
+const STATE_HEADER: usize = 32;
+const STATE_RULE: usize = 24;
+
+/// Bytes of the state of a model with `rules` rules.
+fn state_len(rules: usize) -> usize {
+    STATE_HEADER + STATE_RULE * rules
+}
+
+fn f64_at(state: &[u8], at: usize) -> f64 {
+    f64::from_le_bytes(state[at..at + 8].try_into().expect("8 bytes"))
+}
+
+fn u32_at(state: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(state[at..at + 4].try_into().expect("4 bytes"))
+}
 
 /// The adaptive neuro-fuzzy friction model.
 #[derive(Debug, Clone)]
@@ -301,26 +323,92 @@ impl FrictionModel for NeuroFuzzy {
     }
 
     fn export_state(&self) -> Vec<u8> {
-        let mut rb = self.to_rulebase();
-        rb.format = STATE_FORMAT.to_owned();
-        rb.to_toml().into_bytes()
+        let mut state = vec![0; state_len(self.partition.len())];
+        self.export_state_into(&mut state)
+            .expect("the buffer has the state's length");
+        state
+    }
+
+    fn export_state_into(&self, buf: &mut [u8]) -> Result<usize, usize> {
+        let rules = self.partition.len();
+        let len = state_len(rules);
+        let out = buf.get_mut(..len).ok_or(len)?;
+        out[..4].copy_from_slice(STATE_MAGIC);
+        out[4..8].copy_from_slice(&STATE_VERSION.to_le_bytes());
+        out[8..12].copy_from_slice(&(rules as u32).to_le_bytes());
+        out[12..16].copy_from_slice(&0u32.to_le_bytes());
+        out[16..24].copy_from_slice(&self.range.0.to_le_bytes());
+        out[24..32].copy_from_slice(&self.range.1.to_le_bytes());
+        for l in 0..rules {
+            let rule = [
+                self.partition.centres[l],
+                self.partition.sigmas[l],
+                self.theta[l],
+            ];
+            for (k, value) in rule.into_iter().enumerate() {
+                let at = STATE_HEADER + STATE_RULE * l + 8 * k;
+                out[at..at + 8].copy_from_slice(&value.to_le_bytes());
+            }
+        }
+        Ok(len)
     }
 
     fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
-        let text = std::str::from_utf8(state).map_err(|_| "state is not UTF-8 TOML".to_owned())?;
-        let mut rb: Rulebase =
-            toml::from_str(text).map_err(|e| format!("state: {}", e.message()))?;
-        if rb.format != STATE_FORMAT {
+        if state.len() < STATE_HEADER || &state[..4] != STATE_MAGIC {
             return Err(format!(
-                "state format {:?}, expected {STATE_FORMAT:?}",
-                rb.format
+                "not a {STATE_FORMAT} state ({} bytes, no TNFS header)",
+                state.len()
             ));
         }
-        rb.format = rulebase::FORMAT.to_owned();
-        rb.validate()?;
-        let (partition, theta) = rb.to_model();
-        self.range = (rb.input.v_min_m_per_s, rb.input.v_max_m_per_s);
-        self.set_model(partition, theta);
+        let version = u32_at(state, 4);
+        if version != STATE_VERSION {
+            return Err(format!(
+                "state format version {version}, expected {STATE_VERSION}"
+            ));
+        }
+        let rules = u32_at(state, 8) as usize;
+        if rules == 0 || state.len() != state_len(rules) {
+            return Err(format!(
+                "the state claims {rules} rules in {} bytes, which takes {}",
+                state.len(),
+                state_len(rules)
+            ));
+        }
+        let (v_min, v_max) = (f64_at(state, 16), f64_at(state, 24));
+        if !(v_min.is_finite() && v_max.is_finite() && v_min < v_max) {
+            return Err(format!(
+                "the state's input range [{v_min}, {v_max}] is empty"
+            ));
+        }
+        let rule = |l: usize, k: usize| f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k);
+        // Every value checked before one is written: a refused state changes nothing.
+        for l in 0..rules {
+            let (centre, sigma, theta) = (rule(l, 0), rule(l, 1), rule(l, 2));
+            if !(centre.is_finite() && theta.is_finite()) {
+                return Err(format!("rules[{l}]: centre and theta must be finite"));
+            }
+            if !(sigma.is_finite() && sigma > 0.0) {
+                return Err(format!("rules[{l}]: sigma = {sigma} must be > 0"));
+            }
+        }
+        self.range = (v_min, v_max);
+        if rules == self.partition.len() {
+            // In place: the hand-over between instances of one configuration allocates
+            // nothing.
+            for l in 0..rules {
+                self.partition.centres[l] = rule(l, 0);
+                self.partition.sigmas[l] = rule(l, 1);
+                self.theta[l] = rule(l, 2);
+            }
+            self.xi.fill(0.0);
+            self.project();
+        } else {
+            let partition = Partition {
+                centres: DVector::from_fn(rules, |l, _| rule(l, 0)),
+                sigmas: DVector::from_fn(rules, |l, _| rule(l, 1)),
+            };
+            self.set_model(partition, DVector::from_fn(rules, |l, _| rule(l, 2)));
+        }
         Ok(())
     }
 
@@ -442,5 +530,39 @@ mod tests {
         assert_eq!(b.partition().len(), 7);
         assert_eq!(b.theta(), a.theta());
         assert!(b.import_state(b"format = \"tribo-nf-state/0\"").is_err());
+        // The same rule count imports in place, and continues bit-identically.
+        let mut c = model("rules = 7\nv_min_m_per_s = 0.0");
+        c.import_state(&a.export_state()).unwrap();
+        let inputs = conformance::input_sequence(50);
+        let outputs = |m: &mut NeuroFuzzy| -> Vec<u64> {
+            inputs.iter().map(|i| m.estimate(i).to_bits()).collect()
+        };
+        assert_eq!(outputs(&mut a.clone()), outputs(&mut c));
+    }
+
+    #[test]
+    fn a_bad_state_is_refused_and_changes_nothing() {
+        let a = model("");
+        let good = a.export_state();
+        let mut b = model("");
+        b.estimate(&conformance::input_sequence(1)[0]);
+        let before = (b.theta().clone(), b.partition().centres.clone());
+        let mut zero_sigma = good.clone();
+        zero_sigma[STATE_HEADER + 8..STATE_HEADER + 16].copy_from_slice(&0.0f64.to_le_bytes());
+        let mut wrong_count = good.clone();
+        wrong_count[8..12].copy_from_slice(&99u32.to_le_bytes());
+        for (state, why) in [
+            (&good[..good.len() - 1], "takes"),
+            (&zero_sigma[..], "sigma = 0 must be > 0"),
+            (&wrong_count[..], "claims 99 rules"),
+            (&b"TNFS"[..], "no TNFS header"),
+        ] {
+            let err = b.import_state(state).unwrap_err();
+            assert!(err.contains(why), "{why}: {err}");
+            assert_eq!((b.theta().clone(), b.partition().centres.clone()), before);
+        }
+        // Too small a buffer: the length needed, nothing written.
+        let mut short = [0u8; 8];
+        assert_eq!(a.export_state_into(&mut short), Err(good.len()));
     }
 }
