@@ -124,6 +124,8 @@ pub struct SwapTimes {
     pub prepare_ms: Spread,
     /// Reading, hashing and copying the library, ms.
     pub copy_and_hash_ms: Spread,
+    /// The pre-flight: the staged copy tried in a child process, ms.
+    pub preflight_ms: Spread,
     /// Mapping the copy and checking it, ms.
     pub map_and_check_ms: Spread,
     /// Creating the instance, ms.
@@ -156,6 +158,7 @@ impl std::fmt::Display for SwapTimes {
         for (name, s) in [
             ("prepare", self.prepare_ms),
             ("  copy+hash", self.copy_and_hash_ms),
+            ("  preflight", self.preflight_ms),
             ("  map+check", self.map_and_check_ms),
             ("  create", self.create_ms),
             ("switch", self.switch_ms),
@@ -381,6 +384,7 @@ pub fn measure(
             .count() as u32,
         prepare_ms: spread(&|t| t["prepare_ms"].as_f64()),
         copy_and_hash_ms: spread(&|t| t["stages_ms"]["copy_and_hash"].as_f64()),
+        preflight_ms: spread(&|t| t["stages_ms"]["preflight"].as_f64()),
         map_and_check_ms: spread(&|t| t["stages_ms"]["map_and_check"].as_f64()),
         create_ms: spread(&|t| t["stages_ms"]["create"].as_f64()),
         switch_ms: spread(&|t| t["switch_ms"].as_f64()),
