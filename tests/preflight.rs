@@ -21,6 +21,20 @@ struct Defect {
     reason: String,
 }
 
+impl Defect {
+    /// `out` ended with `code` and said why, as this defect must be named.
+    fn assert_refused(&self, out: &Finished, code: i32) {
+        assert_eq!(out.code(), Some(code), "{}: {}", self.what, out.stderr);
+        assert!(
+            out.stderr.contains(&self.reason),
+            "{}: expected {:?} in\n{}",
+            self.what,
+            self.reason,
+            out.stderr
+        );
+    }
+}
+
 /// Every defect of this kind, in files under `dir`.
 fn defects(dir: &Path) -> Vec<Defect> {
     // An interrupted copy: a real plugin cut to its first 4 KiB.
@@ -97,14 +111,7 @@ fn check_refuses_each_load_time_defect_naming_what_happened() {
             ),
         );
         let out = run(dir.path(), defect.what, &tribod(), &["--check", &cfg]);
-        assert_eq!(out.code(), Some(3), "{}: {}", defect.what, out.stderr);
-        assert!(
-            out.stderr.contains(&defect.reason),
-            "{}: expected {:?} in\n{}",
-            defect.what,
-            defect.reason,
-            out.stderr
-        );
+        defect.assert_refused(&out, 3);
         assert!(existing_services(&instance).unwrap().is_empty());
     }
     assert_empty(&stage);
@@ -136,14 +143,7 @@ fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
             &instance,
             &["swap", &library, "--params", &params],
         );
-        assert_eq!(out.code(), Some(1), "{}: {}", defect.what, out.stderr);
-        assert!(
-            out.stderr.contains(&defect.reason),
-            "{}: expected {:?} in\n{}",
-            defect.what,
-            defect.reason,
-            out.stderr
-        );
+        defect.assert_refused(&out, 1);
         // The loop went on through the refusal.
         wait_for_ticks(dir.path(), &instance, ticks_before + 200);
     }

@@ -220,6 +220,24 @@ fn a_control_tick_does_not_allocate() {
     assert_eq!(a, 1);
 }
 
+/// One lockstep tick on sample `n`, as the loop runs it, with the allocations and frees it
+/// made.
+fn counted_tick(tick: &mut Tick, n: u64) -> (tribo_protocol::ActuatorSample, u64, u64) {
+    let s = sample(n);
+    counted(|| {
+        let admitted = tick.admit(&s);
+        let period_s = tick.plant_period(&s);
+        let out = tick.run(&Arrival {
+            sample: s,
+            admitted,
+            age_ns: None,
+            period_s,
+        });
+        tick.finish();
+        out
+    })
+}
+
 fn stribeck(params: &str) -> tribo_plugin_api::host::Instance {
     let lib = tribo_plugin_api::host::Library::load(&plugin("stribeck")).unwrap();
     let ctx = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "")
@@ -282,19 +300,7 @@ fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
             retired += u64::from(matches!(report, Report::Retired(_)));
             drop(report);
         }
-        let s = sample(n);
-        let (out, a, f) = counted(|| {
-            let admitted = tick.admit(&s);
-            let period_s = tick.plant_period(&s);
-            let out = tick.run(&Arrival {
-                sample: s,
-                admitted,
-                age_ns: None,
-                period_s,
-            });
-            tick.finish();
-            out
-        });
+        let (out, a, f) = counted_tick(&mut tick, n);
         allocations += a;
         frees += f;
         assert!(out.force_n.is_finite());
@@ -348,19 +354,7 @@ fn a_neuro_fuzzy_handover_neither_allocates_nor_frees() {
             handovers += u64::from(matches!(report, Report::Activated { handover: true, .. }));
             drop(report);
         }
-        let s = sample(n);
-        let (out, a, f) = counted(|| {
-            let admitted = tick.admit(&s);
-            let period_s = tick.plant_period(&s);
-            let out = tick.run(&Arrival {
-                sample: s,
-                admitted,
-                age_ns: None,
-                period_s,
-            });
-            tick.finish();
-            out
-        });
+        let (out, a, f) = counted_tick(&mut tick, n);
         allocations += a;
         frees += f;
         estimates.push((out.model_instance, out.friction_estimate_n));
