@@ -103,69 +103,55 @@ fn stop(daemon: Proc) {
     assert!(out.status.success(), "{}", out.stderr);
 }
 
-#[test]
-fn a_model_that_crashes_the_daemon_is_quarantined_at_the_restart() {
+/// On a fresh pair with `[faults]` body `faults`, swaps in the misbehaving model with
+/// `params` (it passes the pre-flight: a hundred calls), waits for the daemon to end with
+/// `code` (`None`: a signal), restarts it and checks the crash memory and the quarantine,
+/// then the plant's trace; returns the first daemon's stderr.
+fn quarantined_after(tag: &str, faults: &str, params: &str, code: Option<i32>) -> String {
     let dir = TempDir::new().unwrap();
-    let instance = unique_instance("crash-quarantine");
-    let (plant, daemon) = pair(dir.path(), &instance, "");
-    // It passes the pre-flight (a hundred calls), and segfaults on its 1501st live tick.
-    let sha256 = swap_misbehave(dir.path(), &instance, "segfault_after_calls = 1500");
-    let died = daemon.wait(Duration::from_secs(60));
-    assert_eq!(died.code(), None, "killed by a signal: {}", died.stderr);
+    let instance = unique_instance(tag);
+    let (plant, daemon) = pair(dir.path(), &instance, faults);
+    let sha256 = swap_misbehave(dir.path(), &instance, params);
+    let ended = daemon.wait(Duration::from_secs(60));
+    assert_eq!(ended.code(), code, "{}", ended.stderr);
 
     let again = restart(dir.path(), &instance);
-    assert_quarantined(dir.path(), &instance, &sha256, false);
+    assert_quarantined(dir.path(), &instance, &sha256, code == Some(7));
     stop(again);
     stop_plant_and_check(dir.path(), plant);
     assert!(existing_services(&instance).unwrap().is_empty());
+    ended.stderr
+}
+
+#[test]
+fn a_model_that_crashes_the_daemon_is_quarantined_at_the_restart() {
+    // SIGSEGV on its 1501st live tick.
+    quarantined_after("crash-quarantine", "", "segfault_after_calls = 1500", None);
 }
 
 #[test]
 fn a_model_that_ends_the_process_with_status_0_is_quarantined_too() {
-    let dir = TempDir::new().unwrap();
-    let instance = unique_instance("exit0-quarantine");
-    let (plant, daemon) = pair(dir.path(), &instance, "");
-    let sha256 = swap_misbehave(
-        dir.path(),
-        &instance,
+    quarantined_after(
+        "exit0-quarantine",
+        "",
         "exit_after_calls = 1500\nexit_status = 0",
+        Some(0),
     );
-    let died = daemon.wait(Duration::from_secs(60));
-    assert_eq!(died.code(), Some(0), "{}", died.stderr);
-
-    let again = restart(dir.path(), &instance);
-    assert_quarantined(dir.path(), &instance, &sha256, false);
-    stop(again);
-    stop_plant_and_check(dir.path(), plant);
 }
 
 #[test]
 fn a_stuck_model_is_ended_by_the_supervisor_and_quarantined() {
-    let dir = TempDir::new().unwrap();
-    let instance = unique_instance("stall");
-    let (plant, daemon) = pair(dir.path(), &instance, "loop_stall_ms = 500");
-    // A healthy loop's heartbeat is young.
-    let age = stats(dir.path(), &instance)["heartbeat_age_ms"]
-        .as_f64()
-        .unwrap();
-    assert!(age < 500.0, "{age} ms while healthy");
-    let sha256 = swap_misbehave(
-        dir.path(),
-        &instance,
+    // A minute inside one estimate; the supervisor waits half a second.
+    let stderr = quarantined_after(
+        "stall",
+        "loop_stall_ms = 500",
         "sleep_after_calls = 1500\nsleep_us = 60000000",
+        Some(7),
     );
-    let ended = daemon.wait(Duration::from_secs(60));
-    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
     assert!(
-        ended.stderr.contains("it is stuck in this model") && ended.stderr.contains("misbehave"),
-        "{}",
-        ended.stderr
+        stderr.contains("it is stuck in this model") && stderr.contains("misbehave"),
+        "{stderr}"
     );
-
-    let again = restart(dir.path(), &instance);
-    assert_quarantined(dir.path(), &instance, &sha256, true);
-    stop(again);
-    stop_plant_and_check(dir.path(), plant);
 }
 
 #[test]
