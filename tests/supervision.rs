@@ -192,3 +192,44 @@ fn sigterm_ends_a_daemon_whose_loop_is_stuck() {
     tribo_rt::cleanup::remove_stale_and_log(&instance);
     assert!(existing_services(&instance).unwrap().is_empty());
 }
+
+#[test]
+fn a_quarantined_config_model_starts_pd_only_with_the_fault_shown() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("config-quarantined");
+    // The config's own model crashes the daemon on its 1501st live tick.
+    let (plant, daemon) = running_pair(
+        dir.path(),
+        &instance,
+        &format!(
+            "[friction_model]\nplugin = {:?}\n[friction_model.params]\nsegfault_after_calls = 1500\n[swap]\n{CALM_BUDGET}",
+            so("test_misbehave")
+        ),
+    );
+    let sha256 = status(dir.path(), &instance)["model"]["sha256"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let died = daemon.wait(Duration::from_secs(60));
+    assert_eq!(died.code(), None, "killed by a signal: {}", died.stderr);
+
+    // Restarted: PD only, the fault says why, and it stays up (no restart loop).
+    let again = restart(dir.path(), &instance);
+    let status = status(dir.path(), &instance);
+    assert!(status["model"].is_null(), "{status}");
+    assert_eq!(status["previous_crash"]["generation"], 1, "{status}");
+    let fault = status["fault"].as_str().unwrap_or_default();
+    assert!(
+        fault.contains("is quarantined") && fault.contains(&sha256) && fault.contains("PD only"),
+        "{status}"
+    );
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 500);
+    // An operator swaps a good model in: the fault is gone.
+    json(&ctl(dir.path(), &instance, &["swap", &so("stribeck")]));
+    let status = tribo_tests::status(dir.path(), &instance);
+    assert!(status["fault"].is_null(), "{status}");
+    assert_eq!(status["model"]["name"], "stribeck", "{status}");
+    stop(again);
+    stop_plant_and_check(dir.path(), plant);
+}

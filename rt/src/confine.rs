@@ -1,5 +1,6 @@
 //! Limits for a short-lived child that runs untrusted code (the plugin pre-flight): no
-//! core dump, bounded CPU time, address space and open files, and death with its parent.
+//! core dump, bounded CPU time, address space and open files, none of the parent's
+//! descriptors, and death with its parent.
 
 #![allow(unsafe_code)]
 
@@ -14,8 +15,9 @@ pub struct Limits {
     pub open_files: u64,
 }
 
-/// Applies `limits` to this process, turns off core dumps, and asks the kernel to kill it
-/// when its parent dies (so a hung child never outlives the daemon that waits for it).
+/// Applies `limits` to this process, turns off core dumps, closes every inherited
+/// descriptor but stdin, stdout and stderr, and asks the kernel to kill it when its parent
+/// dies (so a hung child never outlives the daemon that waits for it).
 /// Returns the first setting refused, by name.
 pub fn confine(limits: Limits) -> Result<(), String> {
     let set = |what: &str, resource, value: u64| {
@@ -30,6 +32,16 @@ pub fn confine(limits: Limits) -> Result<(), String> {
             Err(format!("{what}: {}", std::io::Error::last_os_error()))
         }
     };
+    // Nothing the parent had open reaches the untrusted code (its shared-memory segments,
+    // its sockets): every descriptor past stderr is closed.
+    // SAFETY: close_range takes two descriptor numbers and flags; no pointers.
+    if unsafe { libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, 0u32) } != 0 {
+        // A kernel before 5.9: one by one.
+        for fd in 3..65_536 {
+            // SAFETY: closing a descriptor number; one not open fails harmlessly.
+            unsafe { libc::close(fd) };
+        }
+    }
     set("RLIMIT_CORE", libc::RLIMIT_CORE, 0)?;
     set("RLIMIT_CPU", libc::RLIMIT_CPU, limits.cpu_s)?;
     set("RLIMIT_AS", libc::RLIMIT_AS, limits.address_space_bytes)?;
