@@ -1,6 +1,6 @@
 //! C is a first-class plugin language: the shipped header has the Rust ABI's layout, field
 //! for field, and a plugin written in C against it alone passes the conformance suite
-//! through its `.so` and runs in `tribod`; its defective builds are refused by name.
+//! through its `.so` and runs in `tribod`.
 
 use std::path::Path;
 use std::process::Command;
@@ -11,7 +11,7 @@ use tribo_plugin_api::abi::{
 };
 use tribo_plugin_api::conformance::check_library;
 use tribo_plugin_api::host::Library;
-use tribo_plugin_c_coulomb::{LIBRARY, LONG_NAME, NULL_RESET};
+use tribo_plugin_c_coulomb::LIBRARY;
 use tribo_tests::*;
 
 /// Every (name, value) the C compiler sees through the header: struct sizes, field
@@ -255,35 +255,23 @@ fn the_c_plugin_conforms_through_its_library() {
 }
 
 #[test]
-fn tribod_runs_the_c_plugin_and_refuses_its_defective_builds() {
+fn tribod_runs_the_c_plugin() {
+    // (Its defective builds are refused by name in tests/preflight.rs, with the other
+    // libraries that must never be mapped.)
     let dir = TempDir::new().unwrap();
-    let check = |plugin: &str| {
-        let cfg = write(
-            dir.path(),
-            "daemon.toml",
-            &daemon_config(
-                &unique_instance("c-plugin"),
-                &format!("[friction_model]\nplugin = {plugin:?}"),
-            ),
-        );
-        run(dir.path(), "check", &tribod(), &["--check", &cfg])
-    };
-    let good = check(LIBRARY);
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(
+            &unique_instance("c-plugin"),
+            &format!("[friction_model]\nplugin = {LIBRARY:?}"),
+        ),
+    );
+    let good = run(dir.path(), "check", &tribod(), &["--check", &cfg]);
     assert!(good.status.success(), "{}", good.stderr);
     assert!(
         good.stdout.contains("plugin c-coulomb 0.1.0") && good.stdout.contains("3.750000 N"),
         "{}",
         good.stdout
     );
-    for (library, reason) in [
-        (NULL_RESET, "the descriptor's reset function is null"),
-        (
-            LONG_NAME,
-            "the descriptor's name claims 1099511627776 bytes",
-        ),
-    ] {
-        let out = check(library);
-        assert_eq!(out.code(), Some(3), "{library}: {}", out.stderr);
-        assert!(out.stderr.contains(reason), "{library}: {}", out.stderr);
-    }
 }

@@ -41,8 +41,34 @@ fn defects(dir: &Path) -> Vec<Defect> {
     let truncated = dir.join("libtribo_plugin_cut.so");
     let whole = std::fs::read(plugin("coulomb")).unwrap();
     std::fs::write(&truncated, &whole[..4096]).unwrap();
+    // The C plugin's defective builds, beside the others (a plugin directory).
+    let copied = |from: &str, name: &str| {
+        let to = dir.join(name);
+        std::fs::copy(from, &to).unwrap();
+        to
+    };
+    let null_reset = copied(
+        tribo_plugin_c_coulomb::NULL_RESET,
+        "libtribo_plugin_c_null_reset.so",
+    );
+    let long_name = copied(
+        tribo_plugin_c_coulomb::LONG_NAME,
+        "libtribo_plugin_c_long_name.so",
+    );
     let misbehave = plugin("test_misbehave");
     vec![
+        Defect {
+            what: "null-function",
+            library: null_reset,
+            params: "",
+            reason: "the descriptor's reset function is null".into(),
+        },
+        Defect {
+            what: "long-name",
+            library: long_name,
+            params: "",
+            reason: "the descriptor's name claims 1099511627776 bytes".into(),
+        },
         Defect {
             what: "truncated",
             library: truncated,
@@ -151,7 +177,7 @@ fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
     for key in ["generation", "model"] {
         assert_eq!(before[key], after[key], "{key} changed");
     }
-    assert_eq!(after["swaps"]["refused"], 6);
+    assert_eq!(after["swaps"]["refused"], 8);
     daemon.signal("TERM");
     let out = daemon.wait(std::time::Duration::from_secs(30));
     assert!(out.status.success(), "{}", out.stderr);
