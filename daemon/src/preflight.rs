@@ -368,7 +368,7 @@ fn context_arg(c: &ModelContext) -> String {
     .join(",")
 }
 
-/// Reads [`context_arg`]'s text back.
+/// Reads the context as the parent wrote it for `--probe-context` (nine numbers).
 pub fn parse_context(text: &str) -> Result<ModelContext, String> {
     let values = text
         .split(',')
