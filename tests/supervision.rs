@@ -131,11 +131,16 @@ fn a_model_that_crashes_the_daemon_is_quarantined_at_the_restart() {
 
 #[test]
 fn a_model_that_ends_the_process_with_status_0_is_quarantined_too() {
-    quarantined_after(
+    let stderr = quarantined_after(
         "exit0-quarantine",
         "",
         "exit_after_calls = 1500\nexit_status = 0",
         Some(0),
+    );
+    // It did not vanish without a word.
+    assert!(
+        stderr.contains("a library it loaded called exit()"),
+        "{stderr}"
     );
 }
 

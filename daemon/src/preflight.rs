@@ -5,7 +5,7 @@
 //! functions can fault, exit the process or never return. In the daemon, each of those
 //! takes the control loop down. So the parent stages a private copy (hashed, headers
 //! checked: [`Staged::copy`]), and a child (`tribod --probe COPY`, confined by
-//! [`tribo_rt::confine`], on no iceoryx2 service) maps that very copy and calls every
+//! [`tribo_rt::process`], on no iceoryx2 service) maps that very copy and calls every
 //! function of the descriptor: create, a short grid of estimates, diagnostics, reset,
 //! export and import, destroy. The child names each step on its stdout before it starts
 //! it; the parent gives each step [`Settings::step_limit`]. A child that dies or hangs is
@@ -393,12 +393,12 @@ pub fn parse_context(text: &str) -> Result<ModelContext, String> {
 /// The child's side (`tribod --probe FILE --probe-context CONTEXT`, parameters on stdin):
 /// confines itself, then maps `file` and calls every function, naming each step first.
 pub fn probe(file: &Path, context: &ModelContext) -> ExitCode {
-    let limits = tribo_rt::confine::Limits {
+    let limits = tribo_rt::process::Limits {
         cpu_s: 10,
         address_space_bytes: 4 << 30,
         open_files: 64,
     };
-    if let Err(e) = tribo_rt::confine::confine(limits) {
+    if let Err(e) = tribo_rt::process::confine(limits) {
         println!("refused the pre-flight cannot confine itself: {e}");
         return ExitCode::Failed;
     }

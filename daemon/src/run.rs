@@ -585,6 +585,9 @@ fn run_loaded(
         loop_cpu: cfg.realtime.cpu,
         status: status_line,
     };
+    tribo_rt::process::warn_on_exit(
+        "tribod: the process is ending while its control loop runs: a library it loaded called exit(); the crash memory names the active model, which the next start quarantines\n",
+    );
     // No endpoint: the timer baseline.
     let (result, loop_allocations, tick) = supervisor::supervise(watch, || {
         // The audit covers the loop: not the supervisor's start before it, nor the
@@ -611,6 +614,7 @@ fn run_loaded(
             }
         }
     });
+    tribo_rt::process::expect_exit();
     if let Ok(Some(sequence)) = result {
         tracing::info!(sequence, "the plant finished its run");
     }

@@ -150,5 +150,5 @@ fn end_stuck(watch: &Watch<'_>, what: &str) -> ! {
         crash.stalled();
     }
     notify::send(&[NotifyState::Status("the control loop stalled; ending")]);
-    tribo_rt::confine::exit_now(ExitCode::Stalled as i32)
+    tribo_rt::process::exit_now(ExitCode::Stalled as i32)
 }

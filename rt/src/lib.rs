@@ -1,13 +1,13 @@
 //! What `tribod` and `tribo-plant` share at run time, beside the wire contract
 //! ([`tribo_protocol`]): the iceoryx2 ports of both sides ([`ipc`], [`control`]) and the
 //! start-up cleanup of what dead processes left ([`cleanup`]), the clock and its pacer
-//! ([`clock`]), real-time setup and the doctor ([`realtime`]), limits for a child that runs untrusted
-//! code ([`confine`]), latency histograms
+//! ([`clock`]), real-time setup and the doctor ([`realtime`]), what a process does about untrusted code
+//! ([`process`]: a confined child, an exit at once, an exit it did not make), latency histograms
 //! ([`stats`]), config-file conventions ([`config`]), logging set-up ([`init_logging`])
 //! and the one set of exit codes every binary uses ([`ExitCode`]).
 //!
 //! Unsafe code is denied here and allowed only in the modules that call the C library
-//! (`clock`, `realtime`, `confine`) and in the counting allocator (`audit`), each block with its
+//! (`clock`, `realtime`, `process`) and in the counting allocator (`audit`), each block with its
 //! SAFETY comment.
 
 #![deny(unsafe_code)]
@@ -16,9 +16,9 @@ pub mod audit;
 pub mod cleanup;
 pub mod clock;
 pub mod config;
-pub mod confine;
 pub mod control;
 pub mod ipc;
+pub mod process;
 pub mod realtime;
 pub mod stats;
 

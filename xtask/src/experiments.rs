@@ -183,6 +183,8 @@ pub fn run(exp: &Experiment, bin: &Path, out: &Path, rulebase: Option<&Path>) ->
         .arg(&files.weights_csv)
         .arg("--summary-json")
         .arg(&files.summary_json)
+        // The crash memory beside the case's other files, as systemd's StateDirectory=.
+        .env("STATE_DIRECTORY", &dir)
         .stdout(log("daemon.log")?)
         .stderr(log("daemon.stderr")?)
         .spawn()

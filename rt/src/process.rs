@@ -1,8 +1,13 @@
-//! Limits for a short-lived child that runs untrusted code (the plugin pre-flight): no
-//! core dump, bounded CPU time, address space and open files, none of the parent's
-//! descriptors, and death with its parent.
+//! What a process does about the untrusted code it runs: a short-lived child confined to
+//! run it ([`confine`]: no core dump, bounded CPU time, address space and open files, none
+//! of the parent's descriptors, death with its parent), an end at once when that code
+//! holds a thread ([`exit_now`]), and a word on stderr when that code ends the process
+//! through `exit` ([`warn_on_exit`]).
 
 #![allow(unsafe_code)]
+
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// What a confined child may use.
 #[derive(Debug, Clone, Copy)]
@@ -62,4 +67,34 @@ pub fn confine(limits: Limits) -> Result<(), String> {
 pub fn exit_now(code: i32) -> ! {
     // SAFETY: `_exit` takes a status and does not return; no other preconditions.
     unsafe { libc::_exit(code) }
+}
+
+static EXIT_ARMED: AtomicBool = AtomicBool::new(false);
+static EXIT_MESSAGE: OnceLock<&'static str> = OnceLock::new();
+
+extern "C" fn on_exit() {
+    if EXIT_ARMED.load(Ordering::Relaxed)
+        && let Some(message) = EXIT_MESSAGE.get()
+    {
+        // SAFETY: writes a static buffer to fd 2; no allocation, no lock (an exit handler
+        // may run while another thread holds any of them).
+        unsafe { libc::write(2, message.as_ptr().cast(), message.len()) };
+    }
+}
+
+/// From now until [`expect_exit`], an end of this process through `exit(3)` (a library
+/// that calls it, say, even with status 0) first writes `message` to stderr: otherwise it
+/// would vanish without a word. The first call registers the handler and fixes the
+/// message.
+pub fn warn_on_exit(message: &'static str) {
+    if EXIT_MESSAGE.set(message).is_ok() {
+        // SAFETY: registers a handler that only reads statics and writes to fd 2.
+        unsafe { libc::atexit(on_exit) };
+    }
+    EXIT_ARMED.store(true, Ordering::Relaxed);
+}
+
+/// The process may now end through `exit` without [`warn_on_exit`]'s message.
+pub fn expect_exit() {
+    EXIT_ARMED.store(false, Ordering::Relaxed);
 }
