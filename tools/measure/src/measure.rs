@@ -201,6 +201,8 @@ pub fn one_run_with<T>(
     let mut daemon_child = Command::new(opts.bin_dir.join("tribod"))
         .arg("daemon.toml")
         .current_dir(&dir)
+        // The crash memory beside the run's other files, as systemd's StateDirectory=.
+        .env("STATE_DIRECTORY", &dir)
         .stdin(Stdio::null())
         .stdout(log(&dir, "daemon.log")?)
         .stderr(log(&dir, "daemon.stderr")?)
