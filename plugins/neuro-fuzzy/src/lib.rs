@@ -2,25 +2,41 @@
 //!
 //! - [`dnfis`]: Gaussian rules, normalised basis functions, linear output weights.
 //! - [`lyapunov`]: P from `A^T P + P A = -Q`, checked positive definite.
+//! - [`law`]: the prediction error and the memory of the composite law.
 //! - [`mining`] and [`rulebase`]: rules mined from recorded data (`tribo-mine`) and the
 //!   file they are kept in.
 //!
-//! Each tick the model returns `F_hat = theta^T xi(v_r)` and then updates
-//! `theta <- Proj(theta + dt gamma ((z^T P b) xi - sigma_mod theta))` on the box
-//! `[theta_min, theta_max]` (method section 6). Parameters (TOML, all optional):
+//! Each tick the model returns `F_hat = theta^T xi(v_r)` and then updates the weights by
+//! one of three laws, projected on the box `[theta_min, theta_max]`:
+//!
+//! ```text
+//! composite (default):  theta' = gamma s xi + gamma_p eps xi_f + kappa (r - R theta)
+//! lyapunov (the paper): theta' = gamma s xi
+//! velocity-error:       theta' = gamma (P b)_2 e' xi      (the ablation)
+//! ```
+//!
+//! with `s = (P b)^T z` (method section 6), `eps = F_f - theta^T xi_f` the filtered
+//! prediction error of the friction force and `R`, `r` its memory (see [`law`]; the
+//! Lyapunov argument of each law is in `docs/neuro-fuzzy.md`). `sigma_modification` adds
+//! `-gamma sigma theta` to each. Parameters (TOML, all optional):
 //!
 //! ```toml
 //! rulebase = "rules.toml"    # initial rules and weights; else a uniform partition, theta = 0
 //! rules = 13                 # without a rulebase: number of rules ...
 //! v_min_m_per_s = -0.2       # ... uniformly over this range
 //! v_max_m_per_s = 1.0
-//! gamma = 1e4                # adaptation gain
+//! law = "composite"          # or "lyapunov" (the paper's), or "velocity-error"
+//! gamma = 10.0               # tracking gain (default 10 for composite, 1e4 for the others)
 //! q = [1e4, 1.0]             # diagonal of Q
+//! prediction_gain = 100.0    # composite: gamma_p, 1/s
+//! memory_gain = 100.0        # composite: kappa_0, 1/s^2 (0: no memory, no M x M matrix)
+//! memory_forgetting_per_s = 0.01   # composite: the memory's forgetting rate lambda
+//! observer_cutoff_hz = 20.0  # composite: the prediction filter's cutoff
+//! stick_threshold_m_per_s = 0.02   # composite: no prediction while |v_r| is below this
 //! theta_min_n = -15.0        # projection box (default [-F_N, F_N])
 //! theta_max_n = 15.0
-//! dead_zone = 0.0            # no update while |z^T P b| is below this
+//! dead_zone = 0.0            # no tracking update while |z^T P b| is below this
 //! sigma_modification = 0.0   # leakage towards 0
-//! law = "lyapunov"           # or "velocity-error": the ablation theta' = gamma (P b)_2 e' xi
 //! adapt = true               # false freezes the weights
 //! save_to = "learnt.toml"    # write the rulebase with the learnt weights when destroyed
 //! ```
@@ -28,6 +44,7 @@
 #![forbid(unsafe_code)]
 
 pub mod dnfis;
+pub mod law;
 pub mod lyapunov;
 pub mod mining;
 pub mod rulebase;
@@ -39,6 +56,7 @@ use serde::Deserialize;
 use tribo_plugin_api::{FrictionModel, ModelContext, TickInput};
 
 use crate::dnfis::Partition;
+use crate::law::{Memory, Prediction};
 use crate::lyapunov::Lyapunov;
 use crate::rulebase::Rulebase;
 
@@ -50,7 +68,29 @@ pub enum Law {
     Lyapunov,
     /// The ablation `theta' = gamma (P b)_2 e' xi`: only e' goes to zero, an offset stays.
     VelocityError,
+    /// `theta' = gamma (z^T P b) xi + gamma_p eps xi_f`: the tracking term plus the
+    /// filtered prediction error of the friction force (measured or observed), see [`law`].
+    Composite,
 }
+
+impl Law {
+    /// The adaptation gain gamma when the parameters name none.
+    fn default_gamma(self) -> f64 {
+        match self {
+            Self::Lyapunov | Self::VelocityError => 1e4,
+            Self::Composite => COMPOSITE_GAMMA,
+        }
+    }
+}
+
+/// The composite law's default tracking gain, a thousandth of the paper's: the tracking
+/// error of a start-up transient then barely moves the mined weights, and the prediction
+/// term, which a transient does not mislead, does the learning.
+pub const COMPOSITE_GAMMA: f64 = 10.0;
+
+/// The most rules the composite law's memory takes (its `R` is M x M, and each tick costs
+/// O(M^2)): 256 rules are 512 KiB and about 65 000 multiply-adds a tick.
+pub const MEMORY_MAX_RULES: usize = 256;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -59,8 +99,13 @@ struct Params {
     rules: usize,
     v_min_m_per_s: f64,
     v_max_m_per_s: f64,
-    gamma: f64,
+    gamma: Option<f64>,
     q: [f64; 2],
+    prediction_gain: f64,
+    memory_gain: f64,
+    memory_forgetting_per_s: f64,
+    observer_cutoff_hz: f64,
+    stick_threshold_m_per_s: f64,
     theta_min_n: Option<f64>,
     theta_max_n: Option<f64>,
     dead_zone: f64,
@@ -77,13 +122,18 @@ impl Default for Params {
             rules: 13,
             v_min_m_per_s: -0.2,
             v_max_m_per_s: 1.0,
-            gamma: 1e4,
+            gamma: None,
             q: [1e4, 1.0],
+            prediction_gain: 100.0,
+            memory_gain: 100.0,
+            memory_forgetting_per_s: 0.01,
+            observer_cutoff_hz: 20.0,
+            stick_threshold_m_per_s: 0.02,
             theta_min_n: None,
             theta_max_n: None,
             dead_zone: 0.0,
             sigma_modification: 0.0,
-            law: Law::Lyapunov,
+            law: Law::Composite,
             adapt: true,
             save_to: None,
         }
@@ -92,19 +142,21 @@ impl Default for Params {
 
 /// The exported state's format: little-endian binary, written into the host's buffer and
 /// read back in place, so that a hand-over allocates nothing. A 32-byte header (`TNFS`,
-/// format version 2 as `u32`, the rule count as `u32`, a zero `u32`, the input range
-/// `v_min`, `v_max` as `f64`), then per rule its centre, width and weight (`f64` each).
-/// (Version 1 was the TOML rulebase; rulebase files stay TOML.)
-pub const STATE_FORMAT: &str = "tribo-nf-state/2";
+/// format version 3 as `u32`, the rule count M as `u32`, the count L of learning values as
+/// `u32`, the input range `v_min`, `v_max` as `f64`), then per rule its centre, width and
+/// weight (`f64` each), then L `f64`: the composite law's filters and memory (L = 0 for
+/// the other laws). Version 2 had no learning values; version 1 was the TOML rulebase
+/// (rulebase files stay TOML).
+pub const STATE_FORMAT: &str = "tribo-nf-state/3";
 
 const STATE_MAGIC: &[u8; 4] = b"TNFS";
-const STATE_VERSION: u32 = 2;
+const STATE_VERSION: u32 = 3;
 const STATE_HEADER: usize = 32;
 const STATE_RULE: usize = 24;
 
-/// Bytes of the state of a model with `rules` rules.
-fn state_len(rules: usize) -> usize {
-    STATE_HEADER + STATE_RULE * rules
+/// Bytes of the state of a model with `rules` rules and `learning` learning values.
+fn state_len(rules: usize, learning: usize) -> usize {
+    STATE_HEADER + STATE_RULE * rules + 8 * learning
 }
 
 fn f64_at(state: &[u8], at: usize) -> f64 {
@@ -124,6 +176,10 @@ pub struct NeuroFuzzy {
     xi: DVector<f64>,
     lyapunov: Lyapunov,
     gamma: f64,
+    prediction_gain: f64,
+    memory_gain: f64,
+    prediction: Prediction,
+    memory: Memory,
     box_n: (f64, f64),
     dead_zone: f64,
     sigma_modification: f64,
@@ -170,9 +226,22 @@ impl NeuroFuzzy {
 
     fn set_model(&mut self, partition: Partition, theta: DVector<f64>) {
         self.xi = DVector::zeros(partition.len());
+        self.prediction.restart(partition.len(), self.range);
+        if self.memory_gain > 0.0 {
+            self.memory.restart(partition.len());
+        }
         self.partition = partition;
         self.theta = theta;
         self.project();
+    }
+
+    /// How many learning values the state carries.
+    fn learning_values(&self) -> usize {
+        if self.law == Law::Composite {
+            self.prediction.state_values() + self.memory.state_values()
+        } else {
+            0
+        }
     }
 
     fn project(&mut self) {
@@ -194,7 +263,29 @@ impl FrictionModel for NeuroFuzzy {
     fn create(params: &str, ctx: &ModelContext) -> Result<Self, String> {
         let p: Params = toml::from_str(params)
             .map_err(|e| format!("neuro-fuzzy parameters: {}", e.message()))?;
-        let gamma = check("gamma", p.gamma, p.gamma >= 0.0)?;
+        let gamma = p.gamma.unwrap_or(p.law.default_gamma());
+        let gamma = check("gamma", gamma, gamma >= 0.0)?;
+        check(
+            "prediction_gain",
+            p.prediction_gain,
+            p.prediction_gain >= 0.0,
+        )?;
+        check("memory_gain", p.memory_gain, p.memory_gain >= 0.0)?;
+        check(
+            "memory_forgetting_per_s",
+            p.memory_forgetting_per_s,
+            p.memory_forgetting_per_s >= 0.0,
+        )?;
+        check(
+            "observer_cutoff_hz",
+            p.observer_cutoff_hz,
+            p.observer_cutoff_hz > 0.0,
+        )?;
+        check(
+            "stick_threshold_m_per_s",
+            p.stick_threshold_m_per_s,
+            p.stick_threshold_m_per_s >= 0.0,
+        )?;
         check("q[0]", p.q[0], p.q[0] > 0.0)?;
         check("q[1]", p.q[1], p.q[1] > 0.0)?;
         check("dead_zone", p.dead_zone, p.dead_zone >= 0.0)?;
@@ -269,6 +360,22 @@ impl FrictionModel for NeuroFuzzy {
             ));
         }
         let n = partition.len();
+        let memory_rules = match p.law {
+            Law::Composite if p.memory_gain > 0.0 => n,
+            _ => 0,
+        };
+        if memory_rules > MEMORY_MAX_RULES {
+            return Err(format!(
+                "law \"composite\" keeps an M x M memory and takes at most {MEMORY_MAX_RULES} rules; this rulebase has {n} (set memory_gain = 0, or law = \"lyapunov\")"
+            ));
+        }
+        let prediction = Prediction::new(
+            ctx,
+            n,
+            p.observer_cutoff_hz,
+            p.stick_threshold_m_per_s,
+            range,
+        );
         let mut model = Self {
             initial: (partition.clone(), theta.clone()),
             partition,
@@ -276,6 +383,14 @@ impl FrictionModel for NeuroFuzzy {
             xi: DVector::zeros(n),
             lyapunov,
             gamma,
+            prediction_gain: if p.law == Law::Composite {
+                p.prediction_gain
+            } else {
+                0.0
+            },
+            memory_gain: if memory_rules > 0 { p.memory_gain } else { 0.0 },
+            prediction,
+            memory: Memory::new(memory_rules, p.memory_forgetting_per_s),
             box_n: (lo, hi),
             dead_zone: p.dead_zone,
             sigma_modification: p.sigma_modification,
@@ -302,17 +417,35 @@ impl FrictionModel for NeuroFuzzy {
         {
             let pb = self.lyapunov.pb;
             let mut s = match self.law {
-                Law::Lyapunov => pb[0] * input.error_m + pb[1] * input.error_rate_m_per_s,
+                Law::Lyapunov | Law::Composite => {
+                    pb[0] * input.error_m + pb[1] * input.error_rate_m_per_s
+                }
                 Law::VelocityError => pb[1] * input.error_rate_m_per_s,
             };
             if s.abs() < self.dead_zone {
                 s = 0.0;
             }
-            let (lo, hi) = self.box_n;
             let (g, leak) = (dt * self.gamma, self.sigma_modification);
             for (t, x) in self.theta.iter_mut().zip(self.xi.iter()) {
-                *t = (*t + g * (s * x - leak * *t)).clamp(lo, hi);
+                *t += g * (s * x - leak * *t);
             }
+            if self.law == Law::Composite {
+                let sample = self.prediction.update(input, &self.xi, estimate);
+                if let Some((xi_f, force_f)) = sample {
+                    let eps = force_f - self.theta.dot(xi_f);
+                    self.theta.axpy(dt * self.prediction_gain * eps, xi_f, 1.0);
+                }
+                if self.memory_gain > 0.0 {
+                    self.memory.advance(dt, sample);
+                    // kappa(t) = kappa_0 / max(1, kappa_0 dt trace R) keeps the discrete
+                    // step stable as R grows (trace R bounds its largest eigenvalue).
+                    let kappa =
+                        self.memory_gain / (self.memory_gain * dt * self.memory.trace()).max(1.0);
+                    let gradient = self.memory.gradient(&self.theta);
+                    self.theta.axpy(dt * kappa, gradient, 1.0);
+                }
+            }
+            self.project();
         }
         estimate
     }
@@ -323,7 +456,7 @@ impl FrictionModel for NeuroFuzzy {
     }
 
     fn export_state(&self) -> Vec<u8> {
-        let mut state = vec![0; state_len(self.partition.len())];
+        let mut state = vec![0; state_len(self.partition.len(), self.learning_values())];
         self.export_state_into(&mut state)
             .expect("the buffer has the state's length");
         state
@@ -331,24 +464,28 @@ impl FrictionModel for NeuroFuzzy {
 
     fn export_state_into(&self, buf: &mut [u8]) -> Result<usize, usize> {
         let rules = self.partition.len();
-        let len = state_len(rules);
+        let learning = self.learning_values();
+        let len = state_len(rules, learning);
         let out = buf.get_mut(..len).ok_or(len)?;
         out[..4].copy_from_slice(STATE_MAGIC);
         out[4..8].copy_from_slice(&STATE_VERSION.to_le_bytes());
         out[8..12].copy_from_slice(&(rules as u32).to_le_bytes());
-        out[12..16].copy_from_slice(&0u32.to_le_bytes());
+        out[12..16].copy_from_slice(&(learning as u32).to_le_bytes());
         out[16..24].copy_from_slice(&self.range.0.to_le_bytes());
         out[24..32].copy_from_slice(&self.range.1.to_le_bytes());
+        let mut at = STATE_HEADER;
+        let mut put = |value: f64| {
+            out[at..at + 8].copy_from_slice(&value.to_le_bytes());
+            at += 8;
+        };
         for l in 0..rules {
-            let rule = [
-                self.partition.centres[l],
-                self.partition.sigmas[l],
-                self.theta[l],
-            ];
-            for (k, value) in rule.into_iter().enumerate() {
-                let at = STATE_HEADER + STATE_RULE * l + 8 * k;
-                out[at..at + 8].copy_from_slice(&value.to_le_bytes());
-            }
+            put(self.partition.centres[l]);
+            put(self.partition.sigmas[l]);
+            put(self.theta[l]);
+        }
+        if learning > 0 {
+            self.prediction.write(&mut put);
+            self.memory.write(&mut put);
         }
         Ok(len)
     }
@@ -367,11 +504,17 @@ impl FrictionModel for NeuroFuzzy {
             ));
         }
         let rules = u32_at(state, 8) as usize;
-        if rules == 0 || state.len() != state_len(rules) {
+        let learning = u32_at(state, 12) as usize;
+        if rules == 0 || state.len() != state_len(rules, learning) {
             return Err(format!(
-                "the state claims {rules} rules in {} bytes, which takes {}",
+                "the state claims {rules} rules and {learning} learning values in {} bytes, which takes {}",
                 state.len(),
-                state_len(rules)
+                state_len(rules, learning)
+            ));
+        }
+        if self.memory_gain > 0.0 && rules > MEMORY_MAX_RULES {
+            return Err(format!(
+                "the state has {rules} rules; the composite law's memory takes at most {MEMORY_MAX_RULES}"
             ));
         }
         let (v_min, v_max) = (f64_at(state, 16), f64_at(state, 24));
@@ -391,6 +534,21 @@ impl FrictionModel for NeuroFuzzy {
                 return Err(format!("rules[{l}]: sigma = {sigma} must be > 0"));
             }
         }
+        let learnt = STATE_HEADER + STATE_RULE * rules;
+        let value = |i: usize| f64_at(state, learnt + 8 * i);
+        // The filters and memory carry over between instances that keep the same kind
+        // (a composite law with or without memory, for this many rules); otherwise they
+        // start afresh and only the rules and weights carry over.
+        let filters = 5 + 2 * rules;
+        let carried = self.law == Law::Composite
+            && rules == self.partition.len()
+            && learning == filters + self.memory.state_values();
+        if carried {
+            if let Some(i) = (0..filters).find(|i| !value(*i).is_finite()) {
+                return Err(format!("the filters' value {i} is {}", value(i)));
+            }
+            self.memory.check((filters..learning).map(value))?;
+        }
         self.range = (v_min, v_max);
         if rules == self.partition.len() {
             // In place: the hand-over between instances of one configuration allocates
@@ -401,6 +559,17 @@ impl FrictionModel for NeuroFuzzy {
                 self.theta[l] = rule(l, 2);
             }
             self.xi.fill(0.0);
+            self.prediction.restart(rules, self.range);
+            self.memory.restart(self.memory.rules());
+            if carried {
+                let mut i = 0;
+                let mut take = || {
+                    i += 1;
+                    value(i - 1)
+                };
+                self.prediction.read(&mut take);
+                self.memory.read(&mut take);
+            }
             self.project();
         } else {
             let partition = Partition {
@@ -501,7 +670,7 @@ mod tests {
 
     #[test]
     fn the_update_follows_the_law_in_sign_and_size() {
-        let mut m = model("");
+        let mut m = model("law = \"lyapunov\"");
         let input = TickInput {
             period_s: 1e-3,
             slip_velocity_m_per_s: 0.3,
@@ -517,6 +686,107 @@ mod tests {
             assert!((m.theta()[l] - expected * xi[l]).abs() < 1e-15);
         }
         assert!(m.theta()[5] > 0.0);
+    }
+
+    /// A sample at slip velocity `v` with the given errors and force-sensor reading.
+    fn sample(v: f64, error_m: f64, force_n: f64) -> TickInput {
+        TickInput {
+            period_s: 1e-3,
+            slip_velocity_m_per_s: v,
+            position_m: error_m,
+            error_m,
+            measured_friction_n: force_n,
+            ..TickInput::default()
+        }
+    }
+
+    #[test]
+    fn the_prediction_term_learns_the_measured_force_without_a_tracking_error() {
+        let mut composite = model("gamma = 0.0");
+        let mut paper = model("law = \"lyapunov\"");
+        for _ in 0..2000 {
+            composite.estimate(&sample(0.3, 0.0, 4.0));
+            paper.estimate(&sample(0.3, 0.0, 4.0));
+        }
+        assert!(
+            (composite.evaluate(0.3) - 4.0).abs() < 1e-6,
+            "{}",
+            composite.evaluate(0.3)
+        );
+        // The paper's law sees no error, so it learns nothing.
+        assert_eq!(paper.evaluate(0.3), 0.0);
+    }
+
+    #[test]
+    fn rules_that_predict_the_force_are_kept_however_large_the_tracking_error() {
+        let exact = |v: f64| 3.75 + 2.25 * (-v / 0.1).exp();
+        let params = "gamma = 0.0\nv_min_m_per_s = 0.05";
+        let mut m = model(params);
+        let theta = m.partition().best_weights(exact, 0.05, 1.0, 200);
+        m.theta.copy_from(&theta);
+        // A transient: errors of 20 mm, the slip velocity swinging across the range, and a
+        // sensor that reads what the rules predict.
+        for n in 0..3000 {
+            let v = 0.5 + 0.45 * (n as f64 * 0.05).sin();
+            let reading = m.evaluate(v);
+            m.estimate(&sample(v, 0.02 * (n as f64 * 0.05).cos(), reading));
+        }
+        let moved = (m.theta() - &theta).amax();
+        assert!(moved < 1e-9, "the weights moved by {moved} N");
+        // The paper's law, on the same transient, moves them a long way.
+        let mut paper = model("law = \"lyapunov\"\nv_min_m_per_s = 0.05");
+        paper.theta.copy_from(&theta);
+        for n in 0..3000 {
+            let v = 0.5 + 0.45 * (n as f64 * 0.05).sin();
+            paper.estimate(&sample(v, 0.02 * (n as f64 * 0.05).cos(), f64::NAN));
+        }
+        assert!((paper.theta() - &theta).amax() > 0.1);
+    }
+
+    #[test]
+    fn the_memory_keeps_a_visited_point_fitted_after_the_loop_moved_on() {
+        // Fit F = 5 N at 0.2 m/s, then F = 4 N at 0.4 m/s for a long time: the neighbours
+        // overlap, so the instantaneous term alone drags the first point with the second.
+        let error_at_first = |params: &str| {
+            let mut m = model(params);
+            for n in 0..40_000 {
+                let (v, f) = if n < 10_000 { (0.2, 5.0) } else { (0.4, 4.0) };
+                m.estimate(&sample(v, 0.0, f));
+            }
+            (m.evaluate(0.2) - 5.0).abs()
+        };
+        let with_memory = error_at_first("gamma = 0.0");
+        let without = error_at_first("gamma = 0.0\nmemory_gain = 0.0");
+        assert!(with_memory < 0.01, "with memory {with_memory} N off");
+        assert!(
+            without > 5.0 * with_memory,
+            "without memory {without} N off"
+        );
+    }
+
+    #[test]
+    fn stick_and_out_of_range_samples_teach_nothing() {
+        let mut m = model("gamma = 0.0\nv_min_m_per_s = 0.05");
+        for v in [0.0, 0.01, -0.3, 1.5] {
+            for _ in 0..500 {
+                m.estimate(&sample(v, 0.0, 6.0));
+            }
+        }
+        assert!(m.theta().iter().all(|t| *t == 0.0), "{}", m.theta());
+    }
+
+    #[test]
+    fn the_memory_refuses_a_rulebase_too_large_for_it() {
+        let ctx = conformance::default_context();
+        let err = NeuroFuzzy::create("rules = 300", &ctx).unwrap_err();
+        assert!(
+            err.contains("at most 256 rules") && err.contains("300"),
+            "{err}"
+        );
+        assert!(NeuroFuzzy::create("rules = 300\nmemory_gain = 0.0", &ctx).is_ok());
+        assert!(NeuroFuzzy::create("rules = 300\nlaw = \"lyapunov\"", &ctx).is_ok());
+        let err = NeuroFuzzy::create("observer_cutoff_hz = 0.0", &ctx).unwrap_err();
+        assert!(err.contains("observer_cutoff_hz"), "{err}");
     }
 
     #[test]
