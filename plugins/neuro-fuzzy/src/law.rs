@@ -138,6 +138,17 @@ impl Memory {
     }
 }
 
+/// One tick's filtered sample.
+#[derive(Debug, Clone, Copy)]
+pub struct Filtered<'a> {
+    /// The filtered regressor `xi_f`.
+    pub xi_f: &'a DVector<f64>,
+    /// The filtered force `F_f`, N.
+    pub force_f: f64,
+    /// The filters hold only quasi-static sliding (the memory takes only such samples).
+    pub quasi_static: bool,
+}
+
 /// The previous tick, for the observer's difference quotient and its command.
 #[derive(Debug, Clone, Copy)]
 struct Previous {
@@ -160,6 +171,10 @@ pub struct Prediction {
     xi_f: DVector<f64>,
     /// The filtered force `F_f`, N.
     force_f: f64,
+    /// Below this `|e'|` the block is in quasi-static sliding, m/s.
+    quasi_static_m_per_s: f64,
+    /// Ticks in a row in quasi-static sliding.
+    quasi_static_ticks: u32,
 }
 
 impl Prediction {
@@ -170,6 +185,7 @@ impl Prediction {
         rules: usize,
         cutoff_hz: f64,
         stick_m_per_s: f64,
+        quasi_static_m_per_s: f64,
         range: (f64, f64),
     ) -> Self {
         Self {
@@ -181,6 +197,8 @@ impl Prediction {
             xi_previous: DVector::zeros(rules),
             xi_f: DVector::zeros(rules),
             force_f: 0.0,
+            quasi_static_m_per_s,
+            quasi_static_ticks: 0,
         }
     }
 
@@ -192,15 +210,24 @@ impl Prediction {
         }
         self.range = range;
         self.previous = None;
+        self.quasi_static_ticks = 0;
     }
 
     /// How many values [`Prediction::write`] gives.
     pub fn state_values(&self) -> usize {
-        5 + 2 * self.xi_f.len()
+        6 + 2 * self.xi_f.len()
+    }
+
+    /// Whether the filters hold only quasi-static sliding: `|e'|` has stayed below the
+    /// threshold for three of the filter's time constants, so that the force is the
+    /// static friction curve's even for a friction with dynamics (LuGre's bristles).
+    fn quasi_static(&self, dt: f64) -> bool {
+        f64::from(self.quasi_static_ticks) * dt * self.cutoff_rad_per_s >= 3.0
     }
 
     /// Gives the filters' values to `put`: whether there is a previous tick, its position,
-    /// velocity and command, `F_f`, then the previous regressor and `xi_f`.
+    /// velocity and command, `F_f`, the quasi-static ticks, then the previous regressor
+    /// and `xi_f`.
     pub fn write(&self, put: &mut impl FnMut(f64)) {
         let p = self.previous.unwrap_or(Previous {
             position_m: 0.0,
@@ -213,6 +240,7 @@ impl Prediction {
             p.velocity_m_per_s,
             p.command_n,
             self.force_f,
+            f64::from(self.quasi_static_ticks),
         ];
         head.into_iter()
             .chain(self.xi_previous.iter().copied())
@@ -230,20 +258,21 @@ impl Prediction {
         };
         self.previous = has_previous.then_some(previous);
         self.force_f = take();
+        self.quasi_static_ticks = take().clamp(0.0, f64::from(u32::MAX)) as u32;
         self.xi_previous.iter_mut().for_each(|v| *v = take());
         self.xi_f.iter_mut().for_each(|v| *v = take());
     }
 
     /// Takes the tick's sample (`xi` = xi(v_r) of this tick, `estimate` the F_hat just
     /// returned) and returns the filtered regressor and prediction error
-    /// `(xi_f, F_f)`, or `None` on a sample the rules cannot explain
+    /// `(xi_f, F_f)` with whether they are quasi-static, or `None` on a sample the rules cannot explain
     /// (sticking, outside the rules' range, the first tick without a force sensor).
     pub fn update(
         &mut self,
         input: &TickInput,
         xi: &DVector<f64>,
         estimate: f64,
-    ) -> Option<(&DVector<f64>, f64)> {
+    ) -> Option<Filtered<'_>> {
         let dt = input.period_s;
         let v = input.slip_velocity_m_per_s;
         let c = &self.ctx;
@@ -257,6 +286,11 @@ impl Prediction {
             velocity_m_per_s: input.velocity_m_per_s,
             command_n: command,
         });
+        self.quasi_static_ticks = if input.error_rate_m_per_s.abs() < self.quasi_static_m_per_s {
+            self.quasi_static_ticks.saturating_add(1)
+        } else {
+            0
+        };
         let sensed = input.measured_friction_n;
         let (force, source) = if sensed.is_finite() {
             (Some(sensed), Source::Sensor)
@@ -298,6 +332,10 @@ impl Prediction {
             return None;
         };
         self.force_f += alpha * (force - self.force_f);
-        Some((&self.xi_f, self.force_f))
+        Some(Filtered {
+            quasi_static: self.quasi_static(dt),
+            xi_f: &self.xi_f,
+            force_f: self.force_f,
+        })
     }
 }

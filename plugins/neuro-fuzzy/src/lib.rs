@@ -33,6 +33,7 @@
 //! memory_forgetting_per_s = 0.01   # composite: the memory's forgetting rate lambda
 //! observer_cutoff_hz = 20.0  # composite: the prediction filter's cutoff
 //! stick_threshold_m_per_s = 0.02   # composite: no prediction while |v_r| is below this
+//! memory_max_rate_m_per_s = 0.005  # composite: the memory takes only samples with |e'| below
 //! theta_min_n = -15.0        # projection box (default [-F_N, F_N])
 //! theta_max_n = 15.0
 //! dead_zone = 0.0            # no tracking update while |z^T P b| is below this
@@ -106,6 +107,7 @@ struct Params {
     memory_forgetting_per_s: f64,
     observer_cutoff_hz: f64,
     stick_threshold_m_per_s: f64,
+    memory_max_rate_m_per_s: f64,
     theta_min_n: Option<f64>,
     theta_max_n: Option<f64>,
     dead_zone: f64,
@@ -129,6 +131,7 @@ impl Default for Params {
             memory_forgetting_per_s: 0.01,
             observer_cutoff_hz: 20.0,
             stick_threshold_m_per_s: 0.02,
+            memory_max_rate_m_per_s: 0.005,
             theta_min_n: None,
             theta_max_n: None,
             dead_zone: 0.0,
@@ -272,6 +275,11 @@ impl FrictionModel for NeuroFuzzy {
         )?;
         check("memory_gain", p.memory_gain, p.memory_gain >= 0.0)?;
         check(
+            "memory_max_rate_m_per_s",
+            p.memory_max_rate_m_per_s,
+            p.memory_max_rate_m_per_s > 0.0,
+        )?;
+        check(
             "memory_forgetting_per_s",
             p.memory_forgetting_per_s,
             p.memory_forgetting_per_s >= 0.0,
@@ -374,6 +382,7 @@ impl FrictionModel for NeuroFuzzy {
             n,
             p.observer_cutoff_hz,
             p.stick_threshold_m_per_s,
+            p.memory_max_rate_m_per_s,
             range,
         );
         let mut model = Self {
@@ -431,12 +440,14 @@ impl FrictionModel for NeuroFuzzy {
             }
             if self.law == Law::Composite {
                 let sample = self.prediction.update(input, &self.xi, estimate);
-                if let Some((xi_f, force_f)) = sample {
-                    let eps = force_f - self.theta.dot(xi_f);
-                    self.theta.axpy(dt * self.prediction_gain * eps, xi_f, 1.0);
+                if let Some(f) = sample {
+                    let eps = f.force_f - self.theta.dot(f.xi_f);
+                    self.theta
+                        .axpy(dt * self.prediction_gain * eps, f.xi_f, 1.0);
                 }
                 if self.memory_gain > 0.0 {
-                    self.memory.advance(dt, sample);
+                    let steady = sample.filter(|f| f.quasi_static);
+                    self.memory.advance(dt, steady.map(|f| (f.xi_f, f.force_f)));
                     // kappa(t) = kappa_0 / max(1, kappa_0 dt trace R) keeps the discrete
                     // step stable as R grows (trace R bounds its largest eigenvalue).
                     let kappa =
@@ -539,7 +550,7 @@ impl FrictionModel for NeuroFuzzy {
         // The filters and memory carry over between instances that keep the same kind
         // (a composite law with or without memory, for this many rules); otherwise they
         // start afresh and only the rules and weights carry over.
-        let filters = 5 + 2 * rules;
+        let filters = 6 + 2 * rules;
         let carried = self.law == Law::Composite
             && rules == self.partition.len()
             && learning == filters + self.memory.state_values();
@@ -773,6 +784,80 @@ mod tests {
             }
         }
         assert!(m.theta().iter().all(|t| *t == 0.0), "{}", m.theta());
+    }
+
+    /// Closed loop at the defaults, from the method's initial state, on a friction the
+    /// rules represent exactly (`F = theta*^T xi(v_r)`, so `w = 0`), integrated with RK4
+    /// in ten sub-steps per period; returns V at every tick.
+    fn lyapunov_v_along_a_transient(params: &str, force_sensor: bool) -> Vec<f64> {
+        let ctx = conformance::default_context();
+        let mut m = model(params);
+        let stribeck = |v: f64| v.signum() * (3.75 + 2.25 * (-v.abs() / 0.1).exp());
+        let theta_star = m.partition().best_weights(stribeck, -0.2, 1.0, 400);
+        let partition = m.partition().clone();
+        let friction = |v: f64| partition.basis(v).dot(&theta_star);
+        let (mass, k, belt, dt) = (ctx.mass_kg, ctx.stiffness_n_per_m, 0.3, 1e-3);
+        let gamma = m.gamma;
+        let (mut x, mut v) = (-0.02, 0.02);
+        let mut values = Vec::new();
+        for n in 0..5000 {
+            let input = TickInput {
+                time_s: n as f64 * dt,
+                period_s: dt,
+                slip_velocity_m_per_s: belt - v,
+                position_m: x,
+                velocity_m_per_s: v,
+                error_m: x,
+                error_rate_m_per_s: v,
+                measured_friction_n: if force_sensor {
+                    friction(belt - v)
+                } else {
+                    f64::NAN
+                },
+            };
+            let estimate = m.estimate(&input);
+            let u = (-ctx.kp_n_per_m * x - ctx.kd_n_s_per_m * v - estimate).clamp(-50.0, 50.0);
+            let accel = |x: f64, v: f64| (friction(belt - v) - k * x + u) / mass;
+            let h = dt / 10.0;
+            for _ in 0..10 {
+                let (k1x, k1v) = (v, accel(x, v));
+                let (k2x, k2v) = (
+                    v + 0.5 * h * k1v,
+                    accel(x + 0.5 * h * k1x, v + 0.5 * h * k1v),
+                );
+                let (k3x, k3v) = (
+                    v + 0.5 * h * k2v,
+                    accel(x + 0.5 * h * k2x, v + 0.5 * h * k2v),
+                );
+                let (k4x, k4v) = (v + h * k3v, accel(x + h * k3x, v + h * k3v));
+                x += h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x);
+                v += h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+            }
+            values.push(
+                m.lyapunov()
+                    .v(x, v, m.theta().as_slice(), theta_star.as_slice(), gamma),
+            );
+        }
+        values
+    }
+
+    #[test]
+    fn v_never_grows_under_the_composite_law_when_the_rules_can_represent_the_friction() {
+        for (params, sensor) in [("", true), ("", false), ("memory_gain = 0.0", true)] {
+            let values = lyapunov_v_along_a_transient(params, sensor);
+            let worst = values
+                .windows(2)
+                .map(|w| (w[1] - w[0]) / w[0])
+                .fold(f64::MIN, f64::max);
+            assert!(
+                worst < 1e-9,
+                "{params:?}, force sensor {sensor}: V rose by a fraction {worst:e}"
+            );
+            assert!(
+                values.last().unwrap() < &(0.5 * values[0]),
+                "{params:?}: V barely fell"
+            );
+        }
     }
 
     #[test]
