@@ -67,7 +67,8 @@ fn from_zero_weights_the_error_vanishes_theta_stays_bounded_and_v_never_grows() 
     let (run, weights) = run_with_weights(
         dir.path(),
         &plant_config(&instance, 10.0, ""),
-        &nf_daemon(&instance, "save_to = \"learnt.toml\""),
+        // The paper's law: V below is its Lyapunov function (gamma = 1e4).
+        &nf_daemon(&instance, "law = \"lyapunov\"\nsave_to = \"learnt.toml\""),
     );
     let settle = settling_time(&run.plant_trace, 1e-5).expect("|e| ends below 10 um");
     assert!(settle < 2.0, "|e| below 10 um only after {settle} s");
