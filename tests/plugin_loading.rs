@@ -48,7 +48,10 @@ fn a_plugin_with_the_wrong_abi_version_is_refused() {
         "",
     );
     assert!(
-        stderr.contains("ABI version 999, but this tribod speaks ABI version 1"),
+        stderr.contains(&format!(
+            "ABI version 999, but this tribod speaks ABI version {}",
+            tribo_plugin_api::abi::ABI_VERSION
+        )),
         "{stderr}"
     );
 }

@@ -13,6 +13,7 @@
 
 use nalgebra::{RowVector2, Vector2};
 use tribo_plugin_api::TickInput;
+use tribo_plugin_api::abi::tick_flags;
 use tribo_plugin_api::host::{EstimateError, Instance};
 use tribo_protocol::{SensorSample, actuator_flags};
 
@@ -133,6 +134,12 @@ impl Controller {
             error_m: z.x,
             error_rate_m_per_s: z.y,
             measured_friction_n: sample.measured_friction_n,
+            flags: if self.models.adaptation_held() {
+                tick_flags::HOLD_ADAPTATION
+            } else {
+                0
+            },
+            reserved: 0,
         };
         self.last_input = Some(input);
         let estimate = self.models.estimate(&input, self.ticks);

@@ -18,9 +18,9 @@ use std::time::{Duration, Instant};
 
 use tribo_plugin_api::host::{self, Library};
 use tribo_protocol::control::{
-    FaultResetAnswer, FaultSince, LiveKey, ModelInfo, QuarantineAnswer, RecordAnswer, Request,
-    Response, RollbackAnswer, RollbackRecord, SetAnswer, ShadowSummary, StageCosts, StatusAnswer,
-    SwapAnswer, SwapCounts,
+    AdaptAnswer, FaultResetAnswer, FaultSince, LiveKey, ModelInfo, QuarantineAnswer, RecordAnswer,
+    Request, Response, RollbackAnswer, RollbackRecord, SaveAnswer, SetAnswer, ShadowSummary,
+    StageCosts, StatusAnswer, SwapAnswer, SwapCounts,
 };
 use tribo_rt::clock::now_ns;
 use tribo_rt::control::{ControlError, ControlServer};
@@ -116,6 +116,8 @@ struct Manager {
     quarantined: Option<String>,
     /// How libraries are tried before they are mapped (found once, at start).
     preflight: Result<preflight::Settings, preflight::TrialError>,
+    /// Adaptation is held (`model adapt off`), as the loop last reported.
+    adaptation_held: bool,
 }
 
 fn ms(ns: u64) -> f64 {
@@ -140,6 +142,7 @@ impl Manager {
         Self {
             fault: None,
             quarantined: start.quarantined,
+            adaptation_held: false,
             crash: start.crash,
             preflight: preflight::Settings::locate(start.cfg.swap.trial_step),
             params: start.cfg.control,
@@ -290,8 +293,17 @@ impl Manager {
                     "model fault cleared; compensation resumes"
                 );
             }
-            // Answered where the reset waits for them.
+            Report::AdaptationSet { tick, hold } => {
+                self.adaptation_held = hold;
+                if hold {
+                    tracing::info!(tick, "adaptation held");
+                } else {
+                    tracing::info!(tick, "adaptation resumed");
+                }
+            }
+            // Answered where the reset waits for them; the buffer is freed here.
             Report::SensorCleared { .. } | Report::SensorStillStale { .. } => {}
+            Report::Exported { .. } => {}
             // Destroyed here, off the real-time thread.
             Report::Retired(slot) => drop(slot),
             Report::Buffer(buffer) => drop(buffer),
@@ -393,6 +405,7 @@ impl Manager {
             heartbeat_age_ms: self.live.heartbeat_age_ms(),
             previous_crash: self.crash.previous_crash().cloned(),
             quarantined: self.crash.quarantine().list().map_or(0, |q| q.len()),
+            adaptation_held: self.adaptation_held,
         }
     }
 
@@ -792,6 +805,93 @@ impl Manager {
         }
     }
 
+    /// `model adapt on|off`: holds or resumes adaptation at one tick.
+    fn adapt(&mut self, adapt: bool) -> Result<AdaptAnswer, String> {
+        self.drain();
+        self.send(Command::Adaptation { hold: !adapt })?;
+        let tick = self
+            .wait_for(self.timeout(0), |r| match r {
+                Report::AdaptationSet { tick, .. } => Some(*tick),
+                _ => None,
+            })
+            .ok_or_else(|| self.not_taken())?;
+        Ok(AdaptAnswer {
+            tick,
+            adapting: adapt,
+        })
+    }
+
+    /// `model save PATH`: the active state, exported on the loop into a buffer allocated
+    /// here, rendered by its library here, and written whole (a temporary file renamed).
+    fn save(&mut self, path: &Path) -> Result<SaveAnswer, String> {
+        let refused = |why: String| format!("model save {}: {why}", path.display());
+        if !path.is_absolute() {
+            return Err(refused("the path must be absolute".into()));
+        }
+        let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
+            return Err(refused("the path names no file".into()));
+        };
+        if !dir.is_dir() {
+            return Err(refused(format!("{} is not a directory", dir.display())));
+        }
+        if path.is_dir() {
+            return Err(refused("it is a directory".into()));
+        }
+        self.drain();
+        let Some(generation) = self.active else {
+            return Err(refused("there is no active model".into()));
+        };
+        let library = self.models[&generation].library.clone();
+        self.send(Command::Export {
+            buffer: vec![0; self.cfg.swap.state_buffer_bytes],
+        })?;
+        let exported = self
+            .wait_for(self.timeout(0), |r| match r {
+                Report::Exported {
+                    generation,
+                    tick,
+                    buffer,
+                    len,
+                } => Some(Ok((*generation, *tick, buffer[..*len].to_vec()))),
+                Report::Refused { generation: 0, why } => Some(Err(why.to_string())),
+                _ => None,
+            })
+            .ok_or_else(|| self.not_taken())?;
+        let (generation, tick, state) = exported.map_err(refused)?;
+        let library = match self.models.get(&generation) {
+            Some(m) => &m.library,
+            None => &library,
+        };
+        let document = library
+            .render_state(&state)
+            .map_err(|e| refused(e.to_string()))?;
+        let temporary = dir.join(format!(
+            ".{}.{}.tmp",
+            name.to_string_lossy(),
+            std::process::id()
+        ));
+        let written =
+            std::fs::write(&temporary, &document).and_then(|()| std::fs::rename(&temporary, path));
+        if let Err(e) = written {
+            let _ = std::fs::remove_file(&temporary);
+            return Err(refused(format!("cannot write it: {e}")));
+        }
+        tracing::info!(
+            path = %path.display(),
+            generation,
+            tick,
+            "learnt state of {} saved",
+            library.name()
+        );
+        Ok(SaveAnswer {
+            saved: path.display().to_string(),
+            model: library.name().to_owned(),
+            generation,
+            tick,
+            bytes: document.len(),
+        })
+    }
+
     /// `quarantine list` (`None`) or `quarantine clear SHA`.
     fn quarantine(&self, clear: Option<&str>) -> Result<QuarantineAnswer, String> {
         let quarantine = self.crash.quarantine();
@@ -836,6 +936,8 @@ impl Manager {
             Request::QuarantineClear { sha256 } => {
                 Response::Quarantine(self.quarantine(Some(&sha256))?)
             }
+            Request::ModelAdapt { adapt } => Response::Adapt(self.adapt(adapt)?),
+            Request::ModelSave { path } => Response::Save(self.save(&path)?),
         };
         Ok(answer.to_json())
     }

@@ -78,6 +78,18 @@ pub enum Command {
     },
     /// Clear a latched model fault: the active model is called again, bumplessly.
     FaultReset,
+    /// Hold adaptation (`true`) or let it run again: every model from the next tick on
+    /// sees `tick_flags::HOLD_ADAPTATION` while held.
+    Adaptation {
+        /// Hold it.
+        hold: bool,
+    },
+    /// Export the active instance's state into `buffer` (no allocation on the loop) and
+    /// hand it back in [`Report::Exported`].
+    Export {
+        /// Where the state goes.
+        buffer: Vec<u8>,
+    },
 }
 
 /// Why a model was taken off the actuator, or kept off it.
@@ -143,6 +155,8 @@ pub enum Refusal {
     NoFault,
     /// `fault reset` of an instance that panicked: its state cannot be trusted.
     Poisoned,
+    /// Exporting the active instance's state failed.
+    Export(TransferError),
 }
 
 impl std::fmt::Display for Refusal {
@@ -162,6 +176,7 @@ impl std::fmt::Display for Refusal {
                 f,
                 "the active instance panicked and cannot be trusted again; swap in a new one or roll back"
             ),
+            Self::Export(e) => write!(f, "exporting the active model's state failed: {e}"),
         }
     }
 }
@@ -249,6 +264,24 @@ pub enum Report {
         /// The tick.
         tick: u64,
     },
+    /// Adaptation is held (or runs again) from `tick` on.
+    AdaptationSet {
+        /// The tick.
+        tick: u64,
+        /// Held.
+        hold: bool,
+    },
+    /// The active instance's state at `tick`: the first `len` bytes of `buffer`.
+    Exported {
+        /// Its generation.
+        generation: u64,
+        /// The tick.
+        tick: u64,
+        /// The buffer sent with the command.
+        buffer: Vec<u8>,
+        /// The state's length.
+        len: usize,
+    },
     /// An instance the loop no longer holds: destroy it off the real-time thread.
     Retired(Slot),
     /// A buffer the loop no longer needs: free it off the real-time thread.
@@ -298,6 +331,8 @@ pub struct Models {
     last_applied_n: f64,
     /// The active model's own estimate on the last tick (for the shadow's comparison).
     last_raw_n: f64,
+    /// Adaptation is held for every model.
+    hold_adaptation: bool,
     /// Estimates over budget (counted always; acted on only in probation).
     pub overruns: u64,
     /// Reports lost to a full queue (their instances leaked, never destroyed here).
@@ -329,6 +364,7 @@ impl Models {
             transfer_pending: false,
             last_applied_n: 0.0,
             last_raw_n: 0.0,
+            hold_adaptation: false,
             overruns: 0,
             lost_reports: 0,
         }
@@ -576,8 +612,39 @@ impl Models {
                     Err(why) => self.report(Report::Refused { generation: 0, why }),
                 }
             }
+            Command::Adaptation { hold } => {
+                self.hold_adaptation = hold;
+                self.report(Report::AdaptationSet { tick, hold });
+            }
+            Command::Export { mut buffer } => {
+                let exported = match self.active.as_mut() {
+                    None => Err(Refusal::NoActiveModel),
+                    Some(slot) => slot
+                        .instance
+                        .export_state_into(&mut buffer)
+                        .map(|len| (slot.generation, len))
+                        .map_err(Refusal::Export),
+                };
+                match exported {
+                    Ok((generation, len)) => self.report(Report::Exported {
+                        generation,
+                        tick,
+                        buffer,
+                        len,
+                    }),
+                    Err(why) => {
+                        self.give_back(buffer);
+                        self.report(Report::Refused { generation: 0, why });
+                    }
+                }
+            }
         }
         None
+    }
+
+    /// Whether adaptation is held (`triboctl model adapt off`).
+    pub fn adaptation_held(&self) -> bool {
+        self.hold_adaptation
     }
 
     /// Promotes a shadow whose trial ended well; call at the tick boundary.

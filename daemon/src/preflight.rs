@@ -47,13 +47,15 @@ pub enum Step {
     Export,
     /// `import_state`.
     Import,
+    /// `render_state`, when the library has one.
+    Render,
     /// `destroy`.
     Destroy,
     /// The child's exit (the library's destructors run here).
     Exit,
 }
 
-const STEPS: [(Step, &str); 11] = [
+const STEPS: [(Step, &str); 12] = [
     (Step::Map, "map"),
     (Step::Entry, "entry"),
     (Step::Descriptor, "descriptor"),
@@ -63,6 +65,7 @@ const STEPS: [(Step, &str); 11] = [
     (Step::Reset, "reset"),
     (Step::Export, "export_state"),
     (Step::Import, "import_state"),
+    (Step::Render, "render_state"),
     (Step::Destroy, "destroy"),
     (Step::Exit, "exit"),
 ];
@@ -93,6 +96,7 @@ impl Step {
             Step::Reset => "in reset",
             Step::Export => "in export_state",
             Step::Import => "in import_state",
+            Step::Render => "in render_state",
             Step::Destroy => "in destroy",
             Step::Exit => "at exit (the library's destructors)",
         }
@@ -443,13 +447,22 @@ pub fn probe(file: &Path, context: &ModelContext) -> ExitCode {
     step(Step::Export);
     let state = first.export_state();
     step(Step::Import);
-    match state {
+    match &state {
         Ok(state) => {
-            if let Err(e) = second.import_state(&state) {
+            if let Err(e) = second.import_state(state) {
                 finding(e.to_string());
             }
         }
         Err(e) => finding(e.to_string()),
+    }
+    // `model save` calls it in the daemon: tried here first, on the state just exported.
+    if library.renders_state()
+        && let Ok(state) = &state
+    {
+        step(Step::Render);
+        if let Err(e) = library.render_state(state) {
+            finding(e.to_string());
+        }
     }
     step(Step::Destroy);
     drop((first, second));

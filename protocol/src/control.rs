@@ -201,11 +201,23 @@ pub enum Request {
         /// The library's SHA-256, hex.
         sha256: String,
     },
+    /// Hold (`adapt: false`) or resume on-line adaptation, at one tick: an
+    /// [`AdaptAnswer`].
+    ModelAdapt {
+        /// Let the models adapt.
+        adapt: bool,
+    },
+    /// Write the active model's learnt state as its document (for the neuro-fuzzy model,
+    /// a rulebase file) to `path`: a [`SaveAnswer`].
+    ModelSave {
+        /// The file, an absolute path; replaced whole or not at all.
+        path: PathBuf,
+    },
 }
 
 impl Request {
     /// Every command's name, for messages.
-    pub const COMMANDS: &str = "status, stats, swap, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear";
+    pub const COMMANDS: &str = "status, stats, swap, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear, model-adapt, model-save";
 
     /// The command's name on the wire.
     pub fn name(&self) -> &'static str {
@@ -220,6 +232,8 @@ impl Request {
             Self::RecordStop => "record-stop",
             Self::QuarantineList => "quarantine-list",
             Self::QuarantineClear { .. } => "quarantine-clear",
+            Self::ModelAdapt { .. } => "model-adapt",
+            Self::ModelSave { .. } => "model-save",
         }
     }
 }
@@ -331,6 +345,9 @@ pub struct StatusAnswer {
     /// Libraries quarantined.
     #[serde(default)]
     pub quarantined: usize,
+    /// True while an operator holds adaptation (`triboctl model adapt off`).
+    #[serde(default)]
+    pub adaptation_held: bool,
 }
 
 /// The answer to [`Request::Stats`]: the loop's figures so far.
@@ -446,6 +463,30 @@ pub struct RollbackAnswer {
     pub total_ms: f64,
 }
 
+/// The answer to [`Request::ModelAdapt`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AdaptAnswer {
+    /// The tick from which it holds.
+    pub tick: u64,
+    /// Whether the models adapt from that tick on.
+    pub adapting: bool,
+}
+
+/// The answer to [`Request::ModelSave`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SaveAnswer {
+    /// The file written.
+    pub saved: String,
+    /// The model's name.
+    pub model: String,
+    /// Its generation.
+    pub generation: u64,
+    /// The tick whose state was saved.
+    pub tick: u64,
+    /// Bytes written.
+    pub bytes: usize,
+}
+
 /// The answer to [`Request::Set`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SetAnswer {
@@ -551,6 +592,10 @@ pub enum Response {
     Record(RecordAnswer),
     /// To [`Request::QuarantineList`] and [`Request::QuarantineClear`].
     Quarantine(QuarantineAnswer),
+    /// To [`Request::ModelAdapt`].
+    Adapt(AdaptAnswer),
+    /// To [`Request::ModelSave`].
+    Save(SaveAnswer),
 }
 
 impl Response {
@@ -569,6 +614,8 @@ impl Response {
             Request::QuarantineList | Request::QuarantineClear { .. } => {
                 Self::Quarantine(serde_json::from_str(text)?)
             }
+            Request::ModelAdapt { .. } => Self::Adapt(serde_json::from_str(text)?),
+            Request::ModelSave { .. } => Self::Save(serde_json::from_str(text)?),
         })
     }
 

@@ -81,6 +81,28 @@ enum Command {
         #[command(subcommand)]
         action: QuarantineAction,
     },
+    /// The active model's on-line learning, without a swap.
+    Model {
+        #[command(subcommand)]
+        action: ModelAction,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum ModelAction {
+    /// Hold (off) or resume (on) adaptation at one tick: the weights stay as they are
+    /// while it is off.
+    Adapt {
+        /// `on` or `off`.
+        #[arg(value_parser = ["on", "off"])]
+        state: String,
+    },
+    /// Write the learnt state as its document to PATH (for the neuro-fuzzy model the
+    /// rulebase file its `rulebase` parameter loads); the loop does not wait for it.
+    Save {
+        /// The file (replaced whole by tribod).
+        path: PathBuf,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -224,6 +246,16 @@ fn request(command: &Command) -> Result<Request, String> {
                 sha256: sha256.clone(),
             }
         }
+        Command::Model {
+            action: ModelAction::Adapt { state },
+        } => Request::ModelAdapt {
+            adapt: state == "on",
+        },
+        Command::Model {
+            action: ModelAction::Save { path },
+        } => Request::ModelSave {
+            path: absolute(path, "model save")?,
+        },
     })
 }
 

@@ -1,5 +1,5 @@
 /*
- * tribo_plugin.h: the C ABI between tribod and a friction-model plugin (ABI version 1).
+ * tribo_plugin.h: the C ABI between tribod and a friction-model plugin (ABI version 2).
  *
  * The same types as plugins/api/src/abi.rs, field for field; tests/c_abi.rs compiles this
  * header and checks every size and offset against the Rust definitions. See
@@ -20,7 +20,7 @@ extern "C" {
 #endif
 
 /* The ABI version; the first field of the descriptor. */
-#define TRIBO_ABI_VERSION 1u
+#define TRIBO_ABI_VERSION 2u
 
 /* The longest descriptor string (name, version, state_format) a host reads, bytes. */
 #define TRIBO_MAX_DESCRIPTOR_STRING 4096u
@@ -66,7 +66,12 @@ typedef struct tribo_tick_input {
     double error_m;               /* e = x - x_ref */
     double error_rate_m_per_s;
     double measured_friction_n;   /* NaN when there is no force sensor */
+    uint32_t flags;               /* TRIBO_TICK_* bits */
+    uint32_t reserved;            /* zero */
 } tribo_tick_input;
+
+/* Bits of tribo_tick_input.flags. */
+#define TRIBO_TICK_HOLD_ADAPTATION (1u << 0) /* leave what was learnt as it is */
 
 /* What the model returns each tick. */
 typedef struct tribo_tick_output {
@@ -87,6 +92,8 @@ typedef int32_t (*tribo_export_state_fn)(void *instance, uint8_t *buf, size_t ca
 typedef int32_t (*tribo_import_state_fn)(void *instance, const uint8_t *buf, size_t len);
 typedef size_t (*tribo_last_error_fn)(void *instance, uint8_t *buf, size_t cap);
 typedef size_t (*tribo_diagnostics_fn)(void *instance, double *out, size_t cap);
+typedef int32_t (*tribo_render_state_fn)(const uint8_t *state, size_t state_len, uint8_t *out,
+                                         size_t cap, size_t *out_len);
 
 /* The static table tribo_plugin_entry points to. */
 typedef struct tribo_plugin_descriptor {
@@ -107,6 +114,7 @@ typedef struct tribo_plugin_descriptor {
     tribo_import_state_fn import_state;
     tribo_last_error_fn last_error;
     tribo_diagnostics_fn diagnostics;
+    tribo_render_state_fn render_state; /* may be NULL: the state has no document */
 } tribo_plugin_descriptor;
 
 /* The one symbol a plugin exports. */

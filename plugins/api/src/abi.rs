@@ -9,7 +9,7 @@
 use core::ffi::c_void;
 
 /// Version of this ABI. Bump it on any change of a type in this module.
-pub const ABI_VERSION: u32 = 1;
+pub const ABI_VERSION: u32 = 2;
 
 /// Name of the entry function every plugin exports (`tribo_plugin_entry`).
 pub const ENTRY_SYMBOL: &str = "tribo_plugin_entry";
@@ -43,6 +43,14 @@ pub mod model_flags {
     ///
     /// [`ModelContext`]: super::ModelContext
     pub const USES_GAINS: u32 = 1 << 2;
+}
+
+/// Bits of [`TickInput::flags`]: what the host asks of the model on this tick.
+pub mod tick_flags {
+    /// Hold adaptation: return the estimate and leave what was learnt as it is (an
+    /// adaptive model's weights and memory; its signal filters may run on). Set while an
+    /// operator has frozen adaptation (`triboctl model adapt off`).
+    pub const HOLD_ADAPTATION: u32 = 1 << 0;
 }
 
 /// The longest descriptor string (`name`, `version`, `state_format`) a host reads, bytes:
@@ -113,6 +121,10 @@ pub struct TickInput {
     pub error_rate_m_per_s: f64,
     /// Force-sensor reading, N; NaN when there is none.
     pub measured_friction_n: f64,
+    /// [`tick_flags`] bits.
+    pub flags: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
 }
 
 /// What the model returns each tick.
@@ -121,8 +133,7 @@ pub struct TickInput {
 pub struct TickOutput {
     /// Friction estimate `F_hat(v_r)`, N, acting on the block along the belt's relative motion.
     pub friction_n: f64,
-    /// Model-defined flags. The host reads none of them today: write zero (the field
-    /// keeps the layout of ABI version 1).
+    /// Model-defined flags. The host reads none of them today: write zero.
     pub flags: u32,
     /// Reserved, zero.
     pub reserved: u32,
@@ -163,6 +174,19 @@ pub type ExportStateFn =
 /// `import_state(instance, buf, len) -> status`: replaces the state with exported bytes.
 pub type ImportStateFn =
     unsafe extern "C" fn(instance: *mut c_void, buf: *const u8, len: usize) -> i32;
+
+/// `render_state(state, len, out, cap, out_len) -> status`: writes a document of an
+/// exported state as UTF-8 text (for the neuro-fuzzy model, the rulebase file its
+/// `rulebase` parameter loads). It needs no instance, so the host may call it on any
+/// thread. With a buffer that is too small returns `BUFFER_TOO_SMALL` and the needed
+/// length in `out_len`; on `ERROR` the buffer holds the reason (`out_len` its length).
+pub type RenderStateFn = unsafe extern "C" fn(
+    state: *const u8,
+    state_len: usize,
+    out: *mut u8,
+    cap: usize,
+    out_len: *mut usize,
+) -> i32;
 
 /// `last_error(instance, buf, cap) -> full length`: the text of the instance's last error.
 pub type LastErrorFn =
@@ -213,6 +237,8 @@ pub struct PluginDescriptor {
     pub last_error: Option<LastErrorFn>,
     /// See [`DiagnosticsFn`]; null (`None`) is refused at load.
     pub diagnostics: Option<DiagnosticsFn>,
+    /// See [`RenderStateFn`]; null (`None`): the model's state has no document.
+    pub render_state: Option<RenderStateFn>,
 }
 
 // SAFETY: a descriptor is immutable static data; its pointers refer to static strings.

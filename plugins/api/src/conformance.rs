@@ -92,6 +92,8 @@ pub fn input_sequence(n: usize) -> Vec<TickInput> {
                 error_m: e,
                 error_rate_m_per_s: e_dot,
                 measured_friction_n: f64::NAN,
+                flags: 0,
+                reserved: 0,
             }
         })
         .collect()

@@ -264,6 +264,8 @@ struct Functions {
     import_state: crate::abi::ImportStateFn,
     last_error: crate::abi::LastErrorFn,
     diagnostics: crate::abi::DiagnosticsFn,
+    /// Optional: null when the model's state has no document.
+    render_state: Option<crate::abi::RenderStateFn>,
 }
 
 impl Functions {
@@ -284,9 +286,13 @@ impl Functions {
             import_state: get(path, "import_state", d.import_state)?,
             last_error: get(path, "last_error", d.last_error)?,
             diagnostics: get(path, "diagnostics", d.diagnostics)?,
+            render_state: d.render_state,
         })
     }
 }
+
+/// The longest document [`Library::render_state`] takes, bytes.
+pub const MAX_RENDERED_STATE: usize = 64 * 1024 * 1024;
 
 /// Libraries this process has mapped; none is ever unmapped.
 static MAPPED: AtomicUsize = AtomicUsize::new(0);
@@ -598,6 +604,58 @@ impl Library {
     pub fn sha256(&self) -> &str {
         &self.sha256
     }
+    /// True when the library can render a state as a document ([`Library::render_state`]).
+    pub fn renders_state(&self) -> bool {
+        self.fns.render_state.is_some()
+    }
+
+    /// A document of an exported state (for the neuro-fuzzy model, a rulebase file), from
+    /// the library's `render_state`; off the real-time thread (it allocates).
+    pub fn render_state(&self, state: &[u8]) -> Result<String, StateError> {
+        let fail = |message: String| StateError {
+            model: self.name.clone(),
+            operation: "render_state",
+            message,
+        };
+        let render = self.fns.render_state.ok_or_else(|| {
+            fail("the model's state has no document (render_state is null)".into())
+        })?;
+        let mut out = vec![0u8; 64 * 1024];
+        loop {
+            let mut len = 0usize;
+            // SAFETY: `state` and `out` are valid for their lengths, `len` is writable; the
+            // function needs no instance (ABI contract).
+            let rc = unsafe {
+                render(
+                    state.as_ptr(),
+                    state.len(),
+                    out.as_mut_ptr(),
+                    out.len(),
+                    &mut len,
+                )
+            };
+            match rc {
+                status::BUFFER_TOO_SMALL if len > out.len() && len <= MAX_RENDERED_STATE => {
+                    out.resize(len, 0);
+                }
+                status::BUFFER_TOO_SMALL => {
+                    return Err(fail(format!(
+                        "the document would take {len} bytes (at most {MAX_RENDERED_STATE})"
+                    )));
+                }
+                status::OK => {
+                    out.truncate(len.min(out.len()));
+                    return String::from_utf8(out)
+                        .map_err(|_| fail("the document is not UTF-8".into()));
+                }
+                _ => {
+                    out.truncate(len.min(out.len()));
+                    return Err(fail(String::from_utf8_lossy(&out).into_owned()));
+                }
+            }
+        }
+    }
+
     /// True when the model declares itself passive (`F(v) v >= 0`).
     pub fn is_passive(&self) -> bool {
         self.descriptor.flags & model_flags::PASSIVE != 0

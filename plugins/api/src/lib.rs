@@ -68,6 +68,9 @@ pub trait FrictionModel: Send + Sized + 'static {
     /// True when the law depends on the controller's gains or reference (the context's
     /// `kp_n_per_m`, `kd_n_s_per_m`, `x_ref_m`, `u_max_n`); see `model_flags::USES_GAINS`.
     const USES_GAINS: bool = false;
+    /// True when [`FrictionModel::render_state`] gives a document of the state (the
+    /// descriptor's `render_state` is null otherwise).
+    const RENDERS_STATE: bool = false;
 
     /// Creates the model from its TOML parameter table (as text; may be empty) and the
     /// plant and controller constants. The error names the offending parameter.
@@ -103,6 +106,13 @@ pub trait FrictionModel: Send + Sized + 'static {
     fn diagnostics(&self, out: &mut [f64]) -> usize {
         let _ = out;
         0
+    }
+    /// A document of an exported state as text (for example a rulebase file), or why
+    /// these bytes have none. Needs no instance: the host calls it off the real-time
+    /// thread, on any thread. Used only when [`FrictionModel::RENDERS_STATE`] is set.
+    fn render_state(state: &[u8]) -> Result<String, String> {
+        let _ = state;
+        Err(format!("the {} model's state has no document", Self::NAME))
     }
 }
 

@@ -49,6 +49,11 @@ pub const fn descriptor<T: FrictionModel>() -> PluginDescriptor {
         import_state: Some(import_state::<T>),
         last_error: Some(last_error::<T>),
         diagnostics: Some(diagnostics::<T>),
+        render_state: if T::RENDERS_STATE {
+            Some(render_state::<T>)
+        } else {
+            None
+        },
     }
 }
 
@@ -302,4 +307,37 @@ unsafe extern "C" fn diagnostics<T: FrictionModel>(
         unsafe { core::slice::from_raw_parts_mut(out, cap) }
     };
     catch_unwind(AssertUnwindSafe(|| instance.model.diagnostics(out))).unwrap_or(0)
+}
+
+unsafe extern "C" fn render_state<T: FrictionModel>(
+    state: *const u8,
+    state_len: usize,
+    out: *mut u8,
+    cap: usize,
+    out_len: *mut usize,
+) -> i32 {
+    if out_len.is_null() || (state.is_null() && state_len > 0) || (out.is_null() && cap > 0) {
+        return status::INVALID_ARGUMENT;
+    }
+    let state = if state_len == 0 {
+        &[][..]
+    } else {
+        // SAFETY: non-null and valid for `state_len` bytes (ABI contract).
+        unsafe { core::slice::from_raw_parts(state, state_len) }
+    };
+    let (rc, text) = match catch_unwind(|| T::render_state(state)) {
+        Ok(Ok(text)) if text.len() > cap => {
+            // SAFETY: `out_len` is non-null (checked above) and writable (ABI contract).
+            unsafe { *out_len = text.len() };
+            return status::BUFFER_TOO_SMALL;
+        }
+        Ok(Ok(text)) => (status::OK, text),
+        Ok(Err(message)) => (status::ERROR, message),
+        Err(payload) => (status::PANICKED, panic_text(payload.as_ref())),
+    };
+    // SAFETY: `out` is null with cap 0, or valid for `cap` bytes (ABI contract).
+    let full = unsafe { write_text(&text, out, cap) };
+    // SAFETY: as above.
+    unsafe { *out_len = full.min(cap) };
+    rc
 }

@@ -54,6 +54,7 @@ use std::path::PathBuf;
 
 use nalgebra::DVector;
 use serde::Deserialize;
+use tribo_plugin_api::abi::tick_flags;
 use tribo_plugin_api::{FrictionModel, ModelContext, TickInput};
 
 use crate::dnfis::Partition;
@@ -170,6 +171,61 @@ fn u32_at(state: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(state[at..at + 4].try_into().expect("4 bytes"))
 }
 
+/// A state's header, checked, with every rule checked too.
+struct Header {
+    rules: usize,
+    learning: usize,
+    range: (f64, f64),
+}
+
+impl Header {
+    /// Reads and checks `state`'s header and rules (not its learning values).
+    fn read(state: &[u8]) -> Result<Self, String> {
+        if state.len() < STATE_HEADER || &state[..4] != STATE_MAGIC {
+            return Err(format!(
+                "not a {STATE_FORMAT} state ({} bytes, no TNFS header)",
+                state.len()
+            ));
+        }
+        let version = u32_at(state, 4);
+        if version != STATE_VERSION {
+            return Err(format!(
+                "state format version {version}, expected {STATE_VERSION}"
+            ));
+        }
+        let rules = u32_at(state, 8) as usize;
+        let learning = u32_at(state, 12) as usize;
+        if rules == 0 || state.len() != state_len(rules, learning) {
+            return Err(format!(
+                "the state claims {rules} rules and {learning} learning values in {} bytes, which takes {}",
+                state.len(),
+                state_len(rules, learning)
+            ));
+        }
+        let (v_min, v_max) = (f64_at(state, 16), f64_at(state, 24));
+        if !(v_min.is_finite() && v_max.is_finite() && v_min < v_max) {
+            return Err(format!(
+                "the state's input range [{v_min}, {v_max}] is empty"
+            ));
+        }
+        let rule = |l: usize, k: usize| f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k);
+        for l in 0..rules {
+            let (centre, sigma, theta) = (rule(l, 0), rule(l, 1), rule(l, 2));
+            if !(centre.is_finite() && theta.is_finite()) {
+                return Err(format!("rules[{l}]: centre and theta must be finite"));
+            }
+            if !(sigma.is_finite() && sigma > 0.0) {
+                return Err(format!("rules[{l}]: sigma = {sigma} must be > 0"));
+            }
+        }
+        Ok(Self {
+            rules,
+            learning,
+            range: (v_min, v_max),
+        })
+    }
+}
+
 /// The adaptive neuro-fuzzy friction model.
 #[derive(Debug, Clone)]
 pub struct NeuroFuzzy {
@@ -262,6 +318,8 @@ impl FrictionModel for NeuroFuzzy {
     const ADAPTIVE: bool = true;
     // The Lyapunov law's P solves A^T P + P A = -Q for the closed loop of Kp and Kd.
     const USES_GAINS: bool = true;
+    // A state renders as the rulebase file `rulebase =` loads.
+    const RENDERS_STATE: bool = true;
 
     fn create(params: &str, ctx: &ModelContext) -> Result<Self, String> {
         let p: Params = toml::from_str(params)
@@ -418,12 +476,18 @@ impl FrictionModel for NeuroFuzzy {
             .basis_into(input.slip_velocity_m_per_s, &mut self.xi);
         let estimate = self.theta.dot(&self.xi);
         let dt = input.period_s;
-        if self.adapt
+        if !(self.adapt
             && dt > 0.0
             && dt.is_finite()
             && input.error_m.is_finite()
-            && input.error_rate_m_per_s.is_finite()
+            && input.error_rate_m_per_s.is_finite())
         {
+            return estimate;
+        }
+        // Held by the host: the prediction filters run on (so that they are current when
+        // learning resumes); the weights and the memory stay as they are.
+        let learn = input.flags & tick_flags::HOLD_ADAPTATION == 0;
+        if learn {
             let pb = self.lyapunov.pb;
             let mut s = match self.law {
                 Law::Lyapunov | Law::Composite => {
@@ -438,24 +502,26 @@ impl FrictionModel for NeuroFuzzy {
             for (t, x) in self.theta.iter_mut().zip(self.xi.iter()) {
                 *t += g * (s * x - leak * *t);
             }
-            if self.law == Law::Composite {
-                let sample = self.prediction.update(input, &self.xi, estimate);
-                if let Some(f) = sample {
-                    let eps = f.force_f - self.theta.dot(f.xi_f);
-                    self.theta
-                        .axpy(dt * self.prediction_gain * eps, f.xi_f, 1.0);
-                }
-                if self.memory_gain > 0.0 {
-                    let steady = sample.filter(|f| f.quasi_static);
-                    self.memory.advance(dt, steady.map(|f| (f.xi_f, f.force_f)));
-                    // kappa(t) = kappa_0 / max(1, kappa_0 dt trace R) keeps the discrete
-                    // step stable as R grows (trace R bounds its largest eigenvalue).
-                    let kappa =
-                        self.memory_gain / (self.memory_gain * dt * self.memory.trace()).max(1.0);
-                    let gradient = self.memory.gradient(&self.theta);
-                    self.theta.axpy(dt * kappa, gradient, 1.0);
-                }
+        }
+        if self.law == Law::Composite {
+            let sample = self.prediction.update(input, &self.xi, estimate);
+            if learn && let Some(f) = sample {
+                let eps = f.force_f - self.theta.dot(f.xi_f);
+                self.theta
+                    .axpy(dt * self.prediction_gain * eps, f.xi_f, 1.0);
             }
+            if learn && self.memory_gain > 0.0 {
+                let steady = sample.filter(|f| f.quasi_static);
+                self.memory.advance(dt, steady.map(|f| (f.xi_f, f.force_f)));
+                // kappa(t) = kappa_0 / max(1, kappa_0 dt trace R) keeps the discrete
+                // step stable as R grows (trace R bounds its largest eigenvalue).
+                let kappa =
+                    self.memory_gain / (self.memory_gain * dt * self.memory.trace()).max(1.0);
+                let gradient = self.memory.gradient(&self.theta);
+                self.theta.axpy(dt * kappa, gradient, 1.0);
+            }
+        }
+        if learn {
             self.project();
         }
         estimate
@@ -502,49 +568,17 @@ impl FrictionModel for NeuroFuzzy {
     }
 
     fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
-        if state.len() < STATE_HEADER || &state[..4] != STATE_MAGIC {
-            return Err(format!(
-                "not a {STATE_FORMAT} state ({} bytes, no TNFS header)",
-                state.len()
-            ));
-        }
-        let version = u32_at(state, 4);
-        if version != STATE_VERSION {
-            return Err(format!(
-                "state format version {version}, expected {STATE_VERSION}"
-            ));
-        }
-        let rules = u32_at(state, 8) as usize;
-        let learning = u32_at(state, 12) as usize;
-        if rules == 0 || state.len() != state_len(rules, learning) {
-            return Err(format!(
-                "the state claims {rules} rules and {learning} learning values in {} bytes, which takes {}",
-                state.len(),
-                state_len(rules, learning)
-            ));
-        }
+        let Header {
+            rules,
+            learning,
+            range: (v_min, v_max),
+        } = Header::read(state)?;
         if self.memory_gain > 0.0 && rules > MEMORY_MAX_RULES {
             return Err(format!(
                 "the state has {rules} rules; the composite law's memory takes at most {MEMORY_MAX_RULES}"
             ));
         }
-        let (v_min, v_max) = (f64_at(state, 16), f64_at(state, 24));
-        if !(v_min.is_finite() && v_max.is_finite() && v_min < v_max) {
-            return Err(format!(
-                "the state's input range [{v_min}, {v_max}] is empty"
-            ));
-        }
         let rule = |l: usize, k: usize| f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k);
-        // Every value checked before one is written: a refused state changes nothing.
-        for l in 0..rules {
-            let (centre, sigma, theta) = (rule(l, 0), rule(l, 1), rule(l, 2));
-            if !(centre.is_finite() && theta.is_finite()) {
-                return Err(format!("rules[{l}]: centre and theta must be finite"));
-            }
-            if !(sigma.is_finite() && sigma > 0.0) {
-                return Err(format!("rules[{l}]: sigma = {sigma} must be > 0"));
-            }
-        }
         let learnt = STATE_HEADER + STATE_RULE * rules;
         let value = |i: usize| f64_at(state, learnt + 8 * i);
         // The filters and memory carry over between instances that keep the same kind
@@ -594,6 +628,18 @@ impl FrictionModel for NeuroFuzzy {
 
     fn warnings(&self) -> Vec<String> {
         self.warnings.clone()
+    }
+
+    fn render_state(state: &[u8]) -> Result<String, String> {
+        let header = Header::read(state)?;
+        let rule = |l: usize, k: usize| f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k);
+        let partition = Partition {
+            centres: DVector::from_fn(header.rules, |l, _| rule(l, 0)),
+            sigmas: DVector::from_fn(header.rules, |l, _| rule(l, 1)),
+        };
+        let theta = DVector::from_fn(header.rules, |l, _| rule(l, 2));
+        let (v_min, v_max) = header.range;
+        Ok(Rulebase::from_model(&partition, &theta, v_min, v_max).to_toml())
     }
 
     fn diagnostics(&self, out: &mut [f64]) -> usize {
@@ -814,6 +860,7 @@ mod tests {
                 } else {
                     f64::NAN
                 },
+                ..TickInput::default()
             };
             let estimate = m.estimate(&input);
             let u = (-ctx.kp_n_per_m * x - ctx.kd_n_s_per_m * v - estimate).clamp(-50.0, 50.0);
@@ -858,6 +905,41 @@ mod tests {
                 "{params:?}: V barely fell"
             );
         }
+    }
+
+    #[test]
+    fn a_held_tick_learns_nothing_and_learning_resumes_after_it() {
+        for law in ["composite", "lyapunov"] {
+            let mut m = model(&format!("law = {law:?}"));
+            let held = TickInput {
+                flags: tick_flags::HOLD_ADAPTATION,
+                ..sample(0.3, 1e-3, 4.0)
+            };
+            for _ in 0..500 {
+                m.estimate(&held);
+            }
+            assert!(m.theta().iter().all(|t| *t == 0.0), "{law}: {}", m.theta());
+            m.estimate(&sample(0.3, 1e-3, 4.0));
+            assert!(
+                m.theta().iter().any(|t| *t > 0.0),
+                "{law}: learning resumes"
+            );
+        }
+    }
+
+    #[test]
+    fn a_state_renders_as_the_rulebase_it_holds() {
+        let mut m = model("rules = 5\nv_min_m_per_s = 0.05");
+        for input in conformance::input_sequence(200) {
+            m.estimate(&input);
+        }
+        let text = NeuroFuzzy::render_state(&m.export_state()).unwrap();
+        let rulebase: Rulebase = Rulebase::from_toml(&text).unwrap();
+        let (partition, theta) = rulebase.to_model();
+        assert_eq!(&theta, m.theta());
+        assert_eq!(partition, *m.partition());
+        let err = NeuroFuzzy::render_state(b"TNFS").unwrap_err();
+        assert!(err.contains("no TNFS header"), "{err}");
     }
 
     #[test]
