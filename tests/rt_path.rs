@@ -327,15 +327,16 @@ fn neuro_fuzzy() -> tribo_plugin_api::host::Instance {
 }
 
 #[test]
-fn a_neuro_fuzzy_handover_neither_allocates_nor_frees() {
+fn a_neuro_fuzzy_handover_hold_and_save_neither_allocate_nor_free() {
     // The learnt weights move from one instance of the real .so to the next on the
     // switching tick, through the buffer the control thread prepared: export straight into
-    // it, import in place.
+    // it, import in place. Between swaps adaptation is held and resumed, and the state is
+    // exported for `model save` into a buffer prepared off the loop.
     let dir = TempDir::new().unwrap();
     let (mut tick, mut commands, mut reports, writer, _) =
         tick_for(dir.path(), "", Some(Slot::new(neuro_fuzzy(), 1)));
     let (mut allocations, mut frees) = (0, 0);
-    let mut handovers = 0;
+    let (mut handovers, mut holds, mut exports) = (0, 0, 0);
     let mut generation = 1;
     let mut estimates = Vec::new();
     for n in 0..6_000u64 {
@@ -350,8 +351,21 @@ fn a_neuro_fuzzy_handover_neither_allocates_nor_frees() {
             };
             commands.push(LoopCommand::Model(command)).unwrap();
         }
+        let knob = match n % 1000 {
+            300 => Some(Command::Adaptation { hold: true }),
+            500 => Some(Command::Export {
+                buffer: vec![0; 4096],
+            }),
+            700 => Some(Command::Adaptation { hold: false }),
+            _ => None,
+        };
+        if let Some(command) = knob {
+            commands.push(LoopCommand::Model(command)).unwrap();
+        }
         while let Ok(report) = reports.pop() {
             handovers += u64::from(matches!(report, Report::Activated { handover: true, .. }));
+            holds += u64::from(matches!(report, Report::AdaptationSet { .. }));
+            exports += u64::from(matches!(report, Report::Exported { len, .. } if len > 32));
             drop(report);
         }
         let (out, a, f) = counted_tick(&mut tick, n);
@@ -368,15 +382,21 @@ fn a_neuro_fuzzy_handover_neither_allocates_nor_frees() {
         "(allocations, frees) on the loop"
     );
     assert_eq!(handovers, 6, "every swap handed the weights over");
-    // A learnt model carried on: at each switch the new generation's first estimate is
-    // within the adaptation of one tick of the old one's last (a fresh instance would
-    // start from its prior).
+    assert_eq!((holds, exports), (12, 6), "holds and resumes, exports");
+    // A learnt model carried on: at each switch the estimate changes no more than it
+    // does from one tick to the next away from the switches (a fresh instance would
+    // start from its prior, theta = 0, far from the learnt estimate).
+    let natural = estimates
+        .windows(2)
+        .filter(|w| w[0].0 == w[1].0)
+        .map(|w| (w[1].1 - w[0].1).abs())
+        .fold(0.0, f64::max);
     for w in estimates.windows(2) {
         let ((g0, f0), (g1, f1)) = (w[0], w[1]);
         if g1 != g0 {
             assert!(
-                (f1 - f0).abs() < 0.05,
-                "jump {f0} -> {f1} at generation {g1}"
+                (f1 - f0).abs() <= natural,
+                "jump {f0} -> {f1} at generation {g1}; natural changes up to {natural}"
             );
         }
     }
