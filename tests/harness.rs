@@ -48,6 +48,19 @@ pub fn plugin(name: &str) -> PathBuf {
     built(&format!("libtribo_plugin_{name}.so"))
 }
 
+/// [`plugin`]'s path as text, for a config or a command line.
+pub fn so(name: &str) -> String {
+    plugin(name).display().to_string()
+}
+
+/// Stops `daemon` with SIGTERM (watchdog 30 s) and checks that it ended well.
+pub fn stop(daemon: Proc) -> Finished {
+    daemon.signal("TERM");
+    let out = daemon.wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}\n{}", out.stdout, out.stderr);
+    out
+}
+
 /// An instance name no other test (or test run) uses.
 pub fn unique_instance(tag: &str) -> String {
     static COUNTER: AtomicU32 = AtomicU32::new(0);

@@ -15,10 +15,6 @@ use std::time::Duration;
 
 use tribo_tests::*;
 
-fn so(name: &str) -> String {
-    plugin(name).display().to_string()
-}
-
 /// A lockstep plant and daemon on `instance`, the daemon with plugin `model` and a calm
 /// budget, once the loop has run 1000 ticks.
 fn with_model(dir: &Path, instance: &str, model: &str) -> (Proc, Proc) {
@@ -46,13 +42,6 @@ fn wait_status(
         done(&last)
     });
     last
-}
-
-fn stop(daemon: Proc) -> Finished {
-    daemon.signal("TERM");
-    let out = daemon.wait(Duration::from_secs(30));
-    assert!(out.status.success(), "{}\n{}", out.stdout, out.stderr);
-    out
 }
 
 fn count(v: &serde_json::Value, key: &str) -> u64 {

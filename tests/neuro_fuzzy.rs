@@ -34,15 +34,9 @@ fn run_with_weights(dir: &Path, plant_toml: &str, daemon_toml: &str) -> (PairRun
     (run, weights)
 }
 
-/// The time after which |e| stays below `bound`.
-fn settling_time(trace: &Trace, bound: f64) -> Option<f64> {
-    let t = trace.column("time_s");
-    let x = trace.column("position_m");
-    match x.iter().rposition(|x| x.abs() >= bound) {
-        None => Some(0.0),
-        Some(i) if i + 1 < x.len() => Some(t[i + 1]),
-        Some(_) => None,
-    }
+/// The time after which |e| stays below 10 um.
+fn settling_time(trace: &Trace) -> Option<f64> {
+    tribo_plant::figures::settled(&trace.column("time_s"), &trace.column("position_m"))
 }
 
 fn mean_abs_tail(trace: &Trace, from_s: f64) -> f64 {
@@ -70,7 +64,7 @@ fn from_zero_weights_the_error_vanishes_theta_stays_bounded_and_v_never_grows() 
         // The paper's law: V below is its Lyapunov function (gamma = 1e4).
         &nf_daemon(&instance, "law = \"lyapunov\"\nsave_to = \"learnt.toml\""),
     );
-    let settle = settling_time(&run.plant_trace, 1e-5).expect("|e| ends below 10 um");
+    let settle = settling_time(&run.plant_trace).expect("|e| ends below 10 um");
     assert!(settle < 2.0, "|e| below 10 um only after {settle} s");
     // The learnt rulebase was saved at shutdown, with the final weights.
     let learnt = Rulebase::load(&dir.path().join("learnt.toml")).unwrap();
@@ -199,7 +193,7 @@ fn from_mined_rules_the_error_vanishes_within_two_seconds() {
         &plant_config(&instance, 10.0, ""),
         &nf_daemon(&instance, &format!("rulebase = {rulebase:?}")),
     );
-    let settle = settling_time(&run.plant_trace, 1e-5).expect("|e| ends below 10 um");
+    let settle = settling_time(&run.plant_trace).expect("|e| ends below 10 um");
     assert!(settle < 2.0, "|e| below 10 um only after {settle} s");
 }
 

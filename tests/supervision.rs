@@ -11,10 +11,6 @@ use std::time::Duration;
 use tribo_rt::ipc::existing_services;
 use tribo_tests::*;
 
-fn so(name: &str) -> String {
-    plugin(name).display().to_string()
-}
-
 /// A realtime pair with Stribeck from the config, `faults` the `[faults]` body, and a
 /// budget no stall of the host reaches (else probation could roll the model back before
 /// it misbehaves).
@@ -95,12 +91,6 @@ fn assert_quarantined(dir: &Path, instance: &str, sha256: &str, stalled: bool) {
     assert_eq!(cleared["quarantined"], serde_json::json!([]), "{cleared}");
     let not_there = ctl(dir, instance, &["quarantine", "clear", sha256]);
     assert_eq!(not_there.code(), Some(1), "{}", not_there.stderr);
-}
-
-fn stop(daemon: Proc) {
-    daemon.signal("TERM");
-    let out = daemon.wait(Duration::from_secs(30));
-    assert!(out.status.success(), "{}", out.stderr);
 }
 
 /// On a fresh pair with `[faults]` body `faults`, swaps in the misbehaving model with

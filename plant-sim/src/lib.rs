@@ -4,7 +4,8 @@
 //! belt and block makes it stick and slip (method section 1). The library holds the
 //! mechanics ([`dynamics`]), the true friction laws ([`friction`]: Coulomb, Stribeck,
 //! LuGre), one simulated rig with belt profile and noisy sensors ([`sim`]), its config
-//! ([`config`]) and the process loops over iceoryx2 ([`run`]).
+//! ([`config`]), the process loops over iceoryx2 ([`run`]) and the figures the report and
+//! the tests take from its ground truth ([`figures`]).
 //!
 //! ```
 //! use tribo_plant::config::PlantConfig;
@@ -18,6 +19,7 @@
 
 pub mod config;
 pub mod dynamics;
+pub mod figures;
 pub mod friction;
 pub mod run;
 pub mod sim;

@@ -103,11 +103,7 @@ pub fn metrics(files: &CaseFiles, x_ref: f64) -> Result<Metrics> {
         - tail.iter().cloned().fold(f64::INFINITY, f64::min);
     let mean_tail = e[i5..].iter().sum::<f64>() / e[i5..].len().max(1) as f64;
     let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
-    let time_to_10um = match e.iter().rposition(|e| e.abs() >= 1e-5) {
-        None => Some(0.0),
-        Some(i) if i + 1 < e.len() => Some(t[i + 1]),
-        Some(_) => None,
-    };
+    let time_to_10um = tribo_plant::figures::settled(&t, &e);
     let weights = if files.weights_csv.exists() {
         Csv::read(&files.weights_csv)?.cols_with_prefix("theta_")
     } else {

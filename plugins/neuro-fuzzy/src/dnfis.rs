@@ -104,6 +104,28 @@ impl Partition {
     }
 }
 
+impl Partition {
+    /// The largest `|F_hat(v) - F(v)| / |F(v)|` with weights `theta` over `points` evenly
+    /// spaced samples of `[lo, hi]`: how closely the rules match `curve` there.
+    pub fn worst_relative_error(
+        &self,
+        theta: &DVector<f64>,
+        curve: impl Fn(f64) -> f64,
+        lo: f64,
+        hi: f64,
+        points: usize,
+    ) -> f64 {
+        let points = points.max(2);
+        (0..points)
+            .map(|i| {
+                let v = lo + (hi - lo) * i as f64 / (points - 1) as f64;
+                let truth = curve(v);
+                (self.basis(v).dot(theta) - truth).abs() / truth.abs()
+            })
+            .fold(0.0, f64::max)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
