@@ -87,12 +87,17 @@ fn demo(out: &Path) -> Result<()> {
     }
     bar.set_message("plots and report");
     let mut learning = Vec::new();
-    for case in &cases {
+    for case in &mut cases {
         report::plot_case(case, &out.join(format!("{}.svg", case.exp.name)))?;
+        if case.metrics.steps.is_some() {
+            report::plot_steps(case, &out.join(format!("{}-steps.svg", case.exp.name)))?;
+        }
         if case.exp.is_neuro_fuzzy() {
             let plant_cfg = tribo_plant::config::PlantConfig::load(&case.files.plant_toml)
                 .map_err(anyhow::Error::msg)?;
             let partition = report::partition(case.exp, rulebase.as_deref())?;
+            case.metrics.curve_error =
+                Some(report::curve_error(&case.files, &plant_cfg, &partition)?);
             let svg = format!("{}-learning.svg", case.exp.name);
             report::plot_learning(case, &plant_cfg, &partition, &out.join(&svg))?;
             learning.push((case.exp.title.clone(), svg));
@@ -104,25 +109,38 @@ fn demo(out: &Path) -> Result<()> {
 
     println!();
     println!(
-        "{:<50} {:>14} {:>14} {:>12} {:>14}",
-        "case", "cycle p-p [mm]", "mean e [mm]", "RMS e [mm]", "to 10 um [s]"
+        "{:<56} {:>10} {:>10} {:>10} {:>9} {:>10} {:>9} {:>8}",
+        "case", "p-p [mm]", "mean [mm]", "RMS [mm]", "10um [s]", "peak [um]", "back [s]", "F [%]"
     );
-    println!("{}", "-".repeat(108));
+    println!("{}", "-".repeat(130));
     for c in &cases {
         let m = &c.metrics;
+        let (peak, back) = match m.steps {
+            Some((peak, back, _)) => (
+                format!("{:.1}", peak * 1e6),
+                back.map_or("never".to_owned(), |b| format!("{b:.3}")),
+            ),
+            None => ("-".to_owned(), "-".to_owned()),
+        };
         println!(
-            "{:<50} {:>14.6} {:>14.6} {:>12.6} {:>14}",
+            "{:<56} {:>10.4} {:>10.4} {:>10.4} {:>9} {:>10} {:>9} {:>8}",
             c.exp.title,
             m.cycle_p2p_m * 1e3,
             m.mean_error_m * 1e3,
             m.rms_error_m * 1e3,
             m.time_to_10um_s
-                .map_or("never".to_owned(), |t| format!("{t:.3}"))
+                .map_or("never".to_owned(), |t| format!("{t:.3}")),
+            peak,
+            back,
+            m.curve_error
+                .map_or("-".to_owned(), |e| format!("{:.2}", e * 100.0)),
         );
     }
-    println!("{}", "-".repeat(108));
+    println!("{}", "-".repeat(130));
     println!(
-        "cycle and mean e over the last 5 s of each run, RMS over the whole run (plant ground truth)."
+        "p-p and mean e over the last 5 s, RMS over the whole run, 10um: time after which |e| < 10 um;\n\
+         peak, back: the worst peak |e| after a belt step and the worst time back under 10 um;\n\
+         F: the learnt curve's worst relative error on [0.05, 1] m/s (plant ground truth)."
     );
     println!("report: {}", out.join("report.md").display());
     Ok(())

@@ -74,6 +74,12 @@ pub struct Metrics {
     pub time_to_10um_s: Option<f64>,
     /// |theta| at the end, N.
     pub final_weights_norm: Option<f64>,
+    /// The belt steps, when the belt stepped: worst peak |e| after one, m; worst time back
+    /// under 10 um, s (`None`: one never got back); worst steady |mean e|, m.
+    pub steps: Option<(f64, Option<f64>, f64)>,
+    /// The learnt F_hat against the true curve on [0.05, 1] m/s at the end: the worst
+    /// relative error (neuro-fuzzy cases).
+    pub curve_error: Option<f64>,
 }
 
 /// What the report needs of one case.
@@ -104,6 +110,7 @@ pub fn metrics(files: &CaseFiles, x_ref: f64) -> Result<Metrics> {
     let mean_tail = e[i5..].iter().sum::<f64>() / e[i5..].len().max(1) as f64;
     let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
     let time_to_10um = tribo_plant::figures::settled(&t, &e);
+    let steps = tribo_plant::figures::steps(&t, &e, &plant.col("belt_speed_m_per_s"));
     let weights = if files.weights_csv.exists() {
         Csv::read(&files.weights_csv)?.cols_with_prefix("theta_")
     } else {
@@ -123,7 +130,65 @@ pub fn metrics(files: &CaseFiles, x_ref: f64) -> Result<Metrics> {
         rms_tail_m: rms(&e[i5..]),
         time_to_10um_s: time_to_10um,
         final_weights_norm: final_norm,
+        steps: tribo_plant::figures::worst(&steps),
+        curve_error: None,
     })
+}
+
+/// The final weights of a neuro-fuzzy case.
+fn final_theta(files: &CaseFiles) -> Result<nalgebra::DVector<f64>> {
+    let theta = Csv::read(&files.weights_csv)?.cols_with_prefix("theta_");
+    Ok(nalgebra::DVector::from_iterator(
+        theta.len(),
+        theta.iter().map(|c| *c.last().unwrap_or(&0.0)),
+    ))
+}
+
+/// The worst relative error of the learnt curve against the truth on [0.05, 1] m/s.
+pub fn curve_error(
+    files: &CaseFiles,
+    plant_cfg: &PlantConfig,
+    partition: &Partition,
+) -> Result<f64> {
+    let theta = final_theta(files)?;
+    Ok(partition.worst_relative_error(
+        &theta,
+        |v| plant_cfg.friction.steady_state(v),
+        0.05,
+        1.0,
+        400,
+    ))
+}
+
+/// e(t) in micrometres across the belt steps, clipped to +-150 um, with the belt speed.
+pub fn plot_steps(case: &Case, path: &Path) -> Result<()> {
+    let plant = Csv::read(&case.files.plant_csv)?;
+    let t = plant.col("time_s");
+    let e_um: Vec<f64> = plant
+        .col("position_m")
+        .iter()
+        .map(|x| (x * 1e6).clamp(-150.0, 150.0))
+        .collect();
+    let belt = plant.col("belt_speed_m_per_s");
+    let root = SVGBackend::new(path, (1500, 380)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((1, 2));
+    line_plot(
+        &panels[0],
+        "true error e(t), clipped to +-150 um",
+        "t [s]",
+        "e [um]",
+        &[(&t, &e_um, BLUE, "")],
+    )?;
+    line_plot(
+        &panels[1],
+        "belt speed",
+        "t [s]",
+        "v0 [m/s]",
+        &[(&t, &belt, BLACK, "")],
+    )?;
+    root.present()?;
+    Ok(())
 }
 
 type Area<'a> = DrawingArea<SVGBackend<'a>, plotters::coord::Shift>;
@@ -274,10 +339,7 @@ pub fn plot_learning(
     let vs: Vec<f64> = (0..=400)
         .map(|i| lo + (hi - lo) * i as f64 / 400.0)
         .collect();
-    let final_theta = nalgebra::DVector::from_iterator(
-        theta.len(),
-        theta.iter().map(|c| *c.last().unwrap_or(&0.0)),
-    );
+    let final_theta = final_theta(&case.files)?;
     let learnt: Vec<f64> = vs
         .iter()
         .map(|&v| partition.basis(v).dot(&final_theta))
@@ -312,7 +374,19 @@ pub fn plot_learning(
         q[1],
     )
     .map_err(anyhow::Error::msg)?;
-    let gamma = num("gamma", 1e4);
+    // The law's own default gain: the composite law (the default) tracks at 10.
+    let composite = p
+        .and_then(|p| p.get("law"))
+        .and_then(|l| l.as_str())
+        .is_none_or(|l| l == "composite");
+    let gamma = num(
+        "gamma",
+        if composite {
+            tribo_plugin_neuro_fuzzy::COMPOSITE_GAMMA
+        } else {
+            1e4
+        },
+    );
     let theta_star = partition.best_weights(truth, lo, hi, 2000);
     let plant = Csv::read(&case.files.plant_csv)?;
     let (x, xd) = (plant.col("position_m"), plant.col("velocity_m_per_s"));
@@ -384,14 +458,25 @@ pub fn write(
     )?;
     writeln!(
         md,
-        "| case | cycle p-p [mm] | mean e, last 5 s [mm] | RMS e [mm] | RMS e, last 5 s [mm] | time to 10 um [s] | final norm of theta [N] |"
+        "| case | cycle p-p [mm] | mean e, last 5 s [mm] | RMS e [mm] | RMS e, last 5 s [mm] | time to 10 um [s] | final norm of theta [N] | worst peak after a step [um] | worst time back under 10 um [s] | worst steady error [um] | learnt curve on [0.05, 1] m/s, worst [%] |"
     )?;
-    writeln!(md, "|---|---:|---:|---:|---:|---:|---:|")?;
+    writeln!(
+        md,
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    )?;
     for c in cases {
         let m = &c.metrics;
+        let (peak, back, steady) = match m.steps {
+            Some((peak, back, steady)) => (
+                format!("{:.1}", peak * 1e6),
+                back.map_or("never".to_owned(), |b| format!("{b:.3}")),
+                format!("{:.3}", steady * 1e6),
+            ),
+            None => ("-".to_owned(), "-".to_owned(), "-".to_owned()),
+        };
         writeln!(
             md,
-            "| {} | {} | {} | {} | {:.3e} | {} | {} |",
+            "| {} | {} | {} | {} | {:.3e} | {} | {} | {peak} | {back} | {steady} | {} |",
             c.exp.title,
             fmt_mm(m.cycle_p2p_m),
             fmt_mm(m.mean_error_m),
@@ -401,6 +486,8 @@ pub fn write(
                 .map_or("never".to_owned(), |t| format!("{t:.3}")),
             m.final_weights_norm
                 .map_or("-".to_owned(), |n| format!("{n:.3}")),
+            m.curve_error
+                .map_or("-".to_owned(), |e| format!("{:.2}", e * 100.0)),
         )?;
     }
     let f_v0 = 3.75 + 2.25 * (-3.0f64).exp();
@@ -415,6 +502,14 @@ pub fn write(
         "## Rules mined from the identification run\n\n```text\n{}```\n",
         mining_report
     )?;
+    writeln!(md, "## The error across the belt steps\n")?;
+    for c in cases.iter().filter(|c| c.metrics.steps.is_some()) {
+        writeln!(
+            md,
+            "### {}\n\n![{}]({}-steps.svg)\n",
+            c.exp.title, c.exp.title, c.exp.name
+        )?;
+    }
     writeln!(md, "## Learning (neuro-fuzzy cases)\n")?;
     for (title, svg) in learning_plots {
         writeln!(md, "### {title}\n\n![{title}]({svg})\n")?;
