@@ -1,5 +1,5 @@
 //! Per-tick cost of the neuro-fuzzy model (one estimate plus one update) for 13, 50 and
-//! 200 rules, called directly.
+//! 200 rules, called directly, under the composite law (the default) and the paper's.
 //!
 //! `cargo bench -p tribo-plugin-neuro-fuzzy --bench tick`
 
@@ -10,19 +10,21 @@ use tribo_plugin_neuro_fuzzy::NeuroFuzzy;
 
 fn tick(c: &mut Criterion) {
     let inputs = input_sequence(1024);
-    let mut group = c.benchmark_group("neuro_fuzzy_tick");
-    for rules in [13usize, 50, 200] {
-        let mut model =
-            NeuroFuzzy::create(&format!("rules = {rules}"), &default_context()).unwrap();
-        let mut i = 0;
-        group.bench_with_input(BenchmarkId::from_parameter(rules), &rules, |b, _| {
-            b.iter(|| {
-                i = (i + 1) % inputs.len();
-                std::hint::black_box(model.estimate(std::hint::black_box(&inputs[i])))
-            })
-        });
+    for law in ["composite", "lyapunov"] {
+        let mut group = c.benchmark_group(format!("neuro_fuzzy_tick/{law}"));
+        for rules in [13usize, 50, 200] {
+            let params = format!("rules = {rules}\nlaw = {law:?}");
+            let mut model = NeuroFuzzy::create(&params, &default_context()).unwrap();
+            let mut i = 0;
+            group.bench_with_input(BenchmarkId::from_parameter(rules), &rules, |b, _| {
+                b.iter(|| {
+                    i = (i + 1) % inputs.len();
+                    std::hint::black_box(model.estimate(std::hint::black_box(&inputs[i])))
+                })
+            });
+        }
+        group.finish();
     }
-    group.finish();
 }
 
 // The macro generates an undocumented public function.

@@ -435,6 +435,12 @@ impl FrictionModel for NeuroFuzzy {
                 "law \"composite\" keeps an M x M memory and takes at most {MEMORY_MAX_RULES} rules; this rulebase has {n} (set memory_gain = 0, or law = \"lyapunov\")"
             ));
         }
+        if memory_rules > 64 {
+            warnings.push(format!(
+                "law \"composite\" with {n} rules: its memory costs {} multiply-adds per tick (M^2); memory_gain = 0 drops it",
+                n * n
+            ));
+        }
         let prediction = Prediction::new(
             ctx,
             n,

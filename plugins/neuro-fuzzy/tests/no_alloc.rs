@@ -1,4 +1,5 @@
-//! One estimate plus one update allocates nothing, for 13, 50 and 200 rules.
+//! One estimate plus one update allocates nothing, for 13, 50 and 200 rules, under every
+//! law, with a force-sensor reading and without, held and not.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -35,10 +36,22 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn a_tick_does_not_allocate() {
-    let inputs = input_sequence(5000);
-    for rules in [13, 50, 200] {
-        let mut model =
-            NeuroFuzzy::create(&format!("rules = {rules}"), &default_context()).unwrap();
+    let mut inputs = input_sequence(5000);
+    for (n, input) in inputs.iter_mut().enumerate() {
+        // A force sensor on half of the run, a hold on a tenth of it.
+        if n >= 2500 {
+            input.measured_friction_n = 4.0 + 1e-4 * n as f64;
+        }
+        if n % 10 == 3 {
+            input.flags = tribo_plugin_api::abi::tick_flags::HOLD_ADAPTATION;
+        }
+    }
+    for (rules, law) in [13, 50, 200]
+        .into_iter()
+        .flat_map(|r| ["composite", "lyapunov", "velocity-error"].map(|l| (r, l)))
+    {
+        let params = format!("rules = {rules}\nlaw = {law:?}");
+        let mut model = NeuroFuzzy::create(&params, &default_context()).unwrap();
         let before = ALLOCATIONS.load(Ordering::Relaxed);
         COUNTING.with(|c| c.set(true));
         let mut sum = 0.0;
@@ -48,7 +61,11 @@ fn a_tick_does_not_allocate() {
         COUNTING.with(|c| c.set(false));
         let after = ALLOCATIONS.load(Ordering::Relaxed);
         assert!(sum.is_finite());
-        assert_eq!(after - before, 0, "{rules} rules: allocations in estimate");
+        assert_eq!(
+            after - before,
+            0,
+            "{rules} rules, {law}: allocations in estimate"
+        );
     }
     // The counter works: an allocation on this thread is seen.
     let before = ALLOCATIONS.load(Ordering::Relaxed);
