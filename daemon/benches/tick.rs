@@ -82,14 +82,20 @@ fn tick(c: &mut Criterion) {
 fn handover(c: &mut Criterion) {
     let dir = target_dir();
     let mut group = c.benchmark_group("handover");
-    for (name, so) in [
-        ("stribeck", "libtribo_plugin_stribeck.so"),
-        ("neuro_fuzzy_13", "libtribo_plugin_neuro_fuzzy.so"),
+    for (name, so, params) in [
+        ("stribeck", "libtribo_plugin_stribeck.so", ""),
+        // The composite law's state carries its filters and its 13 x 13 memory.
+        ("neuro_fuzzy_13", "libtribo_plugin_neuro_fuzzy.so", ""),
+        (
+            "neuro_fuzzy_13_lyapunov",
+            "libtribo_plugin_neuro_fuzzy.so",
+            "law = \"lyapunov\"",
+        ),
     ] {
         let cfg = DaemonConfig::from_str("bench.toml".as_ref(), "").unwrap();
         let lib = tribo_plugin_api::host::Library::load(&dir.join(so)).unwrap();
-        let mut old = lib.instantiate("", &cfg.context).unwrap();
-        let mut new = lib.instantiate("", &cfg.context).unwrap();
+        let mut old = lib.instantiate(params, &cfg.context).unwrap();
+        let mut new = lib.instantiate(params, &cfg.context).unwrap();
         let mut buffer = vec![0u8; 1 << 20];
         group.bench_function(name, |b| {
             b.iter(|| {
