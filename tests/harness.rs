@@ -511,3 +511,43 @@ pub fn wait_for_log(dir: &Path, name: &str, needle: &str) -> String {
     );
     text
 }
+
+/// The identification run of the experiment set (`configs/experiments/00-identification.toml`:
+/// PD holds the block while the belt sweeps 0.05 -> 1 m/s in 38 s and the force sensor,
+/// noise 0.05 N, records F) in `dir/ident`, mined by the real `tribo-mine` into
+/// `dir/rules.toml` (13 rules on [0.05, 1] m/s, ridge-refined). Returns the rulebase's
+/// path and `tribo-mine`'s run.
+pub fn mine_identification_rules(dir: &Path) -> (PathBuf, Finished) {
+    let instance = unique_instance("ident");
+    let ident = dir.join("ident");
+    std::fs::create_dir(&ident).unwrap();
+    run_pair(
+        &ident,
+        &plant_config(
+            &instance,
+            40.0,
+            "[plant]\ninitial_position_m = 0.0\ninitial_velocity_m_per_s = 0.0\n\
+             [belt]\nprofile = \"sweep\"\nfrom_m_per_s = 0.05\nto_m_per_s = 1.0\nstart_s = 2.0\nend_s = 40.0\n\
+             [sensor]\nforce_sensor = true\nforce_noise_n = 0.05\nseed = 11",
+        ),
+        &daemon_config(&instance, "[control]\nlaw = \"pd\""),
+    );
+    let mine = run(
+        dir,
+        "mine",
+        &bin_dir().join("tribo-mine"),
+        &[
+            "ident/plant.csv",
+            "--output",
+            "rules.toml",
+            "--v-min",
+            "0.05",
+            "--v-max",
+            "1.0",
+            "--ridge",
+            "1e-3",
+        ],
+    );
+    assert!(mine.status.success(), "{}", mine.stderr);
+    (dir.join("rules.toml"), mine)
+}

@@ -141,37 +141,7 @@ fn from_zero_weights_the_error_vanishes_theta_stays_bounded_and_v_never_grows() 
 fn from_mined_rules_the_error_vanishes_within_two_seconds() {
     let dir = TempDir::new().unwrap();
     // Identification: PD holds the block, the belt sweeps, the force sensor is noisy.
-    let ident = unique_instance("nf-ident");
-    let ident_dir = dir.path().join("ident");
-    std::fs::create_dir(&ident_dir).unwrap();
-    run_pair(
-        &ident_dir,
-        &plant_config(
-            &ident,
-            30.0,
-            "[plant]\ninitial_position_m = 0.0\ninitial_velocity_m_per_s = 0.0\n\
-             [belt]\nprofile = \"sweep\"\nfrom_m_per_s = 0.05\nto_m_per_s = 1.0\nstart_s = 1.0\nend_s = 30.0\n\
-             [sensor]\nforce_noise_n = 0.05\nseed = 5",
-        ),
-        &daemon_config(&ident, ""),
-    );
-    let mine = run(
-        dir.path(),
-        "mine",
-        &bin_dir().join("tribo-mine"),
-        &[
-            "ident/plant.csv",
-            "--output",
-            "rules.toml",
-            "--v-min",
-            "0.05",
-            "--v-max",
-            "1.0",
-            "--ridge",
-            "1e-3",
-        ],
-    );
-    assert!(mine.status.success(), "{}", mine.stderr);
+    let (_, mine) = mine_identification_rules(dir.path());
     assert!(
         mine.stdout.contains("RMSE against the true friction"),
         "{}",

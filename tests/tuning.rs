@@ -36,44 +36,6 @@ fn nf_daemon(instance: &str, params: &str) -> String {
     )
 }
 
-/// The identification run of the experiment set (PD holds the block while the belt
-/// sweeps 0.05 -> 1 m/s and the force sensor records F), mined into 13 rules on
-/// [0.05, 1] m/s; returns the rulebase's path.
-fn mine_rules(dir: &Path) -> String {
-    let instance = unique_instance("tuning-ident");
-    let ident = dir.join("ident");
-    std::fs::create_dir(&ident).unwrap();
-    run_pair(
-        &ident,
-        &plant_config(
-            &instance,
-            40.0,
-            "[plant]\ninitial_position_m = 0.0\ninitial_velocity_m_per_s = 0.0\n\
-             [belt]\nprofile = \"sweep\"\nfrom_m_per_s = 0.05\nto_m_per_s = 1.0\nstart_s = 2.0\nend_s = 40.0\n\
-             [sensor]\nforce_sensor = true\nforce_noise_n = 0.05\nseed = 11",
-        ),
-        &daemon_config(&instance, "[control]\nlaw = \"pd\""),
-    );
-    let mine = run(
-        dir,
-        "mine",
-        &bin_dir().join("tribo-mine"),
-        &[
-            "ident/plant.csv",
-            "--output",
-            "rules.toml",
-            "--v-min",
-            "0.05",
-            "--v-max",
-            "1.0",
-            "--ridge",
-            "1e-3",
-        ],
-    );
-    assert!(mine.status.success(), "{}", mine.stderr);
-    dir.join("rules.toml").display().to_string()
-}
-
 /// The figures of every belt step of a lockstep run with `params`.
 fn step_figures(dir: &Path, tag: &str, plant_extra: &str, params: &str) -> Vec<StepFigures> {
     let case = dir.join(tag);
@@ -114,8 +76,8 @@ fn assert_targets(what: &str, steps: &[StepFigures]) {
 #[test]
 fn mined_rules_survive_belt_steps_under_the_composite_law_and_not_under_the_papers() {
     let dir = TempDir::new().unwrap();
-    let rules = mine_rules(dir.path());
-    let rulebase = format!("rulebase = {rules:?}");
+    let (rules, _) = mine_identification_rules(dir.path());
+    let rulebase = format!("rulebase = {:?}", rules.display().to_string());
     // The default law is the composite one.
     assert_targets(
         "composite",
@@ -212,7 +174,8 @@ fn adaptation_is_held_resumed_and_saved_on_a_running_daemon() {
         dir.path(),
         &instance,
         &format!(
-            "[friction_model]\nplugin = {:?}\n[trace]\nweights_path = \"weights.csv\"\nweights_every_ticks = 1\n[summary]\njson_path = \"summary.json\"",
+            // A calm budget: the swap below must not roll back on a host's stall.
+            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[trace]\nweights_path = \"weights.csv\"\nweights_every_ticks = 1\n[summary]\njson_path = \"summary.json\"",
             so("neuro_fuzzy")
         ),
         100,
