@@ -43,6 +43,8 @@ pub struct Controller {
     models: Models,
     ticks: u64,
     last_input: Option<TickInput>,
+    /// The force commanded on the previous tick (NaN when that tick was not controlled).
+    last_force_n: f64,
 }
 
 impl Controller {
@@ -60,6 +62,7 @@ impl Controller {
             models,
             ticks: 0,
             last_input: None,
+            last_force_n: f64::NAN,
         }
     }
 
@@ -117,6 +120,7 @@ impl Controller {
         let p = &self.params;
         let z = Vector2::new(sample.position_m - p.x_ref_m, sample.velocity_m_per_s);
         if p.law == Law::OpenLoop {
+            self.last_force_n = 0.0;
             return TickOutcome {
                 force_n: 0.0,
                 estimate_n: 0.0,
@@ -134,6 +138,7 @@ impl Controller {
             error_m: z.x,
             error_rate_m_per_s: z.y,
             measured_friction_n: sample.measured_friction_n,
+            previous_force_n: self.last_force_n,
             flags: if self.models.adaptation_held() {
                 tick_flags::HOLD_ADAPTATION
             } else {
@@ -156,6 +161,7 @@ impl Controller {
         if force != u {
             flags |= actuator_flags::SATURATED;
         }
+        self.last_force_n = force;
         TickOutcome {
             force_n: force,
             estimate_n: estimate.value_n,
@@ -163,6 +169,12 @@ impl Controller {
             flags,
             new_fault: estimate.new_fault,
         }
+    }
+
+    /// A tick the loop answered without the law (zero force on a stale or refused
+    /// sample): the next tick's model sees no previous command.
+    pub fn uncontrolled(&mut self) {
+        self.last_force_n = f64::NAN;
     }
 
     /// After the command went out: a shadow on trial runs on the same input.
@@ -210,6 +222,21 @@ mod tests {
         assert!((out.force_n - expected).abs() < 1e-12);
         assert_eq!(out.flags, 0);
         assert_eq!(c.model_id(), 0);
+    }
+
+    #[test]
+    fn the_model_sees_the_force_commanded_on_the_previous_tick() {
+        let mut c = Controller::new(params(Law::Pd), None);
+        let first = c.tick(&sample(0.003, 0.01), 0.0, 1e-3, None);
+        assert!(c.last_input.unwrap().previous_force_n.is_nan());
+        c.tick(&sample(1.0, 0.0), 1e-3, 1e-3, None);
+        assert_eq!(c.last_input.unwrap().previous_force_n, first.force_n);
+        // The clamped force, as sent.
+        c.tick(&sample(0.0, 0.0), 2e-3, 1e-3, None);
+        assert_eq!(c.last_input.unwrap().previous_force_n, -50.0);
+        c.uncontrolled();
+        c.tick(&sample(0.0, 0.0), 3e-3, 1e-3, None);
+        assert!(c.last_input.unwrap().previous_force_n.is_nan());
     }
 
     #[test]

@@ -235,6 +235,7 @@ impl Tick {
             if arrival.age_ns.is_some() {
                 self.stats.counters.stale_ticks += 1;
             }
+            self.controller.uncontrolled();
             TickOutcome {
                 force_n: 0.0,
                 estimate_n: 0.0,

@@ -66,6 +66,7 @@ typedef struct tribo_tick_input {
     double error_m;               /* e = x - x_ref */
     double error_rate_m_per_s;
     double measured_friction_n;   /* NaN when there is no force sensor */
+    double previous_force_n;      /* the force commanded on the previous tick; NaN if none */
     uint32_t flags;               /* TRIBO_TICK_* bits */
     uint32_t reserved;            /* zero */
 } tribo_tick_input;

@@ -121,6 +121,11 @@ pub struct TickInput {
     pub error_rate_m_per_s: f64,
     /// Force-sensor reading, N; NaN when there is none.
     pub measured_friction_n: f64,
+    /// The actuator force the host commanded on the previous tick, N, as sent (after the
+    /// clamp, a swap's bumpless offset or a PD-only fallback): the force that acted over
+    /// the period that just ended. NaN on the first tick and after a tick the host did not
+    /// control.
+    pub previous_force_n: f64,
     /// [`tick_flags`] bits.
     pub flags: u32,
     /// Reserved, zero.

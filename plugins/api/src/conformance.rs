@@ -92,6 +92,7 @@ pub fn input_sequence(n: usize) -> Vec<TickInput> {
                 error_m: e,
                 error_rate_m_per_s: e_dot,
                 measured_friction_n: f64::NAN,
+                previous_force_n: -763.0 * e,
                 flags: 0,
                 reserved: 0,
             }

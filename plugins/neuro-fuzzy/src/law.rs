@@ -13,9 +13,8 @@
 //!
 //! `eps` does not depend on the tracking error at all: with exact rules it is zero whatever
 //! the initial state. The friction force comes from the force sensor when the sample
-//! carries one, else from the equation of motion `F = m x'' + k x - u` with the command
-//! `u` the daemon applied on the previous tick (rebuilt from the gains in the model's
-//! context: `u = clamp(k x_ref - Kp e - Kd e' - F_hat, u_max)`).
+//! carries one, else from the equation of motion `F = m x'' + k x - u` with `u` the
+//! force the host commanded over the period that just ended (`TickInput::previous_force_n`).
 //!
 //! The update needs nothing but the sample: no allocation (the vectors are sized at
 //! create), O(M) per tick.
@@ -149,12 +148,11 @@ pub struct Filtered<'a> {
     pub quasi_static: bool,
 }
 
-/// The previous tick, for the observer's difference quotient and its command.
+/// The previous tick, for the observer's difference quotient.
 #[derive(Debug, Clone, Copy)]
 struct Previous {
     position_m: f64,
     velocity_m_per_s: f64,
-    command_n: f64,
 }
 
 /// Filters and state of the prediction error.
@@ -215,7 +213,7 @@ impl Prediction {
 
     /// How many values [`Prediction::write`] gives.
     pub fn state_values(&self) -> usize {
-        6 + 2 * self.xi_f.len()
+        5 + 2 * self.xi_f.len()
     }
 
     /// Whether the filters hold only quasi-static sliding: `|e'|` has stayed below the
@@ -226,19 +224,17 @@ impl Prediction {
     }
 
     /// Gives the filters' values to `put`: whether there is a previous tick, its position,
-    /// velocity and command, `F_f`, the quasi-static ticks, then the previous regressor
+    /// and velocity, `F_f`, the quasi-static ticks, then the previous regressor
     /// and `xi_f`.
     pub fn write(&self, put: &mut impl FnMut(f64)) {
         let p = self.previous.unwrap_or(Previous {
             position_m: 0.0,
             velocity_m_per_s: 0.0,
-            command_n: 0.0,
         });
         let head = [
             f64::from(u8::from(self.previous.is_some())),
             p.position_m,
             p.velocity_m_per_s,
-            p.command_n,
             self.force_f,
             f64::from(self.quasi_static_ticks),
         ];
@@ -254,7 +250,6 @@ impl Prediction {
         let previous = Previous {
             position_m: take(),
             velocity_m_per_s: take(),
-            command_n: take(),
         };
         self.previous = has_previous.then_some(previous);
         self.force_f = take();
@@ -263,28 +258,16 @@ impl Prediction {
         self.xi_f.iter_mut().for_each(|v| *v = take());
     }
 
-    /// Takes the tick's sample (`xi` = xi(v_r) of this tick, `estimate` the F_hat just
-    /// returned) and returns the filtered regressor and prediction error
+    /// Takes the tick's sample (`xi` = xi(v_r) of this tick) and returns the filtered regressor and prediction error
     /// `(xi_f, F_f)` with whether they are quasi-static, or `None` on a sample the rules cannot explain
     /// (sticking, outside the rules' range, the first tick without a force sensor).
-    pub fn update(
-        &mut self,
-        input: &TickInput,
-        xi: &DVector<f64>,
-        estimate: f64,
-    ) -> Option<Filtered<'_>> {
+    pub fn update(&mut self, input: &TickInput, xi: &DVector<f64>) -> Option<Filtered<'_>> {
         let dt = input.period_s;
         let v = input.slip_velocity_m_per_s;
         let c = &self.ctx;
-        let command = (c.stiffness_n_per_m * c.x_ref_m
-            - c.kp_n_per_m * input.error_m
-            - c.kd_n_s_per_m * input.error_rate_m_per_s
-            - estimate)
-            .clamp(-c.u_max_n, c.u_max_n);
         let previous = self.previous.replace(Previous {
             position_m: input.position_m,
             velocity_m_per_s: input.velocity_m_per_s,
-            command_n: command,
         });
         self.quasi_static_ticks = if input.error_rate_m_per_s.abs() < self.quasi_static_m_per_s {
             self.quasi_static_ticks.saturating_add(1)
@@ -295,10 +278,11 @@ impl Prediction {
         let (force, source) = if sensed.is_finite() {
             (Some(sensed), Source::Sensor)
         } else {
+            // NaN when the host did not command the last period: no sample then.
             let observed = previous.map(|p| {
                 c.mass_kg * (input.velocity_m_per_s - p.velocity_m_per_s) / dt
                     + c.stiffness_n_per_m * 0.5 * (input.position_m + p.position_m)
-                    - p.command_n
+                    - input.previous_force_n
             });
             (observed, Source::Observer)
         };

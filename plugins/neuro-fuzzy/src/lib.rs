@@ -510,7 +510,7 @@ impl FrictionModel for NeuroFuzzy {
             }
         }
         if self.law == Law::Composite {
-            let sample = self.prediction.update(input, &self.xi, estimate);
+            let sample = self.prediction.update(input, &self.xi);
             if learn && let Some(f) = sample {
                 let eps = f.force_f - self.theta.dot(f.xi_f);
                 self.theta
@@ -590,7 +590,7 @@ impl FrictionModel for NeuroFuzzy {
         // The filters and memory carry over between instances that keep the same kind
         // (a composite law with or without memory, for this many rules); otherwise they
         // start afresh and only the rules and weights carry over.
-        let filters = 6 + 2 * rules;
+        let filters = 5 + 2 * rules;
         let carried = self.law == Law::Composite
             && rules == self.partition.len()
             && learning == filters + self.memory.state_values();
@@ -851,6 +851,7 @@ mod tests {
         let (mass, k, belt, dt) = (ctx.mass_kg, ctx.stiffness_n_per_m, 0.3, 1e-3);
         let gamma = m.gamma;
         let (mut x, mut v) = (-0.02, 0.02);
+        let mut previous_force_n = f64::NAN;
         let mut values = Vec::new();
         for n in 0..5000 {
             let input = TickInput {
@@ -866,10 +867,12 @@ mod tests {
                 } else {
                     f64::NAN
                 },
+                previous_force_n,
                 ..TickInput::default()
             };
             let estimate = m.estimate(&input);
             let u = (-ctx.kp_n_per_m * x - ctx.kd_n_s_per_m * v - estimate).clamp(-50.0, 50.0);
+            previous_force_n = u;
             let accel = |x: f64, v: f64| (friction(belt - v) - k * x + u) / mass;
             let h = dt / 10.0;
             for _ in 0..10 {
@@ -946,6 +949,36 @@ mod tests {
         assert_eq!(partition, *m.partition());
         let err = NeuroFuzzy::render_state(b"TNFS").unwrap_err();
         assert!(err.contains("no TNFS header"), "{err}");
+    }
+
+    #[test]
+    fn without_a_force_sensor_the_friction_comes_from_the_commanded_force() {
+        // The block held still at x = 1 mm while the belt slides under it at 0.3 m/s: the
+        // friction is k x - u, with u the force the host commanded.
+        let held = |previous_force_n: f64| TickInput {
+            period_s: 1e-3,
+            slip_velocity_m_per_s: 0.3,
+            position_m: 1e-3,
+            measured_friction_n: f64::NAN,
+            previous_force_n,
+            ..TickInput::default()
+        };
+        let mut m = model("gamma = 0.0");
+        for _ in 0..3000 {
+            m.estimate(&held(-3.237));
+        }
+        let friction = 763.0 * 1e-3 + 3.237;
+        assert!(
+            (m.evaluate(0.3) - friction).abs() < 1e-3,
+            "{}",
+            m.evaluate(0.3)
+        );
+        // A period the host did not command teaches nothing.
+        let mut blind = model("gamma = 0.0");
+        for _ in 0..3000 {
+            blind.estimate(&held(f64::NAN));
+        }
+        assert!(blind.theta().iter().all(|t| *t == 0.0), "{}", blind.theta());
     }
 
     #[test]
