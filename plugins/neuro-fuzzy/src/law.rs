@@ -161,6 +161,8 @@ pub struct Prediction {
     ctx: ModelContext,
     cutoff_rad_per_s: f64,
     stick_m_per_s: f64,
+    /// A force beyond this is no friction but a glitch, N.
+    force_limit_n: f64,
     range: (f64, f64),
     previous: Option<Previous>,
     /// The regressor of the previous tick (the observer's force is the period's mean).
@@ -177,7 +179,8 @@ pub struct Prediction {
 
 impl Prediction {
     /// Filters for `rules` rules with cutoff `cutoff_hz`, learning only where
-    /// `stick_m_per_s <= |v_r|` and `v_r` lies in `range`.
+    /// `stick_m_per_s <= |v_r|`, `v_r` lies in `range` and the force is within
+    /// `force_limit_n`.
     pub fn new(
         ctx: &ModelContext,
         rules: usize,
@@ -185,11 +188,13 @@ impl Prediction {
         stick_m_per_s: f64,
         quasi_static_m_per_s: f64,
         range: (f64, f64),
+        force_limit_n: f64,
     ) -> Self {
         Self {
             ctx: *ctx,
             cutoff_rad_per_s: std::f64::consts::TAU * cutoff_hz,
             stick_m_per_s,
+            force_limit_n,
             range,
             previous: None,
             xi_previous: DVector::zeros(rules),
@@ -286,7 +291,7 @@ impl Prediction {
             });
             (observed, Source::Observer)
         };
-        let usable = force.is_some_and(f64::is_finite)
+        let usable = force.is_some_and(|f| f.abs() <= self.force_limit_n)
             && v.is_finite()
             && v.abs() >= self.stick_m_per_s
             && (self.range.0..=self.range.1).contains(&v);

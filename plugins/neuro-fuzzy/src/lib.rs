@@ -448,6 +448,9 @@ impl FrictionModel for NeuroFuzzy {
             p.stick_threshold_m_per_s,
             p.memory_max_rate_m_per_s,
             range,
+            // Twice the largest weight the box allows: a reading beyond it (a sensor's
+            // glitch, a stall's difference quotient) is no friction the rules could learn.
+            2.0 * lo.abs().max(hi.abs()),
         );
         let mut model = Self {
             initial: (partition.clone(), theta.clone()),
@@ -979,6 +982,24 @@ mod tests {
             blind.estimate(&held(f64::NAN));
         }
         assert!(blind.theta().iter().all(|t| *t == 0.0), "{}", blind.theta());
+    }
+
+    #[test]
+    fn a_force_reading_beyond_the_box_teaches_nothing() {
+        let mut m = model("gamma = 0.0");
+        for reading in [1e300, -31.0, f64::INFINITY] {
+            for _ in 0..500 {
+                m.estimate(&sample(0.3, 0.0, reading));
+            }
+        }
+        assert!(m.theta().iter().all(|t| *t == 0.0), "{}", m.theta());
+        for _ in 0..500 {
+            m.estimate(&sample(0.3, 0.0, 29.0));
+        }
+        assert!(
+            m.evaluate(0.3) > 1.0,
+            "a large but plausible force is learnt"
+        );
     }
 
     #[test]
