@@ -838,10 +838,9 @@ impl Manager {
             return Err(refused("it is a directory".into()));
         }
         self.drain();
-        let Some(generation) = self.active else {
+        if self.active.is_none() {
             return Err(refused("there is no active model".into()));
-        };
-        let library = self.models[&generation].library.clone();
+        }
         self.send(Command::Export {
             buffer: vec![0; self.cfg.swap.state_buffer_bytes],
         })?;
@@ -857,11 +856,10 @@ impl Manager {
                 _ => None,
             })
             .ok_or_else(|| self.not_taken())?;
+        // The generation the loop exported (a probation rollback may have changed it):
+        // every generation keeps its record.
         let (generation, tick, state) = exported.map_err(refused)?;
-        let library = match self.models.get(&generation) {
-            Some(m) => &m.library,
-            None => &library,
-        };
+        let library = &self.models[&generation].library;
         let document = library
             .render_state(&state)
             .map_err(|e| refused(e.to_string()))?;

@@ -167,6 +167,11 @@ fn f64_at(state: &[u8], at: usize) -> f64 {
     f64::from_le_bytes(state[at..at + 8].try_into().expect("8 bytes"))
 }
 
+/// Value `k` (centre, width, weight) of rule `l` in a state whose header was read.
+fn rule_at(state: &[u8], l: usize, k: usize) -> f64 {
+    f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k)
+}
+
 fn u32_at(state: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(state[at..at + 4].try_into().expect("4 bytes"))
 }
@@ -208,7 +213,7 @@ impl Header {
                 "the state's input range [{v_min}, {v_max}] is empty"
             ));
         }
-        let rule = |l: usize, k: usize| f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k);
+        let rule = |l: usize, k: usize| rule_at(state, l, k);
         for l in 0..rules {
             let (centre, sigma, theta) = (rule(l, 0), rule(l, 1), rule(l, 2));
             if !(centre.is_finite() && theta.is_finite()) {
@@ -587,7 +592,7 @@ impl FrictionModel for NeuroFuzzy {
                 "the state has {rules} rules; the composite law's memory takes at most {MEMORY_MAX_RULES}"
             ));
         }
-        let rule = |l: usize, k: usize| f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k);
+        let rule = |l: usize, k: usize| rule_at(state, l, k);
         let learnt = STATE_HEADER + STATE_RULE * rules;
         let value = |i: usize| f64_at(state, learnt + 8 * i);
         // The filters and memory carry over between instances that keep the same kind
@@ -641,7 +646,7 @@ impl FrictionModel for NeuroFuzzy {
 
     fn render_state(state: &[u8]) -> Result<String, String> {
         let header = Header::read(state)?;
-        let rule = |l: usize, k: usize| f64_at(state, STATE_HEADER + STATE_RULE * l + 8 * k);
+        let rule = |l: usize, k: usize| rule_at(state, l, k);
         let partition = Partition {
             centres: DVector::from_fn(header.rules, |l, _| rule(l, 0)),
             sigmas: DVector::from_fn(header.rules, |l, _| rule(l, 1)),
