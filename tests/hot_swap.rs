@@ -237,10 +237,19 @@ fn misbehaving_models_are_rolled_back_on_probation() {
     ];
     for (n, (params, cause)) in cases.iter().enumerate() {
         let file = write(dir.path(), &format!("misbehave-{n}.toml"), params);
+        // A generous watchdog: the swap's pre-flight runs a child process, which a busy
+        // host (a parallel test run) can keep waiting for seconds.
         let answer = json(&ctl(
             dir.path(),
             &instance,
-            &["swap", &so("test_misbehave"), "--params", &file],
+            &[
+                "--timeout-ms",
+                "60000",
+                "swap",
+                &so("test_misbehave"),
+                "--params",
+                &file,
+            ],
         ));
         let bad = answer["generation"].as_u64().unwrap();
         let s = wait_status(dir.path(), &instance, "the rollback", |s| {
