@@ -140,7 +140,7 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
         tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), &daemon_toml).unwrap();
     let model = tribod::run::load_model(&daemon_cfg).unwrap();
     let controller = tribod::control::Controller::new(daemon_cfg.control, model);
-    let (recorder, writer) = tribod::recorder::start(None, None, None, 16, None).unwrap();
+    let (recorder, writer) = tribod::recorder::start(tribod::recorder::Setup::quiet(16)).unwrap();
     // The daemon's own tick, as its lockstep mode runs it.
     let mut tick = tribod::tick::Tick::new(
         &daemon_cfg,

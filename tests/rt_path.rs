@@ -104,13 +104,11 @@ fn tick_for(
         cfg.control,
         Models::new(model, Some(report_queue), 50, 200, u64::MAX),
     );
-    let (recorder, writer) = tribod::recorder::start(
-        Some(dir.join("trace.csv")),
-        Some(dir.join("weights.csv")),
-        None,
-        1 << 17,
-        None,
-    )
+    let (recorder, writer) = tribod::recorder::start(tribod::recorder::Setup {
+        path: Some(dir.join("trace.csv")),
+        weights_path: Some(dir.join("weights.csv")),
+        ..tribod::recorder::Setup::quiet(1 << 17)
+    })
     .unwrap();
     let tick = Tick::new(
         &cfg,

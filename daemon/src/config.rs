@@ -56,6 +56,7 @@ struct Raw {
     control: RawControl,
     friction_model: Option<RawModel>,
     trace: RawTrace,
+    telemetry: RawTelemetry,
     summary: RawSummary,
     realtime: tribo_rt::realtime::RawRealtime,
     swap: RawSwap,
@@ -237,6 +238,17 @@ struct RawModel {
     params: toml::Table,
     #[serde(default)]
     sha256: Option<String>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawTelemetry {
+    rate_hz: f64,
+}
+impl Default for RawTelemetry {
+    fn default() -> Self {
+        Self { rate_hz: 100.0 }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -439,6 +451,15 @@ pub struct TraceConfig {
     pub weights_every_ticks: u64,
 }
 
+/// What the writer thread publishes for local observers (`[telemetry]`): the feeds
+/// `tribo/<instance>/telemetry` and `tribo/<instance>/events`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TelemetryConfig {
+    /// Telemetry samples per second of plant time, decimated from the loop's rows (0: no
+    /// telemetry; events are published anyway).
+    pub rate_hz: f64,
+}
+
 /// How the run is summarised (`[summary]`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SummaryConfig {
@@ -470,6 +491,8 @@ pub struct DaemonConfig {
     pub model: Option<ModelConfig>,
     /// `[trace]`.
     pub trace: TraceConfig,
+    /// `[telemetry]`.
+    pub telemetry: TelemetryConfig,
     /// `[summary]`.
     pub summary: SummaryConfig,
     /// Hot swaps.
@@ -632,6 +655,18 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             format!("must be >= 16, got {}", raw.trace.queue_rows),
         );
     }
+    if !(raw.telemetry.rate_hz.is_finite()
+        && raw.telemetry.rate_hz >= 0.0
+        && raw.telemetry.rate_hz <= raw.loop_.rate_hz)
+    {
+        v.problem(
+            "telemetry.rate_hz",
+            format!(
+                "must be in [0, loop.rate_hz = {}] (0: no telemetry), got {}",
+                raw.loop_.rate_hz, raw.telemetry.rate_hz
+            ),
+        );
+    }
     if raw.trace.weights_every_ticks == 0 {
         v.problem("trace.weights_every_ticks", "must be >= 1");
     }
@@ -742,6 +777,9 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             queue_rows: raw.trace.queue_rows,
             weights_path: raw.trace.weights_path,
             weights_every_ticks: raw.trace.weights_every_ticks.max(1),
+        },
+        telemetry: TelemetryConfig {
+            rate_hz: raw.telemetry.rate_hz,
         },
         summary: SummaryConfig {
             window_s: window,

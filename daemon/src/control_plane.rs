@@ -22,6 +22,7 @@ use tribo_protocol::control::{
     Request, Response, RollbackAnswer, RollbackRecord, SaveAnswer, SetAnswer, ShadowSummary,
     StageCosts, StatusAnswer, SwapAnswer, SwapCounts,
 };
+use tribo_protocol::{EventSample, event_kind};
 use tribo_rt::clock::now_ns;
 use tribo_rt::control::{ControlError, ControlServer};
 
@@ -86,6 +87,8 @@ pub struct Start {
     pub reports: rtrb::Consumer<Report>,
     /// `record start|stop` to the writer thread.
     pub recording: mpsc::Sender<Recording>,
+    /// Events for the observers' feed, to the writer thread.
+    pub announce: mpsc::Sender<EventSample>,
     /// Set by SIGHUP: reload the config file.
     pub reload: Arc<AtomicBool>,
 }
@@ -98,6 +101,7 @@ struct Manager {
     commands: rtrb::Producer<LoopCommand>,
     reports: rtrb::Consumer<Report>,
     recording: mpsc::Sender<Recording>,
+    announce: mpsc::Sender<EventSample>,
     started: Instant,
     models: BTreeMap<u64, ModelRecord>,
     active: Option<u64>,
@@ -152,6 +156,7 @@ impl Manager {
             commands: start.commands,
             reports: start.reports,
             recording: start.recording,
+            announce: start.announce,
             started: Instant::now(),
             models,
             active,
@@ -162,6 +167,20 @@ impl Manager {
             swaps_refused: 0,
             recording_path: None,
         }
+    }
+
+    /// Tells the observers (through the writer thread's events feed). A writer that has
+    /// gone is no error of the control thread's.
+    fn announce(&self, kind: u32, tick: u64, generation: u64, text: &str) {
+        let _ = self
+            .announce
+            .send(EventSample::new(kind, tick, generation, text));
+    }
+
+    /// Counts a refused swap and tells the observers why.
+    fn swap_refused(&mut self, generation: u64, why: &str) {
+        self.swaps_refused += 1;
+        self.announce(event_kind::SWAP_REFUSED, 0, generation, why);
     }
 
     /// Tells the crash memory which model is active now.
@@ -210,20 +229,26 @@ impl Manager {
                 self.quarantined = None;
                 self.swaps_done += 1;
                 tracing::info!(generation, tick, handover, "model swapped in");
+                self.announce(
+                    event_kind::SWAP,
+                    tick,
+                    generation,
+                    &format!("model generation {generation} swapped in (handover: {handover})"),
+                );
             }
             Report::ShadowRefused { generation, report } => {
-                self.swaps_refused += 1;
-                tracing::warn!(
-                    generation,
+                let why = format!(
                     "swap refused after its shadow trial: {}",
                     shadow_text(&report)
                 );
+                tracing::warn!(generation, "{why}");
+                self.swap_refused(generation, &why);
             }
             Report::Refused { generation, why } => {
-                if generation != 0 {
-                    self.swaps_refused += 1;
-                }
                 tracing::warn!(generation, "the loop refused a command: {why}");
+                if generation != 0 {
+                    self.swap_refused(generation, &format!("the loop refused the swap: {why}"));
+                }
             }
             Report::RolledBack {
                 from,
@@ -245,6 +270,17 @@ impl Manager {
                     ),
                     None => tracing::info!(from, to, tick, "rolled back on request"),
                 }
+                self.announce(
+                    event_kind::ROLLBACK,
+                    tick,
+                    to,
+                    &match &cause_text {
+                        Some(why) => {
+                            format!("generation {from} rolled back to {to} on probation: {why}")
+                        }
+                        None => format!("generation {from} rolled back to {to} on request"),
+                    },
+                );
                 if self.rollbacks.len() == ROLLBACKS_KEPT {
                     self.rollbacks.remove(0);
                 }
@@ -291,6 +327,12 @@ impl Manager {
                     generation,
                     tick,
                     "model fault cleared; compensation resumes"
+                );
+                self.announce(
+                    event_kind::FAULT_RESET,
+                    tick,
+                    generation,
+                    "model fault cleared; compensation resumes",
                 );
             }
             Report::AdaptationSet { tick, hold } => {
@@ -496,7 +538,7 @@ impl Manager {
         );
         self.drain();
         let refuse = |this: &mut Self, why: String| {
-            this.swaps_refused += 1;
+            this.swap_refused(0, &why);
             Err(why)
         };
         let (library, params_toml, instance, create, trial) =
@@ -894,6 +936,14 @@ impl Manager {
     fn quarantine(&self, clear: Option<&str>) -> Result<QuarantineAnswer, String> {
         let quarantine = self.crash.quarantine();
         let cleared = clear.map(|sha| quarantine.clear(sha)).transpose()?;
+        if let Some(sha) = clear {
+            self.announce(
+                event_kind::QUARANTINE,
+                0,
+                0,
+                &format!("quarantine of library {sha} lifted by an operator"),
+            );
+        }
         Ok(QuarantineAnswer {
             cleared,
             quarantined: quarantine.list()?,
@@ -1031,6 +1081,7 @@ fn needs_restart(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
         control,
         model: _,
         trace,
+        telemetry,
         summary,
         swap,
         limits,
@@ -1045,6 +1096,7 @@ fn needs_restart(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
         // Its other values are live; its stiffness is [plant]'s.
         ("[control] law", control.law == old.control.law),
         ("[trace]", *trace == old.trace),
+        ("[telemetry]", *telemetry == old.telemetry),
         ("[summary]", *summary == old.summary),
         ("[swap]", *swap == old.swap),
         ("[limits]", *limits == old.limits),

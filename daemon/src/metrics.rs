@@ -140,6 +140,12 @@ pub struct Live {
     pub sensor_faults: AtomicU64,
     /// Trace rows lost (queue full or the file not writable).
     pub lost_trace_rows: AtomicU64,
+    /// Telemetry samples published (by the writer thread).
+    pub telemetry_published: AtomicU64,
+    /// Telemetry samples a subscriber missed (its queue was full, or it died).
+    pub telemetry_dropped: AtomicU64,
+    /// Events a subscriber missed.
+    pub events_dropped: AtomicU64,
     /// Wake-up latency, 1 us buckets up to 10 ms.
     pub wake_up: SharedHistogram,
     /// Compute time, 10 ns buckets up to 100 us.
@@ -167,6 +173,9 @@ impl Default for Live {
             plant_restarts: AtomicU64::new(0),
             sensor_faults: AtomicU64::new(0),
             lost_trace_rows: AtomicU64::new(0),
+            telemetry_published: AtomicU64::new(0),
+            telemetry_dropped: AtomicU64::new(0),
+            events_dropped: AtomicU64::new(0),
             wake_up: SharedHistogram::new(1_000, 10_000),
             compute: SharedHistogram::new(10, 10_000),
         }
@@ -248,6 +257,9 @@ impl Live {
             model_fault: self.model_fault().map(|e| e.to_string()),
             model_overruns: self.model_overruns.load(r),
             lost_trace_rows: self.lost_trace_rows.load(r),
+            telemetry_published: self.telemetry_published.load(r),
+            telemetry_dropped: self.telemetry_dropped.load(r),
+            events_dropped: self.events_dropped.load(r),
             wake_up_p50_ns: self.wake_up.quantile(0.5),
             wake_up_p99_ns: self.wake_up.quantile(0.99),
             wake_up_p99_9_ns: self.wake_up.quantile(0.999),

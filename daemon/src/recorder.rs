@@ -12,6 +12,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use tribo_plugin_api::host::EstimateError;
+use tribo_protocol::{EventSample, TelemetrySample};
+use tribo_rt::feed::FeedPublisher;
 
 use crate::metrics::Live;
 
@@ -40,6 +42,10 @@ pub struct TraceRecord {
     pub flags: u32,
     /// Generation of the model instance that made the estimate (0: none).
     pub model_generation: u64,
+    /// The tick's number (the actuator sample's sequence).
+    pub tick: u64,
+    /// `CLOCK_MONOTONIC` time the actuator sample was sent, ns.
+    pub sent_ns: u64,
 }
 
 impl TraceRecord {
@@ -180,6 +186,7 @@ pub struct Writer {
     report: std::sync::mpsc::Receiver<WriterReport>,
     path: Option<PathBuf>,
     control: std::sync::mpsc::Sender<Recording>,
+    announce: std::sync::mpsc::Sender<EventSample>,
 }
 
 /// `record start|stop`, sent to the writer thread; the answer comes back on `reply`.
@@ -247,15 +254,57 @@ fn handle_recording(request: Recording, trace: &mut Option<TraceFile>) {
     }
 }
 
+/// What the writer thread writes and publishes.
+pub struct Setup {
+    /// The trace file, if any.
+    pub path: Option<PathBuf>,
+    /// The weights file, if any.
+    pub weights_path: Option<PathBuf>,
+    /// The loop's figures.
+    pub live: Arc<Live>,
+    /// Where the figures are rewritten every second, if anywhere.
+    pub stats_path: Option<PathBuf>,
+    /// Capacity of the trace queue, rows.
+    pub capacity: usize,
+    /// The loop's CPU, which the writer keeps off.
+    pub loop_cpu: Option<usize>,
+    /// The instance whose feeds (telemetry, events) the writer publishes; none: no feeds.
+    pub feeds: Option<String>,
+    /// Telemetry samples per second of plant time (0: none).
+    pub telemetry_rate_hz: f64,
+}
+
+impl Setup {
+    /// A writer of no files and no feeds, with a trace queue of `capacity` rows.
+    pub fn quiet(capacity: usize) -> Self {
+        Self {
+            path: None,
+            weights_path: None,
+            live: Arc::new(Live::default()),
+            stats_path: None,
+            capacity,
+            loop_cpu: None,
+            feeds: None,
+            telemetry_rate_hz: 0.0,
+        }
+    }
+}
+
 /// Starts the writer thread, kept off `loop_cpu` when given; the trace files are created
 /// before this returns, so a bad path fails start-up rather than the run.
-pub fn start(
-    path: Option<PathBuf>,
-    weights_path: Option<PathBuf>,
-    live_stats: Option<(PathBuf, Arc<Live>)>,
-    capacity: usize,
-    loop_cpu: Option<usize>,
-) -> std::io::Result<(Recorder, Writer)> {
+pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
+    let Setup {
+        path,
+        weights_path,
+        live,
+        stats_path,
+        capacity,
+        loop_cpu,
+        feeds,
+        telemetry_rate_hz,
+    } = setup;
+    let live_stats = stats_path.map(|p| (p, Arc::clone(&live)));
+    let (announce, announced) = std::sync::mpsc::channel::<EventSample>();
     let mut trace = match &path {
         Some(p) => Some(TraceFile::create(p.clone())?),
         None => None,
@@ -283,6 +332,8 @@ pub fn start(
                 tracing::warn!("trace writer: cannot keep off the loop's CPU {cpu}: {e}");
             }
             let mut report = WriterReport::default();
+            let mut feeds =
+                feeds.and_then(|instance| Feeds::open(&instance, telemetry_rate_hz, live));
             // A file that failed is given up: its rows are counted as lost from then on,
             // and the loop never notices (full disk, removed medium).
             let mut broken = false;
@@ -303,6 +354,14 @@ pub fn start(
                 let finishing = done_flag.load(Ordering::Acquire);
                 while let Ok(event) = event_rx.pop() {
                     log_event(event);
+                    if let Some(f) = &mut feeds {
+                        f.event(loop_event(event));
+                    }
+                }
+                while let Ok(event) = announced.try_recv() {
+                    if let Some(f) = &mut feeds {
+                        f.event(event);
+                    }
                 }
                 while let Ok(request) = control_rx.try_recv() {
                     if matches!(request, Recording::Start { .. }) {
@@ -311,6 +370,9 @@ pub fn start(
                     handle_recording(request, &mut trace);
                 }
                 while let Ok(r) = row_rx.pop() {
+                    if let Some(f) = &mut feeds {
+                        f.row(&r);
+                    }
                     match &mut trace {
                         Some(t) => match r.write_csv(&mut t.out) {
                             Ok(()) => {
@@ -375,6 +437,7 @@ pub fn start(
             report: report_rx,
             path,
             control,
+            announce,
         },
     ))
 }
@@ -405,6 +468,166 @@ fn write_atomically(path: &std::path::Path, text: &str) {
     let tmp = path.with_extension("tmp");
     if let Err(e) = std::fs::write(&tmp, text).and_then(|()| std::fs::rename(&tmp, path)) {
         tracing::warn!(path = %path.display(), "cannot write the stats file: {e}");
+    }
+}
+
+/// The loop's event as the events feed carries it.
+fn loop_event(event: Event) -> EventSample {
+    use tribo_protocol::event_kind as kind;
+    match event {
+        Event::ModelFault { tick, kind: why } => EventSample::new(
+            kind::MODEL_FAULT,
+            tick,
+            0,
+            &format!("friction model failed ({why}); PD only"),
+        ),
+        Event::SensorStale { tick } => EventSample::new(
+            kind::SENSOR_STALE,
+            tick,
+            0,
+            "sensor samples are stale: commanding zero force",
+        ),
+        Event::SensorRecovered { tick } => EventSample::new(
+            kind::SENSOR_RECOVERED,
+            tick,
+            0,
+            "sensor samples are fresh again",
+        ),
+        Event::InvalidSample {
+            sequence,
+            kind: why,
+        } => EventSample::new(
+            kind::INVALID_SAMPLE,
+            0,
+            0,
+            &format!(
+                "refusing sensor samples from sequence {sequence}: {}",
+                why.name()
+            ),
+        ),
+        Event::PlantRestarted { sequence } => EventSample::new(
+            kind::PLANT_RESTARTED,
+            0,
+            0,
+            &format!("a new plant run, from sequence {sequence}"),
+        ),
+    }
+}
+
+/// The feeds the writer publishes: decimated telemetry and events. Nothing here waits for
+/// a subscriber; what a full subscriber queue missed is counted in [`Live`].
+struct Feeds {
+    telemetry: Option<FeedPublisher<TelemetrySample>>,
+    events: FeedPublisher<EventSample>,
+    /// Plant time between telemetry samples, s.
+    interval_s: f64,
+    /// Plant time of the next telemetry sample, s.
+    next_s: f64,
+    telemetry_sequence: u64,
+    event_sequence: u64,
+    generation: u64,
+    live: Arc<Live>,
+}
+
+impl Feeds {
+    fn open(instance: &str, rate_hz: f64, live: Arc<Live>) -> Option<Self> {
+        let opened = (|| {
+            let telemetry = if rate_hz > 0.0 {
+                Some(FeedPublisher::telemetry(instance)?)
+            } else {
+                None
+            };
+            Ok::<_, tribo_rt::OpenError>((telemetry, FeedPublisher::events(instance)?))
+        })();
+        match opened {
+            Ok((telemetry, events)) => Some(Self {
+                telemetry,
+                events,
+                interval_s: if rate_hz > 0.0 {
+                    1.0 / rate_hz
+                } else {
+                    f64::INFINITY
+                },
+                next_s: f64::NEG_INFINITY,
+                telemetry_sequence: 0,
+                event_sequence: 0,
+                generation: 0,
+                live,
+            }),
+            Err(e) => {
+                tracing::error!("no telemetry or events for observers: {e}");
+                None
+            }
+        }
+    }
+
+    fn row(&mut self, r: &TraceRecord) {
+        self.generation = r.model_generation;
+        let Some(telemetry) = &self.telemetry else {
+            return;
+        };
+        // A new plant run starts its time over: so does the decimation.
+        if r.time_s + self.interval_s < self.next_s {
+            self.next_s = f64::NEG_INFINITY;
+        }
+        if r.time_s < self.next_s {
+            return;
+        }
+        self.next_s = if self.next_s == f64::NEG_INFINITY {
+            r.time_s + self.interval_s
+        } else {
+            (self.next_s + self.interval_s).max(r.time_s)
+        };
+        let dropped = &self.live.telemetry_dropped;
+        let sample = TelemetrySample {
+            sequence: self.telemetry_sequence,
+            loop_timestamp_ns: r.sent_ns,
+            publish_timestamp_ns: tribo_rt::clock::now_ns(),
+            plant_time_s: r.time_s,
+            position_m: r.position_m,
+            velocity_m_per_s: r.velocity_m_per_s,
+            error_m: r.error_m,
+            force_n: r.force_n,
+            estimate_n: r.estimate_n,
+            model_generation: r.model_generation,
+            tick: r.tick,
+            dropped: dropped.load(Ordering::Relaxed),
+            flags: r.flags,
+            reserved: 0,
+        };
+        self.telemetry_sequence += 1;
+        match telemetry.publish(sample) {
+            Ok(delivery) => {
+                self.live
+                    .telemetry_published
+                    .fetch_add(1, Ordering::Relaxed);
+                dropped.fetch_add(delivery.dropped as u64, Ordering::Relaxed);
+            }
+            Err(e) => {
+                dropped.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!("telemetry: {e}");
+            }
+        }
+    }
+
+    fn event(&mut self, mut event: EventSample) {
+        event.sequence = self.event_sequence;
+        event.timestamp_ns = tribo_rt::clock::now_ns();
+        if event.model_generation == 0 {
+            event.model_generation = self.generation;
+        }
+        self.event_sequence += 1;
+        match self.events.publish(event) {
+            Ok(delivery) => {
+                self.live
+                    .events_dropped
+                    .fetch_add(delivery.dropped as u64, Ordering::Relaxed);
+            }
+            Err(e) => {
+                self.live.events_dropped.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!("events: {e}");
+            }
+        }
     }
 }
 
@@ -447,6 +670,12 @@ impl Writer {
         self.control.clone()
     }
 
+    /// The channel for the control thread's events (swaps, rollbacks, quarantines), which
+    /// the writer publishes on the events feed.
+    pub fn announcements(&self) -> std::sync::mpsc::Sender<EventSample> {
+        self.announce.clone()
+    }
+
     /// Drains what is queued, flushes and stops the thread, waiting at most `timeout`: a
     /// writer stuck in a blocked file is left behind (it goes with the process), and the
     /// report says so.
@@ -484,6 +713,8 @@ mod tests {
             sensor_sequence: 7,
             flags: 1,
             model_generation: 2,
+            tick: 9,
+            sent_ns: 1,
         };
         let mut out = Vec::new();
         record.write_csv(&mut out).unwrap();

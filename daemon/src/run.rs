@@ -479,16 +479,17 @@ fn run_loaded(
         source,
     };
     let live = Arc::new(Live::default());
-    let (recorder, writer) = recorder::start(
-        cfg.trace.path.clone(),
-        cfg.trace.weights_path.clone(),
-        cfg.summary
-            .stats_path
-            .clone()
-            .map(|p| (p, Arc::clone(&live))),
-        cfg.trace.queue_rows,
-        cfg.realtime.cpu,
-    )
+    let (recorder, writer) = recorder::start(recorder::Setup {
+        path: cfg.trace.path.clone(),
+        weights_path: cfg.trace.weights_path.clone(),
+        live: Arc::clone(&live),
+        stats_path: cfg.summary.stats_path.clone(),
+        capacity: cfg.trace.queue_rows,
+        loop_cpu: cfg.realtime.cpu,
+        // A timer run has no plant and no services.
+        feeds: (cfg.loop_.mode != LoopMode::Timer).then(|| cfg.instance.clone()),
+        telemetry_rate_hz: cfg.telemetry.rate_hz,
+    })
     .map_err(trace_err)?;
     let window_ticks = (cfg.summary.window_s * cfg.loop_.rate_hz).round() as usize;
     let stats = Stats::new(window_ticks);
@@ -519,6 +520,7 @@ fn run_loaded(
             commands,
             reports,
             recording: writer.recording(),
+            announce: writer.announcements(),
             reload: Arc::clone(reload),
         }) {
             Ok(control) => Some(control),

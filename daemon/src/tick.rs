@@ -269,6 +269,8 @@ impl Tick {
             sensor_sequence: sample.sequence,
             flags: outcome.flags,
             model_generation: self.controller.model_id(),
+            tick: command.sequence,
+            sent_ns: command.send_timestamp_ns,
         });
         command
     }

@@ -385,6 +385,16 @@ pub struct StatsAnswer {
     pub model_overruns: u64,
     /// Trace rows lost (queue full or file failed).
     pub lost_trace_rows: u64,
+    /// Telemetry samples the writer thread published.
+    #[serde(default)]
+    pub telemetry_published: u64,
+    /// Telemetry samples a subscriber missed (a full queue: one that does not read, or
+    /// died); the loop never waits for one.
+    #[serde(default)]
+    pub telemetry_dropped: u64,
+    /// Events a subscriber missed.
+    #[serde(default)]
+    pub events_dropped: u64,
     /// Wake-up latency, median, ns.
     pub wake_up_p50_ns: u64,
     /// ... p99.

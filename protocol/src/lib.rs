@@ -123,6 +123,138 @@ impl SensorSample {
     }
 }
 
+/// One decimated row of the loop, published by `tribod`'s writer thread (never the loop)
+/// at `[telemetry] rate_hz` on [`ServiceNames::telemetry`], for `tribo-bridge` and other
+/// local observers.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
+#[repr(C)]
+#[type_name("tribo::TelemetrySample")]
+pub struct TelemetrySample {
+    /// Telemetry sample number, starting at 0; a gap is a sample the subscriber lost.
+    pub sequence: u64,
+    /// `CLOCK_MONOTONIC` time the loop sent the actuator sample of this row, in ns.
+    pub loop_timestamp_ns: u64,
+    /// `CLOCK_MONOTONIC` time the writer thread published this sample, in ns.
+    pub publish_timestamp_ns: u64,
+    /// Plant time of the row, s.
+    pub plant_time_s: f64,
+    /// Measured position, m.
+    pub position_m: f64,
+    /// Measured velocity, m/s.
+    pub velocity_m_per_s: f64,
+    /// Position error, m.
+    pub error_m: f64,
+    /// Commanded force, N.
+    pub force_n: f64,
+    /// Friction estimate, N.
+    pub estimate_n: f64,
+    /// Generation of the model instance that made the estimate (0: none).
+    pub model_generation: u64,
+    /// The loop's tick count at this row.
+    pub tick: u64,
+    /// Telemetry samples the daemon could not deliver to a subscriber so far (a full
+    /// queue: a subscriber that does not read, or a dead one).
+    pub dropped: u64,
+    /// [`actuator_flags`] bits of the row.
+    pub flags: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// Longest text an [`EventSample`] carries, bytes.
+pub const EVENT_TEXT_BYTES: usize = 232;
+
+/// Kinds of [`EventSample`].
+pub mod event_kind {
+    /// The friction model failed; PD only.
+    pub const MODEL_FAULT: u32 = 1;
+    /// Sensor samples went stale.
+    pub const SENSOR_STALE: u32 = 2;
+    /// Sensor samples are fresh again.
+    pub const SENSOR_RECOVERED: u32 = 3;
+    /// A sensor sample was refused.
+    pub const INVALID_SAMPLE: u32 = 4;
+    /// A new plant run began.
+    pub const PLANT_RESTARTED: u32 = 5;
+    /// A hot swap was done.
+    pub const SWAP: u32 = 6;
+    /// A model instance was rolled back (by an operator or on probation).
+    pub const ROLLBACK: u32 = 7;
+    /// A swap was refused.
+    pub const SWAP_REFUSED: u32 = 8;
+    /// A library was quarantined or its quarantine lifted.
+    pub const QUARANTINE: u32 = 9;
+    /// A latched fault was reset.
+    pub const FAULT_RESET: u32 = 10;
+
+    /// The kind's name on the wire (`unknown` for a kind this build does not know).
+    pub fn name(kind: u32) -> &'static str {
+        match kind {
+            MODEL_FAULT => "model-fault",
+            SENSOR_STALE => "sensor-stale",
+            SENSOR_RECOVERED => "sensor-recovered",
+            INVALID_SAMPLE => "invalid-sample",
+            PLANT_RESTARTED => "plant-restarted",
+            SWAP => "swap",
+            ROLLBACK => "rollback",
+            SWAP_REFUSED => "swap-refused",
+            QUARANTINE => "quarantine",
+            FAULT_RESET => "fault-reset",
+            _ => "unknown",
+        }
+    }
+}
+
+/// Something an operator must hear about (a fault, a swap, a rollback, a quarantine),
+/// published by `tribod` on [`ServiceNames::events`].
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("tribo::EventSample")]
+pub struct EventSample {
+    /// Event number, starting at 0.
+    pub sequence: u64,
+    /// `CLOCK_MONOTONIC` time it was published, ns.
+    pub timestamp_ns: u64,
+    /// The loop's tick count when it happened (0 when not from the loop).
+    pub tick: u64,
+    /// The active model's generation then.
+    pub model_generation: u64,
+    /// One of [`event_kind`].
+    pub kind: u32,
+    /// Bytes of `text` in use.
+    pub text_len: u32,
+    /// What happened, UTF-8, cut at a character boundary.
+    pub text: [u8; EVENT_TEXT_BYTES],
+}
+
+impl EventSample {
+    /// An event of `kind` saying `text` (cut to [`EVENT_TEXT_BYTES`] at a character
+    /// boundary).
+    pub fn new(kind: u32, tick: u64, model_generation: u64, text: &str) -> Self {
+        let mut end = text.len().min(EVENT_TEXT_BYTES);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        let mut bytes = [0u8; EVENT_TEXT_BYTES];
+        bytes[..end].copy_from_slice(&text.as_bytes()[..end]);
+        Self {
+            sequence: 0,
+            timestamp_ns: 0,
+            tick,
+            model_generation,
+            kind,
+            text_len: end as u32,
+            text: bytes,
+        }
+    }
+
+    /// The text, or a placeholder when it is not UTF-8.
+    pub fn text(&self) -> &str {
+        let len = (self.text_len as usize).min(EVENT_TEXT_BYTES);
+        core::str::from_utf8(&self.text[..len]).unwrap_or("<not UTF-8>")
+    }
+}
+
 /// The names of every service of one tribo instance.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceNames {
@@ -136,6 +268,10 @@ pub struct ServiceNames {
     pub actuator_ready: String,
     /// The control service (request-response) of `tribod`.
     pub control: String,
+    /// Decimated telemetry, daemon to local observers (publish-subscribe).
+    pub telemetry: String,
+    /// Events, daemon to local observers (publish-subscribe).
+    pub events: String,
 }
 
 /// How a service's peers talk (iceoryx2's messaging patterns, as far as tribo uses them).
@@ -175,18 +311,22 @@ impl ServiceNames {
             sensor_ready: name("sensor-ready"),
             actuator_ready: name("actuator-ready"),
             control: name("control"),
+            telemetry: name("telemetry"),
+            events: name("events"),
         })
     }
 
     /// Every service of the instance with its pattern: the one list that opening, listing
     /// and cleaning up the services go by.
-    pub fn all(&self) -> [(&str, Pattern); 5] {
+    pub fn all(&self) -> [(&str, Pattern); 7] {
         [
             (&self.sensor, Pattern::PublishSubscribe),
             (&self.actuator, Pattern::PublishSubscribe),
             (&self.sensor_ready, Pattern::Event),
             (&self.actuator_ready, Pattern::Event),
             (&self.control, Pattern::RequestResponse),
+            (&self.telemetry, Pattern::PublishSubscribe),
+            (&self.events, Pattern::PublishSubscribe),
         ]
     }
 }
@@ -200,6 +340,20 @@ mod tests {
         assert_eq!(std::mem::size_of::<SensorSample>(), 64);
         assert_eq!(std::mem::size_of::<ActuatorSample>(), 64);
         assert_eq!(std::mem::align_of::<SensorSample>(), 8);
+        assert_eq!(std::mem::size_of::<TelemetrySample>(), 104);
+        assert_eq!(std::mem::size_of::<EventSample>(), 272);
+    }
+
+    #[test]
+    fn event_text_is_cut_at_a_character_boundary() {
+        let long = "ü".repeat(EVENT_TEXT_BYTES);
+        let event = EventSample::new(event_kind::SWAP, 1, 2, &long);
+        assert_eq!(event.text_len as usize, EVENT_TEXT_BYTES);
+        assert_eq!(event.text(), "ü".repeat(EVENT_TEXT_BYTES / 2));
+        let odd = format!("x{long}");
+        let event = EventSample::new(event_kind::SWAP, 1, 2, &odd);
+        assert_eq!(event.text_len as usize, EVENT_TEXT_BYTES - 1);
+        assert_eq!(event_kind::name(event.kind), "swap");
     }
 
     #[test]

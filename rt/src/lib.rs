@@ -1,6 +1,6 @@
 //! What `tribod` and `tribo-plant` share at run time, beside the wire contract
 //! ([`tribo_protocol`]): the iceoryx2 ports of both sides ([`ipc`], [`control`]) and the
-//! start-up cleanup of what dead processes left ([`cleanup`]), the clock and its pacer
+//! start-up cleanup of what dead processes left ([`cleanup`]), the observers' feeds ([`feed`]), the clock and its pacer
 //! ([`clock`]), real-time setup and the doctor ([`realtime`]), what a process does about untrusted code
 //! ([`process`]: a confined child, an exit at once, an exit it did not make), latency histograms
 //! ([`stats`]), config-file conventions ([`config`]), logging set-up ([`init_logging`])
@@ -17,6 +17,7 @@ pub mod cleanup;
 pub mod clock;
 pub mod config;
 pub mod control;
+pub mod feed;
 pub mod ipc;
 pub mod process;
 pub mod realtime;
