@@ -1,6 +1,7 @@
-//! The systemd units as shipped: every line is one systemd understands, and both are
-//! contained (`systemd-analyze security` rates each at 2.5 or below). Neither check needs a
-//! running systemd; both need `systemd-analyze`, which `.ci/run` installs.
+//! The systemd units as shipped (tribod, the plant simulator, the bridge): every line is
+//! one systemd understands, and each is contained (`systemd-analyze security` rates each
+//! at 2.5 or below). Neither check needs a running systemd; both need `systemd-analyze`,
+//! which `.ci/run` installs.
 
 use std::path::Path;
 use std::process::Command;
@@ -35,11 +36,12 @@ fn unit(dir: &Path, name: &str, binary: &str) -> String {
 }
 
 #[test]
-fn both_units_verify_and_are_rated_safe() {
+fn every_unit_verifies_and_is_rated_safe() {
     let dir = TempDir::new().unwrap();
     for (name, binary) in [
         ("tribod.service", "tribod"),
         ("tribo-plant.service", "tribo-plant"),
+        ("tribo-bridge.service", "tribo-bridge"),
     ] {
         let file = unit(dir.path(), name, binary);
         // verify exits 0 on an unknown or malformed line, but says so on stderr.

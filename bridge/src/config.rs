@@ -1,0 +1,328 @@
+//! The bridge's config file, strict like every tribo config: unknown keys are refused and
+//! every problem is named with its key and line.
+//!
+//! ```toml
+//! [bridge]
+//! rig = "rig1"                  # this rig's name on the network: tribo/<rig>/...
+//! instances = ["default"]       # the tribod instances ([ipc] instance) it serves
+//! loop_cpu = 1                  # keep the bridge off the loop's CPU
+//!
+//! [zenoh]
+//! mode = "peer"                 # or "client"
+//! listen = ["tcp/0.0.0.0:7447"]
+//! connect = []
+//! multicast_scouting = false
+//!
+//! [zenoh.auth]                  # every session must log in with a user of users_file
+//! users_file = "/etc/tribo/zenoh-users"
+//!
+//! [metrics]
+//! listen = "127.0.0.1:9464"     # "" serves no metrics
+//!
+//! [remote]
+//! allow = ["swap", "rollback"]  # changing commands served remotely (needs [zenoh.auth])
+//! ```
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+use tribo_rt::config::{ConfigError, Validator, parse_file};
+
+use crate::CHANGING_COMMANDS;
+use crate::session::{Auth, Credentials, Mode, SessionSettings, Tls};
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Raw {
+    bridge: RawBridge,
+    #[serde(default)]
+    zenoh: RawZenoh,
+    #[serde(default)]
+    metrics: RawMetrics,
+    #[serde(default)]
+    remote: RawRemote,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBridge {
+    rig: String,
+    instances: Vec<String>,
+    #[serde(default)]
+    loop_cpu: Option<usize>,
+    #[serde(default = "default_poll_ms")]
+    poll_ms: u64,
+    #[serde(default = "default_request_timeout_ms")]
+    request_timeout_ms: u64,
+}
+
+fn default_poll_ms() -> u64 {
+    2
+}
+
+fn default_request_timeout_ms() -> u64 {
+    120_000
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawZenoh {
+    mode: String,
+    listen: Vec<String>,
+    connect: Vec<String>,
+    multicast_scouting: bool,
+    tls: Option<RawTls>,
+    auth: Option<RawAuth>,
+}
+
+impl Default for RawZenoh {
+    fn default() -> Self {
+        Self {
+            mode: "peer".into(),
+            listen: vec!["tcp/0.0.0.0:7447".into()],
+            connect: Vec::new(),
+            multicast_scouting: false,
+            tls: None,
+            auth: None,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTls {
+    root_ca_certificate: PathBuf,
+    listen_certificate: Option<PathBuf>,
+    listen_private_key: Option<PathBuf>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawAuth {
+    users_file: Option<PathBuf>,
+    user: Option<String>,
+    password_file: Option<PathBuf>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawMetrics {
+    listen: String,
+}
+
+impl Default for RawMetrics {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:9464".into(),
+        }
+    }
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawRemote {
+    allow: Vec<String>,
+}
+
+/// A validated bridge config.
+#[derive(Debug, Clone)]
+pub struct BridgeConfig {
+    /// The file it came from.
+    pub file: PathBuf,
+    /// This rig's name on the network.
+    pub rig: String,
+    /// The instances served.
+    pub instances: Vec<String>,
+    /// The loop's CPU, which the bridge keeps off.
+    pub loop_cpu: Option<usize>,
+    /// How often the feeds are read.
+    pub poll: Duration,
+    /// How long a request to tribod may take (a swap with a long shadow trial).
+    pub request_timeout: Duration,
+    /// The zenoh session.
+    pub session: SessionSettings,
+    /// Where `/metrics` is served, if anywhere.
+    pub metrics: Option<SocketAddr>,
+    /// The changing commands served remotely.
+    pub allow: Vec<String>,
+}
+
+fn read_secret(v: &mut Validator, key: &str, file: &Path) -> String {
+    match std::fs::read_to_string(file) {
+        Ok(text) => text.trim_end_matches(['\n', '\r']).to_owned(),
+        Err(e) => {
+            v.problem(key, format!("cannot read {}: {e}", file.display()));
+            String::new()
+        }
+    }
+}
+
+fn readable(v: &mut Validator, key: &str, file: &Path) {
+    if let Err(e) = std::fs::metadata(file) {
+        v.problem(key, format!("cannot read {}: {e}", file.display()));
+    }
+}
+
+impl BridgeConfig {
+    /// Reads and validates `file`.
+    pub fn load(file: &Path) -> Result<Self, ConfigError> {
+        let (raw, src): (Raw, String) = parse_file(file)?;
+        let mut v = Validator::new(file, &src);
+        if !crate::keys::valid_rig(&raw.bridge.rig) {
+            v.problem(
+                "bridge.rig",
+                format!(
+                    "{:?} is not a rig name: use 1 to 64 characters of [A-Za-z0-9_.-]",
+                    raw.bridge.rig
+                ),
+            );
+        }
+        if raw.bridge.instances.is_empty() {
+            v.problem("bridge.instances", "name at least one tribod instance");
+        }
+        for (i, instance) in raw.bridge.instances.iter().enumerate() {
+            if let Err(e) = tribo_protocol::ServiceNames::new(instance) {
+                v.problem(&format!("bridge.instances[{i}]"), e.to_string());
+            }
+            if raw.bridge.instances[..i].contains(instance) {
+                v.problem(
+                    &format!("bridge.instances[{i}]"),
+                    format!("{instance:?} is listed twice"),
+                );
+            }
+        }
+        if !(1..=1000).contains(&raw.bridge.poll_ms) {
+            v.problem(
+                "bridge.poll_ms",
+                format!("must be in [1, 1000], got {}", raw.bridge.poll_ms),
+            );
+        }
+        if raw.bridge.request_timeout_ms == 0 {
+            v.problem("bridge.request_timeout_ms", "must be >= 1");
+        }
+        let mode = match raw.zenoh.mode.as_str() {
+            "peer" => Mode::Peer,
+            "client" => Mode::Client,
+            other => {
+                v.problem(
+                    "zenoh.mode",
+                    format!("{other:?} is not a mode: peer or client"),
+                );
+                Mode::Peer
+            }
+        };
+        for (key, endpoints) in [
+            ("zenoh.listen", &raw.zenoh.listen),
+            ("zenoh.connect", &raw.zenoh.connect),
+        ] {
+            for (i, endpoint) in endpoints.iter().enumerate() {
+                if let Err(e) = crate::session::check_endpoint(endpoint) {
+                    v.problem(&format!("{key}[{i}]"), e);
+                }
+            }
+        }
+        if mode == Mode::Client && raw.zenoh.connect.is_empty() {
+            v.problem("zenoh.connect", "a client must connect somewhere");
+        }
+        let tls = raw.zenoh.tls.map(|t| {
+            readable(
+                &mut v,
+                "zenoh.tls.root_ca_certificate",
+                &t.root_ca_certificate,
+            );
+            for (key, file) in [
+                ("zenoh.tls.listen_certificate", &t.listen_certificate),
+                ("zenoh.tls.listen_private_key", &t.listen_private_key),
+            ] {
+                if let Some(file) = file {
+                    readable(&mut v, key, file);
+                }
+            }
+            if t.listen_certificate.is_some() != t.listen_private_key.is_some() {
+                v.problem(
+                    "zenoh.tls",
+                    "listen_certificate and listen_private_key go together",
+                );
+            }
+            Tls {
+                root_ca_certificate: t.root_ca_certificate,
+                listen_certificate: t.listen_certificate,
+                listen_private_key: t.listen_private_key,
+            }
+        });
+        let auth = raw.zenoh.auth.map(|a| {
+            if let Some(file) = &a.users_file {
+                readable(&mut v, "zenoh.auth.users_file", file);
+            }
+            let own = match (a.user, a.password_file) {
+                (Some(user), Some(file)) => Some(Credentials {
+                    password: read_secret(&mut v, "zenoh.auth.password_file", &file),
+                    user,
+                }),
+                (None, None) => None,
+                _ => {
+                    v.problem("zenoh.auth", "user and password_file go together");
+                    None
+                }
+            };
+            Auth {
+                users_file: a.users_file,
+                credentials: own,
+            }
+        });
+        let metrics = if raw.metrics.listen.is_empty() {
+            None
+        } else {
+            match raw.metrics.listen.parse::<SocketAddr>() {
+                Ok(addr) => Some(addr),
+                Err(e) => {
+                    v.problem(
+                        "metrics.listen",
+                        format!("{:?} is not an address:port: {e}", raw.metrics.listen),
+                    );
+                    None
+                }
+            }
+        };
+        for (i, command) in raw.remote.allow.iter().enumerate() {
+            if !CHANGING_COMMANDS.contains(&command.as_str()) {
+                v.problem(
+                    &format!("remote.allow[{i}]"),
+                    format!(
+                        "{command:?} is not a command that changes a rig; they are {}",
+                        CHANGING_COMMANDS.join(", ")
+                    ),
+                );
+            }
+        }
+        let authenticated = auth.as_ref().is_some_and(|a| a.users_file.is_some());
+        if !raw.remote.allow.is_empty() && !authenticated {
+            v.problem(
+                "remote.allow",
+                "remote commands that change a rig are accepted only from authenticated sessions: set [zenoh.auth] users_file",
+            );
+        }
+        let config = Self {
+            file: file.to_owned(),
+            rig: raw.bridge.rig,
+            instances: raw.bridge.instances,
+            loop_cpu: raw.bridge.loop_cpu,
+            poll: Duration::from_millis(raw.bridge.poll_ms),
+            request_timeout: Duration::from_millis(raw.bridge.request_timeout_ms),
+            session: SessionSettings {
+                mode,
+                listen: raw.zenoh.listen,
+                connect: raw.zenoh.connect,
+                multicast_scouting: raw.zenoh.multicast_scouting,
+                tls,
+                auth,
+                exit_on_connect_failure: false,
+            },
+            metrics,
+            allow: raw.remote.allow,
+        };
+        v.finish(config)
+    }
+}

@@ -1,0 +1,138 @@
+//! `tribo-bridge`: serves one rig PC's tribod instances over zenoh (status, stats and
+//! commands as queryables, events and telemetry as publications) and their figures as
+//! Prometheus text at `/metrics`. One process per rig PC, as its own systemd unit, never
+//! inside tribod and never on the loop's CPU.
+
+#![forbid(unsafe_code)]
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use clap::Parser;
+use tribo_bridge::config::BridgeConfig;
+use tribo_bridge::{metrics, serve};
+use tribo_rt::ExitCode;
+
+/// Serves a rig's tribod instances over zenoh.
+///
+/// Exit codes: 0 stopped by SIGINT or SIGTERM, 2 a bad config, 5 the session or the
+/// metrics listener could not be opened.
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Args {
+    /// The bridge's config file (TOML).
+    config: PathBuf,
+    /// Check the config and exit.
+    #[arg(long)]
+    check: bool,
+}
+
+fn main() -> std::process::ExitCode {
+    run().into()
+}
+
+fn run() -> ExitCode {
+    let args = Args::parse();
+    tribo_rt::init_logging();
+    let cfg = match BridgeConfig::load(&args.config) {
+        Ok(cfg) => cfg,
+        Err(e) => {
+            eprintln!("tribo-bridge: {e}");
+            return ExitCode::Usage;
+        }
+    };
+    if args.check {
+        println!(
+            "{}: rig {} serving {} ({} remote commands allowed)",
+            args.config.display(),
+            cfg.rig,
+            cfg.instances.join(", "),
+            cfg.allow.len()
+        );
+        return ExitCode::Ok;
+    }
+    // Before any thread exists, so zenoh's threads inherit it too.
+    if let Some(cpu) = cfg.loop_cpu
+        && let Err(e) = tribo_rt::realtime::avoid_cpu(cpu)
+    {
+        tracing::warn!("cannot keep off the loop's CPU {cpu}: {e}");
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+            eprintln!("tribo-bridge: cannot handle signal {signal}: {e}");
+            return ExitCode::Failed;
+        }
+    }
+    let listener = match cfg.metrics.map(metrics::bind).transpose() {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("tribo-bridge: {e}");
+            return ExitCode::Failed;
+        }
+    };
+    let session = match cfg.session.open() {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("tribo-bridge: {e}");
+            return ExitCode::Failed;
+        }
+    };
+    let board = serve::Board::default();
+    let mut threads = Vec::new();
+    for instance in &cfg.instances {
+        let started = serve::start(serve::Instance {
+            rig: cfg.rig.clone(),
+            instance: instance.clone(),
+            allow: cfg.allow.clone(),
+            poll: cfg.poll,
+            request_timeout: cfg.request_timeout,
+            session: session.clone(),
+            board: Arc::clone(&board),
+            stop: Arc::clone(&stop),
+        });
+        match started {
+            Ok(handles) => threads.extend(handles),
+            Err(e) => {
+                eprintln!("tribo-bridge: cannot start the threads of {instance}: {e}");
+                stop.store(true, Ordering::Relaxed);
+                break;
+            }
+        }
+    }
+    if let Some(listener) = listener {
+        let addr = listener.local_addr().ok();
+        let registry = metrics::registry(metrics::Figures::new(&cfg.rig, Arc::clone(&board)));
+        let stop = Arc::clone(&stop);
+        match std::thread::Builder::new()
+            .name("metrics".into())
+            .spawn(move || metrics::serve(listener, registry, stop))
+        {
+            Ok(handle) => threads.push(handle),
+            Err(e) => tracing::error!("cannot start the metrics thread: {e}"),
+        }
+        if let Some(addr) = addr {
+            tracing::info!("metrics at http://{addr}/metrics");
+        }
+    }
+    tracing::info!(
+        rig = %cfg.rig,
+        instances = %cfg.instances.join(", "),
+        zid = %session.zid(),
+        listen = %cfg.session.listen.join(", "),
+        "bridge serving"
+    );
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    tracing::info!("stopping");
+    for thread in threads {
+        let _ = thread.join();
+    }
+    if let Err(e) = zenoh::Wait::wait(session.close()) {
+        tracing::warn!("closing the zenoh session: {e}");
+    }
+    ExitCode::Ok
+}

@@ -1,0 +1,358 @@
+//! What the bridge does for one `tribod` instance, in two threads of its own:
+//!
+//! - the feed thread reads the instance's local feeds (iceoryx2) and publishes them on
+//!   `tribo/<rig>/<instance>/{telemetry,events}`, dropping rather than waiting when the
+//!   network is slow (zenoh's congestion control `Drop`);
+//! - the request thread answers `tribo/<rig>/<instance>/{status,stats,command}` by asking
+//!   the instance's control service, as a local `triboctl` would, and keeps the figures
+//!   `/metrics` shows.
+//!
+//! Neither waits on the other, and neither is ever in `tribod`'s loop: a remote peer that
+//! never reads costs the feed thread a dropped put, and the daemon a full subscriber
+//! queue (which it counts and does not wait for).
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tribo_protocol::control::{Request, StatsAnswer, StatusAnswer};
+use tribo_protocol::{EventSample, TelemetrySample, event_kind};
+use tribo_rt::control::ControlClient;
+use tribo_rt::feed::{Feed, FeedSubscriber};
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+use zenoh::query::Query;
+
+use crate::keys;
+
+/// What the bridge last saw of one instance: `/metrics` and the logs read it.
+#[derive(Debug, Clone, Default)]
+pub struct Seen {
+    /// The newest status answer.
+    pub status: Option<StatusAnswer>,
+    /// The newest stats answer.
+    pub stats: Option<StatsAnswer>,
+    /// Why the instance did not answer last time, if it did not.
+    pub unreachable: Option<String>,
+    /// Telemetry samples forwarded.
+    pub telemetry_forwarded: u64,
+    /// Telemetry samples the bridge saw missing (gaps in their sequence).
+    pub telemetry_gaps: u64,
+    /// Events forwarded.
+    pub events_forwarded: u64,
+    /// Remote requests answered, by command.
+    pub requests: BTreeMap<String, u64>,
+    /// Remote requests refused by the bridge (`[remote] allow`), by command.
+    pub refused: BTreeMap<String, u64>,
+}
+
+/// Every served instance's [`Seen`], by instance.
+pub type Board = Arc<Mutex<BTreeMap<String, Seen>>>;
+
+fn with_seen(board: &Board, instance: &str, f: impl FnOnce(&mut Seen)) {
+    let mut map = board.lock().unwrap_or_else(|p| p.into_inner());
+    f(map.entry(instance.to_owned()).or_default());
+}
+
+/// An event as the network sees it.
+#[derive(Debug, Serialize)]
+pub struct EventJson<'a> {
+    /// Event number, from 0 per daemon run.
+    pub sequence: u64,
+    /// `CLOCK_MONOTONIC` time it was published, ns.
+    pub timestamp_ns: u64,
+    /// The loop's tick then.
+    pub tick: u64,
+    /// The active model's generation then.
+    pub model_generation: u64,
+    /// Its kind's name.
+    pub kind: &'static str,
+    /// What happened.
+    pub text: &'a str,
+}
+
+impl<'a> EventJson<'a> {
+    /// The wire form of `event`.
+    pub fn of(event: &'a EventSample) -> Self {
+        Self {
+            sequence: event.sequence,
+            timestamp_ns: event.timestamp_ns,
+            tick: event.tick,
+            model_generation: event.model_generation,
+            kind: event_kind::name(event.kind),
+            text: event.text(),
+        }
+    }
+}
+
+/// What one instance's threads need.
+#[derive(Clone)]
+pub struct Instance {
+    /// The rig.
+    pub rig: String,
+    /// The instance.
+    pub instance: String,
+    /// The changing commands served remotely.
+    pub allow: Vec<String>,
+    /// How often the feeds and queries are polled.
+    pub poll: Duration,
+    /// How long a request to tribod may take.
+    pub request_timeout: Duration,
+    /// The session.
+    pub session: zenoh::Session,
+    /// What the bridge saw.
+    pub board: Board,
+    /// Set to stop.
+    pub stop: Arc<AtomicBool>,
+}
+
+/// Starts both threads of `instance`.
+pub fn start(instance: Instance) -> std::io::Result<[JoinHandle<()>; 2]> {
+    let feeds = {
+        let instance = instance.clone();
+        std::thread::Builder::new()
+            .name(format!("feeds-{}", instance.instance))
+            .spawn(move || forward_feeds(&instance))?
+    };
+    let requests = std::thread::Builder::new()
+        .name(format!("requests-{}", instance.instance))
+        .spawn(move || serve_requests(&instance))?;
+    Ok([feeds, requests])
+}
+
+fn forward_feeds(me: &Instance) {
+    let key = |leaf| keys::of(&me.rig, &me.instance, leaf);
+    let declare = |leaf| {
+        me.session
+            .declare_publisher(key(leaf))
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+    };
+    let (telemetry_out, events_out) = match (declare(keys::TELEMETRY), declare(keys::EVENTS)) {
+        (Ok(t), Ok(e)) => (t, e),
+        (Err(e), _) | (_, Err(e)) => {
+            tracing::error!(instance = %me.instance, "cannot declare the feeds' publishers: {e}");
+            return;
+        }
+    };
+    let mut feeds: Option<(FeedSubscriber<TelemetrySample>, FeedSubscriber<EventSample>)> = None;
+    let mut next_try = Instant::now();
+    let mut expected: Option<u64> = None;
+    // What a bridge that died here left (its subscriber ports) is removed first, or every
+    // restart would keep one more full queue on the daemon's feeds.
+    tribo_rt::cleanup::remove_stale_and_log(&me.instance);
+    while !me.stop.load(Ordering::Relaxed) {
+        if feeds.is_none() && Instant::now() >= next_try {
+            let opened = FeedSubscriber::open(&me.instance, Feed::Telemetry, "tribo-bridge")
+                .and_then(|t| {
+                    FeedSubscriber::open(&me.instance, Feed::Events, "tribo-bridge").map(|e| (t, e))
+                });
+            match opened {
+                Ok(pair) => {
+                    tracing::info!(instance = %me.instance, "reading the instance's telemetry and events");
+                    feeds = Some(pair);
+                }
+                Err(e) => {
+                    tracing::warn!(instance = %me.instance, "cannot read the feeds yet: {e}");
+                    next_try = Instant::now() + Duration::from_secs(1);
+                }
+            }
+        }
+        if let Some((telemetry, events)) = &feeds {
+            let mut forwarded = 0;
+            let mut gaps = 0;
+            let mut failed = None;
+            loop {
+                match telemetry.receive() {
+                    Ok(Some(sample)) => {
+                        // A new daemon run starts its sequence over.
+                        if let Some(next) = expected
+                            && sample.sequence > next
+                        {
+                            gaps += sample.sequence - next;
+                        }
+                        expected = Some(sample.sequence + 1);
+                        let text = serde_json::to_string(&sample).expect("samples are plain data");
+                        if let Err(e) = telemetry_out.put(text).wait() {
+                            tracing::debug!("telemetry put: {e}");
+                        }
+                        forwarded += 1;
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        failed = Some(e.to_string());
+                        break;
+                    }
+                }
+            }
+            let mut events_forwarded = 0;
+            while let Ok(Some(event)) = events.receive() {
+                let text =
+                    serde_json::to_string(&EventJson::of(&event)).expect("events are plain data");
+                if let Err(e) = events_out.put(text).wait() {
+                    tracing::debug!("event put: {e}");
+                }
+                events_forwarded += 1;
+            }
+            if forwarded + events_forwarded > 0 {
+                with_seen(&me.board, &me.instance, |seen| {
+                    seen.telemetry_forwarded += forwarded;
+                    seen.telemetry_gaps += gaps;
+                    seen.events_forwarded += events_forwarded;
+                });
+            }
+            if let Some(e) = failed {
+                tracing::warn!(instance = %me.instance, "telemetry: {e}; reopening");
+                feeds = None;
+            }
+        }
+        std::thread::sleep(me.poll);
+    }
+}
+
+/// Why the bridge refuses `command` from the network, if it does.
+fn refusal(me: &Instance, command: &str) -> Option<String> {
+    (crate::CHANGING_COMMANDS.contains(&command) && !me.allow.iter().any(|a| a == command)).then(
+        || {
+            format!(
+                "rig {} refuses the remote command {command}: its bridge's [remote] allow does not list it (remote commands need the bridge's config and an authenticated session)",
+                me.rig
+            )
+        },
+    )
+}
+
+struct Daemon {
+    client: Option<ControlClient>,
+}
+
+impl Daemon {
+    /// Asks the instance; `Ok(Ok(answer))`, `Ok(Err(refusal))`, or `Err(why no answer)`.
+    fn ask(
+        &mut self,
+        instance: &str,
+        text: &str,
+        timeout: Duration,
+    ) -> Result<Result<String, String>, String> {
+        if self.client.is_none() {
+            self.client = Some(
+                ControlClient::connect(instance)
+                    .map_err(|e| format!("no tribod answers on instance {instance:?}: {e}"))?,
+            );
+        }
+        let client = self.client.as_ref().expect("connected above");
+        client.request(text, timeout).map_err(|e| {
+            // A daemon that restarted has a new server port: connect again next time.
+            self.client = None;
+            format!("instance {instance:?}: {e}")
+        })
+    }
+}
+
+/// Answers `query` on `key`, the queryable's own key (a query may be a wildcard:
+/// `tribo/**/status` is answered by every instance, each on its own key).
+fn reply(query: &Query, key: &str, answer: Result<String, String>) {
+    let sent = match answer {
+        Ok(text) => query.reply(key, text).wait(),
+        Err(text) => query.reply_err(text).wait(),
+    };
+    if let Err(e) = sent {
+        tracing::debug!("reply: {e}");
+    }
+}
+
+fn serve_requests(me: &Instance) {
+    let key = |leaf| keys::of(&me.rig, &me.instance, leaf);
+    let declare = |leaf| me.session.declare_queryable(key(leaf)).wait();
+    let (status, stats, command) = match (
+        declare(keys::STATUS),
+        declare(keys::STATS),
+        declare(keys::COMMAND),
+    ) {
+        (Ok(a), Ok(b), Ok(c)) => (a, b, c),
+        (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => {
+            tracing::error!(instance = %me.instance, "cannot declare the queryables: {e}");
+            return;
+        }
+    };
+    let mut daemon = Daemon { client: None };
+    let status_text = serde_json::to_string(&Request::Status).expect("plain data");
+    let stats_text = serde_json::to_string(&Request::Stats).expect("plain data");
+    let short = Duration::from_secs(5);
+    let mut refreshed = Instant::now() - Duration::from_secs(10);
+    while !me.stop.load(Ordering::Relaxed) {
+        let mut ask = |text: &str, timeout| daemon.ask(&me.instance, text, timeout);
+        let mut served = false;
+        for (queryable, text, leaf) in [
+            (&status, &status_text, keys::STATUS),
+            (&stats, &stats_text, keys::STATS),
+        ] {
+            while let Ok(Some(query)) = queryable.try_recv() {
+                served = true;
+                let answer = match ask(text, short) {
+                    Ok(answer) => answer,
+                    Err(why) => Err(why),
+                };
+                reply(&query, &key(leaf), answer);
+            }
+        }
+        while let Ok(Some(query)) = command.try_recv() {
+            served = true;
+            let text = query
+                .payload()
+                .map(|p| p.try_to_string().map(|t| t.into_owned()))
+                .transpose()
+                .map_err(|e| format!("the request is not UTF-8: {e}"))
+                .and_then(|t| t.ok_or_else(|| "the request is empty".to_owned()));
+            let request = text.and_then(|text| {
+                serde_json::from_str::<Request>(&text)
+                    .map(|r| (r, text))
+                    .map_err(|e| format!("bad request: {e}; tribod answers {}", Request::COMMANDS))
+            });
+            let answer = match request {
+                Err(why) => Err(why),
+                Ok((request, text)) => {
+                    let name = request.name();
+                    if let Some(why) = refusal(me, name) {
+                        tracing::warn!(instance = %me.instance, command = name, "remote command refused: not in [remote] allow");
+                        with_seen(&me.board, &me.instance, |s| {
+                            *s.refused.entry(name.to_owned()).or_default() += 1;
+                        });
+                        Err(why)
+                    } else {
+                        if crate::CHANGING_COMMANDS.contains(&name) {
+                            tracing::info!(instance = %me.instance, command = name, "remote command");
+                        }
+                        with_seen(&me.board, &me.instance, |s| {
+                            *s.requests.entry(name.to_owned()).or_default() += 1;
+                        });
+                        ask(&text, me.request_timeout).unwrap_or_else(Err)
+                    }
+                }
+            };
+            reply(&query, &key(keys::COMMAND), answer);
+        }
+        // The figures for /metrics, once a second.
+        if refreshed.elapsed() >= Duration::from_secs(1) {
+            refreshed = Instant::now();
+            let status = ask(&status_text, short);
+            let stats = ask(&stats_text, short);
+            with_seen(&me.board, &me.instance, |seen| match (status, stats) {
+                (Ok(Ok(status)), Ok(Ok(stats))) => {
+                    seen.status = serde_json::from_str(&status).ok();
+                    seen.stats = serde_json::from_str(&stats).ok();
+                    seen.unreachable = None;
+                }
+                (Err(why), _) | (_, Err(why)) | (Ok(Err(why)), _) | (_, Ok(Err(why))) => {
+                    seen.unreachable = Some(why);
+                }
+            });
+        }
+        if !served {
+            std::thread::sleep(me.poll);
+        }
+    }
+}

@@ -1,0 +1,429 @@
+//! Two rigs on one machine, each a realtime plant, a tribod and a tribo-bridge of its own,
+//! in zenoh peer mode on 127.0.0.1; `triboctl --remote` on the desk side. Both bridges ask
+//! every session to log in (zenoh's user/password authentication: the lab's one users
+//! file); rig `a` allows no remote command that changes it, rig `b` allows swaps. Nothing
+//! here asserts a wall-clock figure: the telemetry rate is judged on the samples' plant
+//! time, and every wait is for an event.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::Path;
+use std::time::Duration;
+
+use tribo_tests::*;
+
+/// A port nobody listens on now.
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
+/// The desk's login.
+const OPERATOR: Option<&str> = Some("operator");
+
+fn tribo_bridge() -> std::path::PathBuf {
+    bin_dir().join("tribo-bridge")
+}
+
+struct Rig {
+    dir: TempDir,
+    name: &'static str,
+    instance: String,
+    endpoint: String,
+    metrics: String,
+    _plant: Proc,
+    _daemon: Proc,
+    bridge: Option<Proc>,
+}
+
+impl Rig {
+    fn path(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// A rig: plant and daemon, then its bridge, linked to `connect`, logging in as
+    /// `rig-NAME`, serving the changing commands `allow` (TOML array).
+    fn start(name: &'static str, connect: &[&str], allow: &str) -> Self {
+        let dir = TempDir::new().unwrap();
+        let users = write(
+            dir.path(),
+            "zenoh-users",
+            "operator:operator-secret\nrig-a:rig-a-secret\nrig-b:rig-b-secret\n",
+        );
+        let own = write(dir.path(), "own-password", &format!("rig-{name}-secret\n"));
+        let zenoh_extra = format!(
+            "[zenoh.auth]\nusers_file = {users:?}\nuser = \"rig-{name}\"\npassword_file = {own:?}\n"
+        );
+        let instance = unique_instance(name);
+        let (plant, daemon) = running_pair(
+            dir.path(),
+            &instance,
+            &format!(
+                "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[telemetry]\nrate_hz = 100.0\n",
+                so("stribeck")
+            ),
+        );
+        let port = free_port();
+        let metrics = format!("127.0.0.1:{}", free_port());
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let mut rig = Self {
+            dir,
+            name,
+            instance,
+            endpoint,
+            metrics,
+            _plant: plant,
+            _daemon: daemon,
+            bridge: None,
+        };
+        let config = format!(
+            "[bridge]\nrig = {name:?}\ninstances = [{:?}]\n[zenoh]\nlisten = [{:?}]\nconnect = {connect:?}\n{zenoh_extra}\n[metrics]\nlisten = {:?}\n[remote]\nallow = {allow}\n",
+            rig.instance, rig.endpoint, rig.metrics
+        );
+        write(rig.path(), "bridge.toml", &config);
+        rig.start_bridge("bridge");
+        rig
+    }
+
+    fn start_bridge(&mut self, log: &str) {
+        let bridge = Proc::spawn_env(
+            self.path(),
+            log,
+            &tribo_bridge(),
+            &["bridge.toml"],
+            &[("RUST_LOG", "info")],
+        );
+        wait_for_log(self.path(), log, "bridge serving");
+        self.bridge = Some(bridge);
+    }
+
+    /// The operator's password file.
+    fn secret(&self) -> String {
+        write(self.path(), "desk-password", "operator-secret\n")
+    }
+
+    /// `triboctl --remote ENDPOINT --rig NAME --instance I --json ARGS`, logged in as
+    /// `user` when given.
+    fn remote(&self, via: &str, user: Option<&str>, args: &[&str]) -> Finished {
+        let secret = self.secret();
+        let mut all = vec![
+            "--remote",
+            via,
+            "--rig",
+            self.name,
+            "--instance",
+            &self.instance,
+            "--json",
+        ];
+        if let Some(user) = user {
+            all.extend(["--user", user, "--password-file", &secret]);
+        }
+        all.extend_from_slice(args);
+        triboctl(self.path(), &all)
+    }
+
+    fn scrape(&self) -> String {
+        let mut stream = TcpStream::connect(&self.metrics).expect("the bridge serves /metrics");
+        stream
+            .set_read_timeout(Some(Duration::from_secs(30)))
+            .unwrap();
+        write!(stream, "GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        let mut text = String::new();
+        stream.read_to_string(&mut text).unwrap();
+        let (head, body) = text.split_once("\r\n\r\n").expect("an HTTP answer");
+        assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+        body.to_owned()
+    }
+}
+
+/// Every sample line of a Prometheus text scrape, `(name, labels, value)`; panics on a
+/// line that is neither a comment nor a sample.
+fn samples(text: &str) -> Vec<(String, String, f64)> {
+    assert!(text.trim_end().ends_with("# EOF"), "no # EOF: {text}");
+    let mut out = Vec::new();
+    for line in text.lines() {
+        if line.is_empty() || line.starts_with('#') {
+            assert!(
+                line.is_empty()
+                    || line.starts_with("# HELP ")
+                    || line.starts_with("# TYPE ")
+                    || line.starts_with("# UNIT ")
+                    || line == "# EOF",
+                "{line}"
+            );
+            continue;
+        }
+        let (series, value) = line.rsplit_once(' ').unwrap_or_else(|| panic!("{line}"));
+        let value: f64 = value.parse().unwrap_or_else(|_| panic!("value of {line}"));
+        let (name, labels) = match series.split_once('{') {
+            Some((name, rest)) => (
+                name,
+                rest.strip_suffix('}').unwrap_or_else(|| panic!("{line}")),
+            ),
+            None => (series, ""),
+        };
+        assert!(
+            name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
+            "{line}"
+        );
+        out.push((name.to_owned(), labels.to_owned(), value));
+    }
+    out
+}
+
+fn value(samples: &[(String, String, f64)], name: &str, label: &str) -> f64 {
+    samples
+        .iter()
+        .find(|(n, l, _)| n == name && l.contains(label))
+        .unwrap_or_else(|| panic!("no {name} with {label}"))
+        .2
+}
+
+#[test]
+fn two_rigs_are_seen_read_and_operated_over_zenoh() {
+    let a = Rig::start("a", &[], "[]");
+    let b = Rig::start("b", &[&a.endpoint], "[\"swap\"]");
+
+    // fleet through rig b lists both.
+    let secret = b.secret();
+    let mut listed = String::new();
+    wait_until("fleet listing both rigs", Duration::from_secs(60), || {
+        let out = triboctl(
+            a.path(),
+            &[
+                "--remote",
+                &b.endpoint,
+                "--user",
+                "operator",
+                "--password-file",
+                &secret,
+                "--json",
+                "fleet",
+            ],
+        );
+        listed = out.stdout.clone();
+        let lines: Vec<serde_json::Value> = out
+            .stdout
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect();
+        [(&a, "a"), (&b, "b")].iter().all(|(rig, name)| {
+            lines.iter().any(|l| {
+                l["rig"] == *name
+                    && l["instance"] == rig.instance.as_str()
+                    && l["ticks"].as_u64().is_some_and(|t| t > 0)
+            })
+        })
+    });
+    assert!(listed.contains("stribeck"), "{listed}");
+
+    // Remote status and stats are the local ones.
+    let local = status(a.path(), &a.instance);
+    let remote = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
+    for key in ["instance", "mode", "rate_hz", "generation", "law", "model"] {
+        assert_eq!(local[key], remote[key], "status {key}");
+    }
+    let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+    assert_eq!(keys(&local), keys(&remote));
+    let before = stats(a.path(), &a.instance);
+    let remote_stats = json(&a.remote(&a.endpoint, OPERATOR, &["stats"]));
+    let after = stats(a.path(), &a.instance);
+    assert_eq!(keys(&before), keys(&remote_stats));
+    let ticks = |v: &serde_json::Value| v["ticks"].as_u64().unwrap();
+    assert!(ticks(&before) <= ticks(&remote_stats) && ticks(&remote_stats) <= ticks(&after));
+
+    // Telemetry at 100 Hz of plant time: 10 ms apart, in order.
+    let out = a.remote(
+        &a.endpoint,
+        OPERATOR,
+        &["watch", "telemetry", "--count", "40"],
+    );
+    assert!(out.status.success(), "{}", out.stderr);
+    let rows: Vec<serde_json::Value> = out
+        .stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 40);
+    let mut steps: Vec<f64> = rows
+        .windows(2)
+        .map(|w| w[1]["plant_time_s"].as_f64().unwrap() - w[0]["plant_time_s"].as_f64().unwrap())
+        .collect();
+    steps.sort_by(f64::total_cmp);
+    let median = steps[steps.len() / 2];
+    assert!(
+        (0.0095..=0.0115).contains(&median),
+        "median step {median} s"
+    );
+    assert!(
+        rows.iter().all(|r| r["model_generation"] == 1),
+        "{}",
+        out.stdout
+    );
+
+    // A remote swap: refused by default (rig a), refused to a session that does not log in
+    // (rig b), done for one that does (rig b), and announced on b's events.
+    let coulomb = so("coulomb");
+    let refused = a.remote(&a.endpoint, OPERATOR, &["swap", &coulomb]);
+    assert_eq!(refused.code(), Some(1), "{}", refused.stderr);
+    assert!(
+        refused.stderr.contains("[remote] allow"),
+        "{}",
+        refused.stderr
+    );
+    let anonymous = b.remote(&b.endpoint, None, &["swap", &coulomb]);
+    assert_eq!(anonymous.code(), Some(4), "{}", anonymous.stderr);
+    assert!(
+        anonymous.stderr.contains("cannot open a zenoh session"),
+        "{}",
+        anonymous.stderr
+    );
+    let wrong = write(b.path(), "wrong-password", "guess\n");
+    let guessed = triboctl(
+        b.path(),
+        &[
+            "--remote",
+            &b.endpoint,
+            "--rig",
+            "b",
+            "--instance",
+            &b.instance,
+            "--user",
+            "operator",
+            "--password-file",
+            &wrong,
+            "swap",
+            &coulomb,
+        ],
+    );
+    assert_eq!(guessed.code(), Some(4), "{}", guessed.stderr);
+    assert_eq!(status(b.path(), &b.instance)["generation"], 1);
+    assert_eq!(status(a.path(), &a.instance)["generation"], 1);
+
+    let secret_b = b.secret();
+    let events = Proc::spawn(
+        b.path(),
+        "events",
+        &bin_dir().join("triboctl"),
+        &[
+            "--remote",
+            &b.endpoint,
+            "--rig",
+            "b",
+            "--instance",
+            &b.instance,
+            "--user",
+            "operator",
+            "--password-file",
+            &secret_b,
+            "watch",
+            "events",
+            "--count",
+            "1",
+        ],
+    );
+    wait_for_log(b.path(), "events", "triboctl: watching");
+    let done = json(&b.remote(&b.endpoint, OPERATOR, &["swap", &coulomb]));
+    assert_eq!(done["generation"], 2, "{done}");
+    assert_eq!(status(b.path(), &b.instance)["model"]["name"], "coulomb");
+    let events = events.wait(Duration::from_secs(60));
+    let event: serde_json::Value = serde_json::from_str(events.stdout.trim())
+        .unwrap_or_else(|e| panic!("{e}: {}", events.stdout));
+    assert_eq!(event["kind"], "swap", "{event}");
+    assert_eq!(event["model_generation"], 2, "{event}");
+
+    // /metrics parses, and its counters move.
+    let instance = format!("instance=\"{}\"", b.instance);
+    let first = samples(&b.scrape());
+    assert_eq!(value(&first, "tribo_up", &instance), 1.0);
+    let ticks_before = value(&first, "tribo_ticks_total", &instance);
+    wait_until("tribo_ticks_total moving", Duration::from_secs(60), || {
+        value(&samples(&b.scrape()), "tribo_ticks_total", &instance) > ticks_before
+    });
+    let now = samples(&b.scrape());
+    assert!(value(&now, "tribo_model_generation", "model=\"coulomb\"") >= 2.0);
+    assert!(
+        value(
+            &now,
+            "tribo_remote_requests_total",
+            "command=\"swap\",outcome=\"served\""
+        ) >= 1.0
+    );
+    assert!(
+        value(
+            &samples(&a.scrape()),
+            "tribo_remote_requests_total",
+            "command=\"swap\",outcome=\"refused\""
+        ) >= 1.0
+    );
+    for name in [
+        "tribo_deadline_misses_total",
+        "tribo_stale_ticks_total",
+        "tribo_refused_samples_total",
+        "tribo_wake_up_latency_seconds",
+    ] {
+        assert!(
+            now.iter()
+                .any(|(n, l, _)| n == name && l.contains(&instance)),
+            "no {name}"
+        );
+    }
+}
+
+#[test]
+fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
+    let mut a = Rig::start("a", &[], "[]");
+    // A remote reader that never reads: stopped, it holds its link open and full.
+    let stuck = Proc::spawn(
+        a.path(),
+        "stuck",
+        &bin_dir().join("triboctl"),
+        &[
+            "--remote",
+            &a.endpoint,
+            "--rig",
+            "a",
+            "--instance",
+            &a.instance,
+            "--user",
+            "operator",
+            "--password-file",
+            &a.secret(),
+            "watch",
+            "telemetry",
+        ],
+    );
+    wait_for_log(a.path(), "stuck", "triboctl: watching");
+    stuck.signal("STOP");
+    let before = ticks(a.path(), &a.instance);
+    wait_for_ticks(a.path(), &a.instance, before + 2000);
+    let served = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
+    assert_eq!(served["generation"], 1);
+
+    // The bridge killed: its subscriber queue fills and the daemon counts what it drops.
+    let bridge = a.bridge.take().unwrap();
+    bridge.signal("KILL");
+    let _ = bridge.wait(Duration::from_secs(30));
+    let dropped =
+        |dir: &Path, instance: &str| stats(dir, instance)["telemetry_dropped"].as_u64().unwrap();
+    wait_until("telemetry drops counted", Duration::from_secs(60), || {
+        dropped(a.path(), &a.instance) > 0
+    });
+    let before = ticks(a.path(), &a.instance);
+    wait_for_ticks(a.path(), &a.instance, before + 1000);
+    assert_eq!(status(a.path(), &a.instance)["generation"], 1);
+
+    // Restarted, it serves again and the daemon's drops stop growing once it reads.
+    a.start_bridge("bridge-again");
+    let served = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
+    assert_eq!(served["instance"], a.instance.as_str());
+    let out = a.remote(
+        &a.endpoint,
+        OPERATOR,
+        &["watch", "telemetry", "--count", "5"],
+    );
+    assert!(out.status.success(), "{}", out.stderr);
+    stuck.signal("CONT");
+}
