@@ -14,6 +14,7 @@ use std::time::Duration;
 use tribo_plugin_api::host::EstimateError;
 use tribo_protocol::{EventSample, TelemetrySample};
 use tribo_rt::feed::FeedPublisher;
+use tribo_rt::recording::{Channel, McapFile};
 
 use crate::metrics::Live;
 
@@ -206,18 +207,210 @@ pub enum Recording {
     },
 }
 
+/// What a trace file is written as: CSV, or MCAP for a path ending in `.mcap`.
+enum TraceOut {
+    Csv(BufWriter<File>),
+    Mcap(Box<McapFile>),
+}
+
+/// The MCAP channels of the daemon's trace, in [`McapFile::write`]'s order.
+mod channel {
+    pub const SENSOR: usize = 0;
+    pub const ACTUATOR: usize = 1;
+    pub const ESTIMATE: usize = 2;
+    pub const WEIGHTS: usize = 3;
+    pub const EVENTS: usize = 4;
+}
+
+fn mcap_channels() -> [(String, &'static str, &'static str); 5] {
+    use tribo_rt::recording::object_schema;
+    [
+        (
+            object_schema(
+                "tribo.SensorRow",
+                &[
+                    "time_s",
+                    "position_m",
+                    "velocity_m_per_s",
+                    "belt_speed_m_per_s",
+                    "measured_friction_n",
+                ],
+                &["sensor_sequence"],
+            ),
+            "/tribo/sensor",
+            "tribo.SensorRow",
+        ),
+        (
+            object_schema(
+                "tribo.ActuatorRow",
+                &["time_s", "force_n"],
+                &["flags", "tick", "sent_ns", "model_generation"],
+            ),
+            "/tribo/actuator",
+            "tribo.ActuatorRow",
+        ),
+        (
+            object_schema(
+                "tribo.EstimateRow",
+                &["time_s", "estimate_n", "error_m"],
+                &["model_generation"],
+            ),
+            "/tribo/estimate",
+            "tribo.EstimateRow",
+        ),
+        (
+            serde_json::json!({
+                "$schema": "https://json-schema.org/draft/2020-12/schema",
+                "title": "tribo.Weights",
+                "type": "object",
+                "properties": {
+                    "time_s": { "type": "number" },
+                    "weights": { "type": "array", "items": { "type": ["number", "null"] } },
+                },
+            })
+            .to_string(),
+            "/tribo/weights",
+            "tribo.Weights",
+        ),
+        (
+            serde_json::json!({
+                "$schema": "https://json-schema.org/draft/2020-12/schema",
+                "title": "tribo.Event",
+                "type": "object",
+                "properties": {
+                    "tick": { "type": "integer" },
+                    "model_generation": { "type": "integer" },
+                    "kind": { "type": "string" },
+                    "text": { "type": "string" },
+                },
+            })
+            .to_string(),
+            "/tribo/events",
+            "tribo.Event",
+        ),
+    ]
+}
+
 /// The trace file being written.
 struct TraceFile {
     path: PathBuf,
-    out: BufWriter<File>,
+    out: TraceOut,
     rows: u64,
+    /// Plant time of the newest row, s: what an event is logged at.
+    time_s: f64,
 }
 
 impl TraceFile {
     fn create(path: PathBuf) -> std::io::Result<Self> {
-        let mut out = BufWriter::with_capacity(1 << 20, File::create(&path)?);
-        writeln!(out, "{}", TraceRecord::CSV_HEADER)?;
-        Ok(Self { path, out, rows: 0 })
+        let out = if tribo_rt::recording::is_mcap(&path) {
+            let channels = mcap_channels();
+            let list: Vec<Channel> = channels
+                .iter()
+                .map(|(json_schema, topic, schema)| Channel {
+                    topic,
+                    schema,
+                    json_schema,
+                })
+                .collect();
+            TraceOut::Mcap(Box::new(McapFile::create(&path, &list)?))
+        } else {
+            let mut out = BufWriter::with_capacity(1 << 20, File::create(&path)?);
+            writeln!(out, "{}", TraceRecord::CSV_HEADER)?;
+            TraceOut::Csv(out)
+        };
+        Ok(Self {
+            path,
+            out,
+            rows: 0,
+            time_s: 0.0,
+        })
+    }
+
+    fn row(&mut self, r: &TraceRecord) -> std::io::Result<()> {
+        self.time_s = r.time_s;
+        match &mut self.out {
+            TraceOut::Csv(out) => r.write_csv(out)?,
+            TraceOut::Mcap(file) => {
+                let at = tribo_rt::recording::plant_ns(r.time_s);
+                file.write(
+                    channel::SENSOR,
+                    at,
+                    r.sent_ns,
+                    &serde_json::json!({
+                        "time_s": r.time_s,
+                        "position_m": r.position_m,
+                        "velocity_m_per_s": r.velocity_m_per_s,
+                        "belt_speed_m_per_s": r.belt_speed_m_per_s,
+                        "measured_friction_n": r.measured_friction_n,
+                        "sensor_sequence": r.sensor_sequence,
+                    }),
+                )?;
+                file.write(
+                    channel::ACTUATOR,
+                    at,
+                    r.sent_ns,
+                    &serde_json::json!({
+                        "time_s": r.time_s,
+                        "force_n": r.force_n,
+                        "flags": r.flags,
+                        "tick": r.tick,
+                        "sent_ns": r.sent_ns,
+                        "model_generation": r.model_generation,
+                    }),
+                )?;
+                file.write(
+                    channel::ESTIMATE,
+                    at,
+                    r.sent_ns,
+                    &serde_json::json!({
+                        "time_s": r.time_s,
+                        "estimate_n": r.estimate_n,
+                        "error_m": r.error_m,
+                        "model_generation": r.model_generation,
+                    }),
+                )?;
+            }
+        }
+        self.rows += 1;
+        Ok(())
+    }
+
+    fn weights(&mut self, r: &WeightsRecord) -> std::io::Result<()> {
+        if let TraceOut::Mcap(file) = &mut self.out {
+            let at = tribo_rt::recording::plant_ns(r.time_s);
+            file.write(
+                channel::WEIGHTS,
+                at,
+                tribo_rt::clock::now_ns(),
+                &serde_json::json!({ "time_s": r.time_s, "weights": &r.values[..r.len] }),
+            )?;
+        }
+        Ok(())
+    }
+
+    fn event(&mut self, e: &EventSample) -> std::io::Result<()> {
+        if let TraceOut::Mcap(file) = &mut self.out {
+            file.write(
+                channel::EVENTS,
+                tribo_rt::recording::plant_ns(self.time_s),
+                e.timestamp_ns,
+                &serde_json::json!({
+                    "tick": e.tick,
+                    "model_generation": e.model_generation,
+                    "kind": tribo_protocol::event_kind::name(e.kind),
+                    "text": e.text(),
+                }),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Flushes a CSV file; writes an MCAP file's summary and footer.
+    fn finish(self) -> std::io::Result<()> {
+        match self.out {
+            TraceOut::Csv(mut out) => out.flush(),
+            TraceOut::Mcap(file) => file.finish(),
+        }
     }
 }
 
@@ -241,13 +434,16 @@ fn handle_recording(request: Recording, trace: &mut Option<TraceFile>) {
         Recording::Stop { reply } => {
             let result = match trace.take() {
                 None => Err("no recording is running".to_owned()),
-                Some(mut t) => match t.out.flush() {
-                    Ok(()) => {
-                        tracing::info!(path = %t.path.display(), rows = t.rows, "recording stopped");
-                        Ok((t.path, t.rows))
+                Some(t) => {
+                    let (path, rows) = (t.path.clone(), t.rows);
+                    match t.finish() {
+                        Ok(()) => {
+                            tracing::info!(path = %path.display(), rows, "recording stopped");
+                            Ok((path, rows))
+                        }
+                        Err(e) => Err(format!("finishing {}: {e}", path.display())),
                     }
-                    Err(e) => Err(format!("flushing {}: {e}", t.path.display())),
-                },
+                }
             };
             let _ = reply.send(result);
         }
@@ -352,15 +548,20 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
                 }
                 // Read `done` before draining so nothing pushed before it was set is missed.
                 let finishing = done_flag.load(Ordering::Acquire);
+                let mut events = Vec::new();
                 while let Ok(event) = event_rx.pop() {
                     log_event(event);
-                    if let Some(f) = &mut feeds {
-                        f.event(loop_event(event));
-                    }
+                    events.push(loop_event(event));
                 }
-                while let Ok(event) = announced.try_recv() {
+                events.extend(announced.try_iter());
+                for mut event in events {
                     if let Some(f) = &mut feeds {
-                        f.event(event);
+                        f.event(&mut event);
+                    }
+                    if let Some(t) = &mut trace
+                        && let Err(e) = t.event(&event)
+                    {
+                        tracing::warn!(path = %t.path.display(), "cannot record an event: {e}");
                     }
                 }
                 while let Ok(request) = control_rx.try_recv() {
@@ -374,9 +575,8 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
                         f.row(&r);
                     }
                     match &mut trace {
-                        Some(t) => match r.write_csv(&mut t.out) {
+                        Some(t) => match t.row(&r) {
                             Ok(()) => {
-                                t.rows += 1;
                                 report.rows_written += 1;
                             }
                             Err(e) => {
@@ -394,6 +594,11 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
                     }
                 }
                 while let Ok(r) = weights_rx.pop() {
+                    if let Some(t) = &mut trace
+                        && let Err(e) = t.weights(&r)
+                    {
+                        tracing::warn!(path = %t.path.display(), "cannot record weights: {e}");
+                    }
                     if let Some(w) = &mut weights_out
                         && let Err(e) = write_weights(w, &r, &mut weights_header)
                     {
@@ -405,11 +610,11 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
                     if let Some((stats_path, live)) = &live_stats {
                         write_atomically(stats_path, &live.to_json());
                     }
-                    if let Some(t) = &mut trace
-                        && let Err(e) = t.out.flush()
-                    {
+                    if let Some(t) = trace.take() {
                         let what = format!("the trace {}", t.path.display());
-                        fail(&what, e, &mut report);
+                        if let Err(e) = t.finish() {
+                            fail(&what, e, &mut report);
+                        }
                     }
                     if let Some(w) = &mut weights_out
                         && let Err(e) = w.flush()
@@ -426,7 +631,10 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
     Ok((
         Recorder {
             rows: row_tx,
-            weights: weights_path.is_some().then_some(weights_tx),
+            // An MCAP trace has a weights channel: snapshots are taken for it too.
+            weights: (weights_path.is_some()
+                || path.as_deref().is_some_and(tribo_rt::recording::is_mcap))
+            .then_some(weights_tx),
             events: event_tx,
             dropped_rows: 0,
             dropped_events: 0,
@@ -610,14 +818,14 @@ impl Feeds {
         }
     }
 
-    fn event(&mut self, mut event: EventSample) {
+    fn event(&mut self, event: &mut EventSample) {
         event.sequence = self.event_sequence;
         event.timestamp_ns = tribo_rt::clock::now_ns();
         if event.model_generation == 0 {
             event.model_generation = self.generation;
         }
         self.event_sequence += 1;
-        match self.events.publish(event) {
+        match self.events.publish(*event) {
             Ok(delivery) => {
                 self.live
                     .events_dropped

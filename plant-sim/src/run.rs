@@ -88,9 +88,17 @@ pub enum RunError {
     },
 }
 
+/// The ground-truth trace: CSV, or MCAP (one channel, `/plant/truth`) for a path ending
+/// in `.mcap`.
+enum TraceOut {
+    None,
+    Csv(BufWriter<File>),
+    Mcap(Box<tribo_rt::recording::McapFile>),
+}
+
 struct Trace {
     path: PathBuf,
-    out: Option<BufWriter<File>>,
+    out: TraceOut,
 }
 
 impl Trace {
@@ -98,39 +106,83 @@ impl Trace {
         let Some(path) = path else {
             return Ok(Self {
                 path: PathBuf::new(),
-                out: None,
+                out: TraceOut::None,
             });
         };
         let err = |source| RunError::Trace {
             path: path.clone(),
             source,
         };
-        let mut out = BufWriter::with_capacity(1 << 20, File::create(path).map_err(err)?);
-        writeln!(out, "{}", TraceRow::CSV_HEADER).map_err(err)?;
+        let out = if tribo_rt::recording::is_mcap(path) {
+            let schema = tribo_rt::recording::object_schema(
+                "tribo.PlantTruth",
+                &[
+                    "time_s",
+                    "position_m",
+                    "velocity_m_per_s",
+                    "belt_speed_m_per_s",
+                    "force_n",
+                    "true_friction_n",
+                    "measured_friction_n",
+                ],
+                &["stuck", "actuator_stale"],
+            );
+            let channel = tribo_rt::recording::Channel {
+                topic: "/plant/truth",
+                schema: "tribo.PlantTruth",
+                json_schema: &schema,
+            };
+            TraceOut::Mcap(Box::new(
+                tribo_rt::recording::McapFile::create(path, &[channel]).map_err(err)?,
+            ))
+        } else {
+            let mut out = BufWriter::with_capacity(1 << 20, File::create(path).map_err(err)?);
+            writeln!(out, "{}", TraceRow::CSV_HEADER).map_err(err)?;
+            TraceOut::Csv(out)
+        };
         Ok(Self {
             path: path.clone(),
-            out: Some(out),
+            out,
         })
     }
 
     fn row(&mut self, row: &TraceRow) -> Result<(), RunError> {
-        if let Some(out) = &mut self.out {
-            row.write_csv(out).map_err(|source| RunError::Trace {
-                path: self.path.clone(),
-                source,
-            })?;
-        }
-        Ok(())
+        let written = match &mut self.out {
+            TraceOut::None => Ok(()),
+            TraceOut::Csv(out) => row.write_csv(out),
+            TraceOut::Mcap(file) => file.write(
+                0,
+                tribo_rt::recording::plant_ns(row.time_s),
+                tribo_rt::clock::now_ns(),
+                &serde_json::json!({
+                    "time_s": row.time_s,
+                    "position_m": row.position_m,
+                    "velocity_m_per_s": row.velocity_m_per_s,
+                    "belt_speed_m_per_s": row.belt_speed_m_per_s,
+                    "force_n": row.force_n,
+                    "true_friction_n": row.true_friction_n,
+                    "measured_friction_n": row.measured_friction_n,
+                    "stuck": u8::from(row.stuck),
+                    "actuator_stale": u8::from(row.actuator_stale),
+                }),
+            ),
+        };
+        written.map_err(|source| RunError::Trace {
+            path: self.path.clone(),
+            source,
+        })
     }
 
-    fn finish(mut self) -> Result<(), RunError> {
-        if let Some(out) = &mut self.out {
-            out.flush().map_err(|source| RunError::Trace {
-                path: self.path.clone(),
-                source,
-            })?;
-        }
-        Ok(())
+    fn finish(self) -> Result<(), RunError> {
+        let finished = match self.out {
+            TraceOut::None => Ok(()),
+            TraceOut::Csv(mut out) => out.flush(),
+            TraceOut::Mcap(file) => file.finish(),
+        };
+        finished.map_err(|source| RunError::Trace {
+            path: self.path.clone(),
+            source,
+        })
     }
 }
 

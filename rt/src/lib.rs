@@ -3,7 +3,7 @@
 //! start-up cleanup of what dead processes left ([`cleanup`]), the observers' feeds ([`feed`]), the clock and its pacer
 //! ([`clock`]), real-time setup and the doctor ([`realtime`]), what a process does about untrusted code
 //! ([`process`]: a confined child, an exit at once, an exit it did not make), latency histograms
-//! ([`stats`]), config-file conventions ([`config`]), logging set-up ([`init_logging`])
+//! ([`stats`]), MCAP recordings ([`recording`]), config-file conventions ([`config`]), logging set-up ([`init_logging`])
 //! and the one set of exit codes every binary uses ([`ExitCode`]).
 //!
 //! Unsafe code is denied here and allowed only in the modules that call the C library
@@ -21,6 +21,7 @@ pub mod feed;
 pub mod ipc;
 pub mod process;
 pub mod realtime;
+pub mod recording;
 pub mod stats;
 
 pub use ipc::{Endpoint, OpenError};

@@ -1,0 +1,174 @@
+//! MCAP recordings, the format Foxglove and PlotJuggler open directly: each channel's
+//! messages are JSON with a JSON Schema, and each message is logged at its plant time. The
+//! daemon's trace (`[trace] path = "run.mcap"`, `triboctl record start run.mcap`) and the
+//! plant's ground truth use it; a path that does not end in `.mcap` stays CSV.
+//!
+//! JSON has no NaN: a NaN value (a force sensor the rig lacks) is written as `null`.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+use serde::Serialize;
+
+/// True when `path` names an MCAP recording (it ends in `.mcap`).
+pub fn is_mcap(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+}
+
+fn io(e: mcap::McapError) -> std::io::Error {
+    std::io::Error::other(e.to_string())
+}
+
+/// One channel: its topic and the JSON Schema of its messages (`properties` as given, every
+/// one of them a number unless its schema says otherwise).
+pub struct Channel<'a> {
+    /// The topic, for example `/tribo/sensor`.
+    pub topic: &'a str,
+    /// The schema's name, for example `tribo.SensorRow`.
+    pub schema: &'a str,
+    /// The schema's JSON text.
+    pub json_schema: &'a str,
+}
+
+/// An MCAP file being written.
+pub struct McapFile {
+    writer: mcap::Writer<BufWriter<File>>,
+    channels: Vec<u16>,
+    sequence: u32,
+    buffer: Vec<u8>,
+}
+
+impl McapFile {
+    /// Creates (or truncates) `path` with `channels`, in that order: [`McapFile::write`]
+    /// takes a channel by its index in this list.
+    pub fn create(path: &Path, channels: &[Channel]) -> std::io::Result<Self> {
+        let file = BufWriter::with_capacity(1 << 20, File::create(path)?);
+        let mut writer = mcap::WriteOptions::new()
+            .profile("")
+            .library(concat!("tribo ", env!("CARGO_PKG_VERSION")))
+            .compression(None)
+            .create(file)
+            .map_err(io)?;
+        let mut ids = Vec::with_capacity(channels.len());
+        for channel in channels {
+            let schema = writer
+                .add_schema(channel.schema, "jsonschema", channel.json_schema.as_bytes())
+                .map_err(io)?;
+            ids.push(
+                writer
+                    .add_channel(schema, channel.topic, "json", &BTreeMap::new())
+                    .map_err(io)?,
+            );
+        }
+        Ok(Self {
+            writer,
+            channels: ids,
+            sequence: 0,
+            buffer: Vec::with_capacity(512),
+        })
+    }
+
+    /// Writes `message` on channel `index`, logged at `log_time_ns` (plant time) and
+    /// published at `publish_time_ns` (the host's clock).
+    pub fn write(
+        &mut self,
+        index: usize,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        message: &impl Serialize,
+    ) -> std::io::Result<()> {
+        self.buffer.clear();
+        serde_json::to_writer(&mut self.buffer, message).map_err(std::io::Error::other)?;
+        let header = mcap::records::MessageHeader {
+            channel_id: self.channels[index],
+            sequence: self.sequence,
+            log_time: log_time_ns,
+            publish_time: publish_time_ns,
+        };
+        self.sequence = self.sequence.wrapping_add(1);
+        self.writer
+            .write_to_known_channel(&header, &self.buffer)
+            .map_err(io)
+    }
+
+    /// Writes the summary and the footer, and flushes: a file not finished has no index,
+    /// which MCAP readers can recover, but slowly.
+    pub fn finish(mut self) -> std::io::Result<()> {
+        self.writer.finish().map_err(io)?;
+        let mut out = self.writer.into_inner();
+        std::io::Write::flush(&mut out)
+    }
+}
+
+/// Nanoseconds of plant time `time_s` (0 for a time before the run's start).
+pub fn plant_ns(time_s: f64) -> u64 {
+    if time_s.is_finite() && time_s > 0.0 {
+        (time_s * 1e9).round() as u64
+    } else {
+        0
+    }
+}
+
+/// A JSON Schema of an object whose `numbers` are numbers (or `null`, for NaN) and whose
+/// `integers` are integers.
+pub fn object_schema(title: &str, numbers: &[&str], integers: &[&str]) -> String {
+    let mut properties = serde_json::Map::new();
+    for name in numbers {
+        properties.insert(
+            (*name).to_owned(),
+            serde_json::json!({ "type": ["number", "null"] }),
+        );
+    }
+    for name in integers {
+        properties.insert((*name).to_owned(), serde_json::json!({ "type": "integer" }));
+    }
+    serde_json::json!({
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "type": "object",
+        "properties": properties,
+    })
+    .to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_recording_reads_back_with_its_schemas() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.mcap");
+        let schema = object_schema("t.Row", &["x"], &["n"]);
+        let mut file = McapFile::create(
+            &path,
+            &[Channel {
+                topic: "/t",
+                schema: "t.Row",
+                json_schema: &schema,
+            }],
+        )
+        .unwrap();
+        for n in 0..3u64 {
+            let x = if n == 1 { f64::NAN } else { n as f64 * 0.5 };
+            file.write(0, n * 1000, 7, &serde_json::json!({ "x": x, "n": n }))
+                .unwrap();
+        }
+        file.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let messages: Vec<_> = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .map(Result::unwrap)
+            .collect();
+        assert_eq!(messages.len(), 3);
+        assert_eq!(messages[2].log_time, 2000);
+        let schema = messages[0].channel.schema.as_ref().unwrap();
+        assert_eq!(schema.encoding, "jsonschema");
+        let value: serde_json::Value = serde_json::from_slice(&messages[1].data).unwrap();
+        assert!(value["x"].is_null());
+        assert_eq!(value["n"], 1);
+    }
+}
