@@ -5,6 +5,8 @@
 //! actuator sample, the trace row, the weights snapshot, the statistics and the live
 //! figures, and the pacer's release accounting. So do ticks that take a swap, a shadow
 //! trial, a rollback and a `set` from the command queue: they neither allocate nor free.
+//! The writer thread publishes the telemetry and events feeds throughout, off the loop;
+//! their publisher never waits for a subscriber that does not read.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -104,9 +106,13 @@ fn tick_for(
         cfg.control,
         Models::new(model, Some(report_queue), 50, 200, u64::MAX),
     );
+    // The writer publishes the observers' feeds meanwhile, every row as telemetry: what
+    // it does is off the loop, and the audit shows the loop pays nothing for it.
     let (recorder, writer) = tribod::recorder::start(tribod::recorder::Setup {
         path: Some(dir.join("trace.csv")),
         weights_path: Some(dir.join("weights.csv")),
+        feeds: Some(tribo_tests::unique_instance("rt-feeds")),
+        telemetry_rate_hz: 1e6,
         ..tribod::recorder::Setup::quiet(1 << 17)
     })
     .unwrap();
@@ -400,4 +406,56 @@ fn a_neuro_fuzzy_handover_hold_and_save_neither_allocate_nor_free() {
     }
     drop(tick);
     assert_eq!(writer.finish(std::time::Duration::from_secs(5)).error, None);
+}
+
+#[test]
+fn the_telemetry_feed_never_waits_for_a_subscriber_that_does_not_read() {
+    use tribo_protocol::TelemetrySample;
+    use tribo_rt::feed::{FEED_BUFFER, Feed, FeedPublisher, FeedSubscriber};
+    let instance = tribo_tests::unique_instance("feed-full");
+    let publisher = FeedPublisher::<TelemetrySample>::telemetry(&instance).unwrap();
+    let reader =
+        FeedSubscriber::<TelemetrySample>::open(&instance, Feed::Telemetry, "reader").unwrap();
+    let sample = |n: u64| TelemetrySample {
+        sequence: n,
+        loop_timestamp_ns: 0,
+        publish_timestamp_ns: 0,
+        plant_time_s: n as f64 * 0.01,
+        position_m: 0.0,
+        velocity_m_per_s: 0.0,
+        error_m: 0.0,
+        force_n: 0.0,
+        estimate_n: 0.0,
+        model_generation: 1,
+        tick: n,
+        dropped: 0,
+        flags: 0,
+        reserved: 0,
+    };
+    // The reader reads nothing: its queue fills, then every sample is counted as dropped,
+    // and every publish returns.
+    // The first publish connects to the reader's port (iceoryx2 sets that up inside it).
+    let mut dropped = publisher.publish(sample(0)).unwrap().dropped;
+    let ((), allocations, frees) = counted(|| {
+        for n in 1..(3 * FEED_BUFFER as u64) {
+            let delivery = publisher.publish(sample(n)).unwrap();
+            assert_eq!(delivery.delivered + delivery.dropped, 1);
+            dropped += delivery.dropped;
+        }
+    });
+    assert_eq!(dropped, 2 * FEED_BUFFER, "what did not fit was counted");
+    // What iceoryx2 allocates per loan it frees again: nothing is left growing.
+    assert_eq!(
+        allocations, frees,
+        "{allocations} allocations, {frees} frees"
+    );
+    // The oldest are kept, in order: a reader that comes back sees a gap, not a mix.
+    let first = reader.receive().unwrap().unwrap();
+    assert_eq!(first.sequence, 0);
+    let mut last = first.sequence;
+    while let Some(s) = reader.receive().unwrap() {
+        assert_eq!(s.sequence, last + 1);
+        last = s.sequence;
+    }
+    assert_eq!(last, FEED_BUFFER as u64 - 1);
 }
