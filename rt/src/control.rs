@@ -16,7 +16,7 @@ use tribo_protocol::control::{
 };
 use tribo_protocol::{InvalidInstance, ServiceNames};
 
-use crate::ipc::{OpenError, protocol_verifier, service_name};
+use crate::ipc::{OpenError, node, protocol_verifier, service_name};
 
 /// Why a control exchange failed.
 #[derive(Debug, thiserror::Error)]
@@ -68,20 +68,6 @@ type Service = iceoryx2::service::port_factory::request_response::PortFactory<
     ControlMessage,
     (),
 >;
-
-fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
-    set_log_level_from_env_or(LogLevel::Error);
-    let err = |e: &dyn core::fmt::Debug| OpenError::Node {
-        node: name.to_owned(),
-        reason: format!("{e:?}"),
-    };
-    NodeBuilder::new()
-        .config(&crate::ipc::node_config())
-        .name(&NodeName::new(name).map_err(|e| err(&e))?)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| err(&e))
-}
 
 fn open(node: &Node<ipc::Service>, instance: &str, create: bool) -> Result<Service, ControlError> {
     let name = ServiceNames::new(instance)?.control;

@@ -17,7 +17,7 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use tribo_protocol::{EventSample, ServiceNames, TelemetrySample};
 
-use crate::ipc::{OpenError, TransferError, protocol_verifier, service_name};
+use crate::ipc::{OpenError, TransferError, node, protocol_verifier, service_name};
 
 /// Samples a feed's subscriber queue holds: 2.5 s of telemetry at 100 Hz.
 pub const FEED_BUFFER: usize = 256;
@@ -51,20 +51,6 @@ pub struct Delivery {
     pub delivered: usize,
     /// Subscribers that missed it (a full queue).
     pub dropped: usize,
-}
-
-fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
-    set_log_level_from_env_or(LogLevel::Error);
-    let err = |e: &dyn Debug| OpenError::Node {
-        node: name.to_owned(),
-        reason: format!("{e:?}"),
-    };
-    NodeBuilder::new()
-        .config(&crate::ipc::node_config())
-        .name(&NodeName::new(name).map_err(|e| err(&e))?)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| err(&e))
 }
 
 fn open<T: Debug + ZeroCopySend + 'static>(

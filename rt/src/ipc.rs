@@ -173,6 +173,21 @@ pub(crate) fn protocol_verifier() -> AttributeVerifier {
         .expect("one attribute fits")
 }
 
+/// A node named `name` with tribo's settings ([`node_config`]; signals are tribo's own).
+pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
+    set_log_level_from_env_or(LogLevel::Error);
+    let err = |e: &dyn Debug| OpenError::Node {
+        node: name.to_owned(),
+        reason: format!("{e:?}"),
+    };
+    NodeBuilder::new()
+        .config(&node_config())
+        .name(&NodeName::new(name).map_err(|e| err(&e))?)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| err(&e))
+}
+
 pub(crate) fn service_name(name: &str) -> Result<ServiceName, OpenError> {
     ServiceName::new(name).map_err(|e| OpenError::Service {
         service: name.to_owned(),
