@@ -33,8 +33,8 @@ struct Rig {
     instance: String,
     endpoint: String,
     metrics: String,
-    _plant: Proc,
-    _daemon: Proc,
+    plant: Proc,
+    daemon: Proc,
     bridge: Option<Proc>,
 }
 
@@ -74,8 +74,8 @@ impl Rig {
             instance,
             endpoint,
             metrics,
-            _plant: plant,
-            _daemon: daemon,
+            plant,
+            daemon,
             bridge: None,
         };
         let config = format!(
@@ -122,6 +122,30 @@ impl Rig {
         }
         all.extend_from_slice(args);
         triboctl(self.path(), &all)
+    }
+
+    /// Stops the bridge, the daemon and the plant with SIGTERM, each ending well, and
+    /// checks that the instance left no iceoryx2 service behind (the feeds included).
+    fn shut_down(self) {
+        let Self {
+            dir,
+            instance,
+            plant,
+            daemon,
+            bridge,
+            ..
+        } = self;
+        if let Some(bridge) = bridge {
+            stop(bridge);
+        }
+        stop(daemon);
+        stop(plant);
+        assert_eq!(
+            tribo_rt::ipc::existing_services(&instance).unwrap(),
+            Vec::<String>::new(),
+            "services left in {}",
+            dir.path().display()
+        );
     }
 
     fn scrape(&self) -> String {
@@ -370,6 +394,8 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
             "no {name}"
         );
     }
+    b.shut_down();
+    a.shut_down();
 }
 
 #[test]
@@ -426,4 +452,6 @@ fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     );
     assert!(out.status.success(), "{}", out.stderr);
     stuck.signal("CONT");
+    drop(stuck);
+    a.shut_down();
 }

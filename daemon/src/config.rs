@@ -655,15 +655,17 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             format!("must be >= 16, got {}", raw.trace.queue_rows),
         );
     }
-    if !(raw.telemetry.rate_hz.is_finite()
-        && raw.telemetry.rate_hz >= 0.0
-        && raw.telemetry.rate_hz <= raw.loop_.rate_hz)
+    // Bounded by the loop's rate only when that rate is itself valid: a bad
+    // `loop.rate_hz` is one problem, reported once.
+    let loop_rate_valid = (1.0..=100_000.0).contains(&l.rate_hz);
+    let telemetry = raw.telemetry.rate_hz;
+    if !(telemetry.is_finite() && telemetry >= 0.0 && (!loop_rate_valid || telemetry <= l.rate_hz))
     {
         v.problem(
             "telemetry.rate_hz",
             format!(
                 "must be in [0, loop.rate_hz = {}] (0: no telemetry), got {}",
-                raw.loop_.rate_hz, raw.telemetry.rate_hz
+                l.rate_hz, telemetry
             ),
         );
     }

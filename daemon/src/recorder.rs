@@ -607,6 +607,10 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
                     }
                 }
                 if finishing {
+                    // The feeds' services go before the report does: the daemon may exit
+                    // as soon as it has the report, and a service dropped after that is
+                    // left behind in shared memory.
+                    drop(feeds.take());
                     if let Some((stats_path, live)) = &live_stats {
                         write_atomically(stats_path, &live.to_json());
                     }

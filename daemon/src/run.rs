@@ -478,6 +478,10 @@ fn run_loaded(
         path: cfg.trace.path.clone().unwrap_or_default(),
         source,
     };
+    if cfg.loop_.mode != LoopMode::Timer {
+        // Before the writer opens the feeds: what a dead predecessor left goes first.
+        tribo_rt::cleanup::remove_stale_and_log(&cfg.instance);
+    }
     let live = Arc::new(Live::default());
     let (recorder, writer) = recorder::start(recorder::Setup {
         path: cfg.trace.path.clone(),
@@ -497,7 +501,6 @@ fn run_loaded(
     let ep = if cfg.loop_.mode == LoopMode::Timer {
         None
     } else {
-        tribo_rt::cleanup::remove_stale_and_log(&cfg.instance);
         match DaemonEndpoint::open_daemon(&cfg.instance) {
             Ok(ep) => Some(ep),
             Err(e) => {

@@ -175,6 +175,8 @@ pub(crate) fn protocol_verifier() -> AttributeVerifier {
 
 /// A node named `name` with tribo's settings ([`node_config`]; signals are tribo's own).
 pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
+    // iceoryx2 warns on every start that no config file exists, which is the normal case
+    // here; IOX2_LOG_LEVEL still selects its level explicitly.
     set_log_level_from_env_or(LogLevel::Error);
     let err = |e: &dyn Debug| OpenError::Node {
         node: name.to_owned(),
@@ -183,6 +185,7 @@ pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, OpenError> {
     NodeBuilder::new()
         .config(&node_config())
         .name(&NodeName::new(name).map_err(|e| err(&e))?)
+        // tribo handles SIGINT/SIGTERM itself, so a stop is always a clean one.
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| err(&e))
@@ -197,22 +200,7 @@ pub(crate) fn service_name(name: &str) -> Result<ServiceName, OpenError> {
 
 impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> Endpoint<Out, In> {
     fn open(node_name: &str, out: (&str, &str), inp: (&str, &str)) -> Result<Self, OpenError> {
-        // iceoryx2 warns on every start that no config file exists, which is the normal
-        // case here; IOX2_LOG_LEVEL still selects its level explicitly.
-        set_log_level_from_env_or(LogLevel::Error);
-        let node = NodeBuilder::new()
-            .config(&node_config())
-            .name(&NodeName::new(node_name).map_err(|e| OpenError::Node {
-                node: node_name.to_owned(),
-                reason: format!("{e:?}"),
-            })?)
-            // tribo handles SIGINT/SIGTERM itself, so a stop is always a clean one.
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| OpenError::Node {
-                node: node_name.to_owned(),
-                reason: format!("{e:?}"),
-            })?;
+        let node = node(node_name)?;
 
         let out_service = open_pubsub::<Out>(&node, out.0)?;
         let in_service = open_pubsub::<In>(&node, inp.0)?;
