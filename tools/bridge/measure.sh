@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The bridge's cost and its telemetry latency, on this machine: two realtime instances
 # (plant + tribod each, 1 kHz, telemetry at 100 Hz), one tribo-bridge serving both, and a
-# remote reader on loopback. Prints the bridge's CPU use over the run and the latency of
-# telemetry samples from the loop's send to the remote reader (median, p99).
+# remote reader on loopback, beside a local reader of the same feed. Prints the bridge's CPU
+# use over the run and the latency of telemetry samples from the loop's send to each reader
+# (median, p99, max).
 #
 #   cargo build --release --workspace && tools/bridge/measure.sh [SECONDS]
 set -euo pipefail
@@ -35,8 +36,16 @@ sleep 3
 ticks_per_s=$(getconf CLK_TCK)
 cpu() { awk '{print $14 + $15}' "/proc/$bridge/stat"; }
 start=$(cpu)
+# The same samples, read side by side: on this machine from the instance's own feed
+# (iceoryx2: the writer's decimation and poll alone), and through the bridge over zenoh.
+"$bin/triboctl" --instance "$tag-a" watch telemetry --latency --duration "$seconds" \
+    > "$dir/local.txt" 2> "$dir/local.log" &
+local_reader=$!
 "$bin/triboctl" --remote "tcp/127.0.0.1:$port" --rig measure --instance "$tag-a" \
-    watch telemetry --latency --duration "$seconds" 2>/dev/null
+    watch telemetry --latency --duration "$seconds" > "$dir/remote.txt" 2> "$dir/remote.log"
 end=$(cpu)
+wait "$local_reader"
+echo "local (iceoryx2 feed):  $(cat "$dir/local.txt")"
+echo "remote (zenoh, bridge): $(cat "$dir/remote.txt")"
 awk -v d="$((end - start))" -v hz="$ticks_per_s" -v s="$seconds" \
     'BEGIN { printf "tribo-bridge CPU over %d s, two instances at 100 Hz: %.2f %% of one core\n", s, 100 * d / hz / s }'
