@@ -293,16 +293,24 @@ pub struct PairRun {
     pub daemon: Finished,
 }
 
-/// Starts `tribo-plant` and `tribod` on the given configs (written into `dir`) and waits
-/// for both; panics with their output when either fails.
-pub fn run_pair(dir: &Path, plant_toml: &str, daemon_toml: &str) -> PairRun {
+/// Starts `tribo-plant` and `tribod` on the given configs (written into `dir`), their
+/// traces written to `plant.EXT` and `daemon.EXT` (`ext`: `csv` or `mcap`) and the daemon's
+/// summary to `summary.json`, and waits for both; panics with their output when either
+/// fails.
+pub fn run_pair_traced(
+    dir: &Path,
+    plant_toml: &str,
+    daemon_toml: &str,
+    ext: &str,
+) -> (Finished, Finished) {
     let plant_cfg = write(dir, "plant.toml", plant_toml);
     let daemon_cfg = write(dir, "daemon.toml", daemon_toml);
+    let (plant_trace, daemon_trace) = (format!("plant.{ext}"), format!("daemon.{ext}"));
     let plant = Proc::spawn(
         dir,
         "plant",
         &tribo_plant(),
-        &[&plant_cfg, "--trace", "plant.csv"],
+        &[&plant_cfg, "--trace", &plant_trace],
     );
     let daemon = Proc::spawn(
         dir,
@@ -311,7 +319,7 @@ pub fn run_pair(dir: &Path, plant_toml: &str, daemon_toml: &str) -> PairRun {
         &[
             &daemon_cfg,
             "--trace",
-            "daemon.csv",
+            &daemon_trace,
             "--summary-json",
             "summary.json",
         ],
@@ -328,6 +336,13 @@ pub fn run_pair(dir: &Path, plant_toml: &str, daemon_toml: &str) -> PairRun {
         plant.stdout,
         plant.stderr
     );
+    (plant, daemon)
+}
+
+/// Starts `tribo-plant` and `tribod` on the given configs (written into `dir`) and waits
+/// for both; panics with their output when either fails.
+pub fn run_pair(dir: &Path, plant_toml: &str, daemon_toml: &str) -> PairRun {
+    let (plant, daemon) = run_pair_traced(dir, plant_toml, daemon_toml, "csv");
     let summary = std::fs::read_to_string(dir.join("summary.json")).expect("summary written");
     PairRun {
         plant_trace: Trace::read(&dir.join("plant.csv")),

@@ -5,7 +5,6 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::Duration;
 
 use tribo_tests::*;
 
@@ -83,30 +82,7 @@ fn an_mcap_trace_holds_the_csv_trace_of_the_same_lockstep_run() {
     let csv = run_pair(csv_dir.path(), &plant_toml, &daemon_toml);
 
     let dir = TempDir::new().unwrap();
-    let plant_cfg = write(dir.path(), "plant.toml", &plant_toml);
-    let daemon_cfg = write(dir.path(), "daemon.toml", &daemon_toml);
-    let plant = Proc::spawn(
-        dir.path(),
-        "plant",
-        &tribo_plant(),
-        &[&plant_cfg, "--trace", "plant.mcap"],
-    );
-    let daemon = Proc::spawn(
-        dir.path(),
-        "daemon",
-        &tribod(),
-        &[
-            &daemon_cfg,
-            "--trace",
-            "daemon.mcap",
-            "--summary-json",
-            "summary.json",
-        ],
-    );
-    let daemon = daemon.wait(Duration::from_secs(120));
-    let plant = plant.wait(Duration::from_secs(30));
-    assert!(daemon.status.success(), "{}", daemon.stderr);
-    assert!(plant.status.success(), "{}", plant.stderr);
+    run_pair_traced(dir.path(), &plant_toml, &daemon_toml, "mcap");
     let ticks = read_json(&dir.path().join("summary.json"))["ticks"]
         .as_u64()
         .expect("the summary counts ticks") as usize;

@@ -104,10 +104,14 @@ impl Rig {
         write(self.path(), "desk-password", "operator-secret\n")
     }
 
-    /// `triboctl --remote ENDPOINT --rig NAME --instance I --json ARGS`, logged in as
-    /// `user` when given.
-    fn remote(&self, via: &str, user: Option<&str>, args: &[&str]) -> Finished {
-        let secret = self.secret();
+    /// The arguments `--remote VIA --rig NAME --instance I [--user U --password-file F]
+    /// ARGS` of a desk's triboctl, logged in as `login` (user, password file) when given.
+    fn desk_args<'a>(
+        &'a self,
+        via: &'a str,
+        login: Option<(&'a str, &'a str)>,
+        args: &[&'a str],
+    ) -> Vec<&'a str> {
         let mut all = vec![
             "--remote",
             via,
@@ -115,13 +119,21 @@ impl Rig {
             self.name,
             "--instance",
             &self.instance,
-            "--json",
         ];
-        if let Some(user) = user {
-            all.extend(["--user", user, "--password-file", &secret]);
+        if let Some((user, password_file)) = login {
+            all.extend(["--user", user, "--password-file", password_file]);
         }
         all.extend_from_slice(args);
-        triboctl(self.path(), &all)
+        all
+    }
+
+    /// `triboctl --remote VIA --rig NAME --instance I --json ARGS`, logged in as `user`
+    /// (with its right password) when given.
+    fn remote(&self, via: &str, user: Option<&str>, args: &[&str]) -> Finished {
+        let secret = self.secret();
+        let args = [&["--json"], args].concat();
+        let login = user.map(|u| (u, secret.as_str()));
+        triboctl(self.path(), &self.desk_args(via, login, &args))
     }
 
     /// Stops the bridge, the daemon and the plant with SIGTERM, each ending well, and
@@ -305,48 +317,22 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
         anonymous.stderr
     );
     let wrong = write(b.path(), "wrong-password", "guess\n");
+    let login = Some(("operator", wrong.as_str()));
     let guessed = triboctl(
         b.path(),
-        &[
-            "--remote",
-            &b.endpoint,
-            "--rig",
-            "b",
-            "--instance",
-            &b.instance,
-            "--user",
-            "operator",
-            "--password-file",
-            &wrong,
-            "swap",
-            &coulomb,
-        ],
+        &b.desk_args(&b.endpoint, login, &["swap", &coulomb]),
     );
     assert_eq!(guessed.code(), Some(4), "{}", guessed.stderr);
     assert_eq!(status(b.path(), &b.instance)["generation"], 1);
     assert_eq!(status(a.path(), &a.instance)["generation"], 1);
 
     let secret_b = b.secret();
+    let login = Some(("operator", secret_b.as_str()));
     let events = Proc::spawn(
         b.path(),
         "events",
         &bin_dir().join("triboctl"),
-        &[
-            "--remote",
-            &b.endpoint,
-            "--rig",
-            "b",
-            "--instance",
-            &b.instance,
-            "--user",
-            "operator",
-            "--password-file",
-            &secret_b,
-            "watch",
-            "events",
-            "--count",
-            "1",
-        ],
+        &b.desk_args(&b.endpoint, login, &["watch", "events", "--count", "1"]),
     );
     wait_for_log(b.path(), "events", "triboctl: watching");
     let done = json(&b.remote(&b.endpoint, OPERATOR, &["swap", &coulomb]));
@@ -387,6 +373,7 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
         "tribo_stale_ticks_total",
         "tribo_refused_samples_total",
         "tribo_wake_up_latency_seconds",
+        "tribo_sensor_to_command_seconds",
     ] {
         assert!(
             now.iter()
@@ -394,6 +381,8 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
             "no {name}"
         );
     }
+    // A command leaves after the sample it answers was stamped (one host clock).
+    assert!(value(&now, "tribo_sensor_to_command_seconds", "quantile=\"0.5\"") > 0.0);
     b.shut_down();
     a.shut_down();
 }
@@ -402,24 +391,13 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
 fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     let mut a = Rig::start("a", &[], "[]");
     // A remote reader that never reads: stopped, it holds its link open and full.
+    let secret = a.secret();
+    let login = Some(("operator", secret.as_str()));
     let stuck = Proc::spawn(
         a.path(),
         "stuck",
         &bin_dir().join("triboctl"),
-        &[
-            "--remote",
-            &a.endpoint,
-            "--rig",
-            "a",
-            "--instance",
-            &a.instance,
-            "--user",
-            "operator",
-            "--password-file",
-            &a.secret(),
-            "watch",
-            "telemetry",
-        ],
+        &a.desk_args(&a.endpoint, login, &["watch", "telemetry"]),
     );
     wait_for_log(a.path(), "stuck", "triboctl: watching");
     stuck.signal("STOP");

@@ -47,6 +47,31 @@ impl Family {
         }
     }
 
+    /// One row per `(value of key, figure)`, labelled by `with` and `key`.
+    fn by<'a>(
+        &mut self,
+        with: impl Fn(&[(&'static str, &str)]) -> Labels,
+        key: &'static str,
+        rows: impl IntoIterator<Item = (&'a str, f64)>,
+    ) {
+        for (value, figure) in rows {
+            self.rows.push((with(&[(key, value)]), figure));
+        }
+    }
+
+    /// The daemon's quantiles (ns) as seconds, labelled `quantile`.
+    fn quantiles<'a>(
+        &mut self,
+        with: impl Fn(&[(&'static str, &str)]) -> Labels,
+        rows: impl IntoIterator<Item = (&'a str, u64)>,
+    ) {
+        self.by(
+            with,
+            "quantile",
+            rows.into_iter().map(|(q, ns)| (q, ns as f64 * 1e-9)),
+        );
+    }
+
     fn encode(&self, encoder: &mut DescriptorEncoder) -> Result<(), std::fmt::Error> {
         if self.rows.is_empty() {
             return Ok(());
@@ -121,6 +146,11 @@ impl Figures {
             "One tick's compute time since start, as quantiles",
             Gauge,
         );
+        let mut response = Family::new(
+            "tribo_sensor_to_command_seconds",
+            "From the plant's sensor sample to the daemon's command on it (the daemon's share of the round trip), since start, as quantiles",
+            Gauge,
+        );
         let mut heartbeat = Family::new(
             "tribo_heartbeat_age_seconds",
             "Time since the loop last moved",
@@ -177,28 +207,34 @@ impl Figures {
                 let other = s
                     .deadline_misses
                     .saturating_sub(s.misses_after_long_tick + s.misses_late_wake_up);
-                for (cause, n) in [
-                    ("long_tick", s.misses_after_long_tick),
-                    ("late_wake_up", s.misses_late_wake_up),
-                    ("other", other),
-                ] {
-                    misses.rows.push((with(&[("cause", cause)]), n as f64));
-                }
+                misses.by(
+                    with,
+                    "cause",
+                    [
+                        ("long_tick", s.misses_after_long_tick as f64),
+                        ("late_wake_up", s.misses_late_wake_up as f64),
+                        ("other", other as f64),
+                    ],
+                );
                 stale.rows.push((base.clone(), s.stale_ticks as f64));
-                for (kind, n) in [
-                    ("non_finite", s.refused_non_finite),
-                    ("time", s.refused_time),
-                    ("belt_speed", s.refused_belt_speed),
-                ] {
-                    refused.rows.push((with(&[("kind", kind)]), n as f64));
-                }
-                for (kind, n) in [
-                    ("sensor", s.sensor_faults),
-                    ("model_overrun", s.model_overruns),
-                    ("plant_restart", s.plant_restarts),
-                ] {
-                    faults.rows.push((with(&[("kind", kind)]), n as f64));
-                }
+                refused.by(
+                    with,
+                    "kind",
+                    [
+                        ("non_finite", s.refused_non_finite as f64),
+                        ("time", s.refused_time as f64),
+                        ("belt_speed", s.refused_belt_speed as f64),
+                    ],
+                );
+                faults.by(
+                    with,
+                    "kind",
+                    [
+                        ("sensor", s.sensor_faults as f64),
+                        ("model_overrun", s.model_overruns as f64),
+                        ("plant_restart", s.plant_restarts as f64),
+                    ],
+                );
                 latched.rows.push((
                     with(&[("kind", "model")]),
                     f64::from(u8::from(s.model_fault.is_some())),
@@ -207,20 +243,25 @@ impl Figures {
                     with(&[("kind", "sensor")]),
                     f64::from(u8::from(s.sensor_fault)),
                 ));
-                for (q, ns) in [
-                    ("0.5", s.wake_up_p50_ns),
-                    ("0.99", s.wake_up_p99_ns),
-                    ("0.999", s.wake_up_p99_9_ns),
-                ] {
-                    wake_up
-                        .rows
-                        .push((with(&[("quantile", q)]), ns as f64 * 1e-9));
-                }
-                for (q, ns) in [("0.5", s.compute_p50_ns), ("0.99", s.compute_p99_ns)] {
-                    compute
-                        .rows
-                        .push((with(&[("quantile", q)]), ns as f64 * 1e-9));
-                }
+                wake_up.quantiles(
+                    with,
+                    [
+                        ("0.5", s.wake_up_p50_ns),
+                        ("0.99", s.wake_up_p99_ns),
+                        ("0.999", s.wake_up_p99_9_ns),
+                    ],
+                );
+                compute.quantiles(
+                    with,
+                    [("0.5", s.compute_p50_ns), ("0.99", s.compute_p99_ns)],
+                );
+                response.quantiles(
+                    with,
+                    [
+                        ("0.5", s.sensor_to_command_p50_ns),
+                        ("0.99", s.sensor_to_command_p99_ns),
+                    ],
+                );
                 heartbeat
                     .rows
                     .push((base.clone(), s.heartbeat_age_ms * 1e-3));
@@ -246,7 +287,7 @@ impl Figures {
         }
         vec![
             up, ticks, misses, stale, refused, faults, latched, generation, swaps, wake_up,
-            compute, heartbeat, telemetry, requests,
+            compute, response, heartbeat, telemetry, requests,
         ]
     }
 }

@@ -150,6 +150,8 @@ pub struct Live {
     pub wake_up: SharedHistogram,
     /// Compute time, 10 ns buckets up to 100 us.
     pub compute: SharedHistogram,
+    /// From the sensor sample's timestamp to the command's send, 1 us buckets up to 10 ms.
+    pub sensor_to_command: SharedHistogram,
 }
 
 impl Default for Live {
@@ -178,6 +180,7 @@ impl Default for Live {
             events_dropped: AtomicU64::new(0),
             wake_up: SharedHistogram::new(1_000, 10_000),
             compute: SharedHistogram::new(10, 10_000),
+            sensor_to_command: SharedHistogram::new(1_000, 10_000),
         }
     }
 }
@@ -265,6 +268,8 @@ impl Live {
             wake_up_p99_9_ns: self.wake_up.quantile(0.999),
             compute_p50_ns: self.compute.quantile(0.5),
             compute_p99_ns: self.compute.quantile(0.99),
+            sensor_to_command_p50_ns: self.sensor_to_command.quantile(0.5),
+            sensor_to_command_p99_ns: self.sensor_to_command.quantile(0.99),
             heartbeat_age_ms: self.heartbeat_age_ms(),
         }
     }

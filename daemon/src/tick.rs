@@ -257,6 +257,11 @@ impl Tick {
         };
         self.actuator_sequence += 1;
         self.stats.counters.ticks += 1;
+        self.live.sensor_to_command.record(
+            command
+                .send_timestamp_ns
+                .saturating_sub(sample.timestamp_ns),
+        );
         self.recorder.row(TraceRecord {
             time_s: sample.plant_time_s,
             position_m: sample.position_m,

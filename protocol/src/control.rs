@@ -405,6 +405,14 @@ pub struct StatsAnswer {
     pub compute_p50_ns: u64,
     /// ... p99.
     pub compute_p99_ns: u64,
+    /// From the sensor sample's timestamp to the command on it leaving the daemon, median,
+    /// ns: the daemon's share of the round trip (the plant's clock and the daemon's are
+    /// the host's one monotonic clock).
+    #[serde(default)]
+    pub sensor_to_command_p50_ns: u64,
+    /// ... p99.
+    #[serde(default)]
+    pub sensor_to_command_p99_ns: u64,
     /// Milliseconds since the loop last moved (see [`StatusAnswer::heartbeat_age_ms`]).
     #[serde(default)]
     pub heartbeat_age_ms: f64,
