@@ -54,10 +54,8 @@ fn run() -> ExitCode {
         return ExitCode::Ok;
     }
     // Before any thread exists, so zenoh's threads inherit it too.
-    if let Some(cpu) = cfg.loop_cpu
-        && let Err(e) = tribo_rt::realtime::avoid_cpu(cpu)
-    {
-        tracing::warn!("cannot keep off the loop's CPU {cpu}: {e}");
+    if let Err(e) = tribo_rt::realtime::housekeeping_thread(cfg.loop_cpu) {
+        tracing::warn!("cannot keep off the loop's CPU: {e}");
     }
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {

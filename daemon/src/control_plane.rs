@@ -507,6 +507,9 @@ impl Manager {
             |staged| self.crash.quarantine().gate(staged.sha256()),
         )
         .map_err(|e| format!("refused before anything changed: {e}"))?;
+        // Its code is mapped: a fault in it from now on (in create, a shadow trial, a live
+        // tick) is evidence the next start can read.
+        self.crash.note_mapped();
         let params_toml = trial.params.clone();
         let created = Instant::now();
         let instance = library
@@ -1160,14 +1163,12 @@ pub fn start(start: Start) -> Result<ControlPlane, StartError> {
                     return;
                 }
             };
+            if let Err(e) = tribo_rt::realtime::housekeeping_thread(start.cfg.realtime.cpu) {
+                tracing::warn!("control thread: cannot run as a housekeeping thread: {e}");
+            }
             // Its bursts (hashing, copying and loading a library) must yield to the loop.
             if let Err(e) = tribo_rt::realtime::lower_this_thread(10) {
                 tracing::warn!("control thread: cannot lower its priority: {e}");
-            }
-            if let Some(cpu) = start.cfg.realtime.cpu
-                && let Err(e) = tribo_rt::realtime::avoid_cpu(cpu)
-            {
-                tracing::warn!("control thread: cannot keep off the loop's CPU {cpu}: {e}");
             }
             let reload = Arc::clone(&start.reload);
             let mut manager = Manager::new(start);

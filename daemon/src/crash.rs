@@ -1,25 +1,53 @@
-//! Crash memory: which model was active when `tribod` last died, and the quarantine of
-//! libraries that killed it.
+//! Crash memory: which model was active when `tribod` last died, what the evidence says
+//! of why, and the quarantine of libraries that evidence names.
+//!
+//! One daemon per instance: [`InstanceLock`] (`flock` on `<state_dir>/tribod-<instance>.lock`)
+//! is taken before anything of the instance is touched, so a second daemon is refused
+//! first and writes nothing.
 //!
 //! Before the tick that switches a model in, the control thread writes the model it is
 //! making active to `<state_dir>/tribod-<instance>.active.json` (generation, path,
-//! SHA-256, origin), and a stop of the daemon's own making records `"ended": "clean"`. A
-//! record without it at the next start means the process died (a signal, a model that
-//! called `exit`, the supervisor ending a stalled loop): the daemon says so in its log
-//! and in `status`, and quarantines the model's SHA-256 in `<state_dir>/quarantine.json`.
-//! A start, swap or reload with a quarantined library is refused, naming the crash,
-//! until an operator clears it (`triboctl quarantine clear SHA`).
+//! SHA-256, origin), with the code ranges of every library the process has mapped; a stop
+//! of the daemon's own making records `"ended": "clean"`. What ends the process otherwise
+//! leaves its evidence in `<state_dir>/tribod-<instance>.end` (see
+//! [`tribo_rt::process::record_ends`]): a fault signal with its program counter, or an
+//! `exit` and whether it came from inside a model call; the supervisor marks a stall, and
+//! whether the loop was inside a model call then.
 //!
-//! Every write is a whole file written beside the old one and renamed over it, so a
-//! crash mid-write leaves the old record, never half of one. None of this runs on the
-//! loop thread.
+//! At the next start a record without `"ended"` is judged on that evidence alone:
+//!
+//! - **The evidence names a model** (a signal the kernel raised for an instruction in a
+//!   mapped library's code; a stall or an `exit` inside a model call): that library is
+//!   quarantined, and a start, swap or reload with it is refused, naming the crash, until
+//!   an operator clears it (`triboctl quarantine clear SHA`).
+//! - **No evidence names one** (SIGKILL, the OOM killer, a power cut, a stop that timed
+//!   out, a signal sent by a process, a fault outside any model's code): "ended
+//!   abnormally", with the cause as far as known. The active model runs again, shown as a
+//!   suspect in `status`; a second such end with the same library active within
+//!   [`UNEXPLAINED_WINDOW_S`] quarantines it.
+//!
+//! Every write is a whole file written to a temporary file of its own, `fsync`ed, renamed
+//! over the old one, and the directory `fsync`ed: a crash mid-write leaves the old record,
+//! never half of one. An unreadable record is set aside (renamed `*.unreadable-<time>`)
+//! and reported; it never blocks a start. None of this runs on the loop thread.
 
+use std::fs::File;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde::{Deserialize, Serialize};
+use tribo_plugin_api::calls;
 use tribo_plugin_api::host::Library;
 use tribo_protocol::control::{CrashRecord, QuarantineEntry};
+use tribo_rt::process::{Evidence, signal_name};
+
+/// Ends without evidence with the same library active quarantine it when two fall within
+/// this many seconds.
+pub const UNEXPLAINED_WINDOW_S: u64 = 3600;
+/// How many ends without evidence within the window quarantine a library.
+pub const UNEXPLAINED_LIMIT: usize = 2;
 
 /// The model a record names.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,6 +77,29 @@ impl ActiveModel {
     }
 }
 
+/// A library the process had mapped, and where its code lay.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Mapped {
+    name: String,
+    path: PathBuf,
+    sha256: String,
+    /// `[start, end)` of each executable segment.
+    code: Vec<[u64; 2]>,
+}
+
+impl Mapped {
+    fn contains(&self, pc: u64) -> bool {
+        self.code.iter().any(|[start, end]| (*start..*end).contains(&pc))
+    }
+}
+
+/// An end without evidence against the model, with that model active.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Unexplained {
+    sha256: String,
+    at_unix_s: u64,
+}
+
 /// One run's record.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 struct Record {
@@ -60,6 +111,15 @@ struct Record {
     /// Set by the supervisor when it ended a stalled loop.
     #[serde(default)]
     stalled: bool,
+    /// ... and the loop was inside a call into a model then.
+    #[serde(default)]
+    stalled_in_model: bool,
+    /// Every library mapped, with its code ranges.
+    #[serde(default)]
+    mapped: Vec<Mapped>,
+    /// Recent ends without evidence, carried from run to run.
+    #[serde(default)]
+    unexplained: Vec<Unexplained>,
 }
 
 fn unix_now() -> u64 {
@@ -68,12 +128,57 @@ fn unix_now() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
-/// Writes `value` as JSON to `path` through a temporary file and a rename.
+/// Writes `value` as JSON to `path` durably: a temporary file of this write's own (so two
+/// writers never share one), `fsync`ed, renamed over `path`, then the directory `fsync`ed.
 fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
-    let tmp = path.with_extension("json.tmp");
+    static WRITES: AtomicU64 = AtomicU64::new(0);
+    let name = path.file_name().map_or_else(Default::default, |n| n.to_string_lossy());
+    let tmp = path.with_file_name(format!(
+        "{name}.{}.{}.tmp",
+        std::process::id(),
+        WRITES.fetch_add(1, Ordering::Relaxed)
+    ));
     let text = serde_json::to_string_pretty(value).expect("records are plain data");
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
+    let written = (|| {
+        let mut file = File::options().write(true).create_new(true).open(&tmp)?;
+        file.write_all(text.as_bytes())?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written?;
+    if let Some(dir) = path.parent() {
+        File::open(if dir.as_os_str().is_empty() { Path::new(".") } else { dir })?.sync_all()?;
+    }
+    Ok(())
+}
+
+/// Removes the temporary files of `path`'s writes that no living process is writing: what
+/// a writer killed mid-write left.
+fn remove_abandoned_writes(path: &Path) {
+    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
+        return;
+    };
+    let prefix = format!("{}.", name.to_string_lossy());
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = file
+            .strip_prefix(&prefix)
+            .and_then(|rest| rest.strip_suffix(".tmp"))
+            .and_then(|rest| rest.split('.').next())
+            .and_then(|pid| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid == std::process::id() || !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option<T>, String> {
@@ -86,8 +191,82 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option<T>, Str
     }
 }
 
+/// Reads `path`; a file that cannot be read as JSON is renamed aside, and the error says
+/// where it went. `Ok(None)`: no file.
+fn read_or_set_aside<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option<T>, String> {
+    read_json(path).or_else(|e| {
+        let aside = path.with_file_name(format!(
+            "{}.unreadable-{}",
+            path.file_name().map_or_else(Default::default, |n| n.to_string_lossy()),
+            unix_now()
+        ));
+        match std::fs::rename(path, &aside) {
+            Ok(()) => Err(format!("{e}; set aside as {}", aside.display())),
+            Err(rename) => Err(format!("{e}; cannot set it aside: {rename}")),
+        }
+    })
+}
+
+/// The one daemon of an instance: an exclusive `flock` on `<state_dir>/tribod-<instance>.lock`,
+/// held until the process ends (the kernel releases it however the process ends).
+#[derive(Debug)]
+pub struct InstanceLock {
+    _file: File,
+}
+
+/// Another daemon holds the instance.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "another tribod serves instance {instance:?}{}: it holds {}; this one changes nothing",
+    .holder.map_or_else(String::new, |pid| format!(" (pid {pid})")),
+    .path.display()
+)]
+struct Busy {
+    instance: String,
+    path: PathBuf,
+    holder: Option<u32>,
+}
+
+impl InstanceLock {
+    /// Takes the lock of `instance` in `dir`, or says who holds it.
+    pub fn take(dir: &Path, instance: &str) -> Result<Self, String> {
+        let path = dir.join(format!("tribod-{instance}.lock"));
+        let mut file = File::options()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let holder = std::fs::read_to_string(&path)
+                    .ok()
+                    .and_then(|t| t.trim().parse().ok());
+                return Err(Busy {
+                    instance: instance.to_owned(),
+                    path,
+                    holder,
+                }
+                .to_string());
+            }
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(format!("{}: cannot lock: {e}", path.display()));
+            }
+        }
+        // Ours now: who holds it, for the message a second daemon prints.
+        file.set_len(0)
+            .and_then(|()| file.write_all(format!("{}\n", std::process::id()).as_bytes()))
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(Self { _file: file })
+    }
+}
+
 /// The quarantine: `<state_dir>/quarantine.json`, shared by the instances of one state
-/// directory (a library that killed one daemon is not trusted by the others).
+/// directory (a library that killed one daemon is not trusted by the others). A change is
+/// made under an exclusive `flock` of `quarantine.lock`, so two instances never lose each
+/// other's entries.
 #[derive(Debug, Clone)]
 pub struct Quarantine {
     path: PathBuf,
@@ -121,28 +300,146 @@ impl Quarantine {
         }
     }
 
+    /// Runs `change` on the list under the quarantine's lock, and writes what it returns.
+    fn change<R>(
+        &self,
+        change: impl FnOnce(&mut Vec<QuarantineEntry>) -> Result<R, String>,
+    ) -> Result<R, String> {
+        let named = |e: std::io::Error| format!("{}: {e}", self.path.display());
+        let lock = File::options()
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(self.path.with_extension("lock"))
+            .map_err(named)?;
+        lock.lock().map_err(named)?;
+        remove_abandoned_writes(&self.path);
+        let mut all = match read_or_set_aside(&self.path) {
+            Ok(all) => all.unwrap_or_default(),
+            Err(e) => {
+                tracing::error!("quarantine: {e}; starting a new list");
+                Vec::new()
+            }
+        };
+        let result = change(&mut all)?;
+        write_json(&self.path, &all).map_err(named)?;
+        Ok(result)
+    }
+
     fn add(&self, entry: QuarantineEntry) -> Result<(), String> {
-        let mut all = self.list()?;
-        if all.iter().any(|q| q.sha256 == entry.sha256) {
-            return Ok(());
-        }
-        all.push(entry);
-        write_json(&self.path, &all).map_err(|e| format!("{}: {e}", self.path.display()))
+        self.change(|all| {
+            if !all.iter().any(|q| q.sha256 == entry.sha256) {
+                all.push(entry);
+            }
+            Ok(())
+        })
     }
 
     /// Lifts the quarantine of `sha256`; returns the entry removed.
     pub fn clear(&self, sha256: &str) -> Result<QuarantineEntry, String> {
-        let mut all = self.list()?;
-        let Some(at) = all
-            .iter()
-            .position(|q| q.sha256.eq_ignore_ascii_case(sha256))
-        else {
-            return Err(format!("SHA-256 {sha256} is not quarantined"));
-        };
-        let entry = all.remove(at);
-        write_json(&self.path, &all).map_err(|e| format!("{}: {e}", self.path.display()))?;
+        let entry = self.change(|all| {
+            let Some(at) = all
+                .iter()
+                .position(|q| q.sha256.eq_ignore_ascii_case(sha256))
+            else {
+                return Err(format!("SHA-256 {sha256} is not quarantined"));
+            };
+            Ok(all.remove(at))
+        })?;
         tracing::warn!(sha256 = %entry.sha256, model = %entry.model, "quarantine cleared");
         Ok(entry)
+    }
+}
+
+/// What the evidence says of a run that did not end cleanly.
+#[derive(Debug, Clone, PartialEq)]
+struct Verdict {
+    /// The library the evidence names (active or not), when it names one.
+    blamed: Option<Mapped>,
+    /// How the run ended, in words.
+    cause: String,
+}
+
+/// Judges `last` (a record without a clean end) on `evidence` alone.
+fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
+    let active = last.active.as_ref().map(|a| {
+        last.mapped
+            .iter()
+            .find(|m| m.sha256 == a.sha256)
+            .cloned()
+            .unwrap_or_else(|| Mapped {
+                name: a.name.clone(),
+                path: a.path.clone(),
+                sha256: a.sha256.clone(),
+                code: Vec::new(),
+            })
+    });
+    let named = |m: Option<Mapped>, cause: String| match m {
+        Some(m) => Verdict {
+            cause: cause.replace("{model}", &m.name),
+            blamed: Some(m),
+        },
+        None => Verdict {
+            blamed: None,
+            cause: cause.replace("{model}", "no model"),
+        },
+    };
+    match evidence {
+        Some(Evidence::Signal {
+            signal,
+            code,
+            address,
+            pc,
+            in_untrusted,
+            ..
+        }) if code > 0 => match last.mapped.iter().find(|m| m.contains(pc)) {
+            Some(m) => named(
+                Some(m.clone()),
+                format!(
+                    "{} (si_code {code}) at address {address:#x}, raised by the instruction at {pc:#x} in the code of the model {{model}}",
+                    signal_name(signal)
+                ),
+            ),
+            None => Verdict {
+                blamed: None,
+                cause: format!(
+                    "{} (si_code {code}) at address {address:#x}, raised by the instruction at {pc:#x}, outside any model's code{}",
+                    signal_name(signal),
+                    if in_untrusted {
+                        " (the thread was inside a model call)"
+                    } else {
+                        ""
+                    }
+                ),
+            },
+        },
+        Some(Evidence::Signal { signal, sender, .. }) => Verdict {
+            blamed: None,
+            cause: format!(
+                "{} sent by process {sender}, not raised by a fault",
+                signal_name(signal)
+            ),
+        },
+        Some(Evidence::Exit { in_untrusted: true }) => named(
+            active,
+            "exit() called from inside a call into the model {model}".into(),
+        ),
+        Some(Evidence::Exit { in_untrusted: false }) => Verdict {
+            blamed: None,
+            cause: "exit() called outside any model call".into(),
+        },
+        None if last.stalled && last.stalled_in_model => named(
+            active,
+            "the supervisor ended its loop, stalled inside a call into the model {model}".into(),
+        ),
+        None if last.stalled => Verdict {
+            blamed: None,
+            cause: "the supervisor ended its loop, stalled outside any model call".into(),
+        },
+        None => Verdict {
+            blamed: None,
+            cause: "cause unknown: no evidence (SIGKILL, the OOM killer, a power cut, or a stop that timed out)".into(),
+        },
     }
 }
 
@@ -150,72 +447,184 @@ impl Quarantine {
 #[derive(Debug)]
 pub struct CrashMemory {
     record_path: PathBuf,
+    evidence_path: PathBuf,
     quarantine: Quarantine,
     record: Mutex<Record>,
     previous: Option<CrashRecord>,
+    _lock: InstanceLock,
 }
 
 impl CrashMemory {
-    /// Opens the memory of `instance` in `dir`: reads what the last run left, and when it
-    /// did not end cleanly, quarantines the model that was active and says so in the log.
-    pub fn open(dir: &Path, instance: &str) -> Result<Self, String> {
+    /// Opens the memory of `instance` in `dir`, whose lock the caller took: reads what the
+    /// last run left and, when it did not end cleanly, judges it on the evidence (see the
+    /// module's docs), says so in the log, and quarantines what the evidence names.
+    pub fn open(lock: InstanceLock, dir: &Path, instance: &str) -> Result<Self, String> {
         let record_path = dir.join(format!("tribod-{instance}.active.json"));
-        let last: Option<Record> = read_json(&record_path)?;
+        let evidence_path = dir.join(format!("tribod-{instance}.end"));
+        remove_abandoned_writes(&record_path);
+        let now = unix_now();
+        let mut carried = Vec::new();
+        let previous = match read_or_set_aside::<Record>(&record_path) {
+            Err(e) => {
+                tracing::error!("crash memory: {e}; the previous run's end is unknown");
+                Some(CrashRecord {
+                    pid: 0,
+                    started_unix_s: 0,
+                    stalled: false,
+                    generation: 0,
+                    model: None,
+                    path: None,
+                    sha256: None,
+                    cause: format!("the crash memory's record was unreadable: {e}"),
+                    blamed: false,
+                    suspect: false,
+                    unexplained_ends: 0,
+                })
+            }
+            Ok(None) => None,
+            Ok(Some(last)) => {
+                carried = last
+                    .unexplained
+                    .iter()
+                    .filter(|u| now.saturating_sub(u.at_unix_s) < UNEXPLAINED_WINDOW_S)
+                    .cloned()
+                    .collect();
+                if last.ended.as_deref() == Some("clean") {
+                    None
+                } else {
+                    let evidence = std::fs::read_to_string(&evidence_path)
+                        .ok()
+                        .and_then(|t| Evidence::parse(&t));
+                    Some(Self::account(&last, evidence, &mut carried, now))
+                }
+            }
+        };
         let memory = Self {
             record_path,
+            evidence_path,
             quarantine: Quarantine::in_dir(dir),
             record: Mutex::new(Record {
                 pid: std::process::id(),
-                started_unix_s: unix_now(),
+                started_unix_s: now,
+                unexplained: carried,
                 ..Record::default()
             }),
-            previous: last
-                .filter(|r| r.ended.as_deref() != Some("clean"))
-                .map(|r| CrashRecord {
-                    pid: r.pid,
-                    started_unix_s: r.started_unix_s,
-                    stalled: r.stalled,
-                    generation: r.active.as_ref().map_or(0, |a| a.generation),
-                    model: r.active.as_ref().map(|a| a.name.clone()),
-                    path: r.active.as_ref().map(|a| a.path.display().to_string()),
-                    sha256: r.active.as_ref().map(|a| a.sha256.clone()),
-                }),
+            previous,
+            _lock: lock,
         };
-        if let Some(crash) = &memory.previous {
-            let how = if crash.stalled {
-                "the supervisor ended its stalled loop"
-            } else {
-                "it did not stop cleanly"
-            };
-            match (&crash.model, &crash.sha256) {
-                (Some(model), Some(sha256)) => {
-                    tracing::error!(
-                        pid = crash.pid,
-                        model,
-                        generation = crash.generation,
-                        path = crash.path.as_deref().unwrap_or(""),
-                        sha256,
-                        "the previous run ended abnormally ({how}) with this model active; it is quarantined"
-                    );
-                    memory.quarantine.add(QuarantineEntry {
-                        sha256: sha256.clone(),
-                        model: model.clone(),
-                        path: crash.path.clone().unwrap_or_default(),
-                        reason: format!(
-                            "tribod (pid {}) ended abnormally ({how}) while it was active as generation {}",
-                            crash.pid, crash.generation
-                        ),
-                        since_unix_s: unix_now(),
-                    })?;
-                }
-                _ => tracing::error!(
-                    pid = crash.pid,
-                    "the previous run ended abnormally ({how}) with no model active"
+        if let Some(crash) = memory.previous.as_ref().filter(|c| c.blamed) {
+            memory.quarantine.add(QuarantineEntry {
+                sha256: crash.sha256.clone().unwrap_or_default(),
+                model: crash.model.clone().unwrap_or_default(),
+                path: crash.path.clone().unwrap_or_default(),
+                reason: format!(
+                    "tribod (pid {}) ended abnormally while it was mapped, generation {}: {}",
+                    crash.pid, crash.generation, crash.cause
                 ),
-            }
+                since_unix_s: now,
+            })?;
         }
         memory.write()?;
         Ok(memory)
+    }
+
+    /// The account of `last`'s end: the verdict, logged; an end without evidence with a
+    /// model active is added to `unexplained`, and the limit reached blames the model.
+    fn account(
+        last: &Record,
+        evidence: Option<Evidence>,
+        unexplained: &mut Vec<Unexplained>,
+        now: u64,
+    ) -> CrashRecord {
+        let verdict = judge(last, evidence);
+        let active = last.active.as_ref();
+        let mut crash = CrashRecord {
+            pid: last.pid,
+            started_unix_s: last.started_unix_s,
+            stalled: last.stalled,
+            generation: active.map_or(0, |a| a.generation),
+            model: active.map(|a| a.name.clone()),
+            path: active.map(|a| a.path.display().to_string()),
+            sha256: active.map(|a| a.sha256.clone()),
+            cause: verdict.cause.clone(),
+            blamed: false,
+            suspect: false,
+            unexplained_ends: 0,
+        };
+        if let Some(m) = &verdict.blamed {
+            if crash.sha256.as_deref() != Some(&m.sha256) {
+                // Another mapped library than the active one: a shadow, a previous one.
+                crash.generation = 0;
+            }
+            crash.model = Some(m.name.clone());
+            crash.path = Some(m.path.display().to_string());
+            crash.sha256 = Some(m.sha256.clone());
+            crash.blamed = true;
+            tracing::error!(
+                pid = crash.pid,
+                model = m.name,
+                generation = crash.generation,
+                path = %m.path.display(),
+                sha256 = m.sha256,
+                "the previous run ended abnormally: {}; the evidence names this model: it is quarantined",
+                verdict.cause
+            );
+        } else if let Some(a) = active {
+            unexplained.push(Unexplained {
+                sha256: a.sha256.clone(),
+                at_unix_s: now,
+            });
+            let count = unexplained.iter().filter(|u| u.sha256 == a.sha256).count();
+            crash.unexplained_ends = count as u32;
+            if count >= UNEXPLAINED_LIMIT {
+                crash.blamed = true;
+                crash.cause = format!(
+                    "{}; the {count}th end without evidence within {} s with it active",
+                    verdict.cause, UNEXPLAINED_WINDOW_S
+                );
+                tracing::error!(
+                    pid = crash.pid,
+                    model = a.name,
+                    generation = a.generation,
+                    sha256 = a.sha256,
+                    "the previous run ended abnormally: {}; {count} such ends within {} s with this model active: it is quarantined",
+                    verdict.cause,
+                    UNEXPLAINED_WINDOW_S
+                );
+            } else {
+                crash.suspect = true;
+                tracing::warn!(
+                    pid = crash.pid,
+                    model = a.name,
+                    generation = a.generation,
+                    sha256 = a.sha256,
+                    "the previous run ended abnormally: {}; no evidence names this model: it runs again, as a suspect ({count} such end within {} s; {UNEXPLAINED_LIMIT} quarantine it)",
+                    verdict.cause,
+                    UNEXPLAINED_WINDOW_S
+                );
+            }
+        } else {
+            tracing::warn!(
+                pid = crash.pid,
+                "the previous run ended abnormally: {}; no model was active",
+                verdict.cause
+            );
+        }
+        crash
+    }
+
+    /// From now on, how this process ends is recorded where the next start reads it
+    /// ([`tribo_rt::process::record_ends`]); what the previous one left there is cleared.
+    pub fn record_ends(&self) -> Result<(), String> {
+        let named = |e: std::io::Error| format!("{}: {e}", self.evidence_path.display());
+        let file = File::options()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&self.evidence_path)
+            .map_err(named)?;
+        file.sync_all().map_err(named)?;
+        tribo_rt::process::record_ends(file, calls::on_this_thread)
     }
 
     /// What the previous run's record said, when it did not end cleanly.
@@ -224,7 +633,16 @@ impl CrashMemory {
     }
 
     fn write(&self) -> Result<(), String> {
-        let record = self.record.lock().unwrap_or_else(|p| p.into_inner());
+        let mut record = self.record.lock().unwrap_or_else(|p| p.into_inner());
+        record.mapped = calls::mapped()
+            .into_iter()
+            .map(|m| Mapped {
+                name: m.name,
+                path: m.path,
+                sha256: m.sha256,
+                code: m.ranges.into_iter().map(|(a, b)| [a, b]).collect(),
+            })
+            .collect();
         write_json(&self.record_path, &*record)
             .map_err(|e| format!("{}: {e}", self.record_path.display()))
     }
@@ -238,6 +656,14 @@ impl CrashMemory {
         }
     }
 
+    /// Records the code of every library mapped so far (after a library is mapped and
+    /// before any of its code runs on the loop: a shadow trial, say).
+    pub fn note_mapped(&self) {
+        if let Err(e) = self.write() {
+            tracing::warn!("crash memory: cannot write the mapped libraries: {e}");
+        }
+    }
+
     /// The model recorded as active.
     pub fn active(&self) -> Option<ActiveModel> {
         self.record
@@ -247,12 +673,14 @@ impl CrashMemory {
             .clone()
     }
 
-    /// Records that the supervisor ended a stalled loop (the next start quarantines).
-    pub fn stalled(&self) {
-        self.record
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .stalled = true;
+    /// Records that the supervisor ended a stalled loop, and whether the loop was inside a
+    /// model call then (only then does the next start quarantine).
+    pub fn stalled(&self, in_model: bool) {
+        {
+            let mut record = self.record.lock().unwrap_or_else(|p| p.into_inner());
+            record.stalled = true;
+            record.stalled_in_model = in_model;
+        }
         let _ = self.write();
     }
 
@@ -284,18 +712,46 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_run_that_did_not_end_cleanly_quarantines_its_active_model() {
-        let dir = tempfile::tempdir().unwrap();
-        let first = CrashMemory::open(dir.path(), "rig").unwrap();
-        assert!(first.previous_crash().is_none());
-        first.activate(Some(model("ab12")));
-        drop(first); // died: no clean end recorded
+    fn open(dir: &Path, instance: &str) -> CrashMemory {
+        CrashMemory::open(InstanceLock::take(dir, instance).unwrap(), dir, instance).unwrap()
+    }
 
-        let second = CrashMemory::open(dir.path(), "rig").unwrap();
+    /// A run of `instance` that dies with `model` active, its code at 0x1000..0x2000, and
+    /// `evidence` (a line of the end file) left behind.
+    fn died(dir: &Path, instance: &str, model: Option<ActiveModel>, evidence: &str) {
+        let memory = open(dir, instance);
+        let mut record = memory.record.lock().unwrap().clone();
+        record.active = model.clone();
+        record.mapped = model
+            .iter()
+            .map(|m| Mapped {
+                name: m.name.clone(),
+                path: m.path.clone(),
+                sha256: m.sha256.clone(),
+                code: vec![[0x1000, 0x2000]],
+            })
+            .collect();
+        write_json(&memory.record_path, &record).unwrap();
+        std::fs::write(&memory.evidence_path, evidence).unwrap();
+        drop(memory);
+    }
+
+    #[test]
+    fn a_fault_in_the_models_code_quarantines_it() {
+        let dir = tempfile::tempdir().unwrap();
+        died(
+            dir.path(),
+            "rig",
+            Some(model("ab12")),
+            "signal 11 code 1 sender 0 addr 0x10 pc 0x1800 in_untrusted 1\n",
+        );
+        let second = open(dir.path(), "rig");
         let crash = second.previous_crash().unwrap();
+        assert!(crash.blamed && !crash.suspect, "{crash:?}");
         assert_eq!(crash.sha256.as_deref(), Some("ab12"));
         assert_eq!(crash.generation, 3);
+        assert!(crash.cause.contains("SIGSEGV"), "{}", crash.cause);
+        assert!(crash.cause.contains("in the code of the model misbehave"), "{}", crash.cause);
         let refused = second.quarantine().gate("AB12").unwrap_err();
         assert!(refused.contains("is quarantined"), "{refused}");
         assert!(
@@ -304,9 +760,10 @@ mod tests {
         );
         assert!(second.quarantine().gate("cd34").is_ok());
         second.ended_cleanly();
+        drop(second);
 
         // A clean end: nothing new, the quarantine stays until cleared.
-        let third = CrashMemory::open(dir.path(), "rig").unwrap();
+        let third = open(dir.path(), "rig");
         assert!(third.previous_crash().is_none());
         let quarantine = third.quarantine();
         assert_eq!(quarantine.list().unwrap().len(), 1);
@@ -321,26 +778,117 @@ mod tests {
     }
 
     #[test]
-    fn instances_keep_records_of_their_own() {
-        let dir = tempfile::tempdir().unwrap();
-        let a = CrashMemory::open(dir.path(), "a").unwrap();
-        a.activate(Some(model("ab12")));
-        let b = CrashMemory::open(dir.path(), "b").unwrap();
-        assert!(b.previous_crash().is_none());
-        b.ended_cleanly();
-        assert!(
-            CrashMemory::open(dir.path(), "b")
-                .unwrap()
-                .previous_crash()
-                .is_none()
-        );
+    fn ends_the_evidence_does_not_pin_on_the_model_quarantine_nothing() {
+        for (evidence, cause) in [
+            // kill -SEGV: sent, not raised by a fault.
+            ("signal 11 code 0 sender 77 addr 0x0 pc 0x1800 in_untrusted 1", "sent by process 77"),
+            // A fault outside the model's code.
+            ("signal 11 code 1 sender 0 addr 0x8 pc 0x9000 in_untrusted 0", "outside any model's code"),
+            ("exit in_untrusted 0", "outside any model call"),
+            // SIGKILL, a power cut: nothing at all.
+            ("", "cause unknown"),
+        ] {
+            let dir = tempfile::tempdir().unwrap();
+            died(dir.path(), "rig", Some(model("ab12")), evidence);
+            let second = open(dir.path(), "rig");
+            let crash = second.previous_crash().unwrap();
+            assert!(!crash.blamed && crash.suspect, "{evidence}: {crash:?}");
+            assert!(crash.cause.contains(cause), "{evidence}: {}", crash.cause);
+            assert_eq!(crash.unexplained_ends, 1);
+            assert!(second.quarantine().list().unwrap().is_empty(), "{evidence}");
+        }
     }
 
     #[test]
-    fn an_unreadable_record_is_an_error_naming_the_file() {
+    fn a_second_end_without_evidence_within_the_hour_quarantines_the_model() {
+        let dir = tempfile::tempdir().unwrap();
+        died(dir.path(), "rig", Some(model("ab12")), "");
+        // The restarted run dies the same way with the same model.
+        let again = open(dir.path(), "rig");
+        assert!(again.previous_crash().unwrap().suspect);
+        let carried = again.record.lock().unwrap().unexplained.clone();
+        assert_eq!(carried.len(), 1);
+        drop(again);
+        let memory = open(dir.path(), "rig");
+        let mut record = memory.record.lock().unwrap().clone();
+        record.active = Some(model("ab12"));
+        write_json(&memory.record_path, &record).unwrap();
+        drop(memory);
+        let third = open(dir.path(), "rig");
+        let crash = third.previous_crash().unwrap();
+        assert!(crash.blamed && !crash.suspect, "{crash:?}");
+        assert_eq!(crash.unexplained_ends, 2);
+        assert!(third.quarantine().gate("ab12").is_err());
+    }
+
+    #[test]
+    fn a_stall_or_an_exit_inside_a_model_call_names_the_active_model() {
+        let dir = tempfile::tempdir().unwrap();
+        died(dir.path(), "a", Some(model("ab12")), "exit in_untrusted 1");
+        let crash = open(dir.path(), "a").previous_crash().cloned().unwrap();
+        assert!(crash.blamed, "{crash:?}");
+        assert!(crash.cause.contains("exit() called from inside"), "{}", crash.cause);
+
+        let memory = open(dir.path(), "b");
+        memory.activate(Some(model("cd34")));
+        memory.stalled(true);
+        drop(memory);
+        let crash = open(dir.path(), "b").previous_crash().cloned().unwrap();
+        assert!(crash.blamed && crash.stalled, "{crash:?}");
+        let memory = open(dir.path(), "c");
+        memory.activate(Some(model("ef56")));
+        memory.stalled(false);
+        drop(memory);
+        let crash = open(dir.path(), "c").previous_crash().cloned().unwrap();
+        assert!(!crash.blamed && crash.suspect, "{crash:?}");
+        assert!(crash.cause.contains("outside any model call"), "{}", crash.cause);
+    }
+
+    #[test]
+    fn a_second_daemon_is_refused_before_it_touches_anything() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = open(dir.path(), "rig");
+        first.activate(Some(model("ab12")));
+        let before = std::fs::read(&first.record_path).unwrap();
+        let refused = InstanceLock::take(dir.path(), "rig").unwrap_err();
+        assert!(refused.contains("another tribod serves instance \"rig\""), "{refused}");
+        assert!(refused.contains(&format!("pid {}", std::process::id())), "{refused}");
+        assert_eq!(std::fs::read(&first.record_path).unwrap(), before);
+        // Another instance is its own.
+        assert!(InstanceLock::take(dir.path(), "other").is_ok());
+    }
+
+    #[test]
+    fn instances_keep_records_of_their_own() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = open(dir.path(), "a");
+        a.activate(Some(model("ab12")));
+        let b = open(dir.path(), "b");
+        assert!(b.previous_crash().is_none());
+        b.ended_cleanly();
+        drop(b);
+        assert!(open(dir.path(), "b").previous_crash().is_none());
+    }
+
+    #[test]
+    fn an_unreadable_record_is_set_aside_and_reported_never_a_refusal() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("tribod-rig.active.json"), "{ half").unwrap();
-        let err = CrashMemory::open(dir.path(), "rig").unwrap_err();
-        assert!(err.contains("tribod-rig.active.json"), "{err}");
+        // What a writer killed mid-write leaves besides: its temporary file.
+        std::fs::write(dir.path().join("tribod-rig.active.json.999999999.0.tmp"), "{").unwrap();
+        let memory = open(dir.path(), "rig");
+        let crash = memory.previous_crash().unwrap();
+        assert!(crash.cause.contains("unreadable"), "{}", crash.cause);
+        assert!(crash.cause.contains("tribod-rig.active.json"), "{}", crash.cause);
+        assert!(crash.cause.contains("set aside as"), "{}", crash.cause);
+        let names: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert!(names.iter().any(|n| n.starts_with("tribod-rig.active.json.unreadable-")), "{names:?}");
+        assert!(!names.iter().any(|n| n.ends_with(".tmp")), "{names:?}");
+        // The new record is whole.
+        let text = std::fs::read_to_string(dir.path().join("tribod-rig.active.json")).unwrap();
+        assert!(serde_json::from_str::<Record>(&text).is_ok(), "{text}");
     }
 }

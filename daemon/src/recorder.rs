@@ -522,10 +522,8 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
     std::thread::Builder::new()
         .name("tribod-writer".into())
         .spawn(move || {
-            if let Some(cpu) = loop_cpu
-                && let Err(e) = tribo_rt::realtime::avoid_cpu(cpu)
-            {
-                tracing::warn!("trace writer: cannot keep off the loop's CPU {cpu}: {e}");
+            if let Err(e) = tribo_rt::realtime::housekeeping_thread(loop_cpu) {
+                tracing::warn!("trace writer: cannot run as a housekeeping thread: {e}");
             }
             let mut report = WriterReport::default();
             let mut feeds =

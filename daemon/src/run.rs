@@ -20,7 +20,7 @@ use tribo_rt::realtime;
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
 use crate::control::Controller;
 use crate::control_plane;
-use crate::crash::{ActiveModel, CrashMemory, Quarantine};
+use crate::crash::{ActiveModel, CrashMemory, InstanceLock, Quarantine};
 use crate::metrics::{Live, Stats, Summary};
 use crate::models::{Models, Slot};
 use crate::notify;
@@ -88,6 +88,9 @@ pub enum DaemonError {
     /// The control service could not be opened.
     #[error(transparent)]
     Control(control_plane::StartError),
+    /// Another daemon serves the instance (it holds the instance lock).
+    #[error("{0}")]
+    Busy(String),
     /// The crash memory in `[faults] state_dir` cannot be read or written.
     #[error("crash memory: {0}")]
     CrashMemory(String),
@@ -109,7 +112,7 @@ impl DaemonError {
         use tribo_rt::ExitCode;
         match self {
             Self::Plugin(_) => ExitCode::Plugin,
-            Self::Open(_) | Self::Control(_) => ExitCode::Ipc,
+            Self::Open(_) | Self::Control(_) | Self::Busy(_) => ExitCode::Ipc,
             Self::NotGranted(_) => ExitCode::NotGranted,
             Self::Trace { .. }
             | Self::CrashMemory(_)
@@ -436,10 +439,15 @@ pub fn run_with(
     stop: &AtomicBool,
     reload: &Arc<AtomicBool>,
 ) -> Result<Summary, DaemonError> {
+    // One daemon per instance, decided before anything of the instance is touched.
+    let lock = InstanceLock::take(&cfg.faults.state_dir, &cfg.instance).map_err(DaemonError::Busy)?;
     let crash = Arc::new(
-        CrashMemory::open(&cfg.faults.state_dir, &cfg.instance)
+        CrashMemory::open(lock, &cfg.faults.state_dir, &cfg.instance)
             .map_err(DaemonError::CrashMemory)?,
     );
+    if let Err(e) = crash.record_ends() {
+        tracing::warn!("crash memory: cannot record how this process ends: {e}");
+    }
     // A quarantined configured model: PD only, the fault latched and saying why; never a
     // restart loop.
     let (model, quarantined) = match load_model(cfg) {
@@ -534,36 +542,6 @@ fn run_loaded(
             }
         },
     };
-    // Real-time settings last, on the loop thread itself: the writer and control threads
-    // keep the default policy.
-    let (_rt_guard, granted) = match realtime::apply(&cfg.realtime) {
-        Ok(applied) => applied,
-        Err(e) => {
-            drop(ep);
-            if let Some(control) = control {
-                control.finish();
-            }
-            let _ = writer.finish(WRITER_TIMEOUT);
-            return Err(DaemonError::NotGranted(e));
-        }
-    };
-    realtime::log_granted(&granted);
-    tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, rate_hz = cfg.loop_.rate_hz, "control loop starting");
-    if let Some(watchdog) = notify::watchdog_interval()
-        && cfg.faults.loop_stall >= watchdog
-    {
-        tracing::warn!(
-            "[faults] loop_stall_ms = {} is not below the watchdog's {} ms: systemd will kill a stuck loop before the supervisor can name its model",
-            cfg.faults.loop_stall.as_millis(),
-            watchdog.as_millis()
-        );
-    }
-    // Services exist and the real-time settings are in force: systemd may call it ready.
-    notify::ready(&format!(
-        "{:?} at {} Hz on instance {}",
-        cfg.loop_.mode, cfg.loop_.rate_hz, cfg.instance
-    ));
-
     let controller = Controller::with_models(
         cfg.control,
         Models::new(
@@ -574,7 +552,7 @@ fn run_loaded(
             cfg.swap.budget_ns,
         ),
     );
-    let mut tick = Tick::new(
+    let tick = Tick::new(
         cfg,
         controller,
         Some(command_queue),
@@ -590,18 +568,42 @@ fn run_loaded(
         loop_cpu: cfg.realtime.cpu,
         status: status_line,
     };
-    tribo_rt::process::warn_on_exit(
-        "tribod: the process is ending while its control loop runs: a library it loaded called exit(); the crash memory names the active model, which the next start quarantines\n",
-    );
-    // No endpoint: the timer baseline.
-    let (result, loop_allocations, tick) = supervisor::supervise(watch, || {
-        // The audit covers the loop: not the supervisor's start before it, nor the
+    // The supervisor starts first, from this thread before it takes its real-time
+    // settings: a thread inherits its creator's policy and CPU, and one at the loop's
+    // priority on the loop's CPU would never run while the loop does. The control and
+    // writer threads exist already. No endpoint: the timer baseline.
+    let (result, loop_allocations, tick, granted) = supervisor::supervise(watch, move || {
+        let (_rt_guard, granted) = match realtime::apply(&cfg.realtime) {
+            Ok(applied) => applied,
+            Err(e) => return (Err(DaemonError::NotGranted(e)), None, tick, Vec::new()),
+        };
+        realtime::log_granted(&granted);
+        tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, rate_hz = cfg.loop_.rate_hz, "control loop starting");
+        if let Some(watchdog) = notify::watchdog_interval()
+            && cfg.faults.loop_stall >= watchdog
+        {
+            tracing::warn!(
+                "[faults] loop_stall_ms = {} is not below the watchdog's {} ms: systemd will kill a stuck loop before the supervisor can name its model",
+                cfg.faults.loop_stall.as_millis(),
+                watchdog.as_millis()
+            );
+        }
+        // Services exist and the real-time settings are in force: systemd may call it ready.
+        notify::ready(&format!(
+            "{:?} at {} Hz on instance {}",
+            cfg.loop_.mode, cfg.loop_.rate_hz, cfg.instance
+        ));
+        tribo_rt::process::warn_on_exit(
+            "tribod: the process is ending while its control loop runs: a library it loaded called exit(); the crash memory records whether a model call made it\n",
+        );
+        let mut tick = tick;
+        // The audit covers the loop: not the real-time setup before it, nor the
         // endpoint's teardown after it.
         let audit = tribo_rt::audit::Scope::begin();
         match ep {
             None => {
                 timer_baseline(cfg, &mut tick, stop);
-                (Ok(None), audit.end(), tick)
+                (Ok(None), audit.end(), tick, granted)
             }
             Some(ep) => {
                 let mut mode = Loop {
@@ -615,7 +617,7 @@ fn run_loaded(
                 } else {
                     mode.realtime(stop)
                 };
-                (result, audit.end(), mode.tick)
+                (result, audit.end(), mode.tick, granted)
             }
         }
     });

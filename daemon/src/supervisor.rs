@@ -6,8 +6,13 @@
 //! When the loop has not moved for `[faults] loop_stall_ms`, or has not stopped within
 //! [`STOP_GRACE`] of a SIGTERM, the loop is stuck inside a model's call, which nothing
 //! can interrupt: the supervisor logs the model and generation it is stuck in, marks the
-//! crash memory, and ends the process with exit code 7 ([`ExitCode::Stalled`]). The next
-//! start quarantines that model.
+//! crash memory (with whether a model call was in progress), and ends the process with
+//! exit code 7 ([`ExitCode::Stalled`]). The next start quarantines that model when a call
+//! into it was in progress, and only then.
+//!
+//! The thread is started before the loop takes its real-time settings and makes itself a
+//! housekeeping thread (SCHED_OTHER, off the loop's CPU), so a loop spinning at SCHED_FIFO
+//! on its CPU never starves it.
 //!
 //! With systemd listening it also sends `WATCHDOG=1` while the loop moves (see
 //! [`crate::notify`]) and a `STATUS=` line every second.
@@ -63,10 +68,8 @@ pub fn supervise<R>(watch: Watch<'_>, body: impl FnOnce() -> R) -> R {
 }
 
 fn watch_loop(watch: &Watch<'_>, done: &AtomicBool) {
-    if let Some(cpu) = watch.loop_cpu
-        && let Err(e) = tribo_rt::realtime::avoid_cpu(cpu)
-    {
-        tracing::warn!("supervisor: cannot keep off the loop's CPU {cpu}: {e}");
+    if let Err(e) = tribo_rt::realtime::housekeeping_thread(watch.loop_cpu) {
+        tracing::warn!("supervisor: cannot run as a housekeeping thread: {e}");
     }
     let systemd = std::env::var_os("NOTIFY_SOCKET").is_some();
     let ping_every = notify::watchdog_interval()
@@ -74,6 +77,9 @@ fn watch_loop(watch: &Watch<'_>, done: &AtomicBool) {
         .map(|i| i / 2);
     let mut beat = watch.live.heartbeat.load(Ordering::Relaxed);
     let mut moved = Instant::now();
+    // A stall is judged from the loop's first beat on: the real-time setup before it
+    // (locking the process's memory) is not the loop standing still.
+    let mut armed = false;
     let mut pinged = (Instant::now(), beat);
     let mut withheld = false;
     let mut last_status = Instant::now();
@@ -84,13 +90,14 @@ fn watch_loop(watch: &Watch<'_>, done: &AtomicBool) {
         if now != beat {
             beat = now;
             moved = Instant::now();
+            armed = true;
         }
         let age = moved.elapsed();
         watch
             .live
             .heartbeat_age_us
             .store(age.as_micros() as u64, Ordering::Relaxed);
-        if !watch.stall.is_zero() && age >= watch.stall {
+        if armed && !watch.stall.is_zero() && age >= watch.stall {
             end_stuck(
                 watch,
                 &format!("the control loop has not moved for {age:?}"),
@@ -129,11 +136,13 @@ fn watch_loop(watch: &Watch<'_>, done: &AtomicBool) {
     }
 }
 
-/// Logs where the loop is stuck, marks the crash memory, and ends the process.
+/// Logs where the loop is stuck, marks the crash memory (with whether a model call is in
+/// progress: only then is the model to blame), and ends the process.
 fn end_stuck(watch: &Watch<'_>, what: &str) -> ! {
+    let in_model = tribo_plugin_api::calls::in_progress() > 0;
     let model = watch.crash.and_then(CrashMemory::active);
     match &model {
-        Some(m) => tracing::error!(
+        Some(m) if in_model => tracing::error!(
             model = %m.name,
             generation = m.generation,
             path = %m.path.display(),
@@ -141,13 +150,13 @@ fn end_stuck(watch: &Watch<'_>, what: &str) -> ! {
             "{what}: it is stuck in this model; ending the process (exit code {})",
             ExitCode::Stalled as u8
         ),
-        None => tracing::error!(
-            "{what}, with no model active; ending the process (exit code {})",
+        _ => tracing::error!(
+            "{what}, outside any model call; ending the process (exit code {})",
             ExitCode::Stalled as u8
         ),
     }
     if let Some(crash) = watch.crash {
-        crash.stalled();
+        crash.stalled(in_model);
     }
     notify::send(&[NotifyState::Status("the control loop stalled; ending")]);
     tribo_rt::process::exit_now(ExitCode::Stalled as i32)

@@ -573,12 +573,27 @@ pub struct CrashRecord {
     pub stalled: bool,
     /// The generation of the model active then (0: none).
     pub generation: u64,
-    /// That model's name.
+    /// That model's name (or, when the evidence names another mapped library, that one's).
     pub model: Option<String>,
     /// Its library file.
     pub path: Option<String>,
-    /// Its SHA-256, now quarantined.
+    /// Its SHA-256.
     pub sha256: Option<String>,
+    /// How the run ended, as far as the evidence tells: a fault in a model's code, a stall
+    /// or an `exit` inside a model call, a signal sent by a process, or "cause unknown"
+    /// (SIGKILL, the OOM killer, a power cut, a stop that timed out leave no evidence).
+    #[serde(default)]
+    pub cause: String,
+    /// True when the evidence names the model: it is quarantined.
+    #[serde(default)]
+    pub blamed: bool,
+    /// True when the run ended without evidence against the model but with it active: it
+    /// runs again, and a second such end within an hour quarantines it.
+    #[serde(default)]
+    pub suspect: bool,
+    /// Ends without evidence with this model active in the last hour, this one included.
+    #[serde(default)]
+    pub unexplained_ends: u32,
 }
 
 /// The answer to [`Request::QuarantineList`] and [`Request::QuarantineClear`].

@@ -80,6 +80,12 @@ extern "C" fn on_exit() {
         // may run while another thread holds any of them).
         unsafe { libc::write(2, message.as_ptr().cast(), message.len()) };
     }
+    if EXIT_ARMED.load(Ordering::Relaxed) {
+        Line::new()
+            .text("exit in_untrusted ")
+            .decimal(i64::from(in_untrusted()))
+            .commit();
+    }
 }
 
 /// From now until [`expect_exit`], an end of this process through `exit(3)` (a library
@@ -97,4 +103,333 @@ pub fn warn_on_exit(message: &'static str) {
 /// The process may now end through `exit` without [`warn_on_exit`]'s message.
 pub fn expect_exit() {
     EXIT_ARMED.store(false, Ordering::Relaxed);
+}
+
+/// Where the evidence of this process's end goes: a descriptor opened before any of it can
+/// be needed (an exit or signal handler may not open files), -1 until then.
+static EVIDENCE_FD: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32::new(-1);
+/// Tells whether the calling thread is inside untrusted code; set once.
+static IN_UNTRUSTED: OnceLock<fn() -> bool> = OnceLock::new();
+
+/// The signals a fault of code raises; each is recorded before it ends the process.
+const FATAL: [libc::c_int; 4] = [libc::SIGSEGV, libc::SIGBUS, libc::SIGILL, libc::SIGFPE];
+
+/// The handlers these replaced (Rust's own stack-overflow handler, for SIGSEGV and SIGBUS),
+/// called after the record is written, so that their behaviour is kept.
+static PREVIOUS: [std::sync::atomic::AtomicUsize; 4] = [const {
+    std::sync::atomic::AtomicUsize::new(0)
+}; 4];
+
+/// From now on, how this process ends is written to `file` (at offset 0, replacing what
+/// was there, then `fsync`ed) by whatever ends it, as one line of text that
+/// [`Evidence::parse`] reads back at the next start:
+///
+/// - a fault signal (SIGSEGV, SIGBUS, SIGILL, SIGFPE): the signal, its `si_code` (positive:
+///   raised by the kernel for an instruction that faulted; zero or negative: sent by a
+///   process, `kill` or `tgkill`), the sender's pid, the fault address and the program
+///   counter of the instruction, and whether the thread was inside untrusted code
+///   (`in_untrusted`, which must be async-signal-safe). The handler runs on the thread's
+///   alternate signal stack, writes with `write(2)` and `fsync(2)` only, then lets the
+///   signal end the process as it would have: a fault re-executes and faults again under
+///   the previous handler or the default action, a sent signal is raised again;
+/// - `exit(3)` while [`warn_on_exit`] is armed: whether the calling thread was inside
+///   untrusted code.
+///
+/// The caller keeps `file` open for the life of the process (it is leaked here).
+pub fn record_ends(file: std::fs::File, in_untrusted: fn() -> bool) -> Result<(), String> {
+    use std::os::fd::IntoRawFd;
+    let _ = IN_UNTRUSTED.set(in_untrusted);
+    let old = EVIDENCE_FD.swap(file.into_raw_fd(), Ordering::SeqCst);
+    if old >= 0 {
+        // SAFETY: the descriptor this module owned, replaced above.
+        unsafe { libc::close(old) };
+        return Ok(());
+    }
+    for (signal, previous) in FATAL.iter().zip(&PREVIOUS) {
+        // SAFETY: a zeroed sigaction is valid; the handler is async-signal-safe (it reads
+        // statics, formats into a stack buffer and calls write, fsync, sigaction, raise).
+        unsafe {
+            let mut action: libc::sigaction = std::mem::zeroed();
+            action.sa_sigaction = on_fatal as *const () as usize;
+            action.sa_flags = libc::SA_SIGINFO | libc::SA_ONSTACK;
+            libc::sigemptyset(&mut action.sa_mask);
+            let mut old: libc::sigaction = std::mem::zeroed();
+            if libc::sigaction(*signal, &action, &mut old) != 0 {
+                return Err(format!(
+                    "cannot handle signal {signal}: {}",
+                    std::io::Error::last_os_error()
+                ));
+            }
+            if old.sa_flags & libc::SA_SIGINFO != 0
+                && old.sa_sigaction != libc::SIG_DFL
+                && old.sa_sigaction != libc::SIG_IGN
+            {
+                previous.store(old.sa_sigaction, Ordering::SeqCst);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A fixed-size line buffer for the handlers: no allocation.
+struct Line {
+    buf: [u8; 192],
+    len: usize,
+}
+
+impl Line {
+    fn new() -> Self {
+        Self {
+            buf: [0; 192],
+            len: 0,
+        }
+    }
+    fn text(&mut self, s: &str) -> &mut Self {
+        for &b in s.as_bytes() {
+            if self.len < self.buf.len() {
+                self.buf[self.len] = b;
+                self.len += 1;
+            }
+        }
+        self
+    }
+    fn decimal(&mut self, v: i64) -> &mut Self {
+        if v < 0 {
+            self.text("-");
+        }
+        let mut digits = [0u8; 20];
+        let mut n = v.unsigned_abs();
+        let mut i = digits.len();
+        loop {
+            i -= 1;
+            digits[i] = b'0' + (n % 10) as u8;
+            n /= 10;
+            if n == 0 {
+                break;
+            }
+        }
+        let s = core::str::from_utf8(&digits[i..]).unwrap_or("?");
+        self.text(s)
+    }
+    fn hex(&mut self, v: u64) -> &mut Self {
+        self.text("0x");
+        let mut started = false;
+        for shift in (0..16).rev() {
+            let nibble = ((v >> (shift * 4)) & 0xf) as u8;
+            if nibble != 0 || started || shift == 0 {
+                started = true;
+                let c = [b"0123456789abcdef"[nibble as usize]];
+                self.text(core::str::from_utf8(&c).unwrap_or("?"));
+            }
+        }
+        self
+    }
+    /// Replaces the evidence file's contents with this line, durably.
+    fn commit(&mut self) {
+        self.text("\n");
+        let fd = EVIDENCE_FD.load(Ordering::SeqCst);
+        if fd < 0 {
+            return;
+        }
+        // SAFETY: writes our own stack buffer to a descriptor this module owns; ftruncate,
+        // pwrite and fsync are async-signal-safe.
+        unsafe {
+            libc::ftruncate(fd, 0);
+            libc::pwrite(fd, self.buf.as_ptr().cast(), self.len, 0);
+            libc::fsync(fd);
+        }
+    }
+}
+
+fn in_untrusted() -> bool {
+    IN_UNTRUSTED.get().is_some_and(|f| f())
+}
+
+/// The program counter of the interrupted instruction, from the signal's context.
+///
+/// # Safety
+/// `context` is the `ucontext_t` the kernel passed to an SA_SIGINFO handler.
+unsafe fn program_counter(context: *mut libc::c_void) -> u64 {
+    if context.is_null() {
+        return 0;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: per the caller, a valid ucontext_t.
+        let uc = unsafe { &*context.cast::<libc::ucontext_t>() };
+        uc.uc_mcontext.gregs[libc::REG_RIP as usize] as u64
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        // SAFETY: per the caller, a valid ucontext_t.
+        let uc = unsafe { &*context.cast::<libc::ucontext_t>() };
+        uc.uc_mcontext.pc
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        0
+    }
+}
+
+extern "C" fn on_fatal(signal: libc::c_int, info: *mut libc::siginfo_t, context: *mut libc::c_void) {
+    // SAFETY: the kernel passes a valid siginfo_t and ucontext_t to an SA_SIGINFO handler.
+    let (code, sender, address, pc) = unsafe {
+        let info = &*info;
+        let sender = if info.si_code <= 0 { info.si_pid() } else { 0 };
+        (info.si_code, sender, info.si_addr() as u64, program_counter(context))
+    };
+    Line::new()
+        .text("signal ")
+        .decimal(signal.into())
+        .text(" code ")
+        .decimal(code.into())
+        .text(" sender ")
+        .decimal(sender.into())
+        .text(" addr ")
+        .hex(address)
+        .text(" pc ")
+        .hex(pc)
+        .text(" in_untrusted ")
+        .decimal(i64::from(in_untrusted()))
+        .commit();
+    let slot = FATAL.iter().position(|s| *s == signal).unwrap_or(0);
+    let previous = PREVIOUS[slot].load(Ordering::SeqCst);
+    if code > 0 && previous != 0 {
+        // A fault: the previous handler decides (Rust's reports a stack overflow, else
+        // restores the default action and returns, and the instruction faults again).
+        // SAFETY: `previous` is the SA_SIGINFO handler that was installed before ours.
+        let previous: extern "C" fn(libc::c_int, *mut libc::siginfo_t, *mut libc::c_void) =
+            unsafe { std::mem::transmute(previous) };
+        previous(signal, info, context);
+        return;
+    }
+    // SAFETY: restoring the default action and raising the signal again (blocked until
+    // this handler returns) are async-signal-safe; the process then ends by `signal`.
+    unsafe {
+        libc::signal(signal, libc::SIG_DFL);
+        if code <= 0 {
+            libc::raise(signal);
+        }
+    }
+}
+
+/// How the previous process ended, as its handlers recorded it ([`record_ends`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Evidence {
+    /// A fault signal.
+    Signal {
+        /// The signal number.
+        signal: i32,
+        /// `si_code`: positive when the kernel raised it for a faulting instruction.
+        code: i32,
+        /// The sending process, for a sent signal (0 when the kernel raised it).
+        sender: i32,
+        /// The fault address.
+        address: u64,
+        /// The program counter of the interrupted instruction.
+        pc: u64,
+        /// The thread was inside untrusted code.
+        in_untrusted: bool,
+    },
+    /// `exit(3)` while the process was not expecting to end.
+    Exit {
+        /// The calling thread was inside untrusted code.
+        in_untrusted: bool,
+    },
+}
+
+impl Evidence {
+    /// Reads one line of [`record_ends`]'s; `None` when it is not one (an empty file).
+    pub fn parse(line: &str) -> Option<Self> {
+        let words: Vec<&str> = line.split_whitespace().collect();
+        let field = |name: &str| {
+            words
+                .iter()
+                .position(|w| *w == name)
+                .and_then(|i| words.get(i + 1))
+                .copied()
+        };
+        let number = |name: &str| field(name)?.parse::<i64>().ok();
+        let hex = |name: &str| u64::from_str_radix(field(name)?.strip_prefix("0x")?, 16).ok();
+        let in_untrusted = number("in_untrusted")? != 0;
+        match words.first()? {
+            &"signal" => Some(Self::Signal {
+                signal: i32::try_from(number("signal")?).ok()?,
+                code: i32::try_from(number("code")?).ok()?,
+                sender: i32::try_from(number("sender")?).ok()?,
+                address: hex("addr")?,
+                pc: hex("pc")?,
+                in_untrusted,
+            }),
+            &"exit" => Some(Self::Exit { in_untrusted }),
+            _ => None,
+        }
+    }
+
+    /// True for a signal the kernel raised for an instruction that faulted.
+    pub fn is_fault(&self) -> bool {
+        matches!(self, Self::Signal { code, .. } if *code > 0)
+    }
+}
+
+/// The name of a signal number (`SIGSEGV`), for messages.
+pub fn signal_name(signal: i32) -> String {
+    match signal {
+        libc::SIGSEGV => "SIGSEGV".into(),
+        libc::SIGBUS => "SIGBUS".into(),
+        libc::SIGILL => "SIGILL".into(),
+        libc::SIGFPE => "SIGFPE".into(),
+        libc::SIGKILL => "SIGKILL".into(),
+        libc::SIGTERM => "SIGTERM".into(),
+        libc::SIGABRT => "SIGABRT".into(),
+        other => format!("signal {other}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_handlers_line_reads_back() {
+        let mut line = Line::new();
+        line.text("signal ")
+            .decimal(11)
+            .text(" code ")
+            .decimal(-6)
+            .text(" sender ")
+            .decimal(4242)
+            .text(" addr ")
+            .hex(0x10)
+            .text(" pc ")
+            .hex(0x7f12_3456_789a)
+            .text(" in_untrusted ")
+            .decimal(1);
+        let text = core::str::from_utf8(&line.buf[..line.len]).unwrap();
+        assert_eq!(
+            text,
+            "signal 11 code -6 sender 4242 addr 0x10 pc 0x7f123456789a in_untrusted 1"
+        );
+        let evidence = Evidence::parse(text).unwrap();
+        assert_eq!(
+            evidence,
+            Evidence::Signal {
+                signal: 11,
+                code: -6,
+                sender: 4242,
+                address: 0x10,
+                pc: 0x7f12_3456_789a,
+                in_untrusted: true
+            }
+        );
+        assert!(!evidence.is_fault());
+        assert_eq!(
+            Evidence::parse("exit in_untrusted 0"),
+            Some(Evidence::Exit {
+                in_untrusted: false
+            })
+        );
+        assert_eq!(Evidence::parse(""), None);
+        assert_eq!(Evidence::parse("signal 11 code"), None);
+    }
 }

@@ -166,6 +166,8 @@ pub fn apply(request: &Request) -> Result<(Guard, Vec<Granted>), NotGranted> {
         })
     };
 
+    // The process's CPUs, remembered before this thread narrows its own.
+    let _ = process_cpus();
     if let Some(cpu) = request.cpu {
         let result = if cpu >= libc::CPU_SETSIZE as usize {
             Err(format!("CPU {cpu} is beyond CPU_SETSIZE"))
@@ -499,31 +501,67 @@ pub fn lower_this_thread(nice: i32) -> std::io::Result<()> {
     }
 }
 
-/// Keeps the calling thread off `cpu` (the loop's), on every other CPU it may use: a
-/// housekeeping thread's work in the kernel (mapping and locking a plugin's pages, file
-/// I/O) then never delays the loop's wake-up on its CPU. Refused when no other CPU is left.
-pub fn avoid_cpu(cpu: usize) -> std::io::Result<()> {
-    if cpu >= libc::CPU_SETSIZE as usize {
-        return Err(std::io::Error::other(format!(
-            "CPU {cpu} is beyond CPU_SETSIZE"
-        )));
+/// The CPUs this process was given (its unit's `CPUAffinity=`, a `taskset`), read the
+/// first time it is asked for: [`apply`] asks before it pins the loop, so a helper thread
+/// that the pinned loop thread spawned still finds the whole set.
+fn process_cpus() -> libc::cpu_set_t {
+    static CPUS: std::sync::OnceLock<CpuSet> = std::sync::OnceLock::new();
+    CPUS.get_or_init(|| {
+        // SAFETY: a zeroed cpu_set_t is valid; sched_getaffinity writes exactly
+        // size_of::<cpu_set_t>() bytes into it.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            if libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+                // Unknown: every CPU the set can name; the kernel narrows it on use.
+                for cpu in 0..libc::CPU_SETSIZE as usize {
+                    libc::CPU_SET(cpu, &mut set);
+                }
+            }
+            CpuSet(set)
+        }
+    })
+    .0
+}
+
+/// A `cpu_set_t` that may sit in a static (plain bits).
+struct CpuSet(libc::cpu_set_t);
+// SAFETY: a cpu_set_t is an array of integers, read only after its one initialisation.
+unsafe impl Sync for CpuSet {}
+// SAFETY: as above.
+unsafe impl Send for CpuSet {}
+
+/// Makes the calling thread a housekeeping thread, whatever it inherited: SCHED_OTHER at
+/// nice 0's priority, on every CPU the process was given but `loop_cpu`. A thread
+/// inherits its creator's policy, priority and affinity, so a helper spawned from the
+/// pinned FIFO loop would otherwise share the loop's CPU at the loop's priority, where it
+/// never runs while the loop does: a supervisor that cannot supervise. Its work in the
+/// kernel (mapping and locking a plugin's pages, file I/O) then never delays the loop's
+/// wake-up either. Refused, with the reason, when no other CPU is left; the policy is set
+/// first, so a refusal of the CPU still leaves the thread at SCHED_OTHER.
+pub fn housekeeping_thread(loop_cpu: Option<usize>) -> Result<(), String> {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread. Lowering a
+    // thread's own policy needs no privilege.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0 {
+        return Err(format!("SCHED_OTHER: {}", errno()));
     }
-    // SAFETY: a zeroed cpu_set_t is valid; the CPU_* macros stay within it (cpu checked
-    // above); sched_{get,set}affinity read and write exactly size_of::<cpu_set_t>() bytes.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        if libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) != 0 {
-            return Err(std::io::Error::last_os_error());
+    let mut set = process_cpus();
+    if let Some(cpu) = loop_cpu {
+        if cpu >= libc::CPU_SETSIZE as usize {
+            return Err(format!("CPU {cpu} is beyond CPU_SETSIZE"));
         }
-        libc::CPU_CLR(cpu, &mut set);
-        if libc::CPU_COUNT(&set) == 0 {
-            return Err(std::io::Error::other(format!(
-                "CPU {cpu} is the only CPU this thread may use"
-            )));
+        // SAFETY: cpu is within the set (checked above).
+        unsafe { libc::CPU_CLR(cpu, &mut set) };
+        // SAFETY: reads the set.
+        if unsafe { libc::CPU_COUNT(&set) } == 0 {
+            return Err(format!(
+                "CPU {cpu} is the only CPU this process may use: the loop and its helpers share it"
+            ));
         }
-        if libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
+    }
+    // SAFETY: sched_setaffinity reads exactly size_of::<cpu_set_t>() bytes of `set`.
+    if unsafe { libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) } != 0 {
+        return Err(format!("CPU affinity: {}", errno()));
     }
     Ok(())
 }

@@ -475,6 +475,7 @@ impl Library {
         on_step: &mut dyn FnMut(LoadStep),
     ) -> Result<Self, LoadError> {
         on_step(LoadStep::Map);
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: loading a library runs its initialisers. tribo plugins are Rust cdylibs
         // whose initialisers are the standard library's; only configured files are loaded.
         let lib = unsafe {
@@ -504,7 +505,14 @@ impl Library {
         // the symbol is a function: `elf::check`).
         let descriptor = unsafe { entry() };
         on_step(LoadStep::Descriptor);
-        Self::check(path, file, sha256, descriptor)
+        let library = Self::check(path, file, sha256, descriptor)?;
+        crate::calls::record(crate::calls::MappedCode {
+            name: library.name.clone(),
+            path: library.path.clone(),
+            sha256: library.sha256.clone(),
+            ranges: crate::calls::code_ranges_around(*entry as *const core::ffi::c_void),
+        });
+        Ok(library)
     }
 
     /// A plugin linked into this binary (tests and benchmarks of the host side), given its
@@ -623,6 +631,7 @@ impl Library {
         let mut out = vec![0u8; 64 * 1024];
         loop {
             let mut len = 0usize;
+            let _call = crate::calls::ModelCall::enter();
             // SAFETY: `state` and `out` are valid for their lengths, `len` is writable; the
             // function needs no instance (ABI contract).
             let rc = unsafe {
@@ -670,6 +679,7 @@ impl Library {
         let mut handle: *mut c_void = core::ptr::null_mut();
         let mut err = vec![0u8; 4096];
         let mut err_len = 0usize;
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: all pointers are valid for the lengths passed; the descriptor was checked.
         let rc = unsafe {
             (self.fns.create)(
@@ -732,6 +742,7 @@ impl Instance {
         if self.poisoned {
             return 0;
         }
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `out` valid for its length.
         unsafe { (self.library.fns.diagnostics)(self.handle, out.as_mut_ptr(), out.len()) }
     }
@@ -747,6 +758,7 @@ impl Instance {
             return Err(EstimateError::Panicked);
         }
         let mut output = TickOutput::default();
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, input and output valid for their checked sizes.
         let rc = unsafe { (self.library.fns.estimate)(self.handle, input, &mut output) };
         match rc {
@@ -762,6 +774,7 @@ impl Instance {
 
     /// Back to the state right after create.
     pub fn reset(&mut self) -> Result<(), EstimateError> {
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live.
         match unsafe { (self.library.fns.reset)(self.handle) } {
             status::OK => Ok(()),
@@ -776,6 +789,7 @@ impl Instance {
     /// The text of the instance's last error or panic.
     pub fn last_error(&self) -> String {
         let mut buf = vec![0u8; 1024];
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `buf` valid for its length.
         let len =
             unsafe { (self.library.fns.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
@@ -820,6 +834,7 @@ impl Instance {
             return Err(TransferError::Panicked);
         }
         let mut len = 0usize;
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `buf` valid for its length.
         let rc = unsafe {
             (self.library.fns.export_state)(self.handle, buf.as_mut_ptr(), buf.len(), &mut len)
@@ -832,6 +847,7 @@ impl Instance {
         if self.poisoned {
             return Err(TransferError::Panicked);
         }
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `state` valid for its length.
         let rc =
             unsafe { (self.library.fns.import_state)(self.handle, state.as_ptr(), state.len()) };
@@ -867,6 +883,7 @@ impl Instance {
 
 impl Drop for Instance {
     fn drop(&mut self) {
+        let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live and destroyed exactly once, here.
         unsafe { (self.library.fns.destroy)(self.handle) };
     }

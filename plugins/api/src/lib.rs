@@ -40,6 +40,8 @@
 //! ```
 
 pub mod abi;
+#[cfg(feature = "host")]
+pub mod calls;
 pub mod conformance;
 #[cfg(feature = "host")]
 pub mod elf;

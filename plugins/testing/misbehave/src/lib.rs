@@ -6,6 +6,7 @@
 //! nan_after_calls = 100          # estimate returns NaN from call 101 on
 //! sleep_after_calls = 100        # estimate sleeps sleep_us from call 101 on
 //! sleep_us = 5000
+//! spin_after_calls = 1500        # estimate never returns from call 1501 on: it spins
 //! segfault_after_calls = 1500    # estimate writes to address 16 on call 1501
 //! exit_after_calls = 1500        # estimate ends the process on call 1501 ...
 //! exit_status = 0                # ... with this status
@@ -26,6 +27,7 @@ struct Params {
     nan_after_calls: Option<u64>,
     sleep_after_calls: Option<u64>,
     sleep_us: u64,
+    spin_after_calls: Option<u64>,
     segfault_after_calls: Option<u64>,
     exit_after_calls: Option<u64>,
     exit_status: i32,
@@ -64,6 +66,11 @@ impl FrictionModel for Misbehave {
         }
         if past(self.params.sleep_after_calls) {
             std::thread::sleep(std::time::Duration::from_micros(self.params.sleep_us));
+        }
+        if past(self.params.spin_after_calls) {
+            loop {
+                std::hint::spin_loop();
+            }
         }
         if past(self.params.nan_after_calls) {
             return f64::NAN;
