@@ -228,3 +228,154 @@ fn a_quarantined_config_model_starts_pd_only_with_the_fault_shown() {
     stop(again);
     stop_plant_and_check(dir.path(), plant);
 }
+
+/// `previous_crash` of the daemon on `instance`, after a restart.
+fn previous_crash(dir: &Path, instance: &str) -> serde_json::Value {
+    status(dir, instance)["previous_crash"].clone()
+}
+
+#[test]
+fn an_external_kill_segv_quarantines_nothing() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("external-segv");
+    let (plant, daemon) = pair(dir.path(), &instance, "");
+    // An operator's `kill -SEGV PID`: a signal sent by a process, not a fault. It ends the
+    // daemon at once (the first one, too).
+    daemon.signal("SEGV");
+    let died = daemon.wait(Duration::from_secs(60));
+    assert_eq!(died.code(), None, "ended by the signal: {}", died.stderr);
+
+    let again = restart(dir.path(), &instance);
+    let crash = previous_crash(dir.path(), &instance);
+    assert!(
+        crash["cause"]
+            .as_str()
+            .unwrap()
+            .contains("SIGSEGV sent by process"),
+        "{crash}"
+    );
+    assert_eq!(crash["blamed"], false, "{crash}");
+    assert_eq!(crash["suspect"], true, "{crash}");
+    assert_eq!(crash["model"], "stribeck", "{crash}");
+    let status = status(dir.path(), &instance);
+    assert_eq!(status["quarantined"], 0, "{status}");
+    assert_eq!(status["model"]["name"], "stribeck", "{status}");
+    assert!(status["fault"].is_null(), "{status}");
+    stop(again);
+    stop_plant_and_check(dir.path(), plant);
+}
+
+#[test]
+fn a_sigkill_quarantines_nothing_and_a_second_within_the_hour_does() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("sigkill-suspect");
+    let (plant, daemon) = pair(dir.path(), &instance, "");
+    let sha256 = status(dir.path(), &instance)["model"]["sha256"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    daemon.signal("KILL");
+    daemon.wait(Duration::from_secs(60));
+
+    // No evidence: the same model runs again, as a suspect.
+    let again = restart(dir.path(), &instance);
+    let crash = previous_crash(dir.path(), &instance);
+    assert!(
+        crash["cause"].as_str().unwrap().contains("cause unknown"),
+        "{crash}"
+    );
+    assert_eq!(crash["suspect"], true, "{crash}");
+    assert_eq!(crash["unexplained_ends"], 1, "{crash}");
+    let status = tribo_tests::status(dir.path(), &instance);
+    assert_eq!(status["model"]["sha256"], sha256.as_str(), "{status}");
+    assert_eq!(status["quarantined"], 0, "{status}");
+    let log = std::fs::read_to_string(dir.path().join("daemon-again.stderr")).unwrap();
+    assert!(log.contains("it runs again, as a suspect"), "{log}");
+
+    // The second end without evidence with the same library active, within the hour.
+    again.signal("KILL");
+    again.wait(Duration::from_secs(60));
+    let third = restart(dir.path(), &instance);
+    let crash = previous_crash(dir.path(), &instance);
+    assert_eq!(crash["blamed"], true, "{crash}");
+    assert_eq!(crash["unexplained_ends"], 2, "{crash}");
+    let status = tribo_tests::status(dir.path(), &instance);
+    assert!(status["model"].is_null(), "PD only: {status}");
+    assert_eq!(status["quarantined"], 1, "{status}");
+    stop(third);
+    stop_plant_and_check(dir.path(), plant);
+}
+
+#[test]
+fn a_second_daemon_on_a_live_instance_changes_nothing() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("second-daemon");
+    let (plant, daemon) = pair(dir.path(), &instance, "");
+    // The running daemon's files, as they are before the second one starts. Its weights
+    // file is given by the config the second one reads too.
+    let record = dir.path().join(format!("tribod-{instance}.active.json"));
+    let before = std::fs::read(&record).unwrap();
+    let at = ticks(dir.path(), &instance);
+
+    let second = Proc::spawn(dir.path(), "second", &tribod(), &["daemon.toml"])
+        .wait(Duration::from_secs(60));
+    assert_eq!(second.code(), Some(4), "{}", second.stderr);
+    assert!(
+        second.stderr.contains("another tribod serves instance"),
+        "{}",
+        second.stderr
+    );
+    // Nothing it could have touched was: the record, the quarantine, the live daemon.
+    assert_eq!(std::fs::read(&record).unwrap(), before);
+    assert!(!dir.path().join("quarantine.json").exists());
+    wait_for_ticks(dir.path(), &instance, at + 500);
+    let status = status(dir.path(), &instance);
+    assert_eq!(status["model"]["name"], "stribeck", "{status}");
+    assert_eq!(status["quarantined"], 0, "{status}");
+
+    // The live daemon's own clean stop is what the record says at the next start.
+    stop(daemon);
+    let again = restart(dir.path(), &instance);
+    assert!(previous_crash(dir.path(), &instance).is_null());
+    stop(again);
+    stop_plant_and_check(dir.path(), plant);
+}
+
+#[test]
+fn a_record_cut_short_by_a_kill_mid_write_never_blocks_the_next_start() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("record-cut");
+    // What a daemon killed in the middle of writing its record could leave, were writes
+    // not whole: half a record, and the temporary file of the write it was making.
+    std::fs::write(
+        dir.path().join(format!("tribod-{instance}.active.json")),
+        "{\n  \"pid\": 4242,\n  \"started_unix_s\": 17",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path()
+            .join(format!("tribod-{instance}.active.json.4242.3.tmp")),
+        "{\n  \"pid\": 42",
+    )
+    .unwrap();
+    let (plant, daemon) = pair(dir.path(), &instance, "");
+    let crash = previous_crash(dir.path(), &instance);
+    assert!(
+        crash["cause"].as_str().unwrap().contains("unreadable")
+            && crash["cause"].as_str().unwrap().contains("set aside as"),
+        "{crash}"
+    );
+    let status = status(dir.path(), &instance);
+    assert_eq!(status["model"]["name"], "stribeck", "{status}");
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(!names.iter().any(|n| n.ends_with(".tmp")), "{names:?}");
+    assert!(
+        names.iter().any(|n| n.contains(".active.json.unreadable-")),
+        "{names:?}"
+    );
+    stop(daemon);
+    stop_plant_and_check(dir.path(), plant);
+}

@@ -89,7 +89,9 @@ struct Mapped {
 
 impl Mapped {
     fn contains(&self, pc: u64) -> bool {
-        self.code.iter().any(|[start, end]| (*start..*end).contains(&pc))
+        self.code
+            .iter()
+            .any(|[start, end]| (*start..*end).contains(&pc))
     }
 }
 
@@ -132,7 +134,9 @@ fn unix_now() -> u64 {
 /// writers never share one), `fsync`ed, renamed over `path`, then the directory `fsync`ed.
 fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
     static WRITES: AtomicU64 = AtomicU64::new(0);
-    let name = path.file_name().map_or_else(Default::default, |n| n.to_string_lossy());
+    let name = path
+        .file_name()
+        .map_or_else(Default::default, |n| n.to_string_lossy());
     let tmp = path.with_file_name(format!(
         "{name}.{}.{}.tmp",
         std::process::id(),
@@ -150,7 +154,12 @@ fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
     }
     written?;
     if let Some(dir) = path.parent() {
-        File::open(if dir.as_os_str().is_empty() { Path::new(".") } else { dir })?.sync_all()?;
+        File::open(if dir.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            dir
+        })?
+        .sync_all()?;
     }
     Ok(())
 }
@@ -197,7 +206,8 @@ fn read_or_set_aside<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option
     read_json(path).or_else(|e| {
         let aside = path.with_file_name(format!(
             "{}.unreadable-{}",
-            path.file_name().map_or_else(Default::default, |n| n.to_string_lossy()),
+            path.file_name()
+                .map_or_else(Default::default, |n| n.to_string_lossy()),
             unix_now()
         ));
         match std::fs::rename(path, &aside) {
@@ -751,7 +761,11 @@ mod tests {
         assert_eq!(crash.sha256.as_deref(), Some("ab12"));
         assert_eq!(crash.generation, 3);
         assert!(crash.cause.contains("SIGSEGV"), "{}", crash.cause);
-        assert!(crash.cause.contains("in the code of the model misbehave"), "{}", crash.cause);
+        assert!(
+            crash.cause.contains("in the code of the model misbehave"),
+            "{}",
+            crash.cause
+        );
         let refused = second.quarantine().gate("AB12").unwrap_err();
         assert!(refused.contains("is quarantined"), "{refused}");
         assert!(
@@ -781,9 +795,15 @@ mod tests {
     fn ends_the_evidence_does_not_pin_on_the_model_quarantine_nothing() {
         for (evidence, cause) in [
             // kill -SEGV: sent, not raised by a fault.
-            ("signal 11 code 0 sender 77 addr 0x0 pc 0x1800 in_untrusted 1", "sent by process 77"),
+            (
+                "signal 11 code 0 sender 77 addr 0x0 pc 0x1800 in_untrusted 1",
+                "sent by process 77",
+            ),
             // A fault outside the model's code.
-            ("signal 11 code 1 sender 0 addr 0x8 pc 0x9000 in_untrusted 0", "outside any model's code"),
+            (
+                "signal 11 code 1 sender 0 addr 0x8 pc 0x9000 in_untrusted 0",
+                "outside any model's code",
+            ),
             ("exit in_untrusted 0", "outside any model call"),
             // SIGKILL, a power cut: nothing at all.
             ("", "cause unknown"),
@@ -827,7 +847,11 @@ mod tests {
         died(dir.path(), "a", Some(model("ab12")), "exit in_untrusted 1");
         let crash = open(dir.path(), "a").previous_crash().cloned().unwrap();
         assert!(crash.blamed, "{crash:?}");
-        assert!(crash.cause.contains("exit() called from inside"), "{}", crash.cause);
+        assert!(
+            crash.cause.contains("exit() called from inside"),
+            "{}",
+            crash.cause
+        );
 
         let memory = open(dir.path(), "b");
         memory.activate(Some(model("cd34")));
@@ -841,7 +865,11 @@ mod tests {
         drop(memory);
         let crash = open(dir.path(), "c").previous_crash().cloned().unwrap();
         assert!(!crash.blamed && crash.suspect, "{crash:?}");
-        assert!(crash.cause.contains("outside any model call"), "{}", crash.cause);
+        assert!(
+            crash.cause.contains("outside any model call"),
+            "{}",
+            crash.cause
+        );
     }
 
     #[test]
@@ -851,8 +879,14 @@ mod tests {
         first.activate(Some(model("ab12")));
         let before = std::fs::read(&first.record_path).unwrap();
         let refused = InstanceLock::take(dir.path(), "rig").unwrap_err();
-        assert!(refused.contains("another tribod serves instance \"rig\""), "{refused}");
-        assert!(refused.contains(&format!("pid {}", std::process::id())), "{refused}");
+        assert!(
+            refused.contains("another tribod serves instance \"rig\""),
+            "{refused}"
+        );
+        assert!(
+            refused.contains(&format!("pid {}", std::process::id())),
+            "{refused}"
+        );
         assert_eq!(std::fs::read(&first.record_path).unwrap(), before);
         // Another instance is its own.
         assert!(InstanceLock::take(dir.path(), "other").is_ok());
@@ -875,17 +909,30 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("tribod-rig.active.json"), "{ half").unwrap();
         // What a writer killed mid-write leaves besides: its temporary file.
-        std::fs::write(dir.path().join("tribod-rig.active.json.999999999.0.tmp"), "{").unwrap();
+        std::fs::write(
+            dir.path().join("tribod-rig.active.json.999999999.0.tmp"),
+            "{",
+        )
+        .unwrap();
         let memory = open(dir.path(), "rig");
         let crash = memory.previous_crash().unwrap();
         assert!(crash.cause.contains("unreadable"), "{}", crash.cause);
-        assert!(crash.cause.contains("tribod-rig.active.json"), "{}", crash.cause);
+        assert!(
+            crash.cause.contains("tribod-rig.active.json"),
+            "{}",
+            crash.cause
+        );
         assert!(crash.cause.contains("set aside as"), "{}", crash.cause);
         let names: Vec<String> = std::fs::read_dir(dir.path())
             .unwrap()
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
-        assert!(names.iter().any(|n| n.starts_with("tribod-rig.active.json.unreadable-")), "{names:?}");
+        assert!(
+            names
+                .iter()
+                .any(|n| n.starts_with("tribod-rig.active.json.unreadable-")),
+            "{names:?}"
+        );
         assert!(!names.iter().any(|n| n.ends_with(".tmp")), "{names:?}");
         // The new record is whole.
         let text = std::fs::read_to_string(dir.path().join("tribod-rig.active.json")).unwrap();

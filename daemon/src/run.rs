@@ -440,7 +440,8 @@ pub fn run_with(
     reload: &Arc<AtomicBool>,
 ) -> Result<Summary, DaemonError> {
     // One daemon per instance, decided before anything of the instance is touched.
-    let lock = InstanceLock::take(&cfg.faults.state_dir, &cfg.instance).map_err(DaemonError::Busy)?;
+    let lock =
+        InstanceLock::take(&cfg.faults.state_dir, &cfg.instance).map_err(DaemonError::Busy)?;
     let crash = Arc::new(
         CrashMemory::open(lock, &cfg.faults.state_dir, &cfg.instance)
             .map_err(DaemonError::CrashMemory)?,

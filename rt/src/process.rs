@@ -116,9 +116,8 @@ const FATAL: [libc::c_int; 4] = [libc::SIGSEGV, libc::SIGBUS, libc::SIGILL, libc
 
 /// The handlers these replaced (Rust's own stack-overflow handler, for SIGSEGV and SIGBUS),
 /// called after the record is written, so that their behaviour is kept.
-static PREVIOUS: [std::sync::atomic::AtomicUsize; 4] = [const {
-    std::sync::atomic::AtomicUsize::new(0)
-}; 4];
+static PREVIOUS: [std::sync::atomic::AtomicUsize; 4] =
+    [const { std::sync::atomic::AtomicUsize::new(0) }; 4];
 
 /// From now on, how this process ends is written to `file` (at offset 0, replacing what
 /// was there, then `fsync`ed) by whatever ends it, as one line of text that
@@ -271,12 +270,21 @@ unsafe fn program_counter(context: *mut libc::c_void) -> u64 {
     }
 }
 
-extern "C" fn on_fatal(signal: libc::c_int, info: *mut libc::siginfo_t, context: *mut libc::c_void) {
+extern "C" fn on_fatal(
+    signal: libc::c_int,
+    info: *mut libc::siginfo_t,
+    context: *mut libc::c_void,
+) {
     // SAFETY: the kernel passes a valid siginfo_t and ucontext_t to an SA_SIGINFO handler.
     let (code, sender, address, pc) = unsafe {
         let info = &*info;
         let sender = if info.si_code <= 0 { info.si_pid() } else { 0 };
-        (info.si_code, sender, info.si_addr() as u64, program_counter(context))
+        (
+            info.si_code,
+            sender,
+            info.si_addr() as u64,
+            program_counter(context),
+        )
     };
     Line::new()
         .text("signal ")
