@@ -379,3 +379,132 @@ fn a_record_cut_short_by_a_kill_mid_write_never_blocks_the_next_start() {
     stop(daemon);
     stop_plant_and_check(dir.path(), plant);
 }
+
+/// One thread of a process, as `/proc` shows it.
+#[derive(Debug)]
+struct ThreadView {
+    tid: u32,
+    name: String,
+    /// The scheduling policy (0 SCHED_OTHER, 1 SCHED_FIFO).
+    policy: u32,
+    /// The CPUs it may run on (`Cpus_allowed_list`).
+    cpus: String,
+}
+
+fn threads(pid: u32) -> Vec<ThreadView> {
+    let mut all = Vec::new();
+    for entry in std::fs::read_dir(format!("/proc/{pid}/task")).unwrap() {
+        let task = entry.unwrap().path();
+        let Ok(stat) = std::fs::read_to_string(task.join("stat")) else {
+            continue; // ended meanwhile
+        };
+        let Ok(status) = std::fs::read_to_string(task.join("status")) else {
+            continue;
+        };
+        let name = stat[stat.find('(').unwrap() + 1..stat.rfind(')').unwrap()].to_owned();
+        // Fields after the name, from field 3 (state) on: policy is field 41.
+        let fields: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..]
+            .split_whitespace()
+            .collect();
+        all.push(ThreadView {
+            tid: task.file_name().unwrap().to_string_lossy().parse().unwrap(),
+            name,
+            policy: fields[41 - 3].parse().unwrap(),
+            cpus: status
+                .lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+                .unwrap()
+                .trim()
+                .to_owned(),
+        });
+    }
+    all
+}
+
+/// The realtime section of a rig: SCHED_FIFO 80 on CPU 1, memory locked, nothing less.
+const RIG_REALTIME: &str =
+    "[realtime]\npolicy = \"fifo\"\npriority = 80\ncpu = 1\nlock_memory = true\nrequire_rt = true";
+
+/// True where a FIFO-pinned pair can run: root (CI), two CPUs at least.
+fn fifo_allowed(test: &str) -> bool {
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let ok = tribo_rt::realtime::effective_uid() == 0 && cpus >= 2;
+    if !ok {
+        eprintln!("{test}: skipped: SCHED_FIFO and pinning need root and 2 CPUs (CI has both)");
+    }
+    ok
+}
+
+/// A FIFO-pinned realtime pair (as a rig runs it) on `instance` with `[faults]`
+/// `loop_stall_ms = stall_ms`, whose threads are checked: the loop at SCHED_FIFO on CPU 1,
+/// every helper at SCHED_OTHER off it. Then the misbehaving model is swapped in, to spin
+/// forever in its estimate at FIFO 80 on the loop's CPU.
+fn fifo_pair_stuck_in_a_model(dir: &Path, instance: &str, stall_ms: u64) -> (Proc, Proc) {
+    let (plant, daemon) = pair(
+        dir,
+        instance,
+        &format!("loop_stall_ms = {stall_ms}\n{RIG_REALTIME}"),
+    );
+    let seen = threads(daemon.pid());
+    let main = seen.iter().find(|t| t.tid == daemon.pid()).unwrap();
+    assert_eq!((main.policy, main.cpus.as_str()), (1, "1"), "{seen:?}");
+    for name in ["tribod-supervis", "tribod-control", "tribod-writer"] {
+        let helper = seen
+            .iter()
+            .find(|t| t.name == name)
+            .unwrap_or_else(|| panic!("no thread {name}: {seen:?}"));
+        assert!(
+            !helper.cpus.split([',', '-']).any(|c| c == "1"),
+            "{name} may run on the loop's CPU: {seen:?}"
+        );
+    }
+    for other in seen.iter().filter(|t| t.tid != daemon.pid()) {
+        assert_eq!(other.policy, 0, "{other:?} inherited the loop's policy");
+    }
+    swap_misbehave(dir, instance, "spin_after_calls = 1500");
+    (plant, daemon)
+}
+
+/// Both cases in one test, one after the other: two loops spinning at FIFO 80 on CPU 1
+/// at once would starve each other (the one that does not hold the CPU never runs, and
+/// its supervisor rightly says the loop stalled outside any model call).
+#[test]
+fn a_fifo_pinned_loop_spinning_in_a_model_is_still_supervised() {
+    if !fifo_allowed("a_fifo_pinned_loop_spinning_in_a_model_is_still_supervised") {
+        return;
+    }
+    // The supervisor ends it after loop_stall_ms, naming the model.
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("fifo-stall");
+    let (plant, daemon) = fifo_pair_stuck_in_a_model(dir.path(), &instance, 1500);
+    let ended = daemon.wait(Duration::from_secs(120));
+    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
+    assert!(
+        ended.stderr.contains("it is stuck in this model") && ended.stderr.contains("misbehave"),
+        "{}",
+        ended.stderr
+    );
+    stop_plant_and_check(dir.path(), plant);
+
+    // The supervisor would wait ten minutes: SIGTERM ends it.
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("fifo-term");
+    let (plant, daemon) = fifo_pair_stuck_in_a_model(dir.path(), &instance, 600_000);
+    wait_until("the heartbeat to age", Duration::from_secs(60), || {
+        let out = ctl(dir.path(), &instance, &["stats"]);
+        out.status.success()
+            && serde_json::from_str::<serde_json::Value>(&out.stdout)
+                .ok()
+                .and_then(|s| s["heartbeat_age_ms"].as_f64())
+                .is_some_and(|age| age > 1000.0)
+    });
+    daemon.signal("TERM");
+    let ended = daemon.wait(Duration::from_secs(60));
+    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
+    assert!(
+        ended.stderr.contains("did not stop within"),
+        "{}",
+        ended.stderr
+    );
+    stop_plant_and_check(dir.path(), plant);
+}
