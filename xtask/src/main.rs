@@ -4,7 +4,11 @@
 //!   `configs/experiments/`, each case as a real `tribo-plant` and a real `tribod` process
 //!   over iceoryx2 in lockstep (the identification run first, then `tribo-mine` on its
 //!   trace), and writes `report.md` with plots; prints the summary table.
-//! - `test [ARGS..]`: builds every binary and plugin, then runs the whole test suite
+//! - `setup`: the first step of `test` alone (CI runs it before its lints, which build
+//!   the C plugin too).
+//! - `test [ARGS..]`: installs the system packages the suite needs when they are missing
+//!   (as root, with apt-get; otherwise it stops first, naming the command), builds every
+//!   binary and plugin, then runs the whole test suite
 //!   (`cargo test --workspace --no-fail-fast ARGS..`): every test binary runs even after
 //!   one fails, and the run ends with a list of every failed test.
 
@@ -207,7 +211,92 @@ impl TestTally {
     }
 }
 
+/// What the test suite needs from the system beyond a Rust toolchain: how to tell it is
+/// there, and the Debian package that provides it.
+const SYSTEM_NEEDS: [(Need, &str, &str); 4] = [
+    (
+        Need::File("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf"),
+        "fonts-dejavu-core",
+        "the measurement run's PNG plot",
+    ),
+    (
+        Need::Command("systemd-analyze"),
+        "systemd",
+        "the units' verify and security rating",
+    ),
+    (
+        Need::Command("cc"),
+        "gcc",
+        "the plugin written in C",
+    ),
+    (
+        Need::Command("systemd-nspawn"),
+        "systemd-container",
+        "the deployment test's systemd container",
+    ),
+];
+
+#[derive(Debug, Clone, Copy)]
+enum Need {
+    File(&'static str),
+    Command(&'static str),
+}
+
+impl Need {
+    fn is_met(self) -> bool {
+        match self {
+            Need::File(path) => Path::new(path).exists(),
+            Need::Command(name) => std::env::var_os("PATH").is_some_and(|paths| {
+                std::env::split_paths(&paths).any(|dir| dir.join(name).is_file())
+            }),
+        }
+    }
+}
+
+/// Installs the system packages the suite needs when they are missing and this process
+/// may (root, with apt-get); otherwise stops before anything is built, naming the one
+/// command that installs them. A missing package is never a failing test.
+fn system_packages() -> Result<()> {
+    let missing: Vec<_> = SYSTEM_NEEDS
+        .iter()
+        .filter(|(need, _, _)| !need.is_met())
+        .collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let packages: Vec<&str> = missing.iter().map(|(_, package, _)| *package).collect();
+    for (_, package, why) in &missing {
+        println!("missing system package {package} (for {why})");
+    }
+    let root = Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "0");
+    let apt = Need::Command("apt-get").is_met();
+    if !(root && apt) {
+        bail!(
+            "the tests need system packages that are missing; install them with:\n    sudo apt-get install -y {}\nthen run `cargo xtask test` again",
+            packages.join(" ")
+        );
+    }
+    println!("installing {}", packages.join(" "));
+    let mut update = Command::new("apt-get");
+    update.args(["update", "-qq"]);
+    status(update)?;
+    let mut install = Command::new("apt-get");
+    install
+        .env("DEBIAN_FRONTEND", "noninteractive")
+        .args(["install", "-y", "-qq", "--no-install-recommends"])
+        .args(&packages);
+    status(install)?;
+    if let Some((_, package, _)) = SYSTEM_NEEDS.iter().find(|(need, _, _)| !need.is_met()) {
+        bail!("{package} was installed, but what the tests need of it is still missing");
+    }
+    Ok(())
+}
+
 fn test(extra: &[String]) -> Result<()> {
+    system_packages()?;
     // The end-to-end tests start the binaries and load the plugin libraries: build them.
     let mut build = cargo();
     build.args(["build", "--workspace"]);
@@ -275,8 +364,9 @@ fn main() -> ExitCode {
             demo(&out)
         }
         Some("test") => test(&args[1..]),
+        Some("setup") => system_packages(),
         _ => {
-            eprintln!("usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..]");
+            eprintln!("usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup");
             return ExitCode::from(2);
         }
     };
