@@ -254,8 +254,10 @@ fn an_external_kill_segv_quarantines_nothing() {
             .contains("SIGSEGV sent by process"),
         "{crash}"
     );
+    // Explained, and not by the model: not even a suspect.
     assert_eq!(crash["blamed"], false, "{crash}");
-    assert_eq!(crash["suspect"], true, "{crash}");
+    assert_eq!(crash["suspect"], false, "{crash}");
+    assert_eq!(crash["unexplained_ends"], 0, "{crash}");
     assert_eq!(crash["model"], "stribeck", "{crash}");
     let status = status(dir.path(), &instance);
     assert_eq!(status["quarantined"], 0, "{status}");

@@ -366,6 +366,8 @@ impl Quarantine {
 struct Verdict {
     /// The library the evidence names (active or not), when it names one.
     blamed: Option<Mapped>,
+    /// True when nothing explains the end: it counts against the active model.
+    unexplained: bool,
     /// How the run ended, in words.
     cause: String,
 }
@@ -388,9 +390,11 @@ fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
         Some(m) => Verdict {
             cause: cause.replace("{model}", &m.name),
             blamed: Some(m),
+            unexplained: false,
         },
         None => Verdict {
             blamed: None,
+            unexplained: true,
             cause: cause.replace("{model}", "no model"),
         },
     };
@@ -412,6 +416,7 @@ fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
             ),
             None => Verdict {
                 blamed: None,
+                unexplained: true,
                 cause: format!(
                     "{} (si_code {code}) at address {address:#x}, raised by the instruction at {pc:#x}, outside any model's code{}",
                     signal_name(signal),
@@ -423,10 +428,37 @@ fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
                 ),
             },
         },
+        // abort() or raise() from inside a model call: the model ended the process.
+        Some(Evidence::Signal {
+            signal,
+            sender,
+            in_untrusted: true,
+            ..
+        }) if sender == last.pid as i32 => named(
+            active,
+            format!(
+                "{} raised by the process itself from inside a call into the model {{model}}",
+                signal_name(signal)
+            ),
+        ),
+        // systemd: a watchdog timeout, a stop that timed out. Why it came to that is not
+        // known (the supervisor acts first on a loop stuck in a model).
+        Some(Evidence::Signal {
+            signal, sender: 1, ..
+        }) => Verdict {
+            blamed: None,
+            unexplained: true,
+            cause: format!(
+                "{} sent by systemd (PID 1): a watchdog timeout or a stop that timed out",
+                signal_name(signal)
+            ),
+        },
+        // An operator's kill, another program's: explained, and not by the model.
         Some(Evidence::Signal { signal, sender, .. }) => Verdict {
             blamed: None,
+            unexplained: false,
             cause: format!(
-                "{} sent by process {sender}, not raised by a fault",
+                "{} sent by process {sender}, not raised by a fault of its code",
                 signal_name(signal)
             ),
         },
@@ -436,6 +468,7 @@ fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
         ),
         Some(Evidence::Exit { in_untrusted: false }) => Verdict {
             blamed: None,
+            unexplained: true,
             cause: "exit() called outside any model call".into(),
         },
         None if last.stalled && last.stalled_in_model => named(
@@ -444,10 +477,12 @@ fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
         ),
         None if last.stalled => Verdict {
             blamed: None,
+            unexplained: true,
             cause: "the supervisor ended its loop, stalled outside any model call".into(),
         },
         None => Verdict {
             blamed: None,
+            unexplained: true,
             cause: "cause unknown: no evidence (SIGKILL, the OOM killer, a power cut, or a stop that timed out)".into(),
         },
     }
@@ -577,6 +612,14 @@ impl CrashMemory {
                 path = %m.path.display(),
                 sha256 = m.sha256,
                 "the previous run ended abnormally: {}; the evidence names this model: it is quarantined",
+                verdict.cause
+            );
+        } else if let Some(a) = active.filter(|_| !verdict.unexplained) {
+            tracing::warn!(
+                pid = crash.pid,
+                model = a.name,
+                generation = a.generation,
+                "the previous run ended abnormally: {}; it says nothing against the model, which runs again",
                 verdict.cause
             );
         } else if let Some(a) = active {
@@ -794,10 +837,10 @@ mod tests {
     #[test]
     fn ends_the_evidence_does_not_pin_on_the_model_quarantine_nothing() {
         for (evidence, cause) in [
-            // kill -SEGV: sent, not raised by a fault.
+            // A watchdog's SIGABRT, sent by systemd.
             (
-                "signal 11 code 0 sender 77 addr 0x0 pc 0x1800 in_untrusted 1",
-                "sent by process 77",
+                "signal 6 code 0 sender 1 addr 0x0 pc 0x1800 in_untrusted 0",
+                "sent by systemd",
             ),
             // A fault outside the model's code.
             (
@@ -817,6 +860,50 @@ mod tests {
             assert_eq!(crash.unexplained_ends, 1);
             assert!(second.quarantine().list().unwrap().is_empty(), "{evidence}");
         }
+    }
+
+    #[test]
+    fn a_signal_an_operator_sent_says_nothing_against_the_model() {
+        let dir = tempfile::tempdir().unwrap();
+        // kill -SEGV: sent by process 77, not raised by a fault (the pc is the model's).
+        died(
+            dir.path(),
+            "rig",
+            Some(model("ab12")),
+            "signal 11 code 0 sender 77 addr 0x0 pc 0x1800 in_untrusted 1",
+        );
+        let second = open(dir.path(), "rig");
+        let crash = second.previous_crash().unwrap();
+        assert!(!crash.blamed && !crash.suspect, "{crash:?}");
+        assert_eq!(crash.unexplained_ends, 0);
+        assert!(
+            crash.cause.contains("sent by process 77"),
+            "{}",
+            crash.cause
+        );
+        assert!(second.record.lock().unwrap().unexplained.is_empty());
+        assert!(second.quarantine().list().unwrap().is_empty());
+    }
+
+    #[test]
+    fn abort_from_inside_a_model_call_names_the_model() {
+        let dir = tempfile::tempdir().unwrap();
+        let memory = open(dir.path(), "rig");
+        let pid = memory.record.lock().unwrap().pid;
+        drop(memory);
+        died(
+            dir.path(),
+            "rig",
+            Some(model("ab12")),
+            &format!("signal 6 code -6 sender {pid} addr 0x0 pc 0x7000 in_untrusted 1"),
+        );
+        let crash = open(dir.path(), "rig").previous_crash().cloned().unwrap();
+        assert!(crash.blamed, "{crash:?}");
+        assert!(
+            crash.cause.contains("SIGABRT raised by the process itself"),
+            "{}",
+            crash.cause
+        );
     }
 
     #[test]

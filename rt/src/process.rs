@@ -111,8 +111,15 @@ static EVIDENCE_FD: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32:
 /// Tells whether the calling thread is inside untrusted code; set once.
 static IN_UNTRUSTED: OnceLock<fn() -> bool> = OnceLock::new();
 
-/// The signals a fault of code raises; each is recorded before it ends the process.
-const FATAL: [libc::c_int; 4] = [libc::SIGSEGV, libc::SIGBUS, libc::SIGILL, libc::SIGFPE];
+/// The signals a fault of code raises, and `abort`'s; each is recorded before it ends the
+/// process.
+const FATAL: [libc::c_int; 5] = [
+    libc::SIGSEGV,
+    libc::SIGBUS,
+    libc::SIGILL,
+    libc::SIGFPE,
+    libc::SIGABRT,
+];
 
 /// The handlers these replaced (Rust's own stack-overflow handler, for SIGSEGV and SIGBUS),
 /// called after the record is written, so that their behaviour is kept.
@@ -123,7 +130,7 @@ static PREVIOUS: [std::sync::atomic::AtomicUsize; 4] =
 /// was there, then `fsync`ed) by whatever ends it, as one line of text that
 /// [`Evidence::parse`] reads back at the next start:
 ///
-/// - a fault signal (SIGSEGV, SIGBUS, SIGILL, SIGFPE): the signal, its `si_code` (positive:
+/// - a fault signal (SIGSEGV, SIGBUS, SIGILL, SIGFPE) or SIGABRT: the signal, its `si_code` (positive:
 ///   raised by the kernel for an instruction that faulted; zero or negative: sent by a
 ///   process, `kill` or `tgkill`), the sender's pid, the fault address and the program
 ///   counter of the instruction, and whether the thread was inside untrusted code

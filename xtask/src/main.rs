@@ -224,11 +224,7 @@ const SYSTEM_NEEDS: [(Need, &str, &str); 4] = [
         "systemd",
         "the units' verify and security rating",
     ),
-    (
-        Need::Command("cc"),
-        "gcc",
-        "the plugin written in C",
-    ),
+    (Need::Command("cc"), "gcc", "the plugin written in C"),
     (
         Need::Command("systemd-nspawn"),
         "systemd-container",
@@ -366,7 +362,9 @@ fn main() -> ExitCode {
         Some("test") => test(&args[1..]),
         Some("setup") => system_packages(),
         _ => {
-            eprintln!("usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup");
+            eprintln!(
+                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup"
+            );
             return ExitCode::from(2);
         }
     };

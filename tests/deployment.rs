@@ -1,0 +1,353 @@
+//! The rig as deployed: a real systemd (PID 1 of a container booted over a copy-on-write
+//! view of this machine's root), tribo installed by `configs/install-rig.sh` (the steps of
+//! `docs/operations.md`), the shipped units started with the shipped rig configs.
+//!
+//! Where this machine cannot grant a setting the rig config asks for, only that setting
+//! is overridden, by a drop-in, after the shipped config has been seen to be refused for
+//! it by name: a non-root user gets neither SCHED_FIFO nor mlockall here (no
+//! CAP_SYS_RESOURCE, a hard RLIMIT_RTPRIO of 0), which a rig PC's `LimitRTPRIO=` and
+//! `LimitMEMLOCK=` grant. Everything else, `cpu_dma_latency` included, runs as shipped.
+//!
+//! Needs root (CI runs as root), `systemd-nspawn` (`cargo xtask test` installs
+//! `systemd-container`) and overlayfs; elsewhere it says why and passes nothing off as
+//! tested.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use tribo_tests::*;
+
+/// A booted systemd container; powered off, unmounted and removed when dropped.
+struct Container {
+    dir: PathBuf,
+    root: PathBuf,
+    nspawn: Child,
+    leader: u32,
+}
+
+impl Container {
+    /// Boots one over an overlay of `/` in `dir` (off `/tmp`: the container mounts its
+    /// own), with the host's `/dev/cpu_dma_latency` bound in.
+    fn boot(dir: PathBuf) -> Self {
+        for d in ["upper", "work", "root"] {
+            std::fs::create_dir_all(dir.join(d)).unwrap();
+        }
+        let root = dir.join("root");
+        let options = format!(
+            "lowerdir=/,upperdir={},workdir={}",
+            dir.join("upper").display(),
+            dir.join("work").display()
+        );
+        sh(&format!(
+            "mount -t overlay overlay -o {options} {}",
+            root.display()
+        ));
+        // A machine id of its own, else systemd says host and machine ids are equal.
+        let id = sh("systemd-id128 new");
+        std::fs::write(root.join("etc/machine-id"), id).unwrap();
+        let nspawn = Command::new("systemd-nspawn")
+            .arg("-D")
+            .arg(&root)
+            .args([
+                "-b",
+                "--register=no",
+                "--keep-unit",
+                "--link-journal=no",
+                "--console=pipe",
+                "--private-network",
+                "--bind=/dev/cpu_dma_latency",
+                "-M",
+                "tribo-deploy",
+            ])
+            .stdin(Stdio::null())
+            .stdout(std::fs::File::create(dir.join("console.log")).unwrap())
+            .stderr(std::fs::File::create(dir.join("nspawn.log")).unwrap())
+            .spawn()
+            .expect("systemd-nspawn runs");
+        let mut container = Self {
+            dir,
+            root,
+            leader: 0,
+            nspawn,
+        };
+        let pid = container.nspawn.id();
+        let booting = Instant::now();
+        loop {
+            // nspawn's child that runs systemd (it forks helpers before it, and they go).
+            container.leader = sh_status(&format!("pgrep -P {pid} -x systemd"))
+                .1
+                .lines()
+                .find_map(|l| l.trim().parse().ok())
+                .unwrap_or(0);
+            let state = if container.leader == 0 {
+                "no PID 1 yet".to_owned()
+            } else {
+                container.run_status("systemctl is-system-running").1
+            };
+            if matches!(state.trim(), "running" | "degraded") {
+                break;
+            }
+            if booting.elapsed() > Duration::from_secs(120) {
+                let log = |name: &str| {
+                    std::fs::read_to_string(container.dir.join(name)).unwrap_or_default()
+                };
+                panic!(
+                    "systemd did not boot within 120 s (PID 1 is {}): {state}\n{}\n{}",
+                    container.leader,
+                    log("nspawn.log"),
+                    log("console.log")
+                );
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        container
+    }
+
+    /// `command` run by `sh -c` inside the container, as root: its success and output.
+    fn run_status(&self, command: &str) -> (bool, String) {
+        let out = Command::new("nsenter")
+            .args(["-t", &self.leader.to_string(), "-a", "sh", "-c", command])
+            .output()
+            .expect("nsenter runs");
+        let mut text = String::from_utf8_lossy(&out.stdout).into_owned();
+        text.push_str(&String::from_utf8_lossy(&out.stderr));
+        (out.status.success(), text)
+    }
+
+    /// `command` inside the container; panics with its output when it fails.
+    fn run(&self, command: &str) -> String {
+        let (ok, text) = self.run_status(command);
+        assert!(ok, "in the container: {command}\n{text}");
+        text
+    }
+
+    /// The unit's main pid (0 when it has none).
+    fn main_pid(&self, unit: &str) -> u32 {
+        self.run(&format!("systemctl show -P MainPID {unit}"))
+            .trim()
+            .parse()
+            .unwrap()
+    }
+
+    /// The unit's journal since boot.
+    fn journal(&self, unit: &str) -> String {
+        self.run(&format!("journalctl -u {unit} --no-pager -o cat"))
+    }
+
+    /// Waits until `unit` is active with a main pid other than `old`.
+    fn restarted(&self, unit: &str, old: u32, what: &str) -> u32 {
+        let mut pid = 0;
+        wait_until(what, Duration::from_secs(120), || {
+            pid = self.main_pid(unit);
+            pid != 0 && pid != old && self.run_status(&format!("systemctl is-active {unit}")).0
+        });
+        pid
+    }
+}
+
+impl Drop for Container {
+    fn drop(&mut self) {
+        if self.leader != 0 {
+            let _ = self.run_status("systemctl poweroff");
+        }
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while Instant::now() < deadline && matches!(self.nspawn.try_wait(), Ok(None)) {
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        let _ = self.nspawn.kill();
+        let _ = self.nspawn.wait();
+        let _ = sh_status(&format!("umount {}", self.root.display()));
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn sh_status(command: &str) -> (bool, String) {
+    let out = Command::new("sh")
+        .args(["-c", command])
+        .output()
+        .expect("sh runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr),
+    )
+}
+
+fn sh(command: &str) -> String {
+    let (ok, text) = sh_status(command);
+    assert!(ok, "{command}: {text}");
+    text
+}
+
+/// True where a systemd container can boot: root, systemd-nspawn, the device.
+fn container_possible() -> bool {
+    let root = tribo_rt::realtime::effective_uid() == 0;
+    let nspawn = sh_status("command -v systemd-nspawn").0;
+    let device = Path::new("/dev/cpu_dma_latency").exists();
+    if !(root && nspawn && device) {
+        eprintln!(
+            "deployment: skipped: needs root ({root}), systemd-nspawn ({nspawn}) and /dev/cpu_dma_latency ({device}); CI has all three"
+        );
+    }
+    root && nspawn && device
+}
+
+/// This build's files, copied where the container sees them (its `/opt/tribo-src`): the
+/// binaries and plugins as a release directory would hold them, the configs, the docs.
+fn stage_checkout(root: &Path) -> &'static str {
+    let src = root.join("opt/tribo-src");
+    let bin = src.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    for name in [
+        "tribod",
+        "triboctl",
+        "tribo-plant",
+        "tribo-measure",
+        "tribo-bridge",
+        "libtribo_plugin_coulomb.so",
+        "libtribo_plugin_stribeck.so",
+        "libtribo_plugin_neuro_fuzzy.so",
+    ] {
+        std::fs::copy(bin_dir().join(name), bin.join(name)).unwrap();
+    }
+    let checkout = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    sh(&format!(
+        "cp -r {} {} {}",
+        checkout.join("configs").display(),
+        checkout.join("docs").display(),
+        src.display()
+    ));
+    "/opt/tribo-src"
+}
+
+#[test]
+fn the_shipped_units_run_the_rig_under_a_real_systemd() {
+    if !container_possible() {
+        return;
+    }
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../target/deployment")
+        .join(std::process::id().to_string());
+    let _ = std::fs::remove_dir_all(&dir);
+    let c = Container::boot(dir);
+    let src = stage_checkout(&c.root);
+
+    // Installed as docs/operations.md says, by the script the doc shows.
+    c.run(&format!("{src}/configs/install-rig.sh {src}/bin"));
+    c.run("systemctl enable --now tribo-plant");
+
+    // As shipped: refused, naming exactly what this machine cannot grant.
+    let (started, _) = c.run_status("systemctl start tribod");
+    assert!(!started, "the shipped config cannot get FIFO here");
+    let journal = c.journal("tribod");
+    assert!(
+        journal.contains("real-time settings not granted and require_rt = true"),
+        "{journal}"
+    );
+    let refused = journal
+        .lines()
+        .find(|l| l.contains("not granted and require_rt"))
+        .unwrap();
+    assert!(refused.contains("scheduling Fifo priority 80"), "{refused}");
+    assert!(refused.contains("memory lock"), "{refused}");
+    assert!(!refused.contains("cpu_dma_latency"), "{refused}");
+    assert!(!refused.contains("cpu affinity"), "{refused}");
+    let exit = c.run("systemctl show -P ExecMainStatus tribod");
+    assert_eq!(exit.trim(), "6", "{journal}");
+
+    // The drop-in: the same config, those two settings alone changed.
+    c.run(
+        "sed -e 's/^policy = \"fifo\"/policy = \"other\"/' -e 's/^lock_memory = true/lock_memory = false/' \
+           /etc/tribo/tribod.toml > /etc/tribo/tribod-container.toml \
+         && mkdir -p /etc/systemd/system/tribod.service.d \
+         && printf '[Service]\\nExecStart=\\nExecStart=/usr/local/bin/tribod /etc/tribo/tribod-container.toml\\n' \
+           > /etc/systemd/system/tribod.service.d/container.conf \
+         && systemctl daemon-reload && systemctl reset-failed tribod",
+    );
+    let changed = c.run("diff /etc/tribo/tribod.toml /etc/tribo/tribod-container.toml || true");
+    assert_eq!(
+        changed.lines().filter(|l| l.starts_with('>')).count(),
+        2,
+        "{changed}"
+    );
+
+    // READY: a Type=notify unit is active only once tribod sent READY=1.
+    c.run("systemctl start tribod");
+    let pid = c.main_pid("tribod");
+    let journal = c.journal("tribod");
+    assert!(
+        journal.contains("real-time setting granted setting=\"cpu_dma_latency\""),
+        "{journal}"
+    );
+    // It holds the device open while it runs, and the doctor, in the unit's own mount
+    // namespace as its user, says it is granted.
+    let fds = c.run(&format!("ls -l /proc/{pid}/fd"));
+    assert!(fds.contains("/dev/cpu_dma_latency"), "{fds}");
+    let doctor = c.run(&format!(
+        "nsenter -t {pid} -m setpriv --reuid tribo --regid tribo --clear-groups \
+           /usr/local/bin/tribod --doctor /etc/tribo/tribod-container.toml"
+    ));
+    let dma = doctor
+        .lines()
+        .find(|l| l.contains("cpu_dma_latency"))
+        .unwrap_or_else(|| panic!("{doctor}"));
+    assert!(!dma.to_lowercase().contains("refused"), "{doctor}");
+
+    // status as user tribo.
+    let ctl = "runuser -u tribo -- /usr/local/bin/triboctl --instance rig1 --json";
+    let mut last = String::new();
+    let since = Instant::now();
+    while !last.contains("\"ticks\"") {
+        assert!(
+            since.elapsed() < Duration::from_secs(60),
+            "no stats under the unit: {last}\n{}\n{}",
+            c.journal("tribo-plant"),
+            c.journal("tribod")
+        );
+        std::thread::sleep(Duration::from_millis(500));
+        last = c.run_status(&format!("{ctl} stats")).1;
+    }
+    let status = c.run(&format!("{ctl} status"));
+    let status: serde_json::Value = serde_json::from_str(&status).unwrap();
+    assert_eq!(status["model"]["name"], "neuro-fuzzy", "{status}");
+
+    // reload.
+    c.run("systemctl reload tribod");
+    wait_until("the reload in the journal", Duration::from_secs(60), || {
+        c.journal("tribod").contains("SIGHUP")
+    });
+    assert_eq!(c.main_pid("tribod"), pid);
+
+    // A SIGSTOPped daemon: the watchdog kills it, systemd starts it again.
+    c.run(&format!("kill -STOP {pid}"));
+    let pid = c.restarted("tribod", pid, "a watchdog restart");
+    assert!(
+        c.journal("tribod").contains("Watchdog timeout"),
+        "{}",
+        c.journal("tribod")
+    );
+
+    // A crash (an operator's kill -SEGV): restarted, and nothing quarantined for it.
+    c.run(&format!("kill -SEGV {pid}"));
+    let pid = c.restarted("tribod", pid, "a restart after a crash");
+    wait_until("status after the crash", Duration::from_secs(60), || {
+        c.run_status(&format!("{ctl} status")).0
+    });
+    let status: serde_json::Value = serde_json::from_str(&c.run(&format!("{ctl} status"))).unwrap();
+    assert_eq!(status["quarantined"], 0, "{status}");
+    assert_eq!(status["model"]["name"], "neuro-fuzzy", "{status}");
+    let cause = status["previous_crash"]["cause"]
+        .as_str()
+        .unwrap_or_default();
+    assert!(cause.contains("SIGSEGV sent by process"), "{status}");
+
+    // A clean stop, its summary in the journal.
+    c.run("systemctl stop tribod");
+    let journal = c.journal("tribod");
+    assert!(
+        journal.contains("ticks") && journal.contains("deadline misses"),
+        "{journal}"
+    );
+    assert_eq!(c.run("systemctl show -P ExecMainStatus tribod").trim(), "0");
+    let _ = pid;
+}
