@@ -203,7 +203,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option<T>, Str
 /// Reads `path`; a file that cannot be read as JSON is renamed aside, and the error says
 /// where it went. `Ok(None)`: no file.
 fn read_or_set_aside<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option<T>, String> {
-    read_json(path).or_else(|e| {
+    read_json(path).map_err(|e| {
         let aside = path.with_file_name(format!(
             "{}.unreadable-{}",
             path.file_name()
@@ -211,8 +211,8 @@ fn read_or_set_aside<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option
             unix_now()
         ));
         match std::fs::rename(path, &aside) {
-            Ok(()) => Err(format!("{e}; set aside as {}", aside.display())),
-            Err(rename) => Err(format!("{e}; cannot set it aside: {rename}")),
+            Ok(()) => format!("{e}; set aside as {}", aside.display()),
+            Err(rename) => format!("{e}; cannot set it aside: {rename}"),
         }
     })
 }

@@ -367,8 +367,8 @@ impl Evidence {
         let number = |name: &str| field(name)?.parse::<i64>().ok();
         let hex = |name: &str| u64::from_str_radix(field(name)?.strip_prefix("0x")?, 16).ok();
         let in_untrusted = number("in_untrusted")? != 0;
-        match words.first()? {
-            &"signal" => Some(Self::Signal {
+        match *words.first()? {
+            "signal" => Some(Self::Signal {
                 signal: i32::try_from(number("signal")?).ok()?,
                 code: i32::try_from(number("code")?).ok()?,
                 sender: i32::try_from(number("sender")?).ok()?,
@@ -376,7 +376,7 @@ impl Evidence {
                 pc: hex("pc")?,
                 in_untrusted,
             }),
-            &"exit" => Some(Self::Exit { in_untrusted }),
+            "exit" => Some(Self::Exit { in_untrusted }),
             _ => None,
         }
     }
