@@ -20,8 +20,9 @@ use tribod::config::{DaemonConfig, Overrides};
 ///
 /// Exit codes (the same for every tribo binary): 0 stopped cleanly (end of the plant's
 /// run, SIGINT or SIGTERM), 2 bad arguments or config, 3 plugin refused, 4 shared-memory
-/// services could not be opened, 5 the run failed (no plant, plant silent, trace not
-/// writable), 6 a real-time setting was not granted and `require_rt = true`.
+/// services could not be opened or another tribod serves the instance, 5 the run failed
+/// (no plant, plant silent, trace not writable), 6 a real-time setting was not granted and
+/// `require_rt = true`, 7 the control loop stalled and the supervisor ended the process.
 ///
 /// SIGHUP reloads the config file: a changed `[friction_model]` is hot-swapped in, changed
 /// live values (`[control]` x_ref_m, kp_n_per_m, kd_n_s_per_m, u_max_n) are set; an invalid
