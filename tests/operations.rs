@@ -424,19 +424,37 @@ fn sigkill_at_any_moment_of_start_up_never_wedges_the_next_start() {
         "plant.toml",
         &plant_config(&instance, 600.0, "mode = \"realtime\""),
     );
-    // Kills at 0 to 30 ms into start-up, daemon and plant alternately: a kill in the
-    // first milliseconds of creating a service leaves it unfinished.
+    // Kills at random microseconds 0 to 30 ms into start-up, daemon and plant
+    // alternately, so that some land inside iceoryx2's creation of a service: between
+    // creating a file or segment and finishing it. The seed is printed; a failure names it.
+    let seed = std::env::var("TRIBO_KILL_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| u64::from(std::process::id()) ^ 0x9e37_79b9_7f4a_7c15);
+    eprintln!("kill points from seed {seed} (TRIBO_KILL_SEED={seed} repeats them)");
+    let mut state = seed;
+    let mut next_us = || {
+        // xorshift64: a reproducible sequence without a dependency.
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state % 30_000
+    };
+    let mut kills = Vec::new();
     for round in 0..60u64 {
         let (program, cfg) = if round % 2 == 0 {
             (tribod(), &daemon_cfg)
         } else {
             (tribo_plant(), &plant_cfg)
         };
+        let at_us = next_us();
+        kills.push(at_us);
         let p = Proc::spawn(dir.path(), &format!("killed-{round}"), &program, &[cfg]);
-        std::thread::sleep(Duration::from_micros(round * 500));
+        std::thread::sleep(Duration::from_micros(at_us));
         p.signal("KILL");
         let _ = p.wait(Duration::from_secs(10));
     }
+    eprintln!("killed at {kills:?} us");
     let plant = Proc::spawn(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
     let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&daemon_cfg]);
     wait_for_ticks(dir.path(), &instance, 201);

@@ -7,11 +7,15 @@
 //! fails with `HangsInCreation` and iceoryx2's own cleanup cannot remove it.
 //!
 //! A kill a moment later can leave an empty shared-memory segment (created, not yet sized)
-//! on which iceoryx2's dead-node cleanup then waits forever, in whichever process runs it:
-//! by default every node creation, node destruction and service open does.
+//! on which iceoryx2's dead-node cleanup then waits forever, in whichever process runs it
+//! (by default every node creation, node destruction and service open does), and so does
+//! every open of the service it belongs to: 0.10's open of a segment of size zero retries
+//! without ever checking its timeout (`iceoryx2-cal`, `posix_shared_memory.rs`,
+//! `MappingSizeIsZero => ()`).
 //!
-//! [`remove_stale`] runs before a process opens its services. It removes empty segments
-//! older than iceoryx2's creation timeout, has iceoryx2 clean up every dead node (all within
+//! [`remove_stale`] runs before a process opens its services. It removes every empty
+//! segment no process holds open (its creator is dead: a living one holds it from creating
+//! to sizing it), however young, has iceoryx2 clean up every dead node (all within
 //! one deadline of 3 s), then removes an unfinished service file of this instance only when it
 //! belongs to no living node: the creating node's service tag (written before the service
 //! file) is in a dead node's directory, or in none at all. It returns what it removed, for
@@ -20,7 +24,7 @@
 
 use std::collections::BTreeSet;
 use std::os::unix::fs::PermissionsExt;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use iceoryx2::config::Config;
@@ -155,28 +159,15 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
     })
     .map_err(|e| CleanupError::ListNodes(format!("{e:?}")))?;
     let global = &config.global;
-    let timeout = global.creation_timeout.max(Duration::from_millis(500));
-    // First the empty segments: iceoryx2's dead-node cleanup would wait on them forever.
-    // Empty means its creator died between creating and sizing it; nobody can use it.
-    for entry in std::fs::read_dir(SHM_DIR).into_iter().flatten().flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let Ok(meta) = entry.metadata() else {
-            continue;
-        };
-        let age = meta
-            .modified()
-            .ok()
-            .and_then(|m| SystemTime::now().duration_since(m).ok())
-            .unwrap_or_default();
-        if name.starts_with(global.prefix.as_str())
-            && meta.is_file()
-            && meta.len() == 0
-            && age > timeout
-            && std::fs::remove_file(entry.path()).is_ok()
-        {
-            removed.push(Removed::EmptySegment { file: entry.path() });
-        }
-    }
+    // First the empty segments: iceoryx2's dead-node cleanup would wait on them forever,
+    // and so would every open of the service they belong to (0.10's open of a segment of
+    // size zero retries without its timeout). Empty means its creator died between
+    // creating and sizing it, or is between the two this very moment, holding it open:
+    // one that no process holds open is a dead creator's, however young.
+    removed.extend(remove_empty_segments(
+        Path::new(SHM_DIR),
+        global.prefix.as_str(),
+    ));
     // One cleaner thread for every dead node, one after the other (iceoryx2 lets one
     // thread of a process clean at a time), each waiting for a cleanup another process has
     // begun, and all against one deadline: a segment wedged in another way would hold a
@@ -259,6 +250,74 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
     Ok(removed)
 }
 
+/// The least age of an empty segment that is removed: a creator sizes its segment within
+/// microseconds of creating it, and holds it open in between; the margin only covers the
+/// instant inside `shm_open` before the descriptor is installed.
+const EMPTY_SEGMENT_MARGIN: Duration = Duration::from_millis(50);
+
+/// Removes the empty files of `dir` named with iceoryx2's `prefix` that no process holds
+/// open (see [`held_open`]) and that are older than [`EMPTY_SEGMENT_MARGIN`].
+fn remove_empty_segments(dir: &Path, prefix: &str) -> Vec<Removed> {
+    let empty: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|entry| entry.file_name().to_string_lossy().starts_with(prefix))
+        .filter(|entry| {
+            entry.metadata().is_ok_and(|meta| {
+                let age = meta
+                    .modified()
+                    .ok()
+                    .and_then(|m| SystemTime::now().duration_since(m).ok())
+                    .unwrap_or_default();
+                meta.is_file() && meta.len() == 0 && age > EMPTY_SEGMENT_MARGIN
+            })
+        })
+        .map(|entry| entry.path())
+        .collect();
+    if empty.is_empty() {
+        return Vec::new();
+    }
+    let held = held_open(&empty);
+    empty
+        .into_iter()
+        .filter(|file| !held.contains(file))
+        // Still empty: a segment sized meanwhile is in use.
+        .filter(|file| std::fs::metadata(file).is_ok_and(|m| m.len() == 0))
+        .filter(|file| std::fs::remove_file(file).is_ok())
+        .map(|file| Removed::EmptySegment { file })
+        .collect()
+}
+
+/// Which of `files` some process holds open, by every `/proc/<pid>/fd` this process may
+/// read. The processes of one instance run as one user (iceoryx2 makes its files theirs
+/// alone), so a process whose descriptors cannot be read holds none of them.
+fn held_open(files: &[PathBuf]) -> BTreeSet<PathBuf> {
+    let mut held = BTreeSet::new();
+    for process in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        if !process
+            .file_name()
+            .to_string_lossy()
+            .bytes()
+            .all(|b| b.is_ascii_digit())
+        {
+            continue;
+        }
+        for fd in std::fs::read_dir(process.path().join("fd"))
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if let Ok(target) = std::fs::read_link(fd.path())
+                && files.contains(&target)
+            {
+                held.insert(target);
+            }
+        }
+    }
+    held
+}
+
 /// [`remove_stale`], logging what it removed (and a failure) with `tracing`.
 pub fn remove_stale_and_log(instance: &str) {
     match remove_stale(instance) {
@@ -268,5 +327,42 @@ pub fn remove_stale_and_log(instance: &str) {
             }
         }
         Err(e) => tracing::warn!(instance, "start-up cleanup: {e}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_empty_segment_nobody_holds_goes_however_young_one_held_open_stays() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |name: &str, bytes: &[u8]| {
+            let path = dir.path().join(name);
+            std::fs::write(&path, bytes).unwrap();
+            path
+        };
+        let dead = file("iox2_dead.dynamic", b"");
+        let held = file("iox2_held.dynamic", b"");
+        let sized = file("iox2_sized.dynamic", b"x");
+        let other = file("other.dynamic", b"");
+        // A creator between creating and sizing its segment holds it open.
+        let _creator = std::fs::File::open(&held).unwrap();
+        let fresh = file("iox2_fresh.dynamic", b"");
+        std::thread::sleep(EMPTY_SEGMENT_MARGIN + Duration::from_millis(10));
+        let fresher = file("iox2_within_margin.dynamic", b"");
+        let removed = remove_empty_segments(dir.path(), "iox2_");
+        let files: Vec<_> = removed
+            .iter()
+            .map(|r| match r {
+                Removed::EmptySegment { file } => file.clone(),
+                other => panic!("{other}"),
+            })
+            .collect();
+        assert_eq!(files.len(), 2, "{files:?}");
+        assert!(files.contains(&dead) && files.contains(&fresh), "{files:?}");
+        for kept in [held, sized, other, fresher] {
+            assert!(kept.exists(), "{}", kept.display());
+        }
     }
 }
