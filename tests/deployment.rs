@@ -341,6 +341,41 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
         .unwrap_or_default();
     assert!(cause.contains("SIGSEGV sent by process"), "{status}");
 
+    // The bridge, as shipped, serving a logged-in remote status: the lab's users file
+    // with the bridge's own user and an engineer's, the bridge's password beside it.
+    c.run(
+        "printf 'rig1:bridge-secret\nalice:alice-secret\n' > /etc/tribo/zenoh-users \
+         && printf 'bridge-secret\n' > /etc/tribo/zenoh-password \
+         && printf 'alice-secret\n' > /root/alice.password && chmod 0600 /root/alice.password \
+         && systemctl enable --now tribo-bridge",
+    );
+    let remote =
+        "/usr/local/bin/triboctl --remote tcp/127.0.0.1:7447 --rig rig1 --instance rig1 --json";
+    let mut answer = (false, String::new());
+    let since = Instant::now();
+    while !answer.0 {
+        assert!(
+            since.elapsed() < Duration::from_secs(60),
+            "no remote status: {}\n{}",
+            answer.1,
+            c.journal("tribo-bridge")
+        );
+        std::thread::sleep(Duration::from_millis(500));
+        answer = c.run_status(&format!(
+            "{remote} --user alice --password-file /root/alice.password status"
+        ));
+    }
+    let status: serde_json::Value = serde_json::from_str(&answer.1).unwrap();
+    assert_eq!(status["model"]["name"], "neuro-fuzzy", "{status}");
+    let bridge = c.journal("tribo-bridge");
+    assert!(
+        !bridge.contains("cannot keep off the loop's CPU"),
+        "{bridge}"
+    );
+    // Without a login the session never opens.
+    let (anonymous, text) = c.run_status(&format!("{remote} status"));
+    assert!(!anonymous, "{text}");
+
     // A clean stop, its summary in the journal.
     c.run("systemctl stop tribod");
     let journal = c.journal("tribod");

@@ -540,15 +540,31 @@ unsafe impl Send for CpuSet {}
 /// first, so a refusal of the CPU still leaves the thread at SCHED_OTHER.
 pub fn housekeeping_thread(loop_cpu: Option<usize>) -> Result<(), String> {
     let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread. Lowering a
-    // thread's own policy needs no privilege.
-    if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0 {
+    // Only a thread that inherited another policy changes it (a unit's system-call filter
+    // may refuse the call even where it would change nothing). SAFETY: `param` is a valid
+    // sched_param; pid 0 is the calling thread. Lowering a thread's own policy needs no
+    // privilege.
+    if unsafe { libc::sched_getscheduler(0) } != libc::SCHED_OTHER
+        && unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0
+    {
         return Err(format!("SCHED_OTHER: {}", errno()));
     }
     let mut set = process_cpus();
     if let Some(cpu) = loop_cpu {
         if cpu >= libc::CPU_SETSIZE as usize {
             return Err(format!("CPU {cpu} is beyond CPU_SETSIZE"));
+        }
+        // SAFETY: a zeroed cpu_set_t is valid; sched_getaffinity writes exactly its size,
+        // and CPU_ISSET reads within it (cpu checked above).
+        let already_off = unsafe {
+            let mut now: libc::cpu_set_t = std::mem::zeroed();
+            libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut now) == 0
+                && !libc::CPU_ISSET(cpu, &now)
+        };
+        if already_off {
+            // Off the loop's CPU already (a unit's CPUAffinity=, say, whose system-call
+            // filter may refuse the call that would change nothing).
+            return Ok(());
         }
         // SAFETY: cpu is within the set (checked above).
         unsafe { libc::CPU_CLR(cpu, &mut set) };
