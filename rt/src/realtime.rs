@@ -541,10 +541,12 @@ unsafe impl Send for CpuSet {}
 pub fn housekeeping_thread(loop_cpu: Option<usize>) -> Result<(), String> {
     let param = libc::sched_param { sched_priority: 0 };
     // Only a thread that inherited another policy changes it (a unit's system-call filter
-    // may refuse the call even where it would change nothing). SAFETY: `param` is a valid
-    // sched_param; pid 0 is the calling thread. Lowering a thread's own policy needs no
-    // privilege.
-    if unsafe { libc::sched_getscheduler(0) } != libc::SCHED_OTHER
+    // may refuse the call even where it would change nothing).
+    // SAFETY: sched_getscheduler on the calling thread has no preconditions.
+    let policy = unsafe { libc::sched_getscheduler(0) };
+    // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread. Lowering a
+    // thread's own policy needs no privilege.
+    if policy != libc::SCHED_OTHER
         && unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0
     {
         return Err(format!("SCHED_OTHER: {}", errno()));
