@@ -544,12 +544,13 @@ pub fn housekeeping_thread(loop_cpu: Option<usize>) -> Result<(), String> {
     // may refuse the call even where it would change nothing).
     // SAFETY: sched_getscheduler on the calling thread has no preconditions.
     let policy = unsafe { libc::sched_getscheduler(0) };
-    // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread. Lowering a
-    // thread's own policy needs no privilege.
-    if policy != libc::SCHED_OTHER
-        && unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0
-    {
-        return Err(format!("SCHED_OTHER: {}", errno()));
+    if policy != libc::SCHED_OTHER {
+        // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread. Lowering a
+        // thread's own policy needs no privilege.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
+        if rc != 0 {
+            return Err(format!("SCHED_OTHER: {}", errno()));
+        }
     }
     let mut set = process_cpus();
     if let Some(cpu) = loop_cpu {
