@@ -201,10 +201,7 @@ fn a_quarantined_config_model_starts_pd_only_with_the_fault_shown() {
             so("test_misbehave")
         ),
     );
-    let sha256 = status(dir.path(), &instance)["model"]["sha256"]
-        .as_str()
-        .unwrap()
-        .to_owned();
+    let sha256 = active_sha256(dir.path(), &instance);
     let died = daemon.wait(Duration::from_secs(60));
     assert_eq!(died.code(), None, "killed by a signal: {}", died.stderr);
 
@@ -227,6 +224,14 @@ fn a_quarantined_config_model_starts_pd_only_with_the_fault_shown() {
     assert_eq!(status["model"]["name"], "stribeck", "{status}");
     stop(again);
     stop_plant_and_check(dir.path(), plant);
+}
+
+/// The SHA-256 of the model the daemon on `instance` runs.
+fn active_sha256(dir: &Path, instance: &str) -> String {
+    status(dir, instance)["model"]["sha256"]
+        .as_str()
+        .expect("a model is active")
+        .to_owned()
 }
 
 /// `previous_crash` of the daemon on `instance`, after a restart.
@@ -272,10 +277,7 @@ fn a_sigkill_quarantines_nothing_and_a_second_within_the_hour_does() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("sigkill-suspect");
     let (plant, daemon) = pair(dir.path(), &instance, "");
-    let sha256 = status(dir.path(), &instance)["model"]["sha256"]
-        .as_str()
-        .unwrap()
-        .to_owned();
+    let sha256 = active_sha256(dir.path(), &instance);
     daemon.signal("KILL");
     daemon.wait(Duration::from_secs(60));
 
@@ -313,8 +315,7 @@ fn a_second_daemon_on_a_live_instance_changes_nothing() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("second-daemon");
     let (plant, daemon) = pair(dir.path(), &instance, "");
-    // The running daemon's files, as they are before the second one starts. Its weights
-    // file is given by the config the second one reads too.
+    // The running daemon's files, as they are before the second one starts.
     let record = dir.path().join(format!("tribod-{instance}.active.json"));
     let before = std::fs::read(&record).unwrap();
     let at = ticks(dir.path(), &instance);
