@@ -73,14 +73,27 @@ fn ten_swaps_back_and_forth_are_bumpless() {
     );
     let swaps = 10;
     for n in 0..swaps {
+        // A generous watchdog: the swap's pre-flight runs a child process, which a busy
+        // host (a parallel test run, a CPU-bound neighbour) can keep waiting for seconds.
         let answer = if n % 2 == 0 {
             json(&ctl(
                 dir.path(),
                 &instance,
-                &["swap", &so("coulomb"), "--params", &coulomb_params],
+                &[
+                    "--timeout-ms",
+                    "60000",
+                    "swap",
+                    &so("coulomb"),
+                    "--params",
+                    &coulomb_params,
+                ],
             ))
         } else {
-            json(&ctl(dir.path(), &instance, &["swap", &so("stribeck")]))
+            json(&ctl(
+                dir.path(),
+                &instance,
+                &["--timeout-ms", "60000", "swap", &so("stribeck")],
+            ))
         };
         assert_eq!(answer["generation"], n + 2, "{answer}");
         // The next swap comes after this one's slew is over and the loop is calm again.

@@ -26,9 +26,10 @@
 //!   suspect in `status`; a second such end with the same library active within
 //!   [`UNEXPLAINED_WINDOW_S`] quarantines it.
 //!
-//! Every write is a whole file written to a temporary file of its own, `fsync`ed, renamed
-//! over the old one, and the directory `fsync`ed: a crash mid-write leaves the old record,
-//! never half of one. An unreadable record is set aside (renamed `*.unreadable-<time>`)
+//! Every write is a whole file written to a temporary file of its own and renamed over the
+//! old one, the file and the directory `fsync`ed (the record's from a thread of its own
+//! right after, so that a busy disk never holds the control thread): a crash mid-write
+//! leaves the old record, never half of one. An unreadable record is set aside (renamed `*.unreadable-<time>`)
 //! and reported; it never blocks a start. None of this runs on the loop thread.
 
 use std::fs::File;
@@ -130,9 +131,23 @@ fn unix_now() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
-/// Writes `value` as JSON to `path` durably: a temporary file of this write's own (so two
-/// writers never share one), `fsync`ed, renamed over `path`, then the directory `fsync`ed.
-fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
+/// When a write reaches the disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Durable {
+    /// Before the write returns: the file and its directory are `fsync`ed.
+    Now,
+    /// Soon after, on a thread of its own: the write is whole and visible to the next
+    /// process at once (a crash of this process loses nothing of it), and only a power cut
+    /// in the next moments can find the previous record instead. The control thread's
+    /// writes are of this kind: an `fsync` waits for the file system's journal, which a
+    /// busy disk holds for seconds, and the control plane must answer meanwhile.
+    Soon,
+}
+
+/// Writes `value` as JSON to `path`, whole: a temporary file of this write's own (so two
+/// writers never share one), `fsync`ed with its directory (see [`Durable`]) around the
+/// rename over `path`.
+fn write_json(path: &Path, value: &impl Serialize, durable: Durable) -> std::io::Result<()> {
     static WRITES: AtomicU64 = AtomicU64::new(0);
     let name = path
         .file_name()
@@ -146,22 +161,58 @@ fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
     let written = (|| {
         let mut file = File::options().write(true).create_new(true).open(&tmp)?;
         file.write_all(text.as_bytes())?;
-        file.sync_all()?;
+        if durable == Durable::Now {
+            file.sync_all()?;
+        }
         std::fs::rename(&tmp, path)
     })();
     if written.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     written?;
-    if let Some(dir) = path.parent() {
-        File::open(if dir.as_os_str().is_empty() {
-            Path::new(".")
-        } else {
-            dir
-        })?
-        .sync_all()?;
+    match durable {
+        Durable::Now => sync_file_and_dir(path),
+        Durable::Soon => {
+            sync_soon(path);
+            Ok(())
+        }
     }
-    Ok(())
+}
+
+fn sync_file_and_dir(path: &Path) -> std::io::Result<()> {
+    File::open(path)?.sync_all()?;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    File::open(dir)?.sync_all()
+}
+
+/// Hands `path` to the syncing thread (started on first use; a failure is logged there).
+fn sync_soon(path: &Path) {
+    static SYNCER: Mutex<Option<std::sync::mpsc::Sender<PathBuf>>> = Mutex::new(None);
+    let mut syncer = SYNCER.lock().unwrap_or_else(|p| p.into_inner());
+    if syncer.is_none() {
+        let (tx, rx) = std::sync::mpsc::channel::<PathBuf>();
+        let started = std::thread::Builder::new()
+            .name("tribod-sync".into())
+            .spawn(move || {
+                for path in rx {
+                    if let Err(e) = sync_file_and_dir(&path) {
+                        tracing::warn!("crash memory: cannot sync {}: {e}", path.display());
+                    }
+                }
+            });
+        if started.is_ok() {
+            *syncer = Some(tx);
+        }
+    }
+    let sent = syncer
+        .as_ref()
+        .is_some_and(|tx| tx.send(path.to_owned()).is_ok());
+    if !sent {
+        let _ = sync_file_and_dir(path);
+    }
 }
 
 /// Removes the temporary files of `path`'s writes that no living process is writing: what
@@ -332,7 +383,7 @@ impl Quarantine {
             }
         };
         let result = change(&mut all)?;
-        write_json(&self.path, &all).map_err(named)?;
+        write_json(&self.path, &all, Durable::Now).map_err(named)?;
         Ok(result)
     }
 
@@ -696,7 +747,7 @@ impl CrashMemory {
                 code: m.ranges.into_iter().map(|(a, b)| [a, b]).collect(),
             })
             .collect();
-        write_json(&self.record_path, &*record)
+        write_json(&self.record_path, &*record, Durable::Soon)
             .map_err(|e| format!("{}: {e}", self.record_path.display()))
     }
 
@@ -784,7 +835,7 @@ mod tests {
                 code: vec![[0x1000, 0x2000]],
             })
             .collect();
-        write_json(&memory.record_path, &record).unwrap();
+        write_json(&memory.record_path, &record, Durable::Now).unwrap();
         std::fs::write(&memory.evidence_path, evidence).unwrap();
         drop(memory);
     }
@@ -919,7 +970,7 @@ mod tests {
         let memory = open(dir.path(), "rig");
         let mut record = memory.record.lock().unwrap().clone();
         record.active = Some(model("ab12"));
-        write_json(&memory.record_path, &record).unwrap();
+        write_json(&memory.record_path, &record, Durable::Now).unwrap();
         drop(memory);
         let third = open(dir.path(), "rig");
         let crash = third.previous_crash().unwrap();
