@@ -156,6 +156,11 @@ fn ten_swaps_back_and_forth_are_bumpless() {
     }
 }
 
+/// The loop takes a command at its next controlled tick, which a lockstep pair on a host
+/// loaded with other pairs and a CPU-bound neighbour has been seen to reach only after more
+/// than the default 2 s: a test about the trace, not the host, waits up to a minute.
+const CALM_ACTIVATION: &str = "activation_timeout_ms = 60000";
+
 #[test]
 fn a_handover_between_identical_models_leaves_the_trace_identical() {
     // Two minutes of simulated time: the swap lands well inside however slowly the host runs.
@@ -164,7 +169,7 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
         daemon_config(
             instance,
             &format!(
-                "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[trace]\npath = \"daemon.csv\"",
+                "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n{CALM_ACTIVATION}\n[trace]\npath = \"daemon.csv\"",
                 so("stribeck")
             ),
         )
@@ -193,7 +198,13 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
     let answer = json(&ctl(
         dir.path(),
         &instance,
-        &["swap", &so("stribeck"), "--handover"],
+        &[
+            "--timeout-ms",
+            "60000",
+            "swap",
+            &so("stribeck"),
+            "--handover",
+        ],
     ));
     assert_eq!(answer["handover"], true);
     let daemon_out = daemon_proc.wait(Duration::from_secs(120));
