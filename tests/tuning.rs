@@ -232,10 +232,18 @@ fn adaptation_is_held_resumed_and_saved_on_a_running_daemon() {
     // The weights: moving before the hold, constant through it, moving after it.
     let weights = Trace::read(&dir.path().join("weights.csv"));
     let theta: Vec<Vec<f64>> = weights.rows.iter().map(|r| r[1..].to_vec()).collect();
-    // Row k holds the weights after tick k + 1 (allow a tick either side of each answer).
-    let row = |tick: u64| tick as usize - 1;
-    let during = &theta[row(held_at) + 1..row(resumed_at) - 1];
-    assert!(during.len() > 3000);
+    // A row holds the weights after the tick its time names (the writer may drop rows it
+    // cannot keep up with, counted, so rows are found by their time, not their index);
+    // allow a tick either side of each answer.
+    let times = weights.column("time_s");
+    let row = |tick: u64| {
+        times
+            .iter()
+            .position(|t| (t * 1000.0).round() as u64 >= tick)
+            .unwrap_or(times.len())
+    };
+    let during = &theta[row(held_at + 1)..row(resumed_at - 1)];
+    assert!(during.len() > 1000, "{} rows held", during.len());
     assert!(
         during.iter().all(|t| t == &during[0]),
         "the weights moved while held"
