@@ -279,6 +279,13 @@ pub fn daemon_config(instance: &str, body: &str) -> String {
     format!("[ipc]\ninstance = \"{instance}\"\n{body}\n")
 }
 
+/// A `[paths]` section naming `dir` as the daemon's models and traces directory: where
+/// `rulebase`, `save_to`, `model save` and `record start` may name files.
+pub fn paths_in(dir: &Path) -> String {
+    let dir = dir.display().to_string();
+    format!("\n[paths]\nmodels = {dir:?}\ntraces = {dir:?}\n")
+}
+
 /// A lockstep run of one plant and one daemon process to completion.
 pub struct PairRun {
     /// The plant's trace.

@@ -764,7 +764,7 @@ fn signals_during_a_lockstep_wait_never_end_the_run() {
 fn recordings_start_and_stop_while_running() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-record");
-    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, "", 1000);
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &paths_in(dir.path()), 1000);
     let out = ctl(dir.path(), &instance, &["record", "stop"]);
     assert_eq!(out.code(), Some(1));
     assert!(out.stderr.contains("no recording"), "{}", out.stderr);

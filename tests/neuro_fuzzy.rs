@@ -62,7 +62,14 @@ fn from_zero_weights_the_error_vanishes_theta_stays_bounded_and_v_never_grows() 
         dir.path(),
         &plant_config(&instance, 10.0, ""),
         // The paper's law: V below is its Lyapunov function (gamma = 1e4).
-        &nf_daemon(&instance, "law = \"lyapunov\"\nsave_to = \"learnt.toml\""),
+        // [paths] follows the parameters: the weights' [trace] keys come after.
+        &nf_daemon(
+            &instance,
+            &format!(
+                "law = \"lyapunov\"\nsave_to = \"learnt.toml\"{}",
+                paths_in(dir.path())
+            ),
+        ),
     );
     let settle = settling_time(&run.plant_trace).expect("|e| ends below 10 um");
     assert!(settle < 2.0, "|e| below 10 um only after {settle} s");
@@ -161,7 +168,10 @@ fn from_mined_rules_the_error_vanishes_within_two_seconds() {
     let run = run_pair(
         dir.path(),
         &plant_config(&instance, 10.0, ""),
-        &nf_daemon(&instance, &format!("rulebase = {rulebase:?}")),
+        &nf_daemon(
+            &instance,
+            &format!("rulebase = {rulebase:?}{}", paths_in(dir.path())),
+        ),
     );
     let settle = settling_time(&run.plant_trace).expect("|e| ends below 10 um");
     assert!(settle < 2.0, "|e| below 10 um only after {settle} s");

@@ -204,3 +204,115 @@ fn shared_memory_and_the_control_service_are_the_service_users_alone() {
     daemon.signal("TERM");
     assert!(daemon.wait(Duration::from_secs(20)).status.success());
 }
+
+/// A command names files, never places: `save_to`, `record start` and `model save` write
+/// only inside `[paths]`, through no link and over no file of another's, and a pre-flight
+/// trial writes nothing at all (the host keeps `save_to`; Landlock refuses the rest).
+#[test]
+fn commands_write_only_inside_the_configured_directories_and_a_trial_writes_nothing() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("sec-files");
+    let models = dir.path().join("models");
+    let traces = dir.path().join("traces");
+    let paths = format!(
+        "[paths]\nmodels = {:?}\ntraces = {:?}\n[swap]\n{CALM_BUDGET}",
+        models.display().to_string(),
+        traces.display().to_string()
+    );
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &paths, 100);
+    let nf = so("neuro_fuzzy");
+    let swap_with = |name: &str, library: &str, params: &str| {
+        let file = write(dir.path(), name, params);
+        ctl(dir.path(), &instance, &["swap", library, "--params", &file])
+    };
+    let refused = |out: &Finished, needles: &[&str]| {
+        assert_eq!(out.code(), Some(1), "{}", out.stderr);
+        for needle in needles {
+            assert!(out.stderr.contains(needle), "{needle:?}: {}", out.stderr);
+        }
+    };
+    let outside = dir.path().join("pwned.txt");
+    let out = swap_with(
+        "evil.toml",
+        &nf,
+        &format!("save_to = {:?}", outside.display().to_string()),
+    );
+    refused(
+        &out,
+        &[
+            "parameter save_to",
+            "outside the directory",
+            "[paths] models",
+        ],
+    );
+    let out = swap_with("up.toml", &nf, "save_to = \"../pwned.txt\"");
+    refused(&out, &["parameter save_to", "not a file name"]);
+    let target = dir.path().join("target.txt");
+    std::os::unix::fs::symlink(&target, models.join("link.toml")).unwrap();
+    let out = swap_with("link.toml", &nf, "save_to = \"link.toml\"");
+    refused(&out, &["parameter save_to", "symbolic link"]);
+    let out = swap_with("read.toml", &nf, &format!("rulebase = {:?}", "/etc/passwd"));
+    refused(&out, &["parameter rulebase", "outside the directory"]);
+    // A library that writes during its trial is refused, by what it tried.
+    let written = dir.path().join("written.txt");
+    let out = swap_with(
+        "writes.toml",
+        &so("test_misbehave"),
+        &format!("write_on_create = {:?}", written.display().to_string()),
+    );
+    refused(&out, &["written.txt", "Permission denied"]);
+    assert!(!outside.exists() && !target.exists() && !written.exists());
+
+    // A legitimate save_to: the trial leaves it alone, the retirement writes it.
+    let out = swap_with("learn.toml", &nf, "save_to = \"learnt.toml\"");
+    assert!(out.status.success(), "{}", out.stderr);
+    assert!(
+        !models.join("learnt.toml").exists(),
+        "the swap's trial wrote the save_to file"
+    );
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 500);
+    // Replaced, it stays the rollback target; replaced again, it retires.
+    for next in ["stribeck", "coulomb"] {
+        let out = ctl(dir.path(), &instance, &["swap", &so(next)]);
+        assert!(out.status.success(), "{}", out.stderr);
+    }
+    wait_until(
+        "the retired model's state saved",
+        Duration::from_secs(60),
+        || models.join("learnt.toml").exists(),
+    );
+    let saved = std::fs::read_to_string(models.join("learnt.toml")).unwrap();
+    assert!(saved.contains("tribo-rulebase/1"), "{saved}");
+
+    // Recordings and saves: names inside their directory, nothing else.
+    for (args, needle) in [
+        (vec!["record", "start", "../escape.csv"], "not a file name"),
+        (
+            vec!["record", "start", "/etc/escape.csv"],
+            "outside the directory",
+        ),
+        (
+            vec!["model", "save", "/tmp/escape.toml"],
+            "outside the directory",
+        ),
+        (vec!["model", "save", ".hidden"], "may not start with '.'"),
+    ] {
+        let out = ctl(dir.path(), &instance, &args);
+        refused(&out, &[needle]);
+    }
+    let out = ctl(dir.path(), &instance, &["record", "start", "run.csv"]);
+    assert!(out.status.success(), "{}", out.stderr);
+    assert!(traces.join("run.csv").exists());
+    let out = ctl(dir.path(), &instance, &["record", "stop"]);
+    assert!(out.status.success(), "{}", out.stderr);
+    let again = ctl(dir.path(), &instance, &["record", "start", "run.csv"]);
+    refused(&again, &["run.csv"]);
+    stop(daemon);
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".txt"))
+        .collect();
+    assert!(left.is_empty(), "files written outside [paths]: {left:?}");
+}

@@ -44,7 +44,7 @@ fn step_figures(dir: &Path, tag: &str, plant_extra: &str, params: &str) -> Vec<S
     let run = run_pair(
         &case,
         &plant_config(&instance, 50.0, plant_extra),
-        &nf_daemon(&instance, params),
+        &(nf_daemon(&instance, params) + &paths_in(dir)),
     );
     let t = run.plant_trace.column("time_s");
     let steps = figures::steps(
@@ -140,7 +140,7 @@ fn sweep_error(dir: &Path, tag: &str, sensors: &str, params: &str) -> f64 {
                 "[belt]\nprofile = \"sweep\"\nfrom_m_per_s = 0.05\nto_m_per_s = 1.0\nstart_s = 3.0\nend_s = 63.0\n{sensors}"
             ),
         ),
-        &nf_daemon(&instance, &format!("{params}\nsave_to = \"learnt.toml\"")),
+        &(nf_daemon(&instance, &format!("{params}\nsave_to = \"learnt.toml\"")) + &paths_in(&case)),
     );
     let (partition, theta) = Rulebase::load(&case.join("learnt.toml"))
         .unwrap()
@@ -175,8 +175,9 @@ fn adaptation_is_held_resumed_and_saved_on_a_running_daemon() {
         &instance,
         &format!(
             // A calm budget: the swap below must not roll back on a host's stall.
-            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[trace]\nweights_path = \"weights.csv\"\nweights_every_ticks = 1\n[summary]\njson_path = \"summary.json\"",
-            so("neuro_fuzzy")
+            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[trace]\nweights_path = \"weights.csv\"\nweights_every_ticks = 1\n[summary]\njson_path = \"summary.json\"{}",
+            so("neuro_fuzzy"),
+            paths_in(dir.path())
         ),
         100,
     );
@@ -207,7 +208,7 @@ fn adaptation_is_held_resumed_and_saved_on_a_running_daemon() {
     );
     assert!(!nowhere.status.success());
     assert!(
-        nowhere.stderr.contains("is not a directory"),
+        nowhere.stderr.contains("outside the directory"),
         "{}",
         nowhere.stderr
     );

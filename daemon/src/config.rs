@@ -63,6 +63,23 @@ struct Raw {
     limits: RawLimits,
     faults: RawFaults,
     security: RawSecurity,
+    paths: RawPaths,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawPaths {
+    models: Option<PathBuf>,
+    traces: Option<PathBuf>,
+}
+
+/// The directories a command's file names live in (`[paths]`): see [`crate::files`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PathsConfig {
+    /// Rulebases and state documents (`rulebase`, `save_to`, `model save`).
+    pub models: PathBuf,
+    /// Recordings (`record start`).
+    pub traces: PathBuf,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -501,6 +518,8 @@ pub struct DaemonConfig {
     pub limits: Limits,
     /// Fault handling.
     pub faults: FaultConfig,
+    /// Where commands' files live.
+    pub paths: PathsConfig,
     /// Where plugins may be loaded from, and by whom they must be owned.
     pub plugin_policy: crate::policy::PluginPolicy,
 }
@@ -746,6 +765,19 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             format!("{} is not a directory", state_dir.display()),
         );
     }
+    // Relative directories are taken inside the state directory.
+    let in_state = |given: &Option<PathBuf>, default: &str| {
+        let path = given.clone().unwrap_or_else(|| PathBuf::from(default));
+        if path.is_absolute() {
+            path
+        } else {
+            state_dir.join(path)
+        }
+    };
+    let paths = PathsConfig {
+        models: in_state(&raw.paths.models, "models"),
+        traces: in_state(&raw.paths.traces, "traces"),
+    };
     let faults = FaultConfig {
         max_belt_speed_m_per_s: v.positive(
             "faults.max_belt_speed_m_per_s",
@@ -791,8 +823,16 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         swap,
         limits,
         faults,
+        paths,
         plugin_policy,
     })
+}
+
+impl DaemonConfig {
+    /// The directories of `[paths]`, made where missing (see [`crate::files`]).
+    pub fn dirs(&self) -> Result<crate::files::Dirs, String> {
+        crate::files::Dirs::open(&self.paths.models, &self.paths.traces)
+    }
 }
 
 /// The default staging directory: systemd's `RuntimeDirectory=` when set, else the

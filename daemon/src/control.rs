@@ -76,6 +76,11 @@ impl Controller {
         &self.models
     }
 
+    /// The models, to take their instances once the loop has ended.
+    pub fn models_mut(&mut self) -> &mut Models {
+        &mut self.models
+    }
+
     /// The active model's latched failure, if it failed.
     pub fn model_fault(&self) -> Option<EstimateError> {
         self.models.active().and_then(|s| s.fault)

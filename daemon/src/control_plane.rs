@@ -28,6 +28,7 @@ use tribo_rt::control::{ControlError, ControlServer};
 
 use crate::config::{ControlParams, DaemonConfig, ModelConfig, Overrides};
 use crate::crash::{ActiveModel, CrashMemory};
+use crate::files::{Dirs, ModelFiles, Place};
 use crate::metrics::Live;
 use crate::models::{Command, Report, ShadowReport, Slot};
 use crate::preflight;
@@ -45,6 +46,7 @@ const ROLLBACKS_KEPT: usize = 16;
 #[derive(Debug, Clone)]
 struct ModelRecord {
     library: Library,
+    /// The parameters as given (its files named, not resolved).
     params_toml: String,
     /// How it came: `config`, `swap`, `set`, `reload`.
     origin: &'static str,
@@ -91,6 +93,21 @@ pub struct Start {
     pub announce: mpsc::Sender<EventSample>,
     /// Set by SIGHUP: reload the config file.
     pub reload: Arc<AtomicBool>,
+    /// The directories commands' files live in.
+    pub dirs: Dirs,
+}
+
+/// A library that passed its pre-flight, and its instance.
+struct Prepared {
+    library: Library,
+    /// The parameters as given.
+    params_toml: String,
+    save_to: Option<PathBuf>,
+    instance: tribo_plugin_api::host::Instance,
+    /// How long `create` took here.
+    create: Duration,
+    /// How long the trial took.
+    trial: Duration,
 }
 
 /// The control thread's state.
@@ -122,6 +139,8 @@ struct Manager {
     preflight: Result<preflight::Settings, preflight::TrialError>,
     /// Adaptation is held (`model adapt off`), as the loop last reported.
     adaptation_held: bool,
+    /// Where commands' files live.
+    dirs: Dirs,
 }
 
 fn ms(ns: u64) -> f64 {
@@ -147,6 +166,7 @@ impl Manager {
             fault: None,
             quarantined: start.quarantined,
             adaptation_held: false,
+            dirs: start.dirs,
             crash: start.crash,
             preflight: preflight::Settings::locate(start.cfg.swap.trial_step),
             params: start.cfg.control,
@@ -347,7 +367,7 @@ impl Manager {
             Report::SensorCleared { .. } | Report::SensorStillStale { .. } => {}
             Report::Exported { .. } => {}
             // Destroyed here, off the real-time thread.
-            Report::Retired(slot) => drop(slot),
+            Report::Retired(slot) => slot.retire(),
             Report::Buffer(buffer) => drop(buffer),
         }
     }
@@ -457,16 +477,7 @@ impl Manager {
         plugin: &Path,
         params: Option<String>,
         pin: Option<&str>,
-    ) -> Result<
-        (
-            Library,
-            String,
-            tribo_plugin_api::host::Instance,
-            Duration,
-            Duration,
-        ),
-        String,
-    > {
+    ) -> Result<Prepared, String> {
         if !plugin.is_absolute() {
             return Err(format!(
                 "the plugin path {} is not absolute (triboctl makes it so)",
@@ -497,12 +508,17 @@ impl Manager {
             .preflight
             .as_ref()
             .map_err(|e| format!("refused before anything changed: {e}"))?;
+        let mut given = String::new();
+        let dirs = &self.dirs;
         let (library, trial) = preflight::load(
             settings,
             &file,
             &self.cfg.swap.stage_dir,
             pin,
-            params_for,
+            |name| {
+                given = params_for(name);
+                ModelFiles::resolve(&given, dirs)
+            },
             &context,
             |staged| self.crash.quarantine().gate(staged.sha256()),
         )
@@ -510,16 +526,22 @@ impl Manager {
         // Its code is mapped: a fault in it from now on (in create, a shadow trial, a live
         // tick) is evidence the next start can read.
         self.crash.note_mapped();
-        let params_toml = trial.params.clone();
         let created = Instant::now();
         let instance = library
-            .instantiate(&params_toml, &context)
+            .instantiate(&trial.files.params, &context)
             .map_err(|e| format!("refused before anything changed: {e}"))?;
         let create = created.elapsed();
         for warning in instance.warnings() {
             tracing::warn!(model = library.name(), "{warning}");
         }
-        Ok((library, params_toml, instance, create, trial.cost))
+        Ok(Prepared {
+            library,
+            params_toml: given,
+            save_to: trial.files.save_to,
+            instance,
+            create,
+            trial: trial.cost,
+        })
     }
 
     fn swap(
@@ -544,11 +566,17 @@ impl Manager {
             this.swap_refused(0, &why);
             Err(why)
         };
-        let (library, params_toml, instance, create, trial) =
-            match self.prepare(plugin, params, pin) {
-                Ok(prepared) => prepared,
-                Err(why) => return refuse(self, why),
-            };
+        let Prepared {
+            library,
+            params_toml,
+            save_to,
+            instance,
+            create,
+            trial,
+        } = match self.prepare(plugin, params, pin) {
+            Ok(prepared) => prepared,
+            Err(why) => return refuse(self, why),
+        };
         let expect_active = self.active.unwrap_or(0);
         if handover {
             let Some(active) = self.active.and_then(|g| self.models.get(&g)) else {
@@ -589,7 +617,7 @@ impl Manager {
         )));
         let prepared = now_ns();
         let sent = self.send(Command::Swap {
-            model: Slot::new(instance, generation),
+            model: Slot::new(instance, generation).saving_to(save_to),
             handover,
             shadow_ticks,
             expect_active,
@@ -720,9 +748,12 @@ impl Manager {
             .cloned()
         {
             let context = params.context(&self.cfg.context);
+            let files = ModelFiles::resolve(&record.params_toml, &self.dirs).map_err(|e| {
+                format!("refused, nothing changed: re-creating the model for the new values: {e}")
+            })?;
             let instance = record
                 .library
-                .instantiate(&record.params_toml, &context)
+                .instantiate(&files.params, &context)
                 .map_err(|e| format!("refused, nothing changed: re-creating the model for the new values failed: {e}"))?;
             let generation = self.next_generation;
             self.next_generation += 1;
@@ -733,7 +764,7 @@ impl Manager {
                     ..record
                 },
             );
-            replacement = Some(Slot::new(instance, generation));
+            replacement = Some(Slot::new(instance, generation).saving_to(files.save_to));
         }
         let replaced = replacement.as_ref().map(|s| s.generation);
         self.send(Command::Set {
@@ -817,7 +848,11 @@ impl Manager {
     fn record(&mut self, path: Option<PathBuf>) -> Result<RecordAnswer, String> {
         let gone = || "the trace writer is gone".to_owned();
         match path {
-            Some(path) => {
+            Some(given) => {
+                let path = self
+                    .dirs
+                    .name(Place::Traces, &given)
+                    .map_err(|e| format!("record start {e}"))?;
                 let (reply, answer) = mpsc::channel();
                 self.recording
                     .send(Recording::Start {
@@ -868,20 +903,13 @@ impl Manager {
 
     /// `model save PATH`: the active state, exported on the loop into a buffer allocated
     /// here, rendered by its library here, and written whole (a temporary file renamed).
-    fn save(&mut self, path: &Path) -> Result<SaveAnswer, String> {
+    fn save(&mut self, given: &Path) -> Result<SaveAnswer, String> {
+        let path = self
+            .dirs
+            .to_write(Place::Models, given)
+            .map_err(|e| format!("model save {e}"))?;
+        let path = path.as_path();
         let refused = |why: String| format!("model save {}: {why}", path.display());
-        if !path.is_absolute() {
-            return Err(refused("the path must be absolute".into()));
-        }
-        let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
-            return Err(refused("the path names no file".into()));
-        };
-        if !dir.is_dir() {
-            return Err(refused(format!("{} is not a directory", dir.display())));
-        }
-        if path.is_dir() {
-            return Err(refused("it is a directory".into()));
-        }
         self.drain();
         if self.active.is_none() {
             return Err(refused("there is no active model".into()));
@@ -908,17 +936,8 @@ impl Manager {
         let document = library
             .render_state(&state)
             .map_err(|e| refused(e.to_string()))?;
-        let temporary = dir.join(format!(
-            ".{}.{}.tmp",
-            name.to_string_lossy(),
-            std::process::id()
-        ));
-        let written =
-            std::fs::write(&temporary, &document).and_then(|()| std::fs::rename(&temporary, path));
-        if let Err(e) = written {
-            let _ = std::fs::remove_file(&temporary);
-            return Err(refused(format!("cannot write it: {e}")));
-        }
+        crate::files::write_whole(path, document.as_bytes())
+            .map_err(|e| refused(format!("cannot write it: {e}")))?;
         tracing::info!(
             path = %path.display(),
             generation,
@@ -1089,6 +1108,7 @@ fn needs_restart(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
         swap,
         limits,
         faults,
+        paths,
         plugin_policy: _,
     } = new;
     [
@@ -1104,6 +1124,7 @@ fn needs_restart(old: &DaemonConfig, new: &DaemonConfig) -> Vec<&'static str> {
         ("[swap]", *swap == old.swap),
         ("[limits]", *limits == old.limits),
         ("[faults]", *faults == old.faults),
+        ("[paths]", *paths == old.paths),
     ]
     .into_iter()
     .filter(|(_, same)| !same)

@@ -19,6 +19,7 @@ pub mod config;
 pub mod control;
 pub mod control_plane;
 pub mod crash;
+pub mod files;
 pub mod metrics;
 pub mod models;
 pub mod notify;

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::Serialize;
 use tribo_plugin_api::host::EstimateError;
-use tribo_protocol::control::StatsAnswer;
+use tribo_protocol::control::{COMPUTE_BUCKETS_NS, LATENCY_BUCKETS_NS, StatsAnswer};
 use tribo_rt::stats::{Latency, Percentiles};
 
 /// The loop's latency histograms, ns.
@@ -73,6 +73,28 @@ impl SharedHistogram {
     pub fn record(&self, ns: u64) {
         let i = ((ns / self.width_ns) as usize).min(self.buckets.len() - 1);
         self.buckets[i].fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// The counts in the buckets bounded by `le_ns` (and one above them all), with the
+    /// sum of the values at their buckets' upper edges.
+    pub fn buckets(&self, le_ns: &[u64]) -> tribo_protocol::control::Buckets {
+        let mut counts = vec![0; le_ns.len() + 1];
+        let mut sum_ns = 0u64;
+        for (i, b) in self.buckets.iter().enumerate() {
+            let n = b.load(Ordering::Relaxed);
+            if n == 0 {
+                continue;
+            }
+            let upper = (i as u64 + 1) * self.width_ns;
+            sum_ns = sum_ns.saturating_add(n.saturating_mul(upper));
+            let at = le_ns.partition_point(|&le| le < upper);
+            counts[at] += n;
+        }
+        tribo_protocol::control::Buckets {
+            le_ns: le_ns.to_vec(),
+            counts,
+            sum_ns,
+        }
     }
 
     /// The upper edge of the bucket holding quantile `q`, ns (0 when empty).
@@ -271,6 +293,11 @@ impl Live {
             sensor_to_command_p50_ns: self.sensor_to_command.quantile(0.5),
             sensor_to_command_p99_ns: self.sensor_to_command.quantile(0.99),
             heartbeat_age_ms: self.heartbeat_age_ms(),
+            histograms: Some(tribo_protocol::control::Histograms {
+                wake_up: self.wake_up.buckets(&LATENCY_BUCKETS_NS),
+                compute: self.compute.buckets(&COMPUTE_BUCKETS_NS),
+                sensor_to_command: self.sensor_to_command.buckets(&LATENCY_BUCKETS_NS),
+            }),
         }
     }
 

@@ -32,6 +32,11 @@ pub struct Slot {
     pub generation: u64,
     /// Set once it failed outside probation; it is not called again until `fault reset`.
     pub fault: Option<EstimateError>,
+    /// Where its state document is written when it retires (the model's `save_to`,
+    /// resolved by [`crate::files::ModelFiles`]).
+    pub save_to: Option<std::path::PathBuf>,
+    /// It was active at some tick: only then is its state worth saving.
+    pub served: bool,
 }
 
 impl Slot {
@@ -41,6 +46,48 @@ impl Slot {
             instance,
             generation,
             fault: None,
+            save_to: None,
+            served: false,
+        }
+    }
+
+    /// The same, saving its document to `save_to` when it retires.
+    pub fn saving_to(mut self, save_to: Option<std::path::PathBuf>) -> Self {
+        self.save_to = save_to;
+        self
+    }
+
+    /// Destroys the instance, off the loop; first, when it has a `save_to` and was ever
+    /// active, its state is exported, rendered by its library and written whole there (a
+    /// shadow trial or a refused activation leaves the file as it was).
+    pub fn retire(mut self) {
+        let Some(path) = self.save_to.take().filter(|_| self.served) else {
+            return;
+        };
+        let document = self
+            .instance
+            .export_state()
+            .map_err(|e| e.to_string())
+            .and_then(|state| {
+                self.instance
+                    .library()
+                    .render_state(&state)
+                    .map_err(|e| e.to_string())
+            });
+        let written = document.and_then(|text| {
+            crate::files::write_whole(&path, text.as_bytes()).map_err(|e| e.to_string())
+        });
+        match written {
+            Ok(()) => tracing::info!(
+                generation = self.generation,
+                path = %path.display(),
+                "the retired model's state is saved"
+            ),
+            Err(e) => tracing::error!(
+                generation = self.generation,
+                path = %path.display(),
+                "cannot save the retired model's state: {e}"
+            ),
         }
     }
 }
@@ -370,6 +417,16 @@ impl Models {
         }
     }
 
+    /// Every instance still held (active, previous, in shadow trial), once the loop has
+    /// ended: for [`Slot::retire`].
+    pub fn take_slots(&mut self) -> Vec<Slot> {
+        let shadow = self.shadow.take().map(|s| s.slot);
+        [self.active.take(), self.previous.take(), shadow]
+            .into_iter()
+            .flatten()
+            .collect()
+    }
+
     /// The active instance.
     pub fn active(&self) -> Option<&Slot> {
         self.active.as_ref()
@@ -483,6 +540,8 @@ impl Models {
         if let Some(older) = self.previous.take() {
             self.retire(older);
         }
+        let mut new = new;
+        new.served = true;
         self.previous = self.active.replace(new);
         self.probation_left = self.probation_ticks;
         self.offset_ticks_left = 0;
@@ -580,6 +639,7 @@ impl Models {
                     let mut replacement =
                         self.take_state(replacement, expect_active, state_buffer)?;
                     replacement.fault = self.active.as_ref().and_then(|a| a.fault);
+                    replacement.served = true;
                     if let Some(old) = self.active.replace(replacement) {
                         self.retire(old);
                     }

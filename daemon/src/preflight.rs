@@ -26,6 +26,8 @@ use tribo_plugin_api::ModelContext;
 use tribo_plugin_api::host::{Instance, Library, LoadStep, Staged};
 use tribo_rt::ExitCode;
 
+use crate::files::ModelFiles;
+
 /// A step of the trial, as the child names it on its stdout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Step {
@@ -150,8 +152,8 @@ pub struct TrialReport {
     /// What the grid showed that probation would also see (NaN, a caught panic, an
     /// error status); none refuses the library.
     pub findings: Vec<String>,
-    /// The parameters the model was created with.
-    pub params: String,
+    /// The parameters the model was created with, its files resolved.
+    pub files: ModelFiles,
 }
 
 /// Why a trial refused a library.
@@ -233,7 +235,7 @@ fn exit_text(status: i32, step: Step) -> String {
 pub fn trial(
     settings: &Settings,
     file: &Path,
-    params_for: impl FnOnce(&str) -> String,
+    params_for: impl FnOnce(&str) -> Result<ModelFiles, String>,
     context: &ModelContext,
 ) -> Result<TrialReport, TrialError> {
     let started = Instant::now();
@@ -251,7 +253,8 @@ pub fn trial(
         .map_err(|e| TrialError::Spawn(format!("{}: {e}", settings.program.display())))?;
     let mut stdin = child.stdin.take();
     let mut params_for = Some(params_for);
-    let mut params = String::new();
+    let mut files = ModelFiles::default();
+    let mut host_refusal = None;
     let stdout = child.stdout.take().expect("stdout is piped");
     let (lines, from_child) = mpsc::channel();
     let reader = std::thread::Builder::new()
@@ -286,8 +289,18 @@ pub fn trial(
                     // to the end. A child that is gone by now fails its next step.
                     "model" => {
                         if let (Some(f), Some(mut pipe)) = (params_for.take(), stdin.take()) {
-                            params = f(rest);
-                            let _ = pipe.write_all(params.as_bytes());
+                            match f(rest) {
+                                Ok(resolved) => {
+                                    files = resolved;
+                                    let _ = pipe.write_all(files.params.as_bytes());
+                                }
+                                // Killed before its stdin closes: it never creates the
+                                // model with no parameters.
+                                Err(why) => {
+                                    let _ = child.kill();
+                                    host_refusal = Some(why);
+                                }
+                            }
                         }
                     }
                     "refused" => refusal = Some(rest.to_owned()),
@@ -308,6 +321,9 @@ pub fn trial(
     let status = wait_until(&mut child, deadline);
     // Not joined: a grandchild could hold the pipe open; the thread ends when it closes.
     drop(reader);
+    if let Some(why) = host_refusal {
+        return Err(TrialError::Refused(why));
+    }
     verdict?;
     let step = step.unwrap_or(Step::Map);
     use std::os::unix::process::ExitStatusExt;
@@ -328,7 +344,7 @@ pub fn trial(
         (Some(0), None) if step == Step::Exit => Ok(TrialReport {
             cost: started.elapsed(),
             findings,
-            params,
+            files,
         }),
         (code, None) => Err(TrialError::Exited {
             step,
@@ -405,6 +421,16 @@ pub fn probe(file: &Path, context: &ModelContext) -> ExitCode {
     if let Err(e) = tribo_rt::process::confine(limits) {
         println!("refused the pre-flight cannot confine itself: {e}");
         return ExitCode::Failed;
+    }
+    // A trial has nothing to write: the host keeps a model's save paths to itself
+    // (`files::ModelFiles`), so a write here is the library's own doing, and fails.
+    match tribo_rt::process::forbid_writes() {
+        Ok(None) => {}
+        Ok(Some(why)) => println!("finding the trial cannot forbid file writes: {why}"),
+        Err(e) => {
+            println!("refused the pre-flight cannot forbid file writes: {e}");
+            return ExitCode::Failed;
+        }
     }
     let step = |s: Step| {
         println!("step {}", s.name());
@@ -505,7 +531,7 @@ pub fn load(
     path: &Path,
     stage_dir: &Path,
     pin: Option<&str>,
-    params_for: impl FnOnce(&str) -> String,
+    params_for: impl FnOnce(&str) -> Result<ModelFiles, String>,
     context: &ModelContext,
     gate: impl FnOnce(&Staged) -> Result<(), String>,
 ) -> Result<(Library, TrialReport), PreflightError> {

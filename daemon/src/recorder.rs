@@ -302,6 +302,17 @@ struct TraceFile {
 
 impl TraceFile {
     fn create(path: PathBuf) -> std::io::Result<Self> {
+        let file = File::create(&path)?;
+        Self::in_file(path, file)
+    }
+
+    /// A recording (`record start`): a new file, never one that exists.
+    fn create_new(path: PathBuf) -> std::io::Result<Self> {
+        let file = crate::files::create_new(&path)?;
+        Self::in_file(path, file)
+    }
+
+    fn in_file(path: PathBuf, file: File) -> std::io::Result<Self> {
         let out = if tribo_rt::recording::is_mcap(&path) {
             let channels = mcap_channels();
             let list: Vec<Channel> = channels
@@ -312,9 +323,9 @@ impl TraceFile {
                     json_schema,
                 })
                 .collect();
-            TraceOut::Mcap(Box::new(McapFile::create(&path, &list)?))
+            TraceOut::Mcap(Box::new(McapFile::in_file(file, &list)?))
         } else {
-            let mut out = BufWriter::with_capacity(1 << 20, File::create(&path)?);
+            let mut out = BufWriter::with_capacity(1 << 20, file);
             writeln!(out, "{}", TraceRecord::CSV_HEADER)?;
             TraceOut::Csv(out)
         };
@@ -422,7 +433,7 @@ fn handle_recording(request: Recording, trace: &mut Option<TraceFile>) {
                     "already recording to {}; record stop first",
                     t.path.display()
                 )),
-                None => TraceFile::create(path.clone())
+                None => TraceFile::create_new(path.clone())
                     .map(|t| {
                         tracing::info!(path = %path.display(), "recording the trace");
                         *trace = Some(t);

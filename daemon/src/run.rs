@@ -21,6 +21,7 @@ use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
 use crate::control::Controller;
 use crate::control_plane;
 use crate::crash::{ActiveModel, CrashMemory, InstanceLock, Quarantine};
+use crate::files::{Dirs, ModelFiles};
 use crate::metrics::{Live, Stats, Summary};
 use crate::models::{Models, Slot};
 use crate::notify;
@@ -38,6 +39,9 @@ pub enum PluginError {
     /// The model refused to be created.
     #[error(transparent)]
     Create(#[from] CreateError),
+    /// A directory of `[paths]` cannot be made or read.
+    #[error("{0}")]
+    Files(String),
     /// The pre-flight refused the library (see [`crate::preflight`]).
     #[error(transparent)]
     Preflight(#[from] crate::preflight::PreflightError),
@@ -138,7 +142,7 @@ pub struct CheckReport {
 /// Loads the configured plugin (from a private copy, so that the file may be replaced on
 /// disk while it runs, after its pre-flight, unless it is quarantined) and creates its
 /// instance.
-pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
+pub fn load_model(cfg: &DaemonConfig, dirs: &Dirs) -> Result<Option<Loaded>, PluginError> {
     let Some(model) = &cfg.model else {
         return Ok(None);
     };
@@ -160,11 +164,11 @@ pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
         &file,
         &cfg.swap.stage_dir,
         model.sha256.as_deref(),
-        |_| model.params_toml.clone(),
+        |_| ModelFiles::resolve(&model.params_toml, dirs),
         &cfg.context,
         |staged| Quarantine::in_dir(&cfg.faults.state_dir).gate(staged.sha256()),
     )?;
-    let instance = library.instantiate(&model.params_toml, &cfg.context)?;
+    let instance = library.instantiate(&trial.files.params, &cfg.context)?;
     for warning in instance.warnings() {
         tracing::warn!(model = library.name(), "{warning}");
     }
@@ -176,13 +180,26 @@ pub fn load_model(cfg: &DaemonConfig) -> Result<Option<Instance>, PluginError> {
         preflight_ms = trial.cost.as_secs_f64() * 1e3,
         "friction model loaded"
     );
-    Ok(Some(instance))
+    Ok(Some(Loaded {
+        instance,
+        save_to: trial.files.save_to,
+    }))
+}
+
+/// The configured model, loaded.
+#[derive(Debug)]
+pub struct Loaded {
+    /// Its instance.
+    pub instance: Instance,
+    /// Where its state is saved when it retires.
+    pub save_to: Option<PathBuf>,
 }
 
 /// Validates everything short of starting the loop: loads the plugin, creates an instance
 /// and evaluates it once at the nominal belt speed.
 pub fn check(cfg: &DaemonConfig) -> Result<CheckReport, PluginError> {
-    let Some(mut instance) = load_model(cfg)? else {
+    let dirs = cfg.dirs().map_err(PluginError::Files)?;
+    let Some(Loaded { mut instance, .. }) = load_model(cfg, &dirs)? else {
         return Ok(CheckReport {
             library: None,
             estimate_at_belt_speed_n: None,
@@ -451,7 +468,14 @@ pub fn run_with(
     }
     // A quarantined configured model: PD only, the fault latched and saying why; never a
     // restart loop.
-    let (model, quarantined) = match load_model(cfg) {
+    let dirs = match cfg.dirs() {
+        Ok(dirs) => dirs,
+        Err(e) => {
+            crash.ended_cleanly();
+            return Err(PluginError::Files(e).into());
+        }
+    };
+    let (model, quarantined) = match load_model(cfg, &dirs) {
         Ok(model) => (model, None),
         Err(PluginError::Preflight(e @ preflight::PreflightError::Gate { .. })) => {
             let why = format!("{e}; running PD only");
@@ -466,9 +490,18 @@ pub fn run_with(
     crash.activate(
         model
             .as_ref()
-            .map(|m| ActiveModel::of(m.library(), 1, "config")),
+            .map(|m| ActiveModel::of(m.instance.library(), 1, "config")),
     );
-    let result = run_loaded(cfg, overrides, stop, reload, model, quarantined, &crash);
+    let result = run_loaded(
+        cfg,
+        overrides,
+        stop,
+        reload,
+        model,
+        quarantined,
+        &crash,
+        dirs,
+    );
     // Every return is of the daemon's own making; only a death skips this.
     crash.ended_cleanly();
     result
@@ -479,9 +512,10 @@ fn run_loaded(
     overrides: &Overrides,
     stop: &AtomicBool,
     reload: &Arc<AtomicBool>,
-    model: Option<Instance>,
+    model: Option<Loaded>,
     quarantined: Option<String>,
     crash: &Arc<CrashMemory>,
+    dirs: Dirs,
 ) -> Result<Summary, DaemonError> {
     let trace_err = |source| DaemonError::Trace {
         path: cfg.trace.path.clone().unwrap_or_default(),
@@ -525,7 +559,8 @@ fn run_loaded(
         Some(_) => match control_plane::start(control_plane::Start {
             cfg: cfg.clone(),
             overrides: overrides.clone(),
-            library: model.as_ref().map(|m| m.library().clone()),
+            library: model.as_ref().map(|m| m.instance.library().clone()),
+            dirs,
             quarantined,
             crash: Arc::clone(crash),
             live: Arc::clone(&live),
@@ -546,7 +581,11 @@ fn run_loaded(
     let controller = Controller::with_models(
         cfg.control,
         Models::new(
-            model.map(|m| Slot::new(m, 1)),
+            model.map(|m| {
+                let mut slot = Slot::new(m.instance, 1).saving_to(m.save_to);
+                slot.served = true;
+                slot
+            }),
             Some(report_queue),
             cfg.swap.slew_ticks,
             cfg.swap.probation_ticks,
@@ -626,13 +665,15 @@ fn run_loaded(
     if let Ok(Some(sequence)) = result {
         tracing::info!(sequence, "the plant finished its run");
     }
-    let (mut stats, model_fault, dropped) = tick.into_parts();
+    let (mut stats, model_fault, dropped, slots) = tick.into_parts();
     stats.counters.loop_allocations = loop_allocations.map(|a| a.tribo);
     stats.counters.ipc_allocations = loop_allocations.map(|a| a.ipc);
     notify::stopping();
     if let Some(control) = control {
         control.finish();
     }
+    // Off the loop, which has ended: what it held is destroyed here, its state saved.
+    slots.into_iter().for_each(Slot::retire);
     live.publish(&stats);
     // A trace that could not be written mid-run costs rows, never the run: the summary
     // and the log say how many and why.

@@ -27,7 +27,7 @@ use tribo_rt::clock::{Release, now_ns};
 use crate::config::{DaemonConfig, SensorRecovery};
 use crate::control::{Controller, TickOutcome};
 use crate::metrics::{Live, Stats};
-use crate::models::{self, Report};
+use crate::models::{self, Report, Slot};
 use crate::recorder::{Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 use crate::samples::{Refusal, SampleGate, Verdict};
 
@@ -404,8 +404,9 @@ impl Tick {
     }
 
     /// The end of the loop: the statistics (with the events and reports lost to full
-    /// queues counted in), the model's fault in words, and the trace rows dropped.
-    pub fn into_parts(mut self) -> (Stats, Option<String>, u64) {
+    /// queues counted in), the model's fault in words, the trace rows dropped, and the
+    /// instances still held (to be retired off the loop).
+    pub fn into_parts(mut self) -> (Stats, Option<String>, u64, Vec<Slot>) {
         self.stats.counters.lost_events =
             self.recorder.dropped_events + self.controller.models().lost_reports;
         let fault = self.controller.model_fault().map(|kind| {
@@ -420,6 +421,7 @@ impl Tick {
                 format!("{kind}: {detail}")
             }
         });
-        (self.stats, fault, self.recorder.dropped_rows)
+        let slots = self.controller.models_mut().take_slots();
+        (self.stats, fault, self.recorder.dropped_rows, slots)
     }
 }

@@ -416,7 +416,46 @@ pub struct StatsAnswer {
     /// Milliseconds since the loop last moved (see [`StatusAnswer::heartbeat_age_ms`]).
     #[serde(default)]
     pub heartbeat_age_ms: f64,
+    /// The latency histograms since start, in fixed buckets (for Prometheus).
+    #[serde(default)]
+    pub histograms: Option<Histograms>,
 }
+
+/// The daemon's latency histograms, in the buckets of [`LATENCY_BUCKETS_NS`] and
+/// [`COMPUTE_BUCKETS_NS`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Histograms {
+    /// Wake-up latency.
+    pub wake_up: Buckets,
+    /// Compute time of a tick.
+    pub compute: Buckets,
+    /// Sensor sample to command.
+    pub sensor_to_command: Buckets,
+}
+
+/// One histogram: `counts[i]` values at most `le_ns[i]` (and above the bound before);
+/// the last count is of the values above every bound.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Buckets {
+    /// Upper bounds, ns, increasing.
+    pub le_ns: Vec<u64>,
+    /// Per bucket (not cumulative), one more than `le_ns`.
+    pub counts: Vec<u64>,
+    /// The sum of the values, ns (to the resolution of the daemon's recording).
+    pub sum_ns: u64,
+}
+
+/// Bucket bounds for latencies of a 1 to 10 kHz loop, ns: 1 µs to 10 ms.
+pub const LATENCY_BUCKETS_NS: [u64; 14] = [
+    1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000, 2_000_000,
+    5_000_000, 10_000_000, 20_000_000,
+];
+
+/// Bucket bounds for a tick's compute time, ns: 100 ns to 100 µs (a tenth of a 10 kHz
+/// period is 10 µs).
+pub const COMPUTE_BUCKETS_NS: [u64; 10] = [
+    100, 200, 500, 1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000,
+];
 
 /// How a shadow trial went.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -61,6 +61,29 @@ pub fn confine(limits: Limits) -> Result<(), String> {
     Ok(())
 }
 
+/// Forbids this process and its children every write to the file system from now on
+/// (Landlock: creating, writing, truncating, renaming and removing files, anywhere),
+/// whatever its user may write. Descriptors open already (the pipes to a parent) keep
+/// working. `Ok(None)` when in force; `Ok(Some(why))` when this kernel cannot enforce it
+/// (the caller says so by name); `Err` when asking failed.
+pub fn forbid_writes() -> Result<Option<String>, String> {
+    use landlock::{ABI, AccessFs, Ruleset, RulesetAttr, RulesetStatus};
+    let status = Ruleset::default()
+        .handle_access(AccessFs::from_write(ABI::V4))
+        .and_then(|r| r.create())
+        .and_then(|r| r.restrict_self())
+        .map_err(|e| format!("Landlock: {e}"))?;
+    Ok(match status.ruleset {
+        RulesetStatus::FullyEnforced => None,
+        RulesetStatus::PartiallyEnforced => Some(
+            "Landlock is only partly enforced by this kernel: some writes stay possible".into(),
+        ),
+        RulesetStatus::NotEnforced => {
+            Some("this kernel does not enforce Landlock: writes stay possible".into())
+        }
+    })
+}
+
 /// Ends this process at once with `code`: no destructors, no `atexit` handlers, no
 /// flushing. For a process whose other thread is stuck inside foreign code that may hold
 /// any lock an orderly exit would need.

@@ -45,7 +45,12 @@ impl McapFile {
     /// Creates (or truncates) `path` with `channels`, in that order: [`McapFile::write`]
     /// takes a channel by its index in this list.
     pub fn create(path: &Path, channels: &[Channel]) -> std::io::Result<Self> {
-        let file = BufWriter::with_capacity(1 << 20, File::create(path)?);
+        Self::in_file(File::create(path)?, channels)
+    }
+
+    /// The same, in a file opened already (new, empty).
+    pub fn in_file(file: File, channels: &[Channel]) -> std::io::Result<Self> {
+        let file = BufWriter::with_capacity(1 << 20, file);
         let mut writer = mcap::WriteOptions::new()
             .profile("")
             .library(concat!("tribo ", env!("CARGO_PKG_VERSION")))

@@ -39,8 +39,12 @@
 //! dead_zone = 0.0            # no tracking update while |z^T P b| is below this
 //! sigma_modification = 0.0   # leakage towards 0
 //! adapt = true               # false freezes the weights
-//! save_to = "learnt.toml"    # write the rulebase with the learnt weights when destroyed
 //! ```
+//!
+//! The model never writes a file. `tribod` keeps a `save_to = "learnt.toml"` of these
+//! parameters to itself: it writes the rulebase with the learnt weights there when the
+//! instance retires (see the daemon's `files` module). `rulebase` reaches the model as the
+//! absolute path of a file in the rig's `[paths] models`.
 
 #![forbid(unsafe_code)]
 
@@ -115,7 +119,6 @@ struct Params {
     sigma_modification: f64,
     law: Law,
     adapt: bool,
-    save_to: Option<PathBuf>,
 }
 
 impl Default for Params {
@@ -139,7 +142,6 @@ impl Default for Params {
             sigma_modification: 0.0,
             law: Law::Composite,
             adapt: true,
-            save_to: None,
         }
     }
 }
@@ -250,7 +252,6 @@ pub struct NeuroFuzzy {
     law: Law,
     adapt: bool,
     range: (f64, f64),
-    save_to: Option<PathBuf>,
     warnings: Vec<String>,
 }
 
@@ -478,7 +479,6 @@ impl FrictionModel for NeuroFuzzy {
             law: p.law,
             adapt: p.adapt,
             range,
-            save_to: p.save_to,
             warnings,
         };
         model.project();
@@ -668,21 +668,6 @@ impl Params {
     /// The factor multiplying a velocity error in the law.
     fn law_gain(&self, l: &Lyapunov) -> f64 {
         l.pb[1].abs()
-    }
-}
-
-impl Drop for NeuroFuzzy {
-    fn drop(&mut self) {
-        if let Some(path) = &self.save_to {
-            // Off the real-time thread (instances are destroyed by the host's control side);
-            // a failure here has no one to report to but stderr.
-            if let Err(e) = std::fs::write(path, self.to_rulebase().to_toml()) {
-                eprintln!(
-                    "neuro-fuzzy: cannot save the learnt rulebase to {}: {e}",
-                    path.display()
-                );
-            }
-        }
     }
 }
 

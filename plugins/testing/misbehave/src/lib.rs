@@ -31,6 +31,7 @@ struct Params {
     segfault_after_calls: Option<u64>,
     exit_after_calls: Option<u64>,
     exit_status: i32,
+    write_on_create: Option<std::path::PathBuf>,
 }
 
 /// The misbehaving model.
@@ -48,6 +49,10 @@ impl FrictionModel for Misbehave {
         let params: Params = toml::from_str(params).map_err(|e| e.message().to_owned())?;
         if let Some(message) = &params.fail_create {
             return Err(message.clone());
+        }
+        if let Some(path) = &params.write_on_create {
+            std::fs::write(path, "written by misbehave\n")
+                .map_err(|e| format!("misbehave: cannot write {}: {e}", path.display()))?;
         }
         Ok(Self { params, calls: 0 })
     }

@@ -1,0 +1,376 @@
+//! The files a command may name, and how they are written: only names inside the two
+//! directories the config gives (`[paths] models` and `[paths] traces`), never a path
+//! that leaves them, never through a symbolic link, and never over a file that is not
+//! tribod's own.
+//!
+//! A request (local or remote) says *which* file, never *where*: `model save learnt.toml`,
+//! `record start run1.mcap`, a model's `rulebase = "mined.toml"`. The same name as an
+//! absolute path inside the directory is taken too (`triboctl` sends absolute paths). A
+//! file is written whole: a new temporary beside it (`O_CREAT | O_EXCL | O_NOFOLLOW`),
+//! synced, then renamed over the name; a recording is a new file (`O_EXCL`). A plugin's
+//! parameters name files the same way, and the host, not the plugin, touches them: see
+//! [`ModelFiles`].
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt};
+use std::path::{Component, Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Which of the config's directories a name lives in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Place {
+    /// `[paths] models`: rulebases read by models, state documents written by them.
+    Models,
+    /// `[paths] traces`: recordings.
+    Traces,
+}
+
+impl Place {
+    fn key(self) -> &'static str {
+        match self {
+            Place::Models => "[paths] models",
+            Place::Traces => "[paths] traces",
+        }
+    }
+}
+
+/// The two directories, made absolute and free of links once, at start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dirs {
+    /// `[paths] models`.
+    pub models: PathBuf,
+    /// `[paths] traces`.
+    pub traces: PathBuf,
+}
+
+/// The longest name taken (a Linux file name's limit).
+const NAME_MAX: usize = 255;
+
+impl Dirs {
+    /// Creates what is missing (mode 0750) and resolves both.
+    pub fn open(models: &Path, traces: &Path) -> Result<Self, String> {
+        let one = |dir: &Path, place: Place| -> Result<PathBuf, String> {
+            if !dir.exists() {
+                std::fs::DirBuilder::new()
+                    .recursive(true)
+                    .mode(0o750)
+                    .create(dir)
+                    .map_err(|e| {
+                        format!("{} {}: cannot create it: {e}", place.key(), dir.display())
+                    })?;
+            }
+            let real = dir
+                .canonicalize()
+                .map_err(|e| format!("{} {}: {e}", place.key(), dir.display()))?;
+            if !real.is_dir() {
+                return Err(format!(
+                    "{} {}: not a directory",
+                    place.key(),
+                    dir.display()
+                ));
+            }
+            Ok(real)
+        };
+        Ok(Self {
+            models: one(models, Place::Models)?,
+            traces: one(traces, Place::Traces)?,
+        })
+    }
+
+    /// The directory of `place`.
+    pub fn dir(&self, place: Place) -> &Path {
+        match place {
+            Place::Models => &self.models,
+            Place::Traces => &self.traces,
+        }
+    }
+
+    /// The file `given` names in `place`: a bare name, or an absolute path whose
+    /// directory is exactly `place`'s. Refused, by name: anything else, a name that starts
+    /// with `.`, and an existing entry that is a symbolic link or not a regular file.
+    pub fn name(&self, place: Place, given: &Path) -> Result<PathBuf, String> {
+        let dir = self.dir(place);
+        let refuse = |why: String| {
+            format!(
+                "{}: {why} (files are names inside {} = {})",
+                given.display(),
+                place.key(),
+                dir.display()
+            )
+        };
+        let mut components = given.components();
+        let name = match (components.next_back(), components.as_path()) {
+            (Some(Component::Normal(name)), rest) if rest.as_os_str().is_empty() => name,
+            (Some(Component::Normal(name)), rest) if given.is_absolute() => {
+                // The directory part must be the directory itself, links resolved.
+                match rest.canonicalize() {
+                    Ok(parent) if parent == dir => name,
+                    _ => return Err(refuse("it is outside the directory".into())),
+                }
+            }
+            _ => return Err(refuse("it is not a file name".into())),
+        };
+        let text = name.to_string_lossy();
+        if text.starts_with('.') || text.len() > NAME_MAX || text.chars().any(char::is_control) {
+            return Err(refuse(
+                "a name may not start with '.', hold control characters or pass 255 bytes".into(),
+            ));
+        }
+        let path = dir.join(name);
+        match std::fs::symlink_metadata(&path) {
+            Ok(m) if m.file_type().is_symlink() => Err(refuse("it is a symbolic link".into())),
+            Ok(m) if !m.is_file() => Err(refuse("it is not a regular file".into())),
+            _ => Ok(path),
+        }
+    }
+
+    /// The file to read for `given` in `place`: it must exist.
+    pub fn to_read(&self, place: Place, given: &Path) -> Result<PathBuf, String> {
+        let path = self.name(place, given)?;
+        if !path.is_file() {
+            return Err(format!(
+                "{}: no such file in {} = {}",
+                given.display(),
+                place.key(),
+                self.dir(place).display()
+            ));
+        }
+        Ok(path)
+    }
+
+    /// The file to write for `given` in `place`: new, or tribod's own (owned by this
+    /// process's user, with no other hard link).
+    pub fn to_write(&self, place: Place, given: &Path) -> Result<PathBuf, String> {
+        let path = self.name(place, given)?;
+        if let Ok(m) = std::fs::symlink_metadata(&path) {
+            let me = tribo_rt::realtime::effective_uid();
+            if m.uid() != me {
+                return Err(format!(
+                    "{}: the existing file is not tribod's own (owned by uid {}, tribod runs as {me}); remove it or pick a new name",
+                    path.display(),
+                    m.uid()
+                ));
+            }
+            if m.nlink() > 1 {
+                return Err(format!(
+                    "{}: the existing file has {} hard links; remove it or pick a new name",
+                    path.display(),
+                    m.nlink()
+                ));
+            }
+        }
+        Ok(path)
+    }
+}
+
+/// `O_NOFOLLOW`: the last component is never followed.
+const NOFOLLOW: i32 = 0o400_000;
+
+/// Reads `path` (one of [`Dirs::to_read`]) without following a link at its end.
+pub fn read(path: &Path) -> std::io::Result<Vec<u8>> {
+    let mut file = OpenOptions::new()
+        .read(true)
+        .custom_flags(NOFOLLOW)
+        .open(path)?;
+    let mut out = Vec::new();
+    std::io::Read::read_to_end(&mut file, &mut out)?;
+    Ok(out)
+}
+
+/// A new file at `path` (one of [`Dirs::to_write`]), refused when anything exists there.
+pub fn create_new(path: &Path) -> std::io::Result<File> {
+    OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .custom_flags(NOFOLLOW)
+        .mode(0o640)
+        .open(path)
+}
+
+/// Writes `bytes` to `path` (one of [`Dirs::to_write`]) whole: a new temporary beside it,
+/// synced, renamed over it. A reader sees the old file or the new one, never a part.
+pub fn write_whole(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    let tmp = dir.join(format!(
+        ".{name}.{}.{}.tmp",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    ));
+    let written = create_new(&tmp).and_then(|mut f| {
+        f.write_all(bytes)?;
+        f.sync_all()
+    });
+    match written.and_then(|()| std::fs::rename(&tmp, path)) {
+        Ok(()) => Ok(()),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// The parameters of a model that name files are the host's: `rulebase` (read) and
+/// `save_to` (written). The plugin sees `rulebase` as the absolute path of a file in
+/// `[paths] models` that exists; it never sees `save_to`, which the host keeps and writes
+/// itself, with the model's state document, when the instance retires (a swap, a
+/// rollback, the stop). A pre-flight trial therefore has nothing to write.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ModelFiles {
+    /// The parameters as the plugin gets them.
+    pub params: String,
+    /// Where the host saves the instance's document when it retires.
+    pub save_to: Option<PathBuf>,
+}
+
+/// The parameter keys that name files (see [`ModelFiles`]).
+pub const READ_PARAMS: [&str; 1] = ["rulebase"];
+/// The parameter keys that name files the host writes.
+pub const WRITE_PARAMS: [&str; 1] = ["save_to"];
+
+impl ModelFiles {
+    /// Resolves the file parameters of `params` (TOML) against `dirs`.
+    pub fn resolve(params: &str, dirs: &Dirs) -> Result<Self, String> {
+        let mut table: toml::Table = params
+            .parse()
+            .map_err(|e| format!("the model's parameters: {e}"))?;
+        let mut save_to = None;
+        for key in WRITE_PARAMS {
+            if let Some(value) = table.remove(key) {
+                let given = file_value(key, &value)?;
+                save_to = Some(
+                    dirs.to_write(Place::Models, &given)
+                        .map_err(|e| format!("parameter {key}: {e}"))?,
+                );
+            }
+        }
+        let mut changed = save_to.is_some();
+        for key in READ_PARAMS {
+            if let Some(value) = table.get_mut(key) {
+                let given = file_value(key, value)?;
+                let path = dirs
+                    .to_read(Place::Models, &given)
+                    .map_err(|e| format!("parameter {key}: {e}"))?;
+                *value = toml::Value::String(path.display().to_string());
+                changed = true;
+            }
+        }
+        Ok(Self {
+            // Unchanged text stays as given, byte for byte.
+            params: if changed {
+                toml::to_string(&table).map_err(|e| format!("the model's parameters: {e}"))?
+            } else {
+                params.to_owned()
+            },
+            save_to,
+        })
+    }
+}
+
+fn file_value(key: &str, value: &toml::Value) -> Result<PathBuf, String> {
+    value
+        .as_str()
+        .map(PathBuf::from)
+        .ok_or_else(|| format!("parameter {key} must be a file name, got {value}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dirs(root: &Path) -> Dirs {
+        Dirs::open(&root.join("models"), &root.join("traces")).unwrap()
+    }
+
+    #[test]
+    fn names_stay_inside_their_directory() {
+        let root = tempfile::tempdir().unwrap();
+        let d = dirs(root.path());
+        let models = d.models.clone();
+        assert_eq!(
+            d.name(Place::Models, Path::new("a.toml")).unwrap(),
+            models.join("a.toml")
+        );
+        assert_eq!(
+            d.name(Place::Models, &models.join("a.toml")).unwrap(),
+            models.join("a.toml")
+        );
+        for bad in [
+            "../a.toml",
+            "sub/a.toml",
+            "/etc/passwd",
+            ".hidden",
+            "",
+            "..",
+            "/",
+        ] {
+            let e = d.name(Place::Models, Path::new(bad)).unwrap_err();
+            assert!(e.contains("[paths] models"), "{bad}: {e}");
+        }
+        let e = d.name(Place::Traces, &models.join("a.toml")).unwrap_err();
+        assert!(e.contains("outside"), "{e}");
+    }
+
+    #[test]
+    fn links_and_foreign_files_are_refused() {
+        let root = tempfile::tempdir().unwrap();
+        let d = dirs(root.path());
+        std::os::unix::fs::symlink(root.path().join("elsewhere"), d.models.join("link")).unwrap();
+        let e = d.to_write(Place::Models, Path::new("link")).unwrap_err();
+        assert!(e.contains("symbolic link"), "{e}");
+        std::fs::write(root.path().join("outside"), "x").unwrap();
+        std::fs::hard_link(root.path().join("outside"), d.models.join("hard")).unwrap();
+        let e = d.to_write(Place::Models, Path::new("hard")).unwrap_err();
+        assert!(e.contains("hard links"), "{e}");
+        let e = d.to_read(Place::Models, Path::new("absent")).unwrap_err();
+        assert!(e.contains("no such file"), "{e}");
+    }
+
+    #[test]
+    fn a_whole_write_replaces_and_leaves_no_temporary() {
+        let root = tempfile::tempdir().unwrap();
+        let d = dirs(root.path());
+        let path = d.to_write(Place::Models, Path::new("doc.toml")).unwrap();
+        write_whole(&path, b"one").unwrap();
+        write_whole(&path, b"two").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"two");
+        assert_eq!(std::fs::read_dir(&d.models).unwrap().count(), 1);
+        assert!(
+            create_new(&path).is_err(),
+            "a recording never replaces a file"
+        );
+    }
+
+    #[test]
+    fn file_parameters_are_resolved_or_kept_by_the_host() {
+        let root = tempfile::tempdir().unwrap();
+        let d = dirs(root.path());
+        std::fs::write(d.models.join("mined.toml"), "x").unwrap();
+        let files = ModelFiles::resolve(
+            "rules = 7\nrulebase = \"mined.toml\"\nsave_to = \"out.toml\"\n",
+            &d,
+        )
+        .unwrap();
+        let table: toml::Table = files.params.parse().unwrap();
+        assert_eq!(
+            table["rulebase"].as_str().unwrap(),
+            d.models.join("mined.toml").display().to_string()
+        );
+        assert!(
+            !table.contains_key("save_to"),
+            "the plugin never sees save_to"
+        );
+        assert_eq!(files.save_to, Some(d.models.join("out.toml")));
+        let e = ModelFiles::resolve("save_to = \"/var/lib/tribod/pwned.txt\"", &d).unwrap_err();
+        assert!(
+            e.starts_with("parameter save_to: /var/lib/tribod/pwned.txt"),
+            "{e}"
+        );
+        let e = ModelFiles::resolve("rulebase = 3", &d).unwrap_err();
+        assert!(e.contains("must be a file name"), "{e}");
+        let plain = "rules = 7 # as given\n";
+        assert_eq!(ModelFiles::resolve(plain, &d).unwrap().params, plain);
+    }
+}
