@@ -138,8 +138,10 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
         tribo_plant::config::PlantConfig::from_str("plant.toml".as_ref(), &plant_toml).unwrap();
     let daemon_cfg =
         tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), &daemon_toml).unwrap();
-    let model = tribod::run::load_model(&daemon_cfg).unwrap();
-    let controller = tribod::control::Controller::new(daemon_cfg.control, model);
+    let dirs = daemon_cfg.dirs().unwrap();
+    let model = tribod::run::load_model(&daemon_cfg, &dirs).unwrap();
+    let controller =
+        tribod::control::Controller::new(daemon_cfg.control, model.map(|m| m.instance));
     let (recorder, writer) = tribod::recorder::start(tribod::recorder::Setup::quiet(16)).unwrap();
     // The daemon's own tick, as its lockstep mode runs it.
     let mut tick = tribod::tick::Tick::new(

@@ -20,6 +20,14 @@ fn free_port() -> u16 {
         .expect("a free port")
 }
 
+/// A file of secrets, mode 0600: a bridge refuses one that others may read.
+fn secret_file(dir: &Path, name: &str, text: &str) -> String {
+    use std::os::unix::fs::PermissionsExt;
+    let path = write(dir, name, text);
+    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+    path
+}
+
 /// The desk's login.
 const OPERATOR: Option<&str> = Some("operator");
 
@@ -43,18 +51,18 @@ impl Rig {
         self.dir.path()
     }
 
-    /// A rig: plant and daemon, then its bridge, linked to `connect`, logging in as
+    /// A rig: plant and daemon, then its bridge, listening on loopback, logging in as
     /// `rig-NAME`, serving the changing commands `allow` (TOML array).
-    fn start(name: &'static str, connect: &[&str], allow: &str) -> Self {
+    fn start(name: &'static str, allow: &str) -> Self {
         let dir = TempDir::new().unwrap();
-        let users = write(
+        let users = secret_file(
             dir.path(),
             "zenoh-users",
-            "operator:operator-secret\nrig-a:rig-a-secret\nrig-b:rig-b-secret\n",
+            "operator:operator-secret\nviewer:viewer-secret\nrig-a:rig-a-secret\nrig-b:rig-b-secret\n",
         );
-        let own = write(dir.path(), "own-password", &format!("rig-{name}-secret\n"));
+        let own = secret_file(dir.path(), "own-password", &format!("rig-{name}-secret\n"));
         let zenoh_extra = format!(
-            "[zenoh.auth]\nusers_file = {users:?}\nuser = \"rig-{name}\"\npassword_file = {own:?}\n"
+            "[zenoh.auth]\nusers_file = {users:?}\nuser = \"rig-{name}\"\npassword_file = {own:?}\n[roles]\noperator = [\"operator\"]\nviewer = [\"viewer\"]\nbridge = [\"rig-a\", \"rig-b\"]\n"
         );
         let instance = unique_instance(name);
         let (plant, daemon) = running_pair(
@@ -79,7 +87,7 @@ impl Rig {
             bridge: None,
         };
         let config = format!(
-            "[bridge]\nrig = {name:?}\ninstances = [{:?}]\n[zenoh]\nlisten = [{:?}]\nconnect = {connect:?}\n{zenoh_extra}\n[metrics]\nlisten = {:?}\n[remote]\nallow = {allow}\n",
+            "[bridge]\nrig = {name:?}\ninstances = [{:?}]\n[zenoh]\nlisten = [{:?}]\n{zenoh_extra}\n[metrics]\nlisten = {:?}\n[remote]\nallow = {allow}\n",
             rig.instance, rig.endpoint, rig.metrics
         );
         write(rig.path(), "bridge.toml", &config);
@@ -101,7 +109,16 @@ impl Rig {
 
     /// The operator's password file.
     fn secret(&self) -> String {
-        write(self.path(), "desk-password", "operator-secret\n")
+        self.secret_of("operator")
+    }
+
+    /// `user`'s password file.
+    fn secret_of(&self, user: &str) -> String {
+        secret_file(
+            self.path(),
+            &format!("{user}-password"),
+            &format!("{user}-secret\n"),
+        )
     }
 
     /// The arguments `--remote VIA --rig NAME --instance I [--user U --password-file F]
@@ -130,7 +147,7 @@ impl Rig {
     /// `triboctl --remote VIA --rig NAME --instance I --json ARGS`, logged in as `user`
     /// (with its right password) when given.
     fn remote(&self, via: &str, user: Option<&str>, args: &[&str]) -> Finished {
-        let secret = self.secret();
+        let secret = self.secret_of(user.unwrap_or("operator"));
         let args = [&["--json"], args].concat();
         let login = user.map(|u| (u, secret.as_str()));
         triboctl(self.path(), &self.desk_args(via, login, &args))
@@ -219,16 +236,18 @@ fn value(samples: &[(String, String, f64)], name: &str, label: &str) -> f64 {
 
 #[test]
 fn two_rigs_are_seen_read_and_operated_over_zenoh() {
-    let a = Rig::start("a", &[], "[]");
-    let b = Rig::start("b", &[&a.endpoint], "[\"swap\"]");
+    let a = Rig::start("a", "[]");
+    let b = Rig::start("b", "[\"swap\"]");
 
-    // fleet through rig b lists both.
+    // fleet through both rigs' bridges lists both.
     let secret = b.secret();
     let mut listed = String::new();
     wait_until("fleet listing both rigs", Duration::from_secs(60), || {
         let out = triboctl(
             a.path(),
             &[
+                "--remote",
+                &a.endpoint,
                 "--remote",
                 &b.endpoint,
                 "--user",
@@ -316,7 +335,7 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
         "{}",
         anonymous.stderr
     );
-    let wrong = write(b.path(), "wrong-password", "guess\n");
+    let wrong = secret_file(b.path(), "wrong-password", "guess\n");
     let login = Some(("operator", wrong.as_str()));
     let guessed = triboctl(
         b.path(),
@@ -332,17 +351,39 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
         b.path(),
         "events",
         &bin_dir().join("triboctl"),
-        &b.desk_args(&b.endpoint, login, &["watch", "events", "--count", "1"]),
+        &b.desk_args(&b.endpoint, login, &["watch", "events", "--count", "2"]),
     );
     wait_for_log(b.path(), "events", "triboctl: watching");
     let done = json(&b.remote(&b.endpoint, OPERATOR, &["swap", &coulomb]));
     assert_eq!(done["generation"], 2, "{done}");
     assert_eq!(status(b.path(), &b.instance)["model"]["name"], "coulomb");
+    // The daemon's swap and the bridge's word of who sent it, in either order.
     let events = events.wait(Duration::from_secs(60));
-    let event: serde_json::Value = serde_json::from_str(events.stdout.trim())
-        .unwrap_or_else(|e| panic!("{e}: {}", events.stdout));
-    assert_eq!(event["kind"], "swap", "{event}");
-    assert_eq!(event["model_generation"], 2, "{event}");
+    let events: Vec<serde_json::Value> = events
+        .stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    let swap = events.iter().find(|e| e["kind"] == "swap");
+    assert!(
+        swap.is_some_and(|e| e["model_generation"] == 2),
+        "{events:?}"
+    );
+    let sent = events.iter().find(|e| e["kind"] == "remote-command");
+    assert!(
+        sent.is_some_and(|e| e["user"] == "operator"
+            && e["command"] == "swap"
+            && e["outcome"] == "done"),
+        "{events:?}"
+    );
+    // A rig is reached through its own bridge: b serves nothing of a's.
+    let relayed = a.remote(&b.endpoint, OPERATOR, &["--timeout-ms", "3000", "status"]);
+    assert_eq!(relayed.code(), Some(4), "{}", relayed.stderr);
+    assert!(
+        relayed.stderr.contains("no bridge serves"),
+        "{}",
+        relayed.stderr
+    );
 
     // /metrics parses, and its counters move.
     let instance = format!("instance=\"{}\"", b.instance);
@@ -372,8 +413,9 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
         "tribo_deadline_misses_total",
         "tribo_stale_ticks_total",
         "tribo_refused_samples_total",
-        "tribo_wake_up_latency_seconds",
-        "tribo_sensor_to_command_seconds",
+        "tribo_wake_up_latency_seconds_count",
+        "tribo_sensor_to_command_seconds_count",
+        "tribo_compute_seconds_count",
     ] {
         assert!(
             now.iter()
@@ -381,15 +423,120 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
             "no {name}"
         );
     }
-    // A command leaves after the sample it answers was stamped (one host clock).
-    assert!(value(&now, "tribo_sensor_to_command_seconds", "quantile=\"0.5\"") > 0.0);
+    // Latencies are histograms, every value counted in +Inf.
+    let count = value(&now, "tribo_sensor_to_command_seconds_count", &instance);
+    assert!(count > 0.0);
+    let infinite = now
+        .iter()
+        .find(|(n, l, _)| {
+            n == "tribo_sensor_to_command_seconds_bucket"
+                && l.contains(&instance)
+                && l.contains("le=\"+Inf\"")
+        })
+        .map(|(_, _, v)| *v);
+    assert_eq!(infinite, Some(count), "{now:?}");
     b.shut_down();
+    a.shut_down();
+}
+
+/// A zenoh session of the test's own, through `rig`'s bridge, logged in as `user`.
+fn session_as(rig: &Rig, user: &str) -> zenoh::Session {
+    use tribo_bridge::session::{Auth, Credentials, Mode, SessionSettings};
+    SessionSettings {
+        mode: Mode::Client,
+        listen: Vec::new(),
+        connect: vec![rig.endpoint.clone()],
+        multicast_scouting: false,
+        gossip: false,
+        max_message_bytes: tribo_bridge::session::MAX_MESSAGE_BYTES,
+        access_control: None,
+        tls: None,
+        auth: Some(Auth {
+            users_file: None,
+            credentials: Some(Credentials {
+                user: user.into(),
+                password: format!("{user}-secret"),
+            }),
+        }),
+        exit_on_connect_failure: true,
+    }
+    .open()
+    .unwrap()
+}
+
+#[test]
+fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
+    use zenoh::Wait;
+    let a = Rig::start("a", "[\"swap\"]");
+    let coulomb = so("coulomb");
+    // A viewer reads, and cannot swap although [remote] allow lists swap: zenoh drops
+    // the query unanswered.
+    let viewed = json(&a.remote(&a.endpoint, Some("viewer"), &["status"]));
+    assert_eq!(viewed["generation"], 1);
+    let denied = a.remote(
+        &a.endpoint,
+        Some("viewer"),
+        &["--timeout-ms", "3000", "swap", &coulomb],
+    );
+    assert!(denied.stderr.contains("no answer"), "{}", denied.stderr);
+    // Nor under the operator's name: a key names its sender, and zenoh checks it.
+    let viewer = session_as(&a, "viewer");
+    let swap = serde_json::json!({"command": "swap", "plugin": coulomb}).to_string();
+    let forged = tribo_bridge::keys::command("a", &a.instance, "swap", "operator");
+    let replies = viewer
+        .get(&forged)
+        .payload(swap.clone())
+        .timeout(Duration::from_secs(3))
+        .wait()
+        .unwrap();
+    assert!(replies.recv().is_err(), "a forged key was answered");
+
+    // Another node that declares the rig's keys is never asked: not a user, not a bridge.
+    let mut intruders = Vec::new();
+    for user in ["operator", "rig-b"] {
+        let session = session_as(&a, user);
+        let queryables: Vec<_> = [
+            tribo_bridge::keys::command("a", &a.instance, "*", "*"),
+            tribo_bridge::keys::of("a", &a.instance, "status"),
+        ]
+        .into_iter()
+        .map(|key| session.declare_queryable(key).wait().unwrap())
+        .collect();
+        intruders.push((session, queryables));
+    }
+    let done = json(&a.remote(&a.endpoint, OPERATOR, &["swap", &coulomb]));
+    assert_eq!(done["generation"], 2, "{done}");
+    let served = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
+    assert_eq!(served["model"]["name"], "coulomb");
+    for (_, queryables) in &intruders {
+        for q in queryables {
+            assert!(q.try_recv().unwrap().is_none(), "an intruder was asked");
+        }
+    }
+    drop(intruders);
+
+    // A remote swap naming a file outside [paths] models is refused and writes nothing.
+    let outside = a.path().join("pwned.txt");
+    let evil = write(
+        a.path(),
+        "evil.toml",
+        &format!("save_to = {:?}", outside.display().to_string()),
+    );
+    let out = a.remote(
+        &a.endpoint,
+        OPERATOR,
+        &["swap", &so("neuro_fuzzy"), "--params", &evil],
+    );
+    assert_eq!(out.code(), Some(1), "{}", out.stderr);
+    assert!(out.stderr.contains("parameter save_to"), "{}", out.stderr);
+    assert!(!outside.exists());
+    assert_eq!(status(a.path(), &a.instance)["generation"], 2);
     a.shut_down();
 }
 
 #[test]
 fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
-    let mut a = Rig::start("a", &[], "[]");
+    let mut a = Rig::start("a", "[]");
     // A remote reader that never reads: stopped, it holds its link open and full.
     let secret = a.secret();
     let login = Some(("operator", secret.as_str()));

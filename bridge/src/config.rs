@@ -23,6 +23,7 @@
 //! allow = ["swap", "rollback"]  # changing commands served remotely (needs [zenoh.auth])
 //! ```
 
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -31,6 +32,7 @@ use serde::Deserialize;
 use tribo_rt::config::{ConfigError, Validator, parse_file};
 
 use crate::CHANGING_COMMANDS;
+use crate::access::{self, Roles};
 use crate::session::{Auth, Credentials, Mode, SessionSettings, Tls};
 
 #[derive(Debug, Default, Deserialize)]
@@ -43,6 +45,9 @@ struct Raw {
     metrics: RawMetrics,
     #[serde(default)]
     remote: RawRemote,
+    /// Role name to users.
+    #[serde(default)]
+    roles: BTreeMap<String, Vec<String>>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -70,9 +75,11 @@ fn default_request_timeout_ms() -> u64 {
 #[serde(deny_unknown_fields, default)]
 struct RawZenoh {
     mode: String,
-    listen: Vec<String>,
+    listen: Option<Vec<String>>,
     connect: Vec<String>,
     multicast_scouting: bool,
+    gossip: bool,
+    max_message_bytes: usize,
     tls: Option<RawTls>,
     auth: Option<RawAuth>,
 }
@@ -81,13 +88,25 @@ impl Default for RawZenoh {
     fn default() -> Self {
         Self {
             mode: "peer".into(),
-            listen: vec!["tcp/0.0.0.0:7447".into()],
+            listen: None,
             connect: Vec::new(),
             multicast_scouting: false,
+            gossip: false,
+            max_message_bytes: crate::session::MAX_MESSAGE_BYTES,
             tls: None,
             auth: None,
         }
     }
+}
+
+/// Where a bridge listens when the config does not say: loopback, unless every session
+/// must log in (`[zenoh.auth] users_file`).
+fn default_listen(authenticated: bool) -> Vec<String> {
+    vec![if authenticated {
+        "tcp/0.0.0.0:7447".into()
+    } else {
+        "tcp/127.0.0.1:7447".into()
+    }]
 }
 
 #[derive(Debug, Deserialize)]
@@ -96,6 +115,10 @@ struct RawTls {
     root_ca_certificate: PathBuf,
     listen_certificate: Option<PathBuf>,
     listen_private_key: Option<PathBuf>,
+    #[serde(default)]
+    mutual: bool,
+    connect_certificate: Option<PathBuf>,
+    connect_private_key: Option<PathBuf>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -147,9 +170,15 @@ pub struct BridgeConfig {
     pub metrics: Option<SocketAddr>,
     /// The changing commands served remotely.
     pub allow: Vec<String>,
+    /// Every user's role; `None` without a users file, when every remote session is
+    /// anonymous and may only read.
+    pub roles: Option<Roles>,
 }
 
 fn read_secret(v: &mut Validator, key: &str, file: &Path) -> String {
+    if let Err(e) = access::check_private(file) {
+        v.problem(key, e);
+    }
     match std::fs::read_to_string(file) {
         Ok(text) => text.trim_end_matches(['\n', '\r']).to_owned(),
         Err(e) => {
@@ -185,6 +214,13 @@ impl BridgeConfig {
         for (i, instance) in raw.bridge.instances.iter().enumerate() {
             if let Err(e) = tribo_protocol::ServiceNames::new(instance) {
                 v.problem(&format!("bridge.instances[{i}]"), e.to_string());
+            } else if !crate::keys::valid_rig(instance) {
+                v.problem(
+                    &format!("bridge.instances[{i}]"),
+                    format!(
+                        "{instance:?} cannot be served: a served instance names one key chunk, 1 to 64 characters of [A-Za-z0-9_.-]"
+                    ),
+                );
             }
             if raw.bridge.instances[..i].contains(instance) {
                 v.problem(
@@ -213,8 +249,23 @@ impl BridgeConfig {
                 Mode::Peer
             }
         };
+        let users_file = raw.zenoh.auth.as_ref().and_then(|a| a.users_file.clone());
+        let listen = raw
+            .zenoh
+            .listen
+            .clone()
+            .unwrap_or_else(|| default_listen(users_file.is_some()));
+        if !(1024..=1 << 24).contains(&raw.zenoh.max_message_bytes) {
+            v.problem(
+                "zenoh.max_message_bytes",
+                format!(
+                    "must be in [1024, 16777216], got {}",
+                    raw.zenoh.max_message_bytes
+                ),
+            );
+        }
         for (key, endpoints) in [
-            ("zenoh.listen", &raw.zenoh.listen),
+            ("zenoh.listen", &listen),
             ("zenoh.connect", &raw.zenoh.connect),
         ] {
             for (i, endpoint) in endpoints.iter().enumerate() {
@@ -234,27 +285,57 @@ impl BridgeConfig {
             );
             for (key, file) in [
                 ("zenoh.tls.listen_certificate", &t.listen_certificate),
-                ("zenoh.tls.listen_private_key", &t.listen_private_key),
+                ("zenoh.tls.connect_certificate", &t.connect_certificate),
             ] {
                 if let Some(file) = file {
                     readable(&mut v, key, file);
                 }
             }
-            if t.listen_certificate.is_some() != t.listen_private_key.is_some() {
-                v.problem(
-                    "zenoh.tls",
-                    "listen_certificate and listen_private_key go together",
-                );
+            for (key, file) in [
+                ("zenoh.tls.listen_private_key", &t.listen_private_key),
+                ("zenoh.tls.connect_private_key", &t.connect_private_key),
+            ] {
+                if let Some(file) = file
+                    && let Err(e) = access::check_private(file)
+                {
+                    v.problem(key, e);
+                }
+            }
+            for (side, cert, key) in [
+                ("listen", &t.listen_certificate, &t.listen_private_key),
+                ("connect", &t.connect_certificate, &t.connect_private_key),
+            ] {
+                if cert.is_some() != key.is_some() {
+                    v.problem(
+                        "zenoh.tls",
+                        format!("{side}_certificate and {side}_private_key go together"),
+                    );
+                }
             }
             Tls {
                 root_ca_certificate: t.root_ca_certificate,
                 listen_certificate: t.listen_certificate,
                 listen_private_key: t.listen_private_key,
+                mutual: t.mutual,
+                connect_certificate: t.connect_certificate,
+                connect_private_key: t.connect_private_key,
             }
         });
+        let mut users = Vec::new();
         let auth = raw.zenoh.auth.map(|a| {
             if let Some(file) = &a.users_file {
-                readable(&mut v, "zenoh.auth.users_file", file);
+                if let Err(e) = access::check_private(file) {
+                    v.problem("zenoh.auth.users_file", e);
+                }
+                match std::fs::read_to_string(file)
+                    .map_err(|e| e.to_string())
+                    .and_then(|t| access::users_of(&t))
+                {
+                    Ok(names) => users = names,
+                    Err(e) => {
+                        v.problem("zenoh.auth.users_file", format!("{}: {e}", file.display()))
+                    }
+                }
             }
             let own = match (a.user, a.password_file) {
                 (Some(user), Some(file)) => Some(Credentials {
@@ -297,13 +378,33 @@ impl BridgeConfig {
                 );
             }
         }
-        let authenticated = auth.as_ref().is_some_and(|a| a.users_file.is_some());
+        let authenticated = users_file.is_some();
         if !raw.remote.allow.is_empty() && !authenticated {
             v.problem(
                 "remote.allow",
                 "remote commands that change a rig are accepted only from authenticated sessions: set [zenoh.auth] users_file",
             );
         }
+        let roles = if authenticated {
+            match Roles::new(&raw.roles, &users) {
+                Ok(roles) => Some(roles),
+                Err(problems) => {
+                    for p in problems {
+                        v.problem("roles", p);
+                    }
+                    None
+                }
+            }
+        } else {
+            if !raw.roles.is_empty() {
+                v.problem(
+                    "roles",
+                    "roles are users' of [zenoh.auth] users_file, which is not set",
+                );
+            }
+            None
+        };
+        let acl = roles.as_ref().map(|r| r.acl(&raw.bridge.rig));
         let config = Self {
             file: file.to_owned(),
             rig: raw.bridge.rig,
@@ -313,15 +414,19 @@ impl BridgeConfig {
             request_timeout: Duration::from_millis(raw.bridge.request_timeout_ms),
             session: SessionSettings {
                 mode,
-                listen: raw.zenoh.listen,
+                listen,
                 connect: raw.zenoh.connect,
                 multicast_scouting: raw.zenoh.multicast_scouting,
+                gossip: raw.zenoh.gossip,
+                max_message_bytes: raw.zenoh.max_message_bytes,
+                access_control: acl,
                 tls,
                 auth,
                 exit_on_connect_failure: false,
             },
             metrics,
             allow: raw.remote.allow,
+            roles,
         };
         v.finish(config)
     }

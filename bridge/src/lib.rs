@@ -18,6 +18,7 @@
 
 #![forbid(unsafe_code)]
 
+pub mod access;
 pub mod config;
 pub mod metrics;
 pub mod remote;
@@ -35,23 +36,49 @@ pub mod keys {
     pub const STATUS: &str = "status";
     /// The stats queryable: the daemon's `stats` answer, as JSON.
     pub const STATS: &str = "stats";
-    /// The command queryable: a request's JSON in, the daemon's answer (or a refusal) out.
+    /// The command queryables: a request's JSON in, the daemon's answer (or a refusal)
+    /// out, on [`command`]'s keys.
     pub const COMMAND: &str = "command";
     /// Events, published as they come (JSON).
     pub const EVENTS: &str = "events";
     /// Decimated telemetry, published as it comes (JSON).
     pub const TELEMETRY: &str = "telemetry";
 
-    /// `(rig, instance, leaf)` of a key `tribo/<rig>/<instance...>/<leaf>`; an instance
-    /// name may hold `/`.
-    pub fn split(key: &str) -> Option<(&str, &str, &str)> {
-        let rest = key.strip_prefix("tribo/")?;
-        let (rig, rest) = rest.split_once('/')?;
-        let (instance, leaf) = rest.rsplit_once('/')?;
-        (!rig.is_empty() && !instance.is_empty()).then_some((rig, instance, leaf))
+    /// `tribo/<rig>/<instance>/command/<command>/<user>`: the key of one command sent by
+    /// one user. zenoh's access control allows a user only the keys of its own name and
+    /// its role's commands (see [`crate::access`]).
+    pub fn command(rig: &str, instance: &str, command: &str, user: &str) -> String {
+        format!("tribo/{rig}/{instance}/{COMMAND}/{command}/{user}")
     }
 
-    /// A rig name names one key chunk: 1 to 64 characters of `[A-Za-z0-9_.-]`.
+    /// `(rig, instance, leaf)` of a key `tribo/<rig>/<instance>/<leaf>`.
+    pub fn split(key: &str) -> Option<(&str, &str, &str)> {
+        let mut chunks = key.strip_prefix("tribo/")?.split('/');
+        match (chunks.next(), chunks.next(), chunks.next(), chunks.next()) {
+            (Some(rig), Some(instance), Some(leaf), None)
+                if !rig.is_empty() && !instance.is_empty() && !leaf.is_empty() =>
+            {
+                Some((rig, instance, leaf))
+            }
+            _ => None,
+        }
+    }
+
+    /// `(command, user)` of `key` when it is exactly a command key of `rig` and
+    /// `instance`, with no wildcard.
+    pub fn split_command<'a>(
+        key: &'a str,
+        rig: &str,
+        instance: &str,
+    ) -> Option<(&'a str, &'a str)> {
+        let rest = key.strip_prefix(&format!("tribo/{rig}/{instance}/{COMMAND}/"))?;
+        let (command, user) = rest.split_once('/')?;
+        let plain = |s: &str| valid_rig(s);
+        (plain(command) && plain(user)).then_some((command, user))
+    }
+
+    /// A rig (or instance, or user) name names one key chunk: 1 to 64 characters of
+    /// `[A-Za-z0-9_.-]`, and never a wildcard.
     pub fn valid_rig(rig: &str) -> bool {
         !rig.is_empty()
             && rig.len() <= 64
@@ -84,11 +111,26 @@ mod tests {
 
     #[test]
     fn keys_split_back_into_rig_instance_and_leaf() {
-        let key = keys::of("rig1", "lab/a", keys::STATUS);
-        assert_eq!(key, "tribo/rig1/lab/a/status");
-        assert_eq!(keys::split(&key), Some(("rig1", "lab/a", "status")));
+        let key = keys::of("rig1", "a", keys::STATUS);
+        assert_eq!(key, "tribo/rig1/a/status");
+        assert_eq!(keys::split(&key), Some(("rig1", "a", "status")));
         assert_eq!(keys::split("tribo/rig1/status"), None);
+        assert_eq!(keys::split("tribo/rig1/lab/a/status"), None);
         assert_eq!(keys::split("other/rig1/a/status"), None);
+        let command = keys::command("rig1", "a", "swap", "alice");
+        assert_eq!(command, "tribo/rig1/a/command/swap/alice");
+        assert_eq!(
+            keys::split_command(&command, "rig1", "a"),
+            Some(("swap", "alice"))
+        );
+        for other in [
+            "tribo/rig1/a/command/swap/*",
+            "tribo/rig1/a/command/**",
+            "tribo/rig1/a/command/swap/alice/x",
+            "tribo/rig2/a/command/swap/alice",
+        ] {
+            assert_eq!(keys::split_command(other, "rig1", "a"), None, "{other}");
+        }
     }
 
     #[test]

@@ -85,6 +85,7 @@ fn run() -> ExitCode {
             rig: cfg.rig.clone(),
             instance: instance.clone(),
             allow: cfg.allow.clone(),
+            roles: cfg.roles.clone(),
             poll: cfg.poll,
             request_timeout: cfg.request_timeout,
             session: session.clone(),

@@ -2,21 +2,23 @@
 //! `prometheus-client` from what the bridge last saw ([`crate::serve::Seen`]).
 //!
 //! Counters are the daemon's own (they start over when `tribod` restarts, which
-//! Prometheus' `rate()` handles); latency comes as the daemon's quantiles, gauges with a
-//! `quantile` label, since the daemon keeps the histograms and sends their quantiles.
+//! Prometheus' `rate()` handles). Latencies are histograms in the daemon's fixed buckets
+//! (1 µs to 20 ms for wake-up and sensor-to-command, 100 ns to 100 µs for compute), so
+//! `histogram_quantile` works and rigs aggregate.
 
-use std::io::{BufRead, BufReader, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::net::{SocketAddr, TcpListener};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use prometheus_client::collector::Collector;
-use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric};
+use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric, NoLabelSet};
 use prometheus_client::metrics::MetricType;
 use prometheus_client::metrics::counter::ConstCounter;
 use prometheus_client::metrics::gauge::ConstGauge;
 use prometheus_client::registry::Registry;
+
+use tribo_protocol::control::Buckets;
 
 use crate::serve::{Board, Seen};
 
@@ -59,19 +61,6 @@ impl Family {
         }
     }
 
-    /// The daemon's quantiles (ns) as seconds, labelled `quantile`.
-    fn quantiles<'a>(
-        &mut self,
-        with: impl Fn(&[(&'static str, &str)]) -> Labels,
-        rows: impl IntoIterator<Item = (&'a str, u64)>,
-    ) {
-        self.by(
-            with,
-            "quantile",
-            rows.into_iter().map(|(q, ns)| (q, ns as f64 * 1e-9)),
-        );
-    }
-
     fn encode(&self, encoder: &mut DescriptorEncoder) -> Result<(), std::fmt::Error> {
         if self.rows.is_empty() {
             return Ok(());
@@ -88,6 +77,41 @@ impl Family {
     }
 }
 
+/// One histogram family, filled per instance from the daemon's buckets (ns, shown in
+/// seconds).
+struct HistogramFamily {
+    name: &'static str,
+    help: &'static str,
+    rows: Vec<(Labels, Buckets)>,
+}
+
+impl HistogramFamily {
+    fn new(name: &'static str, help: &'static str) -> Self {
+        Self {
+            name,
+            help,
+            rows: Vec::new(),
+        }
+    }
+
+    fn encode(&self, encoder: &mut DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        if self.rows.is_empty() {
+            return Ok(());
+        }
+        let mut metric =
+            encoder.encode_descriptor(self.name, self.help, None, MetricType::Histogram)?;
+        for (labels, b) in &self.rows {
+            let bounds = b.le_ns.iter().map(|&ns| ns as f64 * 1e-9).chain([f64::MAX]);
+            let buckets: Vec<(f64, u64)> = bounds.zip(b.counts.iter().copied()).collect();
+            let count = b.counts.iter().sum();
+            metric
+                .encode_family(labels)?
+                .encode_histogram::<NoLabelSet>(b.sum_ns as f64 * 1e-9, count, &buckets, None)?;
+        }
+        Ok(())
+    }
+}
+
 impl Figures {
     /// The collector for `rig`'s instances in `board`.
     pub fn new(rig: &str, board: Board) -> Self {
@@ -97,7 +121,7 @@ impl Figures {
         }
     }
 
-    fn families(&self) -> Vec<Family> {
+    fn families(&self) -> (Vec<Family>, Vec<HistogramFamily>) {
         use MetricType::{Counter, Gauge};
         let mut up = Family::new(
             "tribo_up",
@@ -136,20 +160,17 @@ impl Figures {
             Gauge,
         );
         let mut swaps = Family::new("tribo_swaps", "Hot swaps, by outcome", Counter);
-        let mut wake_up = Family::new(
+        let mut wake_up = HistogramFamily::new(
             "tribo_wake_up_latency_seconds",
-            "The loop's wake-up latency since start, as quantiles",
-            Gauge,
+            "The loop's wake-up latency since start",
         );
-        let mut compute = Family::new(
+        let mut compute = HistogramFamily::new(
             "tribo_compute_seconds",
-            "One tick's compute time since start, as quantiles",
-            Gauge,
+            "One tick's compute time since start",
         );
-        let mut response = Family::new(
+        let mut response = HistogramFamily::new(
             "tribo_sensor_to_command_seconds",
-            "From the plant's sensor sample to the daemon's command on it (the daemon's share of the round trip), since start, as quantiles",
-            Gauge,
+            "From the plant's sensor sample to the daemon's command on it (the daemon's share of the round trip), since start",
         );
         let mut heartbeat = Family::new(
             "tribo_heartbeat_age_seconds",
@@ -243,25 +264,13 @@ impl Figures {
                     with(&[("kind", "sensor")]),
                     f64::from(u8::from(s.sensor_fault)),
                 ));
-                wake_up.quantiles(
-                    with,
-                    [
-                        ("0.5", s.wake_up_p50_ns),
-                        ("0.99", s.wake_up_p99_ns),
-                        ("0.999", s.wake_up_p99_9_ns),
-                    ],
-                );
-                compute.quantiles(
-                    with,
-                    [("0.5", s.compute_p50_ns), ("0.99", s.compute_p99_ns)],
-                );
-                response.quantiles(
-                    with,
-                    [
-                        ("0.5", s.sensor_to_command_p50_ns),
-                        ("0.99", s.sensor_to_command_p99_ns),
-                    ],
-                );
+                if let Some(h) = &s.histograms {
+                    wake_up.rows.push((base.clone(), h.wake_up.clone()));
+                    compute.rows.push((base.clone(), h.compute.clone()));
+                    response
+                        .rows
+                        .push((base.clone(), h.sensor_to_command.clone()));
+                }
                 heartbeat
                     .rows
                     .push((base.clone(), s.heartbeat_age_ms * 1e-3));
@@ -273,10 +282,10 @@ impl Figures {
                     .push((with(&[("side", "dropped")]), s.telemetry_dropped as f64));
             }
             if let Some(st) = status {
-                let name = st.model.as_ref().map_or("none", |m| m.name.as_str());
+                let name = label_value(st.model.as_ref().map_or("none", |m| m.name.as_str()));
                 generation
                     .rows
-                    .push((with(&[("model", name)]), st.generation as f64));
+                    .push((with(&[("model", &name)]), st.generation as f64));
                 swaps
                     .rows
                     .push((with(&[("outcome", "done")]), st.swaps.done as f64));
@@ -285,17 +294,24 @@ impl Figures {
                     .push((with(&[("outcome", "refused")]), st.swaps.refused as f64));
             }
         }
-        vec![
-            up, ticks, misses, stale, refused, faults, latched, generation, swaps, wake_up,
-            compute, response, heartbeat, telemetry, requests,
-        ]
+        (
+            vec![
+                up, ticks, misses, stale, refused, faults, latched, generation, swaps, heartbeat,
+                telemetry, requests,
+            ],
+            vec![wake_up, compute, response],
+        )
     }
 }
 
 impl Collector for Figures {
     fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
-        for family in self.families() {
+        let (families, histograms) = self.families();
+        for family in families {
             family.encode(&mut encoder)?;
+        }
+        for histogram in histograms {
+            histogram.encode(&mut encoder)?;
         }
         Ok(())
     }
@@ -316,69 +332,132 @@ pub fn scrape(registry: &Registry) -> String {
     text
 }
 
-fn answer(stream: TcpStream, registry: &Registry) -> std::io::Result<()> {
-    stream.set_read_timeout(Some(Duration::from_secs(2)))?;
-    stream.set_write_timeout(Some(Duration::from_secs(2)))?;
-    let mut reader = BufReader::new(stream.try_clone()?);
-    let mut line = String::new();
-    reader.read_line(&mut line)?;
-    // The headers are read and ignored: a scrape asks for nothing else.
-    let mut header = String::new();
-    while reader.read_line(&mut header)? > 2 {
-        header.clear();
-    }
-    let mut stream = stream;
-    let mut parts = line.split_whitespace();
-    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-    let (status, kind, body) =
-        if method == "GET" && (target == "/metrics" || target.starts_with("/metrics?")) {
-            (
-                "200 OK",
-                "application/openmetrics-text; version=1.0.0; charset=utf-8",
-                scrape(registry),
-            )
-        } else {
-            (
-                "404 Not Found",
-                "text/plain",
-                "tribo-bridge serves GET /metrics only\n".to_owned(),
-            )
-        };
-    write!(
-        stream,
-        "HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    )?;
-    stream.flush()
+/// How many scrapes are served at once; a connection beyond them is closed unanswered.
+pub const MAX_CONNECTIONS: usize = 16;
+/// How long one connection may take, whole: reading the request, answering it.
+pub const REQUEST_DEADLINE: Duration = Duration::from_secs(5);
+/// The most a request's line and headers may hold; a longer one is answered 431 and
+/// closed before more is read.
+pub const MAX_REQUEST_BYTES: usize = 16 * 1024;
+
+type Body = http_body_util::Full<hyper::body::Bytes>;
+
+fn respond(
+    request: &hyper::Request<hyper::body::Incoming>,
+    registry: &Registry,
+) -> hyper::Response<Body> {
+    let (status, kind, body) = if request.method() != hyper::Method::GET {
+        (
+            hyper::StatusCode::METHOD_NOT_ALLOWED,
+            "text/plain",
+            "tribo-bridge serves GET /metrics only\n".to_owned(),
+        )
+    } else if request.uri().path() == "/metrics" {
+        (
+            hyper::StatusCode::OK,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+            scrape(registry),
+        )
+    } else {
+        (
+            hyper::StatusCode::NOT_FOUND,
+            "text/plain",
+            "tribo-bridge serves GET /metrics only\n".to_owned(),
+        )
+    };
+    let mut response = hyper::Response::new(Body::from(body));
+    *response.status_mut() = status;
+    response.headers_mut().insert(
+        hyper::header::CONTENT_TYPE,
+        hyper::header::HeaderValue::from_static(kind),
+    );
+    response
 }
 
-/// Serves `/metrics` on `listener` until `stop`, one scrape at a time (a scraper that
-/// stalls is cut off after 2 s).
+/// Serves `/metrics` on `listener` until `stop`: HTTP/1 (hyper) on a runtime of its own,
+/// up to [`MAX_CONNECTIONS`] at once, each cut off at [`REQUEST_DEADLINE`], each request
+/// head at most [`MAX_REQUEST_BYTES`]. A client that sends a byte a second, or a request
+/// line without end, holds one connection of its own and nothing else.
 pub fn serve(listener: TcpListener, registry: Registry, stop: Arc<AtomicBool>) {
-    if let Err(e) = listener.set_nonblocking(true) {
-        tracing::error!("metrics: {e}");
-        return;
-    }
-    while !stop.load(Ordering::Relaxed) {
-        match listener.accept() {
-            Ok((stream, _)) => {
-                let _ = stream.set_nonblocking(false);
-                if let Err(e) = answer(stream, &registry) {
-                    tracing::debug!("metrics scrape: {e}");
-                }
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            Err(e) => {
-                tracing::warn!("metrics: {e}");
-                std::thread::sleep(Duration::from_millis(200));
-            }
+    let runtime = match tokio::runtime::Builder::new_current_thread()
+        .enable_io()
+        .enable_time()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::error!("metrics: cannot start its runtime: {e}");
+            return;
         }
-    }
+    };
+    runtime.block_on(async move {
+        let listener = match listener
+            .set_nonblocking(true)
+            .and_then(|()| tokio::net::TcpListener::from_std(listener))
+        {
+            Ok(l) => l,
+            Err(e) => {
+                tracing::error!("metrics: {e}");
+                return;
+            }
+        };
+        let registry = Arc::new(registry);
+        let permits = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
+        while !stop.load(Ordering::Relaxed) {
+            let accepted =
+                tokio::time::timeout(Duration::from_millis(100), listener.accept()).await;
+            let stream = match accepted {
+                Err(_) => continue,
+                Ok(Ok((stream, _))) => stream,
+                Ok(Err(e)) => {
+                    tracing::warn!("metrics: {e}");
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                    continue;
+                }
+            };
+            let Ok(permit) = Arc::clone(&permits).try_acquire_owned() else {
+                tracing::debug!("metrics: {MAX_CONNECTIONS} connections open; one more closed");
+                continue;
+            };
+            let registry = Arc::clone(&registry);
+            tokio::spawn(async move {
+                let _permit = permit;
+                let service = hyper::service::service_fn(move |request| {
+                    let answer = respond(&request, &registry);
+                    async move { Ok::<_, std::convert::Infallible>(answer) }
+                });
+                let connection = hyper::server::conn::http1::Builder::new()
+                    .max_buf_size(MAX_REQUEST_BYTES)
+                    .timer(hyper_util::rt::TokioTimer::new())
+                    .header_read_timeout(REQUEST_DEADLINE)
+                    .keep_alive(false)
+                    .serve_connection(hyper_util::rt::TokioIo::new(stream), service);
+                match tokio::time::timeout(REQUEST_DEADLINE, connection).await {
+                    Ok(Ok(())) => {}
+                    Ok(Err(e)) => tracing::debug!("metrics scrape: {e}"),
+                    Err(_) => tracing::debug!("metrics scrape: cut off after {REQUEST_DEADLINE:?}"),
+                }
+            });
+        }
+    });
 }
 
 /// Binds `addr` for [`serve`], with an error that names it.
 pub fn bind(addr: SocketAddr) -> Result<TcpListener, String> {
     TcpListener::bind(addr).map_err(|e| format!("metrics: cannot listen on {addr}: {e}"))
+}
+
+/// `text` as a label value: printable ASCII but `"` and `\`, at most 64 characters (a
+/// plugin names itself; its name never breaks the text format).
+fn label_value(text: &str) -> String {
+    text.chars()
+        .map(|c| {
+            if c.is_ascii_graphic() && c != '"' && c != '\\' || c == ' ' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .take(64)
+        .collect()
 }

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use zenoh::Wait;
 use zenoh::query::{QueryTarget, Reply};
 
-use crate::session::{Auth, Credentials, DISCOVERY, Mode, SessionSettings};
+use crate::session::{Auth, Credentials, DISCOVERY, Mode, SessionSettings, Tls};
 
 /// Why a remote exchange gave no answer.
 #[derive(Debug, thiserror::Error)]
@@ -29,7 +29,11 @@ pub enum RemoteError {
         waited: Duration,
     },
     /// The bridge did not answer in time.
-    #[error("no answer on {key} within {timeout:?}")]
+    #[error("no answer on {key} within {timeout:?}{}", if key.contains("/command/") {
+        ": the rig's access control drops, unanswered, a command that the user's role does not have and one sent through another rig's bridge (send it to the rig's own); a long command may need a longer --timeout-ms"
+    } else {
+        ""
+    })]
     Timeout {
         /// The key.
         key: String,
@@ -72,14 +76,21 @@ impl Remote {
     /// in with `credentials` when given: the peer at the endpoint routes for it, to every
     /// rig it is linked to. Fails when the endpoint cannot be reached or refuses the
     /// session.
-    pub fn open(endpoint: &str, credentials: Option<Credentials>) -> Result<Self, RemoteError> {
+    pub fn open(
+        endpoint: &str,
+        credentials: Option<Credentials>,
+        tls: Option<Tls>,
+    ) -> Result<Self, RemoteError> {
         crate::session::check_endpoint(endpoint).map_err(RemoteError::Session)?;
         let settings = SessionSettings {
             mode: Mode::Client,
             listen: Vec::new(),
             connect: vec![endpoint.to_owned()],
             multicast_scouting: false,
-            tls: None,
+            gossip: false,
+            max_message_bytes: crate::session::MAX_MESSAGE_BYTES,
+            access_control: None,
+            tls,
             auth: credentials.map(|c| Auth {
                 users_file: None,
                 credentials: Some(c),

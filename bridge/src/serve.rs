@@ -26,6 +26,7 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
+use crate::access::Roles;
 use crate::keys;
 
 /// What the bridge last saw of one instance: `/metrics` and the logs read it.
@@ -97,6 +98,8 @@ pub struct Instance {
     pub instance: String,
     /// The changing commands served remotely.
     pub allow: Vec<String>,
+    /// Every user's role (`None`: no users file, every session anonymous, reading only).
+    pub roles: Option<Roles>,
     /// How often the feeds and queries are polled.
     pub poll: Duration,
     /// How long a request to tribod may take.
@@ -213,16 +216,18 @@ fn forward_feeds(me: &Instance) {
     }
 }
 
-/// Why the bridge refuses `command` from the network, if it does.
-fn refusal(me: &Instance, command: &str) -> Option<String> {
-    (crate::CHANGING_COMMANDS.contains(&command) && !me.allow.iter().any(|a| a == command)).then(
-        || {
-            format!(
-                "rig {} refuses the remote command {command}: its bridge's [remote] allow does not list it (remote commands need the bridge's config and an authenticated session)",
-                me.rig
-            )
-        },
-    )
+/// Why the bridge refuses `command` from `user`, if it does.
+fn refusal(me: &Instance, user: &str, command: &str) -> Option<String> {
+    let why = match &me.roles {
+        Some(roles) => roles.refusal(user, command, &me.allow)?,
+        None if crate::READING_COMMANDS.contains(&command) => return None,
+        None => "this bridge has no users file, so its sessions are anonymous and may only read"
+            .to_owned(),
+    };
+    Some(format!(
+        "rig {} refuses the remote command {command}: {why}",
+        me.rig
+    ))
 }
 
 struct Daemon {
@@ -264,17 +269,57 @@ fn reply(query: &Query, key: &str, answer: Result<String, String>) {
     }
 }
 
+/// How many commands may wait for an instance's worker beside the one it runs; more are
+/// answered "busy".
+pub const COMMAND_QUEUE: usize = 2;
+
+/// A command taken off the network: its query, to be answered by the worker.
+struct Job {
+    query: Query,
+    request: Request,
+    text: String,
+    user: String,
+}
+
 fn serve_requests(me: &Instance) {
     let key = |leaf| keys::of(&me.rig, &me.instance, leaf);
-    let declare = |leaf| me.session.declare_queryable(key(leaf)).wait();
+    let declare = |key: String| me.session.declare_queryable(key).complete(true).wait();
+    let commands = keys::command(&me.rig, &me.instance, "*", "*");
     let (status, stats, command) = match (
-        declare(keys::STATUS),
-        declare(keys::STATS),
-        declare(keys::COMMAND),
+        declare(key(keys::STATUS)),
+        declare(key(keys::STATS)),
+        declare(commands),
     ) {
         (Ok(a), Ok(b), Ok(c)) => (a, b, c),
         (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => {
             tracing::error!(instance = %me.instance, "cannot declare the queryables: {e}");
+            return;
+        }
+    };
+    let events = match me
+        .session
+        .declare_publisher(key(keys::EVENTS))
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+    {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!(instance = %me.instance, "cannot declare the events publisher: {e}");
+            return;
+        }
+    };
+    // Commands run on a worker of their own: a minute-long swap never holds a status.
+    let (jobs, queue) = std::sync::mpsc::sync_channel::<Job>(COMMAND_QUEUE);
+    let worker = {
+        let me = me.clone();
+        std::thread::Builder::new()
+            .name(format!("commands-{}", me.instance))
+            .spawn(move || run_commands(&me, &queue, &events))
+    };
+    let worker = match worker {
+        Ok(w) => w,
+        Err(e) => {
+            tracing::error!(instance = %me.instance, "cannot start the command worker: {e}");
             return;
         }
     };
@@ -292,48 +337,33 @@ fn serve_requests(me: &Instance) {
         ] {
             while let Ok(Some(query)) = queryable.try_recv() {
                 served = true;
-                let answer = match ask(text, short) {
-                    Ok(answer) => answer,
-                    Err(why) => Err(why),
-                };
+                let answer = ask(text, short).unwrap_or_else(Err);
                 reply(&query, &key(leaf), answer);
             }
         }
         while let Ok(Some(query)) = command.try_recv() {
             served = true;
-            let text = query
-                .payload()
-                .map(|p| p.try_to_string().map(|t| t.into_owned()))
-                .transpose()
-                .map_err(|e| format!("the request is not UTF-8: {e}"))
-                .and_then(|t| t.ok_or_else(|| "the request is empty".to_owned()));
-            let request = text.and_then(|text| {
-                serde_json::from_str::<Request>(&text)
-                    .map(|r| (r, text))
-                    .map_err(|e| format!("bad request: {e}; tribod answers {}", Request::COMMANDS))
-            });
-            let answer = match request {
-                Err(why) => Err(why),
-                Ok((request, text)) => {
-                    let name = request.name();
-                    if let Some(why) = refusal(me, name) {
-                        tracing::warn!(instance = %me.instance, command = name, "remote command refused: not in [remote] allow");
-                        with_seen(&me.board, &me.instance, |s| {
-                            *s.refused.entry(name.to_owned()).or_default() += 1;
-                        });
-                        Err(why)
-                    } else {
-                        if crate::CHANGING_COMMANDS.contains(&name) {
-                            tracing::info!(instance = %me.instance, command = name, "remote command");
-                        }
-                        with_seen(&me.board, &me.instance, |s| {
-                            *s.requests.entry(name.to_owned()).or_default() += 1;
-                        });
-                        ask(&text, me.request_timeout).unwrap_or_else(Err)
-                    }
+            let job = match admit(me, &query) {
+                Ok(job) => job,
+                Err(why) => {
+                    reply(&query, query.key_expr().as_str(), Err(why));
+                    continue;
                 }
             };
-            reply(&query, &key(keys::COMMAND), answer);
+            if let Err(std::sync::mpsc::TrySendError::Full(job)) = jobs.try_send(job) {
+                let name = job.request.name();
+                with_seen(&me.board, &me.instance, |s| {
+                    *s.refused.entry(name.to_owned()).or_default() += 1;
+                });
+                reply(
+                    &job.query,
+                    job.query.key_expr().as_str(),
+                    Err(format!(
+                        "busy: instance {} has a command in progress and {COMMAND_QUEUE} waiting; ask again when they are done",
+                        me.instance
+                    )),
+                );
+            }
         }
         // The figures for /metrics, once a second.
         if refreshed.elapsed() >= Duration::from_secs(1) {
@@ -354,5 +384,107 @@ fn serve_requests(me: &Instance) {
         if !served {
             std::thread::sleep(me.poll);
         }
+    }
+    drop(jobs);
+    let _ = worker.join();
+}
+
+/// A command query the bridge takes, or why not: its key must be exactly one of this
+/// instance's command keys, its payload a request of at most [`MAX_REQUEST_BYTES`] for
+/// the command the key names, and the sender's role must have it.
+fn admit(me: &Instance, query: &Query) -> Result<Job, String> {
+    let key = query.key_expr().as_str();
+    let Some((command, user)) = keys::split_command(key, &me.rig, &me.instance) else {
+        return Err(format!(
+            "{key} is not a command key of this bridge: send to {}",
+            keys::command(&me.rig, &me.instance, "COMMAND", "USER")
+        ));
+    };
+    let payload = query.payload().ok_or("the request is empty")?;
+    // Measured before anything is copied.
+    if payload.len() > MAX_REQUEST_BYTES {
+        return Err(format!(
+            "the request is {} bytes; at most {MAX_REQUEST_BYTES} are taken",
+            payload.len()
+        ));
+    }
+    let text = payload
+        .try_to_string()
+        .map_err(|e| format!("the request is not UTF-8: {e}"))?
+        .into_owned();
+    let request = serde_json::from_str::<Request>(&text)
+        .map_err(|e| format!("bad request: {e}; tribod answers {}", Request::COMMANDS))?;
+    if request.name() != command {
+        return Err(format!(
+            "the key names {command} but the request is {}",
+            request.name()
+        ));
+    }
+    if let Some(why) = refusal(me, user, command) {
+        tracing::warn!(instance = %me.instance, user, command, "remote command refused: {why}");
+        with_seen(&me.board, &me.instance, |s| {
+            *s.refused.entry(command.to_owned()).or_default() += 1;
+        });
+        return Err(why);
+    }
+    Ok(Job {
+        query: query.clone(),
+        request,
+        text,
+        user: user.to_owned(),
+    })
+}
+
+/// The largest request payload taken, bytes (a swap's parameters included).
+pub const MAX_REQUEST_BYTES: usize = 32 * 1024;
+
+/// What the bridge publishes on the instance's events when it passes on a command that
+/// changes the rig: who sent it, and how it ended.
+#[derive(Debug, Serialize)]
+struct RemoteCommandEvent<'a> {
+    kind: &'static str,
+    user: &'a str,
+    command: &'a str,
+    outcome: &'a str,
+    text: &'a str,
+}
+
+fn run_commands(
+    me: &Instance,
+    queue: &std::sync::mpsc::Receiver<Job>,
+    events: &zenoh::pubsub::Publisher<'_>,
+) {
+    let mut daemon = Daemon { client: None };
+    while let Ok(job) = queue.recv() {
+        let name = job.request.name();
+        let changing = crate::CHANGING_COMMANDS.contains(&name);
+        if changing {
+            tracing::info!(instance = %me.instance, user = %job.user, command = name, "remote command");
+        }
+        with_seen(&me.board, &me.instance, |s| {
+            *s.requests.entry(name.to_owned()).or_default() += 1;
+        });
+        let answer = daemon
+            .ask(&me.instance, &job.text, me.request_timeout)
+            .unwrap_or_else(Err);
+        if changing {
+            let (outcome, text) = match &answer {
+                Ok(_) => ("done", String::new()),
+                Err(why) => ("refused", why.clone()),
+            };
+            tracing::info!(instance = %me.instance, user = %job.user, command = name, outcome, "remote command ended");
+            let event = RemoteCommandEvent {
+                kind: "remote-command",
+                user: &job.user,
+                command: name,
+                outcome,
+                text: &text,
+            };
+            let json = serde_json::to_string(&event).expect("plain data");
+            if let Err(e) = events.put(json).wait() {
+                tracing::debug!("event put: {e}");
+            }
+        }
+        reply(&job.query, job.query.key_expr().as_str(), answer);
     }
 }

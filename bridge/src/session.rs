@@ -17,15 +17,25 @@ pub enum Mode {
 }
 
 /// TLS for `tls/` links.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct Tls {
-    /// The CA that signs the peers' certificates.
+    /// The CA that signs the peers' certificates (the lab's).
     pub root_ca_certificate: PathBuf,
     /// This node's certificate, to listen on `tls/` endpoints.
     pub listen_certificate: Option<PathBuf>,
     /// Its private key.
     pub listen_private_key: Option<PathBuf>,
+    /// Links must show a certificate of the CA both ways (mutual TLS).
+    pub mutual: bool,
+    /// This node's certificate when it connects (mutual TLS).
+    pub connect_certificate: Option<PathBuf>,
+    /// Its private key.
+    pub connect_private_key: Option<PathBuf>,
 }
+
+/// The largest message a session takes, bytes: a request is a few hundred bytes, a
+/// status a few KiB. zenoh's own default is 1 GiB.
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024;
 
 /// A user and its password.
 #[derive(Clone)]
@@ -66,6 +76,13 @@ pub struct SessionSettings {
     pub connect: Vec<String>,
     /// Find peers by UDP multicast scouting (off: only `connect` and what its peers tell).
     pub multicast_scouting: bool,
+    /// Tell peers of the peers this node knows, and link to those it is told of (off:
+    /// only `connect`).
+    pub gossip: bool,
+    /// The largest message taken ([`MAX_MESSAGE_BYTES`] unless configured).
+    pub max_message_bytes: usize,
+    /// zenoh's `access_control`, when set (see [`crate::access::Roles::acl`]).
+    pub access_control: Option<serde_json::Value>,
     /// TLS, when set.
     pub tls: Option<Tls>,
     /// Authentication, when set.
@@ -120,6 +137,14 @@ impl SessionSettings {
         set("listen/endpoints", json(&self.listen))?;
         set("connect/endpoints", json(&self.connect))?;
         set("scouting/multicast/enabled", json(&self.multicast_scouting))?;
+        set("scouting/gossip/enabled", json(&self.gossip))?;
+        set(
+            "transport/link/rx/max_message_size",
+            json(&self.max_message_bytes),
+        )?;
+        if let Some(acl) = &self.access_control {
+            set("access_control", acl.to_string())?;
+        }
         // tribo's own liveliness and admin keys are not exposed.
         set("adminspace/enabled", json(&false))?;
         if self.exit_on_connect_failure {
@@ -131,16 +156,25 @@ impl SessionSettings {
                 "transport/link/tls/root_ca_certificate",
                 json(&path_text(&tls.root_ca_certificate)),
             )?;
-            if let (Some(cert), Some(key)) = (&tls.listen_certificate, &tls.listen_private_key) {
-                set(
-                    "transport/link/tls/listen_certificate",
-                    json(&path_text(cert)),
-                )?;
-                set(
-                    "transport/link/tls/listen_private_key",
-                    json(&path_text(key)),
-                )?;
+            for (side, pair) in [
+                ("listen", (&tls.listen_certificate, &tls.listen_private_key)),
+                (
+                    "connect",
+                    (&tls.connect_certificate, &tls.connect_private_key),
+                ),
+            ] {
+                if let (Some(cert), Some(key)) = pair {
+                    set(
+                        &format!("transport/link/tls/{side}_certificate"),
+                        json(&path_text(cert)),
+                    )?;
+                    set(
+                        &format!("transport/link/tls/{side}_private_key"),
+                        json(&path_text(key)),
+                    )?;
+                }
             }
+            set("transport/link/tls/enable_mtls", json(&tls.mutual))?;
         }
         if let Some(auth) = &self.auth {
             if let Some(users) = &auth.users_file {
@@ -197,6 +231,9 @@ mod tests {
             listen: vec!["tcp/127.0.0.1:0".into()],
             connect: vec![],
             multicast_scouting: false,
+            gossip: false,
+            max_message_bytes: MAX_MESSAGE_BYTES,
+            access_control: None,
             tls: None,
             auth: Some(Auth {
                 users_file: None,

@@ -25,8 +25,9 @@ fn controller(so: Option<&Path>) -> Controller {
         None => String::new(),
     };
     let cfg = DaemonConfig::from_str("bench.toml".as_ref(), &src).unwrap();
-    let model = tribod::run::load_model(&cfg).unwrap();
-    Controller::new(cfg.control, model)
+    let dirs = cfg.dirs().unwrap();
+    let model = tribod::run::load_model(&cfg, &dirs).unwrap();
+    Controller::new(cfg.control, model.map(|m| m.instance))
 }
 
 /// `target/release`, where the plugins are (the bench runs from `target/release/deps`).

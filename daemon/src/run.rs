@@ -497,14 +497,24 @@ pub fn run_with(
         overrides,
         stop,
         reload,
-        model,
-        quarantined,
+        Boot {
+            model,
+            quarantined,
+            dirs,
+        },
         &crash,
-        dirs,
     );
     // Every return is of the daemon's own making; only a death skips this.
     crash.ended_cleanly();
     result
+}
+
+/// What the start found: the configured model (or why it is quarantined), and the
+/// directories of `[paths]`.
+struct Boot {
+    model: Option<Loaded>,
+    quarantined: Option<String>,
+    dirs: Dirs,
 }
 
 fn run_loaded(
@@ -512,11 +522,14 @@ fn run_loaded(
     overrides: &Overrides,
     stop: &AtomicBool,
     reload: &Arc<AtomicBool>,
-    model: Option<Loaded>,
-    quarantined: Option<String>,
+    boot: Boot,
     crash: &Arc<CrashMemory>,
-    dirs: Dirs,
 ) -> Result<Summary, DaemonError> {
+    let Boot {
+        model,
+        quarantined,
+        dirs,
+    } = boot;
     let trace_err = |source| DaemonError::Trace {
         path: cfg.trace.path.clone().unwrap_or_default(),
         source,

@@ -9,9 +9,10 @@ use std::time::{Duration, Instant};
 
 use clap::{Parser, Subcommand};
 use serde_json::Value;
+use tribo_bridge::access::ANONYMOUS;
 use tribo_bridge::keys;
 use tribo_bridge::remote::{Remote, RemoteError};
-use tribo_bridge::session::Credentials;
+use tribo_bridge::session::{Credentials, Tls};
 use tribo_protocol::control::{LiveKey, Request, Response, StatsAnswer, StatusAnswer};
 use tribo_protocol::{EventSample, TelemetrySample};
 use tribo_rt::ExitCode;
@@ -31,9 +32,11 @@ struct Args {
     /// The tribod instance (`[ipc] instance` of its config).
     #[arg(long, default_value = "default")]
     instance: String,
-    /// Go through the zenoh network: a bridge's endpoint, for example tcp/rig1:7447.
+    /// Go through the zenoh network: the rig's bridge's endpoint, for example
+    /// tcp/rig1:7447 (bridges relay nothing: each rig is reached at its own). `fleet`
+    /// takes it once per rig.
     #[arg(long, value_name = "ENDPOINT")]
-    remote: Option<String>,
+    remote: Vec<String>,
     /// The rig (`[bridge] rig` of its bridge); with --remote, every command but fleet
     /// needs it.
     #[arg(long)]
@@ -45,6 +48,16 @@ struct Args {
     /// The file that holds USER's password (one line).
     #[arg(long, requires = "user")]
     password_file: Option<PathBuf>,
+    /// With a tls/ endpoint: the lab's CA, which signed the bridge's certificate.
+    #[arg(long, value_name = "FILE")]
+    ca: Option<PathBuf>,
+    /// With a tls/ endpoint whose bridge asks for one: this desk's certificate (mutual
+    /// TLS), signed by the lab's CA.
+    #[arg(long, value_name = "FILE", requires_all = ["ca", "key"])]
+    cert: Option<PathBuf>,
+    /// Its private key.
+    #[arg(long, value_name = "FILE", requires = "cert")]
+    key: Option<PathBuf>,
     /// Print the answer as JSON.
     #[arg(long)]
     json: bool,
@@ -145,7 +158,8 @@ enum ModelAction {
     /// Write the learnt state as its document to PATH (for the neuro-fuzzy model the
     /// rulebase file its `rulebase` parameter loads); the loop does not wait for it.
     Save {
-        /// The file (replaced whole by tribod).
+        /// A name (or its absolute path) in the rig's `[paths] models`, replaced whole
+        /// by tribod; an existing file that is not tribod's own is refused.
         path: PathBuf,
     },
 }
@@ -169,9 +183,10 @@ enum FaultAction {
 
 #[derive(Debug, Subcommand)]
 enum RecordAction {
-    /// Start writing the trace to PATH.
+    /// Start writing the trace to NAME, a new file in the rig's `[paths] traces`.
     Start {
-        /// The CSV file (created or truncated by tribod).
+        /// The file: `.mcap` for MCAP, else CSV. A name (or its absolute path) in the
+        /// rig's `[paths] traces`; an existing file is refused.
         path: PathBuf,
     },
     /// Stop the recording.
@@ -271,7 +286,8 @@ fn request(command: &Command) -> Result<Request, String> {
         Command::Record {
             action: RecordAction::Start { path },
         } => Request::RecordStart {
-            path: absolute(path, "record")?,
+            // A name in the rig's [paths] traces, as typed.
+            path: path.clone(),
         },
         Command::Record {
             action: RecordAction::Stop,
@@ -299,7 +315,8 @@ fn request(command: &Command) -> Result<Request, String> {
         Command::Model {
             action: ModelAction::Save { path },
         } => Request::ModelSave {
-            path: absolute(path, "model save")?,
+            // A name in the rig's [paths] models, as typed.
+            path: path.clone(),
         },
         Command::Fleet { .. } | Command::Watch { .. } => {
             return Err("fleet and watch are not requests to one tribod".into());
@@ -324,8 +341,8 @@ fn print_answer(answer: &Response, json: bool) {
 
 fn cli() -> ExitCode {
     let args = Args::parse();
-    if let Some(endpoint) = &args.remote {
-        return remote(&args, endpoint);
+    if !args.remote.is_empty() {
+        return remote(&args);
     }
     match &args.command {
         Command::Fleet { .. } => {
@@ -469,7 +486,14 @@ fn remote_failed(e: &RemoteError) -> ExitCode {
 }
 
 /// Everything with `--remote`.
-fn remote(args: &Args, endpoint: &str) -> ExitCode {
+fn remote(args: &Args) -> ExitCode {
+    let endpoint = args.remote[0].as_str();
+    if let Some(file) = &args.password_file
+        && let Err(e) = tribo_bridge::access::check_private(file)
+    {
+        eprintln!("triboctl: --password-file {e}");
+        return ExitCode::Usage;
+    }
     let credentials = match (&args.user, &args.password_file) {
         (Some(user), Some(file)) => match std::fs::read_to_string(file) {
             Ok(text) => Some(Credentials {
@@ -483,13 +507,34 @@ fn remote(args: &Args, endpoint: &str) -> ExitCode {
         },
         _ => None,
     };
+    let tls = args.ca.as_ref().map(|ca| Tls {
+        root_ca_certificate: ca.clone(),
+        mutual: args.cert.is_some(),
+        connect_certificate: args.cert.clone(),
+        connect_private_key: args.key.clone(),
+        ..Tls::default()
+    });
+    if let Some(endpoint) = args.remote.iter().find(|e| e.starts_with("tls/"))
+        && tls.is_none()
+    {
+        eprintln!("triboctl: --remote {endpoint}: a tls/ endpoint needs --ca (the lab's CA)");
+        return ExitCode::Usage;
+    }
+    let open = || Remote::open(endpoint, credentials.clone(), tls.clone());
     let timeout = Duration::from_millis(args.timeout_ms);
     if let Command::Fleet { watch } = &args.command {
-        let session = match Remote::open(endpoint, credentials) {
-            Ok(s) => s,
-            Err(e) => return remote_failed(&e),
-        };
-        return fleet(&session, *watch, timeout, args.json);
+        let mut sessions = Vec::new();
+        for endpoint in &args.remote {
+            match Remote::open(endpoint, credentials.clone(), tls.clone()) {
+                Ok(s) => sessions.push(s),
+                Err(e) => return remote_failed(&e),
+            }
+        }
+        return fleet(&sessions, *watch, timeout, args.json);
+    }
+    if args.remote.len() > 1 {
+        eprintln!("triboctl: one --remote for a command to one rig; fleet takes several");
+        return ExitCode::Usage;
     }
     let Some(rig) = &args.rig else {
         eprintln!(
@@ -497,10 +542,20 @@ fn remote(args: &Args, endpoint: &str) -> ExitCode {
         );
         return ExitCode::Usage;
     };
-    if !keys::valid_rig(rig) {
-        eprintln!("triboctl: --rig {rig:?} is not a rig name");
-        return ExitCode::Usage;
+    for (flag, name) in [
+        ("--rig", rig.as_str()),
+        ("--instance", args.instance.as_str()),
+        ("--user", args.user.as_deref().unwrap_or(ANONYMOUS)),
+    ] {
+        if !keys::valid_rig(name) {
+            eprintln!(
+                "triboctl: {flag} {name:?} is not a name: use 1 to 64 characters of [A-Za-z0-9_.-]"
+            );
+            return ExitCode::Usage;
+        }
     }
+    // A command's key names its sender: zenoh lets a session use only its own.
+    let user = args.user.as_deref().unwrap_or(ANONYMOUS);
     let key = |leaf| keys::of(rig, &args.instance, leaf);
     if let Command::Watch {
         feed,
@@ -509,7 +564,7 @@ fn remote(args: &Args, endpoint: &str) -> ExitCode {
         latency,
     } = &args.command
     {
-        let session = match Remote::open(endpoint, credentials) {
+        let session = match open() {
             Ok(s) => s,
             Err(e) => return remote_failed(&e),
         };
@@ -552,7 +607,7 @@ fn remote(args: &Args, endpoint: &str) -> ExitCode {
             return ExitCode::Usage;
         }
     };
-    let session = match Remote::open(endpoint, credentials) {
+    let session = match open() {
         Ok(s) => s,
         Err(e) => return remote_failed(&e),
     };
@@ -560,7 +615,11 @@ fn remote(args: &Args, endpoint: &str) -> ExitCode {
     let asked = match &request {
         Request::Status => session.ask(&key(keys::STATUS), None, timeout),
         Request::Stats => session.ask(&key(keys::STATS), None, timeout),
-        _ => session.ask(&key(keys::COMMAND), Some(&text), timeout),
+        _ => session.ask(
+            &keys::command(rig, &args.instance, request.name(), user),
+            Some(&text),
+            timeout,
+        ),
     };
     match asked {
         Ok(Ok(answer)) => match Response::parse(&request, &answer) {
@@ -584,8 +643,9 @@ fn remote(args: &Args, endpoint: &str) -> ExitCode {
     }
 }
 
-/// The request with the paths the operator typed, unresolved: they name files on the
-/// rig, which must be given absolute.
+/// The request with the plugin path the operator typed, unresolved: it names a file on
+/// the rig, which must be given absolute. (Recordings and saved models are names in the
+/// rig's directories, sent as typed locally too.)
 fn as_remote(request: Request, command: &Command) -> Result<Request, String> {
     let typed = |path: &Path, what: &str| {
         if path.is_absolute() {
@@ -614,22 +674,6 @@ fn as_remote(request: Request, command: &Command) -> Result<Request, String> {
             handover,
             shadow_ticks,
         },
-        (
-            Request::RecordStart { .. },
-            Command::Record {
-                action: RecordAction::Start { path },
-            },
-        ) => Request::RecordStart {
-            path: typed(path, "record")?,
-        },
-        (
-            Request::ModelSave { .. },
-            Command::Model {
-                action: ModelAction::Save { path },
-            },
-        ) => Request::ModelSave {
-            path: typed(path, "model save")?,
-        },
         (other, _) => other,
     })
 }
@@ -652,8 +696,8 @@ struct FleetLine {
 fn fleet_lines(session: &Remote, timeout: Duration) -> Result<Vec<FleetLine>, RemoteError> {
     let settle = Duration::from_secs(1);
     let mut lines: BTreeMap<(String, String), FleetLine> = BTreeMap::new();
-    let statuses = session.gather("tribo/**/status", timeout, settle)?;
-    let stats = session.gather("tribo/**/stats", timeout, Duration::ZERO)?;
+    let statuses = session.gather("tribo/*/*/status", timeout, settle)?;
+    let stats = session.gather("tribo/*/*/stats", timeout, Duration::ZERO)?;
     for (key, answer) in statuses {
         let Some((rig, instance, _)) = keys::split(&key) else {
             continue;
@@ -733,13 +777,16 @@ fn fleet_table(lines: &[FleetLine]) -> String {
     out
 }
 
-fn fleet(session: &Remote, watch: bool, timeout: Duration, json: bool) -> ExitCode {
+fn fleet(sessions: &[Remote], watch: bool, timeout: Duration, json: bool) -> ExitCode {
     let timeout = timeout.min(Duration::from_secs(5));
     loop {
-        let lines = match fleet_lines(session, timeout) {
-            Ok(lines) => lines,
-            Err(e) => return remote_failed(&e),
-        };
+        let mut lines = Vec::new();
+        for session in sessions {
+            match fleet_lines(session, timeout) {
+                Ok(more) => lines.extend(more),
+                Err(e) => return remote_failed(&e),
+            }
+        }
         let text = if json {
             lines
                 .iter()
