@@ -20,8 +20,10 @@ id -u tribo >/dev/null 2>&1 ||
     useradd --system --no-create-home --shell /usr/sbin/nologin tribo
 install -m 0644 "$here/systemd/tribod.service" "$here/systemd/tribo-plant.service" \
     "$here/systemd/tribo-bridge.service" /etc/systemd/system/
-# user:password lines (the lab's one file), and this bridge's own password: kept if present.
+# user:password lines and their roles (the lab's files), and this bridge's own password:
+# kept if present.
 [ -e /etc/tribo/zenoh-users ] || install -m 0600 -o tribo /dev/null /etc/tribo/zenoh-users
+[ -e /etc/tribo/zenoh-roles.toml ] || install -m 0644 "$here/rig/zenoh-roles.toml" /etc/tribo/
 [ -e /etc/tribo/zenoh-password ] || install -m 0600 -o tribo /dev/null /etc/tribo/zenoh-password
 install -d -m 0755 /usr/local/share/doc/tribo
 install -m 0644 "$here/../docs/operations.md" /usr/local/share/doc/tribo/

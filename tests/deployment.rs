@@ -342,9 +342,10 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     assert!(cause.contains("SIGSEGV sent by process"), "{status}");
 
     // The bridge, as shipped, serving a logged-in remote status: the lab's users file
-    // with the bridge's own user and an engineer's, the bridge's password beside it.
+    // with the bridge's own user and an engineer's, her role, the bridge's password.
     c.run(
         "printf 'rig1:bridge-secret\nalice:alice-secret\n' > /etc/tribo/zenoh-users \
+         && sed -i 's/^viewer = \\[\\]/viewer = [\"alice\"]/' /etc/tribo/zenoh-roles.toml \
          && printf 'bridge-secret\n' > /etc/tribo/zenoh-password \
          && printf 'alice-secret\n' > /root/alice.password && chmod 0600 /root/alice.password \
          && systemctl enable --now tribo-bridge",
@@ -372,9 +373,13 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
         !bridge.contains("cannot keep off the loop's CPU"),
         "{bridge}"
     );
-    // Without a login the session never opens.
+    // Without a login the session never opens; a viewer's command is never answered.
     let (anonymous, text) = c.run_status(&format!("{remote} status"));
     assert!(!anonymous, "{text}");
+    let (rolled, text) = c.run_status(&format!(
+        "{remote} --user alice --password-file /root/alice.password --timeout-ms 3000 rollback 2>&1"
+    ));
+    assert!(!rolled && text.contains("no answer"), "{text}");
 
     // A clean stop, its summary in the journal.
     c.run("systemctl stop tribod");

@@ -61,8 +61,13 @@ impl Rig {
             "operator:operator-secret\nviewer:viewer-secret\nrig-a:rig-a-secret\nrig-b:rig-b-secret\n",
         );
         let own = secret_file(dir.path(), "own-password", &format!("rig-{name}-secret\n"));
+        let roles = write(
+            dir.path(),
+            "zenoh-roles.toml",
+            "operator = [\"operator\"]\nviewer = [\"viewer\"]\nbridge = [\"rig-a\", \"rig-b\"]\n",
+        );
         let zenoh_extra = format!(
-            "[zenoh.auth]\nusers_file = {users:?}\nuser = \"rig-{name}\"\npassword_file = {own:?}\n[roles]\noperator = [\"operator\"]\nviewer = [\"viewer\"]\nbridge = [\"rig-a\", \"rig-b\"]\n"
+            "[zenoh.auth]\nusers_file = {users:?}\nroles_file = {roles:?}\nuser = \"rig-{name}\"\npassword_file = {own:?}\n"
         );
         let instance = unique_instance(name);
         let (plant, daemon) = running_pair(
@@ -578,5 +583,185 @@ fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     assert!(out.status.success(), "{}", out.stderr);
     stuck.signal("CONT");
     drop(stuck);
+    a.shut_down();
+}
+
+/// The resident memory of process `pid`, bytes.
+fn rss_bytes(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmRSS");
+    kb * 1024
+}
+
+/// `GET path` on `addr` (HTTP/1.0), the body when the answer is 200.
+fn http_get(addr: &str, path: &str) -> Option<String> {
+    let mut stream = TcpStream::connect(addr).ok()?;
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    write!(stream, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").ok()?;
+    let mut text = String::new();
+    stream.read_to_string(&mut text).ok()?;
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    let status = head.lines().next()?;
+    (status.starts_with("HTTP/1.") && status.contains(" 200 ")).then(|| body.to_owned())
+}
+
+/// A PromQL query's first value from the Prometheus server at `addr`.
+fn promql(addr: &str, query: &str) -> Option<f64> {
+    let encoded: String = query
+        .bytes()
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || b == b'_' {
+                (b as char).to_string()
+            } else {
+                format!("%{b:02X}")
+            }
+        })
+        .collect();
+    let body = http_get(addr, &format!("/api/v1/query?query={encoded}"))?;
+    let answer: serde_json::Value = serde_json::from_str(&body).ok()?;
+    answer["data"]["result"][0]["value"][1]
+        .as_str()?
+        .parse()
+        .ok()
+        .filter(|v: &f64| v.is_finite())
+}
+
+#[test]
+fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
+    let a = Rig::start("a", "[]");
+    let bridge_pid = a.bridge.as_ref().unwrap().pid();
+    // Slow clients: each sends a byte of its request every 1.5 s.
+    let slow: Vec<_> = (0..4)
+        .map(|_| {
+            let mut stream = TcpStream::connect(&a.metrics).unwrap();
+            std::thread::spawn(move || {
+                for byte in b"GET /metrics HTTP/1.1\r\n" {
+                    if stream.write_all(&[*byte]).is_err() {
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(1500));
+                }
+            })
+        })
+        .collect();
+    // A scrape is answered beside them, at once and whole.
+    assert!(a.scrape().contains("tribo_up"));
+    // A request line of 64 MiB without an end is refused long before it is read.
+    let before = rss_bytes(bridge_pid);
+    let mut hostile = TcpStream::connect(&a.metrics).unwrap();
+    hostile
+        .set_write_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    let chunk = vec![b'a'; 64 * 1024];
+    let mut sent = hostile.write_all(b"GET /").map(|()| 5usize).unwrap();
+    while sent < 64 << 20 {
+        match hostile.write(&chunk) {
+            Ok(n) => sent += n,
+            Err(_) => break,
+        }
+    }
+    assert!(sent < 64 << 20, "the whole 64 MiB line was taken");
+    let grown = rss_bytes(bridge_pid).saturating_sub(before);
+    assert!(grown < 4 << 20, "the bridge grew by {grown} bytes");
+    assert!(a.scrape().contains("tribo_up"));
+
+    // As Prometheus expects: promtool finds nothing to say but that an OpenMetrics
+    // counter's samples (`NAME_total`) are not its family's name (`NAME`, which has the
+    // help text), which its text-format reader does not know.
+    let text = a.scrape();
+    let scrape = write(a.path(), "scrape.txt", &text);
+    let checked = std::process::Command::new("promtool")
+        .args(["check", "metrics"])
+        .stdin(std::fs::File::open(&scrape).unwrap())
+        .output()
+        .expect("promtool (the prometheus package: cargo xtask setup installs it)");
+    let said = String::from_utf8_lossy(&checked.stdout).into_owned()
+        + &String::from_utf8_lossy(&checked.stderr);
+    let counter_form = |line: &str| {
+        line.strip_suffix("_total no help text")
+            .is_some_and(|family| {
+                text.contains(&format!("# TYPE {family} counter\n"))
+                    && text.contains(&format!("# HELP {family} "))
+            })
+    };
+    let findings: Vec<&str> = said
+        .lines()
+        .filter(|l| !l.trim().is_empty() && !counter_form(l))
+        .collect();
+    assert!(findings.is_empty(), "promtool: {findings:?}\n{text}");
+
+    // A real Prometheus server scraping the bridge.
+    let web = format!("127.0.0.1:{}", free_port());
+    let config = write(
+        a.path(),
+        "prometheus.yml",
+        &format!(
+            "global:\n  scrape_interval: 1s\nscrape_configs:\n  - job_name: tribo\n    static_configs:\n      - targets: [{:?}]\n",
+            a.metrics
+        ),
+    );
+    let tsdb = a.path().join("tsdb");
+    let server = Proc::spawn(
+        a.path(),
+        "prometheus",
+        Path::new("/usr/bin/prometheus"),
+        &[
+            &format!("--config.file={config}"),
+            &format!("--storage.tsdb.path={}", tsdb.display()),
+            &format!("--web.listen-address={web}"),
+        ],
+    );
+    let ticks = |q: &str| promql(&web, q);
+    let mut first = None;
+    wait_until(
+        "Prometheus holding tribo_ticks_total",
+        Duration::from_secs(120),
+        || {
+            first = ticks("tribo_ticks_total");
+            first.is_some()
+        },
+    );
+    wait_until(
+        "tribo_ticks_total moving in Prometheus",
+        Duration::from_secs(120),
+        || ticks("tribo_ticks_total") > first,
+    );
+    let p99 = "histogram_quantile(0.99, tribo_wake_up_latency_seconds_bucket)";
+    let mut seen = None;
+    wait_until(
+        "a p99 of the wake-up latency",
+        Duration::from_secs(60),
+        || {
+            seen = promql(&web, p99);
+            seen.is_some_and(|v| v > 0.0)
+        },
+    );
+    // The same buckets: within one bucket of the daemon's own p99.
+    let from_prometheus = seen.unwrap() * 1e9;
+    let own = stats(a.path(), &a.instance)["wake_up_p99_ns"]
+        .as_f64()
+        .unwrap();
+    let bounds = tribo_protocol::control::LATENCY_BUCKETS_NS;
+    let bucket = |ns: f64| {
+        bounds
+            .iter()
+            .position(|&b| ns <= b as f64)
+            .unwrap_or(bounds.len())
+    };
+    assert!(
+        bucket(from_prometheus).abs_diff(bucket(own)) <= 1,
+        "Prometheus p99 {from_prometheus} ns, stats {own} ns"
+    );
+    server.signal("TERM");
+    drop(server);
+    for thread in slow {
+        let _ = thread.join();
+    }
     a.shut_down();
 }

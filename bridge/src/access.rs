@@ -257,6 +257,23 @@ pub fn users_of(text: &str) -> Result<Vec<String>, String> {
     Ok(users)
 }
 
+/// The roles file: TOML, a role's name to its users (`operator = ["alice"]`), lab-wide
+/// like the users file. Refused when its group or others may write it.
+pub fn read_roles(file: &Path) -> Result<BTreeMap<String, Vec<String>>, String> {
+    let meta =
+        std::fs::metadata(file).map_err(|e| format!("cannot read {}: {e}", file.display()))?;
+    if meta.mode() & 0o022 != 0 {
+        return Err(format!(
+            "{} has mode {:04o}: group or others may change who is what; chmod go-w it",
+            file.display(),
+            meta.mode() & 0o777
+        ));
+    }
+    let text = std::fs::read_to_string(file)
+        .map_err(|e| format!("cannot read {}: {e}", file.display()))?;
+    toml::from_str(&text).map_err(|e| format!("{}: {e}", file.display()))
+}
+
 /// Refuses a file of secrets that its group or others may read or write.
 pub fn check_private(file: &Path) -> Result<(), String> {
     let meta =

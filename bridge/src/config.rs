@@ -23,7 +23,6 @@
 //! allow = ["swap", "rollback"]  # changing commands served remotely (needs [zenoh.auth])
 //! ```
 
-use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -45,9 +44,6 @@ struct Raw {
     metrics: RawMetrics,
     #[serde(default)]
     remote: RawRemote,
-    /// Role name to users.
-    #[serde(default)]
-    roles: BTreeMap<String, Vec<String>>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -125,6 +121,7 @@ struct RawTls {
 #[serde(deny_unknown_fields)]
 struct RawAuth {
     users_file: Option<PathBuf>,
+    roles_file: Option<PathBuf>,
     user: Option<String>,
     password_file: Option<PathBuf>,
 }
@@ -322,6 +319,7 @@ impl BridgeConfig {
             }
         });
         let mut users = Vec::new();
+        let roles_file = raw.zenoh.auth.as_ref().and_then(|a| a.roles_file.clone());
         let auth = raw.zenoh.auth.map(|a| {
             if let Some(file) = &a.users_file {
                 if let Err(e) = access::check_private(file) {
@@ -385,24 +383,37 @@ impl BridgeConfig {
                 "remote commands that change a rig are accepted only from authenticated sessions: set [zenoh.auth] users_file",
             );
         }
-        let roles = if authenticated {
-            match Roles::new(&raw.roles, &users) {
-                Ok(roles) => Some(roles),
-                Err(problems) => {
-                    for p in problems {
-                        v.problem("roles", p);
+        let roles = match (authenticated, &roles_file) {
+            (true, Some(file)) => match access::read_roles(file) {
+                Ok(table) => match Roles::new(&table, &users) {
+                    Ok(roles) => Some(roles),
+                    Err(problems) => {
+                        for p in problems {
+                            v.problem("zenoh.auth.roles_file", format!("{}: {p}", file.display()));
+                        }
+                        None
                     }
+                },
+                Err(e) => {
+                    v.problem("zenoh.auth.roles_file", e);
                     None
                 }
-            }
-        } else {
-            if !raw.roles.is_empty() {
+            },
+            (true, None) => {
                 v.problem(
-                    "roles",
-                    "roles are users' of [zenoh.auth] users_file, which is not set",
+                    "zenoh.auth.roles_file",
+                    "a bridge with a users file needs the roles of its users: set roles_file",
                 );
+                None
             }
-            None
+            (false, Some(_)) => {
+                v.problem(
+                    "zenoh.auth.roles_file",
+                    "roles are those of users_file's users, and users_file is not set",
+                );
+                None
+            }
+            (false, None) => None,
         };
         let acl = roles.as_ref().map(|r| r.acl(&raw.bridge.rig));
         let config = Self {

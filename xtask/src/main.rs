@@ -213,7 +213,7 @@ impl TestTally {
 
 /// What the test suite needs from the system beyond a Rust toolchain: how to tell it is
 /// there, and the Debian package that provides it.
-const SYSTEM_NEEDS: [(Need, &str, &str); 4] = [
+const SYSTEM_NEEDS: [(Need, &str, &str); 5] = [
     (
         Need::File("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf"),
         "fonts-dejavu-core",
@@ -229,6 +229,11 @@ const SYSTEM_NEEDS: [(Need, &str, &str); 4] = [
         Need::Command("systemd-nspawn"),
         "systemd-container",
         "the deployment test's systemd container",
+    ),
+    (
+        Need::Command("promtool"),
+        "prometheus",
+        "the metrics test's Prometheus server and promtool",
     ),
 ];
 
@@ -284,7 +289,25 @@ fn system_packages() -> Result<()> {
         .env("DEBIAN_FRONTEND", "noninteractive")
         .args(["install", "-y", "-qq", "--no-install-recommends"])
         .args(&packages);
-    status(install)?;
+    // Installed for the tests to start themselves: no package's service is started here
+    // (a policy-rc.d that refuses every start, for the length of the install).
+    let policy = Path::new("/usr/sbin/policy-rc.d");
+    let ours = !policy.exists()
+        && std::fs::write(
+            policy,
+            "#!/bin/sh
+exit 101
+",
+        )
+        .is_ok();
+    if ours {
+        let _ = Command::new("chmod").args(["0755"]).arg(policy).status();
+    }
+    let installed = status(install);
+    if ours {
+        let _ = std::fs::remove_file(policy);
+    }
+    installed?;
     if let Some((_, package, _)) = SYSTEM_NEEDS.iter().find(|(need, _, _)| !need.is_met()) {
         bail!("{package} was installed, but what the tests need of it is still missing");
     }
