@@ -765,3 +765,102 @@ fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
     }
     a.shut_down();
 }
+
+/// A CA and, signed by it, a certificate for `names` (with its key), as PEM files in
+/// `dir` named `tag.crt` and `tag.key`; the CA as `tag-ca.crt`.
+fn certificates(dir: &Path, tag: &str, leaves: &[(&str, &[&str])]) -> String {
+    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.distinguished_name.push(DnType::CommonName, format!("{tag} lab CA"));
+    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
+    let ca_key = KeyPair::generate().unwrap();
+    let ca_cert = ca.self_signed(&ca_key).unwrap();
+    let issuer = Issuer::new(ca, ca_key);
+    for (name, alt_names) in leaves {
+        let alt: Vec<String> = alt_names.iter().map(|s| (*s).to_owned()).collect();
+        let mut params = CertificateParams::new(alt).unwrap();
+        params.distinguished_name.push(DnType::CommonName, *name);
+        let key = KeyPair::generate().unwrap();
+        let cert = params.signed_by(&key, &issuer).unwrap();
+        write(dir, &format!("{name}.crt"), &cert.pem());
+        secret_file(dir, &format!("{name}.key"), &key.serialize_pem());
+    }
+    write(dir, &format!("{tag}-ca.crt"), &ca_cert.pem())
+}
+
+#[test]
+fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("tls");
+    let (plant, daemon) = running_pair(dir.path(), &instance, "");
+    let d = dir.path();
+    let ca = certificates(d, "lab", &[("rig-tls", &["localhost"]), ("desk", &["desk.lab"])]);
+    let other_ca = certificates(d, "other", &[("stranger", &["stranger.lab"])]);
+    let users = secret_file(d, "zenoh-users", "operator:operator-secret\nrig-tls:rig-secret\n");
+    let roles = write(d, "roles.toml", "operator = [\"operator\"]\nbridge = [\"rig-tls\"]\n");
+    let own = secret_file(d, "own-password", "rig-secret\n");
+    let password = secret_file(d, "desk-password", "operator-secret\n");
+    let endpoint = format!("tls/localhost:{}", free_port());
+    let path = |name: &str| d.join(name).display().to_string();
+    write(
+        d,
+        "bridge.toml",
+        &format!(
+            "[bridge]\nrig = \"tls\"\ninstances = [{instance:?}]\n[zenoh]\nlisten = [{endpoint:?}]\n[zenoh.tls]\nroot_ca_certificate = {ca:?}\nlisten_certificate = {:?}\nlisten_private_key = {:?}\nmutual = true\n[zenoh.auth]\nusers_file = {users:?}\nroles_file = {roles:?}\nuser = \"rig-tls\"\npassword_file = {own:?}\n[metrics]\nlisten = \"\"\n",
+            path("rig-tls.crt"),
+            path("rig-tls.key"),
+        ),
+    );
+    let bridge = Proc::spawn_env(
+        d,
+        "bridge",
+        &bin_dir().join("tribo-bridge"),
+        &["bridge.toml"],
+        &[("RUST_LOG", "info")],
+    );
+    wait_for_log(d, "bridge", "bridge serving");
+    let desk = |extra: &[&str]| {
+        let mut args = vec![
+            "--remote",
+            &endpoint,
+            "--rig",
+            "tls",
+            "--instance",
+            &instance,
+            "--user",
+            "operator",
+            "--password-file",
+            &password,
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        args.push("status");
+        triboctl(d, &args)
+    };
+    let (desk_cert, desk_key, stranger_cert, stranger_key) = (
+        path("desk.crt"),
+        path("desk.key"),
+        path("stranger.crt"),
+        path("stranger.key"),
+    );
+    let served = desk(&["--ca", &ca, "--cert", &desk_cert, "--key", &desk_key]);
+    assert!(served.status.success(), "{}", served.stderr);
+    assert_eq!(json(&served)["instance"], instance.as_str());
+    // No certificate, a stranger's, or the wrong CA: no session.
+    for extra in [
+        vec!["--ca", ca.as_str()],
+        vec!["--ca", &ca, "--cert", &stranger_cert, "--key", &stranger_key],
+        vec!["--ca", &other_ca, "--cert", &desk_cert, "--key", &desk_key],
+    ] {
+        let out = desk(&extra);
+        assert_eq!(out.code(), Some(4), "{extra:?}: {}", out.stderr);
+    }
+    // A tls/ endpoint without the lab's CA is the operator's mistake.
+    let out = desk(&[]);
+    assert_eq!(out.code(), Some(2), "{}", out.stderr);
+    assert!(out.stderr.contains("--ca"), "{}", out.stderr);
+    stop(bridge);
+    stop(daemon);
+    stop(plant);
+}
