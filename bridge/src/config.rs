@@ -9,12 +9,15 @@
 //!
 //! [zenoh]
 //! mode = "peer"                 # or "client"
-//! listen = ["tcp/0.0.0.0:7447"]
+//! listen = ["tcp/0.0.0.0:7447"] # default: loopback only, unless users_file is set
 //! connect = []
 //! multicast_scouting = false
+//! gossip = false
+//! max_message_bytes = 65536
 //!
 //! [zenoh.auth]                  # every session must log in with a user of users_file
-//! users_file = "/etc/tribo/zenoh-users"
+//! users_file = "/etc/tribo/zenoh-users"        # mode 0600
+//! roles_file = "/etc/tribo/zenoh-roles.toml"   # each user's role (crate::access)
 //!
 //! [metrics]
 //! listen = "127.0.0.1:9464"     # "" serves no metrics
