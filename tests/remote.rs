@@ -769,11 +769,17 @@ fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
 /// A CA and, signed by it, a certificate for `names` (with its key), as PEM files in
 /// `dir` named `tag.crt` and `tag.key`; the CA as `tag-ca.crt`.
 fn certificates(dir: &Path, tag: &str, leaves: &[(&str, &[&str])]) -> String {
-    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+    use rcgen::{
+        BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair, KeyUsagePurpose,
+    };
     let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
     ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca.distinguished_name.push(DnType::CommonName, format!("{tag} lab CA"));
-    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
+    ca.distinguished_name
+        .push(DnType::CommonName, format!("{tag} lab CA"));
+    ca.key_usages = vec![
+        KeyUsagePurpose::KeyCertSign,
+        KeyUsagePurpose::DigitalSignature,
+    ];
     let ca_key = KeyPair::generate().unwrap();
     let ca_cert = ca.self_signed(&ca_key).unwrap();
     let issuer = Issuer::new(ca, ca_key);
@@ -795,10 +801,22 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
     let instance = unique_instance("tls");
     let (plant, daemon) = running_pair(dir.path(), &instance, "");
     let d = dir.path();
-    let ca = certificates(d, "lab", &[("rig-tls", &["localhost"]), ("desk", &["desk.lab"])]);
+    let ca = certificates(
+        d,
+        "lab",
+        &[("rig-tls", &["localhost"]), ("desk", &["desk.lab"])],
+    );
     let other_ca = certificates(d, "other", &[("stranger", &["stranger.lab"])]);
-    let users = secret_file(d, "zenoh-users", "operator:operator-secret\nrig-tls:rig-secret\n");
-    let roles = write(d, "roles.toml", "operator = [\"operator\"]\nbridge = [\"rig-tls\"]\n");
+    let users = secret_file(
+        d,
+        "zenoh-users",
+        "operator:operator-secret\nrig-tls:rig-secret\n",
+    );
+    let roles = write(
+        d,
+        "roles.toml",
+        "operator = [\"operator\"]\nbridge = [\"rig-tls\"]\n",
+    );
     let own = secret_file(d, "own-password", "rig-secret\n");
     let password = secret_file(d, "desk-password", "operator-secret\n");
     let endpoint = format!("tls/localhost:{}", free_port());
@@ -850,7 +868,14 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
     // No certificate, a stranger's, or the wrong CA: no session.
     for extra in [
         vec!["--ca", ca.as_str()],
-        vec!["--ca", &ca, "--cert", &stranger_cert, "--key", &stranger_key],
+        vec![
+            "--ca",
+            &ca,
+            "--cert",
+            &stranger_cert,
+            "--key",
+            &stranger_key,
+        ],
         vec!["--ca", &other_ca, "--cert", &desk_cert, "--key", &desk_key],
     ] {
         let out = desk(&extra);
@@ -863,4 +888,56 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
     stop(bridge);
     stop(daemon);
     stop(plant);
+}
+
+#[test]
+fn a_long_swap_holds_no_status_and_more_commands_than_the_queue_are_busy() {
+    let a = Rig::start("a", "[\"swap\"]");
+    let secret = a.secret();
+    let login = Some(("operator", secret.as_str()));
+    let ctl = bin_dir().join("triboctl");
+    let swap = |name: &str, shadow: &str| {
+        Proc::spawn(
+            a.path(),
+            name,
+            &ctl,
+            &a.desk_args(
+                &a.endpoint,
+                login,
+                &[
+                    "--timeout-ms",
+                    "300000",
+                    "swap",
+                    &so("stribeck"),
+                    "--shadow",
+                    shadow,
+                ],
+            ),
+        )
+    };
+    // A shadow trial of 30 s of ticks holds the daemon's control thread that long.
+    let mut long = swap("long", "30000");
+    wait_for_log(a.path(), "daemon", "swap requested");
+    // Remote status is answered meanwhile (from the bridge's latest look).
+    let during = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
+    assert_eq!(during["instance"], a.instance.as_str());
+    assert!(long.is_running(), "the status waited for the swap");
+    // Four more: two wait in the bridge's queue, the others are answered busy at once.
+    let more: Vec<Proc> = (0..4).map(|i| swap(&format!("more-{i}"), "10")).collect();
+    let ends: Vec<Finished> = more
+        .into_iter()
+        .map(|p| p.wait(Duration::from_secs(180)))
+        .collect();
+    let busy = ends.iter().filter(|e| e.stderr.contains("busy:")).count();
+    assert!(busy >= 2, "{ends:?}");
+    for end in &ends {
+        assert!(
+            end.status.success() || (end.code() == Some(1) && end.stderr.contains("busy:")),
+            "{}",
+            end.stderr
+        );
+    }
+    let long = long.wait(Duration::from_secs(120));
+    assert!(long.status.success(), "{}", long.stderr);
+    a.shut_down();
 }

@@ -36,6 +36,9 @@ pub struct Seen {
     pub status: Option<StatusAnswer>,
     /// The newest stats answer.
     pub stats: Option<StatsAnswer>,
+    /// The newest status and stats answers as the daemon sent them: what a query gets
+    /// while the daemon is busy with a command.
+    pub texts: Option<(String, String)>,
     /// Why the instance did not answer last time, if it did not.
     pub unreachable: Option<String>,
     /// Telemetry samples forwarded.
@@ -269,6 +272,18 @@ fn reply(query: &Query, key: &str, answer: Result<String, String>) {
     }
 }
 
+/// How long a status or stats query waits for the daemon before it is answered with the
+/// bridge's latest look (the daemon's control thread answers one request at a time, and a
+/// swap with a shadow trial holds it).
+pub const LOOK_WAIT: Duration = Duration::from_secs(1);
+
+/// The latest look's status (`which` 0) or stats (1) text.
+fn latest(board: &Board, instance: &str, which: usize) -> Option<String> {
+    let map = board.lock().unwrap_or_else(|p| p.into_inner());
+    let (status, stats) = map.get(instance)?.texts.clone()?;
+    Some(if which == 0 { status } else { stats })
+}
+
 /// How many commands may wait for an instance's worker beside the one it runs; more are
 /// answered "busy".
 pub const COMMAND_QUEUE: usize = 2;
@@ -326,18 +341,22 @@ fn serve_requests(me: &Instance) {
     let mut daemon = Daemon { client: None };
     let status_text = serde_json::to_string(&Request::Status).expect("plain data");
     let stats_text = serde_json::to_string(&Request::Stats).expect("plain data");
-    let short = Duration::from_secs(5);
     let mut refreshed = Instant::now() - Duration::from_secs(10);
     while !me.stop.load(Ordering::Relaxed) {
         let mut ask = |text: &str, timeout| daemon.ask(&me.instance, text, timeout);
         let mut served = false;
-        for (queryable, text, leaf) in [
-            (&status, &status_text, keys::STATUS),
-            (&stats, &stats_text, keys::STATS),
+        for (queryable, text, leaf, which) in [
+            (&status, &status_text, keys::STATUS, 0),
+            (&stats, &stats_text, keys::STATS, 1),
         ] {
             while let Ok(Some(query)) = queryable.try_recv() {
                 served = true;
-                let answer = ask(text, short).unwrap_or_else(Err);
+                // Fresh when the daemon answers within LOOK_WAIT; else, while it works on
+                // a command, the bridge's latest look.
+                let answer = match ask(text, LOOK_WAIT) {
+                    Ok(answer) => answer,
+                    Err(why) => latest(&me.board, &me.instance, which).ok_or(why),
+                };
                 reply(&query, &key(leaf), answer);
             }
         }
@@ -368,12 +387,13 @@ fn serve_requests(me: &Instance) {
         // The figures for /metrics, once a second.
         if refreshed.elapsed() >= Duration::from_secs(1) {
             refreshed = Instant::now();
-            let status = ask(&status_text, short);
-            let stats = ask(&stats_text, short);
+            let status = ask(&status_text, LOOK_WAIT);
+            let stats = ask(&stats_text, LOOK_WAIT);
             with_seen(&me.board, &me.instance, |seen| match (status, stats) {
                 (Ok(Ok(status)), Ok(Ok(stats))) => {
                     seen.status = serde_json::from_str(&status).ok();
                     seen.stats = serde_json::from_str(&stats).ok();
+                    seen.texts = Some((status, stats));
                     seen.unreachable = None;
                 }
                 (Err(why), _) | (_, Err(why)) | (Ok(Err(why)), _) | (_, Ok(Err(why))) => {
