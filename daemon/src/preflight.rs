@@ -231,7 +231,8 @@ fn exit_text(status: i32, step: Step) -> String {
 
 /// Runs the trial of the library at `file` in `context`. Once the child has read the
 /// descriptor it names the model, and `params_for` gives the parameters (TOML) to create
-/// it with; [`TrialReport::params`] holds them.
+/// it with, their files resolved by the host (or why they are refused: the child is
+/// killed before it creates anything); [`TrialReport::files`] holds them.
 pub fn trial(
     settings: &Settings,
     file: &Path,
