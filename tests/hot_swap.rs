@@ -376,6 +376,31 @@ fn refused_swaps_change_nothing() {
         &["swap", &so("coulomb"), "--params", &bad],
     );
     assert_eq!(out.code(), Some(2), "{}", out.stderr);
+    let endless = ["swap", &so("coulomb"), "--shadow", "1000000000000"];
+    let out = ctl(dir.path(), &instance, &endless);
+    assert_eq!(out.code(), Some(2), "{}", out.stderr);
+    assert!(
+        out.stderr
+            .contains("shadow_ticks = 1000000000000 is out of range"),
+        "{}",
+        out.stderr
+    );
+    // And the daemon's, for a client that does not check: refused by name, at once.
+    let client = tribo_rt::control::ControlClient::connect(&instance).unwrap();
+    let raw = format!(
+        r#"{{"command":"swap","plugin":{:?},"shadow_ticks":1000000000000}}"#,
+        so("coulomb")
+    );
+    let refused = client
+        .request(&raw, std::time::Duration::from_secs(60))
+        .unwrap()
+        .unwrap_err();
+    assert!(
+        refused.contains("shadow_ticks = 1000000000000"),
+        "{refused}"
+    );
+    let answered = json(&ctl(dir.path(), &instance, &["status"]));
+    assert_eq!(answered["instance"], instance.as_str());
 
     let after = status(dir.path(), &instance);
     for key in ["generation", "model", "previous_model"] {

@@ -434,6 +434,9 @@ fn admit(me: &Instance, query: &Query) -> Result<Job, String> {
         .into_owned();
     let request = serde_json::from_str::<Request>(&text)
         .map_err(|e| format!("bad request: {e}; tribod answers {}", Request::COMMANDS))?;
+    request
+        .check()
+        .map_err(|e| format!("bad request: {} {e}", request.name()))?;
     if request.name() != command {
         return Err(format!(
             "the key names {command} but the request is {}",

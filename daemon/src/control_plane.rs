@@ -980,6 +980,9 @@ impl Manager {
                 Request::COMMANDS
             )
         })?;
+        request
+            .check()
+            .map_err(|e| format!("refused, nothing changed: {} {e}", request.name()))?;
         let answer = match request {
             Request::Status => Response::Status(Box::new(self.status())),
             Request::Stats => Response::Stats(Box::new(self.live.snapshot())),

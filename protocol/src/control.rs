@@ -215,7 +215,83 @@ pub enum Request {
     },
 }
 
+/// The most ticks a shadow trial may run: five minutes at the highest loop rate (10 kHz).
+pub const MAX_SHADOW_TICKS: u64 = 3_000_000;
+/// The longest model parameters taken, bytes of TOML.
+pub const MAX_PARAMS_BYTES: usize = 16 * 1024;
+/// The longest path taken, bytes.
+pub const MAX_PATH_BYTES: usize = 4096;
+
 impl Request {
+    /// Whether every field is within its range: `Err` names the first one that is not,
+    /// and its range. Checked where a request is made (`triboctl`), passed on (the bridge)
+    /// and answered (`tribod`).
+    pub fn check(&self) -> Result<(), String> {
+        let path = |key: &str, p: &std::path::Path| {
+            let len = p.as_os_str().len();
+            if len == 0 || len > MAX_PATH_BYTES {
+                Err(format!(
+                    "{key} must be 1 to {MAX_PATH_BYTES} bytes, got {len}"
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        let sha = |s: &str| {
+            if s.len() == 64 && s.chars().all(|c| c.is_ascii_hexdigit()) {
+                Ok(())
+            } else {
+                Err(format!("sha256 must be 64 hex digits, got {s:?}"))
+            }
+        };
+        match self {
+            Self::Swap {
+                plugin,
+                params,
+                sha256,
+                shadow_ticks,
+                ..
+            } => {
+                path("plugin", plugin)?;
+                if let Some(p) = params
+                    && p.len() > MAX_PARAMS_BYTES
+                {
+                    return Err(format!(
+                        "params must be at most {MAX_PARAMS_BYTES} bytes, got {}",
+                        p.len()
+                    ));
+                }
+                if let Some(s) = sha256 {
+                    sha(s)?;
+                }
+                if *shadow_ticks > MAX_SHADOW_TICKS {
+                    return Err(format!(
+                        "shadow_ticks = {shadow_ticks} is out of range [0, {MAX_SHADOW_TICKS}] (five minutes at 10 kHz)"
+                    ));
+                }
+                Ok(())
+            }
+            Self::Set { values } => {
+                if values.is_empty() {
+                    return Err("set needs at least one value".into());
+                }
+                match values.iter().find(|(_, v)| !v.is_finite()) {
+                    Some((key, v)) => Err(format!("{} = {v} is not a finite number", key.name())),
+                    None => Ok(()),
+                }
+            }
+            Self::RecordStart { path: p } | Self::ModelSave { path: p } => path("path", p),
+            Self::QuarantineClear { sha256 } => sha(sha256),
+            Self::Status
+            | Self::Stats
+            | Self::Rollback
+            | Self::FaultReset
+            | Self::RecordStop
+            | Self::QuarantineList
+            | Self::ModelAdapt { .. } => Ok(()),
+        }
+    }
+
     /// Every command's name, for messages.
     pub const COMMANDS: &str = "status, stats, swap, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear, model-adapt, model-save";
 
@@ -700,6 +776,60 @@ impl Response {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_field_out_of_range_is_refused_by_name() {
+        let swap = |shadow_ticks, params: Option<String>, sha256: Option<String>, plugin: &str| {
+            Request::Swap {
+                plugin: plugin.into(),
+                params,
+                sha256,
+                handover: false,
+                shadow_ticks,
+            }
+        };
+        assert!(swap(MAX_SHADOW_TICKS, None, None, "/p.so").check().is_ok());
+        let cases = [
+            (
+                swap(1_000_000_000_000, None, None, "/p.so"),
+                "shadow_ticks = 1000000000000",
+            ),
+            (
+                swap(0, Some("x".repeat(MAX_PARAMS_BYTES + 1)), None, "/p.so"),
+                "params",
+            ),
+            (swap(0, None, Some("abc".into()), "/p.so"), "sha256"),
+            (swap(0, None, None, ""), "plugin"),
+            (
+                swap(0, None, None, &"p".repeat(MAX_PATH_BYTES + 1)),
+                "plugin",
+            ),
+            (
+                Request::Set {
+                    values: BTreeMap::from([(LiveKey::KpNPerM, f64::NAN)]),
+                },
+                "kp_n_per_m = NaN",
+            ),
+            (
+                Request::Set {
+                    values: BTreeMap::new(),
+                },
+                "at least one",
+            ),
+            (Request::RecordStart { path: "".into() }, "path"),
+            (Request::ModelSave { path: "".into() }, "path"),
+            (
+                Request::QuarantineClear {
+                    sha256: "zz".into(),
+                },
+                "sha256",
+            ),
+        ];
+        for (request, needle) in cases {
+            let e = request.check().unwrap_err();
+            assert!(e.contains(needle), "{request:?}: {e}");
+        }
+    }
 
     #[test]
     fn requests_keep_their_wire_form() {

@@ -61,8 +61,9 @@ struct Args {
     /// Print the answer as JSON.
     #[arg(long)]
     json: bool,
-    /// How long to wait for the answer, ms (a swap with a long shadow trial needs more).
-    #[arg(long, default_value_t = 10_000)]
+    /// How long to wait for the answer, ms, at most ten minutes (a swap with a long
+    /// shadow trial needs more than the default).
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..=600_000))]
     timeout_ms: u64,
     #[command(subcommand)]
     command: Command,
@@ -216,7 +217,14 @@ fn absolute(path: &Path, what: &str) -> Result<PathBuf, String> {
 }
 
 /// The request for `command`, or why the arguments are wrong.
+/// The request of `command`, its fields within their ranges.
 fn request(command: &Command) -> Result<Request, String> {
+    let request = unchecked_request(command)?;
+    request.check()?;
+    Ok(request)
+}
+
+fn unchecked_request(command: &Command) -> Result<Request, String> {
     Ok(match command {
         Command::Status => Request::Status,
         Command::Stats => Request::Stats,
