@@ -815,3 +815,41 @@ fn recordings_start_and_stop_while_running() {
     assert_eq!(trace.rows.len() as u64, rows);
     stop(daemon);
 }
+
+#[test]
+fn sigterm_during_a_shadow_trial_stops_cleanly_and_quarantines_nothing() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("swap-term");
+    let state = dir.path().display().to_string();
+    let body = format!("[faults]\nstate_dir = {state:?}\n[swap]\n{CALM_BUDGET}");
+    let (plant, daemon) = lockstep_pair(dir.path(), &instance, &body, 100);
+    // The longest shadow trial a request may ask for.
+    let swap = Proc::spawn(
+        dir.path(),
+        "swap",
+        &bin_dir().join("triboctl"),
+        &[
+            "--instance",
+            &instance,
+            "--timeout-ms",
+            "600000",
+            "swap",
+            &so("stribeck"),
+            "--shadow",
+            "3000000",
+        ],
+    );
+    wait_for_log(dir.path(), "daemon", "swap requested");
+    let out = stop(daemon);
+    assert!(out.status.success(), "{}", out.stderr);
+    let swap = swap.wait(Duration::from_secs(60));
+    assert_eq!(swap.code(), Some(1), "{}", swap.stderr);
+    assert!(swap.stderr.contains("stopping"), "{}", swap.stderr);
+    drop(plant);
+    // The next start finds a clean end and quarantines nothing.
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &body, 100);
+    let status = status(dir.path(), &instance);
+    assert_eq!(status["quarantined"], 0, "{status}");
+    assert!(status["previous_crash"].is_null(), "{status}");
+    stop(daemon);
+}

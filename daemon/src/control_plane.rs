@@ -141,6 +141,8 @@ struct Manager {
     adaptation_held: bool,
     /// Where commands' files live.
     dirs: Dirs,
+    /// Set once the loop has ended and the thread is asked to stop: a wait ends at once.
+    stopping: Arc<AtomicBool>,
 }
 
 fn ms(ns: u64) -> f64 {
@@ -148,7 +150,7 @@ fn ms(ns: u64) -> f64 {
 }
 
 impl Manager {
-    fn new(start: Start) -> Self {
+    fn new(start: Start, stopping: Arc<AtomicBool>) -> Self {
         let mut models = BTreeMap::new();
         let mut active = None;
         if let (Some(library), Some(model)) = (start.library, &start.cfg.model) {
@@ -167,6 +169,7 @@ impl Manager {
             quarantined: start.quarantined,
             adaptation_held: false,
             dirs: start.dirs,
+            stopping,
             crash: start.crash,
             preflight: preflight::Settings::locate(start.cfg.swap.trial_step),
             params: start.cfg.control,
@@ -395,7 +398,8 @@ impl Manager {
                     return picked;
                 }
             }
-            if Instant::now() > deadline {
+            // The loop has ended (a stop): nothing more will come.
+            if Instant::now() > deadline || self.stopping.load(Ordering::Relaxed) {
                 return None;
             }
             std::thread::sleep(Duration::from_micros(100));
@@ -419,6 +423,9 @@ impl Manager {
     }
 
     fn not_taken(&self) -> String {
+        if self.stopping.load(Ordering::Relaxed) {
+            return "the daemon is stopping: the loop has ended and took nothing more".into();
+        }
         format!(
             "the loop did not take the command within {} ms (it takes commands on controlled ticks only: is the plant running?); it stays queued and takes effect at the loop's next controlled tick",
             self.cfg.swap.activation_timeout_ms
@@ -1195,7 +1202,7 @@ pub fn start(start: Start) -> Result<ControlPlane, StartError> {
                 tracing::warn!("control thread: cannot lower its priority: {e}");
             }
             let reload = Arc::clone(&start.reload);
-            let mut manager = Manager::new(start);
+            let mut manager = Manager::new(start, Arc::clone(&thread_stop));
             while !thread_stop.load(Ordering::Relaxed) {
                 manager.drain();
                 if reload.swap(false, Ordering::Relaxed) {
