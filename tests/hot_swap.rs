@@ -817,7 +817,7 @@ fn recordings_start_and_stop_while_running() {
 }
 
 #[test]
-fn sigterm_during_a_shadow_trial_stops_cleanly_and_quarantines_nothing() {
+fn a_shadow_trial_is_a_job_status_follows_and_sigterm_stops_it_cleanly() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-term");
     let state = dir.path().display().to_string();
@@ -840,6 +840,29 @@ fn sigterm_during_a_shadow_trial_stops_cleanly_and_quarantines_nothing() {
         ],
     );
     wait_for_log(dir.path(), "daemon", "swap requested");
+    // The control thread answers while the trial runs: status shows the job's progress,
+    // and a second change is refused as busy.
+    let mut job = serde_json::Value::Null;
+    wait_until(
+        "status showing the shadow trial",
+        Duration::from_secs(120),
+        || {
+            job = status(dir.path(), &instance)["job"].clone();
+            job["shadow_ticks_done"].as_u64().is_some_and(|t| t > 0)
+        },
+    );
+    assert_eq!(job["command"], "swap", "{job}");
+    assert_eq!(job["shadow_ticks"], 3_000_000, "{job}");
+    assert!(
+        job["subject"]
+            .as_str()
+            .unwrap()
+            .ends_with("libtribo_plugin_stribeck.so")
+    );
+    let second = ctl(dir.path(), &instance, &["swap", &so("coulomb")]);
+    assert_eq!(second.code(), Some(1), "{}", second.stderr);
+    assert!(second.stderr.contains("busy: swap of"), "{}", second.stderr);
+    assert!(stats(dir.path(), &instance)["ticks"].as_u64().unwrap() > 0);
     let out = stop(daemon);
     assert!(out.status.success(), "{}", out.stderr);
     let swap = swap.wait(Duration::from_secs(60));

@@ -18,9 +18,9 @@ use std::time::{Duration, Instant};
 
 use tribo_plugin_api::host::{self, Library};
 use tribo_protocol::control::{
-    AdaptAnswer, FaultResetAnswer, FaultSince, LiveKey, ModelInfo, QuarantineAnswer, RecordAnswer,
-    Request, Response, RollbackAnswer, RollbackRecord, SaveAnswer, SetAnswer, ShadowSummary,
-    StageCosts, StatusAnswer, SwapAnswer, SwapCounts,
+    AdaptAnswer, FaultResetAnswer, FaultSince, JobStatus, LiveKey, ModelInfo, QuarantineAnswer,
+    RecordAnswer, Request, Response, RollbackAnswer, RollbackRecord, SaveAnswer, SetAnswer,
+    ShadowSummary, StageCosts, StatusAnswer, SwapAnswer, SwapCounts,
 };
 use tribo_protocol::{EventSample, event_kind};
 use tribo_rt::clock::now_ns;
@@ -143,6 +143,23 @@ struct Manager {
     dirs: Dirs,
     /// Set once the loop has ended and the thread is asked to stop: a wait ends at once.
     stopping: Arc<AtomicBool>,
+    /// The control service: polled between requests, and again during a job's waits (so
+    /// from within the handling of the job's own request: shared, not owned).
+    server: std::rc::Rc<ControlServer>,
+    /// The changing request in progress.
+    job: Option<Job>,
+}
+
+/// A changing request in progress: while it waits for the loop, reading requests are
+/// answered and changing ones refused as busy.
+#[derive(Debug, Clone)]
+struct Job {
+    command: &'static str,
+    subject: String,
+    started: Instant,
+    shadow_ticks: u64,
+    /// The loop's tick count when the trial began (the swap sent).
+    ticks_at_send: Option<u64>,
 }
 
 fn ms(ns: u64) -> f64 {
@@ -150,7 +167,7 @@ fn ms(ns: u64) -> f64 {
 }
 
 impl Manager {
-    fn new(start: Start, stopping: Arc<AtomicBool>) -> Self {
+    fn new(start: Start, stopping: Arc<AtomicBool>, server: ControlServer) -> Self {
         let mut models = BTreeMap::new();
         let mut active = None;
         if let (Some(library), Some(model)) = (start.library, &start.cfg.model) {
@@ -170,6 +187,8 @@ impl Manager {
             adaptation_held: false,
             dirs: start.dirs,
             stopping,
+            server: std::rc::Rc::new(server),
+            job: None,
             crash: start.crash,
             preflight: preflight::Settings::locate(start.cfg.swap.trial_step),
             params: start.cfg.control,
@@ -402,8 +421,56 @@ impl Manager {
             if Instant::now() > deadline || self.stopping.load(Ordering::Relaxed) {
                 return None;
             }
+            if self.job.is_some() {
+                self.serve(Manager::answer_during_job);
+            }
             std::thread::sleep(Duration::from_micros(100));
         }
+    }
+
+    /// Answers every waiting request with `handle`.
+    fn serve(&mut self, handle: fn(&mut Self, &str) -> Result<String, String>) {
+        let server = std::rc::Rc::clone(&self.server);
+        if let Err(e) = server.poll(|text| handle(self, text)) {
+            tracing::warn!("control service: {e}");
+        }
+    }
+
+    /// A request that came while a job waits: reading ones are answered, changing ones
+    /// refused as busy.
+    fn answer_during_job(&mut self, text: &str) -> Result<String, String> {
+        match serde_json::from_str::<Request>(text) {
+            Ok(request) if request.changes_rig() => {
+                let job = self
+                    .job
+                    .as_ref()
+                    .map_or_else(String::new, |j| format!("{} of {}", j.command, j.subject));
+                Err(format!(
+                    "busy: {job} in progress; nothing changed ({} is refused until it ends; `status` shows its progress)",
+                    request.name()
+                ))
+            }
+            _ => self.answer(text),
+        }
+    }
+
+    fn job_status(&self) -> Option<JobStatus> {
+        self.job.as_ref().map(|j| {
+            let done = j.ticks_at_send.map_or(0, |at| {
+                self.live
+                    .ticks
+                    .load(Ordering::Relaxed)
+                    .saturating_sub(at)
+                    .min(j.shadow_ticks)
+            });
+            JobStatus {
+                command: j.command.to_owned(),
+                subject: j.subject.clone(),
+                running_s: j.started.elapsed().as_secs_f64(),
+                shadow_ticks: j.shadow_ticks,
+                shadow_ticks_done: done,
+            }
+        })
     }
 
     fn send(&mut self, command: Command) -> Result<(), String> {
@@ -475,6 +542,7 @@ impl Manager {
             previous_crash: self.crash.previous_crash().cloned(),
             quarantined: self.crash.quarantine().list().map_or(0, |q| q.len()),
             adaptation_held: self.adaptation_held,
+            job: self.job_status(),
         }
     }
 
@@ -551,7 +619,30 @@ impl Manager {
         })
     }
 
+    /// A swap, as a job: while it waits for the loop (its shadow trial), `status` and the
+    /// other reading requests are answered.
     fn swap(
+        &mut self,
+        plugin: &Path,
+        params: Option<String>,
+        pin: Option<&str>,
+        handover: bool,
+        shadow_ticks: u64,
+        origin: &'static str,
+    ) -> Result<SwapAnswer, String> {
+        self.job = Some(Job {
+            command: if origin == "reload" { "reload" } else { "swap" },
+            subject: plugin.display().to_string(),
+            started: Instant::now(),
+            shadow_ticks,
+            ticks_at_send: None,
+        });
+        let answer = self.swap_job(plugin, params, pin, handover, shadow_ticks, origin);
+        self.job = None;
+        answer
+    }
+
+    fn swap_job(
         &mut self,
         plugin: &Path,
         params: Option<String>,
@@ -639,6 +730,9 @@ impl Manager {
             return Err(why);
         }
         let sent = now_ns();
+        if let Some(job) = &mut self.job {
+            job.ticks_at_send = Some(self.live.ticks.load(Ordering::Relaxed));
+        }
         enum Outcome {
             Active(u64, Option<ShadowReport>),
             Shadow(ShadowReport),
@@ -1202,15 +1296,13 @@ pub fn start(start: Start) -> Result<ControlPlane, StartError> {
                 tracing::warn!("control thread: cannot lower its priority: {e}");
             }
             let reload = Arc::clone(&start.reload);
-            let mut manager = Manager::new(start, Arc::clone(&thread_stop));
+            let mut manager = Manager::new(start, Arc::clone(&thread_stop), server);
             while !thread_stop.load(Ordering::Relaxed) {
                 manager.drain();
                 if reload.swap(false, Ordering::Relaxed) {
                     manager.reload();
                 }
-                if let Err(e) = server.poll(|text| manager.answer(text)) {
-                    tracing::warn!("control service: {e}");
-                }
+                manager.serve(Manager::answer);
                 std::thread::sleep(Duration::from_millis(1));
             }
             manager.drain();

@@ -292,6 +292,12 @@ impl Request {
         }
     }
 
+    /// Whether it changes the rig (every request but `status`, `stats` and `quarantine
+    /// list`).
+    pub fn changes_rig(&self) -> bool {
+        !matches!(self, Self::Status | Self::Stats | Self::QuarantineList)
+    }
+
     /// Every command's name, for messages.
     pub const COMMANDS: &str = "status, stats, swap, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear, model-adapt, model-save";
 
@@ -424,6 +430,24 @@ pub struct StatusAnswer {
     /// True while an operator holds adaptation (`triboctl model adapt off`).
     #[serde(default)]
     pub adaptation_held: bool,
+    /// The changing request in progress, if one is (a swap in its shadow trial).
+    #[serde(default)]
+    pub job: Option<JobStatus>,
+}
+
+/// A changing request in progress, as `status` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobStatus {
+    /// The command (`swap`, `reload`).
+    pub command: String,
+    /// What it works on (the plugin).
+    pub subject: String,
+    /// Seconds since it began.
+    pub running_s: f64,
+    /// Ticks of shadow trial asked for (0: none).
+    pub shadow_ticks: u64,
+    /// Ticks the loop has run since the trial began, at most `shadow_ticks`.
+    pub shadow_ticks_done: u64,
 }
 
 /// The answer to [`Request::Stats`]: the loop's figures so far.
