@@ -1,8 +1,10 @@
 //! The control thread: answers `triboctl` on the instance's control service and does all
 //! the slow work of changing models and live values, off the real-time thread.
 //!
-//! It polls the request-response server every millisecond and never waits on a client, so
-//! a slow or dead `triboctl` cannot stall anything. A swap is prepared here entirely
+//! It answers the request-response server between requests and never waits on a client,
+//! so a slow or dead `triboctl` cannot stall anything. A swap is a job: while it waits for
+//! the loop (its shadow trial), the reading requests are answered from within that wait
+//! and the changing ones refused as busy; a stop ends the wait. A swap is prepared here entirely
 //! (private copy of the library, load, ABI check, instance created with its parameters),
 //! then handed to the loop as a [`Command`] on a lock-free queue; the loop's [`Report`]s
 //! come back on another, and every instance the loop retires is destroyed here. The
