@@ -163,8 +163,10 @@ const CALM_ACTIVATION: &str = "activation_timeout_ms = 60000";
 
 #[test]
 fn a_handover_between_identical_models_leaves_the_trace_identical() {
-    // Two minutes of simulated time: the swap lands well inside however slowly the host runs.
-    let plant = |instance: &str| plant_config(instance, 120.0, "");
+    // The reference: two minutes of simulated time. The swapped run's plant runs an hour
+    // and is stopped once the swap has been in for 20 s of it, however fast the host runs
+    // lockstep; the two traces are compared over the rows both have.
+    let plant = |instance: &str, duration_s: f64| plant_config(instance, duration_s, "");
     let daemon = |instance: &str| {
         daemon_config(
             instance,
@@ -177,7 +179,7 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
     // Without a swap.
     let plain = TempDir::new().unwrap();
     let instance = unique_instance("handover-plain");
-    let reference = run_pair(plain.path(), &plant(&instance), &daemon(&instance));
+    let reference = run_pair(plain.path(), &plant(&instance, 120.0), &daemon(&instance));
 
     // The same run, with a swap mid-way.
     let dir = TempDir::new().unwrap();
@@ -186,7 +188,7 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
         dir.path(),
         "plant",
         &tribo_plant(),
-        &[&write(dir.path(), "plant.toml", &plant(&instance))],
+        &[&write(dir.path(), "plant.toml", &plant(&instance, 3600.0))],
     );
     let daemon_proc = Proc::spawn(
         dir.path(),
@@ -207,24 +209,26 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
         ],
     ));
     assert_eq!(answer["handover"], true);
-    let daemon_out = daemon_proc.wait(Duration::from_secs(120));
+    let at = ticks(dir.path(), &instance);
+    wait_for_ticks(dir.path(), &instance, at + 20_000);
+    let daemon_out = stop(daemon_proc);
     assert!(daemon_out.status.success(), "{}", daemon_out.stderr);
-    let _ = plant_proc.wait(Duration::from_secs(30));
+    drop(plant_proc);
 
     let swapped = Trace::read(&dir.path().join("daemon.csv"));
     let changes = switches(&swapped.column("model_generation"));
     assert_eq!(changes.len(), 1, "{changes:?}");
-    assert!(
-        changes[0] > 5000 && changes[0] + 1000 < swapped.rows.len(),
-        "the swap happened at row {} of {}",
-        changes[0],
-        swapped.rows.len()
-    );
     let (a, b) = (
         reference.daemon_trace.column("force_n"),
         swapped.column("force_n"),
     );
-    assert_eq!(a.len(), b.len());
+    assert!(
+        changes[0] > 5000 && changes[0] + 1000 < a.len().min(b.len()),
+        "the swap happened at row {} of {} (the reference has {})",
+        changes[0],
+        b.len(),
+        a.len()
+    );
     let first_difference = a
         .iter()
         .zip(&b)
