@@ -636,9 +636,11 @@ fn promql(addr: &str, query: &str) -> Option<f64> {
 fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
     let a = Rig::start("a", "[]");
     let bridge_pid = a.bridge.as_ref().unwrap().pid();
-    wait_until("the bridge's first look at the daemon", Duration::from_secs(60), || {
-        a.scrape().contains("tribo_up")
-    });
+    wait_until(
+        "the bridge's first look at the daemon",
+        Duration::from_secs(60),
+        || a.scrape().contains("tribo_up"),
+    );
     // Slow clients: each sends a byte of its request every 1.5 s.
     let slow: Vec<_> = (0..4)
         .map(|_| {

@@ -332,8 +332,11 @@ pub fn scrape(registry: &Registry) -> String {
     text
 }
 
-/// How many scrapes are served at once; a connection beyond them is closed unanswered.
-pub const MAX_CONNECTIONS: usize = 16;
+/// How many connections are served at once; one beyond them is closed unanswered.
+pub const MAX_CONNECTIONS: usize = 64;
+/// How long a connection may take to send its request line and headers (a scraper sends
+/// them at once): a slow client holds its place no longer.
+pub const HEAD_DEADLINE: Duration = Duration::from_secs(2);
 /// How long one connection may take, whole: reading the request, answering it.
 pub const REQUEST_DEADLINE: Duration = Duration::from_secs(5);
 /// The most a request's line and headers may hold; a longer one is answered 431 and
@@ -375,8 +378,8 @@ fn respond(
 }
 
 /// Serves `/metrics` on `listener` until `stop`: HTTP/1 (hyper) on a runtime of its own,
-/// up to [`MAX_CONNECTIONS`] at once, each cut off at [`REQUEST_DEADLINE`], each request
-/// head at most [`MAX_REQUEST_BYTES`]. A client that sends a byte a second, or a request
+/// up to [`MAX_CONNECTIONS`] at once, each given [`HEAD_DEADLINE`] for its request head
+/// and [`REQUEST_DEADLINE`] whole, each request head at most [`MAX_REQUEST_BYTES`]. A client that sends a byte a second, or a request
 /// line without end, holds one connection of its own and nothing else.
 pub fn serve(listener: TcpListener, registry: Registry, stop: Arc<AtomicBool>) {
     let runtime = match tokio::runtime::Builder::new_current_thread()
@@ -429,7 +432,7 @@ pub fn serve(listener: TcpListener, registry: Registry, stop: Arc<AtomicBool>) {
                 let connection = hyper::server::conn::http1::Builder::new()
                     .max_buf_size(MAX_REQUEST_BYTES)
                     .timer(hyper_util::rt::TokioTimer::new())
-                    .header_read_timeout(REQUEST_DEADLINE)
+                    .header_read_timeout(HEAD_DEADLINE)
                     .keep_alive(false)
                     .serve_connection(hyper_util::rt::TokioIo::new(stream), service);
                 match tokio::time::timeout(REQUEST_DEADLINE, connection).await {

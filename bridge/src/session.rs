@@ -137,7 +137,19 @@ impl SessionSettings {
         set("listen/endpoints", json(&self.listen))?;
         set("connect/endpoints", json(&self.connect))?;
         set("scouting/multicast/enabled", json(&self.multicast_scouting))?;
-        set("scouting/gossip/enabled", json(&self.gossip))?;
+        // Off, gossip stays on in form (a peer of zenoh 1.10 without it logs errors on
+        // its routing) and does nothing: no peer is told of others, none is linked to
+        // for having been heard of.
+        if !self.gossip {
+            set(
+                "scouting/gossip/target",
+                r#"{"router": [], "peer": []}"#.into(),
+            )?;
+            set(
+                "scouting/gossip/autoconnect",
+                r#"{"router": [], "peer": [], "client": []}"#.into(),
+            )?;
+        }
         set(
             "transport/link/rx/max_message_size",
             json(&self.max_message_bytes),
