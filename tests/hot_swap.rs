@@ -821,40 +821,46 @@ fn recordings_start_and_stop_while_running() {
 }
 
 #[test]
-fn a_shadow_trial_is_a_job_status_follows_and_sigterm_stops_it_cleanly() {
+fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cleanly() {
     let dir = TempDir::new().unwrap();
-    let instance = unique_instance("swap-term");
+    let instance = unique_instance("swap-job");
     let state = dir.path().display().to_string();
     let body = format!("[faults]\nstate_dir = {state:?}\n[swap]\n{CALM_BUDGET}");
     let (plant, daemon) = lockstep_pair(dir.path(), &instance, &body, 100);
     // The longest shadow trial a request may ask for.
-    let swap = Proc::spawn(
-        dir.path(),
-        "swap",
-        &bin_dir().join("triboctl"),
-        &[
-            "--instance",
-            &instance,
-            "--timeout-ms",
-            "600000",
-            "swap",
-            &so("stribeck"),
-            "--shadow",
-            "3000000",
-        ],
-    );
-    wait_for_log(dir.path(), "daemon", "swap requested");
-    // The control thread answers while the trial runs: status shows the job's progress,
-    // and a second change is refused as busy.
-    let mut job = serde_json::Value::Null;
-    wait_until(
-        "status showing the shadow trial",
-        Duration::from_secs(120),
-        || {
-            job = status(dir.path(), &instance)["job"].clone();
-            job["shadow_ticks_done"].as_u64().is_some_and(|t| t > 0)
-        },
-    );
+    let long_swap = |name: &str| {
+        Proc::spawn(
+            dir.path(),
+            name,
+            &bin_dir().join("triboctl"),
+            &[
+                "--instance",
+                &instance,
+                "--timeout-ms",
+                "600000",
+                "swap",
+                &so("stribeck"),
+                "--shadow",
+                "3000000",
+            ],
+        )
+    };
+    // The control thread answers while the trial runs: status shows the job's progress.
+    let trial_running = || {
+        let mut job = serde_json::Value::Null;
+        wait_until(
+            "status showing the shadow trial",
+            Duration::from_secs(120),
+            || {
+                job = status(dir.path(), &instance)["job"].clone();
+                job["shadow_ticks_done"].as_u64().is_some_and(|t| t > 0)
+            },
+        );
+        job
+    };
+    let before = status(dir.path(), &instance)["generation"].clone();
+    let swap = long_swap("swap-1");
+    let job = trial_running();
     assert_eq!(job["command"], "swap", "{job}");
     assert_eq!(job["shadow_ticks"], 3_000_000, "{job}");
     assert!(
@@ -863,10 +869,34 @@ fn a_shadow_trial_is_a_job_status_follows_and_sigterm_stops_it_cleanly() {
             .unwrap()
             .ends_with("libtribo_plugin_stribeck.so")
     );
+    assert!(stats(dir.path(), &instance)["ticks"].as_u64().unwrap() > 0);
+    // A second change is refused as busy; a cancel ends the trial.
     let second = ctl(dir.path(), &instance, &["swap", &so("coulomb")]);
     assert_eq!(second.code(), Some(1), "{}", second.stderr);
     assert!(second.stderr.contains("busy: swap of"), "{}", second.stderr);
-    assert!(stats(dir.path(), &instance)["ticks"].as_u64().unwrap() > 0);
+    let cancelled = json(&ctl(dir.path(), &instance, &["swap", "--cancel"]));
+    assert_eq!(cancelled["cancelled"], "swap", "{cancelled}");
+    let swap = swap.wait(Duration::from_secs(60));
+    assert_eq!(swap.code(), Some(1), "{}", swap.stderr);
+    assert!(
+        swap.stderr.contains("cancelled by the operator"),
+        "{}",
+        swap.stderr
+    );
+    let after = status(dir.path(), &instance);
+    assert!(after["job"].is_null(), "{after}");
+    assert_eq!(after["generation"], before, "{after}");
+    let nothing = ctl(dir.path(), &instance, &["swap", "--cancel"]);
+    assert_eq!(nothing.code(), Some(1), "{}", nothing.stderr);
+    assert!(
+        nothing.stderr.contains("no swap is in progress"),
+        "{}",
+        nothing.stderr
+    );
+
+    // A stop during a trial ends it at once.
+    let swap = long_swap("swap-2");
+    trial_running();
     let out = stop(daemon);
     assert!(out.status.success(), "{}", out.stderr);
     let swap = swap.wait(Duration::from_secs(60));

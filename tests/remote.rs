@@ -896,7 +896,7 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
 }
 
 #[test]
-fn a_long_swap_holds_no_status_and_more_commands_than_the_queue_are_busy() {
+fn a_long_swap_holds_no_status_more_commands_than_the_queue_are_busy_and_cancel_ends_it() {
     let a = Rig::start("a", "[\"swap\"]");
     let secret = a.secret();
     let login = Some(("operator", secret.as_str()));
@@ -928,7 +928,24 @@ fn a_long_swap_holds_no_status_and_more_commands_than_the_queue_are_busy() {
     assert_eq!(during["instance"], a.instance.as_str());
     assert!(long.is_running(), "the status waited for the swap");
     // Four more: two wait in the bridge's queue, the others are answered busy at once.
-    let more: Vec<Proc> = (0..4).map(|i| swap(&format!("more-{i}"), "10")).collect();
+    let mut more: Vec<Proc> = (0..4).map(|i| swap(&format!("more-{i}"), "10")).collect();
+    wait_until("two answered at once", Duration::from_secs(120), || {
+        more.iter_mut()
+            .map(|p| !p.is_running())
+            .filter(|done| *done)
+            .count()
+            >= 2
+    });
+    // A cancel never waits behind them: the long swap ends, refused as cancelled.
+    let cancelled = json(&a.remote(&a.endpoint, OPERATOR, &["swap", "--cancel"]));
+    assert_eq!(cancelled["cancelled"], "swap", "{cancelled}");
+    let long = long.wait(Duration::from_secs(120));
+    assert_eq!(long.code(), Some(1), "{}", long.stderr);
+    assert!(
+        long.stderr.contains("cancelled by the operator"),
+        "{}",
+        long.stderr
+    );
     let ends: Vec<Finished> = more
         .into_iter()
         .map(|p| p.wait(Duration::from_secs(180)))
@@ -942,7 +959,5 @@ fn a_long_swap_holds_no_status_and_more_commands_than_the_queue_are_busy() {
             end.stderr
         );
     }
-    let long = long.wait(Duration::from_secs(120));
-    assert!(long.status.success(), "{}", long.stderr);
     a.shut_down();
 }

@@ -16,7 +16,7 @@
 //! |---|---|
 //! | `viewer` | status, stats, the quarantine list, telemetry and events |
 //! | `tuner` | as viewer, and `set`, `model adapt` |
-//! | `operator` | as tuner, and swap, rollback, fault reset, record start and stop |
+//! | `operator` | as tuner, and swap (and its cancel), rollback, fault reset, record start and stop |
 //! | `admin` | as operator, and `quarantine clear`, `model save` |
 //! | `bridge` | serve its rig's keys and relay the reading ones; no command |
 
@@ -72,8 +72,9 @@ impl Role {
     /// The commands it may send (the protocol's names).
     pub fn commands(self) -> Vec<&'static str> {
         const TUNE: [&str; 2] = ["set", "model-adapt"];
-        const OPERATE: [&str; 5] = [
+        const OPERATE: [&str; 6] = [
             "swap",
+            "swap-cancel",
             "rollback",
             "fault-reset",
             "record-start",
@@ -177,7 +178,10 @@ impl Roles {
             ));
         }
         let changing = !READING_COMMANDS.contains(&command);
-        (changing && !allow.iter().any(|a| a == command))
+        let listed = |c: &str| allow.iter().any(|a| a == c);
+        // A rig that takes swaps takes their cancel.
+        let allowed = listed(command) || (command == "swap-cancel" && listed("swap"));
+        (changing && !allowed)
             .then(|| format!("its bridge's [remote] allow does not list {command}"))
     }
 
@@ -327,6 +331,8 @@ mod tests {
         let e = r.refusal("guest", "swap", &allow).unwrap();
         assert!(e.contains("viewer, which may not swap"), "{e}");
         assert!(r.refusal("alice", "swap", &allow).is_none());
+        assert!(r.refusal("alice", "swap-cancel", &allow).is_none());
+        assert!(r.refusal("alice", "swap-cancel", &[]).is_some());
         let e = r.refusal("alice", "rollback", &allow).unwrap();
         assert!(e.contains("[remote] allow"), "{e}");
         assert!(r.refusal("rig1", "status", &allow).is_some());

@@ -90,8 +90,9 @@ pub mod keys {
 
 /// The commands that change a rig: refused remotely unless `[remote] allow` lists them.
 /// Every other command only reads.
-pub const CHANGING_COMMANDS: [&str; 9] = [
+pub const CHANGING_COMMANDS: [&str; 10] = [
     "swap",
+    "swap-cancel",
     "rollback",
     "set",
     "fault-reset",

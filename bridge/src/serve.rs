@@ -369,6 +369,13 @@ fn serve_requests(me: &Instance) {
                     continue;
                 }
             };
+            // A cancel ends the command the worker is waiting on: it never waits behind it.
+            if job.request == Request::SwapCancel {
+                tracing::info!(instance = %me.instance, user = %job.user, "remote command swap-cancel");
+                let answer = ask(&job.text, LOOK_WAIT * 5).unwrap_or_else(Err);
+                reply(&job.query, job.query.key_expr().as_str(), answer);
+                continue;
+            }
             if let Err(std::sync::mpsc::TrySendError::Full(job)) = jobs.try_send(job) {
                 let name = job.request.name();
                 with_seen(&me.board, &me.instance, |s| {

@@ -20,9 +20,9 @@ use std::time::{Duration, Instant};
 
 use tribo_plugin_api::host::{self, Library};
 use tribo_protocol::control::{
-    AdaptAnswer, FaultResetAnswer, FaultSince, JobStatus, LiveKey, ModelInfo, QuarantineAnswer,
-    RecordAnswer, Request, Response, RollbackAnswer, RollbackRecord, SaveAnswer, SetAnswer,
-    ShadowSummary, StageCosts, StatusAnswer, SwapAnswer, SwapCounts,
+    AdaptAnswer, CancelAnswer, FaultResetAnswer, FaultSince, JobStatus, LiveKey, ModelInfo,
+    QuarantineAnswer, RecordAnswer, Request, Response, RollbackAnswer, RollbackRecord, SaveAnswer,
+    SetAnswer, ShadowSummary, StageCosts, StatusAnswer, SwapAnswer, SwapCounts,
 };
 use tribo_protocol::{EventSample, event_kind};
 use tribo_rt::clock::now_ns;
@@ -162,6 +162,12 @@ struct Job {
     shadow_ticks: u64,
     /// The loop's tick count when the trial began (the swap sent).
     ticks_at_send: Option<u64>,
+    /// The generation on trial, once sent.
+    generation: Option<u64>,
+    /// `swap-cancel` asked for it.
+    cancel: bool,
+    /// The loop was told.
+    cancel_sent: bool,
 }
 
 fn ms(ns: u64) -> f64 {
@@ -425,6 +431,7 @@ impl Manager {
             }
             if self.job.is_some() {
                 self.serve(Manager::answer_during_job);
+                self.pass_on_cancel();
             }
             std::thread::sleep(Duration::from_micros(100));
         }
@@ -442,6 +449,16 @@ impl Manager {
     /// refused as busy.
     fn answer_during_job(&mut self, text: &str) -> Result<String, String> {
         match serde_json::from_str::<Request>(text) {
+            Ok(Request::SwapCancel) => {
+                let job = self.job.as_mut().ok_or("no job")?;
+                job.cancel = true;
+                tracing::info!(subject = %job.subject, "swap cancel requested");
+                Ok(Response::Cancel(CancelAnswer {
+                    cancelled: job.command.to_owned(),
+                    subject: job.subject.clone(),
+                })
+                .to_json())
+            }
             Ok(request) if request.changes_rig() => {
                 let job = self
                     .job
@@ -453,6 +470,19 @@ impl Manager {
                 ))
             }
             _ => self.answer(text),
+        }
+    }
+
+    /// Sends a cancel the job was asked for to the loop, once, when its trial runs.
+    fn pass_on_cancel(&mut self) {
+        let Some(job) = &self.job else { return };
+        let (true, false, Some(generation)) = (job.cancel, job.cancel_sent, job.generation) else {
+            return;
+        };
+        if self.send(Command::CancelShadow { generation }).is_ok()
+            && let Some(job) = &mut self.job
+        {
+            job.cancel_sent = true;
         }
     }
 
@@ -638,6 +668,9 @@ impl Manager {
             started: Instant::now(),
             shadow_ticks,
             ticks_at_send: None,
+            generation: None,
+            cancel: false,
+            cancel_sent: false,
         });
         let answer = self.swap_job(plugin, params, pin, handover, shadow_ticks, origin);
         self.job = None;
@@ -734,6 +767,7 @@ impl Manager {
         let sent = now_ns();
         if let Some(job) = &mut self.job {
             job.ticks_at_send = Some(self.live.ticks.load(Ordering::Relaxed));
+            job.generation = Some(generation);
         }
         enum Outcome {
             Active(u64, Option<ShadowReport>),
@@ -1103,6 +1137,10 @@ impl Manager {
                 shadow_ticks,
                 "swap",
             )?)),
+            // A swap in progress takes its cancel from within its wait.
+            Request::SwapCancel => {
+                return Err("swap-cancel: no swap is in progress; nothing to cancel".into());
+            }
             Request::Rollback => Response::Rollback(Box::new(self.rollback()?)),
             Request::Set { values } => Response::Set(self.set(&values)?),
             Request::FaultReset => Response::FaultReset(self.fault_reset()?),

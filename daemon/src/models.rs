@@ -137,6 +137,11 @@ pub enum Command {
         /// Where the state goes.
         buffer: Vec<u8>,
     },
+    /// End the shadow trial of `generation`, if it still runs: refused as cancelled.
+    CancelShadow {
+        /// The generation on trial.
+        generation: u64,
+    },
 }
 
 /// Why a model was taken off the actuator, or kept off it.
@@ -151,6 +156,8 @@ pub enum Cause {
         /// The budget, ns.
         budget_ns: u64,
     },
+    /// An operator cancelled its shadow trial.
+    Cancelled,
 }
 
 impl std::fmt::Display for Cause {
@@ -163,6 +170,7 @@ impl std::fmt::Display for Cause {
                 *took_ns as f64 * 1e-3,
                 *budget_ns as f64 * 1e-3
             ),
+            Self::Cancelled => write!(f, "cancelled by the operator"),
         }
     }
 }
@@ -676,6 +684,15 @@ impl Models {
                 self.hold_adaptation = hold;
                 self.report(Report::AdaptationSet { tick, hold });
             }
+            Command::CancelShadow { generation } => {
+                if self
+                    .shadow
+                    .as_ref()
+                    .is_some_and(|s| s.slot.generation == generation)
+                {
+                    self.end_shadow(Cause::Cancelled);
+                }
+            }
             Command::Export { mut buffer } => {
                 let exported = match self.active.as_mut() {
                     None => Err(Refusal::NoActiveModel),
@@ -835,16 +852,23 @@ impl Models {
         };
         shadow.ticks_left = shadow.ticks_left.saturating_sub(1);
         if let Some(cause) = refused {
-            let mut shadow = self.shadow.take().expect("it is running");
-            shadow.report.refused = Some(cause);
-            shadow.report.mean_difference_n =
-                shadow.sum_difference_n / shadow.report.ticks.max(1) as f64;
-            let generation = shadow.slot.generation;
-            let report = shadow.report;
-            self.give_back(shadow.state_buffer);
-            self.retire(shadow.slot);
-            self.report(Report::ShadowRefused { generation, report });
+            self.end_shadow(cause);
         }
+    }
+
+    /// Ends the running shadow trial, refused for `cause`.
+    fn end_shadow(&mut self, cause: Cause) {
+        let Some(mut shadow) = self.shadow.take() else {
+            return;
+        };
+        shadow.report.refused = Some(cause);
+        shadow.report.mean_difference_n =
+            shadow.sum_difference_n / shadow.report.ticks.max(1) as f64;
+        let generation = shadow.slot.generation;
+        let report = shadow.report;
+        self.give_back(shadow.state_buffer);
+        self.retire(shadow.slot);
+        self.report(Report::ShadowRefused { generation, report });
     }
 }
 

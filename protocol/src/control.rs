@@ -178,6 +178,8 @@ pub enum Request {
         #[serde(default)]
         shadow_ticks: u64,
     },
+    /// End the swap in progress (its shadow trial): a [`CancelAnswer`].
+    SwapCancel,
     /// Return to the previous model instance: a [`RollbackAnswer`].
     Rollback,
     /// Set live values at one tick, all together: a [`SetAnswer`].
@@ -284,6 +286,7 @@ impl Request {
             Self::QuarantineClear { sha256 } => sha(sha256),
             Self::Status
             | Self::Stats
+            | Self::SwapCancel
             | Self::Rollback
             | Self::FaultReset
             | Self::RecordStop
@@ -299,7 +302,7 @@ impl Request {
     }
 
     /// Every command's name, for messages.
-    pub const COMMANDS: &str = "status, stats, swap, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear, model-adapt, model-save";
+    pub const COMMANDS: &str = "status, stats, swap, swap-cancel, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear, model-adapt, model-save";
 
     /// The command's name on the wire.
     pub fn name(&self) -> &'static str {
@@ -307,6 +310,7 @@ impl Request {
             Self::Status => "status",
             Self::Stats => "stats",
             Self::Swap { .. } => "swap",
+            Self::SwapCancel => "swap-cancel",
             Self::Rollback => "rollback",
             Self::Set { .. } => "set",
             Self::FaultReset => "fault-reset",
@@ -433,6 +437,16 @@ pub struct StatusAnswer {
     /// The changing request in progress, if one is (a swap in its shadow trial).
     #[serde(default)]
     pub job: Option<JobStatus>,
+}
+
+/// The answer to [`Request::SwapCancel`]: the job told to end. The swap's own answer
+/// says how it ended (refused: cancelled, unless it was done first).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CancelAnswer {
+    /// The command cancelled.
+    pub cancelled: String,
+    /// What it worked on.
+    pub subject: String,
 }
 
 /// A changing request in progress, as `status` shows it.
@@ -754,6 +768,8 @@ pub enum Response {
     Stats(Box<StatsAnswer>),
     /// To [`Request::Swap`].
     Swap(Box<SwapAnswer>),
+    /// To [`Request::SwapCancel`].
+    Cancel(CancelAnswer),
     /// To [`Request::Rollback`].
     Rollback(Box<RollbackAnswer>),
     /// To [`Request::Set`].
@@ -777,6 +793,7 @@ impl Response {
             Request::Status => Self::Status(serde_json::from_str(text)?),
             Request::Stats => Self::Stats(serde_json::from_str(text)?),
             Request::Swap { .. } => Self::Swap(serde_json::from_str(text)?),
+            Request::SwapCancel => Self::Cancel(serde_json::from_str(text)?),
             Request::Rollback => Self::Rollback(serde_json::from_str(text)?),
             Request::Set { .. } => Self::Set(serde_json::from_str(text)?),
             Request::FaultReset => Self::FaultReset(serde_json::from_str(text)?),

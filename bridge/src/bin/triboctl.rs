@@ -75,10 +75,15 @@ enum Command {
     Status,
     /// Tick count, deadline misses, faults by kind, latency so far.
     Stats,
-    /// Hot-swap the friction model for the plugin library PLUGIN.
+    /// Hot-swap the friction model for the plugin library PLUGIN (or, with --cancel, end
+    /// the swap in progress).
     Swap {
         /// The plugin library (.so).
-        plugin: PathBuf,
+        #[arg(required_unless_present = "cancel")]
+        plugin: Option<PathBuf>,
+        /// End the swap in progress (its shadow trial): it is refused as cancelled.
+        #[arg(long, conflicts_with_all = ["plugin", "params", "sha256", "handover", "shadow"])]
+        cancel: bool,
         /// The model's parameters (a TOML table); without it a new build of the active
         /// model keeps the active parameters, another model gets its defaults.
         #[arg(long)]
@@ -228,12 +233,17 @@ fn unchecked_request(command: &Command) -> Result<Request, String> {
     Ok(match command {
         Command::Status => Request::Status,
         Command::Stats => Request::Stats,
+        Command::Swap { cancel: true, .. } => Request::SwapCancel,
+        Command::Swap { plugin: None, .. } => {
+            return Err("swap needs PLUGIN, or --cancel".into());
+        }
         Command::Swap {
-            plugin,
+            plugin: Some(plugin),
             params,
             sha256,
             handover,
             shadow,
+            ..
         } => {
             if let Some(pin) = sha256
                 && !(pin.len() == 64 && pin.chars().all(|c| c.is_ascii_hexdigit()))
@@ -674,7 +684,10 @@ fn as_remote(request: Request, command: &Command) -> Result<Request, String> {
                 shadow_ticks,
                 ..
             },
-            Command::Swap { plugin, .. },
+            Command::Swap {
+                plugin: Some(plugin),
+                ..
+            },
         ) => Request::Swap {
             plugin: typed(plugin, "plugin")?,
             params,
