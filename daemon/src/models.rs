@@ -1103,6 +1103,38 @@ mod tests {
     }
 
     #[test]
+    fn a_cancelled_shadow_never_becomes_active_and_says_why() {
+        let (mut m, mut rx) = models(0, 1);
+        let mut t = 0;
+        m.apply(swap(slot("value = 7.0", 2), false, 1000), t);
+        ticks(&mut m, &mut t, 5);
+        // A cancel for another generation changes nothing.
+        m.apply(Command::CancelShadow { generation: 3 }, t);
+        assert!(m.shadow.is_some());
+        m.apply(Command::CancelShadow { generation: 2 }, t);
+        assert!(m.shadow.is_none());
+        let values = ticks(&mut m, &mut t, 5);
+        assert!(values.iter().all(|&v| v == 1.0), "{values:?}");
+        let reports = drain(&mut rx);
+        let refused = reports.iter().find_map(|r| match r {
+            Report::ShadowRefused {
+                generation: 2,
+                report,
+            } => Some(*report),
+            _ => None,
+        });
+        let refused = refused.expect("a shadow refusal");
+        assert_eq!(refused.ticks, 5);
+        assert_eq!(refused.refused, Some(Cause::Cancelled));
+        assert!(
+            reports
+                .iter()
+                .any(|r| matches!(r, Report::Retired(s) if s.generation == 2)),
+            "the shadow is destroyed off the loop"
+        );
+    }
+
+    #[test]
     fn a_shadow_that_passes_is_swapped_in_with_its_report() {
         let (mut m, mut rx) = models(0, 1);
         let mut t = 0;
