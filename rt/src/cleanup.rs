@@ -15,7 +15,8 @@
 //!
 //! [`remove_stale`] runs before a process opens its services. It removes every empty
 //! segment no process holds open (its creator is dead: a living one holds it from creating
-//! to sizing it), however young, has iceoryx2 clean up every dead node (all within
+//! to sizing it), a young one once it is half a second old and still so, has iceoryx2
+//! clean up every dead node (all within
 //! one deadline of 3 s), then removes an unfinished service file of this instance only when it
 //! belongs to no living node: the creating node's service tag (written before the service
 //! file) is in a dead node's directory, or in none at all. It returns what it removed, for
@@ -163,7 +164,8 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
     // and so would every open of the service they belong to (0.10's open of a segment of
     // size zero retries without its timeout). Empty means its creator died between
     // creating and sizing it, or is between the two this very moment, holding it open:
-    // one that no process holds open is a dead creator's, however young.
+    // one that no process holds open, still so when half a second old, is a dead
+    // creator's.
     removed.extend(remove_empty_segments(
         Path::new(SHM_DIR),
         global.prefix.as_str(),
@@ -251,33 +253,44 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
 }
 
 /// The least age of an empty segment that is removed: a creator sizes its segment within
-/// microseconds of creating it, and holds it open in between; the margin only covers the
-/// instant inside `shm_open` before the descriptor is installed.
-const EMPTY_SEGMENT_MARGIN: Duration = Duration::from_millis(50);
+/// microseconds of creating it, and holds it open in between; the margin covers the
+/// instant inside `shm_open` between the file's creation and its descriptor's, which a
+/// VM's stall (up to 190 ms measured here) can stretch. A younger empty segment that no
+/// process holds is waited for until it is this old, then judged again: a stalled living
+/// creator has its descriptor and its size by then, a dead one's file is as it was.
+const EMPTY_SEGMENT_MARGIN: Duration = Duration::from_millis(500);
 
 /// Removes the empty files of `dir` named with iceoryx2's `prefix` that no process holds
 /// open (see [`held_open`]) and that are older than [`EMPTY_SEGMENT_MARGIN`].
 fn remove_empty_segments(dir: &Path, prefix: &str) -> Vec<Removed> {
-    let empty: Vec<PathBuf> = std::fs::read_dir(dir)
+    let age_of = |meta: &std::fs::Metadata| {
+        meta.modified()
+            .ok()
+            .and_then(|m| SystemTime::now().duration_since(m).ok())
+            .unwrap_or_default()
+    };
+    let mut empty: Vec<(PathBuf, Duration)> = std::fs::read_dir(dir)
         .into_iter()
         .flatten()
         .flatten()
         .filter(|entry| entry.file_name().to_string_lossy().starts_with(prefix))
-        .filter(|entry| {
-            entry.metadata().is_ok_and(|meta| {
-                let age = meta
-                    .modified()
-                    .ok()
-                    .and_then(|m| SystemTime::now().duration_since(m).ok())
-                    .unwrap_or_default();
-                meta.is_file() && meta.len() == 0 && age > EMPTY_SEGMENT_MARGIN
-            })
+        .filter_map(|entry| {
+            let meta = entry.metadata().ok()?;
+            (meta.is_file() && meta.len() == 0).then(|| (entry.path(), age_of(&meta)))
         })
-        .map(|entry| entry.path())
         .collect();
     if empty.is_empty() {
         return Vec::new();
     }
+    // The young ones are judged once they are old enough (they were not held: if they
+    // still are not, and still empty, their creator is gone).
+    let held = held_open(&empty.iter().map(|(f, _)| f.clone()).collect::<Vec<_>>());
+    empty.retain(|(file, _)| !held.contains(file));
+    let youngest = empty.iter().map(|(_, age)| *age).min().unwrap_or_default();
+    if !empty.is_empty() && youngest < EMPTY_SEGMENT_MARGIN {
+        std::thread::sleep(EMPTY_SEGMENT_MARGIN - youngest);
+    }
+    let empty: Vec<PathBuf> = empty.into_iter().map(|(f, _)| f).collect();
     let held = held_open(&empty);
     empty
         .into_iter()
@@ -335,7 +348,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn an_empty_segment_nobody_holds_goes_however_young_one_held_open_stays() {
+    fn an_empty_segment_nobody_holds_goes_once_old_enough_one_held_or_sized_stays() {
         let dir = tempfile::tempdir().unwrap();
         let file = |name: &str, bytes: &[u8]| {
             let path = dir.path().join(name);
@@ -349,9 +362,17 @@ mod tests {
         // A creator between creating and sizing its segment holds it open.
         let _creator = std::fs::File::open(&held).unwrap();
         let fresh = file("iox2_fresh.dynamic", b"");
-        std::thread::sleep(EMPTY_SEGMENT_MARGIN + Duration::from_millis(10));
-        let fresher = file("iox2_within_margin.dynamic", b"");
+        // A young one whose creator sizes it while the cleanup waits for it to age.
+        let sized_meanwhile = file("iox2_sized_meanwhile.dynamic", b"");
+        let sizer = {
+            let path = sized_meanwhile.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(EMPTY_SEGMENT_MARGIN / 4);
+                std::fs::write(&path, b"sized").unwrap();
+            })
+        };
         let removed = remove_empty_segments(dir.path(), "iox2_");
+        sizer.join().unwrap();
         let files: Vec<_> = removed
             .iter()
             .map(|r| match r {
@@ -361,7 +382,7 @@ mod tests {
             .collect();
         assert_eq!(files.len(), 2, "{files:?}");
         assert!(files.contains(&dead) && files.contains(&fresh), "{files:?}");
-        for kept in [held, sized, other, fresher] {
+        for kept in [held, sized, other, sized_meanwhile] {
             assert!(kept.exists(), "{}", kept.display());
         }
     }
