@@ -277,11 +277,11 @@ fn reply(query: &Query, key: &str, answer: Result<String, String>) {
 /// swap with a shadow trial holds it).
 pub const LOOK_WAIT: Duration = Duration::from_secs(1);
 
-/// The latest look's status (`which` 0) or stats (1) text.
-fn latest(board: &Board, instance: &str, which: usize) -> Option<String> {
+/// The latest look's answer for `leaf` ([`keys::STATUS`] or [`keys::STATS`]).
+fn latest(board: &Board, instance: &str, leaf: &str) -> Option<String> {
     let map = board.lock().unwrap_or_else(|p| p.into_inner());
-    let (status, stats) = map.get(instance)?.texts.clone()?;
-    Some(if which == 0 { status } else { stats })
+    let (status, stats) = map.get(instance)?.texts.as_ref()?;
+    Some(if leaf == keys::STATUS { status } else { stats }.clone())
 }
 
 /// How many commands may wait for an instance's worker beside the one it runs; more are
@@ -345,9 +345,9 @@ fn serve_requests(me: &Instance) {
     while !me.stop.load(Ordering::Relaxed) {
         let mut ask = |text: &str, timeout| daemon.ask(&me.instance, text, timeout);
         let mut served = false;
-        for (queryable, text, leaf, which) in [
-            (&status, &status_text, keys::STATUS, 0),
-            (&stats, &stats_text, keys::STATS, 1),
+        for (queryable, text, leaf) in [
+            (&status, &status_text, keys::STATUS),
+            (&stats, &stats_text, keys::STATS),
         ] {
             while let Ok(Some(query)) = queryable.try_recv() {
                 served = true;
@@ -355,7 +355,7 @@ fn serve_requests(me: &Instance) {
                 // a command, the bridge's latest look.
                 let answer = match ask(text, LOOK_WAIT) {
                     Ok(answer) => answer,
-                    Err(why) => latest(&me.board, &me.instance, which).ok_or(why),
+                    Err(why) => latest(&me.board, &me.instance, leaf).ok_or(why),
                 };
                 reply(&query, &key(leaf), answer);
             }

@@ -1078,6 +1078,17 @@ mod tests {
         ));
     }
 
+    /// The report of `generation`'s refused shadow trial among `reports`.
+    fn shadow_refusal(reports: &[Report], generation: u64) -> Option<ShadowReport> {
+        reports.iter().find_map(|r| match r {
+            Report::ShadowRefused {
+                generation: g,
+                report,
+            } if *g == generation => Some(*report),
+            _ => None,
+        })
+    }
+
     #[test]
     fn a_shadow_that_fails_its_trial_never_becomes_active() {
         let (mut m, mut rx) = models(0, 1);
@@ -1086,14 +1097,7 @@ mod tests {
         let values = ticks(&mut m, &mut t, 12);
         assert!(values.iter().all(|&v| v == 1.0), "{values:?}");
         let reports = drain(&mut rx);
-        let refused = reports.iter().find_map(|r| match r {
-            Report::ShadowRefused {
-                generation: 2,
-                report,
-            } => Some(*report),
-            _ => None,
-        });
-        let refused = refused.expect("a shadow refusal");
+        let refused = shadow_refusal(&reports, 2).expect("a shadow refusal");
         assert_eq!(refused.ticks, 4);
         assert_eq!(refused.max_difference_n, 6.0);
         assert_eq!(
@@ -1116,14 +1120,7 @@ mod tests {
         let values = ticks(&mut m, &mut t, 5);
         assert!(values.iter().all(|&v| v == 1.0), "{values:?}");
         let reports = drain(&mut rx);
-        let refused = reports.iter().find_map(|r| match r {
-            Report::ShadowRefused {
-                generation: 2,
-                report,
-            } => Some(*report),
-            _ => None,
-        });
-        let refused = refused.expect("a shadow refusal");
+        let refused = shadow_refusal(&reports, 2).expect("a shadow refusal");
         assert_eq!(refused.ticks, 5);
         assert_eq!(refused.refused, Some(Cause::Cancelled));
         assert!(

@@ -225,7 +225,9 @@ fn absolute(path: &Path, what: &str) -> Result<PathBuf, String> {
 /// The request of `command`, its fields within their ranges.
 fn request(command: &Command) -> Result<Request, String> {
     let request = unchecked_request(command)?;
-    request.check()?;
+    request
+        .check()
+        .map_err(|e| format!("{}: {e}", request.name()))?;
     Ok(request)
 }
 
@@ -245,11 +247,6 @@ fn unchecked_request(command: &Command) -> Result<Request, String> {
             shadow,
             ..
         } => {
-            if let Some(pin) = sha256
-                && !(pin.len() == 64 && pin.chars().all(|c| c.is_ascii_hexdigit()))
-            {
-                return Err(format!("--sha256 must be 64 hex digits, got {pin:?}"));
-            }
             let params = match params {
                 Some(file) => {
                     let text = std::fs::read_to_string(file)
@@ -315,16 +312,9 @@ fn unchecked_request(command: &Command) -> Result<Request, String> {
         } => Request::QuarantineList,
         Command::Quarantine {
             action: QuarantineAction::Clear { sha256 },
-        } => {
-            if !(sha256.len() == 64 && sha256.chars().all(|c| c.is_ascii_hexdigit())) {
-                return Err(format!(
-                    "quarantine clear: the SHA-256 must be 64 hex digits, got {sha256:?}"
-                ));
-            }
-            Request::QuarantineClear {
-                sha256: sha256.clone(),
-            }
-        }
+        } => Request::QuarantineClear {
+            sha256: sha256.clone(),
+        },
         Command::Model {
             action: ModelAction::Adapt { state },
         } => Request::ModelAdapt {
