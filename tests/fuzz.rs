@@ -170,7 +170,7 @@ proptest! {
                 prop_assert!(cfg.loop_.rate_hz >= 1.0 && cfg.loop_.rate_hz.is_finite());
                 prop_assert!(cfg.control.u_max_n > 0.0);
                 prop_assert!(cfg.limits.violations(&cfg.control).is_empty());
-                prop_assert!(cfg.context.mass_kg > 0.0);
+                prop_assert!(cfg.plant.mass_kg > 0.0);
             }
             Err(e) => check_refusal(&e),
         }

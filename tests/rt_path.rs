@@ -132,7 +132,7 @@ fn a_control_tick_does_not_allocate() {
     let dir = TempDir::new().unwrap();
     let lib = tribo_plugin_api::host::Library::load(&plugin("neuro_fuzzy")).unwrap();
     let cfg = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "").unwrap();
-    let model = lib.instantiate("", &cfg.context).unwrap();
+    let model = lib.instantiate("", &cfg.plant).unwrap();
     let (mut tick, mut commands, mut reports, writer, cfg) = tick_for(
         dir.path(),
         "[loop]\nmax_sensor_age_ms = 5\n[faults]\nsensor_recovery = \"manual\"\n[trace]\nweights_every_ticks = 10",
@@ -246,7 +246,7 @@ fn stribeck(params: &str) -> tribo_plugin_api::host::Instance {
     let lib = tribo_plugin_api::host::Library::load(&plugin("stribeck")).unwrap();
     let ctx = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "")
         .unwrap()
-        .context;
+        .plant;
     lib.instantiate(params, &ctx).unwrap()
 }
 
@@ -326,7 +326,7 @@ fn neuro_fuzzy() -> tribo_plugin_api::host::Instance {
     let lib = tribo_plugin_api::host::Library::load(&plugin("neuro_fuzzy")).unwrap();
     let ctx = tribod::config::DaemonConfig::from_str("d.toml".as_ref(), "")
         .unwrap()
-        .context;
+        .plant;
     lib.instantiate("", &ctx).unwrap()
 }
 

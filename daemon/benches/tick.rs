@@ -95,8 +95,8 @@ fn handover(c: &mut Criterion) {
     ] {
         let cfg = DaemonConfig::from_str("bench.toml".as_ref(), "").unwrap();
         let lib = tribo_plugin_api::host::Library::load(&dir.join(so)).unwrap();
-        let mut old = lib.instantiate(params, &cfg.context).unwrap();
-        let mut new = lib.instantiate(params, &cfg.context).unwrap();
+        let mut old = lib.instantiate(params, &cfg.plant).unwrap();
+        let mut new = lib.instantiate(params, &cfg.plant).unwrap();
         let mut buffer = vec![0u8; 1 << 20];
         group.bench_function(name, |b| {
             b.iter(|| {

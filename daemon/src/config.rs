@@ -501,11 +501,11 @@ pub struct DaemonConfig {
     /// Real-time settings of the loop thread.
     pub realtime: tribo_rt::realtime::Request,
     /// Constants handed to the model.
-    pub context: ModelContext,
+    pub plant: ModelContext,
     /// The control law's constants.
     pub control: ControlParams,
     /// The plugin, if any.
-    pub model: Option<ModelConfig>,
+    pub friction_model: Option<ModelConfig>,
     /// `[trace]`.
     pub trace: TraceConfig,
     /// `[telemetry]`.
@@ -521,7 +521,7 @@ pub struct DaemonConfig {
     /// Where commands' files live.
     pub paths: PathsConfig,
     /// Where plugins may be loaded from, and by whom they must be owned.
-    pub plugin_policy: crate::policy::PluginPolicy,
+    pub security: crate::policy::PluginPolicy,
 }
 
 /// What the command line overrides in the config file; re-applied when SIGHUP reloads it.
@@ -609,23 +609,14 @@ fn resolve_plugin(file: &Path, plugin: &Path, search_dirs: &[PathBuf]) -> Result
 
 fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigError> {
     let mut v = Validator::new(file, src);
-    let instance = raw.ipc.validate(&mut v);
-    let l = &raw.loop_;
-    let rate_hz = v.in_range("loop.rate_hz", l.rate_hz, 1.0, 100_000.0);
-    let age_ms = v.positive("loop.max_sensor_age_ms", l.max_sensor_age_ms);
+    let instance = raw.ipc.clone().validate(&mut v);
+    let loop_ = validate_loop(&mut v, &raw.loop_);
     for (key, value) in [
-        ("loop.startup_timeout_ms", l.startup_timeout_ms),
-        ("loop.sensor_timeout_ms", l.sensor_timeout_ms),
         ("swap.activation_timeout_ms", raw.swap.activation_timeout_ms),
         ("swap.trial_step_ms", raw.swap.trial_step_ms),
         ("faults.loop_stall_ms", raw.faults.loop_stall_ms),
     ] {
-        if value == 0 || value > MAX_TIMEOUT_MS {
-            v.problem(
-                key,
-                format!("must be in [1, {MAX_TIMEOUT_MS}] (a day), got {value}"),
-            );
-        }
+        timeout(&mut v, key, value);
     }
     let p = &raw.plant;
     let c = &raw.control;
@@ -637,7 +628,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         u_max_n: v.positive("control.u_max_n", c.u_max_n),
         stiffness_n_per_m: v.positive("plant.stiffness_n_per_m", p.stiffness_n_per_m),
     };
-    let context = ModelContext {
+    let plant = ModelContext {
         mass_kg: v.positive("plant.mass_kg", p.mass_kg),
         stiffness_n_per_m: control.stiffness_n_per_m,
         normal_force_n: v.non_negative("plant.normal_force_n", p.normal_force_n),
@@ -646,52 +637,52 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         kd_n_s_per_m: control.kd_n_s_per_m,
         x_ref_m: control.x_ref_m,
         u_max_n: control.u_max_n,
-        period_s: 1.0 / rate_hz,
+        period_s: 1.0 / loop_.rate_hz,
     };
-    let model = raw.friction_model.as_ref().and_then(|m| {
-        let params_toml = match toml::to_string(&m.params) {
-            Ok(s) => s,
-            Err(e) => {
-                v.problem("friction_model.params", e.to_string());
-                String::new()
-            }
-        };
-        match resolve_plugin(file, &m.plugin, &m.search_dirs) {
-            Ok(plugin) => Some(ModelConfig {
-                plugin,
-                params_toml,
-                sha256: m.sha256.clone(),
-            }),
-            Err(message) => {
-                v.problem("friction_model.plugin", message);
-                None
-            }
-        }
-    });
-    if raw.trace.queue_rows < 16 {
+    let friction_model = raw
+        .friction_model
+        .as_ref()
+        .and_then(|m| validate_model(&mut v, file, m));
+    let (trace, telemetry, summary) = validate_outputs(&mut v, &raw);
+    let realtime = tribo_rt::realtime::Request::validate(&mut v, "realtime", &raw.realtime);
+    let swap = validate_swap(&mut v, &raw.swap, loop_.rate_hz);
+    let limits = validate_limits(&mut v, &raw.limits, &control);
+    let security = validate_security(&mut v, file, &raw, friction_model.as_ref());
+    let (faults, paths) = validate_faults(&mut v, &raw);
+    v.finish(DaemonConfig {
+        file: file.to_owned(),
+        instance,
+        loop_,
+        realtime,
+        plant,
+        control,
+        friction_model,
+        trace,
+        telemetry,
+        summary,
+        swap,
+        limits,
+        faults,
+        paths,
+        security,
+    })
+}
+
+/// A timeout in milliseconds: at least 1, at most a day.
+fn timeout(v: &mut Validator, key: &str, value: u64) {
+    if value == 0 || value > MAX_TIMEOUT_MS {
         v.problem(
-            "trace.queue_rows",
-            format!("must be >= 16, got {}", raw.trace.queue_rows),
+            key,
+            format!("must be in [1, {MAX_TIMEOUT_MS}] (a day), got {value}"),
         );
     }
-    // Bounded by the loop's rate only when that rate is itself valid: a bad
-    // `loop.rate_hz` is one problem, reported once.
-    let loop_rate_valid = (1.0..=100_000.0).contains(&l.rate_hz);
-    let telemetry = raw.telemetry.rate_hz;
-    if !(telemetry.is_finite() && telemetry >= 0.0 && (!loop_rate_valid || telemetry <= l.rate_hz))
-    {
-        v.problem(
-            "telemetry.rate_hz",
-            format!(
-                "must be in [0, loop.rate_hz = {}] (0: no telemetry), got {}",
-                l.rate_hz, telemetry
-            ),
-        );
-    }
-    if raw.trace.weights_every_ticks == 0 {
-        v.problem("trace.weights_every_ticks", "must be >= 1");
-    }
-    let window = v.positive("summary.window_s", raw.summary.window_s);
+}
+
+fn validate_loop(v: &mut Validator, l: &RawLoop) -> LoopConfig {
+    let rate_hz = v.in_range("loop.rate_hz", l.rate_hz, 1.0, 100_000.0);
+    let age_ms = v.positive("loop.max_sensor_age_ms", l.max_sensor_age_ms);
+    timeout(v, "loop.startup_timeout_ms", l.startup_timeout_ms);
+    timeout(v, "loop.sensor_timeout_ms", l.sensor_timeout_ms);
     if let Some(d) = l.duration_s {
         v.positive("loop.duration_s", d);
     }
@@ -709,9 +700,98 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             );
         }
     }
-    let realtime = tribo_rt::realtime::Request::validate(&mut v, "realtime", &raw.realtime);
-    let swap = validate_swap(&mut v, &raw.swap, rate_hz);
-    let limits = validate_limits(&mut v, &raw.limits, &control);
+    LoopConfig {
+        mode: l.mode,
+        rate_hz,
+        max_sensor_age_ns: (age_ms * 1e6) as u64,
+        startup_timeout_ms: l.startup_timeout_ms,
+        sensor_timeout_ms: l.sensor_timeout_ms,
+        exit_on_end_of_run: l.exit_on_end_of_run,
+        overrun: l.overrun,
+        duration_s: l.duration_s,
+        phase_lock_offset_ns: l.phase_lock_offset_us.map(|us| (us * 1e3) as i64),
+        wait: l.wait,
+    }
+}
+
+fn validate_model(v: &mut Validator, file: &Path, m: &RawModel) -> Option<ModelConfig> {
+    let params_toml = match toml::to_string(&m.params) {
+        Ok(s) => s,
+        Err(e) => {
+            v.problem("friction_model.params", e.to_string());
+            String::new()
+        }
+    };
+    if let Some(pin) = &m.sha256
+        && !(pin.len() == 64 && pin.chars().all(|c| c.is_ascii_hexdigit()))
+    {
+        v.problem(
+            "friction_model.sha256",
+            format!("must be 64 hex digits, got {pin:?}"),
+        );
+    }
+    match resolve_plugin(file, &m.plugin, &m.search_dirs) {
+        Ok(plugin) => Some(ModelConfig {
+            plugin,
+            params_toml,
+            sha256: m.sha256.clone(),
+        }),
+        Err(message) => {
+            v.problem("friction_model.plugin", message);
+            None
+        }
+    }
+}
+
+/// `[trace]`, `[telemetry]` and `[summary]`.
+fn validate_outputs(v: &mut Validator, raw: &Raw) -> (TraceConfig, TelemetryConfig, SummaryConfig) {
+    if raw.trace.queue_rows < 16 {
+        v.problem(
+            "trace.queue_rows",
+            format!("must be >= 16, got {}", raw.trace.queue_rows),
+        );
+    }
+    // Bounded by the loop's rate only when that rate is itself valid: a bad
+    // `loop.rate_hz` is one problem, reported once.
+    let loop_rate = raw.loop_.rate_hz;
+    let loop_rate_valid = (1.0..=100_000.0).contains(&loop_rate);
+    let telemetry = raw.telemetry.rate_hz;
+    if !(telemetry.is_finite() && telemetry >= 0.0 && (!loop_rate_valid || telemetry <= loop_rate))
+    {
+        v.problem(
+            "telemetry.rate_hz",
+            format!(
+                "must be in [0, loop.rate_hz = {loop_rate}] (0: no telemetry), got {telemetry}"
+            ),
+        );
+    }
+    if raw.trace.weights_every_ticks == 0 {
+        v.problem("trace.weights_every_ticks", "must be >= 1");
+    }
+    let window_s = v.positive("summary.window_s", raw.summary.window_s);
+    (
+        TraceConfig {
+            path: raw.trace.path.clone(),
+            queue_rows: raw.trace.queue_rows,
+            weights_path: raw.trace.weights_path.clone(),
+            weights_every_ticks: raw.trace.weights_every_ticks.max(1),
+        },
+        TelemetryConfig { rate_hz: telemetry },
+        SummaryConfig {
+            window_s,
+            json_path: raw.summary.json_path.clone(),
+            stats_path: raw.summary.stats_path.clone(),
+        },
+    )
+}
+
+/// `[security]`: the directories plugins may come from.
+fn validate_security(
+    v: &mut Validator,
+    file: &Path,
+    raw: &Raw,
+    model: Option<&ModelConfig>,
+) -> crate::policy::PluginPolicy {
     let base = file.parent().unwrap_or(Path::new("."));
     let plugin_dirs: Vec<PathBuf> = match &raw.security.plugin_dirs {
         Some(dirs) => {
@@ -727,33 +807,23 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         }
         // Without the key: where the config looks for plugins, the directory of the
         // configured plugin, and the tribod binary's.
-        None => {
-            let mut dirs: Vec<PathBuf> = raw
-                .friction_model
-                .iter()
-                .flat_map(|m| m.search_dirs.iter().map(|d| base.join(d)))
-                .collect();
-            if let Some(parent) = model.as_ref().and_then(|m| m.plugin.parent()) {
-                dirs.push(parent.to_owned());
-            }
-            if let Some(exe_dir) = std::env::current_exe()
-                .ok()
-                .and_then(|e| e.parent().map(Path::to_owned))
-            {
-                dirs.push(exe_dir);
-            }
-            dirs
-        }
+        None => raw
+            .friction_model
+            .iter()
+            .flat_map(|m| m.search_dirs.iter().map(|d| base.join(d)))
+            .chain(model.and_then(|m| m.plugin.parent()).map(Path::to_owned))
+            .chain(
+                std::env::current_exe()
+                    .ok()
+                    .and_then(|e| e.parent().map(Path::to_owned)),
+            )
+            .collect(),
     };
-    let plugin_policy = crate::policy::PluginPolicy::new(&plugin_dirs);
-    if let Some(pin) = model.as_ref().and_then(|m| m.sha256.as_ref())
-        && !(pin.len() == 64 && pin.chars().all(|c| c.is_ascii_hexdigit()))
-    {
-        v.problem(
-            "friction_model.sha256",
-            format!("must be 64 hex digits, got {pin:?}"),
-        );
-    }
+    crate::policy::PluginPolicy::new(&plugin_dirs)
+}
+
+/// `[faults]` and `[paths]`, whose relative directories are inside the state directory.
+fn validate_faults(v: &mut Validator, raw: &Raw) -> (FaultConfig, PathsConfig) {
     let state_dir = raw
         .faults
         .state_dir
@@ -765,7 +835,6 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
             format!("{} is not a directory", state_dir.display()),
         );
     }
-    // Relative directories are taken inside the state directory.
     let in_state = |given: &Option<PathBuf>, default: &str| {
         let path = given.clone().unwrap_or_else(|| PathBuf::from(default));
         if path.is_absolute() {
@@ -787,45 +856,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         loop_stall: std::time::Duration::from_millis(raw.faults.loop_stall_ms),
         state_dir,
     };
-    v.finish(DaemonConfig {
-        file: file.to_owned(),
-        instance,
-        loop_: LoopConfig {
-            mode: l.mode,
-            rate_hz,
-            max_sensor_age_ns: (age_ms * 1e6) as u64,
-            startup_timeout_ms: l.startup_timeout_ms,
-            sensor_timeout_ms: l.sensor_timeout_ms,
-            exit_on_end_of_run: l.exit_on_end_of_run,
-            overrun: l.overrun,
-            duration_s: l.duration_s,
-            phase_lock_offset_ns: l.phase_lock_offset_us.map(|us| (us * 1e3) as i64),
-            wait: l.wait,
-        },
-        realtime,
-        context,
-        control,
-        model,
-        trace: TraceConfig {
-            path: raw.trace.path,
-            queue_rows: raw.trace.queue_rows,
-            weights_path: raw.trace.weights_path,
-            weights_every_ticks: raw.trace.weights_every_ticks.max(1),
-        },
-        telemetry: TelemetryConfig {
-            rate_hz: raw.telemetry.rate_hz,
-        },
-        summary: SummaryConfig {
-            window_s: window,
-            json_path: raw.summary.json_path,
-            stats_path: raw.summary.stats_path,
-        },
-        swap,
-        limits,
-        faults,
-        paths,
-        plugin_policy,
-    })
+    (faults, paths)
 }
 
 impl DaemonConfig {
@@ -953,7 +984,7 @@ mod tests {
         let c = load("").unwrap();
         assert_eq!(c.control.law, Law::Pd);
         assert_eq!(c.control.kd_n_s_per_m, 10.7);
-        assert!(c.model.is_none());
+        assert!(c.friction_model.is_none());
     }
 
     #[test]

@@ -423,31 +423,66 @@ struct Verdict {
     cause: String,
 }
 
+/// An end without evidence with `a` active: counted against it; too many within the window
+/// quarantine it, fewer make it a suspect.
+fn count_unexplained(
+    crash: &mut CrashRecord,
+    a: &ActiveModel,
+    cause: &str,
+    unexplained: &mut Vec<Unexplained>,
+    now: u64,
+) {
+    unexplained.push(Unexplained {
+        sha256: a.sha256.clone(),
+        at_unix_s: now,
+    });
+    let count = unexplained.iter().filter(|u| u.sha256 == a.sha256).count();
+    crash.unexplained_ends = count as u32;
+    if count >= UNEXPLAINED_LIMIT {
+        crash.blamed = true;
+        crash.cause = format!(
+            "{}; the {count}th end without evidence within {} s with it active",
+            cause, UNEXPLAINED_WINDOW_S
+        );
+        tracing::error!(
+            pid = crash.pid,
+            model = a.name,
+            generation = a.generation,
+            sha256 = a.sha256,
+            "the previous run ended abnormally: {}; {count} such ends within {} s with this model active: it is quarantined",
+            cause,
+            UNEXPLAINED_WINDOW_S
+        );
+    } else {
+        crash.suspect = true;
+        tracing::warn!(
+            pid = crash.pid,
+            model = a.name,
+            generation = a.generation,
+            sha256 = a.sha256,
+            "the previous run ended abnormally: {}; no evidence names this model: it runs again, as a suspect ({count} such end within {} s; {UNEXPLAINED_LIMIT} quarantine it)",
+            cause,
+            UNEXPLAINED_WINDOW_S
+        );
+    }
+}
+
 /// Judges `last` (a record without a clean end) on `evidence` alone.
 fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
-    let active = last.active.as_ref().map(|a| {
-        last.mapped
-            .iter()
-            .find(|m| m.sha256 == a.sha256)
-            .cloned()
-            .unwrap_or_else(|| Mapped {
-                name: a.name.clone(),
-                path: a.path.clone(),
-                sha256: a.sha256.clone(),
-                code: Vec::new(),
-            })
-    });
-    let named = |m: Option<Mapped>, cause: String| match m {
-        Some(m) => Verdict {
-            cause: cause.replace("{model}", &m.name),
-            blamed: Some(m),
-            unexplained: false,
-        },
-        None => Verdict {
-            blamed: None,
-            unexplained: true,
-            cause: cause.replace("{model}", "no model"),
-        },
+    // The model active at the end, with its code when it was mapped.
+    let active = || {
+        last.active.as_ref().map(|a| {
+            last.mapped
+                .iter()
+                .find(|m| m.sha256 == a.sha256)
+                .cloned()
+                .unwrap_or_else(|| Mapped {
+                    name: a.name.clone(),
+                    path: a.path.clone(),
+                    sha256: a.sha256.clone(),
+                    code: Vec::new(),
+                })
+        })
     };
     match evidence {
         Some(Evidence::Signal {
@@ -457,85 +492,108 @@ fn judge(last: &Record, evidence: Option<Evidence>) -> Verdict {
             pc,
             in_untrusted,
             ..
-        }) if code > 0 => match last.mapped.iter().find(|m| m.contains(pc)) {
-            Some(m) => named(
-                Some(m.clone()),
-                format!(
-                    "{} (si_code {code}) at address {address:#x}, raised by the instruction at {pc:#x} in the code of the model {{model}}",
-                    signal_name(signal)
-                ),
-            ),
-            None => Verdict {
-                blamed: None,
-                unexplained: true,
-                cause: format!(
-                    "{} (si_code {code}) at address {address:#x}, raised by the instruction at {pc:#x}, outside any model's code{}",
-                    signal_name(signal),
-                    if in_untrusted {
-                        " (the thread was inside a model call)"
-                    } else {
-                        ""
-                    }
-                ),
-            },
-        },
+        }) if code > 0 => fault_verdict(last, signal, code, address, pc, in_untrusted),
         // abort() or raise() from inside a model call: the model ended the process.
         Some(Evidence::Signal {
             signal,
             sender,
             in_untrusted: true,
             ..
-        }) if sender == last.pid as i32 => named(
-            active,
+        }) if sender == last.pid as i32 => blamed(
+            active(),
             format!(
                 "{} raised by the process itself from inside a call into the model {{model}}",
                 signal_name(signal)
             ),
         ),
-        // systemd: a watchdog timeout, a stop that timed out. Why it came to that is not
-        // known (the supervisor acts first on a loop stuck in a model).
-        Some(Evidence::Signal {
-            signal, sender: 1, ..
-        }) => Verdict {
-            blamed: None,
-            unexplained: true,
-            cause: format!(
-                "{} sent by systemd (PID 1): a watchdog timeout or a stop that timed out",
-                signal_name(signal)
-            ),
-        },
-        // An operator's kill, another program's: explained, and not by the model.
-        Some(Evidence::Signal { signal, sender, .. }) => Verdict {
-            blamed: None,
-            unexplained: false,
-            cause: format!(
-                "{} sent by process {sender}, not raised by a fault of its code",
-                signal_name(signal)
-            ),
-        },
-        Some(Evidence::Exit { in_untrusted: true }) => named(
-            active,
+        Some(Evidence::Signal { signal, sender, .. }) => sent_verdict(signal, sender),
+        Some(Evidence::Exit { in_untrusted: true }) => blamed(
+            active(),
             "exit() called from inside a call into the model {model}".into(),
         ),
-        Some(Evidence::Exit { in_untrusted: false }) => Verdict {
-            blamed: None,
-            unexplained: true,
-            cause: "exit() called outside any model call".into(),
-        },
-        None if last.stalled && last.stalled_in_model => named(
-            active,
+        Some(Evidence::Exit { in_untrusted: false }) => {
+            unexplained("exit() called outside any model call".into())
+        }
+        None if last.stalled && last.stalled_in_model => blamed(
+            active(),
             "the supervisor ended its loop, stalled inside a call into the model {model}".into(),
         ),
-        None if last.stalled => Verdict {
-            blamed: None,
-            unexplained: true,
-            cause: "the supervisor ended its loop, stalled outside any model call".into(),
+        None if last.stalled => unexplained(
+            "the supervisor ended its loop, stalled outside any model call".into(),
+        ),
+        None => unexplained(
+            "cause unknown: no evidence (SIGKILL, the OOM killer, a power cut, or a stop that timed out)".into(),
+        ),
+    }
+}
+
+/// The model `m` is blamed; `{model}` in `cause` names it. No model: unexplained.
+fn blamed(m: Option<Mapped>, cause: String) -> Verdict {
+    match m {
+        Some(m) => Verdict {
+            cause: cause.replace("{model}", &m.name),
+            blamed: Some(m),
+            unexplained: false,
         },
-        None => Verdict {
-            blamed: None,
-            unexplained: true,
-            cause: "cause unknown: no evidence (SIGKILL, the OOM killer, a power cut, or a stop that timed out)".into(),
-        },
+        None => unexplained(cause.replace("{model}", "no model")),
+    }
+}
+
+fn unexplained(cause: String) -> Verdict {
+    Verdict {
+        blamed: None,
+        unexplained: true,
+        cause,
+    }
+}
+
+/// A signal the kernel raised for a faulting instruction: the model whose code holds it.
+fn fault_verdict(
+    last: &Record,
+    signal: i32,
+    code: i32,
+    address: u64,
+    pc: u64,
+    in_untrusted: bool,
+) -> Verdict {
+    let what = format!(
+        "{} (si_code {code}) at address {address:#x}, raised by the instruction at {pc:#x}",
+        signal_name(signal)
+    );
+    match last.mapped.iter().find(|m| m.contains(pc)) {
+        Some(m) => blamed(
+            Some(m.clone()),
+            format!("{what} in the code of the model {{model}}"),
+        ),
+        None => unexplained(format!(
+            "{what}, outside any model's code{}",
+            if in_untrusted {
+                " (the thread was inside a model call)"
+            } else {
+                ""
+            }
+        )),
+    }
+}
+
+/// A signal another process sent.
+fn sent_verdict(signal: i32, sender: i32) -> Verdict {
+    // systemd: a watchdog timeout, a stop that timed out. Why it came to that is not known
+    // (the supervisor acts first on a loop stuck in a model).
+    if sender == 1 {
+        return unexplained(format!(
+            "{} sent by systemd (PID 1): a watchdog timeout or a stop that timed out",
+            signal_name(signal)
+        ));
+    }
+    // An operator's kill, another program's: explained, and not by the model.
+    Verdict {
+        blamed: None,
+        unexplained: false,
+        cause: format!(
+            "{} sent by process {sender}, not raised by a fault of its code",
+            signal_name(signal)
+        ),
     }
 }
 
@@ -674,39 +732,7 @@ impl CrashMemory {
                 verdict.cause
             );
         } else if let Some(a) = active {
-            unexplained.push(Unexplained {
-                sha256: a.sha256.clone(),
-                at_unix_s: now,
-            });
-            let count = unexplained.iter().filter(|u| u.sha256 == a.sha256).count();
-            crash.unexplained_ends = count as u32;
-            if count >= UNEXPLAINED_LIMIT {
-                crash.blamed = true;
-                crash.cause = format!(
-                    "{}; the {count}th end without evidence within {} s with it active",
-                    verdict.cause, UNEXPLAINED_WINDOW_S
-                );
-                tracing::error!(
-                    pid = crash.pid,
-                    model = a.name,
-                    generation = a.generation,
-                    sha256 = a.sha256,
-                    "the previous run ended abnormally: {}; {count} such ends within {} s with this model active: it is quarantined",
-                    verdict.cause,
-                    UNEXPLAINED_WINDOW_S
-                );
-            } else {
-                crash.suspect = true;
-                tracing::warn!(
-                    pid = crash.pid,
-                    model = a.name,
-                    generation = a.generation,
-                    sha256 = a.sha256,
-                    "the previous run ended abnormally: {}; no evidence names this model: it runs again, as a suspect ({count} such end within {} s; {UNEXPLAINED_LIMIT} quarantine it)",
-                    verdict.cause,
-                    UNEXPLAINED_WINDOW_S
-                );
-            }
+            count_unexplained(&mut crash, a, &verdict.cause, unexplained, now);
         } else {
             tracing::warn!(
                 pid = crash.pid,

@@ -103,33 +103,7 @@ fn cli() -> ExitCode {
         return tribo_rt::realtime::doctor(&cfg.realtime);
     }
     if args.check {
-        return match tribod::run::check(&cfg) {
-            Ok(report) => {
-                println!("{}: ok", config.display());
-                println!(
-                    "  mode {:?}, law {:?}, rate {} Hz, instance {:?}",
-                    cfg.loop_.mode, cfg.control.law, cfg.loop_.rate_hz, cfg.instance
-                );
-                match report.library {
-                    Some(lib) => println!(
-                        "  plugin {} {} from {} (sha256 {}), F_hat(v0) = {}",
-                        lib.name(),
-                        lib.version(),
-                        lib.path().display(),
-                        lib.sha256(),
-                        report
-                            .estimate_at_belt_speed_n
-                            .map_or("not finite".to_owned(), |f| format!("{f:.6} N"))
-                    ),
-                    None => println!("  no friction model"),
-                }
-                ExitCode::Ok
-            }
-            Err(e) => {
-                eprintln!("tribod: {e}");
-                ExitCode::Plugin
-            }
-        };
+        return check(&config, &cfg);
     }
 
     let stop = Arc::new(AtomicBool::new(false));
@@ -144,7 +118,47 @@ fn cli() -> ExitCode {
             return ExitCode::Failed;
         }
     }
-    match tribod::run::run_with(&cfg, &overrides, &stop, &reload) {
+    run(&cfg, &overrides, &stop, &reload)
+}
+
+/// `--check`: the config and its plugin, without running.
+fn check(config: &std::path::Path, cfg: &DaemonConfig) -> ExitCode {
+    let report = match tribod::run::check(cfg) {
+        Ok(report) => report,
+        Err(e) => {
+            eprintln!("tribod: {e}");
+            return ExitCode::Plugin;
+        }
+    };
+    println!("{}: ok", config.display());
+    println!(
+        "  mode {:?}, law {:?}, rate {} Hz, instance {:?}",
+        cfg.loop_.mode, cfg.control.law, cfg.loop_.rate_hz, cfg.instance
+    );
+    match report.library {
+        Some(lib) => println!(
+            "  plugin {} {} from {} (sha256 {}), F_hat(v0) = {}",
+            lib.name(),
+            lib.version(),
+            lib.path().display(),
+            lib.sha256(),
+            report
+                .estimate_at_belt_speed_n
+                .map_or("not finite".to_owned(), |f| format!("{f:.6} N"))
+        ),
+        None => println!("  no friction model"),
+    }
+    ExitCode::Ok
+}
+
+/// The run, until it ends; its summary printed (and written, when so configured).
+fn run(
+    cfg: &DaemonConfig,
+    overrides: &Overrides,
+    stop: &AtomicBool,
+    reload: &Arc<AtomicBool>,
+) -> ExitCode {
+    match tribod::run::run_with(cfg, overrides, stop, reload) {
         Ok(summary) => {
             println!("{summary}");
             if let Some(trace) = &cfg.trace.path {

@@ -17,11 +17,13 @@
 //! previous one within the same tick: its output never reaches the actuator. Past the
 //! window a failure latches the loop into PD-only until `fault reset`.
 
-use tribo_plugin_api::TickInput;
 use tribo_plugin_api::host::{EstimateError, Instance, TransferError};
 use tribo_rt::clock::now_ns;
 
 use crate::config::ControlParams;
+
+mod commands;
+mod estimate;
 
 /// One model instance and its generation number (1 for the one configured at start-up).
 #[derive(Debug)]
@@ -525,350 +527,9 @@ impl Models {
         self.transfer_pending = true;
     }
 
-    /// Makes `new` active at `tick`: the old active becomes the previous one.
-    fn switch(
-        &mut self,
-        new: Slot,
-        handover: bool,
-        expect_active: u64,
-        buffer: Vec<u8>,
-        tick: u64,
-        shadow: Option<ShadowReport>,
-    ) {
-        let new = if handover {
-            match self.take_state(new, expect_active, buffer) {
-                Some(new) => new,
-                None => return,
-            }
-        } else {
-            self.give_back(buffer);
-            new
-        };
-        let generation = new.generation;
-        if let Some(older) = self.previous.take() {
-            self.retire(older);
-        }
-        let mut new = new;
-        new.served = true;
-        self.previous = self.active.replace(new);
-        self.probation_left = self.probation_ticks;
-        self.offset_ticks_left = 0;
-        self.transfer_pending = false;
-        if !handover {
-            self.start_transfer();
-        }
-        self.report(Report::Activated {
-            generation,
-            tick,
-            at_ns: now_ns(),
-            handover,
-            shadow,
-        });
-    }
-
-    /// Goes back to the previous instance at `tick`; the active one is kept as the next
-    /// rollback's target unless it failed.
-    fn roll_back(&mut self, tick: u64, cause: Option<Cause>) -> Result<(), Refusal> {
-        if self.previous.as_ref().is_none_or(|p| p.fault.is_some()) {
-            return Err(Refusal::NothingToRollBackTo);
-        }
-        let restored = self.previous.take().expect("checked above");
-        let to = restored.generation;
-        let left = self.active.replace(restored);
-        let from = left.as_ref().map_or(0, |s| s.generation);
-        match (left, cause) {
-            (Some(failed), Some(_)) => self.retire(failed),
-            (left, None) => self.previous = left,
-            (None, Some(_)) => {}
-        }
-        self.probation_left = 0;
-        self.offset_ticks_left = 0;
-        self.start_transfer();
-        self.report(Report::RolledBack {
-            from,
-            to,
-            tick,
-            at_ns: now_ns(),
-            cause,
-        });
-        Ok(())
-    }
-
-    /// Applies one command at the boundary before `tick`. Returns new live values to use
-    /// from this tick on, if the command set them.
-    pub fn apply(&mut self, command: Command, tick: u64) -> Option<ControlParams> {
-        match command {
-            Command::Swap {
-                model,
-                handover,
-                shadow_ticks: 0,
-                expect_active,
-                state_buffer,
-            } => self.switch(model, handover, expect_active, state_buffer, tick, None),
-            Command::Swap {
-                model,
-                handover,
-                shadow_ticks,
-                expect_active,
-                state_buffer,
-            } => {
-                if let Some(old) = self.shadow.take() {
-                    let generation = old.slot.generation;
-                    self.give_back(old.state_buffer);
-                    self.retire(old.slot);
-                    self.report(Report::ShadowRefused {
-                        generation,
-                        report: old.report,
-                    });
-                }
-                self.shadow = Some(Shadow {
-                    slot: model,
-                    handover,
-                    expect_active,
-                    state_buffer,
-                    ticks_left: shadow_ticks,
-                    report: ShadowReport::default(),
-                    sum_difference_n: 0.0,
-                });
-            }
-            Command::Rollback => {
-                if let Err(why) = self.roll_back(tick, None) {
-                    self.report(Report::Refused { generation: 0, why });
-                }
-            }
-            Command::Set {
-                params,
-                replacement,
-                expect_active,
-                state_buffer,
-            } => {
-                let replaced_by = replacement.as_ref().map(|r| r.generation);
-                if let Some(replacement) = replacement {
-                    let mut replacement =
-                        self.take_state(replacement, expect_active, state_buffer)?;
-                    replacement.fault = self.active.as_ref().and_then(|a| a.fault);
-                    replacement.served = true;
-                    if let Some(old) = self.active.replace(replacement) {
-                        self.retire(old);
-                    }
-                } else {
-                    self.give_back(state_buffer);
-                }
-                self.report(Report::SetApplied {
-                    tick,
-                    at_ns: now_ns(),
-                    params,
-                    replaced_by,
-                });
-                return Some(params);
-            }
-            Command::FaultReset => {
-                let result = match self.active.as_mut() {
-                    None => Err(Refusal::NoFault),
-                    Some(slot) if slot.fault.is_none() => Err(Refusal::NoFault),
-                    Some(slot) if slot.instance.is_poisoned() => Err(Refusal::Poisoned),
-                    Some(slot) => {
-                        slot.fault = None;
-                        Ok(slot.generation)
-                    }
-                };
-                match result {
-                    Ok(generation) => {
-                        self.start_transfer();
-                        self.report(Report::FaultCleared { generation, tick });
-                    }
-                    Err(why) => self.report(Report::Refused { generation: 0, why }),
-                }
-            }
-            Command::Adaptation { hold } => {
-                self.hold_adaptation = hold;
-                self.report(Report::AdaptationSet { tick, hold });
-            }
-            Command::CancelShadow { generation } => {
-                if self
-                    .shadow
-                    .as_ref()
-                    .is_some_and(|s| s.slot.generation == generation)
-                {
-                    self.end_shadow(Cause::Cancelled);
-                }
-            }
-            Command::Export { mut buffer } => {
-                let exported = match self.active.as_mut() {
-                    None => Err(Refusal::NoActiveModel),
-                    Some(slot) => slot
-                        .instance
-                        .export_state_into(&mut buffer)
-                        .map(|len| (slot.generation, len))
-                        .map_err(Refusal::Export),
-                };
-                match exported {
-                    Ok((generation, len)) => self.report(Report::Exported {
-                        generation,
-                        tick,
-                        buffer,
-                        len,
-                    }),
-                    Err(why) => {
-                        self.give_back(buffer);
-                        self.report(Report::Refused { generation: 0, why });
-                    }
-                }
-            }
-        }
-        None
-    }
-
     /// Whether adaptation is held (`triboctl model adapt off`).
     pub fn adaptation_held(&self) -> bool {
         self.hold_adaptation
-    }
-
-    /// Promotes a shadow whose trial ended well; call at the tick boundary.
-    pub fn boundary(&mut self, tick: u64) {
-        if self.shadow.as_ref().is_some_and(|s| s.ticks_left == 0) {
-            let shadow = self.shadow.take().expect("checked above");
-            let mut report = shadow.report;
-            report.mean_difference_n = shadow.sum_difference_n / report.ticks.max(1) as f64;
-            self.switch(
-                shadow.slot,
-                shadow.handover,
-                shadow.expect_active,
-                shadow.state_buffer,
-                tick,
-                Some(report),
-            );
-        }
-    }
-
-    /// Calls the active model, timing it.
-    fn call_active(&mut self, input: &TickInput) -> Option<(Result<f64, EstimateError>, u64)> {
-        let slot = self.active.as_mut()?;
-        if slot.fault.is_some() {
-            return None;
-        }
-        let started = now_ns();
-        let result = slot.instance.estimate(input);
-        Some((result, now_ns().saturating_sub(started)))
-    }
-
-    /// This tick's compensation term.
-    pub fn estimate(&mut self, input: &TickInput, tick: u64) -> Estimate {
-        let mut out = Estimate::default();
-        let mut raw = None;
-        // At most two rounds: the active model, and the previous one if probation rolls
-        // back to it.
-        for _ in 0..2 {
-            let Some((result, took_ns)) = self.call_active(input) else {
-                break;
-            };
-            if took_ns > self.budget_ns {
-                self.overruns += 1;
-            }
-            let cause = match result {
-                Err(e) => Some(Cause::Fault(e)),
-                Ok(_) if self.probation_left > 0 && took_ns > self.budget_ns => {
-                    Some(Cause::Overrun {
-                        took_ns,
-                        budget_ns: self.budget_ns,
-                    })
-                }
-                Ok(_) => None,
-            };
-            let Some(cause) = cause else {
-                raw = result.ok();
-                break;
-            };
-            if self.probation_left > 0 && self.roll_back(tick, Some(cause)).is_ok() {
-                continue;
-            }
-            if let Cause::Fault(e) = cause {
-                let slot = self.active.as_mut().expect("it was just called");
-                slot.fault = Some(e);
-                out.new_fault = Some(e);
-                let generation = slot.generation;
-                self.probation_left = 0;
-                self.report(Report::Faulted {
-                    generation,
-                    tick,
-                    cause,
-                });
-                break;
-            }
-            // An overrun with nothing to roll back to: the value is finite; use it.
-            raw = result.ok();
-            break;
-        }
-        self.probation_left = self.probation_left.saturating_sub(1);
-        out.fallback = self.active.as_ref().is_some_and(|s| s.fault.is_some());
-        let Some(raw) = raw else {
-            self.last_applied_n = 0.0;
-            self.offset_ticks_left = 0;
-            self.transfer_pending = false;
-            return out;
-        };
-        self.last_raw_n = raw;
-        let mut value = raw;
-        if self.transfer_pending {
-            self.transfer_pending = false;
-            self.offset_n = self.last_applied_n - raw;
-            self.offset_step_n = self.offset_n / f64::from(self.slew_ticks);
-            self.offset_ticks_left = self.slew_ticks;
-        }
-        if self.offset_ticks_left > 0 {
-            // Tick j of the transfer applies (1 - j/slew) of the offset: the first tick
-            // continues from the last value, the last one is the model's own.
-            self.offset_ticks_left -= 1;
-            value += self.offset_step_n * f64::from(self.offset_ticks_left);
-        }
-        self.last_applied_n = value;
-        out.value_n = value;
-        out
-    }
-
-    /// Runs the shadow on this tick's input, after the actuator was served.
-    pub fn shadow_tick(&mut self, input: &TickInput) {
-        let Some(shadow) = self.shadow.as_mut() else {
-            return;
-        };
-        let started = now_ns();
-        let result = shadow.slot.instance.estimate(input);
-        let took_ns = now_ns().saturating_sub(started);
-        let r = &mut shadow.report;
-        r.ticks += 1;
-        r.max_estimate_ns = r.max_estimate_ns.max(took_ns);
-        let refused = match result {
-            Err(e) => Some(Cause::Fault(e)),
-            Ok(_) if took_ns > self.budget_ns => Some(Cause::Overrun {
-                took_ns,
-                budget_ns: self.budget_ns,
-            }),
-            Ok(f) => {
-                let d = (f - self.last_raw_n).abs();
-                r.max_difference_n = r.max_difference_n.max(d);
-                shadow.sum_difference_n += d;
-                None
-            }
-        };
-        shadow.ticks_left = shadow.ticks_left.saturating_sub(1);
-        if let Some(cause) = refused {
-            self.end_shadow(cause);
-        }
-    }
-
-    /// Ends the running shadow trial, refused for `cause`.
-    fn end_shadow(&mut self, cause: Cause) {
-        let Some(mut shadow) = self.shadow.take() else {
-            return;
-        };
-        shadow.report.refused = Some(cause);
-        shadow.report.mean_difference_n =
-            shadow.sum_difference_n / shadow.report.ticks.max(1) as f64;
-        let generation = shadow.slot.generation;
-        let report = shadow.report;
-        self.give_back(shadow.state_buffer);
-        self.retire(shadow.slot);
-        self.report(Report::ShadowRefused { generation, report });
     }
 }
 
@@ -876,7 +537,7 @@ impl Models {
 mod tests {
     use tribo_plugin_api::abi::PluginDescriptor;
     use tribo_plugin_api::host::Library;
-    use tribo_plugin_api::{FrictionModel, ModelContext};
+    use tribo_plugin_api::{FrictionModel, ModelContext, TickInput};
 
     use super::*;
 
@@ -931,7 +592,7 @@ mod tests {
                 params,
                 &crate::config::DaemonConfig::from_str("t.toml".as_ref(), "")
                     .unwrap()
-                    .context,
+                    .plant,
             )
             .unwrap(),
             generation,

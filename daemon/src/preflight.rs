@@ -252,10 +252,6 @@ pub fn trial(
         .env_remove("WATCHDOG_USEC")
         .spawn()
         .map_err(|e| TrialError::Spawn(format!("{}: {e}", settings.program.display())))?;
-    let mut stdin = child.stdin.take();
-    let mut params_for = Some(params_for);
-    let mut files = ModelFiles::default();
-    let mut host_refusal = None;
     let stdout = child.stdout.take().expect("stdout is piped");
     let (lines, from_child) = mpsc::channel();
     let reader = std::thread::Builder::new()
@@ -269,88 +265,120 @@ pub fn trial(
             }
         })
         .map_err(|e| TrialError::Spawn(format!("cannot start the reader thread: {e}")))?;
-
-    let mut step = None;
-    let mut findings = Vec::new();
-    let mut refusal = None;
-    // Starting the child is not a step of the library's; it gets a longer limit.
-    let mut deadline = Instant::now() + settings.step_limit.max(Duration::from_secs(5));
-    let verdict = loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        match from_child.recv_timeout(left) {
-            Ok(line) => {
-                let (word, rest) = line.split_once(' ').unwrap_or((&line, ""));
-                match word {
-                    "step" => {
-                        step = Step::from_name(rest);
-                        deadline = Instant::now() + settings.step_limit;
-                    }
-                    "finding" => findings.push(rest.to_owned()),
-                    // The parameters go in whole, then stdin closes: the child reads
-                    // to the end. A child that is gone by now fails its next step.
-                    "model" => {
-                        if let (Some(f), Some(mut pipe)) = (params_for.take(), stdin.take()) {
-                            match f(rest) {
-                                Ok(resolved) => {
-                                    files = resolved;
-                                    let _ = pipe.write_all(files.params.as_bytes());
-                                }
-                                // Killed before its stdin closes: it never creates the
-                                // model with no parameters.
-                                Err(why) => {
-                                    let _ = child.kill();
-                                    host_refusal = Some(why);
-                                }
-                            }
-                        }
-                    }
-                    "refused" => refusal = Some(rest.to_owned()),
-                    _ => {}
-                }
-            }
-            Err(mpsc::RecvTimeoutError::Timeout) => {
-                let _ = child.kill();
-                break Err(TrialError::Hung {
-                    step: step.unwrap_or(Step::Map),
-                    limit: settings.step_limit,
-                });
-            }
-            // Stdout closed: the child has exited (or closed it, and exits next).
-            Err(mpsc::RecvTimeoutError::Disconnected) => break Ok(()),
-        }
+    let mut talk = Conversation {
+        stdin: child.stdin.take(),
+        params_for: Some(params_for),
+        files: ModelFiles::default(),
+        host_refusal: None,
+        step: None,
+        findings: Vec::new(),
+        refusal: None,
+        // Starting the child is not a step of the library's; it gets a longer limit.
+        deadline: Instant::now() + settings.step_limit.max(Duration::from_secs(5)),
     };
-    let status = wait_until(&mut child, deadline);
+    let heard = talk.listen(&mut child, &from_child, settings.step_limit);
+    let status = wait_until(&mut child, talk.deadline);
     // Not joined: a grandchild could hold the pipe open; the thread ends when it closes.
     drop(reader);
-    if let Some(why) = host_refusal {
+    if let Some(why) = talk.host_refusal {
         return Err(TrialError::Refused(why));
     }
-    verdict?;
-    let step = step.unwrap_or(Step::Map);
+    heard?;
+    let step = talk.step.unwrap_or(Step::Map);
     use std::os::unix::process::ExitStatusExt;
-    let status = match status {
-        Some(status) => status,
-        None => {
-            return Err(TrialError::Hung {
-                step,
-                limit: settings.step_limit,
-            });
-        }
+    let Some(status) = status else {
+        return Err(TrialError::Hung {
+            step,
+            limit: settings.step_limit,
+        });
     };
     if let Some(signal) = status.signal() {
         return Err(TrialError::Signal { step, signal });
     }
-    match (status.code(), refusal) {
+    match (status.code(), talk.refusal) {
         (_, Some(reason)) => Err(TrialError::Refused(reason)),
         (Some(0), None) if step == Step::Exit => Ok(TrialReport {
             cost: started.elapsed(),
-            findings,
-            files,
+            findings: talk.findings,
+            files: talk.files,
         }),
         (code, None) => Err(TrialError::Exited {
             step,
             status: code.unwrap_or(-1),
         }),
+    }
+}
+
+/// What the trial child has said so far, and what the host answered.
+struct Conversation<F> {
+    stdin: Option<std::process::ChildStdin>,
+    params_for: Option<F>,
+    files: ModelFiles,
+    /// The host refused the model's parameters (its files).
+    host_refusal: Option<String>,
+    step: Option<Step>,
+    findings: Vec<String>,
+    refusal: Option<String>,
+    /// The current step's end.
+    deadline: Instant,
+}
+
+impl<F: FnOnce(&str) -> Result<ModelFiles, String>> Conversation<F> {
+    /// Reads the child's lines until it closes its stdout (Ok) or a step outlasts
+    /// `step_limit` (the child killed).
+    fn listen(
+        &mut self,
+        child: &mut std::process::Child,
+        from_child: &mpsc::Receiver<String>,
+        step_limit: Duration,
+    ) -> Result<(), TrialError> {
+        loop {
+            let left = self.deadline.saturating_duration_since(Instant::now());
+            match from_child.recv_timeout(left) {
+                Ok(line) => {
+                    let (word, rest) = line.split_once(' ').unwrap_or((&line, ""));
+                    match word {
+                        "step" => {
+                            self.step = Step::from_name(rest);
+                            self.deadline = Instant::now() + step_limit;
+                        }
+                        "finding" => self.findings.push(rest.to_owned()),
+                        "model" => self.give_params(child, rest),
+                        "refused" => self.refusal = Some(rest.to_owned()),
+                        _ => {}
+                    }
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    let _ = child.kill();
+                    return Err(TrialError::Hung {
+                        step: self.step.unwrap_or(Step::Map),
+                        limit: step_limit,
+                    });
+                }
+                // Stdout closed: the child has exited (or closed it, and exits next).
+                Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+            }
+        }
+    }
+
+    /// The parameters for the model the child names go in whole, then stdin closes: the
+    /// child reads to the end. A child that is gone by now fails its next step.
+    fn give_params(&mut self, child: &mut std::process::Child, model: &str) {
+        let (Some(f), Some(mut pipe)) = (self.params_for.take(), self.stdin.take()) else {
+            return;
+        };
+        match f(model) {
+            Ok(resolved) => {
+                self.files = resolved;
+                let _ = pipe.write_all(self.files.params.as_bytes());
+            }
+            // Killed before its stdin closes: it never creates the model with no
+            // parameters.
+            Err(why) => {
+                let _ = child.kill();
+                self.host_refusal = Some(why);
+            }
+        }
     }
 }
 

@@ -510,136 +510,47 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
         feeds,
         telemetry_rate_hz,
     } = setup;
-    let live_stats = stats_path.map(|p| (p, Arc::clone(&live)));
     let (announce, announced) = std::sync::mpsc::channel::<EventSample>();
-    let mut trace = match &path {
-        Some(p) => Some(TraceFile::create(p.clone())?),
-        None => None,
-    };
-    let (control, control_rx) = std::sync::mpsc::channel::<Recording>();
-    let mut weights_out = match &weights_path {
-        Some(p) => Some(BufWriter::with_capacity(1 << 18, File::create(p)?)),
-        None => None,
-    };
-    let (weights_tx, mut weights_rx) = rtrb::RingBuffer::<WeightsRecord>::new(1024);
-    let mut weights_header = false;
-    let (row_tx, mut row_rx) = rtrb::RingBuffer::<TraceRecord>::new(capacity);
-    let (event_tx, mut event_rx) = rtrb::RingBuffer::<Event>::new(256);
+    let (control, requests) = std::sync::mpsc::channel::<Recording>();
+    let (weights_tx, weights) = rtrb::RingBuffer::<WeightsRecord>::new(1024);
+    let (row_tx, rows) = rtrb::RingBuffer::<TraceRecord>::new(capacity);
+    let (event_tx, events) = rtrb::RingBuffer::<Event>::new(256);
     let done = Arc::new(AtomicBool::new(false));
-    let done_flag = Arc::clone(&done);
     let lost = Arc::new(AtomicU64::new(0));
-    let thread_lost = Arc::clone(&lost);
     let (report_tx, report_rx) = std::sync::mpsc::channel();
+    let trace = path
+        .as_ref()
+        .map(|p| TraceFile::create(p.clone()))
+        .transpose()?;
+    let weights_out = weights_path
+        .as_ref()
+        .map(|p| File::create(p).map(|f| BufWriter::with_capacity(1 << 18, f)))
+        .transpose()?;
+    let (thread_done, thread_lost) = (Arc::clone(&done), Arc::clone(&lost));
     std::thread::Builder::new()
         .name("tribod-writer".into())
         .spawn(move || {
             if let Err(e) = tribo_rt::realtime::housekeeping_thread(loop_cpu) {
                 tracing::warn!("trace writer: cannot run as a housekeeping thread: {e}");
             }
-            let mut report = WriterReport::default();
-            let mut feeds =
-                feeds.and_then(|instance| Feeds::open(&instance, telemetry_rate_hz, live));
-            // A file that failed is given up: its rows are counted as lost from then on,
-            // and the loop never notices (full disk, removed medium).
-            let mut broken = false;
-            let fail = |what: &str, e: std::io::Error, report: &mut WriterReport| {
-                let message = format!("cannot write {what}: {e}; its rows are lost from now on");
-                tracing::error!("{message}");
-                report.error.get_or_insert(message);
+            // The feeds' ports live on this thread: iceoryx2 ports are not shared.
+            let thread = WriterThread {
+                trace,
+                weights_out,
+                weights_header: false,
+                live_stats: stats_path.map(|p| (p, Arc::clone(&live))),
+                feeds: feeds.and_then(|instance| Feeds::open(&instance, telemetry_rate_hz, live)),
+                rows,
+                weights,
+                events,
+                announced,
+                requests,
+                done: thread_done,
+                lost: thread_lost,
+                broken: false,
+                report: WriterReport::default(),
             };
-            let mut last_stats = std::time::Instant::now();
-            loop {
-                if let Some((stats_path, live)) = &live_stats
-                    && last_stats.elapsed() >= Duration::from_secs(1)
-                {
-                    last_stats = std::time::Instant::now();
-                    write_atomically(stats_path, &live.to_json());
-                }
-                // Read `done` before draining so nothing pushed before it was set is missed.
-                let finishing = done_flag.load(Ordering::Acquire);
-                let mut events = Vec::new();
-                while let Ok(event) = event_rx.pop() {
-                    log_event(event);
-                    events.push(loop_event(event));
-                }
-                events.extend(announced.try_iter());
-                for mut event in events {
-                    if let Some(f) = &mut feeds {
-                        f.event(&mut event);
-                    }
-                    if let Some(t) = &mut trace
-                        && let Err(e) = t.event(&event)
-                    {
-                        tracing::warn!(path = %t.path.display(), "cannot record an event: {e}");
-                    }
-                }
-                while let Ok(request) = control_rx.try_recv() {
-                    if matches!(request, Recording::Start { .. }) {
-                        broken = false;
-                    }
-                    handle_recording(request, &mut trace);
-                }
-                while let Ok(r) = row_rx.pop() {
-                    if let Some(f) = &mut feeds {
-                        f.row(&r);
-                    }
-                    match &mut trace {
-                        Some(t) => match t.row(&r) {
-                            Ok(()) => {
-                                report.rows_written += 1;
-                            }
-                            Err(e) => {
-                                let what = format!("the trace {}", t.path.display());
-                                fail(&what, e, &mut report);
-                                trace = None;
-                                broken = true;
-                                thread_lost.fetch_add(1, Ordering::Relaxed);
-                            }
-                        },
-                        None if broken => {
-                            thread_lost.fetch_add(1, Ordering::Relaxed);
-                        }
-                        None => {}
-                    }
-                }
-                while let Ok(r) = weights_rx.pop() {
-                    if let Some(t) = &mut trace
-                        && let Err(e) = t.weights(&r)
-                    {
-                        tracing::warn!(path = %t.path.display(), "cannot record weights: {e}");
-                    }
-                    if let Some(w) = &mut weights_out
-                        && let Err(e) = write_weights(w, &r, &mut weights_header)
-                    {
-                        fail("the weights file", e, &mut report);
-                        weights_out = None;
-                    }
-                }
-                if finishing {
-                    // The feeds' services go before the report does: the daemon may exit
-                    // as soon as it has the report, and a service dropped after that is
-                    // left behind in shared memory.
-                    drop(feeds.take());
-                    if let Some((stats_path, live)) = &live_stats {
-                        write_atomically(stats_path, &live.to_json());
-                    }
-                    if let Some(t) = trace.take() {
-                        let what = format!("the trace {}", t.path.display());
-                        if let Err(e) = t.finish() {
-                            fail(&what, e, &mut report);
-                        }
-                    }
-                    if let Some(w) = &mut weights_out
-                        && let Err(e) = w.flush()
-                    {
-                        fail("the weights file", e, &mut report);
-                    }
-                    report.rows_lost = thread_lost.load(Ordering::Relaxed);
-                    let _ = report_tx.send(report);
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(2));
-            }
+            let _ = report_tx.send(thread.run());
         })?;
     Ok((
         Recorder {
@@ -651,7 +562,7 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
             events: event_tx,
             dropped_rows: 0,
             dropped_events: 0,
-            lost: Arc::clone(&lost),
+            lost,
         },
         Writer {
             done,
@@ -661,6 +572,147 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
             announce,
         },
     ))
+}
+
+/// The writer thread's state: what it drains and where it writes.
+struct WriterThread {
+    trace: Option<TraceFile>,
+    weights_out: Option<BufWriter<File>>,
+    weights_header: bool,
+    live_stats: Option<(PathBuf, Arc<Live>)>,
+    feeds: Option<Feeds>,
+    rows: rtrb::Consumer<TraceRecord>,
+    weights: rtrb::Consumer<WeightsRecord>,
+    events: rtrb::Consumer<Event>,
+    announced: std::sync::mpsc::Receiver<EventSample>,
+    requests: std::sync::mpsc::Receiver<Recording>,
+    done: Arc<AtomicBool>,
+    lost: Arc<AtomicU64>,
+    /// The trace file failed and was given up: its rows are counted as lost from then on,
+    /// and the loop never notices (full disk, removed medium).
+    broken: bool,
+    report: WriterReport,
+}
+
+impl WriterThread {
+    /// Drains every 2 ms until told to finish; then flushes and reports.
+    fn run(mut self) -> WriterReport {
+        let mut last_stats = std::time::Instant::now();
+        loop {
+            if let Some((stats_path, live)) = &self.live_stats
+                && last_stats.elapsed() >= Duration::from_secs(1)
+            {
+                last_stats = std::time::Instant::now();
+                write_atomically(stats_path, &live.to_json());
+            }
+            // Read `done` before draining so nothing pushed before it was set is missed.
+            let finishing = self.done.load(Ordering::Acquire);
+            self.drain_events();
+            while let Ok(request) = self.requests.try_recv() {
+                if matches!(request, Recording::Start { .. }) {
+                    self.broken = false;
+                }
+                handle_recording(request, &mut self.trace);
+            }
+            self.drain_rows();
+            self.drain_weights();
+            if finishing {
+                return self.finish();
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn fail(&mut self, what: &str, e: std::io::Error) {
+        let message = format!("cannot write {what}: {e}; its rows are lost from now on");
+        tracing::error!("{message}");
+        self.report.error.get_or_insert(message);
+    }
+
+    /// The loop's events and the control thread's announcements: logged, fed, recorded.
+    fn drain_events(&mut self) {
+        let mut events = Vec::new();
+        while let Ok(event) = self.events.pop() {
+            log_event(event);
+            events.push(loop_event(event));
+        }
+        events.extend(self.announced.try_iter());
+        for mut event in events {
+            if let Some(f) = &mut self.feeds {
+                f.event(&mut event);
+            }
+            if let Some(t) = &mut self.trace
+                && let Err(e) = t.event(&event)
+            {
+                tracing::warn!(path = %t.path.display(), "cannot record an event: {e}");
+            }
+        }
+    }
+
+    fn drain_rows(&mut self) {
+        while let Ok(r) = self.rows.pop() {
+            if let Some(f) = &mut self.feeds {
+                f.row(&r);
+            }
+            let written = match &mut self.trace {
+                Some(t) => t
+                    .row(&r)
+                    .map_err(|e| (format!("the trace {}", t.path.display()), e)),
+                None if self.broken => {
+                    self.lost.fetch_add(1, Ordering::Relaxed);
+                    continue;
+                }
+                None => continue,
+            };
+            match written {
+                Ok(()) => self.report.rows_written += 1,
+                Err((what, e)) => {
+                    self.fail(&what, e);
+                    self.trace = None;
+                    self.broken = true;
+                    self.lost.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+
+    fn drain_weights(&mut self) {
+        while let Ok(r) = self.weights.pop() {
+            if let Some(t) = &mut self.trace
+                && let Err(e) = t.weights(&r)
+            {
+                tracing::warn!(path = %t.path.display(), "cannot record weights: {e}");
+            }
+            if let Some(w) = &mut self.weights_out
+                && let Err(e) = write_weights(w, &r, &mut self.weights_header)
+            {
+                self.fail("the weights file", e);
+                self.weights_out = None;
+            }
+        }
+    }
+
+    fn finish(mut self) -> WriterReport {
+        // The feeds' services go before the report does: the daemon may exit as soon as it
+        // has the report, and a service dropped after that is left behind in shared memory.
+        drop(self.feeds.take());
+        if let Some((stats_path, live)) = &self.live_stats {
+            write_atomically(stats_path, &live.to_json());
+        }
+        if let Some(t) = self.trace.take() {
+            let what = format!("the trace {}", t.path.display());
+            if let Err(e) = t.finish() {
+                self.fail(&what, e);
+            }
+        }
+        if let Some(w) = &mut self.weights_out
+            && let Err(e) = w.flush()
+        {
+            self.fail("the weights file", e);
+        }
+        self.report.rows_lost = self.lost.load(Ordering::Relaxed);
+        self.report
+    }
 }
 
 fn write_weights(
@@ -915,6 +967,19 @@ impl Writer {
         }
     }
 }
+
+/// A writer dropped without [`Writer::finish`] (a start-up step after it failed) is
+/// finished all the same: its queued rows written, its files closed.
+impl Drop for Writer {
+    fn drop(&mut self) {
+        if !self.done.swap(true, Ordering::AcqRel) {
+            let _ = self.report.recv_timeout(DROP_TIMEOUT);
+        }
+    }
+}
+
+/// How long a dropped writer is waited for.
+const DROP_TIMEOUT: Duration = Duration::from_secs(5);
 
 #[cfg(test)]
 mod tests {

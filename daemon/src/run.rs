@@ -91,7 +91,7 @@ pub enum DaemonError {
     NotGranted(realtime::NotGranted),
     /// The control service could not be opened.
     #[error(transparent)]
-    Control(control_plane::StartError),
+    Control(#[from] control_plane::StartError),
     /// Another daemon serves the instance (it holds the instance lock).
     #[error("{0}")]
     Busy(String),
@@ -143,11 +143,11 @@ pub struct CheckReport {
 /// disk while it runs, after its pre-flight, unless it is quarantined) and creates its
 /// instance.
 pub fn load_model(cfg: &DaemonConfig, dirs: &Dirs) -> Result<Option<Loaded>, PluginError> {
-    let Some(model) = &cfg.model else {
+    let Some(model) = &cfg.friction_model else {
         return Ok(None);
     };
     let file = cfg
-        .plugin_policy
+        .security
         .check(&model.plugin)
         .map_err(|reason| PluginError::Refused {
             path: model.plugin.clone(),
@@ -165,10 +165,10 @@ pub fn load_model(cfg: &DaemonConfig, dirs: &Dirs) -> Result<Option<Loaded>, Plu
         &cfg.swap.stage_dir,
         model.sha256.as_deref(),
         |_| ModelFiles::resolve(&model.params_toml, dirs),
-        &cfg.context,
+        &cfg.plant,
         |staged| Quarantine::in_dir(&cfg.faults.state_dir).gate(staged.sha256()),
     )?;
-    let instance = library.instantiate(&trial.files.params, &cfg.context)?;
+    let instance = library.instantiate(&trial.files.params, &cfg.plant)?;
     for warning in instance.warnings() {
         tracing::warn!(model = library.name(), "{warning}");
     }
@@ -205,7 +205,7 @@ pub fn check(cfg: &DaemonConfig) -> Result<CheckReport, PluginError> {
             estimate_at_belt_speed_n: None,
         });
     };
-    let v0 = cfg.context.belt_speed_m_per_s;
+    let v0 = cfg.plant.belt_speed_m_per_s;
     let estimate = instance
         .estimate(&TickInput {
             period_s: cfg.period_s(),
@@ -530,46 +530,27 @@ fn run_loaded(
         quarantined,
         dirs,
     } = boot;
-    let trace_err = |source| DaemonError::Trace {
-        path: cfg.trace.path.clone().unwrap_or_default(),
-        source,
-    };
     if cfg.loop_.mode != LoopMode::Timer {
         // Before the writer opens the feeds: what a dead predecessor left goes first.
         tribo_rt::cleanup::remove_stale_and_log(&cfg.instance);
     }
     let live = Arc::new(Live::default());
-    let (recorder, writer) = recorder::start(recorder::Setup {
-        path: cfg.trace.path.clone(),
-        weights_path: cfg.trace.weights_path.clone(),
-        live: Arc::clone(&live),
-        stats_path: cfg.summary.stats_path.clone(),
-        capacity: cfg.trace.queue_rows,
-        loop_cpu: cfg.realtime.cpu,
-        // A timer run has no plant and no services.
-        feeds: (cfg.loop_.mode != LoopMode::Timer).then(|| cfg.instance.clone()),
-        telemetry_rate_hz: cfg.telemetry.rate_hz,
-    })
-    .map_err(trace_err)?;
+    let (recorder, writer) = start_writer(cfg, &live)?;
     let window_ticks = (cfg.summary.window_s * cfg.loop_.rate_hz).round() as usize;
     let stats = Stats::new(window_ticks);
 
+    // Each part started from here on is torn down by its `Drop`, in reverse order, when a
+    // later step fails: the control thread, then the endpoint, then the writer.
     let ep = if cfg.loop_.mode == LoopMode::Timer {
         None
     } else {
-        match DaemonEndpoint::open_daemon(&cfg.instance) {
-            Ok(ep) => Some(ep),
-            Err(e) => {
-                let _ = writer.finish(WRITER_TIMEOUT);
-                return Err(e.into());
-            }
-        }
+        Some(DaemonEndpoint::open_daemon(&cfg.instance)?)
     };
     let (commands, command_queue) = rtrb::RingBuffer::new(control_plane::COMMAND_QUEUE);
     let (report_queue, reports) = rtrb::RingBuffer::new(control_plane::REPORT_QUEUE);
     let control = match &ep {
         None => None,
-        Some(_) => match control_plane::start(control_plane::Start {
+        Some(_) => Some(control_plane::start(control_plane::Start {
             cfg: cfg.clone(),
             overrides: overrides.clone(),
             library: model.as_ref().map(|m| m.instance.library().clone()),
@@ -582,29 +563,9 @@ fn run_loaded(
             recording: writer.recording(),
             announce: writer.announcements(),
             reload: Arc::clone(reload),
-        }) {
-            Ok(control) => Some(control),
-            Err(e) => {
-                drop(ep);
-                let _ = writer.finish(WRITER_TIMEOUT);
-                return Err(DaemonError::Control(e));
-            }
-        },
+        })?),
     };
-    let controller = Controller::with_models(
-        cfg.control,
-        Models::new(
-            model.map(|m| {
-                let mut slot = Slot::new(m.instance, 1).saving_to(m.save_to);
-                slot.served = true;
-                slot
-            }),
-            Some(report_queue),
-            cfg.swap.slew_ticks,
-            cfg.swap.probation_ticks,
-            cfg.swap.budget_ns,
-        ),
-    );
+    let controller = controller(cfg, model, report_queue);
     let tick = Tick::new(
         cfg,
         controller,
@@ -625,55 +586,8 @@ fn run_loaded(
     // settings: a thread inherits its creator's policy and CPU, and one at the loop's
     // priority on the loop's CPU would never run while the loop does. The control and
     // writer threads exist already. No endpoint: the timer baseline.
-    let (result, loop_allocations, tick, granted) = supervisor::supervise(watch, move || {
-        let (_rt_guard, granted) = match realtime::apply(&cfg.realtime) {
-            Ok(applied) => applied,
-            Err(e) => return (Err(DaemonError::NotGranted(e)), None, tick, Vec::new()),
-        };
-        realtime::log_granted(&granted);
-        tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, rate_hz = cfg.loop_.rate_hz, "control loop starting");
-        if let Some(watchdog) = notify::watchdog_interval()
-            && cfg.faults.loop_stall >= watchdog
-        {
-            tracing::warn!(
-                "[faults] loop_stall_ms = {} is not below the watchdog's {} ms: systemd will kill a stuck loop before the supervisor can name its model",
-                cfg.faults.loop_stall.as_millis(),
-                watchdog.as_millis()
-            );
-        }
-        // Services exist and the real-time settings are in force: systemd may call it ready.
-        notify::ready(&format!(
-            "{:?} at {} Hz on instance {}",
-            cfg.loop_.mode, cfg.loop_.rate_hz, cfg.instance
-        ));
-        tribo_rt::process::warn_on_exit(
-            "tribod: the process is ending while its control loop runs: a library it loaded called exit(); the crash memory records whether a model call made it\n",
-        );
-        let mut tick = tick;
-        // The audit covers the loop: not the real-time setup before it, nor the
-        // endpoint's teardown after it.
-        let audit = tribo_rt::audit::Scope::begin();
-        match ep {
-            None => {
-                timer_baseline(cfg, &mut tick, stop);
-                (Ok(None), audit.end(), tick, granted)
-            }
-            Some(ep) => {
-                let mut mode = Loop {
-                    cfg,
-                    ep,
-                    tick,
-                    last_sequence: None,
-                };
-                let result = if cfg.loop_.mode == LoopMode::Lockstep {
-                    mode.lockstep(stop)
-                } else {
-                    mode.realtime(stop)
-                };
-                (result, audit.end(), mode.tick, granted)
-            }
-        }
-    });
+    let (result, loop_allocations, tick, granted) =
+        supervisor::supervise(watch, move || run_loop(cfg, ep, tick, stop));
     tribo_rt::process::expect_exit();
     if let Ok(Some(sequence)) = result {
         tracing::info!(sequence, "the plant finished its run");
@@ -700,6 +614,116 @@ fn run_loaded(
     summary.trace_error = report.error;
     result?;
     Ok(summary)
+}
+
+/// The writer thread, with the trace files created and (unless a timer run, which has no
+/// plant and no services) the observers' feeds.
+fn start_writer(
+    cfg: &DaemonConfig,
+    live: &Arc<Live>,
+) -> Result<(recorder::Recorder, recorder::Writer), DaemonError> {
+    recorder::start(recorder::Setup {
+        path: cfg.trace.path.clone(),
+        weights_path: cfg.trace.weights_path.clone(),
+        live: Arc::clone(live),
+        stats_path: cfg.summary.stats_path.clone(),
+        capacity: cfg.trace.queue_rows,
+        loop_cpu: cfg.realtime.cpu,
+        feeds: (cfg.loop_.mode != LoopMode::Timer).then(|| cfg.instance.clone()),
+        telemetry_rate_hz: cfg.telemetry.rate_hz,
+    })
+    .map_err(|source| DaemonError::Trace {
+        path: cfg.trace.path.clone().unwrap_or_default(),
+        source,
+    })
+}
+
+/// The controller, with the configured model (generation 1) as the active one.
+fn controller(
+    cfg: &DaemonConfig,
+    model: Option<Loaded>,
+    reports: rtrb::Producer<crate::models::Report>,
+) -> Controller {
+    Controller::with_models(
+        cfg.control,
+        Models::new(
+            model.map(|m| {
+                let mut slot = Slot::new(m.instance, 1).saving_to(m.save_to);
+                slot.served = true;
+                slot
+            }),
+            Some(reports),
+            cfg.swap.slew_ticks,
+            cfg.swap.probation_ticks,
+            cfg.swap.budget_ns,
+        ),
+    )
+}
+
+/// What the loop thread hands back: how it ended, what it allocated, its tick state and
+/// the real-time settings it was granted.
+type Ended = (
+    Result<Option<u64>, DaemonError>,
+    Option<tribo_rt::audit::Allocations>,
+    Tick,
+    Vec<realtime::Granted>,
+);
+
+/// The loop thread: takes its real-time settings, says it is ready, and runs the
+/// configured mode until it ends.
+fn run_loop(
+    cfg: &DaemonConfig,
+    ep: Option<DaemonEndpoint>,
+    tick: Tick,
+    stop: &AtomicBool,
+) -> Ended {
+    let (_rt_guard, granted) = match realtime::apply(&cfg.realtime) {
+        Ok(applied) => applied,
+        Err(e) => return (Err(DaemonError::NotGranted(e)), None, tick, Vec::new()),
+    };
+    realtime::log_granted(&granted);
+    tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, rate_hz = cfg.loop_.rate_hz, "control loop starting");
+    if let Some(watchdog) = notify::watchdog_interval()
+        && cfg.faults.loop_stall >= watchdog
+    {
+        tracing::warn!(
+            "[faults] loop_stall_ms = {} is not below the watchdog's {} ms: systemd will kill a stuck loop before the supervisor can name its model",
+            cfg.faults.loop_stall.as_millis(),
+            watchdog.as_millis()
+        );
+    }
+    // Services exist and the real-time settings are in force: systemd may call it ready.
+    notify::ready(&format!(
+        "{:?} at {} Hz on instance {}",
+        cfg.loop_.mode, cfg.loop_.rate_hz, cfg.instance
+    ));
+    tribo_rt::process::warn_on_exit(
+        "tribod: the process is ending while its control loop runs: a library it loaded called exit(); the crash memory records whether a model call made it\n",
+    );
+    let mut tick = tick;
+    // The audit covers the loop: not the real-time setup before it, nor the
+    // endpoint's teardown after it.
+    let audit = tribo_rt::audit::Scope::begin();
+    match ep {
+        None => {
+            timer_baseline(cfg, &mut tick, stop);
+            (Ok(None), audit.end(), tick, granted)
+        }
+        Some(ep) => {
+            let mut mode = Loop {
+                cfg,
+                ep,
+                tick,
+                last_sequence: None,
+            };
+            let result = if cfg.loop_.mode == LoopMode::Lockstep {
+                mode.lockstep(stop)
+            } else {
+                mode.realtime(stop)
+            };
+            (result, audit.end(), mode.tick, granted)
+        }
+    }
 }
 
 #[cfg(test)]

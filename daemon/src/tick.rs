@@ -43,6 +43,12 @@ pub enum LoopCommand {
     SensorReset,
 }
 
+impl From<models::Command> for LoopCommand {
+    fn from(command: models::Command) -> Self {
+        Self::Model(command)
+    }
+}
+
 /// What the loop's mode knows of the sample a tick answers.
 #[derive(Debug, Clone, Copy)]
 pub struct Arrival {

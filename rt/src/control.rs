@@ -18,9 +18,9 @@ use tribo_protocol::{InvalidInstance, ServiceNames};
 
 use crate::ipc::{OpenError, node, protocol_verifier, service_name};
 
-/// Why a control exchange failed.
+/// Why an exchange on the control service failed.
 #[derive(Debug, thiserror::Error)]
-pub enum ControlError {
+pub enum ServiceError {
     /// The instance name is invalid.
     #[error(transparent)]
     InvalidInstance(#[from] InvalidInstance),
@@ -54,8 +54,8 @@ pub enum ControlError {
     },
 }
 
-fn transfer(what: &'static str) -> impl Fn(&dyn core::fmt::Debug) -> ControlError {
-    move |e| ControlError::Transfer {
+fn transfer(what: &'static str) -> impl Fn(&dyn core::fmt::Debug) -> ServiceError {
+    move |e| ServiceError::Transfer {
         what,
         reason: format!("{e:?}"),
     }
@@ -69,7 +69,7 @@ type Service = iceoryx2::service::port_factory::request_response::PortFactory<
     (),
 >;
 
-fn open(node: &Node<ipc::Service>, instance: &str, create: bool) -> Result<Service, ControlError> {
+fn open(node: &Node<ipc::Service>, instance: &str, create: bool) -> Result<Service, ServiceError> {
     let name = ServiceNames::new(instance)?.control;
     let builder = node
         .service_builder(&service_name(&name)?)
@@ -86,7 +86,7 @@ fn open(node: &Node<ipc::Service>, instance: &str, create: bool) -> Result<Servi
             .map_err(|e| format!("{e:?}"))
     };
     result.map_err(|reason| {
-        ControlError::Open(OpenError::Service {
+        ServiceError::Open(OpenError::Service {
             service: name,
             reason,
         })
@@ -102,13 +102,13 @@ pub struct ControlServer {
 
 impl ControlServer {
     /// Opens (or creates) the control service of `instance` and its server port.
-    pub fn open(instance: &str) -> Result<Self, ControlError> {
+    pub fn open(instance: &str) -> Result<Self, ServiceError> {
         let node = node("tribod-control")?;
         let service = open(&node, instance, true)?;
         let server = service.server_builder().create().map_err(|e| match e {
             // The start-up cleanup has removed what dead daemons held: this one lives.
             ServerCreateError::ExceedsMaxSupportedServers => {
-                ControlError::Taken(instance.to_owned())
+                ServiceError::Taken(instance.to_owned())
             }
             e => transfer("creating the server port")(&e),
         })?;
@@ -124,7 +124,7 @@ impl ControlServer {
     pub fn poll(
         &self,
         mut handle: impl FnMut(&str) -> Result<String, String>,
-    ) -> Result<usize, ControlError> {
+    ) -> Result<usize, ServiceError> {
         let mut answered = 0;
         while let Some(request) = self
             .server
@@ -157,7 +157,7 @@ pub struct ControlClient {
 
 impl ControlClient {
     /// Connects to the control service of a running `tribod` on `instance`.
-    pub fn connect(instance: &str) -> Result<Self, ControlError> {
+    pub fn connect(instance: &str) -> Result<Self, ServiceError> {
         let node = node("triboctl")?;
         let service = open(&node, instance, false)?;
         let client = service
@@ -177,7 +177,7 @@ impl ControlClient {
         &self,
         text: &str,
         timeout: Duration,
-    ) -> Result<Result<String, String>, ControlError> {
+    ) -> Result<Result<String, String>, ServiceError> {
         let pending = self
             .client
             .send_copy(ControlMessage::new(STATUS_OK, text)?)
@@ -196,7 +196,7 @@ impl ControlClient {
                 });
             }
             if start.elapsed() > timeout {
-                return Err(ControlError::Timeout(timeout));
+                return Err(ServiceError::Timeout(timeout));
             }
             std::thread::sleep(Duration::from_micros(200));
         }
@@ -208,12 +208,12 @@ impl ControlClient {
         &self,
         request: &Request,
         timeout: Duration,
-    ) -> Result<Result<Response, String>, ControlError> {
+    ) -> Result<Result<Response, String>, ServiceError> {
         let text = serde_json::to_string(request).expect("requests are plain data");
         Ok(match self.request(&text, timeout)? {
             Ok(answer) => {
                 Ok(
-                    Response::parse(request, &answer).map_err(|e| ControlError::Answer {
+                    Response::parse(request, &answer).map_err(|e| ServiceError::Answer {
                         command: request.name(),
                         reason: e.to_string(),
                     })?,

@@ -604,7 +604,8 @@ impl Library {
     pub fn uses_gains(&self) -> bool {
         self.descriptor.flags & model_flags::USES_GAINS != 0
     }
-    /// What loading it cost ([`Library::load_staged`] measures it).
+    /// What loading it cost, stage by stage ([`Staged::copy`] and [`Staged::map`] measure
+    /// it; zero for a library loaded in place).
     pub fn load_cost(&self) -> LoadCost {
         self.load_cost
     }

@@ -1,0 +1,159 @@
+//! The per-tick side of [`Models`]: the active estimate under probation and budget, the
+//! shadow's trial beside it, and the bumpless transfer. Nothing here allocates, locks or
+//! logs.
+
+use tribo_plugin_api::TickInput;
+
+use super::*;
+
+impl Models {
+    /// Promotes a shadow whose trial ended well; call at the tick boundary.
+    pub fn boundary(&mut self, tick: u64) {
+        if self.shadow.as_ref().is_some_and(|s| s.ticks_left == 0) {
+            let shadow = self.shadow.take().expect("checked above");
+            let mut report = shadow.report;
+            report.mean_difference_n = shadow.sum_difference_n / report.ticks.max(1) as f64;
+            self.switch(
+                shadow.slot,
+                shadow.handover,
+                shadow.expect_active,
+                shadow.state_buffer,
+                tick,
+                Some(report),
+            );
+        }
+    }
+
+    /// Calls the active model, timing it.
+    pub(super) fn call_active(
+        &mut self,
+        input: &TickInput,
+    ) -> Option<(Result<f64, EstimateError>, u64)> {
+        let slot = self.active.as_mut()?;
+        if slot.fault.is_some() {
+            return None;
+        }
+        let started = now_ns();
+        let result = slot.instance.estimate(input);
+        Some((result, now_ns().saturating_sub(started)))
+    }
+
+    /// This tick's compensation term.
+    pub fn estimate(&mut self, input: &TickInput, tick: u64) -> Estimate {
+        let mut out = Estimate::default();
+        let mut raw = None;
+        // At most two rounds: the active model, and the previous one if probation rolls
+        // back to it.
+        for _ in 0..2 {
+            let Some((result, took_ns)) = self.call_active(input) else {
+                break;
+            };
+            if took_ns > self.budget_ns {
+                self.overruns += 1;
+            }
+            let cause = match result {
+                Err(e) => Some(Cause::Fault(e)),
+                Ok(_) if self.probation_left > 0 && took_ns > self.budget_ns => {
+                    Some(Cause::Overrun {
+                        took_ns,
+                        budget_ns: self.budget_ns,
+                    })
+                }
+                Ok(_) => None,
+            };
+            let Some(cause) = cause else {
+                raw = result.ok();
+                break;
+            };
+            if self.probation_left > 0 && self.roll_back(tick, Some(cause)).is_ok() {
+                continue;
+            }
+            if let Cause::Fault(e) = cause {
+                let slot = self.active.as_mut().expect("it was just called");
+                slot.fault = Some(e);
+                out.new_fault = Some(e);
+                let generation = slot.generation;
+                self.probation_left = 0;
+                self.report(Report::Faulted {
+                    generation,
+                    tick,
+                    cause,
+                });
+                break;
+            }
+            // An overrun with nothing to roll back to: the value is finite; use it.
+            raw = result.ok();
+            break;
+        }
+        self.probation_left = self.probation_left.saturating_sub(1);
+        out.fallback = self.active.as_ref().is_some_and(|s| s.fault.is_some());
+        let Some(raw) = raw else {
+            self.last_applied_n = 0.0;
+            self.offset_ticks_left = 0;
+            self.transfer_pending = false;
+            return out;
+        };
+        self.last_raw_n = raw;
+        let mut value = raw;
+        if self.transfer_pending {
+            self.transfer_pending = false;
+            self.offset_n = self.last_applied_n - raw;
+            self.offset_step_n = self.offset_n / f64::from(self.slew_ticks);
+            self.offset_ticks_left = self.slew_ticks;
+        }
+        if self.offset_ticks_left > 0 {
+            // Tick j of the transfer applies (1 - j/slew) of the offset: the first tick
+            // continues from the last value, the last one is the model's own.
+            self.offset_ticks_left -= 1;
+            value += self.offset_step_n * f64::from(self.offset_ticks_left);
+        }
+        self.last_applied_n = value;
+        out.value_n = value;
+        out
+    }
+
+    /// Runs the shadow on this tick's input, after the actuator was served.
+    pub fn shadow_tick(&mut self, input: &TickInput) {
+        let Some(shadow) = self.shadow.as_mut() else {
+            return;
+        };
+        let started = now_ns();
+        let result = shadow.slot.instance.estimate(input);
+        let took_ns = now_ns().saturating_sub(started);
+        let r = &mut shadow.report;
+        r.ticks += 1;
+        r.max_estimate_ns = r.max_estimate_ns.max(took_ns);
+        let refused = match result {
+            Err(e) => Some(Cause::Fault(e)),
+            Ok(_) if took_ns > self.budget_ns => Some(Cause::Overrun {
+                took_ns,
+                budget_ns: self.budget_ns,
+            }),
+            Ok(f) => {
+                let d = (f - self.last_raw_n).abs();
+                r.max_difference_n = r.max_difference_n.max(d);
+                shadow.sum_difference_n += d;
+                None
+            }
+        };
+        shadow.ticks_left = shadow.ticks_left.saturating_sub(1);
+        if let Some(cause) = refused {
+            self.end_shadow(cause);
+        }
+    }
+
+    /// Ends the running shadow trial, refused for `cause`.
+    pub(super) fn end_shadow(&mut self, cause: Cause) {
+        let Some(mut shadow) = self.shadow.take() else {
+            return;
+        };
+        shadow.report.refused = Some(cause);
+        shadow.report.mean_difference_n =
+            shadow.sum_difference_n / shadow.report.ticks.max(1) as f64;
+        let generation = shadow.slot.generation;
+        let report = shadow.report;
+        self.give_back(shadow.state_buffer);
+        self.retire(shadow.slot);
+        self.report(Report::ShadowRefused { generation, report });
+    }
+}
