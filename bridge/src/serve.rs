@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use tribo_protocol::control::{Request, StatsAnswer, StatusAnswer};
-use tribo_protocol::{EventSample, TelemetrySample, event_kind};
+use tribo_protocol::{EventSample, TelemetrySample};
 use tribo_rt::control::ControlClient;
 use tribo_rt::feed::{Feed, FeedSubscriber};
 use zenoh::Wait;
@@ -59,37 +59,6 @@ pub type Board = Arc<Mutex<BTreeMap<String, Seen>>>;
 fn with_seen(board: &Board, instance: &str, f: impl FnOnce(&mut Seen)) {
     let mut map = board.lock().unwrap_or_else(|p| p.into_inner());
     f(map.entry(instance.to_owned()).or_default());
-}
-
-/// An event as the network sees it.
-#[derive(Debug, Serialize)]
-pub struct EventJson<'a> {
-    /// Event number, from 0 per daemon run.
-    pub sequence: u64,
-    /// `CLOCK_MONOTONIC` time it was published, ns.
-    pub timestamp_ns: u64,
-    /// The loop's tick then.
-    pub tick: u64,
-    /// The active model's generation then.
-    pub model_generation: u64,
-    /// Its kind's name.
-    pub kind: &'static str,
-    /// What happened.
-    pub text: &'a str,
-}
-
-impl<'a> EventJson<'a> {
-    /// The wire form of `event`.
-    pub fn of(event: &'a EventSample) -> Self {
-        Self {
-            sequence: event.sequence,
-            timestamp_ns: event.timestamp_ns,
-            tick: event.tick,
-            model_generation: event.model_generation,
-            kind: event_kind::name(event.kind),
-            text: event.text(),
-        }
-    }
 }
 
 /// What one instance's threads need.
@@ -196,8 +165,8 @@ fn forward_feeds(me: &Instance) {
             }
             let mut events_forwarded = 0;
             while let Ok(Some(event)) = events.receive() {
-                let text =
-                    serde_json::to_string(&EventJson::of(&event)).expect("events are plain data");
+                let text = serde_json::to_string(&tribo_protocol::EventJson::of(&event))
+                    .expect("events are plain data");
                 if let Err(e) = events_out.put(text).wait() {
                     tracing::debug!("event put: {e}");
                 }

@@ -365,3 +365,34 @@ mod tests {
         }
     }
 }
+
+/// An event as JSON shows it (the bridge's `events` key, `triboctl watch events`).
+#[derive(Debug, serde::Serialize)]
+pub struct EventJson<'a> {
+    /// Event number, from 0 per daemon run.
+    pub sequence: u64,
+    /// `CLOCK_MONOTONIC` time it was published, ns.
+    pub timestamp_ns: u64,
+    /// The loop's tick then.
+    pub tick: u64,
+    /// The active model's generation then.
+    pub model_generation: u64,
+    /// Its kind's name.
+    pub kind: &'static str,
+    /// What happened.
+    pub text: &'a str,
+}
+
+impl<'a> EventJson<'a> {
+    /// The wire form of `event`.
+    pub fn of(event: &'a EventSample) -> Self {
+        Self {
+            sequence: event.sequence,
+            timestamp_ns: event.timestamp_ns,
+            tick: event.tick,
+            model_generation: event.model_generation,
+            kind: event_kind::name(event.kind),
+            text: event.text(),
+        }
+    }
+}
