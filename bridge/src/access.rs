@@ -26,7 +26,9 @@ use std::path::Path;
 
 use serde_json::{Value, json};
 
-use crate::{READING_COMMANDS, keys};
+use tribo_protocol::control::{Authority, Request};
+
+use crate::keys;
 
 /// What a user may do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -69,33 +71,27 @@ impl Role {
         Role::ALL.into_iter().find(|r| r.name() == name)
     }
 
-    /// The commands it may send (the protocol's names).
+    /// The most it may do (None: a bridge, which sends no commands).
+    pub fn authority(self) -> Option<Authority> {
+        match self {
+            Role::Viewer => Some(Authority::Read),
+            Role::Tuner => Some(Authority::Tune),
+            Role::Operator => Some(Authority::Operate),
+            Role::Admin => Some(Authority::Administer),
+            Role::Bridge => None,
+        }
+    }
+
+    /// The commands it may send (the protocol's names): those of its authority and below.
     pub fn commands(self) -> Vec<&'static str> {
-        const TUNE: [&str; 2] = ["set", "model-adapt"];
-        const OPERATE: [&str; 6] = [
-            "swap",
-            "swap-cancel",
-            "rollback",
-            "fault-reset",
-            "record-start",
-            "record-stop",
-        ];
-        const ADMINISTER: [&str; 2] = ["quarantine-clear", "model-save"];
-        let mut all = Vec::new();
-        if self == Role::Bridge {
-            return all;
-        }
-        all.extend(READING_COMMANDS);
-        if self >= Role::Tuner {
-            all.extend(TUNE);
-        }
-        if self >= Role::Operator {
-            all.extend(OPERATE);
-        }
-        if self >= Role::Admin {
-            all.extend(ADMINISTER);
-        }
-        all
+        let Some(most) = self.authority() else {
+            return Vec::new();
+        };
+        Request::TABLE
+            .into_iter()
+            .filter(|&(_, needs)| needs <= most)
+            .map(|(name, _)| name)
+            .collect()
     }
 }
 
@@ -177,7 +173,7 @@ impl Roles {
                 role.name()
             ));
         }
-        let changing = !READING_COMMANDS.contains(&command);
+        let changing = Request::authority_of(command) != Some(Authority::Read);
         let listed = |c: &str| allow.iter().any(|a| a == c);
         // A rig that takes swaps takes their cancel.
         let allowed = listed(command) || (command == "swap-cancel" && listed("swap"));
@@ -317,10 +313,11 @@ mod tests {
         assert!(!viewer.contains(&"swap") && operator.contains(&"swap"));
         assert!(!operator.contains(&"model-save") && admin.contains(&"model-save"));
         assert!(Role::Bridge.commands().is_empty());
-        let every: Vec<&str> = tribo_protocol::control::Request::COMMANDS
-            .split(", ")
-            .collect();
-        assert_eq!(admin.len(), every.len(), "an admin may send every command");
+        assert_eq!(
+            admin.len(),
+            Request::TABLE.len(),
+            "an admin may send every command"
+        );
     }
 
     #[test]

@@ -33,7 +33,6 @@ use std::time::Duration;
 use serde::Deserialize;
 use tribo_rt::config::{ConfigError, Validator, parse_file};
 
-use crate::CHANGING_COMMANDS;
 use crate::access::{self, Roles};
 use crate::session::{Auth, Credentials, Mode, SessionSettings, Tls};
 
@@ -369,12 +368,14 @@ impl BridgeConfig {
             }
         };
         for (i, command) in raw.remote.allow.iter().enumerate() {
-            if !CHANGING_COMMANDS.contains(&command.as_str()) {
+            if !tribo_protocol::control::Request::changing().any(|c| c == command) {
                 v.problem(
                     &format!("remote.allow[{i}]"),
                     format!(
                         "{command:?} is not a command that changes a rig; they are {}",
-                        CHANGING_COMMANDS.join(", ")
+                        tribo_protocol::control::Request::changing()
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     ),
                 );
             }

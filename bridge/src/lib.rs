@@ -88,24 +88,6 @@ pub mod keys {
     }
 }
 
-/// The commands that change a rig: refused remotely unless `[remote] allow` lists them.
-/// Every other command only reads.
-pub const CHANGING_COMMANDS: [&str; 10] = [
-    "swap",
-    "swap-cancel",
-    "rollback",
-    "set",
-    "fault-reset",
-    "record-start",
-    "record-stop",
-    "quarantine-clear",
-    "model-adapt",
-    "model-save",
-];
-
-/// The commands that only read: always served remotely.
-pub const READING_COMMANDS: [&str; 3] = ["status", "stats", "quarantine-list"];
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -132,19 +114,5 @@ mod tests {
         ] {
             assert_eq!(keys::split_command(other, "rig1", "a"), None, "{other}");
         }
-    }
-
-    #[test]
-    fn every_command_is_either_changing_or_reading() {
-        let all: Vec<&str> = tribo_protocol::control::Request::COMMANDS
-            .split(", ")
-            .collect();
-        for command in &all {
-            assert!(
-                CHANGING_COMMANDS.contains(command) != READING_COMMANDS.contains(command),
-                "{command} must be in exactly one list"
-            );
-        }
-        assert_eq!(all.len(), CHANGING_COMMANDS.len() + READING_COMMANDS.len());
     }
 }

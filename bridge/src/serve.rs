@@ -18,7 +18,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tribo_protocol::control::{Request, StatsAnswer, StatusAnswer};
+use tribo_protocol::control::{Authority, Request, StatsAnswer, StatusAnswer};
 use tribo_protocol::{EventSample, TelemetrySample};
 use tribo_rt::control::ControlClient;
 use tribo_rt::feed::{Feed, FeedSubscriber};
@@ -192,7 +192,7 @@ fn forward_feeds(me: &Instance) {
 fn refusal(me: &Instance, user: &str, command: &str) -> Option<String> {
     let why = match &me.roles {
         Some(roles) => roles.refusal(user, command, &me.allow)?,
-        None if crate::READING_COMMANDS.contains(&command) => return None,
+        None if Request::authority_of(command) == Some(Authority::Read) => return None,
         None => "this bridge has no users file, so its sessions are anonymous and may only read"
             .to_owned(),
     };
@@ -409,7 +409,7 @@ fn admit(me: &Instance, query: &Query) -> Result<Job, String> {
         .map_err(|e| format!("the request is not UTF-8: {e}"))?
         .into_owned();
     let request = serde_json::from_str::<Request>(&text)
-        .map_err(|e| format!("bad request: {e}; tribod answers {}", Request::COMMANDS))?;
+        .map_err(|e| format!("bad request: {e}; tribod answers {}", Request::commands()))?;
     request
         .check()
         .map_err(|e| format!("bad request: {} {e}", request.name()))?;
@@ -456,7 +456,7 @@ fn run_commands(
     let mut daemon = Daemon { client: None };
     while let Ok(job) = queue.recv() {
         let name = job.request.name();
-        let changing = crate::CHANGING_COMMANDS.contains(&name);
+        let changing = job.request.changes_rig();
         if changing {
             tracing::info!(instance = %me.instance, user = %job.user, command = name, "remote command");
         }

@@ -217,6 +217,20 @@ pub enum Request {
     },
 }
 
+/// Who may send a command; each level may send the commands of the levels below.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Authority {
+    /// Reads only: `status`, `stats`, `quarantine list`.
+    Read,
+    /// Tunes the running model: live values, adaptation.
+    Tune,
+    /// Operates the rig: swaps, rollbacks, fault reset, recordings.
+    Operate,
+    /// Administers it: lifts quarantines, writes model files.
+    Administer,
+}
+
 /// The most ticks a shadow trial may run: five minutes at the highest loop rate (10 kHz).
 pub const MAX_SHADOW_TICKS: u64 = 3_000_000;
 /// The longest model parameters taken, bytes of TOML.
@@ -295,14 +309,63 @@ impl Request {
         }
     }
 
-    /// Whether it changes the rig (every request but `status`, `stats` and `quarantine
-    /// list`).
+    /// Whether it changes the rig: every request whose [`Authority`] is more than
+    /// [`Authority::Read`].
     pub fn changes_rig(&self) -> bool {
-        !matches!(self, Self::Status | Self::Stats | Self::QuarantineList)
+        self.authority() != Authority::Read
+    }
+
+    /// Who may send it.
+    pub fn authority(&self) -> Authority {
+        Self::authority_of(self.name()).expect("every command is in Request::TABLE")
+    }
+
+    /// Every command's name on the wire, and who may send it: the one list the bridge's
+    /// roles, `[remote] allow` and the messages are made from.
+    pub const TABLE: [(&'static str, Authority); 13] = [
+        ("status", Authority::Read),
+        ("stats", Authority::Read),
+        ("quarantine-list", Authority::Read),
+        ("set", Authority::Tune),
+        ("model-adapt", Authority::Tune),
+        ("swap", Authority::Operate),
+        ("swap-cancel", Authority::Operate),
+        ("rollback", Authority::Operate),
+        ("fault-reset", Authority::Operate),
+        ("record-start", Authority::Operate),
+        ("record-stop", Authority::Operate),
+        ("quarantine-clear", Authority::Administer),
+        ("model-save", Authority::Administer),
+    ];
+
+    /// Who may send the command `name` (None: no such command).
+    pub fn authority_of(name: &str) -> Option<Authority> {
+        Self::TABLE
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|&(_, authority)| authority)
+    }
+
+    /// The commands that change a rig, by name.
+    pub fn changing() -> impl Iterator<Item = &'static str> {
+        Self::TABLE
+            .into_iter()
+            .filter(|(_, a)| *a != Authority::Read)
+            .map(|(n, _)| n)
+    }
+
+    /// The commands that only read, by name.
+    pub fn reading() -> impl Iterator<Item = &'static str> {
+        Self::TABLE
+            .into_iter()
+            .filter(|(_, a)| *a == Authority::Read)
+            .map(|(n, _)| n)
     }
 
     /// Every command's name, for messages.
-    pub const COMMANDS: &str = "status, stats, swap, swap-cancel, rollback, set, fault-reset, record-start, record-stop, quarantine-list, quarantine-clear, model-adapt, model-save";
+    pub fn commands() -> String {
+        Self::TABLE.map(|(n, _)| n).join(", ")
+    }
 
     /// The command's name on the wire.
     pub fn name(&self) -> &'static str {
@@ -817,6 +880,54 @@ impl Response {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_command_is_in_the_table_once() {
+        let one_of_each = [
+            Request::Status,
+            Request::Stats,
+            Request::Swap {
+                plugin: "/p.so".into(),
+                params: None,
+                sha256: None,
+                handover: false,
+                shadow_ticks: 0,
+            },
+            Request::SwapCancel,
+            Request::Rollback,
+            Request::Set {
+                values: BTreeMap::new(),
+            },
+            Request::FaultReset,
+            Request::RecordStart { path: "t".into() },
+            Request::RecordStop,
+            Request::QuarantineList,
+            Request::QuarantineClear {
+                sha256: String::new(),
+            },
+            Request::ModelAdapt { adapt: true },
+            Request::ModelSave { path: "m".into() },
+        ];
+        assert_eq!(one_of_each.len(), Request::TABLE.len());
+        for request in &one_of_each {
+            let name = request.name();
+            assert_eq!(
+                Request::TABLE.iter().filter(|(n, _)| *n == name).count(),
+                1,
+                "{name}"
+            );
+            // The wire's tag is the table's name.
+            let json = serde_json::to_value(request).unwrap();
+            assert_eq!(json["command"], name);
+        }
+        let reading: Vec<_> = Request::reading().collect();
+        assert_eq!(reading, ["status", "stats", "quarantine-list"]);
+        assert!(!Request::Stats.changes_rig() && Request::Rollback.changes_rig());
+        assert_eq!(
+            Request::changing().count() + reading.len(),
+            Request::TABLE.len()
+        );
+    }
 
     #[test]
     fn every_field_out_of_range_is_refused_by_name() {

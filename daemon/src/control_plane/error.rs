@@ -7,7 +7,7 @@ use tribo_protocol::control::Request;
 #[derive(Debug, thiserror::Error)]
 pub enum ControlError {
     /// Not a request this daemon reads.
-    #[error("bad request: {0}; this tribod answers {commands}", commands = Request::COMMANDS)]
+    #[error("bad request: {0}; this tribod answers {commands}", commands = Request::commands())]
     BadRequest(String),
     /// A field out of its range (see [`Request::check`]).
     #[error("refused, nothing changed: {command} {why}")]
