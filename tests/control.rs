@@ -17,19 +17,31 @@ fn status_and_stats_come_from_the_running_loop() {
         &format!("[friction_model]\nplugin = {so:?}"),
     );
 
-    let status = status(dir.path(), &instance);
-    assert_eq!(status["mode"], "realtime");
-    assert_eq!(status["rate_hz"], 1000.0);
-    assert_eq!(status["model"]["name"], "stribeck");
-    assert_eq!(status["model"]["generation"], 1);
-    assert_eq!(status["model"]["sha256"].as_str().unwrap().len(), 64);
-    assert!(status["fault"].is_null());
+    let status = status(&instance);
+    assert_eq!(status.mode, "realtime");
+    assert_eq!(status.rate_hz, 1000.0);
+    let model = status.model.expect("a model is active");
+    assert_eq!((model.name.as_str(), model.generation), ("stribeck", 1));
+    assert_eq!(model.sha256.len(), 64);
+    assert_eq!(status.fault, None);
 
     // The figures move with the loop.
-    let first = ticks(dir.path(), &instance);
+    let first = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, first + 300);
-    let second = stats(dir.path(), &instance);
-    assert!(second["wake_up_p50_ns"].as_u64().unwrap() > 0);
+    let second = stats(&instance);
+    assert!(second.wake_up_p50_ns > 0);
+
+    // `status --brief`: the same instance, model and figures, on one line's worth.
+    let brief = json(&ctl(dir.path(), &instance, &["status", "--brief"]));
+    assert_eq!(brief["instance"], instance.as_str(), "{brief}");
+    assert_eq!(brief["model"], "stribeck", "{brief}");
+    assert_eq!(brief["generation"], 1, "{brief}");
+    assert!(brief["ticks"].as_u64().unwrap() >= second.ticks, "{brief}");
+    assert!(
+        brief["fault"].is_null() && brief["job"].is_null(),
+        "{brief}"
+    );
+    assert!(brief.get("rollbacks").is_none(), "{brief}");
 
     // Human output names the same things.
     let human = triboctl(dir.path(), &["--instance", &instance, "status"]);
@@ -57,11 +69,11 @@ fn a_model_fault_shows_in_status() {
     );
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
-        let status = status(dir.path(), &instance);
-        if status["fault"] == "the model returned a non-finite estimate" {
+        let status = status(&instance);
+        if status.fault.as_deref() == Some("the model returned a non-finite estimate") {
             break;
         }
-        assert!(status["fault"].is_null(), "{status}");
+        assert_eq!(status.fault, None, "{status:?}");
         assert!(Instant::now() < deadline, "the fault never showed");
         std::thread::sleep(Duration::from_millis(100));
     }
@@ -92,7 +104,7 @@ fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
     // In lockstep every sample is answered at once: a loop held up by the control thread
     // would show as ticks that stop, never as stale ones.
     let (_plant, daemon) = lockstep_pair(dir.path(), &instance, "", 1000);
-    let before = stats(dir.path(), &instance);
+    let before = stats(&instance);
     for round in 0..20 {
         let client = Proc::spawn(
             dir.path(),
@@ -104,14 +116,10 @@ fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
         client.signal("KILL");
         let _ = client.wait(Duration::from_secs(10));
     }
-    wait_for_ticks(
-        dir.path(),
-        &instance,
-        before["ticks"].as_u64().unwrap() + 1000,
-    );
-    let after = stats(dir.path(), &instance);
-    assert_eq!(after["stale_ticks"], before["stale_ticks"]);
-    assert_eq!(after["deadline_misses"], before["deadline_misses"]);
+    wait_for_ticks(dir.path(), &instance, before.ticks + 1000);
+    let after = stats(&instance);
+    assert_eq!(after.stale_ticks, before.stale_ticks);
+    assert_eq!(after.deadline_misses, before.deadline_misses);
     daemon.signal("TERM");
     let daemon = daemon.wait(Duration::from_secs(20));
     assert!(daemon.status.success(), "{}", daemon.stderr);

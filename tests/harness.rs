@@ -12,6 +12,8 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 pub use tempfile::TempDir;
+use tribo_protocol::control::{Request, Response, StatsAnswer, StatusAnswer};
+use tribo_rt::control::ControlClient;
 
 /// The directory holding `tribod`, `tribo-plant` and the plugin `.so` files: the profile
 /// directory of the running test executable (`target/<profile>/deps/..`).
@@ -378,14 +380,84 @@ pub fn ctl(dir: &Path, instance: &str, args: &[&str]) -> Finished {
     triboctl(dir, &all)
 }
 
+/// The daemon on an instance, asked over its control service with the protocol's own
+/// types: the tests that are not about `triboctl` use it instead of spawning `triboctl`
+/// and reading its JSON.
+pub struct Client {
+    instance: String,
+    inner: ControlClient,
+}
+
+/// How long one answer may take (a VM stalls for up to 190 ms; a swap's answer waits for
+/// its shadow trial).
+const ANSWER_WATCHDOG: Duration = Duration::from_secs(60);
+
+impl Client {
+    /// Connects to the daemon on `instance`; `None` while no daemon serves it.
+    pub fn connect(instance: &str) -> Option<Self> {
+        ControlClient::connect(instance).ok().map(|inner| Self {
+            instance: instance.to_owned(),
+            inner,
+        })
+    }
+
+    /// Waits (watchdog 30 s) until the daemon on `instance` answers `status` (a service
+    /// left behind by a dead daemon is there, but answers nothing).
+    pub fn wait_for(instance: &str) -> Self {
+        let mut client = None;
+        wait_until(
+            &format!("tribod answering on instance {instance}"),
+            Duration::from_secs(30),
+            || {
+                client = Self::connect(instance).filter(|c| {
+                    c.inner
+                        .call(&Request::Status, Duration::from_secs(2))
+                        .is_ok_and(|answer| answer.is_ok())
+                });
+                client.is_some()
+            },
+        );
+        client.expect("connected")
+    }
+
+    /// Asks: the answer, or the daemon's refusal. A failed exchange (no daemon, no answer
+    /// within a minute) panics.
+    pub fn ask(&self, request: &Request) -> Result<Response, String> {
+        self.inner
+            .call(request, ANSWER_WATCHDOG)
+            .unwrap_or_else(|e| panic!("{} on instance {}: {e}", request.name(), self.instance))
+    }
+
+    /// `status`.
+    pub fn status(&self) -> StatusAnswer {
+        match self.ask(&Request::Status) {
+            Ok(Response::Status(status)) => *status,
+            other => panic!("status on {}: {other:?}", self.instance),
+        }
+    }
+
+    /// `stats`.
+    pub fn stats(&self) -> StatsAnswer {
+        match self.ask(&Request::Stats) {
+            Ok(Response::Stats(stats)) => *stats,
+            other => panic!("stats on {}: {other:?}", self.instance),
+        }
+    }
+}
+
 /// The running daemon's `status`.
-pub fn status(dir: &Path, instance: &str) -> serde_json::Value {
-    json(&ctl(dir, instance, &["status"]))
+pub fn status(instance: &str) -> StatusAnswer {
+    Client::wait_for(instance).status()
+}
+
+/// The active model's name in `status`.
+pub fn model_name(status: &StatusAnswer) -> Option<&str> {
+    status.model.as_ref().map(|m| m.name.as_str())
 }
 
 /// The running daemon's `stats`.
-pub fn stats(dir: &Path, instance: &str) -> serde_json::Value {
-    json(&ctl(dir, instance, &["stats"]))
+pub fn stats(instance: &str) -> StatsAnswer {
+    Client::wait_for(instance).stats()
 }
 
 /// Reads a JSON file (a summary, a report).
@@ -430,9 +502,7 @@ pub fn running_pair(dir: &Path, instance: &str, daemon_body: &str) -> (Proc, Pro
         instance,
         &format!("[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{daemon_body}"),
     );
-    wait_until("tribod answering status", Duration::from_secs(30), || {
-        ctl(dir, instance, &["status"]).status.success()
-    });
+    Client::wait_for(instance);
     (plant, daemon)
 }
 
@@ -466,26 +536,26 @@ pub fn lockstep_pair(dir: &Path, instance: &str, daemon_body: &str, ticks: u64) 
 }
 
 /// The daemon's tick count (its `stats`).
-pub fn ticks(dir: &Path, instance: &str) -> u64 {
-    stats(dir, instance)["ticks"]
-        .as_u64()
-        .expect("stats has ticks")
+pub fn ticks(instance: &str) -> u64 {
+    stats(instance).ticks
 }
 
 /// Waits (watchdog 60 s) until the daemon on `instance` has run `ticks` ticks; on the
 /// watchdog, the panic shows the end of every process log in `dir`.
 pub fn wait_for_ticks(dir: &Path, instance: &str, ticks: u64) {
     let ran = catch_unwind(AssertUnwindSafe(|| {
+        let mut client = None;
         wait_until(
             &format!("{ticks} ticks on {instance}"),
             Duration::from_secs(60),
             || {
-                let out = ctl(dir, instance, &["stats"]);
-                out.status.success()
-                    && serde_json::from_str::<serde_json::Value>(&out.stdout)
-                        .ok()
-                        .and_then(|s| s["ticks"].as_u64())
-                        .is_some_and(|t| t >= ticks)
+                if client.is_none() {
+                    client = Client::connect(instance);
+                }
+                let stats = client
+                    .as_ref()
+                    .and_then(|c| c.inner.call(&Request::Stats, Duration::from_secs(5)).ok());
+                matches!(stats, Some(Ok(Response::Stats(s))) if s.ticks >= ticks)
             },
         )
     }));

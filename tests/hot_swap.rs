@@ -13,6 +13,7 @@
 use std::path::Path;
 use std::time::Duration;
 
+use tribo_protocol::control::StatusAnswer;
 use tribo_tests::*;
 
 /// A lockstep plant and daemon on `instance`, the daemon with plugin `model` and a calm
@@ -30,22 +31,25 @@ fn with_model(dir: &Path, instance: &str, model: &str) -> (Proc, Proc) {
 }
 
 /// Polls `status` until `done` holds (watchdog 60 s).
-fn wait_status(
-    dir: &Path,
-    instance: &str,
-    what: &str,
-    done: impl Fn(&serde_json::Value) -> bool,
-) -> serde_json::Value {
-    let mut last = serde_json::Value::Null;
+fn wait_status(instance: &str, what: &str, done: impl Fn(&StatusAnswer) -> bool) -> StatusAnswer {
+    let client = Client::wait_for(instance);
+    let mut last = None;
     wait_until(what, Duration::from_secs(60), || {
-        last = status(dir, instance);
-        done(&last)
+        let status = client.status();
+        let met = done(&status);
+        last = Some(status);
+        met
     });
-    last
+    last.expect("polled at least once")
 }
 
 fn count(v: &serde_json::Value, key: &str) -> u64 {
     v[key].as_u64().unwrap_or_else(|| panic!("no {key} in {v}"))
+}
+
+/// The active model's origin in `status`.
+fn origin(status: &StatusAnswer) -> Option<&str> {
+    status.model.as_ref().map(|m| m.origin.as_str())
 }
 
 /// The row indices where the model generation changes.
@@ -97,16 +101,16 @@ fn ten_swaps_back_and_forth_are_bumpless() {
         };
         assert_eq!(answer["generation"], n + 2, "{answer}");
         // The next swap comes after this one's slew is over and the loop is calm again.
-        let at = ticks(dir.path(), &instance);
+        let at = ticks(&instance);
         wait_for_ticks(dir.path(), &instance, at + 10 * slew as u64);
     }
-    let s = status(dir.path(), &instance);
-    assert_eq!(s["generation"], swaps + 1);
-    assert_eq!(s["model"]["name"], "stribeck");
-    assert_eq!(s["previous_model"]["name"], "coulomb");
-    assert_eq!(s["swaps"]["done"], swaps);
+    let s = status(&instance);
+    assert_eq!(s.generation, swaps + 1);
+    assert_eq!(model_name(&s), Some("stribeck"));
+    assert_eq!(s.previous_model.map(|m| m.name).as_deref(), Some("coulomb"));
+    assert_eq!(s.swaps.done, swaps);
     // The staged copies: the start-up model's and one per swap.
-    assert_eq!(s["libraries_mapped"], swaps + 1);
+    assert_eq!(s.libraries_mapped as u64, swaps + 1);
     let out = stop(daemon);
     assert!(!out.stderr.contains("rolled back"), "{}", out.stderr);
     // The real binary's allocation audit: its loop thread allocated nothing, swaps and
@@ -209,7 +213,7 @@ fn a_handover_between_identical_models_leaves_the_trace_identical() {
         ],
     ));
     assert_eq!(answer["handover"], true);
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 20_000);
     let daemon_out = stop(daemon_proc);
     assert!(daemon_out.status.success(), "{}", daemon_out.stderr);
@@ -280,22 +284,28 @@ fn misbehaving_models_are_rolled_back_on_probation() {
             ],
         ));
         let bad = answer["generation"].as_u64().unwrap();
-        let s = wait_status(dir.path(), &instance, "the rollback", |s| {
-            s["last_rollback"]["from_generation"] == bad
+        let s = wait_status(&instance, "the rollback", |s| {
+            s.last_rollback
+                .as_ref()
+                .is_some_and(|r| r.from_generation == bad)
         });
-        let rollback = &s["last_rollback"];
-        assert_eq!(rollback["automatic"], true, "{s}");
-        assert_eq!(rollback["to_generation"], 1, "{s}");
+        let rollback = s.last_rollback.as_ref().expect("a rollback");
+        assert!(rollback.automatic, "{s:?}");
+        assert_eq!(rollback.to_generation, 1, "{s:?}");
         assert!(
-            rollback["cause"].as_str().unwrap().contains(cause),
-            "{cause}: {s}"
+            rollback
+                .cause
+                .as_deref()
+                .unwrap_or_default()
+                .contains(cause),
+            "{cause}: {s:?}"
         );
-        assert_eq!(s["generation"], 1);
-        assert_eq!(s["model"]["name"], "stribeck");
-        assert!(s["fault"].is_null(), "{s}");
+        assert_eq!(s.generation, 1);
+        assert_eq!(model_name(&s), Some("stribeck"));
+        assert_eq!(s.fault, None, "{s:?}");
     }
     // The loop goes on with the model it rolled back to.
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
     stop(daemon);
 
@@ -336,7 +346,7 @@ fn refused_swaps_change_nothing() {
         ),
         1000,
     );
-    let before = status(dir.path(), &instance);
+    let before = status(&instance);
     let text = write(&plugins, "libnot.so", "not a library\n");
     let missing = plugins.join("libmissing.so").display().to_string();
     // A good library, but outside the plugin directories.
@@ -406,12 +416,12 @@ fn refused_swaps_change_nothing() {
     let answered = json(&ctl(dir.path(), &instance, &["status"]));
     assert_eq!(answered["instance"], instance.as_str());
 
-    let after = status(dir.path(), &instance);
-    for key in ["generation", "model", "previous_model"] {
-        assert_eq!(before[key], after[key], "{key} changed");
-    }
-    assert_eq!(after["swaps"]["done"], 0);
-    assert_eq!(after["swaps"]["refused"], 8);
+    let after = status(&instance);
+    assert_eq!(
+        (before.generation, &before.model, &before.previous_model),
+        (after.generation, &after.model, &after.previous_model)
+    );
+    assert_eq!((after.swaps.done, after.swaps.refused), (0, 8));
     stop(daemon);
 }
 
@@ -437,7 +447,7 @@ fn set_is_validated_and_applied_at_one_tick() {
         ),
         1000,
     );
-    let before = status(dir.path(), &instance);
+    let before = status(&instance);
     for (args, code, message) in [
         (&["set", "kp=5000"][..], 1, "outside [limits]"),
         (
@@ -467,17 +477,16 @@ fn set_is_validated_and_applied_at_one_tick() {
         refused.contains("bad request") && refused.contains("stiffness"),
         "{refused}"
     );
-    assert_eq!(status(dir.path(), &instance)["live"], before["live"]);
+    assert_eq!(status(&instance).live, before.live);
     let answer = json(&ctl(
         dir.path(),
         &instance,
         &["set", "x_ref=0.002", "kp=900"],
     ));
     assert_eq!(answer["live"]["kp_n_per_m"], 900.0);
-    let s = status(dir.path(), &instance);
-    assert_eq!(s["live"]["x_ref_m"], 0.002);
-    assert_eq!(s["live"]["kp_n_per_m"], 900.0);
-    let at = ticks(dir.path(), &instance);
+    let s = status(&instance);
+    assert_eq!((s.live.x_ref_m, s.live.kp_n_per_m), (0.002, 900.0));
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
     stop(daemon);
 
@@ -516,11 +525,11 @@ fn set_recreates_a_model_whose_law_depends_on_the_gains() {
     let (_plant, daemon) = with_model(dir.path(), &instance, "neuro_fuzzy");
     let answer = json(&ctl(dir.path(), &instance, &["set", "kd=12"]));
     assert_eq!(answer["model_recreated_as_generation"], 2, "{answer}");
-    let s = status(dir.path(), &instance);
-    assert_eq!(s["generation"], 2);
-    assert_eq!(s["model"]["name"], "neuro-fuzzy");
-    assert_eq!(s["model"]["origin"], "set");
-    assert!(s["fault"].is_null());
+    let s = status(&instance);
+    assert_eq!(s.generation, 2);
+    assert_eq!(model_name(&s), Some("neuro-fuzzy"));
+    assert_eq!(origin(&s), Some("set"));
+    assert_eq!(s.fault, None);
     stop(daemon);
 }
 
@@ -529,7 +538,7 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-kill");
     let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
-    let before = stats(dir.path(), &instance);
+    let before = stats(&instance);
     // A shadow trial of 30 000 ticks: a second or more in lockstep on any host, so the client is
     // killed while the daemon is still working on its swap.
     let client = Proc::spawn(
@@ -555,17 +564,15 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
         "the swap was over before the client was killed: {}",
         killed.stdout
     );
-    let s = wait_status(dir.path(), &instance, "the shadowed swap", |s| {
-        s["generation"] == 2
-    });
-    assert_eq!(s["model"]["name"], "coulomb");
-    let after = stats(dir.path(), &instance);
-    assert!(count(&after, "ticks") >= count(&before, "ticks") + 30_000);
+    let s = wait_status(&instance, "the shadowed swap", |s| s.generation == 2);
+    assert_eq!(model_name(&s), Some("coulomb"));
+    let after = stats(&instance);
+    assert!(after.ticks >= before.ticks + 30_000);
     // Lockstep answers every sample: nothing went stale around the killed client.
-    assert_eq!(count(&after, "stale_ticks"), count(&before, "stale_ticks"));
+    assert_eq!(after.stale_ticks, before.stale_ticks);
     // The daemon still answers everything.
     json(&ctl(dir.path(), &instance, &["rollback"]));
-    assert_eq!(status(dir.path(), &instance)["model"]["name"], "stribeck");
+    assert_eq!(model_name(&status(&instance)), Some("stribeck"));
     stop(daemon);
 }
 
@@ -587,10 +594,10 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
         ),
     );
     daemon.signal("HUP");
-    let s = wait_status(dir.path(), &instance, "the reload", |s| {
-        s["model"]["name"] == "coulomb" && s["live"]["kp_n_per_m"] == 800.0
+    let s = wait_status(&instance, "the reload", |s| {
+        model_name(s) == Some("coulomb") && s.live.kp_n_per_m == 800.0
     });
-    assert_eq!(s["model"]["origin"], "reload");
+    assert_eq!(origin(&s), Some("reload"));
 
     write(dir.path(), "daemon.toml", "[loop]\nrate_hz = 0\n");
     daemon.signal("HUP");
@@ -600,10 +607,10 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
         "the config is invalid; the running configuration stays",
     );
     assert!(log.contains("loop.rate_hz"), "{log}");
-    let after = status(dir.path(), &instance);
-    assert_eq!(after["generation"], s["generation"]);
-    assert_eq!(after["live"], s["live"]);
-    assert_eq!(after["model"], s["model"]);
+    let after = status(&instance);
+    assert_eq!(after.generation, s.generation);
+    assert_eq!(after.live, s.live);
+    assert_eq!(after.model, s.model);
     stop(daemon);
 }
 
@@ -624,26 +631,28 @@ fn a_fault_reset_on_a_model_still_failing_shows_the_fault_again() {
         1000,
     );
     for round in 0..10 {
-        wait_status(dir.path(), &instance, "the fault latched", |s| {
-            s["fault"] == "the model returned a non-finite estimate"
+        wait_status(&instance, "the fault latched", |s| {
+            s.fault.as_deref() == Some("the model returned a non-finite estimate")
         });
         // The model goes on returning NaN: the loop latches the fault again at once.
         let out = ctl(dir.path(), &instance, &["fault", "reset"]);
         assert!(out.status.success(), "round {round}: {}", out.stderr);
     }
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
-    let s = status(dir.path(), &instance);
+    let s = status(&instance);
     assert_eq!(
-        s["fault"], "the model returned a non-finite estimate",
-        "{s}"
+        s.fault.as_deref(),
+        Some("the model returned a non-finite estimate"),
+        "{s:?}"
     );
-    assert!(s["fault_since"].is_object(), "{s}");
+    assert!(s.fault_since.is_some(), "{s:?}");
     // The live figures (what systemd's STATUS line shows) say the same.
-    let live = stats(dir.path(), &instance);
+    let live = stats(&instance);
     assert_eq!(
-        live["model_fault"], "the model returned a non-finite estimate",
-        "{live}"
+        live.model_fault.as_deref(),
+        Some("the model returned a non-finite estimate"),
+        "{live:?}"
     );
     stop(daemon);
 }
@@ -767,7 +776,7 @@ fn sighup_names_every_section_that_takes_a_restart_and_applies_security() {
         "{}",
         out.stderr
     );
-    assert_eq!(status(dir.path(), &instance)["generation"], 1);
+    assert_eq!(status(&instance).generation, 1);
     stop(daemon);
 }
 
@@ -783,7 +792,7 @@ fn signals_during_a_lockstep_wait_never_end_the_run() {
         daemon.signal("HUP");
         std::thread::sleep(Duration::from_millis(2));
     }
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
     let out = stop(daemon);
     assert!(!out.stderr.contains("InterruptSignal"), "{}", out.stderr);
@@ -803,14 +812,14 @@ fn recordings_start_and_stop_while_running() {
         &instance,
         &["record", "start", path.to_str().unwrap()],
     ));
-    assert!(status(dir.path(), &instance)["recording"].is_string());
+    assert!(status(&instance).recording.is_some());
     let again = ctl(
         dir.path(),
         &instance,
         &["record", "start", path.to_str().unwrap()],
     );
     assert_eq!(again.code(), Some(1));
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
     let stopped = json(&ctl(dir.path(), &instance, &["record", "stop"]));
     let rows = count(&stopped, "rows");
@@ -847,29 +856,25 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
     };
     // The control thread answers while the trial runs: status shows the job's progress.
     let trial_running = || {
-        let mut job = serde_json::Value::Null;
+        let client = Client::wait_for(&instance);
+        let mut job = None;
         wait_until(
             "status showing the shadow trial",
             Duration::from_secs(120),
             || {
-                job = status(dir.path(), &instance)["job"].clone();
-                job["shadow_ticks_done"].as_u64().is_some_and(|t| t > 0)
+                job = client.status().job;
+                job.as_ref().is_some_and(|j| j.shadow_ticks_done > 0)
             },
         );
-        job
+        job.expect("a job")
     };
-    let before = status(dir.path(), &instance)["generation"].clone();
+    let before = status(&instance).generation;
     let swap = long_swap("swap-1");
     let job = trial_running();
-    assert_eq!(job["command"], "swap", "{job}");
-    assert_eq!(job["shadow_ticks"], 3_000_000, "{job}");
-    assert!(
-        job["subject"]
-            .as_str()
-            .unwrap()
-            .ends_with("libtribo_plugin_stribeck.so")
-    );
-    assert!(stats(dir.path(), &instance)["ticks"].as_u64().unwrap() > 0);
+    assert_eq!(job.command, "swap", "{job:?}");
+    assert_eq!(job.shadow_ticks, 3_000_000, "{job:?}");
+    assert!(job.subject.ends_with("libtribo_plugin_stribeck.so"));
+    assert!(stats(&instance).ticks > 0);
     // A second change is refused as busy; a cancel ends the trial.
     let second = ctl(dir.path(), &instance, &["swap", &so("coulomb")]);
     assert_eq!(second.code(), Some(1), "{}", second.stderr);
@@ -883,9 +888,9 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
         "{}",
         swap.stderr
     );
-    let after = status(dir.path(), &instance);
-    assert!(after["job"].is_null(), "{after}");
-    assert_eq!(after["generation"], before, "{after}");
+    let after = status(&instance);
+    assert_eq!(after.job, None, "{after:?}");
+    assert_eq!(after.generation, before, "{after:?}");
     let nothing = ctl(dir.path(), &instance, &["swap", "--cancel"]);
     assert_eq!(nothing.code(), Some(1), "{}", nothing.stderr);
     assert!(
@@ -905,8 +910,8 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
     drop(plant);
     // The next start finds a clean end and quarantines nothing.
     let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &body, 100);
-    let status = status(dir.path(), &instance);
-    assert_eq!(status["quarantined"], 0, "{status}");
-    assert!(status["previous_crash"].is_null(), "{status}");
+    let status = status(&instance);
+    assert_eq!(status.quarantined, 0, "{status:?}");
+    assert_eq!(status.previous_crash, None, "{status:?}");
     stop(daemon);
 }

@@ -122,8 +122,10 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
         .unwrap_or_else(|| panic!("no READY=1 in {messages:?}"));
     // READY comes once the services exist: the control service answers by then, and says
     // the loop is stuck in the call after the model's 1500th.
-    assert!(status(dir.path(), &instance).is_object());
-    let ticks = ticks(dir.path(), &instance);
+    Client::connect(&instance)
+        .expect("the control service is up at READY")
+        .status();
+    let ticks = ticks(&instance);
     assert!(ticks <= 1500, "{ticks} ticks: the loop was not stuck");
     assert!(
         messages[..ready].iter().all(|(_, m)| !is_ping(m)),
@@ -222,9 +224,7 @@ fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, P
     wait_for_ticks(dir.path(), &instance, 1001);
     plant.signal("KILL");
     let _ = plant.wait(Duration::from_secs(10));
-    wait_60s("the sensor fault", || {
-        stats(dir.path(), &instance)["sensor_fault"] == true
-    });
+    wait_60s("the sensor fault", || stats(&instance).sensor_fault);
     std::thread::sleep(Duration::from_millis(300));
     let again = spawn_realtime_plant(dir.path(), &instance, "plant2");
     (dir, instance, daemon, again)
@@ -235,8 +235,8 @@ fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
     let _serial = serial();
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("automatic", 5.0);
     wait_60s("automatic recovery", || {
-        let s = stats(dir.path(), &instance);
-        s["sensor_fault"] == false && s["plant_restarts"] == 1
+        let s = stats(&instance);
+        !s.sensor_fault && s.plant_restarts == 1
     });
     std::thread::sleep(Duration::from_millis(300));
     daemon.signal("TERM");
@@ -301,40 +301,35 @@ fn with_manual_recovery_the_fault_stays_until_fault_reset() {
     // Stale after 50 ms: a stall of this VM must not latch a second fault after the reset.
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("manual", 50.0);
     wait_60s("the new plant's samples", || {
-        stats(dir.path(), &instance)["plant_restarts"] == 1
+        stats(&instance).plant_restarts == 1
     });
     std::thread::sleep(Duration::from_millis(500));
-    let before = stats(dir.path(), &instance);
-    assert_eq!(before["sensor_fault"], true, "{before}");
-    let status = status(dir.path(), &instance);
-    assert_eq!(status["sensor_fault"], true);
+    let before = stats(&instance);
+    assert!(before.sensor_fault, "{before:?}");
+    let status = status(&instance);
+    assert!(status.sensor_fault);
     let reset = json(&triboctl(
         dir.path(),
         &["--instance", &instance, "--json", "fault", "reset"],
     ));
     assert_eq!(reset["sensor_fault_cleared"], true, "{reset}");
-    let after = stats(dir.path(), &instance);
-    assert_eq!(after["sensor_fault"], false);
+    let after = stats(&instance);
+    assert!(!after.sensor_fault);
     // Nothing left to reset.
     let again = triboctl(dir.path(), &["--instance", &instance, "fault", "reset"]);
     assert_eq!(again.code(), Some(1));
     // Controlled again: the ticks after the reset are fresh. A stall of the host past the
     // 50 ms age may latch a new fault (which stays until its own reset); only then may
     // stale ticks follow.
-    let at = after["ticks"].as_u64().unwrap();
+    let at = after.ticks;
     wait_for_ticks(dir.path(), &instance, at + 500);
-    let later = stats(dir.path(), &instance);
+    let later = stats(&instance);
     assert!(
-        count_stale(&later) == count_stale(&after)
-            || later["sensor_faults"].as_u64() > after["sensor_faults"].as_u64(),
-        "stale ticks after the reset without a new fault: {after} then {later}"
+        later.stale_ticks == after.stale_ticks || later.sensor_faults > after.sensor_faults,
+        "stale ticks after the reset without a new fault: {after:?} then {later:?}"
     );
     daemon.signal("TERM");
     assert!(daemon.wait(Duration::from_secs(20)).status.success());
-}
-
-fn count_stale(v: &serde_json::Value) -> u64 {
-    v["stale_ticks"].as_u64().unwrap()
 }
 
 #[test]
@@ -676,15 +671,12 @@ fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
         ],
     );
     wait_60s("rows lost while the loop ticks", || {
-        let out = ctl(dir.path(), &instance, &["stats"]);
-        out.status.success() && {
-            let s = json(&out);
-            s["lost_trace_rows"].as_u64().unwrap() > 500 && s["ticks"].as_u64().unwrap() > 1500
-        }
+        let s = stats(&instance);
+        s.lost_trace_rows > 500 && s.ticks > 1500
     });
     // The loop goes on while every write fails: a loop that waited for the disk would
     // stop here.
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
     daemon.signal("TERM");
     let out = daemon.wait(Duration::from_secs(20));
@@ -756,15 +748,12 @@ fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
     wait_60s(
         "rows dropped from the full queue while the loop ticks",
         || {
-            let out = ctl(dir.path(), &instance, &["stats"]);
-            out.status.success() && {
-                let s = json(&out);
-                s["lost_trace_rows"].as_u64().unwrap() > 1000 && s["ticks"].as_u64().unwrap() > 3000
-            }
+            let s = stats(&instance);
+            s.lost_trace_rows > 1000 && s.ticks > 3000
         },
     );
     // The writer is stuck in a write for good now, and the loop goes on without it.
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
     // The watchdog of `wait` is the check that shutdown is not held by the writer.
     daemon.signal("TERM");

@@ -159,9 +159,9 @@ fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
         ),
         500,
     );
-    let before = status(dir.path(), &instance);
+    let before = status(&instance);
     for defect in defects(dir.path()) {
-        let ticks_before = ticks(dir.path(), &instance);
+        let ticks_before = ticks(&instance);
         let params = write(dir.path(), "params.toml", defect.params);
         let library = defect.library.display().to_string();
         let out = ctl(
@@ -173,11 +173,10 @@ fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
         // The loop went on through the refusal.
         wait_for_ticks(dir.path(), &instance, ticks_before + 200);
     }
-    let after = status(dir.path(), &instance);
-    for key in ["generation", "model"] {
-        assert_eq!(before[key], after[key], "{key} changed");
-    }
-    assert_eq!(after["swaps"]["refused"], 8);
+    let after = status(&instance);
+    assert_eq!(before.generation, after.generation);
+    assert_eq!(before.model, after.model);
+    assert_eq!(after.swaps.refused, 8);
     daemon.signal("TERM");
     let out = daemon.wait(std::time::Duration::from_secs(30));
     assert!(out.status.success(), "{}", out.stderr);

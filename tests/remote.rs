@@ -10,6 +10,7 @@ use std::net::{TcpListener, TcpStream};
 use std::path::Path;
 use std::time::Duration;
 
+use tribo_protocol::control::{StatsAnswer, StatusAnswer};
 use tribo_tests::*;
 
 /// A port nobody listens on now.
@@ -280,19 +281,38 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
     assert!(listed.contains("stribeck"), "{listed}");
 
     // Remote status and stats are the local ones.
-    let local = status(a.path(), &a.instance);
+    let local = status(&a.instance);
     let remote = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
-    for key in ["instance", "mode", "rate_hz", "generation", "law", "model"] {
-        assert_eq!(local[key], remote[key], "status {key}");
-    }
     let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
-    assert_eq!(keys(&local), keys(&remote));
-    let before = stats(a.path(), &a.instance);
+    assert_eq!(keys(&serde_json::to_value(&local).unwrap()), keys(&remote));
+    let remote: StatusAnswer = serde_json::from_value(remote).unwrap();
+    assert_eq!(
+        (
+            &local.instance,
+            &local.mode,
+            local.rate_hz,
+            local.generation,
+            &local.law,
+            &local.model
+        ),
+        (
+            &remote.instance,
+            &remote.mode,
+            remote.rate_hz,
+            remote.generation,
+            &remote.law,
+            &remote.model
+        )
+    );
+    let before = stats(&a.instance);
     let remote_stats = json(&a.remote(&a.endpoint, OPERATOR, &["stats"]));
-    let after = stats(a.path(), &a.instance);
-    assert_eq!(keys(&before), keys(&remote_stats));
-    let ticks = |v: &serde_json::Value| v["ticks"].as_u64().unwrap();
-    assert!(ticks(&before) <= ticks(&remote_stats) && ticks(&remote_stats) <= ticks(&after));
+    let after = stats(&a.instance);
+    assert_eq!(
+        keys(&serde_json::to_value(&before).unwrap()),
+        keys(&remote_stats)
+    );
+    let remote_stats: StatsAnswer = serde_json::from_value(remote_stats).unwrap();
+    assert!(before.ticks <= remote_stats.ticks && remote_stats.ticks <= after.ticks);
 
     // Telemetry at 100 Hz of plant time: 10 ms apart, in order.
     let out = a.remote(
@@ -347,8 +367,8 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
         &b.desk_args(&b.endpoint, login, &["swap", &coulomb]),
     );
     assert_eq!(guessed.code(), Some(4), "{}", guessed.stderr);
-    assert_eq!(status(b.path(), &b.instance)["generation"], 1);
-    assert_eq!(status(a.path(), &a.instance)["generation"], 1);
+    assert_eq!(status(&b.instance).generation, 1);
+    assert_eq!(status(&a.instance).generation, 1);
 
     let secret_b = b.secret();
     let login = Some(("operator", secret_b.as_str()));
@@ -361,7 +381,7 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
     wait_for_log(b.path(), "events", "triboctl: watching");
     let done = json(&b.remote(&b.endpoint, OPERATOR, &["swap", &coulomb]));
     assert_eq!(done["generation"], 2, "{done}");
-    assert_eq!(status(b.path(), &b.instance)["model"]["name"], "coulomb");
+    assert_eq!(status(&b.instance).model.unwrap().name, "coulomb");
     // The daemon's swap and the bridge's word of who sent it, in either order.
     let events = events.wait(Duration::from_secs(60));
     let events: Vec<serde_json::Value> = events
@@ -535,7 +555,7 @@ fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
     assert_eq!(out.code(), Some(1), "{}", out.stderr);
     assert!(out.stderr.contains("parameter save_to"), "{}", out.stderr);
     assert!(!outside.exists());
-    assert_eq!(status(a.path(), &a.instance)["generation"], 2);
+    assert_eq!(status(&a.instance).generation, 2);
     a.shut_down();
 }
 
@@ -553,7 +573,7 @@ fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     );
     wait_for_log(a.path(), "stuck", "triboctl: watching");
     stuck.signal("STOP");
-    let before = ticks(a.path(), &a.instance);
+    let before = ticks(&a.instance);
     wait_for_ticks(a.path(), &a.instance, before + 2000);
     let served = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
     assert_eq!(served["generation"], 1);
@@ -562,14 +582,13 @@ fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     let bridge = a.bridge.take().unwrap();
     bridge.signal("KILL");
     let _ = bridge.wait(Duration::from_secs(30));
-    let dropped =
-        |dir: &Path, instance: &str| stats(dir, instance)["telemetry_dropped"].as_u64().unwrap();
+    let dropped = |_: &Path, instance: &str| stats(instance).telemetry_dropped;
     wait_until("telemetry drops counted", Duration::from_secs(60), || {
         dropped(a.path(), &a.instance) > 0
     });
-    let before = ticks(a.path(), &a.instance);
+    let before = ticks(&a.instance);
     wait_for_ticks(a.path(), &a.instance, before + 1000);
-    assert_eq!(status(a.path(), &a.instance)["generation"], 1);
+    assert_eq!(status(&a.instance).generation, 1);
 
     // Restarted, it serves again and the daemon's drops stop growing once it reads.
     a.start_bridge("bridge-again");
@@ -749,9 +768,7 @@ fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
     );
     // The same buckets: within one bucket of the daemon's own p99.
     let from_prometheus = seen.unwrap() * 1e9;
-    let own = stats(a.path(), &a.instance)["wake_up_p99_ns"]
-        .as_f64()
-        .unwrap();
+    let own = stats(&a.instance).wake_up_p99_ns as f64;
     let bounds = tribo_protocol::control::LATENCY_BUCKETS_NS;
     let bucket = |ns: f64| {
         bounds

@@ -5,7 +5,7 @@
 
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use tribo_tests::*;
 
@@ -180,14 +180,7 @@ fn shared_memory_and_the_control_service_are_the_service_users_alone() {
         ),
     );
     let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&cfg]);
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while !triboctl(dir.path(), &["--instance", &instance, "status"])
-        .status
-        .success()
-    {
-        assert!(Instant::now() < deadline);
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    Client::wait_for(&instance);
     let hashes = tribo_rt::cleanup::service_hashes(&instance).unwrap();
     let mut seen = 0;
     for dir in ["/dev/shm", "/tmp/iceoryx2/services"] {
@@ -270,7 +263,7 @@ fn commands_write_only_inside_the_configured_directories_and_a_trial_writes_noth
         !models.join("learnt.toml").exists(),
         "the swap's trial wrote the save_to file"
     );
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 500);
     // Replaced, it stays the rollback target; replaced again, it retires.
     for next in ["stribeck", "coulomb"] {

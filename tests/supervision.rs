@@ -8,6 +8,7 @@
 use std::path::Path;
 use std::time::Duration;
 
+use tribo_protocol::control::CrashRecord;
 use tribo_rt::ipc::existing_services;
 use tribo_tests::*;
 
@@ -39,11 +40,7 @@ fn swap_misbehave(dir: &Path, instance: &str, params: &str) -> String {
 /// Starts the daemon again on the config `running_pair` wrote, as systemd would.
 fn restart(dir: &Path, instance: &str) -> Proc {
     let daemon = Proc::spawn(dir, "daemon-again", &tribod(), &["daemon.toml"]);
-    wait_until(
-        "the restarted tribod answering",
-        Duration::from_secs(30),
-        || ctl(dir, instance, &["status"]).status.success(),
-    );
+    Client::wait_for(instance);
     daemon
 }
 
@@ -67,15 +64,15 @@ fn stop_plant_and_check(dir: &Path, plant: Proc) {
 
 /// The restarted daemon's account of the crash, and the quarantine it keeps.
 fn assert_quarantined(dir: &Path, instance: &str, sha256: &str, stalled: bool) {
-    let status = status(dir, instance);
-    let crash = &status["previous_crash"];
-    assert_eq!(crash["model"], "misbehave", "{status}");
-    assert_eq!(crash["sha256"], sha256, "{status}");
-    assert_eq!(crash["generation"], 2, "{status}");
-    assert_eq!(crash["stalled"], stalled, "{status}");
+    let status = status(instance);
+    let crash = status.previous_crash.as_ref().expect("a previous crash");
+    assert_eq!(crash.model.as_deref(), Some("misbehave"), "{status:?}");
+    assert_eq!(crash.sha256.as_deref(), Some(sha256), "{status:?}");
+    assert_eq!(crash.generation, 2, "{status:?}");
+    assert_eq!(crash.stalled, stalled, "{status:?}");
     // The config's model runs again.
-    assert_eq!(status["model"]["name"], "stribeck", "{status}");
-    assert_eq!(status["quarantined"], 1, "{status}");
+    assert_eq!(model_name(&status), Some("stribeck"), "{status:?}");
+    assert_eq!(status.quarantined, 1, "{status:?}");
     let log = std::fs::read_to_string(dir.join("daemon-again.stderr")).unwrap();
     assert!(log.contains("the previous run ended abnormally"), "{log}");
     // The same file again: refused, naming the crash.
@@ -161,19 +158,13 @@ fn sigterm_ends_a_daemon_whose_loop_is_stuck() {
         "sleep_after_calls = 1500\nsleep_us = 60000000",
     );
     // Stuck, and seen to be: the heartbeat ages while status still answers.
+    let client = Client::wait_for(&instance);
     wait_until("the heartbeat to age", Duration::from_secs(60), || {
-        let out = ctl(dir.path(), &instance, &["stats"]);
-        out.status.success()
-            && serde_json::from_str::<serde_json::Value>(&out.stdout)
-                .ok()
-                .and_then(|s| s["heartbeat_age_ms"].as_f64())
-                .is_some_and(|age| age > 1000.0)
+        client.stats().heartbeat_age_ms > 1000.0
     });
-    let status = status(dir.path(), &instance);
-    assert!(
-        status["heartbeat_age_ms"].as_f64().unwrap() > 1000.0,
-        "{status}"
-    );
+    drop(client);
+    let status = status(&instance);
+    assert!(status.heartbeat_age_ms > 1000.0, "{status:?}");
     daemon.signal("TERM");
     let ended = daemon.wait(Duration::from_secs(30));
     assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
@@ -201,42 +192,43 @@ fn a_quarantined_config_model_starts_pd_only_with_the_fault_shown() {
             so("test_misbehave")
         ),
     );
-    let sha256 = active_sha256(dir.path(), &instance);
+    let sha256 = active_sha256(&instance);
     let died = daemon.wait(Duration::from_secs(60));
     assert_eq!(died.code(), None, "killed by a signal: {}", died.stderr);
 
     // Restarted: PD only, the fault says why, and it stays up (no restart loop).
     let again = restart(dir.path(), &instance);
-    let status = status(dir.path(), &instance);
-    assert!(status["model"].is_null(), "{status}");
-    assert_eq!(status["previous_crash"]["generation"], 1, "{status}");
-    let fault = status["fault"].as_str().unwrap_or_default();
+    let status = status(&instance);
+    assert!(status.model.is_none(), "{status:?}");
+    assert_eq!(
+        status.previous_crash.as_ref().map(|c| c.generation),
+        Some(1),
+        "{status:?}"
+    );
+    let fault = status.fault.as_deref().unwrap_or_default();
     assert!(
         fault.contains("is quarantined") && fault.contains(&sha256) && fault.contains("PD only"),
-        "{status}"
+        "{status:?}"
     );
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 500);
     // An operator swaps a good model in: the fault is gone.
     json(&ctl(dir.path(), &instance, &["swap", &so("stribeck")]));
-    let status = tribo_tests::status(dir.path(), &instance);
-    assert!(status["fault"].is_null(), "{status}");
-    assert_eq!(status["model"]["name"], "stribeck", "{status}");
+    let status = tribo_tests::status(&instance);
+    assert!(status.fault.is_none(), "{status:?}");
+    assert_eq!(model_name(&status), Some("stribeck"), "{status:?}");
     stop(again);
     stop_plant_and_check(dir.path(), plant);
 }
 
 /// The SHA-256 of the model the daemon on `instance` runs.
-fn active_sha256(dir: &Path, instance: &str) -> String {
-    status(dir, instance)["model"]["sha256"]
-        .as_str()
-        .expect("a model is active")
-        .to_owned()
+fn active_sha256(instance: &str) -> String {
+    status(instance).model.expect("a model is active").sha256
 }
 
 /// `previous_crash` of the daemon on `instance`, after a restart.
-fn previous_crash(dir: &Path, instance: &str) -> serde_json::Value {
-    status(dir, instance)["previous_crash"].clone()
+fn previous_crash(instance: &str) -> CrashRecord {
+    status(instance).previous_crash.expect("a previous crash")
 }
 
 #[test]
@@ -251,23 +243,17 @@ fn an_external_kill_segv_quarantines_nothing() {
     assert_eq!(died.code(), None, "ended by the signal: {}", died.stderr);
 
     let again = restart(dir.path(), &instance);
-    let crash = previous_crash(dir.path(), &instance);
-    assert!(
-        crash["cause"]
-            .as_str()
-            .unwrap()
-            .contains("SIGSEGV sent by process"),
-        "{crash}"
-    );
+    let crash = previous_crash(&instance);
+    assert!(crash.cause.contains("SIGSEGV sent by process"), "{crash:?}");
     // Explained, and not by the model: not even a suspect.
-    assert_eq!(crash["blamed"], false, "{crash}");
-    assert_eq!(crash["suspect"], false, "{crash}");
-    assert_eq!(crash["unexplained_ends"], 0, "{crash}");
-    assert_eq!(crash["model"], "stribeck", "{crash}");
-    let status = status(dir.path(), &instance);
-    assert_eq!(status["quarantined"], 0, "{status}");
-    assert_eq!(status["model"]["name"], "stribeck", "{status}");
-    assert!(status["fault"].is_null(), "{status}");
+    assert!(!crash.blamed, "{crash:?}");
+    assert!(!crash.suspect, "{crash:?}");
+    assert_eq!(crash.unexplained_ends, 0, "{crash:?}");
+    assert_eq!(crash.model.as_deref(), Some("stribeck"), "{crash:?}");
+    let status = status(&instance);
+    assert_eq!(status.quarantined, 0, "{status:?}");
+    assert_eq!(model_name(&status), Some("stribeck"), "{status:?}");
+    assert!(status.fault.is_none(), "{status:?}");
     stop(again);
     stop_plant_and_check(dir.path(), plant);
 }
@@ -277,22 +263,23 @@ fn a_sigkill_quarantines_nothing_and_a_second_within_the_hour_does() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("sigkill-suspect");
     let (plant, daemon) = pair(dir.path(), &instance, "");
-    let sha256 = active_sha256(dir.path(), &instance);
+    let sha256 = active_sha256(&instance);
     daemon.signal("KILL");
     daemon.wait(Duration::from_secs(60));
 
     // No evidence: the same model runs again, as a suspect.
     let again = restart(dir.path(), &instance);
-    let crash = previous_crash(dir.path(), &instance);
-    assert!(
-        crash["cause"].as_str().unwrap().contains("cause unknown"),
-        "{crash}"
+    let crash = previous_crash(&instance);
+    assert!(crash.cause.contains("cause unknown"), "{crash:?}");
+    assert!(crash.suspect, "{crash:?}");
+    assert_eq!(crash.unexplained_ends, 1, "{crash:?}");
+    let status = tribo_tests::status(&instance);
+    assert_eq!(
+        status.model.as_ref().map(|m| m.sha256.as_str()),
+        Some(sha256.as_str()),
+        "{status:?}"
     );
-    assert_eq!(crash["suspect"], true, "{crash}");
-    assert_eq!(crash["unexplained_ends"], 1, "{crash}");
-    let status = tribo_tests::status(dir.path(), &instance);
-    assert_eq!(status["model"]["sha256"], sha256.as_str(), "{status}");
-    assert_eq!(status["quarantined"], 0, "{status}");
+    assert_eq!(status.quarantined, 0, "{status:?}");
     let log = std::fs::read_to_string(dir.path().join("daemon-again.stderr")).unwrap();
     assert!(log.contains("it runs again, as a suspect"), "{log}");
 
@@ -300,12 +287,12 @@ fn a_sigkill_quarantines_nothing_and_a_second_within_the_hour_does() {
     again.signal("KILL");
     again.wait(Duration::from_secs(60));
     let third = restart(dir.path(), &instance);
-    let crash = previous_crash(dir.path(), &instance);
-    assert_eq!(crash["blamed"], true, "{crash}");
-    assert_eq!(crash["unexplained_ends"], 2, "{crash}");
-    let status = tribo_tests::status(dir.path(), &instance);
-    assert!(status["model"].is_null(), "PD only: {status}");
-    assert_eq!(status["quarantined"], 1, "{status}");
+    let crash = previous_crash(&instance);
+    assert!(crash.blamed, "{crash:?}");
+    assert_eq!(crash.unexplained_ends, 2, "{crash:?}");
+    let status = tribo_tests::status(&instance);
+    assert!(status.model.is_none(), "PD only: {status:?}");
+    assert_eq!(status.quarantined, 1, "{status:?}");
     stop(third);
     stop_plant_and_check(dir.path(), plant);
 }
@@ -318,7 +305,7 @@ fn a_second_daemon_on_a_live_instance_changes_nothing() {
     // The running daemon's files, as they are before the second one starts.
     let record = dir.path().join(format!("tribod-{instance}.active.json"));
     let before = std::fs::read(&record).unwrap();
-    let at = ticks(dir.path(), &instance);
+    let at = ticks(&instance);
 
     let second = Proc::spawn(dir.path(), "second", &tribod(), &["daemon.toml"])
         .wait(Duration::from_secs(60));
@@ -332,14 +319,14 @@ fn a_second_daemon_on_a_live_instance_changes_nothing() {
     assert_eq!(std::fs::read(&record).unwrap(), before);
     assert!(!dir.path().join("quarantine.json").exists());
     wait_for_ticks(dir.path(), &instance, at + 500);
-    let status = status(dir.path(), &instance);
-    assert_eq!(status["model"]["name"], "stribeck", "{status}");
-    assert_eq!(status["quarantined"], 0, "{status}");
+    let status = status(&instance);
+    assert_eq!(model_name(&status), Some("stribeck"), "{status:?}");
+    assert_eq!(status.quarantined, 0, "{status:?}");
 
     // The live daemon's own clean stop is what the record says at the next start.
     stop(daemon);
     let again = restart(dir.path(), &instance);
-    assert!(previous_crash(dir.path(), &instance).is_null());
+    assert_eq!(tribo_tests::status(&instance).previous_crash, None);
     stop(again);
     stop_plant_and_check(dir.path(), plant);
 }
@@ -362,14 +349,13 @@ fn a_record_cut_short_by_a_kill_mid_write_never_blocks_the_next_start() {
     )
     .unwrap();
     let (plant, daemon) = pair(dir.path(), &instance, "");
-    let crash = previous_crash(dir.path(), &instance);
+    let crash = previous_crash(&instance);
     assert!(
-        crash["cause"].as_str().unwrap().contains("unreadable")
-            && crash["cause"].as_str().unwrap().contains("set aside as"),
-        "{crash}"
+        crash.cause.contains("unreadable") && crash.cause.contains("set aside as"),
+        "{crash:?}"
     );
-    let status = status(dir.path(), &instance);
-    assert_eq!(status["model"]["name"], "stribeck", "{status}");
+    let status = status(&instance);
+    assert_eq!(model_name(&status), Some("stribeck"), "{status:?}");
     let names: Vec<String> = std::fs::read_dir(dir.path())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
@@ -493,14 +479,11 @@ fn a_fifo_pinned_loop_spinning_in_a_model_is_still_supervised() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("fifo-term");
     let (plant, daemon) = fifo_pair_stuck_in_a_model(dir.path(), &instance, 600_000);
+    let client = Client::wait_for(&instance);
     wait_until("the heartbeat to age", Duration::from_secs(60), || {
-        let out = ctl(dir.path(), &instance, &["stats"]);
-        out.status.success()
-            && serde_json::from_str::<serde_json::Value>(&out.stdout)
-                .ok()
-                .and_then(|s| s["heartbeat_age_ms"].as_f64())
-                .is_some_and(|age| age > 1000.0)
+        client.stats().heartbeat_age_ms > 1000.0
     });
+    drop(client);
     daemon.signal("TERM");
     let ended = daemon.wait(Duration::from_secs(60));
     assert_eq!(ended.code(), Some(7), "{}", ended.stderr);

@@ -190,14 +190,14 @@ fn adaptation_is_held_resumed_and_saved_on_a_running_daemon() {
     let held = answer(&["model", "adapt", "off"]);
     assert_eq!(held["adapting"], false, "{held}");
     let held_at = held["tick"].as_u64().unwrap();
-    assert_eq!(status(dir.path(), &instance)["adaptation_held"], true);
+    assert!(status(&instance).adaptation_held);
     wait_for_ticks(dir.path(), &instance, held_at + 3000);
     let saved_path = dir.path().join("saved.toml");
     let saved = answer(&["model", "save", &saved_path.display().to_string()]);
     assert_eq!(saved["model"], "neuro-fuzzy", "{saved}");
     let resumed = answer(&["model", "adapt", "on"]);
     let resumed_at = resumed["tick"].as_u64().unwrap();
-    assert_eq!(status(dir.path(), &instance)["adaptation_held"], false);
+    assert!(!status(&instance).adaptation_held);
     wait_for_ticks(dir.path(), &instance, resumed_at + 3000);
 
     // Bad requests are refused by name, and change nothing.

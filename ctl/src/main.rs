@@ -55,7 +55,11 @@ pub(crate) struct Args {
 #[derive(Debug, Subcommand)]
 pub(crate) enum Command {
     /// Mode, rate, uptime, the active model and the fault state.
-    Status,
+    Status {
+        /// One line's worth: the model, its fault, ticks, misses and the job in progress.
+        #[arg(long)]
+        brief: bool,
+    },
     /// Tick count, deadline misses, faults by kind, latency so far.
     Stats,
     /// Hot-swap the friction model for the plugin library PLUGIN (or, with --cancel, end

@@ -44,7 +44,8 @@ pub(crate) fn of(command: &Command, paths: Paths) -> Result<Request, String> {
 
 fn unchecked(command: &Command, paths: Paths) -> Result<Request, String> {
     Ok(match command {
-        Command::Status => Request::Status,
+        Command::Status { brief: false } => Request::Status,
+        Command::Status { brief: true } => Request::Brief,
         Command::Stats => Request::Stats,
         Command::Swap { cancel: true, .. } => Request::SwapCancel,
         Command::Swap { plugin: None, .. } => {

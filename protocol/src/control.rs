@@ -158,6 +158,8 @@ impl LiveValues {
 pub enum Request {
     /// Mode, rate, uptime, the active model and the fault state: a [`StatusAnswer`].
     Status,
+    /// One line's worth of `status` and `stats`, cheap to poll: a [`BriefAnswer`].
+    Brief,
     /// The loop's counters and latency so far: a [`StatsAnswer`].
     Stats,
     /// Hot-swap the friction model: a [`SwapAnswer`].
@@ -299,6 +301,7 @@ impl Request {
             Self::RecordStart { path: p } | Self::ModelSave { path: p } => path("path", p),
             Self::QuarantineClear { sha256 } => sha(sha256),
             Self::Status
+            | Self::Brief
             | Self::Stats
             | Self::SwapCancel
             | Self::Rollback
@@ -322,8 +325,9 @@ impl Request {
 
     /// Every command's name on the wire, and who may send it: the one list the bridge's
     /// roles, `[remote] allow` and the messages are made from.
-    pub const TABLE: [(&'static str, Authority); 13] = [
+    pub const TABLE: [(&'static str, Authority); 14] = [
         ("status", Authority::Read),
+        ("brief", Authority::Read),
         ("stats", Authority::Read),
         ("quarantine-list", Authority::Read),
         ("set", Authority::Tune),
@@ -371,6 +375,7 @@ impl Request {
     pub fn name(&self) -> &'static str {
         match self {
             Self::Status => "status",
+            Self::Brief => "brief",
             Self::Stats => "stats",
             Self::Swap { .. } => "swap",
             Self::SwapCancel => "swap-cancel",
@@ -510,6 +515,29 @@ pub struct CancelAnswer {
     pub cancelled: String,
     /// What it worked on.
     pub subject: String,
+}
+
+/// The answer to [`Request::Brief`]: what a fleet view shows of an instance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BriefAnswer {
+    /// The instance.
+    pub instance: String,
+    /// Seconds since start.
+    pub uptime_s: f64,
+    /// The active model's generation (0: none).
+    pub generation: u64,
+    /// The active model's name.
+    pub model: Option<String>,
+    /// The latched model fault, if any.
+    pub fault: Option<String>,
+    /// True while the sensor fault is latched.
+    pub sensor_fault: bool,
+    /// Control ticks run.
+    pub ticks: u64,
+    /// Deadline misses.
+    pub deadline_misses: u64,
+    /// The changing request in progress.
+    pub job: Option<JobStatus>,
 }
 
 /// A changing request in progress, as `status` shows it.
@@ -827,6 +855,8 @@ pub struct QuarantineAnswer {
 pub enum Response {
     /// To [`Request::Status`].
     Status(Box<StatusAnswer>),
+    /// To [`Request::Brief`].
+    Brief(BriefAnswer),
     /// To [`Request::Stats`].
     Stats(Box<StatsAnswer>),
     /// To [`Request::Swap`].
@@ -854,6 +884,7 @@ impl Response {
     pub fn parse(request: &Request, text: &str) -> Result<Self, serde_json::Error> {
         Ok(match request {
             Request::Status => Self::Status(serde_json::from_str(text)?),
+            Request::Brief => Self::Brief(serde_json::from_str(text)?),
             Request::Stats => Self::Stats(serde_json::from_str(text)?),
             Request::Swap { .. } => Self::Swap(serde_json::from_str(text)?),
             Request::SwapCancel => Self::Cancel(serde_json::from_str(text)?),
@@ -885,6 +916,7 @@ mod tests {
     fn every_command_is_in_the_table_once() {
         let one_of_each = [
             Request::Status,
+            Request::Brief,
             Request::Stats,
             Request::Swap {
                 plugin: "/p.so".into(),
@@ -921,7 +953,7 @@ mod tests {
             assert_eq!(json["command"], name);
         }
         let reading: Vec<_> = Request::reading().collect();
-        assert_eq!(reading, ["status", "stats", "quarantine-list"]);
+        assert_eq!(reading, ["status", "brief", "stats", "quarantine-list"]);
         assert!(!Request::Stats.changes_rig() && Request::Rollback.changes_rig());
         assert_eq!(
             Request::changing().count() + reading.len(),

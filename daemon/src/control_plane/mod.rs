@@ -35,7 +35,7 @@ use std::time::{Duration, Instant};
 
 use tribo_plugin_api::host::{self, Library};
 use tribo_protocol::EventSample;
-use tribo_protocol::control::{Request, Response, StatusAnswer};
+use tribo_protocol::control::{BriefAnswer, FaultSince, Request, Response, StatusAnswer};
 use tribo_rt::control::{ControlServer, ServiceError};
 
 use crate::config::{DaemonConfig, Overrides};
@@ -251,11 +251,21 @@ impl Manager {
         }
     }
 
-    fn status(&self) -> StatusAnswer {
-        let book = &self.book;
+    /// The model's fault, or why the configured model did not start, and since when.
+    fn fault(&self) -> (Option<String>, Option<FaultSince>) {
         // Whether a fault is latched is the loop's word, read once; the report gives its
         // cause and since when.
         let latched = self.figures.model_fault();
+        let fault = self.book.fault.as_ref();
+        let text = latched
+            .map(|kind| fault.map_or_else(|| kind.to_string(), |f| f.cause.clone()))
+            .or_else(|| self.book.quarantined.clone());
+        (text, latched.and(fault).map(|f| f.since()))
+    }
+
+    fn status(&self) -> StatusAnswer {
+        let book = &self.book;
+        let (fault, fault_since) = self.fault();
         let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_owned();
         StatusAnswer {
             instance: self.cfg.instance.clone(),
@@ -267,15 +277,9 @@ impl Manager {
             model: book.active_info(),
             previous_model: book.previous_info(),
             libraries_mapped: host::mapped_libraries(),
-            fault: latched
-                .map(|kind| {
-                    book.fault
-                        .as_ref()
-                        .map_or_else(|| kind.to_string(), |f| f.cause.clone())
-                })
-                .or_else(|| book.quarantined.clone()),
+            fault,
             sensor_fault: self.figures.sensor_fault.load(Ordering::Relaxed),
-            fault_since: latched.and(book.fault.as_ref()).map(|f| f.since()),
+            fault_since,
             live: book.live.live(),
             limits: self.cfg.limits.by_key(),
             swaps: book.swaps,
@@ -293,6 +297,23 @@ impl Manager {
         }
     }
 
+    /// `status --brief`: read from the book and the loop's figures, nothing else.
+    fn brief(&self) -> BriefAnswer {
+        let book = &self.book;
+        let (fault, _) = self.fault();
+        BriefAnswer {
+            instance: self.cfg.instance.clone(),
+            uptime_s: book.uptime_s(),
+            generation: book.active().unwrap_or(0),
+            model: book.active_record().map(|m| m.library.name().to_owned()),
+            fault,
+            sensor_fault: self.figures.sensor_fault.load(Ordering::Relaxed),
+            ticks: self.figures.ticks.load(Ordering::Relaxed),
+            deadline_misses: self.figures.deadline_misses.load(Ordering::Relaxed),
+            job: self.job_status(),
+        }
+    }
+
     /// Answers one request text.
     fn answer(&mut self, text: &str) -> Answer {
         let request: Request =
@@ -303,6 +324,7 @@ impl Manager {
         })?;
         let answer = match request {
             Request::Status => Response::Status(Box::new(self.status())),
+            Request::Brief => Response::Brief(self.brief()),
             Request::Stats => Response::Stats(Box::new(self.figures.snapshot())),
             Request::Swap {
                 plugin,
