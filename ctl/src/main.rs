@@ -2,7 +2,7 @@
 //! iceoryx2) or, with the `remote` feature (on by default), from another one (`--remote`,
 //! over zenoh through the rig's `tribo-bridge`).
 //!
-//! One module per concern: [`request`] makes a subcommand a control [`Request`],
+//! One module per concern: [`request`] makes a subcommand a control [`Request`](tribo_protocol::control::Request),
 //! [`answer`] prints what came back, [`watch`] follows a feed; `remote` and `fleet` are
 //! the zenoh side.
 

@@ -3,18 +3,18 @@
 //!
 //! It answers the request-response server between requests, sleeping a millisecond when
 //! there is nothing to do, and never waits on a client, so a slow or dead `triboctl` cannot
-//! stall anything. Every changing request is one [`Manager::ask`] of the loop: a
+//! stall anything. Every changing request is one `Manager::ask` of the loop: a
 //! [`LoopCommand`] on a lock-free queue, and the loop's [`Report`] that answers it, picked
-//! from the report queue. Every report is taken in by the [`ModelBook`], the one account of
+//! from the report queue. Every report is taken in by the `ModelBook`, the one account of
 //! models and live values that `status` shows.
 //!
-//! A swap is a [`job`]: while it waits for the loop (its shadow trial), reading
+//! A swap is a `job`: while it waits for the loop (its shadow trial), reading
 //! requests are answered from within that wait and changing ones refused as busy; a stop
 //! ends the wait.
 //!
-//! The handlers, one module per family: [`swap`] (swap, cancel, rollback), [`live`] (set,
-//! SIGHUP reload), [`faults`] (fault reset, quarantine), [`model`] (adaptation, saved
-//! state) and [`record`] (trace recording).
+//! The handlers, one module per family: `swap` (swap, cancel, rollback), `live` (set,
+//! SIGHUP reload), `faults` (fault reset, quarantine), `model` (adaptation, saved
+//! state) and `record` (trace recording).
 
 mod book;
 mod error;
