@@ -498,6 +498,14 @@ fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
     // the query unanswered.
     let viewed = json(&a.remote(&a.endpoint, Some("viewer"), &["status"]));
     assert_eq!(viewed["generation"], 1);
+    // A reading command on a command key (the table says who may send it; no list of
+    // the bridge's named it).
+    let brief = json(&a.remote(&a.endpoint, Some("viewer"), &["status", "--brief"]));
+    assert_eq!(
+        (&brief["generation"], &brief["model"]),
+        (&1.into(), &"stribeck".into()),
+        "{brief}"
+    );
     let denied = a.remote(
         &a.endpoint,
         Some("viewer"),

@@ -499,7 +499,7 @@ pub struct DaemonConfig {
     /// `[loop]` (`loop` is a keyword).
     pub loop_: LoopConfig,
     /// Real-time settings of the loop thread.
-    pub realtime: tribo_rt::realtime::Request,
+    pub realtime: tribo_rt::realtime::RealtimeConfig,
     /// Constants handed to the model.
     pub plant: ModelContext,
     /// The control law's constants.
@@ -644,7 +644,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         .as_ref()
         .and_then(|m| validate_model(&mut v, file, m));
     let (trace, telemetry, summary) = validate_outputs(&mut v, &raw);
-    let realtime = tribo_rt::realtime::Request::validate(&mut v, "realtime", &raw.realtime);
+    let realtime = tribo_rt::realtime::RealtimeConfig::validate(&mut v, "realtime", &raw.realtime);
     let swap = validate_swap(&mut v, &raw.swap, loop_.rate_hz);
     let limits = validate_limits(&mut v, &raw.limits, &control);
     let security = validate_security(&mut v, file, &raw, friction_model.as_ref());

@@ -17,7 +17,7 @@
 //! previous one within the same tick: its output never reaches the actuator. Past the
 //! window a failure latches the loop into PD-only until `fault reset`.
 
-use tribo_plugin_api::host::{EstimateError, Instance, TransferError};
+use tribo_plugin_api::host::{EstimateError, Instance, StateTransferError};
 use tribo_rt::clock::now_ns;
 
 use crate::config::ControlParams;
@@ -203,7 +203,7 @@ pub enum Refusal {
         found: u64,
     },
     /// Exporting the active state or importing it failed.
-    Handover(TransferError),
+    Handover(StateTransferError),
     /// There is no active model to hand over from.
     NoActiveModel,
     /// There is no previous instance to roll back to, or it failed.
@@ -213,7 +213,7 @@ pub enum Refusal {
     /// `fault reset` of an instance that panicked: its state cannot be trusted.
     Poisoned,
     /// Exporting the active instance's state failed.
-    Export(TransferError),
+    Export(StateTransferError),
 }
 
 impl std::fmt::Display for Refusal {
@@ -275,8 +275,9 @@ pub enum Report {
     },
     /// A command was refused; nothing changed.
     Refused {
-        /// The generation the command carried (0: none).
-        generation: u64,
+        /// The new instance's generation, when the command carried one (a swap, a set that
+        /// re-creates the model).
+        generation: Option<u64>,
         /// Why.
         why: Refusal,
     },
@@ -515,7 +516,10 @@ impl Models {
             Err(why) => {
                 let generation = new.generation;
                 self.retire(new);
-                self.report(Report::Refused { generation, why });
+                self.report(Report::Refused {
+                    generation: Some(generation),
+                    why,
+                });
                 None
             }
         }
@@ -844,7 +848,7 @@ mod tests {
         assert!(reports.iter().any(|r| matches!(
             r,
             Report::Refused {
-                generation: 3,
+                generation: Some(3),
                 why: Refusal::ActiveChanged {
                     expected: 2,
                     found: 1

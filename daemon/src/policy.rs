@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 /// Why a plugin file is refused before it is read.
 #[derive(Debug, thiserror::Error)]
-pub enum Refusal {
+pub enum PolicyRefusal {
     /// The path cannot be resolved or read.
     #[error("cannot read the file: {0}")]
     Unreadable(std::io::Error),
@@ -84,14 +84,14 @@ impl PluginPolicy {
         }
     }
 
-    fn owner_and_mode(&self, path: &Path, what: &'static str) -> Result<(), Refusal> {
-        let meta = std::fs::metadata(path).map_err(|source| Refusal::Uninspectable {
+    fn owner_and_mode(&self, path: &Path, what: &'static str) -> Result<(), PolicyRefusal> {
+        let meta = std::fs::metadata(path).map_err(|source| PolicyRefusal::Uninspectable {
             path: path.to_owned(),
             source,
         })?;
         let mode = meta.mode() & 0o7777;
         if mode & 0o022 != 0 {
-            return Err(Refusal::Writable {
+            return Err(PolicyRefusal::Writable {
                 what,
                 path: path.to_owned(),
                 by: if mode & 0o002 != 0 {
@@ -104,7 +104,7 @@ impl PluginPolicy {
         }
         let uid = meta.uid();
         if uid != 0 && uid != self.service_uid {
-            return Err(Refusal::Owner {
+            return Err(PolicyRefusal::Owner {
                 what,
                 path: path.to_owned(),
                 uid,
@@ -115,14 +115,14 @@ impl PluginPolicy {
     }
 
     /// Checks `path`; returns its canonical form, the file to load.
-    pub fn check(&self, path: &Path) -> Result<PathBuf, Refusal> {
-        let file = path.canonicalize().map_err(Refusal::Unreadable)?;
+    pub fn check(&self, path: &Path) -> Result<PathBuf, PolicyRefusal> {
+        let file = path.canonicalize().map_err(PolicyRefusal::Unreadable)?;
         if !file.is_file() {
-            return Err(Refusal::NotAFile(file));
+            return Err(PolicyRefusal::NotAFile(file));
         }
         let Some(dir) = self.dirs.iter().find(|d| file.starts_with(d)) else {
             let dirs: Vec<String> = self.dirs.iter().map(|d| d.display().to_string()).collect();
-            return Err(Refusal::OutsideDirs {
+            return Err(PolicyRefusal::OutsideDirs {
                 file,
                 dirs: dirs.join(", "),
             });

@@ -112,7 +112,7 @@ pub enum Event {
         /// Sequence of the refused sample.
         sequence: u64,
         /// Why.
-        kind: crate::samples::Refusal,
+        kind: crate::samples::SampleRefusal,
     },
     /// The sensor sequence went back while time advanced: a new plant run.
     PlantRestarted {

@@ -14,7 +14,7 @@ use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
 use tribo_protocol::{SensorSample, sensor_flags};
 use tribo_rt::OpenError;
 use tribo_rt::clock::{Pacer, now_ns};
-use tribo_rt::ipc::{DaemonEndpoint, TransferError};
+use tribo_rt::ipc::{DaemonEndpoint, IpcError};
 use tribo_rt::realtime;
 
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
@@ -51,7 +51,7 @@ pub enum PluginError {
         /// The path configured.
         path: PathBuf,
         /// Why.
-        reason: crate::policy::Refusal,
+        reason: crate::policy::PolicyRefusal,
     },
 }
 
@@ -75,7 +75,7 @@ pub enum DaemonError {
     Open(#[from] OpenError),
     /// Exchanging samples failed.
     #[error(transparent)]
-    Transfer(#[from] TransferError),
+    Transfer(#[from] IpcError),
     /// No sensor sample arrived within the start-up timeout.
     #[error(
         "no sensor sample from instance {instance:?} within {timeout_ms} ms (is tribo-plant running with the same [ipc] instance?)"
@@ -574,20 +574,7 @@ fn run_loaded(
         stats,
         Arc::clone(&live),
     );
-    let watch = supervisor::Watch {
-        live: &live,
-        stop,
-        stall: cfg.faults.loop_stall,
-        crash: Some(crash),
-        loop_cpu: cfg.realtime.cpu,
-        status: status_line,
-    };
-    // The supervisor starts first, from this thread before it takes its real-time
-    // settings: a thread inherits its creator's policy and CPU, and one at the loop's
-    // priority on the loop's CPU would never run while the loop does. The control and
-    // writer threads exist already. No endpoint: the timer baseline.
-    let (result, loop_allocations, tick, granted) =
-        supervisor::supervise(watch, move || run_loop(cfg, ep, tick, stop));
+    let (result, loop_allocations, tick, granted) = supervised(cfg, stop, crash, &live, ep, tick);
     tribo_rt::process::expect_exit();
     if let Ok(Some(sequence)) = result {
         tracing::info!(sequence, "the plant finished its run");
@@ -658,6 +645,30 @@ fn controller(
             cfg.swap.budget_ns,
         ),
     )
+}
+
+/// Runs the loop under the supervisor. The supervisor starts first, from this thread
+/// before the loop takes its real-time settings: a thread inherits its creator's policy
+/// and CPU, and one at the loop's priority on the loop's CPU would never run while the
+/// loop does. The control and writer threads exist already. No endpoint: the timer
+/// baseline.
+fn supervised(
+    cfg: &DaemonConfig,
+    stop: &AtomicBool,
+    crash: &Arc<CrashMemory>,
+    live: &Arc<Live>,
+    ep: Option<DaemonEndpoint>,
+    tick: Tick,
+) -> Ended {
+    let watch = supervisor::Watch {
+        live,
+        stop,
+        stall: cfg.faults.loop_stall,
+        crash: Some(crash),
+        loop_cpu: cfg.realtime.cpu,
+        status: status_line,
+    };
+    supervisor::supervise(watch, move || run_loop(cfg, ep, tick, stop))
 }
 
 /// What the loop thread hands back: how it ended, what it allocated, its tick state and

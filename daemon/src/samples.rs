@@ -8,7 +8,7 @@ use tribo_protocol::SensorSample;
 
 /// Why a sample was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Refusal {
+pub enum SampleRefusal {
     /// A value is NaN or infinite.
     NonFinite,
     /// Its timestamp is not after the last accepted one (repeated or backwards).
@@ -17,7 +17,7 @@ pub enum Refusal {
     BeltSpeedOutOfRange,
 }
 
-impl Refusal {
+impl SampleRefusal {
     /// A short name, for logs and counters.
     pub fn name(self) -> &'static str {
         match self {
@@ -37,7 +37,7 @@ pub enum Verdict {
         restarted: bool,
     },
     /// Do not use it.
-    Refused(Refusal),
+    Refused(SampleRefusal),
 }
 
 /// The checks, and what they remember of the last accepted sample.
@@ -79,14 +79,14 @@ impl SampleGate {
             None => self.seen = Some(sample.sequence),
         }
         if !sample.is_finite() {
-            return Verdict::Refused(Refusal::NonFinite);
+            return Verdict::Refused(SampleRefusal::NonFinite);
         }
         if sample.belt_speed_m_per_s.abs() > self.max_belt_speed_m_per_s {
-            return Verdict::Refused(Refusal::BeltSpeedOutOfRange);
+            return Verdict::Refused(SampleRefusal::BeltSpeedOutOfRange);
         }
         let restarted = match self.last {
             Some((_, timestamp)) if sample.timestamp_ns <= timestamp => {
-                return Verdict::Refused(Refusal::TimeNotAdvancing);
+                return Verdict::Refused(SampleRefusal::TimeNotAdvancing);
             }
             Some((sequence, _)) => sample.sequence <= sequence,
             None => false,
@@ -124,20 +124,20 @@ mod tests {
         assert_eq!(g.check(&sample(0, 100)), ok);
         let mut nan = sample(1, 200);
         nan.position_m = f64::NAN;
-        assert_eq!(g.check(&nan), Verdict::Refused(Refusal::NonFinite));
+        assert_eq!(g.check(&nan), Verdict::Refused(SampleRefusal::NonFinite));
         let mut fast = sample(1, 200);
         fast.belt_speed_m_per_s = -2.5;
         assert_eq!(
             g.check(&fast),
-            Verdict::Refused(Refusal::BeltSpeedOutOfRange)
+            Verdict::Refused(SampleRefusal::BeltSpeedOutOfRange)
         );
         assert_eq!(
             g.check(&sample(1, 100)),
-            Verdict::Refused(Refusal::TimeNotAdvancing)
+            Verdict::Refused(SampleRefusal::TimeNotAdvancing)
         );
         assert_eq!(
             g.check(&sample(1, 50)),
-            Verdict::Refused(Refusal::TimeNotAdvancing)
+            Verdict::Refused(SampleRefusal::TimeNotAdvancing)
         );
         assert_eq!(g.check(&sample(1, 200)), ok);
         // The refused samples arrived: no sequence number was lost so far.

@@ -29,7 +29,7 @@ use crate::control::{Controller, TickOutcome};
 use crate::metrics::{Live, Stats};
 use crate::models::{self, Report, Slot};
 use crate::recorder::{Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
-use crate::samples::{Refusal, SampleGate, Verdict};
+use crate::samples::{SampleGate, SampleRefusal, Verdict};
 
 /// What the control thread asks of the loop.
 // Held inline in the queue's preallocated slots: a box would be freed on the loop.
@@ -153,9 +153,9 @@ impl Tick {
                 let c = &mut self.stats.counters;
                 c.invalid_samples += 1;
                 match kind {
-                    Refusal::NonFinite => c.refused_non_finite += 1,
-                    Refusal::TimeNotAdvancing => c.refused_time += 1,
-                    Refusal::BeltSpeedOutOfRange => c.refused_belt_speed += 1,
+                    SampleRefusal::NonFinite => c.refused_non_finite += 1,
+                    SampleRefusal::TimeNotAdvancing => c.refused_time += 1,
+                    SampleRefusal::BeltSpeedOutOfRange => c.refused_belt_speed += 1,
                 }
                 // Logged when refusals start, not for each of a run of them.
                 if !self.refusing {

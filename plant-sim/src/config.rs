@@ -206,7 +206,7 @@ pub struct PlantConfig {
     /// Realtime overrun policy.
     pub overrun: Overrun,
     /// Real-time settings of the loop thread.
-    pub realtime: tribo_rt::realtime::Request,
+    pub realtime: tribo_rt::realtime::RealtimeConfig,
     /// Mechanics.
     pub plant: PlantParams,
     /// Initial position, m.
@@ -347,7 +347,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
         force_noise_n: v.non_negative("sensor.force_noise_n", s.force_noise_n),
         seed: s.seed,
     };
-    let realtime = tribo_rt::realtime::Request::validate(&mut v, "realtime", &raw.realtime);
+    let realtime = tribo_rt::realtime::RealtimeConfig::validate(&mut v, "realtime", &raw.realtime);
     let period_s = 1.0 / rate;
     let steps = (duration * rate).round().max(0.0) as u64;
     v.finish(PlantConfig {

@@ -9,7 +9,7 @@ use std::time::Duration;
 use tribo_protocol::{SensorSample, sensor_flags};
 use tribo_rt::OpenError;
 use tribo_rt::clock::{Pacer, now_ns};
-use tribo_rt::ipc::{PlantEndpoint, TransferError};
+use tribo_rt::ipc::{IpcError, PlantEndpoint};
 use tribo_rt::stats::{Latency, Percentiles};
 
 use crate::config::{Mode, PlantConfig, Wait};
@@ -56,7 +56,7 @@ pub enum RunError {
     Open(#[from] OpenError),
     /// Exchanging samples failed.
     #[error(transparent)]
-    Transfer(#[from] TransferError),
+    Transfer(#[from] IpcError),
     /// No daemon subscribed within the start-up timeout.
     #[error(
         "no daemon connected to instance {instance:?} within {timeout_ms} ms (is tribod running with the same [ipc] instance?)"
@@ -319,7 +319,7 @@ fn realtime(
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
     let period_ns = (cfg.period_s * 1e9).round() as u64;
-    let publish = |sim: &mut Simulation, stale: bool| -> Result<(), TransferError> {
+    let publish = |sim: &mut Simulation, stale: bool| -> Result<(), IpcError> {
         let mut sample: SensorSample = sim.measure(now_ns());
         if stale {
             sample.flags |= sensor_flags::ACTUATOR_STALE;

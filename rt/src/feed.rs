@@ -17,7 +17,7 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use tribo_protocol::{EventSample, ServiceNames, TelemetrySample};
 
-use crate::ipc::{OpenError, TransferError, node, protocol_verifier, service_name};
+use crate::ipc::{IpcError, OpenError, node, protocol_verifier, service_name};
 
 /// Samples a feed's subscriber queue holds: 2.5 s of telemetry at 100 Hz.
 pub const FEED_BUFFER: usize = 256;
@@ -107,9 +107,9 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> FeedPublisher<T> {
     }
 
     /// Publishes `value` without ever waiting; says who got it and who missed it.
-    pub fn publish(&self, value: T) -> Result<Delivery, TransferError> {
+    pub fn publish(&self, value: T) -> Result<Delivery, IpcError> {
         let subscribers = self.subscribers();
-        let err = |e: &dyn Debug| TransferError::Send {
+        let err = |e: &dyn Debug| IpcError::Send {
             service: self.name.clone(),
             reason: format!("{e:?}"),
         };
@@ -168,11 +168,11 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> FeedSubscriber<T> {
     }
 
     /// The oldest unread sample, if any.
-    pub fn receive(&self) -> Result<Option<T>, TransferError> {
+    pub fn receive(&self) -> Result<Option<T>, IpcError> {
         self.subscriber
             .receive()
             .map(|s| s.map(|s| *s))
-            .map_err(|e| TransferError::Receive {
+            .map_err(|e| IpcError::Receive {
                 service: self.name.clone(),
                 reason: format!("{e:?}"),
             })

@@ -85,7 +85,7 @@ pub enum OpenError {
 
 /// A failure while exchanging samples.
 #[derive(Debug, thiserror::Error)]
-pub enum TransferError {
+pub enum IpcError {
     /// Loaning or sending a sample failed.
     #[error("cannot send on {service:?}: {reason}")]
     Send {
@@ -253,8 +253,8 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
 
     /// Publishes one sample (zero-copy: written straight into shared memory). What it
     /// allocates is iceoryx2's (see [`crate::audit`]).
-    pub fn send(&self, value: Out) -> Result<(), TransferError> {
-        let err = |e: &dyn Debug| TransferError::Send {
+    pub fn send(&self, value: Out) -> Result<(), IpcError> {
+        let err = |e: &dyn Debug| IpcError::Send {
             service: self.out_name.clone(),
             reason: format!("{e:?}"),
         };
@@ -266,25 +266,25 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
     }
 
     /// Wakes the peer if it waits in [`Endpoint::wait`] (lockstep).
-    pub fn notify(&self) -> Result<(), TransferError> {
+    pub fn notify(&self) -> Result<(), IpcError> {
         self.notifier
             .notify()
             .map(|_| ())
-            .map_err(|e| TransferError::Send {
+            .map_err(|e| IpcError::Send {
                 service: self.out_name.clone(),
                 reason: format!("{e:?}"),
             })
     }
 
     /// The oldest unread sample, if any.
-    pub fn receive(&self) -> Result<Option<In>, TransferError>
+    pub fn receive(&self) -> Result<Option<In>, IpcError>
     where
         In: Copy,
     {
         // A peer's port that appeared since is connected inside this call.
         match crate::audit::in_ipc(|| self.subscriber.receive().map(|s| s.map(|s| *s))) {
             Ok(sample) => Ok(sample),
-            Err(e) => Err(TransferError::Receive {
+            Err(e) => Err(IpcError::Receive {
                 service: self.in_name.clone(),
                 reason: format!("{e:?}"),
             }),
@@ -293,7 +293,7 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
 
     /// The newest unread sample, if any; older unread samples are consumed and counted in
     /// `skipped`.
-    pub fn receive_latest(&self, skipped: &mut u64) -> Result<Option<In>, TransferError>
+    pub fn receive_latest(&self, skipped: &mut u64) -> Result<Option<In>, IpcError>
     where
         In: Copy,
     {
@@ -309,12 +309,12 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
 
     /// Blocks until the peer notifies, `timeout` passes or a signal arrives. Spurious returns
     /// are possible: callers re-check [`Endpoint::receive`] (and their stop flags).
-    pub fn wait(&self, timeout: Duration) -> Result<(), TransferError> {
+    pub fn wait(&self, timeout: Duration) -> Result<(), IpcError> {
         match self.listener.timed_wait(|_| {}, timeout) {
             // A signal (SIGHUP for a reload, SIGTERM for a stop) ends the wait early; the
             // caller's loop sees what the handler set.
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-            Err(e) => Err(TransferError::Wait {
+            Err(e) => Err(IpcError::Wait {
                 service: self.in_name.clone(),
                 reason: format!("{e:?}"),
             }),

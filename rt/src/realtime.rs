@@ -57,7 +57,7 @@ impl Default for RawRealtime {
 
 /// A validated real-time request.
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Request {
+pub struct RealtimeConfig {
     /// Policy of the loop thread.
     pub policy: Policy,
     /// Priority (1..99 for FIFO and RR).
@@ -76,7 +76,7 @@ pub struct Request {
     pub require_rt: bool,
 }
 
-impl Request {
+impl RealtimeConfig {
     /// Validates the raw section; `section` is its TOML name (`realtime`).
     pub fn validate(v: &mut Validator, section: &str, raw: &RawRealtime) -> Self {
         if raw.policy != Policy::Other {
@@ -155,7 +155,7 @@ fn prefault_stack(bytes: usize) {
 
 /// Applies `request` to the calling thread (and, for memory locking, the process).
 /// Returns what was granted; with `require_rt` any refusal is an error.
-pub fn apply(request: &Request) -> Result<(Guard, Vec<Granted>), NotGranted> {
+pub fn apply(request: &RealtimeConfig) -> Result<(Guard, Vec<Granted>), NotGranted> {
     let mut report = Vec::new();
     let mut guard = Guard::default();
     let mut record = |setting: &'static str, requested: String, result: Result<(), String>| {
@@ -321,7 +321,7 @@ fn uname() -> (String, String) {
 
 /// `--doctor`: prints the host facts for `request`; [`crate::ExitCode::NotGranted`] when a
 /// setting cannot be granted and `require_rt` is set.
-pub fn doctor(request: &Request) -> crate::ExitCode {
+pub fn doctor(request: &RealtimeConfig) -> crate::ExitCode {
     let facts = HostFacts::gather(request);
     println!("{facts}");
     let refused = facts.can_grant.iter().any(|g| g.refused.is_some());
@@ -334,7 +334,7 @@ pub fn doctor(request: &Request) -> crate::ExitCode {
 
 impl HostFacts {
     /// Reads the host facts and checks whether `request` can be granted.
-    pub fn gather(request: &Request) -> Self {
+    pub fn gather(request: &RealtimeConfig) -> Self {
         let (kernel_release, kernel_version) = uname();
         let preemption = if read("/sys/kernel/realtime").as_deref() == Some("1")
             || kernel_version.contains("PREEMPT_RT")

@@ -183,10 +183,9 @@ impl ModelBook {
                 Some(self.swap_refused(generation, &why))
             }
             Report::Refused { generation, why } => {
-                tracing::warn!(generation, "the loop refused a command: {why}");
-                (generation != 0).then(|| {
-                    self.swap_refused(generation, &format!("the loop refused the swap: {why}"))
-                })
+                tracing::warn!(?generation, "the loop refused a command: {why}");
+                generation
+                    .map(|g| self.swap_refused(g, &format!("the loop refused the swap: {why}")))
             }
             Report::RolledBack {
                 from,
@@ -327,7 +326,13 @@ fn switches(report: &Report) -> bool {
                 replaced_by: Some(_),
                 ..
             }
-    ) || matches!(report, Report::Refused { generation, .. } if *generation != 0)
+    ) || matches!(
+        report,
+        Report::Refused {
+            generation: Some(_),
+            ..
+        }
+    )
 }
 
 /// A shadow trial's refusal, in words.
@@ -463,12 +468,12 @@ mod tests {
     fn a_refusal_counts_as_a_refused_swap_only_when_it_carries_a_generation() {
         let mut book = book();
         let plain = book.absorb(&Report::Refused {
-            generation: 0,
+            generation: None,
             why: Refusal::NoFault,
         });
         assert!(!plain.switched && plain.event.is_none());
         let swap = book.absorb(&Report::Refused {
-            generation: 4,
+            generation: Some(4),
             why: Refusal::NoActiveModel,
         });
         assert!(swap.switched);

@@ -40,7 +40,10 @@ impl Manager {
         let (generation, tick) = self
             .ask(Command::FaultReset, 0, |r| match r {
                 Report::FaultCleared { generation, tick } => Some(Ok((*generation, *tick))),
-                Report::Refused { generation: 0, why } => Some(Err(why.to_string())),
+                Report::Refused {
+                    generation: None,
+                    why,
+                } => Some(Err(why.to_string())),
                 _ => None,
             })?
             .map_err(ControlError::by_loop("fault reset refused: "))?;

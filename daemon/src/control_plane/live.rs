@@ -94,7 +94,7 @@ impl Manager {
                     params,
                     ..
                 } => Some(Ok((*tick, *at_ns, *params))),
-                Report::Refused { generation, why } if *generation == replaced.unwrap_or(0) => {
+                Report::Refused { generation, why } if *generation == replaced => {
                     Some(Err(why.to_string()))
                 }
                 _ => None,

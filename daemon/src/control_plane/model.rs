@@ -44,7 +44,10 @@ impl Manager {
                     buffer,
                     len,
                 } => Some(Ok((*generation, *tick, buffer[..*len].to_vec()))),
-                Report::Refused { generation: 0, why } => Some(Err(why.to_string())),
+                Report::Refused {
+                    generation: None,
+                    why,
+                } => Some(Err(why.to_string())),
                 _ => None,
             })?
             .map_err(refused)?;

@@ -123,7 +123,7 @@ impl Manager {
                 generation: g,
                 report,
             } if *g == generation => Some(Outcome::Shadow(*report)),
-            Report::Refused { generation: g, why } if *g == generation => {
+            Report::Refused { generation: g, why } if *g == Some(generation) => {
                 Some(Outcome::Refused(why.to_string()))
             }
             _ => None,
@@ -293,7 +293,10 @@ impl Manager {
                     cause: None,
                     ..
                 } => Some(Ok((*from, *to, *at_ns))),
-                Report::Refused { generation: 0, why } => Some(Err(why.to_string())),
+                Report::Refused {
+                    generation: None,
+                    why,
+                } => Some(Err(why.to_string())),
                 _ => None,
             })?
             .map_err(ControlError::by_loop(""))?;

@@ -104,7 +104,10 @@ impl Models {
             }),
             Command::Rollback => {
                 if let Err(why) = self.roll_back(tick, None) {
-                    self.report(Report::Refused { generation: 0, why });
+                    self.report(Report::Refused {
+                        generation: None,
+                        why,
+                    });
                 }
             }
             Command::Set {
@@ -191,7 +194,10 @@ impl Models {
                 self.start_transfer();
                 self.report(Report::FaultCleared { generation, tick });
             }
-            Err(why) => self.report(Report::Refused { generation: 0, why }),
+            Err(why) => self.report(Report::Refused {
+                generation: None,
+                why,
+            }),
         }
     }
 
@@ -214,7 +220,10 @@ impl Models {
             }),
             Err(why) => {
                 self.give_back(buffer);
-                self.report(Report::Refused { generation: 0, why });
+                self.report(Report::Refused {
+                    generation: None,
+                    why,
+                });
             }
         }
     }

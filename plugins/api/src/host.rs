@@ -176,7 +176,7 @@ pub enum EstimateError {
 /// and allocation-free, for a hand-over at a tick boundary. The model's message is in
 /// [`Instance::last_error`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-pub enum TransferError {
+pub enum StateTransferError {
     /// The state needs more room than the buffer has.
     #[error("the state needs {needed} bytes, the buffer holds {capacity}")]
     TooSmall {
@@ -820,7 +820,7 @@ impl Instance {
                     buf.truncate(len);
                     return Ok(buf);
                 }
-                Err(TransferError::TooSmall { needed, .. }) if needed > buf.len() => {
+                Err(StateTransferError::TooSmall { needed, .. }) if needed > buf.len() => {
                     buf.resize(needed, 0);
                 }
                 Err(_) => return Err(self.state_error("export_state")),
@@ -830,9 +830,9 @@ impl Instance {
 
     /// Writes the model's state into `buf`, returns its length. The host side allocates
     /// nothing; whether the model does is up to the plugin (see `docs/hot-swap.md`).
-    pub fn export_state_into(&mut self, buf: &mut [u8]) -> Result<usize, TransferError> {
+    pub fn export_state_into(&mut self, buf: &mut [u8]) -> Result<usize, StateTransferError> {
         if self.poisoned {
-            return Err(TransferError::Panicked);
+            return Err(StateTransferError::Panicked);
         }
         let mut len = 0usize;
         let _call = crate::calls::ModelCall::enter();
@@ -844,9 +844,9 @@ impl Instance {
     }
 
     /// Replaces the model's state with `state`; the host side allocates nothing.
-    pub fn import_state_from(&mut self, state: &[u8]) -> Result<(), TransferError> {
+    pub fn import_state_from(&mut self, state: &[u8]) -> Result<(), StateTransferError> {
         if self.poisoned {
-            return Err(TransferError::Panicked);
+            return Err(StateTransferError::Panicked);
         }
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `state` valid for its length.
@@ -860,18 +860,18 @@ impl Instance {
         rc: i32,
         len: usize,
         capacity: usize,
-    ) -> Result<usize, TransferError> {
+    ) -> Result<usize, StateTransferError> {
         match rc {
             status::OK => Ok(len),
-            status::BUFFER_TOO_SMALL => Err(TransferError::TooSmall {
+            status::BUFFER_TOO_SMALL => Err(StateTransferError::TooSmall {
                 needed: len,
                 capacity,
             }),
             status::PANICKED => {
                 self.poisoned = true;
-                Err(TransferError::Panicked)
+                Err(StateTransferError::Panicked)
             }
-            _ => Err(TransferError::Refused),
+            _ => Err(StateTransferError::Refused),
         }
     }
 

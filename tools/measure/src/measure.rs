@@ -17,7 +17,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tribo_rt::realtime::{HostFacts, Policy, Request};
+use tribo_rt::realtime::{HostFacts, Policy, RealtimeConfig};
 use tribo_rt::stats::Percentiles;
 
 /// What to measure and how.
@@ -455,7 +455,7 @@ where
 /// Runs the whole measurement; `progress` is told each step.
 /// The host's facts for the real-time settings `opts` asks for.
 pub fn host_facts(opts: &Options) -> HostFacts {
-    let request = Request {
+    let request = RealtimeConfig {
         policy: if opts.realtime {
             Policy::Fifo
         } else {
