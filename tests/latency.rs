@@ -27,7 +27,10 @@ fn measure(dir: &std::path::Path, args: &[&str]) -> (Finished, std::path::PathBu
 #[test]
 fn a_short_measurement_run_writes_a_consistent_report() {
     let dir = TempDir::new().unwrap();
-    let (run, out) = measure(dir.path(), &["--duration", "1.5", "--no-cyclictest"]);
+    let (run, out) = measure(
+        dir.path(),
+        &["--duration", "1.5", "--rounds", "2", "--no-cyclictest"],
+    );
     assert!(
         run.stdout
             .contains("full loop / timer baseline, wake-up p99"),
@@ -55,7 +58,7 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         assert_eq!(recorded, ticks, "{name}: histogram total");
         // The IPC runs start ticking with the plant's first sample, a few ms in (more when
         // the host stalls at that moment: stalls of 190 ms have been seen).
-        let startup = if name == "timer" { 2 } else { 500 };
+        let startup = 2 * if name == "timer" { 2 } else { 500 };
         assert!(
             ticks + misses + startup >= expected && ticks <= expected,
             "{name}: {ticks} ticks + {misses} misses vs {expected}"
@@ -74,6 +77,43 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         }
         assert!(r["daemon_config"].as_str().unwrap().contains("[loop]"));
     }
+    // Two rounds of the four kinds, in rotating order, each window's figures kept.
+    let rounds = report["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 2);
+    assert_eq!(rounds[0]["order"], serde_json::json!(names));
+    assert_eq!(
+        rounds[1]["order"],
+        serde_json::json!(["ipc", "full-stribeck", "full-neuro-fuzzy", "timer"])
+    );
+    for (i, run) in runs.iter().enumerate() {
+        let windows: u64 = rounds
+            .iter()
+            .map(|r| r["windows"][i]["ticks"].as_u64().unwrap())
+            .sum();
+        assert_eq!(windows, run["ticks"].as_u64().unwrap(), "{}", run["name"]);
+    }
+    // A ratio per loop, its interval around its median, "noise" exactly when it spans 1.
+    let ratios = report["ratios"].as_array().unwrap();
+    let loops: Vec<&str> = ratios.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(loops, ["ipc", "full-stribeck", "full-neuro-fuzzy"]);
+    for r in ratios {
+        let (low, median, high) = (
+            r["low"].as_f64().unwrap(),
+            r["median"].as_f64().unwrap(),
+            r["high"].as_f64().unwrap(),
+        );
+        assert!(low <= median && median <= high, "{r}");
+        assert_eq!(r["per_round"].as_array().unwrap().len(), 2);
+        assert_eq!(r["within_noise"], low <= 1.0 && 1.0 <= high, "{r}");
+    }
+    let host = report["host_miss_fraction"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&host));
+    assert!(
+        run.stdout
+            .contains("the host itself (timer baseline) missed"),
+        "{}",
+        run.stdout
+    );
     assert!(report["host"]["kernel_release"].as_str().is_some());
     assert!(report["full_over_timer_p99"].as_f64().unwrap() > 0.0);
     let histogram = std::fs::read_to_string(out.join("histogram.txt")).unwrap();

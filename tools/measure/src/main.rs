@@ -13,17 +13,23 @@ mod swap;
 use measure::{Options, measure};
 
 /// Measures the control loop's wake-up latency, compute time and round trip: the timer
-/// baseline, the IPC loop, the full loop with Stribeck and with neuro-fuzzy, and cyclictest
-/// when installed; writes DIR/report.json, DIR/histogram.txt and a plot.
+/// baseline, the IPC loop, the full loop with Stribeck and with neuro-fuzzy, interleaved in
+/// short windows over several rounds (each ratio to the timer baseline a median over the
+/// rounds, with its bootstrap interval), then cyclictest when installed; writes
+/// DIR/report.json, DIR/histogram.txt and a plot.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
     /// Loop rate, Hz.
     #[arg(long, default_value_t = 1000.0)]
     rate: f64,
-    /// Length of each run, s.
-    #[arg(long, default_value_t = 10.0)]
-    duration: f64,
+    /// Length of each window, s (default 2; with --swaps, of each run, default 10).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Rounds of interleaved windows: each round runs the timer baseline, the IPC loop and
+    /// the two full loops once, in rotating order; each ratio is a median over the rounds.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    rounds: u32,
     /// Output folder.
     #[arg(long, default_value = "out/measure")]
     out: PathBuf,
@@ -54,8 +60,10 @@ fn main() -> std::process::ExitCode {
 
 fn cli() -> ExitCode {
     let args = Args::parse();
-    let valid =
-        (1.0..=100_000.0).contains(&args.rate) && args.duration > 0.0 && args.duration.is_finite();
+    let duration = args
+        .duration
+        .unwrap_or(if args.swaps.is_some() { 10.0 } else { 2.0 });
+    let valid = (1.0..=100_000.0).contains(&args.rate) && duration > 0.0 && duration.is_finite();
     if !valid {
         eprintln!("tribo-measure: --rate must be in [1, 100000] Hz and --duration > 0 s");
         return ExitCode::Usage;
@@ -72,7 +80,8 @@ fn cli() -> ExitCode {
     };
     let options = Options {
         rate_hz: args.rate,
-        duration_s: args.duration,
+        duration_s: duration,
+        rounds: args.rounds,
         out: args.out.clone(),
         bin_dir,
         realtime: !args.no_rt,

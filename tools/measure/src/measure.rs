@@ -25,8 +25,11 @@ use tribo_rt::stats::Percentiles;
 pub struct Options {
     /// Loop rate, Hz.
     pub rate_hz: f64,
-    /// Length of each run, s.
+    /// Length of each run (each window of a round), s.
     pub duration_s: f64,
+    /// Rounds of interleaved windows (timer baseline, IPC loop, full loops, in rotating
+    /// order).
+    pub rounds: u32,
     /// Output folder.
     pub out: PathBuf,
     /// Where `tribod`, `tribo-plant` and the plugins are.
@@ -78,6 +81,51 @@ pub struct Run {
     pub realtime_granted: serde_json::Value,
 }
 
+/// One round of interleaved windows.
+#[derive(Debug, Clone, Serialize)]
+pub struct Round {
+    /// From 0.
+    pub round: u32,
+    /// The kinds in the order they ran.
+    pub order: Vec<String>,
+    /// Each window's figures, in the plan's order (timer first).
+    pub windows: Vec<Window>,
+}
+
+/// One window of a round.
+#[derive(Debug, Clone, Serialize)]
+pub struct Window {
+    /// The kind of run.
+    pub name: String,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Releases it held.
+    pub expected_ticks: u64,
+    /// Deadline misses.
+    pub deadline_misses: u64,
+    /// Wake-up p99, ns.
+    pub wake_up_p99_ns: u64,
+    /// Wake-up maximum, ns.
+    pub wake_up_max_ns: u64,
+}
+
+/// A loop's wake-up p99 over the timer baseline's of the same round.
+#[derive(Debug, Clone, Serialize)]
+pub struct Ratio {
+    /// The loop (`ipc`, `full-stribeck`, ...).
+    pub name: String,
+    /// The ratio in each round.
+    pub per_round: Vec<f64>,
+    /// Their median.
+    pub median: f64,
+    /// The 95 % bootstrap interval of the median.
+    pub low: f64,
+    /// See `low`.
+    pub high: f64,
+    /// The interval spans 1: the loop cannot be told from the host's own noise.
+    pub within_noise: bool,
+}
+
 /// The whole measurement.
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
@@ -87,9 +135,17 @@ pub struct Report {
     pub rate_hz: f64,
     /// Length of each run, s.
     pub duration_s: f64,
-    /// The runs in order.
+    /// One run per kind, its windows merged: ticks and misses summed, the wake-up
+    /// histogram added up (its percentiles are the whole run's); the figures a histogram
+    /// does not carry are the median window's (by wake-up p99). Then cyclictest.
     pub runs: Vec<Run>,
-    /// Full loop (Stribeck) wake-up p99 over the timer baseline's.
+    /// Each round: its order and every window's figures.
+    pub rounds: Vec<Round>,
+    /// Each loop's wake-up p99 over the timer baseline's, round by round.
+    pub ratios: Vec<Ratio>,
+    /// The share of its deadlines the timer baseline missed over all rounds: the host's own.
+    pub host_miss_fraction: f64,
+    /// Full loop (Stribeck) wake-up p99 over the timer baseline's: the median over rounds.
     pub full_over_timer_p99: Option<f64>,
     /// Timer baseline wake-up p99 over cyclictest's.
     pub timer_over_cyclictest_p99: Option<f64>,
@@ -142,7 +198,17 @@ fn log(dir: &Path, name: &str) -> anyhow::Result<Stdio> {
 }
 
 pub fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Run> {
-    one_run_with(opts, name, model, |_| Ok(())).map(|(run, ())| run)
+    one_window(opts, name, None, model)
+}
+
+/// One run as window `round` of a round (its folder `NAME/round-N`).
+fn one_window(
+    opts: &Options,
+    name: &str,
+    round: Option<u32>,
+    model: Option<&str>,
+) -> anyhow::Result<Run> {
+    one_run_in(opts, name, round, model, |_| Ok(())).map(|(run, ())| run)
 }
 
 /// One run, with `during(instance)` called while the daemon runs.
@@ -152,9 +218,27 @@ pub fn one_run_with<T>(
     model: Option<&str>,
     during: impl FnOnce(&str) -> anyhow::Result<T>,
 ) -> anyhow::Result<(Run, T)> {
-    let dir = opts.out.join(name);
+    one_run_in(opts, name, None, model, during)
+}
+
+fn one_run_in<T>(
+    opts: &Options,
+    name: &str,
+    round: Option<u32>,
+    model: Option<&str>,
+    during: impl FnOnce(&str) -> anyhow::Result<T>,
+) -> anyhow::Result<(Run, T)> {
+    let (dir, instance) = match round {
+        None => (
+            opts.out.join(name),
+            format!("measure-{}-{name}", std::process::id()),
+        ),
+        Some(r) => (
+            opts.out.join(name).join(format!("round-{r}")),
+            format!("measure-{}-{name}-{r}", std::process::id()),
+        ),
+    };
     std::fs::create_dir_all(&dir)?;
-    let instance = format!("measure-{}-{name}", std::process::id());
     let mode = if model.is_none() && name == "timer" {
         "timer"
     } else {
@@ -255,6 +339,117 @@ pub fn one_run_with<T>(
     Ok((run, during))
 }
 
+/// The kinds of run a measurement interleaves: the timer baseline first (the ratios'
+/// denominator), then the IPC loop and the full loops.
+const PLAN: [(&str, Option<&str>); 4] = [
+    ("timer", None),
+    ("ipc", None),
+    ("full-stribeck", Some("libtribo_plugin_stribeck.so")),
+    ("full-neuro-fuzzy", Some("libtribo_plugin_neuro_fuzzy.so")),
+];
+
+/// A kind's windows as one run: counts summed, wake-up histograms added; the rest is the
+/// median window's (by wake-up p99).
+fn merged(windows: &[Run]) -> Run {
+    let mut histogram = std::collections::BTreeMap::<u64, u64>::new();
+    for w in windows {
+        for &(ns, count) in &w.wake_up_recorded {
+            *histogram.entry(ns).or_default() += count;
+        }
+    }
+    let recorded: Vec<(u64, u64)> = histogram.into_iter().collect();
+    let mut by_p99: Vec<&Run> = windows.iter().collect();
+    by_p99.sort_by_key(|w| w.wake_up_ns.p99);
+    let typical = by_p99[by_p99.len() / 2];
+    let sum = |f: fn(&Run) -> u64| windows.iter().map(f).sum::<u64>();
+    Run {
+        name: typical.name.clone(),
+        ticks: sum(|w| w.ticks),
+        expected_ticks: sum(|w| w.expected_ticks),
+        deadline_misses: sum(|w| w.deadline_misses),
+        stale_ticks: sum(|w| w.stale_ticks),
+        wake_up_ns: percentiles_of(&recorded),
+        wake_up_recorded: recorded,
+        ..typical.clone()
+    }
+}
+
+impl Window {
+    fn of(run: &Run) -> Self {
+        Self {
+            name: run.name.clone(),
+            ticks: run.ticks,
+            expected_ticks: run.expected_ticks,
+            deadline_misses: run.deadline_misses,
+            wake_up_p99_ns: run.wake_up_ns.p99,
+            wake_up_max_ns: run.wake_up_ns.max,
+        }
+    }
+}
+
+impl Ratio {
+    /// `windows`' wake-up p99 over `baseline`'s, round by round.
+    fn of(name: &str, windows: &[Run], baseline: &[Run]) -> Self {
+        let per_round: Vec<f64> = windows
+            .iter()
+            .zip(baseline)
+            .map(|(w, b)| w.wake_up_ns.p99 as f64 / (b.wake_up_ns.p99 as f64).max(1.0))
+            .collect();
+        let (low, high) = bootstrap_median_interval(&per_round, 0.95);
+        Self {
+            name: name.to_owned(),
+            median: median(&per_round),
+            within_noise: low <= 1.0 && 1.0 <= high,
+            low,
+            high,
+            per_round,
+        }
+    }
+}
+
+fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// The `level` interval of the median of `values` by the percentile bootstrap: the
+/// medians of 4000 resamples with replacement, their `(1 - level) / 2` and
+/// `(1 + level) / 2` quantiles. The resampling is seeded: the same rounds give the same
+/// interval.
+fn bootstrap_median_interval(values: &[f64], level: f64) -> (f64, f64) {
+    const RESAMPLES: usize = 4000;
+    if values.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
+    // SplitMix64: enough for resampling indices.
+    let mut next = || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let n = values.len();
+    let mut sample = vec![0.0; n];
+    let mut medians: Vec<f64> = (0..RESAMPLES)
+        .map(|_| {
+            for s in sample.iter_mut() {
+                *s = values[(next() % n as u64) as usize];
+            }
+            median(&sample)
+        })
+        .collect();
+    medians.sort_by(f64::total_cmp);
+    let at = |q: f64| medians[((RESAMPLES - 1) as f64 * q).round() as usize];
+    (at((1.0 - level) / 2.0), at((1.0 + level) / 2.0))
+}
+
 /// Percentiles from a histogram of (value ns, count) pairs.
 fn percentiles_of(hist: &[(u64, u64)]) -> Percentiles {
     let count: u64 = hist.iter().map(|h| h.1).sum();
@@ -290,9 +485,10 @@ fn percentiles_of(hist: &[(u64, u64)]) -> Percentiles {
     }
 }
 
-fn cyclictest(opts: &Options) -> Option<Run> {
+/// cyclictest for `seconds` (as long as the timer baseline's windows together).
+fn cyclictest(opts: &Options, seconds: f64) -> Option<Run> {
     let interval_us = (1e6 / opts.rate_hz).round() as u64;
-    let loops = (opts.duration_s * opts.rate_hz).round() as u64;
+    let loops = (seconds * opts.rate_hz).round() as u64;
     let mut cmd = Command::new("cyclictest");
     cmd.args(["-m", "-q", "-t", "1", "-h", "5000"])
         .args(["-p", &opts.priority.to_string()])
@@ -478,30 +674,57 @@ pub fn measure(
     host: HostFacts,
     mut progress: impl FnMut(&str),
 ) -> anyhow::Result<Report> {
-    let plan: [(&str, Option<&str>); 4] = [
-        ("timer", None),
-        ("ipc", None),
-        ("full-stribeck", Some("libtribo_plugin_stribeck.so")),
-        ("full-neuro-fuzzy", Some("libtribo_plugin_neuro_fuzzy.so")),
-    ];
-    let mut runs = Vec::new();
-    for (i, (name, model)) in plan.iter().enumerate() {
+    let rounds = opts.rounds.max(1);
+    let mut windows: Vec<Vec<Run>> = vec![Vec::new(); PLAN.len()];
+    let mut orders = Vec::new();
+    for round in 0..rounds {
+        // Rotating order: each kind runs first in some round and last in another, so a
+        // drift of the host over the measurement is spread over all of them.
+        let order: Vec<usize> = (0..PLAN.len())
+            .map(|i| (i + round as usize) % PLAN.len())
+            .collect();
+        for (step, &kind) in order.iter().enumerate() {
+            let (name, model) = PLAN[kind];
+            progress(&format!(
+                "[round {}/{rounds}, {}/{}] {name}: {} s at {} Hz",
+                round + 1,
+                step + 1,
+                PLAN.len(),
+                opts.duration_s,
+                opts.rate_hz
+            ));
+            windows[kind].push(one_window(opts, name, Some(round), model)?);
+        }
+        orders.push(
+            order
+                .iter()
+                .map(|&k| PLAN[k].0.to_owned())
+                .collect::<Vec<_>>(),
+        );
+    }
+    let mut runs: Vec<Run> = windows.iter().map(|w| merged(w)).collect();
+    let rounds_recorded = orders
+        .into_iter()
+        .enumerate()
+        .map(|(r, order)| Round {
+            round: r as u32,
+            order,
+            windows: windows.iter().map(|w| Window::of(&w[r])).collect(),
+        })
+        .collect();
+    let ratios: Vec<Ratio> = (1..PLAN.len())
+        .map(|k| Ratio::of(PLAN[k].0, &windows[k], &windows[0]))
+        .collect();
+    let (timer_misses, timer_expected) = windows[0].iter().fold((0, 0), |(m, e), w| {
+        (m + w.deadline_misses, e + w.expected_ticks)
+    });
+    if opts.cyclictest {
+        let seconds = opts.duration_s * f64::from(rounds);
         progress(&format!(
-            "[{}/{}] {name}: {} s at {} Hz",
-            i + 1,
-            plan.len() + 1,
-            opts.duration_s,
+            "cyclictest: {seconds} s at {} Hz (the timer baseline's windows together)",
             opts.rate_hz
         ));
-        runs.push(one_run(opts, name, *model)?);
-    }
-    if opts.cyclictest {
-        progress(&format!(
-            "[{}/{}] cyclictest",
-            plan.len() + 1,
-            plan.len() + 1
-        ));
-        if let Some(run) = cyclictest(opts) {
+        if let Some(run) = cyclictest(opts, seconds) {
             runs.push(run);
         } else {
             progress("cyclictest is not installed or failed; skipped");
@@ -512,6 +735,7 @@ pub fn measure(
             .find(|r| r.name == name)
             .map(|r| r.wake_up_ns.p99 as f64)
     };
+    let median_ratio = |name: &str| ratios.iter().find(|r| r.name == name).map(|r| r.median);
     let ratio = |a: Option<f64>, b: Option<f64>| match (a, b) {
         (Some(a), Some(b)) if b > 0.0 => Some(a / b),
         _ => None,
@@ -541,7 +765,10 @@ pub fn measure(
         host,
         rate_hz: opts.rate_hz,
         duration_s: opts.duration_s,
-        full_over_timer_p99: ratio(p99("full-stribeck"), p99("timer")),
+        full_over_timer_p99: median_ratio("full-stribeck"),
+        rounds: rounds_recorded,
+        host_miss_fraction: timer_misses as f64 / timer_expected.max(1) as f64,
+        ratios,
         timer_over_cyclictest_p99: ratio(p99("timer"), p99("cyclictest")),
         plot: plot_file,
         runs,
@@ -593,7 +820,7 @@ impl Report {
     pub fn write_header(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "{} Hz, {} s per run; preemption {}",
+            "{} Hz, {} s per window; preemption {}",
             self.rate_hz, self.duration_s, self.host.preemption
         )
     }
@@ -606,7 +833,36 @@ impl std::fmt::Display for Report {
         let fmt_ratio = |r: Option<f64>| r.map_or("n/a".to_owned(), |r| format!("{r:.2}"));
         writeln!(
             f,
-            "full loop / timer baseline, wake-up p99: {}",
+            "wake-up p99 over the timer baseline's, median of {} interleaved rounds [95 % bootstrap interval]:",
+            self.rounds.len()
+        )?;
+        for r in &self.ratios {
+            writeln!(
+                f,
+                "  {:<18} {:.2} [{:.2}, {:.2}]{}",
+                r.name,
+                r.median,
+                r.low,
+                r.high,
+                if r.within_noise {
+                    "  within the host's noise"
+                } else {
+                    ""
+                }
+            )?;
+        }
+        let timer = self.rounds.iter().flat_map(|r| r.windows.first());
+        let (misses, expected) = timer.fold((0, 0), |(m, e), w| {
+            (m + w.deadline_misses, e + w.expected_ticks)
+        });
+        writeln!(
+            f,
+            "the host itself (timer baseline) missed {:.3} % of its deadlines ({misses} of {expected})",
+            self.host_miss_fraction * 100.0
+        )?;
+        writeln!(
+            f,
+            "full loop / timer baseline, wake-up p99: {} (median over rounds)",
             fmt_ratio(self.full_over_timer_p99)
         )?;
         write!(
@@ -620,6 +876,19 @@ impl std::fmt::Display for Report {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_bootstrap_interval_holds_the_median_and_spans_one_only_when_it_should() {
+        let clear = [1.8, 1.9, 2.0, 2.1, 2.2];
+        let (low, high) = bootstrap_median_interval(&clear, 0.95);
+        assert!(low <= 2.0 && 2.0 <= high && low > 1.0, "{low} {high}");
+        let noisy = [0.6, 0.9, 1.1, 1.4, 2.5];
+        let (low, high) = bootstrap_median_interval(&noisy, 0.95);
+        assert!(low <= 1.0 && 1.0 <= high, "{low} {high}");
+        // Seeded: the same rounds, the same interval.
+        assert_eq!(bootstrap_median_interval(&noisy, 0.95), (low, high));
+        assert_eq!(median(&[3.0, 1.0, 2.0, 4.0]), 2.5);
+    }
 
     #[test]
     fn percentiles_from_a_histogram() {

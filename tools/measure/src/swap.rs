@@ -347,6 +347,7 @@ pub fn measure(
         opts.duration_s, opts.rate_hz
     ));
     let timer = one_run(opts, "timer", None)?;
+    let timer_miss_fraction = timer.deadline_misses as f64 / timer.expected_ticks.max(1) as f64;
     progress(&format!(
         "[2/3] no-swaps: {} s at {} Hz",
         opts.duration_s, opts.rate_hz
@@ -407,6 +408,9 @@ pub fn measure(
             rate_hz: opts.rate_hz,
             duration_s: opts.duration_s,
             runs: Vec::new(),
+            rounds: Vec::new(),
+            ratios: Vec::new(),
+            host_miss_fraction: timer_miss_fraction,
             full_over_timer_p99: None,
             timer_over_cyclictest_p99: None,
             plot: None,
