@@ -11,6 +11,8 @@
 //!   binary and plugin, then runs the whole test suite
 //!   (`cargo test --workspace --no-fail-fast ARGS..`): every test binary runs even after
 //!   one fails, and the run ends with a list of every failed test.
+//! - `bench [REV]`: the hot path's criterion benchmarks on REV (default `HEAD~1`) and on
+//!   the working tree, in one run, compared (see `bench.rs`); never part of CI.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
@@ -18,6 +20,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 
+mod bench;
 mod experiments;
 mod report;
 
@@ -384,9 +387,10 @@ fn main() -> ExitCode {
         }
         Some("test") => test(&args[1..]),
         Some("setup") => system_packages(),
+        Some("bench") => bench::run(&args[1..]),
         _ => {
             eprintln!(
-                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup"
+                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask bench [REV]"
             );
             return ExitCode::from(2);
         }
