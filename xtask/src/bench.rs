@@ -52,9 +52,17 @@ pub fn run(args: &[String]) -> Result<()> {
     Ok(())
 }
 
-/// Runs every bench of [`BENCHES`] in `tree`, sharing the workspace's target directory
-/// (the dependencies are built once) and `criterion` for the figures.
+/// Builds `tree` (release) and runs every bench of [`BENCHES`] in it, sharing the
+/// workspace's target directory (the dependencies are built once) and `criterion` for the
+/// figures.
 fn benches(tree: &Path, target: &Path, criterion: &Path, extra: &[&str]) -> Result<()> {
+    // The benches load the tree's own plugin libraries from the release directory.
+    let mut build = cargo();
+    build
+        .current_dir(tree)
+        .env("CARGO_TARGET_DIR", target)
+        .args(["build", "--release", "--workspace"]);
+    status(build)?;
     for (package, bench, _) in BENCHES {
         let mut cmd = cargo();
         cmd.current_dir(tree)
