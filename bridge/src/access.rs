@@ -101,7 +101,7 @@ pub const ANONYMOUS: &str = "anonymous";
 
 /// A user name: one key chunk, 1 to 64 characters of `[A-Za-z0-9_.-]`.
 pub fn valid_user(user: &str) -> bool {
-    keys::valid_rig(user)
+    keys::valid_name(user)
 }
 
 /// Every user's role.
@@ -175,8 +175,10 @@ impl Roles {
         }
         let changing = Request::authority_of(command) != Some(Authority::Read);
         let listed = |c: &str| allow.iter().any(|a| a == c);
-        // A rig that takes swaps takes their cancel.
-        let allowed = listed(command) || (command == "swap-cancel" && listed("swap"));
+        let allowed = listed(command)
+            || Request::COMES_WITH
+                .iter()
+                .any(|&(c, with)| c == command && listed(with));
         (changing && !allowed)
             .then(|| format!("its bridge's [remote] allow does not list {command}"))
     }

@@ -198,7 +198,7 @@ impl BridgeConfig {
     pub fn load(file: &Path) -> Result<Self, ConfigError> {
         let (raw, src): (Raw, String) = parse_file(file)?;
         let mut v = Validator::new(file, &src);
-        if !crate::keys::valid_rig(&raw.bridge.rig) {
+        if !crate::keys::valid_name(&raw.bridge.rig) {
             v.problem(
                 "bridge.rig",
                 format!(
@@ -213,7 +213,7 @@ impl BridgeConfig {
         for (i, instance) in raw.bridge.instances.iter().enumerate() {
             if let Err(e) = tribo_protocol::ServiceNames::new(instance) {
                 v.problem(&format!("bridge.instances[{i}]"), e.to_string());
-            } else if !crate::keys::valid_rig(instance) {
+            } else if !crate::keys::valid_name(instance) {
                 v.problem(
                     &format!("bridge.instances[{i}]"),
                     format!(

@@ -73,16 +73,15 @@ pub mod keys {
     ) -> Option<(&'a str, &'a str)> {
         let rest = key.strip_prefix(&format!("tribo/{rig}/{instance}/{COMMAND}/"))?;
         let (command, user) = rest.split_once('/')?;
-        let plain = |s: &str| valid_rig(s);
-        (plain(command) && plain(user)).then_some((command, user))
+        (valid_name(command) && valid_name(user)).then_some((command, user))
     }
 
-    /// A rig (or instance, or user) name names one key chunk: 1 to 64 characters of
-    /// `[A-Za-z0-9_.-]`, and never a wildcard.
-    pub fn valid_rig(rig: &str) -> bool {
-        !rig.is_empty()
-            && rig.len() <= 64
-            && rig
+    /// A name of a rig, an instance, a user or a command is one key chunk: 1 to 64
+    /// characters of `[A-Za-z0-9_.-]`, and never a wildcard.
+    pub fn valid_name(name: &str) -> bool {
+        !name.is_empty()
+            && name.len() <= 64
+            && name
                 .chars()
                 .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))
     }

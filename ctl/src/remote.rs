@@ -127,7 +127,7 @@ pub(crate) fn run(args: &Args) -> ExitCode {
         ("--instance", args.instance.as_str()),
         ("--user", net.user.as_deref().unwrap_or(ANONYMOUS)),
     ] {
-        if !keys::valid_rig(name) {
+        if !keys::valid_name(name) {
             eprintln!(
                 "triboctl: {flag} {name:?} is not a name: use 1 to 64 characters of [A-Za-z0-9_.-]"
             );

@@ -342,6 +342,10 @@ impl Request {
         ("model-save", Authority::Administer),
     ];
 
+    /// Commands that come with another: a rig whose `[remote] allow` lists the second
+    /// takes the first too (one that takes swaps takes their cancel).
+    pub const COMES_WITH: [(&'static str, &'static str); 1] = [("swap-cancel", "swap")];
+
     /// Who may send the command `name` (None: no such command).
     pub fn authority_of(name: &str) -> Option<Authority> {
         Self::TABLE
