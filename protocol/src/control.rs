@@ -963,6 +963,10 @@ mod tests {
             Request::changing().count() + reading.len(),
             Request::TABLE.len()
         );
+        for (command, with) in Request::COMES_WITH {
+            assert!(Request::authority_of(command).is_some_and(|a| a != Authority::Read));
+            assert!(Request::authority_of(with).is_some_and(|a| a != Authority::Read));
+        }
     }
 
     #[test]
