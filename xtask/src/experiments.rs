@@ -156,9 +156,23 @@ pub fn run(exp: &Experiment, bin: &Path, out: &Path, rulebase: Option<&Path>) ->
             .and_then(|m| m.get_mut("params"))
             .and_then(|p| p.as_table_mut())
             .context("rules = \"mined\" needs [daemon.friction_model.params]")?;
+        // As on a rig: the rulebase is a file in the daemon's `[paths] models` (the
+        // default, `models` in its state directory), named by its file name.
+        let models = dir.join("models");
+        std::fs::create_dir_all(&models)?;
+        let name = rulebase
+            .file_name()
+            .context("the mined rulebase has no file name")?;
+        std::fs::copy(rulebase, models.join(name)).with_context(|| {
+            format!(
+                "cannot copy {} into {}",
+                rulebase.display(),
+                models.display()
+            )
+        })?;
         params.insert(
             "rulebase".into(),
-            toml::Value::String(rulebase.display().to_string()),
+            toml::Value::String(name.to_string_lossy().into_owned()),
         );
     }
     std::fs::write(&files.plant_toml, &exp.plant_toml)?;
