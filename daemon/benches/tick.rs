@@ -85,7 +85,7 @@ fn handover(c: &mut Criterion) {
     let mut group = c.benchmark_group("handover");
     for (name, so, params) in [
         ("stribeck", "libtribo_plugin_stribeck.so", ""),
-        // The composite law's state carries its filters and its 13 x 13 memory.
+        // The composite law's state carries its filters and its memory (13 x 13, as a band).
         ("neuro_fuzzy_13", "libtribo_plugin_neuro_fuzzy.so", ""),
         (
             "neuro_fuzzy_13_lyapunov",

@@ -69,6 +69,40 @@ impl Partition {
         }
     }
 
+    /// How many rules each side of its largest entry the basis xi(v) reaches, for v in
+    /// `[lo, hi]`: beyond them its entries hold less than `f64::EPSILON` of its mass
+    /// together. Gaussian rules ordered by centre, each crossing its neighbours at 0.5,
+    /// reach 4; unordered or very wide rules reach further (up to M - 1). Takes
+    /// `(min(8 M, 4096) + M) M` memberships: for `create`, not for a tick.
+    pub fn reach(&self, lo: f64, hi: f64) -> usize {
+        let m = self.len();
+        let points = (8 * m).clamp(2, 4096);
+        let grid = (0..points).map(|i| lo + (hi - lo) * i as f64 / (points - 1) as f64);
+        let mut xi = DVector::zeros(m);
+        let mut reach = 0;
+        for v in grid.chain(
+            self.centres
+                .iter()
+                .copied()
+                .filter(|c| (lo..=hi).contains(c)),
+        ) {
+            self.basis_into(v, &mut xi);
+            let peak = xi.iamax();
+            // Widen the window while what lies outside it is more than EPSILON of the mass.
+            let mut h = reach;
+            loop {
+                let (a, b) = (peak.saturating_sub(h), (peak + h).min(m - 1));
+                let outside: f64 = xi.rows(0, a).sum() + xi.rows(b + 1, m - 1 - b).sum();
+                if outside <= f64::EPSILON || (a == 0 && b == m - 1) {
+                    break;
+                }
+                h += 1;
+            }
+            reach = h;
+        }
+        reach
+    }
+
     /// xi(v), allocating (for offline use).
     pub fn basis(&self, v: f64) -> DVector<f64> {
         let mut xi = DVector::zeros(self.len());
@@ -142,5 +176,17 @@ mod tests {
             assert!(xi.iter().all(|x| *x >= 0.0));
         }
         assert_eq!(p.basis(40.0)[12], 1.0);
+    }
+
+    #[test]
+    fn ordered_rules_reach_a_few_neighbours_and_unordered_ones_further() {
+        for m in [13, 50, 200] {
+            let p = Partition::uniform(m, -0.2, 1.0);
+            assert_eq!(p.reach(-0.2, 1.0), 4, "{m} rules");
+        }
+        // Two rules swapped: a basis peaking at one has its neighbour's mass far away.
+        let mut p = Partition::uniform(50, -0.2, 1.0);
+        p.centres.swap_rows(3, 40);
+        assert!(p.reach(-0.2, 1.0) >= 36, "{}", p.reach(-0.2, 1.0));
     }
 }

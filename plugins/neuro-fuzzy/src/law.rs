@@ -19,7 +19,7 @@
 //! The update needs nothing but the sample: no allocation (the vectors are sized at
 //! create), O(M) per tick.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DVector;
 use tribo_plugin_api::{ModelContext, TickInput};
 
 /// Where the prediction error's friction force comes from on a tick.
@@ -36,105 +36,303 @@ pub enum Source {
 /// exponentially weighted least-squares cost of every filtered sample seen. It keeps a
 /// stretch of the curve fitted after the operating point has moved on: the instantaneous
 /// term only fits where the loop is now.
+///
+/// **Banded, O(M) a tick.** A Gaussian rule's basis function is nil, to a rounding
+/// error, beyond a few neighbours (the partition's `reach` `h`, see
+/// [`Partition::reach`](crate::dnfis::Partition::reach)). So `R` is kept as a band of
+/// half-width `b = 2h` (the whole matrix up to [`WHOLE_MATRIX_RULES`]), stored row by row (`M (2b + 1)` values,
+/// padded with zeros past the first and last rule), and a sample's outer product
+/// `xi_f xi_f^T` is taken over the rules that hold its regressor but for
+/// [`WINDOW_TOLERANCE`] of its mass. A sample that spans more than `b + 1` rules (the
+/// filters still remember an operating point far from the present one) is not taken. The
+/// memory thus holds exactly the outer products it was given: `R` stays positive
+/// semi-definite, and `r = R theta*` for rules that represent the friction, up to the
+/// rounding-sized mass left out (docs/neuro-fuzzy.md).
+///
+/// Forgetting is lazy: the stored values are `R / K` and `r / K` with `K = e^(-lambda t)`
+/// kept aside, so that a tick costs one banded product (`M (2b + 1)` multiply-adds) and,
+/// on a quasi-static sample, the square of its window more. Below [`RENORMALISE_BELOW`]
+/// the stored values are scaled back once.
 #[derive(Debug, Clone)]
 pub struct Memory {
     forgetting_per_s: f64,
-    r_matrix: DMatrix<f64>,
+    rules: usize,
+    /// How many rules each side of its largest entry a basis function reaches (sizes the
+    /// band).
+    reach: usize,
+    /// `R / K`, row `i` holding columns `i - b ..= i + b`.
+    band: Vec<f64>,
+    /// `r / K`.
     r_vector: DVector<f64>,
+    /// `K`, the forgetting since the stored values were last scaled.
+    scale: f64,
     /// `r - R theta`, written by [`Memory::gradient`].
     gradient: DVector<f64>,
-    /// `trace(R)`, which bounds R's largest eigenvalue.
+    /// theta between `b` zeros each side, for [`Memory::gradient`].
+    padded: Vec<f64>,
+    /// `trace(R) / K`, which bounds R's largest eigenvalue.
     trace: f64,
 }
 
+/// The most of a sample's regressor mass left outside its window (relative): a rounding
+/// error's worth.
+pub const WINDOW_TOLERANCE: f64 = f64::EPSILON;
+
+/// Up to this many rules the memory is the whole matrix (it costs no more than a band
+/// would), and takes every sample, however far apart the operating points its filters
+/// still remember.
+pub const WHOLE_MATRIX_RULES: usize = 16;
+
+/// The forgetting factor below which the stored values are scaled back (so that they
+/// never overflow).
+pub const RENORMALISE_BELOW: f64 = 1e-100;
+
 impl Memory {
-    /// An empty memory for `rules` rules that forgets at `forgetting_per_s`.
-    pub fn new(rules: usize, forgetting_per_s: f64) -> Self {
+    /// An empty memory for `rules` rules whose samples reach `reach` rules each side,
+    /// forgetting at `forgetting_per_s`. It allocates `rules (4 reach + 1)` values (or
+    /// `rules (2 rules - 1)` if that is fewer).
+    pub fn new(rules: usize, reach: usize, forgetting_per_s: f64) -> Self {
+        let reach = reach.min(rules.saturating_sub(1));
         Self {
             forgetting_per_s,
-            r_matrix: DMatrix::zeros(rules, rules),
+            rules,
+            reach,
+            band: vec![0.0; rules * Self::width_of(rules, reach)],
+            padded: vec![0.0; rules + Self::width_of(rules, reach) - 1],
             r_vector: DVector::zeros(rules),
+            scale: 1.0,
             gradient: DVector::zeros(rules),
             trace: 0.0,
         }
     }
 
-    /// Forgets everything; `rules` may change.
-    pub fn restart(&mut self, rules: usize) {
-        if self.r_vector.len() == rules {
-            self.r_matrix.fill(0.0);
-            self.r_vector.fill(0.0);
+    /// A row's width `2b + 1`: `b = 2 reach`, at most `rules - 1`, and the whole matrix
+    /// up to [`WHOLE_MATRIX_RULES`].
+    fn width_of(rules: usize, reach: usize) -> usize {
+        let whole = rules.saturating_sub(1);
+        let b = if rules <= WHOLE_MATRIX_RULES {
+            whole
         } else {
-            *self = Self::new(rules, self.forgetting_per_s);
-        }
-        self.trace = 0.0;
+            (2 * reach).min(whole)
+        };
+        2 * b + 1
     }
 
-    /// Lets `dt` pass, adding the filtered sample `(xi_f, F_f)` when there is one.
+    /// The band's half-width b.
+    fn half_width(&self) -> usize {
+        self.width() / 2
+    }
+
+    /// A row's width, 2b + 1.
+    fn width(&self) -> usize {
+        Self::width_of(self.rules, self.reach)
+    }
+
+    /// How many values a memory of `rules` rules reaching `reach` holds in a state
+    /// (2 + M (2b + 2), none for no rules).
+    pub fn values_for(rules: usize, reach: usize) -> usize {
+        if rules == 0 {
+            return 0;
+        }
+        let reach = reach.min(rules - 1);
+        2 + rules * (1 + Self::width_of(rules, reach))
+    }
+
+    /// Forgets everything; `rules` and `reach` may change.
+    pub fn restart(&mut self, rules: usize, reach: usize) {
+        if self.rules == rules && self.reach == reach.min(rules.saturating_sub(1)) {
+            self.band.fill(0.0);
+            self.r_vector.fill(0.0);
+            self.scale = 1.0;
+            self.trace = 0.0;
+        } else {
+            *self = Self::new(rules, reach, self.forgetting_per_s);
+        }
+    }
+
+    /// The rules `lo..=hi` that hold `xi_f` but for [`WINDOW_TOLERANCE`] of its mass, or
+    /// `None` when they span more than the band.
+    fn window(&self, xi_f: &DVector<f64>) -> Option<(usize, usize)> {
+        let x = xi_f.as_slice();
+        let allowance = 0.5 * WINDOW_TOLERANCE * x.iter().map(|v| v.abs()).sum::<f64>();
+        // How many entries from one end hold no more than the allowance together.
+        fn edge<'a>(entries: impl Iterator<Item = &'a f64>, allowance: f64) -> usize {
+            let mut dropped = 0.0;
+            entries
+                .take_while(|v| {
+                    dropped += v.abs();
+                    dropped <= allowance
+                })
+                .count()
+        }
+        let lo = edge(x.iter(), allowance).min(x.len() - 1);
+        let hi = (x.len() - 1 - edge(x.iter().rev(), allowance)).max(lo);
+        (hi - lo <= self.half_width()).then_some((lo, hi))
+    }
+
+    /// Lets `dt` pass, adding the filtered sample `(xi_f, F_f)` when there is one (and its
+    /// window holds it).
     pub fn advance(&mut self, dt: f64, sample: Option<(&DVector<f64>, f64)>) {
-        let keep = (-self.forgetting_per_s * dt).exp();
-        self.r_matrix *= keep;
-        self.r_vector *= keep;
-        self.trace *= keep;
-        if let Some((xi_f, force_f)) = sample {
-            self.r_matrix.ger(dt, xi_f, xi_f, 1.0);
-            self.r_vector.axpy(dt * force_f, xi_f, 1.0);
-            self.trace += dt * xi_f.norm_squared();
+        if self.rules == 0 {
+            return;
+        }
+        self.scale *= (-self.forgetting_per_s * dt).exp();
+        if self.scale < RENORMALISE_BELOW {
+            let k = self.scale;
+            self.band.iter_mut().for_each(|v| *v *= k);
+            self.r_vector *= k;
+            self.trace *= k;
+            self.scale = 1.0;
+        }
+        let Some((xi_f, force_f)) = sample else {
+            return;
+        };
+        let Some((lo, hi)) = self.window(xi_f) else {
+            return;
+        };
+        let (b, w) = (self.half_width(), self.width());
+        let weight = dt / self.scale;
+        for i in lo..=hi {
+            let x = xi_f[i];
+            // Row i's column j sits at i w + b + j - i (|i - j| <= b within a window);
+            // `weight * (x_i x_j)` rounds alike for (i, j) and (j, i): R stays symmetric.
+            let row = &mut self.band[i * w + b - i..];
+            for j in lo..=hi {
+                row[j] += weight * (x * xi_f[j]);
+            }
+            self.r_vector[i] += weight * force_f * x;
+            self.trace += weight * (x * x);
         }
     }
 
-    /// `r - R theta`.
+    /// `r - R theta`, row by row over the band: theta is copied between `b` zeros each
+    /// side, so that every row is one product of `2b + 1` values (the band's padding
+    /// meeting the zeros), summed in four independent lanes.
     pub fn gradient(&mut self, theta: &DVector<f64>) -> &DVector<f64> {
-        self.gradient.copy_from(&self.r_vector);
-        self.gradient.gemv(-1.0, &self.r_matrix, theta, 1.0);
+        let (b, w) = (self.half_width(), self.width());
+        self.padded[b..b + self.rules].copy_from_slice(theta.as_slice());
+        for ((g, r), (row, column)) in self
+            .gradient
+            .iter_mut()
+            .zip(self.r_vector.iter())
+            .zip(self.band.chunks_exact(w).zip(self.padded.windows(w)))
+        {
+            *g = self.scale * (r - dot(row, column));
+        }
         &self.gradient
     }
 
     /// The rules the memory is sized for (0 when it keeps none).
     pub fn rules(&self) -> usize {
-        self.r_vector.len()
+        self.rules
+    }
+
+    /// How many rules each side of its largest entry a sample's window reaches.
+    pub fn reach(&self) -> usize {
+        self.reach
     }
 
     /// `trace(R)`, s.
     pub fn trace(&self) -> f64 {
-        self.trace
+        self.scale * self.trace
     }
 
-    /// How many values [`Memory::write`] gives: `r`, then `R` column by column.
+    /// How many values [`Memory::write`] gives.
     pub fn state_values(&self) -> usize {
-        self.r_vector.len() * (1 + self.r_vector.len())
+        Self::values_for(self.rules, self.reach)
     }
 
-    /// Gives the memory's values to `put`.
+    /// Gives the memory's values to `put`, as kept, so that a hand-over continues bit for
+    /// bit: the forgetting `K`, `trace(R) / K`, `r / K`, then each row of `R / K`'s band
+    /// (columns `i - b ..= i + b`, zero outside the rules). Nothing for no rules.
     pub fn write(&self, put: &mut impl FnMut(f64)) {
-        self.r_vector
+        if self.rules == 0 {
+            return;
+        }
+        [self.scale, self.trace]
             .iter()
-            .chain(self.r_matrix.iter())
+            .chain(self.r_vector.iter())
+            .chain(self.band.iter())
             .for_each(|v| put(*v));
     }
 
-    /// Takes the values [`Memory::write`] gave, checked finite with a non-negative
-    /// diagonal by [`Memory::check`].
+    /// Takes the values [`Memory::write`] gave, checked by [`Memory::check`].
     pub fn read(&mut self, take: &mut impl FnMut() -> f64) {
+        if self.rules == 0 {
+            return;
+        }
+        self.scale = take();
+        self.trace = take();
         self.r_vector.iter_mut().for_each(|v| *v = take());
-        self.r_matrix.iter_mut().for_each(|v| *v = take());
-        self.trace = self.r_matrix.diagonal().sum();
+        self.band.iter_mut().for_each(|v| *v = take());
     }
 
-    /// Why values for [`Memory::read`] are no memory, if they are not.
-    pub fn check(&self, values: impl Iterator<Item = f64>) -> Result<(), String> {
-        let m = self.r_vector.len();
-        for (i, v) in values.enumerate() {
-            if !v.is_finite() {
-                return Err(format!("the memory's value {i} is {v}"));
+    /// Why values for [`Memory::read`] are no memory, if they are not: `value(i)` is the
+    /// `i`th of [`Memory::state_values`] values. Each must be finite, the diagonal
+    /// non-negative, the band symmetric and nil outside the rules. Allocates nothing.
+    pub fn check(&self, value: impl Fn(usize) -> f64) -> Result<(), String> {
+        let (m, b, w) = (self.rules, self.half_width(), self.width());
+        if let Some(i) = (0..self.state_values()).find(|i| !value(*i).is_finite()) {
+            return Err(format!("the memory's value {i} is {}", value(i)));
+        }
+        if m == 0 {
+            return Ok(());
+        }
+        let (scale, trace) = (value(0), value(1));
+        if !(scale > 0.0 && scale <= 1.0) {
+            return Err(format!("the memory's forgetting {scale} is not in (0, 1]"));
+        }
+        if trace < 0.0 {
+            return Err(format!("the memory's trace {trace} is negative"));
+        }
+        // R[i][j], for i - b <= j <= i + b (j may lie outside the rules: padding).
+        let value = |i: usize| value(2 + i);
+        let entry = |i: usize, j: usize| value(m + i * w + b + j - i);
+        for i in 0..m {
+            for j in i.saturating_sub(b)..=i + b {
+                let v = entry(i, j);
+                if j >= m {
+                    if v != 0.0 {
+                        return Err(format!(
+                            "the memory's R has {v} at ({i}, {j}), outside the {m} rules"
+                        ));
+                    }
+                } else if j == i && v < 0.0 {
+                    return Err(format!("the memory R has a negative diagonal entry {v}"));
+                } else if v != entry(j, i) {
+                    return Err(format!("the memory's R is not symmetric at ({i}, {j})"));
+                }
             }
-            let diagonal = i >= m && (i - m).is_multiple_of(m + 1);
-            if diagonal && v < 0.0 {
-                return Err(format!("the memory R has a negative diagonal entry {v}"));
+            // Row i's padding before column 0.
+            if let Some(k) = (0..b.saturating_sub(i)).find(|k| value(m + i * w + k) != 0.0) {
+                return Err(format!(
+                    "the memory's R has {} at ({i}, {}), outside the {m} rules",
+                    value(m + i * w + k),
+                    k as isize - (b - i) as isize
+                ));
             }
         }
         Ok(())
     }
+}
+
+/// `a . b`, in eight lanes.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    const LANES: usize = 8;
+    let mut lanes = [0.0; LANES];
+    let (a8, b8) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f64 = a8
+        .remainder()
+        .iter()
+        .zip(b8.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in a8.zip(b8) {
+        for k in 0..LANES {
+            lanes[k] += x[k] * y[k];
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
 }
 
 /// One tick's filtered sample.
@@ -326,5 +524,126 @@ impl Prediction {
             xi_f: &self.xi_f,
             force_f: self.force_f,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dnfis::Partition;
+    use nalgebra::DMatrix;
+
+    /// The dense memory of the same windowed samples, as version 3 kept it.
+    struct Dense {
+        r_matrix: DMatrix<f64>,
+        r_vector: DVector<f64>,
+    }
+
+    impl Dense {
+        fn advance(&mut self, keep: f64, dt: f64, xi: &DVector<f64>, force: f64) {
+            self.r_matrix *= keep;
+            self.r_vector *= keep;
+            self.r_matrix.ger(dt, xi, xi, 1.0);
+            self.r_vector.axpy(dt * force, xi, 1.0);
+        }
+    }
+
+    #[test]
+    fn the_band_holds_what_the_whole_matrix_would_for_samples_within_reach() {
+        let partition = Partition::uniform(60, -0.2, 1.0);
+        let reach = partition.reach(-0.2, 1.0);
+        let (forgetting, dt) = (5.0, 1e-3);
+        let mut memory = Memory::new(60, reach, forgetting);
+        let mut dense = Dense {
+            r_matrix: DMatrix::zeros(60, 60),
+            r_vector: DVector::zeros(60),
+        };
+        let keep = (-forgetting * dt).exp();
+        for k in 0..5000 {
+            let v = -0.2 + 1.2 * (0.5 + 0.5 * (k as f64 * 0.0037).sin());
+            let xi = partition.basis(v);
+            let force = 3.0 + v;
+            memory.advance(dt, Some((&xi, force)));
+            dense.advance(keep, dt, &xi, force);
+        }
+        let theta = DVector::from_fn(60, |l, _| (l as f64 * 0.3).cos());
+        let expected = &dense.r_vector - &dense.r_matrix * &theta;
+        let scale = expected.amax();
+        let got = memory.gradient(&theta).clone();
+        assert!(
+            (&got - &expected).amax() <= 1e-12 * scale,
+            "banded and dense gradients differ by {}",
+            (&got - &expected).amax()
+        );
+        let trace = dense.r_matrix.trace();
+        assert!((memory.trace() - trace).abs() <= 1e-12 * trace);
+    }
+
+    #[test]
+    fn a_sample_spread_beyond_its_window_is_not_taken() {
+        let partition = Partition::uniform(40, -0.2, 1.0);
+        let mut memory = Memory::new(40, partition.reach(-0.2, 1.0), 0.0);
+        // The filters still remember a far operating point: half of each.
+        let mixed = 0.5 * (partition.basis(0.0) + partition.basis(0.8));
+        memory.advance(1e-3, Some((&mixed, 2.0)));
+        assert_eq!(memory.trace(), 0.0);
+        memory.advance(1e-3, Some((&partition.basis(0.8), 2.0)));
+        assert!(memory.trace() > 0.0);
+    }
+
+    #[test]
+    fn forgetting_scales_back_before_the_stored_values_overflow() {
+        let partition = Partition::uniform(13, -0.2, 1.0);
+        let xi = partition.basis(0.3);
+        let mut memory = Memory::new(13, 4, 1e4);
+        let theta = DVector::from_element(13, 1.0);
+        for _ in 0..100 {
+            memory.advance(1e-3, Some((&xi, 1.0)));
+        }
+        // e^(-10 per tick): K falls below 1e-100 every 23 ticks.
+        let gradient = memory.gradient(&theta).clone();
+        assert!(gradient.iter().all(|g| g.is_finite()) && memory.trace().is_finite());
+        // The stationary memory: dt xi xi^T / (1 - e^(-lambda dt)).
+        let expected = 1e-3 * xi.norm_squared() / (1.0 - (-10.0f64).exp());
+        assert!((memory.trace() - expected).abs() <= 1e-9 * expected);
+    }
+
+    #[test]
+    fn a_state_round_trips_and_a_broken_one_is_refused() {
+        let partition = Partition::uniform(13, -0.2, 1.0);
+        let mut memory = Memory::new(13, 4, 0.01);
+        for v in [0.1, 0.3, 0.31, 0.9] {
+            memory.advance(1e-3, Some((&partition.basis(v), 2.0 + v)));
+        }
+        let mut values = Vec::new();
+        memory.write(&mut |v| values.push(v));
+        assert_eq!(values.len(), memory.state_values());
+        assert_eq!(memory.check(|i| values[i]), Ok(()));
+        let mut copy = Memory::new(13, 4, 0.01);
+        let mut at = 0;
+        copy.read(&mut || {
+            at += 1;
+            values[at - 1]
+        });
+        let theta = DVector::from_element(13, 0.5);
+        assert_eq!(copy.gradient(&theta), memory.gradient(&theta));
+
+        // 13 rules: the band is the whole matrix, b = 12.
+        let (m, w) = (13, 25);
+        let broken = |at: usize, v: f64| {
+            let mut bad = values.clone();
+            bad[at] = v;
+            memory.check(|i| bad[i]).unwrap_err()
+        };
+        assert!(broken(5, f64::NAN).contains("value 5 is NaN"));
+        assert!(broken(0, 0.0).contains("forgetting 0 is not in (0, 1]"));
+        assert!(broken(1, -1.0).contains("trace -1 is negative"));
+        // After K, the trace and r: row 0's diagonal sits at offset b = 12; its column -1
+        // at offset 11; the last row's column 13 at offset 13.
+        let band = 2 + m;
+        assert!(broken(band + 12, -1.0).contains("negative diagonal"));
+        assert!(broken(band + 11, 1.0).contains("outside the 13 rules"));
+        assert!(broken(band + 12 * w + 13, 1.0).contains("outside the 13 rules"));
+        assert!(broken(band + 12 + 1, 7.0).contains("not symmetric at (0, 1)"));
     }
 }

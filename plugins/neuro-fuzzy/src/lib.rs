@@ -94,9 +94,27 @@ impl Law {
 /// term, which a transient does not mislead, does the learning.
 pub const COMPOSITE_GAMMA: f64 = 10.0;
 
-/// The most rules the composite law's memory takes (its `R` is M x M, and each tick costs
-/// O(M^2)): 256 rules are 512 KiB and about 65 000 multiply-adds a tick.
-pub const MEMORY_MAX_RULES: usize = 256;
+/// The most values the composite law's memory holds: `r` and the band of `R`,
+/// `2 + M (2b + 2)` for a band of half-width `b` (see [`law::Memory`]). 65 536 values are
+/// 512 KiB and about as many multiply-adds a tick: 3 640 rules ordered by centre, or 181
+/// rules that all overlap.
+pub const MEMORY_MAX_VALUES: usize = 65_536;
+
+/// Above this many multiply-adds a tick for the memory, `create` warns.
+const MEMORY_WARN_VALUES: usize = 8_192;
+
+/// The memory a composite law with memory keeps for `partition` on `range`: its reach,
+/// or why it is too large.
+fn memory_reach(partition: &Partition, range: (f64, f64)) -> Result<usize, String> {
+    let (rules, reach) = (partition.len(), partition.reach(range.0, range.1));
+    let values = Memory::values_for(rules, reach);
+    if values > MEMORY_MAX_VALUES {
+        return Err(format!(
+            "law \"composite\" keeps a memory of {values} values for these {rules} rules (each reaching {reach} neighbours), more than {MEMORY_MAX_VALUES} (set memory_gain = 0, or law = \"lyapunov\")"
+        ));
+    }
+    Ok(reach)
+}
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -148,15 +166,16 @@ impl Default for Params {
 
 /// The exported state's format: little-endian binary, written into the host's buffer and
 /// read back in place, so that a hand-over allocates nothing. A 32-byte header (`TNFS`,
-/// format version 3 as `u32`, the rule count M as `u32`, the count L of learning values as
+/// format version 4 as `u32`, the rule count M as `u32`, the count L of learning values as
 /// `u32`, the input range `v_min`, `v_max` as `f64`), then per rule its centre, width and
 /// weight (`f64` each), then L `f64`: the composite law's filters and memory (L = 0 for
-/// the other laws). Version 2 had no learning values; version 1 was the TOML rulebase
-/// (rulebase files stay TOML).
-pub const STATE_FORMAT: &str = "tribo-nf-state/3";
+/// the other laws; the memory is `r` and the band of `R`, see [`law::Memory::write`]).
+/// Version 3 held the whole M x M matrix `R`; version 2 had no learning values; version 1
+/// was the TOML rulebase (rulebase files stay TOML).
+pub const STATE_FORMAT: &str = "tribo-nf-state/4";
 
 const STATE_MAGIC: &[u8; 4] = b"TNFS";
-const STATE_VERSION: u32 = 3;
+const STATE_VERSION: u32 = 4;
 const STATE_HEADER: usize = 32;
 const STATE_RULE: usize = 24;
 
@@ -293,7 +312,8 @@ impl NeuroFuzzy {
         self.xi = DVector::zeros(partition.len());
         self.prediction.restart(partition.len(), self.range);
         if self.memory_gain > 0.0 {
-            self.memory.restart(partition.len());
+            let reach = partition.reach(self.range.0, self.range.1);
+            self.memory.restart(partition.len(), reach);
         }
         self.partition = partition;
         self.theta = theta;
@@ -432,19 +452,18 @@ impl FrictionModel for NeuroFuzzy {
             ));
         }
         let n = partition.len();
-        let memory_rules = match p.law {
-            Law::Composite if p.memory_gain > 0.0 => n,
-            _ => 0,
+        let memory = match p.law {
+            Law::Composite if p.memory_gain > 0.0 => {
+                let reach = memory_reach(&partition, range)?;
+                Memory::new(n, reach, p.memory_forgetting_per_s)
+            }
+            _ => Memory::new(0, 0, p.memory_forgetting_per_s),
         };
-        if memory_rules > MEMORY_MAX_RULES {
-            return Err(format!(
-                "law \"composite\" keeps an M x M memory and takes at most {MEMORY_MAX_RULES} rules; this rulebase has {n} (set memory_gain = 0, or law = \"lyapunov\")"
-            ));
-        }
-        if memory_rules > 64 {
+        if memory.state_values() > MEMORY_WARN_VALUES {
             warnings.push(format!(
-                "law \"composite\" with {n} rules: its memory costs {} multiply-adds per tick (M^2); memory_gain = 0 drops it",
-                n * n
+                "law \"composite\" with {n} rules reaching {} neighbours each: its memory costs {} multiply-adds per tick; memory_gain = 0 drops it",
+                memory.reach(),
+                memory.state_values()
             ));
         }
         let prediction = Prediction::new(
@@ -470,9 +489,13 @@ impl FrictionModel for NeuroFuzzy {
             } else {
                 0.0
             },
-            memory_gain: if memory_rules > 0 { p.memory_gain } else { 0.0 },
+            memory_gain: if memory.rules() > 0 {
+                p.memory_gain
+            } else {
+                0.0
+            },
             prediction,
-            memory: Memory::new(memory_rules, p.memory_forgetting_per_s),
+            memory,
             box_n: (lo, hi),
             dead_zone: p.dead_zone,
             sigma_modification: p.sigma_modification,
@@ -587,11 +610,6 @@ impl FrictionModel for NeuroFuzzy {
             learning,
             range: (v_min, v_max),
         } = Header::read(state)?;
-        if self.memory_gain > 0.0 && rules > MEMORY_MAX_RULES {
-            return Err(format!(
-                "the state has {rules} rules; the composite law's memory takes at most {MEMORY_MAX_RULES}"
-            ));
-        }
         let rule = |l: usize, k: usize| rule_at(state, l, k);
         let learnt = STATE_HEADER + STATE_RULE * rules;
         let value = |i: usize| f64_at(state, learnt + 8 * i);
@@ -606,10 +624,10 @@ impl FrictionModel for NeuroFuzzy {
             if let Some(i) = (0..filters).find(|i| !value(*i).is_finite()) {
                 return Err(format!("the filters' value {i} is {}", value(i)));
             }
-            self.memory.check((filters..learning).map(value))?;
+            self.memory.check(|i| value(filters + i))?;
         }
-        self.range = (v_min, v_max);
         if rules == self.partition.len() {
+            self.range = (v_min, v_max);
             // In place: the hand-over between instances of one configuration allocates
             // nothing.
             for l in 0..rules {
@@ -619,7 +637,8 @@ impl FrictionModel for NeuroFuzzy {
             }
             self.xi.fill(0.0);
             self.prediction.restart(rules, self.range);
-            self.memory.restart(self.memory.rules());
+            self.memory
+                .restart(self.memory.rules(), self.memory.reach());
             if carried {
                 let mut i = 0;
                 let mut take = || {
@@ -635,6 +654,11 @@ impl FrictionModel for NeuroFuzzy {
                 centres: DVector::from_fn(rules, |l, _| rule(l, 0)),
                 sigmas: DVector::from_fn(rules, |l, _| rule(l, 1)),
             };
+            if self.memory_gain > 0.0 {
+                memory_reach(&partition, (v_min, v_max))
+                    .map_err(|e| format!("the state's rules: {e}"))?;
+            }
+            self.range = (v_min, v_max);
             self.set_model(partition, DVector::from_fn(rules, |l, _| rule(l, 2)));
         }
         Ok(())
@@ -995,13 +1019,16 @@ mod tests {
     #[test]
     fn the_memory_refuses_a_rulebase_too_large_for_it() {
         let ctx = conformance::default_context();
-        let err = NeuroFuzzy::create("rules = 300", &ctx).unwrap_err();
+        // Ordered rules reach 4 neighbours, the band is 8 each side: 18 values a rule,
+        // so 300 fit and 4000 do not.
+        assert!(NeuroFuzzy::create("rules = 300", &ctx).is_ok());
+        let err = NeuroFuzzy::create("rules = 4000", &ctx).unwrap_err();
         assert!(
-            err.contains("at most 256 rules") && err.contains("300"),
+            err.contains("72002 values") && err.contains("4000 rules") && err.contains("65536"),
             "{err}"
         );
-        assert!(NeuroFuzzy::create("rules = 300\nmemory_gain = 0.0", &ctx).is_ok());
-        assert!(NeuroFuzzy::create("rules = 300\nlaw = \"lyapunov\"", &ctx).is_ok());
+        assert!(NeuroFuzzy::create("rules = 4000\nmemory_gain = 0.0", &ctx).is_ok());
+        assert!(NeuroFuzzy::create("rules = 4000\nlaw = \"lyapunov\"", &ctx).is_ok());
         let err = NeuroFuzzy::create("observer_cutoff_hz = 0.0", &ctx).unwrap_err();
         assert!(err.contains("observer_cutoff_hz"), "{err}");
     }
