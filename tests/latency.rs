@@ -29,7 +29,15 @@ fn a_short_measurement_run_writes_a_consistent_report() {
     let dir = TempDir::new().unwrap();
     let (run, out) = measure(
         dir.path(),
-        &["--duration", "1.5", "--rounds", "2", "--no-cyclictest"],
+        &[
+            "--duration",
+            "1.5",
+            "--rounds",
+            "2",
+            "--no-cyclictest",
+            "--phase-lock-offset-us",
+            "200",
+        ],
     );
     assert!(
         run.stdout
@@ -73,9 +81,35 @@ fn a_short_measurement_run_writes_a_consistent_report() {
                 ordered(&r["compute_ns"]) && r["compute_ns"]["count"].as_u64().unwrap() > 0,
                 "{name}"
             );
-            assert!(ordered(&r["round_trip_ns"]), "{name}");
+            // Sensor-to-actuator, end to end: the plant applies each command as it
+            // arrives and records every one, its histogram merged over the rounds.
+            let s2a = &r["sensor_to_actuator_ns"];
+            let commands = s2a["count"].as_u64().unwrap();
+            assert!(ordered(s2a) && commands > 0, "{name}: {s2a}");
+            let recorded: u64 = r["sensor_to_actuator_recorded"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| p[1].as_u64().unwrap())
+                .sum();
+            assert_eq!(recorded, commands, "{name}: sensor-to-actuator histogram total");
+            assert!(
+                r["plant_config"]
+                    .as_str()
+                    .unwrap()
+                    .contains("apply = \"on_arrival\""),
+                "{name}"
+            );
+        } else {
+            assert!(r["sensor_to_actuator_ns"].is_null(), "{name}");
         }
-        assert!(r["daemon_config"].as_str().unwrap().contains("[loop]"));
+        let daemon = r["daemon_config"].as_str().unwrap();
+        assert!(daemon.contains("[loop]"));
+        assert_eq!(
+            daemon.contains("phase_lock_offset_us = 200.0"),
+            name != "timer",
+            "{name}: {daemon}"
+        );
     }
     // Two rounds of the four kinds, in rotating order, each window's figures kept.
     let rounds = report["rounds"].as_array().unwrap();
@@ -106,6 +140,7 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         assert_eq!(r["per_round"].as_array().unwrap().len(), 2);
         assert_eq!(r["within_noise"], low <= 1.0 && 1.0 <= high, "{r}");
     }
+    assert!(run.stdout.contains("sensor-to-actuator"), "{}", run.stdout);
     let host = report["host_miss_fraction"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&host));
     assert!(

@@ -174,3 +174,90 @@ fn a_plant_without_a_daemon_gives_up_after_its_startup_timeout() {
     assert_eq!(out.code(), Some(5), "{}", out.stderr);
     assert!(out.stderr.contains("no daemon connected"), "{}", out.stderr);
 }
+
+/// `apply = "on_arrival"` and `"on_arrival_polled"`: the plant applies each of the daemon's
+/// commands from the instant it arrived (its trace's forces are the daemon's commands,
+/// exactly), and records one sensor-to-actuator time per command.
+#[test]
+fn the_plant_applies_each_command_from_its_arrival_and_times_it() {
+    for apply in ["on_arrival", "on_arrival_polled"] {
+        let dir = TempDir::new().unwrap();
+        let instance = unique_instance("on-arrival");
+        let plant_cfg = write(
+            dir.path(),
+            "plant.toml",
+            &plant_config(
+                &instance,
+                1.5,
+                &format!("mode = \"realtime\"\napply = {apply:?}\nstale_after_periods = 1000"),
+            ),
+        );
+        let daemon_cfg = write(
+            dir.path(),
+            "daemon.toml",
+            &daemon_config(
+                &instance,
+                "[loop]\nmode = \"realtime\"\nphase_lock_offset_us = 200.0\nmax_sensor_age_ms = 50",
+            ),
+        );
+        let plant = Proc::spawn(
+            dir.path(),
+            "plant",
+            &tribo_plant(),
+            &[
+                &plant_cfg,
+                "--trace",
+                "plant.csv",
+                "--summary-json",
+                "plant-summary.json",
+            ],
+        );
+        let daemon = Proc::spawn(
+            dir.path(),
+            "daemon",
+            &tribod(),
+            &[&daemon_cfg, "--trace", "daemon.csv"],
+        );
+        let plant = plant.wait(Duration::from_secs(60));
+        let daemon = daemon.wait(Duration::from_secs(60));
+        assert!(
+            plant.status.success() && daemon.status.success(),
+            "{apply}: {}\n{}",
+            plant.stderr,
+            daemon.stderr
+        );
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join("plant-summary.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(summary["apply"], apply);
+        let commands = Trace::read(&dir.path().join("daemon.csv"));
+        let sent: Vec<u64> = commands
+            .column("force_n")
+            .iter()
+            .map(|f| f.to_bits())
+            .collect();
+        let timed = summary["round_trip_ns"]["count"].as_u64().unwrap();
+        // Each command the plant saw is timed once. It sees most: the last few come after
+        // its end, and a host stall can overflow its subscriber's buffer.
+        assert!(
+            2 * timed > sent.len() as u64 && timed <= sent.len() as u64,
+            "{apply}: {timed} timed of {} sent",
+            sent.len()
+        );
+        let plant_trace = Trace::read(&dir.path().join("plant.csv"));
+        let applied: Vec<(f64, f64)> = plant_trace
+            .column("force_n")
+            .into_iter()
+            .zip(plant_trace.column("actuator_stale"))
+            .filter(|(_, stale)| *stale == 0.0)
+            .collect();
+        assert!(applied.len() > 100, "{apply}: {} periods applied", applied.len());
+        for (force, _) in &applied {
+            assert!(
+                sent.contains(&force.to_bits()),
+                "{apply}: the plant applied {force} N, which the daemon never sent"
+            );
+        }
+    }
+}

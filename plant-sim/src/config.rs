@@ -33,6 +33,28 @@ pub enum Wait {
     Spin,
 }
 
+/// When the realtime plant applies an actuator sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Apply {
+    /// At the next release (zero-order hold over whole periods): the sample of period n
+    /// is published right after period n - 1 is stepped, and the newest answer is taken
+    /// at release n.
+    #[default]
+    AtRelease,
+    /// The moment it arrives, as an actuator would. Each release steps the period that
+    /// just ended, with the held force up to each command's arrival and that command's
+    /// force after it, then publishes the sample of that instant. A command arrives when
+    /// the daemon publishes it (zero-copy: the sample is in shared memory then), at its
+    /// `send_timestamp_ns`; the plant costs no CPU between releases. The round trip is
+    /// sensor-to-actuator: sample sent to command applied.
+    OnArrival,
+    /// As `on_arrival`, but the plant busy-polls between releases and takes a command's
+    /// arrival from its own clock when it sees it: the same latency plus the cost of the
+    /// publish and of noticing it, at the price of a core kept busy.
+    OnArrivalPolled,
+}
+
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct Raw {
@@ -57,6 +79,7 @@ struct RawRun {
     stale_after_periods: u64,
     wait: Wait,
     overrun: Overrun,
+    apply: Option<Apply>,
 }
 impl Default for RawRun {
     fn default() -> Self {
@@ -69,6 +92,7 @@ impl Default for RawRun {
             stale_after_periods: 3,
             wait: Wait::Event,
             overrun: Overrun::Skip,
+            apply: None,
         }
     }
 }
@@ -205,6 +229,8 @@ pub struct PlantConfig {
     pub wait: Wait,
     /// Realtime overrun policy.
     pub overrun: Overrun,
+    /// Realtime: when an actuator sample is applied.
+    pub apply: Apply,
     /// Real-time settings of the loop thread.
     pub realtime: tribo_rt::realtime::RealtimeConfig,
     /// Mechanics.
@@ -350,6 +376,12 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
     let realtime = tribo_rt::realtime::RealtimeConfig::validate(&mut v, "realtime", &raw.realtime);
     let period_s = 1.0 / rate;
     let steps = (duration * rate).round().max(0.0) as u64;
+    if raw.run.apply.is_some() && raw.run.mode != Mode::Realtime {
+        v.problem(
+            "run.apply",
+            "only applies to mode = \"realtime\" (lockstep applies each answer as it comes)",
+        );
+    }
     v.finish(PlantConfig {
         instance,
         mode: raw.run.mode,
@@ -360,6 +392,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
         stale_after_periods: raw.run.stale_after_periods,
         wait: raw.run.wait,
         overrun: raw.run.overrun,
+        apply: raw.run.apply.unwrap_or_default(),
         realtime,
         plant,
         initial_position_m: p.initial_position_m,
@@ -520,6 +553,18 @@ mod tests {
         );
         assert!(text.contains("belt.to_m_per_s: is required"), "{text}");
         assert!(text.contains("belt.end_s: is required"), "{text}");
+    }
+
+    #[test]
+    fn apply_is_a_realtime_setting() {
+        let err = load("[run]\napply = \"on_arrival\"\n").unwrap_err();
+        assert_eq!(err.problems[0].key, "run.apply");
+        assert!(err.problems[0].message.contains("only applies to mode = \"realtime\""));
+        let c = load("[run]\nmode = \"realtime\"\napply = \"on_arrival_polled\"\n").unwrap();
+        assert_eq!(c.apply, Apply::OnArrivalPolled);
+        assert_eq!(load("[run]\nmode = \"realtime\"\n").unwrap().apply, Apply::AtRelease);
+        let err = load("[run]\nmode = \"realtime\"\napply = \"later\"\n").unwrap_err();
+        assert!(err.to_string().contains("apply"), "{err}");
     }
 
     #[test]

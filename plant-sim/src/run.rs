@@ -12,7 +12,7 @@ use tribo_rt::clock::{Pacer, now_ns};
 use tribo_rt::ipc::{IpcError, PlantEndpoint};
 use tribo_rt::stats::{Latency, Percentiles};
 
-use crate::config::{Mode, PlantConfig, Wait};
+use crate::config::{Apply, Mode, PlantConfig, Wait};
 use crate::sim::{Simulation, TraceRow};
 
 /// What a run did.
@@ -30,9 +30,12 @@ pub struct RunSummary {
     pub overruns: u64,
     /// True when a signal ended the run early.
     pub interrupted: bool,
-    /// Sensor timestamp to the arrival (lockstep) or the read (realtime) of the actuator
-    /// sample that answers it, ns.
+    /// Sensor timestamp to the arrival (lockstep), the read at the next release (realtime,
+    /// `apply = "at_release"`) or the arrival and application (realtime, `apply =
+    /// "on_arrival"`: sensor-to-actuator) of the actuator sample that answers it, ns.
     pub round_trip_ns: Percentiles,
+    /// Realtime: when actuator samples were applied.
+    pub apply: Option<Apply>,
     /// Realtime: wake-up latency of the plant's own loop, ns.
     pub wake_up_ns: Percentiles,
     /// Every recorded round trip (value ns, count).
@@ -225,14 +228,16 @@ pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError>
     let (_rt_guard, granted) = tribo_rt::realtime::apply(&cfg.realtime)?;
     tribo_rt::realtime::log_granted(&granted);
     summary.realtime = granted;
+    summary.apply = (cfg.mode == Mode::Realtime).then_some(cfg.apply);
     if !wait_for_daemon(&ep, cfg, stop)? {
         summary.interrupted = true;
         return Ok(summary);
     }
     let mut hist = Histograms::default();
-    let pace = match cfg.mode {
-        Mode::Lockstep => lockstep,
-        Mode::Realtime => realtime,
+    let pace = match (cfg.mode, cfg.apply) {
+        (Mode::Lockstep, _) => lockstep,
+        (Mode::Realtime, Apply::AtRelease) => realtime,
+        (Mode::Realtime, Apply::OnArrival | Apply::OnArrivalPolled) => realtime_on_arrival,
     };
     pace(
         cfg,
@@ -362,6 +367,117 @@ fn realtime(
         trace.row(&sim.advance(force, stale))?;
         summary.periods += 1;
         publish(sim, stale)?;
+    }
+    Ok(())
+}
+
+/// The commands that arrived within one period, in order: (arrival ns, force N). A
+/// period holds a few at most; past [`Arrivals::CAPACITY`] the newest replaces the last.
+#[derive(Default)]
+struct Arrivals {
+    taken: [(u64, f64); Arrivals::CAPACITY],
+    len: usize,
+}
+
+impl Arrivals {
+    const CAPACITY: usize = 8;
+
+    /// Takes `command`, arrived at `at_ns`; false when it replaced an earlier one.
+    fn push(&mut self, at_ns: u64, force_n: f64) -> bool {
+        let room = self.len < Self::CAPACITY;
+        let slot = self.len.min(Self::CAPACITY - 1);
+        self.taken[slot] = (at_ns, force_n);
+        self.len = slot + 1;
+        room
+    }
+
+    /// The switches of a period that started at `start_ns`: (seconds into it, force).
+    fn switches(&self, start_ns: u64) -> impl Iterator<Item = (f64, f64)> + Clone + '_ {
+        self.taken[..self.len]
+            .iter()
+            .map(move |&(at, f)| (at.saturating_sub(start_ns) as f64 * 1e-9, f))
+    }
+
+    fn last_force(&self) -> Option<f64> {
+        self.taken[..self.len].last().map(|&(_, f)| f)
+    }
+}
+
+/// Realtime, `apply = "on_arrival"` or `"on_arrival_polled"`: each release steps the
+/// period that just ended, applying every command from the instant it arrived, records
+/// each one's sensor-to-actuator time (whichever sample it answers), then publishes the
+/// sample of that instant. Allocates nothing.
+fn realtime_on_arrival(
+    cfg: &PlantConfig,
+    ep: &PlantEndpoint,
+    sim: &mut Simulation,
+    trace: &mut Trace,
+    summary: &mut RunSummary,
+    hist: &mut Histograms,
+    stop: &AtomicBool,
+) -> Result<(), RunError> {
+    let polled = cfg.apply == Apply::OnArrivalPolled;
+    let period_ns = (cfg.period_s * 1e9).round() as u64;
+    let mut pacer = Pacer::new(period_ns, cfg.overrun, now_ns());
+    let publish = |sim: &mut Simulation, stale: bool| -> Result<u64, IpcError> {
+        let mut sample: SensorSample = sim.measure(now_ns());
+        if stale {
+            sample.flags |= sensor_flags::ACTUATOR_STALE;
+        }
+        ep.send(sample)?;
+        Ok(sample.timestamp_ns)
+    };
+    let mut published_ns = publish(sim, true)?;
+    let mut next_release = pacer.next_release_ns();
+    let mut held_force = 0.0;
+    let mut last_fresh: Option<u64> = None;
+    for n in 0..cfg.steps {
+        if stop.load(Ordering::Relaxed) {
+            summary.interrupted = true;
+            return Ok(());
+        }
+        let mut arrivals = Arrivals::default();
+        let mut take = |a: tribo_protocol::ActuatorSample, at_ns: u64| {
+            hist.round_trip
+                .record(at_ns.saturating_sub(a.sensor_timestamp_ns));
+            if !a.force_n.is_finite() {
+                summary.invalid_commands += 1;
+            } else if !arrivals.push(at_ns, a.force_n) {
+                summary.discarded_commands += 1;
+            }
+        };
+        if polled {
+            while now_ns() < next_release {
+                match ep.receive()? {
+                    Some(a) => take(a, now_ns()),
+                    None => std::hint::spin_loop(),
+                }
+            }
+        }
+        let release = pacer.wait();
+        summary.overruns = pacer.missed;
+        hist.wake_up.record(release.latency_ns);
+        next_release = pacer.next_release_ns();
+        while let Some(a) = ep.receive()? {
+            let at_ns = if polled { now_ns() } else { a.send_timestamp_ns };
+            take(a, at_ns);
+        }
+        if arrivals.len > 0 {
+            last_fresh = Some(n);
+        }
+        let stale = last_fresh.is_none_or(|fresh| n - fresh >= cfg.stale_after_periods);
+        let row = if stale {
+            summary.stale_periods += 1;
+            held_force = 0.0;
+            sim.advance(0.0, true)
+        } else {
+            let row = sim.advance_switching(held_force, arrivals.switches(published_ns), false);
+            held_force = arrivals.last_force().unwrap_or(held_force);
+            row
+        };
+        trace.row(&row)?;
+        summary.periods += 1;
+        published_ns = publish(sim, stale)?;
     }
     Ok(())
 }

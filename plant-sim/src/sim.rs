@@ -210,10 +210,38 @@ impl Simulation {
         }
     }
 
-    /// Applies `force_n` for one period and returns the ground truth of that period.
-    pub fn advance(&mut self, force_n: f64, actuator_stale: bool) -> TraceRow {
+    /// Steps one period with `held_n` until the first switch, then each switch's force
+    /// from its time on (`(seconds into the period, force)`, in order; clamped to the
+    /// period): commands applied when they arrived. The period's trace row carries the
+    /// force it ended with.
+    pub fn advance_switching(
+        &mut self,
+        held_n: f64,
+        switches: impl Iterator<Item = (f64, f64)> + Clone,
+        actuator_stale: bool,
+    ) -> TraceRow {
+        let last = switches.clone().last().map_or(held_n, |(_, f)| f);
+        let row = self.row(last, actuator_stale);
         let belt = self.belt_speed();
-        let row = TraceRow {
+        let (mut at, mut force) = (0.0, held_n);
+        for (switch_s, next) in switches {
+            let switch_s = switch_s.clamp(at, self.period_s);
+            if switch_s > at {
+                self.plant.step(force, belt, switch_s - at);
+            }
+            (at, force) = (switch_s, next);
+        }
+        if at < self.period_s {
+            self.plant.step(force, belt, self.period_s - at);
+        }
+        self.last_force_n = force;
+        self.step += 1;
+        row
+    }
+
+    fn row(&self, force_n: f64, actuator_stale: bool) -> TraceRow {
+        let belt = self.belt_speed();
+        TraceRow {
             time_s: self.time_s(),
             position_m: self.plant.x,
             velocity_m_per_s: self.plant.v,
@@ -223,8 +251,13 @@ impl Simulation {
             measured_friction_n: self.last_measured_friction_n,
             stuck: self.plant.contact == Contact::Stick && !self.plant.friction().is_dynamic(),
             actuator_stale,
-        };
-        self.plant.step(force_n, belt, self.period_s);
+        }
+    }
+
+    /// Applies `force_n` for one period and returns the ground truth of that period.
+    pub fn advance(&mut self, force_n: f64, actuator_stale: bool) -> TraceRow {
+        let row = self.row(force_n, actuator_stale);
+        self.plant.step(force_n, self.belt_speed(), self.period_s);
         self.last_force_n = force_n;
         self.step += 1;
         row
@@ -255,6 +288,51 @@ mod tests {
             text.trim_end().split(',').count(),
             TraceRow::CSV_HEADER.split(',').count()
         );
+    }
+
+    fn simulation() -> Simulation {
+        let cfg = crate::config::PlantConfig::from_str(std::path::Path::new("p.toml"), "")
+            .unwrap();
+        cfg.simulation()
+    }
+
+    fn state(sim: &Simulation) -> (f64, f64) {
+        (sim.plant().x, sim.plant().v)
+    }
+
+    #[test]
+    fn a_command_applies_from_the_instant_it_arrived() {
+        let period = simulation().period_s;
+        // Arrived at the start: the whole period with it, as `advance`.
+        let (mut a, mut b) = (simulation(), simulation());
+        a.advance(5.0, false);
+        b.advance_switching(-3.0, [(0.0, 5.0)].into_iter(), false);
+        assert_eq!(state(&a), state(&b));
+        // Nothing arrived: the held force the whole period.
+        let (mut a, mut b) = (simulation(), simulation());
+        a.advance(-3.0, false);
+        let row = b.advance_switching(-3.0, std::iter::empty(), false);
+        assert_eq!((state(&a), row.force_n), (state(&b), -3.0));
+        // Two arrivals: the held force, then each from its instant (one after the end of
+        // the period counts at the end), the row carrying the last.
+        let mut a = simulation();
+        let belt = a.belt_speed();
+        a.plant.step(-3.0, belt, 0.2 * period);
+        a.plant.step(5.0, belt, 0.5 * period);
+        a.plant.step(7.0, belt, 0.3 * period);
+        let mut b = simulation();
+        let row = b.advance_switching(
+            -3.0,
+            [(0.2 * period, 5.0), (0.7 * period, 7.0)].into_iter(),
+            false,
+        );
+        assert_eq!((state(&a), row.force_n), (state(&b), 7.0));
+        assert_eq!(b.step_count(), 1);
+        let mut c = simulation();
+        c.advance_switching(-3.0, [(2.0 * period, 5.0)].into_iter(), false);
+        let mut d = simulation();
+        d.advance(-3.0, false);
+        assert_eq!(state(&c), state(&d));
     }
 
     #[test]

@@ -96,6 +96,11 @@ impl Pacer {
         self.period_ns
     }
 
+    /// When the next release is due, ns.
+    pub fn next_release_ns(&self) -> u64 {
+        self.next_ns
+    }
+
     /// Sleeps until the next release and returns it.
     pub fn wait(&mut self) -> Release {
         sleep_until_ns(self.next_ns);

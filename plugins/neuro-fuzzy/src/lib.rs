@@ -29,7 +29,7 @@
 //! gamma = 10.0               # tracking gain (default 10 for composite, 1e4 for the others)
 //! q = [1e4, 1.0]             # diagonal of Q
 //! prediction_gain = 100.0    # composite: gamma_p, 1/s
-//! memory_gain = 100.0        # composite: kappa_0, 1/s^2 (0: no memory, no M x M matrix)
+//! memory_gain = 100.0        # composite: kappa_0, 1/s^2 (0: no memory)
 //! memory_forgetting_per_s = 0.01   # composite: the memory's forgetting rate lambda
 //! observer_cutoff_hz = 20.0  # composite: the prediction filter's cutoff
 //! stick_threshold_m_per_s = 0.02   # composite: no prediction while |v_r| is below this

@@ -45,6 +45,10 @@ struct Args {
     /// CPU of the plant's loop.
     #[arg(long)]
     plant_cpu: Option<usize>,
+    /// Phase-lock the daemon's releases to this long after the plant's sample timestamps
+    /// (`[loop] phase_lock_offset_us`); free-running without it.
+    #[arg(long, value_name = "US")]
+    phase_lock_offset_us: Option<f64>,
     /// Skip cyclictest even when it is installed.
     #[arg(long)]
     no_cyclictest: bool,
@@ -68,6 +72,16 @@ fn cli() -> ExitCode {
         eprintln!("tribo-measure: --rate must be in [1, 100000] Hz and --duration > 0 s");
         return ExitCode::Usage;
     }
+    let period_us = 1e6 / args.rate;
+    if let Some(offset) = args.phase_lock_offset_us
+        && !(offset.is_finite() && offset.abs() < period_us)
+    {
+        eprintln!(
+            "tribo-measure: --phase-lock-offset-us {offset} must be within one period ({period_us} us at {} Hz)",
+            args.rate
+        );
+        return ExitCode::Usage;
+    }
     let bin_dir = match std::env::current_exe()
         .ok()
         .and_then(|e| e.parent().map(PathBuf::from))
@@ -88,6 +102,7 @@ fn cli() -> ExitCode {
         priority: args.priority,
         daemon_cpu: args.daemon_cpu,
         plant_cpu: args.plant_cpu,
+        phase_lock_offset_us: args.phase_lock_offset_us,
         cyclictest: !args.no_cyclictest,
         swaps: args.swaps.filter(|&n| n > 0),
     };

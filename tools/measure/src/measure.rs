@@ -44,6 +44,8 @@ pub struct Options {
     pub plant_cpu: Option<usize>,
     /// Run cyclictest too when it is installed.
     pub cyclictest: bool,
+    /// The daemon's `[loop] phase_lock_offset_us` in the runs with a plant.
+    pub phase_lock_offset_us: Option<f64>,
     /// Instead of the latency runs: a run without swaps and one with this many.
     pub swaps: Option<u32>,
 }
@@ -69,8 +71,12 @@ pub struct Run {
     pub compute_ns: Percentiles,
     /// Sensor age at use, ns.
     pub sensor_age_ns: Percentiles,
-    /// Round trip seen by the plant, ns (IPC runs).
-    pub round_trip_ns: Option<Percentiles>,
+    /// Sensor-to-actuator latency, ns (IPC runs): the plant's sample sent to the answer
+    /// applied, the plant applying each command the moment it arrives
+    /// (`[run] apply = "on_arrival"`).
+    pub sensor_to_actuator_ns: Option<Percentiles>,
+    /// Its histogram: (value ns, count).
+    pub sensor_to_actuator_recorded: Vec<(u64, u64)>,
     /// Wake-up latency histogram: (value ns, count).
     pub wake_up_recorded: Vec<(u64, u64)>,
     /// The daemon's config as run.
@@ -245,8 +251,12 @@ fn one_run_in<T>(
         "realtime"
     };
     let period_ms = 1e3 / opts.rate_hz;
+    let phase_lock = match (opts.phase_lock_offset_us, mode) {
+        (Some(offset), "realtime") => format!("phase_lock_offset_us = {offset:?}\n"),
+        _ => String::new(),
+    };
     let mut daemon_cfg = format!(
-        "[ipc]\ninstance = \"{instance}\"\n[loop]\nmode = \"{mode}\"\nrate_hz = {:?}\nduration_s = {:?}\nmax_sensor_age_ms = {:?}\nexit_on_end_of_run = false\n[summary]\njson_path = \"summary.json\"\n{}",
+        "[ipc]\ninstance = \"{instance}\"\n[loop]\nmode = \"{mode}\"\nrate_hz = {:?}\nduration_s = {:?}\nmax_sensor_age_ms = {:?}\nexit_on_end_of_run = false\n{phase_lock}[summary]\njson_path = \"summary.json\"\n{}",
         opts.rate_hz,
         opts.duration_s,
         (3.0 * period_ms).max(0.2),
@@ -264,7 +274,7 @@ fn one_run_in<T>(
     let mut plant = None;
     if mode == "realtime" {
         let cfg = format!(
-            "[ipc]\ninstance = \"{instance}\"\n[run]\nmode = \"realtime\"\nrate_hz = {:?}\nduration_s = {:?}\n{}",
+            "[ipc]\ninstance = \"{instance}\"\n[run]\nmode = \"realtime\"\napply = \"on_arrival\"\nrate_hz = {:?}\nduration_s = {:?}\n{}",
             opts.rate_hz,
             opts.duration_s + 1.0,
             realtime_toml(opts, opts.priority - 1, opts.plant_cpu)
@@ -311,14 +321,14 @@ fn one_run_in<T>(
         serde_json::from_value::<Percentiles>(v.clone()).unwrap_or_default()
     };
     let latency = &summary["latency"];
-    let round_trip = if mode == "realtime" {
-        std::fs::read_to_string(dir.join("plant-summary.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .map(|p| pct(&p["round_trip_ns"]))
-    } else {
-        None
-    };
+    let plant_summary = (mode == "realtime")
+        .then(|| std::fs::read_to_string(dir.join("plant-summary.json")).ok())
+        .flatten()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    let sensor_to_actuator = plant_summary.as_ref().map(|p| pct(&p["round_trip_ns"]));
+    let sensor_to_actuator_recorded = plant_summary
+        .and_then(|p| serde_json::from_value(p["round_trip_recorded"].clone()).ok())
+        .unwrap_or_default();
     let run = Run {
         name: name.to_owned(),
         ticks: summary["ticks"].as_u64().unwrap_or(0),
@@ -329,7 +339,8 @@ fn one_run_in<T>(
         period_error_ns: pct(&latency["period_error_ns"]),
         compute_ns: pct(&latency["compute_ns"]),
         sensor_age_ns: pct(&latency["sensor_age_ns"]),
-        round_trip_ns: round_trip,
+        sensor_to_actuator_ns: sensor_to_actuator,
+        sensor_to_actuator_recorded,
         wake_up_recorded: serde_json::from_value(latency["wake_up_recorded"].clone())
             .unwrap_or_default(),
         daemon_config: daemon_cfg,
@@ -351,13 +362,17 @@ const PLAN: [(&str, Option<&str>); 4] = [
 /// A kind's windows as one run: counts summed, wake-up histograms added; the rest is the
 /// median window's (by wake-up p99).
 fn merged(windows: &[Run]) -> Run {
-    let mut histogram = std::collections::BTreeMap::<u64, u64>::new();
-    for w in windows {
-        for &(ns, count) in &w.wake_up_recorded {
-            *histogram.entry(ns).or_default() += count;
+    let sum_histograms = |of: fn(&Run) -> &[(u64, u64)]| {
+        let mut histogram = std::collections::BTreeMap::<u64, u64>::new();
+        for w in windows {
+            for &(ns, count) in of(w) {
+                *histogram.entry(ns).or_default() += count;
+            }
         }
-    }
-    let recorded: Vec<(u64, u64)> = histogram.into_iter().collect();
+        histogram.into_iter().collect::<Vec<(u64, u64)>>()
+    };
+    let recorded = sum_histograms(|w| &w.wake_up_recorded);
+    let s2a = sum_histograms(|w| &w.sensor_to_actuator_recorded);
     let mut by_p99: Vec<&Run> = windows.iter().collect();
     by_p99.sort_by_key(|w| w.wake_up_ns.p99);
     let typical = by_p99[by_p99.len() / 2];
@@ -370,6 +385,10 @@ fn merged(windows: &[Run]) -> Run {
         stale_ticks: sum(|w| w.stale_ticks),
         wake_up_ns: percentiles_of(&recorded),
         wake_up_recorded: recorded,
+        sensor_to_actuator_ns: typical
+            .sensor_to_actuator_ns
+            .map(|_| percentiles_of(&s2a)),
+        sensor_to_actuator_recorded: s2a,
         ..typical.clone()
     }
 }
@@ -526,7 +545,8 @@ fn cyclictest(opts: &Options, seconds: f64) -> Option<Run> {
         period_error_ns: Percentiles::default(),
         compute_ns: Percentiles::default(),
         sensor_age_ns: Percentiles::default(),
-        round_trip_ns: None,
+        sensor_to_actuator_ns: None,
+        sensor_to_actuator_recorded: Vec::new(),
         wake_up_recorded: hist,
         daemon_config: format!("{cmd:?}"),
         plant_config: None,
@@ -780,26 +800,19 @@ pub fn measure(
     Ok(report)
 }
 
-/// The table of runs: ticks, misses, wake-up latency, compute and round-trip p99.
+/// The table of runs: ticks, misses, wake-up latency, compute p99, then a second table
+/// of the sensor-to-actuator latency of the runs with a plant.
 pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Result {
     writeln!(
         f,
-        "{:<18} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10} {:>11}",
-        "run",
-        "ticks",
-        "misses",
-        "p50 us",
-        "p99 us",
-        "p99.9 us",
-        "max us",
-        "compute99",
-        "roundtrip99"
+        "{:<18} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10}",
+        "wake-up", "ticks", "misses", "p50 us", "p99 us", "p99.9 us", "max us", "compute99"
     )?;
     for r in runs {
         let w = &r.wake_up_ns;
         writeln!(
             f,
-            "{:<18} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2} {:>11}",
+            "{:<18} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2}",
             r.name,
             r.ticks,
             r.deadline_misses,
@@ -808,8 +821,31 @@ pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Re
             w.p99_9 as f64 / 1e3,
             w.max as f64 / 1e3,
             r.compute_ns.p99 as f64 / 1e3,
-            r.round_trip_ns
-                .map_or("-".to_owned(), |p| format!("{:.1}", p.p99 as f64 / 1e3))
+        )?;
+    }
+    let with_plant: Vec<(&Run, &Percentiles)> = runs
+        .iter()
+        .filter_map(|r| r.sensor_to_actuator_ns.as_ref().map(|p| (r, p)))
+        .collect();
+    if with_plant.is_empty() {
+        return Ok(());
+    }
+    writeln!(
+        f,
+        "{:<18} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "sensor-to-actuator", "commands", "min us", "p50 us", "p99 us", "p99.9 us", "max us"
+    )?;
+    for (r, p) in with_plant {
+        writeln!(
+            f,
+            "{:<18} {:>9} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+            r.name,
+            p.count,
+            p.min as f64 / 1e3,
+            p.p50 as f64 / 1e3,
+            p.p99 as f64 / 1e3,
+            p.p99_9 as f64 / 1e3,
+            p.max as f64 / 1e3,
         )?;
     }
     Ok(())
