@@ -26,15 +26,7 @@ pub enum LoopMode {
     Timer,
 }
 
-/// How lockstep waits for the next sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Wait {
-    /// Block on the peer's wake-up event (cheap on CPU, tens of us per wake-up on a VM).
-    Event,
-    /// Busy-poll for the sample (one core spins; about a microsecond per round trip).
-    Spin,
-}
+pub use tribo_rt::wait::Wait;
 
 /// Which control law runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]

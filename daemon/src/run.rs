@@ -251,7 +251,8 @@ impl Loop<'_> {
             }
             spins = spins.wrapping_add(1);
             // Spinning checks the clock only now and then; blocking after every wait.
-            if self.cfg.loop_.wait == Wait::Spin && !spins.is_multiple_of(1024) {
+            let spinning = self.cfg.loop_.wait == Wait::Spin;
+            if spinning && !spins.is_multiple_of(1024) {
                 std::hint::spin_loop();
                 continue;
             }
@@ -277,7 +278,7 @@ impl Loop<'_> {
                     },
                 });
             }
-            if self.cfg.loop_.wait == Wait::Event {
+            if !spinning {
                 self.ep.wait(Duration::from_millis(10))?;
             }
         }
@@ -314,7 +315,7 @@ impl Loop<'_> {
             });
             self.ep.send(command)?;
             self.tick.finish();
-            if self.cfg.loop_.wait == Wait::Event {
+            if self.cfg.loop_.wait.notifies() {
                 self.ep.notify()?;
             }
         }

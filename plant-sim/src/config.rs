@@ -10,7 +10,7 @@ use tribo_rt::clock::Overrun;
 use tribo_rt::config::{ConfigError, IpcSection, Validator, parse_file, parse_str};
 
 use crate::dynamics::{Plant, PlantParams};
-use crate::friction::TrueFriction;
+use crate::friction::{Exponent, TrueFriction};
 use crate::sim::{BeltProfile, SensorModel, Simulation};
 
 /// How the plant process paces itself.
@@ -23,15 +23,7 @@ pub enum Mode {
     Realtime,
 }
 
-/// How lockstep waits for the daemon's answer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Wait {
-    /// Block on the daemon's wake-up event.
-    Event,
-    /// Busy-poll (use the same on both sides).
-    Spin,
-}
+pub use tribo_rt::wait::Wait;
 
 /// When the realtime plant applies an actuator sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
@@ -336,7 +328,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
                 static_n: mu_s * normal,
                 coulomb_n: mu_c * normal,
                 stribeck_velocity: vs,
-                exponent: v.positive("friction.exponent", f.exponent),
+                exponent: Exponent::new(v.positive("friction.exponent", f.exponent)),
                 viscous,
             }
         }

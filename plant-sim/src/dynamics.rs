@@ -347,7 +347,7 @@ mod tests {
             static_n: limit,
             coulomb_n: FC,
             stribeck_velocity: 0.1,
-            exponent: 1.0,
+            exponent: crate::friction::Exponent::One,
             viscous: 0.0,
         };
         let mut plant = Plant::new(params(), f, 0.0, V0, V0);

@@ -14,6 +14,33 @@ pub(crate) fn sgn(v: f64) -> f64 {
     }
 }
 
+/// The Stribeck shape's exponent delta, with the method's default, 1, apart: `powf(r, 1.0)`
+/// is `r` exactly (pow is within half an ulp, and r is a double), so skipping libm's pow
+/// there changes no bit, and pow was a fifth of a lockstep step. (A plain `if delta == 1.0`
+/// would not do: the compiler, knowing pow(r, 1) = r, folds the branch back into the call.)
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Exponent {
+    /// delta = 1.
+    One,
+    /// Any other delta.
+    Other(f64),
+}
+
+impl Exponent {
+    /// delta.
+    pub fn new(delta: f64) -> Self {
+        if delta == 1.0 { Self::One } else { Self::Other(delta) }
+    }
+
+    /// `r^delta`.
+    pub fn of(self, r: f64) -> f64 {
+        match self {
+            Self::One => r,
+            Self::Other(delta) => r.powf(delta),
+        }
+    }
+}
+
 /// The friction law the plant obeys.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TrueFriction {
@@ -31,7 +58,7 @@ pub enum TrueFriction {
         /// Stribeck velocity, m/s.
         stribeck_velocity: f64,
         /// Shape exponent delta.
-        exponent: f64,
+        exponent: Exponent,
         /// Viscous coefficient, N s/m.
         viscous: f64,
     },
@@ -74,7 +101,7 @@ impl TrueFriction {
                 exponent,
                 viscous,
             } => {
-                let shape = (-(v.abs() / stribeck_velocity).powf(exponent)).exp();
+                let shape = (-exponent.of(v.abs() / stribeck_velocity)).exp();
                 sign * (coulomb_n + (static_n - coulomb_n) * shape) + viscous * v
             }
             Self::LuGre { .. } => unreachable!("LuGre has no slip/stick split"),
@@ -156,7 +183,7 @@ mod tests {
             static_n: 6.0,
             coulomb_n: 3.75,
             stribeck_velocity: 0.1,
-            exponent: 1.0,
+            exponent: Exponent::One,
             viscous: 0.0,
         };
         assert!((f.slip_force(1.0, 0.0) - 6.0).abs() < 1e-12);

@@ -265,13 +265,14 @@ fn lockstep(
     hist: &mut Histograms,
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
-    let spin = cfg.wait == Wait::Spin;
+    let wait = cfg.wait;
     for n in 0..cfg.steps {
         ep.send(sim.measure(now_ns()))?;
-        if !spin {
+        if wait.notifies() {
             ep.notify()?;
         }
-        let deadline = now_ns() + cfg.answer_timeout_ms * 1_000_000;
+        let waiting_since = now_ns();
+        let deadline = waiting_since + cfg.answer_timeout_ms * 1_000_000;
         let mut spins = 0u32;
         let answer = 'wait: loop {
             while let Some(a) = ep.receive()? {
@@ -283,22 +284,25 @@ fn lockstep(
                 summary.discarded_commands += 1;
             }
             spins = spins.wrapping_add(1);
-            if spin && !spins.is_multiple_of(1024) {
+            // Spinning checks the clock only now and then; blocking after every wait.
+            let spinning = wait == Wait::Spin;
+            if spinning && !spins.is_multiple_of(1024) {
                 std::hint::spin_loop();
                 continue;
             }
+            let now = now_ns();
             if stop.load(Ordering::Relaxed) {
                 summary.interrupted = true;
                 return Ok(());
             }
-            if now_ns() > deadline {
+            if now > deadline {
                 return Err(RunError::AnswerTimeout {
                     sequence: n,
                     timeout_ms: cfg.answer_timeout_ms,
                 });
             }
             // Short slices: a lost wake-up costs at most this much, and stop is seen.
-            if !spin {
+            if !spinning {
                 ep.wait(Duration::from_millis(10))?;
             }
         };

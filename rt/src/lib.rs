@@ -23,6 +23,7 @@ pub mod process;
 pub mod realtime;
 pub mod recording;
 pub mod stats;
+pub mod wait;
 
 pub use ipc::{Endpoint, OpenError};
 

@@ -7,6 +7,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use tribo_plant::config::Wait;
 
 /// One experiment file.
 #[derive(Debug, Clone)]
@@ -135,9 +136,15 @@ fn wait(mut child: Child, what: &str, watchdog: Duration) -> Result<()> {
     }
 }
 
-/// Runs `exp` with the binaries in `bin` into `out/<name>/`; `rulebase` is the mined
-/// rulebase for cases that use it.
-pub fn run(exp: &Experiment, bin: &Path, out: &Path, rulebase: Option<&Path>) -> Result<CaseFiles> {
+/// Runs `exp` with the binaries in `bin` into `out/<name>/`, both sides of the lockstep
+/// waiting as `lockstep` says; `rulebase` is the mined rulebase for cases that use it.
+pub fn run(
+    exp: &Experiment,
+    bin: &Path,
+    out: &Path,
+    rulebase: Option<&Path>,
+    lockstep: Wait,
+) -> Result<CaseFiles> {
     let dir = out.join(&exp.name);
     std::fs::create_dir_all(&dir)?;
     let files = CaseFiles {
@@ -175,7 +182,13 @@ pub fn run(exp: &Experiment, bin: &Path, out: &Path, rulebase: Option<&Path>) ->
             toml::Value::String(name.to_string_lossy().into_owned()),
         );
     }
-    std::fs::write(&files.plant_toml, &exp.plant_toml)?;
+    // Lockstep is deterministic whichever way the sides wait: the wait changes the
+    // speed, never a sample.
+    let wait_name = toml::Value::try_from(lockstep)?;
+    let mut plant: toml::Table = toml::from_str(&exp.plant_toml)?;
+    table(&mut plant, "run")?.insert("wait".into(), wait_name.clone());
+    table(&mut daemon, "loop")?.insert("wait".into(), wait_name);
+    std::fs::write(&files.plant_toml, toml::to_string(&plant)?)?;
     let daemon_toml = dir.join("daemon.toml");
     std::fs::write(&daemon_toml, toml::to_string(&daemon)?)?;
 
@@ -209,6 +222,14 @@ pub fn run(exp: &Experiment, bin: &Path, out: &Path, rulebase: Option<&Path>) ->
         .and(plant_done)
         .with_context(|| format!("experiment {} (logs in {})", exp.name, dir.display()))?;
     Ok(files)
+}
+
+/// The table `key` of `t`, created when missing.
+fn table<'a>(t: &'a mut toml::Table, key: &str) -> Result<&'a mut toml::Table> {
+    t.entry(key)
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+        .as_table_mut()
+        .with_context(|| format!("{key} must be a table"))
 }
 
 /// Runs `tribo-mine` on the identification trace; returns the rulebase path and its report.

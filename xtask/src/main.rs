@@ -70,13 +70,17 @@ fn demo(out: &Path) -> Result<()> {
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} [{elapsed}] {msg}")
             .expect("a valid template"),
     );
+    // Spin lockstep where each side has a core of its own, else the wake-up events.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let wait = tribo_plant::config::Wait::for_cores(cores);
+    println!("lockstep: {wait:?} ({cores} cores available)");
     let started = Instant::now();
     let mut rulebase = None;
     let mut mining_report = String::new();
     let mut cases = Vec::new();
     for exp in &all {
         bar.set_message(exp.title.clone());
-        let files = experiments::run(exp, &bin, &out, rulebase.as_deref())?;
+        let files = experiments::run(exp, &bin, &out, rulebase.as_deref(), wait)?;
         if exp.identification {
             bar.set_message("mining rules from the identification trace");
             let (rules, text) = experiments::mine(&bin, &files, &out)?;
