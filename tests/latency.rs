@@ -92,7 +92,10 @@ fn a_short_measurement_run_writes_a_consistent_report() {
                 .iter()
                 .map(|p| p[1].as_u64().unwrap())
                 .sum();
-            assert_eq!(recorded, commands, "{name}: sensor-to-actuator histogram total");
+            assert_eq!(
+                recorded, commands,
+                "{name}: sensor-to-actuator histogram total"
+            );
             assert!(
                 r["plant_config"]
                     .as_str()

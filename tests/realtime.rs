@@ -252,7 +252,11 @@ fn the_plant_applies_each_command_from_its_arrival_and_times_it() {
             .zip(plant_trace.column("actuator_stale"))
             .filter(|(_, stale)| *stale == 0.0)
             .collect();
-        assert!(applied.len() > 100, "{apply}: {} periods applied", applied.len());
+        assert!(
+            applied.len() > 100,
+            "{apply}: {} periods applied",
+            applied.len()
+        );
         for (force, _) in &applied {
             assert!(
                 sent.contains(&force.to_bits()),

@@ -1,12 +1,13 @@
 //! Lockstep closed-loop throughput: real `tribo-plant` and `tribod` processes exchanging
 //! 50 000 steps over iceoryx2, with busy-polling and with blocking wake-ups, in steps per
-//! second.
+//! second. The time is the plant's own `run_s` (first sample sent to last period stepped):
+//! the steady loop, without the processes' start-up.
 //!
 //! `cargo build --release --workspace && cargo bench -p tribod --bench lockstep`
 
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_main};
 
@@ -22,14 +23,16 @@ fn run_pair(bin: &Path, dir: &Path, wait: &str, round: u64) -> Duration {
         ),
     )
     .unwrap();
+    let summary = dir.join("plant-summary.json");
     std::fs::write(
         dir.join("daemon.toml"),
         format!("[ipc]\ninstance = \"{instance}\"\n[loop]\nwait = \"{wait}\"\n"),
     )
     .unwrap();
-    let start = Instant::now();
     let mut plant = Command::new(bin.join("tribo-plant"))
         .arg(dir.join("plant.toml"))
+        .arg("--summary-json")
+        .arg(&summary)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -40,9 +43,11 @@ fn run_pair(bin: &Path, dir: &Path, wait: &str, round: u64) -> Duration {
         .stderr(Stdio::null())
         .status()
         .unwrap();
-    let elapsed = start.elapsed();
     assert!(daemon.success() && plant.wait().unwrap().success());
-    elapsed
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(summary["periods"], STEPS);
+    Duration::from_secs_f64(summary["run_s"].as_f64().unwrap())
 }
 
 fn lockstep(c: &mut Criterion) {

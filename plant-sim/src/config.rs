@@ -551,10 +551,17 @@ mod tests {
     fn apply_is_a_realtime_setting() {
         let err = load("[run]\napply = \"on_arrival\"\n").unwrap_err();
         assert_eq!(err.problems[0].key, "run.apply");
-        assert!(err.problems[0].message.contains("only applies to mode = \"realtime\""));
+        assert!(
+            err.problems[0]
+                .message
+                .contains("only applies to mode = \"realtime\"")
+        );
         let c = load("[run]\nmode = \"realtime\"\napply = \"on_arrival_polled\"\n").unwrap();
         assert_eq!(c.apply, Apply::OnArrivalPolled);
-        assert_eq!(load("[run]\nmode = \"realtime\"\n").unwrap().apply, Apply::AtRelease);
+        assert_eq!(
+            load("[run]\nmode = \"realtime\"\n").unwrap().apply,
+            Apply::AtRelease
+        );
         let err = load("[run]\nmode = \"realtime\"\napply = \"later\"\n").unwrap_err();
         assert!(err.to_string().contains("apply"), "{err}");
     }

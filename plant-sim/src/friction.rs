@@ -29,7 +29,11 @@ pub enum Exponent {
 impl Exponent {
     /// delta.
     pub fn new(delta: f64) -> Self {
-        if delta == 1.0 { Self::One } else { Self::Other(delta) }
+        if delta == 1.0 {
+            Self::One
+        } else {
+            Self::Other(delta)
+        }
     }
 
     /// `r^delta`.

@@ -42,6 +42,9 @@ pub struct RunSummary {
     pub round_trip_recorded: Vec<(u64, u64)>,
     /// Real-time settings and whether each was granted.
     pub realtime: Vec<tribo_rt::realtime::Granted>,
+    /// From the first sample sent to the last period stepped, s: the steady run, without
+    /// the start-up (lockstep: `periods / run_s` is the steps per second).
+    pub run_s: f64,
 }
 
 /// Histograms kept while running.
@@ -234,6 +237,7 @@ pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError>
         return Ok(summary);
     }
     let mut hist = Histograms::default();
+    let started_ns = now_ns();
     let pace = match (cfg.mode, cfg.apply) {
         (Mode::Lockstep, _) => lockstep,
         (Mode::Realtime, Apply::AtRelease) => realtime,
@@ -248,6 +252,7 @@ pub fn run(cfg: &PlantConfig, stop: &AtomicBool) -> Result<RunSummary, RunError>
         &mut hist,
         stop,
     )?;
+    summary.run_s = now_ns().saturating_sub(started_ns) as f64 * 1e-9;
     summary.round_trip_ns = hist.round_trip.percentiles();
     summary.round_trip_recorded = hist.round_trip.recorded();
     summary.wake_up_ns = hist.wake_up.percentiles();
@@ -463,7 +468,11 @@ fn realtime_on_arrival(
         hist.wake_up.record(release.latency_ns);
         next_release = pacer.next_release_ns();
         while let Some(a) = ep.receive()? {
-            let at_ns = if polled { now_ns() } else { a.send_timestamp_ns };
+            let at_ns = if polled {
+                now_ns()
+            } else {
+                a.send_timestamp_ns
+            };
             take(a, at_ns);
         }
         if arrivals.len > 0 {

@@ -291,8 +291,7 @@ mod tests {
     }
 
     fn simulation() -> Simulation {
-        let cfg = crate::config::PlantConfig::from_str(std::path::Path::new("p.toml"), "")
-            .unwrap();
+        let cfg = crate::config::PlantConfig::from_str(std::path::Path::new("p.toml"), "").unwrap();
         cfg.simulation()
     }
 

@@ -385,9 +385,7 @@ fn merged(windows: &[Run]) -> Run {
         stale_ticks: sum(|w| w.stale_ticks),
         wake_up_ns: percentiles_of(&recorded),
         wake_up_recorded: recorded,
-        sensor_to_actuator_ns: typical
-            .sensor_to_actuator_ns
-            .map(|_| percentiles_of(&s2a)),
+        sensor_to_actuator_ns: typical.sensor_to_actuator_ns.map(|_| percentiles_of(&s2a)),
         sensor_to_actuator_recorded: s2a,
         ..typical.clone()
     }
