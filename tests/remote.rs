@@ -586,14 +586,19 @@ fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     let served = json(&a.remote(&a.endpoint, OPERATOR, &["status"]));
     assert_eq!(served["generation"], 1);
 
-    // The bridge killed: its subscriber queue fills and the daemon counts what it drops.
+    // The bridge stuck (stopped): its subscriber queue fills and the daemon counts what it
+    // drops. (Stopped, not killed, for this: a dead node's ports are removed by the next
+    // process anywhere on the machine that cleans up dead nodes at its start, a parallel
+    // test's plant for one, and then nothing is left to drop for.)
     let bridge = a.bridge.take().unwrap();
-    bridge.signal("KILL");
-    let _ = bridge.wait(Duration::from_secs(30));
+    bridge.signal("STOP");
     let dropped = |_: &Path, instance: &str| stats(instance).telemetry_dropped;
     wait_until("telemetry drops counted", Duration::from_secs(60), || {
         dropped(a.path(), &a.instance) > 0
     });
+    // Then dead: the loop ticks on.
+    bridge.signal("KILL");
+    let _ = bridge.wait(Duration::from_secs(30));
     let before = ticks(&a.instance);
     wait_for_ticks(a.path(), &a.instance, before + 1000);
     assert_eq!(status(&a.instance).generation, 1);

@@ -91,6 +91,8 @@ pub struct Tick {
     actuator_sequence: u64,
     weights: WeightsRecord,
     live: Arc<Live>,
+    /// The tick's trace row, queued by [`Tick::finish`] once the command is out.
+    row: Option<TraceRecord>,
 }
 
 impl Tick {
@@ -126,6 +128,7 @@ impl Tick {
                 values: [0.0; MAX_WEIGHTS],
             },
             live,
+            row: None,
         }
     }
 
@@ -268,7 +271,7 @@ impl Tick {
                 .send_timestamp_ns
                 .saturating_sub(sample.timestamp_ns),
         );
-        self.recorder.row(TraceRecord {
+        self.row = Some(TraceRecord {
             time_s: sample.plant_time_s,
             position_m: sample.position_m,
             velocity_m_per_s: sample.velocity_m_per_s,
@@ -286,9 +289,12 @@ impl Tick {
         command
     }
 
-    /// After the command went out: a shadow on trial runs on the same input, and the
-    /// live figures are published.
+    /// After the command went out: the trace row is queued, a shadow on trial runs on the
+    /// same input, and the live figures are published.
     pub fn finish(&mut self) {
+        if let Some(row) = self.row.take() {
+            self.recorder.row(row);
+        }
         self.controller.after_tick();
         self.publish();
     }

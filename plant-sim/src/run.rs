@@ -270,46 +270,20 @@ fn lockstep(
     hist: &mut Histograms,
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
-    let wait = cfg.wait;
+    let mut last_row: Option<TraceRow> = None;
     for n in 0..cfg.steps {
         ep.send(sim.measure(now_ns()))?;
-        if wait.notifies() {
+        if cfg.wait.notifies() {
             ep.notify()?;
         }
-        let waiting_since = now_ns();
-        let deadline = waiting_since + cfg.answer_timeout_ms * 1_000_000;
-        let mut spins = 0u32;
-        let answer = 'wait: loop {
-            while let Some(a) = ep.receive()? {
-                if a.sensor_sequence == n {
-                    hist.round_trip
-                        .record(now_ns().saturating_sub(a.sensor_timestamp_ns));
-                    break 'wait a;
-                }
-                summary.discarded_commands += 1;
-            }
-            spins = spins.wrapping_add(1);
-            // Spinning checks the clock only now and then; blocking after every wait.
-            let spinning = wait == Wait::Spin;
-            if spinning && !spins.is_multiple_of(1024) {
-                std::hint::spin_loop();
-                continue;
-            }
-            let now = now_ns();
-            if stop.load(Ordering::Relaxed) {
-                summary.interrupted = true;
-                return Ok(());
-            }
-            if now > deadline {
-                return Err(RunError::AnswerTimeout {
-                    sequence: n,
-                    timeout_ms: cfg.answer_timeout_ms,
-                });
-            }
-            // Short slices: a lost wake-up costs at most this much, and stop is seen.
-            if !spinning {
-                ep.wait(Duration::from_millis(10))?;
-            }
+        // The period just stepped is written while the daemon computes the next command:
+        // off the round trip's critical path.
+        if let Some(row) = last_row.take() {
+            trace.row(&row)?;
+        }
+        let Some(answer) = answer_to(n, cfg, ep, summary, hist, stop)? else {
+            summary.interrupted = true;
+            break;
         };
         let force = if answer.force_n.is_finite() {
             answer.force_n
@@ -317,10 +291,57 @@ fn lockstep(
             summary.invalid_commands += 1;
             0.0
         };
-        trace.row(&sim.advance(force, false))?;
+        last_row = Some(sim.advance(force, false));
         summary.periods += 1;
     }
+    if let Some(row) = last_row {
+        trace.row(&row)?;
+    }
     Ok(())
+}
+
+/// Lockstep: waits for the daemon's answer to sample `n` (`None` when `stop` is set
+/// first), counting the answers to older samples it passes over.
+fn answer_to(
+    n: u64,
+    cfg: &PlantConfig,
+    ep: &PlantEndpoint,
+    summary: &mut RunSummary,
+    hist: &mut Histograms,
+    stop: &AtomicBool,
+) -> Result<Option<tribo_protocol::ActuatorSample>, RunError> {
+    let spinning = cfg.wait == Wait::Spin;
+    let deadline = now_ns() + cfg.answer_timeout_ms * 1_000_000;
+    let mut spins = 0u32;
+    loop {
+        while let Some(a) = ep.receive()? {
+            if a.sensor_sequence == n {
+                hist.round_trip
+                    .record(now_ns().saturating_sub(a.sensor_timestamp_ns));
+                return Ok(Some(a));
+            }
+            summary.discarded_commands += 1;
+        }
+        spins = spins.wrapping_add(1);
+        // Spinning checks the clock only now and then; blocking after every wait.
+        if spinning && !spins.is_multiple_of(1024) {
+            std::hint::spin_loop();
+            continue;
+        }
+        if stop.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        if now_ns() > deadline {
+            return Err(RunError::AnswerTimeout {
+                sequence: n,
+                timeout_ms: cfg.answer_timeout_ms,
+            });
+        }
+        // Short slices: a lost wake-up costs at most this much, and stop is seen.
+        if !spinning {
+            ep.wait(Duration::from_millis(10))?;
+        }
+    }
 }
 
 fn realtime(
@@ -391,7 +412,8 @@ struct Arrivals {
 impl Arrivals {
     const CAPACITY: usize = 8;
 
-    /// Takes `command`, arrived at `at_ns`; false when it replaced an earlier one.
+    /// Takes a command's `force_n`, arrived at `at_ns`; false when the period was full and
+    /// it replaced the newest one taken (which then never acted).
     fn push(&mut self, at_ns: u64, force_n: f64) -> bool {
         let room = self.len < Self::CAPACITY;
         let slot = self.len.min(Self::CAPACITY - 1);
@@ -493,4 +515,29 @@ fn realtime_on_arrival(
         published_ns = publish(sim, stale)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_period_keeps_its_first_commands_and_the_newest() {
+        let mut arrivals = Arrivals::default();
+        for k in 0..Arrivals::CAPACITY as u64 {
+            assert!(arrivals.push(1_000 + k, k as f64));
+        }
+        assert!(!arrivals.push(9_000, 99.0));
+        let switches: Vec<(f64, f64)> = arrivals.switches(1_000).collect();
+        assert_eq!(switches.len(), Arrivals::CAPACITY);
+        assert_eq!(switches[0], (0.0, 0.0));
+        let (at_s, force) = *switches.last().unwrap();
+        assert!(
+            (at_s - 8e-6).abs() < 1e-15 && force == 99.0,
+            "{at_s} {force}"
+        );
+        assert_eq!(arrivals.last_force(), Some(99.0));
+        // An arrival before the period began counts from its start.
+        assert_eq!(arrivals.switches(5_000).next(), Some((0.0, 0.0)));
+    }
 }
