@@ -513,10 +513,12 @@ fn spawn_daemon(dir: &Path, instance: &str, body: &str) -> Proc {
     Proc::spawn(dir, "daemon", &tribod(), &[&cfg])
 }
 
-/// A `[swap]` budget no stall of a VM reaches (stalls of up to 190 ms have been measured):
-/// tests that swap use it unless the budget itself is under test, so a stall during a
-/// shadow trial or a probation never looks like a slow model.
-pub const CALM_BUDGET: &str = "budget_us = 5000000.0";
+/// `[swap]` budgets no stall of a VM reaches (stalls of up to 190 ms have been measured,
+/// and a pre-flight step once took over a second beside a CPU-bound process with two
+/// tests running): tests that swap use them unless a budget itself is under test, so a
+/// stall during a pre-flight, a shadow trial or a probation never looks like a slow or
+/// hung model.
+pub const CALM_BUDGET: &str = "budget_us = 5000000.0\ntrial_step_ms = 30000";
 
 /// Starts a lockstep plant (an hour of simulated time: the test ends it) and a lockstep
 /// daemon on `instance` with `daemon_body` (TOML; the `[loop]` section is given here), and

@@ -188,7 +188,7 @@ fn the_plant_applies_each_command_from_its_arrival_and_times_it() {
             "plant.toml",
             &plant_config(
                 &instance,
-                1.5,
+                0.6,
                 &format!("mode = \"realtime\"\napply = {apply:?}\nstale_after_periods = 1000"),
             ),
         );
