@@ -1,5 +1,5 @@
-//! MCAP recordings, read back with the `mcap` crate: the daemon's trace (sensor, actuator
-//! and estimate channels, each with its schema) and the plant's ground truth hold one
+//! MCAP recordings, read back with the `mcap` crate: the daemon's trace (its telemetry
+//! channel, with the schema the live view shares) and the plant's ground truth hold one
 //! message per tick, with the values of the CSV traces of the same lockstep run (lockstep
 //! is deterministic: the same configs give the same run, bit for bit).
 
@@ -88,59 +88,39 @@ fn an_mcap_trace_holds_the_csv_trace_of_the_same_lockstep_run() {
         .expect("the summary counts ticks") as usize;
 
     let (topics, schemas) = read_mcap(&dir.path().join("daemon.mcap"));
-    for topic in ["/tribo/sensor", "/tribo/actuator", "/tribo/estimate"] {
-        assert_eq!(topics[topic].len(), ticks, "{topic}: one message per tick");
-        assert!(
-            schemas[topic].ends_with(" jsonschema"),
-            "{topic}: {}",
-            schemas[topic]
-        );
-    }
+    let topic = "/tribo/telemetry";
+    assert_eq!(topics[topic].len(), ticks, "{topic}: one message per tick");
+    assert_eq!(schemas[topic], "tribo.Telemetry jsonschema");
     let rows = &csv.daemon_trace;
     assert_eq!(
         rows.column("time_s").len(),
         ticks,
         "the same run, the same ticks"
     );
-    for (topic, columns) in [
-        (
-            "/tribo/sensor",
-            &[
-                ("time_s", "time_s"),
-                ("position_m", "position_m"),
-                ("velocity_m_per_s", "velocity_m_per_s"),
-                ("belt_speed_m_per_s", "belt_speed_m_per_s"),
-                ("measured_friction_n", "measured_friction_n"),
-                ("sensor_sequence", "sensor_sequence"),
-            ][..],
-        ),
-        (
-            "/tribo/actuator",
-            &[
-                ("force_n", "force_n"),
-                ("flags", "flags"),
-                ("model_generation", "model_generation"),
-            ][..],
-        ),
-        (
-            "/tribo/estimate",
-            &[
-                ("estimate_n", "friction_estimate_n"),
-                ("error_m", "error_m"),
-            ][..],
-        ),
+    for (field, column) in [
+        ("time_s", "time_s"),
+        ("position_m", "position_m"),
+        ("velocity_m_per_s", "velocity_m_per_s"),
+        ("belt_speed_m_per_s", "belt_speed_m_per_s"),
+        ("measured_friction_n", "measured_friction_n"),
+        ("sensor_sequence", "sensor_sequence"),
+        ("force_n", "force_n"),
+        ("flags", "flags"),
+        ("model_generation", "model_generation"),
+        ("estimate_n", "friction_estimate_n"),
+        ("error_m", "error_m"),
     ] {
-        for (field, column) in columns {
-            let expected = rows.column(column);
-            for (i, (message, want)) in topics[topic].iter().zip(&expected).enumerate() {
-                let got = num(message, field);
-                assert!(
-                    same(got, *want),
-                    "{topic} {field} row {i}: {got} against the CSV's {want}"
-                );
-            }
+        let expected = rows.column(column);
+        for (i, (message, want)) in topics[topic].iter().zip(&expected).enumerate() {
+            let got = num(message, field);
+            assert!(
+                same(got, *want),
+                "{topic} {field} row {i}: {got} against the CSV's {want}"
+            );
         }
     }
+    // The model's weights are recorded beside them, under the shared schema too.
+    assert_eq!(schemas["/tribo/weights"], "tribo.Weights jsonschema");
 
     let (truth, _) = read_mcap(&dir.path().join("plant.mcap"));
     let plant_rows = &csv.plant_trace;

@@ -12,7 +12,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use tribo_plugin_api::host::EstimateError;
-use tribo_protocol::{EventSample, TelemetrySample};
+use tribo_protocol::{EventSample, TelemetrySample, WeightsSample};
+use tribo_rt::recording::message;
 use tribo_rt::feed::FeedPublisher;
 use tribo_rt::recording::{Channel, McapFile};
 
@@ -73,14 +74,36 @@ impl TraceRecord {
     }
 }
 
-/// Most model values (weights) one [`WeightsRecord`] holds.
-pub const MAX_WEIGHTS: usize = 128;
+impl TraceRecord {
+    /// The row as the recordings and the live view show it.
+    pub fn telemetry(&self) -> message::Telemetry {
+        message::Telemetry {
+            time_s: self.time_s,
+            position_m: self.position_m,
+            velocity_m_per_s: self.velocity_m_per_s,
+            error_m: self.error_m,
+            force_n: self.force_n,
+            estimate_n: self.estimate_n,
+            measured_friction_n: self.measured_friction_n,
+            belt_speed_m_per_s: self.belt_speed_m_per_s,
+            sensor_sequence: self.sensor_sequence,
+            tick: self.tick,
+            model_generation: self.model_generation,
+            flags: self.flags,
+        }
+    }
+}
+
+/// Most model values (weights) one [`WeightsRecord`] holds: what the weights feed carries.
+pub const MAX_WEIGHTS: usize = tribo_protocol::WEIGHTS_VALUES;
 
 /// A snapshot of the model's internal values (for the neuro-fuzzy model: its weights).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WeightsRecord {
     /// Plant time, s.
     pub time_s: f64,
+    /// Generation of the model the values are of.
+    pub model_generation: u64,
     /// How many of `values` are valid.
     pub len: usize,
     /// The values.
@@ -213,82 +236,16 @@ enum TraceOut {
     Mcap(Box<McapFile>),
 }
 
-/// The MCAP channels of the daemon's trace, in [`McapFile::write`]'s order.
+/// The MCAP channels of the daemon's trace, in [`McapFile::write`]'s order: the messages
+/// the live view shows too ([`message`]), under `/tribo/<leaf>`.
 mod channel {
-    pub const SENSOR: usize = 0;
-    pub const ACTUATOR: usize = 1;
-    pub const ESTIMATE: usize = 2;
-    pub const WEIGHTS: usize = 3;
-    pub const EVENTS: usize = 4;
+    pub const TELEMETRY: usize = 0;
+    pub const EVENTS: usize = 1;
+    pub const WEIGHTS: usize = 2;
 }
 
-fn mcap_channels() -> [(String, &'static str, &'static str); 5] {
-    use tribo_rt::recording::object_schema;
-    [
-        (
-            object_schema(
-                "tribo.SensorRow",
-                &[
-                    "time_s",
-                    "position_m",
-                    "velocity_m_per_s",
-                    "belt_speed_m_per_s",
-                    "measured_friction_n",
-                ],
-                &["sensor_sequence"],
-            ),
-            "/tribo/sensor",
-            "tribo.SensorRow",
-        ),
-        (
-            object_schema(
-                "tribo.ActuatorRow",
-                &["time_s", "force_n"],
-                &["flags", "tick", "sent_ns", "model_generation"],
-            ),
-            "/tribo/actuator",
-            "tribo.ActuatorRow",
-        ),
-        (
-            object_schema(
-                "tribo.EstimateRow",
-                &["time_s", "estimate_n", "error_m"],
-                &["model_generation"],
-            ),
-            "/tribo/estimate",
-            "tribo.EstimateRow",
-        ),
-        (
-            serde_json::json!({
-                "$schema": "https://json-schema.org/draft/2020-12/schema",
-                "title": "tribo.Weights",
-                "type": "object",
-                "properties": {
-                    "time_s": { "type": "number" },
-                    "weights": { "type": "array", "items": { "type": ["number", "null"] } },
-                },
-            })
-            .to_string(),
-            "/tribo/weights",
-            "tribo.Weights",
-        ),
-        (
-            serde_json::json!({
-                "$schema": "https://json-schema.org/draft/2020-12/schema",
-                "title": "tribo.Event",
-                "type": "object",
-                "properties": {
-                    "tick": { "type": "integer" },
-                    "model_generation": { "type": "integer" },
-                    "kind": { "type": "string" },
-                    "text": { "type": "string" },
-                },
-            })
-            .to_string(),
-            "/tribo/events",
-            "tribo.Event",
-        ),
-    ]
+fn mcap_channels() -> [(String, String, &'static str); 3] {
+    message::all().map(|(leaf, schema, json)| (json, format!("/tribo/{leaf}"), schema))
 }
 
 /// The trace file being written.
@@ -341,46 +298,12 @@ impl TraceFile {
         self.time_s = r.time_s;
         match &mut self.out {
             TraceOut::Csv(out) => r.write_csv(out)?,
-            TraceOut::Mcap(file) => {
-                let at = tribo_rt::recording::plant_ns(r.time_s);
-                file.write(
-                    channel::SENSOR,
-                    at,
-                    r.sent_ns,
-                    &serde_json::json!({
-                        "time_s": r.time_s,
-                        "position_m": r.position_m,
-                        "velocity_m_per_s": r.velocity_m_per_s,
-                        "belt_speed_m_per_s": r.belt_speed_m_per_s,
-                        "measured_friction_n": r.measured_friction_n,
-                        "sensor_sequence": r.sensor_sequence,
-                    }),
-                )?;
-                file.write(
-                    channel::ACTUATOR,
-                    at,
-                    r.sent_ns,
-                    &serde_json::json!({
-                        "time_s": r.time_s,
-                        "force_n": r.force_n,
-                        "flags": r.flags,
-                        "tick": r.tick,
-                        "sent_ns": r.sent_ns,
-                        "model_generation": r.model_generation,
-                    }),
-                )?;
-                file.write(
-                    channel::ESTIMATE,
-                    at,
-                    r.sent_ns,
-                    &serde_json::json!({
-                        "time_s": r.time_s,
-                        "estimate_n": r.estimate_n,
-                        "error_m": r.error_m,
-                        "model_generation": r.model_generation,
-                    }),
-                )?;
-            }
+            TraceOut::Mcap(file) => file.write(
+                channel::TELEMETRY,
+                tribo_rt::recording::plant_ns(r.time_s),
+                r.sent_ns,
+                &r.telemetry(),
+            )?,
         }
         self.rows += 1;
         Ok(())
@@ -393,7 +316,11 @@ impl TraceFile {
                 channel::WEIGHTS,
                 at,
                 tribo_rt::clock::now_ns(),
-                &serde_json::json!({ "time_s": r.time_s, "weights": &r.values[..r.len] }),
+                &message::Weights {
+                    time_s: r.time_s,
+                    model_generation: r.model_generation,
+                    weights: &r.values[..r.len],
+                },
             )?;
         }
         Ok(())
@@ -405,12 +332,7 @@ impl TraceFile {
                 channel::EVENTS,
                 tribo_rt::recording::plant_ns(self.time_s),
                 e.timestamp_ns,
-                &serde_json::json!({
-                    "tick": e.tick,
-                    "model_generation": e.model_generation,
-                    "kind": tribo_protocol::event_kind::name(e.kind),
-                    "text": e.text(),
-                }),
+                &message::Event::of(e),
             )?;
         }
         Ok(())
@@ -510,6 +432,7 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
         feeds,
         telemetry_rate_hz,
     } = setup;
+    let has_feeds = feeds.is_some();
     let (announce, announced) = std::sync::mpsc::channel::<EventSample>();
     let (control, requests) = std::sync::mpsc::channel::<Recording>();
     let (weights_tx, weights) = rtrb::RingBuffer::<WeightsRecord>::new(1024);
@@ -555,9 +478,10 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
     Ok((
         Recorder {
             rows: row_tx,
-            // An MCAP trace has a weights channel: snapshots are taken for it too.
+            // An MCAP trace and the weights feed take snapshots too.
             weights: (weights_path.is_some()
-                || path.as_deref().is_some_and(tribo_rt::recording::is_mcap))
+                || path.as_deref().is_some_and(tribo_rt::recording::is_mcap)
+                || (has_feeds && telemetry_rate_hz > 0.0))
             .then_some(weights_tx),
             events: event_tx,
             dropped_rows: 0,
@@ -678,6 +602,9 @@ impl WriterThread {
 
     fn drain_weights(&mut self) {
         while let Ok(r) = self.weights.pop() {
+            if let Some(f) = &mut self.feeds {
+                f.weights(&r);
+            }
             if let Some(t) = &mut self.trace
                 && let Err(e) = t.weights(&r)
             {
@@ -792,6 +719,11 @@ fn loop_event(event: Event) -> EventSample {
 struct Feeds {
     telemetry: Option<FeedPublisher<TelemetrySample>>,
     events: FeedPublisher<EventSample>,
+    /// Published with telemetry, at most at its rate.
+    weights: Option<FeedPublisher<WeightsSample>>,
+    /// Plant time of the next weights sample, s.
+    next_weights_s: f64,
+    weights_sequence: u64,
     /// Plant time between telemetry samples, s.
     interval_s: f64,
     /// Plant time of the next telemetry sample, s.
@@ -805,17 +737,23 @@ struct Feeds {
 impl Feeds {
     fn open(instance: &str, rate_hz: f64, live: Arc<Live>) -> Option<Self> {
         let opened = (|| {
-            let telemetry = if rate_hz > 0.0 {
-                Some(FeedPublisher::telemetry(instance)?)
+            let (telemetry, weights) = if rate_hz > 0.0 {
+                (
+                    Some(FeedPublisher::telemetry(instance)?),
+                    Some(FeedPublisher::weights(instance)?),
+                )
             } else {
-                None
+                (None, None)
             };
-            Ok::<_, tribo_rt::OpenError>((telemetry, FeedPublisher::events(instance)?))
+            Ok::<_, tribo_rt::OpenError>((telemetry, weights, FeedPublisher::events(instance)?))
         })();
         match opened {
-            Ok((telemetry, events)) => Some(Self {
+            Ok((telemetry, weights, events)) => Some(Self {
                 telemetry,
                 events,
+                weights,
+                next_weights_s: f64::NEG_INFINITY,
+                weights_sequence: 0,
                 interval_s: if rate_hz > 0.0 {
                     1.0 / rate_hz
                 } else {
@@ -862,6 +800,9 @@ impl Feeds {
             error_m: r.error_m,
             force_n: r.force_n,
             estimate_n: r.estimate_n,
+            measured_friction_n: r.measured_friction_n,
+            belt_speed_m_per_s: r.belt_speed_m_per_s,
+            sensor_sequence: r.sensor_sequence,
             model_generation: r.model_generation,
             tick: r.tick,
             dropped: dropped.load(Ordering::Relaxed),
@@ -880,6 +821,35 @@ impl Feeds {
                 dropped.fetch_add(1, Ordering::Relaxed);
                 tracing::debug!("telemetry: {e}");
             }
+        }
+    }
+
+    /// A weights snapshot, passed on at most at the telemetry's rate of plant time.
+    fn weights(&mut self, r: &WeightsRecord) {
+        let Some(weights) = &self.weights else {
+            return;
+        };
+        // A new plant run starts its time over.
+        if r.time_s + self.interval_s < self.next_weights_s {
+            self.next_weights_s = f64::NEG_INFINITY;
+        }
+        if r.time_s < self.next_weights_s {
+            return;
+        }
+        self.next_weights_s = r.time_s + self.interval_s;
+        let len = r.len.min(tribo_protocol::WEIGHTS_VALUES);
+        let mut sample = WeightsSample {
+            sequence: self.weights_sequence,
+            plant_time_s: r.time_s,
+            model_generation: r.model_generation,
+            len: len as u32,
+            reserved: 0,
+            values: [0.0; tribo_protocol::WEIGHTS_VALUES],
+        };
+        sample.values[..len].copy_from_slice(&r.values[..len]);
+        self.weights_sequence += 1;
+        if let Err(e) = weights.publish(sample) {
+            tracing::debug!("weights: {e}");
         }
     }
 

@@ -124,6 +124,7 @@ impl Tick {
             actuator_sequence: 0,
             weights: WeightsRecord {
                 time_s: 0.0,
+                model_generation: 0,
                 len: 0,
                 values: [0.0; MAX_WEIGHTS],
             },
@@ -329,6 +330,7 @@ impl Tick {
             let n = model.diagnostics(&mut self.weights.values);
             self.weights.len = n.min(MAX_WEIGHTS);
             self.weights.time_s = sample.plant_time_s;
+            self.weights.model_generation = self.controller.model_id();
             self.recorder.weights(&self.weights);
         }
         outcome

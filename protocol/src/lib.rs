@@ -148,6 +148,12 @@ pub struct TelemetrySample {
     pub force_n: f64,
     /// Friction estimate, N.
     pub estimate_n: f64,
+    /// Friction the plant's force sensor measured, N (NaN on a rig without one).
+    pub measured_friction_n: f64,
+    /// Belt speed of the sample, m/s.
+    pub belt_speed_m_per_s: f64,
+    /// Sequence of the sensor sample the row used.
+    pub sensor_sequence: u64,
     /// Generation of the model instance that made the estimate (0: none).
     pub model_generation: u64,
     /// The loop's tick count at this row.
@@ -159,6 +165,37 @@ pub struct TelemetrySample {
     pub flags: u32,
     /// Reserved, zero.
     pub reserved: u32,
+}
+
+/// Most values one [`WeightsSample`] carries.
+pub const WEIGHTS_VALUES: usize = 128;
+
+/// A snapshot of the active model's internal values (the neuro-fuzzy model's weights),
+/// published by the daemon's writer thread at most at `[telemetry] rate_hz` on
+/// [`ServiceNames::weights`].
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("tribo::WeightsSample")]
+pub struct WeightsSample {
+    /// Weights sample number, starting at 0; a gap is a sample the subscriber lost.
+    pub sequence: u64,
+    /// Plant time of the snapshot, s.
+    pub plant_time_s: f64,
+    /// Generation of the model instance the values are of.
+    pub model_generation: u64,
+    /// How many of `values` hold values.
+    pub len: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// The values; those from `len` on are zero.
+    pub values: [f64; WEIGHTS_VALUES],
+}
+
+impl WeightsSample {
+    /// The values the snapshot holds.
+    pub fn values(&self) -> &[f64] {
+        &self.values[..(self.len as usize).min(WEIGHTS_VALUES)]
+    }
 }
 
 /// Longest text an [`EventSample`] carries, bytes.
@@ -272,6 +309,8 @@ pub struct ServiceNames {
     pub telemetry: String,
     /// Events, daemon to local observers (publish-subscribe).
     pub events: String,
+    /// The model's weights, daemon to local observers (publish-subscribe).
+    pub weights: String,
 }
 
 /// How a service's peers talk (iceoryx2's messaging patterns, as far as tribo uses them).
@@ -313,12 +352,13 @@ impl ServiceNames {
             control: name("control"),
             telemetry: name("telemetry"),
             events: name("events"),
+            weights: name("weights"),
         })
     }
 
     /// Every service of the instance with its pattern: the one list that opening, listing
     /// and cleaning up the services go by.
-    pub fn all(&self) -> [(&str, Pattern); 7] {
+    pub fn all(&self) -> [(&str, Pattern); 8] {
         [
             (&self.sensor, Pattern::PublishSubscribe),
             (&self.actuator, Pattern::PublishSubscribe),
@@ -327,6 +367,7 @@ impl ServiceNames {
             (&self.control, Pattern::RequestResponse),
             (&self.telemetry, Pattern::PublishSubscribe),
             (&self.events, Pattern::PublishSubscribe),
+            (&self.weights, Pattern::PublishSubscribe),
         ]
     }
 }
@@ -340,7 +381,8 @@ mod tests {
         assert_eq!(std::mem::size_of::<SensorSample>(), 64);
         assert_eq!(std::mem::size_of::<ActuatorSample>(), 64);
         assert_eq!(std::mem::align_of::<SensorSample>(), 8);
-        assert_eq!(std::mem::size_of::<TelemetrySample>(), 104);
+        assert_eq!(std::mem::size_of::<TelemetrySample>(), 128);
+        assert_eq!(std::mem::size_of::<WeightsSample>(), 32 + 8 * WEIGHTS_VALUES);
         assert_eq!(std::mem::size_of::<EventSample>(), 272);
     }
 

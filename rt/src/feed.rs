@@ -1,5 +1,5 @@
-//! The observers' feeds of an instance: `tribo/<instance>/telemetry` and
-//! `tribo/<instance>/events`, iceoryx2 publish-subscribe, published by `tribod`'s writer
+//! The observers' feeds of an instance: `tribo/<instance>/telemetry`,
+//! `tribo/<instance>/events` and `tribo/<instance>/weights`, iceoryx2 publish-subscribe, published by `tribod`'s writer
 //! thread and read by `tribo-bridge` (or any local observer).
 //!
 //! A feed never holds its publisher back: a subscriber whose queue is full (one that does
@@ -15,11 +15,12 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
-use tribo_protocol::{EventSample, ServiceNames, TelemetrySample};
+use tribo_protocol::{EventSample, ServiceNames, TelemetrySample, WeightsSample};
 
 use crate::ipc::{IpcError, OpenError, node, protocol_verifier, service_name};
 
-/// Samples a feed's subscriber queue holds: 2.5 s of telemetry at 100 Hz.
+/// Samples a feed's subscriber queue holds: 2.5 s of telemetry at 100 Hz, 0.25 s at 1 kHz
+/// (the bridge reads its feeds every 2 ms).
 pub const FEED_BUFFER: usize = 256;
 
 /// Subscribers a feed serves at once (bridges, recorders, a test's reader).
@@ -32,6 +33,8 @@ pub enum Feed {
     Telemetry,
     /// [`EventSample`]s.
     Events,
+    /// [`WeightsSample`]s.
+    Weights,
 }
 
 impl Feed {
@@ -40,6 +43,7 @@ impl Feed {
         Ok(match self {
             Self::Telemetry => names.telemetry,
             Self::Events => names.events,
+            Self::Weights => names.weights,
         })
     }
 }
@@ -133,6 +137,13 @@ impl FeedPublisher<EventSample> {
     /// Opens (or creates) `tribo/<instance>/events` for publishing.
     pub fn events(instance: &str) -> Result<Self, OpenError> {
         Self::open(instance, Feed::Events)
+    }
+}
+
+impl FeedPublisher<WeightsSample> {
+    /// Opens (or creates) `tribo/<instance>/weights` for publishing.
+    pub fn weights(instance: &str) -> Result<Self, OpenError> {
+        Self::open(instance, Feed::Weights)
     }
 }
 

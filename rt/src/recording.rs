@@ -139,6 +139,185 @@ pub fn object_schema(title: &str, numbers: &[&str], integers: &[&str]) -> String
     .to_string()
 }
 
+/// The messages a recording and the live view share: each has one JSON Schema and one
+/// serialisation, so an MCAP file opened after a run and the Foxglove live view of the same
+/// run show the same fields under the same names.
+pub mod message {
+    use serde::Serialize;
+    use tribo_protocol::{EventSample, TelemetrySample, WeightsSample, event_kind};
+
+    /// One tick as observers see it (`/tribo/telemetry` in a recording,
+    /// `/tribo/<instance>/telemetry` live).
+    #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+    pub struct Telemetry {
+        /// Plant time of the sample used, s.
+        pub time_s: f64,
+        /// Measured position, m.
+        pub position_m: f64,
+        /// Measured velocity, m/s.
+        pub velocity_m_per_s: f64,
+        /// Position error, m.
+        pub error_m: f64,
+        /// Commanded force, N.
+        pub force_n: f64,
+        /// Friction estimate, N.
+        pub estimate_n: f64,
+        /// The force sensor's friction, N (`null` on a rig without one).
+        pub measured_friction_n: f64,
+        /// Belt speed, m/s.
+        pub belt_speed_m_per_s: f64,
+        /// Sequence of the sensor sample used.
+        pub sensor_sequence: u64,
+        /// The loop's tick.
+        pub tick: u64,
+        /// Generation of the model that made the estimate (0: none).
+        pub model_generation: u64,
+        /// Actuator flags.
+        pub flags: u32,
+    }
+
+    impl Telemetry {
+        /// The schema's name.
+        pub const SCHEMA: &'static str = "tribo.Telemetry";
+        /// The topic's last part.
+        pub const LEAF: &'static str = "telemetry";
+
+        /// The JSON Schema.
+        pub fn json_schema() -> String {
+            super::object_schema(
+                Self::SCHEMA,
+                &[
+                    "time_s",
+                    "position_m",
+                    "velocity_m_per_s",
+                    "error_m",
+                    "force_n",
+                    "estimate_n",
+                    "measured_friction_n",
+                    "belt_speed_m_per_s",
+                ],
+                &["sensor_sequence", "tick", "model_generation", "flags"],
+            )
+        }
+
+        /// The message of a telemetry feed's sample.
+        pub fn of(s: &TelemetrySample) -> Self {
+            Self {
+                time_s: s.plant_time_s,
+                position_m: s.position_m,
+                velocity_m_per_s: s.velocity_m_per_s,
+                error_m: s.error_m,
+                force_n: s.force_n,
+                estimate_n: s.estimate_n,
+                measured_friction_n: s.measured_friction_n,
+                belt_speed_m_per_s: s.belt_speed_m_per_s,
+                sensor_sequence: s.sensor_sequence,
+                tick: s.tick,
+                model_generation: s.model_generation,
+                flags: s.flags,
+            }
+        }
+    }
+
+    /// One event (`/tribo/events`, `/tribo/<instance>/events`).
+    #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+    pub struct Event<'a> {
+        /// The loop's tick then.
+        pub tick: u64,
+        /// The active model's generation then.
+        pub model_generation: u64,
+        /// Its kind's name (`swap`, `model-fault`, ...).
+        pub kind: &'a str,
+        /// What happened.
+        pub text: &'a str,
+    }
+
+    impl<'a> Event<'a> {
+        /// The schema's name.
+        pub const SCHEMA: &'static str = "tribo.Event";
+        /// The topic's last part.
+        pub const LEAF: &'static str = "events";
+
+        /// The JSON Schema.
+        pub fn json_schema() -> String {
+            serde_json::json!({
+                "$schema": "https://json-schema.org/draft/2020-12/schema",
+                "title": Self::SCHEMA,
+                "type": "object",
+                "properties": {
+                    "tick": { "type": "integer" },
+                    "model_generation": { "type": "integer" },
+                    "kind": { "type": "string" },
+                    "text": { "type": "string" },
+                },
+            })
+            .to_string()
+        }
+
+        /// The message of an events feed's sample.
+        pub fn of(e: &'a EventSample) -> Self {
+            Self {
+                tick: e.tick,
+                model_generation: e.model_generation,
+                kind: event_kind::name(e.kind),
+                text: e.text(),
+            }
+        }
+    }
+
+    /// A snapshot of the model's weights (`/tribo/weights`, `/tribo/<instance>/weights`).
+    #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+    pub struct Weights<'a> {
+        /// Plant time, s.
+        pub time_s: f64,
+        /// Generation of the model the values are of (0: not known).
+        pub model_generation: u64,
+        /// The values, in the model's order.
+        pub weights: &'a [f64],
+    }
+
+    impl<'a> Weights<'a> {
+        /// The schema's name.
+        pub const SCHEMA: &'static str = "tribo.Weights";
+        /// The topic's last part.
+        pub const LEAF: &'static str = "weights";
+
+        /// The JSON Schema.
+        pub fn json_schema() -> String {
+            serde_json::json!({
+                "$schema": "https://json-schema.org/draft/2020-12/schema",
+                "title": Self::SCHEMA,
+                "type": "object",
+                "properties": {
+                    "time_s": { "type": "number" },
+                    "model_generation": { "type": "integer" },
+                    "weights": { "type": "array", "items": { "type": ["number", "null"] } },
+                },
+            })
+            .to_string()
+        }
+
+        /// The message of a weights feed's sample.
+        pub fn of(w: &'a WeightsSample) -> Self {
+            Self {
+                time_s: w.plant_time_s,
+                model_generation: w.model_generation,
+                weights: w.values(),
+            }
+        }
+    }
+
+    /// `(leaf, schema name, JSON Schema)` of every shared message, in the order
+    /// telemetry, events, weights.
+    pub fn all() -> [(&'static str, &'static str, String); 3] {
+        [
+            (Telemetry::LEAF, Telemetry::SCHEMA, Telemetry::json_schema()),
+            (Event::LEAF, Event::SCHEMA, Event::json_schema()),
+            (Weights::LEAF, Weights::SCHEMA, Weights::json_schema()),
+        ]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
