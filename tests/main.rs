@@ -13,6 +13,7 @@ mod end_to_end;
 mod fuzz;
 mod hot_swap;
 mod latency;
+mod live_view;
 mod neuro_fuzzy;
 mod operations;
 mod plugin_loading;

@@ -6,28 +6,12 @@
 //! time, and every wait is for an event.
 
 use std::io::{Read, Write};
-use std::net::{TcpListener, TcpStream};
+use std::net::TcpStream;
 use std::path::Path;
 use std::time::Duration;
 
 use tribo_protocol::control::{StatsAnswer, StatusAnswer};
 use tribo_tests::*;
-
-/// A port nobody listens on now.
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free port")
-}
-
-/// A file of secrets, mode 0600: a bridge refuses one that others may read.
-fn secret_file(dir: &Path, name: &str, text: &str) -> String {
-    use std::os::unix::fs::PermissionsExt;
-    let path = write(dir, name, text);
-    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
-    path
-}
 
 /// The desk's login.
 const OPERATOR: Option<&str> = Some("operator");
@@ -93,7 +77,7 @@ impl Rig {
             bridge: None,
         };
         let config = format!(
-            "[bridge]\nrig = {name:?}\ninstances = [{:?}]\n[zenoh]\nlisten = [{:?}]\n{zenoh_extra}\n[metrics]\nlisten = {:?}\n[remote]\nallow = {allow}\n",
+            "[bridge]\nrig = {name:?}\ninstances = [{:?}]\n[zenoh]\nlisten = [{:?}]\n{zenoh_extra}\n[metrics]\nlisten = {:?}\n[remote]\nallow = {allow}\n[foxglove]\nlisten = \"\"\n",
             rig.instance, rig.endpoint, rig.metrics
         );
         write(rig.path(), "bridge.toml", &config);
@@ -629,20 +613,6 @@ fn rss_bytes(pid: u32) -> u64 {
     kb * 1024
 }
 
-/// `GET path` on `addr` (HTTP/1.0), the body when the answer is 200.
-fn http_get(addr: &str, path: &str) -> Option<String> {
-    let mut stream = TcpStream::connect(addr).ok()?;
-    stream
-        .set_read_timeout(Some(Duration::from_secs(30)))
-        .unwrap();
-    write!(stream, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").ok()?;
-    let mut text = String::new();
-    stream.read_to_string(&mut text).ok()?;
-    let (head, body) = text.split_once("\r\n\r\n")?;
-    let status = head.lines().next()?;
-    (status.starts_with("HTTP/1.") && status.contains(" 200 ")).then(|| body.to_owned())
-}
-
 /// A PromQL query's first value from the Prometheus server at `addr`.
 fn promql(addr: &str, query: &str) -> Option<f64> {
     let encoded: String = query
@@ -860,7 +830,7 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
         d,
         "bridge.toml",
         &format!(
-            "[bridge]\nrig = \"tls\"\ninstances = [{instance:?}]\n[zenoh]\nlisten = [{endpoint:?}]\n[zenoh.tls]\nroot_ca_certificate = {ca:?}\nlisten_certificate = {:?}\nlisten_private_key = {:?}\nmutual = true\n[zenoh.auth]\nusers_file = {users:?}\nroles_file = {roles:?}\nuser = \"rig-tls\"\npassword_file = {own:?}\n[metrics]\nlisten = \"\"\n",
+            "[bridge]\nrig = \"tls\"\ninstances = [{instance:?}]\n[zenoh]\nlisten = [{endpoint:?}]\n[zenoh.tls]\nroot_ca_certificate = {ca:?}\nlisten_certificate = {:?}\nlisten_private_key = {:?}\nmutual = true\n[zenoh.auth]\nusers_file = {users:?}\nroles_file = {roles:?}\nuser = \"rig-tls\"\npassword_file = {own:?}\n[metrics]\nlisten = \"\"\n[foxglove]\nlisten = \"\"\n",
             path("rig-tls.crt"),
             path("rig-tls.key"),
         ),

@@ -24,6 +24,12 @@
 //!
 //! [remote]
 //! allow = ["swap", "rollback"]  # changing commands served remotely (needs [zenoh.auth])
+//!
+//! [foxglove]                    # the live view (crate::live)
+//! listen = "127.0.0.1:8765"     # "" serves none
+//! queue = 1024                  # messages each client may fall behind before it loses some
+//! max_clients = 8
+//! user = "alice"                # parameters settable as this user (loopback only); default: read-only
 //! ```
 
 use std::net::SocketAddr;
@@ -46,6 +52,28 @@ struct Raw {
     metrics: RawMetrics,
     #[serde(default)]
     remote: RawRemote,
+    #[serde(default)]
+    foxglove: RawFoxglove,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawFoxglove {
+    listen: String,
+    queue: usize,
+    max_clients: usize,
+    user: Option<String>,
+}
+
+impl Default for RawFoxglove {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8765".into(),
+            queue: 1024,
+            max_clients: 8,
+            user: None,
+        }
+    }
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -172,6 +200,8 @@ pub struct BridgeConfig {
     /// Every user's role; `None` without a users file, when every remote session is
     /// anonymous and may only read.
     pub roles: Option<Roles>,
+    /// The live view, if served.
+    pub foxglove: Option<crate::live::LiveConfig>,
 }
 
 fn read_secret(v: &mut Validator, key: &str, file: &Path) -> String {
@@ -419,6 +449,7 @@ impl BridgeConfig {
             }
             (false, None) => None,
         };
+        let foxglove = live_config(&mut v, raw.foxglove, roles.as_ref(), &raw.remote.allow);
         let acl = roles.as_ref().map(|r| r.acl(&raw.bridge.rig));
         let config = Self {
             file: file.to_owned(),
@@ -442,7 +473,72 @@ impl BridgeConfig {
             metrics,
             allow: raw.remote.allow,
             roles,
+            foxglove,
         };
         v.finish(config)
     }
+}
+
+/// `[foxglove]`: the live view's address and queue, and the user it sets parameters as.
+/// A WebSocket client cannot log in, so whoever reaches the address acts as that user:
+/// a settable view listens on loopback only (reached over an SSH tunnel), and the user's
+/// role must allow `set` and `[remote] allow` list it, as for `triboctl --remote set`.
+fn live_config(
+    v: &mut Validator,
+    raw: RawFoxglove,
+    roles: Option<&Roles>,
+    allow: &[String],
+) -> Option<crate::live::LiveConfig> {
+    if raw.listen.is_empty() {
+        return None;
+    }
+    let listen = match raw.listen.parse::<SocketAddr>() {
+        Ok(addr) => addr,
+        Err(e) => {
+            v.problem(
+                "foxglove.listen",
+                format!("{:?} is not an address:port: {e}", raw.listen),
+            );
+            return None;
+        }
+    };
+    if !(16..=1 << 20).contains(&raw.queue) {
+        v.problem(
+            "foxglove.queue",
+            format!("must be in [16, 1048576] messages, got {}", raw.queue),
+        );
+    }
+    if !(1..=64).contains(&raw.max_clients) {
+        v.problem(
+            "foxglove.max_clients",
+            format!("must be in [1, 64], got {}", raw.max_clients),
+        );
+    }
+    if let Some(user) = &raw.user {
+        if !listen.ip().is_loopback() {
+            v.problem(
+                "foxglove.user",
+                format!(
+                    "a Foxglove client cannot log in, so parameters are settable only on a loopback address, and foxglove.listen is {listen}: serve the view read-only, or listen on 127.0.0.1 and reach it over an SSH tunnel"
+                ),
+            );
+        }
+        match roles {
+            None => v.problem(
+                "foxglove.user",
+                "settable parameters need the user's role: set [zenoh.auth] users_file and roles_file",
+            ),
+            Some(roles) => {
+                if let Some(why) = roles.refusal(user, "set", allow) {
+                    v.problem("foxglove.user", format!("{user:?} may not set: {why}"));
+                }
+            }
+        }
+    }
+    Some(crate::live::LiveConfig {
+        listen,
+        queue: raw.queue,
+        max_clients: raw.max_clients,
+        user: raw.user,
+    })
 }

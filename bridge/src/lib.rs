@@ -14,12 +14,14 @@
 //! - [`session`]: zenoh session settings, shared by the bridge and `triboctl --remote`.
 //! - [`serve`]: what the bridge does for one instance.
 //! - [`metrics`]: the Prometheus text the bridge serves at `/metrics`.
+//! - [`live`]: the live view, the instances' signals to the Foxglove app.
 //! - [`remote`]: `triboctl --remote`'s client.
 
 #![forbid(unsafe_code)]
 
 pub mod access;
 pub mod config;
+pub mod live;
 pub mod metrics;
 pub mod remote;
 pub mod serve;

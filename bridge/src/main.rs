@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use tribo_bridge::config::BridgeConfig;
-use tribo_bridge::{metrics, serve};
+use tribo_bridge::{live, metrics, serve};
 use tribo_rt::ExitCode;
 
 /// Serves a rig's tribod instances over zenoh.
@@ -71,6 +71,21 @@ fn run() -> ExitCode {
             return ExitCode::Failed;
         }
     };
+    let live_listener = match cfg
+        .foxglove
+        .as_ref()
+        .map(|f| live::bind(f.listen))
+        .transpose()
+    {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("tribo-bridge: {e}");
+            return ExitCode::Failed;
+        }
+    };
+    let hub = live_listener
+        .as_ref()
+        .map(|_| Arc::new(live::Hub::new(&cfg.instances)));
     let session = match cfg.session.open() {
         Ok(s) => s,
         Err(e) => {
@@ -80,7 +95,7 @@ fn run() -> ExitCode {
     };
     let board = serve::Board::default();
     let mut threads = Vec::new();
-    for instance in &cfg.instances {
+    for (index, instance) in cfg.instances.iter().enumerate() {
         let started = serve::start(serve::Instance {
             rig: cfg.rig.clone(),
             instance: instance.clone(),
@@ -91,6 +106,7 @@ fn run() -> ExitCode {
             session: session.clone(),
             board: Arc::clone(&board),
             stop: Arc::clone(&stop),
+            live: hub.as_ref().map(|h| (Arc::clone(h), index)),
         });
         match started {
             Ok(handles) => threads.extend(handles),
@@ -114,6 +130,31 @@ fn run() -> ExitCode {
         }
         if let Some(addr) = addr {
             tracing::info!("metrics at http://{addr}/metrics");
+        }
+    }
+    if let (Some(listener), Some(hub), Some(config)) = (live_listener, hub, cfg.foxglove.clone()) {
+        let addr = listener.local_addr().ok();
+        let ctx = live::Context {
+            hub,
+            config,
+            rig: cfg.rig.clone(),
+            board: Arc::clone(&board),
+            roles: cfg.roles.clone(),
+            allow: cfg.allow.clone(),
+            request_timeout: cfg.request_timeout,
+            stop: Arc::clone(&stop),
+        };
+        match std::thread::Builder::new()
+            .name("live-view".into())
+            .spawn(move || live::serve(listener, ctx))
+        {
+            Ok(handle) => threads.push(handle),
+            Err(e) => tracing::error!("cannot start the live view's thread: {e}"),
+        }
+        if let Some(addr) = addr {
+            tracing::info!(
+                "live view at ws://{addr} (Foxglove: open connection, Foxglove WebSocket)"
+            );
         }
     }
     tracing::info!(

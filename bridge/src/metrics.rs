@@ -182,6 +182,16 @@ impl Figures {
             "Telemetry samples: published by tribod, dropped by tribod (a full subscriber queue), forwarded by the bridge",
             Counter,
         );
+        let mut live_view = Family::new(
+            "tribo_live_view_messages",
+            "Live view (Foxglove) messages of the instance: sent to clients, lost by a client a whole queue behind",
+            Counter,
+        );
+        let mut live_clients = Family::new(
+            "tribo_live_view_clients",
+            "Clients connected to the live view",
+            Gauge,
+        );
         let mut requests = Family::new(
             "tribo_remote_requests",
             "Remote requests, by command and outcome at the bridge (served, refused)",
@@ -202,6 +212,7 @@ impl Figures {
                 telemetry_forwarded,
                 requests: served,
                 refused: refusals,
+                live_view: live,
                 ..
             } = seen;
             up.rows.push((
@@ -211,6 +222,14 @@ impl Figures {
             telemetry
                 .rows
                 .push((with(&[("side", "forwarded")]), *telemetry_forwarded as f64));
+            if let Some(v) = live {
+                live_view.by(
+                    with,
+                    "side",
+                    [("sent", v.sent as f64), ("lost", v.lost as f64)],
+                );
+                live_clients.rows.push((base.clone(), v.clients as f64));
+            }
             for (command, n) in served {
                 requests.rows.push((
                     with(&[("command", command), ("outcome", "served")]),
@@ -296,8 +315,20 @@ impl Figures {
         }
         (
             vec![
-                up, ticks, misses, stale, refused, faults, latched, generation, swaps, heartbeat,
-                telemetry, requests,
+                up,
+                ticks,
+                misses,
+                stale,
+                refused,
+                faults,
+                latched,
+                generation,
+                swaps,
+                heartbeat,
+                telemetry,
+                requests,
+                live_view,
+                live_clients,
             ],
             vec![wake_up, compute, response],
         )

@@ -19,15 +19,17 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use tribo_protocol::control::{Authority, Request, StatsAnswer, StatusAnswer};
-use tribo_protocol::{EventSample, TelemetrySample};
+use tribo_protocol::{EventSample, TelemetrySample, WeightsSample};
 use tribo_rt::control::ControlClient;
 use tribo_rt::feed::{Feed, FeedSubscriber};
+use tribo_rt::recording::{message, plant_ns};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
 use crate::access::Roles;
 use crate::keys;
+use crate::live::Kind;
 
 /// What the bridge last saw of one instance: `/metrics` and the logs read it.
 #[derive(Debug, Clone, Default)]
@@ -51,14 +53,29 @@ pub struct Seen {
     pub requests: BTreeMap<String, u64>,
     /// Remote requests refused by the bridge (`[remote] allow`), by command.
     pub refused: BTreeMap<String, u64>,
+    /// The live view's figures, when it is served.
+    pub live_view: Option<crate::live::LiveCounts>,
 }
 
 /// Every served instance's [`Seen`], by instance.
 pub type Board = Arc<Mutex<BTreeMap<String, Seen>>>;
 
-fn with_seen(board: &Board, instance: &str, f: impl FnOnce(&mut Seen)) {
+/// Runs `f` on what the bridge saw of `instance`.
+pub fn with_seen(board: &Board, instance: &str, f: impl FnOnce(&mut Seen)) {
     let mut map = board.lock().unwrap_or_else(|p| p.into_inner());
     f(map.entry(instance.to_owned()).or_default());
+}
+
+/// Counts a request for `command` the bridge passed on (`served`) or refused itself.
+pub fn count_request(board: &Board, instance: &str, command: &str, served: bool) {
+    with_seen(board, instance, |s| {
+        let counts = if served {
+            &mut s.requests
+        } else {
+            &mut s.refused
+        };
+        *counts.entry(command.to_owned()).or_default() += 1;
+    });
 }
 
 /// What one instance's threads need.
@@ -82,6 +99,8 @@ pub struct Instance {
     pub board: Board,
     /// Set to stop.
     pub stop: Arc<AtomicBool>,
+    /// The live view, when it is served, and this instance's index in it.
+    pub live: Option<(Arc<crate::live::Hub>, usize)>,
 }
 
 /// Starts both threads of `instance`.
@@ -113,18 +132,27 @@ fn forward_feeds(me: &Instance) {
             return;
         }
     };
-    let mut feeds: Option<(FeedSubscriber<TelemetrySample>, FeedSubscriber<EventSample>)> = None;
+    type Feeds = (
+        FeedSubscriber<TelemetrySample>,
+        FeedSubscriber<EventSample>,
+        FeedSubscriber<WeightsSample>,
+    );
+    let mut feeds: Option<Feeds> = None;
     let mut next_try = Instant::now();
     let mut expected: Option<u64> = None;
+    let mut last_time_ns = 0;
     // What a bridge that died here left (its subscriber ports) is removed first, or every
     // restart would keep one more full queue on the daemon's feeds.
     tribo_rt::cleanup::remove_stale_and_log(&me.instance);
     while !me.stop.load(Ordering::Relaxed) {
         if feeds.is_none() && Instant::now() >= next_try {
-            let opened = FeedSubscriber::open(&me.instance, Feed::Telemetry, "tribo-bridge")
-                .and_then(|t| {
-                    FeedSubscriber::open(&me.instance, Feed::Events, "tribo-bridge").map(|e| (t, e))
-                });
+            let opened = (|| {
+                Ok::<Feeds, tribo_rt::OpenError>((
+                    FeedSubscriber::open(&me.instance, Feed::Telemetry, "tribo-bridge")?,
+                    FeedSubscriber::open(&me.instance, Feed::Events, "tribo-bridge")?,
+                    FeedSubscriber::open(&me.instance, Feed::Weights, "tribo-bridge")?,
+                ))
+            })();
             match opened {
                 Ok(pair) => {
                     tracing::info!(instance = %me.instance, "reading the instance's telemetry and events");
@@ -136,7 +164,7 @@ fn forward_feeds(me: &Instance) {
                 }
             }
         }
-        if let Some((telemetry, events)) = &feeds {
+        if let Some((telemetry, events, weights)) = &feeds {
             let mut forwarded = 0;
             let mut gaps = 0;
             let mut failed = None;
@@ -150,6 +178,15 @@ fn forward_feeds(me: &Instance) {
                             gaps += sample.sequence - next;
                         }
                         expected = Some(sample.sequence + 1);
+                        last_time_ns = plant_ns(sample.plant_time_s);
+                        if let Some((hub, index)) = &me.live {
+                            hub.publish(
+                                *index,
+                                Kind::Telemetry,
+                                plant_ns(sample.plant_time_s),
+                                &message::Telemetry::of(&sample),
+                            );
+                        }
                         let text = serde_json::to_string(&sample).expect("samples are plain data");
                         if let Err(e) = telemetry_out.put(text).wait() {
                             tracing::debug!("telemetry put: {e}");
@@ -165,12 +202,31 @@ fn forward_feeds(me: &Instance) {
             }
             let mut events_forwarded = 0;
             while let Ok(Some(event)) = events.receive() {
+                if let Some((hub, index)) = &me.live {
+                    // Logged at the newest plant time seen: an event has no plant time.
+                    hub.publish(
+                        *index,
+                        Kind::Events,
+                        last_time_ns,
+                        &message::Event::of(&event),
+                    );
+                }
                 let text = serde_json::to_string(&tribo_protocol::EventJson::of(&event))
                     .expect("events are plain data");
                 if let Err(e) = events_out.put(text).wait() {
                     tracing::debug!("event put: {e}");
                 }
                 events_forwarded += 1;
+            }
+            while let Ok(Some(w)) = weights.receive() {
+                if let Some((hub, index)) = &me.live {
+                    hub.publish(
+                        *index,
+                        Kind::Weights,
+                        plant_ns(w.plant_time_s),
+                        &message::Weights::of(&w),
+                    );
+                }
             }
             if forwarded + events_forwarded > 0 {
                 with_seen(&me.board, &me.instance, |seen| {
@@ -253,6 +309,23 @@ fn latest(board: &Board, instance: &str, leaf: &str) -> Option<String> {
     Some(if leaf == keys::STATUS { status } else { stats }.clone())
 }
 
+/// Adds the live view's figures to a `stats` answer's JSON, when the view is served.
+fn with_live_view(board: &Board, instance: &str, stats: &mut String) {
+    let counts = {
+        let map = board.lock().unwrap_or_else(|p| p.into_inner());
+        map.get(instance).and_then(|s| s.live_view)
+    };
+    if let Some(counts) = counts
+        && let Ok(serde_json::Value::Object(mut fields)) = serde_json::from_str(stats)
+    {
+        fields.insert(
+            "live_view".into(),
+            serde_json::to_value(counts).expect("plain data"),
+        );
+        *stats = serde_json::Value::Object(fields).to_string();
+    }
+}
+
 /// How many commands may wait for an instance's worker beside the one it runs; more are
 /// answered "busy".
 pub const COMMAND_QUEUE: usize = 2;
@@ -322,10 +395,15 @@ fn serve_requests(me: &Instance) {
                 served = true;
                 // Fresh when the daemon answers within LOOK_WAIT; else, while it works on
                 // a command, the bridge's latest look.
-                let answer = match ask(text, LOOK_WAIT) {
+                let mut answer = match ask(text, LOOK_WAIT) {
                     Ok(answer) => answer,
                     Err(why) => latest(&me.board, &me.instance, leaf).ok_or(why),
                 };
+                if leaf == keys::STATS
+                    && let Ok(text) = &mut answer
+                {
+                    with_live_view(&me.board, &me.instance, text);
+                }
                 reply(&query, &key(leaf), answer);
             }
         }

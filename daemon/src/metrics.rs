@@ -298,6 +298,7 @@ impl Live {
                 compute: self.compute.buckets(&COMPUTE_BUCKETS_NS),
                 sensor_to_command: self.sensor_to_command.buckets(&LATENCY_BUCKETS_NS),
             }),
+            live_view: None,
         }
     }
 

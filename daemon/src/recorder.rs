@@ -13,8 +13,8 @@ use std::time::Duration;
 
 use tribo_plugin_api::host::EstimateError;
 use tribo_protocol::{EventSample, TelemetrySample, WeightsSample};
-use tribo_rt::recording::message;
 use tribo_rt::feed::FeedPublisher;
+use tribo_rt::recording::message;
 use tribo_rt::recording::{Channel, McapFile};
 
 use crate::metrics::Live;
@@ -482,7 +482,7 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
             weights: (weights_path.is_some()
                 || path.as_deref().is_some_and(tribo_rt::recording::is_mcap)
                 || (has_feeds && telemetry_rate_hz > 0.0))
-            .then_some(weights_tx),
+                .then_some(weights_tx),
             events: event_tx,
             dropped_rows: 0,
             dropped_events: 0,

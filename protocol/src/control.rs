@@ -628,6 +628,22 @@ pub struct StatsAnswer {
     /// The latency histograms since start, in fixed buckets (for Prometheus).
     #[serde(default)]
     pub histograms: Option<Histograms>,
+    /// The live view's figures for this instance: its bridge adds them to the `stats` it
+    /// serves (`triboctl --remote stats`); a local `stats` has none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live_view: Option<LiveViewStats>,
+}
+
+/// What the live view (Foxglove, served by `tribo-bridge`) did with one instance's messages.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LiveViewStats {
+    /// Clients connected to the view.
+    pub clients: u64,
+    /// The instance's messages written to clients.
+    pub sent: u64,
+    /// The instance's messages a client lost because it fell a whole queue behind
+    /// (`[foxglove] queue`); the loop never waits for a client.
+    pub lost: u64,
 }
 
 /// The daemon's latency histograms, in the buckets of [`LATENCY_BUCKETS_NS`] and

@@ -382,7 +382,10 @@ mod tests {
         assert_eq!(std::mem::size_of::<ActuatorSample>(), 64);
         assert_eq!(std::mem::align_of::<SensorSample>(), 8);
         assert_eq!(std::mem::size_of::<TelemetrySample>(), 128);
-        assert_eq!(std::mem::size_of::<WeightsSample>(), 32 + 8 * WEIGHTS_VALUES);
+        assert_eq!(
+            std::mem::size_of::<WeightsSample>(),
+            32 + 8 * WEIGHTS_VALUES
+        );
         assert_eq!(std::mem::size_of::<EventSample>(), 272);
     }
 
