@@ -27,6 +27,9 @@ install -m 0644 "$here/systemd/tribod.service" "$here/systemd/tribo-plant.servic
 [ -e /etc/tribo/zenoh-password ] || install -m 0600 -o tribo /dev/null /etc/tribo/zenoh-password
 install -d -m 0755 /usr/local/share/doc/tribo
 install -m 0644 "$here/../docs/operations.md" /usr/local/share/doc/tribo/
+# The live view's layout, for the engineers' Foxglove app (docs/live-view.md).
+install -d -m 0755 /usr/local/share/tribo/foxglove
+install -m 0644 "$here/foxglove/tribo-rig1.json" /usr/local/share/tribo/foxglove/
 install -m 0644 "$here/systemd/tribo-tmpfiles.conf" /etc/tmpfiles.d/tribo.conf
 systemd-tmpfiles --create tribo.conf      # /tmp/iceoryx2, owned by tribo
 systemctl daemon-reload

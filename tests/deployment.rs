@@ -373,6 +373,33 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
         !bridge.contains("cannot keep off the loop's CPU"),
         "{bridge}"
     );
+    // The live view, as shipped: on loopback, the Foxglove protocol's handshake answered,
+    // its serverInfo (read-only parameters) and the rig's channels with their schemas.
+    let handshake = "curl -s -i -N --max-time 3 --http1.1 \
+         -H 'Connection: Upgrade' -H 'Upgrade: websocket' -H 'Sec-WebSocket-Version: 13' \
+         -H 'Sec-WebSocket-Key: dHJpYm8gbGl2ZSB2aWV3IQ==' \
+         -H 'Sec-WebSocket-Protocol: foxglove.sdk.v1' http://127.0.0.1:8765/ | tr -d '\\000' || true";
+    let mut live = String::new();
+    let since = Instant::now();
+    while !live.contains("/tribo/rig1/telemetry") {
+        assert!(
+            since.elapsed() < Duration::from_secs(60),
+            "no live view on 127.0.0.1:8765: {live}\n{}",
+            c.journal("tribo-bridge")
+        );
+        live = c.run(handshake);
+    }
+    for needle in [
+        "101 Switching Protocols",
+        "foxglove.sdk.v1",
+        "\"op\":\"serverInfo\"",
+        "\"parameters\":\"read-only\"",
+        "tribo.Telemetry",
+        "/tribo/rig1/log",
+    ] {
+        assert!(live.contains(needle), "{needle} in {live}");
+    }
+
     // Without a login the session never opens; a viewer's command is never answered.
     let (anonymous, text) = c.run_status(&format!("{remote} status"));
     assert!(!anonymous, "{text}");

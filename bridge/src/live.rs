@@ -78,6 +78,13 @@ pub enum Kind {
     Events = 1,
     /// [`message::Weights`].
     Weights = 2,
+    /// [`message::Log`]: the events as Foxglove's Log panel reads them.
+    Log = 3,
+}
+
+impl Kind {
+    /// Every kind, in the order of [`message::all`].
+    pub const ALL: [Kind; 4] = [Kind::Telemetry, Kind::Events, Kind::Weights, Kind::Log];
 }
 
 /// The live view's figures for one instance: `stats` and `/metrics` show them.
@@ -120,7 +127,7 @@ pub struct Hub {
 
 /// The channel id of `kind` of the `index`-th instance (ids start at 1).
 pub fn channel_id(index: usize, kind: Kind) -> u64 {
-    (index * 3 + kind as usize + 1) as u64
+    (index * Kind::ALL.len() + kind as usize + 1) as u64
 }
 
 /// The topic of `kind` of `instance`.
@@ -129,6 +136,7 @@ pub fn topic(instance: &str, kind: Kind) -> String {
         Kind::Telemetry => message::Telemetry::LEAF,
         Kind::Events => message::Event::LEAF,
         Kind::Weights => message::Weights::LEAF,
+        Kind::Log => message::Log::LEAF,
     };
     format!("/tribo/{instance}/{leaf}")
 }
@@ -144,10 +152,7 @@ impl Hub {
         let schemas = message::all();
         let mut channels = Vec::new();
         for (i, instance) in instances.iter().enumerate() {
-            for (kind, (_, name, json)) in [Kind::Telemetry, Kind::Events, Kind::Weights]
-                .into_iter()
-                .zip(schemas.iter())
-            {
+            for (kind, (_, name, json)) in Kind::ALL.into_iter().zip(schemas.iter()) {
                 let channel = Channel::builder(channel_id(i, kind), topic(instance, kind), "json")
                     .with_schema(Schema::new(*name, "jsonschema", json.clone().into_bytes()))
                     .build()
@@ -691,13 +696,69 @@ mod tests {
     #[test]
     fn channels_carry_the_recordings_schemas() {
         let hub = Hub::new(&["a".to_owned(), "b".to_owned()]);
-        assert_eq!(hub.channels.len(), 6);
-        let telemetry = &hub.channels[3];
+        assert_eq!(hub.channels.len(), 8);
+        let telemetry = &hub.channels[4];
         assert_eq!(telemetry.id, channel_id(1, Kind::Telemetry));
         assert_eq!(telemetry.topic, "/tribo/b/telemetry");
         assert_eq!(telemetry.schema_name, message::Telemetry::SCHEMA);
         assert_eq!(telemetry.schema, message::Telemetry::json_schema());
-        assert_eq!(hub.channels[5].topic, "/tribo/b/weights");
+        assert_eq!(hub.channels[6].topic, "/tribo/b/weights");
+        assert_eq!(hub.channels[7].schema_name, "foxglove.Log");
+    }
+
+    /// The shipped layout shows only what the view serves: each topic a channel of the
+    /// rig's instance, each field one its schema has, each panel placed once.
+    #[test]
+    fn the_shipped_layout_names_only_served_channels_and_fields() {
+        let file = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../configs/foxglove/tribo-rig1.json"
+        );
+        let layout: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap();
+        let hub = Hub::new(&["rig1".to_owned()]);
+        let mut checked = 0;
+        let panels = layout["configById"].as_object().unwrap();
+        for (id, config) in panels {
+            let mut names = Vec::new();
+            for p in config["paths"].as_array().into_iter().flatten() {
+                names.push(p["value"].as_str().unwrap());
+            }
+            names.extend(config["path"].as_str());
+            names.extend(config["topicToRender"].as_str());
+            for name in names {
+                let (topic, field) = name.split_once('.').unwrap_or((name, ""));
+                let channel = hub
+                    .channels
+                    .iter()
+                    .find(|c| c.topic == topic)
+                    .unwrap_or_else(|| panic!("{id}: {topic} is not served"));
+                if !field.is_empty() {
+                    let schema: serde_json::Value = serde_json::from_str(&channel.schema).unwrap();
+                    assert!(
+                        schema["properties"].get(field).is_some(),
+                        "{id}: {topic} has no field {field}"
+                    );
+                }
+                checked += 1;
+            }
+        }
+        assert!(checked >= 8, "{checked} paths");
+        fn placed<'a>(node: &'a serde_json::Value, out: &mut Vec<&'a str>) {
+            match node {
+                serde_json::Value::String(id) => out.push(id),
+                other => {
+                    placed(&other["first"], out);
+                    placed(&other["second"], out);
+                }
+            }
+        }
+        let mut ids = Vec::new();
+        placed(&layout["layout"], &mut ids);
+        ids.sort_unstable();
+        let mut configured: Vec<&str> = panels.keys().map(String::as_str).collect();
+        configured.sort_unstable();
+        assert_eq!(ids, configured, "every panel is placed once");
     }
 
     #[test]

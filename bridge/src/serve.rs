@@ -210,6 +210,14 @@ fn forward_feeds(me: &Instance) {
                         last_time_ns,
                         &message::Event::of(&event),
                     );
+                    if hub.watched(*index, Kind::Log) {
+                        hub.publish(
+                            *index,
+                            Kind::Log,
+                            last_time_ns,
+                            &message::Log::of(&event, &me.instance, last_time_ns),
+                        );
+                    }
                 }
                 let text = serde_json::to_string(&tribo_protocol::EventJson::of(&event))
                     .expect("events are plain data");

@@ -21,6 +21,90 @@ pub struct LoopLatency {
     pub compute: Latency,
     /// Age of the sensor sample when the tick used it.
     pub sensor_age: Latency,
+    /// The worst wake-up latency of each slice of the run.
+    pub wake_up_over_time: OverTime,
+}
+
+/// The worst value of each slice of a run, over the whole run in a fixed buffer: when the
+/// buffer is full, neighbouring slices are merged (their maximum kept) and slices are twice
+/// as long from then on. Recording is a compare and a store, and once in a while (each
+/// doubling) a pass over the buffer; nothing is allocated after [`OverTime::default`].
+#[derive(Debug, Clone)]
+pub struct OverTime {
+    slice_ticks: u64,
+    max_ns: Box<[u64]>,
+    len: usize,
+    in_slice: u64,
+    current: u64,
+    first_ns: Option<u64>,
+}
+
+/// Slices an [`OverTime`] holds.
+pub const OVER_TIME_SLICES: usize = 2048;
+
+impl Default for OverTime {
+    fn default() -> Self {
+        Self {
+            slice_ticks: 1,
+            max_ns: vec![0; OVER_TIME_SLICES].into_boxed_slice(),
+            len: 0,
+            in_slice: 0,
+            current: 0,
+            first_ns: None,
+        }
+    }
+}
+
+/// An [`OverTime`] as the summary gives it.
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+pub struct OverTimeSummary {
+    /// `CLOCK_MONOTONIC` time the first slice began (its first release was due), ns.
+    pub start_ns: u64,
+    /// Releases in each slice.
+    pub slice_ticks: u64,
+    /// The worst value of each slice, ns (the last slice may be partly filled).
+    pub max_ns: Vec<u64>,
+}
+
+impl OverTime {
+    /// One release due at `scheduled_ns`, `value_ns` late.
+    pub fn record(&mut self, scheduled_ns: u64, value_ns: u64) {
+        self.first_ns.get_or_insert(scheduled_ns);
+        self.current = self.current.max(value_ns);
+        self.in_slice += 1;
+        if self.in_slice < self.slice_ticks {
+            return;
+        }
+        if self.len == self.max_ns.len() {
+            let half = self.len / 2;
+            for i in 0..half {
+                self.max_ns[i] = self.max_ns[2 * i].max(self.max_ns[2 * i + 1]);
+            }
+            self.len = half;
+            self.slice_ticks *= 2;
+            // The slice just ended is half of a new one: it goes on.
+            if self.in_slice < self.slice_ticks {
+                return;
+            }
+        }
+        self.max_ns[self.len] = self.current;
+        self.len += 1;
+        self.current = 0;
+        self.in_slice = 0;
+    }
+
+    /// The slices so far, the one in progress last.
+    pub fn summary(&self) -> OverTimeSummary {
+        let mut max_ns = self.max_ns[..self.len].to_vec();
+        if self.in_slice > 0 {
+            max_ns.push(self.current);
+        }
+        OverTimeSummary {
+            start_ns: self.first_ns.unwrap_or(0),
+            slice_ticks: self.slice_ticks,
+            max_ns,
+        }
+    }
 }
 
 /// Percentiles of the loop's histograms.
@@ -36,6 +120,8 @@ pub struct LatencySummary {
     pub sensor_age_ns: Percentiles,
     /// Every recorded wake-up latency (value ns, count), for histograms and plots.
     pub wake_up_recorded: Vec<(u64, u64)>,
+    /// The worst wake-up latency of each slice of the run, for plots over time.
+    pub wake_up_over_time: OverTimeSummary,
 }
 
 impl LoopLatency {
@@ -47,6 +133,7 @@ impl LoopLatency {
             compute_ns: self.compute.percentiles(),
             sensor_age_ns: self.sensor_age.percentiles(),
             wake_up_recorded: self.wake_up.recorded(),
+            wake_up_over_time: self.wake_up_over_time.summary(),
         }
     }
 }
@@ -559,6 +646,27 @@ impl std::fmt::Display for Summary {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn over_time_keeps_every_slices_worst_value_in_a_fixed_buffer() {
+        let mut series = OverTime::default();
+        let n = 3 * OVER_TIME_SLICES as u64 + 5;
+        for i in 0..n {
+            // One spike, at release 5000; the rest grow slowly.
+            let value = if i == 5000 { 1_000_000 } else { i };
+            series.record(1_000 + i * 10, value);
+        }
+        let s = series.summary();
+        assert_eq!(s.start_ns, 1_000);
+        // Merged at 2048 releases (to slices of 2) and at 4096 (to slices of 4).
+        assert_eq!(s.slice_ticks, 4);
+        assert_eq!(s.max_ns.len() as u64, n.div_ceil(4));
+        assert_eq!(s.max_ns[1250], 1_000_000, "the spike stays in its slice");
+        assert_eq!(s.max_ns[1249], 4999);
+        assert_eq!(s.max_ns[10], 43);
+        assert_eq!(*s.max_ns.last().unwrap(), n - 1);
+        assert_eq!(series.max_ns.len(), OVER_TIME_SLICES, "never grown");
+    }
 
     #[test]
     fn window_keeps_only_the_most_recent_ticks() {

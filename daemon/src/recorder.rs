@@ -242,9 +242,10 @@ mod channel {
     pub const TELEMETRY: usize = 0;
     pub const EVENTS: usize = 1;
     pub const WEIGHTS: usize = 2;
+    pub const LOG: usize = 3;
 }
 
-fn mcap_channels() -> [(String, String, &'static str); 3] {
+fn mcap_channels() -> [(String, String, &'static str); 4] {
     message::all().map(|(leaf, schema, json)| (json, format!("/tribo/{leaf}"), schema))
 }
 
@@ -328,11 +329,13 @@ impl TraceFile {
 
     fn event(&mut self, e: &EventSample) -> std::io::Result<()> {
         if let TraceOut::Mcap(file) = &mut self.out {
+            let at = tribo_rt::recording::plant_ns(self.time_s);
+            file.write(channel::EVENTS, at, e.timestamp_ns, &message::Event::of(e))?;
             file.write(
-                channel::EVENTS,
-                tribo_rt::recording::plant_ns(self.time_s),
+                channel::LOG,
+                at,
                 e.timestamp_ns,
-                &message::Event::of(e),
+                &message::Log::of(e, "tribod", at),
             )?;
         }
         Ok(())

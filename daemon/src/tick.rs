@@ -195,6 +195,10 @@ impl Tick {
     /// Measures a release that is a tick: its wake-up latency and its period's error.
     pub fn measure_release(&mut self, release: &Release, period_ns: u64) {
         self.stats.latency.wake_up.record(release.latency_ns);
+        self.stats
+            .latency
+            .wake_up_over_time
+            .record(release.scheduled_ns, release.latency_ns);
         self.live.wake_up.record(release.latency_ns);
         if let Some(interval) = release.interval_ns {
             self.stats

@@ -307,13 +307,93 @@ pub mod message {
         }
     }
 
+    /// An event as a log line, in the schema Foxglove's Log panel reads (`foxglove.Log`,
+    /// on `/tribo/log` and `/tribo/<instance>/log`).
+    #[derive(Debug, Clone, PartialEq, Serialize)]
+    pub struct Log<'a> {
+        /// When, as plant time.
+        pub timestamp: Timestamp,
+        /// 2 info, 3 warning, 4 error (Foxglove's levels).
+        pub level: u8,
+        /// `<kind>: <text>`.
+        pub message: String,
+        /// Who: the instance.
+        pub name: &'a str,
+        /// Not used: empty.
+        pub file: &'static str,
+        /// Not used: 0.
+        pub line: u32,
+    }
+
+    /// A time in seconds and nanoseconds.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+    pub struct Timestamp {
+        /// Whole seconds.
+        pub sec: u32,
+        /// And nanoseconds.
+        pub nsec: u32,
+    }
+
+    impl<'a> Log<'a> {
+        /// The schema's name: Foxglove's own.
+        pub const SCHEMA: &'static str = "foxglove.Log";
+        /// The topic's last part.
+        pub const LEAF: &'static str = "log";
+
+        /// The JSON Schema (of the fields tribo fills).
+        pub fn json_schema() -> String {
+            serde_json::json!({
+                "$schema": "https://json-schema.org/draft/2020-12/schema",
+                "title": Self::SCHEMA,
+                "type": "object",
+                "properties": {
+                    "timestamp": {
+                        "type": "object",
+                        "properties": {
+                            "sec": { "type": "integer", "minimum": 0 },
+                            "nsec": { "type": "integer", "minimum": 0 },
+                        },
+                    },
+                    "level": { "type": "integer", "enum": [2, 3, 4] },
+                    "message": { "type": "string" },
+                    "name": { "type": "string" },
+                    "file": { "type": "string" },
+                    "line": { "type": "integer", "minimum": 0 },
+                },
+            })
+            .to_string()
+        }
+
+        /// Event `e` of instance `name`, logged at `time_ns` of plant time.
+        pub fn of(e: &EventSample, name: &'a str, time_ns: u64) -> Self {
+            use event_kind as k;
+            let level = match e.kind {
+                k::MODEL_FAULT | k::SENSOR_STALE | k::QUARANTINE => 4,
+                k::INVALID_SAMPLE | k::ROLLBACK | k::SWAP_REFUSED | k::PLANT_RESTARTED => 3,
+                _ => 2,
+            };
+            Self {
+                timestamp: Timestamp {
+                    sec: u32::try_from(time_ns / 1_000_000_000).unwrap_or(u32::MAX),
+                    nsec: (time_ns % 1_000_000_000) as u32,
+                },
+                level,
+                message: format!("{}: {}", event_kind::name(e.kind), e.text()),
+                name,
+                file: "",
+                line: 0,
+            }
+        }
+    }
+
     /// `(leaf, schema name, JSON Schema)` of every shared message, in the order
-    /// telemetry, events, weights.
-    pub fn all() -> [(&'static str, &'static str, String); 3] {
+    /// telemetry, events, weights, log.
+    pub fn all() -> [(&'static str, &'static str, String); 4] {
         [
             (Telemetry::LEAF, Telemetry::SCHEMA, Telemetry::json_schema()),
             (Event::LEAF, Event::SCHEMA, Event::json_schema()),
             (Weights::LEAF, Weights::SCHEMA, Weights::json_schema()),
+            (Log::LEAF, Log::SCHEMA, Log::json_schema()),
         ]
     }
 }

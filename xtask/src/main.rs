@@ -220,7 +220,7 @@ impl TestTally {
 
 /// What the test suite needs from the system beyond a Rust toolchain: how to tell it is
 /// there, and the Debian package that provides it.
-const SYSTEM_NEEDS: [(Need, &str, &str); 5] = [
+const SYSTEM_NEEDS: [(Need, &str, &str); 6] = [
     (
         Need::File("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf"),
         "fonts-dejavu-core",
@@ -236,6 +236,11 @@ const SYSTEM_NEEDS: [(Need, &str, &str); 5] = [
         Need::Command("systemd-nspawn"),
         "systemd-container",
         "the deployment test's systemd container",
+    ),
+    (
+        Need::Command("curl"),
+        "curl",
+        "the deployment test's look at the live view inside the container",
     ),
     (
         Need::Command("promtool"),
