@@ -157,6 +157,36 @@ fn a_short_measurement_run_writes_a_consistent_report() {
     let histogram = std::fs::read_to_string(out.join("histogram.txt")).unwrap();
     assert!(histogram.starts_with("# Histogram of wake-up latency"));
     assert!(out.join(report["plot"].as_str().unwrap()).is_file());
+    // Over time: every run's slices in time order, their worst no worse than the run's
+    // maximum and its maximum among them.
+    for r in runs {
+        over_time_holds_the_run(r);
+    }
+}
+
+/// A run's worst latency over time: slices in time order, each no worse than the run's
+/// maximum, and the maximum among them.
+fn over_time_holds_the_run(run: &serde_json::Value) {
+    let name = run["name"].as_str().unwrap();
+    let series = run["wake_up_over_time"].as_array().unwrap();
+    assert!(!series.is_empty(), "{name}: no slices");
+    let at = |p: &serde_json::Value| (p[0].as_u64().unwrap(), p[1].as_u64().unwrap());
+    let max = run["wake_up_ns"]["max"].as_u64().unwrap();
+    let mut previous = 0;
+    let mut worst = 0;
+    for p in series {
+        let (t, v) = at(p);
+        assert!(t > previous, "{name}: slices in time order");
+        previous = t;
+        worst = worst.max(v);
+    }
+    // The summary's maximum is the histogram's, which rounds to its precision.
+    let close = |a: u64, b: u64| a.abs_diff(b) <= a.max(b) / 500 + 1000;
+    assert!(
+        close(worst, max),
+        "{name}: worst slice {worst} ns, max {max} ns"
+    );
+    assert!(run["over_time_slice_s"].as_f64().unwrap() > 0.0, "{name}");
 }
 
 #[test]
@@ -197,6 +227,21 @@ fn a_swap_measurement_accounts_for_every_swap_and_runs_beside_the_timer_baseline
     let windows = swaps["misses_per_window"].as_array().unwrap();
     assert_eq!(windows[0].as_array().unwrap().len(), records.len());
     assert_eq!(windows[1].as_array().unwrap().len(), records.len());
+    // The plot marks each swap inside the swap run's time.
+    let runs = swaps["runs"].as_array().unwrap();
+    for r in runs {
+        over_time_holds_the_run(r);
+    }
+    let slices = runs[2]["wake_up_over_time"].as_array().unwrap();
+    let (first, last) = (
+        slices[0][0].as_u64().unwrap(),
+        slices.last().unwrap()[0].as_u64().unwrap(),
+    );
+    for record in records {
+        let sent = record["sent_ns"].as_u64().unwrap();
+        assert!(first < sent && sent < last, "{record}: within the run");
+    }
+    assert!(out.join(report["plot"].as_str().unwrap()).is_file());
 }
 
 #[test]

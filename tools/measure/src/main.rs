@@ -8,6 +8,7 @@ use clap::Parser;
 use tribo_rt::ExitCode;
 
 mod measure;
+mod plot;
 mod swap;
 
 use measure::{Options, measure};

@@ -79,6 +79,11 @@ pub struct Run {
     pub sensor_to_actuator_recorded: Vec<(u64, u64)>,
     /// Wake-up latency histogram: (value ns, count).
     pub wake_up_recorded: Vec<(u64, u64)>,
+    /// The worst wake-up latency of each slice of the run: (`CLOCK_MONOTONIC` ns the slice
+    /// began, worst ns), in time order (the windows of a kind one after the other).
+    pub wake_up_over_time: Vec<(u64, u64)>,
+    /// How long one of those slices is, s.
+    pub over_time_slice_s: f64,
     /// The daemon's config as run.
     pub daemon_config: String,
     /// The plant's config as run (IPC runs).
@@ -343,11 +348,30 @@ fn one_run_in<T>(
         sensor_to_actuator_recorded,
         wake_up_recorded: serde_json::from_value(latency["wake_up_recorded"].clone())
             .unwrap_or_default(),
+        wake_up_over_time: over_time(&latency["wake_up_over_time"], period_ms * 1e6),
+        over_time_slice_s: latency["wake_up_over_time"]["slice_ticks"]
+            .as_u64()
+            .unwrap_or(1) as f64
+            * period_ms
+            / 1e3,
         daemon_config: daemon_cfg,
         plant_config: plant_cfg,
         realtime_granted: summary["realtime"].clone(),
     };
     Ok((run, during))
+}
+
+/// The daemon's `wake_up_over_time` as (slice start ns, worst ns), at `period_ns` a release.
+fn over_time(series: &serde_json::Value, period_ns: f64) -> Vec<(u64, u64)> {
+    let start = series["start_ns"].as_u64().unwrap_or(0);
+    let slice_ns = series["slice_ticks"].as_u64().unwrap_or(1) as f64 * period_ns;
+    series["max_ns"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .enumerate()
+        .filter_map(|(i, v)| Some((start + (i as f64 * slice_ns) as u64, v.as_u64()?)))
+        .collect()
 }
 
 /// The kinds of run a measurement interleaves: the timer baseline first (the ratios'
@@ -387,6 +411,14 @@ fn merged(windows: &[Run]) -> Run {
         wake_up_recorded: recorded,
         sensor_to_actuator_ns: typical.sensor_to_actuator_ns.map(|_| percentiles_of(&s2a)),
         sensor_to_actuator_recorded: s2a,
+        wake_up_over_time: {
+            let mut all: Vec<(u64, u64)> = windows
+                .iter()
+                .flat_map(|w| w.wake_up_over_time.iter().copied())
+                .collect();
+            all.sort_unstable();
+            all
+        },
         ..typical.clone()
     }
 }
@@ -546,6 +578,8 @@ fn cyclictest(opts: &Options, seconds: f64) -> Option<Run> {
         sensor_to_actuator_ns: None,
         sensor_to_actuator_recorded: Vec::new(),
         wake_up_recorded: hist,
+        wake_up_over_time: Vec::new(),
+        over_time_slice_s: 0.0,
         daemon_config: format!("{cmd:?}"),
         plant_config: None,
         realtime_granted: serde_json::Value::Null,
@@ -587,83 +621,6 @@ fn text_histogram(runs: &[Run]) -> String {
         );
     }
     s
-}
-
-fn find_font() -> Option<&'static [u8]> {
-    let candidates = [
-        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-        "/usr/share/fonts/TTF/DejaVuSans.ttf",
-        "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-    ];
-    let bytes = candidates.iter().find_map(|p| std::fs::read(p).ok())?;
-    Some(Box::leak(bytes.into_boxed_slice()))
-}
-
-fn plot<DB: plotters::prelude::DrawingBackend>(
-    root: plotters::prelude::DrawingArea<DB, plotters::coord::Shift>,
-    runs: &[Run],
-) -> anyhow::Result<()>
-where
-    DB::ErrorType: 'static,
-{
-    use plotters::prelude::*;
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let max_us = runs
-        .iter()
-        .map(|r| r.wake_up_ns.max as f64 / 1000.0)
-        .fold(10.0, f64::max)
-        * 1.5;
-    let max_count = runs
-        .iter()
-        .flat_map(|r| r.wake_up_recorded.iter().map(|h| h.1))
-        .max()
-        .unwrap_or(10) as f64
-        * 2.0;
-    let mut chart = ChartBuilder::on(&root)
-        .caption("wake-up latency (1 us buckets)", ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d((0.5..max_us).log_scale(), (0.5..max_count).log_scale())
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    chart
-        .configure_mesh()
-        .x_desc("latency [us]")
-        .y_desc("count")
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let colors = [BLUE, RED, GREEN, MAGENTA, BLACK];
-    for (i, run) in runs.iter().enumerate() {
-        let mut buckets = std::collections::BTreeMap::<u64, u64>::new();
-        for &(ns, c) in &run.wake_up_recorded {
-            *buckets.entry(ns / 1000).or_default() += c;
-        }
-        let color = colors[i % colors.len()];
-        // Points, not lines: the buckets of the tail are sparse.
-        chart
-            .draw_series(
-                buckets
-                    .iter()
-                    .map(|(us, c)| Circle::new((*us as f64 + 0.5, *c as f64), 3, color.filled())),
-            )
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?
-            .label(format!(
-                "{} (p99 {:.1} us)",
-                run.name,
-                run.wake_up_ns.p99 as f64 / 1e3
-            ))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-            });
-    }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.85))
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    Ok(())
 }
 
 /// Runs the whole measurement; `progress` is told each step.
@@ -761,23 +718,16 @@ pub fn measure(
     std::fs::write(opts.out.join("histogram.txt"), text_histogram(&runs))?;
     // Text in the plot needs a TrueType font (Debian: fonts-dejavu-core); without one the
     // report says so instead of failing.
-    let plot_file = match find_font() {
-        Some(font) => {
-            plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, font)
-                .map_err(|_| anyhow::anyhow!("cannot use the font"))?;
-            let path = opts.out.join("latency.png");
-            plot(
-                plotters::prelude::IntoDrawingArea::into_drawing_area(
-                    plotters::prelude::BitMapBackend::new(&path, (1200, 700)),
-                ),
-                &runs,
-            )?;
-            Some("latency.png".to_owned())
-        }
-        None => {
-            progress("no TrueType font found (install fonts-dejavu-core): no plot written");
-            None
-        }
+    let title = format!(
+        "tribo-measure: {} Hz, {rounds} rounds of {} s windows",
+        opts.rate_hz, opts.duration_s
+    );
+    let plot_file = if crate::plot::latency_png(&opts.out.join("latency.png"), &title, &runs, &[])?
+    {
+        Some("latency.png".to_owned())
+    } else {
+        progress("no TrueType font found (install fonts-dejavu-core): no plot written");
+        None
     };
     let report = Report {
         host,

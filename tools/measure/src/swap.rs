@@ -97,6 +97,8 @@ pub struct SwapRecord {
     pub daemon_ms: Option<serde_json::Value>,
     /// Request to answer, seen by the client, ms.
     pub client_ms: f64,
+    /// `CLOCK_MONOTONIC` time the request was sent, ns (where the plot marks it).
+    pub sent_ns: u64,
     /// Deadline misses during the swap (request to answer).
     pub misses: u64,
     /// Deadline misses in the quiet window just before it, as long as the previous swap.
@@ -314,6 +316,7 @@ fn burst(opts: &Options, instance: &str, count: u32) -> anyhow::Result<Vec<SwapR
         std::thread::sleep(window);
         let start = counts(&client);
         let sent = Instant::now();
+        let sent_ns = tribo_rt::clock::now_ns();
         let (outcome, daemon_ms) = one_swap(&client, &plugin);
         let took = sent.elapsed();
         let end = counts(&client);
@@ -322,6 +325,7 @@ fn burst(opts: &Options, instance: &str, count: u32) -> anyhow::Result<Vec<SwapR
             outcome,
             daemon_ms,
             client_ms: took.as_secs_f64() * 1e3,
+            sent_ns,
             misses: end.0.saturating_sub(start.0),
             quiet_misses: start.0.saturating_sub(quiet_start.0),
             stale: end.1.saturating_sub(start.1),
@@ -402,6 +406,25 @@ pub fn measure(
         swaps,
         runs: [timer, quiet, busy],
     };
+    let marks: Vec<crate::plot::Mark> = times
+        .swaps
+        .iter()
+        .map(|s| crate::plot::Mark {
+            at_ns: s.sent_ns,
+            label: "a swap requested",
+        })
+        .collect();
+    let title = format!(
+        "tribo-measure --swaps {count}: {} Hz, runs of {} s one after the other",
+        opts.rate_hz, opts.duration_s
+    );
+    let plot =
+        if crate::plot::latency_png(&opts.out.join("latency.png"), &title, &times.runs, &marks)? {
+            Some("latency.png".to_owned())
+        } else {
+            progress("no TrueType font found (install fonts-dejavu-core): no plot written");
+            None
+        };
     let report = SwapReport {
         report: Report {
             host,
@@ -413,7 +436,7 @@ pub fn measure(
             host_miss_fraction: timer_miss_fraction,
             full_over_timer_p99: None,
             timer_over_cyclictest_p99: None,
-            plot: None,
+            plot,
         },
         swaps: times,
     };
