@@ -114,6 +114,12 @@ fn demo(out: &Path) -> Result<()> {
             learning.push((case.exp.title.clone(), svg));
         }
     }
+    let (pngs, fonts) = report::png_beside_every_svg(&out)?;
+    if !fonts {
+        eprintln!(
+            "no fonts found: the {pngs} PNGs have no text (install fonts-dejavu-core); the SVGs have it"
+        );
+    }
     report::write(&out, &cases, &mining_report, &learning)?;
     bar.inc(1);
     bar.finish_with_message(format!("done in {:.1} s", started.elapsed().as_secs_f64()));

@@ -1,4 +1,4 @@
-//! Metrics from the ground-truth traces, SVG plots, and `report.md`.
+//! Metrics from the ground-truth traces, SVG plots with a PNG of each, and `report.md`.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -443,7 +443,62 @@ fn fmt_mm(v: f64) -> String {
     format!("{:.4}", v * 1e3)
 }
 
-/// Writes `report.md` with the summary table and every plot.
+/// Writes a PNG beside every SVG in `dir`, the SVG rasterised (the same picture, for
+/// viewers that show no SVG); the system's fonts draw the text. Returns how many, and
+/// whether a font was found (without one the PNGs have no text).
+pub fn png_beside_every_svg(dir: &Path) -> Result<(usize, bool)> {
+    use resvg::{tiny_skia, usvg};
+    let mut db = usvg::fontdb::Database::new();
+    db.load_system_fonts();
+    let fonts = !db.is_empty();
+    // The plots ask for sans-serif: DejaVu Sans where it is installed, else any face.
+    let family = db
+        .faces()
+        .flat_map(|f| f.families.iter().map(|(name, _)| name.clone()))
+        .find(|name| name == "DejaVu Sans")
+        .or_else(|| {
+            db.faces()
+                .next()
+                .and_then(|f| f.families.first())
+                .map(|(n, _)| n.clone())
+        });
+    if let Some(family) = family {
+        db.set_sans_serif_family(family.clone());
+        db.set_serif_family(family);
+    }
+    let resolver = usvg::FontdbResolver::new(move || db);
+    let resolvers = usvg::Resolvers {
+        font: &resolver,
+        ..usvg::Resolvers::default()
+    };
+    let options = usvg::Options::default();
+    let mut written = 0;
+    let mut svgs: Vec<_> = std::fs::read_dir(dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "svg"))
+        .collect();
+    svgs.sort();
+    for svg in svgs {
+        let text = std::fs::read_to_string(&svg)
+            .with_context(|| format!("cannot read {}", svg.display()))?;
+        let tree = usvg::Tree::from_str(&text, &options, &resolvers)
+            .with_context(|| format!("{} is not an SVG resvg reads", svg.display()))?;
+        let size = tree.size().to_int_size();
+        let mut pixmap = tiny_skia::Pixmap::new(size.width(), size.height())
+            .with_context(|| format!("{}: an empty picture", svg.display()))?;
+        pixmap.fill(tiny_skia::Color::WHITE);
+        resvg::render(&tree, tiny_skia::Transform::default(), &mut pixmap.as_mut());
+        let png = svg.with_extension("png");
+        pixmap
+            .save_png(&png)
+            .with_context(|| format!("cannot write {}", png.display()))?;
+        written += 1;
+    }
+    Ok((written, fonts))
+}
+
+/// Writes `report.md` with the summary table and every plot (the PNGs, each linking to
+/// its SVG).
 pub fn write(
     out: &Path,
     cases: &[Case],
@@ -506,22 +561,69 @@ pub fn write(
     for c in cases.iter().filter(|c| c.metrics.steps.is_some()) {
         writeln!(
             md,
-            "### {}\n\n![{}]({}-steps.svg)\n",
-            c.exp.title, c.exp.title, c.exp.name
+            "### {}\n\n{}\n",
+            c.exp.title,
+            figure(&c.exp.title, &format!("{}-steps", c.exp.name))
         )?;
     }
     writeln!(md, "## Learning (neuro-fuzzy cases)\n")?;
     for (title, svg) in learning_plots {
-        writeln!(md, "### {title}\n\n![{title}]({svg})\n")?;
+        let stem = svg.strip_suffix(".svg").unwrap_or(svg);
+        writeln!(md, "### {title}\n\n{}\n", figure(title, stem))?;
     }
     writeln!(md, "## Every case: x(t), phase portrait, u(t)\n")?;
     for c in cases {
         writeln!(
             md,
-            "### {}\n\n![{}]({}.svg)\n",
-            c.exp.title, c.exp.title, c.exp.name
+            "### {}\n\n{}\n",
+            c.exp.title,
+            figure(&c.exp.title, &c.exp.name)
         )?;
     }
     std::fs::write(out.join("report.md"), md)?;
     Ok(())
+}
+
+/// A figure of `report.md`: the PNG of `stem`, linking to its SVG.
+fn figure(title: &str, stem: &str) -> String {
+    format!("[![{title}]({stem}.png)]({stem}.svg)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_svg_gets_a_png_of_the_same_picture() {
+        let dir = std::env::temp_dir().join(format!("tribo-png-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let svg = dir.join("line.svg");
+        {
+            let root = SVGBackend::new(&svg, (320, 200)).into_drawing_area();
+            root.fill(&WHITE).unwrap();
+            let mut chart = ChartBuilder::on(&root)
+                .build_cartesian_2d(0.0..1.0, 0.0..1.0)
+                .unwrap();
+            chart
+                .draw_series(LineSeries::new(
+                    [(0.0, 0.0), (1.0, 1.0)],
+                    RED.stroke_width(4),
+                ))
+                .unwrap();
+            root.present().unwrap();
+        }
+        std::fs::write(dir.join("notes.txt"), "not a picture").unwrap();
+        let (written, _) = png_beside_every_svg(&dir).unwrap();
+        assert_eq!(written, 1);
+        let png = resvg::tiny_skia::Pixmap::load_png(dir.join("line.png")).unwrap();
+        assert_eq!((png.width(), png.height()), (320, 200));
+        // The red diagonal is there, corner to corner; the rest is white.
+        let red = |x: u32, y: u32| {
+            let p = png.pixel(x, y).unwrap();
+            p.red() > 200 && p.green() < 80 && p.blue() < 80
+        };
+        assert!(red(160, 100), "the line crosses the middle");
+        assert!(!red(40, 20), "and not the upper left");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
