@@ -382,8 +382,23 @@ fn live_values_are_parameters_set_as_triboctl_sets_them_under_the_same_role_and_
     // A read-only view: it shows the values and refuses to set them.
     let (bridge, view, _) = start_bridge(dir, &instance, "", "");
     runtime().block_on(async {
+        // A client that speaks no Foxglove protocol is refused at the handshake.
+        let stream = tokio::net::TcpStream::connect(&view).await.unwrap();
+        let plain = format!("ws://{view}").into_client_request().unwrap();
+        let refused = tokio_tungstenite::client_async(plain, stream).await;
+        assert!(refused.is_err(), "a plain WebSocket client was taken");
         let mut ws = connect(&view, None).await;
         hello(&mut ws).await;
+        // A message the view does not understand: named, and the connection stays.
+        ws.send(Message::Text(r#"{"op":"launch"}"#.into()))
+            .await
+            .unwrap();
+        let why = wait_for(&mut ws, |m| match m {
+            ServerMessage::Status(s) => Some(s.message),
+            _ => None,
+        })
+        .await;
+        assert!(why.contains("did not understand"), "{why}");
         assert_eq!(get(&mut ws, &kp).await, 1000.0);
         set(&mut ws, &kp, 1500.0, "ro").await;
         let why = refusal(&mut ws, "ro").await;

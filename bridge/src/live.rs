@@ -56,6 +56,9 @@ pub const MAX_CLIENT_MESSAGE_BYTES: usize = 64 * 1024;
 /// client; a client that lets more pile up is disconnected.
 pub const CONTROL_QUEUE: usize = 256;
 
+/// How long a connection may take to complete its WebSocket handshake.
+pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// `[foxglove]`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LiveConfig {
@@ -383,12 +386,19 @@ async fn client(stream: tokio::net::TcpStream, addr: SocketAddr, ctx: Context) {
     let config = WebSocketConfig::default()
         .max_message_size(Some(MAX_CLIENT_MESSAGE_BYTES))
         .max_frame_size(Some(MAX_CLIENT_MESSAGE_BYTES));
-    let ws = match tokio_tungstenite::accept_hdr_async_with_config(stream, negotiate, Some(config))
-        .await
-    {
-        Ok(ws) => ws,
-        Err(e) => {
+    // A peer that never completes its handshake is let go: it holds no slot for long.
+    let handshake = tokio::time::timeout(
+        HANDSHAKE_TIMEOUT,
+        tokio_tungstenite::accept_hdr_async_with_config(stream, negotiate, Some(config)),
+    );
+    let ws = match handshake.await {
+        Ok(Ok(ws)) => ws,
+        Ok(Err(e)) => {
             tracing::info!(%addr, "live view: handshake refused: {e}");
+            return;
+        }
+        Err(_) => {
+            tracing::info!(%addr, "live view: no handshake within {HANDSHAKE_TIMEOUT:?}");
             return;
         }
     };
