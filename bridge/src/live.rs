@@ -514,6 +514,7 @@ async fn handle(ctx: &Context, me: &Arc<Client>, message: &Message) -> bool {
             true
         }
         ClientMessage::GetParameters(get) => {
+            look_up_missing(ctx).await;
             let values = parameters(ctx, &get.parameter_names);
             let mut answer = ParameterValues::new(values);
             answer.id = get.id;
@@ -543,6 +544,7 @@ async fn handle(ctx: &Context, me: &Arc<Client>, message: &Message) -> bool {
             }
             // The values in force, to the one who asked (its panels go back to them on a
             // refusal) and to whoever follows them.
+            look_up_missing(ctx).await;
             let values = parameters(ctx, &names);
             if let Some(id) = set.id {
                 let answer = ParameterValues::new(values.clone()).with_id(id);
@@ -577,6 +579,35 @@ fn parameters(ctx: &Context, names: &[String]) -> Vec<Parameter> {
         }
     }
     out
+}
+
+/// Asks each instance the bridge has no status of yet (it has just started) for one, so
+/// that a `getParameters` is answered with values rather than nothing.
+async fn look_up_missing(ctx: &Context) {
+    let missing: Vec<String> = {
+        let board = ctx.board.lock().unwrap_or_else(|p| p.into_inner());
+        ctx.hub
+            .instances
+            .iter()
+            .filter(|i| board.get(*i).is_none_or(|s| s.status.is_none()))
+            .cloned()
+            .collect()
+    };
+    for instance in missing {
+        let asked = instance.clone();
+        let status = tokio::task::spawn_blocking(move || {
+            let text = serde_json::to_string(&Command::Status).expect("plain data");
+            let client = tribo_rt::control::ControlClient::connect(&asked).ok()?;
+            let answer = client.request(&text, crate::serve::LOOK_WAIT).ok()?.ok()?;
+            serde_json::from_str::<tribo_protocol::control::StatusAnswer>(&answer).ok()
+        })
+        .await;
+        if let Ok(Some(status)) = status {
+            crate::serve::with_seen(&ctx.board, &instance, |seen| {
+                seen.status.get_or_insert(status);
+            });
+        }
+    }
 }
 
 fn broadcast_parameters(ctx: &Context, values: &[Parameter]) {
