@@ -52,8 +52,26 @@ pub struct Stribeck {
     static_n: f64,
     coulomb_n: f64,
     stribeck_velocity: f64,
-    exponent: f64,
+    exponent: Exponent,
     viscous: f64,
+}
+
+/// The shape's exponent, with the default, 1, apart: `powf(r, 1.0)` is `r` exactly, and a
+/// tick saves libm's `pow`. (An `if delta == 1.0` on an `f64` field would not: the compiler,
+/// knowing pow(r, 1) = r, folds the branch back into the call.)
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Exponent {
+    One,
+    Other(f64),
+}
+
+impl Exponent {
+    fn of(self, r: f64) -> f64 {
+        match self {
+            Self::One => r,
+            Self::Other(delta) => r.powf(delta),
+        }
+    }
 }
 
 impl Stribeck {
@@ -88,14 +106,18 @@ impl Stribeck {
             static_n: p.mu_static * normal_force_n,
             coulomb_n: p.mu_coulomb * normal_force_n,
             stribeck_velocity: p.stribeck_velocity_m_per_s,
-            exponent: p.exponent,
+            exponent: if p.exponent == 1.0 {
+                Exponent::One
+            } else {
+                Exponent::Other(p.exponent)
+            },
             viscous: p.viscous_n_s_per_m,
         })
     }
 
     /// `F(v)`, N.
     pub fn force(&self, v: f64) -> f64 {
-        let shape = (-(v.abs() / self.stribeck_velocity).powf(self.exponent)).exp();
+        let shape = (-self.exponent.of(v.abs() / self.stribeck_velocity)).exp();
         sgn(v) * (self.coulomb_n + (self.static_n - self.coulomb_n) * shape) + self.viscous * v
     }
 }
@@ -141,6 +163,18 @@ mod tests {
             true,
         )
         .unwrap();
+    }
+
+    #[test]
+    fn the_default_exponent_gives_pows_very_bits() {
+        let m = model("").unwrap();
+        assert_eq!(m.exponent, Exponent::One);
+        for i in -2000..=2000 {
+            let v = f64::from(i) * 7.3e-4;
+            let r = v.abs() / m.stribeck_velocity;
+            let by_pow = sgn(v) * (m.coulomb_n + (m.static_n - m.coulomb_n) * (-r.powf(1.0)).exp());
+            assert_eq!(m.force(v).to_bits(), by_pow.to_bits(), "v = {v}");
+        }
     }
 
     #[test]
