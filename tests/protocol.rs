@@ -3,7 +3,7 @@
 
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeSpecifier};
-use tribo_protocol::{ActuatorSample, PROTOCOL_ATTRIBUTE, ServiceNames};
+use tribo_protocol::{ActuatorSample, PROTOCOL_ATTRIBUTE, PROTOCOL_VERSION, ServiceNames};
 use tribo_tests::*;
 
 #[test]
@@ -35,9 +35,9 @@ fn a_peer_of_another_protocol_version_is_refused_at_open() {
     assert_eq!(out.code(), Some(4), "{}", out.stderr);
     assert!(
         out.stderr.contains("protocol mismatch")
-            && out.stderr.contains(
-                "this build speaks tribo protocol 1, the peer that created the service speaks 0"
-            ),
+            && out.stderr.contains(&format!(
+                "this build speaks tribo protocol {PROTOCOL_VERSION}, the peer that created the service speaks 0"
+            )),
         "{}",
         out.stderr
     );

@@ -29,7 +29,7 @@ pub mod control;
 use iceoryx2::prelude::*;
 
 /// Version of this wire contract. Bump it on any change of a sample's layout or meaning.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// The iceoryx2 service attribute that carries [`PROTOCOL_VERSION`].
 pub const PROTOCOL_ATTRIBUTE: &str = "tribo.protocol";
