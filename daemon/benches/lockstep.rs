@@ -5,50 +5,11 @@
 //!
 //! `cargo build --release --workspace && cargo bench -p tribod --bench lockstep`
 
-use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::Duration;
-
 use criterion::{Criterion, Throughput, criterion_main};
 
-const STEPS: u64 = 50_000;
+mod pair;
 
-fn run_pair(bin: &Path, dir: &Path, wait: &str, round: u64) -> Duration {
-    let instance = format!("bench-{}-{wait}-{round}", std::process::id());
-    std::fs::write(
-        dir.join("plant.toml"),
-        format!(
-            "[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {:?}\nwait = \"{wait}\"\n",
-            STEPS as f64 / 1000.0
-        ),
-    )
-    .unwrap();
-    let summary = dir.join("plant-summary.json");
-    std::fs::write(
-        dir.join("daemon.toml"),
-        format!("[ipc]\ninstance = \"{instance}\"\n[loop]\nwait = \"{wait}\"\n"),
-    )
-    .unwrap();
-    let mut plant = Command::new(bin.join("tribo-plant"))
-        .arg(dir.join("plant.toml"))
-        .arg("--summary-json")
-        .arg(&summary)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let daemon = Command::new(bin.join("tribod"))
-        .arg(dir.join("daemon.toml"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(daemon.success() && plant.wait().unwrap().success());
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    assert_eq!(summary["periods"], STEPS);
-    Duration::from_secs_f64(summary["run_s"].as_f64().unwrap())
-}
+use pair::{STEPS, run_pair};
 
 fn lockstep(c: &mut Criterion) {
     let bin = std::env::current_exe()

@@ -7,56 +7,17 @@
 //!
 //! `cargo build --release --workspace && cargo bench -p tribod --bench lockstep_share`
 
-use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::Duration;
-
 use iceoryx2::prelude::*;
 
 #[path = "../../rt/benches/pingpong/mod.rs"]
 mod pingpong;
 
-const STEPS: u64 = 50_000;
+mod pair;
+
+use pair::{STEPS, run_pair};
 const ROUNDS: usize = 11;
 /// Bare round trips in a batch.
 const BATCH: u64 = 200_000;
-
-fn lockstep_run(bin: &Path, dir: &Path, round: usize) -> Duration {
-    let instance = format!("bench-share-{}-{round}", std::process::id());
-    std::fs::write(
-        dir.join("plant.toml"),
-        format!(
-            "[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {:?}\nwait = \"spin\"\n",
-            STEPS as f64 / 1000.0
-        ),
-    )
-    .unwrap();
-    std::fs::write(
-        dir.join("daemon.toml"),
-        format!("[ipc]\ninstance = \"{instance}\"\n[loop]\nwait = \"spin\"\n"),
-    )
-    .unwrap();
-    let summary = dir.join("plant-summary.json");
-    let mut plant = Command::new(bin.join("tribo-plant"))
-        .arg(dir.join("plant.toml"))
-        .arg("--summary-json")
-        .arg(&summary)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let daemon = Command::new(bin.join("tribod"))
-        .arg(dir.join("daemon.toml"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(daemon.success() && plant.wait().unwrap().success());
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    assert_eq!(summary["periods"], STEPS);
-    Duration::from_secs_f64(summary["run_s"].as_f64().unwrap())
-}
 
 fn median(values: &[f64]) -> f64 {
     let mut v = values.to_vec();
@@ -101,10 +62,10 @@ fn main() {
             let limit = bare_batch();
             (
                 limit,
-                STEPS as f64 / lockstep_run(&bin, &dir, round).as_secs_f64(),
+                STEPS as f64 / run_pair(&bin, &dir, "spin", round as u64).as_secs_f64(),
             )
         } else {
-            let rate = STEPS as f64 / lockstep_run(&bin, &dir, round).as_secs_f64();
+            let rate = STEPS as f64 / run_pair(&bin, &dir, "spin", round as u64).as_secs_f64();
             (bare_batch(), rate)
         };
         limits.push(limit);
