@@ -1,13 +1,16 @@
 //! Lockstep closed-loop throughput: real `tribo-plant` and `tribod` processes exchanging
 //! 50 000 steps over iceoryx2, with busy-polling and with blocking wake-ups, in steps per
 //! second. The time is the plant's own `run_s` (first sample sent to last period stepped):
-//! the steady loop, without the processes' start-up.
+//! the steady loop, without the processes' start-up. The plant is pinned to CPU 0 and the
+//! daemon to CPU 1 where the host has two.
 //!
 //! `cargo build --release --workspace && cargo bench -p tribod --bench lockstep`
 
 use criterion::{Criterion, Throughput, criterion_main};
 
 mod pair;
+#[path = "../../rt/benches/rounds/mod.rs"]
+mod rounds;
 
 use pair::{STEPS, run_pair};
 
@@ -29,6 +32,8 @@ fn lockstep(c: &mut Criterion) {
     group
         .sample_size(10)
         .throughput(Throughput::Elements(STEPS));
+    // Each side on a CPU of its own, where the host has two.
+    let cpus = rounds::two_cpus();
     for wait in ["spin", "event"] {
         let mut round = 0;
         group.bench_function(wait, |b| {
@@ -36,7 +41,7 @@ fn lockstep(c: &mut Criterion) {
                 (0..iters)
                     .map(|_| {
                         round += 1;
-                        run_pair(&bin, &dir, wait, round)
+                        run_pair(&bin, &dir, wait, cpus, round)
                     })
                     .sum()
             })

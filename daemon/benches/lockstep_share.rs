@@ -1,29 +1,41 @@
-//! Spin lockstep's share of the bare-iceoryx2 round-trip limit, both measured in the same
-//! run, in turns: `ROUNDS` rounds, each a bare ping-pong batch (two threads, one round trip
-//! a step: the most steps a second any lockstep over iceoryx2 could make) and a real
-//! `tribo-plant` and `tribod` pair in spin lockstep for `STEPS` steps (the plant's own
-//! `run_s`, without start-up), the order alternating. Prints each side's median and the
-//! share's median over the rounds with its 95 % bootstrap interval.
+//! Spin lockstep's share of the bare-iceoryx2 round-trip limit, measured in the same run,
+//! in turns: `ROUNDS` rounds, each of three sides in a rotating order:
+//!
+//! - the limit: a bare ping-pong batch (two threads, one round trip a step: the most steps
+//!   a second any lockstep over iceoryx2 could make);
+//! - the floor: the same ping-pong with the default plant stepping its period and taking
+//!   its next sample, and the default PD law answering it, between an answer and the next
+//!   send (what a lockstep of this plant and law could make with nothing else to do);
+//! - a real `tribo-plant` and `tribod` pair in spin lockstep for `STEPS` steps (the
+//!   plant's own `run_s`, without start-up).
+//!
+//! Prints each side's median, the floor's and the pair's share of the limit and the
+//! pair's share of the floor, each a median over the rounds with its 95 % bootstrap
+//! interval.
 //!
 //! `cargo build --release --workspace && cargo bench -p tribod --bench lockstep_share`
 
+use std::sync::Arc;
+use std::time::Duration;
+
 use iceoryx2::prelude::*;
+use tribo_plant::config::PlantConfig;
+use tribod::config::DaemonConfig;
+use tribod::control::Controller;
 
 #[path = "../../rt/benches/pingpong/mod.rs"]
 mod pingpong;
+#[path = "../../rt/benches/rounds/mod.rs"]
+mod rounds;
 
 mod pair;
 
 use pair::{STEPS, run_pair};
+use pingpong::{Gate, Wait};
+use rounds::{interval, median, two_cpus};
 const ROUNDS: usize = 11;
 /// Bare round trips in a batch.
 const BATCH: u64 = 200_000;
-
-fn median(values: &[f64]) -> f64 {
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 fn main() {
     set_log_level(LogLevel::Error);
@@ -40,55 +52,89 @@ fn main() {
     );
     let dir = std::env::temp_dir().join(format!("tribo-share-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let on = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let mut bare = pingpong::bare_round_trips(
-        pingpong::Wait::Spin,
-        "share",
-        pingpong::Peer {
-            cpu: None,
-            active: std::sync::Arc::clone(&on),
-        },
+    // The pair's plant and the bare ping-pongs' measuring thread on one CPU, the daemon
+    // and the bare peers on the other.
+    let cpus = two_cpus();
+    let (peer, floor_peer) = (
+        pingpong::Peer::gated(cpus.map(|(_, peer)| peer)),
+        pingpong::Peer::gated(cpus.map(|(_, peer)| peer)),
     );
-    let mut bare_batch = || {
-        on.store(true, std::sync::atomic::Ordering::Relaxed);
-        let t = bare(BATCH);
-        on.store(false, std::sync::atomic::Ordering::Relaxed);
-        BATCH as f64 / t.as_secs_f64()
+    let (gate, floor_gate) = (Arc::clone(&peer.gate), Arc::clone(&floor_peer.gate));
+    let mut bare = pingpong::bare_round_trips(Wait::Spin, "share", peer);
+    // The floor: the same default plant under the same default PD law, the plant stepping
+    // its period and taking its next sample, the law answering it, between an answer and
+    // the next send, over bare iceoryx2 with an echoing peer.
+    let mut sim = PlantConfig::from_str("plant.toml".as_ref(), "")
+        .unwrap()
+        .simulation();
+    let law = DaemonConfig::from_str("daemon.toml".as_ref(), "").unwrap();
+    let mut controller = Controller::new(law.control, None);
+    let mut force = 0.0;
+    let mut floor = pingpong::bare_round_trips_with(Wait::Spin, "floor", floor_peer, move || {
+        std::hint::black_box(sim.advance(force, false));
+        let sample = sim.measure(0);
+        force = controller
+            .tick(&sample, sample.plant_time_s, law.period_s(), None)
+            .force_n;
+    });
+    let _pinned = pingpong::pin(cpus.map(|(own, _)| own));
+    let batch = |gate: &Gate, run: &mut dyn FnMut(u64) -> Duration, n: u64| {
+        gate.set(true);
+        let t = run(n);
+        gate.set(false);
+        n as f64 / t.as_secs_f64()
     };
-    bare_batch();
-    let (mut limits, mut steps, mut shares) = (Vec::new(), Vec::new(), Vec::new());
+    batch(&gate, &mut bare, BATCH);
+    batch(&floor_gate, &mut floor, STEPS);
+    let (mut limits, mut floors, mut steps) = (Vec::new(), Vec::new(), Vec::new());
     for round in 0..ROUNDS {
-        let (limit, rate) = if round % 2 == 0 {
-            let limit = bare_batch();
-            (
-                limit,
-                STEPS as f64 / run_pair(&bin, &dir, "spin", round as u64).as_secs_f64(),
-            )
-        } else {
-            let rate = STEPS as f64 / run_pair(&bin, &dir, "spin", round as u64).as_secs_f64();
-            (bare_batch(), rate)
-        };
-        limits.push(limit);
-        steps.push(rate);
-        shares.push(rate / limit);
+        // Each of the three first in one round of three.
+        for side in 0..3 {
+            match (round + side) % 3 {
+                0 => limits.push(batch(&gate, &mut bare, BATCH)),
+                1 => floors.push(batch(&floor_gate, &mut floor, STEPS)),
+                _ => steps.push(
+                    STEPS as f64 / run_pair(&bin, &dir, "spin", cpus, round as u64).as_secs_f64(),
+                ),
+            }
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
-    let mut sorted = shares.clone();
-    sorted.sort_by(f64::total_cmp);
-    println!("spin lockstep against the bare round-trip limit, {ROUNDS} rounds in turns");
+    let share =
+        |rates: &[f64]| -> Vec<f64> { rates.iter().zip(&limits).map(|(r, l)| r / l).collect() };
     println!(
-        "  bare iceoryx2 round trips  median {:>9.0} /s ({:.3} us)",
+        "spin lockstep against the bare round-trip limit, {ROUNDS} rounds in turns{}",
+        if cpus.is_some() {
+            ", the plants and the measuring thread on CPU 0, the daemon and the bare peers on CPU 1"
+        } else {
+            ", unpinned (one CPU)"
+        }
+    );
+    println!(
+        "  bare iceoryx2 round trips           median {:>9.0} /s ({:.3} us)",
         median(&limits),
         1e6 / median(&limits)
     );
+    for (what, rates) in [
+        ("the plant over bare iceoryx2 (floor)", &floors),
+        ("tribo's spin lockstep", &steps),
+    ] {
+        let shares = share(rates);
+        let (low, high) = interval(&shares);
+        println!(
+            "  {what:<36} median {:>9.0} /s: {:.1} % of the limit [95 % bootstrap {:.1} %, {:.1} %]",
+            median(rates),
+            100.0 * median(&shares),
+            100.0 * low,
+            100.0 * high
+        );
+    }
+    let over_floor: Vec<f64> = steps.iter().zip(&floors).map(|(s, f)| s / f).collect();
+    let (low, high) = interval(&over_floor);
     println!(
-        "  spin lockstep steps        median {:>9.0} /s",
-        median(&steps)
-    );
-    println!(
-        "  share of the limit         median {:.1} % (rounds from {:.1} % to {:.1} %)",
-        100.0 * median(&shares),
-        100.0 * sorted[0],
-        100.0 * sorted[sorted.len() - 1]
+        "  tribo's lockstep over the floor     median {:.1} % [95 % bootstrap {:.1} %, {:.1} %]",
+        100.0 * median(&over_floor),
+        100.0 * low,
+        100.0 * high
     );
 }

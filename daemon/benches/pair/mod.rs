@@ -7,22 +7,37 @@ use std::time::Duration;
 /// Steps of one run.
 pub const STEPS: u64 = 50_000;
 
-/// Runs `STEPS` lockstep steps with `wait` (`spin` or `event`) on an instance of its own;
-/// the plant's steady `run_s`.
-pub fn run_pair(bin: &Path, dir: &Path, wait: &str, round: u64) -> Duration {
+/// Runs `STEPS` lockstep steps with `wait` (`spin` or `event`) on an instance of its own,
+/// the plant's loop pinned to `cpus.0` and the daemon's to `cpus.1` when given; the
+/// plant's steady `run_s`.
+pub fn run_pair(
+    bin: &Path,
+    dir: &Path,
+    wait: &str,
+    cpus: Option<(usize, usize)>,
+    round: u64,
+) -> Duration {
+    let pin = |cpu: Option<usize>| {
+        cpu.map(|cpu| format!("[realtime]\ncpu = {cpu}\n"))
+            .unwrap_or_default()
+    };
     let instance = format!("bench-{}-{wait}-{round}", std::process::id());
     std::fs::write(
         dir.join("plant.toml"),
         format!(
-            "[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {:?}\nwait = \"{wait}\"\n",
-            STEPS as f64 / 1000.0
+            "[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {:?}\nwait = \"{wait}\"\n{}",
+            STEPS as f64 / 1000.0,
+            pin(cpus.map(|(plant, _)| plant))
         ),
     )
     .unwrap();
     let summary = dir.join("plant-summary.json");
     std::fs::write(
         dir.join("daemon.toml"),
-        format!("[ipc]\ninstance = \"{instance}\"\n[loop]\nwait = \"{wait}\"\n"),
+        format!(
+            "[ipc]\ninstance = \"{instance}\"\n[loop]\nwait = \"{wait}\"\n{}",
+            pin(cpus.map(|(_, daemon)| daemon))
+        ),
     )
     .unwrap();
     let mut plant = Command::new(bin.join("tribo-plant"))

@@ -5,8 +5,8 @@
 
 #![allow(missing_docs, dead_code)]
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -51,20 +51,50 @@ fn sensor(n: u64) -> SensorSample {
     }
 }
 
-/// How a peer runs: pinned to `cpu` when given, echoing only while `active` is set (it
-/// sleeps otherwise, so that two peers can take turns without competing for a core).
+/// Whether a peer echoes. A resting peer blocks on a condition variable, so that it takes
+/// no time from the peer that is measured on the same CPU.
+#[derive(Default)]
+pub struct Gate {
+    on: AtomicBool,
+    lock: Mutex<()>,
+    changed: Condvar,
+}
+
+impl Gate {
+    pub fn set(&self, on: bool) {
+        let _held = self.lock.lock().unwrap();
+        self.on.store(on, Ordering::Relaxed);
+        self.changed.notify_all();
+    }
+
+    fn is_on(&self) -> bool {
+        self.on.load(Ordering::Relaxed)
+    }
+}
+
+/// How a peer runs: pinned to `cpu` when given, echoing only while its gate is on.
 #[derive(Clone)]
 pub struct Peer {
     pub cpu: Option<usize>,
-    pub active: Arc<AtomicBool>,
+    pub gate: Arc<Gate>,
 }
 
 impl Peer {
     /// Always echoing, wherever the scheduler puts it.
     pub fn always() -> Self {
+        let gate = Gate::default();
+        gate.set(true);
         Self {
             cpu: None,
-            active: Arc::new(AtomicBool::new(true)),
+            gate: Arc::new(gate),
+        }
+    }
+
+    /// Pinned to `cpu` when given, echoing once its gate is set.
+    pub fn gated(cpu: Option<usize>) -> Self {
+        Self {
+            cpu,
+            gate: Arc::default(),
         }
     }
 
@@ -72,12 +102,18 @@ impl Peer {
         pin(self.cpu)
     }
 
-    /// False while the peer should rest; it rests 100 us at a time.
+    /// False while the peer should echo; otherwise it blocks until its gate opens (or 10 ms
+    /// pass, so that it sees a stop) and returns true.
     fn rest(&self) -> bool {
-        if self.active.load(Ordering::Relaxed) {
+        if self.gate.is_on() {
             return false;
         }
-        std::thread::sleep(Duration::from_micros(100));
+        let held = self.gate.lock.lock().unwrap();
+        let _ = self
+            .gate
+            .changed
+            .wait_timeout_while(held, Duration::from_millis(10), |_| !self.gate.is_on())
+            .unwrap();
         true
     }
 }
@@ -208,6 +244,17 @@ fn bare(prefix: &str, out: &str, inp: &str) -> Bare {
 }
 
 pub fn bare_round_trips(wait: Wait, tag: &str, peer: Peer) -> impl FnMut(u64) -> Duration {
+    bare_round_trips_with(wait, tag, peer, || {})
+}
+
+/// Bare round trips with `work` done between an answer and the next send, as a lockstep
+/// plant steps its period there.
+pub fn bare_round_trips_with(
+    wait: Wait,
+    tag: &str,
+    peer: Peer,
+    mut work: impl FnMut(),
+) -> impl FnMut(u64) -> Duration {
     let prefix = format!("bench-bare-{}-{tag}", std::process::id());
     let stop = Arc::new(AtomicBool::new(false));
     let peer_stop = Arc::clone(&stop);
@@ -273,6 +320,7 @@ pub fn bare_round_trips(wait: Wait, tag: &str, peer: Peer) -> impl FnMut(u64) ->
                     std::hint::spin_loop();
                 }
             }
+            work();
         }
         start.elapsed()
     }
