@@ -93,6 +93,17 @@ pub struct Tick {
     live: Arc<Live>,
     /// The tick's trace row, queued by [`Tick::finish`] once the command is out.
     row: Option<TraceRecord>,
+    /// The tick's timings, recorded by [`Tick::finish`] once the command is out.
+    measured: Measured,
+}
+
+/// What a tick measured, kept for [`Tick::finish`]: recording it is no part of the round
+/// trip.
+#[derive(Debug, Default)]
+struct Measured {
+    sensor_age_ns: Option<u64>,
+    compute_ns: Option<u64>,
+    sensor_to_command_ns: u64,
 }
 
 impl Tick {
@@ -130,6 +141,7 @@ impl Tick {
             },
             live,
             row: None,
+            measured: Measured::default(),
         }
     }
 
@@ -235,34 +247,37 @@ impl Tick {
             self.sensor_fault(fresh);
         }
         self.take_commands(fresh);
-        let outcome = if arrival.admitted && fresh && !self.sensor_latched {
-            if let Some(age) = arrival.age_ns {
-                self.stats.latency.sensor_age.record(age);
-            } else {
-                self.stats
-                    .latency
-                    .sensor_age
-                    .record(now_ns().saturating_sub(sample.timestamp_ns));
-            }
-            self.control(sample, arrival.period_s)
+        let (outcome, sent_ns) = if arrival.admitted && fresh && !self.sensor_latched {
+            let (outcome, started, ended) = self.control(sample, arrival.period_s);
+            // A lockstep sample's age is taken where the control starts: one clock read
+            // fewer on the round trip.
+            self.measured.sensor_age_ns = Some(
+                arrival
+                    .age_ns
+                    .unwrap_or_else(|| started.saturating_sub(sample.timestamp_ns)),
+            );
+            self.measured.compute_ns = Some(ended.saturating_sub(started));
+            (outcome, ended)
         } else {
             if arrival.age_ns.is_some() {
                 self.stats.counters.stale_ticks += 1;
             }
             self.controller.uncontrolled();
-            TickOutcome {
+            let outcome = TickOutcome {
                 force_n: 0.0,
                 estimate_n: 0.0,
                 error_m: 0.0,
                 flags: actuator_flags::SENSOR_STALE,
                 new_fault: None,
-            }
+            };
+            (outcome, now_ns())
         };
         let command = ActuatorSample {
             sequence: self.actuator_sequence,
             sensor_sequence: sample.sequence,
             sensor_timestamp_ns: sample.timestamp_ns,
-            send_timestamp_ns: now_ns(),
+            // The control's end: the command is written to shared memory next.
+            send_timestamp_ns: sent_ns,
             force_n: outcome.force_n,
             friction_estimate_n: outcome.estimate_n,
             model_instance: self.controller.model_id(),
@@ -271,11 +286,7 @@ impl Tick {
         };
         self.actuator_sequence += 1;
         self.stats.counters.ticks += 1;
-        self.live.sensor_to_command.record(
-            command
-                .send_timestamp_ns
-                .saturating_sub(sample.timestamp_ns),
-        );
+        self.measured.sensor_to_command_ns = sent_ns.saturating_sub(sample.timestamp_ns);
         self.row = Some(TraceRecord {
             time_s: sample.plant_time_s,
             position_m: sample.position_m,
@@ -294,9 +305,21 @@ impl Tick {
         command
     }
 
-    /// After the command went out: the trace row is queued, a shadow on trial runs on the
-    /// same input, and the live figures are published.
+    /// After the command went out: the tick's timings are recorded, the trace row is
+    /// queued, a shadow on trial runs on the same input, and the live figures are
+    /// published.
     pub fn finish(&mut self) {
+        let measured = std::mem::take(&mut self.measured);
+        if let Some(age) = measured.sensor_age_ns {
+            self.stats.latency.sensor_age.record(age);
+        }
+        if let Some(compute) = measured.compute_ns {
+            self.stats.latency.compute.record(compute);
+            self.live.compute.record(compute);
+        }
+        self.live
+            .sensor_to_command
+            .record(measured.sensor_to_command_ns);
         if let Some(row) = self.row.take() {
             self.recorder.row(row);
         }
@@ -304,15 +327,14 @@ impl Tick {
         self.publish();
     }
 
-    /// The law and the model on a usable sample, with what they leave to account.
-    fn control(&mut self, sample: &SensorSample, period_s: f64) -> TickOutcome {
+    /// The law and the model on a usable sample, with what they leave to account, and the
+    /// clock where the computation started and ended.
+    fn control(&mut self, sample: &SensorSample, period_s: f64) -> (TickOutcome, u64, u64) {
         let started = now_ns();
         let outcome =
             self.controller
                 .tick(sample, sample.plant_time_s, period_s, self.pending.take());
-        let compute = now_ns().saturating_sub(started);
-        self.stats.latency.compute.record(compute);
-        self.live.compute.record(compute);
+        let ended = now_ns();
         if let Some(kind) = outcome.new_fault {
             self.recorder.event(Event::ModelFault {
                 tick: self.stats.counters.ticks,
@@ -337,7 +359,7 @@ impl Tick {
             self.weights.model_generation = self.controller.model_id();
             self.recorder.weights(&self.weights);
         }
-        outcome
+        (outcome, started, ended)
     }
 
     /// The sensor fault: latched when the sample gets too old (logged once), cleared by

@@ -99,7 +99,8 @@ pub struct ActuatorSample {
     pub sensor_sequence: u64,
     /// [`SensorSample::timestamp_ns`] of that sample.
     pub sensor_timestamp_ns: u64,
-    /// `CLOCK_MONOTONIC` time this command was sent, in ns.
+    /// `CLOCK_MONOTONIC` time this command was sent, in ns: read as the control computation
+    /// ends, just before the command is written to shared memory.
     pub send_timestamp_ns: u64,
     /// Actuator force to apply, in N.
     pub force_n: f64,
