@@ -12,7 +12,10 @@ mod pair;
 #[path = "../../rt/benches/rounds/mod.rs"]
 mod rounds;
 
-use pair::{STEPS, run_pair};
+use pair::run_pair;
+
+/// Steps of one run.
+const STEPS: u64 = 50_000;
 
 fn lockstep(c: &mut Criterion) {
     let bin = std::env::current_exe()
@@ -41,7 +44,7 @@ fn lockstep(c: &mut Criterion) {
                 (0..iters)
                     .map(|_| {
                         round += 1;
-                        run_pair(&bin, &dir, wait, cpus, round)
+                        run_pair(&bin, &dir, wait, STEPS, cpus, round)
                     })
                     .sum()
             })

@@ -30,12 +30,15 @@ mod rounds;
 
 mod pair;
 
-use pair::{STEPS, run_pair};
+use pair::run_pair;
 use pingpong::{Gate, Wait};
 use rounds::{interval, median, two_cpus};
 const ROUNDS: usize = 11;
 /// Bare round trips in a batch.
 const BATCH: u64 = 200_000;
+/// Steps of the floor's batch and of the pair's run: long enough (about a second) that
+/// the processes' first milliseconds (page faults, the writer's start) weigh little.
+const STEPS: u64 = 200_000;
 
 fn main() {
     set_log_level(LogLevel::Error);
@@ -94,7 +97,8 @@ fn main() {
                 0 => limits.push(batch(&gate, &mut bare, BATCH)),
                 1 => floors.push(batch(&floor_gate, &mut floor, STEPS)),
                 _ => steps.push(
-                    STEPS as f64 / run_pair(&bin, &dir, "spin", cpus, round as u64).as_secs_f64(),
+                    STEPS as f64
+                        / run_pair(&bin, &dir, "spin", STEPS, cpus, round as u64).as_secs_f64(),
                 ),
             }
         }

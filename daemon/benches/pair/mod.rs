@@ -4,16 +4,14 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-/// Steps of one run.
-pub const STEPS: u64 = 50_000;
-
-/// Runs `STEPS` lockstep steps with `wait` (`spin` or `event`) on an instance of its own,
+/// Runs `steps` lockstep steps with `wait` (`spin` or `event`) on an instance of its own,
 /// the plant's loop pinned to `cpus.0` and the daemon's to `cpus.1` when given; the
 /// plant's steady `run_s`.
 pub fn run_pair(
     bin: &Path,
     dir: &Path,
     wait: &str,
+    steps: u64,
     cpus: Option<(usize, usize)>,
     round: u64,
 ) -> Duration {
@@ -26,7 +24,7 @@ pub fn run_pair(
         dir.join("plant.toml"),
         format!(
             "[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {:?}\nwait = \"{wait}\"\n{}",
-            STEPS as f64 / 1000.0,
+            steps as f64 / 1000.0,
             pin(cpus.map(|(plant, _)| plant))
         ),
     )
@@ -57,6 +55,6 @@ pub fn run_pair(
     assert!(daemon.success() && plant.wait().unwrap().success());
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    assert_eq!(summary["periods"], STEPS);
+    assert_eq!(summary["periods"], steps);
     Duration::from_secs_f64(summary["run_s"].as_f64().unwrap())
 }
