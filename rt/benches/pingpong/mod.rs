@@ -22,12 +22,19 @@ struct Payload64 {
 }
 
 /// Stops the echoing peer thread when the measuring closure is dropped, so a spinning
-/// peer never competes with the next benchmark.
-struct StopOnDrop(Arc<AtomicBool>);
+/// peer never competes with the next benchmark, and waits for it: a peer still running
+/// when the process exits would leave its iceoryx2 node's files behind.
+struct StopOnDrop {
+    stop: Arc<AtomicBool>,
+    peer: Option<std::thread::JoinHandle<()>>,
+}
 
 impl Drop for StopOnDrop {
     fn drop(&mut self) {
-        self.0.store(true, Ordering::Relaxed);
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(peer) = self.peer.take() {
+            let _ = peer.join();
+        }
     }
 }
 
@@ -141,7 +148,7 @@ pub fn tribo_round_trips(wait: Wait, tag: &str, peer: Peer) -> impl FnMut(u64) -
     let stop = Arc::new(AtomicBool::new(false));
     let peer_stop = Arc::clone(&stop);
     let peer_instance = instance.clone();
-    std::thread::spawn(move || {
+    let echo = std::thread::spawn(move || {
         let _pinned = peer.start();
         let ep = DaemonEndpoint::open_daemon(&peer_instance).unwrap();
         while !peer_stop.load(Ordering::Relaxed) {
@@ -176,7 +183,10 @@ pub fn tribo_round_trips(wait: Wait, tag: &str, peer: Peer) -> impl FnMut(u64) -
         std::thread::sleep(Duration::from_millis(1));
     }
     let mut n = 0u64;
-    let stop = StopOnDrop(stop);
+    let stop = StopOnDrop {
+        stop,
+        peer: Some(echo),
+    };
     move |iters| {
         let _stop = &stop;
         let start = Instant::now();
@@ -259,7 +269,7 @@ pub fn bare_round_trips_with(
     let stop = Arc::new(AtomicBool::new(false));
     let peer_stop = Arc::clone(&stop);
     let peer_prefix = prefix.clone();
-    std::thread::spawn(move || {
+    let echo = std::thread::spawn(move || {
         let _pinned = peer.start();
         let b = bare(&peer_prefix, "pong", "ping");
         while !peer_stop.load(Ordering::Relaxed) {
@@ -291,7 +301,10 @@ pub fn bare_round_trips_with(
     let b = bare(&prefix, "ping", "pong");
     std::thread::sleep(Duration::from_millis(200));
     let mut n = 0u64;
-    let stop = StopOnDrop(stop);
+    let stop = StopOnDrop {
+        stop,
+        peer: Some(echo),
+    };
     move |iters| {
         let _stop = &stop;
         let start = Instant::now();
