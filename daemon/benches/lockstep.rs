@@ -1,8 +1,8 @@
 //! Lockstep closed-loop throughput: real `tribo-plant` and `tribod` processes exchanging
 //! 50 000 steps over iceoryx2, with busy-polling and with blocking wake-ups, in steps per
 //! second. The time is the plant's own `run_s` (first sample sent to last period stepped):
-//! the steady loop, without the processes' start-up. The plant is pinned to CPU 0 and the
-//! daemon to CPU 1 where the host has two.
+//! the steady loop, without the processes' start-up. Spinning, the plant is pinned to CPU 0
+//! and the daemon to CPU 1 where the host has two.
 //!
 //! `cargo build --release --workspace && cargo bench -p tribod --bench lockstep`
 
@@ -35,8 +35,12 @@ fn lockstep(c: &mut Criterion) {
     group
         .sample_size(10)
         .throughput(Throughput::Elements(STEPS));
-    // Each side on a CPU of its own, where the host has two.
-    let cpus = rounds::two_cpus();
+    // Spinning, each side on a CPU of its own where the host has two. Blocking, unpinned:
+    // the scheduler may then put both on one CPU, where a wake-up is a context switch and
+    // not another vCPU's exit from idle (on 2026-12-21, pinned
+    // apart: 5 700 steps/s; unpinned: 10 300).
+    let spin_cpus = rounds::two_cpus();
+    let cpus = |wait| if wait == "spin" { spin_cpus } else { None };
     for wait in ["spin", "event"] {
         let mut round = 0;
         group.bench_function(wait, |b| {
@@ -44,7 +48,7 @@ fn lockstep(c: &mut Criterion) {
                 (0..iters)
                     .map(|_| {
                         round += 1;
-                        run_pair(&bin, &dir, wait, STEPS, cpus, round)
+                        run_pair(&bin, &dir, wait, STEPS, cpus(wait), round)
                     })
                     .sum()
             })
