@@ -37,8 +37,8 @@ fn lockstep(c: &mut Criterion) {
         .throughput(Throughput::Elements(STEPS));
     // Spinning, each side on a CPU of its own where the host has two. Blocking, unpinned:
     // the scheduler may then put both on one CPU, where a wake-up is a context switch and
-    // not another vCPU's exit from idle (on 2026-12-21, pinned
-    // apart: 5 700 steps/s; unpinned: 10 300).
+    // not another vCPU's exit from idle (on 2026-12-21, pinned apart: 5 700 steps/s;
+    // unpinned: 10 300).
     let spin_cpus = rounds::two_cpus();
     let cpus = |wait| if wait == "spin" { spin_cpus } else { None };
     for wait in ["spin", "event"] {

@@ -32,7 +32,7 @@ mod pair;
 
 use pair::run_pair;
 use pingpong::{Gate, Wait};
-use rounds::{interval, median, two_cpus};
+use rounds::{median, ratios, two_cpus, with_interval};
 const ROUNDS: usize = 11;
 /// Bare round trips in a batch.
 const BATCH: u64 = 200_000;
@@ -82,10 +82,7 @@ fn main() {
     });
     let _pinned = pingpong::pin(cpus.map(|(own, _)| own));
     let batch = |gate: &Gate, run: &mut dyn FnMut(u64) -> Duration, n: u64| {
-        gate.set(true);
-        let t = run(n);
-        gate.set(false);
-        n as f64 / t.as_secs_f64()
+        n as f64 / gate.open_for(|| run(n)).as_secs_f64()
     };
     batch(&gate, &mut bare, BATCH);
     batch(&floor_gate, &mut floor, STEPS);
@@ -104,8 +101,6 @@ fn main() {
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
-    let share =
-        |rates: &[f64]| -> Vec<f64> { rates.iter().zip(&limits).map(|(r, l)| r / l).collect() };
     println!(
         "spin lockstep against the bare round-trip limit, {ROUNDS} rounds in turns{}",
         if cpus.is_some() {
@@ -123,22 +118,14 @@ fn main() {
         ("the plant over bare iceoryx2 (floor)", &floors),
         ("tribo's spin lockstep", &steps),
     ] {
-        let shares = share(rates);
-        let (low, high) = interval(&shares);
         println!(
-            "  {what:<36} median {:>9.0} /s: {:.1} % of the limit [95 % bootstrap {:.1} %, {:.1} %]",
+            "  {what:<36} median {:>9.0} /s: {} % of the limit",
             median(rates),
-            100.0 * median(&shares),
-            100.0 * low,
-            100.0 * high
+            with_interval(&ratios(rates, &limits), 100.0, 1)
         );
     }
-    let over_floor: Vec<f64> = steps.iter().zip(&floors).map(|(s, f)| s / f).collect();
-    let (low, high) = interval(&over_floor);
     println!(
-        "  tribo's lockstep over the floor     median {:.1} % [95 % bootstrap {:.1} %, {:.1} %]",
-        100.0 * median(&over_floor),
-        100.0 * low,
-        100.0 * high
+        "  tribo's lockstep over the floor     median {} %",
+        with_interval(&ratios(&steps, &floors), 100.0, 1)
     );
 }

@@ -16,7 +16,7 @@ mod pingpong;
 mod rounds;
 
 use pingpong::{Gate, Peer, Wait, bare_round_trips, pin, tribo_round_trips};
-use rounds::{interval, median, two_cpus};
+use rounds::{median, ratios, two_cpus, with_interval};
 
 /// Rounds of one tribo batch and one bare batch.
 const ROUNDS: usize = 41;
@@ -33,17 +33,14 @@ fn main() {
     let mut bare = bare_round_trips(Wait::Spin, "ratio", bare_peer);
     let _pinned = pin(cpus.map(|(own, _)| own));
     let batch = |gate: &Gate, run: &mut dyn FnMut(u64) -> Duration| {
-        gate.set(true);
-        let elapsed = run(BATCH);
-        gate.set(false);
-        elapsed.as_secs_f64() * 1e9 / BATCH as f64
+        gate.open_for(|| run(BATCH)).as_secs_f64() * 1e9 / BATCH as f64
     };
     // Warm-up: caches, page faults, the peers' first wake-ups.
     for _ in 0..5 {
         batch(&tribo_on, &mut tribo);
         batch(&bare_on, &mut bare);
     }
-    let (mut t, mut b, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut t, mut b) = (Vec::new(), Vec::new());
     for round in 0..ROUNDS {
         let (tn, bn) = if round % 2 == 0 {
             let tn = batch(&tribo_on, &mut tribo);
@@ -54,9 +51,7 @@ fn main() {
         };
         t.push(tn);
         b.push(bn);
-        ratios.push(tn / bn);
     }
-    let (low, high) = interval(&ratios);
     println!(
         "spin round trip, {ROUNDS} rounds of {BATCH} each in turns{}",
         if cpus.is_some() {
@@ -68,8 +63,8 @@ fn main() {
     println!("  tribo          median {:>8.1} ns", median(&t));
     println!("  bare iceoryx2  median {:>8.1} ns", median(&b));
     println!(
-        "  tribo / bare   median {:.3} [95 % bootstrap {low:.3}, {high:.3}]",
-        median(&ratios)
+        "  tribo / bare   median {}",
+        with_interval(&ratios(&t, &b), 1.0, 3)
     );
     println!(
         "  bare round-trip limit: {:.0} round trips/s",

@@ -74,6 +74,14 @@ impl Gate {
         self.changed.notify_all();
     }
 
+    /// Runs `measure` with the gate on, so that its peer echoes for that long only.
+    pub fn open_for<T>(&self, measure: impl FnOnce() -> T) -> T {
+        self.set(true);
+        let out = measure();
+        self.set(false);
+        out
+    }
+
     fn is_on(&self) -> bool {
         self.on.load(Ordering::Relaxed)
     }

@@ -31,6 +31,23 @@ pub fn interval(values: &[f64]) -> (f64, f64) {
     (medians[50], medians[1949])
 }
 
+/// Each round's `a / b`.
+pub fn ratios(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(a, b)| a / b).collect()
+}
+
+/// `values`' median and its 95 % bootstrap interval, as "m [95 % bootstrap low, high]",
+/// each multiplied by `scale` and printed with `decimals` decimals.
+pub fn with_interval(values: &[f64], scale: f64, decimals: usize) -> String {
+    let (low, high) = interval(values);
+    format!(
+        "{:.decimals$} [95 % bootstrap {:.decimals$}, {:.decimals$}]",
+        scale * median(values),
+        scale * low,
+        scale * high
+    )
+}
+
 /// CPUs for the two sides, the measuring side's first, where the host has two.
 pub fn two_cpus() -> Option<(usize, usize)> {
     std::thread::available_parallelism()
