@@ -34,12 +34,12 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Daemon);
     tribo_rt::init_logging();
     let cfg = match BridgeConfig::load(&args.config) {
         Ok(cfg) => cfg,
         Err(e) => {
-            eprintln!("tribo-bridge: {e}");
+            tribo_rt::error_line!("tribo-bridge: {e}");
             return ExitCode::Usage;
         }
     };
@@ -60,14 +60,14 @@ fn run() -> ExitCode {
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-            eprintln!("tribo-bridge: cannot handle signal {signal}: {e}");
+            tribo_rt::error_line!("tribo-bridge: cannot handle signal {signal}: {e}");
             return ExitCode::Failed;
         }
     }
     let listener = match cfg.metrics.map(metrics::bind).transpose() {
         Ok(l) => l,
         Err(e) => {
-            eprintln!("tribo-bridge: {e}");
+            tribo_rt::error_line!("tribo-bridge: {e}");
             return ExitCode::Failed;
         }
     };
@@ -79,7 +79,7 @@ fn run() -> ExitCode {
     {
         Ok(l) => l,
         Err(e) => {
-            eprintln!("tribo-bridge: {e}");
+            tribo_rt::error_line!("tribo-bridge: {e}");
             return ExitCode::Failed;
         }
     };
@@ -89,7 +89,7 @@ fn run() -> ExitCode {
     let session = match cfg.session.open() {
         Ok(s) => s,
         Err(e) => {
-            eprintln!("tribo-bridge: {e}");
+            tribo_rt::error_line!("tribo-bridge: {e}");
             return ExitCode::Failed;
         }
     };
@@ -111,7 +111,7 @@ fn run() -> ExitCode {
         match started {
             Ok(handles) => threads.extend(handles),
             Err(e) => {
-                eprintln!("tribo-bridge: cannot start the threads of {instance}: {e}");
+                tribo_rt::error_line!("tribo-bridge: cannot start the threads of {instance}: {e}");
                 stop.store(true, Ordering::Relaxed);
                 break;
             }

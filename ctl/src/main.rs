@@ -191,7 +191,7 @@ fn main() -> std::process::ExitCode {
 }
 
 fn cli() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Command);
     if args.net.given() {
         return remote::run(&args);
     }

@@ -20,6 +20,7 @@ pub mod control;
 pub mod control_plane;
 pub mod crash;
 pub mod files;
+pub mod installed;
 pub mod metrics;
 pub mod models;
 pub mod notify;

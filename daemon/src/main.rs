@@ -66,13 +66,14 @@ fn main() -> std::process::ExitCode {
 }
 
 fn cli() -> ExitCode {
+    tribod::installed::record_at_start();
     tribo_rt::init_logging();
-    let args = Args::parse();
+    let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Daemon);
     if let (Some(file), Some(context)) = (&args.probe, &args.probe_context) {
         return match tribod::preflight::parse_context(context) {
             Ok(context) => tribod::preflight::probe(file, &context),
             Err(e) => {
-                eprintln!("tribod: --probe-context: {e}");
+                tribo_rt::error_line!("tribod: --probe-context: {e}");
                 ExitCode::Usage
             }
         };
@@ -81,14 +82,14 @@ fn cli() -> ExitCode {
     let mut cfg = match DaemonConfig::load(&config) {
         Ok(cfg) => cfg,
         Err(e) => {
-            eprintln!("tribod: invalid config: {e}");
+            tribo_rt::error_line!("tribod: invalid config: {e}");
             return ExitCode::Usage;
         }
     };
     if let Some(instance) = &args.instance
         && let Err(e) = tribo_protocol::ServiceNames::new(instance)
     {
-        eprintln!("tribod: --instance: {e}");
+        tribo_rt::error_line!("tribod: --instance: {e}");
         return ExitCode::Usage;
     }
     let overrides = Overrides {
@@ -98,6 +99,7 @@ fn cli() -> ExitCode {
         summary_json: args.summary_json,
     };
     overrides.apply(&mut cfg);
+    tribo_rt::logging::set_instance(&cfg.instance);
 
     if args.doctor {
         return tribo_rt::realtime::doctor(&cfg.realtime);
@@ -114,7 +116,7 @@ fn cli() -> ExitCode {
         (signal_hook::consts::SIGHUP, &reload),
     ] {
         if let Err(e) = signal_hook::flag::register(signal, Arc::clone(flag)) {
-            eprintln!("tribod: cannot install the signal handler: {e}");
+            tribo_rt::error_line!("tribod: cannot install the signal handler: {e}");
             return ExitCode::Failed;
         }
     }
@@ -126,7 +128,7 @@ fn check(config: &std::path::Path, cfg: &DaemonConfig) -> ExitCode {
     let report = match tribod::run::check(cfg) {
         Ok(report) => report,
         Err(e) => {
-            eprintln!("tribod: {e}");
+            tribo_rt::error_line!("tribod: {e}");
             return ExitCode::Plugin;
         }
     };
@@ -167,14 +169,17 @@ fn run(
             if let Some(path) = &cfg.summary.json_path {
                 let json = serde_json::to_string_pretty(&summary).expect("a summary serialises");
                 if let Err(e) = std::fs::write(path, json) {
-                    eprintln!("tribod: cannot write the summary {}: {e}", path.display());
+                    tribo_rt::error_line!(
+                        "tribod: cannot write the summary {}: {e}",
+                        path.display()
+                    );
                     return ExitCode::Failed;
                 }
             }
             ExitCode::Ok
         }
         Err(e) => {
-            eprintln!("tribod: {e}");
+            tribo_rt::error_line!("tribod: {e}");
             e.exit_code()
         }
     }

@@ -47,17 +47,17 @@ fn main() -> std::process::ExitCode {
 
 fn cli() -> ExitCode {
     tribo_rt::init_logging();
-    let args = Args::parse();
+    let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Command);
     let mut cfg = match PlantConfig::load(&args.config) {
         Ok(cfg) => cfg,
         Err(e) => {
-            eprintln!("tribo-plant: invalid config: {e}");
+            tribo_rt::error_line!("tribo-plant: invalid config: {e}");
             return ExitCode::Usage;
         }
     };
     if let Some(instance) = args.instance {
         if let Err(e) = tribo_protocol::ServiceNames::new(&instance) {
-            eprintln!("tribo-plant: --instance: {e}");
+            tribo_rt::error_line!("tribo-plant: --instance: {e}");
             return ExitCode::Usage;
         }
         cfg.instance = instance;
@@ -76,10 +76,11 @@ fn cli() -> ExitCode {
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-            eprintln!("tribo-plant: cannot install the signal handler: {e}");
+            tribo_rt::error_line!("tribo-plant: cannot install the signal handler: {e}");
             return ExitCode::Failed;
         }
     }
+    tribo_rt::logging::set_instance(&cfg.instance);
     tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, periods = cfg.steps, "plant starting");
     match run(&cfg, &stop) {
         Ok(s) => {
@@ -103,7 +104,7 @@ fn cli() -> ExitCode {
             if let Some(path) = &args.summary_json {
                 let json = serde_json::to_string_pretty(&s).expect("a summary serialises");
                 if let Err(e) = std::fs::write(path, json) {
-                    eprintln!(
+                    tribo_rt::error_line!(
                         "tribo-plant: cannot write the summary {}: {e}",
                         path.display()
                     );
@@ -113,7 +114,7 @@ fn cli() -> ExitCode {
             ExitCode::Ok
         }
         Err(e) => {
-            eprintln!("tribo-plant: {e}");
+            tribo_rt::error_line!("tribo-plant: {e}");
             match e {
                 RunError::Open(_) => ExitCode::Ipc,
                 RunError::NotGranted(_) => ExitCode::NotGranted,

@@ -459,6 +459,13 @@ pub struct SwapCounts {
 pub struct StatusAnswer {
     /// The instance.
     pub instance: String,
+    /// The version of tribo this daemon runs: its package's, when installed from one.
+    #[serde(default)]
+    pub version: String,
+    /// A version installed since this daemon started (a package upgrade), which takes
+    /// effect at its next restart; absent while the running one is the installed one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub installed_version: Option<String>,
     /// `lockstep`, `realtime` or `timer`.
     pub mode: String,
     /// The loop rate, Hz.

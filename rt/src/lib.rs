@@ -3,7 +3,7 @@
 //! start-up cleanup of what dead processes left ([`cleanup`]), the observers' feeds ([`feed`]), the clock and its pacer
 //! ([`clock`]), real-time setup and the doctor ([`realtime`]), what a process does about untrusted code
 //! ([`process`]: a confined child, an exit at once, an exit it did not make), latency histograms
-//! ([`stats`]), MCAP recordings ([`recording`]), config-file conventions ([`config`]), logging set-up ([`init_logging`])
+//! ([`stats`]), MCAP recordings ([`recording`]), config-file conventions ([`config`]), logging, to the journal natively under systemd ([`logging`])
 //! and the one set of exit codes every binary uses ([`ExitCode`]).
 //!
 //! Unsafe code is denied here and allowed only in the modules that call the C library
@@ -19,6 +19,7 @@ pub mod config;
 pub mod control;
 pub mod feed;
 pub mod ipc;
+pub mod logging;
 pub mod process;
 pub mod realtime;
 pub mod recording;
@@ -58,14 +59,4 @@ impl From<ExitCode> for std::process::ExitCode {
     }
 }
 
-/// Logs to stderr at `RUST_LOG` (default `info`), with colours only on a terminal:
-/// journald and log files get plain text.
-pub fn init_logging() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-}
+pub use logging::init as init_logging;

@@ -99,9 +99,17 @@ extern "C" fn on_exit() {
     if EXIT_ARMED.load(Ordering::Relaxed)
         && let Some(message) = EXIT_MESSAGE.get()
     {
-        // SAFETY: writes a static buffer to fd 2; no allocation, no lock (an exit handler
-        // may run while another thread holds any of them).
-        unsafe { libc::write(2, message.as_ptr().cast(), message.len()) };
+        // Under systemd, at the journal's error priority.
+        let prefix = if crate::logging::to_journal() {
+            crate::logging::ERROR_PREFIX
+        } else {
+            ""
+        };
+        for part in [prefix, message] {
+            // SAFETY: writes a static buffer to fd 2; no allocation, no lock (an exit
+            // handler may run while another thread holds any of them).
+            unsafe { libc::write(2, part.as_ptr().cast(), part.len()) };
+        }
     }
     if EXIT_ARMED.load(Ordering::Relaxed) {
         Line::new()

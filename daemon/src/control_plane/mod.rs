@@ -269,6 +269,8 @@ impl Manager {
         let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_owned();
         StatusAnswer {
             instance: self.cfg.instance.clone(),
+            version: crate::installed::running().to_owned(),
+            installed_version: crate::installed::newer(),
             mode: name(serde_json::json!(self.cfg.loop_.mode)),
             rate_hz: self.cfg.loop_.rate_hz,
             law: name(serde_json::json!(self.cfg.control.law)),

@@ -64,7 +64,7 @@ fn main() -> std::process::ExitCode {
 }
 
 fn cli() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Command);
     let duration = args
         .duration
         .unwrap_or(if args.swaps.is_some() { 10.0 } else { 2.0 });

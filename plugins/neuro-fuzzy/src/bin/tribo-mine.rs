@@ -134,7 +134,7 @@ fn read(path: &Path, force_column: &str) -> Result<(Table, String), String> {
 }
 
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Command);
     let (table, sha256) = match read(&args.input, &args.force_column) {
         Ok(t) => t,
         Err(e) => {
