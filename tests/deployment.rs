@@ -1,6 +1,9 @@
 //! The rig as deployed: a real systemd (PID 1 of a container booted over a copy-on-write
-//! view of this machine's root), tribo installed by `configs/install-rig.sh` (the steps of
-//! `docs/operations.md`), the shipped units started with the shipped rig configs.
+//! view of this machine's root), tribo installed from its Debian package with real `apt`
+//! and `dpkg` (the steps of `docs/operations.md`), the shipped units started with the
+//! shipped rig configs; then the package's upgrade to a newer version of the same code,
+//! its removal and its purge. `cargo xtask test` builds the two packages from the test
+//! build (`target/debian-test`).
 //!
 //! Where this machine cannot grant a setting the rig config asks for, only that setting
 //! is overridden, by a drop-in, after the shipped config has been seen to be refused for
@@ -192,32 +195,33 @@ fn container_possible() -> bool {
     root && nspawn && device
 }
 
-/// This build's files, copied where the container sees them (its `/opt/tribo-src`): the
-/// binaries and plugins as a release directory would hold them, the configs, the docs.
-fn stage_checkout(root: &Path) -> &'static str {
-    let src = root.join("opt/tribo-src");
-    let bin = src.join("bin");
-    std::fs::create_dir_all(&bin).unwrap();
-    for name in [
-        "tribod",
-        "triboctl",
-        "tribo-plant",
-        "tribo-measure",
-        "tribo-bridge",
-        "libtribo_plugin_coulomb.so",
-        "libtribo_plugin_stribeck.so",
-        "libtribo_plugin_neuro_fuzzy.so",
-    ] {
-        std::fs::copy(bin_dir().join(name), bin.join(name)).unwrap();
-    }
-    let checkout = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    sh(&format!(
-        "cp -r {} {} {}",
-        checkout.join("configs").display(),
-        checkout.join("docs").display(),
-        src.display()
-    ));
-    "/opt/tribo-src"
+/// The packages `cargo xtask test` built from this build: this version's and the same
+/// code's under a newer version, for the upgrade.
+fn packages() -> [PathBuf; 2] {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/debian-test");
+    let version = env!("CARGO_PKG_VERSION");
+    let arch = sh("dpkg --print-architecture");
+    let deb = |v: &str| {
+        let path = dir.join(format!("tribo_{v}_{}.deb", arch.trim()));
+        assert!(
+            path.is_file(),
+            "{} is missing: `cargo xtask test` builds it (or `cargo xtask deb --bin-dir target/debug --out target/debian-test`, twice: --version {version} and {version}+1)",
+            path.display()
+        );
+        path
+    };
+    [deb(version), deb(&format!("{version}+1"))]
+}
+
+/// The packages, copied where the container sees them (its `/opt/tribo-debs`).
+fn stage_packages(root: &Path) -> [String; 2] {
+    let dir = root.join("opt/tribo-debs");
+    std::fs::create_dir_all(&dir).unwrap();
+    packages().map(|deb| {
+        let name = deb.file_name().unwrap();
+        std::fs::copy(&deb, dir.join(name)).unwrap();
+        format!("/opt/tribo-debs/{}", name.to_string_lossy())
+    })
 }
 
 #[test]
@@ -230,10 +234,9 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
         .join(std::process::id().to_string());
     let _ = std::fs::remove_dir_all(&dir);
     let c = Container::boot(dir);
-    let src = stage_checkout(&c.root);
+    let [deb, newer] = stage_packages(&c.root);
 
-    // Installed as docs/operations.md says, by the script the doc shows.
-    c.run(&format!("{src}/configs/install-rig.sh {src}/bin"));
+    install(&c, &deb);
     c.run("systemctl enable --now tribo-plant");
 
     // As shipped: refused, naming exactly what this machine cannot grant.
@@ -254,13 +257,16 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     assert!(!refused.contains("cpu affinity"), "{refused}");
     let exit = c.run("systemctl show -P ExecMainStatus tribod");
     assert_eq!(exit.trim(), "6", "{journal}");
+    // The refusal at the journal's error priority.
+    let errors = c.run("journalctl -u tribod -p err --no-pager -o cat");
+    assert!(errors.contains("not granted and require_rt"), "{errors}");
 
     // The drop-in: the same config, those two settings alone changed.
     c.run(
         "sed -e 's/^policy = \"fifo\"/policy = \"other\"/' -e 's/^lock_memory = true/lock_memory = false/' \
            /etc/tribo/tribod.toml > /etc/tribo/tribod-container.toml \
          && mkdir -p /etc/systemd/system/tribod.service.d \
-         && printf '[Service]\\nExecStart=\\nExecStart=/usr/local/bin/tribod /etc/tribo/tribod-container.toml\\n' \
+         && printf '[Service]\\nExecStart=\\nExecStart=/usr/bin/tribod /etc/tribo/tribod-container.toml\\n' \
            > /etc/systemd/system/tribod.service.d/container.conf \
          && systemctl daemon-reload && systemctl reset-failed tribod",
     );
@@ -274,18 +280,26 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     // READY: a Type=notify unit is active only once tribod sent READY=1.
     c.run("systemctl start tribod");
     let pid = c.main_pid("tribod");
+    normal_start_warns_only_as_documented(&c);
     let journal = c.journal("tribod");
     assert!(
         journal.contains("real-time setting granted setting=\"cpu_dma_latency\""),
         "{journal}"
     );
+    // The journal's own fields: the instance on every line, an event's fields by name.
+    let granted = c.run(
+        "journalctl -u tribod TRIBO_INSTANCE=rig1 TRIBO_SETTING=cpu_dma_latency --no-pager -o cat",
+    );
+    assert!(granted.contains("real-time setting granted"), "{granted}");
+    let plant = c.run("journalctl -u tribo-plant TRIBO_INSTANCE=rig1 --no-pager -o cat");
+    assert!(plant.contains("plant starting"), "{plant}");
     // It holds the device open while it runs, and the doctor, in the unit's own mount
     // namespace as its user, says it is granted.
     let fds = c.run(&format!("ls -l /proc/{pid}/fd"));
     assert!(fds.contains("/dev/cpu_dma_latency"), "{fds}");
     let doctor = c.run(&format!(
         "nsenter -t {pid} -m setpriv --reuid tribo --regid tribo --clear-groups \
-           /usr/local/bin/tribod --doctor /etc/tribo/tribod-container.toml"
+           /usr/bin/tribod --doctor /etc/tribo/tribod-container.toml"
     ));
     let dma = doctor
         .lines()
@@ -294,7 +308,7 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     assert!(!dma.to_lowercase().contains("refused"), "{doctor}");
 
     // status as user tribo.
-    let ctl = "runuser -u tribo -- /usr/local/bin/triboctl --instance rig1 --json";
+    let ctl = "runuser -u tribo -- /usr/bin/triboctl --instance rig1 --json";
     let mut last = String::new();
     let since = Instant::now();
     while !last.contains("\"ticks\"") {
@@ -350,8 +364,7 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
          && printf 'alice-secret\n' > /root/alice.password && chmod 0600 /root/alice.password \
          && systemctl enable --now tribo-bridge",
     );
-    let remote =
-        "/usr/local/bin/triboctl --remote tcp/127.0.0.1:7447 --rig rig1 --instance rig1 --json";
+    let remote = "/usr/bin/triboctl --remote tcp/127.0.0.1:7447 --rig rig1 --instance rig1 --json";
     let mut answer = (false, String::new());
     let since = Instant::now();
     while !answer.0 {
@@ -417,4 +430,262 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     );
     assert_eq!(c.run("systemctl show -P ExecMainStatus tribod").trim(), "0");
     let _ = pid;
+
+    refused_plugin_is_an_error(&c);
+    let pid = quarantine_by_two_kills(&c, ctl);
+    upgrade_keeps_the_rig_running(&c, &newer, pid, ctl);
+    remove_then_purge(&c);
+}
+
+/// `apt install ./tribo_*.deb`, as docs/operations.md says: it starts and enables
+/// nothing; its man pages render and its completions load.
+fn install(c: &Container, deb: &str) {
+    // A rig PC has no policy-rc.d; a machine image may have one that refuses every start
+    // and stop that maintainer scripts ask for (this one's does). The container's copy goes.
+    c.run("rm -f /usr/sbin/policy-rc.d");
+    c.run(&format!(
+        "DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends {deb}"
+    ));
+    for unit in ["tribod", "tribo-plant", "tribo-bridge"] {
+        let (active, state) = c.run_status(&format!("systemctl is-active {unit}"));
+        assert!(!active && state.trim() == "inactive", "{unit}: {state}");
+        let (_, enabled) = c.run_status(&format!("systemctl is-enabled {unit}"));
+        assert_eq!(enabled.trim(), "disabled", "{unit}");
+    }
+    let user = c.run("getent passwd tribo");
+    assert!(user.contains("/usr/sbin/nologin"), "{user}");
+    for file in ["zenoh-users", "zenoh-password"] {
+        let mode = c.run(&format!("stat -c '%a %U' /etc/tribo/{file}"));
+        assert_eq!(mode.trim(), "600 tribo", "{file}");
+    }
+    let tmp = c.run("stat -c '%U' /tmp/iceoryx2");
+    assert_eq!(tmp.trim(), "tribo");
+    for (page, name) in [
+        ("man8/tribod.8", "tribod"),
+        ("man8/tribo-bridge.8", "tribo-bridge"),
+        ("man1/tribo-plant.1", "tribo-plant"),
+        ("man1/triboctl.1", "triboctl"),
+        ("man1/tribo-measure.1", "tribo-measure"),
+        ("man1/tribo-mine.1", "tribo-mine"),
+    ] {
+        let text = c.run(&format!(
+            "MANWIDTH=80 man --warnings -P cat -l /usr/share/man/{page}.gz 2>&1"
+        ));
+        assert!(
+            text.contains("NAME") && text.contains(name),
+            "{page}: {text}"
+        );
+        assert!(!text.contains("troff:"), "{page}: {text}");
+        let bash = c.run(&format!(
+            "bash -c '. /usr/share/bash-completion/completions/{name} && complete -p {name}'"
+        ));
+        assert!(
+            bash.contains("-F _") && bash.trim().ends_with(&format!(" {name}")),
+            "{bash}"
+        );
+        c.run(&format!("zsh -n /usr/share/zsh/vendor-completions/_{name}"));
+        c.run(&format!(
+            "fish --no-execute /usr/share/fish/vendor_completions.d/{name}.fish"
+        ));
+    }
+    // Completions complete: triboctl's subcommands, as fish offers them.
+    let offered = c.run("fish -c 'complete -C\"triboctl sta\"'");
+    assert!(
+        offered.contains("status") && offered.contains("stats"),
+        "{offered}"
+    );
+}
+
+/// The warnings a normal start of the shipped rig config logs here, each named in
+/// docs/operations.md ("Reading the logs"); nothing else at `-p warning`.
+fn normal_start_warns_only_as_documented(c: &Container) {
+    let invocation = c.run("systemctl show -P InvocationID tribod");
+    let warnings = c.run(&format!(
+        "journalctl _SYSTEMD_INVOCATION_ID={} -p warning --no-pager -o cat",
+        invocation.trim()
+    ));
+    let docs = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/operations.md"),
+    )
+    .unwrap();
+    for line in warnings.lines().filter(|l| !l.trim().is_empty()) {
+        let documented = docs
+            .lines()
+            .filter_map(|l| {
+                l.strip_prefix("| warning | `")
+                    .or_else(|| l.strip_prefix("| error | `"))
+            })
+            .filter_map(|l| l.split('`').next())
+            .any(|text| line.contains(text));
+        assert!(
+            documented,
+            "a warning at a normal start that docs/operations.md does not name: {line}\n{warnings}"
+        );
+    }
+}
+
+/// A plugin others could have replaced (a group-writable file) is refused at start, and
+/// `journalctl -u tribod -p err` shows it; the rig starts again once it is mended.
+fn refused_plugin_is_an_error(c: &Container) {
+    let plugin = "/usr/lib/tribo/plugins/libtribo_plugin_neuro_fuzzy.so";
+    c.run(&format!("chmod g+w {plugin}"));
+    let (started, _) = c.run_status("systemctl start tribod");
+    assert!(!started, "a group-writable plugin is refused");
+    assert_eq!(c.run("systemctl show -P ExecMainStatus tribod").trim(), "3");
+    let errors = c.run("journalctl -u tribod -p err --no-pager -o cat");
+    assert!(
+        errors.contains(plugin) && errors.contains("writable by its group"),
+        "{errors}"
+    );
+    c.run(&format!(
+        "chmod g-w {plugin} && systemctl reset-failed tribod && systemctl start tribod"
+    ));
+}
+
+/// Two ends without evidence (SIGKILL) within an hour, the same model active: that model
+/// is quarantined, and the daemon runs PD only. Returns the daemon's pid.
+fn quarantine_by_two_kills(c: &Container, ctl: &str) -> u32 {
+    let mut pid = c.main_pid("tribod");
+    for kill in ["the first SIGKILL", "the second SIGKILL"] {
+        c.run(&format!("kill -KILL {pid}"));
+        pid = c.restarted("tribod", pid, &format!("a restart after {kill}"));
+    }
+    let mut status = serde_json::Value::Null;
+    wait_until("the quarantine in status", Duration::from_secs(60), || {
+        let (ok, text) = c.run_status(&format!("{ctl} status"));
+        status = serde_json::from_str(&text).unwrap_or_default();
+        ok && status["quarantined"] == 1
+    });
+    assert!(status["model"].is_null(), "{status}");
+    pid
+}
+
+/// The state a package upgrade or removal must keep: the quarantine, the lab's zenoh
+/// files and an edited conffile, with their sums.
+const KEPT: &str = "sha256sum /var/lib/tribod/quarantine.json /etc/tribo/zenoh-users \
+     /etc/tribo/zenoh-password /etc/tribo/tribod.toml";
+/// The crash memory (written again by each start and clean stop of the daemon).
+const CRASH_MEMORY: &str = "sha256sum /var/lib/tribod/tribod-rig1.active.json";
+
+/// `apt install` of the same code under a newer version while the rig runs: `tribod`
+/// keeps running the old one, `status` names the new one, an edited conffile and the
+/// state are kept; the new version runs after a restart.
+fn upgrade_keeps_the_rig_running(c: &Container, newer: &str, pid: u32, ctl: &str) {
+    c.run("printf '# edited on this rig\n' >> /etc/tribo/tribod.toml");
+    let kept = c.run(KEPT);
+    let memory = c.run(CRASH_MEMORY);
+    let bridge = c.main_pid("tribo-bridge");
+    let said = c.run(&format!(
+        "DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends {newer} 2>&1"
+    ));
+    let version = env!("CARGO_PKG_VERSION");
+    let new = format!("{version}+1");
+    assert!(
+        said.contains(&format!("tribod keeps running {version} until")),
+        "{said}"
+    );
+    assert_eq!(c.main_pid("tribod"), pid, "the upgrade restarted tribod");
+    assert_eq!(
+        c.main_pid("tribo-bridge"),
+        bridge,
+        "the upgrade restarted the bridge"
+    );
+    assert_eq!(c.run(KEPT), kept);
+    assert_eq!(c.run(CRASH_MEMORY), memory);
+    let status: serde_json::Value = serde_json::from_str(&c.run(&format!("{ctl} status"))).unwrap();
+    assert_eq!(status["version"], version, "{status}");
+    assert_eq!(status["installed_version"], new.as_str(), "{status}");
+
+    c.run("systemctl restart tribod");
+    let mut status = serde_json::Value::Null;
+    wait_until(
+        "status from the new version",
+        Duration::from_secs(60),
+        || {
+            let (ok, text) = c.run_status(&format!("{ctl} status"));
+            status = serde_json::from_str(&text).unwrap_or_default();
+            ok && status["version"] == new.as_str()
+        },
+    );
+    assert!(status.get("installed_version").is_none(), "{status}");
+    assert_eq!(status["quarantined"], 1, "{status}");
+}
+
+/// `apt remove` stops the units and keeps the configs and the state; `apt purge` removes
+/// them and tribo's iceoryx2 files, and leaves the system user.
+fn remove_then_purge(c: &Container) {
+    let kept = c.run(KEPT);
+    let said = c.run("DEBIAN_FRONTEND=noninteractive apt-get remove -y -q tribo 2>&1");
+    for unit in ["tribod", "tribo-plant", "tribo-bridge"] {
+        let (active, state) = c.run_status(&format!("systemctl is-active {unit}"));
+        assert!(
+            !active,
+            "{unit} still runs after the removal ({state}): {said}"
+        );
+    }
+    assert!(!c.run_status("test -e /usr/bin/tribod").0);
+    assert_eq!(
+        c.run(KEPT),
+        kept,
+        "the removal kept the configs and the state"
+    );
+    c.run(CRASH_MEMORY);
+    let shm = c.run("find /dev/shm -maxdepth 1 -user tribo");
+    assert!(!shm.trim().is_empty(), "iceoryx2's files before the purge");
+
+    c.run("DEBIAN_FRONTEND=noninteractive apt-get purge -y -q tribo");
+    for gone in ["/etc/tribo", "/var/lib/tribod"] {
+        assert!(
+            !c.run_status(&format!("test -e {gone}")).0,
+            "{gone} after the purge"
+        );
+    }
+    let left = c.run("find /dev/shm /tmp/iceoryx2 -user tribo 2>/dev/null || true");
+    assert!(
+        left.trim().is_empty(),
+        "tribo's iceoryx2 files after the purge: {left}"
+    );
+    assert!(
+        c.run_status("getent passwd tribo").0,
+        "the system user stays"
+    );
+}
+
+/// `lintian` on the package and its debug symbols: no error, and no warning that
+/// docs/operations.md does not list with its reason.
+#[test]
+fn the_package_is_lintian_clean() {
+    if !sh_status("command -v lintian").0 {
+        eprintln!("lintian: skipped: not installed (`cargo xtask test` installs it)");
+        return;
+    }
+    let [deb, _] = packages();
+    let dbgsym = deb.to_string_lossy().replace("tribo_", "tribo-dbgsym_");
+    let (_, said) = sh_status(&format!(
+        "lintian --no-cfg --display-level '>=warning' {} {dbgsym} 2>&1",
+        deb.display()
+    ));
+    let docs = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/operations.md"),
+    )
+    .unwrap();
+    // Each row of the docs' table of lintian's warnings: | `tag` (where) | why |
+    let listed: Vec<&str> = docs
+        .lines()
+        .filter_map(|l| l.strip_prefix("| `"))
+        .filter_map(|l| l.split('`').next())
+        .collect();
+    for line in said.lines() {
+        if line.starts_with("E: ") {
+            panic!("lintian: {line}\n{said}");
+        }
+        if line.starts_with("W: ") {
+            let tag = line.split(": ").nth(2).unwrap_or_default();
+            let tag = tag.split_whitespace().next().unwrap_or_default();
+            assert!(
+                listed.contains(&tag),
+                "lintian's warning {tag} is neither fixed nor listed in docs/operations.md: {line}\n{said}"
+            );
+        }
+    }
 }

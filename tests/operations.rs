@@ -793,7 +793,7 @@ fn the_rig_configs_check_in_an_installed_layout() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let installed = |text: String| {
         text.replace(
-            "/usr/local/lib/tribo/plugins",
+            "/usr/lib/tribo/plugins",
             &root.join("plugins").display().to_string(),
         )
         .replace("/var/lib/tribod", &root.join("state").display().to_string())

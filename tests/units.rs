@@ -29,7 +29,7 @@ fn unit(dir: &Path, name: &str, binary: &str) -> String {
         .join("../configs/systemd")
         .join(name);
     let text = std::fs::read_to_string(&shipped).unwrap();
-    let installed = format!("/usr/local/bin/{binary}");
+    let installed = format!("/usr/bin/{binary}");
     assert!(text.contains(&installed), "{name} runs {installed}");
     let built = bin_dir().join(binary).display().to_string();
     write(dir, name, &text.replace(&installed, &built))

@@ -11,6 +11,8 @@
 //!   binary and plugin, then runs the whole test suite
 //!   (`cargo test --workspace --no-fail-fast ARGS..`): every test binary runs even after
 //!   one fails, and the run ends with a list of every failed test.
+//! - `deb [--version V] [--bin-dir DIR] [--out DIR]`: the Debian package and its debug
+//!   symbols (`deb.rs`), from a release build unless given a directory of binaries.
 //! - `bench [REV]`: the hot path's criterion benchmarks on REV (default `HEAD~1`) and on
 //!   the working tree, in one run, compared (see `bench.rs`); never part of CI.
 
@@ -21,6 +23,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 
 mod bench;
+mod deb;
 mod experiments;
 mod report;
 
@@ -226,7 +229,7 @@ impl TestTally {
 
 /// What the test suite needs from the system beyond a Rust toolchain: how to tell it is
 /// there, and the Debian package that provides it.
-const SYSTEM_NEEDS: [(Need, &str, &str); 6] = [
+const SYSTEM_NEEDS: [(Need, &str, &str); 11] = [
     (
         Need::File("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf"),
         "fonts-dejavu-core",
@@ -252,6 +255,27 @@ const SYSTEM_NEEDS: [(Need, &str, &str); 6] = [
         Need::Command("promtool"),
         "prometheus",
         "the metrics test's Prometheus server and promtool",
+    ),
+    (
+        Need::Command("dpkg-shlibdeps"),
+        "dpkg-dev",
+        "the package's shared-library dependencies",
+    ),
+    (Need::Command("lintian"), "lintian", "the package's check"),
+    (
+        Need::Command("man"),
+        "man-db",
+        "the deployment test's look at the installed man pages",
+    ),
+    (
+        Need::Command("zsh"),
+        "zsh",
+        "the deployment test's load of the zsh completions",
+    ),
+    (
+        Need::Command("fish"),
+        "fish",
+        "the deployment test's load of the fish completions",
     ),
 ];
 
@@ -338,6 +362,14 @@ fn test(extra: &[String]) -> Result<()> {
     let mut build = cargo();
     build.args(["build", "--workspace"]);
     status(build)?;
+    // The deployment test installs the package, then upgrades it to the same code under
+    // a newer version: both, from this build.
+    let debs = root().join("target/debian-test");
+    let _ = std::fs::remove_dir_all(&debs);
+    let version = env!("CARGO_PKG_VERSION");
+    for version in [version.to_owned(), format!("{version}+1")] {
+        deb::build(&root().join("target/debug"), &version, &debs)?;
+    }
     // Every test binary runs even after one fails, so one run shows every failure; the
     // output streams through (stderr folded into stdout, in order) and is tallied.
     let (reader, writer) = std::io::pipe().context("cannot make a pipe")?;
@@ -403,9 +435,10 @@ fn main() -> ExitCode {
         Some("test") => test(&args[1..]),
         Some("setup") => system_packages(),
         Some("bench") => bench::run(&args[1..]),
+        Some("deb") => deb::run(&args[1..]),
         _ => {
             eprintln!(
-                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask bench [REV]"
+                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask deb [--version V] [--bin-dir DIR] [--out DIR] | cargo xtask bench [REV]"
             );
             return ExitCode::from(2);
         }
