@@ -689,3 +689,57 @@ fn the_package_is_lintian_clean() {
         }
     }
 }
+
+/// The debug symbols: the package's `tribod` is stripped but keeps its build ID, and the
+/// `-dbgsym` package's file under that ID turns an address of its code (a crash record's
+/// `pc`, say) back into a function and a source line.
+#[test]
+fn an_address_is_symbolised_from_the_debug_symbols_package() {
+    let [deb, _] = packages();
+    let dbgsym = deb.to_string_lossy().replace("tribo_", "tribo-dbgsym_");
+    let dir = tempfile::TempDir::new().unwrap();
+    let (main, dbg) = (dir.path().join("main"), dir.path().join("dbg"));
+    sh(&format!(
+        "dpkg-deb -x {} {} && dpkg-deb -x {dbgsym} {}",
+        deb.display(),
+        main.display(),
+        dbg.display()
+    ));
+    let tribod = main.join("usr/bin/tribod");
+    let notes = sh(&format!("readelf -n {}", tribod.display()));
+    let id = notes
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("Build ID: "))
+        .unwrap_or_else(|| panic!("no build ID in the package's tribod: {notes}"))
+        .trim();
+    let debug = dbg
+        .join("usr/lib/debug/.build-id")
+        .join(&id[..2])
+        .join(format!("{}.debug", &id[2..]));
+    assert!(
+        debug.is_file(),
+        "{} is not in tribo-dbgsym",
+        debug.display()
+    );
+    let sections = sh(&format!("readelf -S {}", tribod.display()));
+    assert!(!sections.contains(".debug_line"), "tribod is not stripped");
+
+    let symbols = sh(&format!("nm -C {}", debug.display()));
+    let address = symbols
+        .lines()
+        .find_map(|l| l.strip_suffix(" T tribod::run::run_with"))
+        .unwrap_or_else(|| panic!("no tribod::run::run_with in the debug symbols"));
+    let found = sh(&format!(
+        "addr2line -f -C -e {} 0x{address}",
+        debug.display()
+    ));
+    assert!(
+        found.contains("tribod::run::run_with") && found.contains("daemon/src/run.rs:"),
+        "{found}"
+    );
+    let (_, bare) = sh_status(&format!("addr2line -e {} 0x{address}", tribod.display()));
+    assert!(
+        bare.contains("??"),
+        "the stripped binary alone names no line: {bare}"
+    );
+}

@@ -16,7 +16,8 @@
 //!
 //! What a process writes to stderr without `tracing` (a refusal before logging could
 //! name its instance, an exit handler's last word) goes through [`error_line`] or carries
-//! [`ERROR_PREFIX`]: journald reads a leading `<3>` as the line's priority, error.
+//! [`ERROR_PREFIX`]: journald reads a leading `<3>` as the line's priority, error. A
+//! panic's report is one error entry.
 
 use std::fmt::Write as _;
 use std::os::unix::net::UnixDatagram;
@@ -50,6 +51,13 @@ pub fn init() {
             .with(filter())
             .with(layer)
             .init();
+        // A panic's report, one error entry instead of lines at info.
+        std::panic::set_hook(Box::new(|info| {
+            let thread = std::thread::current();
+            let name = thread.name().unwrap_or("<unnamed>");
+            let backtrace = std::backtrace::Backtrace::capture();
+            tracing::error!(thread = name, "thread '{name}' {info}\n{backtrace}");
+        }));
         return;
     }
     tracing_subscriber::fmt()
