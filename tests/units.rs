@@ -10,9 +10,10 @@ use tribo_tests::*;
 
 /// `systemd-analyze ARGS`, its status and stderr; a missing tool is a failure that says
 /// what to install.
-fn analyze(args: &[&str]) -> (bool, String, String) {
+fn analyze(args: &[&str], manpath: &Path) -> (bool, String, String) {
     let out = Command::new("systemd-analyze")
         .args(args)
+        .env("MANPATH", manpath)
         .output()
         .unwrap_or_else(|e| panic!("systemd-analyze: {e} (install the systemd package)"));
     (
@@ -38,16 +39,27 @@ fn unit(dir: &Path, name: &str, binary: &str) -> String {
 #[test]
 fn every_unit_verifies_and_is_rated_safe() {
     let dir = TempDir::new().unwrap();
-    for (name, binary) in [
-        ("tribod.service", "tribod"),
-        ("tribo-plant.service", "tribo-plant"),
-        ("tribo-bridge.service", "tribo-bridge"),
+    let manpath = dir.path().join("man");
+    for (name, binary, section) in [
+        ("tribod.service", "tribod", "8"),
+        ("tribo-plant.service", "tribo-plant", "1"),
+        ("tribo-bridge.service", "tribo-bridge", "8"),
     ] {
         let file = unit(dir.path(), name, binary);
+        // The unit's Documentation= names the binary's man page, which verify looks up:
+        // the page the package installs, generated from this build.
+        let page = Command::new(bin_dir().join(binary))
+            .env(tribo_cli_docs::GENERATE, "man")
+            .output()
+            .unwrap();
+        assert!(page.status.success(), "{binary}: no man page");
+        let pages = manpath.join(format!("man{section}"));
+        std::fs::create_dir_all(&pages).unwrap();
+        std::fs::write(pages.join(format!("{binary}.{section}")), page.stdout).unwrap();
         // verify exits 0 on an unknown or malformed line, but says so on stderr.
-        let (ok, _, stderr) = analyze(&["verify", &file]);
+        let (ok, _, stderr) = analyze(&["verify", &file], &manpath);
         assert!(ok && stderr.trim().is_empty(), "{name}: {stderr}");
-        let (_, stdout, stderr) = analyze(&["security", "--offline=true", &file]);
+        let (_, stdout, stderr) = analyze(&["security", "--offline=true", &file], &manpath);
         let rating: f64 = stdout
             .lines()
             .find_map(|l| l.split("Overall exposure level for ").nth(1))
