@@ -213,10 +213,16 @@ fn packages() -> [PathBuf; 2] {
     [deb(version), deb(&format!("{version}+1"))]
 }
 
-/// The packages, copied where the container sees them (its `/opt/tribo-debs`).
+/// The packages, copied where the container sees them (its `/opt/tribo-debs`), with the
+/// C plugin's source, which a plugin author builds against the installed header.
 fn stage_packages(root: &Path) -> [String; 2] {
     let dir = root.join("opt/tribo-debs");
     std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../plugins/c-coulomb/coulomb.c"),
+        dir.join("coulomb.c"),
+    )
+    .unwrap();
     packages().map(|deb| {
         let name = deb.file_name().unwrap();
         std::fs::copy(&deb, dir.join(name)).unwrap();
@@ -488,6 +494,14 @@ fn install(c: &Container, deb: &str) {
             "fish --no-execute /usr/share/fish/vendor_completions.d/{name}.fish"
         ));
     }
+    // A plugin author's build against the installed header, found by pkg-config.
+    let plugins = c.run("pkg-config --variable=plugindir tribo-plugin");
+    assert_eq!(plugins.trim(), "/usr/lib/tribo/plugins");
+    let exported = c.run(
+        "cd /opt/tribo-debs && cc $(pkg-config --cflags tribo-plugin) -shared -fPIC -O2 \
+           -o /root/libc_coulomb.so coulomb.c -lm && nm -D --defined-only /root/libc_coulomb.so",
+    );
+    assert!(exported.contains("tribo_plugin_entry"), "{exported}");
     // Completions complete: triboctl's subcommands, as fish offers them.
     let offered = c.run("fish -c 'complete -C\"triboctl sta\"'");
     assert!(

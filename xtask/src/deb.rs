@@ -49,6 +49,26 @@ const UNITS: [&str; 3] = [
     "tribo-bridge.service",
 ];
 
+/// The other files from the checkout, and where the package installs each.
+const FILES: [(&str, &str); 4] = [
+    (
+        "configs/systemd/tribo-tmpfiles.conf",
+        "usr/lib/tmpfiles.d/tribo.conf",
+    ),
+    (
+        "configs/systemd/tribo-sysusers.conf",
+        "usr/lib/sysusers.d/tribo.conf",
+    ),
+    (
+        "configs/foxglove/tribo-rig1.json",
+        "usr/share/tribo/foxglove/tribo-rig1.json",
+    ),
+    (
+        "plugins/api/include/tribo_plugin.h",
+        "usr/include/tribo_plugin.h",
+    ),
+];
+
 /// The maintainer named in the control files and the changelog: Debian's
 /// `DEBFULLNAME` and `DEBEMAIL` when set.
 fn maintainer() -> String {
@@ -277,22 +297,9 @@ fn lay_out_files(main: &Path, version: &str) -> Result<()> {
             &main.join("usr/lib/systemd/system").join(unit),
         )?;
     }
-    copy(
-        &configs.join("systemd/tribo-tmpfiles.conf"),
-        &main.join("usr/lib/tmpfiles.d/tribo.conf"),
-    )?;
-    copy(
-        &configs.join("systemd/tribo-sysusers.conf"),
-        &main.join("usr/lib/sysusers.d/tribo.conf"),
-    )?;
-    copy(
-        &configs.join("foxglove/tribo-rig1.json"),
-        &main.join("usr/share/tribo/foxglove/tribo-rig1.json"),
-    )?;
-    copy(
-        &repo.join("plugins/api/include/tribo_plugin.h"),
-        &main.join("usr/include/tribo_plugin.h"),
-    )?;
+    for (from, to) in FILES {
+        copy(&repo.join(from), &main.join(to))?;
+    }
     let pc = std::fs::read_to_string(configs.join("debian/tribo-plugin.pc.in"))?
         .replace("@VERSION@", version);
     write(
