@@ -36,7 +36,10 @@ fn status_and_stats_come_from_the_running_loop() {
     assert_eq!(brief["instance"], instance.as_str(), "{brief}");
     assert_eq!(brief["model"], "stribeck", "{brief}");
     assert_eq!(brief["generation"], 1, "{brief}");
-    assert!(brief["ticks"].as_u64().unwrap() >= second.ticks, "{brief}");
+    assert!(
+        brief["ticks"].as_u64().unwrap() >= second.counted.ticks,
+        "{brief}"
+    );
     assert!(
         brief["fault"].is_null() && brief["job"].is_null(),
         "{brief}"
@@ -116,10 +119,13 @@ fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
         client.signal("KILL");
         let _ = client.wait(Duration::from_secs(10));
     }
-    wait_for_ticks(dir.path(), &instance, before.ticks + 1000);
+    wait_for_ticks(dir.path(), &instance, before.counted.ticks + 1000);
     let after = stats(&instance);
-    assert_eq!(after.stale_ticks, before.stale_ticks);
-    assert_eq!(after.deadline_misses, before.deadline_misses);
+    assert_eq!(after.counted.stale_ticks, before.counted.stale_ticks);
+    assert_eq!(
+        after.counted.deadline_misses,
+        before.counted.deadline_misses
+    );
     daemon.signal("TERM");
     let daemon = daemon.wait(Duration::from_secs(20));
     assert!(daemon.status.success(), "{}", daemon.stderr);

@@ -541,7 +541,7 @@ pub fn lockstep_pair(dir: &Path, instance: &str, daemon_body: &str, ticks: u64) 
 
 /// The daemon's tick count (its `stats`).
 pub fn ticks(instance: &str) -> u64 {
-    stats(instance).ticks
+    stats(instance).counted.ticks
 }
 
 /// Waits (watchdog 60 s) until the daemon on `instance` has run `ticks` ticks; on the
@@ -559,7 +559,7 @@ pub fn wait_for_ticks(dir: &Path, instance: &str, ticks: u64) {
                 let stats = client
                     .as_ref()
                     .and_then(|c| c.inner.call(&Request::Stats, Duration::from_secs(5)).ok());
-                matches!(stats, Some(Ok(Response::Stats(s))) if s.ticks >= ticks)
+                matches!(stats, Some(Ok(Response::Stats(s))) if s.counted.ticks >= ticks)
             },
         )
     }));

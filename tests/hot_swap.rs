@@ -567,9 +567,9 @@ fn killing_triboctl_mid_swap_leaves_the_loop_and_the_swap_alone() {
     let s = wait_status(&instance, "the shadowed swap", |s| s.generation == 2);
     assert_eq!(model_name(&s), Some("coulomb"));
     let after = stats(&instance);
-    assert!(after.ticks >= before.ticks + 30_000);
+    assert!(after.counted.ticks >= before.counted.ticks + 30_000);
     // Lockstep answers every sample: nothing went stale around the killed client.
-    assert_eq!(after.stale_ticks, before.stale_ticks);
+    assert_eq!(after.counted.stale_ticks, before.counted.stale_ticks);
     // The daemon still answers everything.
     json(&ctl(dir.path(), &instance, &["rollback"]));
     assert_eq!(model_name(&status(&instance)), Some("stribeck"));
@@ -874,7 +874,7 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
     assert_eq!(job.command, "swap", "{job:?}");
     assert_eq!(job.shadow_ticks, 3_000_000, "{job:?}");
     assert!(job.subject.ends_with("libtribo_plugin_stribeck.so"));
-    assert!(stats(&instance).ticks > 0);
+    assert!(stats(&instance).counted.ticks > 0);
     // A second change is refused as busy; a cancel ends the trial.
     let second = ctl(dir.path(), &instance, &["swap", &so("coulomb")]);
     assert_eq!(second.code(), Some(1), "{}", second.stderr);

@@ -236,7 +236,7 @@ fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("automatic", 5.0);
     wait_60s("automatic recovery", || {
         let s = stats(&instance);
-        !s.sensor_fault && s.plant_restarts == 1
+        !s.sensor_fault && s.counted.plant_restarts == 1
     });
     std::thread::sleep(Duration::from_millis(300));
     daemon.signal("TERM");
@@ -301,7 +301,7 @@ fn with_manual_recovery_the_fault_stays_until_fault_reset() {
     // Stale after 50 ms: a stall of this VM must not latch a second fault after the reset.
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("manual", 50.0);
     wait_60s("the new plant's samples", || {
-        stats(&instance).plant_restarts == 1
+        stats(&instance).counted.plant_restarts == 1
     });
     std::thread::sleep(Duration::from_millis(500));
     let before = stats(&instance);
@@ -321,11 +321,12 @@ fn with_manual_recovery_the_fault_stays_until_fault_reset() {
     // Controlled again: the ticks after the reset are fresh. A stall of the host past the
     // 50 ms age may latch a new fault (which stays until its own reset); only then may
     // stale ticks follow.
-    let at = after.ticks;
+    let at = after.counted.ticks;
     wait_for_ticks(dir.path(), &instance, at + 500);
     let later = stats(&instance);
     assert!(
-        later.stale_ticks == after.stale_ticks || later.sensor_faults > after.sensor_faults,
+        later.counted.stale_ticks == after.counted.stale_ticks
+            || later.counted.sensor_faults > after.counted.sensor_faults,
         "stale ticks after the reset without a new fault: {after:?} then {later:?}"
     );
     daemon.signal("TERM");
@@ -672,7 +673,7 @@ fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
     );
     wait_60s("rows lost while the loop ticks", || {
         let s = stats(&instance);
-        s.lost_trace_rows > 500 && s.ticks > 1500
+        s.counted.lost_trace_rows > 500 && s.counted.ticks > 1500
     });
     // The loop goes on while every write fails: a loop that waited for the disk would
     // stop here.
@@ -749,7 +750,7 @@ fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
         "rows dropped from the full queue while the loop ticks",
         || {
             let s = stats(&instance);
-            s.lost_trace_rows > 1000 && s.ticks > 3000
+            s.counted.lost_trace_rows > 1000 && s.counted.ticks > 3000
         },
     );
     // The writer is stuck in a write for good now, and the loop goes on without it.

@@ -296,7 +296,10 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
         keys(&remote_stats)
     );
     let remote_stats: StatsAnswer = serde_json::from_value(remote_stats).unwrap();
-    assert!(before.ticks <= remote_stats.ticks && remote_stats.ticks <= after.ticks);
+    assert!(
+        before.counted.ticks <= remote_stats.counted.ticks
+            && remote_stats.counted.ticks <= after.counted.ticks
+    );
 
     // Telemetry at 100 Hz of plant time: 10 ms apart, in order.
     let out = a.remote(
@@ -450,14 +453,14 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
 
 /// A zenoh session of the test's own, through `rig`'s bridge, logged in as `user`.
 fn session_as(rig: &Rig, user: &str) -> zenoh::Session {
-    use tribo_bridge::session::{Auth, Credentials, Mode, SessionSettings};
+    use tribo_remote::session::{Auth, Credentials, Mode, SessionSettings};
     SessionSettings {
         mode: Mode::Client,
         listen: Vec::new(),
         connect: vec![rig.endpoint.clone()],
         multicast_scouting: false,
         gossip: false,
-        max_message_bytes: tribo_bridge::session::MAX_MESSAGE_BYTES,
+        max_message_bytes: tribo_remote::session::MAX_MESSAGE_BYTES,
         access_control: None,
         tls: None,
         auth: Some(Auth {
@@ -499,7 +502,7 @@ fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
     // Nor under the operator's name: a key names its sender, and zenoh checks it.
     let viewer = session_as(&a, "viewer");
     let swap = serde_json::json!({"command": "swap", "plugin": coulomb}).to_string();
-    let forged = tribo_bridge::keys::command("a", &a.instance, "swap", "operator");
+    let forged = tribo_remote::keys::command("a", &a.instance, "swap", "operator");
     let replies = viewer
         .get(&forged)
         .payload(swap.clone())
@@ -513,8 +516,8 @@ fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
     for user in ["operator", "rig-b"] {
         let session = session_as(&a, user);
         let queryables: Vec<_> = [
-            tribo_bridge::keys::command("a", &a.instance, "*", "*"),
-            tribo_bridge::keys::of("a", &a.instance, "status"),
+            tribo_remote::keys::command("a", &a.instance, "*", "*"),
+            tribo_remote::keys::of("a", &a.instance, "status"),
         ]
         .into_iter()
         .map(|key| session.declare_queryable(key).wait().unwrap())
@@ -576,7 +579,7 @@ fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     // test's plant for one, and then nothing is left to drop for.)
     let bridge = a.bridge.take().unwrap();
     bridge.signal("STOP");
-    let dropped = |_: &Path, instance: &str| stats(instance).telemetry_dropped;
+    let dropped = |_: &Path, instance: &str| stats(instance).written.telemetry_dropped;
     wait_until("telemetry drops counted", Duration::from_secs(60), || {
         dropped(a.path(), &a.instance) > 0
     });

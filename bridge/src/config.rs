@@ -17,7 +17,7 @@
 //!
 //! [zenoh.auth]                  # every session must log in with a user of users_file
 //! users_file = "/etc/tribo/zenoh-users"        # mode 0600
-//! roles_file = "/etc/tribo/zenoh-roles.toml"   # each user's role (crate::access)
+//! roles_file = "/etc/tribo/zenoh-roles.toml"   # each user's role (tribo_remote::access)
 //!
 //! [metrics]
 //! listen = "127.0.0.1:9464"     # "" serves no metrics
@@ -39,8 +39,8 @@ use std::time::Duration;
 use serde::Deserialize;
 use tribo_rt::config::{ConfigError, Validator, parse_file};
 
-use crate::access::{self, Roles};
-use crate::session::{Auth, Credentials, Mode, SessionSettings, Tls};
+use tribo_remote::access::{self, Roles};
+use tribo_remote::session::{Auth, Credentials, Mode, SessionSettings, Tls};
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -118,7 +118,7 @@ impl Default for RawZenoh {
             connect: Vec::new(),
             multicast_scouting: false,
             gossip: false,
-            max_message_bytes: crate::session::MAX_MESSAGE_BYTES,
+            max_message_bytes: tribo_remote::session::MAX_MESSAGE_BYTES,
             tls: None,
             auth: None,
         }
@@ -228,7 +228,7 @@ impl BridgeConfig {
     pub fn load(file: &Path) -> Result<Self, ConfigError> {
         let (raw, src): (Raw, String) = parse_file(file)?;
         let mut v = Validator::new(file, &src);
-        if !crate::keys::valid_name(&raw.bridge.rig) {
+        if !tribo_remote::keys::valid_name(&raw.bridge.rig) {
             v.problem(
                 "bridge.rig",
                 format!(
@@ -243,7 +243,7 @@ impl BridgeConfig {
         for (i, instance) in raw.bridge.instances.iter().enumerate() {
             if let Err(e) = tribo_protocol::ServiceNames::new(instance) {
                 v.problem(&format!("bridge.instances[{i}]"), e.to_string());
-            } else if !crate::keys::valid_name(instance) {
+            } else if !tribo_remote::keys::valid_name(instance) {
                 v.problem(
                     &format!("bridge.instances[{i}]"),
                     format!(
@@ -298,7 +298,7 @@ impl BridgeConfig {
             ("zenoh.connect", &raw.zenoh.connect),
         ] {
             for (i, endpoint) in endpoints.iter().enumerate() {
-                if let Err(e) = crate::session::check_endpoint(endpoint) {
+                if let Err(e) = tribo_remote::session::check_endpoint(endpoint) {
                     v.problem(&format!("{key}[{i}]"), e);
                 }
             }

@@ -42,7 +42,7 @@ use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
 use tribo_protocol::control::{LiveKey, Request as Command, SetAnswer};
 use tribo_rt::recording::message;
 
-use crate::serve::Board;
+use crate::board::Board;
 
 /// The WebSocket subprotocols the view speaks, preferred first: the SDK's name for
 /// protocol v1, and the name the older Foxglove clients offer for the same.
@@ -293,7 +293,7 @@ pub struct Context {
     /// What the bridge saw of each instance (their live values).
     pub board: Board,
     /// Every user's role (`None`: no users file, nobody may set).
-    pub roles: Option<crate::access::Roles>,
+    pub roles: Option<tribo_remote::access::Roles>,
     /// `[remote] allow`.
     pub allow: Vec<String>,
     /// How long a request to tribod may take.
@@ -598,12 +598,12 @@ async fn look_up_missing(ctx: &Context) {
         let status = tokio::task::spawn_blocking(move || {
             let text = serde_json::to_string(&Command::Status).expect("plain data");
             let client = tribo_rt::control::ControlClient::connect(&asked).ok()?;
-            let answer = client.request(&text, crate::serve::LOOK_WAIT).ok()?.ok()?;
+            let answer = client.request(&text, crate::board::LOOK_WAIT).ok()?.ok()?;
             serde_json::from_str::<tribo_protocol::control::StatusAnswer>(&answer).ok()
         })
         .await;
         if let Ok(Some(status)) = status {
-            crate::serve::with_seen(&ctx.board, &instance, |seen| {
+            crate::board::with_seen(&ctx.board, &instance, |seen| {
                 seen.status.get_or_insert(status);
             });
         }
@@ -691,10 +691,10 @@ async fn set_parameters(ctx: &Context, parameters: Vec<Parameter>) -> Result<(),
         })
         .await
         .map_err(|e| format!("set: {e}"))??;
-        crate::serve::count_request(&ctx.board, &instance, "set", answer.is_ok());
+        crate::board::count_request(&ctx.board, &instance, "set", answer.is_ok());
         let answer = answer.map_err(|why| format!("instance {instance}: {why}"))?;
         if let Ok(set) = serde_json::from_str::<SetAnswer>(&answer) {
-            crate::serve::with_seen(&ctx.board, &instance, |seen| {
+            crate::board::with_seen(&ctx.board, &instance, |seen| {
                 if let Some(status) = &mut seen.status {
                     status.live = set.live;
                 }
@@ -713,7 +713,7 @@ async fn follow_parameters(ctx: Context) {
         tick.tick().await;
         for (index, instance) in ctx.hub.instances.iter().enumerate() {
             let counts = ctx.hub.counts(index);
-            crate::serve::with_seen(&ctx.board, instance, |seen| seen.live_view = Some(counts));
+            crate::board::with_seen(&ctx.board, instance, |seen| seen.live_view = Some(counts));
         }
         let changed: Vec<Parameter> = parameters(&ctx, &[])
             .into_iter()

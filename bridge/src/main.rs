@@ -93,7 +93,7 @@ fn run() -> ExitCode {
             return ExitCode::Failed;
         }
     };
-    let board = serve::Board::default();
+    let board = tribo_bridge::board::Board::default();
     let mut threads = Vec::new();
     for (index, instance) in cfg.instances.iter().enumerate() {
         let started = serve::start(serve::Instance {

@@ -1,5 +1,5 @@
 //! `/metrics`: each served instance's figures as Prometheus (OpenMetrics) text, encoded by
-//! `prometheus-client` from what the bridge last saw ([`crate::serve::Seen`]).
+//! `prometheus-client` from what the bridge last saw ([`crate::board::Seen`]).
 //!
 //! Counters are the daemon's own (they start over when `tribod` restarts, which
 //! Prometheus' `rate()` handles). Latencies are histograms in the daemon's fixed buckets
@@ -18,9 +18,10 @@ use prometheus_client::metrics::counter::ConstCounter;
 use prometheus_client::metrics::gauge::ConstGauge;
 use prometheus_client::registry::Registry;
 
-use tribo_protocol::control::Buckets;
+use tribo_protocol::control::{Buckets, StatsAnswer, StatusAnswer};
+use tribo_protocol::figures::{FAMILIES, Family, Kind};
 
-use crate::serve::{Board, Seen};
+use crate::board::{Board, Seen};
 
 type Labels = Vec<(&'static str, String)>;
 
@@ -31,84 +32,81 @@ pub struct Figures {
     board: Board,
 }
 
-/// One metric family, filled per instance.
-struct Family {
-    name: &'static str,
-    help: &'static str,
-    kind: MetricType,
-    rows: Vec<(Labels, f64)>,
+/// One row's value.
+enum Value {
+    Number(f64),
+    Histogram(Buckets),
 }
 
-impl Family {
-    fn new(name: &'static str, help: &'static str, kind: MetricType) -> Self {
+/// The rows of each family of [`FAMILIES`] (in its order), for one scrape.
+struct Rows {
+    families: Vec<Vec<(Labels, Value)>>,
+}
+
+impl Rows {
+    fn new() -> Self {
         Self {
-            name,
-            help,
-            kind,
-            rows: Vec::new(),
+            families: FAMILIES.iter().map(|_| Vec::new()).collect(),
         }
     }
 
-    /// One row per `(value of key, figure)`, labelled by `with` and `key`.
-    fn by<'a>(
-        &mut self,
-        with: impl Fn(&[(&'static str, &str)]) -> Labels,
-        key: &'static str,
-        rows: impl IntoIterator<Item = (&'a str, f64)>,
-    ) {
-        for (value, figure) in rows {
-            self.rows.push((with(&[(key, value)]), figure));
-        }
+    fn push(&mut self, family: &str, labels: Labels, value: Value) {
+        let i = FAMILIES
+            .iter()
+            .position(|f| f.name == family)
+            .unwrap_or_else(|| panic!("{family} is not in tribo_protocol::figures::FAMILIES"));
+        self.families[i].push((labels, value));
     }
 
     fn encode(&self, encoder: &mut DescriptorEncoder) -> Result<(), std::fmt::Error> {
-        if self.rows.is_empty() {
-            return Ok(());
-        }
-        let mut metric = encoder.encode_descriptor(self.name, self.help, None, self.kind)?;
-        for (labels, value) in &self.rows {
-            let family = metric.encode_family(labels)?;
-            match self.kind {
-                MetricType::Counter => ConstCounter::new(*value as u64).encode(family)?,
-                _ => ConstGauge::new(*value).encode(family)?,
+        for (family, rows) in FAMILIES.iter().zip(&self.families) {
+            if rows.is_empty() {
+                continue;
+            }
+            let kind = match family.kind {
+                Kind::Counter => MetricType::Counter,
+                Kind::Gauge => MetricType::Gauge,
+                Kind::Histogram => MetricType::Histogram,
+            };
+            let mut metric = encoder.encode_descriptor(family.name, family.help, None, kind)?;
+            for (labels, value) in rows {
+                let mut row = metric.encode_family(labels)?;
+                match (family.kind, value) {
+                    (Kind::Counter, Value::Number(v)) => {
+                        ConstCounter::new(*v as u64).encode(row)?
+                    }
+                    (_, Value::Number(v)) => ConstGauge::new(*v).encode(row)?,
+                    (_, Value::Histogram(b)) => {
+                        let bounds = b.le_ns.iter().map(|&ns| ns as f64 * 1e-9).chain([f64::MAX]);
+                        let buckets: Vec<(f64, u64)> =
+                            bounds.zip(b.counts.iter().copied()).collect();
+                        let count = b.counts.iter().sum();
+                        row.encode_histogram::<NoLabelSet>(
+                            b.sum_ns as f64 * 1e-9,
+                            count,
+                            &buckets,
+                            None,
+                        )?;
+                    }
+                }
             }
         }
         Ok(())
     }
 }
 
-/// One histogram family, filled per instance from the daemon's buckets (ns, shown in
-/// seconds).
-struct HistogramFamily {
-    name: &'static str,
-    help: &'static str,
-    rows: Vec<(Labels, Buckets)>,
-}
+/// The labels of one instance's rows: `rig`, `instance`, and a row's own.
+struct Instance(Labels);
 
-impl HistogramFamily {
-    fn new(name: &'static str, help: &'static str) -> Self {
-        Self {
-            name,
-            help,
-            rows: Vec::new(),
-        }
+impl Instance {
+    fn base(&self) -> Labels {
+        self.0.clone()
     }
 
-    fn encode(&self, encoder: &mut DescriptorEncoder) -> Result<(), std::fmt::Error> {
-        if self.rows.is_empty() {
-            return Ok(());
-        }
-        let mut metric =
-            encoder.encode_descriptor(self.name, self.help, None, MetricType::Histogram)?;
-        for (labels, b) in &self.rows {
-            let bounds = b.le_ns.iter().map(|&ns| ns as f64 * 1e-9).chain([f64::MAX]);
-            let buckets: Vec<(f64, u64)> = bounds.zip(b.counts.iter().copied()).collect();
-            let count = b.counts.iter().sum();
-            metric
-                .encode_family(labels)?
-                .encode_histogram::<NoLabelSet>(b.sum_ns as f64 * 1e-9, count, &buckets, None)?;
-        }
-        Ok(())
+    fn with(&self, extra: &[(&'static str, &str)]) -> Labels {
+        let mut labels = self.0.clone();
+        labels.extend(extra.iter().map(|(k, v)| (*k, (*v).to_owned())));
+        labels
     }
 }
 
@@ -121,230 +119,112 @@ impl Figures {
         }
     }
 
-    fn families(&self) -> (Vec<Family>, Vec<HistogramFamily>) {
-        use MetricType::{Counter, Gauge};
-        let mut up = Family::new(
-            "tribo_up",
-            "1 when the bridge reached the instance's tribod at its last look",
-            Gauge,
-        );
-        let mut ticks = Family::new("tribo_ticks", "Control ticks run", Counter);
-        let mut misses = Family::new(
-            "tribo_deadline_misses",
-            "Deadline misses, by cause",
-            Counter,
-        );
-        let mut stale = Family::new(
-            "tribo_stale_ticks",
-            "Ticks with zero force because the sensor sample was stale",
-            Counter,
-        );
-        let mut refused = Family::new(
-            "tribo_refused_samples",
-            "Sensor samples refused, by kind",
-            Counter,
-        );
-        let mut faults = Family::new(
-            "tribo_faults",
-            "Faults: sensor faults latched, model overruns, plant restarts",
-            Counter,
-        );
-        let mut latched = Family::new(
-            "tribo_fault_latched",
-            "1 while a fault is latched, by kind (model, sensor)",
-            Gauge,
-        );
-        let mut generation = Family::new(
-            "tribo_model_generation",
-            "The active model's generation, labelled with its name (0 and none: PD only)",
-            Gauge,
-        );
-        let mut swaps = Family::new("tribo_swaps", "Hot swaps, by outcome", Counter);
-        let mut wake_up = HistogramFamily::new(
-            "tribo_wake_up_latency_seconds",
-            "The loop's wake-up latency since start",
-        );
-        let mut compute = HistogramFamily::new(
-            "tribo_compute_seconds",
-            "One tick's compute time since start",
-        );
-        let mut response = HistogramFamily::new(
-            "tribo_sensor_to_command_seconds",
-            "From the plant's sensor sample to the daemon's command on it (the daemon's share of the round trip), since start",
-        );
-        let mut heartbeat = Family::new(
-            "tribo_heartbeat_age_seconds",
-            "Time since the loop last moved",
-            Gauge,
-        );
-        let mut telemetry = Family::new(
-            "tribo_telemetry_samples",
-            "Telemetry samples: published by tribod, dropped by tribod (a full subscriber queue), forwarded by the bridge",
-            Counter,
-        );
-        let mut live_view = Family::new(
-            "tribo_live_view_messages",
-            "Live view (Foxglove) messages of the instance: sent to clients, lost by a client a whole queue behind",
-            Counter,
-        );
-        let mut live_clients = Family::new(
-            "tribo_live_view_clients",
-            "Clients connected to the live view",
-            Gauge,
-        );
-        let mut requests = Family::new(
-            "tribo_remote_requests",
-            "Remote requests, by command and outcome at the bridge (served, refused)",
-            Counter,
-        );
+    fn rows(&self) -> Rows {
+        let mut rows = Rows::new();
         let board = self.board.lock().unwrap_or_else(|p| p.into_inner());
         for (instance, seen) in board.iter() {
-            let base: Labels = vec![("rig", self.rig.clone()), ("instance", instance.clone())];
-            let with = |extra: &[(&'static str, &str)]| {
-                let mut labels = base.clone();
-                labels.extend(extra.iter().map(|(k, v)| (*k, (*v).to_owned())));
-                labels
-            };
-            let Seen {
-                status,
-                stats,
-                unreachable,
-                telemetry_forwarded,
-                requests: served,
-                refused: refusals,
-                live_view: live,
-                ..
-            } = seen;
-            up.rows.push((
-                base.clone(),
-                f64::from(u8::from(unreachable.is_none() && stats.is_some())),
-            ));
-            telemetry
-                .rows
-                .push((with(&[("side", "forwarded")]), *telemetry_forwarded as f64));
-            if let Some(v) = live {
-                live_view.by(
-                    with,
-                    "side",
-                    [("sent", v.sent as f64), ("lost", v.lost as f64)],
-                );
-                live_clients.rows.push((base.clone(), v.clients as f64));
+            let at = Instance(vec![
+                ("rig", self.rig.clone()),
+                ("instance", instance.clone()),
+            ]);
+            bridge_rows(&mut rows, &at, seen);
+            if let Some(stats) = &seen.stats {
+                stats_rows(&mut rows, &at, stats);
             }
-            for (command, n) in served {
-                requests.rows.push((
-                    with(&[("command", command), ("outcome", "served")]),
-                    *n as f64,
-                ));
-            }
-            for (command, n) in refusals {
-                requests.rows.push((
-                    with(&[("command", command), ("outcome", "refused")]),
-                    *n as f64,
-                ));
-            }
-            if let Some(s) = stats {
-                ticks.rows.push((base.clone(), s.ticks as f64));
-                let other = s
-                    .deadline_misses
-                    .saturating_sub(s.misses_after_long_tick + s.misses_late_wake_up);
-                misses.by(
-                    with,
-                    "cause",
-                    [
-                        ("long_tick", s.misses_after_long_tick as f64),
-                        ("late_wake_up", s.misses_late_wake_up as f64),
-                        ("other", other as f64),
-                    ],
-                );
-                stale.rows.push((base.clone(), s.stale_ticks as f64));
-                refused.by(
-                    with,
-                    "kind",
-                    [
-                        ("non_finite", s.refused_non_finite as f64),
-                        ("time", s.refused_time as f64),
-                        ("belt_speed", s.refused_belt_speed as f64),
-                    ],
-                );
-                faults.by(
-                    with,
-                    "kind",
-                    [
-                        ("sensor", s.sensor_faults as f64),
-                        ("model_overrun", s.model_overruns as f64),
-                        ("plant_restart", s.plant_restarts as f64),
-                    ],
-                );
-                latched.rows.push((
-                    with(&[("kind", "model")]),
-                    f64::from(u8::from(s.model_fault.is_some())),
-                ));
-                latched.rows.push((
-                    with(&[("kind", "sensor")]),
-                    f64::from(u8::from(s.sensor_fault)),
-                ));
-                if let Some(h) = &s.histograms {
-                    wake_up.rows.push((base.clone(), h.wake_up.clone()));
-                    compute.rows.push((base.clone(), h.compute.clone()));
-                    response
-                        .rows
-                        .push((base.clone(), h.sensor_to_command.clone()));
-                }
-                heartbeat
-                    .rows
-                    .push((base.clone(), s.heartbeat_age_ms * 1e-3));
-                telemetry
-                    .rows
-                    .push((with(&[("side", "published")]), s.telemetry_published as f64));
-                telemetry
-                    .rows
-                    .push((with(&[("side", "dropped")]), s.telemetry_dropped as f64));
-            }
-            if let Some(st) = status {
-                let name = label_value(st.model.as_ref().map_or("none", |m| m.name.as_str()));
-                generation
-                    .rows
-                    .push((with(&[("model", &name)]), st.generation as f64));
-                swaps
-                    .rows
-                    .push((with(&[("outcome", "done")]), st.swaps.done as f64));
-                swaps
-                    .rows
-                    .push((with(&[("outcome", "refused")]), st.swaps.refused as f64));
+            if let Some(status) = &seen.status {
+                status_rows(&mut rows, &at, status);
             }
         }
-        (
-            vec![
-                up,
-                ticks,
-                misses,
-                stale,
-                refused,
-                faults,
-                latched,
-                generation,
-                swaps,
-                heartbeat,
-                telemetry,
-                requests,
-                live_view,
-                live_clients,
-            ],
-            vec![wake_up, compute, response],
-        )
+        rows
+    }
+}
+
+/// What the bridge itself saw of an instance: whether it answered, the telemetry it
+/// forwarded, the live view, the remote requests.
+fn bridge_rows(rows: &mut Rows, at: &Instance, seen: &Seen) {
+    let up = seen.unreachable.is_none() && seen.stats.is_some();
+    rows.push(
+        "tribo_up",
+        at.base(),
+        Value::Number(f64::from(u8::from(up))),
+    );
+    rows.push(
+        "tribo_telemetry_samples",
+        at.with(&[("side", "forwarded")]),
+        Value::Number(seen.telemetry_forwarded as f64),
+    );
+    if let Some(v) = &seen.live_view {
+        for (side, n) in [("sent", v.sent), ("lost", v.lost)] {
+            let labels = at.with(&[("side", side)]);
+            rows.push("tribo_live_view_messages", labels, Value::Number(n as f64));
+        }
+        rows.push(
+            "tribo_live_view_clients",
+            at.base(),
+            Value::Number(v.clients as f64),
+        );
+    }
+    for (outcome, counts) in [("served", &seen.requests), ("refused", &seen.refused)] {
+        for (command, n) in counts {
+            let labels = at.with(&[("command", command), ("outcome", outcome)]);
+            rows.push("tribo_remote_requests", labels, Value::Number(*n as f64));
+        }
+    }
+}
+
+/// The daemon's `stats`: every declared counter at its family's row, the latched faults,
+/// the heartbeat and the histograms.
+fn stats_rows(rows: &mut Rows, at: &Instance, s: &StatsAnswer) {
+    for (field, value) in s.counted.values().chain(s.written.values()) {
+        let Some(export) = field.export else { continue };
+        let label = Family::named(export.family).and_then(|f| f.label);
+        let labels = match (label, export.label) {
+            (Some(key), Some(value)) => at.with(&[(key, value)]),
+            _ => at.base(),
+        };
+        rows.push(export.family, labels, Value::Number(value as f64));
+    }
+    for (kind, latched) in [
+        ("model", s.model_fault.is_some()),
+        ("sensor", s.sensor_fault),
+    ] {
+        let labels = at.with(&[("kind", kind)]);
+        let value = Value::Number(f64::from(u8::from(latched)));
+        rows.push("tribo_fault_latched", labels, value);
+    }
+    rows.push(
+        "tribo_heartbeat_age_seconds",
+        at.base(),
+        Value::Number(s.heartbeat_age_ms * 1e-3),
+    );
+    if let Some(h) = &s.histograms {
+        for (family, buckets) in [
+            ("tribo_wake_up_latency_seconds", &h.wake_up),
+            ("tribo_compute_seconds", &h.compute),
+            ("tribo_sensor_to_command_seconds", &h.sensor_to_command),
+        ] {
+            rows.push(family, at.base(), Value::Histogram(buckets.clone()));
+        }
+    }
+}
+
+/// The daemon's `status`: the active model and the swaps.
+fn status_rows(rows: &mut Rows, at: &Instance, st: &StatusAnswer) {
+    let name = label_value(st.model.as_ref().map_or("none", |m| m.name.as_str()));
+    rows.push(
+        "tribo_model_generation",
+        at.with(&[("model", &name)]),
+        Value::Number(st.generation as f64),
+    );
+    for (outcome, n) in [("done", st.swaps.done), ("refused", st.swaps.refused)] {
+        let labels = at.with(&[("outcome", outcome)]);
+        rows.push("tribo_swaps", labels, Value::Number(n as f64));
     }
 }
 
 impl Collector for Figures {
     fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
-        let (families, histograms) = self.families();
-        for family in families {
-            family.encode(&mut encoder)?;
-        }
-        for histogram in histograms {
-            histogram.encode(&mut encoder)?;
-        }
-        Ok(())
+        self.rows().encode(&mut encoder)
     }
 }
 

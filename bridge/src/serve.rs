@@ -11,14 +11,13 @@
 //! never reads costs the feed thread a dropped put, and the daemon a full subscriber
 //! queue (which it counts and does not wait for).
 
-use std::collections::BTreeMap;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tribo_protocol::control::{Authority, Request, StatsAnswer, StatusAnswer};
+use tribo_protocol::control::{Authority, Request};
 use tribo_protocol::{EventSample, TelemetrySample, WeightsSample};
 use tribo_rt::control::ControlClient;
 use tribo_rt::feed::{Feed, FeedSubscriber};
@@ -27,56 +26,10 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
-use crate::access::Roles;
-use crate::keys;
+use crate::board::{Board, LOOK_WAIT, with_seen};
 use crate::live::Kind;
-
-/// What the bridge last saw of one instance: `/metrics` and the logs read it.
-#[derive(Debug, Clone, Default)]
-pub struct Seen {
-    /// The newest status answer.
-    pub status: Option<StatusAnswer>,
-    /// The newest stats answer.
-    pub stats: Option<StatsAnswer>,
-    /// The newest status and stats answers as the daemon sent them: what a query gets
-    /// while the daemon is busy with a command.
-    pub texts: Option<(String, String)>,
-    /// Why the instance did not answer last time, if it did not.
-    pub unreachable: Option<String>,
-    /// Telemetry samples forwarded.
-    pub telemetry_forwarded: u64,
-    /// Telemetry samples the bridge saw missing (gaps in their sequence).
-    pub telemetry_gaps: u64,
-    /// Events forwarded.
-    pub events_forwarded: u64,
-    /// Remote requests answered, by command.
-    pub requests: BTreeMap<String, u64>,
-    /// Remote requests refused by the bridge (`[remote] allow`), by command.
-    pub refused: BTreeMap<String, u64>,
-    /// The live view's figures, when it is served.
-    pub live_view: Option<crate::live::LiveCounts>,
-}
-
-/// Every served instance's [`Seen`], by instance.
-pub type Board = Arc<Mutex<BTreeMap<String, Seen>>>;
-
-/// Runs `f` on what the bridge saw of `instance`.
-pub fn with_seen(board: &Board, instance: &str, f: impl FnOnce(&mut Seen)) {
-    let mut map = board.lock().unwrap_or_else(|p| p.into_inner());
-    f(map.entry(instance.to_owned()).or_default());
-}
-
-/// Counts a request for `command` the bridge passed on (`served`) or refused itself.
-pub fn count_request(board: &Board, instance: &str, command: &str, served: bool) {
-    with_seen(board, instance, |s| {
-        let counts = if served {
-            &mut s.requests
-        } else {
-            &mut s.refused
-        };
-        *counts.entry(command.to_owned()).or_default() += 1;
-    });
-}
+use tribo_remote::access::Roles;
+use tribo_remote::keys;
 
 /// What one instance's threads need.
 #[derive(Clone)]
@@ -304,11 +257,6 @@ fn reply(query: &Query, key: &str, answer: Result<String, String>) {
         tracing::debug!("reply: {e}");
     }
 }
-
-/// How long a status or stats query waits for the daemon before it is answered with the
-/// bridge's latest look (the daemon's control thread answers one request at a time, and a
-/// swap with a shadow trial holds it).
-pub const LOOK_WAIT: Duration = Duration::from_secs(1);
 
 /// The latest look's answer for `leaf` ([`keys::STATUS`] or [`keys::STATS`]).
 fn latest(board: &Board, instance: &str, leaf: &str) -> Option<String> {

@@ -3,12 +3,12 @@
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use tribo_bridge::keys;
-use tribo_bridge::remote::{Remote, RemoteError};
 use tribo_protocol::control::{StatsAnswer, StatusAnswer};
+use tribo_remote::client::{Remote, RemoteError};
+use tribo_remote::keys;
 use tribo_rt::ExitCode;
 
-use crate::remote::remote_failed;
+use crate::failed::remote_failed;
 
 /// One instance as `fleet` shows it.
 #[derive(Debug, serde::Serialize)]
@@ -51,10 +51,13 @@ fn fleet_lines(session: &Remote, timeout: Duration) -> Result<Vec<FleetLine>, Re
         };
         let entry = fleet_entry(&mut lines, rig, instance);
         if let Ok(Ok(s)) = answer.map(|t| serde_json::from_str::<StatsAnswer>(&t)) {
-            entry.ticks = Some(s.ticks);
-            entry.deadline_misses = Some(s.deadline_misses);
-            entry.faults =
-                Some(s.sensor_faults + s.model_overruns + u64::from(s.model_fault.is_some()));
+            entry.ticks = Some(s.counted.ticks);
+            entry.deadline_misses = Some(s.counted.deadline_misses);
+            entry.faults = Some(
+                s.counted.sensor_faults
+                    + s.counted.model_overruns
+                    + u64::from(s.model_fault.is_some()),
+            );
             entry.wake_up_p99_us = Some(s.wake_up_p99_ns as f64 * 1e-3);
         }
     }

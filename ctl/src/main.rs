@@ -10,6 +10,8 @@
 
 mod answer;
 #[cfg(feature = "remote")]
+mod failed;
+#[cfg(feature = "remote")]
 mod fleet;
 #[cfg(feature = "remote")]
 mod remote;

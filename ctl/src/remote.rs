@@ -3,14 +3,15 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use tribo_bridge::access::ANONYMOUS;
-use tribo_bridge::keys;
-use tribo_bridge::remote::{Remote, RemoteError};
-use tribo_bridge::session::{Credentials, Tls};
 use tribo_protocol::TelemetrySample;
 use tribo_protocol::control::{Request, Response};
+use tribo_remote::access::ANONYMOUS;
+use tribo_remote::client::Remote;
+use tribo_remote::keys;
+use tribo_remote::session::{Credentials, Tls};
 use tribo_rt::ExitCode;
 
+use crate::failed::remote_failed;
 use crate::request::{self, Paths};
 use crate::watch::Latency;
 use crate::{Args, Command, answer};
@@ -56,20 +57,12 @@ impl Net {
     }
 }
 
-pub(crate) fn remote_failed(e: &RemoteError) -> ExitCode {
-    eprintln!("triboctl: {e}");
-    match e {
-        RemoteError::Timeout { .. } | RemoteError::Zenoh(_) => ExitCode::Failed,
-        RemoteError::Session(_) | RemoteError::Unserved { .. } => ExitCode::Ipc,
-    }
-}
-
 /// Everything with `--remote`.
 pub(crate) fn run(args: &Args) -> ExitCode {
     let net = &args.net;
     let endpoint = net.remote[0].as_str();
     if let Some(file) = &net.password_file
-        && let Err(e) = tribo_bridge::access::check_private(file)
+        && let Err(e) = tribo_remote::access::check_private(file)
     {
         eprintln!("triboctl: --password-file {e}");
         return ExitCode::Usage;

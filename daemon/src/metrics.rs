@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use serde::Serialize;
 use tribo_plugin_api::host::EstimateError;
 use tribo_protocol::control::{COMPUTE_BUCKETS_NS, LATENCY_BUCKETS_NS, StatsAnswer};
+use tribo_protocol::figures::{LoopCells, LoopCounters, WriterCells};
 use tribo_rt::stats::{Latency, Percentiles};
 
 /// The loop's latency histograms, ns.
@@ -207,54 +208,24 @@ impl SharedHistogram {
     }
 }
 
-/// Figures the loop publishes while it runs, read by the writer thread for the live stats
-/// file. The loop only does relaxed stores and adds; every percentile is computed by the
-/// reader.
+/// Figures the loop publishes while it runs, read by the control thread (`stats`) and the
+/// writer thread (the live stats file). The loop only does relaxed stores and adds; every
+/// percentile is computed by the reader.
 #[derive(Debug)]
 pub struct Live {
-    /// Ticks run.
-    pub ticks: AtomicU64,
+    /// What the loop counts, stored once per tick ([`Live::publish`]).
+    pub counted: LoopCells,
+    /// What the writer thread counts.
+    pub written: WriterCells,
     /// Bumped on every iteration of the loop, ticking or waiting: the watchdog's evidence
     /// that the loop is alive.
     pub heartbeat: AtomicU64,
     /// Microseconds since the heartbeat last moved, as the supervisor last saw it.
     pub heartbeat_age_us: AtomicU64,
-    /// Deadline misses.
-    pub deadline_misses: AtomicU64,
-    /// Misses after a tick that ran past the next release.
-    pub misses_after_long_tick: AtomicU64,
-    /// Misses with a late wake-up.
-    pub misses_late_wake_up: AtomicU64,
-    /// Stale ticks.
-    pub stale_ticks: AtomicU64,
-    /// Invalid samples.
-    pub invalid_samples: AtomicU64,
-    /// Sequence gaps.
-    pub sequence_gaps: AtomicU64,
     /// The active model's fault, written by the loop alone ([`Live::publish_model_fault`]).
     model_fault: AtomicU64,
-    /// Estimates that ran over the swap budget.
-    pub model_overruns: AtomicU64,
     /// The sensor fault is latched.
     pub sensor_fault: AtomicBool,
-    /// Refused samples by kind, plant restarts, sensor faults.
-    pub refused_non_finite: AtomicU64,
-    /// See [`Counters::refused_time`].
-    pub refused_time: AtomicU64,
-    /// See [`Counters::refused_belt_speed`].
-    pub refused_belt_speed: AtomicU64,
-    /// See [`Counters::plant_restarts`].
-    pub plant_restarts: AtomicU64,
-    /// See [`Counters::sensor_faults`].
-    pub sensor_faults: AtomicU64,
-    /// Trace rows lost (queue full or the file not writable).
-    pub lost_trace_rows: AtomicU64,
-    /// Telemetry samples published (by the writer thread).
-    pub telemetry_published: AtomicU64,
-    /// Telemetry samples a subscriber missed (its queue was full, or it died).
-    pub telemetry_dropped: AtomicU64,
-    /// Events a subscriber missed.
-    pub events_dropped: AtomicU64,
     /// Wake-up latency, 1 us buckets up to 10 ms.
     pub wake_up: SharedHistogram,
     /// Compute time, 10 ns buckets up to 100 us.
@@ -266,27 +237,12 @@ pub struct Live {
 impl Default for Live {
     fn default() -> Self {
         Self {
-            ticks: AtomicU64::new(0),
+            counted: LoopCells::default(),
+            written: WriterCells::default(),
             heartbeat: AtomicU64::new(0),
             heartbeat_age_us: AtomicU64::new(0),
-            deadline_misses: AtomicU64::new(0),
-            misses_after_long_tick: AtomicU64::new(0),
-            misses_late_wake_up: AtomicU64::new(0),
-            stale_ticks: AtomicU64::new(0),
-            invalid_samples: AtomicU64::new(0),
-            sequence_gaps: AtomicU64::new(0),
             model_fault: AtomicU64::new(0),
-            model_overruns: AtomicU64::new(0),
             sensor_fault: AtomicBool::new(false),
-            refused_non_finite: AtomicU64::new(0),
-            refused_time: AtomicU64::new(0),
-            refused_belt_speed: AtomicU64::new(0),
-            plant_restarts: AtomicU64::new(0),
-            sensor_faults: AtomicU64::new(0),
-            lost_trace_rows: AtomicU64::new(0),
-            telemetry_published: AtomicU64::new(0),
-            telemetry_dropped: AtomicU64::new(0),
-            events_dropped: AtomicU64::new(0),
             wake_up: SharedHistogram::new(1_000, 10_000),
             compute: SharedHistogram::new(10, 10_000),
             sensor_to_command: SharedHistogram::new(1_000, 10_000),
@@ -307,24 +263,7 @@ impl Live {
 
     /// Publishes the counters of `stats`.
     pub fn publish(&self, stats: &Stats) {
-        let r = Ordering::Relaxed;
-        self.ticks.store(stats.counters.ticks, r);
-        self.deadline_misses
-            .store(stats.counters.deadline_misses, r);
-        self.misses_after_long_tick
-            .store(stats.counters.misses_after_long_tick, r);
-        self.misses_late_wake_up
-            .store(stats.counters.misses_late_wake_up, r);
-        self.stale_ticks.store(stats.counters.stale_ticks, r);
-        self.invalid_samples
-            .store(stats.counters.invalid_samples, r);
-        self.sequence_gaps.store(stats.counters.sequence_gaps, r);
-        let c = &stats.counters;
-        self.refused_non_finite.store(c.refused_non_finite, r);
-        self.refused_time.store(c.refused_time, r);
-        self.refused_belt_speed.store(c.refused_belt_speed, r);
-        self.plant_restarts.store(c.plant_restarts, r);
-        self.sensor_faults.store(c.sensor_faults, r);
+        self.counted.store(&stats.counters);
     }
 
     /// The active model's latched fault, as the loop last published it.
@@ -353,25 +292,10 @@ impl Live {
     pub fn snapshot(&self) -> StatsAnswer {
         let r = Ordering::Relaxed;
         StatsAnswer {
-            ticks: self.ticks.load(r),
-            deadline_misses: self.deadline_misses.load(r),
-            misses_after_long_tick: self.misses_after_long_tick.load(r),
-            misses_late_wake_up: self.misses_late_wake_up.load(r),
-            stale_ticks: self.stale_ticks.load(r),
+            counted: self.counted.load(),
+            written: self.written.load(),
             sensor_fault: self.sensor_fault.load(r),
-            sensor_faults: self.sensor_faults.load(r),
-            invalid_samples: self.invalid_samples.load(r),
-            refused_non_finite: self.refused_non_finite.load(r),
-            refused_time: self.refused_time.load(r),
-            refused_belt_speed: self.refused_belt_speed.load(r),
-            plant_restarts: self.plant_restarts.load(r),
-            sequence_gaps: self.sequence_gaps.load(r),
             model_fault: self.model_fault().map(|e| e.to_string()),
-            model_overruns: self.model_overruns.load(r),
-            lost_trace_rows: self.lost_trace_rows.load(r),
-            telemetry_published: self.telemetry_published.load(r),
-            telemetry_dropped: self.telemetry_dropped.load(r),
-            events_dropped: self.events_dropped.load(r),
             wake_up_p50_ns: self.wake_up.quantile(0.5),
             wake_up_p99_ns: self.wake_up.quantile(0.99),
             wake_up_p99_9_ns: self.wake_up.quantile(0.999),
@@ -398,46 +322,17 @@ impl Live {
 }
 
 /// The counts of one run, kept by the loop and reported in the summary.
+pub type Counters = LoopCounters;
+
+/// What the allocation audit counted on the loop thread while the loop ran.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
-pub struct Counters {
-    /// Control ticks run.
-    pub ticks: u64,
-    /// Ticks with zero force because the sensor was stale.
-    pub stale_ticks: u64,
-    /// Sensor samples refused, all kinds.
-    pub invalid_samples: u64,
-    /// ... for a non-finite value.
-    pub refused_non_finite: u64,
-    /// ... for a timestamp not after the previous sample's (repeated or backwards).
-    pub refused_time: u64,
-    /// ... for a belt speed out of range.
-    pub refused_belt_speed: u64,
-    /// New plant runs seen (the sequence started over).
-    pub plant_restarts: u64,
-    /// Times the sensor fault latched (samples went stale).
-    pub sensor_faults: u64,
-    /// Sensor samples that never arrived (sequence numbers skipped; refused ones did
-    /// arrive).
-    pub sequence_gaps: u64,
-    /// Sensor samples overtaken by newer ones before a tick used them (realtime).
-    pub skipped_samples: u64,
-    /// Events (to the log) and reports (to the control thread) lost to a full queue.
-    pub lost_events: u64,
-    /// Allocations of tribo's code on the loop thread while the loop ran (none is the
-    /// claim; `None` when the binary does not audit them).
+pub struct Allocations {
+    /// Allocations of tribo's code (none is the claim; `None` when the binary does not
+    /// audit them).
     pub loop_allocations: Option<u64>,
-    /// Allocations inside iceoryx2's calls on the loop thread (one per sent sample with
-    /// iceoryx2 0.10, and connection set-ups).
+    /// Allocations inside iceoryx2's calls (one per sent sample with iceoryx2 0.10, and
+    /// connection set-ups).
     pub ipc_allocations: Option<u64>,
-    /// Deadline misses under the overrun policy.
-    pub deadline_misses: u64,
-    /// Misses because the previous tick ran past this release (compute, IPC, the model).
-    pub misses_after_long_tick: u64,
-    /// Misses because the thread woke up late although the previous tick had finished (the
-    /// OS: scheduling, interrupts, the hypervisor).
-    pub misses_late_wake_up: u64,
-    /// Ticks whose command was saturated.
-    pub saturated_ticks: u64,
 }
 
 /// Counters and the recent-history window of one run.
@@ -445,6 +340,8 @@ pub struct Counters {
 pub struct Stats {
     /// The counts.
     pub counters: Counters,
+    /// The allocation audit's counts, known when the loop has ended.
+    pub allocations: Allocations,
     /// Latency histograms.
     pub latency: LoopLatency,
     sum_e2: f64,
@@ -461,6 +358,9 @@ pub struct Summary {
     /// The counts (flattened into the JSON).
     #[serde(flatten)]
     pub counters: Counters,
+    /// The allocation audit's counts (flattened too).
+    #[serde(flatten)]
+    pub allocations: Allocations,
     /// Trace rows lost: dropped from a full queue, or given up when the file could not be
     /// written.
     pub dropped_trace_rows: u64,
@@ -490,6 +390,7 @@ impl Stats {
         let n = window_ticks.max(1);
         Self {
             counters: Counters::default(),
+            allocations: Allocations::default(),
             latency: LoopLatency::default(),
             sum_e2: 0.0,
             n_e: 0,
@@ -540,6 +441,7 @@ impl Stats {
         let n = e.len().max(1) as f64;
         Summary {
             counters: self.counters,
+            allocations: self.allocations,
             dropped_trace_rows,
             trace_error: None,
             model_fault,
@@ -589,8 +491,8 @@ impl std::fmt::Display for Summary {
             )?;
         }
         if let (Some(ours), Some(ipc)) = (
-            self.counters.loop_allocations,
-            self.counters.ipc_allocations,
+            self.allocations.loop_allocations,
+            self.allocations.ipc_allocations,
         ) {
             writeln!(
                 f,

@@ -792,7 +792,7 @@ impl Feeds {
         } else {
             (self.next_s + self.interval_s).max(r.time_s)
         };
-        let dropped = &self.live.telemetry_dropped;
+        let dropped = &self.live.written.telemetry_dropped;
         let sample = TelemetrySample {
             sequence: self.telemetry_sequence,
             loop_timestamp_ns: r.sent_ns,
@@ -816,6 +816,7 @@ impl Feeds {
         match telemetry.publish(sample) {
             Ok(delivery) => {
                 self.live
+                    .written
                     .telemetry_published
                     .fetch_add(1, Ordering::Relaxed);
                 dropped.fetch_add(delivery.dropped as u64, Ordering::Relaxed);
@@ -866,11 +867,15 @@ impl Feeds {
         match self.events.publish(*event) {
             Ok(delivery) => {
                 self.live
+                    .written
                     .events_dropped
                     .fetch_add(delivery.dropped as u64, Ordering::Relaxed);
             }
             Err(e) => {
-                self.live.events_dropped.fetch_add(1, Ordering::Relaxed);
+                self.live
+                    .written
+                    .events_dropped
+                    .fetch_add(1, Ordering::Relaxed);
                 tracing::debug!("events: {e}");
             }
         }

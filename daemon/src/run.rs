@@ -408,13 +408,13 @@ fn past_duration(cfg: &DaemonConfig, start_ns: u64, now: u64) -> bool {
 
 /// The one-line `STATUS=` for systemd.
 fn status_line(live: &Live) -> String {
-    let r = Ordering::Relaxed;
+    let c = live.counted.load();
     format!(
         "ticks {}, misses {}, stale {}, invalid samples {}, model fault: {}",
-        live.ticks.load(r),
-        live.deadline_misses.load(r),
-        live.stale_ticks.load(r),
-        live.invalid_samples.load(r),
+        c.ticks,
+        c.deadline_misses,
+        c.stale_ticks,
+        c.invalid_samples,
         live.model_fault()
             .map_or_else(|| "none".to_owned(), |e| e.to_string())
     )
@@ -581,8 +581,8 @@ fn run_loaded(
         tracing::info!(sequence, "the plant finished its run");
     }
     let (mut stats, model_fault, dropped, slots) = tick.into_parts();
-    stats.counters.loop_allocations = loop_allocations.map(|a| a.tribo);
-    stats.counters.ipc_allocations = loop_allocations.map(|a| a.ipc);
+    stats.allocations.loop_allocations = loop_allocations.map(|a| a.tribo);
+    stats.allocations.ipc_allocations = loop_allocations.map(|a| a.ipc);
     notify::stopping();
     if let Some(control) = control {
         control.finish();

@@ -427,15 +427,14 @@ impl Tick {
     /// Publishes the live figures, the model's fault among them: the loop is the only
     /// writer of what it holds (a swap, rollback or reset clears a fault by changing what
     /// the loop holds, never by a write from another thread).
-    fn publish(&self) {
+    fn publish(&mut self) {
+        let models = self.controller.models();
+        let c = &mut self.stats.counters;
+        c.lost_trace_rows = self.recorder.lost_rows();
+        c.model_overruns = models.overruns;
+        c.lost_events = self.recorder.dropped_events + models.lost_reports;
         self.live.publish(&self.stats);
         self.live.publish_model_fault(self.controller.model_fault());
-        self.live
-            .lost_trace_rows
-            .store(self.recorder.lost_rows(), Ordering::Relaxed);
-        self.live
-            .model_overruns
-            .store(self.controller.models().overruns, Ordering::Relaxed);
     }
 
     /// The counters so far.
@@ -447,8 +446,7 @@ impl Tick {
     /// queues counted in), the model's fault in words, the trace rows dropped, and the
     /// instances still held (to be retired off the loop).
     pub fn into_parts(mut self) -> (Stats, Option<String>, u64, Vec<Slot>) {
-        self.stats.counters.lost_events =
-            self.recorder.dropped_events + self.controller.models().lost_reports;
+        self.publish();
         let fault = self.controller.model_fault().map(|kind| {
             let detail = self
                 .controller

@@ -12,6 +12,8 @@ use std::path::PathBuf;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::figures::{LoopCounters, WriterCounters};
+
 /// Bytes of text one message holds.
 pub const BODY_BYTES: usize = 8184;
 
@@ -569,48 +571,16 @@ pub struct JobStatus {
 /// The answer to [`Request::Stats`]: the loop's figures so far.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StatsAnswer {
-    /// Control ticks run.
-    pub ticks: u64,
-    /// Deadline misses.
-    pub deadline_misses: u64,
-    /// ... because the previous tick ran long.
-    pub misses_after_long_tick: u64,
-    /// ... because the thread woke up late.
-    pub misses_late_wake_up: u64,
-    /// Ticks with zero force on a stale sensor.
-    pub stale_ticks: u64,
+    /// What the loop counts (flattened: each counter is a field of the answer).
+    #[serde(flatten)]
+    pub counted: LoopCounters,
+    /// What the writer thread counts (flattened too).
+    #[serde(flatten)]
+    pub written: WriterCounters,
     /// True while the sensor fault is latched.
     pub sensor_fault: bool,
-    /// Times the sensor fault latched.
-    pub sensor_faults: u64,
-    /// Sensor samples refused, all kinds.
-    pub invalid_samples: u64,
-    /// ... for a non-finite value.
-    pub refused_non_finite: u64,
-    /// ... for a timestamp not after the previous one.
-    pub refused_time: u64,
-    /// ... for a belt speed out of range.
-    pub refused_belt_speed: u64,
-    /// New plant runs seen.
-    pub plant_restarts: u64,
-    /// Sensor samples that never arrived.
-    pub sequence_gaps: u64,
     /// The active model's latched fault.
     pub model_fault: Option<String>,
-    /// Model calls over their time budget.
-    pub model_overruns: u64,
-    /// Trace rows lost (queue full or file failed).
-    pub lost_trace_rows: u64,
-    /// Telemetry samples the writer thread published.
-    #[serde(default)]
-    pub telemetry_published: u64,
-    /// Telemetry samples a subscriber missed (a full queue: one that does not read, or
-    /// died); the loop never waits for one.
-    #[serde(default)]
-    pub telemetry_dropped: u64,
-    /// Events a subscriber missed.
-    #[serde(default)]
-    pub events_dropped: u64,
     /// Wake-up latency, median, ns.
     pub wake_up_p50_ns: u64,
     /// ... p99.

@@ -25,6 +25,7 @@
 #![forbid(unsafe_code)]
 
 pub mod control;
+pub mod figures;
 
 use iceoryx2::prelude::*;
 

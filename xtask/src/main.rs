@@ -412,6 +412,32 @@ fn test(extra: &[String]) -> Result<()> {
     Ok(())
 }
 
+/// Where `docs/remote.md`'s metrics table begins and ends.
+const TABLE_MARKS: (&str, &str) = (
+    "<!-- the metrics table: written by `cargo xtask figures` from tribo_protocol::figures -->\n",
+    "<!-- end of the metrics table -->",
+);
+
+/// Writes `docs/remote.md`'s metrics table from the one declaration of the figures (the
+/// protocol crate's test checks that it is current).
+fn figures() -> Result<()> {
+    let path = root().join("docs/remote.md");
+    let docs = std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+    let (begin, end) = TABLE_MARKS;
+    let (Some(a), Some(b)) = (docs.find(begin), docs.find(end)) else {
+        bail!(
+            "{} has no metrics table marks ({begin:?} ... {end:?})",
+            path.display()
+        );
+    };
+    let a = a + begin.len();
+    let table = tribo_protocol::figures::markdown_table();
+    let updated = format!("{}{table}{}", &docs[..a], &docs[b..]);
+    std::fs::write(&path, updated).with_context(|| format!("{}", path.display()))?;
+    println!("wrote {}'s metrics table", path.display());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let result = match args.first().map(String::as_str) {
@@ -436,9 +462,10 @@ fn main() -> ExitCode {
         Some("setup") => system_packages(),
         Some("bench") => bench::run(&args[1..]),
         Some("deb") => deb::run(&args[1..]),
+        Some("figures") => figures(),
         _ => {
             eprintln!(
-                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask deb [--version V] [--bin-dir DIR] [--out DIR] | cargo xtask bench [REV]"
+                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask deb [--version V] [--bin-dir DIR] [--out DIR] | cargo xtask bench [REV] | cargo xtask figures"
             );
             return ExitCode::from(2);
         }

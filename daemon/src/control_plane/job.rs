@@ -90,6 +90,7 @@ impl Manager {
         self.job.as_ref().map(|j| {
             let done = j.ticks_at_send.map_or(0, |at| {
                 self.figures
+                    .counted
                     .ticks
                     .load(Ordering::Relaxed)
                     .saturating_sub(at)

@@ -310,8 +310,8 @@ impl Manager {
             model: book.active_record().map(|m| m.library.name().to_owned()),
             fault,
             sensor_fault: self.figures.sensor_fault.load(Ordering::Relaxed),
-            ticks: self.figures.ticks.load(Ordering::Relaxed),
-            deadline_misses: self.figures.deadline_misses.load(Ordering::Relaxed),
+            ticks: self.figures.counted.ticks.load(Ordering::Relaxed),
+            deadline_misses: self.figures.counted.deadline_misses.load(Ordering::Relaxed),
             job: self.job_status(),
         }
     }

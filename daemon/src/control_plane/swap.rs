@@ -101,7 +101,7 @@ impl Manager {
         )));
         let prepared = now_ns();
         if let Some(job) = &mut self.job {
-            job.ticks_at_send = Some(self.figures.ticks.load(Ordering::Relaxed));
+            job.ticks_at_send = Some(self.figures.counted.ticks.load(Ordering::Relaxed));
             job.generation = Some(generation);
         }
         let command = Command::Swap {

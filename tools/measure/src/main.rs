@@ -9,6 +9,7 @@ use tribo_rt::ExitCode;
 
 mod measure;
 mod plot;
+mod run;
 mod swap;
 
 use measure::{Options, measure};

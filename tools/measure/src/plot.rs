@@ -8,7 +8,7 @@ use std::path::Path;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::measure::Run;
+use crate::run::Run;
 
 /// A time to mark on the time axis: `CLOCK_MONOTONIC` ns, and its label.
 pub struct Mark {

@@ -17,7 +17,8 @@ use tribo_protocol::control::{Request, Response};
 use tribo_rt::control::ControlClient;
 use tribo_rt::realtime::HostFacts;
 
-use crate::measure::{Options, Report, Run, one_run, one_run_with, write_runs};
+use crate::measure::{Options, Report, one_run, one_run_with, write_runs};
+use crate::run::Run;
 
 /// The swap measurement: the host and run settings of a latency report, and the burst's
 /// verdict (the runs are the verdict's).
@@ -215,7 +216,9 @@ impl std::fmt::Display for SwapTimes {
 /// The loop's deadline misses and stale ticks so far.
 fn counts(client: &ControlClient) -> (u64, u64) {
     match client.call(&Request::Stats, Duration::from_secs(5)) {
-        Ok(Ok(Response::Stats(stats))) => (stats.deadline_misses, stats.stale_ticks),
+        Ok(Ok(Response::Stats(stats))) => {
+            (stats.counted.deadline_misses, stats.counted.stale_ticks)
+        }
         _ => (0, 0),
     }
 }
