@@ -241,22 +241,30 @@ fn the_live_view_shows_each_tick_as_the_recording_holds_it_and_a_stalled_viewer_
     assert_eq!(advertised.schema_name, "tribo.Telemetry");
     assert_eq!(advertised.schema_encoding.as_deref(), Some("jsonschema"));
     assert_eq!(advertised.schema, recorded_schema);
+    // The schema describes the message as sent: the same fields, each of its type.
     let schema: serde_json::Value = serde_json::from_str(&advertised.schema).unwrap();
-    for field in [
-        "time_s",
-        "position_m",
-        "velocity_m_per_s",
-        "error_m",
-        "force_n",
-        "estimate_n",
-        "measured_friction_n",
-        "model_generation",
-    ] {
-        assert!(
-            schema["properties"].get(field).is_some(),
-            "the schema has {field}"
-        );
+    let properties = schema["properties"]
+        .as_object()
+        .expect("the schema's properties");
+    let first: serde_json::Value = serde_json::from_slice(&recorded[0].1).unwrap();
+    let fields = first.as_object().expect("a telemetry message is an object");
+    assert_eq!(
+        properties.keys().collect::<Vec<_>>(),
+        fields.keys().collect::<Vec<_>>(),
+        "the schema's properties are the message's fields"
+    );
+    for (name, value) in fields {
+        let types = &properties[name]["type"];
+        let of = |t: &str| types == t || types.as_array().is_some_and(|a| a.iter().any(|x| x == t));
+        let fits = match value {
+            serde_json::Value::Number(n) if n.is_f64() => of("number"),
+            serde_json::Value::Number(_) => of("integer") || of("number"),
+            serde_json::Value::Null => of("null"),
+            _ => false,
+        };
+        assert!(fits, "{name} = {value} against the schema's {types}");
     }
+    assert!(properties.contains_key("position_m") && properties.contains_key("estimate_n"));
     for leaf in ["events", "weights"] {
         channel(&channels, &format!("/tribo/{instance}/{leaf}"));
     }

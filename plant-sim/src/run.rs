@@ -120,19 +120,7 @@ impl Trace {
             source,
         };
         let out = if tribo_rt::recording::is_mcap(path) {
-            let schema = tribo_rt::recording::object_schema(
-                "tribo.PlantTruth",
-                &[
-                    "time_s",
-                    "position_m",
-                    "velocity_m_per_s",
-                    "belt_speed_m_per_s",
-                    "force_n",
-                    "true_friction_n",
-                    "measured_friction_n",
-                ],
-                &["stuck", "actuator_stale"],
-            );
+            let schema = tribo_rt::recording::json_schema::<TraceRow>();
             let channel = tribo_rt::recording::Channel {
                 topic: "/plant/truth",
                 schema: "tribo.PlantTruth",
@@ -160,17 +148,7 @@ impl Trace {
                 0,
                 tribo_rt::recording::plant_ns(row.time_s),
                 tribo_rt::clock::now_ns(),
-                &serde_json::json!({
-                    "time_s": row.time_s,
-                    "position_m": row.position_m,
-                    "velocity_m_per_s": row.velocity_m_per_s,
-                    "belt_speed_m_per_s": row.belt_speed_m_per_s,
-                    "force_n": row.force_n,
-                    "true_friction_n": row.true_friction_n,
-                    "measured_friction_n": row.measured_friction_n,
-                    "stuck": u8::from(row.stuck),
-                    "actuator_stale": u8::from(row.actuator_stale),
-                }),
+                row,
             ),
         };
         written.map_err(|source| RunError::Trace {

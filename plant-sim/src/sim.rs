@@ -77,8 +77,10 @@ pub struct SensorModel {
     pub seed: u64,
 }
 
-/// Ground truth of one period, as written to the plant's trace.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Ground truth of one period, as written to the plant's trace (a CSV row, or the
+/// recording's `/plant/truth` message, its JSON Schema derived from this type).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, schemars::JsonSchema)]
+#[schemars(rename = "tribo.PlantTruth")]
 pub struct TraceRow {
     /// Time at the start of the period, s.
     pub time_s: f64,
@@ -94,10 +96,19 @@ pub struct TraceRow {
     pub true_friction_n: f64,
     /// What the force sensor reported at the start of the period, N (NaN without one).
     pub measured_friction_n: f64,
-    /// Whether the block sticks to the belt.
+    /// Whether the block sticks to the belt (1) or slides (0).
+    #[serde(serialize_with = "as_0_or_1")]
+    #[schemars(with = "u8")]
     pub stuck: bool,
-    /// Whether the force was zeroed because the actuator was stale.
+    /// Whether the force was zeroed because the actuator was stale (1).
+    #[serde(serialize_with = "as_0_or_1")]
+    #[schemars(with = "u8")]
     pub actuator_stale: bool,
+}
+
+/// A flag as the recording writes it, the number a plot draws.
+fn as_0_or_1<S: serde::Serializer>(flag: &bool, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_u8(u8::from(*flag))
 }
 
 impl TraceRow {

@@ -117,38 +117,39 @@ pub fn plant_ns(time_s: f64) -> u64 {
     }
 }
 
-/// A JSON Schema of an object whose `numbers` are numbers (or `null`, for NaN) and whose
-/// `integers` are integers.
-pub fn object_schema(title: &str, numbers: &[&str], integers: &[&str]) -> String {
-    let mut properties = serde_json::Map::new();
-    for name in numbers {
-        properties.insert(
-            (*name).to_owned(),
-            serde_json::json!({ "type": ["number", "null"] }),
-        );
+/// The JSON Schema of `T`, derived from its Rust type, as one line of text: a number may
+/// also be `null`, since serde_json writes NaN (a rig without a force sensor) as `null`.
+pub fn json_schema<T: schemars::JsonSchema>() -> String {
+    let mut schema = serde_json::Value::from(schemars::schema_for!(T));
+    numbers_nullable(&mut schema);
+    schema.to_string()
+}
+
+fn numbers_nullable(schema: &mut serde_json::Value) {
+    match schema {
+        serde_json::Value::Object(map) => {
+            if map.get("type").is_some_and(|t| t == "number") {
+                map.insert("type".to_owned(), serde_json::json!(["number", "null"]));
+            }
+            map.values_mut().for_each(numbers_nullable);
+        }
+        serde_json::Value::Array(items) => items.iter_mut().for_each(numbers_nullable),
+        _ => {}
     }
-    for name in integers {
-        properties.insert((*name).to_owned(), serde_json::json!({ "type": "integer" }));
-    }
-    serde_json::json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "type": "object",
-        "properties": properties,
-    })
-    .to_string()
 }
 
 /// The messages a recording and the live view share: each has one JSON Schema and one
 /// serialisation, so an MCAP file opened after a run and the Foxglove live view of the same
 /// run show the same fields under the same names.
 pub mod message {
+    use schemars::JsonSchema;
     use serde::Serialize;
     use tribo_protocol::{EventSample, TelemetrySample, WeightsSample, event_kind};
 
     /// One tick as observers see it (`/tribo/telemetry` in a recording,
     /// `/tribo/<instance>/telemetry` live).
-    #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+    #[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+    #[schemars(rename = "tribo.Telemetry")]
     pub struct Telemetry {
         /// Plant time of the sample used, s.
         pub time_s: f64,
@@ -184,20 +185,7 @@ pub mod message {
 
         /// The JSON Schema.
         pub fn json_schema() -> String {
-            super::object_schema(
-                Self::SCHEMA,
-                &[
-                    "time_s",
-                    "position_m",
-                    "velocity_m_per_s",
-                    "error_m",
-                    "force_n",
-                    "estimate_n",
-                    "measured_friction_n",
-                    "belt_speed_m_per_s",
-                ],
-                &["sensor_sequence", "tick", "model_generation", "flags"],
-            )
+            super::json_schema::<Self>()
         }
 
         /// The message of a telemetry feed's sample.
@@ -220,7 +208,8 @@ pub mod message {
     }
 
     /// One event (`/tribo/events`, `/tribo/<instance>/events`).
-    #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+    #[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+    #[schemars(rename = "tribo.Event")]
     pub struct Event<'a> {
         /// The loop's tick then.
         pub tick: u64,
@@ -240,18 +229,7 @@ pub mod message {
 
         /// The JSON Schema.
         pub fn json_schema() -> String {
-            serde_json::json!({
-                "$schema": "https://json-schema.org/draft/2020-12/schema",
-                "title": Self::SCHEMA,
-                "type": "object",
-                "properties": {
-                    "tick": { "type": "integer" },
-                    "model_generation": { "type": "integer" },
-                    "kind": { "type": "string" },
-                    "text": { "type": "string" },
-                },
-            })
-            .to_string()
+            super::json_schema::<Self>()
         }
 
         /// The message of an events feed's sample.
@@ -266,7 +244,8 @@ pub mod message {
     }
 
     /// A snapshot of the model's weights (`/tribo/weights`, `/tribo/<instance>/weights`).
-    #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+    #[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+    #[schemars(rename = "tribo.Weights")]
     pub struct Weights<'a> {
         /// Plant time, s.
         pub time_s: f64,
@@ -284,17 +263,7 @@ pub mod message {
 
         /// The JSON Schema.
         pub fn json_schema() -> String {
-            serde_json::json!({
-                "$schema": "https://json-schema.org/draft/2020-12/schema",
-                "title": Self::SCHEMA,
-                "type": "object",
-                "properties": {
-                    "time_s": { "type": "number" },
-                    "model_generation": { "type": "integer" },
-                    "weights": { "type": "array", "items": { "type": ["number", "null"] } },
-                },
-            })
-            .to_string()
+            super::json_schema::<Self>()
         }
 
         /// The message of a weights feed's sample.
@@ -309,11 +278,13 @@ pub mod message {
 
     /// An event as a log line, in the schema Foxglove's Log panel reads (`foxglove.Log`,
     /// on `/tribo/log` and `/tribo/<instance>/log`).
-    #[derive(Debug, Clone, PartialEq, Serialize)]
+    #[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+    #[schemars(rename = "foxglove.Log")]
     pub struct Log<'a> {
         /// When, as plant time.
         pub timestamp: Timestamp,
         /// 2 info, 3 warning, 4 error (Foxglove's levels).
+        #[schemars(extend("enum" = [2, 3, 4]))]
         pub level: u8,
         /// `<kind>: <text>`.
         pub message: String,
@@ -326,7 +297,7 @@ pub mod message {
     }
 
     /// A time in seconds and nanoseconds.
-    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, JsonSchema)]
     pub struct Timestamp {
         /// Whole seconds.
         pub sec: u32,
@@ -342,26 +313,7 @@ pub mod message {
 
         /// The JSON Schema (of the fields tribo fills).
         pub fn json_schema() -> String {
-            serde_json::json!({
-                "$schema": "https://json-schema.org/draft/2020-12/schema",
-                "title": Self::SCHEMA,
-                "type": "object",
-                "properties": {
-                    "timestamp": {
-                        "type": "object",
-                        "properties": {
-                            "sec": { "type": "integer", "minimum": 0 },
-                            "nsec": { "type": "integer", "minimum": 0 },
-                        },
-                    },
-                    "level": { "type": "integer", "enum": [2, 3, 4] },
-                    "message": { "type": "string" },
-                    "name": { "type": "string" },
-                    "file": { "type": "string" },
-                    "line": { "type": "integer", "minimum": 0 },
-                },
-            })
-            .to_string()
+            super::json_schema::<Self>()
         }
 
         /// Event `e` of instance `name`, logged at `time_ns` of plant time.
@@ -406,7 +358,13 @@ mod tests {
     fn a_recording_reads_back_with_its_schemas() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.mcap");
-        let schema = object_schema("t.Row", &["x"], &["n"]);
+        #[derive(serde::Serialize, schemars::JsonSchema)]
+        #[schemars(rename = "t.Row")]
+        struct Row {
+            x: f64,
+            n: u64,
+        }
+        let schema = json_schema::<Row>();
         let mut file = McapFile::create(
             &path,
             &[Channel {
@@ -418,8 +376,7 @@ mod tests {
         .unwrap();
         for n in 0..3u64 {
             let x = if n == 1 { f64::NAN } else { n as f64 * 0.5 };
-            file.write(0, n * 1000, 7, &serde_json::json!({ "x": x, "n": n }))
-                .unwrap();
+            file.write(0, n * 1000, 7, &Row { x, n }).unwrap();
         }
         file.finish().unwrap();
         let bytes = std::fs::read(&path).unwrap();
@@ -431,6 +388,14 @@ mod tests {
         assert_eq!(messages[2].log_time, 2000);
         let schema = messages[0].channel.schema.as_ref().unwrap();
         assert_eq!(schema.encoding, "jsonschema");
+        assert_eq!(schema.name, "t.Row");
+        let schema: serde_json::Value = serde_json::from_slice(&schema.data).unwrap();
+        assert_eq!(schema["title"], "t.Row");
+        assert_eq!(
+            schema["properties"]["x"]["type"],
+            serde_json::json!(["number", "null"])
+        );
+        assert_eq!(schema["properties"]["n"]["type"], "integer");
         let value: serde_json::Value = serde_json::from_slice(&messages[1].data).unwrap();
         assert!(value["x"].is_null());
         assert_eq!(value["n"], 1);

@@ -193,8 +193,9 @@ pub fn build(bin_dir: &Path, version: &str, out: &Path) -> Result<[PathBuf; 2]> 
 
 /// Installs `built` at `installed` without its debug information, which goes into the
 /// `-dbgsym` tree under `/usr/lib/debug/.build-id/`, as `dh_strip` puts it: a crash
-/// record's addresses are symbolised from there (`gdb`, `addr2line -e`). Returns the
-/// build ID ("" when the file has none).
+/// record's addresses are symbolised from there (`gdb`, `addr2line -e`). A file built
+/// without debug information (the release plugins) has nothing to split. Returns the
+/// build ID of what was split ("" when nothing was).
 fn split_debug(built: &Path, installed: &Path, dbg: &Path, library: bool) -> Result<String> {
     if !built.is_file() {
         bail!(
@@ -208,7 +209,8 @@ fn split_debug(built: &Path, installed: &Path, dbg: &Path, library: bool) -> Res
     let mut copy = Command::new("install");
     copy.args(["-m", mode]).arg(built).arg(installed);
     status(copy)?;
-    if id.len() > 2 {
+    let split = id.len() > 2 && has_debug_info(built)?;
+    if split {
         let debug = dbg
             .join("usr/lib/debug/.build-id")
             .join(&id[..2])
@@ -230,7 +232,13 @@ fn split_debug(built: &Path, installed: &Path, dbg: &Path, library: bool) -> Res
     }
     strip.arg(installed);
     status(strip)?;
-    Ok(id)
+    Ok(if split { id } else { String::new() })
+}
+
+/// Whether the ELF file has DWARF sections.
+fn has_debug_info(file: &Path) -> Result<bool> {
+    let sections = output(Command::new("readelf").args(["-S", "-W"]).arg(file))?;
+    Ok(sections.contains(".debug_info") || sections.contains(".debug_line"))
 }
 
 /// The ELF file's GNU build ID, in hex ("" when it has none).
