@@ -4,7 +4,7 @@
 //! The loop and its machine stay as they are: the bridge reads each instance's local
 //! feeds (`tribo/<instance>/telemetry` and `tribo/<instance>/events`, iceoryx2) and talks
 //! to its control service like a local `triboctl`; it serves them to the network under
-//! the key expressions of [`keys`]. Nothing the network does reaches the loop's thread:
+//! the key expressions of [`tribo_remote::keys`]. Nothing the network does reaches the loop's thread:
 //! a slow, dead or hostile remote peer meets the bridge, a separate process, whose only
 //! ways into `tribod` are the feeds' subscriber queues (which drop what they cannot hold)
 //! and the control service's requests (which `tribod` answers between ticks, as it does

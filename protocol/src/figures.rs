@@ -1,7 +1,7 @@
 //! The loop's counters, each declared once.
 //!
-//! A counter is one line of the `counters!` blocks below: its name, its meaning, and the Prometheus
-//! family (and label) it is exported under. From that line come the field of the plain
+//! A counter is one line of a `counters!` block below: its name, its meaning, and the
+//! Prometheus family (and label) it is exported under. From that line come the field of the plain
 //! struct its owner counts in ([`LoopCounters`], [`WriterCounters`]), the atomic the
 //! control thread reads it from while the loop runs ([`LoopCells`], [`WriterCells`]), its
 //! field in `stats` (the structs are flattened into
