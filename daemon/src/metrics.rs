@@ -362,7 +362,7 @@ pub struct Summary {
     #[serde(flatten)]
     pub allocations: Allocations,
     /// Trace rows lost: dropped from a full queue, or given up when the file could not be
-    /// written.
+    /// written (the counters' `lost_trace_rows`, once the writer has finished).
     pub dropped_trace_rows: u64,
     /// Why the trace could not be written, if it could not.
     pub trace_error: Option<String>,
@@ -425,12 +425,7 @@ impl Stats {
     }
 
     /// The summary so far.
-    pub fn summary(
-        &self,
-        window_s: f64,
-        dropped_trace_rows: u64,
-        model_fault: Option<String>,
-    ) -> Summary {
+    pub fn summary(&self, window_s: f64, model_fault: Option<String>) -> Summary {
         let x = &self.x[..self.filled];
         let e = &self.e[..self.filled];
         let (lo, hi) = x
@@ -442,7 +437,7 @@ impl Stats {
         Summary {
             counters: self.counters,
             allocations: self.allocations,
-            dropped_trace_rows,
+            dropped_trace_rows: self.counters.lost_trace_rows,
             trace_error: None,
             model_fault,
             window_s,
@@ -577,7 +572,7 @@ mod tests {
             s.on_tick(x, x * 0.5);
             s.counters.ticks = i as u64 + 1;
         }
-        let sum = s.summary(0.004, 0, None);
+        let sum = s.summary(0.004, None);
         assert_eq!(sum.limit_cycle_p2p_m, 2.0);
         assert_eq!(
             sum.steady_state_error_m,

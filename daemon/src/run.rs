@@ -593,11 +593,8 @@ fn run_loaded(
     // A trace that could not be written mid-run costs rows, never the run: the summary
     // and the log say how many and why.
     let report = writer.finish(WRITER_TIMEOUT);
-    let mut summary = stats.summary(
-        cfg.summary.window_s,
-        dropped + report.rows_lost,
-        model_fault,
-    );
+    stats.counters.lost_trace_rows = dropped + report.rows_lost;
+    let mut summary = stats.summary(cfg.summary.window_s, model_fault);
     summary.realtime = granted;
     summary.trace_error = report.error;
     result?;
