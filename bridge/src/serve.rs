@@ -17,12 +17,13 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tribo_protocol::control::{Authority, Request};
+use tribo_protocol::control::{Authority, Refusal, Refused, Request};
 use tribo_protocol::{EventSample, TelemetrySample, WeightsSample};
 use tribo_rt::control::ControlClient;
 use tribo_rt::feed::{Feed, FeedSubscriber};
 use tribo_rt::recording::{message, plant_ns};
 use zenoh::Wait;
+use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
@@ -224,34 +225,34 @@ struct Daemon {
 }
 
 impl Daemon {
-    /// Asks the instance; `Ok(Ok(answer))`, `Ok(Err(refusal))`, or `Err(why no answer)`.
-    fn ask(
-        &mut self,
-        instance: &str,
-        text: &str,
-        timeout: Duration,
-    ) -> Result<Result<String, String>, String> {
+    /// Asks the instance: its answer, its refusal, or ([`Refusal::Unreachable`]) why
+    /// there was no answer.
+    fn ask(&mut self, instance: &str, text: &str, timeout: Duration) -> Result<String, Refused> {
+        let unreachable = |why: String| Refused::new(Refusal::Unreachable, why);
         if self.client.is_none() {
-            self.client = Some(
-                ControlClient::connect(instance)
-                    .map_err(|e| format!("no tribod answers on instance {instance:?}: {e}"))?,
-            );
+            self.client = Some(ControlClient::connect(instance).map_err(|e| {
+                unreachable(format!("no tribod answers on instance {instance:?}: {e}"))
+            })?);
         }
         let client = self.client.as_ref().expect("connected above");
-        client.request(text, timeout).map_err(|e| {
+        client.request(text, timeout).unwrap_or_else(|e| {
             // A daemon that restarted has a new server port: connect again next time.
             self.client = None;
-            format!("instance {instance:?}: {e}")
+            Err(unreachable(format!("instance {instance:?}: {e}")))
         })
     }
 }
 
 /// Answers `query` on `key`, the queryable's own key (a query may be a wildcard:
-/// `tribo/**/status` is answered by every instance, each on its own key).
-fn reply(query: &Query, key: &str, answer: Result<String, String>) {
+/// `tribo/**/status` is answered by every instance, each on its own key). A refusal's
+/// kind is its encoding's schema (`text/plain;busy`).
+fn reply(query: &Query, key: &str, answer: Result<String, Refused>) {
     let sent = match answer {
         Ok(text) => query.reply(key, text).wait(),
-        Err(text) => query.reply_err(text).wait(),
+        Err(refused) => query
+            .reply_err(refused.reason)
+            .encoding(Encoding::TEXT_PLAIN.with_schema(refused.kind.name()))
+            .wait(),
     };
     if let Err(e) = sent {
         tracing::debug!("reply: {e}");
@@ -352,8 +353,10 @@ fn serve_requests(me: &Instance) {
                 // Fresh when the daemon answers within LOOK_WAIT; else, while it works on
                 // a command, the bridge's latest look.
                 let mut answer = match ask(text, LOOK_WAIT) {
-                    Ok(answer) => answer,
-                    Err(why) => latest(&me.board, &me.instance, leaf).ok_or(why),
+                    Err(why) if why.kind == Refusal::Unreachable => {
+                        latest(&me.board, &me.instance, leaf).ok_or(why)
+                    }
+                    answer => answer,
                 };
                 if leaf == keys::STATS
                     && let Ok(text) = &mut answer
@@ -375,7 +378,7 @@ fn serve_requests(me: &Instance) {
             // A cancel ends the command the worker is waiting on: it never waits behind it.
             if job.request == Request::SwapCancel {
                 tracing::info!(instance = %me.instance, user = %job.user, "remote command swap-cancel");
-                let answer = ask(&job.text, LOOK_WAIT * 5).unwrap_or_else(Err);
+                let answer = ask(&job.text, LOOK_WAIT * 5);
                 reply(&job.query, job.query.key_expr().as_str(), answer);
                 continue;
             }
@@ -387,9 +390,12 @@ fn serve_requests(me: &Instance) {
                 reply(
                     &job.query,
                     job.query.key_expr().as_str(),
-                    Err(format!(
-                        "busy: instance {} has a command in progress and {COMMAND_QUEUE} waiting; ask again when they are done",
-                        me.instance
+                    Err(Refused::new(
+                        Refusal::QueueFull,
+                        format!(
+                            "busy: instance {} has a command in progress and {COMMAND_QUEUE} waiting; ask again when they are done",
+                            me.instance
+                        ),
                     )),
                 );
             }
@@ -400,14 +406,14 @@ fn serve_requests(me: &Instance) {
             let status = ask(&status_text, LOOK_WAIT);
             let stats = ask(&stats_text, LOOK_WAIT);
             with_seen(&me.board, &me.instance, |seen| match (status, stats) {
-                (Ok(Ok(status)), Ok(Ok(stats))) => {
+                (Ok(status), Ok(stats)) => {
                     seen.status = serde_json::from_str(&status).ok();
                     seen.stats = serde_json::from_str(&stats).ok();
                     seen.texts = Some((status, stats));
                     seen.unreachable = None;
                 }
-                (Err(why), _) | (_, Err(why)) | (Ok(Err(why)), _) | (_, Ok(Err(why))) => {
-                    seen.unreachable = Some(why);
+                (Err(why), _) | (_, Err(why)) => {
+                    seen.unreachable = Some(why.reason);
                 }
             });
         }
@@ -422,43 +428,50 @@ fn serve_requests(me: &Instance) {
 /// A command query the bridge takes, or why not: its key must be exactly one of this
 /// instance's command keys, its payload a request of at most [`MAX_REQUEST_BYTES`] for
 /// the command the key names, and the sender's role must have it.
-fn admit(me: &Instance, query: &Query) -> Result<Job, String> {
+fn admit(me: &Instance, query: &Query) -> Result<Job, Refused> {
+    let invalid = |why: String| Refused::new(Refusal::Invalid, why);
     let key = query.key_expr().as_str();
     let Some((command, user)) = keys::split_command(key, &me.rig, &me.instance) else {
-        return Err(format!(
+        return Err(invalid(format!(
             "{key} is not a command key of this bridge: send to {}",
             keys::command(&me.rig, &me.instance, "COMMAND", "USER")
-        ));
+        )));
     };
-    let payload = query.payload().ok_or("the request is empty")?;
+    let payload = query
+        .payload()
+        .ok_or_else(|| invalid("the request is empty".into()))?;
     // Measured before anything is copied.
     if payload.len() > MAX_REQUEST_BYTES {
-        return Err(format!(
+        return Err(invalid(format!(
             "the request is {} bytes; at most {MAX_REQUEST_BYTES} are taken",
             payload.len()
-        ));
+        )));
     }
     let text = payload
         .try_to_string()
-        .map_err(|e| format!("the request is not UTF-8: {e}"))?
+        .map_err(|e| invalid(format!("the request is not UTF-8: {e}")))?
         .into_owned();
-    let request = serde_json::from_str::<Request>(&text)
-        .map_err(|e| format!("bad request: {e}; tribod answers {}", Request::commands()))?;
+    let request = serde_json::from_str::<Request>(&text).map_err(|e| {
+        invalid(format!(
+            "bad request: {e}; tribod answers {}",
+            Request::commands()
+        ))
+    })?;
     request
         .check()
-        .map_err(|e| format!("bad request: {} {e}", request.name()))?;
+        .map_err(|e| invalid(format!("bad request: {} {e}", request.name())))?;
     if request.name() != command {
-        return Err(format!(
+        return Err(invalid(format!(
             "the key names {command} but the request is {}",
             request.name()
-        ));
+        )));
     }
     if let Some(why) = refusal(me, user, command) {
         tracing::warn!(instance = %me.instance, user, command, "remote command refused: {why}");
         with_seen(&me.board, &me.instance, |s| {
             *s.refused.entry(command.to_owned()).or_default() += 1;
         });
-        return Err(why);
+        return Err(Refused::new(Refusal::Forbidden, why));
     }
     Ok(Job {
         query: query.clone(),
@@ -479,6 +492,9 @@ struct RemoteCommandEvent<'a> {
     user: &'a str,
     command: &'a str,
     outcome: &'a str,
+    /// A refusal's kind.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    refusal: Option<Refusal>,
     text: &'a str,
 }
 
@@ -497,13 +513,11 @@ fn run_commands(
         with_seen(&me.board, &me.instance, |s| {
             *s.requests.entry(name.to_owned()).or_default() += 1;
         });
-        let answer = daemon
-            .ask(&me.instance, &job.text, me.request_timeout)
-            .unwrap_or_else(Err);
+        let answer = daemon.ask(&me.instance, &job.text, me.request_timeout);
         if changing {
-            let (outcome, text) = match &answer {
-                Ok(_) => ("done", String::new()),
-                Err(why) => ("refused", why.clone()),
+            let (outcome, refusal, text) = match &answer {
+                Ok(_) => ("done", None, String::new()),
+                Err(why) => ("refused", Some(why.kind), why.reason.clone()),
             };
             tracing::info!(instance = %me.instance, user = %job.user, command = name, outcome, "remote command ended");
             let event = RemoteCommandEvent {
@@ -511,6 +525,7 @@ fn run_commands(
                 user: &job.user,
                 command: name,
                 outcome,
+                refusal,
                 text: &text,
             };
             let json = serde_json::to_string(&event).expect("plain data");

@@ -42,7 +42,7 @@ fn fleet_lines(session: &Remote, timeout: Duration) -> Result<Vec<FleetLine>, Re
                 entry.heartbeat_age_ms = Some(s.heartbeat_age_ms);
             }
             Ok(Err(e)) => entry.error = Some(format!("status unreadable: {e}")),
-            Err(why) => entry.error = Some(why),
+            Err(why) => entry.error = Some(why.reason),
         }
     }
     for (key, answer) in stats {

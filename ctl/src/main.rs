@@ -33,7 +33,8 @@ use tribo_rt::control::ControlClient;
 /// same answers.
 ///
 /// Exit codes (the same for every tribo binary): 0 done, 1 tribod (or the rig's bridge)
-/// refused the request (nothing changed), 2 bad arguments, 4 no tribod on the instance (no
+/// refused the request (nothing changed), 8 refused it for now (busy with a swap, not taken
+/// in time, a full queue: ask again), 2 bad arguments, 4 no tribod on the instance (no
 /// bridge serving it, or a session the endpoint refused), 5 no answer in time.
 #[derive(Debug, Parser)]
 #[command(version)]
@@ -235,9 +236,13 @@ fn cli() -> ExitCode {
             answer::print(&answer, args.json);
             ExitCode::Ok
         }
-        Ok(Err(reason)) => {
-            eprintln!("triboctl: tribod refused {}: {reason}", request.name());
-            ExitCode::Refused
+        Ok(Err(refused)) => {
+            eprintln!(
+                "triboctl: tribod refused {} ({}): {refused}",
+                request.name(),
+                refused.kind
+            );
+            ExitCode::of_refusal(refused.kind)
         }
         Err(e) => {
             eprintln!("triboctl: {e}");

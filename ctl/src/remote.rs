@@ -201,9 +201,13 @@ pub(crate) fn run(args: &Args) -> ExitCode {
                 ExitCode::Failed
             }
         },
-        Ok(Err(reason)) => {
-            eprintln!("triboctl: rig {rig} refused {}: {reason}", request.name());
-            ExitCode::Refused
+        Ok(Err(refused)) => {
+            eprintln!(
+                "triboctl: rig {rig} refused {} ({}): {refused}",
+                request.name(),
+                refused.kind
+            );
+            ExitCode::of_refusal(refused.kind)
         }
         Err(e) => remote_failed(&e),
     }

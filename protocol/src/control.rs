@@ -3,7 +3,7 @@
 //! On the wire a request and its response are one fixed-size [`ControlMessage`] each,
 //! carrying UTF-8 JSON: a [`Request`] (tagged by `"command"`), and back either the answer
 //! to it (status 0, one of the answer types below) or the reason the daemon refused it
-//! (status 1, plain text; nothing changed). [`Response::parse`] reads an answer as the
+//! (status: the [`Refusal`]'s kind; text: why; nothing changed). [`Response::parse`] reads an answer as the
 //! type its request calls for.
 
 use std::collections::BTreeMap;
@@ -17,10 +17,137 @@ use crate::figures::{LoopCounters, WriterCounters};
 /// Bytes of text one message holds.
 pub const BODY_BYTES: usize = 8184;
 
-/// [`ControlMessage::status`] of a request or an answer.
+/// [`ControlMessage::status`] of a request or an answer. Any other status is a
+/// [`Refusal`]: a client of protocol 2 reads every non-zero status as a refusal and
+/// prints its text, so kinds added later still read there.
 pub const STATUS_OK: u32 = 0;
-/// [`ControlMessage::status`] of a refusal.
-pub const STATUS_REFUSED: u32 = 1;
+
+/// What kind of refusal a refused request met: a refusal's [`ControlMessage::status`],
+/// and on the zenoh network the schema of the reply's encoding (`text/plain;busy`). The
+/// text beside it says why, for a person; a program branches on the kind. Nothing
+/// changed in any of them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[repr(u32)]
+pub enum Refusal {
+    /// A refusal without a kind: what a daemon older than the kinds sends (status 1), or
+    /// a status this build does not know.
+    Unknown = 1,
+    /// Not a request that can be taken: malformed, an unknown command, a field out of
+    /// range.
+    Invalid = 2,
+    /// Understood, and refused on its merits (a plugin that failed its pre-flight, a
+    /// value beyond its limit, no previous model to roll back to).
+    Declined = 3,
+    /// Another changing request is in progress; ask again when it ends.
+    Busy = 4,
+    /// The loop did not take the command in time; it stays queued.
+    NotTaken = 5,
+    /// The queue to the loop, or the bridge's to the daemon, is full.
+    QueueFull = 6,
+    /// `swap-cancel` with no swap in progress.
+    NoJob = 7,
+    /// The daemon is stopping.
+    Stopping = 8,
+    /// A latched fault stands in the way (`fault-reset` while the sensor is still stale).
+    Faulted = 9,
+    /// The trace writer has ended.
+    WriterGone = 10,
+    /// The bridge's access rules do not let this user ask this.
+    Forbidden = 11,
+    /// The bridge got no answer from the daemon: none serves the instance, or it did not
+    /// answer in time.
+    Unreachable = 12,
+}
+
+impl Refusal {
+    /// Every kind, in status order.
+    pub const ALL: [Self; 12] = [
+        Self::Unknown,
+        Self::Invalid,
+        Self::Declined,
+        Self::Busy,
+        Self::NotTaken,
+        Self::QueueFull,
+        Self::NoJob,
+        Self::Stopping,
+        Self::Faulted,
+        Self::WriterGone,
+        Self::Forbidden,
+        Self::Unreachable,
+    ];
+
+    /// The kind a message's status carries: `None` for [`STATUS_OK`], [`Refusal::Unknown`]
+    /// for a status this build does not know.
+    pub fn of_status(status: u32) -> Option<Self> {
+        (status != STATUS_OK).then(|| {
+            Self::ALL
+                .into_iter()
+                .find(|kind| *kind as u32 == status)
+                .unwrap_or(Self::Unknown)
+        })
+    }
+
+    /// Its name on the wire and in logs (`busy`, `not-taken`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Unknown => "unknown",
+            Self::Invalid => "invalid",
+            Self::Declined => "declined",
+            Self::Busy => "busy",
+            Self::NotTaken => "not-taken",
+            Self::QueueFull => "queue-full",
+            Self::NoJob => "no-job",
+            Self::Stopping => "stopping",
+            Self::Faulted => "faulted",
+            Self::WriterGone => "writer-gone",
+            Self::Forbidden => "forbidden",
+            Self::Unreachable => "unreachable",
+        }
+    }
+
+    /// The kind named `name`, [`Refusal::Unknown`] for a name this build does not know.
+    pub fn named(name: &str) -> Self {
+        Self::ALL
+            .into_iter()
+            .find(|kind| kind.name() == name)
+            .unwrap_or(Self::Unknown)
+    }
+
+    /// Whether asking again later may succeed, with nothing else changed.
+    pub fn is_transient(self) -> bool {
+        matches!(
+            self,
+            Self::Busy | Self::QueueFull | Self::NotTaken | Self::Unreachable
+        )
+    }
+}
+
+impl core::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A refused request: its kind, and the reason as text.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{reason}")]
+pub struct Refused {
+    /// What kind of refusal.
+    pub kind: Refusal,
+    /// Why, for a person.
+    pub reason: String,
+}
+
+impl Refused {
+    /// A refusal of `kind` for `reason`.
+    pub fn new(kind: Refusal, reason: impl Into<String>) -> Self {
+        Self {
+            kind,
+            reason: reason.into(),
+        }
+    }
+}
 
 /// One request or response: a status and UTF-8 text (JSON).
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -29,7 +156,7 @@ pub const STATUS_REFUSED: u32 = 1;
 pub struct ControlMessage {
     /// Length of the text in `body`.
     pub len: u32,
-    /// [`STATUS_OK`] for a request or an answer, [`STATUS_REFUSED`] for a refusal.
+    /// [`STATUS_OK`] for a request or an answer, a [`Refusal`] for a refusal.
     pub status: u32,
     /// The text.
     pub body: [u8; BODY_BYTES],
@@ -908,6 +1035,21 @@ impl Response {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_refusal_kind_survives_its_status_and_its_name_and_an_unknown_one_reads_as_unknown() {
+        for kind in Refusal::ALL {
+            assert_eq!(Refusal::of_status(kind as u32), Some(kind));
+            assert_eq!(Refusal::named(kind.name()), kind);
+            let json = serde_json::to_string(&kind).unwrap();
+            assert_eq!(json, format!("\"{}\"", kind.name()));
+        }
+        assert_eq!(Refusal::of_status(STATUS_OK), None);
+        // A newer daemon's kind, or an older daemon's plain refusal.
+        assert_eq!(Refusal::of_status(99), Some(Refusal::Unknown));
+        assert_eq!(Refusal::of_status(1), Some(Refusal::Unknown));
+        assert_eq!(Refusal::named("overheated"), Refusal::Unknown);
+    }
 
     #[test]
     fn every_command_is_in_the_table_once() {

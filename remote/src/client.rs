@@ -7,6 +7,7 @@
 
 use std::time::{Duration, Instant};
 
+use tribo_protocol::control::{Refusal, Refused};
 use zenoh::Wait;
 use zenoh::query::{QueryTarget, Reply};
 
@@ -51,23 +52,32 @@ fn zenoh_err(e: impl std::fmt::Display) -> RemoteError {
 
 /// One answer to a wildcard query: the key it came from (empty for a refusal, which
 /// carries none) and the answer or the refusal.
-pub type Answer = (String, Result<String, String>);
+pub type Answer = (String, Result<String, Refused>);
 
 /// An open session to the network.
 pub struct Remote {
     session: zenoh::Session,
 }
 
-fn text_of(reply: &Reply) -> Result<String, String> {
+/// A reply's answer, or its refusal: the kind from its encoding's schema
+/// (`text/plain;busy`), [`Refusal::Unknown`] from a bridge that sends none.
+fn text_of(reply: &Reply) -> Result<String, Refused> {
     match reply.result() {
         Ok(sample) => Ok(sample.payload().try_to_string().map_or_else(
             |e| format!("<an answer that is not UTF-8: {e}>"),
             |t| t.into_owned(),
         )),
-        Err(e) => Err(e.payload().try_to_string().map_or_else(
-            |e| format!("<a refusal that is not UTF-8: {e}>"),
-            |t| t.into_owned(),
-        )),
+        Err(e) => {
+            let encoding = e.encoding().to_string();
+            let kind = encoding
+                .split_once(';')
+                .map_or(Refusal::Unknown, |(_, schema)| Refusal::named(schema));
+            let reason = e.payload().try_to_string().map_or_else(
+                |e| format!("<a refusal that is not UTF-8: {e}>"),
+                |t| t.into_owned(),
+            );
+            Err(Refused::new(kind, reason))
+        }
     }
 }
 
@@ -103,13 +113,13 @@ impl Remote {
     }
 
     /// Sends `payload` to the one queryable of `key` and waits up to `timeout` for its
-    /// answer: `Ok(answer)` or, when refused, `Err(reason)`.
+    /// answer: `Ok(answer)` or, when refused, `Err(refused)`.
     pub fn ask(
         &self,
         key: &str,
         payload: Option<&str>,
         timeout: Duration,
-    ) -> Result<Result<String, String>, RemoteError> {
+    ) -> Result<Result<String, Refused>, RemoteError> {
         let querier = self
             .session
             .declare_querier(key)

@@ -7,12 +7,13 @@
 
 use core::time::Duration;
 
+use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::server::ServerCreateError;
 use tribo_protocol::control::{
-    ControlMessage, MessageError, Request, Response, STATUS_OK, STATUS_REFUSED,
+    ControlMessage, MessageError, Refusal, Refused, Request, Response, STATUS_OK,
 };
 use tribo_protocol::{InvalidInstance, ServiceNames};
 
@@ -119,32 +120,41 @@ impl ControlServer {
         })
     }
 
-    /// Answers every pending request with `handle(text) -> Ok(answer) | Err(error)`.
-    /// Never blocks. Returns how many requests were answered.
-    pub fn poll(
-        &self,
-        mut handle: impl FnMut(&str) -> Result<String, String>,
-    ) -> Result<usize, ServiceError> {
-        let mut answered = 0;
-        while let Some(request) = self
+    /// The next waiting request, if any. Never blocks. A request is answered through
+    /// [`Incoming::answer`], now or later: holding it keeps its client waiting, nothing
+    /// else.
+    pub fn receive(&self) -> Result<Option<Incoming>, ServiceError> {
+        let request = self
             .server
             .receive()
-            .map_err(|e| transfer("receiving a request")(&e))?
-        {
-            let reply = match request.payload().text() {
-                Ok(text) => handle(text),
-                Err(e) => Err(e.to_string()),
-            };
-            let message = match &reply {
-                Ok(text) => ControlMessage::new(STATUS_OK, text),
-                Err(text) => ControlMessage::new(STATUS_REFUSED, text),
-            }
-            .or_else(|e| ControlMessage::new(STATUS_REFUSED, &e.to_string()))?;
-            // A client that went away meanwhile is no error of ours.
-            let _ = request.send_copy(message);
-            answered += 1;
+            .map_err(|e| transfer("receiving a request")(&e))?;
+        Ok(request.map(|request| Incoming { request }))
+    }
+}
+
+/// A request taken off the control service, to be answered once.
+pub struct Incoming {
+    request: ActiveRequest<ipc::Service, ControlMessage, (), ControlMessage, ()>,
+}
+
+impl Incoming {
+    /// The request's text.
+    pub fn text(&self) -> Result<&str, MessageError> {
+        self.request.payload().text()
+    }
+
+    /// Sends the answer, or the refusal with its kind as the status. An answer too long
+    /// for one message goes as a refusal that says so. A client that went away meanwhile
+    /// is no error of ours.
+    pub fn answer(self, reply: Result<String, Refused>) {
+        let message = match &reply {
+            Ok(text) => ControlMessage::new(STATUS_OK, text),
+            Err(refused) => ControlMessage::new(refused.kind as u32, &refused.reason),
         }
-        Ok(answered)
+        .or_else(|e| ControlMessage::new(Refusal::Invalid as u32, &e.to_string()));
+        if let Ok(message) = message {
+            let _ = self.request.send_copy(message);
+        }
     }
 }
 
@@ -172,12 +182,12 @@ impl ControlClient {
     }
 
     /// Sends `text` and waits up to `timeout` for the answer: `Ok(answer)` or, when the
-    /// daemon refused the request, `Err(Ok(reason))`.
+    /// daemon refused the request, `Err(refused)` with its kind.
     pub fn request(
         &self,
         text: &str,
         timeout: Duration,
-    ) -> Result<Result<String, String>, ServiceError> {
+    ) -> Result<Result<String, Refused>, ServiceError> {
         let pending = self
             .client
             .send_copy(ControlMessage::new(STATUS_OK, text)?)
@@ -189,10 +199,9 @@ impl ControlClient {
                 .map_err(|e| transfer("receiving the answer")(&e))?
             {
                 let text = response.payload().text()?.to_owned();
-                return Ok(if response.payload().status == STATUS_OK {
-                    Ok(text)
-                } else {
-                    Err(text)
+                return Ok(match Refusal::of_status(response.payload().status) {
+                    None => Ok(text),
+                    Some(kind) => Err(Refused::new(kind, text)),
                 });
             }
             if start.elapsed() > timeout {
@@ -203,12 +212,12 @@ impl ControlClient {
     }
 
     /// Sends `request` and waits up to `timeout`: `Ok(answer)`, read as the type the
-    /// request calls for, or, when the daemon refused it, `Err(reason)`.
+    /// request calls for, or, when the daemon refused it, `Err(refused)`.
     pub fn call(
         &self,
         request: &Request,
         timeout: Duration,
-    ) -> Result<Result<Response, String>, ServiceError> {
+    ) -> Result<Result<Response, Refused>, ServiceError> {
         let text = serde_json::to_string(request).expect("requests are plain data");
         Ok(match self.request(&text, timeout)? {
             Ok(answer) => {

@@ -51,6 +51,21 @@ pub enum ExitCode {
     /// The control loop stalled (a model stuck in a call) and the daemon's supervisor
     /// ended the process; the model is quarantined at the next start.
     Stalled = 7,
+    /// The request was refused for now, nothing changed: another one is in progress, the
+    /// loop did not take it in time, a queue is full, or the bridge could not reach the
+    /// daemon; asking again may succeed (`triboctl`).
+    Busy = 8,
+}
+
+impl ExitCode {
+    /// How `triboctl` ends for a refusal of `kind`.
+    pub fn of_refusal(kind: tribo_protocol::control::Refusal) -> Self {
+        if kind.is_transient() {
+            Self::Busy
+        } else {
+            Self::Refused
+        }
+    }
 }
 
 impl From<ExitCode> for std::process::ExitCode {

@@ -1,7 +1,7 @@
 //! Why the control thread refused a request. Each text is what `triboctl` prints; every
 //! one says whether anything changed.
 
-use tribo_protocol::control::Request;
+use tribo_protocol::control::{Refusal, Refused, Request};
 
 /// A refused or failed control request.
 #[derive(Debug, thiserror::Error)]
@@ -55,15 +55,39 @@ pub enum ControlError {
     /// Refused here, before anything reached the loop.
     #[error("{0}")]
     Refused(String),
+    /// A latched fault stands in the way.
+    #[error("{0}")]
+    Faulted(String),
     /// The trace writer thread has ended.
     #[error("the trace writer is gone")]
     WriterGone,
 }
 
 impl ControlError {
+    /// The kind a client branches on.
+    pub fn kind(&self) -> Refusal {
+        match self {
+            Self::BadRequest(_) | Self::OutOfRange { .. } => Refusal::Invalid,
+            Self::Busy { .. } => Refusal::Busy,
+            Self::NoJob => Refusal::NoJob,
+            Self::QueueFull => Refusal::QueueFull,
+            Self::NotTaken { .. } => Refusal::NotTaken,
+            Self::Stopping => Refusal::Stopping,
+            Self::Loop { .. } | Self::Refused(_) => Refusal::Declined,
+            Self::Faulted(_) => Refusal::Faulted,
+            Self::WriterGone => Refusal::WriterGone,
+        }
+    }
+
     /// A refusal of the loop's, prefixed by what it refused (`"the loop refused the swap: "`).
     pub fn by_loop(what: &'static str) -> impl FnOnce(String) -> Self {
         move |why| Self::Loop { what, why }
+    }
+}
+
+impl From<ControlError> for Refused {
+    fn from(e: ControlError) -> Self {
+        Refused::new(e.kind(), e.to_string())
     }
 }
 

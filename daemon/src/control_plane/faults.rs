@@ -29,7 +29,7 @@ impl Manager {
             })?;
             // Not left pending: a reset applies when asked, not whenever samples return.
             if !fresh {
-                return Err("fault reset refused: the sensor samples are still stale (is the plant running?); the sensor fault stays latched".into());
+                return Err(ControlError::Faulted("fault reset refused: the sensor samples are still stale (is the plant running?); the sensor fault stays latched".into()));
             }
             answer.sensor_fault_cleared = true;
             tracing::info!("sensor fault cleared by fault reset");

@@ -1,101 +1,151 @@
-//! A job: a changing request that waits for the loop (a swap's shadow trial). While it
-//! waits, reading requests are answered, changing ones refused as busy, and `swap-cancel`
-//! passed on to the loop.
+//! A job: a changing request that waits for the loop (a swap's shadow trial). It is state,
+//! not a wait: the control thread's one loop goes on answering, every report from the loop
+//! is offered to the job, and the job ends when the loop's answer comes, its deadline
+//! passes or the daemon stops. Its client is answered then. Meanwhile reading requests
+//! are answered, changing ones refused as busy, and `swap-cancel` passed on to the loop.
 
 use std::sync::atomic::Ordering;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use tribo_protocol::control::{CancelAnswer, JobStatus, Request, Response};
+use tribo_protocol::control::{CancelAnswer, JobStatus, Response, SwapAnswer};
+use tribo_rt::control::Incoming;
 
+use super::swap::{Outcome, Sent};
 use super::{Answer, ControlError, Manager};
-use crate::models::Command;
+use crate::config::ModelConfig;
+use crate::models::{Command, Report};
 
-/// A changing request in progress: while it waits for the loop, reading requests are
-/// answered and changing ones refused as busy.
-#[derive(Debug, Clone)]
+/// Who waits for a job's end.
+pub enum Waiting {
+    /// A client's request, answered when the job ends.
+    Client(Incoming),
+    /// A SIGHUP reload: the model config it takes on when the swap succeeds.
+    Reload(Option<ModelConfig>),
+}
+
+/// A changing request in progress: a swap sent to the loop, waiting for its answer.
 pub struct Job {
     pub command: &'static str,
     pub subject: String,
     pub started: Instant,
     pub shadow_ticks: u64,
     /// The loop's tick count when the trial began (the swap sent).
-    pub ticks_at_send: Option<u64>,
-    /// The generation on trial, once sent.
-    pub generation: Option<u64>,
+    pub ticks_at_send: u64,
+    /// The generation on trial.
+    pub generation: u64,
     /// `swap-cancel` asked for it.
     pub cancel: bool,
     /// The loop was told.
     pub cancel_sent: bool,
+    /// Until when the loop's answer is waited for.
+    pub deadline: Instant,
+    /// The loop's answer, once it came.
+    pub outcome: Option<Outcome>,
+    /// The swap's figures so far.
+    pub sent: Sent,
+    /// Who is answered at the end.
+    pub waiting: Waiting,
 }
 
 impl Job {
-    /// A job of `command` on `subject`, with its shadow trial's length.
-    pub fn new(command: &'static str, subject: String, shadow_ticks: u64) -> Self {
-        Self {
-            command,
-            subject,
-            started: Instant::now(),
-            shadow_ticks,
-            ticks_at_send: None,
-            generation: None,
-            cancel: false,
-            cancel_sent: false,
-        }
+    /// Takes the loop's answer to this job from `report`, if it is one.
+    pub fn offer(&mut self, report: &Report) -> bool {
+        let generation = self.generation;
+        let outcome = match report {
+            Report::Activated {
+                generation: g,
+                at_ns,
+                shadow,
+                ..
+            } if *g == generation => Outcome::Active(*at_ns, *shadow),
+            Report::ShadowRefused {
+                generation: g,
+                report,
+            } if *g == generation => Outcome::Shadow(*report),
+            Report::Refused { generation: g, why } if *g == Some(generation) => {
+                Outcome::Refused(why.to_string())
+            }
+            _ => return false,
+        };
+        self.outcome = Some(outcome);
+        true
     }
 }
 
 impl Manager {
-    /// A request that came while a job waits: reading ones are answered, changing ones
-    /// refused as busy.
-    pub(super) fn answer_during_job(&mut self, text: &str) -> Answer {
-        match serde_json::from_str::<Request>(text) {
-            Ok(Request::SwapCancel) => {
-                let job = self.job.as_mut().ok_or(ControlError::NoJob)?;
-                job.cancel = true;
-                tracing::info!(subject = %job.subject, "swap cancel requested");
-                Ok(Response::Cancel(CancelAnswer {
-                    cancelled: job.command.to_owned(),
-                    subject: job.subject.clone(),
-                })
-                .to_json())
-            }
-            Ok(request) if request.changes_rig() => Err(ControlError::Busy {
-                job: self
-                    .job
-                    .as_ref()
-                    .map_or_else(String::new, |j| format!("{} of {}", j.command, j.subject)),
-                request: request.name(),
-            }),
-            _ => self.answer(text),
+    /// While a job runs: `swap-cancel` is its, and a changing request is refused as busy.
+    /// `None`: no job stands in the request's way.
+    pub(super) fn during_job(
+        &mut self,
+        cancel: bool,
+        changes: Option<&'static str>,
+    ) -> Option<Answer> {
+        let job = self.job.as_mut()?;
+        if cancel {
+            job.cancel = true;
+            tracing::info!(subject = %job.subject, "swap cancel requested");
+            return Some(Ok(Response::Cancel(CancelAnswer {
+                cancelled: job.command.to_owned(),
+                subject: job.subject.clone(),
+            })
+            .to_json()));
         }
+        changes.map(|request| {
+            Err(ControlError::Busy {
+                job: format!("{} of {}", job.command, job.subject),
+                request,
+            })
+        })
     }
 
-    /// Sends a cancel the job was asked for to the loop, once, when its trial runs.
-    pub(super) fn pass_on_cancel(&mut self) {
-        let Some(job) = &self.job else { return };
-        let (true, false, Some(generation)) = (job.cancel, job.cancel_sent, job.generation) else {
-            return;
+    /// Moves the job on: a cancel asked for goes to the loop, once; the job ends with the
+    /// loop's answer, at its deadline, or (`stopping`) now.
+    pub(super) fn advance_job(&mut self, stopping: bool) {
+        let Some(job) = &mut self.job else { return };
+        if job.cancel && !job.cancel_sent {
+            let generation = job.generation;
+            job.cancel_sent = self
+                .commands
+                .push(Command::CancelShadow { generation }.into())
+                .is_ok();
+        }
+        let Some(job) = &mut self.job else { return };
+        let outcome = match job.outcome.take() {
+            Some(outcome) => Ok(outcome),
+            None if stopping => Err(ControlError::Stopping),
+            None if Instant::now() > job.deadline => Err(self.not_taken()),
+            None => return,
         };
-        let sent = self
-            .commands
-            .push(Command::CancelShadow { generation }.into())
-            .is_ok();
-        if sent && let Some(job) = &mut self.job {
-            job.cancel_sent = true;
+        let job = self.job.take().expect("a job");
+        let answer = self.swap_ended(&job, outcome);
+        self.conclude(job.waiting, answer);
+    }
+
+    /// Tells whoever waits for a swap how it ended.
+    pub(super) fn conclude(&mut self, waiting: Waiting, answer: Result<SwapAnswer, ControlError>) {
+        let answer = answer.map(|a| Response::Swap(Box::new(a)).to_json());
+        match waiting {
+            Waiting::Client(incoming) => incoming.answer(answer.map_err(Into::into)),
+            Waiting::Reload(model) => match answer {
+                Ok(answer) => {
+                    tracing::info!("SIGHUP: [friction_model] swapped in: {answer}");
+                    self.cfg.friction_model = model;
+                }
+                Err(why) => tracing::error!("SIGHUP: [friction_model] not swapped in: {why}"),
+            },
         }
     }
 
     /// The job in progress, as `status` shows it.
     pub(super) fn job_status(&self) -> Option<JobStatus> {
         self.job.as_ref().map(|j| {
-            let done = j.ticks_at_send.map_or(0, |at| {
-                self.figures
-                    .counted
-                    .ticks
-                    .load(Ordering::Relaxed)
-                    .saturating_sub(at)
-                    .min(j.shadow_ticks)
-            });
+            let done = self
+                .figures
+                .counted
+                .ticks
+                .load(Ordering::Relaxed)
+                .saturating_sub(j.ticks_at_send)
+                .min(j.shadow_ticks);
             JobStatus {
                 command: j.command.to_owned(),
                 subject: j.subject.clone(),
@@ -104,5 +154,14 @@ impl Manager {
                 shadow_ticks_done: done,
             }
         })
+    }
+}
+
+/// How long a job's poll sleeps: short while the loop's answer is awaited.
+pub fn idle(job: Option<&Job>) -> Duration {
+    if job.is_some() {
+        Duration::from_micros(100)
+    } else {
+        Duration::from_millis(1)
     }
 }

@@ -2,10 +2,11 @@
 
 use std::collections::BTreeMap;
 
-use tribo_protocol::control::{LiveKey, Response, SetAnswer};
+use tribo_protocol::control::{LiveKey, SetAnswer};
 use tribo_rt::clock::now_ns;
 
 use super::book::ModelRecord;
+use super::job::Waiting;
 use super::swap::{self, Order};
 use super::{ControlError, Manager, ms};
 use crate::config::{ControlParams, DaemonConfig, ModelConfig};
@@ -180,16 +181,7 @@ impl Manager {
             handover: false,
             shadow_ticks: 0,
         };
-        match self.swap(order, "reload") {
-            Ok(answer) => {
-                tracing::info!(
-                    "SIGHUP: [friction_model] swapped in: {}",
-                    Response::Swap(Box::new(answer)).to_json()
-                );
-                self.cfg.friction_model = new.friction_model.clone();
-            }
-            Err(why) => tracing::error!("SIGHUP: [friction_model] not swapped in: {why}"),
-        }
+        self.swap(order, "reload", Waiting::Reload(new.friction_model.clone()));
     }
 }
 

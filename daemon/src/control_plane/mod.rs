@@ -1,16 +1,18 @@
 //! The control thread: answers `triboctl` on the instance's control service and does all
 //! the slow work of changing models and live values, off the real-time thread.
 //!
-//! It answers the request-response server between requests, sleeping a millisecond when
-//! there is nothing to do, and never waits on a client, so a slow or dead `triboctl` cannot
-//! stall anything. Every changing request is one `Manager::ask` of the loop: a
-//! [`LoopCommand`] on a lock-free queue, and the loop's [`Report`] that answers it, picked
-//! from the report queue. Every report is taken in by the `ModelBook`, the one account of
-//! models and live values that `status` shows.
+//! It is one loop: take in the loop's reports, move the job on, answer what is waiting on
+//! the request-response service, sleep (a millisecond, or 100 µs while a job waits for the
+//! loop). It never waits on a client, so a slow or dead `triboctl` cannot stall anything,
+//! and no request is answered from inside another's handling. A short changing request is
+//! one `Manager::ask` of the loop: a [`LoopCommand`] on a lock-free queue, and the loop's
+//! [`Report`] that answers it, picked from the report queue within a few ticks. Every
+//! report is taken in by the `ModelBook`, the one account of models and live values that
+//! `status` shows.
 //!
-//! A swap is a `job`: while it waits for the loop (its shadow trial), reading
-//! requests are answered from within that wait and changing ones refused as busy; a stop
-//! ends the wait.
+//! A swap is a `job`: state, not a wait. Its request is held until the loop's answer (its
+//! shadow trial) comes; meanwhile the loop above goes on answering reading requests,
+//! refuses changing ones as busy and passes `swap-cancel` on. A stop ends the job.
 //!
 //! The handlers, one module per family: `swap` (swap, cancel, rollback), `live` (set,
 //! SIGHUP reload), `faults` (fault reset, quarantine), `model` (adaptation, saved
@@ -26,7 +28,6 @@ mod record;
 mod swap;
 
 use std::path::PathBuf;
-use std::rc::Rc;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -36,7 +37,7 @@ use std::time::{Duration, Instant};
 use tribo_plugin_api::host::{self, Library};
 use tribo_protocol::EventSample;
 use tribo_protocol::control::{BriefAnswer, FaultSince, Request, Response, StatusAnswer};
-use tribo_rt::control::{ControlServer, ServiceError};
+use tribo_rt::control::{ControlServer, Incoming, ServiceError};
 
 use crate::config::{DaemonConfig, Overrides};
 use crate::crash::CrashMemory;
@@ -49,7 +50,7 @@ use crate::tick::LoopCommand;
 
 use book::{ModelBook, ModelRecord};
 pub use error::ControlError;
-use job::Job;
+use job::{Job, Waiting};
 
 /// Capacity of the command queue to the loop.
 pub const COMMAND_QUEUE: usize = 16;
@@ -105,9 +106,8 @@ struct Manager {
     dirs: Dirs,
     /// Set once the loop has ended and the thread is asked to stop: a wait ends at once.
     stopping: Arc<AtomicBool>,
-    /// The control service: polled between requests, and again during a job's waits (so
-    /// from within the handling of the job's own request: shared, not owned).
-    server: Rc<ControlServer>,
+    /// The control service, polled once a pass.
+    server: ControlServer,
     /// The changing request in progress.
     job: Option<Job>,
 }
@@ -128,7 +128,7 @@ impl Manager {
             book: ModelBook::new(first, start.cfg.control, start.quarantined),
             dirs: start.dirs,
             stopping,
-            server: Rc::new(server),
+            server,
             job: None,
             crash: start.crash,
             preflight: preflight::Settings::locate(start.cfg.swap.trial_step),
@@ -163,6 +163,11 @@ impl Manager {
     /// Takes in one report from the loop: the book's account, the observers, the crash
     /// memory, and destroying what the loop let go of.
     fn absorb(&mut self, report: Report) {
+        if let Some(job) = &mut self.job
+            && job.outcome.is_none()
+        {
+            job.offer(&report);
+        }
         let absorbed = self.book.absorb(&report);
         if let Some(event) = absorbed.event {
             self.announce(event);
@@ -202,7 +207,7 @@ impl Manager {
     }
 
     /// Absorbs reports until `pick` recognises one (returning what it made of it) or the
-    /// timeout passes. During a job the control service is served from here.
+    /// timeout passes.
     fn wait_for<T>(
         &mut self,
         timeout: Duration,
@@ -221,19 +226,78 @@ impl Manager {
             if Instant::now() > deadline || self.stopping.load(Ordering::Relaxed) {
                 return None;
             }
-            if self.job.is_some() {
-                self.serve(Manager::answer_during_job);
-                self.pass_on_cancel();
-            }
             std::thread::sleep(Duration::from_micros(100));
         }
     }
 
-    /// Answers every waiting request with `handle`.
-    fn serve(&mut self, handle: fn(&mut Self, &str) -> Answer) {
-        let server = Rc::clone(&self.server);
-        if let Err(e) = server.poll(|text| handle(self, text).map_err(|e| e.to_string())) {
-            tracing::warn!("control service: {e}");
+    /// One pass of the thread's loop: reports in, the job moved on, a reload begun when no
+    /// job is in the way, every waiting request answered.
+    fn pass(&mut self, reload: &AtomicBool) {
+        self.drain();
+        self.advance_job(false);
+        if self.job.is_none() && reload.swap(false, Ordering::Relaxed) {
+            self.reload();
+        }
+        self.serve();
+    }
+
+    /// Answers every waiting request, or (a swap) makes it the job's.
+    fn serve(&mut self) {
+        loop {
+            match self.server.receive() {
+                Ok(Some(incoming)) => self.take(incoming),
+                Ok(None) => return,
+                Err(e) => {
+                    tracing::warn!("control service: {e}");
+                    return;
+                }
+            }
+        }
+    }
+
+    /// One request: answered now, refused, or (a swap) held as the job until it ends.
+    fn take(&mut self, incoming: Incoming) {
+        let request = match incoming
+            .text()
+            .map_err(|e| e.to_string())
+            .and_then(|text| serde_json::from_str::<Request>(text).map_err(|e| e.to_string()))
+        {
+            Ok(request) => request,
+            Err(why) => return incoming.answer(Err(ControlError::BadRequest(why).into())),
+        };
+        if let Err(e) = request.check() {
+            let refused = ControlError::OutOfRange {
+                command: request.name(),
+                why: e.to_string(),
+            };
+            return incoming.answer(Err(refused.into()));
+        }
+        let cancel = matches!(request, Request::SwapCancel);
+        let changes = request.changes_rig().then(|| request.name());
+        if let Some(answer) = self.during_job(cancel, changes) {
+            return incoming.answer(answer.map_err(Into::into));
+        }
+        match request {
+            Request::Swap {
+                plugin,
+                params,
+                sha256,
+                handover,
+                shadow_ticks,
+            } => {
+                let order = swap::Order {
+                    plugin,
+                    params,
+                    pin: sha256,
+                    handover,
+                    shadow_ticks,
+                };
+                self.swap(order, "swap", Waiting::Client(incoming));
+            }
+            request => {
+                let answer = self.answer(request);
+                incoming.answer(answer.map_err(Into::into));
+            }
         }
     }
 
@@ -316,35 +380,14 @@ impl Manager {
         }
     }
 
-    /// Answers one request text.
-    fn answer(&mut self, text: &str) -> Answer {
-        let request: Request =
-            serde_json::from_str(text).map_err(|e| ControlError::BadRequest(e.to_string()))?;
-        request.check().map_err(|e| ControlError::OutOfRange {
-            command: request.name(),
-            why: e.to_string(),
-        })?;
+    /// Answers one request that is not a swap.
+    fn answer(&mut self, request: Request) -> Answer {
         let answer = match request {
             Request::Status => Response::Status(Box::new(self.status())),
             Request::Brief => Response::Brief(self.brief()),
             Request::Stats => Response::Stats(Box::new(self.figures.snapshot())),
-            Request::Swap {
-                plugin,
-                params,
-                sha256,
-                handover,
-                shadow_ticks,
-            } => Response::Swap(Box::new(self.swap(
-                swap::Order {
-                    plugin,
-                    params,
-                    pin: sha256,
-                    handover,
-                    shadow_ticks,
-                },
-                "swap",
-            )?)),
-            // A swap in progress takes its cancel from within its wait.
+            Request::Swap { .. } => unreachable!("a swap is a job, taken by `take`"),
+            // A swap in progress took its cancel in `during_job`.
             Request::SwapCancel => return Err(ControlError::NoJob),
             Request::Rollback => Response::Rollback(Box::new(self.rollback()?)),
             Request::Set { values } => Response::Set(self.set(&values)?),
@@ -415,14 +458,11 @@ pub fn start(start: Start) -> Result<ControlPlane, StartError> {
             let reload = Arc::clone(&start.reload);
             let mut manager = Manager::new(start, Arc::clone(&thread_stop), server);
             while !thread_stop.load(Ordering::Relaxed) {
-                manager.drain();
-                if reload.swap(false, Ordering::Relaxed) {
-                    manager.reload();
-                }
-                manager.serve(Manager::answer);
-                std::thread::sleep(Duration::from_millis(1));
+                manager.pass(&reload);
+                std::thread::sleep(job::idle(manager.job.as_ref()));
             }
             manager.drain();
+            manager.advance_job(true);
         })
         .map_err(StartError::Thread)?;
     match ready_rx.recv() {

@@ -2,8 +2,8 @@
 //!
 //! A swap is prepared here entirely (private copy of the library, pre-flight, load, ABI
 //! check, instance created for the live values), then handed to the loop. It is a
-//! [`Job`]: while it waits for the loop (its shadow trial), reading requests are answered,
-//! changing ones refused as busy, and `swap --cancel` ends it.
+//! [`Job`]: while the loop runs its shadow trial, reading requests are answered, changing
+//! ones refused as busy, and `swap --cancel` ends it.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -14,7 +14,7 @@ use tribo_protocol::control::{RollbackAnswer, ShadowSummary, StageCosts, SwapAns
 use tribo_rt::clock::now_ns;
 
 use super::book::{ModelRecord, shadow_text};
-use super::job::Job;
+use super::job::{Job, Waiting};
 use super::{ControlError, Manager, ms};
 use crate::files::ModelFiles;
 use crate::models::{Command, Report, ShadowReport, Slot};
@@ -46,31 +46,31 @@ struct Prepared {
 }
 
 /// How the loop answered a swap.
-enum Outcome {
+pub enum Outcome {
     Active(u64, Option<ShadowReport>),
     Shadow(ShadowReport),
     Refused(String),
 }
 
-impl Manager {
-    /// A swap, as a job.
-    pub(super) fn swap(
-        &mut self,
-        order: Order,
-        origin: &'static str,
-    ) -> Result<SwapAnswer, ControlError> {
-        self.job = Some(Job::new(
-            if origin == "reload" { "reload" } else { "swap" },
-            order.plugin.display().to_string(),
-            order.shadow_ticks,
-        ));
-        let answer = self.swap_job(order, origin);
-        self.job = None;
-        answer
-    }
+/// A swap sent to the loop: what its answer reports beside the loop's.
+pub struct Sent {
+    handover: bool,
+    received: u64,
+    prepared: u64,
+    sent: u64,
+    /// The loop's tick count when it was sent.
+    ticks: u64,
+    cost: tribo_plugin_api::host::LoadCost,
+    create: Duration,
+    trial: Duration,
+    warnings: Vec<String>,
+}
 
-    fn swap_job(&mut self, order: Order, origin: &'static str) -> Result<SwapAnswer, ControlError> {
-        let received = now_ns();
+impl Manager {
+    /// Starts a swap: prepared here, then sent to the loop as the job whose end `waiting`
+    /// hears of. Refused at once (and `waiting` told) when it cannot be sent.
+    pub(super) fn swap(&mut self, order: Order, origin: &'static str, waiting: Waiting) {
+        let started = Instant::now();
         tracing::info!(
             plugin = %order.plugin.display(),
             order.handover,
@@ -78,6 +78,31 @@ impl Manager {
             origin,
             "swap requested"
         );
+        match self.send(&order, origin) {
+            Ok((generation, sent)) => {
+                self.job = Some(Job {
+                    command: if origin == "reload" { "reload" } else { "swap" },
+                    subject: order.plugin.display().to_string(),
+                    started,
+                    shadow_ticks: order.shadow_ticks,
+                    ticks_at_send: sent.ticks,
+                    generation,
+                    cancel: false,
+                    cancel_sent: false,
+                    deadline: Instant::now() + self.timeout(order.shadow_ticks),
+                    outcome: None,
+                    sent,
+                    waiting,
+                })
+            }
+            Err(refused) => self.conclude(waiting, Err(refused)),
+        }
+    }
+
+    /// Prepares the order's model and sends it to the loop: its generation, and the
+    /// figures its answer reports.
+    fn send(&mut self, order: &Order, origin: &'static str) -> Result<(u64, Sent), ControlError> {
+        let received = now_ns();
         let Prepared {
             library,
             params_toml,
@@ -85,7 +110,7 @@ impl Manager {
             instance,
             create,
             trial,
-        } = self.admit(&order)?;
+        } = self.admit(order)?;
         let expect_active = self.book.active().unwrap_or(0);
         let warnings = instance.warnings().to_vec();
         let cost = library.load_cost();
@@ -100,10 +125,6 @@ impl Manager {
             record, generation, origin,
         )));
         let prepared = now_ns();
-        if let Some(job) = &mut self.job {
-            job.ticks_at_send = Some(self.figures.counted.ticks.load(Ordering::Relaxed));
-            job.generation = Some(generation);
-        }
         let command = Command::Swap {
             model: Slot::new(instance, generation).saving_to(save_to),
             handover: order.handover,
@@ -111,69 +132,68 @@ impl Manager {
             expect_active,
             state_buffer: self.state_buffer(order.handover),
         };
+        self.drain();
+        let ticks = self.figures.counted.ticks.load(Ordering::Relaxed);
         let sent = now_ns();
-        let outcome = self.ask(command, order.shadow_ticks, |r| match r {
-            Report::Activated {
-                generation: g,
-                at_ns,
-                shadow,
-                ..
-            } if *g == generation => Some(Outcome::Active(*at_ns, *shadow)),
-            Report::ShadowRefused {
-                generation: g,
-                report,
-            } if *g == generation => Some(Outcome::Shadow(*report)),
-            Report::Refused { generation: g, why } if *g == Some(generation) => {
-                Some(Outcome::Refused(why.to_string()))
-            }
-            _ => None,
-        });
-        let (at_ns, shadow) = self.outcome(outcome)?;
-        Ok(SwapAnswer {
-            generation,
-            model: self.book.info(Some(generation)).expect("just added"),
+        if self.commands.push(command.into()).is_err() {
+            // Never sent: the crash memory goes back to the model still active.
+            self.record_active();
+            return Err(ControlError::QueueFull);
+        }
+        let sent = Sent {
             handover: order.handover,
+            received,
+            prepared,
+            sent,
+            ticks,
+            cost,
+            create,
+            trial,
+            warnings,
+        };
+        Ok((generation, sent))
+    }
+
+    /// The answer to a swap that has ended with `outcome`.
+    pub(super) fn swap_ended(
+        &self,
+        job: &Job,
+        outcome: Result<Outcome, ControlError>,
+    ) -> Result<SwapAnswer, ControlError> {
+        let (at_ns, shadow) = match outcome? {
+            Outcome::Active(at_ns, shadow) => (at_ns, shadow),
+            Outcome::Refused(why) => {
+                return Err(ControlError::by_loop("the loop refused the swap: ")(why));
+            }
+            Outcome::Shadow(report) => {
+                return Err(ControlError::Refused(format!(
+                    "refused after its shadow trial; the active model is unchanged: {}",
+                    shadow_text(&report)
+                )));
+            }
+        };
+        let s = &job.sent;
+        Ok(SwapAnswer {
+            generation: job.generation,
+            model: self.book.info(Some(job.generation)).expect("just added"),
+            handover: s.handover,
             shadow: shadow.map(|s| ShadowSummary {
                 ticks: s.ticks,
                 max_difference_n: s.max_difference_n,
                 mean_difference_n: s.mean_difference_n,
                 max_estimate_us: s.max_estimate_ns as f64 * 1e-3,
             }),
-            prepare_ms: ms(prepared - received),
+            prepare_ms: ms(s.prepared - s.received),
             stages_ms: StageCosts {
-                copy_and_hash: cost.copy_and_hash.as_secs_f64() * 1e3,
-                preflight: trial.as_secs_f64() * 1e3,
-                map_and_check: cost.map_and_check.as_secs_f64() * 1e3,
-                create: create.as_secs_f64() * 1e3,
+                copy_and_hash: s.cost.copy_and_hash.as_secs_f64() * 1e3,
+                preflight: s.trial.as_secs_f64() * 1e3,
+                map_and_check: s.cost.map_and_check.as_secs_f64() * 1e3,
+                create: s.create.as_secs_f64() * 1e3,
             },
-            switch_ms: ms(at_ns.saturating_sub(sent)),
-            total_ms: ms(at_ns.saturating_sub(received)),
-            warnings,
+            switch_ms: ms(at_ns.saturating_sub(s.sent)),
+            total_ms: ms(at_ns.saturating_sub(s.received)),
+            warnings: s.warnings.clone(),
         })
-    }
-
-    /// What the loop's answer to a swap means for the request.
-    fn outcome(
-        &mut self,
-        outcome: Result<Outcome, ControlError>,
-    ) -> Result<(u64, Option<ShadowReport>), ControlError> {
-        match outcome {
-            Ok(Outcome::Active(at_ns, shadow)) => Ok((at_ns, shadow)),
-            Ok(Outcome::Refused(why)) => {
-                Err(ControlError::by_loop("the loop refused the swap: ")(why))
-            }
-            Ok(Outcome::Shadow(report)) => Err(ControlError::Refused(format!(
-                "refused after its shadow trial; the active model is unchanged: {}",
-                shadow_text(&report)
-            ))),
-            Err(e) => {
-                // Never sent: the crash memory goes back to the model still active.
-                if matches!(e, ControlError::QueueFull) {
-                    self.record_active();
-                }
-                Err(e)
-            }
-        }
     }
 
     /// The order's library, prepared and checked; a refusal is counted and told.

@@ -13,7 +13,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tribo_protocol::control::{Request, Response};
+use tribo_protocol::control::{Refusal, Request, Response};
 use tribo_rt::control::ControlClient;
 use tribo_rt::realtime::HostFacts;
 
@@ -255,10 +255,10 @@ fn one_swap(client: &ControlClient, plugin: &Path) -> (Outcome, Option<serde_jso
             format!("an answer of another kind: {}", other.to_json()),
             false,
         ),
-        // The daemon's words for a command the loop has not taken yet.
+        // A command the loop has not taken yet.
         Ok(Err(why)) => {
-            let late = why.contains("did not take the command");
-            (why, late)
+            let late = why.kind == Refusal::NotTaken;
+            (why.reason, late)
         }
         Err(e) => (format!("no answer: {e}"), true),
     };
