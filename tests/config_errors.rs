@@ -7,13 +7,7 @@ fn refused(binary: &std::path::Path, toml: &str) -> String {
     let dir = TempDir::new().unwrap();
     let cfg = write(dir.path(), "bad.toml", toml);
     let out = run(dir.path(), "bin", binary, &["--check", &cfg]);
-    assert_eq!(
-        out.code(),
-        Some(2),
-        "stdout: {}\nstderr: {}",
-        out.stdout,
-        out.stderr
-    );
+    out.ended(ExitCode::Usage);
     out.stderr
 }
 
@@ -105,12 +99,7 @@ fn plant_config_errors_name_their_keys() {
 fn a_missing_config_file_is_named() {
     let dir = TempDir::new().unwrap();
     let out = run(dir.path(), "bin", &tribod(), &["no-such.toml"]);
-    assert_eq!(out.code(), Some(2));
-    assert!(
-        out.stderr.contains("no-such.toml: 1 problem"),
-        "{}",
-        out.stderr
-    );
+    out.refused(ExitCode::Usage, "no-such.toml: 1 problem");
     assert!(
         out.stderr.contains("cannot read the config file"),
         "{}",
@@ -127,5 +116,5 @@ fn a_bad_cli_argument_is_refused() {
         &tribod(),
         &["--instance", "a b", "x.toml"],
     );
-    assert_eq!(out.code(), Some(2));
+    out.ended(ExitCode::Usage);
 }

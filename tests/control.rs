@@ -2,7 +2,7 @@
 //! statistics over the control service, a fault shown as it happens, a clear answer when no
 //! daemon runs, and clients killed mid-request that never hold up the loop.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use tribo_tests::*;
 
@@ -70,16 +70,15 @@ fn a_model_fault_shows_in_status() {
             "[friction_model]\nplugin = {so:?}\n[friction_model.params]\nnan_after_calls = 500"
         ),
     );
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
+    // No other fault shows on the way.
+    eventually("the non-finite fault", WATCHDOG, || {
         let status = status(&instance);
         if status.fault.as_deref() == Some("the model returned a non-finite estimate") {
-            break;
+            return true;
         }
         assert_eq!(status.fault, None, "{status:?}");
-        assert!(Instant::now() < deadline, "the fault never showed");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+        false
+    });
     daemon.signal("TERM");
     assert!(daemon.wait(Duration::from_secs(20)).status.success());
 }
@@ -89,15 +88,12 @@ fn without_a_daemon_triboctl_says_so() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("ctl-none");
     let out = triboctl(dir.path(), &["--instance", &instance, "status"]);
-    assert_eq!(out.code(), Some(4));
-    assert!(
-        out.stderr
-            .contains(&format!("no tribod answers on instance \"{instance}\"")),
-        "{}",
-        out.stderr
+    out.refused(
+        ExitCode::Ipc,
+        &format!("no tribod answers on instance \"{instance}\""),
     );
     let bad = triboctl(dir.path(), &["--instance", &instance, "teleport"]);
-    assert_eq!(bad.code(), Some(2));
+    bad.ended(ExitCode::Usage);
 }
 
 #[test]

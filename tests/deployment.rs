@@ -141,7 +141,7 @@ impl Container {
     /// Waits until `unit` is active with a main pid other than `old`.
     fn restarted(&self, unit: &str, old: u32, what: &str) -> u32 {
         let mut pid = 0;
-        wait_until(what, Duration::from_secs(120), || {
+        eventually(what, Duration::from_secs(120), || {
             pid = self.main_pid(unit);
             pid != 0 && pid != old && self.run_status(&format!("systemctl is-active {unit}")).0
         });
@@ -262,7 +262,11 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     assert!(!refused.contains("cpu_dma_latency"), "{refused}");
     assert!(!refused.contains("cpu affinity"), "{refused}");
     let exit = c.run("systemctl show -P ExecMainStatus tribod");
-    assert_eq!(exit.trim(), "6", "{journal}");
+    assert_eq!(
+        exit.trim(),
+        (ExitCode::NotGranted as u8).to_string(),
+        "{journal}"
+    );
     // The refusal at the journal's error priority.
     let errors = c.run("journalctl -u tribod -p err --no-pager -o cat");
     assert!(errors.contains("not granted and require_rt"), "{errors}");
@@ -333,7 +337,7 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
 
     // reload.
     c.run("systemctl reload tribod");
-    wait_until("the reload in the journal", Duration::from_secs(60), || {
+    eventually("the reload in the journal", Duration::from_secs(60), || {
         c.journal("tribod").contains("SIGHUP")
     });
     assert_eq!(c.main_pid("tribod"), pid);
@@ -350,7 +354,7 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     // A crash (an operator's kill -SEGV): restarted, and nothing quarantined for it.
     c.run(&format!("kill -SEGV {pid}"));
     let pid = c.restarted("tribod", pid, "a restart after a crash");
-    wait_until("status after the crash", Duration::from_secs(60), || {
+    eventually("status after the crash", Duration::from_secs(60), || {
         c.run_status(&format!("{ctl} status")).0
     });
     let status: serde_json::Value = serde_json::from_str(&c.run(&format!("{ctl} status"))).unwrap();
@@ -434,7 +438,10 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
         journal.contains("ticks") && journal.contains("deadline misses"),
         "{journal}"
     );
-    assert_eq!(c.run("systemctl show -P ExecMainStatus tribod").trim(), "0");
+    assert_eq!(
+        c.run("systemctl show -P ExecMainStatus tribod").trim(),
+        (ExitCode::Ok as u8).to_string()
+    );
     let _ = pid;
 
     refused_plugin_is_an_error(&c);
@@ -545,7 +552,10 @@ fn refused_plugin_is_an_error(c: &Container) {
     c.run(&format!("chmod g+w {plugin}"));
     let (started, _) = c.run_status("systemctl start tribod");
     assert!(!started, "a group-writable plugin is refused");
-    assert_eq!(c.run("systemctl show -P ExecMainStatus tribod").trim(), "3");
+    assert_eq!(
+        c.run("systemctl show -P ExecMainStatus tribod").trim(),
+        (ExitCode::Plugin as u8).to_string()
+    );
     let errors = c.run("journalctl -u tribod -p err --no-pager -o cat");
     assert!(
         errors.contains(plugin) && errors.contains("writable by its group"),
@@ -565,7 +575,7 @@ fn quarantine_by_two_kills(c: &Container, ctl: &str) -> u32 {
         pid = c.restarted("tribod", pid, &format!("a restart after {kill}"));
     }
     let mut status = serde_json::Value::Null;
-    wait_until("the quarantine in status", Duration::from_secs(60), || {
+    eventually("the quarantine in status", Duration::from_secs(60), || {
         let (ok, text) = c.run_status(&format!("{ctl} status"));
         status = serde_json::from_str(&text).unwrap_or_default();
         ok && status["quarantined"] == 1
@@ -612,7 +622,7 @@ fn upgrade_keeps_the_rig_running(c: &Container, newer: &str, pid: u32, ctl: &str
 
     c.run("systemctl restart tribod");
     let mut status = serde_json::Value::Null;
-    wait_until(
+    eventually(
         "status from the new version",
         Duration::from_secs(60),
         || {

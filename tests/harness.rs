@@ -14,7 +14,8 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 pub use tempfile::TempDir;
-use tribo_protocol::control::{Request, Response, StatsAnswer, StatusAnswer};
+use tribo_protocol::control::{Refused, Request, Response, StatsAnswer, StatusAnswer};
+pub use tribo_rt::ExitCode;
 use tribo_rt::control::ControlClient;
 
 /// The directory holding `tribod`, `tribo-plant` and the plugin `.so` files: the profile
@@ -79,6 +80,8 @@ pub fn unique_instance(tag: &str) -> String {
 pub struct Proc {
     child: Option<Child>,
     name: String,
+    /// The command line, as a shell would show it.
+    command: String,
     stdout: PathBuf,
     stderr: PathBuf,
 }
@@ -86,6 +89,8 @@ pub struct Proc {
 /// How a process ended.
 #[derive(Debug)]
 pub struct Finished {
+    /// The command line that ran.
+    pub command: String,
     /// Exit status.
     pub status: ExitStatus,
     /// Everything it printed on stdout.
@@ -98,6 +103,49 @@ impl Finished {
     /// The exit code (None when killed by a signal).
     pub fn code(&self) -> Option<i32> {
         self.status.code()
+    }
+
+    /// Whether it exited with `code`.
+    pub fn is(&self, code: ExitCode) -> bool {
+        self.code() == Some(code as i32)
+    }
+
+    /// Asserts that it exited with `code`; else panics with the command and its output.
+    #[track_caller]
+    pub fn ended(&self, code: ExitCode) -> &Self {
+        if !self.is(code) {
+            self.fail(&format!("expected exit {} ({code:?})", code as i32));
+        }
+        self
+    }
+
+    /// Asserts that it succeeded (exit 0).
+    #[track_caller]
+    pub fn succeeded(&self) -> &Self {
+        self.ended(ExitCode::Ok)
+    }
+
+    /// Asserts that its stderr says `needle`.
+    #[track_caller]
+    pub fn says(&self, needle: &str) -> &Self {
+        if !self.stderr.contains(needle) {
+            self.fail(&format!("expected stderr to say {needle:?}"));
+        }
+        self
+    }
+
+    /// Asserts that it exited with `code` and that its stderr says why: `needle`.
+    #[track_caller]
+    pub fn refused(&self, code: ExitCode, needle: &str) -> &Self {
+        self.ended(code).says(needle)
+    }
+
+    #[track_caller]
+    fn fail(&self, expected: &str) -> ! {
+        panic!(
+            "{expected}\ncommand: {}\nended: {}\n--- stdout\n{}\n--- stderr\n{}",
+            self.command, self.status, self.stdout, self.stderr
+        )
     }
 }
 
@@ -129,9 +177,14 @@ impl Proc {
             .stderr(std::fs::File::create(&stderr).expect("stderr file"))
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
+        let command = std::iter::once(program.display().to_string())
+            .chain(args.iter().map(|a| (*a).to_owned()))
+            .collect::<Vec<_>>()
+            .join(" ");
         Self {
             child: Some(child),
             name: name.to_owned(),
+            command,
             stdout,
             stderr,
         }
@@ -166,6 +219,7 @@ impl Proc {
         loop {
             if let Some(status) = child.try_wait().expect("try_wait") {
                 return Finished {
+                    command: std::mem::take(&mut self.command),
                     status,
                     stdout: std::fs::read_to_string(&self.stdout).unwrap_or_default(),
                     stderr: std::fs::read_to_string(&self.stderr).unwrap_or_default(),
@@ -406,25 +460,22 @@ impl Client {
     /// Waits (watchdog 30 s) until the daemon on `instance` answers `status` (a service
     /// left behind by a dead daemon is there, but answers nothing).
     pub fn wait_for(instance: &str) -> Self {
-        let mut client = None;
-        wait_until(
+        eventually(
             &format!("tribod answering on instance {instance}"),
             Duration::from_secs(30),
             || {
-                client = Self::connect(instance).filter(|c| {
+                Self::connect(instance).filter(|c| {
                     c.inner
                         .call(&Request::Status, Duration::from_secs(2))
                         .is_ok_and(|answer| answer.is_ok())
-                });
-                client.is_some()
+                })
             },
-        );
-        client.expect("connected")
+        )
     }
 
     /// Asks: the answer, or the daemon's refusal. A failed exchange (no daemon, no answer
     /// within a minute) panics.
-    pub fn ask(&self, request: &Request) -> Result<Response, String> {
+    pub fn ask(&self, request: &Request) -> Result<Response, Refused> {
         self.inner
             .call(request, ANSWER_WATCHDOG)
             .unwrap_or_else(|e| panic!("{} on instance {}: {e}", request.name(), self.instance))
@@ -469,14 +520,55 @@ pub fn read_json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-/// Polls `done` every 20 ms until it holds; panics naming `what` after `watchdog`.
-pub fn wait_until(what: &str, watchdog: Duration, mut done: impl FnMut() -> bool) {
-    let deadline = Instant::now() + watchdog;
-    while !done() {
-        assert!(Instant::now() < deadline, "never saw {what}");
-        std::thread::sleep(Duration::from_millis(20));
+/// What an [`eventually`] check gives: `true` or `Some(value)` once what it waits for has
+/// happened.
+pub trait Happened {
+    /// What the wait returns.
+    type Value;
+    /// `Some` once it has happened.
+    fn happened(self) -> Option<Self::Value>;
+}
+
+impl Happened for bool {
+    type Value = ();
+    fn happened(self) -> Option<()> {
+        self.then_some(())
     }
 }
+
+impl<T> Happened for Option<T> {
+    type Value = T;
+    fn happened(self) -> Option<T> {
+        self
+    }
+}
+
+/// The one wait for an event: polls `check` (every 10 ms at first, backing off to 200 ms)
+/// until it says the event has happened, and returns what it gave then; panics naming
+/// `what` after `watchdog`. A test waits for what it needs to see, never for a time.
+#[track_caller]
+pub fn eventually<H: Happened>(
+    what: &str,
+    watchdog: Duration,
+    mut check: impl FnMut() -> H,
+) -> H::Value {
+    let deadline = Instant::now() + watchdog;
+    let mut pause = Duration::from_millis(10);
+    loop {
+        if let Some(value) = check().happened() {
+            return value;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "never saw {what} within {watchdog:?}"
+        );
+        std::thread::sleep(pause);
+        pause = (pause * 2).min(Duration::from_millis(200));
+    }
+}
+
+/// The watchdog of most waits: far beyond anything a stalled VM takes.
+pub const WATCHDOG: Duration = Duration::from_secs(60);
 
 /// Starts a realtime `tribo-plant` on `instance` for 600 s, config and ground-truth trace
 /// in `dir` as `NAME.toml` and `NAME.csv`.
@@ -549,19 +641,15 @@ pub fn ticks(instance: &str) -> u64 {
 pub fn wait_for_ticks(dir: &Path, instance: &str, ticks: u64) {
     let ran = catch_unwind(AssertUnwindSafe(|| {
         let mut client = None;
-        wait_until(
-            &format!("{ticks} ticks on {instance}"),
-            Duration::from_secs(60),
-            || {
-                if client.is_none() {
-                    client = Client::connect(instance);
-                }
-                let stats = client
-                    .as_ref()
-                    .and_then(|c| c.inner.call(&Request::Stats, Duration::from_secs(5)).ok());
-                matches!(stats, Some(Ok(Response::Stats(s))) if s.counted.ticks >= ticks)
-            },
-        )
+        eventually(&format!("{ticks} ticks on {instance}"), WATCHDOG, || {
+            if client.is_none() {
+                client = Client::connect(instance);
+            }
+            let stats = client
+                .as_ref()
+                .and_then(|c| c.inner.call(&Request::Stats, Duration::from_secs(5)).ok());
+            matches!(stats, Some(Ok(Response::Stats(s))) if s.counted.ticks >= ticks)
+        })
     }));
     if let Err(panic) = ran {
         eprintln!("{}", logs(dir));
@@ -596,16 +684,15 @@ pub fn logs(dir: &Path) -> String {
 /// `needle`, and returns that text.
 pub fn wait_for_log(dir: &Path, name: &str, needle: &str) -> String {
     let path = dir.join(format!("{name}.stderr"));
-    let mut text = String::new();
-    wait_until(
+    eventually(
         &format!("{needle:?} in {}", path.display()),
-        Duration::from_secs(60),
+        WATCHDOG,
         || {
-            text = std::fs::read_to_string(&path).unwrap_or_default();
-            text.contains(needle)
+            std::fs::read_to_string(&path)
+                .ok()
+                .filter(|text| text.contains(needle))
         },
-    );
-    text
+    )
 }
 
 /// The identification run of the experiment set (`configs/experiments/00-identification.toml`:

@@ -13,7 +13,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use tribo_protocol::control::StatusAnswer;
+use tribo_protocol::control::{Refusal, StatusAnswer};
 use tribo_tests::*;
 
 /// A lockstep plant and daemon on `instance`, the daemon with plugin `model` and a calm
@@ -33,14 +33,7 @@ fn with_model(dir: &Path, instance: &str, model: &str) -> (Proc, Proc) {
 /// Polls `status` until `done` holds (watchdog 60 s).
 fn wait_status(instance: &str, what: &str, done: impl Fn(&StatusAnswer) -> bool) -> StatusAnswer {
     let client = Client::wait_for(instance);
-    let mut last = None;
-    wait_until(what, Duration::from_secs(60), || {
-        let status = client.status();
-        let met = done(&status);
-        last = Some(status);
-        met
-    });
-    last.expect("polled at least once")
+    eventually(what, WATCHDOG, || Some(client.status()).filter(&done))
 }
 
 fn count(v: &serde_json::Value, key: &str) -> u64 {
@@ -371,8 +364,7 @@ fn refused_swaps_change_nothing() {
     ];
     for (args, message) in cases {
         let out = ctl(dir.path(), &instance, args);
-        assert_eq!(out.code(), Some(1), "{args:?}: {}", out.stderr);
-        assert!(out.stderr.contains(message), "{args:?}: {}", out.stderr);
+        out.refused(ExitCode::Refused, message);
     }
     let create = write(dir.path(), "fail.toml", "fail_create = \"no such rig\"");
     let out = ctl(
@@ -380,8 +372,7 @@ fn refused_swaps_change_nothing() {
         &instance,
         &["swap", &so("test_misbehave"), "--params", &create],
     );
-    assert_eq!(out.code(), Some(1));
-    assert!(out.stderr.contains("no such rig"), "{}", out.stderr);
+    out.refused(ExitCode::Refused, "no such rig");
     // Bad arguments are the client's: exit 2, nothing sent.
     let bad = write(dir.path(), "bad.toml", "= nope");
     let out = ctl(
@@ -389,15 +380,12 @@ fn refused_swaps_change_nothing() {
         &instance,
         &["swap", &so("coulomb"), "--params", &bad],
     );
-    assert_eq!(out.code(), Some(2), "{}", out.stderr);
+    out.ended(ExitCode::Usage);
     let endless = ["swap", &so("coulomb"), "--shadow", "1000000000000"];
     let out = ctl(dir.path(), &instance, &endless);
-    assert_eq!(out.code(), Some(2), "{}", out.stderr);
-    assert!(
-        out.stderr
-            .contains("shadow_ticks = 1000000000000 is out of range"),
-        "{}",
-        out.stderr
+    out.refused(
+        ExitCode::Usage,
+        "shadow_ticks = 1000000000000 is out of range",
     );
     // And the daemon's, for a client that does not check: refused by name, at once.
     let client = tribo_rt::control::ControlClient::connect(&instance).unwrap();
@@ -409,8 +397,9 @@ fn refused_swaps_change_nothing() {
         .request(&raw, std::time::Duration::from_secs(60))
         .unwrap()
         .unwrap_err();
+    assert_eq!(refused.kind, Refusal::Invalid, "{refused}");
     assert!(
-        refused.contains("shadow_ticks = 1000000000000"),
+        refused.reason.contains("shadow_ticks = 1000000000000"),
         "{refused}"
     );
     let answered = json(&ctl(dir.path(), &instance, &["status"]));
@@ -449,20 +438,26 @@ fn set_is_validated_and_applied_at_one_tick() {
     );
     let before = status(&instance);
     for (args, code, message) in [
-        (&["set", "kp=5000"][..], 1, "outside [limits]"),
+        (
+            &["set", "kp=5000"][..],
+            ExitCode::Refused,
+            "outside [limits]",
+        ),
         (
             &["set", "x_ref=0.002", "kp=5000"][..],
-            1,
+            ExitCode::Refused,
             "kp_n_per_m = 5000",
         ),
         // triboctl knows the live values: an unknown one is a bad argument, never sent.
-        (&["set", "stiffness=1"][..], 2, "not a live value"),
-        (&["set", "kp=abc"][..], 2, "not a number"),
-        (&["set", "kp"][..], 2, "not KEY=VALUE"),
+        (
+            &["set", "stiffness=1"][..],
+            ExitCode::Usage,
+            "not a live value",
+        ),
+        (&["set", "kp=abc"][..], ExitCode::Usage, "not a number"),
+        (&["set", "kp"][..], ExitCode::Usage, "not KEY=VALUE"),
     ] {
-        let out = ctl(dir.path(), &instance, args);
-        assert_eq!(out.code(), Some(code), "{args:?}: {}", out.stderr);
-        assert!(out.stderr.contains(message), "{args:?}: {}", out.stderr);
+        ctl(dir.path(), &instance, args).refused(code, message);
     }
     // A client of another build that sends one anyway is refused by the daemon, by name.
     let client = tribo_rt::control::ControlClient::connect(&instance).unwrap();
@@ -473,8 +468,9 @@ fn set_is_validated_and_applied_at_one_tick() {
         )
         .unwrap()
         .unwrap_err();
+    assert_eq!(refused.kind, Refusal::Invalid, "{refused}");
     assert!(
-        refused.contains("bad request") && refused.contains("stiffness"),
+        refused.reason.contains("bad request") && refused.reason.contains("stiffness"),
         "{refused}"
     );
     assert_eq!(status(&instance).live, before.live);
@@ -740,7 +736,7 @@ fn sighup_names_every_section_that_takes_a_restart_and_applies_security() {
         daemon.signal("HUP");
         // Reloads are logged in order: this one's line is the (n + 1)th.
         let needle = format!("SIGHUP: {section} changed; that takes a restart, not applied");
-        wait_until(&needle, Duration::from_secs(60), || {
+        eventually(&needle, Duration::from_secs(60), || {
             let log = std::fs::read_to_string(dir.path().join("daemon.stderr")).unwrap();
             log.matches("changed; that takes a restart").count() > n
         });
@@ -770,12 +766,7 @@ fn sighup_names_every_section_that_takes_a_restart_and_applies_security() {
     daemon.signal("HUP");
     wait_for_log(dir.path(), "daemon", "SIGHUP: [security] applied");
     let out = ctl(dir.path(), &instance, &["swap", &so("coulomb")]);
-    assert_eq!(out.code(), Some(1), "{}", out.stderr);
-    assert!(
-        out.stderr.contains("not in a plugin directory"),
-        "{}",
-        out.stderr
-    );
+    out.refused(ExitCode::Refused, "not in a plugin directory");
     assert_eq!(status(&instance).generation, 1);
     stop(daemon);
 }
@@ -804,8 +795,7 @@ fn recordings_start_and_stop_while_running() {
     let instance = unique_instance("swap-record");
     let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &paths_in(dir.path()), 1000);
     let out = ctl(dir.path(), &instance, &["record", "stop"]);
-    assert_eq!(out.code(), Some(1));
-    assert!(out.stderr.contains("no recording"), "{}", out.stderr);
+    out.refused(ExitCode::Refused, "no recording");
     let path = dir.path().join("rec.csv");
     json(&ctl(
         dir.path(),
@@ -818,7 +808,7 @@ fn recordings_start_and_stop_while_running() {
         &instance,
         &["record", "start", path.to_str().unwrap()],
     );
-    assert_eq!(again.code(), Some(1));
+    again.ended(ExitCode::Refused);
     let at = ticks(&instance);
     wait_for_ticks(dir.path(), &instance, at + 1000);
     let stopped = json(&ctl(dir.path(), &instance, &["record", "stop"]));
@@ -858,7 +848,7 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
     let trial_running = || {
         let client = Client::wait_for(&instance);
         let mut job = None;
-        wait_until(
+        eventually(
             "status showing the shadow trial",
             Duration::from_secs(120),
             || {
@@ -877,27 +867,16 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
     assert!(stats(&instance).counted.ticks > 0);
     // A second change is refused as busy; a cancel ends the trial.
     let second = ctl(dir.path(), &instance, &["swap", &so("coulomb")]);
-    assert_eq!(second.code(), Some(1), "{}", second.stderr);
-    assert!(second.stderr.contains("busy: swap of"), "{}", second.stderr);
+    second.refused(ExitCode::Busy, "busy: swap of");
     let cancelled = json(&ctl(dir.path(), &instance, &["swap", "--cancel"]));
     assert_eq!(cancelled["cancelled"], "swap", "{cancelled}");
     let swap = swap.wait(Duration::from_secs(60));
-    assert_eq!(swap.code(), Some(1), "{}", swap.stderr);
-    assert!(
-        swap.stderr.contains("cancelled by the operator"),
-        "{}",
-        swap.stderr
-    );
+    swap.refused(ExitCode::Refused, "cancelled by the operator");
     let after = status(&instance);
     assert_eq!(after.job, None, "{after:?}");
     assert_eq!(after.generation, before, "{after:?}");
     let nothing = ctl(dir.path(), &instance, &["swap", "--cancel"]);
-    assert_eq!(nothing.code(), Some(1), "{}", nothing.stderr);
-    assert!(
-        nothing.stderr.contains("no swap is in progress"),
-        "{}",
-        nothing.stderr
-    );
+    nothing.refused(ExitCode::Refused, "no swap is in progress");
 
     // A stop during a trial ends it at once.
     let swap = long_swap("swap-2");
@@ -905,8 +884,7 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
     let out = stop(daemon);
     assert!(out.status.success(), "{}", out.stderr);
     let swap = swap.wait(Duration::from_secs(60));
-    assert_eq!(swap.code(), Some(1), "{}", swap.stderr);
-    assert!(swap.stderr.contains("stopping"), "{}", swap.stderr);
+    swap.refused(ExitCode::Refused, "stopping");
     drop(plant);
     // The next start finds a clean end and quarantines nothing.
     let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &body, 100);

@@ -257,20 +257,15 @@ fn require_rt_refuses_a_setting_that_cannot_be_granted() {
         ),
     );
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
-    assert_eq!(out.code(), Some(6), "{}", out.stderr);
-    assert!(
-        out.stderr
-            .contains("real-time settings not granted and require_rt = true: cpu affinity CPU 999"),
-        "{}",
-        out.stderr
-    );
+    out.ended(ExitCode::NotGranted)
+        .says("real-time settings not granted and require_rt = true: cpu affinity CPU 999");
     assert!(
         existing_services(&instance).unwrap().is_empty(),
         "nothing left half-running"
     );
     // The preflight says so too, before anything starts.
     let doctor = run(dir.path(), "doctor", &tribod(), &["--doctor", &cfg]);
-    assert_eq!(doctor.code(), Some(6));
+    doctor.ended(ExitCode::NotGranted);
     assert!(
         doctor.stdout.contains("CPU 999: NOT grantable"),
         "{}",
@@ -283,7 +278,7 @@ fn require_rt_refuses_a_setting_that_cannot_be_granted() {
         &plant_config(&instance, 1.0, "[realtime]\ncpu = 999\nrequire_rt = true"),
     );
     let plant = run(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
-    assert_eq!(plant.code(), Some(6), "{}", plant.stderr);
+    plant.ended(ExitCode::NotGranted);
 }
 
 /// Runs a realtime pair for 2 s whose model sleeps 2.5 ms per call from call 200 on.

@@ -118,6 +118,18 @@ async fn subscribe(ws: &mut Ws, subscriptions: &[(u32, u64)]) {
     ws.send(Message::from(&subscribe)).await.unwrap();
 }
 
+/// Returns once the view has handled everything this client sent before: it handles a
+/// client's messages in order, and answers a `getParameters` (here of nothing).
+async fn handled(ws: &mut Ws) {
+    let ask = GetParameters::new(Vec::<String>::new()).with_id("handled");
+    ws.send(Message::from(&ask)).await.unwrap();
+    wait_for(ws, |m| match m {
+        ServerMessage::ParameterValues(v) if v.id.as_deref() == Some("handled") => Some(()),
+        _ => None,
+    })
+    .await;
+}
+
 /// The messages of `topic` in the MCAP file at `path`: (log time, payload).
 fn recorded(path: &Path, topic: &str) -> (Vec<(u64, Vec<u8>)>, String) {
     let bytes = std::fs::read(path).unwrap();
@@ -166,6 +178,7 @@ fn the_live_view_shows_each_tick_as_the_recording_holds_it_and_a_stalled_viewer_
                 assert_eq!(info.metadata["parameters"], "read-only");
                 let id = channel(&channels, &topic).id;
                 subscribe(&mut ws, &[(7, id)]).await;
+                handled(&mut ws).await;
                 *ready.lock().unwrap() = Some(channels);
                 let mut got = Vec::new();
                 let mut quiet_since = Instant::now();
@@ -197,14 +210,22 @@ fn the_live_view_shows_each_tick_as_the_recording_holds_it_and_a_stalled_viewer_
             })
         })
     };
+    let stalled_in = Arc::new(AtomicBool::new(false));
     let stalled = {
-        let (view, topic, done) = (view.clone(), topic.clone(), Arc::clone(&done));
+        let (view, topic, done, stalled_in) = (
+            view.clone(),
+            topic.clone(),
+            Arc::clone(&done),
+            Arc::clone(&stalled_in),
+        );
         std::thread::spawn(move || {
             runtime().block_on(async move {
                 let mut ws = connect(&view, Some(4096)).await;
                 let (_, channels) = hello(&mut ws).await;
                 let id = channel(&channels, &topic).id;
                 subscribe(&mut ws, &[(1, id)]).await;
+                handled(&mut ws).await;
+                stalled_in.store(true, Ordering::Relaxed);
                 while !done.load(Ordering::Relaxed) {
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
@@ -212,12 +233,10 @@ fn the_live_view_shows_each_tick_as_the_recording_holds_it_and_a_stalled_viewer_
             })
         })
     };
-    wait_until("the watcher subscribed", Duration::from_secs(60), || {
-        ready.lock().unwrap().is_some()
+    // Both subscriptions are in before the first tick.
+    eventually("both viewers subscribed", WATCHDOG, || {
+        ready.lock().unwrap().is_some() && stalled_in.load(Ordering::Relaxed)
     });
-    // Both subscriptions are in before the first tick: the stalled one's too (its
-    // subscribe was sent before the watcher's was answered by anything).
-    std::thread::sleep(Duration::from_millis(300));
 
     // A lockstep run at the loop's rate, every tick a telemetry sample, recorded as MCAP.
     let plant = plant_config(&instance, 60.0, "");
@@ -299,7 +318,7 @@ fn the_live_view_shows_each_tick_as_the_recording_holds_it_and_a_stalled_viewer_
     assert_eq!(summary["ticks"].as_u64(), Some(recorded.len() as u64));
     let base = format!("rig=\"live\",instance=\"{instance}\"");
     let mut lost = None;
-    wait_until(
+    eventually(
         "the view's figures in /metrics",
         Duration::from_secs(30),
         || {
@@ -447,7 +466,7 @@ fn live_values_are_parameters_set_as_triboctl_sets_them_under_the_same_role_and_
             &bin_dir().join("tribo-bridge"),
             &["refused.toml", "--check"],
         );
-        assert_eq!(check.code(), Some(2), "{}", check.stderr);
+        check.ended(ExitCode::Usage);
         assert!(
             check.stderr.contains("foxglove.user") && check.stderr.contains(needle),
             "{}",

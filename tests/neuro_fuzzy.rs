@@ -289,7 +289,7 @@ fn tribo_mine_refuses_bad_input_with_clear_errors() {
         let mut args = vec![input.as_str(), "--output", "out.toml"];
         args.extend_from_slice(extra);
         let out = run(dir.path(), "mine", &bin_dir().join("tribo-mine"), &args);
-        assert_eq!(out.code(), Some(2), "{}", out.stdout);
+        out.ended(ExitCode::Usage);
         out.stderr
     };
     assert!(mine("empty.csv", "", &[]).contains("empty file"));

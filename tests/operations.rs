@@ -195,11 +195,6 @@ fn realtime_daemon_aged(instance: &str, age_ms: f64, extra: &str) -> String {
     )
 }
 
-/// `wait_until` with this file's watchdog, 60 s.
-fn wait_60s(what: &str, done: impl FnMut() -> bool) {
-    wait_until(what, Duration::from_secs(60), done);
-}
-
 /// Starts a plant and a daemon with `sensor_recovery` (stale after `age_ms`), kills the
 /// plant mid-run, waits for the daemon's sensor fault, and starts another plant.
 fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, Proc, Proc) {
@@ -224,8 +219,13 @@ fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, P
     wait_for_ticks(dir.path(), &instance, 1001);
     plant.signal("KILL");
     let _ = plant.wait(Duration::from_secs(10));
-    wait_60s("the sensor fault", || stats(&instance).sensor_fault);
-    std::thread::sleep(Duration::from_millis(300));
+    let faulted = eventually("the sensor fault", WATCHDOG, || {
+        Some(stats(&instance)).filter(|s| s.sensor_fault)
+    });
+    // A stale stretch of 300 ticks before the new plant.
+    eventually("300 stale ticks", WATCHDOG, || {
+        stats(&instance).counted.stale_ticks >= faulted.counted.stale_ticks + 300
+    });
     let again = spawn_realtime_plant(dir.path(), &instance, "plant2");
     (dir, instance, daemon, again)
 }
@@ -234,11 +234,12 @@ fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, P
 fn the_plant_dies_the_daemon_commands_zero_and_resumes_when_it_is_back() {
     let _serial = serial();
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("automatic", 5.0);
-    wait_60s("automatic recovery", || {
+    eventually("automatic recovery", WATCHDOG, || {
         let s = stats(&instance);
         !s.sensor_fault && s.counted.plant_restarts == 1
     });
-    std::thread::sleep(Duration::from_millis(300));
+    // Controlled again for 300 ticks.
+    wait_for_ticks(dir.path(), &instance, ticks(&instance) + 300);
     daemon.signal("TERM");
     let out = daemon.wait(Duration::from_secs(20));
     assert!(out.status.success(), "{}", out.stderr);
@@ -300,10 +301,11 @@ fn with_manual_recovery_the_fault_stays_until_fault_reset() {
     let _serial = serial();
     // Stale after 50 ms: a stall of this VM must not latch a second fault after the reset.
     let (dir, instance, daemon, _plant) = plant_dies_and_comes_back("manual", 50.0);
-    wait_60s("the new plant's samples", || {
+    eventually("the new plant's samples", WATCHDOG, || {
         stats(&instance).counted.plant_restarts == 1
     });
-    std::thread::sleep(Duration::from_millis(500));
+    // 500 ticks of the new plant's samples: the fault stays, unasked.
+    wait_for_ticks(dir.path(), &instance, ticks(&instance) + 500);
     let before = stats(&instance);
     assert!(before.sensor_fault, "{before:?}");
     let status = status(&instance);
@@ -317,7 +319,7 @@ fn with_manual_recovery_the_fault_stays_until_fault_reset() {
     assert!(!after.sensor_fault);
     // Nothing left to reset.
     let again = triboctl(dir.path(), &["--instance", &instance, "fault", "reset"]);
-    assert_eq!(again.code(), Some(1));
+    again.ended(ExitCode::Refused);
     // Controlled again: the ticks after the reset are fresh. A stall of the host past the
     // 50 ms age may latch a new fault (which stays until its own reset); only then may
     // stale ticks follow.
@@ -536,7 +538,7 @@ fn sigterm_mid_run_flushes_every_trace_row() {
 /// waits for each answer.
 fn feed(instance: &str, samples: &[tribo_protocol::SensorSample]) {
     let ep = tribo_rt::ipc::PlantEndpoint::open_plant(instance).unwrap();
-    wait_60s("the daemon's subscriber", || ep.peer_connected());
+    eventually("the daemon's subscriber", WATCHDOG, || ep.peer_connected());
     for s in samples {
         ep.send(*s).unwrap();
         ep.notify().unwrap();
@@ -671,7 +673,7 @@ fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
             "summary.json",
         ],
     );
-    wait_60s("rows lost while the loop ticks", || {
+    eventually("rows lost while the loop ticks", WATCHDOG, || {
         let s = stats(&instance);
         s.counted.lost_trace_rows > 500 && s.counted.ticks > 1500
     });
@@ -746,8 +748,9 @@ fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
             "summary.json",
         ],
     );
-    wait_60s(
+    eventually(
         "rows dropped from the full queue while the loop ticks",
+        WATCHDOG,
         || {
             let s = stats(&instance);
             s.counted.lost_trace_rows > 1000 && s.counted.ticks > 3000

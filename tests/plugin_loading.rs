@@ -24,13 +24,7 @@ fn refused(tag: &str, plugin: &str, params: &str) -> String {
     let instance = unique_instance(tag);
     let cfg = daemon_with_plugin(dir.path(), &instance, plugin, params);
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
-    assert_eq!(
-        out.code(),
-        Some(3),
-        "stdout: {}\nstderr: {}",
-        out.stdout,
-        out.stderr
-    );
+    out.ended(ExitCode::Plugin);
     assert_eq!(
         existing_services(&instance).unwrap(),
         Vec::<String>::new(),

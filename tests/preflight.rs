@@ -23,15 +23,9 @@ struct Defect {
 
 impl Defect {
     /// `out` ended with `code` and said why, as this defect must be named.
-    fn assert_refused(&self, out: &Finished, code: i32) {
-        assert_eq!(out.code(), Some(code), "{}: {}", self.what, out.stderr);
-        assert!(
-            out.stderr.contains(&self.reason),
-            "{}: expected {:?} in\n{}",
-            self.what,
-            self.reason,
-            out.stderr
-        );
+    fn assert_refused(&self, out: &Finished, code: ExitCode) {
+        eprintln!("defect: {}", self.what);
+        out.refused(code, &self.reason);
     }
 }
 
@@ -137,7 +131,7 @@ fn check_refuses_each_load_time_defect_naming_what_happened() {
             ),
         );
         let out = run(dir.path(), defect.what, &tribod(), &["--check", &cfg]);
-        defect.assert_refused(&out, 3);
+        defect.assert_refused(&out, ExitCode::Plugin);
         assert!(existing_services(&instance).unwrap().is_empty());
     }
     assert_empty(&stage);
@@ -169,7 +163,7 @@ fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
             &instance,
             &["swap", &library, "--params", &params],
         );
-        defect.assert_refused(&out, 1);
+        defect.assert_refused(&out, ExitCode::Refused);
         // The loop went on through the refusal.
         wait_for_ticks(dir.path(), &instance, ticks_before + 200);
     }

@@ -32,7 +32,7 @@ fn a_peer_of_another_protocol_version_is_refused_at_open() {
     let dir = TempDir::new().unwrap();
     let cfg = write(dir.path(), "daemon.toml", &daemon_config(&instance, ""));
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
-    assert_eq!(out.code(), Some(4), "{}", out.stderr);
+    out.ended(ExitCode::Ipc);
     assert!(
         out.stderr.contains("protocol mismatch")
             && out.stderr.contains(&format!(

@@ -7,19 +7,16 @@ use tribo_rt::ipc::existing_services;
 use tribo_tests::*;
 
 fn wait_for_rows(path: &std::path::Path, rows: usize) {
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    while std::fs::read_to_string(path)
-        .map(|t| t.lines().count())
-        .unwrap_or(0)
-        < rows
-    {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "{} never reached {rows} rows",
-            path.display()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    eventually(
+        &format!("{rows} rows in {}", path.display()),
+        Duration::from_secs(30),
+        || {
+            std::fs::read_to_string(path)
+                .map(|t| t.lines().count())
+                .unwrap_or(0)
+                >= rows
+        },
+    );
 }
 
 #[test]
@@ -66,7 +63,7 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     wait_for_ticks(dir.path(), &instance, 1001);
     // The live stats file is rewritten every second while the loop runs.
     let mut live = serde_json::Value::Null;
-    wait_until(
+    eventually(
         "the live stats file past 500 ticks",
         Duration::from_secs(60),
         || {
@@ -81,13 +78,7 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
 
     daemon.signal("TERM");
     let daemon = daemon.wait(Duration::from_secs(20));
-    assert_eq!(
-        daemon.code(),
-        Some(0),
-        "{}\n{}",
-        daemon.stdout,
-        daemon.stderr
-    );
+    daemon.succeeded();
     assert!(
         daemon.stdout.contains("tribod summary"),
         "{}",
@@ -113,7 +104,7 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
     assert!(plant.is_running());
     plant.signal("TERM");
     let plant = plant.wait(Duration::from_secs(20));
-    assert_eq!(plant.code(), Some(0), "{}\n{}", plant.stdout, plant.stderr);
+    plant.succeeded();
     let trace = Trace::read(&dir.path().join("plant.csv"));
     let stale = trace.column("actuator_stale");
     let force = trace.column("force_n");
@@ -151,12 +142,8 @@ fn a_daemon_without_a_plant_gives_up_after_its_startup_timeout() {
         ),
     );
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
-    assert_eq!(out.code(), Some(5), "{}", out.stderr);
-    assert!(
-        out.stderr.contains("no sensor sample from instance"),
-        "{}",
-        out.stderr
-    );
+    out.ended(ExitCode::Failed)
+        .says("no sensor sample from instance");
     assert!(existing_services(&instance).unwrap().is_empty());
 }
 
@@ -171,8 +158,7 @@ fn a_plant_without_a_daemon_gives_up_after_its_startup_timeout() {
     );
     let out = run(dir.path(), "plant", &tribo_plant(), &[&cfg]);
     // A failed run is 5 for every binary.
-    assert_eq!(out.code(), Some(5), "{}", out.stderr);
-    assert!(out.stderr.contains("no daemon connected"), "{}", out.stderr);
+    out.ended(ExitCode::Failed).says("no daemon connected");
 }
 
 /// `apply = "on_arrival"` and `"on_arrival_polled"`: the plant applies each of the daemon's

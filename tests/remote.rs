@@ -232,7 +232,7 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
     // fleet through both rigs' bridges lists both.
     let secret = b.secret();
     let mut listed = String::new();
-    wait_until("fleet listing both rigs", Duration::from_secs(60), || {
+    eventually("fleet listing both rigs", Duration::from_secs(60), || {
         let out = triboctl(
             a.path(),
             &[
@@ -334,26 +334,16 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
     // (rig b), done for one that does (rig b), and announced on b's events.
     let coulomb = so("coulomb");
     let refused = a.remote(&a.endpoint, OPERATOR, &["swap", &coulomb]);
-    assert_eq!(refused.code(), Some(1), "{}", refused.stderr);
-    assert!(
-        refused.stderr.contains("[remote] allow"),
-        "{}",
-        refused.stderr
-    );
+    refused.refused(ExitCode::Refused, "[remote] allow");
     let anonymous = b.remote(&b.endpoint, None, &["swap", &coulomb]);
-    assert_eq!(anonymous.code(), Some(4), "{}", anonymous.stderr);
-    assert!(
-        anonymous.stderr.contains("cannot open a zenoh session"),
-        "{}",
-        anonymous.stderr
-    );
+    anonymous.refused(ExitCode::Ipc, "cannot open a zenoh session");
     let wrong = secret_file(b.path(), "wrong-password", "guess\n");
     let login = Some(("operator", wrong.as_str()));
     let guessed = triboctl(
         b.path(),
         &b.desk_args(&b.endpoint, login, &["swap", &coulomb]),
     );
-    assert_eq!(guessed.code(), Some(4), "{}", guessed.stderr);
+    guessed.ended(ExitCode::Ipc);
     assert_eq!(status(&b.instance).generation, 1);
     assert_eq!(status(&a.instance).generation, 1);
 
@@ -390,19 +380,14 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
     );
     // A rig is reached through its own bridge: b serves nothing of a's.
     let relayed = a.remote(&b.endpoint, OPERATOR, &["--timeout-ms", "3000", "status"]);
-    assert_eq!(relayed.code(), Some(4), "{}", relayed.stderr);
-    assert!(
-        relayed.stderr.contains("no bridge serves"),
-        "{}",
-        relayed.stderr
-    );
+    relayed.refused(ExitCode::Ipc, "no bridge serves");
 
     // /metrics parses, and its counters move.
     let instance = format!("instance=\"{}\"", b.instance);
     let first = samples(&b.scrape());
     assert_eq!(value(&first, "tribo_up", &instance), 1.0);
     let ticks_before = value(&first, "tribo_ticks_total", &instance);
-    wait_until("tribo_ticks_total moving", Duration::from_secs(60), || {
+    eventually("tribo_ticks_total moving", Duration::from_secs(60), || {
         value(&samples(&b.scrape()), "tribo_ticks_total", &instance) > ticks_before
     });
     let now = samples(&b.scrape());
@@ -547,8 +532,7 @@ fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
         OPERATOR,
         &["swap", &so("neuro_fuzzy"), "--params", &evil],
     );
-    assert_eq!(out.code(), Some(1), "{}", out.stderr);
-    assert!(out.stderr.contains("parameter save_to"), "{}", out.stderr);
+    out.refused(ExitCode::Refused, "parameter save_to");
     assert!(!outside.exists());
     assert_eq!(status(&a.instance).generation, 2);
     a.shut_down();
@@ -580,7 +564,7 @@ fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
     let bridge = a.bridge.take().unwrap();
     bridge.signal("STOP");
     let dropped = |_: &Path, instance: &str| stats(instance).written.telemetry_dropped;
-    wait_until("telemetry drops counted", Duration::from_secs(60), || {
+    eventually("telemetry drops counted", Duration::from_secs(60), || {
         dropped(a.path(), &a.instance) > 0
     });
     // Then dead: the loop ticks on.
@@ -641,7 +625,7 @@ fn promql(addr: &str, query: &str) -> Option<f64> {
 fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
     let a = Rig::start("a", "[]");
     let bridge_pid = a.bridge.as_ref().unwrap().pid();
-    wait_until(
+    eventually(
         "the bridge's first look at the daemon",
         Duration::from_secs(60),
         || a.scrape().contains("tribo_up"),
@@ -729,7 +713,7 @@ fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
     );
     let ticks = |q: &str| promql(&web, q);
     let mut first = None;
-    wait_until(
+    eventually(
         "Prometheus holding tribo_ticks_total",
         Duration::from_secs(120),
         || {
@@ -737,14 +721,14 @@ fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
             first.is_some()
         },
     );
-    wait_until(
+    eventually(
         "tribo_ticks_total moving in Prometheus",
         Duration::from_secs(120),
         || ticks("tribo_ticks_total") > first,
     );
     let p99 = "histogram_quantile(0.99, tribo_wake_up_latency_seconds_bucket)";
     let mut seen = None;
-    wait_until(
+    eventually(
         "a p99 of the wake-up latency",
         Duration::from_secs(60),
         || {
@@ -887,12 +871,11 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
         vec!["--ca", &other_ca, "--cert", &desk_cert, "--key", &desk_key],
     ] {
         let out = desk(&extra);
-        assert_eq!(out.code(), Some(4), "{extra:?}: {}", out.stderr);
+        out.ended(ExitCode::Ipc);
     }
     // A tls/ endpoint without the lab's CA is the operator's mistake.
     let out = desk(&[]);
-    assert_eq!(out.code(), Some(2), "{}", out.stderr);
-    assert!(out.stderr.contains("--ca"), "{}", out.stderr);
+    out.refused(ExitCode::Usage, "--ca");
     stop(bridge);
     stop(daemon);
     stop(plant);
@@ -932,7 +915,7 @@ fn a_long_swap_holds_no_status_more_commands_than_the_queue_are_busy_and_cancel_
     assert!(long.is_running(), "the status waited for the swap");
     // Four more: two wait in the bridge's queue, the others are answered busy at once.
     let mut more: Vec<Proc> = (0..4).map(|i| swap(&format!("more-{i}"), "10")).collect();
-    wait_until("two answered at once", Duration::from_secs(120), || {
+    eventually("two answered at once", Duration::from_secs(120), || {
         more.iter_mut()
             .map(|p| !p.is_running())
             .filter(|done| *done)
@@ -943,12 +926,7 @@ fn a_long_swap_holds_no_status_more_commands_than_the_queue_are_busy_and_cancel_
     let cancelled = json(&a.remote(&a.endpoint, OPERATOR, &["swap", "--cancel"]));
     assert_eq!(cancelled["cancelled"], "swap", "{cancelled}");
     let long = long.wait(Duration::from_secs(120));
-    assert_eq!(long.code(), Some(1), "{}", long.stderr);
-    assert!(
-        long.stderr.contains("cancelled by the operator"),
-        "{}",
-        long.stderr
-    );
+    long.refused(ExitCode::Refused, "cancelled by the operator");
     let ends: Vec<Finished> = more
         .into_iter()
         .map(|p| p.wait(Duration::from_secs(180)))
@@ -957,7 +935,7 @@ fn a_long_swap_holds_no_status_more_commands_than_the_queue_are_busy_and_cancel_
     assert!(busy >= 2, "{ends:?}");
     for end in &ends {
         assert!(
-            end.status.success() || (end.code() == Some(1) && end.stderr.contains("busy:")),
+            end.status.success() || (end.is(ExitCode::Busy) && end.stderr.contains("busy:")),
             "{}",
             end.stderr
         );

@@ -58,22 +58,12 @@ fn plugins_outside_the_plugin_directories_are_refused() {
     let elsewhere = dir.path().join("libtribo_plugin_stribeck.so");
     std::fs::copy(plugin("stribeck"), &elsewhere).unwrap();
     let out = check(dir.path(), &model(&elsewhere, &plugins, ""));
-    assert_eq!(out.code(), Some(3), "{}", out.stderr);
-    assert!(
-        out.stderr.contains("is not in a plugin directory"),
-        "{}",
-        out.stderr
-    );
+    out.refused(ExitCode::Plugin, "is not in a plugin directory");
     // A symbolic link from inside to outside is judged by where it leads.
     let link = plugins.join("liblink.so");
     std::os::unix::fs::symlink(&elsewhere, &link).unwrap();
     let out = check(dir.path(), &model(&link, &plugins, ""));
-    assert_eq!(out.code(), Some(3), "{}", out.stderr);
-    assert!(
-        out.stderr.contains("is not in a plugin directory"),
-        "{}",
-        out.stderr
-    );
+    out.refused(ExitCode::Plugin, "is not in a plugin directory");
 }
 
 #[test]
@@ -82,7 +72,7 @@ fn plugins_that_others_could_replace_are_refused() {
     let (plugins, so) = plugin_dir(dir.path());
     chmod(&so, 0o777);
     let out = check(dir.path(), &model(&so, &plugins, ""));
-    assert_eq!(out.code(), Some(3), "{}", out.stderr);
+    out.ended(ExitCode::Plugin);
     assert!(
         out.stderr.contains("the file") && out.stderr.contains("writable by others"),
         "{}",
@@ -98,8 +88,7 @@ fn plugins_that_others_could_replace_are_refused() {
     chmod(&so, 0o755);
     chmod(&plugins, 0o777);
     let out = check(dir.path(), &model(&so, &plugins, ""));
-    assert_eq!(out.code(), Some(3), "{}", out.stderr);
-    assert!(out.stderr.contains("the directory"), "{}", out.stderr);
+    out.refused(ExitCode::Plugin, "the directory");
     chmod(&plugins, 0o755);
     // Owned by another user (only root can give a file away).
     if std::fs::metadata(&so).unwrap().uid() == 0 {
@@ -111,8 +100,7 @@ fn plugins_that_others_could_replace_are_refused() {
                 .success()
         );
         let out = check(dir.path(), &model(&so, &plugins, ""));
-        assert_eq!(out.code(), Some(3), "{}", out.stderr);
-        assert!(out.stderr.contains("owned by uid 65534"), "{}", out.stderr);
+        out.refused(ExitCode::Plugin, "owned by uid 65534");
     } else {
         eprintln!("not root: the owner check is left to the unit test");
     }
@@ -139,15 +127,11 @@ fn a_pinned_sha256_must_match() {
         dir.path(),
         &model(&so, &plugins, &format!("sha256 = {wrong:?}")),
     );
-    assert_eq!(out.code(), Some(3), "{}", out.stderr);
-    assert!(out.stderr.contains("is not the pinned"), "{}", out.stderr);
+    out.refused(ExitCode::Plugin, "is not the pinned");
     let out = check(dir.path(), &model(&so, &plugins, "sha256 = \"abc\""));
-    assert_eq!(out.code(), Some(2), "{}", out.stderr);
-    assert!(
-        out.stderr
-            .contains("friction_model.sha256: must be 64 hex digits"),
-        "{}",
-        out.stderr
+    out.refused(
+        ExitCode::Usage,
+        "friction_model.sha256: must be 64 hex digits",
     );
 }
 
@@ -158,12 +142,7 @@ fn a_config_file_others_may_write_is_refused() {
     chmod(Path::new(&cfg), 0o666);
     for program in [tribod(), tribo_plant()] {
         let out = run(dir.path(), "p", &program, &["--check", &cfg]);
-        assert_eq!(out.code(), Some(2), "{}", out.stderr);
-        assert!(
-            out.stderr.contains("writable by others (mode 0666)"),
-            "{}",
-            out.stderr
-        );
+        out.refused(ExitCode::Usage, "writable by others (mode 0666)");
     }
 }
 
@@ -219,7 +198,7 @@ fn commands_write_only_inside_the_configured_directories_and_a_trial_writes_noth
         ctl(dir.path(), &instance, &["swap", library, "--params", &file])
     };
     let refused = |out: &Finished, needles: &[&str]| {
-        assert_eq!(out.code(), Some(1), "{}", out.stderr);
+        out.ended(ExitCode::Refused);
         for needle in needles {
             assert!(out.stderr.contains(needle), "{needle:?}: {}", out.stderr);
         }
@@ -270,7 +249,7 @@ fn commands_write_only_inside_the_configured_directories_and_a_trial_writes_noth
         let out = ctl(dir.path(), &instance, &["swap", &so(next)]);
         assert!(out.status.success(), "{}", out.stderr);
     }
-    wait_until(
+    eventually(
         "the retired model's state saved",
         Duration::from_secs(60),
         || models.join("learnt.toml").exists(),

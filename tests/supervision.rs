@@ -77,8 +77,7 @@ fn assert_quarantined(dir: &Path, instance: &str, sha256: &str, stalled: bool) {
     assert!(log.contains("the previous run ended abnormally"), "{log}");
     // The same file again: refused, naming the crash.
     let out = ctl(dir, instance, &["swap", &so("test_misbehave")]);
-    assert_eq!(out.code(), Some(1), "{}", out.stderr);
-    assert!(out.stderr.contains("is quarantined"), "{}", out.stderr);
+    out.refused(ExitCode::Refused, "is quarantined");
     assert!(out.stderr.contains("ended abnormally"), "{}", out.stderr);
     let listed = json(&ctl(dir, instance, &["quarantine", "list"]));
     assert_eq!(listed["quarantined"][0]["sha256"], sha256, "{listed}");
@@ -87,23 +86,33 @@ fn assert_quarantined(dir: &Path, instance: &str, sha256: &str, stalled: bool) {
     assert_eq!(cleared["cleared"]["model"], "misbehave", "{cleared}");
     assert_eq!(cleared["quarantined"], serde_json::json!([]), "{cleared}");
     let not_there = ctl(dir, instance, &["quarantine", "clear", sha256]);
-    assert_eq!(not_there.code(), Some(1), "{}", not_there.stderr);
+    not_there.ended(ExitCode::Refused);
 }
 
 /// On a fresh pair with `[faults]` body `faults`, swaps in the misbehaving model with
 /// `params` (it passes the pre-flight: a hundred calls), waits for the daemon to end with
 /// `code` (`None`: a signal), restarts it and checks the crash memory and the quarantine,
 /// then the plant's trace; returns the first daemon's stderr.
-fn quarantined_after(tag: &str, faults: &str, params: &str, code: Option<i32>) -> String {
+fn quarantined_after(tag: &str, faults: &str, params: &str, code: Option<ExitCode>) -> String {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance(tag);
     let (plant, daemon) = pair(dir.path(), &instance, faults);
     let sha256 = swap_misbehave(dir.path(), &instance, params);
     let ended = daemon.wait(Duration::from_secs(60));
-    assert_eq!(ended.code(), code, "{}", ended.stderr);
+    match code {
+        Some(code) => {
+            ended.ended(code);
+        }
+        None => assert_eq!(ended.code(), None, "killed by a signal: {}", ended.stderr),
+    }
 
     let again = restart(dir.path(), &instance);
-    assert_quarantined(dir.path(), &instance, &sha256, code == Some(7));
+    assert_quarantined(
+        dir.path(),
+        &instance,
+        &sha256,
+        code == Some(ExitCode::Stalled),
+    );
     stop(again);
     stop_plant_and_check(dir.path(), plant);
     assert!(existing_services(&instance).unwrap().is_empty());
@@ -122,7 +131,7 @@ fn a_model_that_ends_the_process_with_status_0_is_quarantined_too() {
         "exit0-quarantine",
         "",
         "exit_after_calls = 1500\nexit_status = 0",
-        Some(0),
+        Some(ExitCode::Ok),
     );
     // It did not vanish without a word.
     assert!(
@@ -138,7 +147,7 @@ fn a_stuck_model_is_ended_by_the_supervisor_and_quarantined() {
         "stall",
         "loop_stall_ms = 500",
         "sleep_after_calls = 1500\nsleep_us = 60000000",
-        Some(7),
+        Some(ExitCode::Stalled),
     );
     assert!(
         stderr.contains("it is stuck in this model") && stderr.contains("misbehave"),
@@ -159,7 +168,7 @@ fn sigterm_ends_a_daemon_whose_loop_is_stuck() {
     );
     // Stuck, and seen to be: the heartbeat ages while status still answers.
     let client = Client::wait_for(&instance);
-    wait_until("the heartbeat to age", Duration::from_secs(60), || {
+    eventually("the heartbeat to age", Duration::from_secs(60), || {
         client.stats().heartbeat_age_ms > 1000.0
     });
     drop(client);
@@ -167,12 +176,7 @@ fn sigterm_ends_a_daemon_whose_loop_is_stuck() {
     assert!(status.heartbeat_age_ms > 1000.0, "{status:?}");
     daemon.signal("TERM");
     let ended = daemon.wait(Duration::from_secs(30));
-    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
-    assert!(
-        ended.stderr.contains("did not stop within"),
-        "{}",
-        ended.stderr
-    );
+    ended.ended(ExitCode::Stalled).says("did not stop within");
     stop_plant_and_check(dir.path(), plant);
     // What the next start does first: the dead daemon's services go.
     tribo_rt::cleanup::remove_stale_and_log(&instance);
@@ -309,12 +313,7 @@ fn a_second_daemon_on_a_live_instance_changes_nothing() {
 
     let second = Proc::spawn(dir.path(), "second", &tribod(), &["daemon.toml"])
         .wait(Duration::from_secs(60));
-    assert_eq!(second.code(), Some(4), "{}", second.stderr);
-    assert!(
-        second.stderr.contains("another tribod serves instance"),
-        "{}",
-        second.stderr
-    );
+    second.refused(ExitCode::Ipc, "another tribod serves instance");
     // Nothing it could have touched was: the record, the quarantine, the live daemon.
     assert_eq!(std::fs::read(&record).unwrap(), before);
     assert!(!dir.path().join("quarantine.json").exists());
@@ -467,7 +466,7 @@ fn a_fifo_pinned_loop_spinning_in_a_model_is_still_supervised() {
     let instance = unique_instance("fifo-stall");
     let (plant, daemon) = fifo_pair_stuck_in_a_model(dir.path(), &instance, 1500);
     let ended = daemon.wait(Duration::from_secs(120));
-    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
+    ended.ended(ExitCode::Stalled);
     assert!(
         ended.stderr.contains("it is stuck in this model") && ended.stderr.contains("misbehave"),
         "{}",
@@ -480,17 +479,12 @@ fn a_fifo_pinned_loop_spinning_in_a_model_is_still_supervised() {
     let instance = unique_instance("fifo-term");
     let (plant, daemon) = fifo_pair_stuck_in_a_model(dir.path(), &instance, 600_000);
     let client = Client::wait_for(&instance);
-    wait_until("the heartbeat to age", Duration::from_secs(60), || {
+    eventually("the heartbeat to age", Duration::from_secs(60), || {
         client.stats().heartbeat_age_ms > 1000.0
     });
     drop(client);
     daemon.signal("TERM");
     let ended = daemon.wait(Duration::from_secs(60));
-    assert_eq!(ended.code(), Some(7), "{}", ended.stderr);
-    assert!(
-        ended.stderr.contains("did not stop within"),
-        "{}",
-        ended.stderr
-    );
+    ended.ended(ExitCode::Stalled).says("did not stop within");
     stop_plant_and_check(dir.path(), plant);
 }

@@ -213,7 +213,7 @@ fn adaptation_is_held_resumed_and_saved_on_a_running_daemon() {
         nowhere.stderr
     );
     let bad = ctl(dir.path(), &instance, &["model", "adapt", "maybe"]);
-    assert_eq!(bad.code(), Some(2), "{}", bad.stderr);
+    bad.ended(ExitCode::Usage);
     assert!(json(&ctl(dir.path(), &instance, &["swap", &so("stribeck")]))["generation"] == 2);
     let stateless = ctl(
         dir.path(),
