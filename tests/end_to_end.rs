@@ -141,16 +141,16 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
     let dirs = daemon_cfg.dirs().unwrap();
     let model = tribod::run::load_model(&daemon_cfg, &dirs).unwrap();
     let controller =
-        tribod::control::Controller::new(daemon_cfg.control, model.map(|m| m.instance));
-    let (recorder, writer) = tribod::recorder::start(tribod::recorder::Setup::quiet(16)).unwrap();
+        tribod::cycle::law::Controller::new(daemon_cfg.control, model.map(|m| m.instance));
+    let (recorder, writer) = tribod::writer::start(tribod::writer::Setup::quiet(16)).unwrap();
     // The daemon's own tick, as its lockstep mode runs it.
-    let mut tick = tribod::tick::Tick::new(
+    let mut tick = tribod::cycle::tick::Tick::new(
         &daemon_cfg,
         controller,
         None,
         recorder,
-        tribod::metrics::Stats::new(10),
-        std::sync::Arc::new(tribod::metrics::Live::default()),
+        tribod::cycle::figures::Stats::new(10),
+        std::sync::Arc::new(tribod::cycle::figures::Live::default()),
     );
     let mut sim = plant_cfg.simulation();
     let mut in_process = format!("{}\n", tribo_plant::sim::TraceRow::CSV_HEADER).into_bytes();
@@ -159,7 +159,7 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
         let sample = sim.measure(1_000_000 * (n + 1));
         assert!(tick.admit(&sample));
         let period_s = tick.plant_period(&sample);
-        let out = tick.run(&tribod::tick::Arrival {
+        let out = tick.run(&tribod::cycle::tick::Arrival {
             sample,
             admitted: true,
             age_ns: None,

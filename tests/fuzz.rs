@@ -6,7 +6,7 @@ use std::path::Path;
 
 use proptest::prelude::*;
 use tribo_protocol::SensorSample;
-use tribod::samples::{SampleGate, Verdict};
+use tribod::cycle::samples::{SampleGate, Verdict};
 
 const FILE: &str = "/fuzz/tribod.toml";
 

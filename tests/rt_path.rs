@@ -1,4 +1,4 @@
-//! The real-time path allocates nothing: the daemon's own tick ([`tribod::tick::Tick`], the
+//! The real-time path allocates nothing: the daemon's own tick ([`tribod::cycle::tick::Tick`], the
 //! function both loop modes call) runs under a counting global allocator, through the
 //! sample gate (refused samples), the sensor-fault path (stale samples, a latched fault, a
 //! reset from the command queue), the plugin call through the C ABI, the PD law, the
@@ -14,8 +14,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use tempfile::TempDir;
 use tribo_protocol::{SensorSample, actuator_flags};
 use tribo_tests::plugin;
-use tribod::models::{Command, Models, Report, Slot};
-use tribod::tick::{Arrival, LoopCommand, Tick};
+use tribod::cycle::models::{Command, Models, Report, Slot};
+use tribod::cycle::tick::{Arrival, LoopCommand, Tick};
 
 struct Counting;
 
@@ -96,24 +96,24 @@ fn tick_for(
     Tick,
     rtrb::Producer<LoopCommand>,
     rtrb::Consumer<Report>,
-    tribod::recorder::Writer,
+    tribod::writer::Writer,
     tribod::config::DaemonConfig,
 ) {
     let cfg = tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), extra).unwrap();
     let (commands, command_queue) = rtrb::RingBuffer::new(16);
     let (report_queue, reports) = rtrb::RingBuffer::new(256);
-    let controller = tribod::control::Controller::with_models(
+    let controller = tribod::cycle::law::Controller::with_models(
         cfg.control,
         Models::new(model, Some(report_queue), 50, 200, u64::MAX),
     );
     // The writer publishes the observers' feeds meanwhile, every row as telemetry: what
     // it does is off the loop, and the audit shows the loop pays nothing for it.
-    let (recorder, writer) = tribod::recorder::start(tribod::recorder::Setup {
+    let (recorder, writer) = tribod::writer::start(tribod::writer::Setup {
         path: Some(dir.join("trace.csv")),
         weights_path: Some(dir.join("weights.csv")),
         feeds: Some(tribo_tests::unique_instance("rt-feeds")),
         telemetry_rate_hz: 1e6,
-        ..tribod::recorder::Setup::quiet(1 << 17)
+        ..tribod::writer::Setup::quiet(1 << 17)
     })
     .unwrap();
     let tick = Tick::new(
@@ -121,8 +121,8 @@ fn tick_for(
         controller,
         Some(command_queue),
         recorder,
-        tribod::metrics::Stats::new(5000),
-        std::sync::Arc::new(tribod::metrics::Live::default()),
+        tribod::cycle::figures::Stats::new(5000),
+        std::sync::Arc::new(tribod::cycle::figures::Live::default()),
     );
     (tick, commands, reports, writer, cfg)
 }

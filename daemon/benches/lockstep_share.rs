@@ -21,7 +21,7 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use tribo_plant::config::PlantConfig;
 use tribod::config::DaemonConfig;
-use tribod::control::Controller;
+use tribod::cycle::law::Controller;
 
 #[path = "../../rt/benches/pingpong/mod.rs"]
 mod pingpong;

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use criterion::{Criterion, criterion_main};
 use tribo_protocol::SensorSample;
 use tribod::config::DaemonConfig;
-use tribod::control::Controller;
+use tribod::cycle::law::Controller;
 
 fn controller(so: Option<&Path>) -> Controller {
     let src = match so {

@@ -118,7 +118,7 @@ pub struct FaultConfig {
     pub sensor_recovery: SensorRecovery,
     /// The supervisor ends the process when the loop has not moved for this long.
     pub loop_stall: std::time::Duration,
-    /// Where the crash memory and the quarantine are kept (`crate::crash`).
+    /// Where the crash memory and the quarantine are kept (`crate::guard::crash`).
     pub state_dir: PathBuf,
 }
 
@@ -328,7 +328,7 @@ pub struct SwapConfig {
     pub activation_timeout_ms: u64,
     /// Capacity of the buffer a state hand-over goes through, bytes.
     pub state_buffer_bytes: usize,
-    /// The longest one step of a library's pre-flight may take (`crate::preflight`).
+    /// The longest one step of a library's pre-flight may take (`crate::guard::preflight`).
     pub trial_step: std::time::Duration,
 }
 

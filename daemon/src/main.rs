@@ -70,8 +70,8 @@ fn cli() -> ExitCode {
     tribo_rt::init_logging();
     let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Daemon);
     if let (Some(file), Some(context)) = (&args.probe, &args.probe_context) {
-        return match tribod::preflight::parse_context(context) {
-            Ok(context) => tribod::preflight::probe(file, &context),
+        return match tribod::guard::preflight::parse_context(context) {
+            Ok(context) => tribod::guard::preflight::probe(file, &context),
             Err(e) => {
                 tribo_rt::error_line!("tribod: --probe-context: {e}");
                 ExitCode::Usage

@@ -2,7 +2,7 @@
 //!
 //! - `READY=1` once the services exist and the real-time settings are in force;
 //! - `WATCHDOG=1` every half `WATCHDOG_USEC`, but only while the control loop makes
-//!   progress (the supervisor sends it: [`crate::supervisor`]). A hung loop stops the
+//!   progress (the supervisor sends it: [`crate::guard::supervisor`]). A hung loop stops the
 //!   pings; the supervisor ends the process first, after `[faults] loop_stall_ms`, which
 //!   must be shorter than `WatchdogSec=`;
 //! - `STATUS=` a one-line live summary, every second;

@@ -18,17 +18,17 @@ use tribo_rt::ipc::{DaemonEndpoint, IpcError};
 use tribo_rt::realtime;
 
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
-use crate::control::Controller;
 use crate::control_plane;
-use crate::crash::{ActiveModel, CrashMemory, InstanceLock, Quarantine};
+use crate::cycle::figures::{Live, Stats, Summary};
+use crate::cycle::law::Controller;
+use crate::cycle::models::{Models, Slot};
+use crate::cycle::tick::{Arrival, Tick};
 use crate::files::{Dirs, ModelFiles};
-use crate::metrics::{Live, Stats, Summary};
-use crate::models::{Models, Slot};
+use crate::guard::crash::{ActiveModel, CrashMemory, InstanceLock, Quarantine};
+use crate::guard::preflight;
+use crate::guard::supervisor;
 use crate::notify;
-use crate::preflight;
-use crate::recorder;
-use crate::supervisor;
-use crate::tick::{Arrival, Tick};
+use crate::writer;
 
 /// Why the friction-model plugin could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -42,9 +42,9 @@ pub enum PluginError {
     /// A directory of `[paths]` cannot be made or read.
     #[error("{0}")]
     Files(String),
-    /// The pre-flight refused the library (see [`crate::preflight`]).
+    /// The pre-flight refused the library (see [`crate::guard::preflight`]).
     #[error(transparent)]
-    Preflight(#[from] crate::preflight::PreflightError),
+    Preflight(#[from] crate::guard::preflight::PreflightError),
     /// The file is not one `tribod` may load (see [`crate::policy`]).
     #[error("plugin {path}: {reason}")]
     Refused {
@@ -606,8 +606,8 @@ fn run_loaded(
 fn start_writer(
     cfg: &DaemonConfig,
     live: &Arc<Live>,
-) -> Result<(recorder::Recorder, recorder::Writer), DaemonError> {
-    recorder::start(recorder::Setup {
+) -> Result<(writer::Recorder, writer::Writer), DaemonError> {
+    writer::start(writer::Setup {
         path: cfg.trace.path.clone(),
         weights_path: cfg.trace.weights_path.clone(),
         live: Arc::clone(live),
@@ -627,7 +627,7 @@ fn start_writer(
 fn controller(
     cfg: &DaemonConfig,
     model: Option<Loaded>,
-    reports: rtrb::Producer<crate::models::Report>,
+    reports: rtrb::Producer<crate::cycle::models::Report>,
 ) -> Controller {
     Controller::with_models(
         cfg.control,

@@ -11,8 +11,8 @@ use tribo_protocol::control::{FaultSince, ModelInfo, RollbackRecord, SwapCounts}
 use tribo_protocol::{EventSample, event_kind};
 
 use crate::config::ControlParams;
-use crate::crash::ActiveModel;
-use crate::models::{Report, ShadowReport};
+use crate::cycle::models::{Report, ShadowReport};
+use crate::guard::crash::ActiveModel;
 
 /// Rollbacks kept for `status`.
 const ROLLBACKS_KEPT: usize = 16;
@@ -353,7 +353,7 @@ pub fn shadow_text(report: &ShadowReport) -> String {
 mod tests {
     use super::*;
     use crate::config::Law;
-    use crate::models::{Cause, Refusal};
+    use crate::cycle::models::{Cause, Refusal};
 
     fn params(kp: f64) -> ControlParams {
         ControlParams {

@@ -4,8 +4,8 @@ use tribo_protocol::control::{FaultResetAnswer, FaultSince, QuarantineAnswer};
 use tribo_protocol::{EventSample, event_kind};
 
 use super::{ControlError, Manager};
-use crate::models::{Command, Report};
-use crate::tick::LoopCommand;
+use crate::cycle::models::{Command, Report};
+use crate::cycle::tick::LoopCommand;
 
 impl Manager {
     /// `fault reset`: the sensor fault first (cleared only when the samples are fresh), then

@@ -13,7 +13,7 @@ use tribo_rt::control::Incoming;
 use super::swap::{Outcome, Sent};
 use super::{Answer, ControlError, Manager};
 use crate::config::ModelConfig;
-use crate::models::{Command, Report};
+use crate::cycle::models::{Command, Report};
 
 /// Who waits for a job's end.
 pub enum Waiting {

@@ -10,8 +10,8 @@ use super::job::Waiting;
 use super::swap::{self, Order};
 use super::{ControlError, Manager, ms};
 use crate::config::{ControlParams, DaemonConfig, ModelConfig};
+use crate::cycle::models::{Command, Report, Slot};
 use crate::files::ModelFiles;
-use crate::models::{Command, Report, Slot};
 
 impl Manager {
     /// Validates new live values against `[limits]`: every problem is named.

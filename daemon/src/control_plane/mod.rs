@@ -40,13 +40,13 @@ use tribo_protocol::control::{BriefAnswer, FaultSince, Request, Response, Status
 use tribo_rt::control::{ControlServer, Incoming, ServiceError};
 
 use crate::config::{DaemonConfig, Overrides};
-use crate::crash::CrashMemory;
+use crate::cycle::figures::Live;
+use crate::cycle::models::Report;
+use crate::cycle::tick::LoopCommand;
 use crate::files::Dirs;
-use crate::metrics::Live;
-use crate::models::Report;
-use crate::preflight;
-use crate::recorder::Recording;
-use crate::tick::LoopCommand;
+use crate::guard::crash::CrashMemory;
+use crate::guard::preflight;
+use crate::writer::Recording;
 
 use book::{ModelBook, ModelRecord};
 pub use error::ControlError;

@@ -5,8 +5,8 @@ use std::path::Path;
 use tribo_protocol::control::{AdaptAnswer, SaveAnswer};
 
 use super::{ControlError, Manager};
+use crate::cycle::models::{Command, Report};
 use crate::files::Place;
-use crate::models::{Command, Report};
 
 impl Manager {
     /// `model adapt on|off`: holds or resumes adaptation at one tick.

@@ -8,7 +8,7 @@ use tribo_protocol::control::RecordAnswer;
 
 use super::{ControlError, Manager};
 use crate::files::Place;
-use crate::recorder::Recording;
+use crate::writer::Recording;
 
 /// How long the writer thread may take to open or close a file.
 const WRITER_ANSWER: Duration = Duration::from_secs(5);

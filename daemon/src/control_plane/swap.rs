@@ -16,9 +16,9 @@ use tribo_rt::clock::now_ns;
 use super::book::{ModelRecord, shadow_text};
 use super::job::{Job, Waiting};
 use super::{ControlError, Manager, ms};
+use crate::cycle::models::{Command, Report, ShadowReport, Slot};
 use crate::files::ModelFiles;
-use crate::models::{Command, Report, ShadowReport, Slot};
-use crate::preflight;
+use crate::guard::preflight;
 
 /// A swap as asked for.
 #[derive(Debug, Clone)]
@@ -121,9 +121,10 @@ impl Manager {
         });
         // Before the switching tick: a death from here on is blamed on the new model.
         let record = &self.book.get(generation).expect("just added").library;
-        self.crash.activate(Some(crate::crash::ActiveModel::of(
-            record, generation, origin,
-        )));
+        self.crash
+            .activate(Some(crate::guard::crash::ActiveModel::of(
+                record, generation, origin,
+            )));
         let prepared = now_ns();
         let command = Command::Swap {
             model: Slot::new(instance, generation).saving_to(save_to),

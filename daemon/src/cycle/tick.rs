@@ -25,11 +25,11 @@ use tribo_protocol::{ActuatorSample, SensorSample, actuator_flags};
 use tribo_rt::clock::{Release, now_ns};
 
 use crate::config::{DaemonConfig, SensorRecovery};
-use crate::control::{Controller, TickOutcome};
-use crate::metrics::{Live, Stats};
-use crate::models::{self, Report, Slot};
-use crate::recorder::{Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
-use crate::samples::{SampleGate, SampleRefusal, Verdict};
+use crate::cycle::figures::{Live, Stats};
+use crate::cycle::law::{Controller, TickOutcome};
+use crate::cycle::models::{self, Report, Slot};
+use crate::cycle::samples::{SampleGate, SampleRefusal, Verdict};
+use crate::writer::{Event, MAX_WEIGHTS, Recorder, TraceRecord, WeightsRecord};
 
 /// What the control thread asks of the loop.
 // Held inline in the queue's preallocated slots: a box would be freed on the loop.

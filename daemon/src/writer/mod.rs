@@ -17,7 +17,7 @@ use tribo_rt::feed::FeedPublisher;
 use tribo_rt::recording::message;
 use tribo_rt::recording::{Channel, McapFile};
 
-use crate::metrics::Live;
+use crate::cycle::figures::Live;
 
 /// One row of the daemon's trace.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -135,7 +135,7 @@ pub enum Event {
         /// Sequence of the refused sample.
         sequence: u64,
         /// Why.
-        kind: crate::samples::SampleRefusal,
+        kind: crate::cycle::samples::SampleRefusal,
     },
     /// The sensor sequence went back while time advanced: a new plant run.
     PlantRestarted {

@@ -23,8 +23,8 @@ use std::time::{Duration, Instant};
 use sd_notify::NotifyState;
 use tribo_rt::ExitCode;
 
-use crate::crash::CrashMemory;
-use crate::metrics::Live;
+use crate::cycle::figures::Live;
+use crate::guard::crash::CrashMemory;
 use crate::notify;
 
 /// How long a stop request may wait for the loop to end before the supervisor ends the

@@ -9,7 +9,7 @@
 //! [`Controller::tick`] is the real-time path: no allocation, no lock, no I/O, no logging.
 //! Time comes in with the sample; faults come out in the [`TickOutcome`] for the
 //! non-real-time side to report. The friction model's instances, and how they are swapped
-//! while the loop runs, are [`crate::models`]'s.
+//! while the loop runs, are [`crate::cycle::models`]'s.
 
 use nalgebra::{RowVector2, Vector2};
 use tribo_plugin_api::TickInput;
@@ -18,7 +18,7 @@ use tribo_plugin_api::host::{EstimateError, Instance};
 use tribo_protocol::{SensorSample, actuator_flags};
 
 use crate::config::{ControlParams, Law};
-use crate::models::{Command, Models, Report, Slot};
+use crate::cycle::models::{Command, Models, Report, Slot};
 
 /// The result of one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
