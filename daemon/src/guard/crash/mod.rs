@@ -35,103 +35,23 @@
 mod durable;
 mod lock;
 mod quarantine;
+mod record;
 mod verdict;
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use serde::{Deserialize, Serialize};
 use tribo_plugin_api::calls;
-use tribo_plugin_api::host::Library;
 use tribo_protocol::control::{CrashRecord, QuarantineEntry};
 use tribo_rt::process::Evidence;
 
-use durable::*;
+use durable::{Durable, read_or_set_aside, remove_abandoned_writes, unix_now, write_json};
 pub use lock::InstanceLock;
 pub use quarantine::Quarantine;
-use verdict::*;
-
-/// Ends without evidence with the same library active quarantine it when two fall within
-/// this many seconds.
-pub const UNEXPLAINED_WINDOW_S: u64 = 3600;
-/// How many ends without evidence within the window quarantine a library.
-pub const UNEXPLAINED_LIMIT: usize = 2;
-
-/// The model a record names.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ActiveModel {
-    /// Its generation in that run.
-    pub generation: u64,
-    /// The plugin's model name.
-    pub name: String,
-    /// The library file asked for.
-    pub path: PathBuf,
-    /// SHA-256 of the bytes mapped, hex.
-    pub sha256: String,
-    /// `config`, `triboctl`, `reload` or `rollback`.
-    pub origin: String,
-}
-
-impl ActiveModel {
-    /// The record of `library` made active as `generation` from `origin`.
-    pub fn of(library: &Library, generation: u64, origin: &str) -> Self {
-        Self {
-            generation,
-            name: library.name().to_owned(),
-            path: library.path().to_owned(),
-            sha256: library.sha256().to_owned(),
-            origin: origin.to_owned(),
-        }
-    }
-}
-
-/// A library the process had mapped, and where its code lay.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct Mapped {
-    name: String,
-    path: PathBuf,
-    sha256: String,
-    /// `[start, end)` of each executable segment.
-    code: Vec<[u64; 2]>,
-}
-
-impl Mapped {
-    fn contains(&self, pc: u64) -> bool {
-        self.code
-            .iter()
-            .any(|[start, end]| (*start..*end).contains(&pc))
-    }
-}
-
-/// An end without evidence against the model, with that model active.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct Unexplained {
-    sha256: String,
-    at_unix_s: u64,
-}
-
-/// One run's record.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-struct Record {
-    pid: u32,
-    started_unix_s: u64,
-    active: Option<ActiveModel>,
-    /// `"clean"` once the daemon has stopped of its own accord.
-    ended: Option<String>,
-    /// Set by the supervisor when it ended a stalled loop.
-    #[serde(default)]
-    stalled: bool,
-    /// ... and the loop was inside a call into a model then.
-    #[serde(default)]
-    stalled_in_model: bool,
-    /// Every library mapped, with its code ranges.
-    #[serde(default)]
-    mapped: Vec<Mapped>,
-    /// Recent ends without evidence, carried from run to run.
-    #[serde(default)]
-    unexplained: Vec<Unexplained>,
-}
+pub use record::{ActiveModel, UNEXPLAINED_LIMIT, UNEXPLAINED_WINDOW_S};
+use record::{Mapped, Record, Unexplained};
+use verdict::{count_unexplained, judge};
 
 /// The crash memory of one instance.
 #[derive(Debug)]

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use tribo_protocol::control::QuarantineEntry;
 
-use super::*;
+use super::durable::{Durable, read_json, read_or_set_aside, remove_abandoned_writes, write_json};
 
 /// The quarantine: `<state_dir>/quarantine.json`, shared by the instances of one state
 /// directory (a library that killed one daemon is not trusted by the others). A change is

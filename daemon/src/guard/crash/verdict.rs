@@ -4,7 +4,9 @@
 use tribo_protocol::control::CrashRecord;
 use tribo_rt::process::{Evidence, signal_name};
 
-use super::*;
+use super::record::{
+    ActiveModel, Mapped, Record, UNEXPLAINED_LIMIT, UNEXPLAINED_WINDOW_S, Unexplained,
+};
 
 /// What the evidence says of a run that did not end cleanly.
 #[derive(Debug, Clone, PartialEq)]
