@@ -10,10 +10,41 @@ use std::time::{Duration, Instant};
 use tribo_protocol::control::{CancelAnswer, JobStatus, Response, SwapAnswer};
 use tribo_rt::control::Incoming;
 
-use super::swap::{Outcome, Sent};
 use super::{Answer, ControlError, Manager};
 use crate::config::ModelConfig;
-use crate::cycle::models::{Command, Report};
+use crate::cycle::models::{Command, Report, ShadowReport};
+
+/// How the loop answered a swap.
+pub enum Outcome {
+    /// Active from the tick at this time (ns), after its shadow trial if it had one.
+    Active(u64, Option<ShadowReport>),
+    /// Refused by its shadow trial (or cancelled during it); the active model is unchanged.
+    Shadow(ShadowReport),
+    /// Refused by the loop before it switched.
+    Refused(String),
+}
+
+/// A swap sent to the loop: what its answer reports beside the loop's.
+pub struct Sent {
+    /// The state handed over from the active model.
+    pub handover: bool,
+    /// When the request came, ns.
+    pub received: u64,
+    /// When the model was prepared (loaded, created), ns.
+    pub prepared: u64,
+    /// When the command went to the loop, ns.
+    pub sent: u64,
+    /// The loop's tick count when it was sent.
+    pub ticks: u64,
+    /// What copying, hashing, mapping and checking the library cost.
+    pub cost: tribo_plugin_api::host::LoadCost,
+    /// How long the instance's `create` took.
+    pub create: Duration,
+    /// How long the pre-flight took.
+    pub trial: Duration,
+    /// What the instance warned of at its creation.
+    pub warnings: Vec<String>,
+}
 
 /// Who waits for a job's end.
 pub enum Waiting {

@@ -14,9 +14,9 @@ use tribo_protocol::control::{RollbackAnswer, ShadowSummary, StageCosts, SwapAns
 use tribo_rt::clock::now_ns;
 
 use super::book::{ModelRecord, shadow_text};
-use super::job::{Job, Waiting};
+use super::job::{Job, Outcome, Sent, Waiting};
 use super::{ControlError, Manager, ms};
-use crate::cycle::models::{Command, Report, ShadowReport, Slot};
+use crate::cycle::models::{Command, Report, Slot};
 use crate::files::ModelFiles;
 use crate::guard::preflight;
 
@@ -43,27 +43,6 @@ struct Prepared {
     create: Duration,
     /// How long the trial took.
     trial: Duration,
-}
-
-/// How the loop answered a swap.
-pub enum Outcome {
-    Active(u64, Option<ShadowReport>),
-    Shadow(ShadowReport),
-    Refused(String),
-}
-
-/// A swap sent to the loop: what its answer reports beside the loop's.
-pub struct Sent {
-    handover: bool,
-    received: u64,
-    prepared: u64,
-    sent: u64,
-    /// The loop's tick count when it was sent.
-    ticks: u64,
-    cost: tribo_plugin_api::host::LoadCost,
-    create: Duration,
-    trial: Duration,
-    warnings: Vec<String>,
 }
 
 impl Manager {
