@@ -228,227 +228,25 @@ impl BridgeConfig {
     pub fn load(file: &Path) -> Result<Self, ConfigError> {
         let (raw, src): (Raw, String) = parse_file(file)?;
         let mut v = Validator::new(file, &src);
-        if !tribo_remote::keys::valid_name(&raw.bridge.rig) {
-            v.problem(
-                "bridge.rig",
-                format!(
-                    "{:?} is not a rig name: use 1 to 64 characters of [A-Za-z0-9_.-]",
-                    raw.bridge.rig
-                ),
-            );
-        }
-        if raw.bridge.instances.is_empty() {
-            v.problem("bridge.instances", "name at least one tribod instance");
-        }
-        for (i, instance) in raw.bridge.instances.iter().enumerate() {
-            if let Err(e) = tribo_protocol::ServiceNames::new(instance) {
-                v.problem(&format!("bridge.instances[{i}]"), e.to_string());
-            } else if !tribo_remote::keys::valid_name(instance) {
-                v.problem(
-                    &format!("bridge.instances[{i}]"),
-                    format!(
-                        "{instance:?} cannot be served: a served instance names one key chunk, 1 to 64 characters of [A-Za-z0-9_.-]"
-                    ),
-                );
-            }
-            if raw.bridge.instances[..i].contains(instance) {
-                v.problem(
-                    &format!("bridge.instances[{i}]"),
-                    format!("{instance:?} is listed twice"),
-                );
-            }
-        }
-        if !(1..=1000).contains(&raw.bridge.poll_ms) {
-            v.problem(
-                "bridge.poll_ms",
-                format!("must be in [1, 1000], got {}", raw.bridge.poll_ms),
-            );
-        }
-        if raw.bridge.request_timeout_ms == 0 {
-            v.problem("bridge.request_timeout_ms", "must be >= 1");
-        }
-        let mode = match raw.zenoh.mode.as_str() {
-            "peer" => Mode::Peer,
-            "client" => Mode::Client,
-            other => {
-                v.problem(
-                    "zenoh.mode",
-                    format!("{other:?} is not a mode: peer or client"),
-                );
-                Mode::Peer
-            }
-        };
+        check_bridge(&mut v, &raw.bridge);
+        let mode = mode_of(&mut v, &raw.zenoh.mode);
         let users_file = raw.zenoh.auth.as_ref().and_then(|a| a.users_file.clone());
         let listen = raw
             .zenoh
             .listen
             .clone()
             .unwrap_or_else(|| default_listen(users_file.is_some()));
-        if !(1024..=1 << 24).contains(&raw.zenoh.max_message_bytes) {
-            v.problem(
-                "zenoh.max_message_bytes",
-                format!(
-                    "must be in [1024, 16777216], got {}",
-                    raw.zenoh.max_message_bytes
-                ),
-            );
-        }
-        for (key, endpoints) in [
-            ("zenoh.listen", &listen),
-            ("zenoh.connect", &raw.zenoh.connect),
-        ] {
-            for (i, endpoint) in endpoints.iter().enumerate() {
-                if let Err(e) = tribo_remote::session::check_endpoint(endpoint) {
-                    v.problem(&format!("{key}[{i}]"), e);
-                }
-            }
-        }
-        if mode == Mode::Client && raw.zenoh.connect.is_empty() {
-            v.problem("zenoh.connect", "a client must connect somewhere");
-        }
-        let tls = raw.zenoh.tls.map(|t| {
-            readable(
-                &mut v,
-                "zenoh.tls.root_ca_certificate",
-                &t.root_ca_certificate,
-            );
-            for (key, file) in [
-                ("zenoh.tls.listen_certificate", &t.listen_certificate),
-                ("zenoh.tls.connect_certificate", &t.connect_certificate),
-            ] {
-                if let Some(file) = file {
-                    readable(&mut v, key, file);
-                }
-            }
-            for (key, file) in [
-                ("zenoh.tls.listen_private_key", &t.listen_private_key),
-                ("zenoh.tls.connect_private_key", &t.connect_private_key),
-            ] {
-                if let Some(file) = file
-                    && let Err(e) = access::check_private(file)
-                {
-                    v.problem(key, e);
-                }
-            }
-            for (side, cert, key) in [
-                ("listen", &t.listen_certificate, &t.listen_private_key),
-                ("connect", &t.connect_certificate, &t.connect_private_key),
-            ] {
-                if cert.is_some() != key.is_some() {
-                    v.problem(
-                        "zenoh.tls",
-                        format!("{side}_certificate and {side}_private_key go together"),
-                    );
-                }
-            }
-            Tls {
-                root_ca_certificate: t.root_ca_certificate,
-                listen_certificate: t.listen_certificate,
-                listen_private_key: t.listen_private_key,
-                mutual: t.mutual,
-                connect_certificate: t.connect_certificate,
-                connect_private_key: t.connect_private_key,
-            }
-        });
-        let mut users = Vec::new();
+        check_network(&mut v, &raw.zenoh, mode, &listen);
+        let tls = raw.zenoh.tls.map(|t| tls_of(&mut v, t));
         let roles_file = raw.zenoh.auth.as_ref().and_then(|a| a.roles_file.clone());
-        let auth = raw.zenoh.auth.map(|a| {
-            if let Some(file) = &a.users_file {
-                if let Err(e) = access::check_private(file) {
-                    v.problem("zenoh.auth.users_file", e);
-                }
-                match std::fs::read_to_string(file)
-                    .map_err(|e| e.to_string())
-                    .and_then(|t| access::users_of(&t))
-                {
-                    Ok(names) => users = names,
-                    Err(e) => {
-                        v.problem("zenoh.auth.users_file", format!("{}: {e}", file.display()))
-                    }
-                }
-            }
-            let own = match (a.user, a.password_file) {
-                (Some(user), Some(file)) => Some(Credentials {
-                    password: read_secret(&mut v, "zenoh.auth.password_file", &file),
-                    user,
-                }),
-                (None, None) => None,
-                _ => {
-                    v.problem("zenoh.auth", "user and password_file go together");
-                    None
-                }
-            };
-            Auth {
-                users_file: a.users_file,
-                credentials: own,
-            }
-        });
-        let metrics = if raw.metrics.listen.is_empty() {
-            None
-        } else {
-            match raw.metrics.listen.parse::<SocketAddr>() {
-                Ok(addr) => Some(addr),
-                Err(e) => {
-                    v.problem(
-                        "metrics.listen",
-                        format!("{:?} is not an address:port: {e}", raw.metrics.listen),
-                    );
-                    None
-                }
-            }
+        let (auth, users) = match raw.zenoh.auth.map(|a| auth_of(&mut v, a)) {
+            Some((auth, users)) => (Some(auth), users),
+            None => (None, Vec::new()),
         };
-        for (i, command) in raw.remote.allow.iter().enumerate() {
-            if !tribo_protocol::control::Request::changing().any(|c| c == command) {
-                v.problem(
-                    &format!("remote.allow[{i}]"),
-                    format!(
-                        "{command:?} is not a command that changes a rig; they are {}",
-                        tribo_protocol::control::Request::changing()
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                );
-            }
-        }
+        let metrics = metrics_of(&mut v, &raw.metrics.listen);
         let authenticated = users_file.is_some();
-        if !raw.remote.allow.is_empty() && !authenticated {
-            v.problem(
-                "remote.allow",
-                "remote commands that change a rig are accepted only from authenticated sessions: set [zenoh.auth] users_file",
-            );
-        }
-        let roles = match (authenticated, &roles_file) {
-            (true, Some(file)) => match access::read_roles(file) {
-                Ok(table) => match Roles::new(&table, &users) {
-                    Ok(roles) => Some(roles),
-                    Err(problems) => {
-                        for p in problems {
-                            v.problem("zenoh.auth.roles_file", format!("{}: {p}", file.display()));
-                        }
-                        None
-                    }
-                },
-                Err(e) => {
-                    v.problem("zenoh.auth.roles_file", e);
-                    None
-                }
-            },
-            (true, None) => {
-                v.problem(
-                    "zenoh.auth.roles_file",
-                    "a bridge with a users file needs the roles of its users: set roles_file",
-                );
-                None
-            }
-            (false, Some(_)) => {
-                v.problem(
-                    "zenoh.auth.roles_file",
-                    "roles are those of users_file's users, and users_file is not set",
-                );
-                None
-            }
-            (false, None) => None,
-        };
+        check_allow(&mut v, &raw.remote.allow, authenticated);
+        let roles = roles_of(&mut v, authenticated, roles_file.as_deref(), &users);
         let foxglove = live_config(&mut v, raw.foxglove, roles.as_ref(), &raw.remote.allow);
         let acl = roles.as_ref().map(|r| r.acl(&raw.bridge.rig));
         let config = Self {
@@ -476,6 +274,244 @@ impl BridgeConfig {
             foxglove,
         };
         v.finish(config)
+    }
+}
+
+/// `[bridge]`: the rig's name, its instances (each a valid, servable name, once), the
+/// poll period and the request timeout.
+fn check_bridge(v: &mut Validator, bridge: &RawBridge) {
+    if !tribo_remote::keys::valid_name(&bridge.rig) {
+        v.problem(
+            "bridge.rig",
+            format!(
+                "{:?} is not a rig name: use 1 to 64 characters of [A-Za-z0-9_.-]",
+                bridge.rig
+            ),
+        );
+    }
+    if bridge.instances.is_empty() {
+        v.problem("bridge.instances", "name at least one tribod instance");
+    }
+    for (i, instance) in bridge.instances.iter().enumerate() {
+        let key = format!("bridge.instances[{i}]");
+        if let Err(e) = tribo_protocol::ServiceNames::new(instance) {
+            v.problem(&key, e.to_string());
+        } else if !tribo_remote::keys::valid_name(instance) {
+            v.problem(
+                &key,
+                format!(
+                    "{instance:?} cannot be served: a served instance names one key chunk, 1 to 64 characters of [A-Za-z0-9_.-]"
+                ),
+            );
+        }
+        if bridge.instances[..i].contains(instance) {
+            v.problem(&key, format!("{instance:?} is listed twice"));
+        }
+    }
+    if !(1..=1000).contains(&bridge.poll_ms) {
+        v.problem(
+            "bridge.poll_ms",
+            format!("must be in [1, 1000], got {}", bridge.poll_ms),
+        );
+    }
+    if bridge.request_timeout_ms == 0 {
+        v.problem("bridge.request_timeout_ms", "must be >= 1");
+    }
+}
+
+/// `[zenoh] mode`.
+fn mode_of(v: &mut Validator, mode: &str) -> Mode {
+    match mode {
+        "peer" => Mode::Peer,
+        "client" => Mode::Client,
+        other => {
+            v.problem(
+                "zenoh.mode",
+                format!("{other:?} is not a mode: peer or client"),
+            );
+            Mode::Peer
+        }
+    }
+}
+
+/// `[zenoh]`'s message size and endpoints (`listen` as it will be used).
+fn check_network(v: &mut Validator, zenoh: &RawZenoh, mode: Mode, listen: &[String]) {
+    if !(1024..=1 << 24).contains(&zenoh.max_message_bytes) {
+        v.problem(
+            "zenoh.max_message_bytes",
+            format!(
+                "must be in [1024, 16777216], got {}",
+                zenoh.max_message_bytes
+            ),
+        );
+    }
+    for (key, endpoints) in [("zenoh.listen", listen), ("zenoh.connect", &zenoh.connect)] {
+        for (i, endpoint) in endpoints.iter().enumerate() {
+            if let Err(e) = tribo_remote::session::check_endpoint(endpoint) {
+                v.problem(&format!("{key}[{i}]"), e);
+            }
+        }
+    }
+    if mode == Mode::Client && zenoh.connect.is_empty() {
+        v.problem("zenoh.connect", "a client must connect somewhere");
+    }
+}
+
+/// `[zenoh.tls]`: every file readable, the private keys private, each certificate with
+/// its key.
+fn tls_of(v: &mut Validator, t: RawTls) -> Tls {
+    readable(v, "zenoh.tls.root_ca_certificate", &t.root_ca_certificate);
+    for (key, file) in [
+        ("zenoh.tls.listen_certificate", &t.listen_certificate),
+        ("zenoh.tls.connect_certificate", &t.connect_certificate),
+    ] {
+        if let Some(file) = file {
+            readable(v, key, file);
+        }
+    }
+    for (key, file) in [
+        ("zenoh.tls.listen_private_key", &t.listen_private_key),
+        ("zenoh.tls.connect_private_key", &t.connect_private_key),
+    ] {
+        if let Some(file) = file
+            && let Err(e) = access::check_private(file)
+        {
+            v.problem(key, e);
+        }
+    }
+    for (side, cert, key) in [
+        ("listen", &t.listen_certificate, &t.listen_private_key),
+        ("connect", &t.connect_certificate, &t.connect_private_key),
+    ] {
+        if cert.is_some() != key.is_some() {
+            v.problem(
+                "zenoh.tls",
+                format!("{side}_certificate and {side}_private_key go together"),
+            );
+        }
+    }
+    Tls {
+        root_ca_certificate: t.root_ca_certificate,
+        listen_certificate: t.listen_certificate,
+        listen_private_key: t.listen_private_key,
+        mutual: t.mutual,
+        connect_certificate: t.connect_certificate,
+        connect_private_key: t.connect_private_key,
+    }
+}
+
+/// `[zenoh.auth]`: the users file's users (it private), and the bridge's own credentials.
+fn auth_of(v: &mut Validator, a: RawAuth) -> (Auth, Vec<String>) {
+    let mut users = Vec::new();
+    if let Some(file) = &a.users_file {
+        if let Err(e) = access::check_private(file) {
+            v.problem("zenoh.auth.users_file", e);
+        }
+        match std::fs::read_to_string(file)
+            .map_err(|e| e.to_string())
+            .and_then(|t| access::users_of(&t))
+        {
+            Ok(names) => users = names,
+            Err(e) => v.problem("zenoh.auth.users_file", format!("{}: {e}", file.display())),
+        }
+    }
+    let own = match (a.user, a.password_file) {
+        (Some(user), Some(file)) => Some(Credentials {
+            password: read_secret(v, "zenoh.auth.password_file", &file),
+            user,
+        }),
+        (None, None) => None,
+        _ => {
+            v.problem("zenoh.auth", "user and password_file go together");
+            None
+        }
+    };
+    let auth = Auth {
+        users_file: a.users_file,
+        credentials: own,
+    };
+    (auth, users)
+}
+
+/// `[metrics] listen`: an address, or empty for none.
+fn metrics_of(v: &mut Validator, listen: &str) -> Option<SocketAddr> {
+    if listen.is_empty() {
+        return None;
+    }
+    listen
+        .parse::<SocketAddr>()
+        .map_err(|e| {
+            v.problem(
+                "metrics.listen",
+                format!("{listen:?} is not an address:port: {e}"),
+            )
+        })
+        .ok()
+}
+
+/// `[remote] allow`: commands that change a rig, from authenticated sessions only.
+fn check_allow(v: &mut Validator, allow: &[String], authenticated: bool) {
+    for (i, command) in allow.iter().enumerate() {
+        if !tribo_protocol::control::Request::changing().any(|c| c == command) {
+            v.problem(
+                &format!("remote.allow[{i}]"),
+                format!(
+                    "{command:?} is not a command that changes a rig; they are {}",
+                    tribo_protocol::control::Request::changing()
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            );
+        }
+    }
+    if !allow.is_empty() && !authenticated {
+        v.problem(
+            "remote.allow",
+            "remote commands that change a rig are accepted only from authenticated sessions: set [zenoh.auth] users_file",
+        );
+    }
+}
+
+/// `[zenoh.auth] roles_file`: the roles of the users file's users, there exactly when
+/// the users file is.
+fn roles_of(
+    v: &mut Validator,
+    authenticated: bool,
+    roles_file: Option<&Path>,
+    users: &[String],
+) -> Option<Roles> {
+    let key = "zenoh.auth.roles_file";
+    match (authenticated, roles_file) {
+        (true, Some(file)) => match access::read_roles(file) {
+            Ok(table) => match Roles::new(&table, users) {
+                Ok(roles) => Some(roles),
+                Err(problems) => {
+                    for p in problems {
+                        v.problem(key, format!("{}: {p}", file.display()));
+                    }
+                    None
+                }
+            },
+            Err(e) => {
+                v.problem(key, e);
+                None
+            }
+        },
+        (true, None) => {
+            v.problem(
+                key,
+                "a bridge with a users file needs the roles of its users: set roles_file",
+            );
+            None
+        }
+        (false, Some(_)) => {
+            v.problem(
+                key,
+                "roles are those of users_file's users, and users_file is not set",
+            );
+            None
+        }
+        (false, None) => None,
     }
 }
 

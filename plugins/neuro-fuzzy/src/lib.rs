@@ -335,6 +335,114 @@ impl NeuroFuzzy {
     }
 }
 
+impl Params {
+    /// Every parameter in its range: the adaptation gain and the projection box.
+    fn checked(&self, ctx: &ModelContext) -> Result<(f64, (f64, f64)), String> {
+        let gamma = self.gamma.unwrap_or(self.law.default_gamma());
+        let gamma = check("gamma", gamma, gamma >= 0.0)?;
+        check(
+            "prediction_gain",
+            self.prediction_gain,
+            self.prediction_gain >= 0.0,
+        )?;
+        check("memory_gain", self.memory_gain, self.memory_gain >= 0.0)?;
+        check(
+            "memory_max_rate_m_per_s",
+            self.memory_max_rate_m_per_s,
+            self.memory_max_rate_m_per_s > 0.0,
+        )?;
+        check(
+            "memory_forgetting_per_s",
+            self.memory_forgetting_per_s,
+            self.memory_forgetting_per_s >= 0.0,
+        )?;
+        check(
+            "observer_cutoff_hz",
+            self.observer_cutoff_hz,
+            self.observer_cutoff_hz > 0.0,
+        )?;
+        check(
+            "stick_threshold_m_per_s",
+            self.stick_threshold_m_per_s,
+            self.stick_threshold_m_per_s >= 0.0,
+        )?;
+        check("q[0]", self.q[0], self.q[0] > 0.0)?;
+        check("q[1]", self.q[1], self.q[1] > 0.0)?;
+        check("dead_zone", self.dead_zone, self.dead_zone >= 0.0)?;
+        check(
+            "sigma_modification",
+            self.sigma_modification,
+            self.sigma_modification >= 0.0,
+        )?;
+        let lo = check(
+            "theta_min_n",
+            self.theta_min_n.unwrap_or(-ctx.normal_force_n),
+            true,
+        )?;
+        let hi = check(
+            "theta_max_n",
+            self.theta_max_n.unwrap_or(ctx.normal_force_n),
+            true,
+        )?;
+        if lo >= hi {
+            return Err(format!(
+                "the projection box [theta_min_n, theta_max_n] = [{lo}, {hi}] is empty"
+            ));
+        }
+        Ok((gamma, (lo, hi)))
+    }
+
+    /// The rules to start from: the rulebase file's, or `rules` uniform sets over
+    /// [v_min, v_max] with zero weights; and the range they cover.
+    fn initial_rules(&self) -> Result<(Partition, DVector<f64>, (f64, f64)), String> {
+        match &self.rulebase {
+            Some(path) => {
+                let rb = Rulebase::load(path)?;
+                let (partition, theta) = rb.to_model();
+                Ok((
+                    partition,
+                    theta,
+                    (rb.input.v_min_m_per_s, rb.input.v_max_m_per_s),
+                ))
+            }
+            None => {
+                if self.rules < 2 || self.rules > 10_000 {
+                    return Err(format!(
+                        "parameter `rules` = {} must be in [2, 10000]",
+                        self.rules
+                    ));
+                }
+                check("v_min_m_per_s", self.v_min_m_per_s, true)?;
+                check(
+                    "v_max_m_per_s",
+                    self.v_max_m_per_s,
+                    self.v_max_m_per_s > self.v_min_m_per_s,
+                )?;
+                let partition =
+                    Partition::uniform(self.rules, self.v_min_m_per_s, self.v_max_m_per_s);
+                let theta = DVector::zeros(self.rules);
+                Ok((partition, theta, (self.v_min_m_per_s, self.v_max_m_per_s)))
+            }
+        }
+    }
+
+    /// A warning when the adaptation is far from a sane rate: roughly 1e-3..1e2 N per
+    /// second per mm/s of velocity error; far outside, theta either stalls or runs into
+    /// the box.
+    fn rate_warning(&self, gamma: f64, lyapunov: &Lyapunov) -> Option<String> {
+        let rate = gamma * self.law_gain(lyapunov) * 1e-3;
+        (self.adapt && gamma > 0.0 && !(1e-4..=1e3).contains(&rate)).then(|| {
+            format!(
+                "gamma (P b) = {:.3e} N/s per mm/s of error is far from the sane range [1e-4, 1e3]: the weights will {} (Q = diag({}, {}), gamma = {gamma})",
+                rate,
+                if rate < 1e-4 { "barely adapt" } else { "run into the projection bounds" },
+                self.q[0],
+                self.q[1]
+            )
+        })
+    }
+}
+
 impl FrictionModel for NeuroFuzzy {
     const NAME: &'static str = "neuro-fuzzy";
     const VERSION: &'static str = env!("CARGO_PKG_VERSION");
@@ -350,57 +458,7 @@ impl FrictionModel for NeuroFuzzy {
     fn create(params: &str, ctx: &ModelContext) -> Result<Self, String> {
         let p: Params = toml::from_str(params)
             .map_err(|e| format!("neuro-fuzzy parameters: {}", e.message()))?;
-        let gamma = p.gamma.unwrap_or(p.law.default_gamma());
-        let gamma = check("gamma", gamma, gamma >= 0.0)?;
-        check(
-            "prediction_gain",
-            p.prediction_gain,
-            p.prediction_gain >= 0.0,
-        )?;
-        check("memory_gain", p.memory_gain, p.memory_gain >= 0.0)?;
-        check(
-            "memory_max_rate_m_per_s",
-            p.memory_max_rate_m_per_s,
-            p.memory_max_rate_m_per_s > 0.0,
-        )?;
-        check(
-            "memory_forgetting_per_s",
-            p.memory_forgetting_per_s,
-            p.memory_forgetting_per_s >= 0.0,
-        )?;
-        check(
-            "observer_cutoff_hz",
-            p.observer_cutoff_hz,
-            p.observer_cutoff_hz > 0.0,
-        )?;
-        check(
-            "stick_threshold_m_per_s",
-            p.stick_threshold_m_per_s,
-            p.stick_threshold_m_per_s >= 0.0,
-        )?;
-        check("q[0]", p.q[0], p.q[0] > 0.0)?;
-        check("q[1]", p.q[1], p.q[1] > 0.0)?;
-        check("dead_zone", p.dead_zone, p.dead_zone >= 0.0)?;
-        check(
-            "sigma_modification",
-            p.sigma_modification,
-            p.sigma_modification >= 0.0,
-        )?;
-        let lo = check(
-            "theta_min_n",
-            p.theta_min_n.unwrap_or(-ctx.normal_force_n),
-            true,
-        )?;
-        let hi = check(
-            "theta_max_n",
-            p.theta_max_n.unwrap_or(ctx.normal_force_n),
-            true,
-        )?;
-        if lo >= hi {
-            return Err(format!(
-                "the projection box [theta_min_n, theta_max_n] = [{lo}, {hi}] is empty"
-            ));
-        }
+        let (gamma, (lo, hi)) = p.checked(ctx)?;
         let lyapunov = Lyapunov::solve(
             ctx.mass_kg,
             ctx.stiffness_n_per_m,
@@ -410,47 +468,9 @@ impl FrictionModel for NeuroFuzzy {
             p.q[1],
         )
         .map_err(|e| format!("adaptation law: {e}"))?;
-        let (partition, theta, range) = match &p.rulebase {
-            Some(path) => {
-                let rb = Rulebase::load(path)?;
-                let (partition, theta) = rb.to_model();
-                (
-                    partition,
-                    theta,
-                    (rb.input.v_min_m_per_s, rb.input.v_max_m_per_s),
-                )
-            }
-            None => {
-                if p.rules < 2 || p.rules > 10_000 {
-                    return Err(format!(
-                        "parameter `rules` = {} must be in [2, 10000]",
-                        p.rules
-                    ));
-                }
-                check("v_min_m_per_s", p.v_min_m_per_s, true)?;
-                check(
-                    "v_max_m_per_s",
-                    p.v_max_m_per_s,
-                    p.v_max_m_per_s > p.v_min_m_per_s,
-                )?;
-                let partition = Partition::uniform(p.rules, p.v_min_m_per_s, p.v_max_m_per_s);
-                let theta = DVector::zeros(p.rules);
-                (partition, theta, (p.v_min_m_per_s, p.v_max_m_per_s))
-            }
-        };
-        // A sane adaptation moves a weight by roughly 1e-3..1e2 N per second per mm/s of
-        // velocity error; far outside, theta either stalls or runs into the box.
+        let (partition, theta, range) = p.initial_rules()?;
         let mut warnings = Vec::new();
-        let rate = gamma * p.law_gain(&lyapunov) * 1e-3;
-        if p.adapt && gamma > 0.0 && !(1e-4..=1e3).contains(&rate) {
-            warnings.push(format!(
-                "gamma (P b) = {:.3e} N/s per mm/s of error is far from the sane range [1e-4, 1e3]: the weights will {} (Q = diag({}, {}), gamma = {gamma})",
-                rate,
-                if rate < 1e-4 { "barely adapt" } else { "run into the projection bounds" },
-                p.q[0],
-                p.q[1]
-            ));
-        }
+        warnings.extend(p.rate_warning(gamma, &lyapunov));
         let n = partition.len();
         let memory = match p.law {
             Law::Composite if p.memory_gain > 0.0 => {

@@ -174,170 +174,31 @@ pub fn mine(
     options: &Options,
     provenance: Provenance,
 ) -> Result<Mined, MineError> {
-    if options.rules < 2 {
-        return Err(MineError::BadOption(format!(
-            "at least 2 rules are needed, got {}",
-            options.rules
-        )));
-    }
-    if options.smooth == 0 {
-        return Err(MineError::BadOption(
-            "the smoothing window must be >= 1".to_owned(),
-        ));
-    }
-    // 1. Clean.
-    let non_finite = samples
-        .iter()
-        .filter(|s| !(s.v.is_finite() && s.f.is_finite()))
-        .count();
-    let finite: Vec<Sample> = samples
-        .iter()
-        .copied()
-        .filter(|s| s.v.is_finite() && s.f.is_finite())
-        .collect();
-    let mut data: Vec<Sample> = finite
-        .iter()
-        .copied()
-        .filter(|s| s.v.abs() >= options.stick_threshold_m_per_s)
-        .collect();
-    let stick = finite.len() - data.len();
-    if data.is_empty() {
-        return Err(MineError::Empty {
-            rows: samples.len(),
-            non_finite,
-            stick,
-        });
-    }
-    if options.smooth > 1 {
-        let w = options.smooth;
-        let raw: Vec<f64> = data.iter().map(|s| s.f).collect();
-        for (i, s) in data.iter_mut().enumerate() {
-            let lo = i.saturating_sub(w / 2);
-            let hi = (i + w / 2 + 1).min(raw.len());
-            s.f = raw[lo..hi].iter().sum::<f64>() / (hi - lo) as f64;
-        }
-    }
-
-    // 2. Partition.
-    let (v_min, v_max) = options.range.unwrap_or_else(|| {
-        data.iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
-                (lo.min(s.v), hi.max(s.v))
-            })
-    });
-    let spacing = (v_max - v_min) / (options.rules - 1) as f64;
-    if spacing.is_nan() || spacing < options.min_spacing_m_per_s {
-        return Err(MineError::RangeTooNarrow {
-            v_min,
-            v_max,
-            rules: options.rules,
-            spacing,
-            min_spacing: options.min_spacing_m_per_s,
-        });
-    }
-    data.retain(|s| s.v >= v_min && s.v <= v_max);
-    if data.is_empty() {
-        return Err(MineError::Empty {
-            rows: samples.len(),
-            non_finite,
-            stick,
-        });
-    }
-    let partition = match options.centres {
-        Centres::Uniform => Partition::uniform(options.rules, v_min, v_max),
-        Centres::Quantile => {
-            let mut v: Vec<f64> = data.iter().map(|s| s.v).collect();
-            v.sort_by(f64::total_cmp);
-            quantile_partition(&v, options.rules)
-        }
+    check_options(options)?;
+    let Cleaned {
+        mut data,
+        non_finite,
+        stick,
+    } = clean(samples, options)?;
+    let empty = MineError::Empty {
+        rows: samples.len(),
+        non_finite,
+        stick,
     };
+    let (partition, (v_min, v_max)) = partition_of(&mut data, options, empty)?;
     let m = partition.len();
-
-    // 3. Weighted-mean consequents, support and spread.
-    let mut support = vec![0.0; m];
-    let mut weighted = vec![0.0; m];
-    for s in &data {
-        for l in 0..m {
-            let mu = partition.membership(l, s.v);
-            support[l] += mu;
-            weighted[l] += mu * s.f;
-        }
-    }
-    let mut theta: Vec<f64> = (0..m)
-        .map(|l| {
-            if support[l] > 0.0 {
-                weighted[l] / support[l]
-            } else {
-                0.0
-            }
-        })
-        .collect();
-    let mut spread2 = vec![0.0; m];
-    for s in &data {
-        for l in 0..m {
-            spread2[l] += partition.membership(l, s.v) * (s.f - theta[l]).powi(2);
-        }
-    }
-
-    // 4. Prune and complete.
-    let supported: Vec<usize> = (0..m)
-        .filter(|&l| support[l] >= options.min_support)
-        .collect();
-    if supported.is_empty() {
-        return Err(MineError::NoSupportedRule {
-            min_support: options.min_support,
-        });
-    }
-    let mut completed = vec![false; m];
-    for l in 0..m {
-        if support[l] >= options.min_support {
-            continue;
-        }
-        completed[l] = true;
-        let left = supported.iter().rev().find(|&&j| j < l).copied();
-        let right = supported.iter().find(|&&j| j > l).copied();
-        theta[l] = match (left, right) {
-            (Some(a), Some(b)) => {
-                let t = (partition.centres[l] - partition.centres[a])
-                    / (partition.centres[b] - partition.centres[a]);
-                theta[a] + t * (theta[b] - theta[a])
-            }
-            (Some(a), None) => theta[a],
-            (None, Some(b)) => theta[b],
-            (None, None) => unreachable!("at least one rule is supported"),
-        };
-    }
+    let Consequents {
+        support,
+        mut theta,
+        spread2,
+    } = consequents(&partition, &data);
+    let completed = complete(&partition, &support, options.min_support, &mut theta)?;
     let mut theta = DVector::from_vec(theta);
     let rmse_weighted_mean = rmse(&partition, &theta, &data, |s| s.f);
-
-    // 5. Ridge least squares: (Phi^T Phi + lambda I) theta = Phi^T F, accumulated row by row.
-    let refined = match options.ridge {
-        Some(lambda) => {
-            if !(lambda >= 0.0 && lambda.is_finite()) {
-                return Err(MineError::BadOption(format!(
-                    "the ridge parameter must be >= 0, got {lambda}"
-                )));
-            }
-            let mut gram = DMatrix::<f64>::zeros(m, m);
-            let mut rhs = DVector::<f64>::zeros(m);
-            let mut xi = DVector::zeros(m);
-            for s in &data {
-                partition.basis_into(s.v, &mut xi);
-                gram.ger(1.0, &xi, &xi, 1.0);
-                rhs.axpy(s.f, &xi, 1.0);
-            }
-            for l in 0..m {
-                // Completed rules are pulled towards their completed value, not towards 0.
-                gram[(l, l)] += lambda;
-                rhs[l] += lambda * theta[l];
-            }
-            if let Some(solution) = gram.cholesky().map(|c| c.solve(&rhs)) {
-                theta = solution;
-            }
-            true
-        }
-        None => false,
-    };
+    if let Some(lambda) = options.ridge {
+        refine(&partition, &data, lambda, &mut theta);
+    }
+    let refined = options.ridge.is_some();
 
     let truth_known = data.iter().all(|s| s.truth.is_finite());
     let rulebase = Rulebase {
@@ -377,6 +238,214 @@ pub fn mine(
         dropped_non_finite: non_finite,
         dropped_stick: stick,
     })
+}
+
+fn check_options(options: &Options) -> Result<(), MineError> {
+    if options.rules < 2 {
+        return Err(MineError::BadOption(format!(
+            "at least 2 rules are needed, got {}",
+            options.rules
+        )));
+    }
+    if options.smooth == 0 {
+        return Err(MineError::BadOption(
+            "the smoothing window must be >= 1".to_owned(),
+        ));
+    }
+    if let Some(lambda) = options.ridge
+        && !(lambda >= 0.0 && lambda.is_finite())
+    {
+        return Err(MineError::BadOption(format!(
+            "the ridge parameter must be >= 0, got {lambda}"
+        )));
+    }
+    Ok(())
+}
+
+/// The samples mining uses, and how many were dropped.
+struct Cleaned {
+    data: Vec<Sample>,
+    non_finite: usize,
+    stick: usize,
+}
+
+/// Step 1, clean: non-finite rows and stick (|v| below the threshold) dropped, the force
+/// smoothed by a centred moving mean.
+fn clean(samples: &[Sample], options: &Options) -> Result<Cleaned, MineError> {
+    let non_finite = samples
+        .iter()
+        .filter(|s| !(s.v.is_finite() && s.f.is_finite()))
+        .count();
+    let finite: Vec<Sample> = samples
+        .iter()
+        .copied()
+        .filter(|s| s.v.is_finite() && s.f.is_finite())
+        .collect();
+    let mut data: Vec<Sample> = finite
+        .iter()
+        .copied()
+        .filter(|s| s.v.abs() >= options.stick_threshold_m_per_s)
+        .collect();
+    let stick = finite.len() - data.len();
+    if data.is_empty() {
+        return Err(MineError::Empty {
+            rows: samples.len(),
+            non_finite,
+            stick,
+        });
+    }
+    if options.smooth > 1 {
+        let w = options.smooth;
+        let raw: Vec<f64> = data.iter().map(|s| s.f).collect();
+        for (i, s) in data.iter_mut().enumerate() {
+            let lo = i.saturating_sub(w / 2);
+            let hi = (i + w / 2 + 1).min(raw.len());
+            s.f = raw[lo..hi].iter().sum::<f64>() / (hi - lo) as f64;
+        }
+    }
+    Ok(Cleaned {
+        data,
+        non_finite,
+        stick,
+    })
+}
+
+/// Step 2, partition: the range (given, or the data's), the data outside it dropped, and
+/// the fuzzy sets over it; `empty` when no sample is left in the range.
+fn partition_of(
+    data: &mut Vec<Sample>,
+    options: &Options,
+    empty: MineError,
+) -> Result<(Partition, (f64, f64)), MineError> {
+    let (v_min, v_max) = options.range.unwrap_or_else(|| {
+        data.iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                (lo.min(s.v), hi.max(s.v))
+            })
+    });
+    let spacing = (v_max - v_min) / (options.rules - 1) as f64;
+    if spacing.is_nan() || spacing < options.min_spacing_m_per_s {
+        return Err(MineError::RangeTooNarrow {
+            v_min,
+            v_max,
+            rules: options.rules,
+            spacing,
+            min_spacing: options.min_spacing_m_per_s,
+        });
+    }
+    data.retain(|s| s.v >= v_min && s.v <= v_max);
+    if data.is_empty() {
+        return Err(empty);
+    }
+    let partition = match options.centres {
+        Centres::Uniform => Partition::uniform(options.rules, v_min, v_max),
+        Centres::Quantile => {
+            let mut v: Vec<f64> = data.iter().map(|s| s.v).collect();
+            v.sort_by(f64::total_cmp);
+            quantile_partition(&v, options.rules)
+        }
+    };
+    Ok((partition, (v_min, v_max)))
+}
+
+/// Each rule's support (its memberships summed), weighted-mean consequent and weighted
+/// squared spread.
+struct Consequents {
+    support: Vec<f64>,
+    theta: Vec<f64>,
+    spread2: Vec<f64>,
+}
+
+/// Step 3: the weighted-mean consequents, their support and spread.
+fn consequents(partition: &Partition, data: &[Sample]) -> Consequents {
+    let m = partition.len();
+    let mut support = vec![0.0; m];
+    let mut weighted = vec![0.0; m];
+    for s in data {
+        for l in 0..m {
+            let mu = partition.membership(l, s.v);
+            support[l] += mu;
+            weighted[l] += mu * s.f;
+        }
+    }
+    let theta: Vec<f64> = (0..m)
+        .map(|l| {
+            if support[l] > 0.0 {
+                weighted[l] / support[l]
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let mut spread2 = vec![0.0; m];
+    for s in data {
+        for l in 0..m {
+            spread2[l] += partition.membership(l, s.v) * (s.f - theta[l]).powi(2);
+        }
+    }
+    Consequents {
+        support,
+        theta,
+        spread2,
+    }
+}
+
+/// Step 4, prune and complete: a rule with less than `min_support` takes its consequent
+/// from its supported neighbours (interpolated between them, or the one there is).
+/// Returns which rules were completed.
+fn complete(
+    partition: &Partition,
+    support: &[f64],
+    min_support: f64,
+    theta: &mut [f64],
+) -> Result<Vec<bool>, MineError> {
+    let m = partition.len();
+    let supported: Vec<usize> = (0..m).filter(|&l| support[l] >= min_support).collect();
+    if supported.is_empty() {
+        return Err(MineError::NoSupportedRule { min_support });
+    }
+    let mut completed = vec![false; m];
+    for l in 0..m {
+        if support[l] >= min_support {
+            continue;
+        }
+        completed[l] = true;
+        let left = supported.iter().rev().find(|&&j| j < l).copied();
+        let right = supported.iter().find(|&&j| j > l).copied();
+        theta[l] = match (left, right) {
+            (Some(a), Some(b)) => {
+                let t = (partition.centres[l] - partition.centres[a])
+                    / (partition.centres[b] - partition.centres[a]);
+                theta[a] + t * (theta[b] - theta[a])
+            }
+            (Some(a), None) => theta[a],
+            (None, Some(b)) => theta[b],
+            (None, None) => unreachable!("at least one rule is supported"),
+        };
+    }
+    Ok(completed)
+}
+
+/// Step 5, ridge least squares: (Phi^T Phi + lambda I) theta = Phi^T F, accumulated row by
+/// row, each rule pulled towards its value so far (a completed rule towards its completed
+/// value, not towards 0). A singular system leaves `theta` as it was.
+fn refine(partition: &Partition, data: &[Sample], lambda: f64, theta: &mut DVector<f64>) {
+    let m = partition.len();
+    let mut gram = DMatrix::<f64>::zeros(m, m);
+    let mut rhs = DVector::<f64>::zeros(m);
+    let mut xi = DVector::zeros(m);
+    for s in data {
+        partition.basis_into(s.v, &mut xi);
+        gram.ger(1.0, &xi, &xi, 1.0);
+        rhs.axpy(s.f, &xi, 1.0);
+    }
+    for l in 0..m {
+        gram[(l, l)] += lambda;
+        rhs[l] += lambda * theta[l];
+    }
+    if let Some(solution) = gram.cholesky().map(|c| c.solve(&rhs)) {
+        *theta = solution;
+    }
 }
 
 #[cfg(test)]
