@@ -59,76 +59,38 @@ impl Net {
 
 /// Everything with `--remote`.
 pub(crate) fn run(args: &Args) -> ExitCode {
+    match run_steps(args) {
+        Ok(code) | Err(code) => code,
+    }
+}
+
+/// A bad argument: said, and exit 2.
+fn usage(why: impl std::fmt::Display) -> ExitCode {
+    eprintln!("triboctl: {why}");
+    ExitCode::Usage
+}
+
+fn run_steps(args: &Args) -> Result<ExitCode, ExitCode> {
     let net = &args.net;
-    let endpoint = net.remote[0].as_str();
-    if let Some(file) = &net.password_file
-        && let Err(e) = tribo_remote::access::check_private(file)
-    {
-        eprintln!("triboctl: --password-file {e}");
-        return ExitCode::Usage;
-    }
-    let credentials = match (&net.user, &net.password_file) {
-        (Some(user), Some(file)) => match std::fs::read_to_string(file) {
-            Ok(text) => Some(Credentials {
-                user: user.clone(),
-                password: text.trim_end_matches(['\n', '\r']).to_owned(),
-            }),
-            Err(e) => {
-                eprintln!("triboctl: --password-file {}: {e}", file.display());
-                return ExitCode::Usage;
-            }
-        },
-        _ => None,
+    let (credentials, tls) = net.login()?;
+    let open = |endpoint: &str| {
+        Remote::open(endpoint, credentials.clone(), tls.clone()).map_err(|e| remote_failed(&e))
     };
-    let tls = net.ca.as_ref().map(|ca| Tls {
-        root_ca_certificate: ca.clone(),
-        mutual: net.cert.is_some(),
-        connect_certificate: net.cert.clone(),
-        connect_private_key: net.key.clone(),
-        ..Tls::default()
-    });
-    if let Some(endpoint) = net.remote.iter().find(|e| e.starts_with("tls/"))
-        && tls.is_none()
-    {
-        eprintln!("triboctl: --remote {endpoint}: a tls/ endpoint needs --ca (the lab's CA)");
-        return ExitCode::Usage;
-    }
-    let open = || Remote::open(endpoint, credentials.clone(), tls.clone());
     let timeout = Duration::from_millis(args.timeout_ms);
     if let Command::Fleet { watch } = &args.command {
-        let mut sessions = Vec::new();
-        for endpoint in &net.remote {
-            match Remote::open(endpoint, credentials.clone(), tls.clone()) {
-                Ok(s) => sessions.push(s),
-                Err(e) => return remote_failed(&e),
-            }
-        }
-        return crate::fleet::run(&sessions, *watch, timeout, args.json);
+        let sessions = net
+            .remote
+            .iter()
+            .map(|endpoint| open(endpoint))
+            .collect::<Result<Vec<_>, _>>()?;
+        return Ok(crate::fleet::run(&sessions, *watch, timeout, args.json));
     }
     if net.remote.len() > 1 {
-        eprintln!("triboctl: one --remote for a command to one rig; fleet takes several");
-        return ExitCode::Usage;
+        return Err(usage(
+            "one --remote for a command to one rig; fleet takes several",
+        ));
     }
-    let Some(rig) = &net.rig else {
-        eprintln!(
-            "triboctl: --remote needs --rig RIG (the rig's [bridge] rig); `fleet` lists them"
-        );
-        return ExitCode::Usage;
-    };
-    for (flag, name) in [
-        ("--rig", rig.as_str()),
-        ("--instance", args.instance.as_str()),
-        ("--user", net.user.as_deref().unwrap_or(ANONYMOUS)),
-    ] {
-        if !keys::valid_name(name) {
-            eprintln!(
-                "triboctl: {flag} {name:?} is not a name: use 1 to 64 characters of [A-Za-z0-9_.-]"
-            );
-            return ExitCode::Usage;
-        }
-    }
-    // A command's key names its sender: zenoh lets a session use only its own.
-    let user = net.user.as_deref().unwrap_or(ANONYMOUS);
+    let rig = net.rig(&args.instance)?;
     let key = |leaf| keys::of(rig, &args.instance, leaf);
     if let Command::Watch {
         feed,
@@ -137,47 +99,20 @@ pub(crate) fn run(args: &Args) -> ExitCode {
         latency,
     } = &args.command
     {
-        let session = match open() {
-            Ok(s) => s,
-            Err(e) => return remote_failed(&e),
-        };
+        let session = open(&net.remote[0])?;
         let deadline = duration.map(|s| Instant::now() + Duration::from_secs_f64(s));
-        let mut n = 0u64;
-        let mut figures = Latency::default();
         let watched = key(feed.as_str());
-        let ready = || eprintln!("triboctl: watching {watched}");
-        let followed = session.follow(&watched, &key(keys::STATUS), deadline, ready, |text| {
-            n += 1;
-            if *latency {
-                if let Ok(sample) = serde_json::from_str::<TelemetrySample>(text) {
-                    figures.add(&sample);
-                }
-            } else {
-                println!("{text}");
-            }
-            count.is_none_or(|c| n < c)
-        });
-        if let Err(e) = followed {
-            return remote_failed(&e);
-        }
-        if *latency {
-            figures.print();
-        }
-        return ExitCode::Ok;
+        let probe = key(keys::STATUS);
+        return Ok(watch(
+            &session, &watched, &probe, deadline, *count, *latency,
+        ));
     }
     // Remote paths are the rig's: they are sent as given, never made absolute here.
-    let request = match request::of(&args.command, Paths::Rig) {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("triboctl: {e}");
-            return ExitCode::Usage;
-        }
-    };
-    let session = match open() {
-        Ok(s) => s,
-        Err(e) => return remote_failed(&e),
-    };
+    let request = request::of(&args.command, Paths::Rig).map_err(usage)?;
+    let session = open(&net.remote[0])?;
     let text = serde_json::to_string(&request).expect("requests are plain data");
+    // A command's key names its sender: zenoh lets a session use only its own.
+    let user = net.user.as_deref().unwrap_or(ANONYMOUS);
     let asked = match &request {
         Request::Status => session.ask(&key(keys::STATUS), None, timeout),
         Request::Stats => session.ask(&key(keys::STATS), None, timeout),
@@ -187,7 +122,7 @@ pub(crate) fn run(args: &Args) -> ExitCode {
             timeout,
         ),
     };
-    match asked {
+    Ok(match asked {
         Ok(Ok(answer)) => match Response::parse(&request, &answer) {
             Ok(answer) => {
                 answer::print(&answer, args.json);
@@ -210,5 +145,97 @@ pub(crate) fn run(args: &Args) -> ExitCode {
             ExitCode::of_refusal(refused.kind)
         }
         Err(e) => remote_failed(&e),
+    })
+}
+
+impl Net {
+    /// The credentials (the password read from its file, which must be private) and the
+    /// TLS settings the options give.
+    fn login(&self) -> Result<(Option<Credentials>, Option<Tls>), ExitCode> {
+        if let Some(file) = &self.password_file
+            && let Err(e) = tribo_remote::access::check_private(file)
+        {
+            return Err(usage(format!("--password-file {e}")));
+        }
+        let credentials = match (&self.user, &self.password_file) {
+            (Some(user), Some(file)) => {
+                let text = std::fs::read_to_string(file)
+                    .map_err(|e| usage(format!("--password-file {}: {e}", file.display())))?;
+                Some(Credentials {
+                    user: user.clone(),
+                    password: text.trim_end_matches(['\n', '\r']).to_owned(),
+                })
+            }
+            _ => None,
+        };
+        let tls = self.ca.as_ref().map(|ca| Tls {
+            root_ca_certificate: ca.clone(),
+            mutual: self.cert.is_some(),
+            connect_certificate: self.cert.clone(),
+            connect_private_key: self.key.clone(),
+            ..Tls::default()
+        });
+        if let Some(endpoint) = self.remote.iter().find(|e| e.starts_with("tls/"))
+            && tls.is_none()
+        {
+            return Err(usage(format!(
+                "--remote {endpoint}: a tls/ endpoint needs --ca (the lab's CA)"
+            )));
+        }
+        Ok((credentials, tls))
     }
+
+    /// `--rig`, with `instance` and the user checked as key chunks.
+    fn rig(&self, instance: &str) -> Result<&str, ExitCode> {
+        let Some(rig) = &self.rig else {
+            return Err(usage(
+                "--remote needs --rig RIG (the rig's [bridge] rig); `fleet` lists them",
+            ));
+        };
+        for (flag, name) in [
+            ("--rig", rig.as_str()),
+            ("--instance", instance),
+            ("--user", self.user.as_deref().unwrap_or(ANONYMOUS)),
+        ] {
+            if !keys::valid_name(name) {
+                return Err(usage(format!(
+                    "{flag} {name:?} is not a name: use 1 to 64 characters of [A-Za-z0-9_.-]"
+                )));
+            }
+        }
+        Ok(rig)
+    }
+}
+
+/// `watch` over the network: each sample of `watched` printed (or, `latency`, timed)
+/// until `count` or `deadline`.
+fn watch(
+    session: &Remote,
+    watched: &str,
+    probe: &str,
+    deadline: Option<Instant>,
+    count: Option<u64>,
+    latency: bool,
+) -> ExitCode {
+    let mut n = 0u64;
+    let mut figures = Latency::default();
+    let ready = || eprintln!("triboctl: watching {watched}");
+    let followed = session.follow(watched, probe, deadline, ready, |text| {
+        n += 1;
+        if latency {
+            if let Ok(sample) = serde_json::from_str::<TelemetrySample>(text) {
+                figures.add(&sample);
+            }
+        } else {
+            println!("{text}");
+        }
+        count.is_none_or(|c| n < c)
+    });
+    if let Err(e) = followed {
+        return remote_failed(&e);
+    }
+    if latency {
+        figures.print();
+    }
+    ExitCode::Ok
 }
