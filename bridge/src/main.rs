@@ -8,6 +8,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
 use std::time::Duration;
 
 use clap::Parser;
@@ -53,87 +54,66 @@ fn run() -> ExitCode {
         );
         return ExitCode::Ok;
     }
+    match serve_until_stopped(&cfg) {
+        Ok(()) => ExitCode::Ok,
+        Err(e) => {
+            tribo_rt::error_line!("tribo-bridge: {e}");
+            ExitCode::Failed
+        }
+    }
+}
+
+/// What a bridge opens before it serves: the stop flag its signals set, the listeners
+/// and the session. Any of them failing ends the start, before a thread is started.
+struct Opened {
+    stop: Arc<AtomicBool>,
+    metrics: Option<std::net::TcpListener>,
+    live: Option<std::net::TcpListener>,
+    session: zenoh::Session,
+}
+
+fn open(cfg: &BridgeConfig) -> Result<Opened, String> {
     // Before any thread exists, so zenoh's threads inherit it too.
     if let Err(e) = tribo_rt::realtime::housekeeping_thread(cfg.loop_cpu) {
         tracing::warn!("cannot keep off the loop's CPU: {e}");
     }
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-            tribo_rt::error_line!("tribo-bridge: cannot handle signal {signal}: {e}");
-            return ExitCode::Failed;
-        }
+        signal_hook::flag::register(signal, Arc::clone(&stop))
+            .map_err(|e| format!("cannot handle signal {signal}: {e}"))?;
     }
-    let listener = match cfg.metrics.map(metrics::bind).transpose() {
-        Ok(l) => l,
-        Err(e) => {
-            tribo_rt::error_line!("tribo-bridge: {e}");
-            return ExitCode::Failed;
-        }
-    };
-    let live_listener = match cfg
+    let metrics = cfg.metrics.map(metrics::bind).transpose()?;
+    let live = cfg
         .foxglove
         .as_ref()
         .map(|f| live::bind(f.listen))
-        .transpose()
-    {
-        Ok(l) => l,
-        Err(e) => {
-            tribo_rt::error_line!("tribo-bridge: {e}");
-            return ExitCode::Failed;
-        }
-    };
-    let hub = live_listener
+        .transpose()?;
+    let session = cfg.session.open()?;
+    Ok(Opened {
+        stop,
+        metrics,
+        live,
+        session,
+    })
+}
+
+/// Serves until SIGINT or SIGTERM, then joins every thread and closes the session.
+fn serve_until_stopped(cfg: &BridgeConfig) -> Result<(), String> {
+    let Opened {
+        stop,
+        metrics,
+        live,
+        session,
+    } = open(cfg)?;
+    let hub = live
         .as_ref()
         .map(|_| Arc::new(live::Hub::new(&cfg.instances)));
-    let session = match cfg.session.open() {
-        Ok(s) => s,
-        Err(e) => {
-            tribo_rt::error_line!("tribo-bridge: {e}");
-            return ExitCode::Failed;
-        }
-    };
     let board = tribo_bridge::board::Board::default();
-    let mut threads = Vec::new();
-    for (index, instance) in cfg.instances.iter().enumerate() {
-        let started = serve::start(serve::Instance {
-            rig: cfg.rig.clone(),
-            instance: instance.clone(),
-            allow: cfg.allow.clone(),
-            roles: cfg.roles.clone(),
-            poll: cfg.poll,
-            request_timeout: cfg.request_timeout,
-            session: session.clone(),
-            board: Arc::clone(&board),
-            stop: Arc::clone(&stop),
-            live: hub.as_ref().map(|h| (Arc::clone(h), index)),
-        });
-        match started {
-            Ok(handles) => threads.extend(handles),
-            Err(e) => {
-                tribo_rt::error_line!("tribo-bridge: cannot start the threads of {instance}: {e}");
-                stop.store(true, Ordering::Relaxed);
-                break;
-            }
-        }
+    let mut threads = serve_instances(cfg, &session, &board, &stop, hub.as_ref());
+    if let Some(listener) = metrics {
+        threads.extend(serve_metrics(cfg, listener, &board, &stop));
     }
-    if let Some(listener) = listener {
-        let addr = listener.local_addr().ok();
-        let registry = metrics::registry(metrics::Figures::new(&cfg.rig, Arc::clone(&board)));
-        let stop = Arc::clone(&stop);
-        match std::thread::Builder::new()
-            .name("metrics".into())
-            .spawn(move || metrics::serve(listener, registry, stop))
-        {
-            Ok(handle) => threads.push(handle),
-            Err(e) => tracing::error!("cannot start the metrics thread: {e}"),
-        }
-        if let Some(addr) = addr {
-            tracing::info!("metrics at http://{addr}/metrics");
-        }
-    }
-    if let (Some(listener), Some(hub), Some(config)) = (live_listener, hub, cfg.foxglove.clone()) {
-        let addr = listener.local_addr().ok();
+    if let (Some(listener), Some(hub), Some(config)) = (live, hub, cfg.foxglove.clone()) {
         let ctx = live::Context {
             hub,
             config,
@@ -144,18 +124,7 @@ fn run() -> ExitCode {
             request_timeout: cfg.request_timeout,
             stop: Arc::clone(&stop),
         };
-        match std::thread::Builder::new()
-            .name("live-view".into())
-            .spawn(move || live::serve(listener, ctx))
-        {
-            Ok(handle) => threads.push(handle),
-            Err(e) => tracing::error!("cannot start the live view's thread: {e}"),
-        }
-        if let Some(addr) = addr {
-            tracing::info!(
-                "live view at ws://{addr} (Foxglove: open connection, Foxglove WebSocket)"
-            );
-        }
+        threads.extend(serve_live_view(listener, ctx));
     }
     tracing::info!(
         rig = %cfg.rig,
@@ -174,5 +143,75 @@ fn run() -> ExitCode {
     if let Err(e) = zenoh::Wait::wait(session.close()) {
         tracing::warn!("closing the zenoh session: {e}");
     }
-    ExitCode::Ok
+    Ok(())
+}
+
+/// Each instance's threads; a failure to start one stops the bridge (the ones started
+/// see the stop flag and end).
+fn serve_instances(
+    cfg: &BridgeConfig,
+    session: &zenoh::Session,
+    board: &tribo_bridge::board::Board,
+    stop: &Arc<AtomicBool>,
+    hub: Option<&Arc<live::Hub>>,
+) -> Vec<JoinHandle<()>> {
+    let mut threads = Vec::new();
+    for (index, instance) in cfg.instances.iter().enumerate() {
+        let started = serve::start(serve::Instance {
+            rig: cfg.rig.clone(),
+            instance: instance.clone(),
+            allow: cfg.allow.clone(),
+            roles: cfg.roles.clone(),
+            poll: cfg.poll,
+            request_timeout: cfg.request_timeout,
+            session: session.clone(),
+            board: Arc::clone(board),
+            stop: Arc::clone(stop),
+            live: hub.map(|h| (Arc::clone(h), index)),
+        });
+        match started {
+            Ok(handles) => threads.extend(handles),
+            Err(e) => {
+                tribo_rt::error_line!("tribo-bridge: cannot start the threads of {instance}: {e}");
+                stop.store(true, Ordering::Relaxed);
+                break;
+            }
+        }
+    }
+    threads
+}
+
+/// The `/metrics` thread.
+fn serve_metrics(
+    cfg: &BridgeConfig,
+    listener: std::net::TcpListener,
+    board: &tribo_bridge::board::Board,
+    stop: &Arc<AtomicBool>,
+) -> Option<JoinHandle<()>> {
+    let addr = listener.local_addr().ok();
+    let registry = metrics::registry(metrics::Figures::new(&cfg.rig, Arc::clone(board)));
+    let stop = Arc::clone(stop);
+    let handle = std::thread::Builder::new()
+        .name("metrics".into())
+        .spawn(move || metrics::serve(listener, registry, stop))
+        .map_err(|e| tracing::error!("cannot start the metrics thread: {e}"))
+        .ok()?;
+    if let Some(addr) = addr {
+        tracing::info!("metrics at http://{addr}/metrics");
+    }
+    Some(handle)
+}
+
+/// The live view's thread.
+fn serve_live_view(listener: std::net::TcpListener, ctx: live::Context) -> Option<JoinHandle<()>> {
+    let addr = listener.local_addr().ok();
+    let handle = std::thread::Builder::new()
+        .name("live-view".into())
+        .spawn(move || live::serve(listener, ctx))
+        .map_err(|e| tracing::error!("cannot start the live view's thread: {e}"))
+        .ok()?;
+    if let Some(addr) = addr {
+        tracing::info!("live view at ws://{addr} (Foxglove: open connection, Foxglove WebSocket)");
+    }
+    Some(handle)
 }
