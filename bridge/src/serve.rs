@@ -86,123 +86,159 @@ fn forward_feeds(me: &Instance) {
             return;
         }
     };
-    type Feeds = (
-        FeedSubscriber<TelemetrySample>,
-        FeedSubscriber<EventSample>,
-        FeedSubscriber<WeightsSample>,
-    );
-    let mut feeds: Option<Feeds> = None;
-    let mut next_try = Instant::now();
-    let mut expected: Option<u64> = None;
-    let mut last_time_ns = 0;
+    let mut forwarder = Forwarder {
+        me,
+        telemetry_out,
+        events_out,
+        feeds: None,
+        next_try: Instant::now(),
+        expected: None,
+        last_time_ns: 0,
+    };
     // What a bridge that died here left (its subscriber ports) is removed first, or every
     // restart would keep one more full queue on the daemon's feeds.
     tribo_rt::cleanup::remove_stale_and_log(&me.instance);
     while !me.stop.load(Ordering::Relaxed) {
-        if feeds.is_none() && Instant::now() >= next_try {
-            let opened = (|| {
-                Ok::<Feeds, tribo_rt::OpenError>((
-                    FeedSubscriber::open(&me.instance, Feed::Telemetry, "tribo-bridge")?,
-                    FeedSubscriber::open(&me.instance, Feed::Events, "tribo-bridge")?,
-                    FeedSubscriber::open(&me.instance, Feed::Weights, "tribo-bridge")?,
-                ))
-            })();
-            match opened {
-                Ok(pair) => {
-                    tracing::info!(instance = %me.instance, "reading the instance's telemetry and events");
-                    feeds = Some(pair);
-                }
-                Err(e) => {
-                    tracing::warn!(instance = %me.instance, "cannot read the feeds yet: {e}");
-                    next_try = Instant::now() + Duration::from_secs(1);
-                }
-            }
-        }
-        if let Some((telemetry, events, weights)) = &feeds {
-            let mut forwarded = 0;
-            let mut gaps = 0;
-            let mut failed = None;
-            loop {
-                match telemetry.receive() {
-                    Ok(Some(sample)) => {
-                        // A new daemon run starts its sequence over.
-                        if let Some(next) = expected
-                            && sample.sequence > next
-                        {
-                            gaps += sample.sequence - next;
-                        }
-                        expected = Some(sample.sequence + 1);
-                        last_time_ns = plant_ns(sample.plant_time_s);
-                        if let Some((hub, index)) = &me.live {
-                            hub.publish(
-                                *index,
-                                Kind::Telemetry,
-                                plant_ns(sample.plant_time_s),
-                                &message::Telemetry::of(&sample),
-                            );
-                        }
-                        let text = serde_json::to_string(&sample).expect("samples are plain data");
-                        if let Err(e) = telemetry_out.put(text).wait() {
-                            tracing::debug!("telemetry put: {e}");
-                        }
-                        forwarded += 1;
-                    }
-                    Ok(None) => break,
-                    Err(e) => {
-                        failed = Some(e.to_string());
-                        break;
-                    }
-                }
-            }
-            let mut events_forwarded = 0;
-            while let Ok(Some(event)) = events.receive() {
-                if let Some((hub, index)) = &me.live {
-                    // Logged at the newest plant time seen: an event has no plant time.
-                    hub.publish(
-                        *index,
-                        Kind::Events,
-                        last_time_ns,
-                        &message::Event::of(&event),
-                    );
-                    if hub.watched(*index, Kind::Log) {
-                        hub.publish(
-                            *index,
-                            Kind::Log,
-                            last_time_ns,
-                            &message::Log::of(&event, &me.instance, last_time_ns),
-                        );
-                    }
-                }
-                let text = serde_json::to_string(&tribo_protocol::EventJson::of(&event))
-                    .expect("events are plain data");
-                if let Err(e) = events_out.put(text).wait() {
-                    tracing::debug!("event put: {e}");
-                }
-                events_forwarded += 1;
-            }
-            while let Ok(Some(w)) = weights.receive() {
-                if let Some((hub, index)) = &me.live {
-                    hub.publish(
-                        *index,
-                        Kind::Weights,
-                        plant_ns(w.plant_time_s),
-                        &message::Weights::of(&w),
-                    );
-                }
-            }
-            if forwarded + events_forwarded > 0 {
-                with_seen(&me.board, &me.instance, |seen| {
-                    seen.telemetry_forwarded += forwarded;
-                    seen.telemetry_gaps += gaps;
-                    seen.events_forwarded += events_forwarded;
-                });
-            }
-            if let Some(e) = failed {
-                tracing::warn!(instance = %me.instance, "telemetry: {e}; reopening");
-                feeds = None;
-            }
-        }
+        forwarder.pass();
         std::thread::sleep(me.poll);
+    }
+}
+
+/// The daemon's three feeds, read by the bridge.
+type Feeds = (
+    FeedSubscriber<TelemetrySample>,
+    FeedSubscriber<EventSample>,
+    FeedSubscriber<WeightsSample>,
+);
+
+/// One instance's feeds, forwarded to zenoh and to the live view.
+struct Forwarder<'a> {
+    me: &'a Instance,
+    telemetry_out: zenoh::pubsub::Publisher<'a>,
+    events_out: zenoh::pubsub::Publisher<'a>,
+    /// Open, or (`None`) to be opened again at `next_try`.
+    feeds: Option<Feeds>,
+    next_try: Instant,
+    /// The telemetry sequence number expected next: a larger one is a gap.
+    expected: Option<u64>,
+    /// The newest plant time seen, ns: an event is logged at it (it has none).
+    last_time_ns: u64,
+}
+
+impl Forwarder<'_> {
+    /// Opens the feeds when they are closed and it is time, then forwards what waits.
+    fn pass(&mut self) {
+        if self.feeds.is_none() && Instant::now() >= self.next_try {
+            self.open();
+        }
+        let Some((telemetry, events, weights)) = self.feeds.take() else {
+            return;
+        };
+        let (forwarded, gaps, failed) = self.telemetry(&telemetry);
+        let events_forwarded = self.events(&events);
+        self.weights(&weights);
+        if forwarded + events_forwarded > 0 {
+            with_seen(&self.me.board, &self.me.instance, |seen| {
+                seen.telemetry_forwarded += forwarded;
+                seen.telemetry_gaps += gaps;
+                seen.events_forwarded += events_forwarded;
+            });
+        }
+        match failed {
+            Some(e) => tracing::warn!(instance = %self.me.instance, "telemetry: {e}; reopening"),
+            None => self.feeds = Some((telemetry, events, weights)),
+        }
+    }
+
+    fn open(&mut self) {
+        let instance = &self.me.instance;
+        let opened = (|| {
+            Ok::<Feeds, tribo_rt::OpenError>((
+                FeedSubscriber::open(instance, Feed::Telemetry, "tribo-bridge")?,
+                FeedSubscriber::open(instance, Feed::Events, "tribo-bridge")?,
+                FeedSubscriber::open(instance, Feed::Weights, "tribo-bridge")?,
+            ))
+        })();
+        match opened {
+            Ok(feeds) => {
+                tracing::info!(%instance, "reading the instance's telemetry and events");
+                self.feeds = Some(feeds);
+            }
+            Err(e) => {
+                tracing::warn!(%instance, "cannot read the feeds yet: {e}");
+                self.next_try = Instant::now() + Duration::from_secs(1);
+            }
+        }
+    }
+
+    /// Forwards every waiting telemetry sample: how many, the sequence gaps among them,
+    /// and why reading failed, if it did.
+    fn telemetry(
+        &mut self,
+        telemetry: &FeedSubscriber<TelemetrySample>,
+    ) -> (u64, u64, Option<String>) {
+        let (mut forwarded, mut gaps) = (0, 0);
+        loop {
+            let sample = match telemetry.receive() {
+                Ok(Some(sample)) => sample,
+                Ok(None) => return (forwarded, gaps, None),
+                Err(e) => return (forwarded, gaps, Some(e.to_string())),
+            };
+            // A new daemon run starts its sequence over.
+            if let Some(next) = self.expected
+                && sample.sequence > next
+            {
+                gaps += sample.sequence - next;
+            }
+            self.expected = Some(sample.sequence + 1);
+            self.last_time_ns = plant_ns(sample.plant_time_s);
+            if let Some((hub, index)) = &self.me.live {
+                hub.publish(
+                    *index,
+                    Kind::Telemetry,
+                    self.last_time_ns,
+                    &message::Telemetry::of(&sample),
+                );
+            }
+            let text = serde_json::to_string(&sample).expect("samples are plain data");
+            if let Err(e) = self.telemetry_out.put(text).wait() {
+                tracing::debug!("telemetry put: {e}");
+            }
+            forwarded += 1;
+        }
+    }
+
+    /// Forwards every waiting event; returns how many.
+    fn events(&mut self, events: &FeedSubscriber<EventSample>) -> u64 {
+        let mut forwarded = 0;
+        while let Ok(Some(event)) = events.receive() {
+            if let Some((hub, index)) = &self.me.live {
+                // Logged at the newest plant time seen: an event has no plant time.
+                let at = self.last_time_ns;
+                hub.publish(*index, Kind::Events, at, &message::Event::of(&event));
+                if hub.watched(*index, Kind::Log) {
+                    let log = message::Log::of(&event, &self.me.instance, at);
+                    hub.publish(*index, Kind::Log, at, &log);
+                }
+            }
+            let text = serde_json::to_string(&tribo_protocol::EventJson::of(&event))
+                .expect("events are plain data");
+            if let Err(e) = self.events_out.put(text).wait() {
+                tracing::debug!("event put: {e}");
+            }
+            forwarded += 1;
+        }
+        forwarded
+    }
+
+    /// Passes every waiting weights sample to the live view (zenoh carries none).
+    fn weights(&mut self, weights: &FeedSubscriber<WeightsSample>) {
+        while let Ok(Some(w)) = weights.receive() {
+            if let Some((hub, index)) = &self.me.live {
+                let at = plant_ns(w.plant_time_s);
+                hub.publish(*index, Kind::Weights, at, &message::Weights::of(&w));
+            }
+        }
     }
 }
 
