@@ -373,36 +373,79 @@ fn serve_requests(me: &Instance) {
             return;
         }
     };
-    let mut daemon = Daemon { client: None };
-    let status_text = serde_json::to_string(&Request::Status).expect("plain data");
-    let stats_text = serde_json::to_string(&Request::Stats).expect("plain data");
+    let mut server = Server {
+        me,
+        daemon: Daemon { client: None },
+        status_text: serde_json::to_string(&Request::Status).expect("plain data"),
+        stats_text: serde_json::to_string(&Request::Stats).expect("plain data"),
+        jobs,
+    };
     let mut refreshed = Instant::now() - Duration::from_secs(10);
     while !me.stop.load(Ordering::Relaxed) {
-        let mut ask = |text: &str, timeout| daemon.ask(&me.instance, text, timeout);
-        let mut served = false;
-        for (queryable, text, leaf) in [
-            (&status, &status_text, keys::STATUS),
-            (&stats, &stats_text, keys::STATS),
-        ] {
-            while let Ok(Some(query)) = queryable.try_recv() {
-                served = true;
-                // Fresh when the daemon answers within LOOK_WAIT; else, while it works on
-                // a command, the bridge's latest look.
-                let mut answer = match ask(text, LOOK_WAIT) {
-                    Err(why) if why.kind == Refusal::Unreachable => {
-                        latest(&me.board, &me.instance, leaf).ok_or(why)
-                    }
-                    answer => answer,
-                };
-                if leaf == keys::STATS
-                    && let Ok(text) = &mut answer
-                {
-                    with_live_view(&me.board, &me.instance, text);
-                }
-                reply(&query, &key(leaf), answer);
-            }
+        let served = server.looks(&status, keys::STATUS)
+            | server.looks(&stats, keys::STATS)
+            | server.commands(&command);
+        // The figures for /metrics, once a second.
+        if refreshed.elapsed() >= Duration::from_secs(1) {
+            refreshed = Instant::now();
+            server.refresh();
         }
-        while let Ok(Some(query)) = command.try_recv() {
+        if !served {
+            std::thread::sleep(me.poll);
+        }
+    }
+    drop(server);
+    let _ = worker.join();
+}
+
+type Queries = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<Query>>;
+
+/// The request thread's side of one instance: its daemon, and the queue to the worker
+/// that runs commands.
+struct Server<'a> {
+    me: &'a Instance,
+    daemon: Daemon,
+    status_text: String,
+    stats_text: String,
+    jobs: std::sync::mpsc::SyncSender<Job>,
+}
+
+impl Server<'_> {
+    /// Answers every waiting `status` or `stats` query (`leaf`): fresh when the daemon
+    /// answers within [`LOOK_WAIT`]; else, while it works on a command, the bridge's
+    /// latest look. Whether there was one.
+    fn looks(&mut self, queryable: &Queries, leaf: &str) -> bool {
+        let me = self.me;
+        let mut served = false;
+        while let Ok(Some(query)) = queryable.try_recv() {
+            served = true;
+            let text = if leaf == keys::STATUS {
+                &self.status_text
+            } else {
+                &self.stats_text
+            };
+            let mut answer = match self.daemon.ask(&me.instance, text, LOOK_WAIT) {
+                Err(why) if why.kind == Refusal::Unreachable => {
+                    latest(&me.board, &me.instance, leaf).ok_or(why)
+                }
+                answer => answer,
+            };
+            if leaf == keys::STATS
+                && let Ok(text) = &mut answer
+            {
+                with_live_view(&me.board, &me.instance, text);
+            }
+            reply(&query, &keys::of(&me.rig, &me.instance, leaf), answer);
+        }
+        served
+    }
+
+    /// Takes every waiting command: refused, passed to the worker, or (a cancel) passed
+    /// to the daemon at once. Whether there was one.
+    fn commands(&mut self, queryable: &Queries) -> bool {
+        let me = self.me;
+        let mut served = false;
+        while let Ok(Some(query)) = queryable.try_recv() {
             served = true;
             let job = match admit(me, &query) {
                 Ok(job) => job,
@@ -414,34 +457,33 @@ fn serve_requests(me: &Instance) {
             // A cancel ends the command the worker is waiting on: it never waits behind it.
             if job.request == Request::SwapCancel {
                 tracing::info!(instance = %me.instance, user = %job.user, "remote command swap-cancel");
-                let answer = ask(&job.text, LOOK_WAIT * 5);
+                let answer = self.daemon.ask(&me.instance, &job.text, LOOK_WAIT * 5);
                 reply(&job.query, job.query.key_expr().as_str(), answer);
                 continue;
             }
-            if let Err(std::sync::mpsc::TrySendError::Full(job)) = jobs.try_send(job) {
+            if let Err(std::sync::mpsc::TrySendError::Full(job)) = self.jobs.try_send(job) {
                 let name = job.request.name();
                 with_seen(&me.board, &me.instance, |s| {
                     *s.refused.entry(name.to_owned()).or_default() += 1;
                 });
-                reply(
-                    &job.query,
-                    job.query.key_expr().as_str(),
-                    Err(Refused::new(
-                        Refusal::QueueFull,
-                        format!(
-                            "busy: instance {} has a command in progress and {COMMAND_QUEUE} waiting; ask again when they are done",
-                            me.instance
-                        ),
-                    )),
+                let busy = format!(
+                    "busy: instance {} has a command in progress and {COMMAND_QUEUE} waiting; ask again when they are done",
+                    me.instance
                 );
+                let refused = Refused::new(Refusal::QueueFull, busy);
+                reply(&job.query, job.query.key_expr().as_str(), Err(refused));
             }
         }
-        // The figures for /metrics, once a second.
-        if refreshed.elapsed() >= Duration::from_secs(1) {
-            refreshed = Instant::now();
-            let status = ask(&status_text, LOOK_WAIT);
-            let stats = ask(&stats_text, LOOK_WAIT);
-            with_seen(&me.board, &me.instance, |seen| match (status, stats) {
+        served
+    }
+
+    /// The bridge's look at the daemon, for `/metrics` and for answers while it works.
+    fn refresh(&mut self) {
+        let instance = &self.me.instance;
+        let status = self.daemon.ask(instance, &self.status_text, LOOK_WAIT);
+        let stats = self.daemon.ask(instance, &self.stats_text, LOOK_WAIT);
+        with_seen(&self.me.board, &self.me.instance, |seen| {
+            match (status, stats) {
                 (Ok(status), Ok(stats)) => {
                     seen.status = serde_json::from_str(&status).ok();
                     seen.stats = serde_json::from_str(&stats).ok();
@@ -451,14 +493,9 @@ fn serve_requests(me: &Instance) {
                 (Err(why), _) | (_, Err(why)) => {
                     seen.unreachable = Some(why.reason);
                 }
-            });
-        }
-        if !served {
-            std::thread::sleep(me.poll);
-        }
+            }
+        });
     }
-    drop(jobs);
-    let _ = worker.join();
 }
 
 /// A command query the bridge takes, or why not: its key must be exactly one of this
