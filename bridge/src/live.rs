@@ -363,7 +363,52 @@ fn choose_subprotocol(offered: Option<&HeaderValue>) -> Option<&'static str> {
     SUBPROTOCOLS.into_iter().find(|p| offered.contains(p))
 }
 
+type Ws = tokio_tungstenite::WebSocketStream<tokio::net::TcpStream>;
+
 async fn client(stream: tokio::net::TcpStream, addr: SocketAddr, ctx: Context) {
+    let Some(ws) = handshake(stream, addr).await else {
+        return;
+    };
+    let (sink, mut source) = ws.split();
+    let (data, data_rx) = mpsc::channel(ctx.config.queue);
+    let (control, control_rx) = mpsc::channel(CONTROL_QUEUE);
+    let me = Arc::new(Client {
+        addr,
+        subscriptions: Mutex::new(HashMap::new()),
+        parameters: Mutex::new(BTreeSet::new()),
+        data,
+        control,
+        lost: AtomicU64::new(0),
+    });
+    me.tell(Message::from(&server_info(&ctx)));
+    me.tell(Message::from(&Advertise::new(
+        ctx.hub.channels.iter().cloned(),
+    )));
+    ctx.hub.clients().push(Arc::clone(&me));
+    tracing::info!(%addr, "live view: client connected");
+    let writer = tokio::spawn(write(sink, control_rx, data_rx, Arc::clone(&ctx.hub)));
+    while let Some(received) = source.next().await {
+        let message = match received {
+            Ok(Message::Close(_)) | Err(_) => break,
+            Ok(m @ (Message::Text(_) | Message::Binary(_))) => m,
+            Ok(_) => continue,
+        };
+        if !handle(&ctx, &me, &message).await {
+            break;
+        }
+    }
+    writer.abort();
+    ctx.hub.forget(&me);
+    tracing::info!(
+        addr = %me.addr,
+        lost = me.lost.load(Ordering::Relaxed),
+        "live view: client gone"
+    );
+}
+
+/// The WebSocket handshake, with the Foxglove subprotocol; `None` (logged) for a peer that
+/// offers none, or does not complete it within [`HANDSHAKE_TIMEOUT`].
+async fn handshake(stream: tokio::net::TcpStream, addr: SocketAddr) -> Option<Ws> {
     let _ = stream.set_nodelay(true);
     let negotiate = |request: &Request, mut response: Response| match choose_subprotocol(
         request.headers().get("sec-websocket-protocol"),
@@ -391,92 +436,67 @@ async fn client(stream: tokio::net::TcpStream, addr: SocketAddr, ctx: Context) {
         HANDSHAKE_TIMEOUT,
         tokio_tungstenite::accept_hdr_async_with_config(stream, negotiate, Some(config)),
     );
-    let ws = match handshake.await {
-        Ok(Ok(ws)) => ws,
+    match handshake.await {
+        Ok(Ok(ws)) => Some(ws),
         Ok(Err(e)) => {
             tracing::info!(%addr, "live view: handshake refused: {e}");
-            return;
+            None
         }
         Err(_) => {
             tracing::info!(%addr, "live view: no handshake within {HANDSHAKE_TIMEOUT:?}");
-            return;
+            None
         }
+    }
+}
+
+/// What the view says of itself first: the rig, its instances, whether parameters may be
+/// set.
+fn server_info(ctx: &Context) -> ServerInfo {
+    let parameters = if ctx.config.user.is_some() {
+        "settable"
+    } else {
+        "read-only"
     };
-    let (mut sink, mut source) = ws.split();
-    let (data, mut data_rx) = mpsc::channel(ctx.config.queue);
-    let (control, mut control_rx) = mpsc::channel(CONTROL_QUEUE);
-    let me = Arc::new(Client {
-        addr,
-        subscriptions: Mutex::new(HashMap::new()),
-        parameters: Mutex::new(BTreeSet::new()),
-        data,
-        control,
-        lost: AtomicU64::new(0),
-    });
-    let info = ServerInfo::new(format!("tribo-bridge {}", ctx.rig))
+    ServerInfo::new(format!("tribo-bridge {}", ctx.rig))
         .with_capabilities([Capability::Parameters, Capability::ParametersSubscribe])
         .with_metadata(
             [
                 ("rig".to_owned(), ctx.rig.clone()),
                 ("instances".to_owned(), ctx.hub.instances.join(",")),
-                (
-                    "parameters".to_owned(),
-                    if ctx.config.user.is_some() {
-                        "settable"
-                    } else {
-                        "read-only"
-                    }
-                    .to_owned(),
-                ),
+                ("parameters".to_owned(), parameters.to_owned()),
             ]
             .into(),
         )
-        .with_session_id(format!("{}", std::process::id()));
-    me.tell(Message::from(&info));
-    me.tell(Message::from(&Advertise::new(
-        ctx.hub.channels.iter().cloned(),
-    )));
-    ctx.hub.clients().push(Arc::clone(&me));
-    tracing::info!(%addr, "live view: client connected");
-    let hub = Arc::clone(&ctx.hub);
-    let writer = tokio::spawn(async move {
-        loop {
-            let sent = tokio::select! {
-                biased;
-                Some(m) = control_rx.recv() => sink.feed(m).await.map(|()| None),
-                Some((index, m)) = data_rx.recv() => sink.feed(m).await.map(|()| Some(index)),
-                else => break,
-            };
-            match sent {
-                Ok(index) => {
-                    if let Some(index) = index {
-                        hub.counts[index].sent.fetch_add(1, Ordering::Relaxed);
-                    }
-                    if control_rx.is_empty() && data_rx.is_empty() && sink.flush().await.is_err() {
-                        break;
-                    }
-                }
-                Err(_) => break,
-            }
-        }
-    });
-    while let Some(received) = source.next().await {
-        let message = match received {
-            Ok(Message::Close(_)) | Err(_) => break,
-            Ok(m @ (Message::Text(_) | Message::Binary(_))) => m,
-            Ok(_) => continue,
+        .with_session_id(format!("{}", std::process::id()))
+}
+
+/// A client's writer: protocol messages first, then data, flushed when both queues are
+/// empty; each data message written is counted to its instance.
+async fn write(
+    mut sink: futures_util::stream::SplitSink<Ws, Message>,
+    mut control_rx: mpsc::Receiver<Message>,
+    mut data_rx: mpsc::Receiver<(usize, Message)>,
+    hub: Arc<Hub>,
+) {
+    loop {
+        let sent = tokio::select! {
+            biased;
+            Some(m) = control_rx.recv() => sink.feed(m).await.map(|()| None),
+            Some((index, m)) = data_rx.recv() => sink.feed(m).await.map(|()| Some(index)),
+            else => break,
         };
-        if !handle(&ctx, &me, &message).await {
-            break;
+        match sent {
+            Ok(index) => {
+                if let Some(index) = index {
+                    hub.counts[index].sent.fetch_add(1, Ordering::Relaxed);
+                }
+                if control_rx.is_empty() && data_rx.is_empty() && sink.flush().await.is_err() {
+                    break;
+                }
+            }
+            Err(_) => break,
         }
     }
-    writer.abort();
-    ctx.hub.forget(&me);
-    tracing::info!(
-        addr = %me.addr,
-        lost = me.lost.load(Ordering::Relaxed),
-        "live view: client gone"
-    );
 }
 
 fn status_error(message: impl Into<String>, id: Option<String>) -> Message {
