@@ -274,26 +274,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
     let instance = raw.ipc.validate(&mut v);
     let rate = v.in_range("run.rate_hz", raw.run.rate_hz, 1.0, 100_000.0);
     let duration = v.positive("run.duration_s", raw.run.duration_s);
-    for (key, value) in [
-        ("run.startup_timeout_ms", raw.run.startup_timeout_ms),
-        ("run.answer_timeout_ms", raw.run.answer_timeout_ms),
-    ] {
-        if value > MAX_TIMEOUT_MS {
-            v.problem(
-                key,
-                format!("must be at most {MAX_TIMEOUT_MS} (a day), got {value}"),
-            );
-        }
-    }
-    if raw.run.startup_timeout_ms == 0 {
-        v.problem("run.startup_timeout_ms", "must be > 0");
-    }
-    if raw.run.answer_timeout_ms == 0 {
-        v.problem("run.answer_timeout_ms", "must be > 0");
-    }
-    if raw.run.stale_after_periods == 0 {
-        v.problem("run.stale_after_periods", "must be >= 1");
-    }
+    check_run(&mut v, &raw.run);
     let p = &raw.plant;
     let plant = PlantParams {
         mass_kg: v.positive("plant.mass_kg", p.mass_kg),
@@ -304,7 +285,70 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
     v.finite("plant.initial_position_m", p.initial_position_m);
     v.finite("plant.initial_velocity_m_per_s", p.initial_velocity_m_per_s);
 
-    let f = &raw.friction;
+    let friction = true_friction(&mut v, &raw.friction);
+    let belt = belt_profile(&mut v, &raw.belt);
+    let s = &raw.sensor;
+    let sensor = SensorModel {
+        position_noise_m: v.non_negative("sensor.position_noise_m", s.position_noise_m),
+        velocity_noise_m_per_s: v
+            .non_negative("sensor.velocity_noise_m_per_s", s.velocity_noise_m_per_s),
+        force_sensor: s.force_sensor,
+        force_noise_n: v.non_negative("sensor.force_noise_n", s.force_noise_n),
+        seed: s.seed,
+    };
+    let realtime = tribo_rt::realtime::RealtimeConfig::validate(&mut v, "realtime", &raw.realtime);
+    let period_s = 1.0 / rate;
+    let steps = (duration * rate).round().max(0.0) as u64;
+    if raw.run.apply.is_some() && raw.run.mode != Mode::Realtime {
+        v.problem(
+            "run.apply",
+            "only applies to mode = \"realtime\" (lockstep applies each answer as it comes)",
+        );
+    }
+    v.finish(PlantConfig {
+        instance,
+        mode: raw.run.mode,
+        period_s,
+        steps,
+        startup_timeout_ms: raw.run.startup_timeout_ms,
+        answer_timeout_ms: raw.run.answer_timeout_ms,
+        stale_after_periods: raw.run.stale_after_periods,
+        wait: raw.run.wait,
+        overrun: raw.run.overrun,
+        apply: raw.run.apply.unwrap_or_default(),
+        realtime,
+        plant,
+        initial_position_m: p.initial_position_m,
+        initial_velocity_m_per_s: p.initial_velocity_m_per_s,
+        friction,
+        belt,
+        sensor,
+        trace_path: raw.trace.path,
+    })
+}
+
+/// `[run]`'s timeouts (each in (0, a day]) and stale limit.
+fn check_run(v: &mut Validator, run: &RawRun) {
+    for (key, value) in [
+        ("run.startup_timeout_ms", run.startup_timeout_ms),
+        ("run.answer_timeout_ms", run.answer_timeout_ms),
+    ] {
+        if value == 0 {
+            v.problem(key, "must be > 0");
+        } else if value > MAX_TIMEOUT_MS {
+            v.problem(
+                key,
+                format!("must be at most {MAX_TIMEOUT_MS} (a day), got {value}"),
+            );
+        }
+    }
+    if run.stale_after_periods == 0 {
+        v.problem("run.stale_after_periods", "must be >= 1");
+    }
+}
+
+/// `[friction]`: the plant's true friction, of the model it names.
+fn true_friction(v: &mut Validator, f: &RawFriction) -> TrueFriction {
     let normal = v.non_negative("friction.normal_force_n", f.normal_force_n);
     let mu_s = v.non_negative("friction.mu_static", f.mu_static);
     let mu_c = v.non_negative("friction.mu_coulomb", f.mu_coulomb);
@@ -354,157 +398,42 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<PlantConfig, ConfigError
             "must be > 0 for LuGre (g(v) divides)",
         );
     }
-
-    let belt = belt_profile(&mut v, &raw.belt);
-    let s = &raw.sensor;
-    let sensor = SensorModel {
-        position_noise_m: v.non_negative("sensor.position_noise_m", s.position_noise_m),
-        velocity_noise_m_per_s: v
-            .non_negative("sensor.velocity_noise_m_per_s", s.velocity_noise_m_per_s),
-        force_sensor: s.force_sensor,
-        force_noise_n: v.non_negative("sensor.force_noise_n", s.force_noise_n),
-        seed: s.seed,
-    };
-    let realtime = tribo_rt::realtime::RealtimeConfig::validate(&mut v, "realtime", &raw.realtime);
-    let period_s = 1.0 / rate;
-    let steps = (duration * rate).round().max(0.0) as u64;
-    if raw.run.apply.is_some() && raw.run.mode != Mode::Realtime {
-        v.problem(
-            "run.apply",
-            "only applies to mode = \"realtime\" (lockstep applies each answer as it comes)",
-        );
-    }
-    v.finish(PlantConfig {
-        instance,
-        mode: raw.run.mode,
-        period_s,
-        steps,
-        startup_timeout_ms: raw.run.startup_timeout_ms,
-        answer_timeout_ms: raw.run.answer_timeout_ms,
-        stale_after_periods: raw.run.stale_after_periods,
-        wait: raw.run.wait,
-        overrun: raw.run.overrun,
-        apply: raw.run.apply.unwrap_or_default(),
-        realtime,
-        plant,
-        initial_position_m: p.initial_position_m,
-        initial_velocity_m_per_s: p.initial_velocity_m_per_s,
-        friction,
-        belt,
-        sensor,
-        trace_path: raw.trace.path,
-    })
+    friction
 }
 
 fn belt_profile(v: &mut Validator, b: &RawBelt) -> BeltProfile {
-    let speed = |v: &mut Validator, key: &str, value: Option<f64>| match value {
-        Some(s) => v.in_range(key, s, -10.0, 10.0),
-        None => {
-            v.problem(key, "is required by this belt profile");
-            0.0
-        }
+    // The keys a profile uses; any other one given is refused by name.
+    let uses: &[&str] = match b.profile.as_str() {
+        "constant" => &["speed_m_per_s"],
+        "steps" => &["steps"],
+        "sweep" => &["from_m_per_s", "to_m_per_s", "start_s", "end_s"],
+        _ => &[],
     };
-    let unused = |v: &mut Validator, keys: &[(&str, bool)]| {
-        for (key, present) in keys {
-            if *present {
+    let given = [
+        ("speed_m_per_s", b.speed_m_per_s.is_some()),
+        ("steps", b.steps.is_some()),
+        ("from_m_per_s", b.from_m_per_s.is_some()),
+        ("to_m_per_s", b.to_m_per_s.is_some()),
+        ("start_s", b.start_s.is_some()),
+        ("end_s", b.end_s.is_some()),
+    ];
+    if !uses.is_empty() {
+        for (key, present) in given {
+            if present && !uses.contains(&key) {
                 v.problem(
                     &format!("belt.{key}"),
                     format!("is not used by profile {:?}", b.profile),
                 );
             }
         }
-    };
+    }
     match b.profile.as_str() {
-        "constant" => {
-            unused(
-                v,
-                &[
-                    ("steps", b.steps.is_some()),
-                    ("from_m_per_s", b.from_m_per_s.is_some()),
-                    ("to_m_per_s", b.to_m_per_s.is_some()),
-                    ("start_s", b.start_s.is_some()),
-                    ("end_s", b.end_s.is_some()),
-                ],
-            );
-            BeltProfile::Constant(match b.speed_m_per_s {
-                Some(s) => v.in_range("belt.speed_m_per_s", s, -10.0, 10.0),
-                None => 0.3,
-            })
-        }
-        "steps" => {
-            unused(
-                v,
-                &[
-                    ("speed_m_per_s", b.speed_m_per_s.is_some()),
-                    ("from_m_per_s", b.from_m_per_s.is_some()),
-                    ("to_m_per_s", b.to_m_per_s.is_some()),
-                    ("start_s", b.start_s.is_some()),
-                    ("end_s", b.end_s.is_some()),
-                ],
-            );
-            let steps = b.steps.as_deref().unwrap_or_default();
-            if steps.is_empty() {
-                v.problem(
-                    "belt.steps",
-                    "profile \"steps\" needs at least one [[belt.steps]] entry",
-                );
-            }
-            let mut last = f64::NEG_INFINITY;
-            let out = steps
-                .iter()
-                .enumerate()
-                .map(|(i, s)| {
-                    let at = v.non_negative(&format!("belt.steps[{i}].at_s"), s.at_s);
-                    if at <= last {
-                        v.problem(
-                            &format!("belt.steps[{i}].at_s"),
-                            "steps must be in increasing time order",
-                        );
-                    }
-                    last = at;
-                    (
-                        at,
-                        speed(
-                            v,
-                            &format!("belt.steps[{i}].speed_m_per_s"),
-                            Some(s.speed_m_per_s),
-                        ),
-                    )
-                })
-                .collect();
-            BeltProfile::Steps(out)
-        }
-        "sweep" => {
-            unused(
-                v,
-                &[
-                    ("speed_m_per_s", b.speed_m_per_s.is_some()),
-                    ("steps", b.steps.is_some()),
-                ],
-            );
-            let from = speed(v, "belt.from_m_per_s", b.from_m_per_s);
-            let to = speed(v, "belt.to_m_per_s", b.to_m_per_s);
-            let start_s = v.non_negative("belt.start_s", b.start_s.unwrap_or(0.0));
-            let end_s = match b.end_s {
-                Some(e) => v.positive("belt.end_s", e),
-                None => {
-                    v.problem("belt.end_s", "is required by profile \"sweep\"");
-                    1.0
-                }
-            };
-            if end_s <= start_s {
-                v.problem(
-                    "belt.end_s",
-                    format!("must be after start_s ({start_s}), got {end_s}"),
-                );
-            }
-            BeltProfile::Sweep {
-                from,
-                to,
-                start_s,
-                end_s,
-            }
-        }
+        "constant" => BeltProfile::Constant(match b.speed_m_per_s {
+            Some(s) => v.in_range("belt.speed_m_per_s", s, -10.0, 10.0),
+            None => 0.3,
+        }),
+        "steps" => steps_of(v, b.steps.as_deref().unwrap_or_default()),
+        "sweep" => sweep_of(v, b),
         other => {
             v.problem(
                 "belt.profile",
@@ -512,6 +441,71 @@ fn belt_profile(v: &mut Validator, b: &RawBelt) -> BeltProfile {
             );
             BeltProfile::Constant(0.0)
         }
+    }
+}
+
+/// A belt speed a profile needs, in [-10, 10] m/s.
+fn belt_speed(v: &mut Validator, key: &str, value: Option<f64>) -> f64 {
+    match value {
+        Some(s) => v.in_range(key, s, -10.0, 10.0),
+        None => {
+            v.problem(key, "is required by this belt profile");
+            0.0
+        }
+    }
+}
+
+/// Profile "steps": at least one, in increasing time order.
+fn steps_of(v: &mut Validator, steps: &[RawStep]) -> BeltProfile {
+    if steps.is_empty() {
+        v.problem(
+            "belt.steps",
+            "profile \"steps\" needs at least one [[belt.steps]] entry",
+        );
+    }
+    let mut last = f64::NEG_INFINITY;
+    let out = steps
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let at = v.non_negative(&format!("belt.steps[{i}].at_s"), s.at_s);
+            if at <= last {
+                v.problem(
+                    &format!("belt.steps[{i}].at_s"),
+                    "steps must be in increasing time order",
+                );
+            }
+            last = at;
+            let key = format!("belt.steps[{i}].speed_m_per_s");
+            (at, belt_speed(v, &key, Some(s.speed_m_per_s)))
+        })
+        .collect();
+    BeltProfile::Steps(out)
+}
+
+/// Profile "sweep": from one speed to another between start_s and end_s.
+fn sweep_of(v: &mut Validator, b: &RawBelt) -> BeltProfile {
+    let from = belt_speed(v, "belt.from_m_per_s", b.from_m_per_s);
+    let to = belt_speed(v, "belt.to_m_per_s", b.to_m_per_s);
+    let start_s = v.non_negative("belt.start_s", b.start_s.unwrap_or(0.0));
+    let end_s = match b.end_s {
+        Some(e) => v.positive("belt.end_s", e),
+        None => {
+            v.problem("belt.end_s", "is required by profile \"sweep\"");
+            1.0
+        }
+    };
+    if end_s <= start_s {
+        v.problem(
+            "belt.end_s",
+            format!("must be after start_s ({start_s}), got {end_s}"),
+        );
+    }
+    BeltProfile::Sweep {
+        from,
+        to,
+        start_s,
+        end_s,
     }
 }
 
