@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use iceoryx2::config::Config;
-use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::node::{DeadNodeView, NodeState, NodeView};
 use iceoryx2::prelude::*;
 use iceoryx2::service::service_hash::ServiceHash;
 
@@ -142,7 +142,31 @@ pub fn service_hashes(instance: &str) -> Result<Vec<(String, String)>, CleanupEr
 pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
     set_log_level_from_env_or(LogLevel::Error);
     let config = Config::global_config();
-    let mut removed = Vec::new();
+    let Nodes { alive, dead } = list_nodes(config)?;
+    let global = &config.global;
+    // First the empty segments: iceoryx2's dead-node cleanup would wait on them forever,
+    // and so would every open of the service they belong to (0.10's open of a segment of
+    // size zero retries without its timeout). Empty means its creator died between
+    // creating and sizing it, or is between the two this very moment, holding it open:
+    // one that no process holds open, still so when half a second old, is a dead
+    // creator's.
+    let mut removed = remove_empty_segments(Path::new(SHM_DIR), global.prefix.as_str());
+    let dead_ids: BTreeSet<u128> = dead.iter().map(|view| view.id().value()).collect();
+    removed.extend(remove_dead_nodes(dead));
+    removed.extend(remove_unfinished_services(
+        instance, config, &alive, &dead_ids,
+    )?);
+    Ok(removed)
+}
+
+/// The nodes of the machine: the ids of the living (and of those not ours to judge), and
+/// the dead.
+struct Nodes {
+    alive: BTreeSet<u128>,
+    dead: Vec<DeadNodeView<ipc::Service>>,
+}
+
+fn list_nodes(config: &Config) -> Result<Nodes, CleanupError> {
     let mut alive = BTreeSet::new();
     let mut dead = Vec::new();
     Node::<ipc::Service>::list(config, |state| {
@@ -159,35 +183,27 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
         CallbackProgression::Continue
     })
     .map_err(|e| CleanupError::ListNodes(format!("{e:?}")))?;
-    let global = &config.global;
-    // First the empty segments: iceoryx2's dead-node cleanup would wait on them forever,
-    // and so would every open of the service they belong to (0.10's open of a segment of
-    // size zero retries without its timeout). Empty means its creator died between
-    // creating and sizing it, or is between the two this very moment, holding it open:
-    // one that no process holds open, still so when half a second old, is a dead
-    // creator's.
-    removed.extend(remove_empty_segments(
-        Path::new(SHM_DIR),
-        global.prefix.as_str(),
-    ));
-    // One cleaner thread for every dead node, one after the other (iceoryx2 lets one
-    // thread of a process clean at a time), each waiting for a cleanup another process has
-    // begun, and all against one deadline: a segment wedged in another way would hold a
-    // cleanup forever, and start-up must go on within a bound however many dead nodes (of
-    // any instance) the machine holds.
+    Ok(Nodes { alive, dead })
+}
+
+/// One cleaner thread for every dead node, one after the other (iceoryx2 lets one thread
+/// of a process clean at a time), each waiting for a cleanup another process has begun,
+/// and all against one deadline: a segment wedged in another way would hold a cleanup
+/// forever, and start-up must go on within a bound however many dead nodes (of any
+/// instance) the machine holds.
+fn remove_dead_nodes(dead: Vec<DeadNodeView<ipc::Service>>) -> Vec<Removed> {
     let deadline = std::time::Instant::now() + CLEANUP_DEADLINE;
-    let mut dead_ids = BTreeSet::new();
-    let mut names = Vec::new();
-    for view in &dead {
-        let id = view.id().value();
-        dead_ids.insert(id);
-        let name = view
-            .details()
-            .as_ref()
-            .map(|d| d.name().to_string())
-            .unwrap_or_default();
-        names.push((id, name));
-    }
+    let names: Vec<(u128, String)> = dead
+        .iter()
+        .map(|view| {
+            let name = view
+                .details()
+                .as_ref()
+                .map(|d| d.name().to_string())
+                .unwrap_or_default();
+            (view.id().value(), name)
+        })
+        .collect();
     let (done, results) = std::sync::mpsc::channel();
     let spawned = std::thread::Builder::new()
         .name("iox2-cleanup".into())
@@ -202,25 +218,39 @@ pub fn remove_stale(instance: &str) -> Result<Vec<Removed>, CleanupError> {
                 }
             }
         });
-    if spawned.is_ok() {
-        for (id, name) in names {
-            let left = deadline.saturating_duration_since(std::time::Instant::now());
-            match results.recv_timeout(left) {
-                Ok(true) => removed.push(Removed::DeadNode { id, name }),
-                Ok(false) => {}
-                // This node's cleanup hangs; the ones after it wait for a later start.
-                Err(_) => {
-                    removed.push(Removed::CleanupHung { id });
-                    break;
-                }
+    let mut removed = Vec::new();
+    if spawned.is_err() {
+        return removed;
+    }
+    for (id, name) in names {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        match results.recv_timeout(left) {
+            Ok(true) => removed.push(Removed::DeadNode { id, name }),
+            Ok(false) => {}
+            // This node's cleanup hangs; the ones after it wait for a later start.
+            Err(_) => {
+                removed.push(Removed::CleanupHung { id });
+                break;
             }
         }
     }
+    removed
+}
 
+/// The static configs of `instance`'s services that their creator never finished, and
+/// that no living node claims.
+fn remove_unfinished_services(
+    instance: &str,
+    config: &Config,
+    alive: &BTreeSet<u128>,
+    dead_ids: &BTreeSet<u128>,
+) -> Result<Vec<Removed>, CleanupError> {
+    let global = &config.global;
     let node_dir = path(&global.node_dir());
     let service_dir = path(&global.service_dir());
     let service_suffix = global.service.static_config_storage_suffix.to_string();
     let tag_suffix = global.node.service_tag_suffix.to_string();
+    let mut removed = Vec::new();
     for (service, hash) in service_hashes(instance)? {
         let stem = format!("{}{hash}", global.prefix);
         let file = service_dir.join(format!("{stem}{service_suffix}"));
