@@ -214,6 +214,50 @@ fn one_run_in<T>(
     } else {
         "realtime"
     };
+    let daemon_cfg = daemon_config(opts, &instance, mode, model);
+    std::fs::write(dir.join("daemon.toml"), &daemon_cfg)?;
+    let plant = if mode == "realtime" {
+        Some(start_plant(opts, &dir, &instance)?)
+    } else {
+        None
+    };
+    let watchdog = Duration::from_secs_f64(opts.duration_s + 60.0);
+    let mut daemon_child = Command::new(opts.bin_dir.join("tribod"))
+        .arg("daemon.toml")
+        .current_dir(&dir)
+        // The crash memory beside the run's other files, as systemd's StateDirectory=.
+        .env("STATE_DIRECTORY", &dir)
+        .stdin(Stdio::null())
+        .stdout(log(&dir, "daemon.log")?)
+        .stderr(log(&dir, "daemon.stderr")?)
+        .spawn()
+        .map_err(|e| anyhow::anyhow!("cannot start tribod: {e}"))?;
+    let during = during(&instance);
+    let daemon = wait_process(&mut daemon_child, "tribod", watchdog);
+    let plant_cfg = match plant {
+        Some((mut plant, cfg)) => {
+            let start = Instant::now();
+            while plant.try_wait()?.is_none() {
+                if start.elapsed() > watchdog {
+                    let _ = plant.kill();
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Some(cfg)
+        }
+        None => None,
+    };
+    daemon.map_err(|e| anyhow::anyhow!("{e} (logs in {})", dir.display()))?;
+    let during = during.map_err(|e| anyhow::anyhow!("{e:#} (logs in {})", dir.display()))?;
+    let mut run = read_run(opts, &dir, plant_cfg.is_some())?;
+    run.name = name.to_owned();
+    run.daemon_config = daemon_cfg;
+    run.plant_config = plant_cfg;
+    Ok((run, during))
+}
+
+/// The daemon's config for one run of `mode` (`timer` or `realtime`) with `model`.
+fn daemon_config(opts: &Options, instance: &str, mode: &str, model: Option<&str>) -> String {
     let period_ms = 1e3 / opts.rate_hz;
     let phase_lock = match (opts.phase_lock_offset_us, mode) {
         (Some(offset), "realtime") => format!("phase_lock_offset_us = {offset:?}\n"),
@@ -233,59 +277,42 @@ fn one_run_in<T>(
             opts.bin_dir.join(model).display().to_string()
         );
     }
-    std::fs::write(dir.join("daemon.toml"), &daemon_cfg)?;
-    let mut plant_cfg = None;
-    let mut plant = None;
-    if mode == "realtime" {
-        let cfg = format!(
-            "[ipc]\ninstance = \"{instance}\"\n[run]\nmode = \"realtime\"\napply = \"on_arrival\"\nrate_hz = {:?}\nduration_s = {:?}\n{}",
-            opts.rate_hz,
-            opts.duration_s + 1.0,
-            realtime_toml(opts, opts.priority - 1, opts.plant_cpu)
-        );
-        std::fs::write(dir.join("plant.toml"), &cfg)?;
-        plant = Some(
-            Command::new(opts.bin_dir.join("tribo-plant"))
-                .arg("plant.toml")
-                .args(["--summary-json", "plant-summary.json"])
-                .current_dir(&dir)
-                .stdout(log(&dir, "plant.log")?)
-                .stderr(log(&dir, "plant.stderr")?)
-                .spawn()?,
-        );
-        plant_cfg = Some(cfg);
-    }
-    let watchdog = Duration::from_secs_f64(opts.duration_s + 60.0);
-    let mut daemon_child = Command::new(opts.bin_dir.join("tribod"))
-        .arg("daemon.toml")
-        .current_dir(&dir)
-        // The crash memory beside the run's other files, as systemd's StateDirectory=.
-        .env("STATE_DIRECTORY", &dir)
-        .stdin(Stdio::null())
-        .stdout(log(&dir, "daemon.log")?)
-        .stderr(log(&dir, "daemon.stderr")?)
-        .spawn()
-        .map_err(|e| anyhow::anyhow!("cannot start tribod: {e}"))?;
-    let during = during(&instance);
-    let daemon = wait_process(&mut daemon_child, "tribod", watchdog);
-    if let Some(mut plant) = plant {
-        let start = Instant::now();
-        while plant.try_wait()?.is_none() {
-            if start.elapsed() > watchdog {
-                let _ = plant.kill();
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-    daemon.map_err(|e| anyhow::anyhow!("{e} (logs in {})", dir.display()))?;
-    let during = during.map_err(|e| anyhow::anyhow!("{e:#} (logs in {})", dir.display()))?;
+    daemon_cfg
+}
+
+/// Starts the realtime plant of a run in `dir`: the process, and its config.
+fn start_plant(
+    opts: &Options,
+    dir: &Path,
+    instance: &str,
+) -> anyhow::Result<(std::process::Child, String)> {
+    let cfg = format!(
+        "[ipc]\ninstance = \"{instance}\"\n[run]\nmode = \"realtime\"\napply = \"on_arrival\"\nrate_hz = {:?}\nduration_s = {:?}\n{}",
+        opts.rate_hz,
+        opts.duration_s + 1.0,
+        realtime_toml(opts, opts.priority - 1, opts.plant_cpu)
+    );
+    std::fs::write(dir.join("plant.toml"), &cfg)?;
+    let plant = Command::new(opts.bin_dir.join("tribo-plant"))
+        .arg("plant.toml")
+        .args(["--summary-json", "plant-summary.json"])
+        .current_dir(dir)
+        .stdout(log(dir, "plant.log")?)
+        .stderr(log(dir, "plant.stderr")?)
+        .spawn()?;
+    Ok((plant, cfg))
+}
+
+/// A finished run's figures, from the summaries in `dir` (the plant's, when it ran).
+fn read_run(opts: &Options, dir: &Path, with_plant: bool) -> anyhow::Result<Run> {
+    let period_ms = 1e3 / opts.rate_hz;
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json"))?)?;
     let pct = |v: &serde_json::Value| {
         serde_json::from_value::<Percentiles>(v.clone()).unwrap_or_default()
     };
     let latency = &summary["latency"];
-    let plant_summary = (mode == "realtime")
+    let plant_summary = with_plant
         .then(|| std::fs::read_to_string(dir.join("plant-summary.json")).ok())
         .flatten()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
@@ -293,8 +320,8 @@ fn one_run_in<T>(
     let sensor_to_actuator_recorded = plant_summary
         .and_then(|p| serde_json::from_value(p["round_trip_recorded"].clone()).ok())
         .unwrap_or_default();
-    let run = Run {
-        name: name.to_owned(),
+    Ok(Run {
+        name: String::new(),
         ticks: summary["ticks"].as_u64().unwrap_or(0),
         expected_ticks: (opts.duration_s * opts.rate_hz).round() as u64,
         deadline_misses: summary["deadline_misses"].as_u64().unwrap_or(0),
@@ -313,11 +340,10 @@ fn one_run_in<T>(
             .unwrap_or(1) as f64
             * period_ms
             / 1e3,
-        daemon_config: daemon_cfg,
-        plant_config: plant_cfg,
+        daemon_config: String::new(),
+        plant_config: None,
         realtime_granted: summary["realtime"].clone(),
-    };
-    Ok((run, during))
+    })
 }
 
 /// The daemon's `wake_up_over_time` as (slice start ns, worst ns), at `period_ns` a release.
@@ -602,13 +628,13 @@ pub fn host_facts(opts: &Options) -> HostFacts {
     HostFacts::gather(&request)
 }
 
-/// The latency measurement: the runs one after the other on `host`.
-pub fn measure(
+/// Every round of the plan, in an order rotated each round: the windows of each kind
+/// (in plan order), and the order each round ran them in.
+fn run_rounds(
     opts: &Options,
-    host: HostFacts,
-    mut progress: impl FnMut(&str),
-) -> anyhow::Result<Report> {
-    let rounds = opts.rounds.max(1);
+    rounds: u32,
+    progress: &mut impl FnMut(&str),
+) -> anyhow::Result<(Vec<Vec<Run>>, Vec<Vec<String>>)> {
     let mut windows: Vec<Vec<Run>> = vec![Vec::new(); PLAN.len()];
     let mut orders = Vec::new();
     for round in 0..rounds {
@@ -636,6 +662,17 @@ pub fn measure(
                 .collect::<Vec<_>>(),
         );
     }
+    Ok((windows, orders))
+}
+
+/// The latency measurement: the runs one after the other on `host`.
+pub fn measure(
+    opts: &Options,
+    host: HostFacts,
+    mut progress: impl FnMut(&str),
+) -> anyhow::Result<Report> {
+    let rounds = opts.rounds.max(1);
+    let (windows, orders) = run_rounds(opts, rounds, &mut progress)?;
     let mut runs: Vec<Run> = windows.iter().map(|w| merged(w)).collect();
     let rounds_recorded = orders
         .into_iter()

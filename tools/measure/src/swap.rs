@@ -341,6 +341,54 @@ fn burst(opts: &Options, instance: &str, count: u32) -> anyhow::Result<Vec<SwapR
     Ok(records)
 }
 
+impl SwapTimes {
+    /// The figures of `swaps` (`count` asked for), beside the three runs they came from.
+    fn of(count: u32, swaps: Vec<SwapRecord>, runs: [Run; 3]) -> Self {
+        let done: Vec<&SwapRecord> = swaps
+            .iter()
+            .filter(|s| matches!(s.outcome, Outcome::Done))
+            .collect();
+        let spread = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| {
+            Spread::of(
+                done.iter()
+                    .filter_map(|s| s.daemon_ms.as_ref().and_then(f))
+                    .collect(),
+            )
+        };
+        SwapTimes {
+            count,
+            not_tried: count - swaps.len() as u32,
+            done: done.len() as u32,
+            refused: swaps
+                .iter()
+                .filter(|s| matches!(s.outcome, Outcome::Refused { .. }))
+                .count() as u32,
+            late: swaps
+                .iter()
+                .filter(|s| matches!(s.outcome, Outcome::Late { .. }))
+                .count() as u32,
+            prepare_ms: spread(&|t| t["prepare_ms"].as_f64()),
+            copy_and_hash_ms: spread(&|t| t["stages_ms"]["copy_and_hash"].as_f64()),
+            preflight_ms: spread(&|t| t["stages_ms"]["preflight"].as_f64()),
+            map_and_check_ms: spread(&|t| t["stages_ms"]["map_and_check"].as_f64()),
+            create_ms: spread(&|t| t["stages_ms"]["create"].as_f64()),
+            switch_ms: spread(&|t| t["switch_ms"].as_f64()),
+            total_ms: spread(&|t| t["total_ms"].as_f64()),
+            client_ms: Spread::of(done.iter().map(|s| s.client_ms).collect()),
+            misses_per_window: [
+                swaps.iter().map(|s| s.misses).collect(),
+                swaps.iter().map(|s| s.quiet_misses).collect(),
+            ],
+            stale_per_window: [
+                swaps.iter().map(|s| s.stale).collect(),
+                swaps.iter().map(|s| s.quiet_stale).collect(),
+            ],
+            swaps,
+            runs,
+        }
+    }
+}
+
 /// The three runs and the report.
 pub fn measure(
     opts: &Options,
@@ -367,48 +415,7 @@ pub fn measure(
     let (busy, swaps) = one_run_with(opts, "swaps", model, |instance| {
         burst(opts, instance, count)
     })?;
-    let done: Vec<&SwapRecord> = swaps
-        .iter()
-        .filter(|s| matches!(s.outcome, Outcome::Done))
-        .collect();
-    let spread = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| {
-        Spread::of(
-            done.iter()
-                .filter_map(|s| s.daemon_ms.as_ref().and_then(f))
-                .collect(),
-        )
-    };
-    let times = SwapTimes {
-        count,
-        not_tried: count - swaps.len() as u32,
-        done: done.len() as u32,
-        refused: swaps
-            .iter()
-            .filter(|s| matches!(s.outcome, Outcome::Refused { .. }))
-            .count() as u32,
-        late: swaps
-            .iter()
-            .filter(|s| matches!(s.outcome, Outcome::Late { .. }))
-            .count() as u32,
-        prepare_ms: spread(&|t| t["prepare_ms"].as_f64()),
-        copy_and_hash_ms: spread(&|t| t["stages_ms"]["copy_and_hash"].as_f64()),
-        preflight_ms: spread(&|t| t["stages_ms"]["preflight"].as_f64()),
-        map_and_check_ms: spread(&|t| t["stages_ms"]["map_and_check"].as_f64()),
-        create_ms: spread(&|t| t["stages_ms"]["create"].as_f64()),
-        switch_ms: spread(&|t| t["switch_ms"].as_f64()),
-        total_ms: spread(&|t| t["total_ms"].as_f64()),
-        client_ms: Spread::of(done.iter().map(|s| s.client_ms).collect()),
-        misses_per_window: [
-            swaps.iter().map(|s| s.misses).collect(),
-            swaps.iter().map(|s| s.quiet_misses).collect(),
-        ],
-        stale_per_window: [
-            swaps.iter().map(|s| s.stale).collect(),
-            swaps.iter().map(|s| s.quiet_stale).collect(),
-        ],
-        swaps,
-        runs: [timer, quiet, busy],
-    };
+    let times = SwapTimes::of(count, swaps, [timer, quiet, busy]);
     let marks: Vec<crate::plot::Mark> = times
         .swaps
         .iter()
