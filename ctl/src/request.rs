@@ -1,6 +1,5 @@
 //! A subcommand as a control [`Request`], its fields within their ranges.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use tribo_protocol::control::{LiveKey, Request};
@@ -42,6 +41,42 @@ pub(crate) fn of(command: &Command, paths: Paths) -> Result<Request, String> {
     Ok(request)
 }
 
+/// `--params FILE`: its text, once it reads as a TOML table.
+fn params_of(file: &std::path::Path) -> Result<String, String> {
+    let text =
+        std::fs::read_to_string(file).map_err(|e| format!("--params {}: {e}", file.display()))?;
+    text.parse::<toml::Table>().map_err(|e| {
+        format!(
+            "--params {}: not a TOML table: {}",
+            file.display(),
+            e.message()
+        )
+    })?;
+    Ok(text)
+}
+
+/// One `KEY=VALUE` of `set`: a live value, and a finite number.
+fn live_value(pair: &str) -> Result<(LiveKey, f64), String> {
+    let (key, value) = pair
+        .split_once('=')
+        .ok_or_else(|| format!("set: {pair:?} is not KEY=VALUE"))?;
+    let key = LiveKey::from_name(key.trim()).ok_or_else(|| {
+        format!(
+            "set: {:?} is not a live value; they are {}",
+            key.trim(),
+            LiveKey::list()
+        )
+    })?;
+    let value: f64 = value
+        .trim()
+        .parse()
+        .map_err(|_| format!("set: {} = {value:?} is not a number", key.name()))?;
+    if !value.is_finite() {
+        return Err(format!("set: {} = {value} is not finite", key.name()));
+    }
+    Ok((key, value))
+}
+
 fn unchecked(command: &Command, paths: Paths) -> Result<Request, String> {
     Ok(match command {
         Command::Status { brief: false } => Request::Status,
@@ -58,55 +93,20 @@ fn unchecked(command: &Command, paths: Paths) -> Result<Request, String> {
             handover,
             shadow,
             ..
-        } => {
-            let params = match params {
-                Some(file) => {
-                    let text = std::fs::read_to_string(file)
-                        .map_err(|e| format!("--params {}: {e}", file.display()))?;
-                    text.parse::<toml::Table>().map_err(|e| {
-                        format!(
-                            "--params {}: not a TOML table: {}",
-                            file.display(),
-                            e.message()
-                        )
-                    })?;
-                    Some(text)
-                }
-                None => None,
-            };
-            Request::Swap {
-                plugin: paths.plugin(plugin)?,
-                params,
-                sha256: sha256.clone(),
-                handover: *handover,
-                shadow_ticks: *shadow,
-            }
-        }
+        } => Request::Swap {
+            plugin: paths.plugin(plugin)?,
+            params: params.as_deref().map(params_of).transpose()?,
+            sha256: sha256.clone(),
+            handover: *handover,
+            shadow_ticks: *shadow,
+        },
         Command::Rollback => Request::Rollback,
-        Command::Set { values } => {
-            let mut map = BTreeMap::new();
-            for pair in values {
-                let (key, value) = pair
-                    .split_once('=')
-                    .ok_or_else(|| format!("set: {pair:?} is not KEY=VALUE"))?;
-                let key = LiveKey::from_name(key.trim()).ok_or_else(|| {
-                    format!(
-                        "set: {:?} is not a live value; they are {}",
-                        key.trim(),
-                        LiveKey::list()
-                    )
-                })?;
-                let value: f64 = value
-                    .trim()
-                    .parse()
-                    .map_err(|_| format!("set: {} = {value:?} is not a number", key.name()))?;
-                if !value.is_finite() {
-                    return Err(format!("set: {} = {value} is not finite", key.name()));
-                }
-                map.insert(key, value);
-            }
-            Request::Set { values: map }
-        }
+        Command::Set { values } => Request::Set {
+            values: values
+                .iter()
+                .map(|pair| live_value(pair))
+                .collect::<Result<_, _>>()?,
+        },
         Command::Fault {
             action: FaultAction::Reset,
         } => Request::FaultReset,

@@ -117,26 +117,7 @@ where
         if buckets.is_empty() {
             continue;
         }
-        // Steps over each stretch of filled buckets, rising from the floor and back to it.
-        let mut stretches: Vec<Vec<(f64, f64)>> = Vec::new();
-        let mut previous = None;
-        for (&us, &c) in &buckets {
-            if previous != Some(us.wrapping_sub(1)) {
-                if let Some(s) = stretches.last_mut() {
-                    let x = s.last().map_or(0.0, |p| p.0);
-                    s.push((x, FLOOR));
-                }
-                stretches.push(vec![(edge(us), FLOOR)]);
-            }
-            let s = stretches.last_mut().expect("pushed above");
-            s.push((edge(us), c as f64));
-            s.push((edge(us + 1), c as f64));
-            previous = Some(us);
-        }
-        if let Some(s) = stretches.last_mut() {
-            let x = s.last().map_or(0.0, |p| p.0);
-            s.push((x, FLOOR));
-        }
+        let stretches = stretches(&buckets);
         let max_us = (run.wake_up_ns.max as f64 / 1e3).max(LEFT);
         for stretch in stretches.iter().skip(1) {
             chart
@@ -179,6 +160,30 @@ where
         .draw()
         .map_err(err)?;
     Ok(())
+}
+
+/// Steps over each stretch of filled buckets, rising from the floor and back to it.
+fn stretches(buckets: &std::collections::BTreeMap<u64, u64>) -> Vec<Vec<(f64, f64)>> {
+    let mut stretches: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut previous = None;
+    for (&us, &c) in buckets {
+        if previous != Some(us.wrapping_sub(1)) {
+            if let Some(s) = stretches.last_mut() {
+                let x = s.last().map_or(0.0, |p| p.0);
+                s.push((x, FLOOR));
+            }
+            stretches.push(vec![(edge(us), FLOOR)]);
+        }
+        let s = stretches.last_mut().expect("pushed above");
+        s.push((edge(us), c as f64));
+        s.push((edge(us + 1), c as f64));
+        previous = Some(us);
+    }
+    if let Some(s) = stretches.last_mut() {
+        let x = s.last().map_or(0.0, |p| p.0);
+        s.push((x, FLOOR));
+    }
+    stretches
 }
 
 fn over_time<DB: DrawingBackend>(
