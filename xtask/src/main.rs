@@ -100,23 +100,7 @@ fn demo(out: &Path) -> Result<()> {
         bar.inc(1);
     }
     bar.set_message("plots and report");
-    let mut learning = Vec::new();
-    for case in &mut cases {
-        report::plot_case(case, &out.join(format!("{}.svg", case.exp.name)))?;
-        if case.metrics.steps.is_some() {
-            report::plot_steps(case, &out.join(format!("{}-steps.svg", case.exp.name)))?;
-        }
-        if case.exp.is_neuro_fuzzy() {
-            let plant_cfg = tribo_plant::config::PlantConfig::load(&case.files.plant_toml)
-                .map_err(anyhow::Error::msg)?;
-            let partition = report::partition(case.exp, rulebase.as_deref())?;
-            case.metrics.curve_error =
-                Some(report::curve_error(&case.files, &plant_cfg, &partition)?);
-            let svg = format!("{}-learning.svg", case.exp.name);
-            report::plot_learning(case, &plant_cfg, &partition, &out.join(&svg))?;
-            learning.push((case.exp.title.clone(), svg));
-        }
-    }
+    let learning = plot_cases(&mut cases, &out, rulebase.as_deref())?;
     let (pngs, fonts) = report::png_beside_every_svg(&out)?;
     if !fonts {
         eprintln!(
@@ -127,13 +111,47 @@ fn demo(out: &Path) -> Result<()> {
     bar.inc(1);
     bar.finish_with_message(format!("done in {:.1} s", started.elapsed().as_secs_f64()));
 
+    print_table(&cases);
+    println!("report: {}", out.join("report.md").display());
+    Ok(())
+}
+
+/// Each case's plots in `out`; a neuro-fuzzy case's learnt curve error too. Returns the
+/// learning plots, by case title.
+fn plot_cases(
+    cases: &mut [report::Case],
+    out: &Path,
+    rulebase: Option<&Path>,
+) -> Result<Vec<(String, String)>> {
+    let mut learning = Vec::new();
+    for case in cases.iter_mut() {
+        report::plot_case(case, &out.join(format!("{}.svg", case.exp.name)))?;
+        if case.metrics.steps.is_some() {
+            report::plot_steps(case, &out.join(format!("{}-steps.svg", case.exp.name)))?;
+        }
+        if case.exp.is_neuro_fuzzy() {
+            let plant_cfg = tribo_plant::config::PlantConfig::load(&case.files.plant_toml)
+                .map_err(anyhow::Error::msg)?;
+            let partition = report::partition(case.exp, rulebase)?;
+            case.metrics.curve_error =
+                Some(report::curve_error(&case.files, &plant_cfg, &partition)?);
+            let svg = format!("{}-learning.svg", case.exp.name);
+            report::plot_learning(case, &plant_cfg, &partition, &out.join(&svg))?;
+            learning.push((case.exp.title.clone(), svg));
+        }
+    }
+    Ok(learning)
+}
+
+/// The demo's table of cases, as the README shows it.
+fn print_table(cases: &[report::Case]) {
     println!();
     println!(
         "{:<56} {:>10} {:>10} {:>10} {:>9} {:>10} {:>9} {:>8}",
         "case", "p-p [mm]", "mean [mm]", "RMS [mm]", "10um [s]", "peak [um]", "back [s]", "F [%]"
     );
     println!("{}", "-".repeat(130));
-    for c in &cases {
+    for c in cases {
         let m = &c.metrics;
         let (peak, back) = match m.steps {
             Some((peak, back, _)) => (
@@ -162,8 +180,6 @@ fn demo(out: &Path) -> Result<()> {
          peak, back: the worst peak |e| after a belt step and the worst time back under 10 um;\n\
          F: the learnt curve's worst relative error on [0.05, 1] m/s (plant ground truth)."
     );
-    println!("report: {}", out.join("report.md").display());
-    Ok(())
 }
 
 /// What one `cargo test` run showed, read from its output as it streams past.

@@ -324,29 +324,9 @@ pub fn partition(exp: &Experiment, rulebase: Option<&Path>) -> Result<Partition>
     ))
 }
 
-/// The learnt curve against the truth, the weights over time and V(t).
-pub fn plot_learning(
-    case: &Case,
-    plant_cfg: &PlantConfig,
-    partition: &Partition,
-    path: &Path,
-) -> Result<()> {
-    let weights = Csv::read(&case.files.weights_csv)?;
-    let wt = weights.col("time_s");
-    let theta = weights.cols_with_prefix("theta_");
-    let truth = |v: f64| plant_cfg.friction.steady_state(v);
-    let (lo, hi) = (partition.centres.min(), partition.centres.max());
-    let vs: Vec<f64> = (0..=400)
-        .map(|i| lo + (hi - lo) * i as f64 / 400.0)
-        .collect();
-    let final_theta = final_theta(&case.files)?;
-    let learnt: Vec<f64> = vs
-        .iter()
-        .map(|&v| partition.basis(v).dot(&final_theta))
-        .collect();
-    let true_curve: Vec<f64> = vs.iter().map(|&v| truth(v)).collect();
-
-    // V(t) = 1/2 z^T P z + |theta* - theta|^2 / (2 gamma) on the plant's true error.
+/// The case's adaptation law as its model ran it: the Lyapunov solution for its gains
+/// and Q, and its gain gamma (the law's default when the case gives none).
+fn adaptation_law(case: &Case) -> Result<(Lyapunov, f64)> {
     let p = case.exp.model_params();
     let num = |k: &str, d: f64| {
         p.and_then(|p| p.get(k))
@@ -387,6 +367,33 @@ pub fn plot_learning(
             1e4
         },
     );
+    Ok((lyap, gamma))
+}
+
+/// The learnt curve against the truth, the weights over time and V(t).
+pub fn plot_learning(
+    case: &Case,
+    plant_cfg: &PlantConfig,
+    partition: &Partition,
+    path: &Path,
+) -> Result<()> {
+    let weights = Csv::read(&case.files.weights_csv)?;
+    let wt = weights.col("time_s");
+    let theta = weights.cols_with_prefix("theta_");
+    let truth = |v: f64| plant_cfg.friction.steady_state(v);
+    let (lo, hi) = (partition.centres.min(), partition.centres.max());
+    let vs: Vec<f64> = (0..=400)
+        .map(|i| lo + (hi - lo) * i as f64 / 400.0)
+        .collect();
+    let final_theta = final_theta(&case.files)?;
+    let learnt: Vec<f64> = vs
+        .iter()
+        .map(|&v| partition.basis(v).dot(&final_theta))
+        .collect();
+    let true_curve: Vec<f64> = vs.iter().map(|&v| truth(v)).collect();
+
+    // V(t) = 1/2 z^T P z + |theta* - theta|^2 / (2 gamma) on the plant's true error.
+    let (lyap, gamma) = adaptation_law(case)?;
     let theta_star = partition.best_weights(truth, lo, hi, 2000);
     let plant = Csv::read(&case.files.plant_csv)?;
     let (x, xd) = (plant.col("position_m"), plant.col("velocity_m_per_s"));
