@@ -5,8 +5,7 @@
 //! The binaries and plugin libraries must be built first (`cargo build --workspace`, which
 //! `cargo xtask test` does); the helpers say so when they are missing.
 
-use std::io::{Read, Write};
-use std::net::{TcpListener, TcpStream};
+use std::net::TcpListener;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -751,16 +750,18 @@ pub fn secret_file(dir: &Path, name: &str, text: &str) -> String {
     path
 }
 
-/// `GET path` on `addr` (HTTP/1.0), the body when the answer is 200.
+/// `GET path` on `addr` with an HTTP client (watchdog 30 s): the body when the answer is
+/// 200, `None` for any other answer or none.
 pub fn http_get(addr: &str, path: &str) -> Option<String> {
-    let mut stream = TcpStream::connect(addr).ok()?;
-    stream
-        .set_read_timeout(Some(Duration::from_secs(30)))
-        .unwrap();
-    write!(stream, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").ok()?;
-    let mut text = String::new();
-    stream.read_to_string(&mut text).ok()?;
-    let (head, body) = text.split_once("\r\n\r\n")?;
-    let status = head.lines().next()?;
-    (status.starts_with("HTTP/1.") && status.contains(" 200 ")).then(|| body.to_owned())
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .timeout_global(Some(Duration::from_secs(30)))
+        .build()
+        .into();
+    agent
+        .get(&format!("http://{addr}{path}"))
+        .call()
+        .ok()?
+        .body_mut()
+        .read_to_string()
+        .ok()
 }

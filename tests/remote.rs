@@ -5,7 +5,7 @@
 //! here asserts a wall-clock figure: the telemetry rate is judged on the samples' plant
 //! time, and every wait is for an event.
 
-use std::io::{Read, Write};
+use std::io::Write;
 use std::net::TcpStream;
 use std::path::Path;
 use std::time::Duration;
@@ -168,16 +168,7 @@ impl Rig {
     }
 
     fn scrape(&self) -> String {
-        let mut stream = TcpStream::connect(&self.metrics).expect("the bridge serves /metrics");
-        stream
-            .set_read_timeout(Some(Duration::from_secs(30)))
-            .unwrap();
-        write!(stream, "GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
-        let mut text = String::new();
-        stream.read_to_string(&mut text).unwrap();
-        let (head, body) = text.split_once("\r\n\r\n").expect("an HTTP answer");
-        assert!(head.starts_with("HTTP/1.1 200"), "{head}");
-        body.to_owned()
+        http_get(&self.metrics, "/metrics").expect("the bridge serves /metrics, answering 200")
     }
 }
 

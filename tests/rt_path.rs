@@ -8,68 +8,22 @@
 //! The writer thread publishes the telemetry and events feeds throughout, off the loop;
 //! their publisher never waits for a subscriber that does not read.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use tempfile::TempDir;
 use tribo_protocol::{SensorSample, actuator_flags};
 use tribo_tests::plugin;
 use tribod::cycle::models::{Command, Models, Report, Slot};
 use tribod::cycle::tick::{Arrival, LoopCommand, Tick};
 
-struct Counting;
-
-thread_local! {
-    // Only the thread under test counts, into its own counters: the writer thread's
-    // start-up is not the tick, and the other test runs in parallel.
-    static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-    static ALLOCATIONS: AtomicU64 = const { AtomicU64::new(0) };
-    static FREES: AtomicU64 = const { AtomicU64::new(0) };
-}
-
-fn count() {
-    if COUNTING.with(|c| c.get()) {
-        ALLOCATIONS.with(|a| a.fetch_add(1, Ordering::Relaxed));
-    }
-}
-
-// SAFETY: forwards to the system allocator unchanged, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if COUNTING.with(|c| c.get()) {
-            FREES.with(|f| f.fetch_add(1, Ordering::Relaxed));
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+// The one counting allocator of the workspace: this thread counts only inside a scope.
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: tribo_audit::Counting = tribo_audit::Counting;
 
+/// `f`'s result, and the allocations and frees of this thread while it ran.
 fn counted<T>(f: impl FnOnce() -> T) -> (T, u64, u64) {
-    let (a0, f0) = (
-        ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)),
-        FREES.with(|f| f.load(Ordering::Relaxed)),
-    );
-    COUNTING.with(|c| c.set(true));
+    let scope = tribo_audit::Scope::begin();
     let out = f();
-    COUNTING.with(|c| c.set(false));
-    (
-        out,
-        ALLOCATIONS.with(|a| a.load(Ordering::Relaxed)) - a0,
-        FREES.with(|f| f.load(Ordering::Relaxed)) - f0,
-    )
+    let c = scope.end().expect("the counting allocator is installed");
+    (out, c.tribo + c.ipc, c.frees)
 }
 
 fn sample(n: u64) -> SensorSample {

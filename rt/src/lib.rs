@@ -12,7 +12,6 @@
 
 #![deny(unsafe_code)]
 
-pub mod audit;
 pub mod cleanup;
 pub mod clock;
 pub mod config;
@@ -27,6 +26,8 @@ pub mod stats;
 pub mod wait;
 
 pub use ipc::{Endpoint, OpenError};
+/// The allocation audit, from its own crate (the plugins' tests use it too).
+pub use tribo_audit as audit;
 
 /// The exit codes of every tribo binary: one meaning per number.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,38 +1,13 @@
 //! One estimate plus one update allocates nothing, for 13, 50 and 200 rules, under every
 //! law, with a force-sensor reading and without, held and not.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use tribo_plugin_api::FrictionModel;
 use tribo_plugin_api::conformance::{default_context, input_sequence};
 use tribo_plugin_neuro_fuzzy::NeuroFuzzy;
 
-struct Counting;
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-thread_local! {
-    // Only the thread under test counts: the test harness's own threads allocate too.
-    static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-// SAFETY: forwards to the system allocator unchanged, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(|c| c.get()) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
+// The one counting allocator of the workspace: this thread counts only inside a scope.
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: tribo_audit::Counting = tribo_audit::Counting;
 
 #[test]
 fn a_tick_does_not_allocate() {
@@ -52,26 +27,23 @@ fn a_tick_does_not_allocate() {
     {
         let params = format!("rules = {rules}\nlaw = {law:?}");
         let mut model = NeuroFuzzy::create(&params, &default_context()).unwrap();
-        let before = ALLOCATIONS.load(Ordering::Relaxed);
-        COUNTING.with(|c| c.set(true));
+        let scope = tribo_audit::Scope::begin();
         let mut sum = 0.0;
         for input in &inputs {
             sum += model.estimate(input);
         }
-        COUNTING.with(|c| c.set(false));
-        let after = ALLOCATIONS.load(Ordering::Relaxed);
+        let counted = scope.end().expect("the counting allocator is installed");
         assert!(sum.is_finite());
         assert_eq!(
-            after - before,
-            0,
-            "{rules} rules, {law}: allocations in estimate"
+            (counted.tribo, counted.frees),
+            (0, 0),
+            "{rules} rules, {law}: allocations or frees in estimate"
         );
     }
     // The counter works: an allocation on this thread is seen.
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    COUNTING.with(|c| c.set(true));
+    let scope = tribo_audit::Scope::begin();
     let boxed = std::hint::black_box(Box::new(1u64));
-    COUNTING.with(|c| c.set(false));
+    let counted = scope.end().expect("the counting allocator is installed");
     drop(boxed);
-    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), before + 1);
+    assert_eq!(counted.tribo, 1);
 }

@@ -1,17 +1,19 @@
-//! The allocation audit of the real-time path: a global allocator that forwards to the
-//! system's and counts the allocations of threads inside a [`Scope`].
+//! The allocation audit of a real-time path: a global allocator that forwards to the
+//! system's and counts the allocations (and frees) of threads inside a [`Scope`]. One
+//! allocator for every claim that a tick allocates nothing: `tribod`'s loop (its summary's
+//! `loop_allocations`), the tick tests, and the plugins' own tests of their calls.
 //!
-//! A binary opts in with
+//! A binary (or a test binary) opts in with
 //!
 //! ```
 //! #[global_allocator]
-//! static ALLOCATOR: tribo_rt::audit::Counting = tribo_rt::audit::Counting;
+//! static ALLOCATOR: tribo_audit::Counting = tribo_audit::Counting;
 //!
-//! let scope = tribo_rt::audit::Scope::begin();
+//! let scope = tribo_audit::Scope::begin();
 //! let v = std::hint::black_box(vec![1u8]);
+//! drop(v);
 //! let counted = scope.end().unwrap();
-//! assert_eq!((counted.tribo, counted.ipc), (1, 0));
-//! # drop(v);
+//! assert_eq!((counted.tribo, counted.ipc, counted.frees), (1, 0, 1));
 //! ```
 //!
 //! and its loop thread opens a [`Scope`] around the loop. Other threads count nothing and
@@ -37,6 +39,7 @@ thread_local! {
     static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
     static IN_IPC: Cell<bool> = const { Cell::new(false) };
     static IPC_ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+    static FREES: Cell<u64> = const { Cell::new(0) };
 }
 
 /// Set by the first allocation through [`Counting`]: the binary audits.
@@ -62,6 +65,14 @@ fn count() {
     });
 }
 
+fn count_free() {
+    let _ = COUNTING.try_with(|on| {
+        if on.get() && !IN_IPC.try_with(Cell::get).unwrap_or(false) {
+            let _ = FREES.try_with(|n| n.set(n.get() + 1));
+        }
+    });
+}
+
 // SAFETY: every call forwards to the system allocator with the caller's arguments
 // unchanged; the counting touches only const-initialised thread-locals, never memory the
 // allocator hands out.
@@ -79,6 +90,7 @@ unsafe impl GlobalAlloc for Counting {
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        count_free();
         // SAFETY: `ptr` came from this allocator, that is from System, with `layout`.
         unsafe { System.dealloc(ptr, layout) }
     }
@@ -99,12 +111,15 @@ pub fn in_ipc<T>(f: impl FnOnce() -> T) -> T {
 }
 
 /// What a [`Scope`] counted.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Allocations {
     /// Allocations of tribo's own code on the thread (the real-time path: none).
     pub tribo: u64,
     /// Allocations inside iceoryx2's calls ([`in_ipc`]).
     pub ipc: u64,
+    /// Frees by tribo's own code on the thread (a free on the real-time path is as bad as
+    /// an allocation: it takes the allocator's lock).
+    pub frees: u64,
 }
 
 /// Counting on the current thread, from [`Scope::begin`] to [`Scope::end`].
@@ -117,6 +132,7 @@ fn now() -> Allocations {
     Allocations {
         tribo: ALLOCATIONS.with(Cell::get),
         ipc: IPC_ALLOCATIONS.with(Cell::get),
+        frees: FREES.with(Cell::get),
     }
 }
 
@@ -136,6 +152,7 @@ impl Scope {
         INSTALLED.load(Ordering::Relaxed).then_some(Allocations {
             tribo: end.tribo - self.start.tribo,
             ipc: end.ipc - self.start.ipc,
+            frees: end.frees - self.start.frees,
         })
     }
 }
