@@ -150,7 +150,7 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
         None,
         recorder,
         tribod::cycle::figures::Stats::new(10),
-        std::sync::Arc::new(tribod::cycle::figures::Live::default()),
+        std::sync::Arc::new(tribod::cycle::figures::Figures::default()),
     );
     let mut sim = plant_cfg.simulation();
     let mut in_process = format!("{}\n", tribo_plant::sim::TraceRow::CSV_HEADER).into_bytes();

@@ -76,7 +76,7 @@ fn tick_for(
         Some(command_queue),
         recorder,
         tribod::cycle::figures::Stats::new(5000),
-        std::sync::Arc::new(tribod::cycle::figures::Live::default()),
+        std::sync::Arc::new(tribod::cycle::figures::Figures::default()),
     );
     (tick, commands, reports, writer, cfg)
 }

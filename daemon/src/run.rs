@@ -19,7 +19,7 @@ use tribo_rt::realtime;
 
 use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
 use crate::control_plane;
-use crate::cycle::figures::{Live, Stats, Summary};
+use crate::cycle::figures::{Figures, Stats, Summary};
 use crate::cycle::law::Controller;
 use crate::cycle::models::{Models, Slot};
 use crate::cycle::tick::{Arrival, Tick};
@@ -407,7 +407,7 @@ fn past_duration(cfg: &DaemonConfig, start_ns: u64, now: u64) -> bool {
 }
 
 /// The one-line `STATUS=` for systemd.
-fn status_line(live: &Live) -> String {
+fn status_line(live: &Figures) -> String {
     let c = live.counted.load();
     format!(
         "ticks {}, misses {}, stale {}, invalid samples {}, model fault: {}",
@@ -535,7 +535,7 @@ fn run_loaded(
         // Before the writer opens the feeds: what a dead predecessor left goes first.
         tribo_rt::cleanup::remove_stale_and_log(&cfg.instance);
     }
-    let live = Arc::new(Live::default());
+    let live = Arc::new(Figures::default());
     let (recorder, writer) = start_writer(cfg, &live)?;
     let window_ticks = (cfg.summary.window_s * cfg.loop_.rate_hz).round() as usize;
     let stats = Stats::new(window_ticks);
@@ -605,7 +605,7 @@ fn run_loaded(
 /// plant and no services) the observers' feeds.
 fn start_writer(
     cfg: &DaemonConfig,
-    live: &Arc<Live>,
+    live: &Arc<Figures>,
 ) -> Result<(writer::Recorder, writer::Writer), DaemonError> {
     writer::start(writer::Setup {
         path: cfg.trace.path.clone(),
@@ -654,7 +654,7 @@ fn supervised(
     cfg: &DaemonConfig,
     stop: &AtomicBool,
     crash: &Arc<CrashMemory>,
-    live: &Arc<Live>,
+    live: &Arc<Figures>,
     ep: Option<DaemonEndpoint>,
     tick: Tick,
 ) -> Ended {

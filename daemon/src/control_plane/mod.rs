@@ -40,7 +40,7 @@ use tribo_protocol::control::{BriefAnswer, FaultSince, Request, Response, Status
 use tribo_rt::control::{ControlServer, Incoming, ServiceError};
 
 use crate::config::{DaemonConfig, Overrides};
-use crate::cycle::figures::Live;
+use crate::cycle::figures::Figures;
 use crate::cycle::models::Report;
 use crate::cycle::tick::LoopCommand;
 use crate::files::Dirs;
@@ -70,7 +70,7 @@ pub struct Start {
     /// The crash memory: written before each switch, read by `quarantine`.
     pub crash: Arc<CrashMemory>,
     /// The loop's figures.
-    pub live: Arc<Live>,
+    pub live: Arc<Figures>,
     /// Commands to the loop.
     pub commands: rtrb::Producer<LoopCommand>,
     /// Reports from the loop.
@@ -92,7 +92,7 @@ struct Manager {
     cfg: DaemonConfig,
     overrides: Overrides,
     /// The loop's figures.
-    figures: Arc<Live>,
+    figures: Arc<Figures>,
     commands: rtrb::Producer<LoopCommand>,
     reports: rtrb::Consumer<Report>,
     recording: mpsc::Sender<Recording>,

@@ -212,8 +212,8 @@ impl SharedHistogram {
 /// writer thread (the live stats file). The loop only does relaxed stores and adds; every
 /// percentile is computed by the reader.
 #[derive(Debug)]
-pub struct Live {
-    /// What the loop counts, stored once per tick ([`Live::publish`]).
+pub struct Figures {
+    /// What the loop counts, stored once per tick ([`Figures::publish`]).
     pub counted: LoopCells,
     /// What the writer thread counts.
     pub written: WriterCells,
@@ -222,7 +222,7 @@ pub struct Live {
     pub heartbeat: AtomicU64,
     /// Microseconds since the heartbeat last moved, as the supervisor last saw it.
     pub heartbeat_age_us: AtomicU64,
-    /// The active model's fault, written by the loop alone ([`Live::publish_model_fault`]).
+    /// The active model's fault, written by the loop alone ([`Figures::publish_model_fault`]).
     model_fault: AtomicU64,
     /// The sensor fault is latched.
     pub sensor_fault: AtomicBool,
@@ -234,7 +234,7 @@ pub struct Live {
     pub sensor_to_command: SharedHistogram,
 }
 
-impl Default for Live {
+impl Default for Figures {
     fn default() -> Self {
         Self {
             counted: LoopCells::default(),
@@ -250,7 +250,7 @@ impl Default for Live {
     }
 }
 
-impl Live {
+impl Figures {
     /// Milliseconds since the loop last moved (the supervisor's figure).
     pub fn heartbeat_age_ms(&self) -> f64 {
         self.heartbeat_age_us.load(Ordering::Relaxed) as f64 * 1e-3
@@ -313,7 +313,7 @@ impl Live {
         }
     }
 
-    /// [`Live::snapshot`] as one line of JSON.
+    /// [`Figures::snapshot`] as one line of JSON.
     pub fn to_json(&self) -> String {
         let mut line = serde_json::to_string(&self.snapshot()).expect("stats are plain data");
         line.push('\n');

@@ -25,7 +25,7 @@ use tribo_protocol::{ActuatorSample, SensorSample, actuator_flags};
 use tribo_rt::clock::{Release, now_ns};
 
 use crate::config::{DaemonConfig, SensorRecovery};
-use crate::cycle::figures::{Live, Stats};
+use crate::cycle::figures::{Figures, Stats};
 use crate::cycle::law::{Controller, TickOutcome};
 use crate::cycle::models::{self, Report, Slot};
 use crate::cycle::samples::{SampleGate, SampleRefusal, Verdict};
@@ -90,7 +90,7 @@ pub struct Tick {
     previous_plant_time: Option<f64>,
     actuator_sequence: u64,
     weights: WeightsRecord,
-    live: Arc<Live>,
+    live: Arc<Figures>,
     /// The tick's trace row, queued by [`Tick::finish`] once the command is out.
     row: Option<TraceRecord>,
     /// The tick's timings, recorded by [`Tick::finish`] once the command is out.
@@ -114,7 +114,7 @@ impl Tick {
         commands: Option<rtrb::Consumer<LoopCommand>>,
         recorder: Recorder,
         stats: Stats,
-        live: Arc<Live>,
+        live: Arc<Figures>,
     ) -> Self {
         Self {
             settings: Settings {

@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 use sd_notify::NotifyState;
 use tribo_rt::ExitCode;
 
-use crate::cycle::figures::Live;
+use crate::cycle::figures::Figures;
 use crate::guard::crash::CrashMemory;
 use crate::notify;
 
@@ -37,7 +37,7 @@ const SAMPLE: Duration = Duration::from_millis(10);
 /// What the supervisor watches.
 pub struct Watch<'a> {
     /// The loop's live figures (its heartbeat, and where the age is published).
-    pub live: &'a Live,
+    pub live: &'a Figures,
     /// Set by SIGTERM or SIGINT.
     pub stop: &'a AtomicBool,
     /// The longest the loop may stand still; zero: never ended for it.
@@ -47,7 +47,7 @@ pub struct Watch<'a> {
     /// The loop's CPU, which the supervisor keeps off.
     pub loop_cpu: Option<usize>,
     /// The `STATUS=` line for systemd.
-    pub status: fn(&Live) -> String,
+    pub status: fn(&Figures) -> String,
 }
 
 /// Runs `body` (the loop) on this thread while the supervisor watches it from another;

@@ -17,7 +17,7 @@ use tribo_rt::feed::FeedPublisher;
 use tribo_rt::recording::message;
 use tribo_rt::recording::{Channel, McapFile};
 
-use crate::cycle::figures::Live;
+use crate::cycle::figures::Figures;
 
 /// One row of the daemon's trace.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -393,7 +393,7 @@ pub struct Setup {
     /// The weights file, if any.
     pub weights_path: Option<PathBuf>,
     /// The loop's figures.
-    pub live: Arc<Live>,
+    pub live: Arc<Figures>,
     /// Where the figures are rewritten every second, if anywhere.
     pub stats_path: Option<PathBuf>,
     /// Capacity of the trace queue, rows.
@@ -412,7 +412,7 @@ impl Setup {
         Self {
             path: None,
             weights_path: None,
-            live: Arc::new(Live::default()),
+            live: Arc::new(Figures::default()),
             stats_path: None,
             capacity,
             loop_cpu: None,
@@ -506,7 +506,7 @@ struct WriterThread {
     trace: Option<TraceFile>,
     weights_out: Option<BufWriter<File>>,
     weights_header: bool,
-    live_stats: Option<(PathBuf, Arc<Live>)>,
+    live_stats: Option<(PathBuf, Arc<Figures>)>,
     feeds: Option<Feeds>,
     rows: rtrb::Consumer<TraceRecord>,
     weights: rtrb::Consumer<WeightsRecord>,
@@ -718,7 +718,7 @@ fn loop_event(event: Event) -> EventSample {
 }
 
 /// The feeds the writer publishes: decimated telemetry and events. Nothing here waits for
-/// a subscriber; what a full subscriber queue missed is counted in [`Live`].
+/// a subscriber; what a full subscriber queue missed is counted in [`Figures`].
 struct Feeds {
     telemetry: Option<FeedPublisher<TelemetrySample>>,
     events: FeedPublisher<EventSample>,
@@ -734,11 +734,11 @@ struct Feeds {
     telemetry_sequence: u64,
     event_sequence: u64,
     generation: u64,
-    live: Arc<Live>,
+    live: Arc<Figures>,
 }
 
 impl Feeds {
-    fn open(instance: &str, rate_hz: f64, live: Arc<Live>) -> Option<Self> {
+    fn open(instance: &str, rate_hz: f64, live: Arc<Figures>) -> Option<Self> {
         let opened = (|| {
             let (telemetry, weights) = if rate_hz > 0.0 {
                 (
