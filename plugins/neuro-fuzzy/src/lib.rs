@@ -335,6 +335,9 @@ impl NeuroFuzzy {
     }
 }
 
+/// A model's rules: the fuzzy sets, their weights, and the speed range they cover.
+type Rules = (Partition, DVector<f64>, (f64, f64));
+
 impl Params {
     /// Every parameter in its range: the adaptation gain and the projection box.
     fn checked(&self, ctx: &ModelContext) -> Result<(f64, (f64, f64)), String> {
@@ -394,7 +397,7 @@ impl Params {
 
     /// The rules to start from: the rulebase file's, or `rules` uniform sets over
     /// [v_min, v_max] with zero weights; and the range they cover.
-    fn initial_rules(&self) -> Result<(Partition, DVector<f64>, (f64, f64)), String> {
+    fn initial_rules(&self) -> Result<Rules, String> {
         match &self.rulebase {
             Some(path) => {
                 let rb = Rulebase::load(path)?;

@@ -628,13 +628,15 @@ pub fn host_facts(opts: &Options) -> HostFacts {
     HostFacts::gather(&request)
 }
 
-/// Every round of the plan, in an order rotated each round: the windows of each kind
-/// (in plan order), and the order each round ran them in.
+/// The windows of each kind of run (in plan order), and the order each round ran them in.
+type Rounds = (Vec<Vec<Run>>, Vec<Vec<String>>);
+
+/// Every round of the plan, in an order rotated each round.
 fn run_rounds(
     opts: &Options,
     rounds: u32,
     progress: &mut impl FnMut(&str),
-) -> anyhow::Result<(Vec<Vec<Run>>, Vec<Vec<String>>)> {
+) -> anyhow::Result<Rounds> {
     let mut windows: Vec<Vec<Run>> = vec![Vec::new(); PLAN.len()];
     let mut orders = Vec::new();
     for round in 0..rounds {
