@@ -264,7 +264,7 @@ fn tribod_runs_the_c_plugin() {
         "daemon.toml",
         &daemon_config(
             &unique_instance("c-plugin"),
-            &format!("[friction_model]\nplugin = {LIBRARY:?}"),
+            Toml::new().set("friction_model.plugin", LIBRARY),
         ),
     );
     let good = run(dir.path(), "check", &tribod(), &["--check", &cfg]);

@@ -14,7 +14,7 @@ fn status_and_stats_come_from_the_running_loop() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        &format!("[friction_model]\nplugin = {so:?}"),
+        Toml::new().set("friction_model.plugin", &so),
     );
 
     let status = status(&instance);
@@ -66,9 +66,9 @@ fn a_model_fault_shows_in_status() {
     let (_plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {so:?}\n[friction_model.params]\nnan_after_calls = 500"
-        ),
+        Toml::new()
+            .set("friction_model.plugin", &so)
+            .set("friction_model.params.nan_after_calls", 500),
     );
     // No other fault shows on the way.
     eventually("the non-finite fault", WATCHDOG, || {
@@ -102,7 +102,7 @@ fn killing_triboctl_mid_request_does_not_disturb_the_loop() {
     let instance = unique_instance("ctl-kill");
     // In lockstep every sample is answered at once: a loop held up by the control thread
     // would show as ticks that stop, never as stale ones.
-    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, "", 1000);
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, Toml::new(), 1000);
     let before = stats(&instance);
     for round in 0..20 {
         let client = Proc::spawn(

@@ -24,8 +24,12 @@ fn coulomb_open_loop_ends_on_the_analytic_circle() {
     let instance = unique_instance("coulomb-circle");
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 20.0, "[friction]\nmodel = \"coulomb\""),
-        &daemon_config(&instance, "[control]\nlaw = \"open-loop\""),
+        &plant_config(
+            &instance,
+            20.0,
+            Toml::new().set("friction.model", "coulomb"),
+        ),
+        &daemon_config(&instance, Toml::new().set("control.law", "open-loop")),
     );
     // In the (x, x'/w0) plane the attracting cycle is the circle about (F_c/k, 0) of
     // radius v0/w0.
@@ -52,8 +56,13 @@ fn pd_only_leaves_the_predicted_steady_state_error() {
     let instance = unique_instance("pd-only");
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 20.0, ""),
-        &daemon_config(&instance, "[control]\nlaw = \"pd\"\nkd_n_s_per_m = 10.7"),
+        &plant_config(&instance, 20.0, Toml::new()),
+        &daemon_config(
+            &instance,
+            Toml::new()
+                .set("control.law", "pd")
+                .set("control.kd_n_s_per_m", 10.7),
+        ),
     );
     let expected = stribeck_at_v0() / (K + KP);
     let x = run.plant_trace.since(15.0).column("position_m");
@@ -79,8 +88,13 @@ fn pd_with_too_little_damping_keeps_the_stick_slip_cycle() {
     let instance = unique_instance("pd-kd2");
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 20.0, ""),
-        &daemon_config(&instance, "[control]\nlaw = \"pd\"\nkd_n_s_per_m = 2.0"),
+        &plant_config(&instance, 20.0, Toml::new()),
+        &daemon_config(
+            &instance,
+            Toml::new()
+                .set("control.law", "pd")
+                .set("control.kd_n_s_per_m", 2.0),
+        ),
     );
     let stuck = run.plant_trace.since(15.0).column("stuck");
     assert!(
@@ -97,13 +111,14 @@ fn exact_stribeck_plugin_removes_the_steady_state_error() {
     let plugin = plugin("stribeck");
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 20.0, ""),
+        &plant_config(&instance, 20.0, Toml::new()),
         &daemon_config(
             &instance,
-            &format!(
-                "[friction_model]\nplugin = {:?}\n[friction_model.params]\nmu_static = 0.4\nmu_coulomb = 0.25\nstribeck_velocity_m_per_s = 0.1",
-                plugin.display().to_string()
-            ),
+            Toml::new()
+                .set("friction_model.plugin", &plugin)
+                .set("friction_model.params.mu_static", 0.4)
+                .set("friction_model.params.mu_coulomb", 0.25)
+                .set("friction_model.params.stribeck_velocity_m_per_s", 0.1),
         ),
     );
     let x = run.plant_trace.since(15.0).column("position_m");
@@ -122,13 +137,17 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
     let plant_toml = plant_config(
         &instance,
         3.0,
-        "[sensor]\nposition_noise_m = 1e-5\nvelocity_noise_m_per_s = 1e-3\nforce_noise_n = 0.01\nseed = 7",
+        Toml::new()
+            .set("sensor.position_noise_m", 1e-5)
+            .set("sensor.velocity_noise_m_per_s", 1e-3)
+            .set("sensor.force_noise_n", 0.01)
+            .set("sensor.seed", 7),
     );
     let daemon_toml = daemon_config(
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\nmu_static = 0.35"
-        ),
+        Toml::new()
+            .set("friction_model.plugin", &plugin)
+            .set("friction_model.params.mu_static", 0.35),
     );
     let run = run_pair(dir.path(), &plant_toml, &daemon_toml);
     let over_ipc = std::fs::read_to_string(dir.path().join("plant.csv")).unwrap();
@@ -195,9 +214,11 @@ fn the_same_seed_gives_the_same_trace_and_another_seed_does_not() {
                 &plant_config(
                     &instance,
                     1.0,
-                    &format!("[sensor]\nposition_noise_m = 1e-5\nseed = {seed}"),
+                    Toml::new()
+                        .set("sensor.position_noise_m", 1e-5)
+                        .set("sensor.seed", *seed),
                 ),
-                &daemon_config(&instance, ""),
+                &daemon_config(&instance, Toml::new()),
             );
             std::fs::read_to_string(dir.path().join("plant.csv")).unwrap()
         })

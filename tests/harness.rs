@@ -326,21 +326,205 @@ impl Trace {
     }
 }
 
-/// A plant config for tests: the method defaults plus `extra` TOML sections, on `instance`.
-pub fn plant_config(instance: &str, duration_s: f64, extra: &str) -> String {
-    format!("[ipc]\ninstance = \"{instance}\"\n[run]\nduration_s = {duration_s:?}\n{extra}\n")
+/// A config for a test, built as TOML values and written by the `toml` crate: a path or a
+/// string is quoted as TOML quotes it, and two parts that set the same section merge
+/// instead of repeating it. Raw text stays only where an error's line is the point, raw
+/// bytes where a hostile file is.
+///
+/// ```
+/// use tribo_tests::Toml;
+/// let body = Toml::new()
+///     .set("friction_model.plugin", "/opt/tribo/libtribo_plugin_stribeck.so")
+///     .set("friction_model.params.nan_after_calls", 500)
+///     .set("limits.kp_n_per_m", [100.0, 2000.0]);
+/// assert!(body.text().contains("[friction_model.params]\nnan_after_calls = 500"));
+/// ```
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Toml(toml::Table);
+
+impl Toml {
+    /// An empty config: every section at its defaults.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// `key` (dotted: `swap.budget_us`, `friction_model.params.nan_after_calls`) set to
+    /// `value`.
+    pub fn set(mut self, key: &str, value: impl Into<TomlValue>) -> Self {
+        let (tables, last) = key.rsplit_once('.').map_or(("", key), |(t, l)| (t, l));
+        let mut table = &mut self.0;
+        for name in tables.split('.').filter(|n| !n.is_empty()) {
+            table = table
+                .entry(name)
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                .as_table_mut()
+                .unwrap_or_else(|| panic!("{key}: {name} is a value, not a section"));
+        }
+        table.insert(last.to_owned(), value.into().0);
+        self
+    }
+
+    /// Every key `other` sets, set here too (sections merged).
+    pub fn with(mut self, other: Toml) -> Self {
+        merge(&mut self.0, other.0);
+        self
+    }
+
+    /// `[friction_model] plugin`: the plugin `name` of this build.
+    pub fn model(self, name: &str) -> Self {
+        self.set("friction_model.plugin", so(name))
+    }
+
+    /// `[swap]` budgets no stall of a VM reaches (stalls of up to 190 ms have been
+    /// measured, and a pre-flight step once took over a second beside a CPU-bound process
+    /// with two tests running): tests that swap use them unless a budget itself is under
+    /// test, so a stall during a pre-flight, a shadow trial or a probation never looks
+    /// like a slow or hung model.
+    pub fn calm(self) -> Self {
+        self.set("swap.budget_us", 5_000_000.0)
+            .set("swap.trial_step_ms", 30_000)
+    }
+
+    /// `[trace] path`.
+    pub fn traced(self, path: &str) -> Self {
+        self.set("trace.path", path)
+    }
+
+    /// The text, as a file holds it.
+    pub fn text(&self) -> String {
+        toml::to_string(&self.0).expect("a table of TOML values")
+    }
 }
 
-/// A daemon config for tests: `body` plus the instance.
-pub fn daemon_config(instance: &str, body: &str) -> String {
-    format!("[ipc]\ninstance = \"{instance}\"\n{body}\n")
+impl std::fmt::Display for Toml {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.text())
+    }
 }
 
-/// A `[paths]` section naming `dir` as the daemon's models and traces directory: where
-/// `rulebase`, `save_to`, `model save` and `record start` may name files.
-pub fn paths_in(dir: &Path) -> String {
-    let dir = dir.display().to_string();
-    format!("\n[paths]\nmodels = {dir:?}\ntraces = {dir:?}\n")
+fn merge(into: &mut toml::Table, from: toml::Table) {
+    for (key, value) in from {
+        match (into.get_mut(&key), value) {
+            (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
+            (_, value) => {
+                into.insert(key, value);
+            }
+        }
+    }
+}
+
+/// A value [`Toml::set`] takes: a number, a string, a path, a bool, or an array of them.
+pub struct TomlValue(toml::Value);
+
+macro_rules! toml_values {
+    ($($t:ty),*) => {$(
+        impl From<$t> for TomlValue {
+            fn from(v: $t) -> Self {
+                Self(toml::Value::from(v))
+            }
+        }
+    )*};
+}
+toml_values!(i64, f64, bool, &str, String);
+
+impl From<i32> for TomlValue {
+    fn from(v: i32) -> Self {
+        Self(toml::Value::Integer(v.into()))
+    }
+}
+
+impl From<u64> for TomlValue {
+    fn from(v: u64) -> Self {
+        Self(toml::Value::Integer(
+            i64::try_from(v).expect("a TOML integer"),
+        ))
+    }
+}
+
+impl From<usize> for TomlValue {
+    fn from(v: usize) -> Self {
+        Self::from(v as u64)
+    }
+}
+
+impl From<&Path> for TomlValue {
+    fn from(v: &Path) -> Self {
+        Self(toml::Value::String(v.display().to_string()))
+    }
+}
+
+impl From<&PathBuf> for TomlValue {
+    fn from(v: &PathBuf) -> Self {
+        Self::from(v.as_path())
+    }
+}
+
+impl From<&String> for TomlValue {
+    fn from(v: &String) -> Self {
+        Self::from(v.as_str())
+    }
+}
+
+impl From<toml::Table> for TomlValue {
+    fn from(v: toml::Table) -> Self {
+        Self(toml::Value::Table(v))
+    }
+}
+
+impl From<PathBuf> for TomlValue {
+    fn from(v: PathBuf) -> Self {
+        Self::from(v.as_path())
+    }
+}
+
+impl<T: Into<TomlValue>, const N: usize> From<[T; N]> for TomlValue {
+    fn from(v: [T; N]) -> Self {
+        Self(toml::Value::Array(
+            v.into_iter().map(|x| x.into().0).collect(),
+        ))
+    }
+}
+
+impl<T: Into<TomlValue>> From<Vec<T>> for TomlValue {
+    fn from(v: Vec<T>) -> Self {
+        Self(toml::Value::Array(
+            v.into_iter().map(|x| x.into().0).collect(),
+        ))
+    }
+}
+
+/// A plugin's parameters as its parameters file holds them (the plugin reads TOML text).
+pub fn params(text: &str) -> toml::Table {
+    toml::from_str(text).unwrap_or_else(|e| panic!("parameters {text:?}: {e}"))
+}
+
+/// A bridge's `[bridge]` section: rig "live", serving `instance`.
+pub fn bridge_config(instance: &str) -> Toml {
+    Toml::new()
+        .set("bridge.rig", "live")
+        .set("bridge.instances", [instance])
+}
+
+/// A plant config for tests: the method defaults plus `extra`, on `instance`.
+pub fn plant_config(instance: &str, duration_s: f64, extra: Toml) -> String {
+    Toml::new()
+        .set("ipc.instance", instance)
+        .set("run.duration_s", duration_s)
+        .with(extra)
+        .text()
+}
+
+/// A daemon config for tests: `body` on `instance`.
+pub fn daemon_config(instance: &str, body: Toml) -> String {
+    Toml::new().set("ipc.instance", instance).with(body).text()
+}
+
+/// `[paths]` naming `dir` as the daemon's models and traces directory: where `rulebase`,
+/// `save_to`, `model save` and `record start` may name files.
+pub fn paths_in(dir: &Path) -> Toml {
+    Toml::new()
+        .set("paths.models", dir)
+        .set("paths.traces", dir)
 }
 
 /// A lockstep run of one plant and one daemon process to completion.
@@ -575,7 +759,7 @@ pub fn spawn_realtime_plant(dir: &Path, instance: &str, name: &str) -> Proc {
     let cfg = write(
         dir,
         &format!("{name}.toml"),
-        &plant_config(instance, 600.0, "mode = \"realtime\""),
+        &plant_config(instance, 600.0, Toml::new().set("run.mode", "realtime")),
     );
     Proc::spawn(
         dir,
@@ -588,44 +772,38 @@ pub fn spawn_realtime_plant(dir: &Path, instance: &str, name: &str) -> Proc {
 /// Starts a realtime plant and a realtime daemon on `instance` with `daemon_body` (TOML;
 /// the `[loop]` section is given here, so `daemon_body` must not repeat it) and waits until
 /// the daemon answers `status`.
-pub fn running_pair(dir: &Path, instance: &str, daemon_body: &str) -> (Proc, Proc) {
+pub fn running_pair(dir: &Path, instance: &str, daemon_body: Toml) -> (Proc, Proc) {
     let plant = spawn_realtime_plant(dir, instance, "plant");
-    let daemon = spawn_daemon(
-        dir,
-        instance,
-        &format!("[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n{daemon_body}"),
-    );
+    let body = Toml::new()
+        .set("loop.mode", "realtime")
+        .set("loop.max_sensor_age_ms", 50.0)
+        .with(daemon_body);
+    let daemon = spawn_daemon(dir, instance, body);
     Client::wait_for(instance);
     (plant, daemon)
 }
 
 /// Starts `tribod` as "daemon" in `dir` on `instance`, its config `daemon.toml` holding
 /// `body`.
-fn spawn_daemon(dir: &Path, instance: &str, body: &str) -> Proc {
+fn spawn_daemon(dir: &Path, instance: &str, body: Toml) -> Proc {
     let cfg = write(dir, "daemon.toml", &daemon_config(instance, body));
     Proc::spawn(dir, "daemon", &tribod(), &[&cfg])
 }
-
-/// `[swap]` budgets no stall of a VM reaches (stalls of up to 190 ms have been measured,
-/// and a pre-flight step once took over a second beside a CPU-bound process with two
-/// tests running): tests that swap use them unless a budget itself is under test, so a
-/// stall during a pre-flight, a shadow trial or a probation never looks like a slow or
-/// hung model.
-pub const CALM_BUDGET: &str = "budget_us = 5000000.0\ntrial_step_ms = 30000";
 
 /// Starts a lockstep plant (an hour of simulated time: the test ends it) and a lockstep
 /// daemon on `instance` with `daemon_body` (TOML; the `[loop]` section is given here), and
 /// waits until the daemon has controlled `ticks` samples. In lockstep every sample is
 /// answered and time is the plant's: what the trace shows does not depend on the host's
 /// scheduling, only where a command from outside lands does.
-pub fn lockstep_pair(dir: &Path, instance: &str, daemon_body: &str, ticks: u64) -> (Proc, Proc) {
-    let plant_cfg = write(dir, "plant.toml", &plant_config(instance, 3600.0, ""));
-    let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg]);
-    let daemon = spawn_daemon(
+pub fn lockstep_pair(dir: &Path, instance: &str, daemon_body: Toml, ticks: u64) -> (Proc, Proc) {
+    let plant_cfg = write(
         dir,
-        instance,
-        &format!("[loop]\nmode = \"lockstep\"\n{daemon_body}"),
+        "plant.toml",
+        &plant_config(instance, 3600.0, Toml::new()),
     );
+    let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg]);
+    let body = Toml::new().set("loop.mode", "lockstep").with(daemon_body);
+    let daemon = spawn_daemon(dir, instance, body);
     wait_for_ticks(dir, instance, ticks);
     (plant, daemon)
 }
@@ -708,11 +886,19 @@ pub fn mine_identification_rules(dir: &Path) -> (PathBuf, Finished) {
         &plant_config(
             &instance,
             40.0,
-            "[plant]\ninitial_position_m = 0.0\ninitial_velocity_m_per_s = 0.0\n\
-             [belt]\nprofile = \"sweep\"\nfrom_m_per_s = 0.05\nto_m_per_s = 1.0\nstart_s = 2.0\nend_s = 40.0\n\
-             [sensor]\nforce_sensor = true\nforce_noise_n = 0.05\nseed = 11",
+            Toml::new()
+                .set("plant.initial_position_m", 0.0)
+                .set("plant.initial_velocity_m_per_s", 0.0)
+                .set("belt.profile", "sweep")
+                .set("belt.from_m_per_s", 0.05)
+                .set("belt.to_m_per_s", 1.0)
+                .set("belt.start_s", 2.0)
+                .set("belt.end_s", 40.0)
+                .set("sensor.force_sensor", true)
+                .set("sensor.force_noise_n", 0.05)
+                .set("sensor.seed", 11),
         ),
-        &daemon_config(&instance, "[control]\nlaw = \"pd\""),
+        &daemon_config(&instance, Toml::new().set("control.law", "pd")),
     );
     let mine = run(
         dir,

@@ -19,15 +19,7 @@ use tribo_tests::*;
 /// A lockstep plant and daemon on `instance`, the daemon with plugin `model` and a calm
 /// budget, once the loop has run 1000 ticks.
 fn with_model(dir: &Path, instance: &str, model: &str) -> (Proc, Proc) {
-    lockstep_pair(
-        dir,
-        instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}",
-            so(model)
-        ),
-        1000,
-    )
+    lockstep_pair(dir, instance, Toml::new().model(model).calm(), 1000)
 }
 
 /// Polls `status` until `done` holds (watchdog 60 s).
@@ -62,10 +54,12 @@ fn ten_swaps_back_and_forth_are_bumpless() {
     let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\nslew_ticks = {slew}\n{CALM_BUDGET}\n[trace]\npath = \"daemon.csv\"\n[summary]\njson_path = \"summary.json\"",
-            so("stribeck")
-        ),
+        Toml::new()
+            .model("stribeck")
+            .set("swap.slew_ticks", slew)
+            .calm()
+            .traced("daemon.csv")
+            .set("summary.json_path", "summary.json"),
         5000,
     );
     let swaps = 10;
@@ -156,21 +150,21 @@ fn ten_swaps_back_and_forth_are_bumpless() {
 /// The loop takes a command at its next controlled tick, which a lockstep pair on a host
 /// loaded with other pairs and a CPU-bound neighbour has been seen to reach only after more
 /// than the default 2 s: a test about the trace, not the host, waits up to a minute.
-const CALM_ACTIVATION: &str = "activation_timeout_ms = 60000";
 
 #[test]
 fn a_handover_between_identical_models_leaves_the_trace_identical() {
     // The reference: two minutes of simulated time. The swapped run's plant runs an hour
     // and is stopped once the swap has been in for 20 s of it, however fast the host runs
     // lockstep; the two traces are compared over the rows both have.
-    let plant = |instance: &str, duration_s: f64| plant_config(instance, duration_s, "");
+    let plant = |instance: &str, duration_s: f64| plant_config(instance, duration_s, Toml::new());
     let daemon = |instance: &str| {
         daemon_config(
             instance,
-            &format!(
-                "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n{CALM_ACTIVATION}\n[trace]\npath = \"daemon.csv\"",
-                so("stribeck")
-            ),
+            Toml::new()
+                .model("stribeck")
+                .calm()
+                .set("swap.activation_timeout_ms", 60_000)
+                .traced("daemon.csv"),
         )
     };
     // Without a swap.
@@ -246,10 +240,12 @@ fn misbehaving_models_are_rolled_back_on_probation() {
     let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\nprobation_ms = 3000\nbudget_us = 500000.0\n[faults]\nloop_stall_ms = 60000\n[trace]\npath = \"daemon.csv\"",
-            so("stribeck")
-        ),
+        Toml::new()
+            .model("stribeck")
+            .set("swap.probation_ms", 3000)
+            .set("swap.budget_us", 500_000.0)
+            .set("faults.loop_stall_ms", 60_000)
+            .traced("daemon.csv"),
         1000,
     );
     let cases = [
@@ -331,12 +327,9 @@ fn refused_swaps_change_nothing() {
     let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[security]\nplugin_dirs = [{:?}, {:?}]",
-            so("stribeck"),
-            bin_dir().display().to_string(),
-            plugins.display().to_string()
-        ),
+        Toml::new()
+            .model("stribeck")
+            .set("security.plugin_dirs", [bin_dir(), plugins.clone()]),
         1000,
     );
     let before = status(&instance);
@@ -430,10 +423,10 @@ fn set_is_validated_and_applied_at_one_tick() {
     let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[limits]\nkp_n_per_m = [100.0, 2000.0]\n[trace]\npath = \"daemon.csv\"",
-            so("stribeck")
-        ),
+        Toml::new()
+            .model("stribeck")
+            .set("limits.kp_n_per_m", [100.0, 2000.0])
+            .traced("daemon.csv"),
         1000,
     );
     let before = status(&instance);
@@ -577,16 +570,16 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-hup");
     let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
-    let loop_section = "[loop]\nmode = \"lockstep\"\n";
     write(
         dir.path(),
         "daemon.toml",
         &daemon_config(
             &instance,
-            &format!(
-                "{loop_section}[control]\nkp_n_per_m = 800.0\n[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}",
-                so("coulomb")
-            ),
+            Toml::new()
+                .set("loop.mode", "lockstep")
+                .set("control.kp_n_per_m", 800.0)
+                .model("coulomb")
+                .calm(),
         ),
     );
     daemon.signal("HUP");
@@ -595,7 +588,9 @@ fn sighup_reloads_the_config_and_refuses_a_bad_one() {
     });
     assert_eq!(origin(&s), Some("reload"));
 
-    write(dir.path(), "daemon.toml", "[loop]\nrate_hz = 0\n");
+    // Out of range: refused, naming the key.
+    let bad = Toml::new().set("loop.rate_hz", 0);
+    write(dir.path(), "daemon.toml", &bad.text());
     daemon.signal("HUP");
     let log = wait_for_log(
         dir.path(),
@@ -620,10 +615,10 @@ fn a_fault_reset_on_a_model_still_failing_shows_the_fault_again() {
     let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[friction_model.params]\nnan_after_calls = 500\n[swap]\n{CALM_BUDGET}",
-            so("test_misbehave")
-        ),
+        Toml::new()
+            .model("test_misbehave")
+            .set("friction_model.params.nan_after_calls", 500)
+            .calm(),
         1000,
     );
     for round in 0..10 {
@@ -660,74 +655,56 @@ fn sighup_names_every_section_that_takes_a_restart_and_applies_security() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-hup-sections");
     let (_plant, daemon) = with_model(dir.path(), &instance, "stribeck");
-    let model = format!("[friction_model]\nplugin = {:?}\n", so("stribeck"));
-    let calm = format!("[swap]\n{CALM_BUDGET}\n");
-    let lockstep = "[loop]\nmode = \"lockstep\"\n";
-    let config =
-        |instance: &str, sections: &str| daemon_config(instance, &format!("{model}{sections}"));
+    // The running config (the model, lockstep, the calm budget) with one change.
+    let config = |instance: &str, change: Toml| {
+        let running = Toml::new()
+            .model("stribeck")
+            .set("loop.mode", "lockstep")
+            .calm();
+        daemon_config(instance, running.with(change))
+    };
     let changes = [
-        ("[ipc]", config("elsewhere", &format!("{lockstep}{calm}"))),
+        ("[ipc]", config("elsewhere", Toml::new())),
         (
             "[loop]",
-            config(
-                &instance,
-                &format!("{lockstep}sensor_timeout_ms = 9000\n{calm}"),
-            ),
+            config(&instance, Toml::new().set("loop.sensor_timeout_ms", 9000)),
         ),
         (
             "[realtime]",
-            config(
-                &instance,
-                &format!("{lockstep}{calm}[realtime]\ntimer_slack_ns = 1000\n"),
-            ),
+            config(&instance, Toml::new().set("realtime.timer_slack_ns", 1000)),
         ),
         (
             "[plant]",
-            config(
-                &instance,
-                &format!("{lockstep}{calm}[plant]\nmass_kg = 0.7\n"),
-            ),
+            config(&instance, Toml::new().set("plant.mass_kg", 0.7)),
         ),
         (
             "[control] law",
-            config(
-                &instance,
-                &format!("{lockstep}{calm}[control]\nlaw = \"open-loop\"\n"),
-            ),
+            config(&instance, Toml::new().set("control.law", "open-loop")),
         ),
         (
             "[trace]",
-            config(
-                &instance,
-                &format!("{lockstep}{calm}[trace]\nqueue_rows = 4096\n"),
-            ),
+            config(&instance, Toml::new().set("trace.queue_rows", 4096)),
         ),
         (
             "[summary]",
-            config(
-                &instance,
-                &format!("{lockstep}{calm}[summary]\nwindow_s = 3.0\n"),
-            ),
+            config(&instance, Toml::new().set("summary.window_s", 3.0)),
         ),
         (
             "[swap]",
-            config(
-                &instance,
-                &format!("{lockstep}[swap]\nbudget_us = 4000000.0\n"),
-            ),
+            config(&instance, Toml::new().set("swap.budget_us", 4_000_000.0)),
         ),
         (
             "[limits]",
             config(
                 &instance,
-                &format!("{lockstep}{calm}[limits]\nkp_n_per_m = [0.0, 4000.0]\n"),
+                Toml::new().set("limits.kp_n_per_m", [0.0, 4000.0]),
             ),
         ),
         (
             "[faults]",
             config(
                 &instance,
-                &format!("{lockstep}{calm}[faults]\nsensor_recovery = \"manual\"\n"),
+                Toml::new().set("faults.sensor_recovery", "manual"),
             ),
         ),
     ];
@@ -757,10 +734,7 @@ fn sighup_names_every_section_that_takes_a_restart_and_applies_security() {
         "daemon.toml",
         &config(
             &instance,
-            &format!(
-                "{lockstep}{calm}[security]\nplugin_dirs = [{:?}]\n",
-                plugins.display().to_string()
-            ),
+            Toml::new().set("security.plugin_dirs", [&plugins]),
         ),
     );
     daemon.signal("HUP");
@@ -777,7 +751,7 @@ fn sighup_names_every_section_that_takes_a_restart_and_applies_security() {
 fn signals_during_a_lockstep_wait_never_end_the_run() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-hup-storm");
-    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, "", 1000);
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, Toml::new(), 1000);
     // Each reload finds the config unchanged and changes nothing.
     for _ in 0..100 {
         daemon.signal("HUP");
@@ -793,7 +767,7 @@ fn signals_during_a_lockstep_wait_never_end_the_run() {
 fn recordings_start_and_stop_while_running() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-record");
-    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &paths_in(dir.path()), 1000);
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, paths_in(dir.path()), 1000);
     let out = ctl(dir.path(), &instance, &["record", "stop"]);
     out.refused(ExitCode::Refused, "no recording");
     let path = dir.path().join("rec.csv");
@@ -823,9 +797,8 @@ fn recordings_start_and_stop_while_running() {
 fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cleanly() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("swap-job");
-    let state = dir.path().display().to_string();
-    let body = format!("[faults]\nstate_dir = {state:?}\n[swap]\n{CALM_BUDGET}");
-    let (plant, daemon) = lockstep_pair(dir.path(), &instance, &body, 100);
+    let body = Toml::new().set("faults.state_dir", dir.path()).calm();
+    let (plant, daemon) = lockstep_pair(dir.path(), &instance, body.clone(), 100);
     // The longest shadow trial a request may ask for.
     let long_swap = |name: &str| {
         Proc::spawn(
@@ -887,7 +860,7 @@ fn a_shadow_trial_is_a_job_status_follows_cancel_ends_it_and_sigterm_stops_it_cl
     swap.refused(ExitCode::Refused, "stopping");
     drop(plant);
     // The next start finds a clean end and quarantines nothing.
-    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &body, 100);
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, body, 100);
     let status = status(&instance);
     assert_eq!(status.quarantined, 0, "{status:?}");
     assert_eq!(status.previous_crash, None, "{status:?}");

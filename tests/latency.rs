@@ -253,7 +253,10 @@ fn require_rt_refuses_a_setting_that_cannot_be_granted() {
         "daemon.toml",
         &daemon_config(
             &instance,
-            "[loop]\nmode = \"realtime\"\n[realtime]\ncpu = 999\nrequire_rt = true",
+            Toml::new()
+                .set("loop.mode", "realtime")
+                .set("realtime.cpu", 999)
+                .set("realtime.require_rt", true),
         ),
     );
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
@@ -275,7 +278,13 @@ fn require_rt_refuses_a_setting_that_cannot_be_granted() {
     let plant_cfg = write(
         dir.path(),
         "plant.toml",
-        &plant_config(&instance, 1.0, "[realtime]\ncpu = 999\nrequire_rt = true"),
+        &plant_config(
+            &instance,
+            1.0,
+            Toml::new()
+                .set("realtime.cpu", 999)
+                .set("realtime.require_rt", true),
+        ),
     );
     let plant = run(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
     plant.ended(ExitCode::NotGranted);
@@ -294,7 +303,7 @@ fn overrun(policy: &str) -> (u64, u64, u64) {
         &[&write(
             dir.path(),
             "plant.toml",
-            &plant_config(&instance, 4.0, "mode = \"realtime\""),
+            &plant_config(&instance, 4.0, Toml::new().set("run.mode", "realtime")),
         )],
     );
     let daemon = run(
@@ -307,10 +316,14 @@ fn overrun(policy: &str) -> (u64, u64, u64) {
                 "daemon.toml",
                 &daemon_config(
                     &instance,
-                    &format!(
-                        "[loop]\nmode = \"realtime\"\nduration_s = 2.0\nmax_sensor_age_ms = 50\noverrun = {policy:?}\n\
-                         [friction_model]\nplugin = {plugin:?}\n[friction_model.params]\nsleep_after_calls = 200\nsleep_us = 2500"
-                    ),
+                    Toml::new()
+                        .set("loop.mode", "realtime")
+                        .set("loop.duration_s", 2.0)
+                        .set("loop.max_sensor_age_ms", 50.0)
+                        .set("loop.overrun", policy)
+                        .set("friction_model.plugin", plugin.as_str())
+                        .set("friction_model.params.sleep_after_calls", 200)
+                        .set("friction_model.params.sleep_us", 2500),
                 ),
             ),
             "--summary-json",

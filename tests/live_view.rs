@@ -31,16 +31,17 @@ fn runtime() -> tokio::runtime::Runtime {
         .unwrap()
 }
 
-/// A bridge serving `instance`, with `extra` TOML after its sections; the live view's and
-/// the metrics' addresses.
-fn start_bridge(dir: &Path, instance: &str, foxglove: &str, extra: &str) -> (Proc, String, String) {
+/// A bridge serving `instance` on loopback, with `extra` set too; the live view's and the
+/// metrics' addresses.
+fn start_bridge(dir: &Path, instance: &str, extra: Toml) -> (Proc, String, String) {
     let view = format!("127.0.0.1:{}", free_port());
     let metrics = format!("127.0.0.1:{}", free_port());
-    let config = format!(
-        "[bridge]\nrig = \"live\"\ninstances = [{instance:?}]\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{}\"]\n[metrics]\nlisten = {metrics:?}\n[foxglove]\nlisten = {view:?}\n{foxglove}\n{extra}",
-        free_port()
-    );
-    write(dir, "bridge.toml", &config);
+    let config = bridge_config(instance)
+        .set("zenoh.listen", [format!("tcp/127.0.0.1:{}", free_port())])
+        .set("metrics.listen", &metrics)
+        .set("foxglove.listen", &view)
+        .with(extra);
+    write(dir, "bridge.toml", &config.text());
     let bridge = Proc::spawn_env(
         dir,
         "bridge",
@@ -157,7 +158,8 @@ fn the_live_view_shows_each_tick_as_the_recording_holds_it_and_a_stalled_viewer_
     let dir = tempfile::TempDir::new().unwrap();
     let dir = dir.path();
     let instance = unique_instance("live");
-    let (bridge, view, metrics) = start_bridge(dir, &instance, "queue = 4096", "");
+    let (bridge, view, metrics) =
+        start_bridge(dir, &instance, Toml::new().set("foxglove.queue", 4096));
     let topic = format!("/tribo/{instance}/telemetry");
 
     // The watching viewer reads everything; the stalled one subscribes and never reads
@@ -239,13 +241,12 @@ fn the_live_view_shows_each_tick_as_the_recording_holds_it_and_a_stalled_viewer_
     });
 
     // A lockstep run at the loop's rate, every tick a telemetry sample, recorded as MCAP.
-    let plant = plant_config(&instance, 60.0, "");
+    let plant = plant_config(&instance, 60.0, Toml::new());
     let daemon = daemon_config(
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[telemetry]\nrate_hz = 1000.0\n",
-            so("stribeck")
-        ),
+        Toml::new()
+            .model("stribeck")
+            .set("telemetry.rate_hz", 1000.0),
     );
     run_pair_traced(dir, &plant, &daemon, "mcap");
     done.store(true, Ordering::Relaxed);
@@ -403,11 +404,15 @@ fn live_values_are_parameters_set_as_triboctl_sets_them_under_the_same_role_and_
     let dir = tempfile::TempDir::new().unwrap();
     let dir = dir.path();
     let instance = unique_instance("live-set");
-    let (_plant, daemon) = running_pair(dir, &instance, "[control]\nkp_n_per_m = 1000.0\n");
+    let (_plant, daemon) = running_pair(
+        dir,
+        &instance,
+        Toml::new().set("control.kp_n_per_m", 1000.0),
+    );
     let kp = format!("{instance}/kp_n_per_m");
 
     // A read-only view: it shows the values and refuses to set them.
-    let (bridge, view, _) = start_bridge(dir, &instance, "", "");
+    let (bridge, view, _) = start_bridge(dir, &instance, Toml::new());
     runtime().block_on(async {
         // A client that speaks no Foxglove protocol is refused at the handshake.
         let stream = tokio::net::TcpStream::connect(&view).await.unwrap();
@@ -445,21 +450,25 @@ fn live_values_are_parameters_set_as_triboctl_sets_them_under_the_same_role_and_
         "zenoh-roles.toml",
         "tuner = [\"tuner1\"]\nviewer = [\"viewer1\"]\n",
     );
-    let auth = format!(
-        "[zenoh.auth]\nusers_file = {users:?}\nroles_file = {roles:?}\n[remote]\nallow = [\"set\"]\n"
-    );
+    let auth = Toml::new()
+        .set("zenoh.auth.users_file", &users)
+        .set("zenoh.auth.roles_file", &roles)
+        .set("remote.allow", ["set"]);
     // A viewer may not be the view's user; nor may a view on the network set anything.
     for (foxglove, needle) in [
-        ("user = \"viewer1\"", "\"viewer1\" may not set"),
-        ("user = \"tuner1\"\nlisten = \"0.0.0.0:8765\"", "loopback"),
+        (
+            Toml::new().set("foxglove.user", "viewer1"),
+            "\"viewer1\" may not set",
+        ),
+        (
+            Toml::new()
+                .set("foxglove.user", "tuner1")
+                .set("foxglove.listen", "0.0.0.0:8765"),
+            "loopback",
+        ),
     ] {
-        write(
-            dir,
-            "refused.toml",
-            &format!(
-                "[bridge]\nrig = \"live\"\ninstances = [{instance:?}]\n[foxglove]\n{foxglove}\n{auth}"
-            ),
-        );
+        let refused = bridge_config(&instance).with(foxglove).with(auth.clone());
+        write(dir, "refused.toml", &refused.text());
         let check = run(
             dir,
             "check",
@@ -473,7 +482,11 @@ fn live_values_are_parameters_set_as_triboctl_sets_them_under_the_same_role_and_
             check.stderr
         );
     }
-    let (bridge, view, _) = start_bridge(dir, &instance, "user = \"tuner1\"", &auth);
+    let (bridge, view, _) = start_bridge(
+        dir,
+        &instance,
+        Toml::new().set("foxglove.user", "tuner1").with(auth),
+    );
     runtime().block_on(async {
         let mut ws = connect(&view, None).await;
         let (info, _) = hello(&mut ws).await;

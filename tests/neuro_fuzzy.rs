@@ -16,13 +16,14 @@ fn stribeck_at_v0() -> f64 {
     3.75 + 2.25 * (-3.0f64).exp()
 }
 
-fn nf_daemon(instance: &str, params: &str) -> String {
+/// A daemon with the neuro-fuzzy model, writing its weights every tick; `extra` set too.
+fn nf_daemon(instance: &str, extra: Toml) -> String {
     daemon_config(
         instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[friction_model.params]\n{params}\n[trace]\nweights_every_ticks = 1",
-            plugin("neuro_fuzzy").display().to_string()
-        ),
+        Toml::new()
+            .model("neuro_fuzzy")
+            .set("trace.weights_every_ticks", 1)
+            .with(extra),
     )
 }
 
@@ -60,15 +61,14 @@ fn from_zero_weights_the_error_vanishes_theta_stays_bounded_and_v_never_grows() 
     let instance = unique_instance("nf-zero");
     let (run, weights) = run_with_weights(
         dir.path(),
-        &plant_config(&instance, 10.0, ""),
+        &plant_config(&instance, 10.0, Toml::new()),
         // The paper's law: V below is its Lyapunov function (gamma = 1e4).
-        // [paths] follows the parameters: the weights' [trace] keys come after.
         &nf_daemon(
             &instance,
-            &format!(
-                "law = \"lyapunov\"\nsave_to = \"learnt.toml\"{}",
-                paths_in(dir.path())
-            ),
+            Toml::new()
+                .set("friction_model.params.law", "lyapunov")
+                .set("friction_model.params.save_to", "learnt.toml")
+                .with(paths_in(dir.path())),
         ),
     );
     let settle = settling_time(&run.plant_trace).expect("|e| ends below 10 um");
@@ -167,10 +167,12 @@ fn from_mined_rules_the_error_vanishes_within_two_seconds() {
     let rulebase = dir.path().join("rules.toml").display().to_string();
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 10.0, ""),
+        &plant_config(&instance, 10.0, Toml::new()),
         &nf_daemon(
             &instance,
-            &format!("rulebase = {rulebase:?}{}", paths_in(dir.path())),
+            Toml::new()
+                .set("friction_model.params.rulebase", &rulebase)
+                .with(paths_in(dir.path())),
         ),
     );
     let settle = settling_time(&run.plant_trace).expect("|e| ends below 10 um");
@@ -183,8 +185,11 @@ fn the_velocity_error_ablation_stalls_with_an_offset() {
     let instance = unique_instance("nf-ablation");
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 10.0, ""),
-        &nf_daemon(&instance, "law = \"velocity-error\""),
+        &plant_config(&instance, 10.0, Toml::new()),
+        &nf_daemon(
+            &instance,
+            Toml::new().set("friction_model.params.law", "velocity-error"),
+        ),
     );
     let offset = mean_abs_tail(&run.plant_trace, 5.0);
     assert!(
@@ -200,7 +205,7 @@ fn the_velocity_error_ablation_stalls_with_an_offset() {
     );
 }
 
-fn tail_error(plant_extra: &str, daemon: impl Fn(&str) -> String, tag: &str) -> f64 {
+fn tail_error(plant_extra: Toml, daemon: impl Fn(&str) -> String, tag: &str) -> f64 {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance(tag);
     let run = run_pair(
@@ -211,26 +216,23 @@ fn tail_error(plant_extra: &str, daemon: impl Fn(&str) -> String, tag: &str) -> 
     mean_abs_tail(&run.plant_trace, 5.0)
 }
 
-fn stribeck_daemon(params: &'static str) -> impl Fn(&str) -> String {
-    move |instance| {
-        daemon_config(
-            instance,
-            &format!(
-                "[friction_model]\nplugin = {:?}\n[friction_model.params]\n{params}",
-                plugin("stribeck").display().to_string()
-            ),
-        )
-    }
+fn stribeck_daemon(params: Toml) -> impl Fn(&str) -> String {
+    move |instance| daemon_config(instance, Toml::new().model("stribeck").with(params.clone()))
 }
 
 #[test]
 fn the_adaptive_model_beats_a_stribeck_model_thirty_percent_off() {
     let wrong = tail_error(
-        "",
-        stribeck_daemon("mu_static = 0.28\nmu_coulomb = 0.175\nstribeck_velocity_m_per_s = 0.07"),
+        Toml::new(),
+        stribeck_daemon(
+            Toml::new()
+                .set("friction_model.params.mu_static", 0.28)
+                .set("friction_model.params.mu_coulomb", 0.175)
+                .set("friction_model.params.stribeck_velocity_m_per_s", 0.07),
+        ),
         "wrong",
     );
-    let adaptive = tail_error("", |i| nf_daemon(i, ""), "nf-vs-wrong");
+    let adaptive = tail_error(Toml::new(), |i| nf_daemon(i, Toml::new()), "nf-vs-wrong");
     assert!(wrong > 1e-4, "the wrong model leaves {wrong} m");
     assert!(
         adaptive < 1e-3 * wrong,
@@ -240,9 +242,11 @@ fn the_adaptive_model_beats_a_stribeck_model_thirty_percent_off() {
 
 #[test]
 fn with_a_lugre_truth_the_adaptive_model_beats_fixed_stribeck_compensation() {
-    let lugre = "[friction]\nmodel = \"lugre\"\nviscous_n_s_per_m = 0.5";
-    let fixed = tail_error(lugre, stribeck_daemon(""), "lugre-fixed");
-    let adaptive = tail_error(lugre, |i| nf_daemon(i, ""), "lugre-nf");
+    let lugre = Toml::new()
+        .set("friction.model", "lugre")
+        .set("friction.viscous_n_s_per_m", 0.5);
+    let fixed = tail_error(lugre.clone(), stribeck_daemon(Toml::new()), "lugre-fixed");
+    let adaptive = tail_error(lugre, |i| nf_daemon(i, Toml::new()), "lugre-nf");
     assert!(
         fixed > 1e-5,
         "fixed Stribeck leaves {fixed} m against LuGre"
@@ -262,9 +266,12 @@ fn with_sensor_noise_the_true_error_stays_small_and_the_estimate_finds_f_v0() {
         &plant_config(
             &instance,
             60.0,
-            "[sensor]\nposition_noise_m = 1e-5\nvelocity_noise_m_per_s = 1e-4\nseed = 3",
+            Toml::new()
+                .set("sensor.position_noise_m", 1e-5)
+                .set("sensor.velocity_noise_m_per_s", 1e-4)
+                .set("sensor.seed", 3),
         ),
-        &nf_daemon(&instance, ""),
+        &nf_daemon(&instance, Toml::new()),
     );
     // The true error (ground truth, not the noisy measurement) over the last 10 s.
     let x = run.plant_trace.since(50.0).column("position_m");

@@ -93,9 +93,13 @@ fn systemd_hears_ready_watchdog_pings_and_their_end_when_the_loop_stalls() {
             "daemon.toml",
             &daemon_config(
                 &instance,
-                &format!(
-                    "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n[friction_model]\nplugin = {so:?}\n[friction_model.params]\nsleep_after_calls = 1500\nsleep_us = 60000000\n[faults]\nloop_stall_ms = 600000"
-                ),
+                Toml::new()
+                    .set("loop.mode", "realtime")
+                    .set("loop.max_sensor_age_ms", 50.0)
+                    .set("friction_model.plugin", &so)
+                    .set("friction_model.params.sleep_after_calls", 1500)
+                    .set("friction_model.params.sleep_us", 60_000_000)
+                    .set("faults.loop_stall_ms", 600_000),
             ),
         )],
         &[
@@ -158,7 +162,9 @@ fn stopping_is_sent_on_sigterm() {
             "daemon.toml",
             &daemon_config(
                 &instance,
-                "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50",
+                Toml::new()
+                    .set("loop.mode", "realtime")
+                    .set("loop.max_sensor_age_ms", 50.0),
             ),
         )],
         &[("NOTIFY_SOCKET", notify.path.as_str())],
@@ -180,18 +186,20 @@ fn stopping_is_sent_on_sigterm() {
 }
 
 /// A realtime daemon config on `instance` with a trace, stale after 5 periods (5 ms).
-fn realtime_daemon(instance: &str, extra: &str) -> String {
+fn realtime_daemon(instance: &str, extra: Toml) -> String {
     realtime_daemon_aged(instance, 5.0, extra)
 }
 
 /// [`realtime_daemon`], stale after `age_ms`.
-fn realtime_daemon_aged(instance: &str, age_ms: f64, extra: &str) -> String {
+fn realtime_daemon_aged(instance: &str, age_ms: f64, extra: Toml) -> String {
     daemon_config(
         instance,
-        &format!(
-            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = {age_ms:?}\n[friction_model]\nplugin = {:?}\n[trace]\npath = \"daemon.csv\"\n{extra}",
-            plugin("stribeck").display().to_string()
-        ),
+        Toml::new()
+            .set("loop.mode", "realtime")
+            .set("loop.max_sensor_age_ms", age_ms)
+            .model("stribeck")
+            .traced("daemon.csv")
+            .with(extra),
     )
 }
 
@@ -207,7 +215,7 @@ fn plant_dies_and_comes_back(recovery: &str, age_ms: f64) -> (TempDir, String, P
         &realtime_daemon_aged(
             &instance,
             age_ms,
-            &format!("[faults]\nsensor_recovery = \"{recovery}\""),
+            Toml::new().set("faults.sensor_recovery", recovery),
         ),
     );
     let daemon = Proc::spawn(
@@ -341,7 +349,11 @@ fn the_daemon_dies_the_plant_applies_zero_and_a_new_daemon_takes_over() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("daemon-dies");
     let plant = spawn_realtime_plant(dir.path(), &instance, "plant");
-    let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &realtime_daemon(&instance, Toml::new()),
+    );
     let first = Proc::spawn(dir.path(), "daemon1", &tribod(), &[&cfg]);
     wait_for_ticks(dir.path(), &instance, 1001);
     first.signal("KILL");
@@ -414,13 +426,15 @@ fn sigkill_at_any_moment_of_start_up_never_wedges_the_next_start() {
         "daemon.toml",
         &daemon_config(
             &instance,
-            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 5.0",
+            Toml::new()
+                .set("loop.mode", "realtime")
+                .set("loop.max_sensor_age_ms", 5.0),
         ),
     );
     let plant_cfg = write(
         dir.path(),
         "plant.toml",
-        &plant_config(&instance, 600.0, "mode = \"realtime\""),
+        &plant_config(&instance, 600.0, Toml::new().set("run.mode", "realtime")),
     );
     // Kills at random microseconds 0 to 30 ms into start-up, daemon and plant
     // alternately, so that some land inside iceoryx2's creation of a service: between
@@ -477,7 +491,11 @@ fn sigterm_at_any_moment_stops_cleanly_and_leaves_nothing_behind() {
         let dir = TempDir::new().unwrap();
         let instance = unique_instance(&format!("sigterm-{delay_ms}"));
         // No plant: the daemon is alone on its services, so "nothing left" is checkable.
-        let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
+        let cfg = write(
+            dir.path(),
+            "daemon.toml",
+            &realtime_daemon(&instance, Toml::new()),
+        );
         let daemon = Proc::spawn(
             dir.path(),
             "daemon",
@@ -515,7 +533,11 @@ fn sigterm_mid_run_flushes_every_trace_row() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("sigterm-run");
     let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
-    let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &realtime_daemon(&instance, Toml::new()),
+    );
     for (n, signal) in ["TERM", "INT"].iter().enumerate() {
         let daemon = Proc::spawn(
             dir.path(),
@@ -566,10 +588,10 @@ fn bad_samples_are_counted_by_kind_and_never_used() {
         "daemon.toml",
         &daemon_config(
             &instance,
-            &format!(
-                "[friction_model]\nplugin = {:?}\n[trace]\npath = \"daemon.csv\"\n[faults]\nmax_belt_speed_m_per_s = 2.0",
-                plugin("stribeck").display().to_string()
-            ),
+            Toml::new()
+                .model("stribeck")
+                .traced("daemon.csv")
+                .set("faults.max_belt_speed_m_per_s", 2.0),
         ),
     );
     let daemon = Proc::spawn(
@@ -659,7 +681,11 @@ fn a_trace_that_cannot_be_written_costs_rows_never_ticks() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("full-disk");
     let _plant = spawn_realtime_plant(dir.path(), &instance, "plant");
-    let cfg = write(dir.path(), "daemon.toml", &realtime_daemon(&instance, ""));
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &realtime_daemon(&instance, Toml::new()),
+    );
     // /dev/full: every write fails with ENOSPC, like a full disk.
     let daemon = Proc::spawn(
         dir.path(),
@@ -730,12 +756,16 @@ fn a_blocked_trace_file_never_stalls_the_loop_or_its_shutdown() {
     let cfg = write(
         dir.path(),
         "daemon.toml",
-        &realtime_daemon(&instance, "[trace]\nqueue_rows = 1024"),
+        // The trace is the FIFO, given on the command line.
+        &daemon_config(
+            &instance,
+            Toml::new()
+                .set("loop.mode", "realtime")
+                .set("loop.max_sensor_age_ms", 5.0)
+                .model("stribeck")
+                .set("trace.queue_rows", 1024),
+        ),
     );
-    let cfg_text = std::fs::read_to_string(&cfg)
-        .unwrap()
-        .replace("[trace]\npath = \"daemon.csv\"\n", "");
-    std::fs::write(&cfg, cfg_text).unwrap();
     let daemon = Proc::spawn(
         dir.path(),
         "daemon",

@@ -11,9 +11,10 @@ fn daemon_with_plugin(dir: &std::path::Path, instance: &str, plugin: &str, param
         "daemon.toml",
         &daemon_config(
             instance,
-            &format!(
-                "[loop]\nstartup_timeout_ms = 20000\n[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\n{params}"
-            ),
+            Toml::new()
+                .set("loop.startup_timeout_ms", 20000)
+                .set("friction_model.plugin", plugin)
+                .set("friction_model.params", tribo_tests::params(params)),
         ),
     )
 }
@@ -117,10 +118,12 @@ fn failing_model(tag: &str, params: &str) -> PairRun {
     let plugin = plugin("test_misbehave").display().to_string();
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 1.0, ""),
+        &plant_config(&instance, 1.0, Toml::new()),
         &daemon_config(
             &instance,
-            &format!("[friction_model]\nplugin = {plugin:?}\n[friction_model.params]\n{params}"),
+            Toml::new()
+                .set("friction_model.plugin", plugin.as_str())
+                .set("friction_model.params", tribo_tests::params(params)),
         ),
     );
     let failures = run.daemon.stderr.matches("friction model failed").count();

@@ -124,10 +124,14 @@ fn check_refuses_each_load_time_defect_naming_what_happened() {
             &format!("{}.toml", defect.what),
             &daemon_config(
                 &instance,
-                &format!(
-                    "[swap]\nstage_dir = {stage:?}\ntrial_step_ms = {STEP_MS}\n[friction_model]\nplugin = {:?}\n[friction_model.params]\n{}",
-                    defect.library, defect.params
-                ),
+                Toml::new()
+                    .set("swap.stage_dir", &stage)
+                    .set("swap.trial_step_ms", STEP_MS)
+                    .set("friction_model.plugin", &defect.library)
+                    .set(
+                        "friction_model.params",
+                        toml::from_str::<toml::Table>(defect.params).unwrap(),
+                    ),
             ),
         );
         let out = run(dir.path(), defect.what, &tribod(), &["--check", &cfg]);
@@ -145,12 +149,12 @@ fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
     let (plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[swap]\nstage_dir = {stage:?}\ntrial_step_ms = {STEP_MS}\n[friction_model]\nplugin = {:?}\n[security]\nplugin_dirs = [{:?}, {:?}]\n[trace]\npath = \"daemon.csv\"",
-            plugin("stribeck"),
-            bin_dir(),
-            dir.path()
-        ),
+        Toml::new()
+            .set("swap.stage_dir", &stage)
+            .set("swap.trial_step_ms", STEP_MS)
+            .set("friction_model.plugin", &plugin("stribeck"))
+            .set("security.plugin_dirs", [bin_dir(), dir.path().to_owned()])
+            .traced("daemon.csv"),
         500,
     );
     let before = status(&instance);

@@ -30,7 +30,11 @@ fn a_peer_of_another_protocol_version_is_refused_at_open() {
         .unwrap();
 
     let dir = TempDir::new().unwrap();
-    let cfg = write(dir.path(), "daemon.toml", &daemon_config(&instance, ""));
+    let cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(&instance, Toml::new()),
+    );
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
     out.ended(ExitCode::Ipc);
     assert!(

@@ -29,7 +29,9 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
         &plant_config(
             &instance,
             600.0,
-            "mode = \"realtime\"\nstale_after_periods = 5",
+            Toml::new()
+                .set("run.mode", "realtime")
+                .set("run.stale_after_periods", 5),
         ),
     );
     let daemon_cfg = write(
@@ -37,7 +39,10 @@ fn sigterm_stops_both_cleanly_and_the_plant_fails_safe_meanwhile() {
         "daemon.toml",
         &daemon_config(
             &instance,
-            "[loop]\nmode = \"realtime\"\nmax_sensor_age_ms = 50\n[summary]\nstats_path = \"stats.json\"",
+            Toml::new()
+                .set("loop.mode", "realtime")
+                .set("loop.max_sensor_age_ms", 50.0)
+                .set("summary.stats_path", "stats.json"),
         ),
     );
     let plant = Proc::spawn(
@@ -138,7 +143,9 @@ fn a_daemon_without_a_plant_gives_up_after_its_startup_timeout() {
         "daemon.toml",
         &daemon_config(
             &instance,
-            "[loop]\nmode = \"realtime\"\nstartup_timeout_ms = 300",
+            Toml::new()
+                .set("loop.mode", "realtime")
+                .set("loop.startup_timeout_ms", 300),
         ),
     );
     let out = run(dir.path(), "tribod", &tribod(), &[&cfg]);
@@ -154,7 +161,11 @@ fn a_plant_without_a_daemon_gives_up_after_its_startup_timeout() {
     let cfg = write(
         dir.path(),
         "plant.toml",
-        &plant_config(&instance, 1.0, "startup_timeout_ms = 300"),
+        &plant_config(
+            &instance,
+            1.0,
+            Toml::new().set("run.startup_timeout_ms", 300),
+        ),
     );
     let out = run(dir.path(), "plant", &tribo_plant(), &[&cfg]);
     // A failed run is 5 for every binary.
@@ -175,7 +186,10 @@ fn the_plant_applies_each_command_from_its_arrival_and_times_it() {
             &plant_config(
                 &instance,
                 0.6,
-                &format!("mode = \"realtime\"\napply = {apply:?}\nstale_after_periods = 1000"),
+                Toml::new()
+                    .set("run.mode", "realtime")
+                    .set("run.apply", apply)
+                    .set("run.stale_after_periods", 1000),
             ),
         );
         let daemon_cfg = write(
@@ -183,7 +197,10 @@ fn the_plant_applies_each_command_from_its_arrival_and_times_it() {
             "daemon.toml",
             &daemon_config(
                 &instance,
-                "[loop]\nmode = \"realtime\"\nphase_lock_offset_us = 200.0\nmax_sensor_age_ms = 50",
+                Toml::new()
+                    .set("loop.mode", "realtime")
+                    .set("loop.phase_lock_offset_us", 200.0)
+                    .set("loop.max_sensor_age_ms", 50.0),
             ),
         );
         let plant = Proc::spawn(

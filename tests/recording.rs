@@ -72,12 +72,13 @@ fn an_mcap_trace_holds_the_csv_trace_of_the_same_lockstep_run() {
     let plant_toml = plant_config(
         &instance,
         2.0,
-        "[sensor]\nposition_noise_m = 1e-5\nvelocity_noise_m_per_s = 1e-3\nforce_noise_n = 0.01\nseed = 7",
+        Toml::new()
+            .set("sensor.position_noise_m", 1e-5)
+            .set("sensor.velocity_noise_m_per_s", 1e-3)
+            .set("sensor.force_noise_n", 0.01)
+            .set("sensor.seed", 7),
     );
-    let daemon_toml = daemon_config(
-        &instance,
-        &format!("[friction_model]\nplugin = {:?}", so("stribeck")),
-    );
+    let daemon_toml = daemon_config(&instance, Toml::new().model("stribeck"));
     let csv_dir = TempDir::new().unwrap();
     let csv = run_pair(csv_dir.path(), &plant_toml, &daemon_toml);
 

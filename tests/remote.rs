@@ -37,8 +37,8 @@ impl Rig {
     }
 
     /// A rig: plant and daemon, then its bridge, listening on loopback, logging in as
-    /// `rig-NAME`, serving the changing commands `allow` (TOML array).
-    fn start(name: &'static str, allow: &str) -> Self {
+    /// `rig-NAME`, serving the changing commands `allow`.
+    fn start(name: &'static str, allow: &[&str]) -> Self {
         let dir = TempDir::new().unwrap();
         let users = secret_file(
             dir.path(),
@@ -51,17 +51,19 @@ impl Rig {
             "zenoh-roles.toml",
             "operator = [\"operator\"]\nviewer = [\"viewer\"]\nbridge = [\"rig-a\", \"rig-b\"]\n",
         );
-        let zenoh_extra = format!(
-            "[zenoh.auth]\nusers_file = {users:?}\nroles_file = {roles:?}\nuser = \"rig-{name}\"\npassword_file = {own:?}\n"
-        );
+        let auth = Toml::new()
+            .set("zenoh.auth.users_file", &users)
+            .set("zenoh.auth.roles_file", &roles)
+            .set("zenoh.auth.user", format!("rig-{name}"))
+            .set("zenoh.auth.password_file", &own);
         let instance = unique_instance(name);
         let (plant, daemon) = running_pair(
             dir.path(),
             &instance,
-            &format!(
-                "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[telemetry]\nrate_hz = 100.0\n",
-                so("stribeck")
-            ),
+            Toml::new()
+                .model("stribeck")
+                .calm()
+                .set("telemetry.rate_hz", 100.0),
         );
         let port = free_port();
         let metrics = format!("127.0.0.1:{}", free_port());
@@ -76,11 +78,15 @@ impl Rig {
             daemon,
             bridge: None,
         };
-        let config = format!(
-            "[bridge]\nrig = {name:?}\ninstances = [{:?}]\n[zenoh]\nlisten = [{:?}]\n{zenoh_extra}\n[metrics]\nlisten = {:?}\n[remote]\nallow = {allow}\n[foxglove]\nlisten = \"\"\n",
-            rig.instance, rig.endpoint, rig.metrics
-        );
-        write(rig.path(), "bridge.toml", &config);
+        let config = Toml::new()
+            .set("bridge.rig", name)
+            .set("bridge.instances", [&rig.instance])
+            .set("zenoh.listen", [&rig.endpoint])
+            .with(auth)
+            .set("metrics.listen", &rig.metrics)
+            .set("remote.allow", allow.to_vec())
+            .set("foxglove.listen", "");
+        write(rig.path(), "bridge.toml", &config.text());
         rig.start_bridge("bridge");
         rig
     }
@@ -217,8 +223,8 @@ fn value(samples: &[(String, String, f64)], name: &str, label: &str) -> f64 {
 
 #[test]
 fn two_rigs_are_seen_read_and_operated_over_zenoh() {
-    let a = Rig::start("a", "[]");
-    let b = Rig::start("b", "[\"swap\"]");
+    let a = Rig::start("a", &[]);
+    let b = Rig::start("b", &["swap"]);
 
     // fleet through both rigs' bridges lists both.
     let secret = b.secret();
@@ -340,34 +346,38 @@ fn two_rigs_are_seen_read_and_operated_over_zenoh() {
 
     let secret_b = b.secret();
     let login = Some(("operator", secret_b.as_str()));
-    let events = Proc::spawn(
+    let watcher = Proc::spawn(
         b.path(),
         "events",
         &bin_dir().join("triboctl"),
-        &b.desk_args(&b.endpoint, login, &["watch", "events", "--count", "2"]),
+        &b.desk_args(&b.endpoint, login, &["watch", "events"]),
     );
     wait_for_log(b.path(), "events", "triboctl: watching");
     let done = json(&b.remote(&b.endpoint, OPERATOR, &["swap", &coulomb]));
     assert_eq!(done["generation"], 2, "{done}");
     assert_eq!(status(&b.instance).model.unwrap().name, "coulomb");
-    // The daemon's swap and the bridge's word of who sent it, in either order.
-    let events = events.wait(Duration::from_secs(60));
-    let events: Vec<serde_json::Value> = events
-        .stdout
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
-        .collect();
-    let swap = events.iter().find(|e| e["kind"] == "swap");
+    // The daemon's swap and the bridge's word of who sent it, in either order, among
+    // whatever else the rig said meanwhile (a stall of this VM: sensor stale, recovered).
+    let printed = b.path().join("events.stdout");
+    let (swap, sent) = eventually("the swap's two events", WATCHDOG, || {
+        let events: Vec<serde_json::Value> = std::fs::read_to_string(&printed)
+            .unwrap_or_default()
+            .lines()
+            // A line still being written is read again on the next look.
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect();
+        let swap = events.iter().find(|e| e["kind"] == "swap").cloned();
+        let sent = events
+            .iter()
+            .find(|e| e["kind"] == "remote-command")
+            .cloned();
+        swap.zip(sent)
+    });
+    drop(watcher);
+    assert_eq!(swap["model_generation"], 2, "{swap}");
     assert!(
-        swap.is_some_and(|e| e["model_generation"] == 2),
-        "{events:?}"
-    );
-    let sent = events.iter().find(|e| e["kind"] == "remote-command");
-    assert!(
-        sent.is_some_and(|e| e["user"] == "operator"
-            && e["command"] == "swap"
-            && e["outcome"] == "done"),
-        "{events:?}"
+        sent["user"] == "operator" && sent["command"] == "swap" && sent["outcome"] == "done",
+        "{sent}"
     );
     // A rig is reached through its own bridge: b serves nothing of a's.
     let relayed = a.remote(&b.endpoint, OPERATOR, &["--timeout-ms", "3000", "status"]);
@@ -455,7 +465,7 @@ fn session_as(rig: &Rig, user: &str) -> zenoh::Session {
 #[test]
 fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
     use zenoh::Wait;
-    let a = Rig::start("a", "[\"swap\"]");
+    let a = Rig::start("a", &["swap"]);
     let coulomb = so("coulomb");
     // A viewer reads, and cannot swap although [remote] allow lists swap: zenoh drops
     // the query unanswered.
@@ -531,7 +541,7 @@ fn roles_hold_in_zenoh_and_in_the_bridge_and_nobody_else_serves_a_rig() {
 
 #[test]
 fn a_dead_bridge_or_a_stuck_reader_leaves_the_loop_ticking() {
-    let mut a = Rig::start("a", "[]");
+    let mut a = Rig::start("a", &[]);
     // A remote reader that never reads: stopped, it holds its link open and full.
     let secret = a.secret();
     let login = Some(("operator", secret.as_str()));
@@ -614,7 +624,7 @@ fn promql(addr: &str, query: &str) -> Option<f64> {
 
 #[test]
 fn metrics_hold_against_slow_and_hostile_clients_and_prometheus_reads_them() {
-    let a = Rig::start("a", "[]");
+    let a = Rig::start("a", &[]);
     let bridge_pid = a.bridge.as_ref().unwrap().pid();
     eventually(
         "the bridge's first look at the daemon",
@@ -782,7 +792,7 @@ fn certificates(dir: &Path, tag: &str, leaves: &[(&str, &[&str])]) -> String {
 fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("tls");
-    let (plant, daemon) = running_pair(dir.path(), &instance, "");
+    let (plant, daemon) = running_pair(dir.path(), &instance, Toml::new());
     let d = dir.path();
     let ca = certificates(
         d,
@@ -807,11 +817,21 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
     write(
         d,
         "bridge.toml",
-        &format!(
-            "[bridge]\nrig = \"tls\"\ninstances = [{instance:?}]\n[zenoh]\nlisten = [{endpoint:?}]\n[zenoh.tls]\nroot_ca_certificate = {ca:?}\nlisten_certificate = {:?}\nlisten_private_key = {:?}\nmutual = true\n[zenoh.auth]\nusers_file = {users:?}\nroles_file = {roles:?}\nuser = \"rig-tls\"\npassword_file = {own:?}\n[metrics]\nlisten = \"\"\n[foxglove]\nlisten = \"\"\n",
-            path("rig-tls.crt"),
-            path("rig-tls.key"),
-        ),
+        &Toml::new()
+            .set("bridge.rig", "tls")
+            .set("bridge.instances", [&instance])
+            .set("zenoh.listen", [&endpoint])
+            .set("zenoh.tls.root_ca_certificate", &ca)
+            .set("zenoh.tls.listen_certificate", path("rig-tls.crt"))
+            .set("zenoh.tls.listen_private_key", path("rig-tls.key"))
+            .set("zenoh.tls.mutual", true)
+            .set("zenoh.auth.users_file", &users)
+            .set("zenoh.auth.roles_file", &roles)
+            .set("zenoh.auth.user", "rig-tls")
+            .set("zenoh.auth.password_file", &own)
+            .set("metrics.listen", "")
+            .set("foxglove.listen", "")
+            .text(),
     );
     let bridge = Proc::spawn_env(
         d,
@@ -874,7 +894,7 @@ fn a_tls_link_takes_only_desks_with_a_certificate_of_the_labs_ca() {
 
 #[test]
 fn a_long_swap_holds_no_status_more_commands_than_the_queue_are_busy_and_cancel_ends_it() {
-    let a = Rig::start("a", "[\"swap\"]");
+    let a = Rig::start("a", &["swap"]);
     let secret = a.secret();
     let login = Some(("operator", secret.as_str()));
     let ctl = bin_dir().join("triboctl");

@@ -10,7 +10,7 @@
 
 use tempfile::TempDir;
 use tribo_protocol::{SensorSample, actuator_flags};
-use tribo_tests::plugin;
+use tribo_tests::{Toml, plugin};
 use tribod::cycle::models::{Command, Models, Report, Slot};
 use tribod::cycle::tick::{Arrival, LoopCommand, Tick};
 
@@ -44,7 +44,7 @@ fn sample(n: u64) -> SensorSample {
 /// recording its trace and weights into `dir`.
 fn tick_for(
     dir: &std::path::Path,
-    extra: &str,
+    extra: Toml,
     model: Option<Slot>,
 ) -> (
     Tick,
@@ -53,7 +53,8 @@ fn tick_for(
     tribod::writer::Writer,
     tribod::config::DaemonConfig,
 ) {
-    let cfg = tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), extra).unwrap();
+    let cfg =
+        tribod::config::DaemonConfig::from_str("daemon.toml".as_ref(), &extra.text()).unwrap();
     let (commands, command_queue) = rtrb::RingBuffer::new(16);
     let (report_queue, reports) = rtrb::RingBuffer::new(256);
     let controller = tribod::cycle::law::Controller::with_models(
@@ -89,7 +90,10 @@ fn a_control_tick_does_not_allocate() {
     let model = lib.instantiate("", &cfg.plant).unwrap();
     let (mut tick, mut commands, mut reports, writer, cfg) = tick_for(
         dir.path(),
-        "[loop]\nmax_sensor_age_ms = 5\n[faults]\nsensor_recovery = \"manual\"\n[trace]\nweights_every_ticks = 10",
+        Toml::new()
+            .set("loop.max_sensor_age_ms", 5)
+            .set("faults.sensor_recovery", "manual")
+            .set("trace.weights_every_ticks", 10),
         Some(Slot::new(model, 1)),
     );
     // A fast pacer so the releases themselves are part of the measured path.
@@ -208,7 +212,7 @@ fn stribeck(params: &str) -> tribo_plugin_api::host::Instance {
 fn ticks_that_swap_roll_back_and_set_neither_allocate_nor_free() {
     let dir = TempDir::new().unwrap();
     let (mut tick, mut commands, mut reports, writer, cfg) =
-        tick_for(dir.path(), "", Some(Slot::new(stribeck(""), 1)));
+        tick_for(dir.path(), Toml::new(), Some(Slot::new(stribeck(""), 1)));
     let mut generation = 1;
     let (mut allocations, mut frees) = (0, 0);
     let mut retired = 0;
@@ -292,7 +296,7 @@ fn a_neuro_fuzzy_handover_hold_and_save_neither_allocate_nor_free() {
     // exported for `model save` into a buffer prepared off the loop.
     let dir = TempDir::new().unwrap();
     let (mut tick, mut commands, mut reports, writer, _) =
-        tick_for(dir.path(), "", Some(Slot::new(neuro_fuzzy(), 1)));
+        tick_for(dir.path(), Toml::new(), Some(Slot::new(neuro_fuzzy(), 1)));
     let (mut allocations, mut frees) = (0, 0);
     let (mut handovers, mut holds, mut exports) = (0, 0, 0);
     let mut generation = 1;

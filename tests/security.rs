@@ -25,7 +25,7 @@ fn plugin_dir(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
     (plugins, so)
 }
 
-fn check(dir: &Path, body: &str) -> Finished {
+fn check(dir: &Path, body: Toml) -> Finished {
     let cfg = write(
         dir,
         "daemon.toml",
@@ -35,19 +35,17 @@ fn check(dir: &Path, body: &str) -> Finished {
     run(dir, "tribod", &tribod(), &["--check", &cfg])
 }
 
-fn model(so: &Path, plugins: &Path, extra: &str) -> String {
-    format!(
-        "[friction_model]\nplugin = {:?}\n{extra}\n[security]\nplugin_dirs = [{:?}]",
-        so.display().to_string(),
-        plugins.display().to_string()
-    )
+fn model(so: &Path, plugins: &Path) -> Toml {
+    Toml::new()
+        .set("friction_model.plugin", so)
+        .set("security.plugin_dirs", [plugins])
 }
 
 #[test]
 fn a_plugin_from_a_plugin_directory_is_loaded() {
     let dir = TempDir::new().unwrap();
     let (plugins, so) = plugin_dir(dir.path());
-    let out = check(dir.path(), &model(&so, &plugins, ""));
+    let out = check(dir.path(), model(&so, &plugins));
     assert!(out.status.success(), "{}", out.stderr);
 }
 
@@ -57,12 +55,12 @@ fn plugins_outside_the_plugin_directories_are_refused() {
     let (plugins, _) = plugin_dir(dir.path());
     let elsewhere = dir.path().join("libtribo_plugin_stribeck.so");
     std::fs::copy(plugin("stribeck"), &elsewhere).unwrap();
-    let out = check(dir.path(), &model(&elsewhere, &plugins, ""));
+    let out = check(dir.path(), model(&elsewhere, &plugins));
     out.refused(ExitCode::Plugin, "is not in a plugin directory");
     // A symbolic link from inside to outside is judged by where it leads.
     let link = plugins.join("liblink.so");
     std::os::unix::fs::symlink(&elsewhere, &link).unwrap();
-    let out = check(dir.path(), &model(&link, &plugins, ""));
+    let out = check(dir.path(), model(&link, &plugins));
     out.refused(ExitCode::Plugin, "is not in a plugin directory");
 }
 
@@ -71,7 +69,7 @@ fn plugins_that_others_could_replace_are_refused() {
     let dir = TempDir::new().unwrap();
     let (plugins, so) = plugin_dir(dir.path());
     chmod(&so, 0o777);
-    let out = check(dir.path(), &model(&so, &plugins, ""));
+    let out = check(dir.path(), model(&so, &plugins));
     out.ended(ExitCode::Plugin);
     assert!(
         out.stderr.contains("the file") && out.stderr.contains("writable by others"),
@@ -79,7 +77,7 @@ fn plugins_that_others_could_replace_are_refused() {
         out.stderr
     );
     chmod(&so, 0o775);
-    let out = check(dir.path(), &model(&so, &plugins, ""));
+    let out = check(dir.path(), model(&so, &plugins));
     assert!(
         out.stderr.contains("writable by its group"),
         "{}",
@@ -87,7 +85,7 @@ fn plugins_that_others_could_replace_are_refused() {
     );
     chmod(&so, 0o755);
     chmod(&plugins, 0o777);
-    let out = check(dir.path(), &model(&so, &plugins, ""));
+    let out = check(dir.path(), model(&so, &plugins));
     out.refused(ExitCode::Plugin, "the directory");
     chmod(&plugins, 0o755);
     // Owned by another user (only root can give a file away).
@@ -99,7 +97,7 @@ fn plugins_that_others_could_replace_are_refused() {
                 .unwrap()
                 .success()
         );
-        let out = check(dir.path(), &model(&so, &plugins, ""));
+        let out = check(dir.path(), model(&so, &plugins));
         out.refused(ExitCode::Plugin, "owned by uid 65534");
     } else {
         eprintln!("not root: the owner check is left to the unit test");
@@ -117,7 +115,7 @@ fn a_pinned_sha256_must_match() {
     let hash = String::from_utf8(hash.stdout).unwrap()[..64].to_owned();
     let out = check(
         dir.path(),
-        &model(&so, &plugins, &format!("sha256 = {hash:?}")),
+        model(&so, &plugins).set("friction_model.sha256", &hash),
     );
     assert!(out.status.success(), "{}", out.stderr);
     // The same hash with its last digit changed.
@@ -125,10 +123,13 @@ fn a_pinned_sha256_must_match() {
     let wrong = format!("{}{last}", &hash[..63]);
     let out = check(
         dir.path(),
-        &model(&so, &plugins, &format!("sha256 = {wrong:?}")),
+        model(&so, &plugins).set("friction_model.sha256", &wrong),
     );
     out.refused(ExitCode::Plugin, "is not the pinned");
-    let out = check(dir.path(), &model(&so, &plugins, "sha256 = \"abc\""));
+    let out = check(
+        dir.path(),
+        model(&so, &plugins).set("friction_model.sha256", "abc"),
+    );
     out.refused(
         ExitCode::Usage,
         "friction_model.sha256: must be 64 hex digits",
@@ -138,7 +139,8 @@ fn a_pinned_sha256_must_match() {
 #[test]
 fn a_config_file_others_may_write_is_refused() {
     let dir = TempDir::new().unwrap();
-    let cfg = write(dir.path(), "daemon.toml", "[loop]\nmode = \"realtime\"\n");
+    let body = Toml::new().set("loop.mode", "realtime");
+    let cfg = write(dir.path(), "daemon.toml", &body.text());
     chmod(Path::new(&cfg), 0o666);
     for program in [tribod(), tribo_plant()] {
         let out = run(dir.path(), "p", &program, &["--check", &cfg]);
@@ -155,7 +157,9 @@ fn shared_memory_and_the_control_service_are_the_service_users_alone() {
         "daemon.toml",
         &daemon_config(
             &instance,
-            "[loop]\nmode = \"realtime\"\nstartup_timeout_ms = 60000",
+            Toml::new()
+                .set("loop.mode", "realtime")
+                .set("loop.startup_timeout_ms", 60000),
         ),
     );
     let daemon = Proc::spawn(dir.path(), "daemon", &tribod(), &[&cfg]);
@@ -186,12 +190,11 @@ fn commands_write_only_inside_the_configured_directories_and_a_trial_writes_noth
     let instance = unique_instance("sec-files");
     let models = dir.path().join("models");
     let traces = dir.path().join("traces");
-    let paths = format!(
-        "[paths]\nmodels = {:?}\ntraces = {:?}\n[swap]\n{CALM_BUDGET}",
-        models.display().to_string(),
-        traces.display().to_string()
-    );
-    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, &paths, 100);
+    let paths = Toml::new()
+        .set("paths.models", &models)
+        .set("paths.traces", &traces)
+        .calm();
+    let (_plant, daemon) = lockstep_pair(dir.path(), &instance, paths, 100);
     let nf = so("neuro_fuzzy");
     let swap_with = |name: &str, library: &str, params: &str| {
         let file = write(dir.path(), name, params);

@@ -15,14 +15,11 @@ use tribo_tests::*;
 /// A realtime pair with Stribeck from the config, `faults` the `[faults]` body, and a
 /// budget no stall of the host reaches (else probation could roll the model back before
 /// it misbehaves).
-fn pair(dir: &Path, instance: &str, faults: &str) -> (Proc, Proc) {
+fn pair(dir: &Path, instance: &str, faults: Toml) -> (Proc, Proc) {
     running_pair(
         dir,
         instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[faults]\n{faults}",
-            so("stribeck")
-        ),
+        Toml::new().model("stribeck").calm().with(faults),
     )
 }
 
@@ -93,7 +90,7 @@ fn assert_quarantined(dir: &Path, instance: &str, sha256: &str, stalled: bool) {
 /// `params` (it passes the pre-flight: a hundred calls), waits for the daemon to end with
 /// `code` (`None`: a signal), restarts it and checks the crash memory and the quarantine,
 /// then the plant's trace; returns the first daemon's stderr.
-fn quarantined_after(tag: &str, faults: &str, params: &str, code: Option<ExitCode>) -> String {
+fn quarantined_after(tag: &str, faults: Toml, params: &str, code: Option<ExitCode>) -> String {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance(tag);
     let (plant, daemon) = pair(dir.path(), &instance, faults);
@@ -122,14 +119,19 @@ fn quarantined_after(tag: &str, faults: &str, params: &str, code: Option<ExitCod
 #[test]
 fn a_model_that_crashes_the_daemon_is_quarantined_at_the_restart() {
     // SIGSEGV on its 1501st live tick.
-    quarantined_after("crash-quarantine", "", "segfault_after_calls = 1500", None);
+    quarantined_after(
+        "crash-quarantine",
+        Toml::new(),
+        "segfault_after_calls = 1500",
+        None,
+    );
 }
 
 #[test]
 fn a_model_that_ends_the_process_with_status_0_is_quarantined_too() {
     let stderr = quarantined_after(
         "exit0-quarantine",
-        "",
+        Toml::new(),
         "exit_after_calls = 1500\nexit_status = 0",
         Some(ExitCode::Ok),
     );
@@ -145,7 +147,7 @@ fn a_stuck_model_is_ended_by_the_supervisor_and_quarantined() {
     // A minute inside one estimate; the supervisor waits half a second.
     let stderr = quarantined_after(
         "stall",
-        "loop_stall_ms = 500",
+        Toml::new().set("faults.loop_stall_ms", 500),
         "sleep_after_calls = 1500\nsleep_us = 60000000",
         Some(ExitCode::Stalled),
     );
@@ -160,7 +162,11 @@ fn sigterm_ends_a_daemon_whose_loop_is_stuck() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("stuck-term");
     // The supervisor would wait ten minutes: only the stop signal ends it.
-    let (plant, daemon) = pair(dir.path(), &instance, "loop_stall_ms = 600000");
+    let (plant, daemon) = pair(
+        dir.path(),
+        &instance,
+        Toml::new().set("faults.loop_stall_ms", 600000),
+    );
     swap_misbehave(
         dir.path(),
         &instance,
@@ -191,10 +197,10 @@ fn a_quarantined_config_model_starts_pd_only_with_the_fault_shown() {
     let (plant, daemon) = running_pair(
         dir.path(),
         &instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[friction_model.params]\nsegfault_after_calls = 1500\n[swap]\n{CALM_BUDGET}",
-            so("test_misbehave")
-        ),
+        Toml::new()
+            .model("test_misbehave")
+            .set("friction_model.params.segfault_after_calls", 1500)
+            .calm(),
     );
     let sha256 = active_sha256(&instance);
     let died = daemon.wait(Duration::from_secs(60));
@@ -239,7 +245,7 @@ fn previous_crash(instance: &str) -> CrashRecord {
 fn an_external_kill_segv_quarantines_nothing() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("external-segv");
-    let (plant, daemon) = pair(dir.path(), &instance, "");
+    let (plant, daemon) = pair(dir.path(), &instance, Toml::new());
     // An operator's `kill -SEGV PID`: a signal sent by a process, not a fault. It ends the
     // daemon at once (the first one, too).
     daemon.signal("SEGV");
@@ -266,7 +272,7 @@ fn an_external_kill_segv_quarantines_nothing() {
 fn a_sigkill_quarantines_nothing_and_a_second_within_the_hour_does() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("sigkill-suspect");
-    let (plant, daemon) = pair(dir.path(), &instance, "");
+    let (plant, daemon) = pair(dir.path(), &instance, Toml::new());
     let sha256 = active_sha256(&instance);
     daemon.signal("KILL");
     daemon.wait(Duration::from_secs(60));
@@ -305,7 +311,7 @@ fn a_sigkill_quarantines_nothing_and_a_second_within_the_hour_does() {
 fn a_second_daemon_on_a_live_instance_changes_nothing() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("second-daemon");
-    let (plant, daemon) = pair(dir.path(), &instance, "");
+    let (plant, daemon) = pair(dir.path(), &instance, Toml::new());
     // The running daemon's files, as they are before the second one starts.
     let record = dir.path().join(format!("tribod-{instance}.active.json"));
     let before = std::fs::read(&record).unwrap();
@@ -347,7 +353,7 @@ fn a_record_cut_short_by_a_kill_mid_write_never_blocks_the_next_start() {
         "{\n  \"pid\": 42",
     )
     .unwrap();
-    let (plant, daemon) = pair(dir.path(), &instance, "");
+    let (plant, daemon) = pair(dir.path(), &instance, Toml::new());
     let crash = previous_crash(&instance);
     assert!(
         crash.cause.contains("unreadable") && crash.cause.contains("set aside as"),
@@ -410,8 +416,14 @@ fn threads(pid: u32) -> Vec<ThreadView> {
 }
 
 /// The realtime section of a rig: SCHED_FIFO 80 on CPU 1, memory locked, nothing less.
-const RIG_REALTIME: &str =
-    "[realtime]\npolicy = \"fifo\"\npriority = 80\ncpu = 1\nlock_memory = true\nrequire_rt = true";
+fn rig_realtime() -> Toml {
+    Toml::new()
+        .set("realtime.policy", "fifo")
+        .set("realtime.priority", 80)
+        .set("realtime.cpu", 1)
+        .set("realtime.lock_memory", true)
+        .set("realtime.require_rt", true)
+}
 
 /// True where a FIFO-pinned pair can run: root (CI), two CPUs at least.
 fn fifo_allowed(test: &str) -> bool {
@@ -431,7 +443,9 @@ fn fifo_pair_stuck_in_a_model(dir: &Path, instance: &str, stall_ms: u64) -> (Pro
     let (plant, daemon) = pair(
         dir,
         instance,
-        &format!("loop_stall_ms = {stall_ms}\n{RIG_REALTIME}"),
+        Toml::new()
+            .set("faults.loop_stall_ms", stall_ms)
+            .with(rig_realtime()),
     );
     let seen = threads(daemon.pid());
     let main = seen.iter().find(|t| t.tid == daemon.pid()).unwrap();

@@ -11,40 +11,57 @@ use tribo_plugin_neuro_fuzzy::rulebase::Rulebase;
 use tribo_tests::*;
 
 /// 0.3 -> 0.6 -> 0.15 -> 1.0 -> 0.3 m/s, 10 s each.
-const STEPS: &str = "[belt]\nprofile = \"steps\"\n\
-    [[belt.steps]]\nat_s = 0.0\nspeed_m_per_s = 0.3\n\
-    [[belt.steps]]\nat_s = 10.0\nspeed_m_per_s = 0.6\n\
-    [[belt.steps]]\nat_s = 20.0\nspeed_m_per_s = 0.15\n\
-    [[belt.steps]]\nat_s = 30.0\nspeed_m_per_s = 1.0\n\
-    [[belt.steps]]\nat_s = 40.0\nspeed_m_per_s = 0.3\n";
+fn steps() -> Toml {
+    let step = |at_s: f64, speed: f64| {
+        let mut step = toml::Table::new();
+        step.insert("at_s".into(), at_s.into());
+        step.insert("speed_m_per_s".into(), speed.into());
+        step
+    };
+    Toml::new().set("belt.profile", "steps").set(
+        "belt.steps",
+        vec![
+            step(0.0, 0.3),
+            step(10.0, 0.6),
+            step(20.0, 0.15),
+            step(30.0, 1.0),
+            step(40.0, 0.3),
+        ],
+    )
+}
 
 /// The noise case's sensors.
-const NOISE: &str = "[sensor]\nposition_noise_m = 1e-5\nvelocity_noise_m_per_s = 1e-4\nseed = 3\n";
+fn noise() -> Toml {
+    Toml::new()
+        .set("sensor.position_noise_m", 1e-5)
+        .set("sensor.velocity_noise_m_per_s", 1e-4)
+        .set("sensor.seed", 3)
+}
 
 /// The true Stribeck curve of the plant's defaults.
 fn stribeck(v: f64) -> f64 {
     v.signum() * (3.75 + 2.25 * (-v.abs() / 0.1).exp())
 }
 
-fn nf_daemon(instance: &str, params: &str) -> String {
-    daemon_config(
-        instance,
-        &format!(
-            "[friction_model]\nplugin = {:?}\n[friction_model.params]\n{params}",
-            so("neuro_fuzzy")
-        ),
-    )
+/// A daemon with the neuro-fuzzy model; `extra` set too.
+fn nf_daemon(instance: &str, extra: Toml) -> String {
+    daemon_config(instance, Toml::new().model("neuro_fuzzy").with(extra))
+}
+
+/// The neuro-fuzzy model's parameter `key`.
+fn nf(key: &str, value: impl Into<TomlValue>) -> Toml {
+    Toml::new().set(&format!("friction_model.params.{key}"), value)
 }
 
 /// The figures of every belt step of a lockstep run with `params`.
-fn step_figures(dir: &Path, tag: &str, plant_extra: &str, params: &str) -> Vec<StepFigures> {
+fn step_figures(dir: &Path, tag: &str, plant_extra: Toml, params: Toml) -> Vec<StepFigures> {
     let case = dir.join(tag);
     std::fs::create_dir(&case).unwrap();
     let instance = unique_instance(tag);
     let run = run_pair(
         &case,
         &plant_config(&instance, 50.0, plant_extra),
-        &(nf_daemon(&instance, params) + &paths_in(dir)),
+        &nf_daemon(&instance, params.with(paths_in(dir))),
     );
     let t = run.plant_trace.column("time_s");
     let steps = figures::steps(
@@ -77,19 +94,19 @@ fn assert_targets(what: &str, steps: &[StepFigures]) {
 fn mined_rules_survive_belt_steps_under_the_composite_law_and_not_under_the_papers() {
     let dir = TempDir::new().unwrap();
     let (rules, _) = mine_identification_rules(dir.path());
-    let rulebase = format!("rulebase = {:?}", rules.display().to_string());
+    let rulebase = nf("rulebase", &rules);
     // The default law is the composite one.
     assert_targets(
         "composite",
-        &step_figures(dir.path(), "steps-composite", STEPS, &rulebase),
+        &step_figures(dir.path(), "steps-composite", steps(), rulebase.clone()),
     );
     assert_targets(
         "composite with sensor noise",
         &step_figures(
             dir.path(),
             "steps-noise",
-            &format!("{STEPS}{NOISE}"),
-            &rulebase,
+            steps().with(noise()),
+            rulebase.clone(),
         ),
     );
     // The paper's law, the same rules: the start-up transient pushes the low-speed rules
@@ -97,8 +114,8 @@ fn mined_rules_survive_belt_steps_under_the_composite_law_and_not_under_the_pape
     let paper = step_figures(
         dir.path(),
         "steps-paper",
-        STEPS,
-        &format!("{rulebase}\nlaw = \"lyapunov\""),
+        steps(),
+        rulebase.with(nf("law", "lyapunov")),
     );
     let to_slow = paper.iter().find(|s| s.speeds_m_per_s.1 == 0.15).unwrap();
     assert!(
@@ -114,8 +131,8 @@ fn from_zero_weights_the_composite_law_settles_within_two_seconds() {
     let instance = unique_instance("tuning-zero");
     let run = run_pair(
         dir.path(),
-        &plant_config(&instance, 10.0, ""),
-        &nf_daemon(&instance, ""),
+        &plant_config(&instance, 10.0, Toml::new()),
+        &nf_daemon(&instance, Toml::new()),
     );
     let settled = figures::settled(
         &run.plant_trace.column("time_s"),
@@ -127,7 +144,7 @@ fn from_zero_weights_the_composite_law_settles_within_two_seconds() {
 
 /// The worst relative error of the learnt curve on [0.05, 1] m/s after a 60 s sweep from
 /// zero weights.
-fn sweep_error(dir: &Path, tag: &str, sensors: &str, params: &str) -> f64 {
+fn sweep_error(dir: &Path, tag: &str, sensors: Toml, params: Toml) -> f64 {
     let case = dir.join(tag);
     std::fs::create_dir(&case).unwrap();
     let instance = unique_instance(tag);
@@ -136,11 +153,20 @@ fn sweep_error(dir: &Path, tag: &str, sensors: &str, params: &str) -> f64 {
         &plant_config(
             &instance,
             65.0,
-            &format!(
-                "[belt]\nprofile = \"sweep\"\nfrom_m_per_s = 0.05\nto_m_per_s = 1.0\nstart_s = 3.0\nend_s = 63.0\n{sensors}"
-            ),
+            Toml::new()
+                .set("belt.profile", "sweep")
+                .set("belt.from_m_per_s", 0.05)
+                .set("belt.to_m_per_s", 1.0)
+                .set("belt.start_s", 3.0)
+                .set("belt.end_s", 63.0)
+                .with(sensors),
         ),
-        &(nf_daemon(&instance, &format!("{params}\nsave_to = \"learnt.toml\"")) + &paths_in(&case)),
+        &nf_daemon(
+            &instance,
+            params
+                .with(nf("save_to", "learnt.toml"))
+                .with(paths_in(&case)),
+        ),
     );
     let (partition, theta) = Rulebase::load(&case.join("learnt.toml"))
         .unwrap()
@@ -154,15 +180,23 @@ fn a_slow_sweep_teaches_the_composite_law_the_whole_curve() {
     let with_sensor = sweep_error(
         dir.path(),
         "sweep-force",
-        "[sensor]\nforce_sensor = true\nforce_noise_n = 0.05\nseed = 5",
-        "",
+        Toml::new()
+            .set("sensor.force_sensor", true)
+            .set("sensor.force_noise_n", 0.05)
+            .set("sensor.seed", 5),
+        Toml::new(),
     );
     assert!(with_sensor < 0.02, "with the force sensor: {with_sensor}");
-    let without = sweep_error(dir.path(), "sweep-observer", "", "");
+    let without = sweep_error(dir.path(), "sweep-observer", Toml::new(), Toml::new());
     assert!(without < 0.02, "from the equation of motion: {without}");
     // The paper's law learns only where the loop is: the rules it passed keep what made
     // the error vanish there, with their neighbours still at zero.
-    let paper = sweep_error(dir.path(), "sweep-paper", "", "law = \"lyapunov\"");
+    let paper = sweep_error(
+        dir.path(),
+        "sweep-paper",
+        Toml::new(),
+        nf("law", "lyapunov"),
+    );
     assert!(paper > 0.2, "the paper's law: {paper}");
 }
 
@@ -173,12 +207,14 @@ fn adaptation_is_held_resumed_and_saved_on_a_running_daemon() {
     let (_plant, daemon) = lockstep_pair(
         dir.path(),
         &instance,
-        &format!(
-            // A calm budget: the swap below must not roll back on a host's stall.
-            "[friction_model]\nplugin = {:?}\n[swap]\n{CALM_BUDGET}\n[trace]\nweights_path = \"weights.csv\"\nweights_every_ticks = 1\n[summary]\njson_path = \"summary.json\"{}",
-            so("neuro_fuzzy"),
-            paths_in(dir.path())
-        ),
+        // A calm budget: the swap below must not roll back on a host's stall.
+        Toml::new()
+            .model("neuro_fuzzy")
+            .calm()
+            .set("trace.weights_path", "weights.csv")
+            .set("trace.weights_every_ticks", 1)
+            .set("summary.json_path", "summary.json")
+            .with(paths_in(dir.path())),
         100,
     );
     let answer = |args: &[&str]| {
