@@ -853,7 +853,7 @@ fn validate_faults(v: &mut Validator, raw: &Raw) -> (FaultConfig, PathsConfig) {
 
 impl DaemonConfig {
     /// The directories of `[paths]`, made where missing (see [`crate::files`]).
-    pub fn dirs(&self) -> Result<crate::files::Dirs, String> {
+    pub fn dirs(&self) -> Result<crate::files::Dirs, crate::files::FileError> {
         crate::files::Dirs::open(&self.paths.models, &self.paths.traces)
     }
 }

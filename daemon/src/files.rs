@@ -35,6 +35,87 @@ impl Place {
     }
 }
 
+/// Why a file a command named, or a directory of `[paths]`, was refused. Each says the
+/// name as given and where files of its kind live.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FileError {
+    /// A directory of `[paths]` cannot be made or used.
+    #[error("{place} {}: {why}", dir.display())]
+    Dir {
+        /// Its key (`[paths] models`).
+        place: &'static str,
+        /// The directory as configured.
+        dir: PathBuf,
+        /// What failed.
+        why: String,
+    },
+    /// The name is no file name inside its directory.
+    #[error("{}: {why} (files are names inside {place} = {})", given.display(), dir.display())]
+    Name {
+        /// The name as given.
+        given: PathBuf,
+        /// What is wrong with it.
+        why: &'static str,
+        /// The directory's key.
+        place: &'static str,
+        /// The directory.
+        dir: PathBuf,
+    },
+    /// A file to read is not there.
+    #[error("{}: no such file in {place} = {}", given.display(), dir.display())]
+    Missing {
+        /// The name as given.
+        given: PathBuf,
+        /// The directory's key.
+        place: &'static str,
+        /// The directory.
+        dir: PathBuf,
+    },
+    /// The file to write exists and is another user's.
+    #[error(
+        "{}: the existing file is not tribod's own (owned by uid {owner}, tribod runs as {me}); remove it or pick a new name",
+        path.display()
+    )]
+    NotOwn {
+        /// The file.
+        path: PathBuf,
+        /// Its owner.
+        owner: u32,
+        /// The user tribod runs as.
+        me: u32,
+    },
+    /// The file to write exists with other hard links.
+    #[error(
+        "{}: the existing file has {links} hard links; remove it or pick a new name",
+        path.display()
+    )]
+    HardLinks {
+        /// The file.
+        path: PathBuf,
+        /// Its links.
+        links: u64,
+    },
+    /// A model's parameters are not TOML.
+    #[error("the model's parameters: {0}")]
+    Params(String),
+    /// A file parameter of a model's.
+    #[error("parameter {key}: {source}")]
+    Parameter {
+        /// The parameter (`rulebase`, `save_to`).
+        key: &'static str,
+        /// What is wrong with the file it names.
+        source: Box<FileError>,
+    },
+    /// A file parameter that is no string.
+    #[error("parameter {key} must be a file name, got {value}")]
+    NotAName {
+        /// The parameter.
+        key: &'static str,
+        /// What it holds.
+        value: String,
+    },
+}
+
 /// The two directories, made absolute and free of links once, at start.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Dirs {
@@ -49,26 +130,23 @@ const NAME_MAX: usize = 255;
 
 impl Dirs {
     /// Creates what is missing (mode 0750) and resolves both.
-    pub fn open(models: &Path, traces: &Path) -> Result<Self, String> {
-        let one = |dir: &Path, place: Place| -> Result<PathBuf, String> {
+    pub fn open(models: &Path, traces: &Path) -> Result<Self, FileError> {
+        let one = |dir: &Path, place: Place| -> Result<PathBuf, FileError> {
+            let refused = |why: String| FileError::Dir {
+                place: place.key(),
+                dir: dir.to_owned(),
+                why,
+            };
             if !dir.exists() {
                 std::fs::DirBuilder::new()
                     .recursive(true)
                     .mode(0o750)
                     .create(dir)
-                    .map_err(|e| {
-                        format!("{} {}: cannot create it: {e}", place.key(), dir.display())
-                    })?;
+                    .map_err(|e| refused(format!("cannot create it: {e}")))?;
             }
-            let real = dir
-                .canonicalize()
-                .map_err(|e| format!("{} {}: {e}", place.key(), dir.display()))?;
+            let real = dir.canonicalize().map_err(|e| refused(e.to_string()))?;
             if !real.is_dir() {
-                return Err(format!(
-                    "{} {}: not a directory",
-                    place.key(),
-                    dir.display()
-                ));
+                return Err(refused("not a directory".into()));
             }
             Ok(real)
         };
@@ -89,15 +167,13 @@ impl Dirs {
     /// The file `given` names in `place`: a bare name, or an absolute path whose
     /// directory is exactly `place`'s. Refused, by name: anything else, a name that starts
     /// with `.`, and an existing entry that is a symbolic link or not a regular file.
-    pub fn name(&self, place: Place, given: &Path) -> Result<PathBuf, String> {
+    pub fn name(&self, place: Place, given: &Path) -> Result<PathBuf, FileError> {
         let dir = self.dir(place);
-        let refuse = |why: String| {
-            format!(
-                "{}: {why} (files are names inside {} = {})",
-                given.display(),
-                place.key(),
-                dir.display()
-            )
+        let refuse = |why: &'static str| FileError::Name {
+            given: given.to_owned(),
+            why,
+            place: place.key(),
+            dir: dir.to_owned(),
         };
         let mut components = given.components();
         let name = match (components.next_back(), components.as_path()) {
@@ -106,58 +182,51 @@ impl Dirs {
                 // The directory part must be the directory itself, links resolved.
                 match rest.canonicalize() {
                     Ok(parent) if parent == dir => name,
-                    _ => return Err(refuse("it is outside the directory".into())),
+                    _ => return Err(refuse("it is outside the directory")),
                 }
             }
-            _ => return Err(refuse("it is not a file name".into())),
+            _ => return Err(refuse("it is not a file name")),
         };
         let text = name.to_string_lossy();
         if text.starts_with('.') || text.len() > NAME_MAX || text.chars().any(char::is_control) {
             return Err(refuse(
-                "a name may not start with '.', hold control characters or pass 255 bytes".into(),
+                "a name may not start with '.', hold control characters or pass 255 bytes",
             ));
         }
         let path = dir.join(name);
         match std::fs::symlink_metadata(&path) {
-            Ok(m) if m.file_type().is_symlink() => Err(refuse("it is a symbolic link".into())),
-            Ok(m) if !m.is_file() => Err(refuse("it is not a regular file".into())),
+            Ok(m) if m.file_type().is_symlink() => Err(refuse("it is a symbolic link")),
+            Ok(m) if !m.is_file() => Err(refuse("it is not a regular file")),
             _ => Ok(path),
         }
     }
 
     /// The file to read for `given` in `place`: it must exist.
-    pub fn to_read(&self, place: Place, given: &Path) -> Result<PathBuf, String> {
+    pub fn to_read(&self, place: Place, given: &Path) -> Result<PathBuf, FileError> {
         let path = self.name(place, given)?;
         if !path.is_file() {
-            return Err(format!(
-                "{}: no such file in {} = {}",
-                given.display(),
-                place.key(),
-                self.dir(place).display()
-            ));
+            return Err(FileError::Missing {
+                given: given.to_owned(),
+                place: place.key(),
+                dir: self.dir(place).to_owned(),
+            });
         }
         Ok(path)
     }
 
     /// The file to write for `given` in `place`: new, or tribod's own (owned by this
     /// process's user, with no other hard link).
-    pub fn to_write(&self, place: Place, given: &Path) -> Result<PathBuf, String> {
+    pub fn to_write(&self, place: Place, given: &Path) -> Result<PathBuf, FileError> {
         let path = self.name(place, given)?;
         if let Ok(m) = std::fs::symlink_metadata(&path) {
             let me = tribo_rt::realtime::effective_uid();
             if m.uid() != me {
-                return Err(format!(
-                    "{}: the existing file is not tribod's own (owned by uid {}, tribod runs as {me}); remove it or pick a new name",
-                    path.display(),
-                    m.uid()
-                ));
+                let owner = m.uid();
+                return Err(FileError::NotOwn { path, owner, me });
             }
             if m.nlink() > 1 {
-                return Err(format!(
-                    "{}: the existing file has {} hard links; remove it or pick a new name",
-                    path.display(),
-                    m.nlink()
-                ));
+                let links = m.nlink();
+                return Err(FileError::HardLinks { path, links });
             }
         }
         Ok(path)
@@ -232,17 +301,23 @@ pub const WRITE_PARAMS: [&str; 1] = ["save_to"];
 
 impl ModelFiles {
     /// Resolves the file parameters of `params` (TOML) against `dirs`.
-    pub fn resolve(params: &str, dirs: &Dirs) -> Result<Self, String> {
+    pub fn resolve(params: &str, dirs: &Dirs) -> Result<Self, FileError> {
         let mut table: toml::Table = params
             .parse()
-            .map_err(|e| format!("the model's parameters: {e}"))?;
+            .map_err(|e: toml::de::Error| FileError::Params(e.to_string()))?;
+        let parameter = |key| {
+            move |e| FileError::Parameter {
+                key,
+                source: Box::new(e),
+            }
+        };
         let mut save_to = None;
         for key in WRITE_PARAMS {
             if let Some(value) = table.remove(key) {
                 let given = file_value(key, &value)?;
                 save_to = Some(
                     dirs.to_write(Place::Models, &given)
-                        .map_err(|e| format!("parameter {key}: {e}"))?,
+                        .map_err(parameter(key))?,
                 );
             }
         }
@@ -252,7 +327,7 @@ impl ModelFiles {
                 let given = file_value(key, value)?;
                 let path = dirs
                     .to_read(Place::Models, &given)
-                    .map_err(|e| format!("parameter {key}: {e}"))?;
+                    .map_err(parameter(key))?;
                 *value = toml::Value::String(path.display().to_string());
                 changed = true;
             }
@@ -260,7 +335,7 @@ impl ModelFiles {
         Ok(Self {
             // Unchanged text stays as given, byte for byte.
             params: if changed {
-                toml::to_string(&table).map_err(|e| format!("the model's parameters: {e}"))?
+                toml::to_string(&table).map_err(|e| FileError::Params(e.to_string()))?
             } else {
                 params.to_owned()
             },
@@ -269,11 +344,14 @@ impl ModelFiles {
     }
 }
 
-fn file_value(key: &str, value: &toml::Value) -> Result<PathBuf, String> {
+fn file_value(key: &'static str, value: &toml::Value) -> Result<PathBuf, FileError> {
     value
         .as_str()
         .map(PathBuf::from)
-        .ok_or_else(|| format!("parameter {key} must be a file name, got {value}"))
+        .ok_or_else(|| FileError::NotAName {
+            key,
+            value: value.to_string(),
+        })
 }
 
 #[cfg(test)]
@@ -307,10 +385,29 @@ mod tests {
             "/",
         ] {
             let e = d.name(Place::Models, Path::new(bad)).unwrap_err();
-            assert!(e.contains("[paths] models"), "{bad}: {e}");
+            assert!(
+                matches!(
+                    e,
+                    FileError::Name {
+                        place: "[paths] models",
+                        ..
+                    }
+                ),
+                "{bad}: {e}"
+            );
+            assert!(e.to_string().contains("[paths] models"), "{bad}: {e}");
         }
         let e = d.name(Place::Traces, &models.join("a.toml")).unwrap_err();
-        assert!(e.contains("outside"), "{e}");
+        assert!(
+            matches!(
+                e,
+                FileError::Name {
+                    why: "it is outside the directory",
+                    ..
+                }
+            ),
+            "{e}"
+        );
     }
 
     #[test]
@@ -319,13 +416,22 @@ mod tests {
         let d = dirs(root.path());
         std::os::unix::fs::symlink(root.path().join("elsewhere"), d.models.join("link")).unwrap();
         let e = d.to_write(Place::Models, Path::new("link")).unwrap_err();
-        assert!(e.contains("symbolic link"), "{e}");
+        assert!(
+            matches!(
+                e,
+                FileError::Name {
+                    why: "it is a symbolic link",
+                    ..
+                }
+            ),
+            "{e}"
+        );
         std::fs::write(root.path().join("outside"), "x").unwrap();
         std::fs::hard_link(root.path().join("outside"), d.models.join("hard")).unwrap();
         let e = d.to_write(Place::Models, Path::new("hard")).unwrap_err();
-        assert!(e.contains("hard links"), "{e}");
+        assert!(matches!(e, FileError::HardLinks { links: 2, .. }), "{e}");
         let e = d.to_read(Place::Models, Path::new("absent")).unwrap_err();
-        assert!(e.contains("no such file"), "{e}");
+        assert!(matches!(e, FileError::Missing { .. }), "{e}");
     }
 
     #[test]
@@ -365,11 +471,26 @@ mod tests {
         assert_eq!(files.save_to, Some(d.models.join("out.toml")));
         let e = ModelFiles::resolve("save_to = \"/var/lib/tribod/pwned.txt\"", &d).unwrap_err();
         assert!(
-            e.starts_with("parameter save_to: /var/lib/tribod/pwned.txt"),
+            matches!(&e, FileError::Parameter { key: "save_to", source }
+                if matches!(**source, FileError::Name { .. })),
+            "{e}"
+        );
+        assert!(
+            e.to_string()
+                .starts_with("parameter save_to: /var/lib/tribod/pwned.txt"),
             "{e}"
         );
         let e = ModelFiles::resolve("rulebase = 3", &d).unwrap_err();
-        assert!(e.contains("must be a file name"), "{e}");
+        assert!(
+            matches!(
+                e,
+                FileError::NotAName {
+                    key: "rulebase",
+                    ..
+                }
+            ),
+            "{e}"
+        );
         let plain = "rules = 7 # as given\n";
         assert_eq!(ModelFiles::resolve(plain, &d).unwrap().params, plain);
     }

@@ -40,8 +40,8 @@ pub enum PluginError {
     #[error(transparent)]
     Create(#[from] CreateError),
     /// A directory of `[paths]` cannot be made or read.
-    #[error("{0}")]
-    Files(String),
+    #[error(transparent)]
+    Files(crate::files::FileError),
     /// The pre-flight refused the library (see [`crate::guard::preflight`]).
     #[error(transparent)]
     Preflight(#[from] crate::guard::preflight::PreflightError),

@@ -165,6 +165,9 @@ pub enum TrialError {
     /// The child refused the library itself (a load or create error), with its reason.
     #[error("{0}")]
     Refused(String),
+    /// The host refused the files the model's parameters name.
+    #[error(transparent)]
+    Files(crate::files::FileError),
     /// The child was killed by a signal.
     #[error("{}", signal_text(*.signal, *.step))]
     Signal {
@@ -236,7 +239,7 @@ fn exit_text(status: i32, step: Step) -> String {
 pub fn trial(
     settings: &Settings,
     file: &Path,
-    params_for: impl FnOnce(&str) -> Result<ModelFiles, String>,
+    params_for: impl FnOnce(&str) -> Result<ModelFiles, crate::files::FileError>,
     context: &ModelContext,
 ) -> Result<TrialReport, TrialError> {
     let started = Instant::now();
@@ -281,7 +284,7 @@ pub fn trial(
     // Not joined: a grandchild could hold the pipe open; the thread ends when it closes.
     drop(reader);
     if let Some(why) = talk.host_refusal {
-        return Err(TrialError::Refused(why));
+        return Err(TrialError::Files(why));
     }
     heard?;
     let step = talk.step.unwrap_or(Step::Map);
@@ -315,7 +318,7 @@ struct Conversation<F> {
     params_for: Option<F>,
     files: ModelFiles,
     /// The host refused the model's parameters (its files).
-    host_refusal: Option<String>,
+    host_refusal: Option<crate::files::FileError>,
     step: Option<Step>,
     findings: Vec<String>,
     refusal: Option<String>,
@@ -323,7 +326,7 @@ struct Conversation<F> {
     deadline: Instant,
 }
 
-impl<F: FnOnce(&str) -> Result<ModelFiles, String>> Conversation<F> {
+impl<F: FnOnce(&str) -> Result<ModelFiles, crate::files::FileError>> Conversation<F> {
     /// Reads the child's lines until it closes its stdout (Ok) or a step outlasts
     /// `step_limit` (the child killed).
     fn listen(
@@ -560,7 +563,7 @@ pub fn load(
     path: &Path,
     stage_dir: &Path,
     pin: Option<&str>,
-    params_for: impl FnOnce(&str) -> Result<ModelFiles, String>,
+    params_for: impl FnOnce(&str) -> Result<ModelFiles, crate::files::FileError>,
     context: &ModelContext,
     gate: impl FnOnce(&Staged) -> Result<(), String>,
 ) -> Result<(Library, TrialReport), PreflightError> {
