@@ -152,7 +152,7 @@ fn a_live_swap_refuses_each_load_time_defect_while_the_loop_ticks() {
         Toml::new()
             .set("swap.stage_dir", &stage)
             .set("swap.trial_step_ms", STEP_MS)
-            .set("friction_model.plugin", &plugin("stribeck"))
+            .set("friction_model.plugin", plugin("stribeck"))
             .set("security.plugin_dirs", [bin_dir(), dir.path().to_owned()])
             .traced("daemon.csv"),
         500,
