@@ -75,35 +75,37 @@ impl Container {
             nspawn,
         };
         let pid = container.nspawn.id();
-        let booting = Instant::now();
-        loop {
-            // nspawn's child that runs systemd (it forks helpers before it, and they go).
-            container.leader = sh_status(&format!("pgrep -P {pid} -x systemd"))
-                .1
-                .lines()
-                .find_map(|l| l.trim().parse().ok())
-                .unwrap_or(0);
-            let state = if container.leader == 0 {
-                "no PID 1 yet".to_owned()
-            } else {
-                container.run_status("systemctl is-system-running").1
-            };
-            if matches!(state.trim(), "running" | "degraded") {
-                break;
-            }
-            if booting.elapsed() > Duration::from_secs(120) {
-                let log = |name: &str| {
-                    std::fs::read_to_string(container.dir.join(name)).unwrap_or_default()
+        let last = std::cell::RefCell::new(String::new());
+        let dir = container.dir.clone();
+        eventually_else(
+            "systemd booted",
+            Duration::from_secs(120),
+            || {
+                // nspawn's child that runs systemd (it forks helpers before it, and they go).
+                container.leader = sh_status(&format!("pgrep -P {pid} -x systemd"))
+                    .1
+                    .lines()
+                    .find_map(|l| l.trim().parse().ok())
+                    .unwrap_or(0);
+                let state = if container.leader == 0 {
+                    "no PID 1 yet".to_owned()
+                } else {
+                    container.run_status("systemctl is-system-running").1
                 };
-                panic!(
-                    "systemd did not boot within 120 s (PID 1 is {}): {state}\n{}\n{}",
-                    container.leader,
+                let booted = matches!(state.trim(), "running" | "degraded");
+                *last.borrow_mut() = format!("PID 1 is {}: {state}", container.leader);
+                booted
+            },
+            || {
+                let log = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+                format!(
+                    "{}\n{}\n{}",
+                    last.borrow(),
                     log("nspawn.log"),
                     log("console.log")
-                );
-            }
-            std::thread::sleep(Duration::from_millis(500));
-        }
+                )
+            },
+        );
         container
     }
 
@@ -319,18 +321,16 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
 
     // status as user tribo.
     let ctl = "runuser -u tribo -- /usr/bin/triboctl --instance rig1 --json";
-    let mut last = String::new();
-    let since = Instant::now();
-    while !last.contains("\"ticks\"") {
-        assert!(
-            since.elapsed() < Duration::from_secs(60),
-            "no stats under the unit: {last}\n{}\n{}",
-            c.journal("tribo-plant"),
-            c.journal("tribod")
-        );
-        std::thread::sleep(Duration::from_millis(500));
-        last = c.run_status(&format!("{ctl} stats")).1;
-    }
+    eventually_else(
+        "stats under the unit",
+        Duration::from_secs(60),
+        || {
+            c.run_status(&format!("{ctl} stats"))
+                .1
+                .contains("\"ticks\"")
+        },
+        || format!("{}\n{}", c.journal("tribo-plant"), c.journal("tribod")),
+    );
     let status = c.run(&format!("{ctl} status"));
     let status: serde_json::Value = serde_json::from_str(&status).unwrap();
     assert_eq!(status["model"]["name"], "neuro-fuzzy", "{status}");
@@ -375,21 +375,18 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
          && systemctl enable --now tribo-bridge",
     );
     let remote = "/usr/bin/triboctl --remote tcp/127.0.0.1:7447 --rig rig1 --instance rig1 --json";
-    let mut answer = (false, String::new());
-    let since = Instant::now();
-    while !answer.0 {
-        assert!(
-            since.elapsed() < Duration::from_secs(60),
-            "no remote status: {}\n{}",
-            answer.1,
-            c.journal("tribo-bridge")
-        );
-        std::thread::sleep(Duration::from_millis(500));
-        answer = c.run_status(&format!(
-            "{remote} --user alice --password-file /root/alice.password status"
-        ));
-    }
-    let status: serde_json::Value = serde_json::from_str(&answer.1).unwrap();
+    let answer = eventually_else(
+        "a remote status",
+        Duration::from_secs(60),
+        || {
+            let (ok, text) = c.run_status(&format!(
+                "{remote} --user alice --password-file /root/alice.password status"
+            ));
+            ok.then_some(text)
+        },
+        || c.journal("tribo-bridge"),
+    );
+    let status: serde_json::Value = serde_json::from_str(&answer).unwrap();
     assert_eq!(status["model"]["name"], "neuro-fuzzy", "{status}");
     let bridge = c.journal("tribo-bridge");
     assert!(

@@ -733,7 +733,18 @@ impl<T> Happened for Option<T> {
 pub fn eventually<H: Happened>(
     what: &str,
     watchdog: Duration,
+    check: impl FnMut() -> H,
+) -> H::Value {
+    eventually_else(what, watchdog, check, String::new)
+}
+
+/// [`eventually`], with `context` (logs, the last answer) in the panic.
+#[track_caller]
+pub fn eventually_else<H: Happened>(
+    what: &str,
+    watchdog: Duration,
     mut check: impl FnMut() -> H,
+    context: impl FnOnce() -> String,
 ) -> H::Value {
     let deadline = Instant::now() + watchdog;
     let mut pause = Duration::from_millis(10);
@@ -741,10 +752,9 @@ pub fn eventually<H: Happened>(
         if let Some(value) = check().happened() {
             return value;
         }
-        assert!(
-            Instant::now() < deadline,
-            "never saw {what} within {watchdog:?}"
-        );
+        if Instant::now() >= deadline {
+            panic!("never saw {what} within {watchdog:?}\n{}", context());
+        }
         std::thread::sleep(pause);
         pause = (pause * 2).min(Duration::from_millis(200));
     }
