@@ -61,6 +61,9 @@ pub enum ControlError {
     /// The trace writer thread has ended.
     #[error("the trace writer is gone")]
     WriterGone,
+    /// The quarantine list refused the change, or cannot be read.
+    #[error(transparent)]
+    Quarantine(#[from] crate::guard::crash::QuarantineError),
 }
 
 impl ControlError {
@@ -76,6 +79,7 @@ impl ControlError {
             Self::Loop { .. } | Self::Refused(_) => Refusal::Declined,
             Self::Faulted(_) => Refusal::Faulted,
             Self::WriterGone => Refusal::WriterGone,
+            Self::Quarantine(_) => Refusal::Declined,
         }
     }
 

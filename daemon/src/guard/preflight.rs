@@ -565,7 +565,7 @@ pub fn load(
     pin: Option<&str>,
     params_for: impl FnOnce(&str) -> Result<ModelFiles, crate::files::FileError>,
     context: &ModelContext,
-    gate: impl FnOnce(&Staged) -> Result<(), String>,
+    gate: impl FnOnce(&Staged) -> Result<(), crate::guard::crash::QuarantineError>,
 ) -> Result<(Library, TrialReport), PreflightError> {
     let staged = Staged::copy(path, stage_dir, pin)?;
     gate(&staged).map_err(|reason| PreflightError::Gate {
@@ -605,7 +605,7 @@ pub enum PreflightError {
         /// The path given.
         path: PathBuf,
         /// Why.
-        reason: String,
+        reason: crate::guard::crash::QuarantineError,
     },
     /// The trial in the child refused it.
     #[error("plugin {path}: refused by the pre-flight: {reason}")]

@@ -48,7 +48,7 @@ use tribo_rt::process::Evidence;
 
 use durable::{Durable, read_or_set_aside, remove_abandoned_writes, unix_now, write_json};
 pub use lock::InstanceLock;
-pub use quarantine::Quarantine;
+pub use quarantine::{Quarantine, QuarantineError};
 pub use record::{ActiveModel, UNEXPLAINED_LIMIT, UNEXPLAINED_WINDOW_S};
 use record::{Mapped, Record, Unexplained};
 use verdict::{count_unexplained, judge};
@@ -123,16 +123,19 @@ impl CrashMemory {
             _lock: lock,
         };
         if let Some(crash) = memory.previous.as_ref().filter(|c| c.blamed) {
-            memory.quarantine.add(QuarantineEntry {
-                sha256: crash.sha256.clone().unwrap_or_default(),
-                model: crash.model.clone().unwrap_or_default(),
-                path: crash.path.clone().unwrap_or_default(),
-                reason: format!(
-                    "tribod (pid {}) ended abnormally while it was mapped, generation {}: {}",
-                    crash.pid, crash.generation, crash.cause
-                ),
-                since_unix_s: now,
-            })?;
+            memory
+                .quarantine
+                .add(QuarantineEntry {
+                    sha256: crash.sha256.clone().unwrap_or_default(),
+                    model: crash.model.clone().unwrap_or_default(),
+                    path: crash.path.clone().unwrap_or_default(),
+                    reason: format!(
+                        "tribod (pid {}) ended abnormally while it was mapped, generation {}: {}",
+                        crash.pid, crash.generation, crash.cause
+                    ),
+                    since_unix_s: now,
+                })
+                .map_err(|e| e.to_string())?;
         }
         memory.write()?;
         Ok(memory)
@@ -343,9 +346,14 @@ mod tests {
             crash.cause
         );
         let refused = second.quarantine().gate("AB12").unwrap_err();
-        assert!(refused.contains("is quarantined"), "{refused}");
         assert!(
-            refused.contains("triboctl quarantine clear ab12"),
+            matches!(&refused, QuarantineError::Quarantined(q) if q.sha256 == "ab12"),
+            "{refused}"
+        );
+        assert!(
+            refused
+                .to_string()
+                .contains("triboctl quarantine clear ab12"),
             "{refused}"
         );
         assert!(second.quarantine().gate("cd34").is_ok());
@@ -357,11 +365,9 @@ mod tests {
         assert!(third.previous_crash().is_none());
         let quarantine = third.quarantine();
         assert_eq!(quarantine.list().unwrap().len(), 1);
-        assert!(
-            quarantine
-                .clear("cd34")
-                .unwrap_err()
-                .contains("not quarantined")
+        assert_eq!(
+            quarantine.clear("cd34").unwrap_err(),
+            QuarantineError::NotQuarantined("cd34".into())
         );
         assert_eq!(quarantine.clear("ab12").unwrap().model, "misbehave");
         assert!(quarantine.gate("ab12").is_ok());

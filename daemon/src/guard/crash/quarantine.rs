@@ -7,6 +7,23 @@ use tribo_protocol::control::QuarantineEntry;
 
 use super::durable::{Durable, read_json, read_or_set_aside, remove_abandoned_writes, write_json};
 
+/// Why a quarantine question or change failed, or a library was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum QuarantineError {
+    /// The library is quarantined: refused, naming the crash and the way out.
+    #[error(
+        "SHA-256 {} ({}) is quarantined: {}; clear it with `triboctl quarantine clear {}`",
+        .0.sha256, .0.model, .0.reason, .0.sha256
+    )]
+    Quarantined(Box<QuarantineEntry>),
+    /// `quarantine clear` of a library that is not quarantined.
+    #[error("SHA-256 {0} is not quarantined")]
+    NotQuarantined(String),
+    /// The list could not be read or written: the file and why.
+    #[error("{0}")]
+    File(String),
+}
+
 /// The quarantine: `<state_dir>/quarantine.json`, shared by the instances of one state
 /// directory (a library that killed one daemon is not trusted by the others). A change is
 /// made under an exclusive `flock` of `quarantine.lock`, so two instances never lose each
@@ -25,31 +42,31 @@ impl Quarantine {
     }
 
     /// Every quarantined library, oldest first.
-    pub fn list(&self) -> Result<Vec<QuarantineEntry>, String> {
-        Ok(read_json(&self.path)?.unwrap_or_default())
+    pub fn list(&self) -> Result<Vec<QuarantineEntry>, QuarantineError> {
+        Ok(read_json(&self.path)
+            .map_err(QuarantineError::File)?
+            .unwrap_or_default())
     }
 
     /// Refuses a library whose hash is quarantined, naming the crash.
-    pub fn gate(&self, sha256: &str) -> Result<(), String> {
+    pub fn gate(&self, sha256: &str) -> Result<(), QuarantineError> {
         match self
             .list()?
             .into_iter()
             .find(|q| q.sha256.eq_ignore_ascii_case(sha256))
         {
             None => Ok(()),
-            Some(q) => Err(format!(
-                "SHA-256 {} ({}) is quarantined: {}; clear it with `triboctl quarantine clear {}`",
-                q.sha256, q.model, q.reason, q.sha256
-            )),
+            Some(q) => Err(QuarantineError::Quarantined(Box::new(q))),
         }
     }
 
     /// Runs `change` on the list under the quarantine's lock, and writes what it returns.
     fn change<R>(
         &self,
-        change: impl FnOnce(&mut Vec<QuarantineEntry>) -> Result<R, String>,
-    ) -> Result<R, String> {
-        let named = |e: std::io::Error| format!("{}: {e}", self.path.display());
+        change: impl FnOnce(&mut Vec<QuarantineEntry>) -> Result<R, QuarantineError>,
+    ) -> Result<R, QuarantineError> {
+        let named =
+            |e: std::io::Error| QuarantineError::File(format!("{}: {e}", self.path.display()));
         let lock = File::options()
             .write(true)
             .create(true)
@@ -70,7 +87,7 @@ impl Quarantine {
         Ok(result)
     }
 
-    pub(super) fn add(&self, entry: QuarantineEntry) -> Result<(), String> {
+    pub(super) fn add(&self, entry: QuarantineEntry) -> Result<(), QuarantineError> {
         self.change(|all| {
             if !all.iter().any(|q| q.sha256 == entry.sha256) {
                 all.push(entry);
@@ -80,13 +97,13 @@ impl Quarantine {
     }
 
     /// Lifts the quarantine of `sha256`; returns the entry removed.
-    pub fn clear(&self, sha256: &str) -> Result<QuarantineEntry, String> {
+    pub fn clear(&self, sha256: &str) -> Result<QuarantineEntry, QuarantineError> {
         let entry = self.change(|all| {
             let Some(at) = all
                 .iter()
                 .position(|q| q.sha256.eq_ignore_ascii_case(sha256))
             else {
-                return Err(format!("SHA-256 {sha256} is not quarantined"));
+                return Err(QuarantineError::NotQuarantined(sha256.to_owned()));
             };
             Ok(all.remove(at))
         })?;
