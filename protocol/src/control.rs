@@ -26,8 +26,7 @@ pub const STATUS_OK: u32 = 0;
 /// and on the zenoh network the schema of the reply's encoding (`text/plain;busy`). The
 /// text beside it says why, for a person; a program branches on the kind. Nothing
 /// changed in any of them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]
 pub enum Refusal {
     /// A refusal without a kind: what a daemon older than the kinds sends (status 1), or
@@ -126,6 +125,13 @@ impl Refusal {
 impl core::fmt::Display for Refusal {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+/// As its [`Refusal::name`]: the names are declared once, there.
+impl Serialize for Refusal {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(self.name())
     }
 }
 
