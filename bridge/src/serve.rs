@@ -23,7 +23,6 @@ use tribo_rt::control::ControlClient;
 use tribo_rt::feed::{Feed, FeedSubscriber};
 use tribo_rt::recording::{message, plant_ns};
 use zenoh::Wait;
-use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
@@ -287,7 +286,7 @@ fn reply(query: &Query, key: &str, answer: Result<String, Refused>) {
         Ok(text) => query.reply(key, text).wait(),
         Err(refused) => query
             .reply_err(refused.reason)
-            .encoding(Encoding::TEXT_PLAIN.with_schema(refused.kind.name()))
+            .encoding(tribo_remote::refusal::encoding(refused.kind))
             .wait(),
     };
     if let Err(e) = sent {

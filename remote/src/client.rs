@@ -7,7 +7,7 @@
 
 use std::time::{Duration, Instant};
 
-use tribo_protocol::control::{Refusal, Refused};
+use tribo_protocol::control::Refused;
 use zenoh::Wait;
 use zenoh::query::{QueryTarget, Reply};
 
@@ -60,7 +60,7 @@ pub struct Remote {
 }
 
 /// A reply's answer, or its refusal: the kind from its encoding's schema
-/// (`text/plain;busy`), [`Refusal::Unknown`] from a bridge that sends none.
+/// (see [`crate::refusal`]).
 fn text_of(reply: &Reply) -> Result<String, Refused> {
     match reply.result() {
         Ok(sample) => Ok(sample.payload().try_to_string().map_or_else(
@@ -68,10 +68,7 @@ fn text_of(reply: &Reply) -> Result<String, Refused> {
             |t| t.into_owned(),
         )),
         Err(e) => {
-            let encoding = e.encoding().to_string();
-            let kind = encoding
-                .split_once(';')
-                .map_or(Refusal::Unknown, |(_, schema)| Refusal::named(schema));
+            let kind = crate::refusal::kind(e.encoding());
             let reason = e.payload().try_to_string().map_or_else(
                 |e| format!("<a refusal that is not UTF-8: {e}>"),
                 |t| t.into_owned(),

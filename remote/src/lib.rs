@@ -1,7 +1,7 @@
 //! What a rig's `tribo-bridge` and an engineer's `triboctl --remote` share over zenoh: the
 //! key expressions of an instance ([`keys`]), the session settings ([`session`]), the
-//! lab's users and roles ([`access`]), and the client that sends a request and waits for
-//! its answer ([`client`]).
+//! lab's users and roles ([`access`]), how a refusal travels ([`refusal`]), and the client
+//! that sends a request and waits for its answer ([`client`]).
 //!
 //! It links zenoh and nothing of the bridge's servers (HTTP, WebSocket, Foxglove), so
 //! `triboctl` carries only what a client needs.
@@ -10,6 +10,7 @@
 
 pub mod access;
 pub mod client;
+pub mod refusal;
 pub mod session;
 
 /// The key expressions of one instance on the zenoh network.
