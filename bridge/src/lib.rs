@@ -23,6 +23,7 @@
 
 pub mod board;
 pub mod config;
+pub mod daemon;
 pub mod live;
 pub mod metrics;
 pub mod serve;

@@ -39,10 +39,11 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tokio_tungstenite::tungstenite::http::{HeaderValue, StatusCode};
 use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
-use tribo_protocol::control::{LiveKey, Request as Command, SetAnswer};
+use tribo_protocol::control::{LiveKey, Refusal, Request as Command, SetAnswer};
 use tribo_rt::recording::message;
 
 use crate::board::Board;
+use crate::daemon::Daemon;
 
 /// The WebSocket subprotocols the view speaks, preferred first: the SDK's name for
 /// protocol v1, and the name the older Foxglove clients offer for the same.
@@ -617,8 +618,9 @@ async fn look_up_missing(ctx: &Context) {
         let asked = instance.clone();
         let status = tokio::task::spawn_blocking(move || {
             let text = serde_json::to_string(&Command::Status).expect("plain data");
-            let client = tribo_rt::control::ControlClient::connect(&asked).ok()?;
-            let answer = client.request(&text, crate::board::LOOK_WAIT).ok()?.ok()?;
+            let answer = Daemon::default()
+                .ask(&asked, &text, crate::board::LOOK_WAIT)
+                .ok()?;
             serde_json::from_str::<tribo_protocol::control::StatusAnswer>(&answer).ok()
         })
         .await;
@@ -702,15 +704,16 @@ async fn set_parameters(ctx: &Context, parameters: Vec<Parameter>) -> Result<(),
         tracing::info!(%instance, %user, "live view: set {text}");
         let timeout = ctx.request_timeout;
         let asked = instance.clone();
-        let answer = tokio::task::spawn_blocking(move || {
-            let client = tribo_rt::control::ControlClient::connect(&asked)
-                .map_err(|e| format!("no tribod answers on instance {asked:?}: {e}"))?;
-            client
-                .request(&text, timeout)
-                .map_err(|e| format!("instance {asked:?}: {e}"))
-        })
-        .await
-        .map_err(|e| format!("set: {e}"))??;
+        let answer =
+            tokio::task::spawn_blocking(move || Daemon::default().ask(&asked, &text, timeout))
+                .await
+                .map_err(|e| format!("set: {e}"))?;
+        // No answer is no request the daemon refused: not counted.
+        if let Err(why) = &answer
+            && why.kind == Refusal::Unreachable
+        {
+            return Err(why.reason.clone());
+        }
         crate::board::count_request(&ctx.board, &instance, "set", answer.is_ok());
         let answer = answer.map_err(|why| format!("instance {instance}: {why}"))?;
         if let Ok(set) = serde_json::from_str::<SetAnswer>(&answer) {

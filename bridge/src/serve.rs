@@ -19,7 +19,6 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use tribo_protocol::control::{Authority, Refusal, Refused, Request};
 use tribo_protocol::{EventSample, TelemetrySample, WeightsSample};
-use tribo_rt::control::ControlClient;
 use tribo_rt::feed::{Feed, FeedSubscriber};
 use tribo_rt::recording::{message, plant_ns};
 use zenoh::Wait;
@@ -27,6 +26,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
 use crate::board::{Board, LOOK_WAIT, with_seen};
+use crate::daemon::Daemon;
 use crate::live::Kind;
 use tribo_remote::access::Roles;
 use tribo_remote::keys;
@@ -255,29 +255,6 @@ fn refusal(me: &Instance, user: &str, command: &str) -> Option<String> {
     ))
 }
 
-struct Daemon {
-    client: Option<ControlClient>,
-}
-
-impl Daemon {
-    /// Asks the instance: its answer, its refusal, or ([`Refusal::Unreachable`]) why
-    /// there was no answer.
-    fn ask(&mut self, instance: &str, text: &str, timeout: Duration) -> Result<String, Refused> {
-        let unreachable = |why: String| Refused::new(Refusal::Unreachable, why);
-        if self.client.is_none() {
-            self.client = Some(ControlClient::connect(instance).map_err(|e| {
-                unreachable(format!("no tribod answers on instance {instance:?}: {e}"))
-            })?);
-        }
-        let client = self.client.as_ref().expect("connected above");
-        client.request(text, timeout).unwrap_or_else(|e| {
-            // A daemon that restarted has a new server port: connect again next time.
-            self.client = None;
-            Err(unreachable(format!("instance {instance:?}: {e}")))
-        })
-    }
-}
-
 /// Answers `query` on `key`, the queryable's own key (a query may be a wildcard:
 /// `tribo/**/status` is answered by every instance, each on its own key). A refusal's
 /// kind is its encoding's schema (`text/plain;busy`).
@@ -374,7 +351,7 @@ fn serve_requests(me: &Instance) {
     };
     let mut server = Server {
         me,
-        daemon: Daemon { client: None },
+        daemon: Daemon::default(),
         status_text: serde_json::to_string(&Request::Status).expect("plain data"),
         stats_text: serde_json::to_string(&Request::Stats).expect("plain data"),
         jobs,
@@ -575,7 +552,7 @@ fn run_commands(
     queue: &std::sync::mpsc::Receiver<Job>,
     events: &zenoh::pubsub::Publisher<'_>,
 ) {
-    let mut daemon = Daemon { client: None };
+    let mut daemon = Daemon::default();
     while let Ok(job) = queue.recv() {
         let name = job.request.name();
         let changing = job.request.changes_rig();
