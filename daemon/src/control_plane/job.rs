@@ -80,7 +80,7 @@ pub struct Job {
 
 impl Job {
     /// Takes the loop's answer to this job from `report`, if it is one.
-    pub fn offer(&mut self, report: &Report) -> bool {
+    pub fn offer(&mut self, report: &Report) {
         let generation = self.generation;
         let outcome = match report {
             Report::Activated {
@@ -96,10 +96,9 @@ impl Job {
             Report::Refused { generation: g, why } if *g == Some(generation) => {
                 Outcome::Refused(why.to_string())
             }
-            _ => return false,
+            _ => return,
         };
         self.outcome = Some(outcome);
-        true
     }
 }
 
