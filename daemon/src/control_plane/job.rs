@@ -34,7 +34,7 @@ pub struct Sent {
     pub prepared: u64,
     /// When the command went to the loop, ns.
     pub sent: u64,
-    /// The loop's tick count when it was sent.
+    /// The loop's tick count when it was sent: the trial began there.
     pub ticks: u64,
     /// What copying, hashing, mapping and checking the library cost.
     pub cost: tribo_plugin_api::host::LoadCost,
@@ -60,8 +60,6 @@ pub struct Job {
     pub subject: String,
     pub started: Instant,
     pub shadow_ticks: u64,
-    /// The loop's tick count when the trial began (the swap sent).
-    pub ticks_at_send: u64,
     /// The generation on trial.
     pub generation: u64,
     /// `swap-cancel` asked for it.
@@ -174,7 +172,7 @@ impl Manager {
                 .counted
                 .ticks
                 .load(Ordering::Relaxed)
-                .saturating_sub(j.ticks_at_send)
+                .saturating_sub(j.sent.ticks)
                 .min(j.shadow_ticks);
             JobStatus {
                 command: j.command.to_owned(),

@@ -64,7 +64,6 @@ impl Manager {
                     subject: order.plugin.display().to_string(),
                     started,
                     shadow_ticks: order.shadow_ticks,
-                    ticks_at_send: sent.ticks,
                     generation,
                     cancel: false,
                     cancel_sent: false,
