@@ -249,10 +249,7 @@ fn one_run_in<T>(
     };
     daemon.map_err(|e| anyhow::anyhow!("{e} (logs in {})", dir.display()))?;
     let during = during.map_err(|e| anyhow::anyhow!("{e:#} (logs in {})", dir.display()))?;
-    let mut run = read_run(opts, &dir, plant_cfg.is_some())?;
-    run.name = name.to_owned();
-    run.daemon_config = daemon_cfg;
-    run.plant_config = plant_cfg;
+    let run = read_run(opts, name, &dir, daemon_cfg, plant_cfg)?;
     Ok((run, during))
 }
 
@@ -303,8 +300,16 @@ fn start_plant(
     Ok((plant, cfg))
 }
 
-/// A finished run's figures, from the summaries in `dir` (the plant's, when it ran).
-fn read_run(opts: &Options, dir: &Path, with_plant: bool) -> anyhow::Result<Run> {
+/// A finished run's figures, from the summaries in `dir` (the plant's, when it ran), with
+/// the configs it ran with.
+fn read_run(
+    opts: &Options,
+    name: &str,
+    dir: &Path,
+    daemon_config: String,
+    plant_config: Option<String>,
+) -> anyhow::Result<Run> {
+    let with_plant = plant_config.is_some();
     let period_ms = 1e3 / opts.rate_hz;
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json"))?)?;
@@ -321,7 +326,7 @@ fn read_run(opts: &Options, dir: &Path, with_plant: bool) -> anyhow::Result<Run>
         .and_then(|p| serde_json::from_value(p["round_trip_recorded"].clone()).ok())
         .unwrap_or_default();
     Ok(Run {
-        name: String::new(),
+        name: name.to_owned(),
         ticks: summary["ticks"].as_u64().unwrap_or(0),
         expected_ticks: (opts.duration_s * opts.rate_hz).round() as u64,
         deadline_misses: summary["deadline_misses"].as_u64().unwrap_or(0),
@@ -340,8 +345,8 @@ fn read_run(opts: &Options, dir: &Path, with_plant: bool) -> anyhow::Result<Run>
             .unwrap_or(1) as f64
             * period_ms
             / 1e3,
-        daemon_config: String::new(),
-        plant_config: None,
+        daemon_config,
+        plant_config,
         realtime_granted: summary["realtime"].clone(),
     })
 }
