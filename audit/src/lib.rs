@@ -19,11 +19,27 @@
 //! and its loop thread opens a [`Scope`] around the loop. Other threads count nothing and
 //! pay one thread-local read per allocation.
 //!
-//! Allocations inside iceoryx2's calls (the endpoint's send and receive) are counted
-//! apart ([`in_ipc`]): iceoryx2 0.10 allocates one 48-byte `Rc` per loaned sample
+//! The first allocation of tribo's own in a scope is also caught in the act: its size and
+//! the return addresses of its stack are kept (an unwind into a fixed array, no
+//! allocation), and [`Scope::end`]'s [`Allocations::first`] names its caller. The
+//! addresses are symbolised only when asked ([`First::caller`], [`First::frames`]), off
+//! the loop.
+//!
+//! ```
+//! # #[global_allocator]
+//! # static ALLOCATOR: tribo_audit::Counting = tribo_audit::Counting;
+//! let scope = tribo_audit::Scope::begin();
+//! drop(std::hint::black_box(vec![0u8; 24]));
+//! let first = scope.end().unwrap().first.unwrap();
+//! assert_eq!(first.size, 24);
+//! ```
+//!
+//! Allocations inside iceoryx2's calls (the endpoint's send, receive and notify) are
+//! counted apart ([`in_ipc`]): iceoryx2 0.10 allocates one 48-byte `Rc` per loaned sample
 //! (`Publisher::loan_uninit`, for the sample's shared state), which no call of its public
 //! API avoids, and sets up a connection to a peer's port that appeared inside the next
-//! send or receive. They are reported beside tribo's own, which must be none. A plugin library has its own allocator (its own
+//! send, receive or notify (a notifier connects a listener that was created after it on
+//! its next `notify`). They are reported beside tribo's own, which must be none. A plugin library has its own allocator (its own
 //! copy of the standard library), so what a plugin allocates inside its calls is not seen
 //! here: that is the plugins' own tests' to show.
 
@@ -33,6 +49,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+/// How many return addresses of the first allocation's stack are kept.
+const FRAMES: usize = 48;
+
 thread_local! {
     // Const-initialised and without destructors: reading them never allocates.
     static COUNTING: Cell<bool> = const { Cell::new(false) };
@@ -40,6 +59,11 @@ thread_local! {
     static IN_IPC: Cell<bool> = const { Cell::new(false) };
     static IPC_ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
     static FREES: Cell<u64> = const { Cell::new(0) };
+    /// The scope's first allocation of tribo's own has been caught.
+    static CAUGHT: Cell<bool> = const { Cell::new(false) };
+    /// Set while the stack is walked: what the walk allocates is not counted.
+    static WALKING: Cell<bool> = const { Cell::new(false) };
+    static FIRST: Cell<Option<First>> = const { Cell::new(None) };
 }
 
 /// Set by the first allocation through [`Counting`]: the binary audits.
@@ -49,20 +73,45 @@ static INSTALLED: AtomicBool = AtomicBool::new(false);
 /// threads in a [`Scope`] counted.
 pub struct Counting;
 
-fn count() {
+fn count(size: usize) {
     if !INSTALLED.load(Ordering::Relaxed) {
         INSTALLED.store(true, Ordering::Relaxed);
     }
-    let _ = COUNTING.try_with(|on| {
-        if on.get() {
-            let counter = if IN_IPC.try_with(Cell::get).unwrap_or(false) {
-                &IPC_ALLOCATIONS
-            } else {
-                &ALLOCATIONS
-            };
-            let _ = counter.try_with(|n| n.set(n.get() + 1));
-        }
-    });
+    let counting = COUNTING.try_with(Cell::get).unwrap_or(false);
+    if !counting || WALKING.try_with(Cell::get).unwrap_or(true) {
+        return;
+    }
+    if IN_IPC.try_with(Cell::get).unwrap_or(false) {
+        let _ = IPC_ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
+        return;
+    }
+    let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
+    if !CAUGHT.try_with(Cell::get).unwrap_or(true) {
+        CAUGHT.with(|c| c.set(true));
+        catch(size);
+    }
+}
+
+/// Keeps the return addresses of the current stack as the scope's first allocation.
+#[inline(never)]
+fn catch(size: usize) {
+    WALKING.with(|w| w.set(true));
+    let mut first = First {
+        size,
+        frames: [0; FRAMES],
+        len: 0,
+    };
+    // SAFETY: the walk runs on this thread alone and is not re-entered: the allocator
+    // calls it once a scope, with WALKING set against any allocation inside it.
+    unsafe {
+        backtrace::trace_unsynchronized(|frame| {
+            first.frames[first.len] = frame.ip() as usize;
+            first.len += 1;
+            first.len < FRAMES
+        });
+    }
+    FIRST.with(|f| f.set(Some(first)));
+    WALKING.with(|w| w.set(false));
 }
 
 fn count_free() {
@@ -78,13 +127,13 @@ fn count_free() {
 // allocator hands out.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
+        count(layout.size());
         // SAFETY: the caller upholds `GlobalAlloc::alloc`'s contract, which is System's.
         unsafe { System.alloc(layout) }
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count();
+        count(layout.size());
         // SAFETY: as for `alloc`.
         unsafe { System.alloc_zeroed(layout) }
     }
@@ -96,7 +145,7 @@ unsafe impl GlobalAlloc for Counting {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
+        count(new_size);
         // SAFETY: as for `dealloc`, and the caller upholds `realloc`'s size contract.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -110,6 +159,74 @@ pub fn in_ipc<T>(f: impl FnOnce() -> T) -> T {
     out
 }
 
+/// The first allocation of tribo's own in a scope: its size and the return addresses of
+/// the stack that made it, unresolved until asked.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct First {
+    /// The bytes asked for.
+    pub size: usize,
+    frames: [usize; FRAMES],
+    len: usize,
+}
+
+/// Where the allocator, the audit and the standard library live: the frames skipped to
+/// find the caller (by source file, which inlined frames have too).
+const PLUMBING: [&str; 3] = ["/rustc/", "/backtrace-", "audit/src/lib.rs"];
+
+impl First {
+    /// Each frame as `symbol (file:line)`, from the allocator down, inlined calls as
+    /// frames of their own: symbolised now, from the binary's symbols and debug
+    /// information (`0x...` where it has none).
+    pub fn frames(&self) -> Vec<String> {
+        let mut frames = Vec::new();
+        for &ip in &self.frames[..self.len] {
+            let before = frames.len();
+            backtrace::resolve(ip as *mut std::ffi::c_void, |symbol| {
+                let name = symbol
+                    .name()
+                    .map_or_else(|| format!("{ip:#x}"), |n| format!("{n:#}"));
+                frames.push(match (symbol.filename(), symbol.lineno()) {
+                    (Some(file), Some(line)) => format!("{name} ({}:{line})", file.display()),
+                    _ => name,
+                });
+            });
+            if frames.len() == before {
+                frames.push(format!("{ip:#x}"));
+            }
+        }
+        frames
+    }
+
+    /// The first frame that is neither the allocator, the audit nor the standard library:
+    /// the code that allocated.
+    pub fn caller(&self) -> Option<String> {
+        self.frames().into_iter().find(|f| {
+            !f.starts_with("0x")
+                && !f.starts_with("__rust")
+                && !PLUMBING.iter().any(|p| f.contains(p))
+        })
+    }
+}
+
+impl std::fmt::Debug for First {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("First")
+            .field("size", &self.size)
+            .field("frames", &self.len)
+            .finish()
+    }
+}
+
+impl std::fmt::Display for First {
+    /// `N bytes, by CALLER`, the caller symbolised.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let caller = self
+            .caller()
+            .unwrap_or_else(|| "an unnamed caller".to_owned());
+        write!(f, "{} bytes, by {caller}", self.size)
+    }
+}
+
 /// What a [`Scope`] counted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Allocations {
@@ -120,6 +237,8 @@ pub struct Allocations {
     /// Frees by tribo's own code on the thread (a free on the real-time path is as bad as
     /// an allocation: it takes the allocator's lock).
     pub frees: u64,
+    /// The first of `tribo`, caught in the act.
+    pub first: Option<First>,
 }
 
 /// Counting on the current thread, from [`Scope::begin`] to [`Scope::end`].
@@ -133,6 +252,7 @@ fn now() -> Allocations {
         tribo: ALLOCATIONS.with(Cell::get),
         ipc: IPC_ALLOCATIONS.with(Cell::get),
         frees: FREES.with(Cell::get),
+        first: None,
     }
 }
 
@@ -140,6 +260,8 @@ impl Scope {
     /// Starts counting this thread's allocations.
     pub fn begin() -> Self {
         let start = now();
+        CAUGHT.with(|c| c.set(false));
+        FIRST.with(|f| f.set(None));
         COUNTING.with(|on| on.set(true));
         Self { start }
     }
@@ -153,6 +275,7 @@ impl Scope {
             tribo: end.tribo - self.start.tribo,
             ipc: end.ipc - self.start.ipc,
             frees: end.frees - self.start.frees,
+            first: FIRST.with(Cell::take),
         })
     }
 }

@@ -265,10 +265,11 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
         sent.map_err(|e| err(&e))
     }
 
-    /// Wakes the peer if it waits in [`Endpoint::wait`] (lockstep).
+    /// Wakes the peer if it waits in [`Endpoint::wait`]. A listener created after this
+    /// notifier is connected inside the next call, which then allocates: counted as
+    /// iceoryx2's (see [`crate::audit`]).
     pub fn notify(&self) -> Result<(), IpcError> {
-        self.notifier
-            .notify()
+        crate::audit::in_ipc(|| self.notifier.notify())
             .map(|_| ())
             .map_err(|e| IpcError::Send {
                 service: self.out_name.clone(),

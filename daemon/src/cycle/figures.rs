@@ -325,7 +325,7 @@ impl Figures {
 pub type Counters = LoopCounters;
 
 /// What the allocation audit counted on the loop thread while the loop ran.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize)]
 pub struct Allocations {
     /// Allocations of tribo's code (none is the claim; `None` when the binary does not
     /// audit them).
@@ -333,6 +333,9 @@ pub struct Allocations {
     /// Allocations inside iceoryx2's calls (one per sent sample with iceoryx2 0.10, and
     /// connection set-ups).
     pub ipc_allocations: Option<u64>,
+    /// The first of `loop_allocations`: its size and its caller, symbolised after the
+    /// loop ended (`None` when there was none).
+    pub first_loop_allocation: Option<String>,
 }
 
 /// Counters and the recent-history window of one run.
@@ -436,7 +439,7 @@ impl Stats {
         let n = e.len().max(1) as f64;
         Summary {
             counters: self.counters,
-            allocations: self.allocations,
+            allocations: self.allocations.clone(),
             dropped_trace_rows: self.counters.lost_trace_rows,
             trace_error: None,
             model_fault,
@@ -493,6 +496,9 @@ impl std::fmt::Display for Summary {
                 f,
                 "  loop allocations         {ours} (iceoryx2's calls: {ipc})"
             )?;
+        }
+        if let Some(first) = &self.allocations.first_loop_allocation {
+            writeln!(f, "  first loop allocation    {first}")?;
         }
         if let Some(e) = &self.trace_error {
             writeln!(f, "  trace error              {e}")?;
