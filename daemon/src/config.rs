@@ -28,6 +28,20 @@ pub enum LoopMode {
 
 pub use tribo_rt::wait::Wait;
 
+/// What releases a realtime tick (`[loop] release`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReleasedBy {
+    /// The loop's own absolute-deadline timer; each tick answers the newest sample
+    /// (free-running, or phase-locked with `phase_lock_offset_us`).
+    #[default]
+    Timer,
+    /// The arrival of each sensor sample: the tick computes at once and publishes its
+    /// command. The timer stays as the deadline: no sample within the period plus
+    /// `max_sensor_age_ms` is a stale tick.
+    Sample,
+}
+
 /// Which control law runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -179,6 +193,8 @@ struct RawLoop {
     duration_s: Option<f64>,
     phase_lock_offset_us: Option<f64>,
     wait: Wait,
+    release: ReleasedBy,
+    spin_margin_us: f64,
 }
 impl Default for RawLoop {
     fn default() -> Self {
@@ -193,6 +209,8 @@ impl Default for RawLoop {
             duration_s: None,
             phase_lock_offset_us: None,
             wait: Wait::Event,
+            release: ReleasedBy::Timer,
+            spin_margin_us: 50.0,
         }
     }
 }
@@ -443,8 +461,13 @@ pub struct LoopConfig {
     pub duration_s: Option<f64>,
     /// Realtime: phase-lock the tick to the plant's sample timestamps plus this, ns.
     pub phase_lock_offset_ns: Option<i64>,
-    /// Lockstep wait strategy.
+    /// How the loop waits for a sample: lockstep, and realtime released by the sample.
     pub wait: Wait,
+    /// Realtime: what releases a tick.
+    pub release: ReleasedBy,
+    /// Released by the sample with `wait = "spin"`: the loop blocks until this long before
+    /// the next sample is due, and spins from there, ns.
+    pub spin_margin_ns: u64,
 }
 
 /// What the daemon records (`[trace]`).
@@ -691,7 +714,22 @@ fn validate_loop(v: &mut Validator, l: &RawLoop) -> LoopConfig {
                 "only applies to mode = \"realtime\"",
             );
         }
+        if l.release == ReleasedBy::Sample {
+            v.problem(
+                "loop.phase_lock_offset_us",
+                "phase locking moves a timer's releases; with release = \"sample\" the sample releases each tick",
+            );
+        }
     }
+    if l.release == ReleasedBy::Sample && l.mode != LoopMode::Realtime {
+        v.problem("loop.release", "only applies to mode = \"realtime\"");
+    }
+    let margin_us = v.in_range(
+        "loop.spin_margin_us",
+        l.spin_margin_us,
+        0.0,
+        1e6 / rate_hz.max(1.0),
+    );
     LoopConfig {
         mode: l.mode,
         rate_hz,
@@ -703,6 +741,8 @@ fn validate_loop(v: &mut Validator, l: &RawLoop) -> LoopConfig {
         duration_s: l.duration_s,
         phase_lock_offset_ns: l.phase_lock_offset_us.map(|us| (us * 1e3) as i64),
         wait: l.wait,
+        release: l.release,
+        spin_margin_ns: (margin_us * 1e3) as u64,
     }
 }
 

@@ -13,11 +13,11 @@ use tribo_plugin_api::TickInput;
 use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
 use tribo_protocol::{SensorSample, sensor_flags};
 use tribo_rt::OpenError;
-use tribo_rt::clock::{Pacer, now_ns};
+use tribo_rt::clock::{Overrun, Pacer, Release, now_ns};
 use tribo_rt::ipc::{DaemonEndpoint, IpcError};
 use tribo_rt::realtime;
 
-use crate::config::{DaemonConfig, LoopMode, Overrides, Wait};
+use crate::config::{DaemonConfig, LoopMode, Overrides, ReleasedBy, Wait};
 use crate::control_plane;
 use crate::cycle::figures::{Figures, Stats, Summary};
 use crate::cycle::law::Controller;
@@ -388,6 +388,180 @@ impl Loop<'_> {
     }
 }
 
+/// What waiting for the next sample found.
+enum Awaited {
+    /// Samples arrived: the oldest unread one's timestamp, the newest, and how many were
+    /// drained unused (overtaken by the newest).
+    Samples {
+        oldest_ns: u64,
+        newest: SensorSample,
+        skipped: u64,
+    },
+    /// The deadline passed first.
+    Deadline,
+    /// `stop` was set or the duration passed.
+    Stopped,
+}
+
+impl Loop<'_> {
+    /// Every unread sample: the oldest's timestamp, the newest, and how many between.
+    fn drain(&mut self) -> Result<Option<(u64, SensorSample, u64)>, DaemonError> {
+        let Some(first) = self.ep.receive()? else {
+            return Ok(None);
+        };
+        let (mut newest, mut skipped) = (first, 0);
+        while let Some(sample) = self.ep.receive()? {
+            newest = sample;
+            skipped += 1;
+        }
+        Ok(Some((first.timestamp_ns, newest, skipped)))
+    }
+
+    /// Waits for the next sample until `deadline_ns`: blocked on the plant's wake-up, or,
+    /// from `spin_from_ns` on, spinning on the subscriber (the clock read every 64th turn).
+    fn await_sample(
+        &mut self,
+        stop: &AtomicBool,
+        start_ns: u64,
+        deadline_ns: u64,
+        spin_from_ns: Option<u64>,
+    ) -> Result<Awaited, DaemonError> {
+        let mut spins = 0u32;
+        let mut spinning = false;
+        loop {
+            if let Some((oldest_ns, newest, skipped)) = self.drain()? {
+                return Ok(Awaited::Samples {
+                    oldest_ns,
+                    newest,
+                    skipped,
+                });
+            }
+            spins = spins.wrapping_add(1);
+            if spinning && !spins.is_multiple_of(64) {
+                std::hint::spin_loop();
+                continue;
+            }
+            let now = now_ns();
+            if now >= deadline_ns {
+                return Ok(Awaited::Deadline);
+            }
+            if stop.load(Ordering::Relaxed) || self.past_duration(start_ns, now) {
+                return Ok(Awaited::Stopped);
+            }
+            spinning = spin_from_ns.is_some_and(|from| now >= from);
+            if !spinning {
+                // Short slices: the heartbeat moves and `stop` is seen while the plant is
+                // silent.
+                self.tick.beat();
+                let until = spin_from_ns.map_or(deadline_ns, |from| from.min(deadline_ns));
+                let slice = (until - now).clamp(1_000, 10_000_000);
+                self.ep.wait(Duration::from_nanos(slice))?;
+            }
+        }
+    }
+
+    /// Realtime, released by the sample: each new sensor sample releases a tick that
+    /// computes at once and publishes its command. The timer is the deadline: with no
+    /// sample within the period plus `max_sensor_age_ms` of the last one, a tick answers
+    /// with the fail-safe command (stale, counted, the sensor fault latched), and again a
+    /// period later while none comes, never in a burst. Samples that arrived unused
+    /// behind a newer one are misses under the overrun policy: each one (`skip`), or one
+    /// per tick that found any (`late`). Returns the plant's end-of-run sequence when that
+    /// ended it.
+    fn sample_released(&mut self, stop: &AtomicBool) -> Result<Option<u64>, DaemonError> {
+        let l = &self.cfg.loop_;
+        let period_ns = (1e9 / l.rate_hz).round() as u64;
+        let stale_after_ns = period_ns + l.max_sensor_age_ns;
+        let (spin, margin_ns, overrun) = (l.wait == Wait::Spin, l.spin_margin_ns, l.overrun);
+        let start = now_ns();
+        let mut deadline = start + l.startup_timeout_ms * 1_000_000;
+        let mut latest: Option<SensorSample> = None;
+        let (mut previous_wake, mut previous_end, mut missed) = (None, start, 0u64);
+        loop {
+            let spin_from = latest
+                .filter(|_| spin)
+                .map(|s| (s.timestamp_ns + period_ns).saturating_sub(margin_ns));
+            let awaited = self.await_sample(stop, start, deadline, spin_from)?;
+            let wake = now_ns();
+            self.tick.beat();
+            let interval_ns = previous_wake.map(|p| wake - p);
+            let arrival = match awaited {
+                Awaited::Stopped => return Ok(None),
+                Awaited::Samples {
+                    oldest_ns,
+                    newest: sample,
+                    skipped,
+                } => {
+                    self.tick.skipped(skipped);
+                    if sample.flags & sensor_flags::END_OF_RUN != 0
+                        && self.cfg.loop_.exit_on_end_of_run
+                    {
+                        return Ok(Some(sample.sequence));
+                    }
+                    // A refused sample releases nothing: the deadline stands.
+                    if !self.tick.admit(&sample) {
+                        continue;
+                    }
+                    let late = match overrun {
+                        Overrun::Skip => skipped,
+                        Overrun::Late => u64::from(skipped > 0),
+                    };
+                    missed += late;
+                    let release = Release {
+                        scheduled_ns: oldest_ns,
+                        wake_ns: wake,
+                        latency_ns: wake.saturating_sub(oldest_ns),
+                        interval_ns,
+                        missed: late,
+                    };
+                    self.tick.release(&release, missed, previous_end);
+                    self.tick.measure_release(&release, period_ns);
+                    latest = Some(sample);
+                    self.last_sequence = Some(sample.sequence);
+                    deadline = sample.timestamp_ns + stale_after_ns;
+                    Arrival {
+                        sample,
+                        admitted: true,
+                        age_ns: Some(wake.saturating_sub(sample.timestamp_ns)),
+                        period_s: self.tick.plant_period(&sample),
+                    }
+                }
+                Awaited::Deadline => {
+                    let Some(sample) = latest else {
+                        return Err(DaemonError::NoPlant {
+                            instance: self.cfg.instance.clone(),
+                            timeout_ms: self.cfg.loop_.startup_timeout_ms,
+                        });
+                    };
+                    let release = Release {
+                        scheduled_ns: deadline,
+                        wake_ns: wake,
+                        latency_ns: wake.saturating_sub(deadline),
+                        interval_ns,
+                        missed: 0,
+                    };
+                    self.tick.release(&release, missed, previous_end);
+                    deadline += period_ns;
+                    if deadline <= wake {
+                        deadline = wake + period_ns;
+                    }
+                    Arrival {
+                        sample,
+                        admitted: true,
+                        age_ns: Some(wake.saturating_sub(sample.timestamp_ns)),
+                        period_s: period_ns as f64 * 1e-9,
+                    }
+                }
+            };
+            previous_wake = Some(wake);
+            let command = self.tick.run(&arrival);
+            self.ep.send(command)?;
+            self.tick.finish();
+            previous_end = now_ns();
+        }
+    }
+}
+
 /// Phase lock: the shift that moves the releases toward `offset_ns` after the plant's
 /// sample time, an eighth of the phase error per new sample (the error taken modulo the
 /// period, into (-period/2, period/2]).
@@ -583,6 +757,14 @@ fn run_loaded(
     let (mut stats, model_fault, dropped, slots) = tick.into_parts();
     stats.allocations.loop_allocations = loop_allocations.map(|a| a.tribo);
     stats.allocations.ipc_allocations = loop_allocations.map(|a| a.ipc);
+    // Symbolised here, off the loop, which has ended.
+    if let Some(first) = loop_allocations.and_then(|a| a.first) {
+        tracing::warn!(
+            allocations = loop_allocations.map_or(0, |a| a.tribo),
+            "the control loop allocated; the first: {first}"
+        );
+        stats.allocations.first_loop_allocation = Some(first.to_string());
+    }
     notify::stopping();
     if let Some(control) = control {
         control.finish();
@@ -691,7 +873,7 @@ fn run_loop(
         Err(e) => return (Err(DaemonError::NotGranted(e)), None, tick, Vec::new()),
     };
     realtime::log_granted(&granted);
-    tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, rate_hz = cfg.loop_.rate_hz, "control loop starting");
+    tracing::info!(instance = %cfg.instance, mode = ?cfg.loop_.mode, release = ?cfg.loop_.release, rate_hz = cfg.loop_.rate_hz, "control loop starting");
     if let Some(watchdog) = notify::watchdog_interval()
         && cfg.faults.loop_stall >= watchdog
     {
@@ -725,10 +907,10 @@ fn run_loop(
                 tick,
                 last_sequence: None,
             };
-            let result = if cfg.loop_.mode == LoopMode::Lockstep {
-                mode.lockstep(stop)
-            } else {
-                mode.realtime(stop)
+            let result = match (cfg.loop_.mode, cfg.loop_.release) {
+                (LoopMode::Lockstep, _) => mode.lockstep(stop),
+                (_, ReleasedBy::Sample) => mode.sample_released(stop),
+                (_, ReleasedBy::Timer) => mode.realtime(stop),
             };
             (result, audit.end(), mode.tick, granted)
         }

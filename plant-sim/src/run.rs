@@ -337,7 +337,10 @@ fn realtime(
         if stale {
             sample.flags |= sensor_flags::ACTUATOR_STALE;
         }
-        ep.send(sample)
+        // Each sample is notified, as rig I/O's should be: a daemon released by the
+        // sample wakes on it (docs/protocol.md).
+        ep.send(sample)?;
+        ep.notify()
     };
     publish(sim, true)?;
     let mut pacer = Pacer::new(period_ns, cfg.overrun, now_ns());
@@ -434,6 +437,7 @@ fn realtime_on_arrival(
             sample.flags |= sensor_flags::ACTUATOR_STALE;
         }
         ep.send(sample)?;
+        ep.notify()?;
         Ok(sample.timestamp_ns)
     };
     let mut published_ns = publish(sim, true)?;
