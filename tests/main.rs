@@ -21,6 +21,7 @@ mod preflight;
 mod protocol;
 mod realtime;
 mod recording;
+mod release;
 mod remote;
 mod rt_path;
 mod security;

@@ -170,8 +170,21 @@ pub struct First {
 }
 
 /// Where the allocator, the audit and the standard library live: the frames skipped to
-/// find the caller (by source file, which inlined frames have too).
+/// find the caller, by source file (which inlined frames have too) ...
 const PLUMBING: [&str; 3] = ["/rustc/", "/backtrace-", "audit/src/lib.rs"];
+
+/// ... and by name, for frames without debug information.
+const PLUMBING_NAMES: [&str; 9] = [
+    "alloc::",
+    "<alloc::",
+    "core::",
+    "<core::",
+    "std::",
+    "<std::",
+    "__rust",
+    "backtrace::",
+    "tribo_audit::",
+];
 
 impl First {
     /// Each frame as `symbol (file:line)`, from the allocator down, inlined calls as
@@ -202,7 +215,7 @@ impl First {
     pub fn caller(&self) -> Option<String> {
         self.frames().into_iter().find(|f| {
             !f.starts_with("0x")
-                && !f.starts_with("__rust")
+                && !PLUMBING_NAMES.iter().any(|p| f.starts_with(p))
                 && !PLUMBING.iter().any(|p| f.contains(p))
         })
     }

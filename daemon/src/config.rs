@@ -1020,6 +1020,34 @@ mod tests {
     }
 
     #[test]
+    fn release_by_the_sample_is_realtime_and_not_phase_locked() {
+        let c =
+            load("[loop]\nmode = \"realtime\"\nrelease = \"sample\"\nwait = \"spin\"\n").unwrap();
+        assert_eq!(c.loop_.release, ReleasedBy::Sample);
+        assert_eq!(c.loop_.spin_margin_ns, 50_000);
+        let keys = |src: &str| -> Vec<String> {
+            load(src)
+                .unwrap_err()
+                .problems
+                .into_iter()
+                .map(|p| p.key)
+                .collect()
+        };
+        assert_eq!(keys("[loop]\nrelease = \"sample\"\n"), ["loop.release"]);
+        assert_eq!(
+            keys(
+                "[loop]\nmode = \"realtime\"\nrelease = \"sample\"\nphase_lock_offset_us = 200.0\n"
+            ),
+            ["loop.phase_lock_offset_us"]
+        );
+        assert_eq!(
+            keys("[loop]\nmode = \"realtime\"\nrelease = \"sample\"\nspin_margin_us = 2000.0\n"),
+            ["loop.spin_margin_us"]
+        );
+        assert_eq!(keys("[loop]\nrelease = \"later\"\n"), ["loop.release"]);
+    }
+
+    #[test]
     fn every_problem_is_reported_with_key_and_line() {
         let err =
             load("[loop]\nrate_hz = 0\n[control]\nkp_n_per_m = nan\n[plant]\nmass_kg = -0.6\n")

@@ -1,0 +1,227 @@
+//! The realtime loop released by the sample (`[loop] release = "sample"`) against a real
+//! realtime plant that applies each command on arrival: one tick per sample, each command
+//! answering the sample that released it; a plant that stalls gets fail-safe ticks from
+//! the deadline and no catch-up burst; a plant at twice the rate gets one tick per sample,
+//! the overtaken ones counted as misses. Only pairings and counts are asserted, never a
+//! latency.
+
+use std::time::{Duration, Instant};
+
+use tribo_protocol::actuator_flags::SENSOR_STALE;
+use tribo_tests::*;
+
+/// A realtime plant applying on arrival, at `rate_hz` for `duration_s`.
+fn plant(instance: &str, rate_hz: f64, duration_s: f64) -> String {
+    plant_config(
+        instance,
+        duration_s,
+        Toml::new()
+            .set("run.mode", "realtime")
+            .set("run.apply", "on_arrival")
+            .set("run.rate_hz", rate_hz),
+    )
+}
+
+/// A 1 kHz daemon released by the sample, PD only.
+fn daemon(instance: &str) -> String {
+    daemon_config(
+        instance,
+        Toml::new()
+            .set("loop.mode", "realtime")
+            .set("loop.release", "sample")
+            .set("loop.rate_hz", 1000.0)
+            .set("loop.max_sensor_age_ms", 3.0),
+    )
+}
+
+/// The daemon trace's rows as (sensor sequence, stale).
+fn answered(trace: &Trace) -> Vec<(u64, bool)> {
+    let sequences = trace.column("sensor_sequence");
+    let flags = trace.column("flags");
+    sequences
+        .iter()
+        .zip(&flags)
+        .map(|(&s, &f)| (s as u64, (f as u32) & SENSOR_STALE != 0))
+        .collect()
+}
+
+/// Every fresh tick answers a sample no tick answered before, in order; a stale tick
+/// repeats the last sample it had. Returns the fresh ticks.
+fn assert_paired(rows: &[(u64, bool)]) -> u64 {
+    let mut last: Option<u64> = None;
+    let mut fresh = 0;
+    for (i, &(sequence, stale)) in rows.iter().enumerate() {
+        if stale {
+            assert!(
+                last.is_none_or(|l| sequence == l),
+                "stale tick {i} answers sample {sequence}, after {last:?}"
+            );
+        } else {
+            assert!(
+                last.is_none_or(|l| sequence > l),
+                "tick {i} answers sample {sequence}, after {last:?}: answered twice or out of order"
+            );
+            fresh += 1;
+        }
+        last = Some(sequence);
+    }
+    fresh
+}
+
+/// Every sample from the first answered to the last was answered by one fresh tick or
+/// overtaken by a newer one before its tick, and counted as skipped; so were the samples
+/// before the first tick and, when it came with one, the end of run's. Under `skip` each
+/// skipped sample is a miss, but for the end of run's, which ends the loop instead.
+fn assert_counted(rows: &[(u64, bool)], fresh: u64, s: &serde_json::Value) {
+    let span = rows.last().unwrap().0 - rows[0].0 + 1;
+    let missing = span - fresh;
+    let (skipped, misses) = (count(s, "skipped_samples"), count(s, "deadline_misses"));
+    assert!(
+        (missing..=missing + rows[0].0 + 1).contains(&skipped),
+        "{missing} of samples {}..={} unanswered, {skipped} skipped: {s}",
+        rows[0].0,
+        rows.last().unwrap().0
+    );
+    assert!(
+        misses == skipped || misses + 1 == skipped,
+        "{misses} misses for {skipped} skipped samples: {s}"
+    );
+}
+
+fn count(summary: &serde_json::Value, key: &str) -> u64 {
+    summary[key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("{key} in {summary}"))
+}
+
+#[test]
+fn each_tick_answers_the_sample_that_released_it() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("release-pairs");
+    let run = run_pair(
+        dir.path(),
+        &plant(&instance, 1000.0, 10.5),
+        &daemon(&instance),
+    );
+    let rows = answered(&run.daemon_trace);
+    let s = &run.summary;
+    assert_eq!(rows.len() as u64, count(s, "ticks"));
+    assert!(rows.len() >= 10_000, "{} ticks", rows.len());
+    let fresh = assert_paired(&rows);
+    assert_counted(&rows, fresh, s);
+    assert_eq!(count(s, "stale_ticks"), rows.len() as u64 - fresh);
+    assert_eq!(s["loop_allocations"], 0, "{s}");
+    assert!(run.plant_trace.rows.len() >= 10_000);
+}
+
+#[test]
+fn a_plant_that_stalls_gets_fail_safe_ticks_from_the_deadline_and_no_burst() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("release-stall");
+    let plant_cfg = write(dir.path(), "plant.toml", &plant(&instance, 1000.0, 600.0));
+    let daemon_cfg = write(dir.path(), "daemon.toml", &daemon(&instance));
+    let plant = Proc::spawn(
+        dir.path(),
+        "plant",
+        &tribo_plant(),
+        &[&plant_cfg, "--trace", "plant.csv"],
+    );
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[
+            &daemon_cfg,
+            "--trace",
+            "daemon.csv",
+            "--summary-json",
+            "summary.json",
+        ],
+    );
+    wait_for_ticks(dir.path(), &instance, 1000);
+    assert_eq!(stats(&instance).counted.stale_ticks, 0);
+    let stopped = Instant::now();
+    plant.signal("STOP");
+    std::thread::sleep(Duration::from_millis(50));
+    plant.signal("CONT");
+    let stalled = stopped.elapsed();
+    let resumed = ticks(&instance);
+    wait_for_ticks(dir.path(), &instance, resumed + 1000);
+    daemon.signal("TERM");
+    let daemon = daemon.wait(WATCHDOG);
+    daemon.succeeded();
+    plant.signal("TERM");
+    plant.wait(WATCHDOG).succeeded();
+
+    let summary = read_json(&dir.path().join("summary.json"));
+    let rows = answered(&Trace::read(&dir.path().join("daemon.csv")));
+    let fresh = assert_paired(&rows);
+    let stale = count(&summary, "stale_ticks");
+    assert_eq!(stale, rows.len() as u64 - fresh, "{summary}");
+    // The stall gave stale ticks, one a period from the deadline on (the plant stopped
+    // for `stalled`, its last sample up to a period before that): never more than the
+    // stall's periods, so no burst when the samples come back.
+    let periods = stalled.as_millis() as u64 + 1;
+    assert!(
+        (1..=periods).contains(&stale),
+        "{stale} stale ticks over a stall of {stalled:?}: {summary}"
+    );
+    assert!(count(&summary, "sensor_faults") >= 1, "{summary}");
+    // The fail-safe command on each of them, and control again after.
+    let trace = Trace::read(&dir.path().join("daemon.csv"));
+    let force = trace.column("force_n");
+    let stale_at: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].1).collect();
+    assert!(stale_at.iter().all(|&i| force[i] == 0.0));
+    let after = stale_at.last().unwrap() + 1;
+    assert!(
+        rows[after..].len() >= 500 && rows[after..].iter().all(|r| !r.1),
+        "the loop resumes on the next sample"
+    );
+}
+
+#[test]
+fn a_plant_at_twice_the_rate_gets_one_tick_per_sample_and_its_misses_counted() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("release-double");
+    let run = run_pair(
+        dir.path(),
+        &plant(&instance, 2000.0, 3.0),
+        &daemon(&instance),
+    );
+    let rows = answered(&run.daemon_trace);
+    let s = &run.summary;
+    let fresh = assert_paired(&rows);
+    assert!(fresh >= 3000, "{fresh} fresh ticks at 2 kHz for 3 s: {s}");
+    assert_counted(&rows, fresh, s);
+}
+
+#[test]
+fn a_notifier_that_connects_a_late_listener_inside_the_loop_allocates_as_iceoryx2() {
+    // The daemon's notifier exists before the plant's listener: its first notify in the
+    // loop connects it, inside iceoryx2's call (the cause of a CI run's 87 allocations).
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("release-late-listener");
+    let daemon_cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_config(&instance, Toml::new().set("loop.mode", "lockstep")),
+    );
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[&daemon_cfg, "--summary-json", "summary.json"],
+    );
+    wait_for_log(dir.path(), "daemon", "control loop starting");
+    let plant_cfg = write(
+        dir.path(),
+        "plant.toml",
+        &plant_config(&instance, 2.0, Toml::new()),
+    );
+    run(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]).succeeded();
+    daemon.wait(WATCHDOG).succeeded();
+    let summary = read_json(&dir.path().join("summary.json"));
+    assert_eq!(summary["loop_allocations"], 0, "{summary}");
+    assert_eq!(summary["first_loop_allocation"], serde_json::Value::Null);
+    assert!(count(&summary, "ipc_allocations") > count(&summary, "ticks"));
+}
