@@ -305,6 +305,7 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     assert!(granted.contains("real-time setting granted"), "{granted}");
     let plant = c.run("journalctl -u tribo-plant TRIBO_INSTANCE=rig1 --no-pager -o cat");
     assert!(plant.contains("plant starting"), "{plant}");
+    assert!(plant.contains("apply=OnArrival"), "{plant}");
     // It holds the device open while it runs, and the doctor, in the unit's own mount
     // namespace as its user, says it is granted.
     let fds = c.run(&format!("ls -l /proc/{pid}/fd"));
@@ -334,6 +335,19 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     let status = c.run(&format!("{ctl} status"));
     let status: serde_json::Value = serde_json::from_str(&status).unwrap();
     assert_eq!(status["model"]["name"], "neuro-fuzzy", "{status}");
+    // As shipped, each tick is released by the plant's sample, which acts on arrival.
+    let starting = c.journal("tribod");
+    assert!(
+        starting.contains("control loop starting") && starting.contains("release=Sample"),
+        "{starting}"
+    );
+    let stats = |c: &Container| -> serde_json::Value {
+        serde_json::from_str(&c.run(&format!("{ctl} stats"))).unwrap()
+    };
+    let before = stats(&c)["ticks"].as_u64().unwrap();
+    eventually("1000 more ticks under the unit", WATCHDOG, || {
+        stats(&c)["ticks"].as_u64().unwrap() > before + 1000
+    });
 
     // reload.
     c.run("systemctl reload tribod");

@@ -81,7 +81,7 @@ fn cli() -> ExitCode {
         }
     }
     tribo_rt::logging::set_instance(&cfg.instance);
-    tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, periods = cfg.steps, "plant starting");
+    tracing::info!(instance = %cfg.instance, mode = ?cfg.mode, apply = ?cfg.apply, periods = cfg.steps, "plant starting");
     match run(&cfg, &stop) {
         Ok(s) => {
             println!(
