@@ -5,7 +5,13 @@
 //! 1. **timer**: `tribod` in `mode = "timer"`: the absolute-deadline loop alone;
 //! 2. **ipc**: `tribo-plant` and `tribod` in realtime mode, PD only;
 //! 3. **full-stribeck** and **full-neuro-fuzzy**: the same with a friction model;
-//! 4. **cyclictest** with matching interval, priority and affinity, when it is installed.
+//! 4. **sample-event**, **sample-spin** and **full-neuro-fuzzy-sample**: the loop released
+//!    by the sample (`[loop] release = "sample"`), blocked on the plant's wake-up or
+//!    spinning from just before the sample is due;
+//! 5. **cyclictest** with matching interval, priority and affinity, when it is installed.
+//!
+//! The timer-released kinds are free-running, or phase-locked with
+//! `--phase-lock-offset-us`.
 //!
 //! Writes `report.json` (percentiles, counts, host facts, the exact configs), a
 //! cyclictest-style `histogram.txt`, and `latency.png` (when a TrueType font is installed),
@@ -113,6 +119,11 @@ pub struct Report {
     pub rounds: Vec<Round>,
     /// Each loop's wake-up p99 over the timer baseline's, round by round.
     pub ratios: Vec<Ratio>,
+    /// Each loop's sensor-to-actuator p50 over the timer-released IPC loop's (`ipc`).
+    pub sensor_to_actuator: Vec<Ratio>,
+    /// Each sample-released loop's sensor-to-actuator p50 minus the timer baseline's
+    /// wake-up p50, us.
+    pub released_over_wake_up: Vec<Difference>,
     /// The share of its deadlines the timer baseline missed over all rounds: the host's own.
     pub host_miss_fraction: f64,
     /// Full loop (Stribeck) wake-up p99 over the timer baseline's: the median over rounds.
@@ -167,37 +178,62 @@ fn log(dir: &Path, name: &str) -> anyhow::Result<Stdio> {
     Ok(std::fs::File::create(dir.join(name))?.into())
 }
 
-pub fn one_run(opts: &Options, name: &str, model: Option<&str>) -> anyhow::Result<Run> {
-    one_window(opts, name, None, model)
+/// What releases the daemon's ticks in a kind of run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Released {
+    /// Its timer (free-running, or phase-locked with `--phase-lock-offset-us`).
+    Timer,
+    /// Each sample, waited for with this `[loop] wait`.
+    Sample(&'static str),
+}
+
+/// A kind of run: its name, its friction model, and what releases its ticks.
+#[derive(Debug, Clone, Copy)]
+pub struct Kind {
+    /// The run's name (`timer` is the timer baseline, with no plant).
+    pub name: &'static str,
+    /// The plugin file, if any.
+    pub model: Option<&'static str>,
+    /// Timer or sample.
+    pub released: Released,
+}
+
+impl Kind {
+    /// A timer-released kind.
+    pub const fn timer(name: &'static str, model: Option<&'static str>) -> Self {
+        Self {
+            name,
+            model,
+            released: Released::Timer,
+        }
+    }
+}
+
+pub fn one_run(opts: &Options, kind: Kind) -> anyhow::Result<Run> {
+    one_window(opts, kind, None)
 }
 
 /// One run as window `round` of a round (its folder `NAME/round-N`).
-fn one_window(
-    opts: &Options,
-    name: &str,
-    round: Option<u32>,
-    model: Option<&str>,
-) -> anyhow::Result<Run> {
-    one_run_in(opts, name, round, model, |_| Ok(())).map(|(run, ())| run)
+fn one_window(opts: &Options, kind: Kind, round: Option<u32>) -> anyhow::Result<Run> {
+    one_run_in(opts, kind, round, |_| Ok(())).map(|(run, ())| run)
 }
 
 /// One run, with `during(instance)` called while the daemon runs.
 pub fn one_run_with<T>(
     opts: &Options,
-    name: &str,
-    model: Option<&str>,
+    kind: Kind,
     during: impl FnOnce(&str) -> anyhow::Result<T>,
 ) -> anyhow::Result<(Run, T)> {
-    one_run_in(opts, name, None, model, during)
+    one_run_in(opts, kind, None, during)
 }
 
 fn one_run_in<T>(
     opts: &Options,
-    name: &str,
+    kind: Kind,
     round: Option<u32>,
-    model: Option<&str>,
     during: impl FnOnce(&str) -> anyhow::Result<T>,
 ) -> anyhow::Result<(Run, T)> {
+    let Kind { name, model, .. } = kind;
     let (dir, instance) = match round {
         None => (
             opts.out.join(name),
@@ -214,7 +250,7 @@ fn one_run_in<T>(
     } else {
         "realtime"
     };
-    let daemon_cfg = daemon_config(opts, &instance, mode, model);
+    let daemon_cfg = daemon_config(opts, &instance, mode, kind);
     std::fs::write(dir.join("daemon.toml"), &daemon_cfg)?;
     let plant = if mode == "realtime" {
         Some(start_plant(opts, &dir, &instance)?)
@@ -253,11 +289,16 @@ fn one_run_in<T>(
     Ok((run, during))
 }
 
-/// The daemon's config for one run of `mode` (`timer` or `realtime`) with `model`.
-fn daemon_config(opts: &Options, instance: &str, mode: &str, model: Option<&str>) -> String {
+/// The daemon's config for one run of `mode` (`timer` or `realtime`) of `kind`.
+fn daemon_config(opts: &Options, instance: &str, mode: &str, kind: Kind) -> String {
     let period_ms = 1e3 / opts.rate_hz;
-    let phase_lock = match (opts.phase_lock_offset_us, mode) {
-        (Some(offset), "realtime") => format!("phase_lock_offset_us = {offset:?}\n"),
+    let phase_lock = match (opts.phase_lock_offset_us, mode, kind.released) {
+        (_, "realtime", Released::Sample(wait)) => {
+            format!("release = \"sample\"\nwait = \"{wait}\"\n")
+        }
+        (Some(offset), "realtime", Released::Timer) => {
+            format!("phase_lock_offset_us = {offset:?}\n")
+        }
         _ => String::new(),
     };
     let mut daemon_cfg = format!(
@@ -267,7 +308,7 @@ fn daemon_config(opts: &Options, instance: &str, mode: &str, model: Option<&str>
         (3.0 * period_ms).max(0.2),
         realtime_toml(opts, opts.priority, opts.daemon_cpu)
     );
-    if let Some(model) = model {
+    if let Some(model) = kind.model {
         let _ = write!(
             daemon_cfg,
             "[friction_model]\nplugin = {:?}\n",
@@ -364,13 +405,31 @@ fn over_time(series: &serde_json::Value, period_ns: f64) -> Vec<(u64, u64)> {
         .collect()
 }
 
+const NEURO_FUZZY: Option<&str> = Some("libtribo_plugin_neuro_fuzzy.so");
+
 /// The kinds of run a measurement interleaves: the timer baseline first (the ratios'
-/// denominator), then the IPC loop and the full loops.
-const PLAN: [(&str, Option<&str>); 4] = [
-    ("timer", None),
-    ("ipc", None),
-    ("full-stribeck", Some("libtribo_plugin_stribeck.so")),
-    ("full-neuro-fuzzy", Some("libtribo_plugin_neuro_fuzzy.so")),
+/// denominator), the timer-released IPC loop second (the sensor-to-actuator ratios'), then
+/// the full loops and the loops released by the sample.
+const PLAN: [Kind; 7] = [
+    Kind::timer("timer", None),
+    Kind::timer("ipc", None),
+    Kind::timer("full-stribeck", Some("libtribo_plugin_stribeck.so")),
+    Kind::timer("full-neuro-fuzzy", NEURO_FUZZY),
+    Kind {
+        name: "sample-event",
+        model: None,
+        released: Released::Sample("event"),
+    },
+    Kind {
+        name: "sample-spin",
+        model: None,
+        released: Released::Sample("spin"),
+    },
+    Kind {
+        name: "full-neuro-fuzzy-sample",
+        model: NEURO_FUZZY,
+        released: Released::Sample("event"),
+    },
 ];
 
 /// A kind's windows as one run: counts summed, wake-up histograms added; the rest is the
@@ -427,18 +486,51 @@ impl Window {
 }
 
 impl Ratio {
-    /// `windows`' wake-up p99 over `baseline`'s, round by round.
-    fn of(name: &str, windows: &[Run], baseline: &[Run]) -> Self {
+    /// `windows`' figure over `baseline`'s, round by round.
+    fn of(name: &str, windows: &[Run], baseline: &[Run], figure: fn(&Run) -> u64) -> Self {
         let per_round: Vec<f64> = windows
             .iter()
             .zip(baseline)
-            .map(|(w, b)| w.wake_up_ns.p99 as f64 / (b.wake_up_ns.p99 as f64).max(1.0))
+            .map(|(w, b)| figure(w) as f64 / (figure(b) as f64).max(1.0))
             .collect();
         let (low, high) = bootstrap_median_interval(&per_round, 0.95);
         Self {
             name: name.to_owned(),
             median: median(&per_round),
             within_noise: low <= 1.0 && 1.0 <= high,
+            low,
+            high,
+            per_round,
+        }
+    }
+}
+
+/// A loop's figure minus the timer baseline's wake-up p50, round by round, us.
+#[derive(Debug, Clone, Serialize)]
+pub struct Difference {
+    /// The loop.
+    pub name: String,
+    /// The difference in each round, us.
+    pub per_round: Vec<f64>,
+    /// Their median, us.
+    pub median: f64,
+    /// The 95 % bootstrap interval of the median, us.
+    pub low: f64,
+    /// See `low`.
+    pub high: f64,
+}
+
+impl Difference {
+    fn of(name: &str, windows: &[Run], timer: &[Run], figure: fn(&Run) -> u64) -> Self {
+        let per_round: Vec<f64> = windows
+            .iter()
+            .zip(timer)
+            .map(|(w, t)| (figure(w) as f64 - t.wake_up_ns.p50 as f64) / 1e3)
+            .collect();
+        let (low, high) = bootstrap_median_interval(&per_round, 0.95);
+        Self {
+            name: name.to_owned(),
+            median: median(&per_round),
             low,
             high,
             per_round,
@@ -600,7 +692,7 @@ fn text_histogram(runs: &[Run]) -> String {
         let p = &run.wake_up_ns;
         let _ = writeln!(
             s,
-            "# {:<18} count {:>9}  min {:>7} us  p50 {:>7} us  p99 {:>7} us  p99.9 {:>7} us  max {:>7} us",
+            "# {:<24} count {:>9}  min {:>7} us  p50 {:>7} us  p99 {:>7} us  p99.9 {:>7} us  max {:>7} us",
             run.name,
             p.count,
             p.min / 1000,
@@ -651,7 +743,7 @@ fn run_rounds(
             .map(|i| (i + round as usize) % PLAN.len())
             .collect();
         for (step, &kind) in order.iter().enumerate() {
-            let (name, model) = PLAN[kind];
+            let name = PLAN[kind].name;
             progress(&format!(
                 "[round {}/{rounds}, {}/{}] {name}: {} s at {} Hz",
                 round + 1,
@@ -660,12 +752,12 @@ fn run_rounds(
                 opts.duration_s,
                 opts.rate_hz
             ));
-            windows[kind].push(one_window(opts, name, Some(round), model)?);
+            windows[kind].push(one_window(opts, PLAN[kind], Some(round))?);
         }
         orders.push(
             order
                 .iter()
-                .map(|&k| PLAN[k].0.to_owned())
+                .map(|&k| PLAN[k].name.to_owned())
                 .collect::<Vec<_>>(),
         );
     }
@@ -691,7 +783,16 @@ pub fn measure(
         })
         .collect();
     let ratios: Vec<Ratio> = (1..PLAN.len())
-        .map(|k| Ratio::of(PLAN[k].0, &windows[k], &windows[0]))
+        .map(|k| Ratio::of(PLAN[k].name, &windows[k], &windows[0], |r| r.wake_up_ns.p99))
+        .collect();
+    let s2a_p50 = |r: &Run| r.sensor_to_actuator_ns.map_or(0, |p| p.p50);
+    let sensor_to_actuator: Vec<Ratio> = (2..PLAN.len())
+        .map(|k| Ratio::of(PLAN[k].name, &windows[k], &windows[1], s2a_p50))
+        .collect();
+    // The goal of the sample-released loop: its sensor-to-actuator median against the
+    // timer baseline's wake-up median, round by round.
+    let released_over_wake_up: Vec<Difference> = (4..PLAN.len())
+        .map(|k| Difference::of(PLAN[k].name, &windows[k], &windows[0], s2a_p50))
         .collect();
     let (timer_misses, timer_expected) = windows[0].iter().fold((0, 0), |(m, e), w| {
         (m + w.deadline_misses, e + w.expected_ticks)
@@ -740,6 +841,8 @@ pub fn measure(
         rounds: rounds_recorded,
         host_miss_fraction: timer_misses as f64 / timer_expected.max(1) as f64,
         ratios,
+        sensor_to_actuator,
+        released_over_wake_up,
         timer_over_cyclictest_p99: ratio(p99("timer"), p99("cyclictest")),
         plot: plot_file,
         runs,
@@ -756,14 +859,14 @@ pub fn measure(
 pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Result {
     writeln!(
         f,
-        "{:<18} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10}",
+        "{:<24} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10}",
         "wake-up", "ticks", "misses", "p50 us", "p99 us", "p99.9 us", "max us", "compute99"
     )?;
     for r in runs {
         let w = &r.wake_up_ns;
         writeln!(
             f,
-            "{:<18} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2}",
+            "{:<24} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2}",
             r.name,
             r.ticks,
             r.deadline_misses,
@@ -783,13 +886,13 @@ pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Re
     }
     writeln!(
         f,
-        "{:<18} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "{:<24} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
         "sensor-to-actuator", "commands", "min us", "p50 us", "p99 us", "p99.9 us", "max us"
     )?;
     for (r, p) in with_plant {
         writeln!(
             f,
-            "{:<18} {:>9} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+            "{:<24} {:>9} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
             r.name,
             p.count,
             p.min as f64 / 1e3,
@@ -826,7 +929,7 @@ impl std::fmt::Display for Report {
         for r in &self.ratios {
             writeln!(
                 f,
-                "  {:<18} {:.2} [{:.2}, {:.2}]{}",
+                "  {:<24} {:.2} [{:.2}, {:.2}]{}",
                 r.name,
                 r.median,
                 r.low,
@@ -836,6 +939,36 @@ impl std::fmt::Display for Report {
                 } else {
                     ""
                 }
+            )?;
+        }
+        writeln!(
+            f,
+            "sensor-to-actuator p50 over the timer-released ipc loop's [95 % interval]:"
+        )?;
+        for r in &self.sensor_to_actuator {
+            writeln!(
+                f,
+                "  {:<24} {:.2} [{:.2}, {:.2}]{}",
+                r.name,
+                r.median,
+                r.low,
+                r.high,
+                if r.within_noise {
+                    "  within the host's noise"
+                } else {
+                    ""
+                }
+            )?;
+        }
+        writeln!(
+            f,
+            "released by the sample: sensor-to-actuator p50 minus the timer baseline's wake-up p50, us [95 % interval]:"
+        )?;
+        for d in &self.released_over_wake_up {
+            writeln!(
+                f,
+                "  {:<24} {:+.1} [{:+.1}, {:+.1}]",
+                d.name, d.median, d.low, d.high
             )?;
         }
         let timer = self.rounds.iter().flat_map(|r| r.windows.first());

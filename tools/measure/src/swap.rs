@@ -17,7 +17,7 @@ use tribo_protocol::control::{Refusal, Request, Response};
 use tribo_rt::control::ControlClient;
 use tribo_rt::realtime::HostFacts;
 
-use crate::measure::{Options, Report, one_run, one_run_with, write_runs};
+use crate::measure::{Kind, Options, Report, one_run, one_run_with, write_runs};
 use crate::run::Run;
 
 /// The swap measurement: the host and run settings of a latency report, and the burst's
@@ -401,18 +401,18 @@ pub fn measure(
         "[1/3] timer baseline: {} s at {} Hz",
         opts.duration_s, opts.rate_hz
     ));
-    let timer = one_run(opts, "timer", None)?;
+    let timer = one_run(opts, Kind::timer("timer", None))?;
     let timer_miss_fraction = timer.deadline_misses as f64 / timer.expected_ticks.max(1) as f64;
     progress(&format!(
         "[2/3] no-swaps: {} s at {} Hz",
         opts.duration_s, opts.rate_hz
     ));
-    let quiet = one_run(opts, "no-swaps", model)?;
+    let quiet = one_run(opts, Kind::timer("no-swaps", model))?;
     progress(&format!(
         "[3/3] swaps: {} s at {} Hz, {count} swaps after 1 s",
         opts.duration_s, opts.rate_hz
     ));
-    let (busy, swaps) = one_run_with(opts, "swaps", model, |instance| {
+    let (busy, swaps) = one_run_with(opts, Kind::timer("swaps", model), |instance| {
         burst(opts, instance, count)
     })?;
     let times = SwapTimes::of(count, swaps, [timer, quiet, busy]);
@@ -443,6 +443,8 @@ pub fn measure(
             runs: Vec::new(),
             rounds: Vec::new(),
             ratios: Vec::new(),
+            sensor_to_actuator: Vec::new(),
+            released_over_wake_up: Vec::new(),
             host_miss_fraction: timer_miss_fraction,
             full_over_timer_p99: None,
             timer_over_cyclictest_p99: None,
