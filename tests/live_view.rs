@@ -529,3 +529,101 @@ fn live_values_are_parameters_set_as_triboctl_sets_them_under_the_same_role_and_
     assert!(stop(bridge).status.success());
     assert!(stop(daemon).status.success());
 }
+
+#[test]
+fn released_by_the_sample_the_live_view_shows_each_plant_sample_once() {
+    let dir = tempfile::TempDir::new().unwrap();
+    let dir = dir.path();
+    let instance = unique_instance("live-sample");
+    let (bridge, view, metrics) =
+        start_bridge(dir, &instance, Toml::new().set("foxglove.queue", 4096));
+    let topic = format!("/tribo/{instance}/telemetry");
+    const WANTED: usize = 4000;
+    let watcher = std::thread::spawn(move || {
+        runtime().block_on(async move {
+            let mut ws = connect(&view, None).await;
+            let (_, channels) = hello(&mut ws).await;
+            let id = channel(&channels, &topic).id;
+            subscribe(&mut ws, &[(3, id)]).await;
+            handled(&mut ws).await;
+            let mut got: Vec<serde_json::Value> = Vec::new();
+            while got.len() < WANTED {
+                let message = next(&mut ws).await;
+                if let Ok(ServerMessage::MessageData(data)) = ServerMessage::try_from(&message) {
+                    got.push(serde_json::from_slice(&data.data).unwrap());
+                }
+            }
+            ws.close(None).await.ok();
+            got
+        })
+    });
+    let plant_cfg = write(
+        dir,
+        "plant.toml",
+        &plant_config(
+            &instance,
+            600.0,
+            Toml::new()
+                .set("run.mode", "realtime")
+                .set("run.apply", "on_arrival"),
+        ),
+    );
+    let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg]);
+    let daemon_cfg = write(
+        dir,
+        "daemon.toml",
+        &daemon_config(
+            &instance,
+            Toml::new()
+                .set("loop.mode", "realtime")
+                .set("loop.release", "sample")
+                .set("loop.max_sensor_age_ms", 3.0)
+                .set("telemetry.rate_hz", 1000.0),
+        ),
+    );
+    let daemon = Proc::spawn(dir, "daemon", &tribod(), &[&daemon_cfg]);
+    let got = watcher.join().expect("the watcher saw its messages");
+    let answer = stats(&instance);
+    let (counted, counted_written) = (answer.counted, answer.written);
+    let base = format!("rig=\"live\",instance=\"{instance}\"");
+    let text = http_get(&metrics, "/metrics").unwrap_or_default();
+    let lost = sample(
+        &text,
+        &format!("tribo_live_view_messages_total{{{base},side=\"lost\"}}"),
+    )
+    .unwrap_or(0.0) as u64;
+    stop(daemon).succeeded();
+    stop(plant);
+    stop(bridge);
+
+    // One message per plant sample: plant time strictly increasing, the next sample's
+    // each, every gap one that a count explains (samples overtaken before their tick,
+    // telemetry the daemon or the view dropped).
+    let at = |m: &serde_json::Value| {
+        (
+            m["time_s"].as_f64().unwrap(),
+            m["sensor_sequence"].as_u64().unwrap(),
+        )
+    };
+    let mut missing = 0;
+    for pair in got.windows(2) {
+        let ((t0, s0), (t1, s1)) = (at(&pair[0]), at(&pair[1]));
+        assert!(
+            t1 > t0 && s1 > s0,
+            "sample {s1} at {t1} s after sample {s0} at {t0} s: a sample shown twice"
+        );
+        missing += s1 - s0 - 1;
+    }
+    let dropped = counted_written.telemetry_dropped;
+    let explained = counted.skipped_samples + dropped + lost;
+    eprintln!(
+        "live view released by the sample: {} messages, {missing} plant samples not shown; \
+         {} skipped by the loop, {dropped} dropped by the daemon, {lost} by the view",
+        got.len(),
+        counted.skipped_samples
+    );
+    assert!(
+        missing <= explained,
+        "{missing} plant samples not shown, {explained} counted"
+    );
+}

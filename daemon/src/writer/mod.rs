@@ -717,6 +717,51 @@ fn loop_event(event: Event) -> EventSample {
     }
 }
 
+/// Which trace rows become telemetry samples: one per interval of plant time, on a grid
+/// that does not drift.
+#[derive(Debug, Clone, Copy)]
+struct Decimation {
+    /// Plant time between samples, s.
+    interval_s: f64,
+    /// Plant time of the next sample, s.
+    next_s: f64,
+    /// Plant time of the last sample sent, s.
+    last_s: f64,
+}
+
+impl Decimation {
+    fn new(rate_hz: f64) -> Self {
+        Self {
+            interval_s: if rate_hz > 0.0 {
+                1.0 / rate_hz
+            } else {
+                f64::INFINITY
+            },
+            next_s: f64::NEG_INFINITY,
+            last_s: f64::NEG_INFINITY,
+        }
+    }
+
+    /// Whether the row at plant time `time_s` is sent.
+    fn take(&mut self, time_s: f64) -> bool {
+        let interval = self.interval_s;
+        // A new plant run starts its time over: so does the decimation.
+        if time_s + interval < self.last_s {
+            self.next_s = f64::NEG_INFINITY;
+        }
+        // A microsecond early is on time: plant times are sums of floats, and the grid of
+        // the next times never lands on them exactly. The next time is an interval after
+        // the last one sent, at least, so a row of the same sample (a tick that answered no
+        // new one) is never sent twice.
+        if !(time_s >= self.next_s - (0.5 * interval).min(1e-6)) {
+            return false;
+        }
+        self.next_s = (self.next_s + interval).max(time_s + interval);
+        self.last_s = time_s;
+        true
+    }
+}
+
 /// The feeds the writer publishes: decimated telemetry and events. Nothing here waits for
 /// a subscriber; what a full subscriber queue missed is counted in [`Figures`].
 struct Feeds {
@@ -727,10 +772,8 @@ struct Feeds {
     /// Plant time of the next weights sample, s.
     next_weights_s: f64,
     weights_sequence: u64,
-    /// Plant time between telemetry samples, s.
-    interval_s: f64,
-    /// Plant time of the next telemetry sample, s.
-    next_s: f64,
+    /// Which rows become telemetry samples.
+    decimation: Decimation,
     telemetry_sequence: u64,
     event_sequence: u64,
     generation: u64,
@@ -757,12 +800,7 @@ impl Feeds {
                 weights,
                 next_weights_s: f64::NEG_INFINITY,
                 weights_sequence: 0,
-                interval_s: if rate_hz > 0.0 {
-                    1.0 / rate_hz
-                } else {
-                    f64::INFINITY
-                },
-                next_s: f64::NEG_INFINITY,
+                decimation: Decimation::new(rate_hz),
                 telemetry_sequence: 0,
                 event_sequence: 0,
                 generation: 0,
@@ -780,18 +818,9 @@ impl Feeds {
         let Some(telemetry) = &self.telemetry else {
             return;
         };
-        // A new plant run starts its time over: so does the decimation.
-        if r.time_s + self.interval_s < self.next_s {
-            self.next_s = f64::NEG_INFINITY;
-        }
-        if r.time_s < self.next_s {
+        if !self.decimation.take(r.time_s) {
             return;
         }
-        self.next_s = if self.next_s == f64::NEG_INFINITY {
-            r.time_s + self.interval_s
-        } else {
-            (self.next_s + self.interval_s).max(r.time_s)
-        };
         let dropped = &self.live.written.telemetry_dropped;
         let sample = TelemetrySample {
             sequence: self.telemetry_sequence,
@@ -834,13 +863,13 @@ impl Feeds {
             return;
         };
         // A new plant run starts its time over.
-        if r.time_s + self.interval_s < self.next_weights_s {
+        if r.time_s + self.decimation.interval_s < self.next_weights_s {
             self.next_weights_s = f64::NEG_INFINITY;
         }
         if r.time_s < self.next_weights_s {
             return;
         }
-        self.next_weights_s = r.time_s + self.interval_s;
+        self.next_weights_s = r.time_s + self.decimation.interval_s;
         let len = r.len.min(tribo_protocol::WEIGHTS_VALUES);
         let mut sample = WeightsSample {
             sequence: self.weights_sequence,
@@ -962,6 +991,30 @@ const DROP_TIMEOUT: Duration = Duration::from_secs(5);
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn telemetry_takes_each_new_sample_once_and_decimates_on_a_grid() {
+        // At the loop's rate: every sample, though plant times are sums of floats, and
+        // never a sample twice (a stale tick repeats the last one).
+        let mut every = Decimation::new(1000.0);
+        let mut t = 0.0;
+        let mut sent = 0;
+        for n in 0..10_000 {
+            t += 1e-3;
+            assert!(every.take(t), "sample {n} at {t}");
+            assert!(!every.take(t), "sample {n} sent twice");
+            sent += 1;
+        }
+        assert_eq!(sent, 10_000);
+        // At a tenth of it: one in ten, whatever the float error.
+        let mut tenth = Decimation::new(100.0);
+        let taken = (1..=10_000)
+            .filter(|&n| tenth.take(n as f64 * 1e-3))
+            .count();
+        assert_eq!(taken, 1000);
+        // A new run starts over.
+        assert!(tenth.take(0.001));
+    }
 
     #[test]
     fn a_trace_row_has_a_value_for_every_header_column() {
