@@ -753,7 +753,7 @@ impl Decimation {
         // the next times never lands on them exactly. The next time is an interval after
         // the last one sent, at least, so a row of the same sample (a tick that answered no
         // new one) is never sent twice.
-        if !(time_s >= self.next_s - (0.5 * interval).min(1e-6)) {
+        if time_s < self.next_s - (0.5 * interval).min(1e-6) {
             return false;
         }
         self.next_s = (self.next_s + interval).max(time_s + interval);
