@@ -119,7 +119,13 @@ fn a_plant_that_stalls_gets_fail_safe_ticks_from_the_deadline_and_no_burst() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("release-stall");
     let plant_cfg = write(dir.path(), "plant.toml", &plant(&instance, 1000.0, 600.0));
-    let daemon_cfg = write(dir.path(), "daemon.toml", &daemon(&instance));
+    // A supervisor that ends a loop that stops moving for 200 ms: the deadline's ticks
+    // keep it moving while the plant is silent for longer.
+    let daemon_cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &(daemon(&instance) + "[faults]\nloop_stall_ms = 200\n"),
+    );
     let plant = Proc::spawn(
         dir.path(),
         "plant",
@@ -140,13 +146,16 @@ fn a_plant_that_stalls_gets_fail_safe_ticks_from_the_deadline_and_no_burst() {
     );
     wait_for_ticks(dir.path(), &instance, 1000);
     assert_eq!(stats(&instance).counted.stale_ticks, 0);
-    let stopped = Instant::now();
-    plant.signal("STOP");
-    std::thread::sleep(Duration::from_millis(50));
-    plant.signal("CONT");
-    let stalled = stopped.elapsed();
-    let resumed = ticks(&instance);
-    wait_for_ticks(dir.path(), &instance, resumed + 1000);
+    let mut stalled = Duration::ZERO;
+    for ms in [50, 400] {
+        let stopped = Instant::now();
+        plant.signal("STOP");
+        std::thread::sleep(Duration::from_millis(ms));
+        plant.signal("CONT");
+        stalled += stopped.elapsed();
+        let resumed = ticks(&instance);
+        wait_for_ticks(dir.path(), &instance, resumed + 1000);
+    }
     daemon.signal("TERM");
     let daemon = daemon.wait(WATCHDOG);
     daemon.succeeded();
@@ -158,15 +167,15 @@ fn a_plant_that_stalls_gets_fail_safe_ticks_from_the_deadline_and_no_burst() {
     let fresh = assert_paired(&rows);
     let stale = count(&summary, "stale_ticks");
     assert_eq!(stale, rows.len() as u64 - fresh, "{summary}");
-    // The stall gave stale ticks, one a period from the deadline on (the plant stopped
+    // The stalls gave stale ticks, one a period from the deadline on (the plant stopped
     // for `stalled`, its last sample up to a period before that): never more than the
-    // stall's periods, so no burst when the samples come back.
-    let periods = stalled.as_millis() as u64 + 1;
+    // stalls' periods, so no burst when the samples come back.
+    let periods = stalled.as_millis() as u64 + 2;
     assert!(
         (1..=periods).contains(&stale),
         "{stale} stale ticks over a stall of {stalled:?}: {summary}"
     );
-    assert!(count(&summary, "sensor_faults") >= 1, "{summary}");
+    assert!(count(&summary, "sensor_faults") >= 2, "{summary}");
     // The fail-safe command on each of them, and control again after.
     let trace = Trace::read(&dir.path().join("daemon.csv"));
     let force = trace.column("force_n");
