@@ -22,16 +22,31 @@ fn plant(instance: &str, rate_hz: f64, duration_s: f64) -> String {
     )
 }
 
-/// A 1 kHz daemon released by the sample, PD only.
-fn daemon(instance: &str) -> String {
+/// A 1 kHz daemon released by the sample, PD only, waiting with `wait`.
+fn daemon_waiting(instance: &str, wait: &str) -> String {
     daemon_config(
         instance,
         Toml::new()
             .set("loop.mode", "realtime")
             .set("loop.release", "sample")
+            .set("loop.wait", wait)
             .set("loop.rate_hz", 1000.0)
             .set("loop.max_sensor_age_ms", 3.0),
     )
+}
+
+/// The same, blocked on the plant's wake-up.
+fn daemon(instance: &str) -> String {
+    daemon_waiting(instance, "event")
+}
+
+/// The CPU time `pid` has used, in clock ticks (user and system).
+fn cpu_ticks(pid: u32) -> u64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // The fields after the command's closing parenthesis: utime and stime are 14 and 15.
+    let after = &stat[stat.rfind(')').unwrap() + 2..];
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    fields[11].parse::<u64>().unwrap() + fields[12].parse::<u64>().unwrap()
 }
 
 /// The daemon trace's rows as (sensor sequence, stale).
@@ -71,7 +86,8 @@ fn assert_paired(rows: &[(u64, bool)]) -> u64 {
 /// Every sample from the first answered to the last was answered by one fresh tick or
 /// overtaken by a newer one before its tick, and counted as skipped; so were the samples
 /// before the first tick and, when it came with one, the end of run's. Under `skip` each
-/// skipped sample is a miss, but for the end of run's, which ends the loop instead.
+/// skipped sample is a miss, but for those before the loop began and the end of run's,
+/// which ends the loop instead.
 fn assert_counted(rows: &[(u64, bool)], fresh: u64, s: &serde_json::Value) {
     let span = rows.last().unwrap().0 - rows[0].0 + 1;
     let missing = span - fresh;
@@ -83,8 +99,8 @@ fn assert_counted(rows: &[(u64, bool)], fresh: u64, s: &serde_json::Value) {
         rows.last().unwrap().0
     );
     assert!(
-        misses == skipped || misses + 1 == skipped,
-        "{misses} misses for {skipped} skipped samples: {s}"
+        (missing..=skipped).contains(&misses),
+        "{misses} misses for {skipped} skipped samples, {missing} unanswered: {s}"
     );
 }
 
@@ -233,4 +249,54 @@ fn a_notifier_that_connects_a_late_listener_inside_the_loop_allocates_as_iceoryx
     assert_eq!(summary["loop_allocations"], 0, "{summary}");
     assert_eq!(summary["first_loop_allocation"], serde_json::Value::Null);
     assert!(count(&summary, "ipc_allocations") > count(&summary, "ticks"));
+}
+
+#[test]
+fn spinning_each_tick_answers_its_sample_and_a_silent_plant_keeps_no_cpu_busy() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("release-spin");
+    let plant_cfg = write(dir.path(), "plant.toml", &plant(&instance, 1000.0, 600.0));
+    let daemon_cfg = write(
+        dir.path(),
+        "daemon.toml",
+        &daemon_waiting(&instance, "spin"),
+    );
+    let plant = Proc::spawn(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
+    let daemon = Proc::spawn(
+        dir.path(),
+        "daemon",
+        &tribod(),
+        &[
+            &daemon_cfg,
+            "--trace",
+            "daemon.csv",
+            "--summary-json",
+            "summary.json",
+        ],
+    );
+    wait_for_ticks(dir.path(), &instance, 2000);
+    // A plant silent for a second: the loop spins only around the sample it expects,
+    // then blocks, so the second costs it a small share of a CPU, not the whole of one.
+    let hz = 100; // USER_HZ, the unit of /proc/PID/stat's times
+    plant.signal("STOP");
+    let before = cpu_ticks(daemon.pid());
+    std::thread::sleep(Duration::from_secs(1));
+    let used = cpu_ticks(daemon.pid()) - before;
+    plant.signal("CONT");
+    let resumed = ticks(&instance);
+    wait_for_ticks(dir.path(), &instance, resumed + 1000);
+    daemon.signal("TERM");
+    daemon.wait(WATCHDOG).succeeded();
+    plant.signal("TERM");
+    plant.wait(WATCHDOG).succeeded();
+    assert!(
+        used < hz / 2,
+        "the loop used {used} of {hz} clock ticks while the plant was silent for a second"
+    );
+    let summary = read_json(&dir.path().join("summary.json"));
+    let rows = answered(&Trace::read(&dir.path().join("daemon.csv")));
+    let fresh = assert_paired(&rows);
+    assert_eq!(count(&summary, "stale_ticks"), rows.len() as u64 - fresh);
+    assert!(fresh >= 3000, "{fresh} fresh ticks: {summary}");
+    assert_eq!(summary["loop_allocations"], 0, "{summary}");
 }

@@ -13,7 +13,7 @@ use tribo_plugin_api::TickInput;
 use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
 use tribo_protocol::{SensorSample, sensor_flags};
 use tribo_rt::OpenError;
-use tribo_rt::clock::{Overrun, Pacer, Release, now_ns};
+use tribo_rt::clock::{Overrun, Pacer, Release, now_ns, sleep_until_ns};
 use tribo_rt::ipc::{DaemonEndpoint, IpcError};
 use tribo_rt::realtime;
 
@@ -418,13 +418,15 @@ impl Loop<'_> {
     }
 
     /// Waits for the next sample until `deadline_ns`: blocked on the plant's wake-up, or,
-    /// from `spin_from_ns` on, spinning on the subscriber (the clock read every 64th turn).
+    /// with a spin window `(from, until)`, asleep until `from`, spinning on the subscriber
+    /// (the clock read every 64th turn) until `until`, and blocked on the wake-up after it:
+    /// a sample that is late keeps no CPU busy.
     fn await_sample(
         &mut self,
         stop: &AtomicBool,
         start_ns: u64,
         deadline_ns: u64,
-        spin_from_ns: Option<u64>,
+        spin_ns: Option<(u64, u64)>,
     ) -> Result<Awaited, DaemonError> {
         let mut spins = 0u32;
         let mut spinning = false;
@@ -448,14 +450,24 @@ impl Loop<'_> {
             if stop.load(Ordering::Relaxed) || self.past_duration(start_ns, now) {
                 return Ok(Awaited::Stopped);
             }
-            spinning = spin_from_ns.is_some_and(|from| now >= from);
-            if !spinning {
-                // Short slices: the heartbeat moves and `stop` is seen while the plant is
-                // silent.
-                self.tick.beat();
-                let until = spin_from_ns.map_or(deadline_ns, |from| from.min(deadline_ns));
-                let slice = (until - now).clamp(1_000, 10_000_000);
-                self.ep.wait(Duration::from_nanos(slice))?;
+            spinning = spin_ns.is_some_and(|(from, until)| (from..until).contains(&now));
+            if spinning {
+                continue;
+            }
+            // Short slices: the heartbeat moves and `stop` is seen while the plant is
+            // silent.
+            self.tick.beat();
+            const SLICE_NS: u64 = 10_000_000;
+            match spin_ns {
+                // Until the spin, a timer: the listener's timeout is a socket's, as coarse
+                // as the scheduler's tick.
+                Some((from, _)) if now < from => {
+                    sleep_until_ns(from.min(deadline_ns).min(now + SLICE_NS));
+                }
+                _ => {
+                    let slice = (deadline_ns - now).clamp(1_000, SLICE_NS);
+                    self.ep.wait(Duration::from_nanos(slice))?;
+                }
             }
         }
     }
@@ -464,7 +476,10 @@ impl Loop<'_> {
     /// computes at once and publishes its command. The timer is the deadline: with no
     /// sample within the period plus `max_sensor_age_ms` of the last one, a tick answers
     /// with the fail-safe command (stale, counted, the sensor fault latched), and again a
-    /// period later while none comes, never in a burst. Samples that arrived unused
+    /// period later while none comes, never in a burst. (Blocked on the plant's wake-up,
+    /// the deadline is seen within the listener's timeout, a socket timeout as coarse as
+    /// the kernel's tick: a few ms late at worst, which the plant's own
+    /// `stale_after_periods` covers.) Samples that arrived unused
     /// behind a newer one are misses under the overrun policy: each one (`skip`), or one
     /// per tick that found any (`late`). Returns the plant's end-of-run sequence when that
     /// ended it.
@@ -478,10 +493,12 @@ impl Loop<'_> {
         let mut latest: Option<SensorSample> = None;
         let (mut previous_wake, mut previous_end, mut missed) = (None, start, 0u64);
         loop {
-            let spin_from = latest
-                .filter(|_| spin)
-                .map(|s| (s.timestamp_ns + period_ns).saturating_sub(margin_ns));
-            let awaited = self.await_sample(stop, start, deadline, spin_from)?;
+            // The next sample is due a period after the last; spin the margin either side.
+            let spin_window = latest.filter(|_| spin).map(|s| {
+                let due = s.timestamp_ns + period_ns;
+                (due.saturating_sub(margin_ns), due + margin_ns)
+            });
+            let awaited = self.await_sample(stop, start, deadline, spin_window)?;
             let wake = now_ns();
             self.tick.beat();
             let interval_ns = previous_wake.map(|p| wake - p);
@@ -502,7 +519,11 @@ impl Loop<'_> {
                     if !self.tick.admit(&sample) {
                         continue;
                     }
+                    // The first drain holds what the plant sent before the loop began:
+                    // skipped, but no tick of the loop was late for them.
+                    let first = latest.is_none();
                     let late = match overrun {
+                        _ if first => 0,
                         Overrun::Skip => skipped,
                         Overrun::Late => u64::from(skipped > 0),
                     };
@@ -515,7 +536,9 @@ impl Loop<'_> {
                         missed: late,
                     };
                     self.tick.release(&release, missed, previous_end);
-                    self.tick.measure_release(&release, period_ns);
+                    if !first {
+                        self.tick.measure_release(&release, period_ns);
+                    }
                     latest = Some(sample);
                     self.last_sequence = Some(sample.sequence);
                     deadline = sample.timestamp_ns + stale_after_ns;

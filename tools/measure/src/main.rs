@@ -8,6 +8,7 @@ use clap::Parser;
 use tribo_rt::ExitCode;
 
 mod measure;
+mod ping;
 mod plot;
 mod run;
 mod swap;

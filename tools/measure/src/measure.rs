@@ -124,6 +124,8 @@ pub struct Report {
     /// Each sample-released loop's sensor-to-actuator p50 minus the timer baseline's
     /// wake-up p50, us.
     pub released_over_wake_up: Vec<Difference>,
+    /// The same minus the bare event ping's wake-up p50 between the same CPUs, us.
+    pub released_over_ping: Vec<Difference>,
     /// The share of its deadlines the timer baseline missed over all rounds: the host's own.
     pub host_miss_fraction: f64,
     /// Full loop (Stribeck) wake-up p99 over the timer baseline's: the median over rounds.
@@ -185,6 +187,8 @@ pub enum Released {
     Timer,
     /// Each sample, waited for with this `[loop] wait`.
     Sample(&'static str),
+    /// No loop: the bare iceoryx2 event ping between the two CPUs ([`crate::ping`]).
+    Ping,
 }
 
 /// A kind of run: its name, its friction model, and what releases its ticks.
@@ -410,7 +414,7 @@ const NEURO_FUZZY: Option<&str> = Some("libtribo_plugin_neuro_fuzzy.so");
 /// The kinds of run a measurement interleaves: the timer baseline first (the ratios'
 /// denominator), the timer-released IPC loop second (the sensor-to-actuator ratios'), then
 /// the full loops and the loops released by the sample.
-const PLAN: [Kind; 7] = [
+const PLAN: [Kind; 8] = [
     Kind::timer("timer", None),
     Kind::timer("ipc", None),
     Kind::timer("full-stribeck", Some("libtribo_plugin_stribeck.so")),
@@ -430,7 +434,16 @@ const PLAN: [Kind; 7] = [
         model: NEURO_FUZZY,
         released: Released::Sample("event"),
     },
+    Kind {
+        name: "event-ping",
+        model: None,
+        released: Released::Ping,
+    },
 ];
+
+/// Where the kinds released by the sample are in [`PLAN`], and the bare ping.
+const SAMPLE_RELEASED: std::ops::Range<usize> = 4..7;
+const PING: usize = 7;
 
 /// A kind's windows as one run: counts summed, wake-up histograms added; the rest is the
 /// median window's (by wake-up p99).
@@ -505,7 +518,7 @@ impl Ratio {
     }
 }
 
-/// A loop's figure minus the timer baseline's wake-up p50, round by round, us.
+/// A loop's figure minus a baseline's wake-up p50, round by round, us.
 #[derive(Debug, Clone, Serialize)]
 pub struct Difference {
     /// The loop.
@@ -521,10 +534,10 @@ pub struct Difference {
 }
 
 impl Difference {
-    fn of(name: &str, windows: &[Run], timer: &[Run], figure: fn(&Run) -> u64) -> Self {
+    fn of(name: &str, windows: &[Run], baseline: &[Run], figure: fn(&Run) -> u64) -> Self {
         let per_round: Vec<f64> = windows
             .iter()
-            .zip(timer)
+            .zip(baseline)
             .map(|(w, t)| (figure(w) as f64 - t.wake_up_ns.p50 as f64) / 1e3)
             .collect();
         let (low, high) = bootstrap_median_interval(&per_round, 0.95);
@@ -752,7 +765,10 @@ fn run_rounds(
                 opts.duration_s,
                 opts.rate_hz
             ));
-            windows[kind].push(one_window(opts, PLAN[kind], Some(round))?);
+            windows[kind].push(match PLAN[kind].released {
+                Released::Ping => crate::ping::event_ping(opts, name, round)?,
+                _ => one_window(opts, PLAN[kind], Some(round))?,
+            });
         }
         orders.push(
             order
@@ -786,13 +802,16 @@ pub fn measure(
         .map(|k| Ratio::of(PLAN[k].name, &windows[k], &windows[0], |r| r.wake_up_ns.p99))
         .collect();
     let s2a_p50 = |r: &Run| r.sensor_to_actuator_ns.map_or(0, |p| p.p50);
-    let sensor_to_actuator: Vec<Ratio> = (2..PLAN.len())
+    let sensor_to_actuator: Vec<Ratio> = (2..PING)
         .map(|k| Ratio::of(PLAN[k].name, &windows[k], &windows[1], s2a_p50))
         .collect();
     // The goal of the sample-released loop: its sensor-to-actuator median against the
-    // timer baseline's wake-up median, round by round.
-    let released_over_wake_up: Vec<Difference> = (4..PLAN.len())
+    // timer baseline's wake-up median and against the bare event ping's, round by round.
+    let released_over_wake_up: Vec<Difference> = SAMPLE_RELEASED
         .map(|k| Difference::of(PLAN[k].name, &windows[k], &windows[0], s2a_p50))
+        .collect();
+    let released_over_ping: Vec<Difference> = SAMPLE_RELEASED
+        .map(|k| Difference::of(PLAN[k].name, &windows[k], &windows[PING], s2a_p50))
         .collect();
     let (timer_misses, timer_expected) = windows[0].iter().fold((0, 0), |(m, e), w| {
         (m + w.deadline_misses, e + w.expected_ticks)
@@ -843,6 +862,7 @@ pub fn measure(
         ratios,
         sensor_to_actuator,
         released_over_wake_up,
+        released_over_ping,
         timer_over_cyclictest_p99: ratio(p99("timer"), p99("cyclictest")),
         plot: plot_file,
         runs,
@@ -965,6 +985,17 @@ impl std::fmt::Display for Report {
             "released by the sample: sensor-to-actuator p50 minus the timer baseline's wake-up p50, us [95 % interval]:"
         )?;
         for d in &self.released_over_wake_up {
+            writeln!(
+                f,
+                "  {:<24} {:+.1} [{:+.1}, {:+.1}]",
+                d.name, d.median, d.low, d.high
+            )?;
+        }
+        writeln!(
+            f,
+            "released by the sample: sensor-to-actuator p50 minus the bare event ping's wake-up p50, us [95 % interval]:"
+        )?;
+        for d in &self.released_over_ping {
             writeln!(
                 f,
                 "  {:<24} {:+.1} [{:+.1}, {:+.1}]",

@@ -445,6 +445,7 @@ pub fn measure(
             ratios: Vec::new(),
             sensor_to_actuator: Vec::new(),
             released_over_wake_up: Vec::new(),
+            released_over_ping: Vec::new(),
             host_miss_fraction: timer_miss_fraction,
             full_over_timer_p99: None,
             timer_over_cyclictest_p99: None,
