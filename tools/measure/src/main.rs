@@ -16,10 +16,11 @@ mod swap;
 use measure::{Options, measure};
 
 /// Measures the control loop's wake-up latency, compute time and round trip: the timer
-/// baseline, the IPC loop, the full loop with Stribeck and with neuro-fuzzy, interleaved in
-/// short windows over several rounds (each ratio to the timer baseline a median over the
-/// rounds, with its bootstrap interval), then cyclictest when installed; writes
-/// DIR/report.json, DIR/histogram.txt and a plot.
+/// baseline, the IPC loop, the full loop with Stribeck and with neuro-fuzzy, the loops
+/// released by the sample (event and spin wait) and the bare iceoryx2 event ping,
+/// interleaved in short windows over several rounds (each ratio a median over the rounds,
+/// with its bootstrap interval), then cyclictest when installed; writes DIR/report.json,
+/// DIR/histogram.txt and a plot.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -29,8 +30,8 @@ struct Args {
     /// Length of each window, s (default 2; with --swaps, of each run, default 10).
     #[arg(long)]
     duration: Option<f64>,
-    /// Rounds of interleaved windows: each round runs the timer baseline, the IPC loop and
-    /// the two full loops once, in rotating order; each ratio is a median over the rounds.
+    /// Rounds of interleaved windows: each round runs every kind once, in rotating order;
+    /// each ratio is a median over the rounds.
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=1000))]
     rounds: u32,
     /// Output folder.
@@ -48,8 +49,8 @@ struct Args {
     /// CPU of the plant's loop.
     #[arg(long)]
     plant_cpu: Option<usize>,
-    /// Phase-lock the daemon's releases to this long after the plant's sample timestamps
-    /// (`[loop] phase_lock_offset_us`); free-running without it.
+    /// Phase-lock the timer-released daemon's releases to this long after the plant's
+    /// sample timestamps (`[loop] phase_lock_offset_us`); free-running without it.
     #[arg(long, value_name = "US")]
     phase_lock_offset_us: Option<f64>,
     /// Skip cyclictest even when it is installed.
