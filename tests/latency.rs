@@ -49,26 +49,47 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     let runs = report["runs"].as_array().unwrap();
     let names: Vec<&str> = runs.iter().map(|r| r["name"].as_str().unwrap()).collect();
-    assert_eq!(names, ["timer", "ipc", "full-stribeck", "full-neuro-fuzzy"]);
+    let kinds = [
+        "timer",
+        "ipc",
+        "full-stribeck",
+        "full-neuro-fuzzy",
+        "sample-event",
+        "sample-spin",
+        "full-neuro-fuzzy-sample",
+        "event-ping",
+    ];
+    assert_eq!(names, kinds);
     for r in runs {
         let name = r["name"].as_str().unwrap();
         let ticks = r["ticks"].as_u64().unwrap();
         let expected = r["expected_ticks"].as_u64().unwrap();
         let misses = r["deadline_misses"].as_u64().unwrap();
-        // Every tick recorded exactly one wake-up latency.
-        assert_eq!(r["wake_up_ns"]["count"].as_u64(), Some(ticks), "{name}");
+        let stale = r["stale_ticks"].as_u64().unwrap();
+        let by_sample = name.contains("sample");
+        // Every tick recorded one wake-up latency; released by the sample, all but the
+        // first (the backlog of the loop's start) and those the deadline released.
+        let woken = r["wake_up_ns"]["count"].as_u64().unwrap();
+        if by_sample {
+            assert!(woken < ticks && woken + stale + 2 >= ticks, "{name}: {r}");
+        } else {
+            assert_eq!(woken, ticks, "{name}");
+        }
         let recorded: u64 = r["wake_up_recorded"]
             .as_array()
             .unwrap()
             .iter()
             .map(|p| p[1].as_u64().unwrap())
             .sum();
-        assert_eq!(recorded, ticks, "{name}: histogram total");
+        assert_eq!(recorded, woken, "{name}: histogram total");
         // The IPC runs start ticking with the plant's first sample, a few ms in (more when
-        // the host stalls at that moment: stalls of 190 ms have been seen).
+        // the host stalls at that moment: stalls of 190 ms have been seen). Released by
+        // the sample, the plant's clock paces the ticks: a few more than the daemon's
+        // duration holds.
         let startup = 2 * if name == "timer" { 2 } else { 500 };
+        let beyond = if by_sample { 2 * 3 } else { 0 };
         assert!(
-            ticks + misses + startup >= expected && ticks <= expected,
+            ticks + misses + startup >= expected && ticks <= expected + beyond,
             "{name}: {ticks} ticks + {misses} misses vs {expected}"
         );
         assert!(
@@ -76,6 +97,10 @@ fn a_short_measurement_run_writes_a_consistent_report() {
             "{name}: percentiles out of order"
         );
         assert!(ordered(&r["period_error_ns"]), "{name}");
+        if name == "event-ping" {
+            assert!(r["plant_config"].is_null() && r["sensor_to_actuator_ns"].is_null());
+            continue;
+        }
         if name != "timer" {
             assert!(
                 ordered(&r["compute_ns"]) && r["compute_ns"]["count"].as_u64().unwrap() > 0,
@@ -110,18 +135,22 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         assert!(daemon.contains("[loop]"));
         assert_eq!(
             daemon.contains("phase_lock_offset_us = 200.0"),
-            name != "timer",
+            name != "timer" && !by_sample,
+            "{name}: {daemon}"
+        );
+        assert_eq!(
+            daemon.contains("release = \"sample\""),
+            by_sample,
             "{name}: {daemon}"
         );
     }
-    // Two rounds of the four kinds, in rotating order, each window's figures kept.
+    // Two rounds of the kinds, in rotating order, each window's figures kept.
     let rounds = report["rounds"].as_array().unwrap();
     assert_eq!(rounds.len(), 2);
     assert_eq!(rounds[0]["order"], serde_json::json!(names));
-    assert_eq!(
-        rounds[1]["order"],
-        serde_json::json!(["ipc", "full-stribeck", "full-neuro-fuzzy", "timer"])
-    );
+    let mut rotated = kinds.to_vec();
+    rotated.rotate_left(1);
+    assert_eq!(rounds[1]["order"], serde_json::json!(rotated));
     for (i, run) in runs.iter().enumerate() {
         let windows: u64 = rounds
             .iter()
@@ -132,7 +161,7 @@ fn a_short_measurement_run_writes_a_consistent_report() {
     // A ratio per loop, its interval around its median, "noise" exactly when it spans 1.
     let ratios = report["ratios"].as_array().unwrap();
     let loops: Vec<&str> = ratios.iter().map(|r| r["name"].as_str().unwrap()).collect();
-    assert_eq!(loops, ["ipc", "full-stribeck", "full-neuro-fuzzy"]);
+    assert_eq!(loops, kinds[1..]);
     for r in ratios {
         let (low, median, high) = (
             r["low"].as_f64().unwrap(),
@@ -144,6 +173,27 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         assert_eq!(r["within_noise"], low <= 1.0 && 1.0 <= high, "{r}");
     }
     assert!(run.stdout.contains("sensor-to-actuator"), "{}", run.stdout);
+    // Released by the sample: the sensor-to-actuator ratios to the timer-released loop,
+    // and the goal's differences against the timer's and the event ping's wake-up.
+    let s2a: Vec<&str> = report["sensor_to_actuator"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(s2a, kinds[2..7]);
+    for key in ["released_over_wake_up", "released_over_ping"] {
+        let differences = report[key].as_array().unwrap();
+        assert_eq!(differences.len(), 3, "{key}");
+        for d in differences {
+            let (low, median, high) = (
+                d["low"].as_f64().unwrap(),
+                d["median"].as_f64().unwrap(),
+                d["high"].as_f64().unwrap(),
+            );
+            assert!(low <= median && median <= high, "{key}: {d}");
+        }
+    }
     let host = report["host_miss_fraction"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&host));
     assert!(

@@ -16,6 +16,9 @@ use tribo_rt::stats::{Latency, Percentiles};
 use crate::measure::Options;
 use crate::run::Run;
 
+/// Samples a slice of the worst-over-time series holds.
+const SLICE: usize = 64;
+
 /// The real-time settings of one side: FIFO at `priority` on `cpu` when asked for.
 fn settings(opts: &Options, priority: i32, cpu: Option<usize>) -> RealtimeConfig {
     RealtimeConfig {
@@ -56,52 +59,63 @@ pub fn event_ping(opts: &Options, name: &str, round: u32) -> anyhow::Result<Run>
     let samples = (opts.duration_s * opts.rate_hz).round() as u64;
     let (ready, done) = (AtomicBool::new(false), AtomicBool::new(false));
     let (period_ns, plant_cpu) = ((1e9 / opts.rate_hz).round() as u64, opts.plant_cpu);
-    let waked = std::thread::scope(|scope| -> anyhow::Result<Latency> {
-        // Each side's ports live on its thread.
-        let listener = scope.spawn(|| -> anyhow::Result<Latency> {
-            let daemon = DaemonEndpoint::open_daemon(&instance);
-            ready.store(true, Ordering::Release);
-            let daemon = daemon?;
-            let _rt = tribo_rt::realtime::apply(&settings(opts, opts.priority, opts.daemon_cpu));
-            let mut woken = Latency::new();
-            while !done.load(Ordering::Relaxed) {
-                daemon.wait(Duration::from_millis(10))?;
-                while let Some(sample) = daemon.receive()? {
-                    woken.record(now_ns().saturating_sub(sample.timestamp_ns));
+    let (waked, over_time) =
+        std::thread::scope(|scope| -> anyhow::Result<(Latency, Vec<(u64, u64)>)> {
+            // Each side's ports live on its thread.
+            let listener = scope.spawn(|| -> anyhow::Result<(Latency, Vec<(u64, u64)>)> {
+                let daemon = DaemonEndpoint::open_daemon(&instance);
+                ready.store(true, Ordering::Release);
+                let daemon = daemon?;
+                let _rt =
+                    tribo_rt::realtime::apply(&settings(opts, opts.priority, opts.daemon_cpu));
+                let mut woken = Latency::new();
+                // The worst of each slice of SLICE samples, at the slice's first stamp.
+                let mut over_time: Vec<(u64, u64)> =
+                    Vec::with_capacity(samples as usize / SLICE + 1);
+                while !done.load(Ordering::Relaxed) {
+                    daemon.wait(Duration::from_millis(10))?;
+                    while let Some(sample) = daemon.receive()? {
+                        let latency = now_ns().saturating_sub(sample.timestamp_ns);
+                        woken.record(latency);
+                        if sample.sequence.is_multiple_of(SLICE as u64) {
+                            over_time.push((sample.timestamp_ns, latency));
+                        } else if let Some(slice) = over_time.last_mut() {
+                            slice.1 = slice.1.max(latency);
+                        }
+                    }
                 }
-            }
-            Ok(woken)
-        });
-        let sent = (|| -> anyhow::Result<()> {
-            while !ready.load(Ordering::Acquire) {
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            let plant = PlantEndpoint::open_plant(&instance)?;
-            let since = std::time::Instant::now();
-            while !plant.peer_connected() {
-                anyhow::ensure!(
-                    since.elapsed() < Duration::from_secs(10),
-                    "the ping's listener did not connect"
-                );
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            let _rt = tribo_rt::realtime::apply(&settings(opts, opts.priority - 1, plant_cpu));
-            let mut pacer = Pacer::new(period_ns, Overrun::Skip, now_ns());
-            for n in 0..samples {
-                pacer.wait();
-                plant.send(stamped(n))?;
-                plant.notify()?;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-            Ok(())
-        })();
-        done.store(true, Ordering::Relaxed);
-        let woken = listener
-            .join()
-            .map_err(|_| anyhow::anyhow!("the ping's listener panicked"))?;
-        sent?;
-        woken
-    })?;
+                Ok((woken, over_time))
+            });
+            let sent = (|| -> anyhow::Result<()> {
+                while !ready.load(Ordering::Acquire) {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                let plant = PlantEndpoint::open_plant(&instance)?;
+                let since = std::time::Instant::now();
+                while !plant.peer_connected() {
+                    anyhow::ensure!(
+                        since.elapsed() < Duration::from_secs(10),
+                        "the ping's listener did not connect"
+                    );
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                let _rt = tribo_rt::realtime::apply(&settings(opts, opts.priority - 1, plant_cpu));
+                let mut pacer = Pacer::new(period_ns, Overrun::Skip, now_ns());
+                for n in 0..samples {
+                    pacer.wait();
+                    plant.send(stamped(n))?;
+                    plant.notify()?;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+                Ok(())
+            })();
+            done.store(true, Ordering::Relaxed);
+            let woken = listener
+                .join()
+                .map_err(|_| anyhow::anyhow!("the ping's listener panicked"))?;
+            sent?;
+            woken
+        })?;
     let wake_up_ns = waked.percentiles();
     Ok(Run {
         name: name.to_owned(),
@@ -116,8 +130,8 @@ pub fn event_ping(opts: &Options, name: &str, round: u32) -> anyhow::Result<Run>
         sensor_to_actuator_ns: None,
         sensor_to_actuator_recorded: Vec::new(),
         wake_up_recorded: waked.recorded(),
-        wake_up_over_time: Vec::new(),
-        over_time_slice_s: 0.0,
+        wake_up_over_time: over_time,
+        over_time_slice_s: SLICE as f64 / opts.rate_hz,
         daemon_config: format!(
             "iceoryx2 event ping on instance {instance}: plant CPU {plant_cpu:?} to daemon CPU {:?}, {} Hz",
             opts.daemon_cpu, opts.rate_hz
