@@ -545,6 +545,31 @@ pub fn run_pair_traced(
     daemon_toml: &str,
     ext: &str,
 ) -> (Finished, Finished) {
+    let (plant, daemon) = spawn_pair_traced(dir, plant_toml, daemon_toml, ext);
+    let daemon = daemon.wait(Duration::from_secs(120));
+    let plant = plant.wait(Duration::from_secs(30));
+    assert!(
+        daemon.status.success() && plant.status.success(),
+        "daemon: {:?}\n{}\n{}\nplant: {:?}\n{}\n{}",
+        daemon.status,
+        daemon.stdout,
+        daemon.stderr,
+        plant.status,
+        plant.stdout,
+        plant.stderr
+    );
+    (plant, daemon)
+}
+
+/// Starts `tribo-plant` and `tribod` on the given configs (written into `dir` as
+/// `plant.toml` and `daemon.toml`), each tracing to `NAME.EXT`, the daemon's summary to
+/// `summary.json`, and returns them running.
+pub fn spawn_pair_traced(
+    dir: &Path,
+    plant_toml: &str,
+    daemon_toml: &str,
+    ext: &str,
+) -> (Proc, Proc) {
     let plant_cfg = write(dir, "plant.toml", plant_toml);
     let daemon_cfg = write(dir, "daemon.toml", daemon_toml);
     let (plant_trace, daemon_trace) = (format!("plant.{ext}"), format!("daemon.{ext}"));
@@ -565,18 +590,6 @@ pub fn run_pair_traced(
             "--summary-json",
             "summary.json",
         ],
-    );
-    let daemon = daemon.wait(Duration::from_secs(120));
-    let plant = plant.wait(Duration::from_secs(30));
-    assert!(
-        daemon.status.success() && plant.status.success(),
-        "daemon: {:?}\n{}\n{}\nplant: {:?}\n{}\n{}",
-        daemon.status,
-        daemon.stdout,
-        daemon.stderr,
-        plant.status,
-        plant.stdout,
-        plant.stderr
     );
     (plant, daemon)
 }

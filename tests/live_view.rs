@@ -557,9 +557,9 @@ fn released_by_the_sample_the_live_view_shows_each_plant_sample_once() {
             got
         })
     });
-    let plant_cfg = write(
+    // A realtime pair released by the sample, the plant applying on arrival.
+    let (plant, daemon) = spawn_pair_traced(
         dir,
-        "plant.toml",
         &plant_config(
             &instance,
             600.0,
@@ -567,11 +567,6 @@ fn released_by_the_sample_the_live_view_shows_each_plant_sample_once() {
                 .set("run.mode", "realtime")
                 .set("run.apply", "on_arrival"),
         ),
-    );
-    let plant = Proc::spawn(dir, "plant", &tribo_plant(), &[&plant_cfg]);
-    let daemon_cfg = write(
-        dir,
-        "daemon.toml",
         &daemon_config(
             &instance,
             Toml::new()
@@ -580,8 +575,8 @@ fn released_by_the_sample_the_live_view_shows_each_plant_sample_once() {
                 .set("loop.max_sensor_age_ms", 3.0)
                 .set("telemetry.rate_hz", 1000.0),
         ),
+        "csv",
     );
-    let daemon = Proc::spawn(dir, "daemon", &tribod(), &[&daemon_cfg]);
     let got = watcher.join().expect("the watcher saw its messages");
     let answer = stats(&instance);
     let (counted, counted_written) = (answer.counted, answer.written);

@@ -134,31 +134,13 @@ fn each_tick_answers_the_sample_that_released_it() {
 fn a_plant_that_stalls_gets_fail_safe_ticks_from_the_deadline_and_no_burst() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("release-stall");
-    let plant_cfg = write(dir.path(), "plant.toml", &plant(&instance, 1000.0, 600.0));
     // A supervisor that ends a loop that stops moving for 200 ms: the deadline's ticks
     // keep it moving while the plant is silent for longer.
-    let daemon_cfg = write(
+    let (plant, daemon) = spawn_pair_traced(
         dir.path(),
-        "daemon.toml",
+        &plant(&instance, 1000.0, 600.0),
         &(daemon(&instance) + "[faults]\nloop_stall_ms = 200\n"),
-    );
-    let plant = Proc::spawn(
-        dir.path(),
-        "plant",
-        &tribo_plant(),
-        &[&plant_cfg, "--trace", "plant.csv"],
-    );
-    let daemon = Proc::spawn(
-        dir.path(),
-        "daemon",
-        &tribod(),
-        &[
-            &daemon_cfg,
-            "--trace",
-            "daemon.csv",
-            "--summary-json",
-            "summary.json",
-        ],
+        "csv",
     );
     wait_for_ticks(dir.path(), &instance, 1000);
     assert_eq!(stats(&instance).counted.stale_ticks, 0);
@@ -255,24 +237,11 @@ fn a_notifier_that_connects_a_late_listener_inside_the_loop_allocates_as_iceoryx
 fn spinning_each_tick_answers_its_sample_and_a_silent_plant_keeps_no_cpu_busy() {
     let dir = TempDir::new().unwrap();
     let instance = unique_instance("release-spin");
-    let plant_cfg = write(dir.path(), "plant.toml", &plant(&instance, 1000.0, 600.0));
-    let daemon_cfg = write(
+    let (plant, daemon) = spawn_pair_traced(
         dir.path(),
-        "daemon.toml",
+        &plant(&instance, 1000.0, 600.0),
         &daemon_waiting(&instance, "spin"),
-    );
-    let plant = Proc::spawn(dir.path(), "plant", &tribo_plant(), &[&plant_cfg]);
-    let daemon = Proc::spawn(
-        dir.path(),
-        "daemon",
-        &tribod(),
-        &[
-            &daemon_cfg,
-            "--trace",
-            "daemon.csv",
-            "--summary-json",
-            "summary.json",
-        ],
+        "csv",
     );
     wait_for_ticks(dir.path(), &instance, 2000);
     // A plant silent for a second: the loop spins only around the sample it expects,

@@ -925,6 +925,38 @@ pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Re
     Ok(())
 }
 
+/// One line a ratio: its median, interval, and whether it is within the host's noise.
+fn write_ratios(f: &mut std::fmt::Formatter<'_>, ratios: &[Ratio]) -> std::fmt::Result {
+    for r in ratios {
+        let noise = if r.within_noise {
+            "  within the host's noise"
+        } else {
+            ""
+        };
+        writeln!(
+            f,
+            "  {:<24} {:.2} [{:.2}, {:.2}]{noise}",
+            r.name, r.median, r.low, r.high
+        )?;
+    }
+    Ok(())
+}
+
+/// One line a difference: its median and interval, us.
+fn write_differences(
+    f: &mut std::fmt::Formatter<'_>,
+    differences: &[Difference],
+) -> std::fmt::Result {
+    for d in differences {
+        writeln!(
+            f,
+            "  {:<24} {:+.1} [{:+.1}, {:+.1}]",
+            d.name, d.median, d.low, d.high
+        )?;
+    }
+    Ok(())
+}
+
 impl Report {
     /// The first line: rate, run length, preemption model.
     pub fn write_header(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -946,62 +978,22 @@ impl std::fmt::Display for Report {
             "wake-up p99 over the timer baseline's, median of {} interleaved rounds [95 % bootstrap interval]:",
             self.rounds.len()
         )?;
-        for r in &self.ratios {
-            writeln!(
-                f,
-                "  {:<24} {:.2} [{:.2}, {:.2}]{}",
-                r.name,
-                r.median,
-                r.low,
-                r.high,
-                if r.within_noise {
-                    "  within the host's noise"
-                } else {
-                    ""
-                }
-            )?;
-        }
+        write_ratios(f, &self.ratios)?;
         writeln!(
             f,
             "sensor-to-actuator p50 over the timer-released ipc loop's [95 % interval]:"
         )?;
-        for r in &self.sensor_to_actuator {
-            writeln!(
-                f,
-                "  {:<24} {:.2} [{:.2}, {:.2}]{}",
-                r.name,
-                r.median,
-                r.low,
-                r.high,
-                if r.within_noise {
-                    "  within the host's noise"
-                } else {
-                    ""
-                }
-            )?;
-        }
+        write_ratios(f, &self.sensor_to_actuator)?;
         writeln!(
             f,
             "released by the sample: sensor-to-actuator p50 minus the timer baseline's wake-up p50, us [95 % interval]:"
         )?;
-        for d in &self.released_over_wake_up {
-            writeln!(
-                f,
-                "  {:<24} {:+.1} [{:+.1}, {:+.1}]",
-                d.name, d.median, d.low, d.high
-            )?;
-        }
+        write_differences(f, &self.released_over_wake_up)?;
         writeln!(
             f,
             "released by the sample: sensor-to-actuator p50 minus the bare event ping's wake-up p50, us [95 % interval]:"
         )?;
-        for d in &self.released_over_ping {
-            writeln!(
-                f,
-                "  {:<24} {:+.1} [{:+.1}, {:+.1}]",
-                d.name, d.median, d.low, d.high
-            )?;
-        }
+        write_differences(f, &self.released_over_ping)?;
         let timer = self.rounds.iter().flat_map(|r| r.windows.first());
         let (misses, expected) = timer.fold((0, 0), |(m, e), w| {
             (m + w.deadline_misses, e + w.expected_ticks)
