@@ -57,6 +57,20 @@ pub struct Options {
     pub swaps: Option<u32>,
 }
 
+impl Options {
+    /// What the bare event ping takes of these options.
+    fn sides(&self) -> crate::ping::Sides {
+        crate::ping::Sides {
+            rate_hz: self.rate_hz,
+            duration_s: self.duration_s,
+            realtime: self.realtime,
+            priority: self.priority,
+            daemon_cpu: self.daemon_cpu,
+            plant_cpu: self.plant_cpu,
+        }
+    }
+}
+
 /// One round of interleaved windows.
 #[derive(Debug, Clone, Serialize)]
 pub struct Round {
@@ -766,7 +780,7 @@ fn run_rounds(
                 opts.rate_hz
             ));
             windows[kind].push(match PLAN[kind].released {
-                Released::Ping => crate::ping::event_ping(opts, name, round)?,
+                Released::Ping => crate::ping::event_ping(&opts.sides(), name, round)?,
                 _ => one_window(opts, PLAN[kind], Some(round))?,
             });
         }

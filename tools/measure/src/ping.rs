@@ -13,14 +13,31 @@ use tribo_rt::ipc::{DaemonEndpoint, PlantEndpoint};
 use tribo_rt::realtime::{Policy, RealtimeConfig};
 use tribo_rt::stats::{Latency, Percentiles};
 
-use crate::measure::Options;
 use crate::run::Run;
+
+/// What the ping needs of the measurement's options: its rate and length, and the two
+/// sides' real-time settings.
+#[derive(Debug, Clone, Copy)]
+pub struct Sides {
+    /// Pings a second.
+    pub rate_hz: f64,
+    /// How long, s.
+    pub duration_s: f64,
+    /// SCHED_FIFO and pinning.
+    pub realtime: bool,
+    /// The listener's priority (the notifier gets one less).
+    pub priority: i32,
+    /// The listener's CPU (the daemon's).
+    pub daemon_cpu: Option<usize>,
+    /// The notifier's CPU (the plant's).
+    pub plant_cpu: Option<usize>,
+}
 
 /// Samples a slice of the worst-over-time series holds.
 const SLICE: usize = 64;
 
 /// The real-time settings of one side: FIFO at `priority` on `cpu` when asked for.
-fn settings(opts: &Options, priority: i32, cpu: Option<usize>) -> RealtimeConfig {
+fn settings(opts: &Sides, priority: i32, cpu: Option<usize>) -> RealtimeConfig {
     RealtimeConfig {
         policy: if opts.realtime {
             Policy::Fifo
@@ -54,7 +71,7 @@ fn stamped(sequence: u64) -> SensorSample {
 
 /// One window of the ping, `name` in round `round`: each wake-up is a "wake-up" of the
 /// run, from the stamp to the listener's thread running with the sample in hand.
-pub fn event_ping(opts: &Options, name: &str, round: u32) -> anyhow::Result<Run> {
+pub fn event_ping(opts: &Sides, name: &str, round: u32) -> anyhow::Result<Run> {
     let instance = format!("measure-{}-{name}-{round}", std::process::id());
     let samples = (opts.duration_s * opts.rate_hz).round() as u64;
     let (ready, done) = (AtomicBool::new(false), AtomicBool::new(false));
