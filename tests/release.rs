@@ -269,3 +269,52 @@ fn spinning_each_tick_answers_its_sample_and_a_silent_plant_keeps_no_cpu_busy() 
     assert!(fresh >= 3000, "{fresh} fresh ticks: {summary}");
     assert_eq!(summary["loop_allocations"], 0, "{summary}");
 }
+
+#[test]
+fn a_hot_swap_and_its_probation_run_on_a_loop_released_by_the_sample() {
+    let dir = TempDir::new().unwrap();
+    let instance = unique_instance("release-swap");
+    let daemon_toml = daemon_config(
+        &instance,
+        Toml::new()
+            .set("loop.mode", "realtime")
+            .set("loop.release", "sample")
+            .set("loop.max_sensor_age_ms", 3.0)
+            .model("stribeck")
+            .set("swap.probation_ms", 200.0),
+    );
+    let (plant, daemon) = spawn_pair_traced(
+        dir.path(),
+        &plant(&instance, 1000.0, 600.0),
+        &daemon_toml,
+        "csv",
+    );
+    wait_for_ticks(dir.path(), &instance, 1000);
+    // A generous watchdog: the swap's pre-flight runs a child process.
+    let answer = json(&ctl(
+        dir.path(),
+        &instance,
+        &["--timeout-ms", "60000", "swap", &so("coulomb")],
+    ));
+    assert_eq!(answer["generation"], 2, "{answer}");
+    // Past the probation: the new model stays.
+    let at = ticks(&instance);
+    wait_for_ticks(dir.path(), &instance, at + 1000);
+    let s = status(&instance);
+    assert_eq!((model_name(&s), s.generation), (Some("coulomb"), 2));
+    assert_eq!(s.swaps.done, 1);
+    let out = stop(daemon);
+    out.succeeded();
+    assert!(!out.stderr.contains("rolled back"), "{}", out.stderr);
+    plant.signal("TERM");
+    plant.wait(WATCHDOG).succeeded();
+    let summary = read_json(&dir.path().join("summary.json"));
+    assert_eq!(summary["loop_allocations"], 0, "{summary}");
+    // One switch of generation in the trace, and every tick still answers its sample.
+    let trace = Trace::read(&dir.path().join("daemon.csv"));
+    let generation = trace.column("model_generation");
+    let switches = generation.windows(2).filter(|w| w[0] != w[1]).count();
+    assert_eq!(switches, 1);
+    assert_eq!(generation.last(), Some(&2.0));
+    assert_paired(&answered(&trace));
+}
