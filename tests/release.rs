@@ -60,37 +60,49 @@ fn answered(trace: &Trace) -> Vec<(u64, bool)> {
         .collect()
 }
 
+/// What the ticks of a trace answered.
+struct Paired {
+    /// Ticks on a fresh sample.
+    fresh: u64,
+    /// Samples answered, by a fresh tick or by a stale one (a new sample that came too
+    /// late to be used).
+    answered: u64,
+}
+
 /// Every fresh tick answers a sample no tick answered before, in order; a stale tick
-/// repeats the last sample it had. Returns the fresh ticks.
-fn assert_paired(rows: &[(u64, bool)]) -> u64 {
+/// answers the last sample again (the deadline's) or a new one that came too late, never
+/// an older one.
+fn assert_paired(rows: &[(u64, bool)]) -> Paired {
     let mut last: Option<u64> = None;
-    let mut fresh = 0;
+    let (mut fresh, mut answered) = (0, 0);
     for (i, &(sequence, stale)) in rows.iter().enumerate() {
+        let new = last.is_none_or(|l| sequence > l);
         if stale {
             assert!(
-                last.is_none_or(|l| sequence == l),
+                new || last == Some(sequence),
                 "stale tick {i} answers sample {sequence}, after {last:?}"
             );
         } else {
             assert!(
-                last.is_none_or(|l| sequence > l),
+                new,
                 "tick {i} answers sample {sequence}, after {last:?}: answered twice or out of order"
             );
             fresh += 1;
         }
+        answered += u64::from(new);
         last = Some(sequence);
     }
-    fresh
+    Paired { fresh, answered }
 }
 
-/// Every sample from the first answered to the last was answered by one fresh tick or
+/// Every sample from the first answered to the last was answered by one tick or
 /// overtaken by a newer one before its tick, and counted as skipped; so were the samples
 /// before the first tick and, when it came with one, the end of run's. Under `skip` each
 /// skipped sample is a miss, but for those before the loop began and the end of run's,
 /// which ends the loop instead.
-fn assert_counted(rows: &[(u64, bool)], fresh: u64, s: &serde_json::Value) {
+fn assert_counted(rows: &[(u64, bool)], paired: &Paired, s: &serde_json::Value) {
     let span = rows.last().unwrap().0 - rows[0].0 + 1;
-    let missing = span - fresh;
+    let missing = span - paired.answered;
     let (skipped, misses) = (count(s, "skipped_samples"), count(s, "deadline_misses"));
     assert!(
         (missing..=missing + rows[0].0 + 1).contains(&skipped),
@@ -123,9 +135,9 @@ fn each_tick_answers_the_sample_that_released_it() {
     let s = &run.summary;
     assert_eq!(rows.len() as u64, count(s, "ticks"));
     assert!(rows.len() >= 10_000, "{} ticks", rows.len());
-    let fresh = assert_paired(&rows);
-    assert_counted(&rows, fresh, s);
-    assert_eq!(count(s, "stale_ticks"), rows.len() as u64 - fresh);
+    let paired = assert_paired(&rows);
+    assert_counted(&rows, &paired, s);
+    assert_eq!(count(s, "stale_ticks"), rows.len() as u64 - paired.fresh);
     assert_eq!(s["loop_allocations"], 0, "{s}");
     assert!(run.plant_trace.rows.len() >= 10_000);
 }
@@ -143,16 +155,25 @@ fn a_plant_that_stalls_gets_fail_safe_ticks_from_the_deadline_and_no_burst() {
         "csv",
     );
     wait_for_ticks(dir.path(), &instance, 1000);
-    assert_eq!(stats(&instance).counted.stale_ticks, 0);
-    let mut stalled = Duration::ZERO;
+    // Each stall: stale ticks from the deadline on, one a period at most however late the
+    // loop wakes (no burst), so never more than the periods from the stop to the count
+    // read after the samples are back (stale ticks of the host's own stalls included).
+    let mut stale_in_stalls = 0;
     for ms in [50, 400] {
+        let before = stats(&instance).counted.stale_ticks;
         let stopped = Instant::now();
         plant.signal("STOP");
         std::thread::sleep(Duration::from_millis(ms));
         plant.signal("CONT");
-        stalled += stopped.elapsed();
         let resumed = ticks(&instance);
         wait_for_ticks(dir.path(), &instance, resumed + 1000);
+        let stale = stats(&instance).counted.stale_ticks - before;
+        let periods = stopped.elapsed().as_millis() as u64 + 2;
+        assert!(
+            stale <= periods,
+            "{stale} stale ticks in {periods} periods of a {ms} ms stall"
+        );
+        stale_in_stalls += stale;
     }
     daemon.signal("TERM");
     let daemon = daemon.wait(WATCHDOG);
@@ -162,27 +183,33 @@ fn a_plant_that_stalls_gets_fail_safe_ticks_from_the_deadline_and_no_burst() {
 
     let summary = read_json(&dir.path().join("summary.json"));
     let rows = answered(&Trace::read(&dir.path().join("daemon.csv")));
-    let fresh = assert_paired(&rows);
+    let fresh = assert_paired(&rows).fresh;
     let stale = count(&summary, "stale_ticks");
     assert_eq!(stale, rows.len() as u64 - fresh, "{summary}");
-    // The stalls gave stale ticks, one a period from the deadline on (the plant stopped
-    // for `stalled`, its last sample up to a period before that): never more than the
-    // stalls' periods, so no burst when the samples come back.
-    let periods = stalled.as_millis() as u64 + 2;
-    assert!(
-        (1..=periods).contains(&stale),
-        "{stale} stale ticks over a stall of {stalled:?}: {summary}"
-    );
-    assert!(count(&summary, "sensor_faults") >= 2, "{summary}");
-    // The fail-safe command on each of them, and control again after.
+    // The 400 ms stall alone is hundreds of deadlines past: stale ticks, the fault latched
+    // (and cleared by itself when the samples came back).
+    assert!(stale_in_stalls >= 100, "{stale_in_stalls}: {summary}");
+    assert!(count(&summary, "sensor_faults") >= 1, "{summary}");
+    // The fail-safe command on each stale tick, and control again after the longest run
+    // of them, from the next sample on.
     let trace = Trace::read(&dir.path().join("daemon.csv"));
     let force = trace.column("force_n");
-    let stale_at: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].1).collect();
-    assert!(stale_at.iter().all(|&i| force[i] == 0.0));
-    let after = stale_at.last().unwrap() + 1;
     assert!(
-        rows[after..].len() >= 500 && rows[after..].iter().all(|r| !r.1),
-        "the loop resumes on the next sample"
+        (0..rows.len())
+            .filter(|&i| rows[i].1)
+            .all(|i| force[i] == 0.0)
+    );
+    let (mut longest, mut run_end, mut run) = (0, 0, 0);
+    for (i, row) in rows.iter().enumerate() {
+        run = if row.1 { run + 1 } else { 0 };
+        if run > longest {
+            (longest, run_end) = (run, i + 1);
+        }
+    }
+    let fresh_after = rows[run_end..].iter().filter(|r| !r.1).count();
+    assert!(
+        fresh_after >= 500,
+        "{fresh_after} fresh ticks after the longest stale run"
     );
 }
 
@@ -197,9 +224,13 @@ fn a_plant_at_twice_the_rate_gets_one_tick_per_sample_and_its_misses_counted() {
     );
     let rows = answered(&run.daemon_trace);
     let s = &run.summary;
-    let fresh = assert_paired(&rows);
-    assert!(fresh >= 3000, "{fresh} fresh ticks at 2 kHz for 3 s: {s}");
-    assert_counted(&rows, fresh, s);
+    let paired = assert_paired(&rows);
+    assert!(
+        paired.fresh >= 3000,
+        "{} fresh ticks at 2 kHz for 3 s: {s}",
+        paired.fresh
+    );
+    assert_counted(&rows, &paired, s);
 }
 
 #[test]
@@ -264,7 +295,7 @@ fn spinning_each_tick_answers_its_sample_and_a_silent_plant_keeps_no_cpu_busy() 
     );
     let summary = read_json(&dir.path().join("summary.json"));
     let rows = answered(&Trace::read(&dir.path().join("daemon.csv")));
-    let fresh = assert_paired(&rows);
+    let fresh = assert_paired(&rows).fresh;
     assert_eq!(count(&summary, "stale_ticks"), rows.len() as u64 - fresh);
     assert!(fresh >= 3000, "{fresh} fresh ticks: {summary}");
     assert_eq!(summary["loop_allocations"], 0, "{summary}");

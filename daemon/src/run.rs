@@ -464,10 +464,7 @@ impl Loop<'_> {
                 Some((from, _)) if now < from => {
                     sleep_until_ns(from.min(deadline_ns).min(now + SLICE_NS));
                 }
-                _ => {
-                    let slice = (deadline_ns - now).clamp(1_000, SLICE_NS);
-                    self.ep.wait(Duration::from_nanos(slice))?;
-                }
+                _ => self.ep.wait_until(deadline_ns.min(now + SLICE_NS))?,
             }
         }
     }
@@ -476,10 +473,9 @@ impl Loop<'_> {
     /// computes at once and publishes its command. The timer is the deadline: with no
     /// sample within the period plus `max_sensor_age_ms` of the last one, a tick answers
     /// with the fail-safe command (stale, counted, the sensor fault latched), and again a
-    /// period later while none comes, never in a burst. (Blocked on the plant's wake-up,
-    /// the deadline is seen within the listener's timeout, a socket timeout as coarse as
-    /// the kernel's tick: a few ms late at worst, which the plant's own
-    /// `stale_after_periods` covers.) Samples that arrived unused
+    /// period later while none comes, never in a burst. Blocked on the plant's wake-up, the
+    /// loop polls the listener's descriptor with a high-resolution timeout: the deadline
+    /// is a timer's, to the microsecond. Samples that arrived unused
     /// behind a newer one are misses under the overrun policy: each one (`skip`), or one
     /// per tick that found any (`late`). Returns the plant's end-of-run sequence when that
     /// ended it.

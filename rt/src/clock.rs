@@ -40,6 +40,34 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Blocks until the descriptor `fd` is readable, `CLOCK_MONOTONIC` reaches `deadline_ns`
+/// (absolute), or a signal arrives; true when it is readable. The timeout is a
+/// high-resolution timer's (`ppoll`), where a socket's receive timeout is as coarse as the
+/// kernel's tick. No allocation.
+pub fn readable_before(fd: i32, deadline_ns: u64) -> std::io::Result<bool> {
+    let left = deadline_ns.saturating_sub(now_ns());
+    let timeout = libc::timespec {
+        tv_sec: (left / 1_000_000_000) as libc::time_t,
+        tv_nsec: (left % 1_000_000_000) as libc::c_long,
+    };
+    let mut pollfd = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one valid pollfd and a valid timespec; a null signal mask keeps the thread's.
+    let rc = unsafe { libc::ppoll(&mut pollfd, 1, &timeout, std::ptr::null()) };
+    if rc < 0 {
+        let e = std::io::Error::last_os_error();
+        return if e.kind() == std::io::ErrorKind::Interrupted {
+            Ok(false)
+        } else {
+            Err(e)
+        };
+    }
+    Ok(rc > 0)
+}
+
 /// What to do with ticks whose release time has passed before the previous tick finished.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]

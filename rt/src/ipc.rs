@@ -122,6 +122,8 @@ pub struct Endpoint<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySen
     subscriber: Subscriber<ipc::Service, In, ()>,
     notifier: Notifier<ipc::Service>,
     listener: Listener<ipc::Service>,
+    /// The listener's descriptor, for [`Endpoint::wait_until`]'s high-resolution timeout.
+    listener_fd: i32,
     // Dropped last: every port above borrows resources the node owns.
     _node: Node<ipc::Service>,
 }
@@ -233,7 +235,12 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
             .create()
             .map_err(|e| port_err(out.1, "notifier")(&e))?;
 
+        // SAFETY: the descriptor is the listener's, owned by it and valid while it lives; the
+        // endpoint holds both and only polls it.
+        #[allow(unsafe_code)]
+        let listener_fd = unsafe { listener.file_descriptor().native_handle() };
         Ok(Self {
+            listener_fd,
             out_service,
             out_name: out.0.to_owned(),
             in_name: inp.0.to_owned(),
@@ -306,6 +313,27 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
             latest = Some(sample);
         }
         Ok(latest)
+    }
+
+    /// Blocks until the peer notifies, `CLOCK_MONOTONIC` reaches `deadline_ns` or a signal
+    /// arrives, to the microsecond: a deadline on a timer, where [`Endpoint::wait`]'s
+    /// timeout is a socket's, as coarse as the kernel's tick. Spurious returns are
+    /// possible: callers re-check [`Endpoint::receive`]. No allocation.
+    pub fn wait_until(&self, deadline_ns: u64) -> Result<(), IpcError> {
+        let err = |reason: String| IpcError::Wait {
+            service: self.in_name.clone(),
+            reason,
+        };
+        if crate::clock::readable_before(self.listener_fd, deadline_ns)
+            .map_err(|e| err(e.to_string()))?
+        {
+            // The notifications are consumed; the samples are read by the caller.
+            match self.listener.try_wait(|_| {}) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(err(format!("{e:?}"))),
+            }
+        }
+        Ok(())
     }
 
     /// Blocks until the peer notifies, `timeout` passes or a signal arrives. Spurious returns
