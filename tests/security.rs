@@ -291,3 +291,69 @@ fn commands_write_only_inside_the_configured_directories_and_a_trial_writes_noth
         .collect();
     assert!(left.is_empty(), "files written outside [paths]: {left:?}");
 }
+
+/// `tribod --check` on `body`, outside systemd: no `STATE_DIRECTORY`, no runtime
+/// directory, the user's state home `state_home`.
+fn check_as_a_user(dir: &Path, state_home: &Path, body: Toml) -> Finished {
+    let cfg = write(
+        dir,
+        "user.toml",
+        &daemon_config(&unique_instance("sec-user"), body),
+    );
+    chmod(Path::new(&cfg), 0o644);
+    let out = std::process::Command::new(tribod())
+        .args(["--check", &cfg])
+        .env_remove("STATE_DIRECTORY")
+        .env_remove("RUNTIME_DIRECTORY")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env("XDG_STATE_HOME", state_home)
+        .output()
+        .unwrap();
+    Finished {
+        status: out.status,
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+        command: format!("tribod --check {cfg}"),
+    }
+}
+
+#[test]
+fn outside_systemd_the_directories_are_the_users_own_and_shared_ones_are_refused() {
+    let dir = TempDir::new().unwrap();
+    let home = dir.path().join("state");
+    // The defaults: the user's state home, made private; the stage and models in it.
+    check_as_a_user(dir.path(), &home, Toml::new()).succeeded();
+    // (the state and stage directories for the user alone, models and traces for the
+    // user and the group's readers, as `[paths]` makes them)
+    for (made, closed) in [
+        ("tribod", 0o077),
+        ("tribod/stage", 0o077),
+        ("tribod/models", 0o027),
+    ] {
+        let meta = std::fs::metadata(home.join(made)).unwrap();
+        assert!(meta.is_dir(), "{made}");
+        assert_eq!(meta.mode() & closed, 0, "{made}: {:o}", meta.mode());
+    }
+    // A directory others may write, or another user's, is refused by its key.
+    let shared = dir.path().join("shared");
+    std::fs::create_dir(&shared).unwrap();
+    chmod(&shared, 0o1777);
+    let stranger = dir.path().join("stranger");
+    std::fs::create_dir(&stranger).unwrap();
+    std::os::unix::fs::chown(&stranger, Some(65534), Some(65534)).unwrap();
+    for (key, dir_of, needle) in [
+        ("faults.state_dir", &shared, "mode 1777"),
+        ("swap.stage_dir", &shared, "mode 1777"),
+        ("faults.state_dir", &stranger, "owned by uid 65534"),
+    ] {
+        let out = check_as_a_user(dir.path(), &home, Toml::new().set(key, dir_of));
+        out.refused(ExitCode::Usage, key).says(needle);
+    }
+    let out = check_as_a_user(dir.path(), &home, Toml::new().set("paths.models", &shared));
+    assert!(!out.status.success(), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("[paths] models") && out.stderr.contains("mode 1777"),
+        "{}",
+        out.stderr
+    );
+}

@@ -660,10 +660,10 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
         .and_then(|m| validate_model(&mut v, file, m));
     let (trace, telemetry, summary) = validate_outputs(&mut v, &raw);
     let realtime = tribo_rt::realtime::RealtimeConfig::validate(&mut v, "realtime", &raw.realtime);
-    let swap = validate_swap(&mut v, &raw.swap, loop_.rate_hz);
+    let (faults, paths) = validate_faults(&mut v, &raw);
+    let swap = validate_swap(&mut v, &raw.swap, loop_.rate_hz, &faults.state_dir);
     let limits = validate_limits(&mut v, &raw.limits, &control);
     let security = validate_security(&mut v, file, &raw, friction_model.as_ref());
-    let (faults, paths) = validate_faults(&mut v, &raw);
     v.finish(DaemonConfig {
         file: file.to_owned(),
         instance,
@@ -856,17 +856,19 @@ fn validate_security(
 
 /// `[faults]` and `[paths]`, whose relative directories are inside the state directory.
 fn validate_faults(v: &mut Validator, raw: &Raw) -> (FaultConfig, PathsConfig) {
-    let state_dir = raw
+    let state_dir = match raw
         .faults
         .state_dir
         .clone()
-        .unwrap_or_else(default_state_dir);
-    if !state_dir.is_dir() {
-        v.problem(
-            "faults.state_dir",
-            format!("{} is not a directory", state_dir.display()),
-        );
-    }
+        .map_or_else(default_state_dir, Ok)
+    {
+        Ok(dir) => dir,
+        Err(why) => {
+            v.problem("faults.state_dir", why);
+            PathBuf::new()
+        }
+    };
+    private(v, "faults.state_dir", &state_dir);
     let in_state = |given: &Option<PathBuf>, default: &str| {
         let path = given.clone().unwrap_or_else(|| PathBuf::from(default));
         if path.is_absolute() {
@@ -898,34 +900,80 @@ impl DaemonConfig {
     }
 }
 
-/// The default staging directory: systemd's `RuntimeDirectory=` when set, else the
-/// temporary directory.
-fn default_stage_dir() -> PathBuf {
-    first_of("RUNTIME_DIRECTORY")
+/// A problem at `key` unless `dir` is a directory of this user's own
+/// ([`tribo_rt::process::own_dir`]). Skipped for an empty path (a problem already).
+fn private(v: &mut Validator, key: &str, dir: &Path) {
+    if dir.as_os_str().is_empty() {
+        return;
+    }
+    if let Err(why) = tribo_rt::process::own_dir(dir) {
+        v.problem(key, format!("{}: {why}", dir.display()));
+    }
 }
 
-/// The default state directory: systemd's `StateDirectory=` when set, else the temporary
-/// directory.
-fn default_state_dir() -> PathBuf {
-    first_of("STATE_DIRECTORY")
+/// The default staging directory: systemd's `RuntimeDirectory=` when set, else the user's
+/// runtime directory's `tribod` (`$XDG_RUNTIME_DIR`), else `stage` in the state
+/// directory; the last two made, private, where missing.
+fn default_stage_dir(state_dir: &Path) -> Result<PathBuf, String> {
+    if let Some(dir) = first_of("RUNTIME_DIRECTORY") {
+        return Ok(dir);
+    }
+    let dir = match absolute_var("XDG_RUNTIME_DIR") {
+        Some(runtime) => runtime.join("tribod"),
+        None if state_dir.as_os_str().is_empty() => {
+            return Err("no state directory to put it in: set it".into());
+        }
+        None => state_dir.join("stage"),
+    };
+    made_private(dir)
 }
 
-/// The first directory of the list in the environment variable `var`, else the temporary
-/// directory.
-fn first_of(var: &str) -> PathBuf {
+/// The default state directory: systemd's `StateDirectory=` when set, else the user's own
+/// (`$XDG_STATE_HOME/tribod`, or `~/.local/state/tribod`), made, private, where missing.
+/// Never a directory every user of the machine shares: another user could make it first.
+fn default_state_dir() -> Result<PathBuf, String> {
+    if let Some(dir) = first_of("STATE_DIRECTORY") {
+        return Ok(dir);
+    }
+    let base = absolute_var("XDG_STATE_HOME")
+        .or_else(|| absolute_var("HOME").map(|home| home.join(".local/state")))
+        .ok_or("no STATE_DIRECTORY, XDG_STATE_HOME or HOME to put it in: set it")?;
+    made_private(base.join("tribod"))
+}
+
+/// `dir`, made (mode 0700, parents too) where missing.
+fn made_private(dir: PathBuf) -> Result<PathBuf, String> {
+    use std::os::unix::fs::DirBuilderExt;
+    if !dir.exists() {
+        std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(&dir)
+            .map_err(|e| format!("cannot make {}: {e}", dir.display()))?;
+    }
+    Ok(dir)
+}
+
+/// The environment variable `var` as a path, when it is set to an absolute one.
+fn absolute_var(var: &str) -> Option<PathBuf> {
     std::env::var_os(var)
-        .and_then(|dirs| {
-            std::env::split_paths(&dirs)
-                .next()
-                .filter(|d| !d.as_os_str().is_empty())
-        })
-        .unwrap_or_else(std::env::temp_dir)
+        .map(PathBuf::from)
+        .filter(|p| p.is_absolute())
+}
+
+/// The first directory of the list in the environment variable `var`, when set.
+fn first_of(var: &str) -> Option<PathBuf> {
+    std::env::var_os(var).and_then(|dirs| {
+        std::env::split_paths(&dirs)
+            .next()
+            .filter(|d| !d.as_os_str().is_empty())
+    })
 }
 
 /// The largest `[swap] budget_us`, 10 s.
 const MAX_BUDGET_US: f64 = 1e7;
 
-fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
+fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64, state_dir: &Path) -> SwapConfig {
     let period_us = 1e6 / rate_hz.max(1.0);
     if raw.slew_ticks == 0 {
         v.problem("swap.slew_ticks", "must be >= 1 (1 means no slew)");
@@ -943,13 +991,18 @@ fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64) -> SwapConfig {
             format!("must be in [1, 65536], got {}", raw.state_buffer_kib),
         );
     }
-    let stage_dir = raw.stage_dir.clone().unwrap_or_else(default_stage_dir);
-    if !stage_dir.is_dir() {
-        v.problem(
-            "swap.stage_dir",
-            format!("{} is not a directory", stage_dir.display()),
-        );
-    }
+    let stage_dir = match raw
+        .stage_dir
+        .clone()
+        .map_or_else(|| default_stage_dir(state_dir), Ok)
+    {
+        Ok(dir) => dir,
+        Err(why) => {
+            v.problem("swap.stage_dir", why);
+            PathBuf::new()
+        }
+    };
+    private(v, "swap.stage_dir", &stage_dir);
     SwapConfig {
         stage_dir,
         slew_ticks: raw.slew_ticks.max(1),

@@ -148,6 +148,10 @@ impl Dirs {
             if !real.is_dir() {
                 return Err(refused("not a directory".into()));
             }
+            // What the daemon reads from (a rulebase) must be this user's alone.
+            if place == Place::Models {
+                tribo_rt::process::own_dir(&real).map_err(refused)?;
+            }
             Ok(real)
         };
         Ok(Self {
