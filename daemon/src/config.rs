@@ -470,6 +470,13 @@ pub struct LoopConfig {
     pub spin_margin_ns: u64,
 }
 
+impl LoopConfig {
+    /// The tick period (realtime) or the nominal one (lockstep), ns.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+}
+
 /// What the daemon records (`[trace]`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TraceConfig {

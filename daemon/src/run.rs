@@ -14,7 +14,7 @@ use tribo_plugin_api::host::{CreateError, Instance, Library, LoadError};
 use tribo_protocol::{SensorSample, sensor_flags};
 use tribo_rt::OpenError;
 use tribo_rt::clock::{Overrun, Pacer, Release, now_ns, sleep_until_ns};
-use tribo_rt::ipc::{DaemonEndpoint, IpcError};
+use tribo_rt::ipc::{DaemonEndpoint, Drained, IpcError};
 use tribo_rt::realtime;
 
 use crate::config::{DaemonConfig, LoopMode, Overrides, ReleasedBy, Wait};
@@ -326,7 +326,7 @@ impl Loop<'_> {
     /// (zero force once it is older than `max_sensor_age_ms`). Returns the plant's
     /// end-of-run sequence when that ended it.
     fn realtime(&mut self, stop: &AtomicBool) -> Result<Option<u64>, DaemonError> {
-        let period_ns = (1e9 / self.cfg.loop_.rate_hz).round() as u64;
+        let period_ns = self.cfg.loop_.period_ns();
         let start = now_ns();
         let mut pacer = Pacer::new(period_ns, self.cfg.loop_.overrun, start);
         let mut latest: Option<SensorSample> = None;
@@ -390,13 +390,8 @@ impl Loop<'_> {
 
 /// What waiting for the next sample found.
 enum Awaited {
-    /// Samples arrived: the oldest unread one's timestamp, the newest, and how many were
-    /// drained unused (overtaken by the newest).
-    Samples {
-        oldest_ns: u64,
-        newest: SensorSample,
-        skipped: u64,
-    },
+    /// Samples arrived, every unread one drained.
+    Samples(Drained<SensorSample>),
     /// The deadline passed first.
     Deadline,
     /// `stop` was set or the duration passed.
@@ -404,19 +399,6 @@ enum Awaited {
 }
 
 impl Loop<'_> {
-    /// Every unread sample: the oldest's timestamp, the newest, and how many between.
-    fn drain(&mut self) -> Result<Option<(u64, SensorSample, u64)>, DaemonError> {
-        let Some(first) = self.ep.receive()? else {
-            return Ok(None);
-        };
-        let (mut newest, mut skipped) = (first, 0);
-        while let Some(sample) = self.ep.receive()? {
-            newest = sample;
-            skipped += 1;
-        }
-        Ok(Some((first.timestamp_ns, newest, skipped)))
-    }
-
     /// Waits for the next sample until `deadline_ns`: blocked on the plant's wake-up, or,
     /// with a spin window `(from, until)`, asleep until `from`, spinning on the subscriber
     /// (the clock read every 64th turn) until `until`, and blocked on the wake-up after it:
@@ -431,12 +413,8 @@ impl Loop<'_> {
         let mut spins = 0u32;
         let mut spinning = false;
         loop {
-            if let Some((oldest_ns, newest, skipped)) = self.drain()? {
-                return Ok(Awaited::Samples {
-                    oldest_ns,
-                    newest,
-                    skipped,
-                });
+            if let Some(drained) = self.ep.drain()? {
+                return Ok(Awaited::Samples(drained));
             }
             spins = spins.wrapping_add(1);
             if spinning && !spins.is_multiple_of(64) {
@@ -459,8 +437,7 @@ impl Loop<'_> {
             self.tick.beat();
             const SLICE_NS: u64 = 10_000_000;
             match spin_ns {
-                // Until the spin, a timer: the listener's timeout is a socket's, as coarse
-                // as the scheduler's tick.
+                // Before the window, asleep: the sample is not due yet.
                 Some((from, _)) if now < from => {
                     sleep_until_ns(from.min(deadline_ns).min(now + SLICE_NS));
                 }
@@ -481,7 +458,7 @@ impl Loop<'_> {
     /// ended it.
     fn sample_released(&mut self, stop: &AtomicBool) -> Result<Option<u64>, DaemonError> {
         let l = &self.cfg.loop_;
-        let period_ns = (1e9 / l.rate_hz).round() as u64;
+        let period_ns = l.period_ns();
         let stale_after_ns = period_ns + l.max_sensor_age_ns;
         let (spin, margin_ns, overrun) = (l.wait == Wait::Spin, l.spin_margin_ns, l.overrun);
         let start = now_ns();
@@ -500,11 +477,11 @@ impl Loop<'_> {
             let interval_ns = previous_wake.map(|p| wake - p);
             let arrival = match awaited {
                 Awaited::Stopped => return Ok(None),
-                Awaited::Samples {
-                    oldest_ns,
+                Awaited::Samples(Drained {
+                    oldest,
                     newest: sample,
                     skipped,
-                } => {
+                }) => {
                     self.tick.skipped(skipped);
                     if sample.flags & sensor_flags::END_OF_RUN != 0
                         && self.cfg.loop_.exit_on_end_of_run
@@ -525,9 +502,9 @@ impl Loop<'_> {
                     };
                     missed += late;
                     let release = Release {
-                        scheduled_ns: oldest_ns,
+                        scheduled_ns: oldest.timestamp_ns,
                         wake_ns: wake,
-                        latency_ns: wake.saturating_sub(oldest_ns),
+                        latency_ns: wake.saturating_sub(oldest.timestamp_ns),
                         interval_ns,
                         missed: late,
                     };
@@ -536,7 +513,6 @@ impl Loop<'_> {
                         self.tick.measure_release(&release, period_ns);
                     }
                     latest = Some(sample);
-                    self.last_sequence = Some(sample.sequence);
                     deadline = sample.timestamp_ns + stale_after_ns;
                     Arrival {
                         sample,
@@ -615,7 +591,7 @@ fn status_line(live: &Figures) -> String {
 
 /// The timer baseline: the realtime loop's pacing with no IPC and no model.
 fn timer_baseline(cfg: &DaemonConfig, tick: &mut Tick, stop: &AtomicBool) {
-    let period_ns = (1e9 / cfg.loop_.rate_hz).round() as u64;
+    let period_ns = cfg.loop_.period_ns();
     let start = now_ns();
     let mut pacer = Pacer::new(period_ns, cfg.loop_.overrun, start);
     while !stop.load(Ordering::Relaxed) {

@@ -128,6 +128,18 @@ pub struct Endpoint<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySen
     _node: Node<ipc::Service>,
 }
 
+/// What [`Endpoint::drain`] took: the oldest unread sample, the newest, and how many it
+/// consumed besides the newest (the oldest among them when there were two or more).
+#[derive(Debug, Clone, Copy)]
+pub struct Drained<In> {
+    /// The oldest unread sample.
+    pub oldest: In,
+    /// The newest: the one to answer.
+    pub newest: In,
+    /// Samples overtaken by the newest.
+    pub skipped: u64,
+}
+
 /// The plant's endpoint.
 pub type PlantEndpoint = Endpoint<SensorSample, ActuatorSample>;
 /// The daemon's endpoint.
@@ -305,14 +317,31 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
     where
         In: Copy,
     {
-        let mut latest = None;
+        Ok(self.drain()?.map(|d| {
+            *skipped += d.skipped;
+            d.newest
+        }))
+    }
+
+    /// Every unread sample, consumed: the oldest, the newest and how many between (`None`
+    /// when there was none).
+    pub fn drain(&self) -> Result<Option<Drained<In>>, IpcError>
+    where
+        In: Copy,
+    {
+        let Some(oldest) = self.receive()? else {
+            return Ok(None);
+        };
+        let mut drained = Drained {
+            oldest,
+            newest: oldest,
+            skipped: 0,
+        };
         while let Some(sample) = self.receive()? {
-            if latest.is_some() {
-                *skipped += 1;
-            }
-            latest = Some(sample);
+            drained.newest = sample;
+            drained.skipped += 1;
         }
-        Ok(latest)
+        Ok(Some(drained))
     }
 
     /// Blocks until the peer notifies, `CLOCK_MONOTONIC` reaches `deadline_ns` or a signal
