@@ -863,19 +863,12 @@ fn validate_security(
 
 /// `[faults]` and `[paths]`, whose relative directories are inside the state directory.
 fn validate_faults(v: &mut Validator, raw: &Raw) -> (FaultConfig, PathsConfig) {
-    let state_dir = match raw
-        .faults
-        .state_dir
-        .clone()
-        .map_or_else(default_state_dir, Ok)
-    {
-        Ok(dir) => dir,
-        Err(why) => {
-            v.problem("faults.state_dir", why);
-            PathBuf::new()
-        }
-    };
-    private(v, "faults.state_dir", &state_dir);
+    let state_dir = own_dir_at(
+        v,
+        "faults.state_dir",
+        raw.faults.state_dir.as_ref(),
+        default_state_dir,
+    );
     let in_state = |given: &Option<PathBuf>, default: &str| {
         let path = given.clone().unwrap_or_else(|| PathBuf::from(default));
         if path.is_absolute() {
@@ -907,15 +900,27 @@ impl DaemonConfig {
     }
 }
 
-/// A problem at `key` unless `dir` is a directory of this user's own
-/// ([`tribo_rt::process::own_dir`]). Skipped for an empty path (a problem already).
-fn private(v: &mut Validator, key: &str, dir: &Path) {
-    if dir.as_os_str().is_empty() {
-        return;
+/// The directory at `key`: the one `given`, else the `default`; a problem unless it is a
+/// directory of this user's own ([`crate::policy::own_dir`]). Empty when there is none.
+fn own_dir_at(
+    v: &mut Validator,
+    key: &str,
+    given: Option<&PathBuf>,
+    default: impl FnOnce() -> Result<PathBuf, String>,
+) -> PathBuf {
+    let dir = match given.cloned().map_or_else(default, Ok) {
+        Ok(dir) => dir,
+        Err(why) => {
+            v.problem(key, why);
+            return PathBuf::new();
+        }
+    };
+    if !dir.is_dir() {
+        v.problem(key, format!("{} is not a directory", dir.display()));
+    } else if let Err(why) = crate::policy::own_dir(&dir) {
+        v.problem(key, why.to_string());
     }
-    if let Err(why) = tribo_rt::process::own_dir(dir) {
-        v.problem(key, format!("{}: {why}", dir.display()));
-    }
+    dir
 }
 
 /// The default staging directory: systemd's `RuntimeDirectory=` when set, else the user's
@@ -998,18 +1003,9 @@ fn validate_swap(v: &mut Validator, raw: &RawSwap, rate_hz: f64, state_dir: &Pat
             format!("must be in [1, 65536], got {}", raw.state_buffer_kib),
         );
     }
-    let stage_dir = match raw
-        .stage_dir
-        .clone()
-        .map_or_else(|| default_stage_dir(state_dir), Ok)
-    {
-        Ok(dir) => dir,
-        Err(why) => {
-            v.problem("swap.stage_dir", why);
-            PathBuf::new()
-        }
-    };
-    private(v, "swap.stage_dir", &stage_dir);
+    let stage_dir = own_dir_at(v, "swap.stage_dir", raw.stage_dir.as_ref(), || {
+        default_stage_dir(state_dir)
+    });
     SwapConfig {
         stage_dir,
         slew_ticks: raw.slew_ticks.max(1),

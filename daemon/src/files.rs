@@ -150,7 +150,7 @@ impl Dirs {
             }
             // What the daemon reads from (a rulebase) must be this user's alone.
             if place == Place::Models {
-                tribo_rt::process::own_dir(&real).map_err(refused)?;
+                crate::policy::own_dir(&real).map_err(|e| refused(e.to_string()))?;
             }
             Ok(real)
         };

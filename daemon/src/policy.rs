@@ -85,33 +85,7 @@ impl PluginPolicy {
     }
 
     fn owner_and_mode(&self, path: &Path, what: &'static str) -> Result<(), PolicyRefusal> {
-        let meta = std::fs::metadata(path).map_err(|source| PolicyRefusal::Uninspectable {
-            path: path.to_owned(),
-            source,
-        })?;
-        let mode = meta.mode() & 0o7777;
-        if mode & 0o022 != 0 {
-            return Err(PolicyRefusal::Writable {
-                what,
-                path: path.to_owned(),
-                by: if mode & 0o002 != 0 {
-                    "others"
-                } else {
-                    "its group"
-                },
-                mode,
-            });
-        }
-        let uid = meta.uid();
-        if uid != 0 && uid != self.service_uid {
-            return Err(PolicyRefusal::Owner {
-                what,
-                path: path.to_owned(),
-                uid,
-                service_uid: self.service_uid,
-            });
-        }
-        Ok(())
+        owner_and_mode(path, what, self.service_uid)
     }
 
     /// Checks `path`; returns its canonical form, the file to load.
@@ -138,6 +112,46 @@ impl PluginPolicy {
         }
         Ok(file)
     }
+}
+
+/// Refuses `path` when its group or others may write it, or when neither root nor
+/// `service_uid` owns it: what someone else could replace or add to.
+fn owner_and_mode(path: &Path, what: &'static str, service_uid: u32) -> Result<(), PolicyRefusal> {
+    let meta = std::fs::metadata(path).map_err(|source| PolicyRefusal::Uninspectable {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mode = meta.mode() & 0o7777;
+    if mode & 0o022 != 0 {
+        return Err(PolicyRefusal::Writable {
+            what,
+            path: path.to_owned(),
+            by: if mode & 0o002 != 0 {
+                "others"
+            } else {
+                "its group"
+            },
+            mode,
+        });
+    }
+    let uid = meta.uid();
+    if uid != 0 && uid != service_uid {
+        return Err(PolicyRefusal::Owner {
+            what,
+            path: path.to_owned(),
+            uid,
+            service_uid,
+        });
+    }
+    Ok(())
+}
+
+/// Refuses a directory that is not this user's own by the plugins' rule (owned by root or
+/// the user `tribod` runs as, written by nobody else): a state, stage or models directory
+/// that another user made first, or may add files to, would hand that user what the
+/// daemon reads from it (a rulebase, a staged library, the crash memory).
+pub fn own_dir(dir: &Path) -> Result<(), PolicyRefusal> {
+    owner_and_mode(dir, "the directory", tribo_rt::realtime::effective_uid())
 }
 
 #[cfg(test)]

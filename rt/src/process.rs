@@ -418,34 +418,6 @@ impl Evidence {
     }
 }
 
-/// Refuses a directory that is not this process's own: one owned by another user than
-/// this one (the effective user) or root, or one that its group or others may write. A
-/// directory that another user of the machine made first, or may add files to, would
-/// hand that user what the daemon reads from it (a rulebase, a staged library, the crash
-/// memory).
-pub fn own_dir(dir: &std::path::Path) -> Result<(), String> {
-    use std::os::unix::fs::MetadataExt;
-    let meta = std::fs::metadata(dir).map_err(|e| e.to_string())?;
-    if !meta.is_dir() {
-        return Err("not a directory".into());
-    }
-    // SAFETY: geteuid has no preconditions and cannot fail.
-    let me = unsafe { libc::geteuid() };
-    if meta.uid() != me && meta.uid() != 0 {
-        return Err(format!(
-            "owned by uid {}, not by this user (uid {me}) or root",
-            meta.uid()
-        ));
-    }
-    let mode = meta.mode() & 0o7777;
-    if mode & 0o022 != 0 {
-        return Err(format!(
-            "mode {mode:04o}: its group or others may write it (chmod go-w)"
-        ));
-    }
-    Ok(())
-}
-
 /// The name of a signal number (`SIGSEGV`), for messages.
 pub fn signal_name(signal: i32) -> String {
     match signal {
