@@ -322,6 +322,19 @@ fn answer_to(
     }
 }
 
+/// Realtime: publishes the sample of this instant (flagged when the actuator is stale) and
+/// notifies it, as rig I/O should: a daemon released by the sample wakes on it
+/// (docs/protocol.md). Returns its timestamp.
+fn publish(ep: &PlantEndpoint, sim: &mut Simulation, stale: bool) -> Result<u64, IpcError> {
+    let mut sample: SensorSample = sim.measure(now_ns());
+    if stale {
+        sample.flags |= sensor_flags::ACTUATOR_STALE;
+    }
+    ep.send(sample)?;
+    ep.notify()?;
+    Ok(sample.timestamp_ns)
+}
+
 fn realtime(
     cfg: &PlantConfig,
     ep: &PlantEndpoint,
@@ -332,17 +345,7 @@ fn realtime(
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
     let period_ns = (cfg.period_s * 1e9).round() as u64;
-    let publish = |sim: &mut Simulation, stale: bool| -> Result<(), IpcError> {
-        let mut sample: SensorSample = sim.measure(now_ns());
-        if stale {
-            sample.flags |= sensor_flags::ACTUATOR_STALE;
-        }
-        // Each sample is notified, as rig I/O's should be: a daemon released by the
-        // sample wakes on it (docs/protocol.md).
-        ep.send(sample)?;
-        ep.notify()
-    };
-    publish(sim, true)?;
+    publish(ep, sim, true)?;
     let mut pacer = Pacer::new(period_ns, cfg.overrun, now_ns());
     let mut held_force = 0.0;
     let mut last_fresh: Option<u64> = None;
@@ -377,7 +380,7 @@ fn realtime(
         };
         trace.row(&sim.advance(force, stale))?;
         summary.periods += 1;
-        publish(sim, stale)?;
+        publish(ep, sim, stale)?;
     }
     Ok(())
 }
@@ -431,16 +434,7 @@ fn realtime_on_arrival(
     let polled = cfg.apply == Apply::OnArrivalPolled;
     let period_ns = (cfg.period_s * 1e9).round() as u64;
     let mut pacer = Pacer::new(period_ns, cfg.overrun, now_ns());
-    let publish = |sim: &mut Simulation, stale: bool| -> Result<u64, IpcError> {
-        let mut sample: SensorSample = sim.measure(now_ns());
-        if stale {
-            sample.flags |= sensor_flags::ACTUATOR_STALE;
-        }
-        ep.send(sample)?;
-        ep.notify()?;
-        Ok(sample.timestamp_ns)
-    };
-    let mut published_ns = publish(sim, true)?;
+    let mut published_ns = publish(ep, sim, true)?;
     let mut next_release = pacer.next_release_ns();
     let mut held_force = 0.0;
     let mut last_fresh: Option<u64> = None;
@@ -494,7 +488,7 @@ fn realtime_on_arrival(
         };
         trace.row(&row)?;
         summary.periods += 1;
-        published_ns = publish(sim, stale)?;
+        published_ns = publish(ep, sim, stale)?;
     }
     Ok(())
 }
