@@ -310,7 +310,7 @@ fn one_run_in<T>(
 /// The daemon's config for one run of `mode` (`timer` or `realtime`) of `kind`.
 fn daemon_config(opts: &Options, instance: &str, mode: &str, kind: Kind) -> String {
     let period_ms = 1e3 / opts.rate_hz;
-    let phase_lock = match (opts.phase_lock_offset_us, mode, kind.released) {
+    let release = match (opts.phase_lock_offset_us, mode, kind.released) {
         (_, "realtime", Released::Sample(wait)) => {
             format!("release = \"sample\"\nwait = \"{wait}\"\n")
         }
@@ -320,7 +320,7 @@ fn daemon_config(opts: &Options, instance: &str, mode: &str, kind: Kind) -> Stri
         _ => String::new(),
     };
     let mut daemon_cfg = format!(
-        "[ipc]\ninstance = \"{instance}\"\n[loop]\nmode = \"{mode}\"\nrate_hz = {:?}\nduration_s = {:?}\nmax_sensor_age_ms = {:?}\nexit_on_end_of_run = false\n{phase_lock}[summary]\njson_path = \"summary.json\"\n{}",
+        "[ipc]\ninstance = \"{instance}\"\n[loop]\nmode = \"{mode}\"\nrate_hz = {:?}\nduration_s = {:?}\nmax_sensor_age_ms = {:?}\nexit_on_end_of_run = false\n{release}[summary]\njson_path = \"summary.json\"\n{}",
         opts.rate_hz,
         opts.duration_s,
         (3.0 * period_ms).max(0.2),
@@ -455,9 +455,10 @@ const PLAN: [Kind; 8] = [
     },
 ];
 
-/// Where the kinds released by the sample are in [`PLAN`], and the bare ping.
-const SAMPLE_RELEASED: std::ops::Range<usize> = 4..7;
-const PING: usize = 7;
+/// Where in [`PLAN`] the kinds are whose `released` `pick` takes.
+fn kinds(pick: impl Fn(Released) -> bool) -> impl Iterator<Item = usize> {
+    (0..PLAN.len()).filter(move |&k| pick(PLAN[k].released))
+}
 
 /// A kind's windows as one run: counts summed, wake-up histograms added; the rest is the
 /// median window's (by wake-up p99).
@@ -816,16 +817,22 @@ pub fn measure(
         .map(|k| Ratio::of(PLAN[k].name, &windows[k], &windows[0], |r| r.wake_up_ns.p99))
         .collect();
     let s2a_p50 = |r: &Run| r.sensor_to_actuator_ns.map_or(0, |p| p.p50);
-    let sensor_to_actuator: Vec<Ratio> = (2..PING)
+    // Every loop with a plant after the timer-released IPC loop (index 1), over it.
+    let sensor_to_actuator: Vec<Ratio> = kinds(|r| r != Released::Ping)
+        .filter(|&k| k > 1)
         .map(|k| Ratio::of(PLAN[k].name, &windows[k], &windows[1], s2a_p50))
         .collect();
     // The goal of the sample-released loop: its sensor-to-actuator median against the
     // timer baseline's wake-up median and against the bare event ping's, round by round.
-    let released_over_wake_up: Vec<Difference> = SAMPLE_RELEASED
+    let by_sample = || kinds(|r| matches!(r, Released::Sample(_)));
+    let ping = kinds(|r| r == Released::Ping)
+        .next()
+        .expect("the plan holds the ping");
+    let released_over_wake_up: Vec<Difference> = by_sample()
         .map(|k| Difference::of(PLAN[k].name, &windows[k], &windows[0], s2a_p50))
         .collect();
-    let released_over_ping: Vec<Difference> = SAMPLE_RELEASED
-        .map(|k| Difference::of(PLAN[k].name, &windows[k], &windows[PING], s2a_p50))
+    let released_over_ping: Vec<Difference> = by_sample()
+        .map(|k| Difference::of(PLAN[k].name, &windows[k], &windows[ping], s2a_p50))
         .collect();
     let (timer_misses, timer_expected) = windows[0].iter().fold((0, 0), |(m, e), w| {
         (m + w.deadline_misses, e + w.expected_ticks)
