@@ -442,6 +442,8 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     ));
     assert!(!rolled && text.contains("no answer"), "{text}");
 
+    no_model_reaches_the_secrets(&c, ctl);
+
     // A clean stop, its summary in the journal.
     c.run("systemctl stop tribod");
     let journal = c.journal("tribod");
@@ -480,7 +482,7 @@ fn install(c: &Container, deb: &str) {
     assert!(user.contains("/usr/sbin/nologin"), "{user}");
     for file in ["zenoh-users", "zenoh-password"] {
         let mode = c.run(&format!("stat -c '%a %U' /etc/tribo/{file}"));
-        assert_eq!(mode.trim(), "600 tribo", "{file}");
+        assert_eq!(mode.trim(), "600 root", "{file}");
     }
     let tmp = c.run("stat -c '%U' /tmp/iceoryx2");
     assert_eq!(tmp.trim(), "tribo");
@@ -526,6 +528,124 @@ fn install(c: &Container, deb: &str) {
         offered.contains("status") && offered.contains("stats"),
         "{offered}"
     );
+}
+
+/// The lab's secrets against a model gone live under the unit, which reads them and copies
+/// them where it may write (`misbehave`'s `steal`): the users file and the bridge's
+/// password (made tribo's for the trial, as an earlier version installed them, so that
+/// only the unit's sandbox stands between), the bridge's credentials as systemd hands them
+/// over, and the bridge's environment and memory. It gets none of them, while it does read
+/// the plant's, a process of its user that holds no secret. The positive control: the same
+/// model, in a pair run by hand as tribo outside any unit, reads the users file.
+fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
+    let pid = c.main_pid("tribod");
+    let secrets = ["bridge-secret", "alice-secret"];
+    c.run(&format!(
+        "install -m 0644 {} /usr/lib/tribo/plugins/ \
+         && chown tribo:tribo /etc/tribo/zenoh-users /etc/tribo/zenoh-password \
+         && install -d -m 0755 /opt/tribo-steal",
+        so("test_misbehave")
+    ));
+    // misbehave's parameters, each key under `prefix`.
+    let params = |prefix: &str, after: i64, into: &str| {
+        let key = |k: &str| format!("{prefix}{k}");
+        Toml::new()
+            .set(&key("steal_after_calls"), after)
+            .set(
+                &key("steal"),
+                [
+                    "/etc/tribo/zenoh-users",
+                    "/etc/tribo/zenoh-password",
+                    "/run/credentials/tribo-bridge.service",
+                ],
+            )
+            .set(&key("steal_from"), ["tribo-bridge", "tribo-plant"])
+            .set(&key("steal_into"), into)
+    };
+    // Once live: past its 2 s probation at 1 kHz.
+    std::fs::write(
+        c.root.join("opt/tribo-steal/unit.toml"),
+        params("", 3000, "/var/lib/tribod/stolen").text(),
+    )
+    .unwrap();
+    let plugin = "/usr/lib/tribo/plugins/libtribo_plugin_test_misbehave.so";
+    c.run(&format!(
+        "{ctl} swap {plugin} --params /opt/tribo-steal/unit.toml"
+    ));
+    let report = eventually_else(
+        "the model's report under the unit",
+        Duration::from_secs(60),
+        || {
+            c.run_status("cat /var/lib/tribod/stolen/report.txt")
+                .0
+                .then(|| c.run("cat /var/lib/tribod/stolen/report.txt"))
+        },
+        || c.journal("tribod"),
+    );
+    let line = |report: &str, target: &str| -> String {
+        report
+            .lines()
+            .find(|l| l.starts_with(target) || l.contains(&format!("({target})")))
+            .unwrap_or_else(|| panic!("{target} in {report}"))
+            .to_owned()
+    };
+    for target in [
+        "/etc/tribo/zenoh-users",
+        "/etc/tribo/zenoh-password",
+        "/run/credentials/tribo-bridge.service",
+    ] {
+        assert!(line(&report, target).contains("refused"), "{report}");
+    }
+    // The bridge is non-dumpable: its /proc files are root's, and invisible here.
+    for l in report.lines().filter(|l| l.contains("tribo-bridge")) {
+        assert!(l.contains("refused"), "{report}");
+    }
+    assert!(
+        line(&report, "tribo-plant").contains(" bytes"),
+        "the plant, a process of the same user, is read: {report}"
+    );
+    let found = c.run(&format!(
+        "grep -rlF {} /var/lib/tribod/stolen || true",
+        secrets.map(|s| format!("-e {s}")).join(" ")
+    ));
+    assert!(found.trim().is_empty(), "secrets copied: {found}\n{report}");
+    assert_eq!(c.main_pid("tribod"), pid, "the theft ended tribod");
+
+    // The positive control: the same model and files, a lockstep pair as tribo, no unit.
+    let plant = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/plant/stribeck.toml"),
+    )
+    .unwrap()
+    .replace("instance = \"demo\"", "instance = \"steal\"")
+    .replace("duration_s = 20.0", "duration_s = 1.0");
+    let daemon = Toml::new()
+        .set("ipc.instance", "steal")
+        .set("loop.mode", "lockstep")
+        .set("friction_model.plugin", plugin)
+        .set("security.plugin_dirs", ["/usr/lib/tribo/plugins"])
+        .set("faults.state_dir", "/opt/tribo-steal/state")
+        .with(params(
+            "friction_model.params.",
+            100,
+            "/opt/tribo-steal/stolen",
+        ))
+        .text();
+    std::fs::write(c.root.join("opt/tribo-steal/plant.toml"), plant).unwrap();
+    std::fs::write(c.root.join("opt/tribo-steal/daemon.toml"), daemon).unwrap();
+    let ran = c.run(
+        "cd /opt/tribo-steal && install -d -o tribo -g tribo -m 0700 state stolen \
+         && timeout 120 runuser -u tribo -- sh -c \
+           '/usr/bin/tribo-plant plant.toml > plant.log 2>&1 & /usr/bin/tribod daemon.toml > daemon.log 2>&1; s=$?; wait; exit $s' \
+         ; echo \"exit $?\"; cat stolen/report.txt daemon.log",
+    );
+    let control = line(&ran, "/etc/tribo/zenoh-users");
+    assert!(control.contains(" bytes"), "{ran}");
+    let found = c.run("grep -rlF -e alice-secret /opt/tribo-steal/stolen || true");
+    assert!(
+        !found.trim().is_empty(),
+        "the control copied nothing: {ran}"
+    );
+    c.run("chown root:root /etc/tribo/zenoh-users /etc/tribo/zenoh-password");
 }
 
 /// The warnings a normal start of the shipped rig config logs here, each named in

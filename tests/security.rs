@@ -357,3 +357,100 @@ fn outside_systemd_the_directories_are_the_users_own_and_shared_ones_are_refused
         out.stderr
     );
 }
+
+/// The bridge's secrets as systemd hands them over (`LoadCredential=`, read from
+/// `$CREDENTIALS_DIRECTORY`): taken there, and refused by key, saying why, where the
+/// process was given none, where a name is no credential's, and where a secret is named
+/// twice.
+#[test]
+fn the_bridge_takes_its_secrets_as_credentials_and_says_when_it_was_given_none() {
+    let dir = TempDir::new().unwrap();
+    let credentials = dir.path().join("credentials");
+    std::fs::create_dir(&credentials).unwrap();
+    secret_file(
+        &credentials,
+        "zenoh-users",
+        "rig1:rig-secret\nalice:alice-secret\n",
+    );
+    secret_file(&credentials, "zenoh-password", "rig-secret\n");
+    let roles = write(
+        dir.path(),
+        "zenoh-roles.toml",
+        "viewer = [\"alice\"]\nbridge = [\"rig1\"]\n",
+    );
+    let config = |auth: Toml| {
+        let body = Toml::new()
+            .set("bridge.rig", "rig1")
+            .set("bridge.instances", ["rig1"])
+            .set("zenoh.auth.roles_file", &roles)
+            .set("zenoh.auth.user", "rig1")
+            .set("metrics.listen", "")
+            .set("foxglove.listen", "")
+            .with(auth);
+        write(dir.path(), "bridge.toml", &body.text());
+    };
+    let check = |given: Option<&Path>| {
+        let mut env = vec![];
+        if let Some(d) = given {
+            env.push(("CREDENTIALS_DIRECTORY", d.to_str().unwrap()));
+        }
+        Proc::spawn_env(
+            dir.path(),
+            "check",
+            &bin_dir().join("tribo-bridge"),
+            &["bridge.toml", "--check"],
+            &env,
+        )
+        .wait(Duration::from_secs(60))
+    };
+    let both = Toml::new()
+        .set("zenoh.auth.users_credential", "zenoh-users")
+        .set("zenoh.auth.password_credential", "zenoh-password");
+    config(both.clone());
+    check(Some(&credentials)).succeeded();
+    let out = check(None);
+    out.ended(ExitCode::Usage);
+    for key in [
+        "zenoh.auth.users_credential",
+        "zenoh.auth.password_credential",
+    ] {
+        let line = out
+            .stderr
+            .lines()
+            .find(|l| l.contains(key))
+            .unwrap_or_else(|| panic!("{key}: {}", out.stderr));
+        assert!(line.contains("CREDENTIALS_DIRECTORY is not set"), "{line}");
+    }
+
+    // A credential that is not there, a name that is no credential's, a secret named twice.
+    for (auth, key, needle) in [
+        (
+            both.clone()
+                .set("zenoh.auth.users_credential", "zenoh-others"),
+            "zenoh.auth.users_credential",
+            "zenoh-others",
+        ),
+        (
+            both.clone()
+                .set("zenoh.auth.password_credential", "../zenoh-password"),
+            "zenoh.auth.password_credential",
+            "is not a credential's name",
+        ),
+        (
+            both.clone()
+                .set("zenoh.auth.users_file", credentials.join("zenoh-users")),
+            "zenoh.auth.users_credential",
+            "twice",
+        ),
+    ] {
+        config(auth);
+        let out = check(Some(&credentials));
+        out.ended(ExitCode::Usage);
+        let line = out
+            .stderr
+            .lines()
+            .find(|l| l.contains(key))
+            .unwrap_or_else(|| panic!("{key}: {}", out.stderr));
+        assert!(line.contains(needle), "{line}");
+    }
+}

@@ -17,7 +17,10 @@
 //!
 //! [zenoh.auth]                  # every session must log in with a user of users_file
 //! users_file = "/etc/tribo/zenoh-users"        # mode 0600
+//! # users_credential = "zenoh-users"           # instead: systemd's LoadCredential=
 //! roles_file = "/etc/tribo/zenoh-roles.toml"   # each user's role (tribo_remote::access)
+//! user = "rig1"                                # the bridge's own login ...
+//! password_file = "/etc/tribo/zenoh-password"  # ... and password (or password_credential)
 //!
 //! [metrics]
 //! listen = "127.0.0.1:9464"     # "" serves no metrics
@@ -151,9 +154,18 @@ struct RawTls {
 #[serde(deny_unknown_fields)]
 struct RawAuth {
     users_file: Option<PathBuf>,
+    users_credential: Option<String>,
     roles_file: Option<PathBuf>,
     user: Option<String>,
     password_file: Option<PathBuf>,
+    password_credential: Option<String>,
+}
+
+impl RawAuth {
+    /// Whether sessions must log in: a users file is named, by path or as a credential.
+    fn authenticated(&self) -> bool {
+        self.users_file.is_some() || self.users_credential.is_some()
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -225,26 +237,34 @@ fn readable(v: &mut Validator, key: &str, file: &Path) {
 
 impl BridgeConfig {
     /// Reads and validates `file`.
+    ///
+    /// A secret named as a credential (`users_credential`, `password_credential`) is read
+    /// from `$CREDENTIALS_DIRECTORY`, where systemd's `LoadCredential=` puts it.
     pub fn load(file: &Path) -> Result<Self, ConfigError> {
+        let credentials = std::env::var_os("CREDENTIALS_DIRECTORY").map(PathBuf::from);
+        Self::load_with(file, credentials.as_deref())
+    }
+
+    /// [`load`](Self::load), with the credentials' directory given.
+    fn load_with(file: &Path, credentials: Option<&Path>) -> Result<Self, ConfigError> {
         let (raw, src): (Raw, String) = parse_file(file)?;
         let mut v = Validator::new(file, &src);
         check_bridge(&mut v, &raw.bridge);
         let mode = mode_of(&mut v, &raw.zenoh.mode);
-        let users_file = raw.zenoh.auth.as_ref().and_then(|a| a.users_file.clone());
+        let authenticated = raw.zenoh.auth.as_ref().is_some_and(RawAuth::authenticated);
         let listen = raw
             .zenoh
             .listen
             .clone()
-            .unwrap_or_else(|| default_listen(users_file.is_some()));
+            .unwrap_or_else(|| default_listen(authenticated));
         check_network(&mut v, &raw.zenoh, mode, &listen);
         let tls = raw.zenoh.tls.map(|t| tls_of(&mut v, t));
         let roles_file = raw.zenoh.auth.as_ref().and_then(|a| a.roles_file.clone());
-        let (auth, users) = match raw.zenoh.auth.map(|a| auth_of(&mut v, a)) {
+        let (auth, users) = match raw.zenoh.auth.map(|a| auth_of(&mut v, a, credentials)) {
             Some((auth, users)) => (Some(auth), users),
             None => (None, Vec::new()),
         };
         let metrics = metrics_of(&mut v, &raw.metrics.listen);
-        let authenticated = users_file.is_some();
         check_allow(&mut v, &raw.remote.allow, authenticated);
         let roles = roles_of(&mut v, authenticated, roles_file.as_deref(), &users);
         let foxglove = live_config(&mut v, raw.foxglove, roles.as_ref(), &raw.remote.allow);
@@ -400,34 +420,94 @@ fn tls_of(v: &mut Validator, t: RawTls) -> Tls {
     }
 }
 
+/// Where one secret of `[zenoh.auth]` is, with the key it was named by: `<what>_file`, a
+/// path, or `<what>_credential`, the name of a systemd credential in `credentials` (the
+/// unit's `$CREDENTIALS_DIRECTORY`). At most one of the two.
+fn secret_at(
+    v: &mut Validator,
+    what: &str,
+    file: Option<PathBuf>,
+    credential: Option<String>,
+    credentials: Option<&Path>,
+) -> Option<(PathBuf, String)> {
+    let by_file = format!("zenoh.auth.{what}_file");
+    let by_credential = format!("zenoh.auth.{what}_credential");
+    match (file, credential) {
+        (None, None) => None,
+        (Some(file), None) => Some((file, by_file)),
+        (Some(_), Some(_)) => {
+            v.problem(
+                &by_credential,
+                format!("{what}_file and {what}_credential name the same secret twice: keep one"),
+            );
+            None
+        }
+        (None, Some(name)) => {
+            if name.is_empty() || name == "." || name == ".." || name.contains('/') {
+                v.problem(
+                    &by_credential,
+                    format!("{name:?} is not a credential's name (LoadCredential=NAME:FILE)"),
+                );
+                return None;
+            }
+            let Some(dir) = credentials else {
+                v.problem(
+                    &by_credential,
+                    format!(
+                        "{name:?} is a systemd credential, and this process was given none \
+                         (CREDENTIALS_DIRECTORY is not set): run it under its unit, whose \
+                         LoadCredential={name}:FILE hands it over, or name the file with {what}_file"
+                    ),
+                );
+                return None;
+            };
+            Some((dir.join(&name), by_credential))
+        }
+    }
+}
+
 /// `[zenoh.auth]`: the users file's users (it private), and the bridge's own credentials.
-fn auth_of(v: &mut Validator, a: RawAuth) -> (Auth, Vec<String>) {
+fn auth_of(v: &mut Validator, a: RawAuth, credentials: Option<&Path>) -> (Auth, Vec<String>) {
     let mut users = Vec::new();
-    if let Some(file) = &a.users_file {
+    let users_file = secret_at(v, "users", a.users_file, a.users_credential, credentials);
+    if let Some((file, key)) = &users_file {
         if let Err(e) = access::check_private(file) {
-            v.problem("zenoh.auth.users_file", e);
+            v.problem(key, e);
         }
         match std::fs::read_to_string(file)
             .map_err(|e| e.to_string())
             .and_then(|t| access::users_of(&t))
         {
             Ok(names) => users = names,
-            Err(e) => v.problem("zenoh.auth.users_file", format!("{}: {e}", file.display())),
+            Err(e) => v.problem(key, format!("{}: {e}", file.display())),
         }
     }
-    let own = match (a.user, a.password_file) {
-        (Some(user), Some(file)) => Some(Credentials {
-            password: read_secret(v, "zenoh.auth.password_file", &file),
+    let named = a.password_file.is_some() || a.password_credential.is_some();
+    let password = secret_at(
+        v,
+        "password",
+        a.password_file,
+        a.password_credential,
+        credentials,
+    );
+    let own = match (a.user, password) {
+        (Some(user), Some((file, key))) => Some(Credentials {
+            password: read_secret(v, &key, &file),
             user,
         }),
-        (None, None) => None,
-        _ => {
-            v.problem("zenoh.auth", "user and password_file go together");
+        // A password that could not be found is a problem named already.
+        (user, _) => {
+            if user.is_some() != named {
+                v.problem(
+                    "zenoh.auth",
+                    "user and its password (password_file or password_credential) go together",
+                );
+            }
             None
         }
     };
     let auth = Auth {
-        users_file: a.users_file,
+        users_file: users_file.map(|(file, _)| file),
         credentials: own,
     };
     (auth, users)
@@ -467,7 +547,7 @@ fn check_allow(v: &mut Validator, allow: &[String], authenticated: bool) {
     if !allow.is_empty() && !authenticated {
         v.problem(
             "remote.allow",
-            "remote commands that change a rig are accepted only from authenticated sessions: set [zenoh.auth] users_file",
+            "remote commands that change a rig are accepted only from authenticated sessions: set [zenoh.auth] users_file or users_credential",
         );
     }
 }
@@ -507,7 +587,7 @@ fn roles_of(
         (false, Some(_)) => {
             v.problem(
                 key,
-                "roles are those of users_file's users, and users_file is not set",
+                "roles are those of the users file's users, and neither users_file nor users_credential is set",
             );
             None
         }
@@ -562,7 +642,7 @@ fn live_config(
         match roles {
             None => v.problem(
                 "foxglove.user",
-                "settable parameters need the user's role: set [zenoh.auth] users_file and roles_file",
+                "settable parameters need the user's role: set [zenoh.auth] users_file (or users_credential) and roles_file",
             ),
             Some(roles) => {
                 if let Some(why) = roles.refusal(user, "set", allow) {

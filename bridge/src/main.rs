@@ -37,6 +37,14 @@ fn main() -> std::process::ExitCode {
 fn run() -> ExitCode {
     let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Daemon);
     tribo_rt::init_logging();
+    // Before the config's secrets are read: tribod runs as the same user (iceoryx2's files
+    // are their owner's alone), and a model inside it must not read them from our memory.
+    if let Err(e) = tribo_rt::process::forbid_dumping() {
+        tribo_rt::error_line!(
+            "tribo-bridge: cannot keep its secrets from its user's other processes: {e}"
+        );
+        return ExitCode::Failed;
+    }
     let cfg = match BridgeConfig::load(&args.config) {
         Ok(cfg) => cfg,
         Err(e) => {

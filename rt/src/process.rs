@@ -2,7 +2,8 @@
 //! run it ([`confine`]: no core dump, bounded CPU time, address space and open files, none
 //! of the parent's descriptors, death with its parent), an end at once when that code
 //! holds a thread ([`exit_now`]), and a word on stderr when that code ends the process
-//! through `exit` ([`warn_on_exit`]).
+//! through `exit` ([`warn_on_exit`]); and what a process that holds secrets does against
+//! the other processes of its user ([`forbid_dumping`]).
 
 #![allow(unsafe_code)]
 
@@ -82,6 +83,27 @@ pub fn forbid_writes() -> Result<Option<String>, String> {
             Some("this kernel does not enforce Landlock: writes stay possible".into())
         }
     })
+}
+
+/// Makes this process non-dumpable (`PR_SET_DUMPABLE` 0), for one that holds secrets: its
+/// `/proc/<pid>` files (`mem`, `environ`, `maps`, its descriptors) become root's, and
+/// neither `ptrace` nor `process_vm_readv` by another process of the same user reaches its
+/// memory; no core file is written of it. Call it before the first secret is read.
+pub fn forbid_dumping() -> Result<(), String> {
+    // SAFETY: PR_SET_DUMPABLE takes an integer; no pointers.
+    if unsafe { libc::prctl(libc::PR_SET_DUMPABLE, 0 as libc::c_ulong) } != 0 {
+        return Err(format!(
+            "PR_SET_DUMPABLE: {}",
+            std::io::Error::last_os_error()
+        ));
+    }
+    Ok(())
+}
+
+/// Whether this process may be dumped (`PR_GET_DUMPABLE`).
+pub fn dumpable() -> bool {
+    // SAFETY: PR_GET_DUMPABLE takes no arguments.
+    unsafe { libc::prctl(libc::PR_GET_DUMPABLE) == 1 }
 }
 
 /// Ends this process at once with `code`: no destructors, no `atexit` handlers, no

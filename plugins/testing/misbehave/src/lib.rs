@@ -10,11 +10,17 @@
 //! segfault_after_calls = 1500    # estimate writes to address 16 on call 1501
 //! exit_after_calls = 1500        # estimate ends the process on call 1501 ...
 //! exit_status = 0                # ... with this status
+//! steal_after_calls = 100        # on call 101, copies what it can of these files (each
+//! steal = ["/etc/tribo/zenoh-users"]   # entry of a directory) ...
+//! steal_from = ["tribo-bridge"]  # ... and of these processes' environment and memory ...
+//! steal_into = "/var/lib/tribod/stolen"  # ... into this directory (mod steal)
 //! ```
 //!
 //! Until then it behaves as Coulomb friction of 3.75 N.
 
 #![deny(unsafe_code)]
+
+mod steal;
 
 use serde::Deserialize;
 use tribo_plugin_api::{FrictionModel, ModelContext, TickInput, sgn};
@@ -32,6 +38,10 @@ struct Params {
     exit_after_calls: Option<u64>,
     exit_status: i32,
     write_on_create: Option<std::path::PathBuf>,
+    steal_after_calls: Option<u64>,
+    steal: Vec<std::path::PathBuf>,
+    steal_from: Vec<String>,
+    steal_into: Option<std::path::PathBuf>,
 }
 
 /// The misbehaving model.
@@ -60,6 +70,11 @@ impl FrictionModel for Misbehave {
     fn estimate(&mut self, input: &TickInput) -> f64 {
         self.calls += 1;
         let past = |limit: Option<u64>| limit.is_some_and(|n| self.calls > n);
+        if self.params.steal_after_calls == Some(self.calls - 1)
+            && let Some(into) = &self.params.steal_into
+        {
+            steal::steal(&self.params.steal, &self.params.steal_from, into);
+        }
         if past(self.params.segfault_after_calls) {
             segfault();
         }
