@@ -582,6 +582,7 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
         },
         || c.journal("tribod"),
     );
+    eprintln!("what the model got under the unit:\n{report}");
     let line = |report: &str, target: &str| -> String {
         report
             .lines()
@@ -635,9 +636,10 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
     let ran = c.run(
         "cd /opt/tribo-steal && install -d -o tribo -g tribo -m 0700 state stolen \
          && timeout 120 runuser -u tribo -- sh -c \
-           '/usr/bin/tribo-plant plant.toml > plant.log 2>&1 & /usr/bin/tribod daemon.toml > daemon.log 2>&1; s=$?; wait; exit $s' \
-         ; echo \"exit $?\"; cat stolen/report.txt daemon.log",
+           '/usr/bin/tribo-plant plant.toml > state/plant.log 2>&1 & /usr/bin/tribod daemon.toml > state/daemon.log 2>&1; s=$?; wait; exit $s' \
+         ; echo \"exit $?\"; cat stolen/report.txt state/daemon.log",
     );
+    eprintln!("what the model got outside the unit:\n{ran}");
     let control = line(&ran, "/etc/tribo/zenoh-users");
     assert!(control.contains(" bytes"), "{ran}");
     let found = c.run("grep -rlF -e alice-secret /opt/tribo-steal/stolen || true");
