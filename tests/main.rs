@@ -26,5 +26,6 @@ mod remote;
 mod rt_path;
 mod security;
 mod supervision;
+mod sweep;
 mod tuning;
 mod units;

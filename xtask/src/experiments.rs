@@ -54,6 +54,11 @@ pub fn load_all(dir: &Path) -> Result<Vec<Experiment>> {
     files.iter().map(|f| load(f)).collect()
 }
 
+/// Loads one experiment file.
+pub fn load_one(file: &Path) -> Result<Experiment> {
+    load(file)
+}
+
 fn load(file: &Path) -> Result<Experiment> {
     let text =
         std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
@@ -192,7 +197,7 @@ pub fn run(
     let daemon_toml = dir.join("daemon.toml");
     std::fs::write(&daemon_toml, toml::to_string(&daemon)?)?;
 
-    let instance = format!("exp-{}-{}", std::process::id(), exp.name);
+    let instance = instance(exp);
     let log = |name: &str| -> Result<Stdio> { Ok(std::fs::File::create(dir.join(name))?.into()) };
     let plant = Command::new(bin.join("tribo-plant"))
         .arg(&files.plant_toml)
@@ -217,11 +222,21 @@ pub fn run(
         .spawn()
         .context("cannot start tribod")?;
     let daemon_done = wait(daemon, "tribod", Duration::from_secs(300));
+    let mut plant = plant;
+    if daemon_done.is_err() {
+        // A daemon that refused its config or died: its plant would wait for it in vain.
+        let _ = plant.kill();
+    }
     let plant_done = wait(plant, "tribo-plant", Duration::from_secs(60));
     daemon_done
         .and(plant_done)
         .with_context(|| format!("experiment {} (logs in {})", exp.name, dir.display()))?;
     Ok(files)
+}
+
+/// The iceoryx2 instance a case runs on: this process's and the case's own.
+pub fn instance(exp: &Experiment) -> String {
+    format!("exp-{}-{}", std::process::id(), exp.name)
 }
 
 /// The table `key` of `t`, created when missing.

@@ -13,6 +13,9 @@
 //!   one fails, and the run ends with a list of every failed test.
 //! - `deb [--version V] [--bin-dir DIR] [--out DIR]`: the Debian package and its debug
 //!   symbols (`deb.rs`), from a release build unless given a directory of binaries.
+//! - `sweep GRID [--out DIR] [--jobs N] [--shard K/N] [--traces] [--bin-dir DIR]`: one
+//!   experiment case over a grid of config values, a lockstep pair a cell, several at once;
+//!   `sweep-merge GRID --out DIR SHARD..` joins shards (see `sweep.rs`).
 //! - `bench [REV]`: the hot path's criterion benchmarks on REV (default `HEAD~1`) and on
 //!   the working tree, in one run, compared (see `bench.rs`); never part of CI.
 
@@ -26,6 +29,7 @@ mod bench;
 mod deb;
 mod experiments;
 mod report;
+mod sweep;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -479,9 +483,11 @@ fn main() -> ExitCode {
         Some("bench") => bench::run(&args[1..]),
         Some("deb") => deb::run(&args[1..]),
         Some("figures") => figures(),
+        Some("sweep") => sweep::main(&args[1..], false),
+        Some("sweep-merge") => sweep::main(&args[1..], true),
         _ => {
             eprintln!(
-                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask deb [--version V] [--bin-dir DIR] [--out DIR] | cargo xtask bench [REV] | cargo xtask figures"
+                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask deb [--version V] [--bin-dir DIR] [--out DIR] | cargo xtask bench [REV] | cargo xtask figures | cargo xtask sweep GRID [--out DIR] [--jobs N] [--shard K/N] [--traces] [--bin-dir DIR] | cargo xtask sweep-merge GRID --out DIR SHARD.."
             );
             return ExitCode::from(2);
         }
