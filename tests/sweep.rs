@@ -280,3 +280,71 @@ fn a_cell_whose_config_is_refused_keeps_its_row_with_the_daemons_reason() {
         assert!(row["reason"].is_empty());
     }
 }
+
+/// The stick-slip boundary of the map against the linearised condition: started at the
+/// sliding equilibrium plus 20 um, under PD alone on the Stribeck plant, a cell whose
+/// `Kd` is below the sampled loop's critical damping (`tribo_plant::stability`) grows
+/// into the limit cycle, and one above it decays. Eight `Kd` points across the predicted
+/// boundary, from 0.6 to 1.4 times it, at two belt speeds; 40 s of plant time each, long
+/// enough for the slowest growth or decay here (e^5 at 0.9 and 1.1 times).
+#[test]
+fn the_stick_slip_boundary_is_the_linearised_condition_of_the_sampled_law() {
+    use tribo_plant::config::PlantConfig;
+    use tribo_plant::stability::{Sliding, slope};
+    let dir = TempDir::new().unwrap();
+    let dir = dir.path();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let plant = PlantConfig::load(&root.join("configs/plant/stribeck.toml")).unwrap();
+    let (kp, perturbation) = (763.0, 20e-6);
+    let factors = [0.6, 0.7, 0.8, 0.9, 1.1, 1.2, 1.3, 1.4];
+    for v0 in [0.2, 0.3] {
+        let sliding = Sliding {
+            mass_kg: plant.plant.mass_kg,
+            stiffness_n_per_m: plant.plant.stiffness_n_per_m,
+            slope_n_s_per_m: slope(&plant.friction, v0),
+            kp_n_per_m: kp,
+            period_s: 1e-3,
+        };
+        let critical = sliding
+            .critical_kd()
+            .expect("a boundary on the falling branch");
+        // The equilibrium of m x'' + (k + Kp) x = F(v0).
+        let x_eq = plant.friction.steady_state(v0) / (plant.plant.stiffness_n_per_m + kp);
+        let kd: Vec<String> = factors
+            .iter()
+            .map(|f| format!("{}", f * critical))
+            .collect();
+        let case = root.join("configs/experiments/04-pd.toml");
+        let text = format!(
+            "case = {case:?}\n[set]\n\"plant.run.duration_s\" = 40.0\n\
+             \"plant.belt.speed_m_per_s\" = {v0:?}\n\
+             \"plant.plant.initial_position_m\" = {:?}\n\
+             \"plant.plant.initial_velocity_m_per_s\" = 0.0\n\
+             \"daemon.control.kp_n_per_m\" = {kp:?}\n\
+             [grid]\n\"daemon.control.kd_n_s_per_m\" = [{}]\n",
+            x_eq + perturbation,
+            kd.join(", ")
+        );
+        let grid = dir.join(format!("boundary-{v0}.toml"));
+        std::fs::write(&grid, text).unwrap();
+        let out = format!("boundary-{v0}");
+        sweep(dir, &grid, &out, &[]);
+        let table = table(dir, &out);
+        for (row, factor) in rows(&table).iter().zip(factors) {
+            assert_eq!(row["status"], "ok", "{table}");
+            let p2p_m: f64 = row["p2p_mm"].parse::<f64>().unwrap() * 1e-3;
+            let start = 2.0 * perturbation;
+            if factor < 1.0 {
+                assert!(
+                    p2p_m > 10.0 * start,
+                    "v0 {v0}, Kd {factor} x {critical:.3}: p2p {p2p_m:e} m should grow from {start:e}\n{table}"
+                );
+            } else {
+                assert!(
+                    p2p_m < start / 10.0,
+                    "v0 {v0}, Kd {factor} x {critical:.3}: p2p {p2p_m:e} m should decay from {start:e}\n{table}"
+                );
+            }
+        }
+    }
+}

@@ -23,3 +23,4 @@ pub mod figures;
 pub mod friction;
 pub mod run;
 pub mod sim;
+pub mod stability;
