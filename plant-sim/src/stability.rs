@@ -7,7 +7,7 @@
 //! stable exactly when `Kd > -F'(v0)`. The law is sampled, though: `u_k` is computed from
 //! the sample at `t_k` and held until `t_{k+1}` (the plant's lockstep, a zero-order hold).
 //! The hold delays the command by half a period on average, and a delayed `-Kp x` feeds
-//! energy in. [`critical_kd`] gives the exact boundary of the sampled loop: the `Kd` at
+//! energy in. [`Sliding::critical_kd`] gives the exact boundary of the sampled loop: the `Kd` at
 //! which the discrete closed loop's spectral radius is 1.
 
 use nalgebra::{Matrix2, Matrix3, RowVector2, Vector2};

@@ -220,7 +220,7 @@ fn with_keys<'a>(
             Some(("daemon", rest)) => set_key(&mut daemon, rest, value.clone()),
             _ => bail!("{key}: not a plant. or daemon. key"),
         };
-        result.with_context(|| format!("{key}"))?;
+        result.with_context(|| key.to_string())?;
     }
     Ok(Experiment {
         plant_toml: toml::to_string(&plant)?,
