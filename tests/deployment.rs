@@ -540,12 +540,19 @@ fn install(c: &Container, deb: &str) {
 fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
     let pid = c.main_pid("tribod");
     let secrets = ["bridge-secret", "alice-secret"];
-    c.run(&format!(
-        "install -m 0644 {} /usr/lib/tribo/plugins/ \
-         && chown tribo:tribo /etc/tribo/zenoh-users /etc/tribo/zenoh-password \
-         && install -d -m 0755 /opt/tribo-steal",
-        so("test_misbehave")
-    ));
+    // The plugin copied where the container sees it (its /tmp is its own).
+    std::fs::create_dir_all(c.root.join("opt/tribo-steal")).unwrap();
+    std::fs::copy(
+        plugin("test_misbehave"),
+        c.root
+            .join("opt/tribo-steal/libtribo_plugin_test_misbehave.so"),
+    )
+    .unwrap();
+    c.run(
+        "chmod 0755 /opt/tribo-steal \
+         && install -m 0644 /opt/tribo-steal/libtribo_plugin_test_misbehave.so /usr/lib/tribo/plugins/ \
+         && chown tribo:tribo /etc/tribo/zenoh-users /etc/tribo/zenoh-password",
+    );
     // misbehave's parameters, each key under `prefix`.
     let params = |prefix: &str, after: i64, into: &str| {
         let key = |k: &str| format!("{prefix}{k}");

@@ -28,7 +28,9 @@ fn xtask(dir: &Path, args: &[&str]) -> Command {
     cmd
 }
 
-/// `xtask sweep GRID --out OUT ARGS..` with this build's binaries; its output.
+/// `xtask sweep GRID --out OUT ARGS..` with this build's binaries, its pairs waiting on
+/// events (spinning pairs would starve the tests running beside; the table is the same
+/// either way); its output.
 fn sweep(dir: &Path, grid: &Path, out: &str, args: &[&str]) -> String {
     let bin = bin_dir();
     let mut all = vec![
@@ -38,6 +40,8 @@ fn sweep(dir: &Path, grid: &Path, out: &str, args: &[&str]) -> String {
         out,
         "--bin-dir",
         bin.to_str().unwrap(),
+        "--wait",
+        "event",
     ];
     all.extend(args);
     let done = xtask(dir, &all).output().unwrap();
@@ -198,6 +202,8 @@ fn a_sweep_killed_mid_run_resumes_where_it_stopped_and_gives_the_same_table() {
                 "cut",
                 "--jobs",
                 "1",
+                "--wait",
+                "event",
                 "--bin-dir",
                 bin.to_str().unwrap(),
             ],
@@ -328,7 +334,7 @@ fn the_stick_slip_boundary_is_the_linearised_condition_of_the_sampled_law() {
         let grid = dir.join(format!("boundary-{v0}.toml"));
         std::fs::write(&grid, text).unwrap();
         let out = format!("boundary-{v0}");
-        sweep(dir, &grid, &out, &[]);
+        sweep(dir, &grid, &out, &["--jobs", "2"]);
         let table = table(dir, &out);
         for (row, factor) in rows(&table).iter().zip(factors) {
             assert_eq!(row["status"], "ok", "{table}");

@@ -247,6 +247,8 @@ pub struct Options {
     pub shard: (usize, usize),
     /// Keep each cell's traces.
     pub traces: bool,
+    /// How both sides of each pair wait; `None`: spin where each pair has two cores.
+    pub wait: Option<tribo_plant::config::Wait>,
 }
 
 /// What a sweep ran on: a row's provenance.
@@ -509,7 +511,9 @@ pub fn run(grid: &Grid, opts: &Options) -> Result<Vec<Row>> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let jobs = opts.jobs.clamp(1, pending.len().max(1));
     // Spin where each pair has two cores, else the wake-up events.
-    let wait = tribo_plant::config::Wait::for_cores(cores / jobs);
+    let wait = opts
+        .wait
+        .unwrap_or(tribo_plant::config::Wait::for_cores(cores / jobs));
     println!(
         "sweep {}: {} cells here, {} to run, {jobs} at once, lockstep {wait:?}",
         exp.name,
@@ -770,7 +774,7 @@ pub fn merge(grid: &Grid, shards: &[PathBuf], out: &Path) -> Result<Vec<Row>> {
     Ok(rows)
 }
 
-/// `cargo xtask sweep GRID [--out DIR] [--jobs N] [--shard K/N] [--traces] [--bin-dir DIR]`
+/// `cargo xtask sweep GRID [--out DIR] [--jobs N] [--shard K/N] [--traces] [--wait spin|event] [--bin-dir DIR]`
 /// and `cargo xtask sweep-merge GRID --out DIR SHARD...`.
 pub fn main(args: &[String], merging: bool) -> Result<()> {
     let mut grid = None;
@@ -779,6 +783,7 @@ pub fn main(args: &[String], merging: bool) -> Result<()> {
     let mut jobs = None;
     let mut shard = (0, 1);
     let mut traces = false;
+    let mut wait = None;
     let mut shards = Vec::new();
     let mut it = args.iter();
     while let Some(arg) = it.next() {
@@ -809,6 +814,14 @@ pub fn main(args: &[String], merging: bool) -> Result<()> {
                     .with_context(|| format!("--shard {s:?}: give K/N with 1 <= K <= N"))?;
             }
             "--traces" if !merging => traces = true,
+            "--wait" if !merging => {
+                let w = value("spin or event")?;
+                wait = Some(match w.as_str() {
+                    "spin" => tribo_plant::config::Wait::Spin,
+                    "event" => tribo_plant::config::Wait::Event,
+                    _ => bail!("--wait {w:?}: give spin or event"),
+                });
+            }
             flag if flag.starts_with("--") => bail!("unknown argument {flag:?}"),
             path if grid.is_none() => grid = Some(PathBuf::from(path)),
             path if merging => shards.push(PathBuf::from(path)),
@@ -854,6 +867,7 @@ pub fn main(args: &[String], merging: bool) -> Result<()> {
         jobs: jobs.unwrap_or((cores / 2).max(1)),
         shard,
         traces,
+        wait,
     };
     let started = Instant::now();
     let rows = run(&grid, &opts)?;
