@@ -15,7 +15,8 @@
 //!   symbols (`deb.rs`), from a release build unless given a directory of binaries.
 //! - `sweep GRID [--out DIR] [--jobs N] [--shard K/N] [--traces] [--bin-dir DIR]`: one
 //!   experiment case over a grid of config values, a lockstep pair a cell, several at once;
-//!   `sweep-merge GRID --out DIR SHARD..` joins shards (see `sweep.rs`).
+//!   `sweep-merge GRID --out DIR SHARD..` joins shards, `sweep-map DIR --x KEY --y KEY
+//!   --figure NAME [--log]` draws a heat map of one figure (see `sweep.rs`).
 //! - `bench [REV]`: the hot path's criterion benchmarks on REV (default `HEAD~1`) and on
 //!   the working tree, in one run, compared (see `bench.rs`); never part of CI.
 
@@ -485,9 +486,10 @@ fn main() -> ExitCode {
         Some("figures") => figures(),
         Some("sweep") => sweep::main(&args[1..], false),
         Some("sweep-merge") => sweep::main(&args[1..], true),
+        Some("sweep-map") => sweep::map(&args[1..]),
         _ => {
             eprintln!(
-                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask deb [--version V] [--bin-dir DIR] [--out DIR] | cargo xtask bench [REV] | cargo xtask figures | cargo xtask sweep GRID [--out DIR] [--jobs N] [--shard K/N] [--traces] [--bin-dir DIR] | cargo xtask sweep-merge GRID --out DIR SHARD.."
+                "usage: cargo xtask demo [--out DIR] | cargo xtask test [CARGO TEST ARGS..] | cargo xtask setup | cargo xtask deb [--version V] [--bin-dir DIR] [--out DIR] | cargo xtask bench [REV] | cargo xtask figures | cargo xtask sweep GRID [--out DIR] [--jobs N] [--shard K/N] [--traces] [--bin-dir DIR] | cargo xtask sweep-merge GRID --out DIR SHARD.. | cargo xtask sweep-map DIR --x KEY --y KEY --figure NAME [--log]"
             );
             return ExitCode::from(2);
         }

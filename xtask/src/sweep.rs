@@ -207,26 +207,93 @@ fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()>
     Ok(())
 }
 
-/// `exp` with each `(key, value)` set.
+/// `exp` with each `(key, value)` set; a derived value (`{ sliding_equilibrium_plus_m }`)
+/// once all the others are.
 fn with_keys<'a>(
     exp: &Experiment,
     keys: impl IntoIterator<Item = (&'a str, &'a toml::Value)>,
 ) -> Result<Experiment> {
     let mut plant: toml::Table = toml::from_str(&exp.plant_toml)?;
     let mut daemon = exp.daemon.clone();
+    let mut derived = Vec::new();
     for (key, value) in keys {
-        let result = match key.split_once('.') {
-            Some(("plant", rest)) => set_key(&mut plant, rest, value.clone()),
-            Some(("daemon", rest)) => set_key(&mut daemon, rest, value.clone()),
-            _ => bail!("{key}: not a plant. or daemon. key"),
-        };
-        result.with_context(|| key.to_string())?;
+        if let Some(offset) = value.get(SLIDING) {
+            derived.push((
+                key,
+                offset
+                    .as_float()
+                    .with_context(|| format!("{key}: {SLIDING} is a number of metres"))?,
+            ));
+            continue;
+        }
+        set(&mut plant, &mut daemon, key, value.clone())?;
+    }
+    for (key, offset) in derived {
+        if key != "plant.plant.initial_position_m" {
+            bail!("{key}: {SLIDING} gives plant.plant.initial_position_m alone");
+        }
+        let x =
+            sliding_equilibrium(&plant, &daemon).with_context(|| format!("{key}: {SLIDING}"))?;
+        set(&mut plant, &mut daemon, key, toml::Value::Float(x + offset))?;
     }
     Ok(Experiment {
         plant_toml: toml::to_string(&plant)?,
         daemon,
         ..exp.clone()
     })
+}
+
+fn set(
+    plant: &mut toml::Table,
+    daemon: &mut toml::Table,
+    key: &str,
+    value: toml::Value,
+) -> Result<()> {
+    match key.split_once('.') {
+        Some(("plant", rest)) => set_key(plant, rest, value),
+        Some(("daemon", rest)) => set_key(daemon, rest, value),
+        _ => bail!("not a plant. or daemon. key"),
+    }
+    .with_context(|| key.to_string())
+}
+
+/// A derived start: `"plant.plant.initial_position_m" = { sliding_equilibrium_plus_m = 2e-5 }`
+/// is the cell's own sliding equilibrium plus that much.
+const SLIDING: &str = "sliding_equilibrium_plus_m";
+
+/// Where the block slides steadily on the cell's belt, under the cell's law: PD alone,
+/// `x_ref + F(v0) / (k + Kp)`, or open loop, `F(v0) / k`.
+fn sliding_equilibrium(plant: &toml::Table, daemon: &toml::Table) -> Result<f64> {
+    let cfg = tribo_plant::config::PlantConfig::from_str(
+        Path::new("plant.toml"),
+        &toml::to_string(plant)?,
+    )
+    .map_err(anyhow::Error::msg)?;
+    let tribo_plant::sim::BeltProfile::Constant(v0) = cfg.belt else {
+        bail!("the belt must run at one speed");
+    };
+    if daemon.contains_key("friction_model") {
+        bail!(
+            "the equilibrium is known for PD alone or open loop, and the case has a friction model"
+        );
+    }
+    let control = daemon.get("control").and_then(|c| c.as_table());
+    let number = |key: &str, default: f64| {
+        control
+            .and_then(|c| c.get(key))
+            .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
+            .unwrap_or(default)
+    };
+    let friction = cfg.friction.steady_state(v0);
+    let k = cfg.plant.stiffness_n_per_m;
+    match control
+        .and_then(|c| c.get("law"))
+        .and_then(|l| l.as_str())
+        .unwrap_or("pd")
+    {
+        "open-loop" => Ok(friction / k),
+        _ => Ok(number("x_ref_m", 0.0) + friction / (k + number("kp_n_per_m", 763.0))),
+    }
 }
 
 /// A plant key that changes the plant identified: not the belt's, not the run's.
@@ -879,4 +946,217 @@ pub fn main(args: &[String], merging: bool) -> Result<()> {
         opts.out.join("sweep.csv").display()
     );
     Ok(())
+}
+
+/// `cargo xtask sweep-map DIR --x KEY --y KEY --figure NAME [--log]`: a heat map of one
+/// figure of a sweep's table over two of its swept keys, as `DIR/map-<figure>.svg` and a
+/// PNG beside it; `--log` colours by the decimal logarithm (for a p-p spanning decades).
+/// A failed cell is grey, a `never` black.
+pub fn map(args: &[String]) -> Result<()> {
+    let mut dir = None;
+    let (mut x, mut y, mut figure, mut log) = (None, None, None, false);
+    let mut it = args.iter();
+    while let Some(arg) = it.next() {
+        let mut value = || {
+            it.next()
+                .cloned()
+                .with_context(|| format!("{arg} needs a value"))
+        };
+        match arg.as_str() {
+            "--x" => x = Some(value()?),
+            "--y" => y = Some(value()?),
+            "--figure" => figure = Some(value()?),
+            "--log" => log = true,
+            flag if flag.starts_with("--") => bail!("unknown argument {flag:?}"),
+            path if dir.is_none() => dir = Some(PathBuf::from(path)),
+            other => bail!("unexpected argument {other:?}"),
+        }
+    }
+    let dir = dir.context("name the sweep's directory")?;
+    let (x, y, figure) = (
+        x.context("--x KEY")?,
+        y.context("--y KEY")?,
+        figure.context("--figure NAME")?,
+    );
+    let text = std::fs::read_to_string(dir.join("sweep.csv"))
+        .with_context(|| format!("{} holds no sweep.csv", dir.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().context("an empty table")?.split(',').collect();
+    let column = |name: &str| {
+        header.iter().position(|h| *h == name).with_context(|| {
+            format!(
+                "the table has no column {name:?}; it has {}",
+                header.join(", ")
+            )
+        })
+    };
+    let (xi, yi, fi, si) = (
+        column(&x)?,
+        column(&y)?,
+        column(&figure)?,
+        column("status")?,
+    );
+    let mut cells = Vec::new();
+    for line in lines {
+        let fields: Vec<&str> = line.split(',').collect();
+        let number = |i: usize| fields.get(i).and_then(|f| f.parse::<f64>().ok());
+        let (Some(cx), Some(cy)) = (number(xi), number(yi)) else {
+            bail!("{x} and {y} must be numbers: {line}");
+        };
+        let value = match (fields.get(si), fields.get(fi)) {
+            (Some(&"ok"), Some(&"never")) => Cell::Never,
+            (Some(&"ok"), Some(v)) => v.parse::<f64>().map_or(Cell::Failed, Cell::Value),
+            _ => Cell::Failed,
+        };
+        cells.push((cx, cy, value));
+    }
+    let file = dir.join(format!("map-{figure}.svg"));
+    draw_map(&file, &x, &y, &figure, log, &cells)?;
+    report::png_beside_every_svg(&dir)?;
+    println!("{}", file.display());
+    Ok(())
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Cell {
+    Value(f64),
+    Never,
+    Failed,
+}
+
+fn draw_map(
+    file: &Path,
+    x: &str,
+    y: &str,
+    figure: &str,
+    log: bool,
+    cells: &[(f64, f64, Cell)],
+) -> Result<()> {
+    use plotters::prelude::*;
+    let xs: BTreeSet<u64> = cells.iter().map(|c| c.0.to_bits()).collect();
+    let ys: BTreeSet<u64> = cells.iter().map(|c| c.1.to_bits()).collect();
+    let mut xs: Vec<f64> = xs.into_iter().map(f64::from_bits).collect();
+    let mut ys: Vec<f64> = ys.into_iter().map(f64::from_bits).collect();
+    xs.sort_by(f64::total_cmp);
+    ys.sort_by(f64::total_cmp);
+    let shade = |v: f64| if log { v.max(1e-12).log10() } else { v };
+    let values: Vec<f64> = cells
+        .iter()
+        .filter_map(|c| match c.2 {
+            Cell::Value(v) => Some(shade(v)),
+            _ => None,
+        })
+        .collect();
+    let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let colour = |v: f64| {
+        let t = if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
+        ViridisRGB::get_color(t)
+    };
+    let root = SVGBackend::new(file, (760, 560)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (map, legend) = root.split_horizontally(640);
+    let mut chart = ChartBuilder::on(&map)
+        .caption(
+            // The scale's ends in the caption: a free-standing text would need a font
+            // registered with the build's text backend.
+            format!(
+                "{figure}{}: {lo:.3} (dark) to {hi:.3} (bright)",
+                if log { ", log10" } else { "" }
+            ),
+            ("sans-serif", 15),
+        )
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0..xs.len(), 0..ys.len())?;
+    let label =
+        |values: &[f64], i: &usize| values.get(*i).map_or(String::new(), |v| format!("{v:.3}"));
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(x)
+        .y_desc(y)
+        .x_labels(xs.len().min(12))
+        .y_labels(ys.len().min(12))
+        .x_label_formatter(&|i| label(&xs, i))
+        .y_label_formatter(&|i| label(&ys, i))
+        .draw()?;
+    chart.draw_series(cells.iter().map(|(cx, cy, value)| {
+        let i = xs.iter().position(|v| v == cx).unwrap_or(0);
+        let j = ys.iter().position(|v| v == cy).unwrap_or(0);
+        let fill = match value {
+            Cell::Value(v) => colour(shade(*v)).filled(),
+            Cell::Never => BLACK.filled(),
+            Cell::Failed => RGBColor(170, 170, 170).filled(),
+        };
+        Rectangle::new([(i, j), (i + 1, j + 1)], fill)
+    }))?;
+    // The colour scale.
+    let steps: i32 = 50;
+    let bar = legend.margin(40, 60, 10, 30);
+    let (w, h) = bar.dim_in_pixel();
+    let (w, h) = (w as i32, h as i32);
+    for k in 0..steps {
+        let t = f64::from(k) / f64::from(steps - 1);
+        let top = h - ((k + 1) * h) / steps;
+        let bottom = h - (k * h) / steps;
+        bar.draw(&Rectangle::new(
+            [(0, top), (w / 3, bottom)],
+            ViridisRGB::get_color(t).filled(),
+        ))?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn floats(values: &[toml::Value]) -> Vec<f64> {
+        values.iter().map(|v| v.as_float().unwrap()).collect()
+    }
+
+    #[test]
+    fn ranges_are_exact_at_their_ends_and_weigh_both() {
+        let range: toml::Value =
+            toml::from_str::<toml::Table>("r = { from = 0.1, to = 0.5, steps = 3 }").unwrap()["r"]
+                .clone();
+        assert_eq!(floats(&values_of(&range).unwrap()), [0.1, 0.3, 0.5]);
+        let log: toml::Value =
+            toml::from_str::<toml::Table>("r = { log_from = 0.1, log_to = 100.0, steps = 4 }")
+                .unwrap()["r"]
+                .clone();
+        let v = floats(&values_of(&log).unwrap());
+        assert_eq!((v[0], v[3]), (0.1, 100.0));
+        assert!(
+            (v[1] - 1.0).abs() < 1e-12 && (v[2] - 10.0).abs() < 1e-12,
+            "{v:?}"
+        );
+        for bad in [
+            "r = { from = 1.0, to = 2.0, steps = 1 }",
+            "r = { log_from = 0.0, log_to = 1.0, steps = 3 }",
+            "r = []",
+            "r = 3",
+        ] {
+            let value = toml::from_str::<toml::Table>(bad).unwrap()["r"].clone();
+            assert!(values_of(&value).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_sliding_equilibrium_is_the_laws() {
+        let plant: toml::Table = toml::from_str("[belt]\nspeed_m_per_s = 0.3\n").unwrap();
+        let pd: toml::Table = toml::from_str("[control]\nkd_n_s_per_m = 10.7\n").unwrap();
+        // F(0.3) / (k + Kp) at the defaults: the README's 2.5308 mm.
+        let x = sliding_equilibrium(&plant, &pd).unwrap();
+        assert!((x - 2.5308e-3).abs() < 1e-7, "{x}");
+        let open: toml::Table = toml::from_str("[control]\nlaw = \"open-loop\"\n").unwrap();
+        let x = sliding_equilibrium(&plant, &open).unwrap();
+        assert!((x - 2.0 * 2.5308e-3).abs() < 2e-7, "{x}");
+        let modelled: toml::Table =
+            toml::from_str("[friction_model]\nplugin = \"x.so\"\n").unwrap();
+        assert!(sliding_equilibrium(&plant, &modelled).is_err());
+    }
 }
