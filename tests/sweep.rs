@@ -30,21 +30,20 @@ fn xtask(dir: &Path, args: &[&str]) -> Command {
 
 /// `xtask sweep GRID --out OUT ARGS..` with this build's binaries, its pairs waiting on
 /// events (spinning pairs would starve the tests running beside; the table is the same
-/// either way); its output.
+/// either way).
+fn sweep_command(dir: &Path, grid: &Path, out: &str, args: &[&str]) -> Command {
+    let mut cmd = xtask(dir, &["sweep", grid.to_str().unwrap(), "--out", out]);
+    cmd.arg("--bin-dir")
+        .arg(bin_dir())
+        .args(["--wait", "event"])
+        .args(args);
+    cmd
+}
+
+/// [`sweep_command`] run to its end; its output.
 fn sweep(dir: &Path, grid: &Path, out: &str, args: &[&str]) -> String {
-    let bin = bin_dir();
-    let mut all = vec![
-        "sweep",
-        grid.to_str().unwrap(),
-        "--out",
-        out,
-        "--bin-dir",
-        bin.to_str().unwrap(),
-        "--wait",
-        "event",
-    ];
-    all.extend(args);
-    let done = xtask(dir, &all).output().unwrap();
+    let done = sweep_command(dir, grid, out, args).output().unwrap();
+    let all = (grid, out, args);
     let text =
         String::from_utf8_lossy(&done.stdout).into_owned() + &String::from_utf8_lossy(&done.stderr);
     assert!(done.status.success(), "xtask {all:?}: {text}");
@@ -190,24 +189,9 @@ fn a_sweep_killed_mid_run_resumes_where_it_stopped_and_gives_the_same_table() {
 
     // Killed, with its pairs, as an interrupt kills the whole process group, once the
     // first cell is done.
-    let bin = bin_dir();
     let mut child = {
         use std::os::unix::process::CommandExt;
-        let mut cmd = xtask(
-            dir,
-            &[
-                "sweep",
-                grid.to_str().unwrap(),
-                "--out",
-                "cut",
-                "--jobs",
-                "1",
-                "--wait",
-                "event",
-                "--bin-dir",
-                bin.to_str().unwrap(),
-            ],
-        );
+        let mut cmd = sweep_command(dir, &grid, "cut", &["--jobs", "1"]);
         cmd.process_group(0)
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null());

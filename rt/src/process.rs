@@ -100,12 +100,6 @@ pub fn forbid_dumping() -> Result<(), String> {
     Ok(())
 }
 
-/// Whether this process may be dumped (`PR_GET_DUMPABLE`).
-pub fn dumpable() -> bool {
-    // SAFETY: PR_GET_DUMPABLE takes no arguments.
-    unsafe { libc::prctl(libc::PR_GET_DUMPABLE) == 1 }
-}
-
 /// Ends this process at once with `code`: no destructors, no `atexit` handlers, no
 /// flushing. For a process whose other thread is stuck inside foreign code that may hold
 /// any lock an orderly exit would need.

@@ -55,11 +55,7 @@ pub fn load_all(dir: &Path) -> Result<Vec<Experiment>> {
 }
 
 /// Loads one experiment file.
-pub fn load_one(file: &Path) -> Result<Experiment> {
-    load(file)
-}
-
-fn load(file: &Path) -> Result<Experiment> {
+pub fn load(file: &Path) -> Result<Experiment> {
     let text =
         std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
     let mut table: toml::Table =

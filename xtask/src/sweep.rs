@@ -115,6 +115,17 @@ impl Grid {
         })
     }
 
+    /// The keys a cell sets, with their values: `[set]`'s, then the cell's own.
+    fn keys_of<'a>(
+        &'a self,
+        values: &'a [toml::Value],
+    ) -> impl Iterator<Item = (&'a str, &'a toml::Value)> {
+        self.set
+            .iter()
+            .map(|(k, v)| (k.as_str(), v))
+            .chain(self.keys.iter().map(|(k, _)| k.as_str()).zip(values))
+    }
+
     /// Every cell, numbered from 0, the last key fastest.
     pub fn cells(&self) -> Vec<Vec<toml::Value>> {
         let mut cells = vec![Vec::new()];
@@ -506,12 +517,7 @@ fn identify(
         })?;
     let mut done: BTreeMap<String, PathBuf> = BTreeMap::new();
     for (id, values) in cells {
-        let keys = grid
-            .set
-            .iter()
-            .map(|(k, v)| (k.as_str(), v))
-            .chain(grid.keys.iter().map(|(k, _)| k.as_str()).zip(values))
-            .filter(|(k, _)| identifies(k));
+        let keys = grid.keys_of(values).filter(|(k, _)| identifies(k));
         let plant = with_keys(&ident, keys)?;
         let hash = hex(&Sha256::digest(plant.plant_toml.as_bytes()))[..16].to_owned();
         if let Some(found) = done.get(&hash) {
@@ -541,7 +547,7 @@ fn identify(
 
 /// Runs the sweep of `grid` as `opts` says; returns the rows, failed cells included.
 pub fn run(grid: &Grid, opts: &Options) -> Result<Vec<Row>> {
-    let exp = experiments::load_one(&grid.case)?;
+    let exp = experiments::load(&grid.case)?;
     if exp.identification {
         bail!(
             "{}: the identification case is not swept",
@@ -571,9 +577,10 @@ pub fn run(grid: &Grid, opts: &Options) -> Result<Vec<Row>> {
         .enumerate()
         .filter(|(id, _)| id % n == k)
         .collect();
-    let pending: Vec<&(usize, Vec<toml::Value>)> = mine
+    let pending: Vec<(usize, Vec<toml::Value>)> = mine
         .iter()
         .filter(|(id, _)| !cell_file(&opts.out, *id).exists())
+        .cloned()
         .collect();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let jobs = opts.jobs.clamp(1, pending.len().max(1));
@@ -587,8 +594,7 @@ pub fn run(grid: &Grid, opts: &Options) -> Result<Vec<Row>> {
         mine.len(),
         pending.len()
     );
-    let owned: Vec<(usize, Vec<toml::Value>)> = pending.iter().map(|c| (*c).clone()).collect();
-    let rules = identify(grid, &exp, &owned, opts, wait)?;
+    let rules = identify(grid, &exp, &pending, opts, wait)?;
 
     let bar = indicatif::ProgressBar::new(mine.len() as u64);
     bar.set_style(
@@ -612,7 +618,7 @@ pub fn run(grid: &Grid, opts: &Options) -> Result<Vec<Row>> {
             s.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some((id, values)) = owned.get(i) else {
+                    let Some((id, values)) = pending.get(i) else {
                         return;
                     };
                     let started = Instant::now();
@@ -629,7 +635,7 @@ pub fn run(grid: &Grid, opts: &Options) -> Result<Vec<Row>> {
                         }
                         Err(e) => {
                             first_error.lock().unwrap().get_or_insert(e);
-                            next.store(owned.len(), Ordering::Relaxed);
+                            next.store(pending.len(), Ordering::Relaxed);
                         }
                     }
                     bar.set_message(format!("{} failed", failed.load(Ordering::Relaxed)));
@@ -676,18 +682,13 @@ fn run_cell(
     let name = format!("cell-{id}");
     let dir = opts.out.join("cells").join(&name);
     let _ = std::fs::remove_dir_all(&dir);
-    let keys = grid
-        .set
-        .iter()
-        .map(|(k, v)| (k.as_str(), v))
-        .chain(grid.keys.iter().map(|(k, _)| k.as_str()).zip(values));
     let mut row = Row {
         cell: id,
         values: values.iter().map(value_text).collect(),
         failure: None,
         figures: BTreeMap::new(),
     };
-    match with_keys(exp, keys) {
+    match with_keys(exp, grid.keys_of(values)) {
         Err(e) => row.failure = Some(format!("{e:#}")),
         Ok(cell) => {
             let cell = Experiment { name, ..cell };
