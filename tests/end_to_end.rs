@@ -176,7 +176,7 @@ fn lockstep_over_ipc_matches_the_in_process_simulation_bit_for_bit() {
     for n in 0..plant_cfg.steps {
         // Stamped as the plant stamps them: later each time (the gate checks it).
         let sample = sim.measure(1_000_000 * (n + 1));
-        assert!(tick.admit(&sample));
+        assert!(tick.admit(&sample, 0));
         let period_s = tick.plant_period(&sample);
         let out = tick.run(&tribod::cycle::tick::Arrival {
             sample,

@@ -200,7 +200,7 @@ proptest! {
                 flags: 0,
                 reserved: 0,
             };
-            if let Verdict::Accepted { .. } = gate.check(&s) {
+            if let Verdict::Accepted { .. } = gate.check(&s, 0) {
                 prop_assert!(s.is_finite());
                 prop_assert!(s.belt_speed_m_per_s.abs() <= 2.0);
                 prop_assert!(last_time.is_none_or(|t| s.timestamp_ns > t));

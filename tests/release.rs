@@ -95,24 +95,32 @@ fn assert_paired(rows: &[(u64, bool)]) -> Paired {
     Paired { fresh, answered }
 }
 
-/// Every sample from the first answered to the last was answered by one tick or
-/// overtaken by a newer one before its tick, and counted as skipped; so were the samples
-/// before the first tick and, when it came with one, the end of run's. Under `skip` each
-/// skipped sample is a miss, but for those before the loop began and the end of run's,
-/// which ends the loop instead.
-fn assert_counted(rows: &[(u64, bool)], paired: &Paired, s: &serde_json::Value) {
-    let span = rows.last().unwrap().0 - rows[0].0 + 1;
-    let missing = span - paired.answered;
-    let (skipped, misses) = (count(s, "skipped_samples"), count(s, "deadline_misses"));
-    assert!(
-        (missing..=missing + rows[0].0 + 1).contains(&skipped),
-        "{missing} of samples {}..={} unanswered, {skipped} skipped: {s}",
-        rows[0].0,
-        rows.last().unwrap().0
+/// Every sample from the first answered to the last was answered by one tick or passed
+/// over: read unused behind a newer one (skipped) or lost in a full buffer during a stall
+/// (a sequence gap). Under `skip` each one passed over is a miss, and nothing else is.
+/// Skipped besides are the samples the plant sent before the loop began and those the
+/// end of run's drain read behind it: at most the first answered sequence and the
+/// plant's samples after the last answered (`sent` in all: the plant publishes one before
+/// its first step and one after each).
+fn assert_counted(rows: &[(u64, bool)], paired: &Paired, sent: u64, s: &serde_json::Value) {
+    assert_eq!(
+        count(s, "dropped_trace_rows") + count(s, "lost_trace_rows"),
+        0,
+        "{s}"
     );
+    let (first, last) = (rows[0].0, rows.last().unwrap().0);
+    let missing = last - first + 1 - paired.answered;
+    let (skipped, gaps) = (count(s, "skipped_samples"), count(s, "sequence_gaps"));
+    let tail = sent.saturating_sub(last + 1);
     assert!(
-        (missing..=skipped).contains(&misses),
-        "{misses} misses for {skipped} skipped samples, {missing} unanswered: {s}"
+        (missing..=missing + first + tail).contains(&(skipped + gaps)),
+        "{missing} of samples {first}..={last} unanswered, {skipped} skipped and {gaps} lost \
+         ({first} sent before the first tick, {tail} after the last): {s}"
+    );
+    assert_eq!(
+        count(s, "deadline_misses"),
+        missing,
+        "misses against samples {first}..={last} unanswered: {s}"
     );
 }
 
@@ -136,7 +144,7 @@ fn each_tick_answers_the_sample_that_released_it() {
     assert_eq!(rows.len() as u64, count(s, "ticks"));
     assert!(rows.len() >= 10_000, "{} ticks", rows.len());
     let paired = assert_paired(&rows);
-    assert_counted(&rows, &paired, s);
+    assert_counted(&rows, &paired, run.plant_trace.rows.len() as u64 + 1, s);
     assert_eq!(count(s, "stale_ticks"), rows.len() as u64 - paired.fresh);
     assert_eq!(s["loop_allocations"], 0, "{s}");
     assert!(run.plant_trace.rows.len() >= 10_000);
@@ -230,7 +238,7 @@ fn a_plant_at_twice_the_rate_gets_one_tick_per_sample_and_its_misses_counted() {
         "{} fresh ticks at 2 kHz for 3 s: {s}",
         paired.fresh
     );
-    assert_counted(&rows, &paired, s);
+    assert_counted(&rows, &paired, run.plant_trace.rows.len() as u64 + 1, s);
 }
 
 #[test]

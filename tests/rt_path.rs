@@ -122,7 +122,7 @@ fn a_control_tick_does_not_allocate() {
             commands.push(LoopCommand::SensorReset).unwrap();
         }
         let (out, a, _) = counted(|| {
-            let admitted = tick.admit(&s);
+            let admitted = tick.admit(&s, 0);
             if n % 100 == 0 {
                 let release = pacer.wait();
                 tick.release(&release, pacer.missed, release.wake_ns);
@@ -187,7 +187,7 @@ fn a_control_tick_does_not_allocate() {
 fn counted_tick(tick: &mut Tick, n: u64) -> (tribo_protocol::ActuatorSample, u64, u64) {
     let s = sample(n);
     counted(|| {
-        let admitted = tick.admit(&s);
+        let admitted = tick.admit(&s, 0);
         let period_s = tick.plant_period(&s);
         let out = tick.run(&Arrival {
             sample: s,

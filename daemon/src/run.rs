@@ -298,7 +298,7 @@ impl Loop<'_> {
                 }
                 continue;
             }
-            let admitted = self.tick.admit(&sample);
+            let admitted = self.tick.admit(&sample, 0);
             if admitted {
                 self.last_sequence = Some(sample.sequence);
             }
@@ -347,7 +347,7 @@ impl Loop<'_> {
                 {
                     return Ok(Some(sample.sequence));
                 }
-                if self.tick.admit(&sample) {
+                if self.tick.admit(&sample, skipped) {
                     latest = Some(sample);
                 }
             }
@@ -452,9 +452,9 @@ impl Loop<'_> {
     /// with the fail-safe command (stale, counted, the sensor fault latched), and again a
     /// period later while none comes, never in a burst. Blocked on the plant's wake-up, the
     /// loop polls the listener's descriptor with a high-resolution timeout: the deadline
-    /// is a timer's, to the microsecond. Samples that arrived unused
-    /// behind a newer one are misses under the overrun policy: each one (`skip`), or one
-    /// per tick that found any (`late`). Returns the plant's end-of-run sequence when that
+    /// is a timer's, to the microsecond. Samples no tick answered, read unused behind a
+    /// newer one or lost in a full buffer, are misses under the overrun policy: each one
+    /// (`skip`), or one per tick that found any (`late`). Returns the plant's end-of-run sequence when that
     /// ended it.
     fn sample_released(&mut self, stop: &AtomicBool) -> Result<Option<u64>, DaemonError> {
         let l = &self.cfg.loop_;
@@ -489,16 +489,19 @@ impl Loop<'_> {
                         return Ok(Some(sample.sequence));
                     }
                     // A refused sample releases nothing: the deadline stands.
-                    if !self.tick.admit(&sample) {
+                    if !self.tick.admit(&sample, skipped) {
                         continue;
                     }
                     // The first drain holds what the plant sent before the loop began:
-                    // skipped, but no tick of the loop was late for them.
+                    // skipped, but no tick of the loop was late for them. Later, every
+                    // sample this one came after unanswered is a miss, read unused or
+                    // lost on the way (a stall longer than the subscriber's buffer).
                     let first = latest.is_none();
+                    let unanswered = self.tick.passed_over();
                     let late = match overrun {
                         _ if first => 0,
-                        Overrun::Skip => skipped,
-                        Overrun::Late => u64::from(skipped > 0),
+                        Overrun::Skip => unanswered,
+                        Overrun::Late => u64::from(unanswered > 0),
                     };
                     missed += late;
                     let release = Release {

@@ -50,6 +50,9 @@ pub struct SampleGate {
     seen: Option<u64>,
     /// Sequence numbers never seen (samples lost on the way).
     lost: u64,
+    /// The samples between the one seen before the last checked and the last checked:
+    /// overtaken unread or lost on the way.
+    passed_over: u64,
 }
 
 impl SampleGate {
@@ -60,6 +63,7 @@ impl SampleGate {
             last: None,
             seen: None,
             lost: 0,
+            passed_over: 0,
         }
     }
 
@@ -68,11 +72,22 @@ impl SampleGate {
         self.lost
     }
 
-    /// Checks `sample`; an accepted one becomes the reference for the next.
-    pub fn check(&mut self, sample: &SensorSample) -> Verdict {
+    /// The samples between the last checked and the one seen before it, whether a
+    /// newer one overtook them unread or they were lost on the way (0 for the first).
+    pub fn passed_over(&self) -> u64 {
+        self.passed_over
+    }
+
+    /// Checks `sample`, which came after `overtaken` others that were read but not
+    /// checked (a drain's older samples); an accepted one becomes the reference for the
+    /// next.
+    pub fn check(&mut self, sample: &SensorSample, overtaken: u64) -> Verdict {
+        self.passed_over = overtaken;
         match self.seen {
             Some(seen) if sample.sequence > seen => {
-                self.lost += sample.sequence - seen - 1;
+                let between = sample.sequence - seen - 1;
+                self.lost += between.saturating_sub(overtaken);
+                self.passed_over = between;
                 self.seen = Some(sample.sequence);
             }
             Some(_) => {}
@@ -121,35 +136,52 @@ mod tests {
     fn each_kind_is_refused_and_leaves_the_reference_alone() {
         let mut g = SampleGate::new(2.0);
         let ok = Verdict::Accepted { restarted: false };
-        assert_eq!(g.check(&sample(0, 100)), ok);
+        assert_eq!(g.check(&sample(0, 100), 0), ok);
         let mut nan = sample(1, 200);
         nan.position_m = f64::NAN;
-        assert_eq!(g.check(&nan), Verdict::Refused(SampleRefusal::NonFinite));
+        assert_eq!(g.check(&nan, 0), Verdict::Refused(SampleRefusal::NonFinite));
         let mut fast = sample(1, 200);
         fast.belt_speed_m_per_s = -2.5;
         assert_eq!(
-            g.check(&fast),
+            g.check(&fast, 0),
             Verdict::Refused(SampleRefusal::BeltSpeedOutOfRange)
         );
         assert_eq!(
-            g.check(&sample(1, 100)),
+            g.check(&sample(1, 100), 0),
             Verdict::Refused(SampleRefusal::TimeNotAdvancing)
         );
         assert_eq!(
-            g.check(&sample(1, 50)),
+            g.check(&sample(1, 50), 0),
             Verdict::Refused(SampleRefusal::TimeNotAdvancing)
         );
-        assert_eq!(g.check(&sample(1, 200)), ok);
+        assert_eq!(g.check(&sample(1, 200), 0), ok);
         // The refused samples arrived: no sequence number was lost so far.
         assert_eq!(g.lost(), 0);
-        assert_eq!(g.check(&sample(5, 300)), ok);
+        assert_eq!(g.check(&sample(5, 300), 0), ok);
         assert_eq!(g.lost(), 3);
         // A new plant run: sequence from 0 again, time still advancing.
         assert_eq!(
-            g.check(&sample(0, 400)),
+            g.check(&sample(0, 400), 0),
             Verdict::Accepted { restarted: true }
         );
-        assert_eq!(g.check(&sample(1, 500)), ok);
+        assert_eq!(g.check(&sample(1, 500), 0), ok);
         assert_eq!(g.lost(), 3);
+    }
+
+    #[test]
+    fn samples_a_drain_read_are_passed_over_not_lost() {
+        let mut g = SampleGate::new(2.0);
+        let ok = Verdict::Accepted { restarted: false };
+        // The first drain held samples from before the loop began: nothing is lost.
+        assert_eq!(g.check(&sample(4, 100), 4), ok);
+        assert_eq!((g.lost(), g.passed_over()), (0, 4));
+        // 5..=9 read unused behind 10.
+        assert_eq!(g.check(&sample(10, 200), 5), ok);
+        assert_eq!((g.lost(), g.passed_over()), (0, 5));
+        // Of 11..=15, three read unused behind 16 and two lost on the way (a full buffer).
+        assert_eq!(g.check(&sample(16, 300), 3), ok);
+        assert_eq!((g.lost(), g.passed_over()), (2, 5));
+        assert_eq!(g.check(&sample(17, 400), 0), ok);
+        assert_eq!((g.lost(), g.passed_over()), (2, 0));
     }
 }

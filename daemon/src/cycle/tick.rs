@@ -145,14 +145,12 @@ impl Tick {
         }
     }
 
-    /// Runs `sample` through the gate on arrival: counts what it finds and says whether
-    /// to use it.
-    pub fn admit(&mut self, sample: &SensorSample) -> bool {
-        let verdict = self.gate.check(sample);
-        // Samples a realtime tick drained unused (overtaken by a newer one) arrived: they
-        // are counted as skipped, not as gaps.
-        let c = &mut self.stats.counters;
-        c.sequence_gaps = self.gate.lost().saturating_sub(c.skipped_samples);
+    /// Runs `sample` through the gate on arrival, after `overtaken` older samples read
+    /// unused with it (counted as skipped, not as gaps): counts what it finds and says
+    /// whether to use it.
+    pub fn admit(&mut self, sample: &SensorSample, overtaken: u64) -> bool {
+        let verdict = self.gate.check(sample, overtaken);
+        self.stats.counters.sequence_gaps = self.gate.lost();
         match verdict {
             Verdict::Accepted { restarted } => {
                 if restarted {
@@ -223,6 +221,12 @@ impl Tick {
     /// The loop's heartbeat (the systemd watchdog pings only while it moves).
     pub fn beat(&self) {
         self.live.beat();
+    }
+
+    /// The samples the last admitted one came after unanswered: read unused behind it or
+    /// lost on the way (see [`SampleGate::passed_over`]).
+    pub fn passed_over(&self) -> u64 {
+        self.gate.passed_over()
     }
 
     /// Counts `n` samples a realtime tick drained unused (overtaken by a newer one).
