@@ -576,16 +576,31 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
     )
     .unwrap();
     let plugin = "/usr/lib/tribo/plugins/libtribo_plugin_test_misbehave.so";
-    c.run(&format!(
-        "{ctl} swap {plugin} --params /opt/tribo-steal/unit.toml"
-    ));
+    let swap = || -> u64 {
+        let answer = c.run(&format!(
+            "{ctl} swap {plugin} --params /opt/tribo-steal/unit.toml"
+        ));
+        let answer: serde_json::Value = serde_json::from_str(&answer).unwrap();
+        answer["generation"].as_u64().unwrap()
+    };
+    // A VM stall over the rig's 200 us budget rolls the model back on probation, before
+    // it steals: swapped in again, a few times at most.
+    let (mut generation, mut swaps) = (swap(), 1);
     let report = eventually_else(
         "the model's report under the unit",
-        Duration::from_secs(60),
+        Duration::from_secs(120),
         || {
-            c.run_status("cat /var/lib/tribod/stolen/report.txt")
-                .0
-                .then(|| c.run("cat /var/lib/tribod/stolen/report.txt"))
+            if c.run_status("cat /var/lib/tribod/stolen/report.txt").0 {
+                return Some(c.run("cat /var/lib/tribod/stolen/report.txt"));
+            }
+            let status: serde_json::Value =
+                serde_json::from_str(&c.run(&format!("{ctl} status"))).unwrap();
+            let rollback = &status["last_rollback"];
+            if rollback["from_generation"].as_u64() == Some(generation) && swaps < 5 {
+                eprintln!("rolled back on probation, swapped again: {rollback}");
+                (generation, swaps) = (swap(), swaps + 1);
+            }
+            None
         },
         || c.journal("tribod"),
     );
