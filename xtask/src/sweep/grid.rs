@@ -18,9 +18,29 @@ pub struct Grid {
     /// Set in every cell.
     pub set: Vec<(String, toml::Value)>,
     /// The swept keys, each with its values.
-    pub keys: Vec<(String, Vec<toml::Value>)>,
+    pub keys: Vec<(String, Vec<Point>)>,
     /// The grid file's SHA-256 with its case's: shards of one sweep share it.
     pub hash: String,
+}
+
+/// One value of a swept key: what a cell sets, and what the table calls it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Point {
+    /// Set at the key; a table is merged into the case's table there.
+    pub value: toml::Value,
+    /// The table's text for it: the number or string itself, or a variant's name.
+    pub name: String,
+}
+
+impl Point {
+    fn of(value: toml::Value) -> Self {
+        let name = match &value {
+            toml::Value::String(s) => s.clone(),
+            toml::Value::Float(f) => format!("{f}"),
+            other => other.to_string(),
+        };
+        Self { value, name }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -80,16 +100,18 @@ impl Grid {
     /// The keys a cell sets, with their values: `[set]`'s, then the cell's own.
     pub(super) fn keys_of<'a>(
         &'a self,
-        values: &'a [toml::Value],
+        values: &'a [Point],
     ) -> impl Iterator<Item = (&'a str, &'a toml::Value)> {
-        self.set
-            .iter()
-            .map(|(k, v)| (k.as_str(), v))
-            .chain(self.keys.iter().map(|(k, _)| k.as_str()).zip(values))
+        self.set.iter().map(|(k, v)| (k.as_str(), v)).chain(
+            self.keys
+                .iter()
+                .map(|(k, _)| k.as_str())
+                .zip(values.iter().map(|p| &p.value)),
+        )
     }
 
     /// Every cell, numbered from 0, the last key fastest.
-    pub fn cells(&self) -> Vec<Vec<toml::Value>> {
+    pub fn cells(&self) -> Vec<Vec<Point>> {
         let mut cells = vec![Vec::new()];
         for (_, values) in &self.keys {
             cells = cells
@@ -117,15 +139,27 @@ fn check_key(file: &Path, key: &str) -> Result<()> {
     Ok(())
 }
 
-/// A key's values: a list, `{ from, to, steps }` or `{ log_from, log_to, steps }`.
-fn values_of(value: &toml::Value) -> Result<Vec<toml::Value>> {
+/// A key's values: a list, `{ from, to, steps }`, `{ log_from, log_to, steps }`, or named
+/// variants, a table of tables (`paper = { law = "lyapunov" }`), each merged into the
+/// case's table at the key and named in the table by its name.
+fn values_of(value: &toml::Value) -> Result<Vec<Point>> {
     match value {
-        toml::Value::Array(list) if !list.is_empty() => Ok(list.clone()),
+        toml::Value::Array(list) if !list.is_empty() => {
+            Ok(list.iter().cloned().map(Point::of).collect())
+        }
         toml::Value::Array(_) => bail!("an empty list"),
+        toml::Value::Table(t) if !t.is_empty() && t.values().all(toml::Value::is_table) => Ok(t
+            .iter()
+            .map(|(name, value)| Point {
+                value: value.clone(),
+                name: name.clone(),
+            })
+            .collect()),
         toml::Value::Table(t) => {
-            let r: RawRange = toml::Value::Table(t.clone())
-                .try_into()
-                .context("a range is { from, to, steps } or { log_from, log_to, steps }")?;
+            let r: RawRange = toml::Value::Table(t.clone()).try_into().context(
+                "a range is { from, to, steps } or { log_from, log_to, steps }, \
+                 and variants a table of tables",
+            )?;
             if r.steps < 2 {
                 bail!("a range needs at least 2 steps, got {}", r.steps);
             }
@@ -145,13 +179,17 @@ fn values_of(value: &toml::Value) -> Result<Vec<toml::Value>> {
                 (None, None, Some(_), Some(_)) => bail!("a log range needs bounds above 0"),
                 _ => bail!("a range is {{ from, to, steps }} or {{ log_from, log_to, steps }}"),
             };
-            Ok(values.into_iter().map(toml::Value::Float).collect())
+            Ok(values
+                .into_iter()
+                .map(|v| Point::of(toml::Value::Float(v)))
+                .collect())
         }
-        _ => bail!("give a list, a range or a log range"),
+        _ => bail!("give a list, a range, a log range or named variants"),
     }
 }
 
-/// Sets `key` (without its `plant.`/`daemon.` prefix) to `value` in `table`.
+/// Sets `key` (without its `plant.`/`daemon.` prefix) to `value` in `table`; a table
+/// merges into the table there, key by key.
 fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
     let mut parts: Vec<&str> = key.split('.').collect();
     let last = parts.pop().context("an empty key")?;
@@ -176,8 +214,24 @@ fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()>
                 .with_context(|| format!("{part} is a value, not a table"))?,
         };
     }
-    at.insert(last.to_owned(), value);
+    match (at.get_mut(last), value) {
+        (Some(toml::Value::Table(old)), toml::Value::Table(new)) => merge_table(old, new),
+        (_, value) => {
+            at.insert(last.to_owned(), value);
+        }
+    }
     Ok(())
+}
+
+fn merge_table(into: &mut toml::Table, from: toml::Table) {
+    for (key, value) in from {
+        match (into.get_mut(&key), value) {
+            (Some(toml::Value::Table(old)), toml::Value::Table(new)) => merge_table(old, new),
+            (_, value) => {
+                into.insert(key, value);
+            }
+        }
+    }
 }
 
 /// `exp` with each `(key, value)` set; a derived value (`{ sliding_equilibrium_plus_m }`)
@@ -286,8 +340,8 @@ pub(super) fn hex(bytes: &[u8]) -> String {
 mod tests {
     use super::*;
 
-    fn floats(values: &[toml::Value]) -> Vec<f64> {
-        values.iter().map(|v| v.as_float().unwrap()).collect()
+    fn floats(values: &[Point]) -> Vec<f64> {
+        values.iter().map(|p| p.value.as_float().unwrap()).collect()
     }
 
     #[test]
@@ -330,5 +384,38 @@ mod tests {
         let modelled: toml::Table =
             toml::from_str("[friction_model]\nplugin = \"x.so\"\n").unwrap();
         assert!(sliding_equilibrium(&plant, &modelled).is_err());
+    }
+
+    #[test]
+    fn named_variants_merge_into_the_cases_table_and_are_named_in_the_table() {
+        let grid: toml::Table = toml::from_str(
+            "[v]\npaper = { law = \"lyapunov\" }\nfrozen = { adapt = false, q = [1.0, 2.0] }\n",
+        )
+        .unwrap();
+        let points = values_of(&grid["v"]).unwrap();
+        let names: Vec<&str> = points.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(names, ["frozen", "paper"]);
+        let mut daemon: toml::Table =
+            toml::from_str("[friction_model.params]\ngamma = 3.0\nlaw = \"composite\"\n").unwrap();
+        set_key(
+            &mut daemon,
+            "friction_model.params",
+            points[1].value.clone(),
+        )
+        .unwrap();
+        let params = &daemon["friction_model"]["params"];
+        assert_eq!(params["law"].as_str(), Some("lyapunov"));
+        assert_eq!(params["gamma"].as_float(), Some(3.0), "kept: {daemon}");
+        // A list's values are named by their text, a string by itself.
+        let list: toml::Table = toml::from_str("l = [\"a\", 0.5, 2]").unwrap();
+        let names: Vec<String> = values_of(&list["l"])
+            .unwrap()
+            .into_iter()
+            .map(|p| p.name)
+            .collect();
+        assert_eq!(names, ["a", "0.5", "2"]);
+        // A table mixing a variant and a number is neither variants nor a range.
+        let mixed: toml::Table = toml::from_str("m = { a = { x = 1 }, steps = 3 }").unwrap();
+        assert!(values_of(&mixed["m"]).is_err());
     }
 }

@@ -7,13 +7,16 @@ use anyhow::{Context, Result, bail};
 
 use crate::report;
 
-/// `cargo xtask sweep-map DIR --x KEY --y KEY --figure NAME [--log]`: a heat map of one
-/// figure of a sweep's table over two of its swept keys, as `DIR/map-<figure>.svg` and a
-/// PNG beside it; `--log` colours by the decimal logarithm (for a p-p spanning decades).
-/// A failed cell is grey, a `never` black.
+/// `cargo xtask sweep-map DIR --x KEY --y KEY --figure NAME [--where KEY=VALUE]... [--log]`:
+/// a heat map of one figure of a sweep's table over two of its swept keys, as
+/// `DIR/map-<figure>[-<value>...].svg` and a PNG beside it. Every other swept key that
+/// varies must be fixed with `--where`. `--log` colours by the decimal logarithm (for a p-p
+/// spanning decades). A failed cell is grey, a `never` black, a cell without the figure
+/// (a belt that did not step) white; a grid of at most 12 by 12 shows each value.
 pub fn map(args: &[String]) -> Result<()> {
     let mut dir = None;
     let (mut x, mut y, mut figure, mut log) = (None, None, None, false);
+    let mut filters: Vec<(String, String)> = Vec::new();
     let mut it = args.iter();
     while let Some(arg) = it.next() {
         let mut value = || {
@@ -25,6 +28,13 @@ pub fn map(args: &[String]) -> Result<()> {
             "--x" => x = Some(value()?),
             "--y" => y = Some(value()?),
             "--figure" => figure = Some(value()?),
+            "--where" => {
+                let pair = value()?;
+                let (key, value) = pair
+                    .split_once('=')
+                    .with_context(|| format!("--where {pair:?}: give KEY=VALUE"))?;
+                filters.push((key.to_owned(), value.to_owned()));
+            }
             "--log" => log = true,
             flag if flag.starts_with("--") => bail!("unknown argument {flag:?}"),
             path if dir.is_none() => dir = Some(PathBuf::from(path)),
@@ -37,12 +47,9 @@ pub fn map(args: &[String]) -> Result<()> {
         y.context("--y KEY")?,
         figure.context("--figure NAME")?,
     );
-    let text = std::fs::read_to_string(dir.join("sweep.csv"))
-        .with_context(|| format!("{} holds no sweep.csv", dir.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().context("an empty table")?.split(',').collect();
+    let (header, rows) = read_table(&dir.join("sweep.csv"))?;
     let column = |name: &str| {
-        header.iter().position(|h| *h == name).with_context(|| {
+        header.iter().position(|h| h == name).with_context(|| {
             format!(
                 "the table has no column {name:?}; it has {}",
                 header.join(", ")
@@ -55,49 +62,147 @@ pub fn map(args: &[String]) -> Result<()> {
         column(&figure)?,
         column("status")?,
     );
-    let mut cells = Vec::new();
-    for line in lines {
-        let fields: Vec<&str> = line.split(',').collect();
-        let number = |i: usize| fields.get(i).and_then(|f| f.parse::<f64>().ok());
-        let (Some(cx), Some(cy)) = (number(xi), number(yi)) else {
-            bail!("{x} and {y} must be numbers: {line}");
-        };
-        let value = match (fields.get(si), fields.get(fi)) {
-            (Some(&"ok"), Some(&"never")) => Cell::Never,
-            (Some(&"ok"), Some(v)) => v.parse::<f64>().map_or(Cell::Failed, Cell::Value),
-            _ => Cell::Failed,
-        };
-        cells.push((cx, cy, value));
+    // The swept keys are the columns between the cell's number and its status.
+    let swept = 1..si;
+    let mut fixed = Vec::new();
+    for (key, value) in &filters {
+        let i = column(key)?;
+        if !swept.contains(&i) || i == xi || i == yi {
+            bail!("--where {key}: not one of the other swept keys");
+        }
+        fixed.push((i, value.as_str()));
     }
-    let file = dir.join(format!("map-{figure}.svg"));
-    draw_map(&file, &x, &y, &figure, log, &cells)?;
+    let rows: Vec<&Vec<String>> = rows
+        .iter()
+        .filter(|r| fixed.iter().all(|(i, v)| r[*i] == *v))
+        .collect();
+    if rows.is_empty() {
+        bail!("no cell of the table has {filters:?}");
+    }
+    for i in swept.filter(|i| ![xi, yi].contains(i) && !fixed.iter().any(|f| f.0 == *i)) {
+        let seen: BTreeSet<&str> = rows.iter().map(|r| r[i].as_str()).collect();
+        if seen.len() > 1 {
+            bail!(
+                "{} varies too ({}): choose one with --where {}=VALUE",
+                header[i],
+                seen.into_iter().collect::<Vec<_>>().join(", "),
+                header[i]
+            );
+        }
+    }
+    let xs = axis(rows.iter().map(|r| r[xi].as_str()));
+    let ys = axis(rows.iter().map(|r| r[yi].as_str()));
+    let cells: Vec<(usize, usize, Cell)> = rows
+        .iter()
+        .map(|r| {
+            let value = match (r[si].as_str(), r[fi].as_str()) {
+                ("ok", "never") => Cell::Never,
+                ("ok", "") => Cell::Empty,
+                ("ok", v) => v.parse::<f64>().map_or(Cell::Failed, Cell::Value),
+                _ => Cell::Failed,
+            };
+            let at = |axis: &[String], v: &str| axis.iter().position(|a| a == v).unwrap_or(0);
+            (at(&xs, &r[xi]), at(&ys, &r[yi]), value)
+        })
+        .collect();
+    let suffix: String = filters.iter().map(|(_, v)| format!("-{v}")).collect();
+    let file = dir.join(format!("map-{figure}{suffix}.svg"));
+    let title = filters
+        .iter()
+        .map(|(k, v)| format!("{k} = {v}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let axes = Axes {
+        x: (&x, &xs),
+        y: (&y, &ys),
+    };
+    draw_map(&file, &axes, &figure, &title, log, &cells)?;
     report::png_beside_every_svg(&dir)?;
     println!("{}", file.display());
     Ok(())
+}
+
+/// A table's header and rows, each field unquoted (`"a,b"` and `""` as CSV quotes them).
+fn read_table(file: &Path) -> Result<(Vec<String>, Vec<Vec<String>>)> {
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
+    let mut lines = text.lines().map(fields);
+    let header = lines.next().context("an empty table")?;
+    let rows: Vec<Vec<String>> = lines.collect();
+    if let Some(n) = rows.iter().position(|r| r.len() != header.len()) {
+        bail!(
+            "{}: row {} has {} fields, the header {}",
+            file.display(),
+            n + 1,
+            rows[n].len(),
+            header.len()
+        );
+    }
+    Ok((header, rows))
+}
+
+/// One CSV line's fields.
+fn fields(line: &str) -> Vec<String> {
+    let (mut out, mut field, mut quoted) = (Vec::new(), String::new(), false);
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '"' if quoted && chars.peek() == Some(&'"') => {
+                field.push('"');
+                chars.next();
+            }
+            '"' => quoted = !quoted,
+            ',' if !quoted => out.push(std::mem::take(&mut field)),
+            c => field.push(c),
+        }
+    }
+    out.push(field);
+    out
+}
+
+/// An axis's values, once each: in numeric order when all are numbers, else in the
+/// table's (the grid's) order.
+fn axis<'a>(values: impl Iterator<Item = &'a str>) -> Vec<String> {
+    let mut seen: Vec<String> = Vec::new();
+    for v in values {
+        if !seen.iter().any(|s| s == v) {
+            seen.push(v.to_owned());
+        }
+    }
+    let numbers: Option<Vec<f64>> = seen.iter().map(|v| v.parse::<f64>().ok()).collect();
+    if let Some(numbers) = numbers {
+        let mut pairs: Vec<(f64, String)> = numbers.into_iter().zip(seen).collect();
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        seen = pairs.into_iter().map(|(_, s)| s).collect();
+    }
+    seen
+}
+
+/// The map's two axes: each key with its values in order.
+struct Axes<'a> {
+    x: (&'a str, &'a [String]),
+    y: (&'a str, &'a [String]),
 }
 
 #[derive(Debug, Clone, Copy)]
 enum Cell {
     Value(f64),
     Never,
+    Empty,
     Failed,
 }
 
 fn draw_map(
     file: &Path,
-    x: &str,
-    y: &str,
+    axes: &Axes,
     figure: &str,
+    title: &str,
     log: bool,
-    cells: &[(f64, f64, Cell)],
+    cells: &[(usize, usize, Cell)],
 ) -> Result<()> {
     use plotters::prelude::*;
-    let xs: BTreeSet<u64> = cells.iter().map(|c| c.0.to_bits()).collect();
-    let ys: BTreeSet<u64> = cells.iter().map(|c| c.1.to_bits()).collect();
-    let mut xs: Vec<f64> = xs.into_iter().map(f64::from_bits).collect();
-    let mut ys: Vec<f64> = ys.into_iter().map(f64::from_bits).collect();
-    xs.sort_by(f64::total_cmp);
-    ys.sort_by(f64::total_cmp);
+    use plotters::style::text_anchor::{HPos, Pos, VPos};
+    let ((x, xs), (y, ys)) = (axes.x, axes.y);
     let shade = |v: f64| if log { v.max(1e-12).log10() } else { v };
     let values: Vec<f64> = cells
         .iter()
@@ -120,7 +225,8 @@ fn draw_map(
             // The scale's ends in the caption: a free-standing text would need a font
             // registered with the build's text backend.
             format!(
-                "{figure}{}: {lo:.3} (dark) to {hi:.3} (bright)",
+                "{title}{}{figure}{}: {lo:.3} (dark) to {hi:.3} (bright)",
+                if title.is_empty() { "" } else { ": " },
                 if log { ", log10" } else { "" }
             ),
             ("sans-serif", 15),
@@ -129,8 +235,14 @@ fn draw_map(
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(0..xs.len(), 0..ys.len())?;
-    let label =
-        |values: &[f64], i: &usize| values.get(*i).map_or(String::new(), |v| format!("{v:.3}"));
+    let label = |values: &[String], i: &usize| {
+        values
+            .get(*i)
+            .map_or(String::new(), |v| match v.parse::<f64>() {
+                Ok(n) => format!("{n:.3}"),
+                Err(_) => v.clone(),
+            })
+    };
     chart
         .configure_mesh()
         .disable_mesh()
@@ -138,19 +250,43 @@ fn draw_map(
         .y_desc(y)
         .x_labels(xs.len().min(12))
         .y_labels(ys.len().min(12))
-        .x_label_formatter(&|i| label(&xs, i))
-        .y_label_formatter(&|i| label(&ys, i))
+        .x_label_formatter(&|i| label(xs, i))
+        .y_label_formatter(&|i| label(ys, i))
         .draw()?;
-    chart.draw_series(cells.iter().map(|(cx, cy, value)| {
-        let i = xs.iter().position(|v| v == cx).unwrap_or(0);
-        let j = ys.iter().position(|v| v == cy).unwrap_or(0);
+    chart.draw_series(cells.iter().map(|&(i, j, value)| {
         let fill = match value {
-            Cell::Value(v) => colour(shade(*v)).filled(),
+            Cell::Value(v) => colour(shade(v)).filled(),
             Cell::Never => BLACK.filled(),
+            Cell::Empty => WHITE.filled(),
             Cell::Failed => RGBColor(170, 170, 170).filled(),
         };
         Rectangle::new([(i, j), (i + 1, j + 1)], fill)
     }))?;
+    // Each value at its cell's centre, where there is room for it: white on the dark half.
+    if xs.len() <= 12 && ys.len() <= 12 {
+        for &(i, j, value) in cells {
+            let Cell::Value(v) = value else { continue };
+            let t = if hi > lo {
+                (shade(v) - lo) / (hi - lo)
+            } else {
+                0.5
+            };
+            let ink = if t < 0.5 { WHITE } else { BLACK };
+            let text = if v.abs() >= 100.0 {
+                format!("{v:.0}")
+            } else {
+                format!("{v:.3}")
+            };
+            let (x0, y0) = chart.backend_coord(&(i, j));
+            let (x1, y1) = chart.backend_coord(&(i + 1, j + 1));
+            let centre = Pos::new(HPos::Center, VPos::Center);
+            root.draw(&Text::new(
+                text,
+                ((x0 + x1) / 2, (y0 + y1) / 2),
+                ("sans-serif", 11).into_font().color(&ink).pos(centre),
+            ))?;
+        }
+    }
     // The colour scale.
     let steps: i32 = 50;
     let bar = legend.margin(40, 60, 10, 30);
@@ -167,4 +303,22 @@ fn draw_map(
     }
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fields_unquote_as_the_table_quotes_and_axes_keep_their_order() {
+        assert_eq!(fields(r#"3,"a, ""b""",,x"#), ["3", r#"a, "b""#, "", "x"]);
+        assert_eq!(
+            axis(["0.9", "0.08", "0.9", "0.3"].into_iter()),
+            ["0.08", "0.3", "0.9"]
+        );
+        assert_eq!(
+            axis(["stribeck", "lugre", "stribeck"].into_iter()),
+            ["stribeck", "lugre"]
+        );
+    }
 }

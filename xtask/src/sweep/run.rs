@@ -12,7 +12,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::grid::{Grid, hex, identifies, with_keys};
+use super::grid::{Grid, Point, hex, identifies, with_keys};
 use super::table::write_table;
 use crate::experiments::{self, Experiment};
 use crate::report;
@@ -132,14 +132,6 @@ fn figures_of(m: &report::Metrics) -> BTreeMap<String, String> {
     FIGURES.iter().map(|k| k.to_string()).zip(values).collect()
 }
 
-fn value_text(v: &toml::Value) -> String {
-    match v {
-        toml::Value::String(s) => s.clone(),
-        toml::Value::Float(f) => format!("{f}"),
-        other => other.to_string(),
-    }
-}
-
 /// The reason a cell failed, in the process's own words: its error lines, with the cell's
 /// directory and instance taken out, so the same refusal reads the same in every run.
 fn reason(dir: &Path, instance: &str, error: &anyhow::Error) -> String {
@@ -194,7 +186,7 @@ fn normalise_pids(text: &str) -> String {
 fn identify(
     grid: &Grid,
     exp: &Experiment,
-    cells: &[(usize, Vec<toml::Value>)],
+    cells: &[(usize, Vec<Point>)],
     opts: &Options,
     wait: tribo_plant::config::Wait,
 ) -> Result<BTreeMap<usize, PathBuf>> {
@@ -270,12 +262,12 @@ pub fn run(grid: &Grid, opts: &Options) -> Result<Vec<Row>> {
 
     let (k, n) = opts.shard;
     let all = grid.cells();
-    let mine: Vec<(usize, Vec<toml::Value>)> = all
+    let mine: Vec<(usize, Vec<Point>)> = all
         .into_iter()
         .enumerate()
         .filter(|(id, _)| id % n == k)
         .collect();
-    let pending: Vec<(usize, Vec<toml::Value>)> = mine
+    let pending: Vec<(usize, Vec<Point>)> = mine
         .iter()
         .filter(|(id, _)| !cell_file(&opts.out, *id).exists())
         .cloned()
@@ -372,7 +364,7 @@ fn run_cell(
     grid: &Grid,
     exp: &Experiment,
     id: usize,
-    values: &[toml::Value],
+    values: &[Point],
     rulebase: Option<&PathBuf>,
     opts: &Options,
     wait: tribo_plant::config::Wait,
@@ -382,7 +374,7 @@ fn run_cell(
     let _ = std::fs::remove_dir_all(&dir);
     let mut row = Row {
         cell: id,
-        values: values.iter().map(value_text).collect(),
+        values: values.iter().map(|p| p.name.clone()).collect(),
         failure: None,
         figures: BTreeMap::new(),
     };
