@@ -88,9 +88,32 @@ fn a_grid_gives_one_table_one_pair_at_a_time_two_at_once_or_in_merged_shards() {
     let dir = dir.path();
     let grid = grid(dir, "[5.0, 10.7]");
     sweep(dir, &grid, "one", &["--jobs", "1"]);
-    sweep(dir, &grid, "two", &["--jobs", "2"]);
+    sweep(dir, &grid, "two", &["--jobs", "2", "--traces"]);
     let whole = table(dir, "one");
-    assert_eq!(whole, table(dir, "two"), "one pair at a time against two");
+    assert_eq!(
+        whole,
+        table(dir, "two"),
+        "one pair at a time against two, keeping the traces"
+    );
+    // The report page: a row a cell, each linking its kept traces, which are there.
+    let page = std::fs::read_to_string(dir.join("two/report.md")).unwrap();
+    for cell in 0..6 {
+        let link = format!("cells/cell-{cell}/plant.csv");
+        assert!(
+            page.contains(&format!("\n| {cell} | ")) && page.contains(&format!("({link})")),
+            "cell {cell}: {page}"
+        );
+        let trace = std::fs::read_to_string(dir.join("two").join(&link)).unwrap();
+        assert!(
+            trace.lines().count() > 900,
+            "1 s of samples at 1 kHz in {link}"
+        );
+    }
+    let page = std::fs::read_to_string(dir.join("one/report.md")).unwrap();
+    assert!(
+        !page.contains("cells/cell-"),
+        "no traces kept, none linked: {page}"
+    );
     let rows = rows(&whole);
     assert_eq!(rows.len(), 6, "{whole}");
     for (i, row) in rows.iter().enumerate() {
@@ -269,6 +292,12 @@ fn a_cell_whose_config_is_refused_keeps_its_row_with_the_daemons_reason() {
         assert_eq!(row["status"], "ok", "{whole}");
         assert!(row["reason"].is_empty());
     }
+    let page = std::fs::read_to_string(dir.join("out/report.md")).unwrap();
+    assert!(page.contains("6 cells, 3 failed"), "{page}");
+    assert!(
+        page.contains("| failed | ") && page.contains("must be >= 0, got -1 |"),
+        "the page gives each failed cell's reason: {page}"
+    );
 }
 
 /// The stick-slip boundary of the map against the linearised condition: started at the

@@ -118,12 +118,13 @@ pub fn map(args: &[String]) -> Result<()> {
     };
     draw_map(&file, &axes, &figure, &title, log, &cells)?;
     report::png_beside_every_svg(&dir)?;
+    super::page::write(&dir)?;
     println!("{}", file.display());
     Ok(())
 }
 
 /// A table's header and rows, each field unquoted (`"a,b"` and `""` as CSV quotes them).
-fn read_table(file: &Path) -> Result<(Vec<String>, Vec<Vec<String>>)> {
+pub(super) fn read_table(file: &Path) -> Result<(Vec<String>, Vec<Vec<String>>)> {
     let text =
         std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
     let mut lines = text.lines().map(fields);

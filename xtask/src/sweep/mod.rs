@@ -31,10 +31,14 @@
 //! - **Provenance.** Every row names the commit and the SHA-256 of `tribod`, `tribo-plant`
 //!   and the case's plugin.
 //!
+//! - **The page.** `report.md` beside the table lists the maps drawn so far and the cells,
+//!   with their figures, reasons and, with `--traces`, links to their traces.
+//!
 //! Traces are deleted once a cell's figures are taken, unless `--traces`.
 
 mod grid;
 mod map;
+mod page;
 mod run;
 mod table;
 

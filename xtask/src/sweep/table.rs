@@ -16,7 +16,7 @@ fn csv_field(text: &str) -> String {
 }
 
 /// The table: a row a cell in the cells' order: its number, its values, whether it ran,
-/// its figures, the reason it failed, and the provenance.
+/// its figures, the reason it failed, and the provenance; and the report page from it.
 pub(super) fn write_table(file: &Path, grid: &Grid, p: &Provenance, rows: &[Row]) -> Result<()> {
     let mut text = String::new();
     let mut header = vec!["cell".to_owned()];
@@ -59,7 +59,7 @@ pub(super) fn write_table(file: &Path, grid: &Grid, p: &Provenance, rows: &[Row]
     let part = file.with_extension("csv.part");
     std::fs::write(&part, text)?;
     std::fs::rename(&part, file)?;
-    Ok(())
+    super::page::write(file.parent().context("a table in a directory")?)
 }
 
 /// Joins the shards in `shards` (each a sweep's `--out` of one grid and one build) into
