@@ -351,6 +351,8 @@ pub struct Filtered<'a> {
 struct Previous {
     position_m: f64,
     velocity_m_per_s: f64,
+    /// The belt's speed, `v_r + x'`, m/s.
+    belt_m_per_s: f64,
 }
 
 /// Filters and state of the prediction error.
@@ -373,6 +375,8 @@ pub struct Prediction {
     quasi_static_m_per_s: f64,
     /// Ticks in a row in quasi-static sliding.
     quasi_static_ticks: u32,
+    /// Ticks still unusable after the belt jumped.
+    settling_ticks: u32,
 }
 
 impl Prediction {
@@ -400,6 +404,7 @@ impl Prediction {
             force_f: 0.0,
             quasi_static_m_per_s,
             quasi_static_ticks: 0,
+            settling_ticks: 0,
         }
     }
 
@@ -412,12 +417,16 @@ impl Prediction {
         self.range = range;
         self.previous = None;
         self.quasi_static_ticks = 0;
+        self.settling_ticks = 0;
     }
 
     /// How many values [`Prediction::write`] gives.
     pub fn state_values(&self) -> usize {
-        5 + 2 * self.xi_f.len()
+        Self::HEAD + 2 * self.xi_f.len()
     }
+
+    /// The values [`Prediction::write`] gives before the regressors.
+    pub const HEAD: usize = 7;
 
     /// Whether the filters hold only quasi-static sliding: `|e'|` has stayed below the
     /// threshold for three of the filter's time constants, so that the force is the
@@ -427,19 +436,22 @@ impl Prediction {
     }
 
     /// Gives the filters' values to `put`: whether there is a previous tick, its position,
-    /// and velocity, `F_f`, the quasi-static ticks, then the previous regressor
-    /// and `xi_f`.
+    /// velocity and belt speed, `F_f`, the quasi-static ticks, the settling ticks, then the
+    /// previous regressor and `xi_f`.
     pub fn write(&self, put: &mut impl FnMut(f64)) {
         let p = self.previous.unwrap_or(Previous {
             position_m: 0.0,
             velocity_m_per_s: 0.0,
+            belt_m_per_s: 0.0,
         });
-        let head = [
+        let head: [f64; Self::HEAD] = [
             f64::from(u8::from(self.previous.is_some())),
             p.position_m,
             p.velocity_m_per_s,
+            p.belt_m_per_s,
             self.force_f,
             f64::from(self.quasi_static_ticks),
+            f64::from(self.settling_ticks),
         ];
         head.into_iter()
             .chain(self.xi_previous.iter().copied())
@@ -453,25 +465,39 @@ impl Prediction {
         let previous = Previous {
             position_m: take(),
             velocity_m_per_s: take(),
+            belt_m_per_s: take(),
         };
         self.previous = has_previous.then_some(previous);
         self.force_f = take();
         self.quasi_static_ticks = take().clamp(0.0, f64::from(u32::MAX)) as u32;
+        self.settling_ticks = take().clamp(0.0, 2.0) as u32;
         self.xi_previous.iter_mut().for_each(|v| *v = take());
         self.xi_f.iter_mut().for_each(|v| *v = take());
     }
 
     /// Takes the tick's sample (`xi` = xi(v_r) of this tick) and returns the filtered regressor and prediction error
     /// `(xi_f, F_f)` with whether they are quasi-static, or `None` on a sample the rules cannot explain
-    /// (sticking, outside the rules' range, the first tick without a force sensor).
+    /// (sticking, outside the rules' range, the first tick without a force sensor, the
+    /// two ticks from a jump of the belt's speed).
     pub fn update(&mut self, input: &TickInput, xi: &DVector<f64>) -> Option<Filtered<'_>> {
         let dt = input.period_s;
         let v = input.slip_velocity_m_per_s;
         let c = &self.ctx;
+        let belt = v + input.velocity_m_per_s;
         let previous = self.previous.replace(Previous {
             position_m: input.position_m,
             velocity_m_per_s: input.velocity_m_per_s,
+            belt_m_per_s: belt,
         });
+        // A belt that jumped (by more than the stick threshold in one period) leaves a
+        // friction with dynamics in a transient no curve of v_r holds: LuGre's bristles
+        // give a spike of tens of newtons at the jump. The sensor's sample at the jump and
+        // the observer's mean over the period after it are no samples of the curve.
+        if previous.is_some_and(|p| (belt - p.belt_m_per_s).abs() > self.stick_m_per_s) {
+            self.settling_ticks = 2;
+        }
+        let settled = self.settling_ticks == 0;
+        self.settling_ticks = self.settling_ticks.saturating_sub(1);
         self.quasi_static_ticks = if input.error_rate_m_per_s.abs() < self.quasi_static_m_per_s {
             self.quasi_static_ticks.saturating_add(1)
         } else {
@@ -489,7 +515,8 @@ impl Prediction {
             });
             (observed, Source::Observer)
         };
-        let usable = force.is_some_and(|f| f.abs() <= self.force_limit_n)
+        let usable = settled
+            && force.is_some_and(|f| f.abs() <= self.force_limit_n)
             && v.is_finite()
             && v.abs() >= self.stick_m_per_s
             && (self.range.0..=self.range.1).contains(&v);

@@ -166,16 +166,20 @@ impl Default for Params {
 
 /// The exported state's format: little-endian binary, written into the host's buffer and
 /// read back in place, so that a hand-over allocates nothing. A 32-byte header (`TNFS`,
-/// format version 4 as `u32`, the rule count M as `u32`, the count L of learning values as
+/// format version 5 as `u32`, the rule count M as `u32`, the count L of learning values as
 /// `u32`, the input range `v_min`, `v_max` as `f64`), then per rule its centre, width and
 /// weight (`f64` each), then L `f64`: the composite law's filters and memory (L = 0 for
 /// the other laws; the memory is `r` and the band of `R`, see [`law::Memory::write`]).
-/// Version 3 held the whole M x M matrix `R`; version 2 had no learning values; version 1
-/// was the TOML rulebase (rulebase files stay TOML).
-pub const STATE_FORMAT: &str = "tribo-nf-state/4";
+/// Version 4's filters had no belt speed and no settling ticks: its rules and weights are
+/// taken, its filters and memory start afresh. Version 3 held the whole M x M matrix `R`;
+/// version 2 had no learning values; version 1 was the TOML rulebase (rulebase files stay
+/// TOML).
+pub const STATE_FORMAT: &str = "tribo-nf-state/5";
 
 const STATE_MAGIC: &[u8; 4] = b"TNFS";
-const STATE_VERSION: u32 = 4;
+const STATE_VERSION: u32 = 5;
+/// The oldest version whose rules and weights are still read.
+const STATE_VERSION_RULES: u32 = 4;
 const STATE_HEADER: usize = 32;
 const STATE_RULE: usize = 24;
 
@@ -199,6 +203,7 @@ fn u32_at(state: &[u8], at: usize) -> u32 {
 
 /// A state's header, checked, with every rule checked too.
 struct Header {
+    version: u32,
     rules: usize,
     learning: usize,
     range: (f64, f64),
@@ -214,9 +219,9 @@ impl Header {
             ));
         }
         let version = u32_at(state, 4);
-        if version != STATE_VERSION {
+        if !(STATE_VERSION_RULES..=STATE_VERSION).contains(&version) {
             return Err(format!(
-                "state format version {version}, expected {STATE_VERSION}"
+                "state format version {version}, expected {STATE_VERSION_RULES} to {STATE_VERSION}"
             ));
         }
         let rules = u32_at(state, 8) as usize;
@@ -245,6 +250,7 @@ impl Header {
             }
         }
         Ok(Self {
+            version,
             rules,
             learning,
             range: (v_min, v_max),
@@ -629,6 +635,7 @@ impl FrictionModel for NeuroFuzzy {
 
     fn import_state(&mut self, state: &[u8]) -> Result<(), String> {
         let Header {
+            version,
             rules,
             learning,
             range: (v_min, v_max),
@@ -639,8 +646,9 @@ impl FrictionModel for NeuroFuzzy {
         // The filters and memory carry over between instances that keep the same kind
         // (a composite law with or without memory, for this many rules); otherwise they
         // start afresh and only the rules and weights carry over.
-        let filters = 5 + 2 * rules;
-        let carried = self.law == Law::Composite
+        let filters = Prediction::HEAD + 2 * rules;
+        let carried = version == STATE_VERSION
+            && self.law == Law::Composite
             && rules == self.partition.len()
             && learning == filters + self.memory.state_values();
         if carried {
@@ -1037,6 +1045,60 @@ mod tests {
             m.evaluate(0.3) > 1.0,
             "a large but plausible force is learnt"
         );
+    }
+
+    #[test]
+    fn the_two_ticks_from_a_belt_jump_teach_nothing() {
+        // A friction with dynamics reads tens of newtons at a jump of the belt (LuGre's
+        // bristles); the block's velocity is 0 here, so the slip velocity is the belt's.
+        let mut m = model("gamma = 0.0\nmemory_gain = 0.0");
+        for _ in 0..500 {
+            m.estimate(&sample(0.3, 0.0, 4.0));
+        }
+        let before = m.theta().clone();
+        m.estimate(&sample(0.6, 0.0, -25.0));
+        m.estimate(&sample(0.6, 0.0, -20.0));
+        assert_eq!(m.theta(), &before, "the jump's readings are no samples of the curve");
+        for _ in 0..500 {
+            m.estimate(&sample(0.6, 0.0, 3.5));
+        }
+        assert!(
+            (m.evaluate(0.6) - 3.5).abs() < 0.1,
+            "learning resumes after the jump: {}",
+            m.evaluate(0.6)
+        );
+        // The same readings at a belt that did not jump are learnt.
+        let mut steady = model("gamma = 0.0\nmemory_gain = 0.0");
+        for _ in 0..500 {
+            steady.estimate(&sample(0.6, 0.0, 3.5));
+        }
+        let before = steady.theta().clone();
+        steady.estimate(&sample(0.6, 0.0, -25.0));
+        assert_ne!(steady.theta(), &before);
+    }
+
+    #[test]
+    fn a_version_4_state_gives_its_rules_and_weights_and_its_filters_start_afresh() {
+        let mut a = model("rules = 7\nv_min_m_per_s = 0.0");
+        for input in conformance::input_sequence(300) {
+            a.estimate(&input);
+        }
+        // Version 4: the same rules, its filters two values shorter (no belt speed, no
+        // settling ticks).
+        let v5 = a.export_state();
+        let rules_end = STATE_HEADER + STATE_RULE * 7;
+        let learning = u32_at(&v5, 12) as usize - 2;
+        let mut v4 = v5[..rules_end].to_vec();
+        v4[4..8].copy_from_slice(&4u32.to_le_bytes());
+        v4[12..16].copy_from_slice(&(learning as u32).to_le_bytes());
+        v4.extend(std::iter::repeat_n(0u8, 8 * learning));
+        let mut b = model("rules = 7\nv_min_m_per_s = 0.0");
+        b.import_state(&v4).unwrap();
+        assert_eq!(b.theta(), a.theta());
+        let mut old = v4.clone();
+        old[4..8].copy_from_slice(&3u32.to_le_bytes());
+        let err = b.import_state(&old).unwrap_err();
+        assert!(err.contains("version 3, expected 4 to 5"), "{err}");
     }
 
     #[test]

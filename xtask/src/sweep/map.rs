@@ -218,9 +218,9 @@ fn draw_map(
         let t = if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
         ViridisRGB::get_color(t)
     };
-    let root = SVGBackend::new(file, (760, 560)).into_drawing_area();
+    let root = SVGBackend::new(file, (900, 600)).into_drawing_area();
     root.fill(&WHITE)?;
-    let (map, legend) = root.split_horizontally(640);
+    let (map, legend) = root.split_horizontally(780);
     let mut chart = ChartBuilder::on(&map)
         .caption(
             // The scale's ends in the caption: a free-standing text would need a font
@@ -230,30 +230,47 @@ fn draw_map(
                 if title.is_empty() { "" } else { ": " },
                 if log { ", log10" } else { "" }
             ),
-            ("sans-serif", 15),
+            ("sans-serif", 13),
         )
         .margin(10)
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(0..xs.len(), 0..ys.len())?;
-    let label = |values: &[String], i: &usize| {
-        values
-            .get(*i)
-            .map_or(String::new(), |v| match v.parse::<f64>() {
-                Ok(n) => format!("{n:.3}"),
-                Err(_) => v.clone(),
-            })
-    };
+    // The axes name each cell's value at its centre, below and left of the cells, drawn
+    // as the values are: the mesh's own labels fall on the cells' edges.
     chart
         .configure_mesh()
         .disable_mesh()
         .x_desc(x)
         .y_desc(y)
-        .x_labels(xs.len().min(12))
-        .y_labels(ys.len().min(12))
-        .x_label_formatter(&|i| label(xs, i))
-        .y_label_formatter(&|i| label(ys, i))
+        .x_labels(2)
+        .y_labels(2)
+        .x_label_formatter(&|_| String::new())
+        .y_label_formatter(&|_| String::new())
+        .set_all_tick_mark_size(0)
         .draw()?;
+    let (left, bottom) = chart.backend_coord(&(0, 0));
+    let tick = ("sans-serif", 11).into_font().color(&BLACK);
+    for (i, value) in xs.iter().enumerate().filter(|_| xs.len() <= 24) {
+        let (x0, _) = chart.backend_coord(&(i, 0));
+        let (x1, _) = chart.backend_coord(&(i + 1, 0));
+        let at = Pos::new(HPos::Center, VPos::Top);
+        root.draw(&Text::new(
+            value.clone(),
+            ((x0 + x1) / 2, bottom + 4),
+            tick.pos(at),
+        ))?;
+    }
+    for (j, value) in ys.iter().enumerate().filter(|_| ys.len() <= 24) {
+        let (_, y0) = chart.backend_coord(&(0, j));
+        let (_, y1) = chart.backend_coord(&(0, j + 1));
+        let at = Pos::new(HPos::Right, VPos::Center);
+        root.draw(&Text::new(
+            value.clone(),
+            (left - 4, (y0 + y1) / 2),
+            tick.pos(at),
+        ))?;
+    }
     chart.draw_series(cells.iter().map(|&(i, j, value)| {
         let fill = match value {
             Cell::Value(v) => colour(shade(v)).filled(),
@@ -273,11 +290,7 @@ fn draw_map(
                 0.5
             };
             let ink = if t < 0.5 { WHITE } else { BLACK };
-            let text = if v.abs() >= 100.0 {
-                format!("{v:.0}")
-            } else {
-                format!("{v:.3}")
-            };
+            let text = super::page::short(&v.to_string());
             let (x0, y0) = chart.backend_coord(&(i, j));
             let (x1, y1) = chart.backend_coord(&(i + 1, j + 1));
             let centre = Pos::new(HPos::Center, VPos::Center);
@@ -300,6 +313,18 @@ fn draw_map(
         bar.draw(&Rectangle::new(
             [(0, top), (w / 3, bottom)],
             ViridisRGB::get_color(t).filled(),
+        ))?;
+    }
+    // Its ends, in the figure's own unit (a log map's too).
+    let unshade = |v: f64| if log { 10f64.powf(v) } else { v };
+    for (end, at, vpos) in [(hi, 0, VPos::Top), (lo, h, VPos::Bottom)] {
+        bar.draw(&Text::new(
+            super::page::short(&unshade(end).to_string()),
+            (w / 3 + 6, at),
+            ("sans-serif", 11)
+                .into_font()
+                .color(&BLACK)
+                .pos(Pos::new(HPos::Left, vpos)),
         ))?;
     }
     root.present()?;

@@ -112,7 +112,7 @@ pub fn write(dir: &Path) -> Result<()> {
 }
 
 /// A figure to four significant digits (the table keeps them all).
-fn short(value: &str) -> String {
+pub(super) fn short(value: &str) -> String {
     match value.parse::<f64>() {
         Ok(v) if v != 0.0 && v.is_finite() => {
             let digits = (3 - v.abs().log10().floor() as i32).max(0) as usize;
