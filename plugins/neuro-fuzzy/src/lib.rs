@@ -1058,7 +1058,11 @@ mod tests {
         let before = m.theta().clone();
         m.estimate(&sample(0.6, 0.0, -25.0));
         m.estimate(&sample(0.6, 0.0, -20.0));
-        assert_eq!(m.theta(), &before, "the jump's readings are no samples of the curve");
+        assert_eq!(
+            m.theta(),
+            &before,
+            "the jump's readings are no samples of the curve"
+        );
         for _ in 0..500 {
             m.estimate(&sample(0.6, 0.0, 3.5));
         }
