@@ -193,6 +193,16 @@ enum Cell {
     Failed,
 }
 
+/// A swept value as the grid wrote it, or to four significant digits where it is long (a
+/// log range's points).
+fn tick_label(value: &str) -> String {
+    if value.len() <= 7 {
+        value.to_owned()
+    } else {
+        super::page::short(value)
+    }
+}
+
 fn draw_map(
     file: &Path,
     axes: &Axes,
@@ -256,7 +266,7 @@ fn draw_map(
         let (x1, _) = chart.backend_coord(&(i + 1, 0));
         let at = Pos::new(HPos::Center, VPos::Top);
         root.draw(&Text::new(
-            value.clone(),
+            tick_label(value),
             ((x0 + x1) / 2, bottom + 4),
             tick.pos(at),
         ))?;
@@ -266,7 +276,7 @@ fn draw_map(
         let (_, y1) = chart.backend_coord(&(0, j + 1));
         let at = Pos::new(HPos::Right, VPos::Center);
         root.draw(&Text::new(
-            value.clone(),
+            tick_label(value),
             (left - 4, (y0 + y1) / 2),
             tick.pos(at),
         ))?;

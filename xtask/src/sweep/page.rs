@@ -111,9 +111,13 @@ pub fn write(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// A figure to four significant digits (the table keeps them all).
+/// A figure to four significant digits, in exponent form below 1e-3 and from 1e6 (the
+/// table keeps every digit).
 pub(super) fn short(value: &str) -> String {
     match value.parse::<f64>() {
+        Ok(v) if v.is_finite() && (v.abs() < 1e-3 || v.abs() >= 1e6) && v != 0.0 => {
+            format!("{v:.3e}")
+        }
         Ok(v) if v != 0.0 && v.is_finite() => {
             let digits = (3 - v.abs().log10().floor() as i32).max(0) as usize;
             format!("{v:.digits$}")
@@ -177,7 +181,9 @@ mod tests {
         assert_eq!(short("38.6123"), "38.61");
         assert_eq!(short("340.86"), "340.9");
         assert_eq!(short("12345.6"), "12346");
-        assert_eq!(short("0.000123456"), "0.0001235");
+        assert_eq!(short("0.000123456"), "1.235e-4");
+        assert_eq!(short("0.001"), "0.001000");
+        assert_eq!(short("1e-12"), "1.000e-12");
         assert_eq!(short("never"), "never");
         assert_eq!(short("0"), "0");
     }
