@@ -185,11 +185,16 @@ impl Manager {
     }
 }
 
-/// How long a job's poll sleeps: short while the loop's answer is awaited.
-pub fn idle(job: Option<&Job>) -> Duration {
+/// How long the control thread sleeps between passes: short while a job awaits the
+/// loop's answer, 1 ms for a second after a request (a client's next one answered as
+/// quickly), then 10 ms. The thread runs beside the loop's peer (in lockstep, the plant on
+/// the other CPU), and each wake-up there preempts it.
+pub fn idle(job: Option<&Job>, since_request: Duration) -> Duration {
     if job.is_some() {
         Duration::from_micros(100)
-    } else {
+    } else if since_request < Duration::from_secs(1) {
         Duration::from_millis(1)
+    } else {
+        Duration::from_millis(10)
     }
 }

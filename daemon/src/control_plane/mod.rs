@@ -110,6 +110,8 @@ struct Manager {
     server: ControlServer,
     /// The changing request in progress.
     job: Option<Job>,
+    /// When the last request came: the thread polls faster for a while after one.
+    last_request: Instant,
 }
 
 type Answer = Result<String, ControlError>;
@@ -140,6 +142,7 @@ impl Manager {
             recording: start.recording,
             announce: start.announce,
             recording_path: None,
+            last_request: Instant::now(),
         }
     }
 
@@ -257,6 +260,7 @@ impl Manager {
 
     /// One request: answered now, refused, or (a swap) held as the job until it ends.
     fn take(&mut self, incoming: Incoming) {
+        self.last_request = Instant::now();
         let request = match incoming
             .text()
             .map_err(|e| e.to_string())
@@ -459,7 +463,10 @@ pub fn start(start: Start) -> Result<ControlPlane, StartError> {
             let mut manager = Manager::new(start, Arc::clone(&thread_stop), server);
             while !thread_stop.load(Ordering::Relaxed) {
                 manager.pass(&reload);
-                std::thread::sleep(job::idle(manager.job.as_ref()));
+                std::thread::sleep(job::idle(
+                    manager.job.as_ref(),
+                    manager.last_request.elapsed(),
+                ));
             }
             manager.drain();
             manager.advance_job(true);

@@ -501,6 +501,25 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
     ))
 }
 
+/// The writer's longest pause: what an event waits at most to be logged.
+const PAUSE_MAX: Duration = Duration::from_millis(10);
+/// Its shortest.
+const PAUSE_MIN: Duration = Duration::from_millis(1);
+
+/// How long the writer pauses after a pass: as long as its queues take to fill a quarter
+/// at the rate they filled during the last pause (`slept`), from 1 to 10 ms. Each wake-up
+/// preempts whatever runs on its CPU (in lockstep, the plant): a loop of 1 kHz wakes it
+/// every 10 ms, a spin lockstep of 400 000 steps a second about every 10 ms too, as its
+/// 65 536 rows allow.
+fn pause(slept: Duration, queues: [(usize, usize); 3]) -> Duration {
+    queues
+        .iter()
+        .filter(|(pending, _)| *pending > 0)
+        .map(|&(pending, capacity)| slept.mul_f64(capacity as f64 / 4.0 / pending as f64))
+        .fold(PAUSE_MAX, Duration::min)
+        .clamp(PAUSE_MIN, PAUSE_MAX)
+}
+
 /// The writer thread's state: what it drains and where it writes.
 struct WriterThread {
     trace: Option<TraceFile>,
@@ -522,10 +541,19 @@ struct WriterThread {
 }
 
 impl WriterThread {
-    /// Drains every 2 ms until told to finish; then flushes and reports.
+    /// Drains until told to finish, pausing as [`pause`] says; then flushes and reports.
     fn run(mut self) -> WriterReport {
         let mut last_stats = std::time::Instant::now();
+        let mut slept = PAUSE_MAX;
         loop {
+            let wait = pause(
+                slept,
+                [
+                    (self.rows.slots(), self.rows.buffer().capacity()),
+                    (self.weights.slots(), self.weights.buffer().capacity()),
+                    (self.events.slots(), self.events.buffer().capacity()),
+                ],
+            );
             if let Some((stats_path, live)) = &self.live_stats
                 && last_stats.elapsed() >= Duration::from_secs(1)
             {
@@ -546,7 +574,8 @@ impl WriterThread {
             if finishing {
                 return self.finish();
             }
-            std::thread::sleep(Duration::from_millis(2));
+            std::thread::sleep(wait);
+            slept = wait;
         }
     }
 
@@ -1014,6 +1043,30 @@ mod tests {
         assert_eq!(taken, 1000);
         // A new run starts over.
         assert!(tenth.take(0.001));
+    }
+
+    #[test]
+    fn the_writer_pauses_as_long_as_its_queues_take_to_fill_a_quarter() {
+        let ms = Duration::from_millis;
+        let idle = [(0, 65_536), (0, 1024), (0, 256)];
+        assert_eq!(pause(ms(10), idle), PAUSE_MAX);
+        // 1 kHz: 10 rows in 10 ms, far from a quarter.
+        assert_eq!(
+            pause(ms(10), [(10, 65_536), (1, 1024), (0, 256)]),
+            PAUSE_MAX
+        );
+        // A quarter of the rows filled in 10 ms: 10 ms again; half: 5 ms.
+        assert_eq!(
+            pause(ms(10), [(16_384, 65_536), (0, 1024), (0, 256)]),
+            ms(10)
+        );
+        assert_eq!(
+            pause(ms(10), [(32_768, 65_536), (0, 1024), (0, 256)]),
+            ms(5)
+        );
+        // The fullest queue decides, and never below 1 ms.
+        assert_eq!(pause(ms(10), [(10, 65_536), (512, 1024), (0, 256)]), ms(5));
+        assert_eq!(pause(ms(1), [(16, 16), (0, 1024), (0, 256)]), PAUSE_MIN);
     }
 
     #[test]
