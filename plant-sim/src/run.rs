@@ -278,6 +278,9 @@ fn lockstep(
     Ok(())
 }
 
+/// In lockstep, the round trip is timed on every this many steps.
+const ROUND_TRIP_EVERY: u64 = 16;
+
 /// Lockstep: waits for the daemon's answer to sample `n` (`None` when `stop` is set
 /// first), counting the answers to older samples it passes over.
 fn answer_to(
@@ -294,8 +297,11 @@ fn answer_to(
     loop {
         while let Some(a) = ep.receive()? {
             if a.sensor_sequence == n {
-                hist.round_trip
-                    .record(now_ns().saturating_sub(a.sensor_timestamp_ns));
+                // One clock read fewer on the other steps (about 3.5 % of a spin step).
+                if n.is_multiple_of(ROUND_TRIP_EVERY) {
+                    hist.round_trip
+                        .record(now_ns().saturating_sub(a.sensor_timestamp_ns));
+                }
                 return Ok(Some(a));
             }
             summary.discarded_commands += 1;

@@ -49,6 +49,11 @@ impl From<models::Command> for LoopCommand {
     }
 }
 
+/// In lockstep, a tick of this many reads the clock where its control starts (its compute
+/// time and its sample's age): a clock read is about 3.5 % of a spin lockstep step, and
+/// one in 16 still fills the histograms (the send time is read on every tick).
+pub const LOCKSTEP_TIMED_EVERY: u64 = 16;
+
 /// What the loop's mode knows of the sample a tick answers.
 #[derive(Debug, Clone, Copy)]
 pub struct Arrival {
@@ -252,15 +257,15 @@ impl Tick {
         }
         self.take_commands(fresh);
         let (outcome, sent_ns) = if arrival.admitted && fresh && !self.sensor_latched {
-            let (outcome, started, ended) = self.control(sample, arrival.period_s);
+            let timed =
+                arrival.age_ns.is_some() || sample.sequence.is_multiple_of(LOCKSTEP_TIMED_EVERY);
+            let (outcome, started, ended) = self.control(sample, arrival.period_s, timed);
             // A lockstep sample's age is taken where the control starts: one clock read
             // fewer on the round trip.
-            self.measured.sensor_age_ns = Some(
-                arrival
-                    .age_ns
-                    .unwrap_or_else(|| started.saturating_sub(sample.timestamp_ns)),
-            );
-            self.measured.compute_ns = Some(ended.saturating_sub(started));
+            self.measured.sensor_age_ns = arrival
+                .age_ns
+                .or_else(|| started.map(|at| at.saturating_sub(sample.timestamp_ns)));
+            self.measured.compute_ns = started.map(|at| ended.saturating_sub(at));
             (outcome, ended)
         } else {
             if arrival.age_ns.is_some() {
@@ -332,9 +337,14 @@ impl Tick {
     }
 
     /// The law and the model on a usable sample, with what they leave to account, and the
-    /// clock where the computation started and ended.
-    fn control(&mut self, sample: &SensorSample, period_s: f64) -> (TickOutcome, u64, u64) {
-        let started = now_ns();
+    /// clock where the computation started (when `timed`) and ended.
+    fn control(
+        &mut self,
+        sample: &SensorSample,
+        period_s: f64,
+        timed: bool,
+    ) -> (TickOutcome, Option<u64>, u64) {
+        let started = timed.then(now_ns);
         let outcome =
             self.controller
                 .tick(sample, sample.plant_time_s, period_s, self.pending.take());
