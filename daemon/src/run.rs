@@ -796,6 +796,11 @@ fn start_writer(
         loop_cpu: cfg.realtime.cpu,
         feeds: (cfg.loop_.mode != LoopMode::Timer).then(|| cfg.instance.clone()),
         telemetry_rate_hz: cfg.telemetry.rate_hz,
+        max_pause: if cfg.loop_.mode == LoopMode::Lockstep {
+            writer::PAUSE_LOCKSTEP
+        } else {
+            writer::PAUSE_PACED
+        },
     })
     .map_err(|source| DaemonError::Trace {
         path: cfg.trace.path.clone().unwrap_or_default(),

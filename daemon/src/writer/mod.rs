@@ -404,6 +404,8 @@ pub struct Setup {
     pub feeds: Option<String>,
     /// Telemetry samples per second of plant time (0: none).
     pub telemetry_rate_hz: f64,
+    /// The writer's longest pause between passes: [`PAUSE_PACED`] or [`PAUSE_LOCKSTEP`].
+    pub max_pause: Duration,
 }
 
 impl Setup {
@@ -418,6 +420,7 @@ impl Setup {
             loop_cpu: None,
             feeds: None,
             telemetry_rate_hz: 0.0,
+            max_pause: PAUSE_PACED,
         }
     }
 }
@@ -434,6 +437,7 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
         loop_cpu,
         feeds,
         telemetry_rate_hz,
+        max_pause,
     } = setup;
     let has_feeds = feeds.is_some();
     let (announce, announced) = std::sync::mpsc::channel::<EventSample>();
@@ -461,6 +465,7 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
             }
             // The feeds' ports live on this thread: iceoryx2 ports are not shared.
             let thread = WriterThread {
+                max_pause,
                 trace,
                 weights_out,
                 weights_header: false,
@@ -501,27 +506,32 @@ pub fn start(setup: Setup) -> std::io::Result<(Recorder, Writer)> {
     ))
 }
 
-/// The writer's longest pause: what an event waits at most to be logged.
-const PAUSE_MAX: Duration = Duration::from_millis(10);
+/// The writer's longest pause in a paced loop: what the live feeds' latency allows
+/// (`docs/performance.md`, the bridge's telemetry latency).
+pub const PAUSE_PACED: Duration = Duration::from_millis(2);
+/// ... and in lockstep, where plant time runs hundreds of times faster than the wall's
+/// and nobody watches the feeds live: what an event waits at most to be logged.
+pub const PAUSE_LOCKSTEP: Duration = Duration::from_millis(10);
 /// Its shortest.
 const PAUSE_MIN: Duration = Duration::from_millis(1);
 
 /// How long the writer pauses after a pass: as long as its queues take to fill a quarter
-/// at the rate they filled during the last pause (`slept`), from 1 to 10 ms. Each wake-up
-/// preempts whatever runs on its CPU (in lockstep, the plant): a loop of 1 kHz wakes it
-/// every 10 ms, a spin lockstep of 400 000 steps a second about every 10 ms too, as its
-/// 65 536 rows allow.
-fn pause(slept: Duration, queues: [(usize, usize); 3]) -> Duration {
+/// at the rate they filled during the last pause (`slept`), from 1 ms to `max`. Each
+/// wake-up preempts whatever runs on its CPU (in lockstep, the plant): a spin lockstep of
+/// 400 000 steps a second wakes it about every 10 ms, as its 65 536 rows allow.
+fn pause(slept: Duration, max: Duration, queues: [(usize, usize); 3]) -> Duration {
     queues
         .iter()
         .filter(|(pending, _)| *pending > 0)
         .map(|&(pending, capacity)| slept.mul_f64(capacity as f64 / 4.0 / pending as f64))
-        .fold(PAUSE_MAX, Duration::min)
-        .clamp(PAUSE_MIN, PAUSE_MAX)
+        .fold(max, Duration::min)
+        .clamp(PAUSE_MIN.min(max), max)
 }
 
 /// The writer thread's state: what it drains and where it writes.
 struct WriterThread {
+    /// The longest pause between passes.
+    max_pause: Duration,
     trace: Option<TraceFile>,
     weights_out: Option<BufWriter<File>>,
     weights_header: bool,
@@ -544,10 +554,11 @@ impl WriterThread {
     /// Drains until told to finish, pausing as [`pause`] says; then flushes and reports.
     fn run(mut self) -> WriterReport {
         let mut last_stats = std::time::Instant::now();
-        let mut slept = PAUSE_MAX;
+        let mut slept = self.max_pause;
         loop {
             let wait = pause(
                 slept,
+                self.max_pause,
                 [
                     (self.rows.slots(), self.rows.buffer().capacity()),
                     (self.weights.slots(), self.weights.buffer().capacity()),
@@ -1048,25 +1059,25 @@ mod tests {
     #[test]
     fn the_writer_pauses_as_long_as_its_queues_take_to_fill_a_quarter() {
         let ms = Duration::from_millis;
+        let max = PAUSE_LOCKSTEP;
         let idle = [(0, 65_536), (0, 1024), (0, 256)];
-        assert_eq!(pause(ms(10), idle), PAUSE_MAX);
-        // 1 kHz: 10 rows in 10 ms, far from a quarter.
-        assert_eq!(
-            pause(ms(10), [(10, 65_536), (1, 1024), (0, 256)]),
-            PAUSE_MAX
-        );
+        assert_eq!(pause(ms(10), max, idle), max);
+        // 10 rows in 10 ms, far from a quarter.
+        let slow = [(10, 65_536), (1, 1024), (0, 256)];
+        assert_eq!(pause(ms(10), max, slow), max);
         // A quarter of the rows filled in 10 ms: 10 ms again; half: 5 ms.
+        let quarter = [(16_384, 65_536), (0, 1024), (0, 256)];
+        assert_eq!(pause(ms(10), max, quarter), ms(10));
+        let half = [(32_768, 65_536), (0, 1024), (0, 256)];
+        assert_eq!(pause(ms(10), max, half), ms(5));
+        // The fullest queue decides, never below 1 ms; a paced loop's never above 2 ms.
+        let weights = [(10, 65_536), (512, 1024), (0, 256)];
+        assert_eq!(pause(ms(10), max, weights), ms(5));
         assert_eq!(
-            pause(ms(10), [(16_384, 65_536), (0, 1024), (0, 256)]),
-            ms(10)
+            pause(ms(1), max, [(16, 16), (0, 1024), (0, 256)]),
+            PAUSE_MIN
         );
-        assert_eq!(
-            pause(ms(10), [(32_768, 65_536), (0, 1024), (0, 256)]),
-            ms(5)
-        );
-        // The fullest queue decides, and never below 1 ms.
-        assert_eq!(pause(ms(10), [(10, 65_536), (512, 1024), (0, 256)]), ms(5));
-        assert_eq!(pause(ms(1), [(16, 16), (0, 1024), (0, 256)]), PAUSE_MIN);
+        assert_eq!(pause(ms(10), PAUSE_PACED, slow), PAUSE_PACED);
     }
 
     #[test]
