@@ -33,6 +33,7 @@
 //! memory_forgetting_per_s = 0.01   # composite: the memory's forgetting rate lambda
 //! observer_cutoff_hz = 20.0  # composite: the prediction filter's cutoff
 //! stick_threshold_m_per_s = 0.02   # composite: no prediction while |v_r| is below this
+//!                                  # (nor for two ticks after the belt's speed jumps by more)
 //! memory_max_rate_m_per_s = 0.005  # composite: the memory takes only samples with |e'| below
 //! theta_min_n = -15.0        # projection box (default [-F_N, F_N])
 //! theta_max_n = 15.0
