@@ -214,15 +214,11 @@ fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()>
                 .with_context(|| format!("{part} is a value, not a table"))?,
         };
     }
-    match (at.get_mut(last), value) {
-        (Some(toml::Value::Table(old)), toml::Value::Table(new)) => merge_table(old, new),
-        (_, value) => {
-            at.insert(last.to_owned(), value);
-        }
-    }
+    merge_table(at, toml::Table::from_iter([(last.to_owned(), value)]));
     Ok(())
 }
 
+/// `from`'s keys set in `into`, a table merged into the table there, key by key.
 fn merge_table(into: &mut toml::Table, from: toml::Table) {
     for (key, value) in from {
         match (into.get_mut(&key), value) {

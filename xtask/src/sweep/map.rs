@@ -47,7 +47,7 @@ pub fn map(args: &[String]) -> Result<()> {
         y.context("--y KEY")?,
         figure.context("--figure NAME")?,
     );
-    let (header, rows) = read_table(&dir.join("sweep.csv"))?;
+    let (header, rows) = super::table::read_table(&dir.join("sweep.csv"))?;
     let column = |name: &str| {
         header.iter().position(|h| h == name).with_context(|| {
             format!(
@@ -121,44 +121,6 @@ pub fn map(args: &[String]) -> Result<()> {
     super::page::write(&dir)?;
     println!("{}", file.display());
     Ok(())
-}
-
-/// A table's header and rows, each field unquoted (`"a,b"` and `""` as CSV quotes them).
-pub(super) fn read_table(file: &Path) -> Result<(Vec<String>, Vec<Vec<String>>)> {
-    let text =
-        std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
-    let mut lines = text.lines().map(fields);
-    let header = lines.next().context("an empty table")?;
-    let rows: Vec<Vec<String>> = lines.collect();
-    if let Some(n) = rows.iter().position(|r| r.len() != header.len()) {
-        bail!(
-            "{}: row {} has {} fields, the header {}",
-            file.display(),
-            n + 1,
-            rows[n].len(),
-            header.len()
-        );
-    }
-    Ok((header, rows))
-}
-
-/// One CSV line's fields.
-fn fields(line: &str) -> Vec<String> {
-    let (mut out, mut field, mut quoted) = (Vec::new(), String::new(), false);
-    let mut chars = line.chars().peekable();
-    while let Some(c) = chars.next() {
-        match c {
-            '"' if quoted && chars.peek() == Some(&'"') => {
-                field.push('"');
-                chars.next();
-            }
-            '"' => quoted = !quoted,
-            ',' if !quoted => out.push(std::mem::take(&mut field)),
-            c => field.push(c),
-        }
-    }
-    out.push(field);
-    out
 }
 
 /// An axis's values, once each: in numeric order when all are numbers, else in the
@@ -346,8 +308,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn fields_unquote_as_the_table_quotes_and_axes_keep_their_order() {
-        assert_eq!(fields(r#"3,"a, ""b""",,x"#), ["3", r#"a, "b""#, "", "x"]);
+    fn axes_keep_their_order() {
         assert_eq!(
             axis(["0.9", "0.08", "0.9", "0.3"].into_iter()),
             ["0.08", "0.3", "0.9"]

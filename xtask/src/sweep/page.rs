@@ -9,7 +9,7 @@ use std::path::Path;
 
 use anyhow::Result;
 
-use super::map::read_table;
+use super::table::read_table;
 
 /// The trace files a kept cell may hold, in the order the page links them.
 const TRACES: [&str; 6] = [

@@ -1,4 +1,5 @@
-//! The sweep's table: `sweep.csv` written from the rows, and shards merged into one.
+//! The sweep's table: `sweep.csv` written from the rows and read back, and shards merged
+//! into one.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -7,12 +8,51 @@ use super::grid::Grid;
 use super::run::{FIGURES, Provenance, Row};
 use anyhow::{Context, Result, bail};
 
+/// A field as the table writes it: quoted where it holds a comma, a quote or a newline.
 fn csv_field(text: &str) -> String {
     if text.contains([',', '"', '\n']) {
         format!("\"{}\"", text.replace('"', "\"\""))
     } else {
         text.to_owned()
     }
+}
+
+/// A table's header and rows, each field unquoted (`"a,b"` and `""` as CSV quotes them).
+pub(super) fn read_table(file: &Path) -> Result<(Vec<String>, Vec<Vec<String>>)> {
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
+    let mut lines = text.lines().map(fields);
+    let header = lines.next().context("an empty table")?;
+    let rows: Vec<Vec<String>> = lines.collect();
+    if let Some(n) = rows.iter().position(|r| r.len() != header.len()) {
+        bail!(
+            "{}: row {} has {} fields, the header {}",
+            file.display(),
+            n + 1,
+            rows[n].len(),
+            header.len()
+        );
+    }
+    Ok((header, rows))
+}
+
+/// One CSV line's fields.
+fn fields(line: &str) -> Vec<String> {
+    let (mut out, mut field, mut quoted) = (Vec::new(), String::new(), false);
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '"' if quoted && chars.peek() == Some(&'"') => {
+                field.push('"');
+                chars.next();
+            }
+            '"' => quoted = !quoted,
+            ',' if !quoted => out.push(std::mem::take(&mut field)),
+            c => field.push(c),
+        }
+    }
+    out.push(field);
+    out
 }
 
 /// The table: a row a cell in the cells' order: its number, its values, whether it ran,
@@ -115,4 +155,16 @@ pub fn merge(grid: &Grid, shards: &[PathBuf], out: &Path) -> Result<Vec<Row>> {
     let rows: Vec<Row> = rows.into_values().collect();
     write_table(&out.join("sweep.csv"), grid, &provenance, &rows)?;
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fields_unquote_as_the_table_quotes() {
+        assert_eq!(fields(r#"3,"a, ""b""",,x"#), ["3", r#"a, "b""#, "", "x"]);
+        let written = ["3", "a, \"b\"", "", "x"].map(csv_field).join(",");
+        assert_eq!(fields(&written), ["3", "a, \"b\"", "", "x"]);
+    }
 }
