@@ -590,8 +590,8 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
         "the model's report under the unit",
         Duration::from_secs(120),
         || {
-            if c.run_status("cat /var/lib/tribod/stolen/report.txt").0 {
-                return Some(c.run("cat /var/lib/tribod/stolen/report.txt"));
+            if let (true, report) = c.run_status("cat /var/lib/tribod/stolen/report.txt") {
+                return Some(report);
             }
             let status: serde_json::Value =
                 serde_json::from_str(&c.run(&format!("{ctl} status"))).unwrap();

@@ -355,6 +355,10 @@ struct Previous {
     belt_m_per_s: f64,
 }
 
+/// The ticks from a jump of the belt's speed that teach nothing: the sensor's sample at
+/// the jump and the observer's mean over the period after it.
+const SETTLING_TICKS: u32 = 2;
+
 /// Filters and state of the prediction error.
 #[derive(Debug, Clone)]
 pub struct Prediction {
@@ -470,7 +474,7 @@ impl Prediction {
         self.previous = has_previous.then_some(previous);
         self.force_f = take();
         self.quasi_static_ticks = take().clamp(0.0, f64::from(u32::MAX)) as u32;
-        self.settling_ticks = take().clamp(0.0, 2.0) as u32;
+        self.settling_ticks = take().clamp(0.0, f64::from(SETTLING_TICKS)) as u32;
         self.xi_previous.iter_mut().for_each(|v| *v = take());
         self.xi_f.iter_mut().for_each(|v| *v = take());
     }
@@ -494,7 +498,7 @@ impl Prediction {
         // give a spike of tens of newtons at the jump. The sensor's sample at the jump and
         // the observer's mean over the period after it are no samples of the curve.
         if previous.is_some_and(|p| (belt - p.belt_m_per_s).abs() > self.stick_m_per_s) {
-            self.settling_ticks = 2;
+            self.settling_ticks = SETTLING_TICKS;
         }
         let settled = self.settling_ticks == 0;
         self.settling_ticks = self.settling_ticks.saturating_sub(1);
