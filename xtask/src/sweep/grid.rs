@@ -1,7 +1,6 @@
 //! The grid file: its case, the keys set in every cell, the swept keys and their values, and
 //! how a cell's keys reach the plant's and the daemon's configs.
 
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -93,7 +92,7 @@ impl Grid {
             case,
             set,
             keys,
-            hash: hex(&hash.finalize()),
+            hash: format!("{:x}", hash.finalize()),
         })
     }
 
@@ -322,14 +321,6 @@ fn sliding_equilibrium(plant: &toml::Table, daemon: &toml::Table) -> Result<f64>
 /// A plant key that changes the plant identified: not the belt's, not the run's.
 pub(super) fn identifies(key: &str) -> bool {
     key.starts_with("plant.") && !key.starts_with("plant.belt.") && !key.starts_with("plant.run.")
-}
-
-/// `bytes` in lower-case hex.
-pub(super) fn hex(bytes: &[u8]) -> String {
-    bytes.iter().fold(String::new(), |mut s, b| {
-        let _ = write!(s, "{b:02x}");
-        s
-    })
 }
 
 #[cfg(test)]

@@ -12,7 +12,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::grid::{Grid, Point, hex, identifies, with_keys};
+use super::grid::{Grid, Point, identifies, with_keys};
 use super::table::write_table;
 use crate::experiments::{self, Experiment};
 use crate::report;
@@ -51,7 +51,7 @@ pub struct Provenance {
 
 fn sha256_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    Ok(hex(&Sha256::digest(&bytes)))
+    Ok(format!("{:x}", Sha256::digest(&bytes)))
 }
 
 impl Provenance {
@@ -209,7 +209,7 @@ fn identify(
     for (id, values) in cells {
         let keys = grid.keys_of(values).filter(|(k, _)| identifies(k));
         let plant = with_keys(&ident, keys)?;
-        let hash = hex(&Sha256::digest(plant.plant_toml.as_bytes()))[..16].to_owned();
+        let hash = format!("{:x}", Sha256::digest(plant.plant_toml.as_bytes()))[..16].to_owned();
         if let Some(found) = done.get(&hash) {
             rules.insert(*id, found.clone());
             continue;
