@@ -26,8 +26,16 @@ use tribo_protocol::{
 /// dead-node cleanup (on node creation and destruction and on service open), which can
 /// hang on a segment a process died creating. [`crate::cleanup::remove_stale`] does that cleanup at
 /// start-up instead, with a deadline.
+///
+/// Its creation timeout is 5 s, not 1 s: a port that opens a connection its peer is still
+/// creating waits that long for it, and when the wait runs out iceoryx2 0.10 only warns
+/// (its default degradation handler) and does not try that connection again until the
+/// peer's port list changes, so every sample is lost from then on. On a loaded 2-vCPU host
+/// (a test's pair at SCHED_FIFO beside a starting one) a second may not be enough: a rare
+/// start-up wedge (a sample 0 that never arrives) was seen there, and this is its likely cause.
 pub fn node_config() -> Config {
     let mut config = Config::global_config().clone();
+    config.global.creation_timeout = Duration::from_secs(5);
     config.global.node.cleanup_dead_nodes_on_creation = false;
     config.global.node.cleanup_dead_nodes_on_destruction = false;
     config.global.service.cleanup_dead_nodes_on_open = false;
