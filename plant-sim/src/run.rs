@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use tribo_protocol::{SensorSample, sensor_flags};
+use tribo_protocol::{LOCKSTEP_TIMED_EVERY, SensorSample, sensor_flags};
 use tribo_rt::OpenError;
 use tribo_rt::clock::{Pacer, now_ns};
 use tribo_rt::ipc::{IpcError, PlantEndpoint};
@@ -249,8 +249,17 @@ fn lockstep(
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
     let mut last_row: Option<TraceRow> = None;
+    let mut read_ns = 0;
     for n in 0..cfg.steps {
-        ep.send(sim.measure(now_ns()))?;
+        // A timed sample reads the clock; the others carry that read plus their distance
+        // from it (tribo_protocol::LOCKSTEP_TIMED_EVERY).
+        let mut sample = sim.measure(0);
+        let since_read = sample.sequence % LOCKSTEP_TIMED_EVERY;
+        if since_read == 0 {
+            read_ns = now_ns();
+        }
+        sample.timestamp_ns = read_ns + since_read;
+        ep.send(sample)?;
         if cfg.wait.notifies() {
             ep.notify()?;
         }
@@ -278,9 +287,6 @@ fn lockstep(
     Ok(())
 }
 
-/// In lockstep, the round trip is timed on every this many steps.
-const ROUND_TRIP_EVERY: u64 = 16;
-
 /// Lockstep: waits for the daemon's answer to sample `n` (`None` when `stop` is set
 /// first), counting the answers to older samples it passes over.
 fn answer_to(
@@ -297,8 +303,8 @@ fn answer_to(
     loop {
         while let Some(a) = ep.receive()? {
             if a.sensor_sequence == n {
-                // One clock read fewer on the other steps (about 3.5 % of a spin step).
-                if n.is_multiple_of(ROUND_TRIP_EVERY) {
+                // Timed from a timed sample's clock read only.
+                if a.sensor_sequence.is_multiple_of(LOCKSTEP_TIMED_EVERY) {
                     hist.round_trip
                         .record(now_ns().saturating_sub(a.sensor_timestamp_ns));
                 }

@@ -30,7 +30,15 @@ pub mod figures;
 use iceoryx2::prelude::*;
 
 /// Version of this wire contract. Bump it on any change of a sample's layout or meaning.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
+
+/// In lockstep, only the samples whose sequence is a multiple of this are timed: the plant
+/// reads the clock for their [`SensorSample::timestamp_ns`] and the daemon for their
+/// [`ActuatorSample::send_timestamp_ns`]. A sample between carries the last read plus its
+/// distance from that sample in ns (a lower bound that still advances), and its command
+/// carries that timestamp as its send time. A clock read is a few percent of a spin
+/// lockstep step; one in 16 still fills the latency histograms.
+pub const LOCKSTEP_TIMED_EVERY: u64 = 16;
 
 /// The iceoryx2 service attribute that carries [`PROTOCOL_VERSION`].
 pub const PROTOCOL_ATTRIBUTE: &str = "tribo.protocol";
@@ -71,7 +79,8 @@ pub mod actuator_flags {
 pub struct SensorSample {
     /// Sample number, starting at 0 and increasing by one per period.
     pub sequence: u64,
-    /// `CLOCK_MONOTONIC` time the sample was taken, in ns.
+    /// `CLOCK_MONOTONIC` time the sample was taken, in ns (in lockstep read for every
+    /// [`LOCKSTEP_TIMED_EVERY`]th sample only).
     pub timestamp_ns: u64,
     /// Simulated (or rig) time of the sample since the start of the run, in s.
     pub plant_time_s: f64,
@@ -101,7 +110,8 @@ pub struct ActuatorSample {
     /// [`SensorSample::timestamp_ns`] of that sample.
     pub sensor_timestamp_ns: u64,
     /// `CLOCK_MONOTONIC` time this command was sent, in ns: read as the control computation
-    /// ends, just before the command is written to shared memory.
+    /// ends, just before the command is written to shared memory (in lockstep for a timed
+    /// sample's command only, see [`LOCKSTEP_TIMED_EVERY`]).
     pub send_timestamp_ns: u64,
     /// Actuator force to apply, in N.
     pub force_n: f64,

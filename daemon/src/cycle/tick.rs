@@ -21,7 +21,7 @@
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
-use tribo_protocol::{ActuatorSample, SensorSample, actuator_flags};
+use tribo_protocol::{ActuatorSample, LOCKSTEP_TIMED_EVERY, SensorSample, actuator_flags};
 use tribo_rt::clock::{Release, now_ns};
 
 use crate::config::{DaemonConfig, SensorRecovery};
@@ -48,11 +48,6 @@ impl From<models::Command> for LoopCommand {
         Self::Model(command)
     }
 }
-
-/// In lockstep, a tick of this many reads the clock where its control starts (its compute
-/// time and its sample's age): a clock read is about 3.5 % of a spin lockstep step, and
-/// one in 16 still fills the histograms (the send time is read on every tick).
-pub const LOCKSTEP_TIMED_EVERY: u64 = 16;
 
 /// What the loop's mode knows of the sample a tick answers.
 #[derive(Debug, Clone, Copy)]
@@ -108,7 +103,7 @@ pub struct Tick {
 struct Measured {
     sensor_age_ns: Option<u64>,
     compute_ns: Option<u64>,
-    sensor_to_command_ns: u64,
+    sensor_to_command_ns: Option<u64>,
 }
 
 impl Tick {
@@ -256,17 +251,20 @@ impl Tick {
             self.sensor_fault(fresh);
         }
         self.take_commands(fresh);
+        // In lockstep only a timed sample's tick reads the clock; the others send at their
+        // sample's timestamp (tribo_protocol::LOCKSTEP_TIMED_EVERY).
+        let timed =
+            arrival.age_ns.is_some() || sample.sequence.is_multiple_of(LOCKSTEP_TIMED_EVERY);
         let (outcome, sent_ns) = if arrival.admitted && fresh && !self.sensor_latched {
-            let timed =
-                arrival.age_ns.is_some() || sample.sequence.is_multiple_of(LOCKSTEP_TIMED_EVERY);
-            let (outcome, started, ended) = self.control(sample, arrival.period_s, timed);
+            let (outcome, timing) = self.control(sample, arrival.period_s, timed);
             // A lockstep sample's age is taken where the control starts: one clock read
             // fewer on the round trip.
             self.measured.sensor_age_ns = arrival
                 .age_ns
-                .or_else(|| started.map(|at| at.saturating_sub(sample.timestamp_ns)));
-            self.measured.compute_ns = started.map(|at| ended.saturating_sub(at));
-            (outcome, ended)
+                .or_else(|| timing.map(|(started, _)| started.saturating_sub(sample.timestamp_ns)));
+            self.measured.compute_ns = timing.map(|(started, ended)| ended.saturating_sub(started));
+            let sent_ns = timing.map_or(sample.timestamp_ns, |(_, ended)| ended);
+            (outcome, sent_ns)
         } else {
             if arrival.age_ns.is_some() {
                 self.stats.counters.stale_ticks += 1;
@@ -279,7 +277,7 @@ impl Tick {
                 flags: actuator_flags::SENSOR_STALE,
                 new_fault: None,
             };
-            (outcome, now_ns())
+            (outcome, if timed { now_ns() } else { sample.timestamp_ns })
         };
         let command = ActuatorSample {
             sequence: self.actuator_sequence,
@@ -295,7 +293,8 @@ impl Tick {
         };
         self.actuator_sequence += 1;
         self.stats.counters.ticks += 1;
-        self.measured.sensor_to_command_ns = sent_ns.saturating_sub(sample.timestamp_ns);
+        self.measured.sensor_to_command_ns =
+            timed.then(|| sent_ns.saturating_sub(sample.timestamp_ns));
         self.row = Some(TraceRecord {
             time_s: sample.plant_time_s,
             position_m: sample.position_m,
@@ -326,9 +325,9 @@ impl Tick {
             self.stats.latency.compute.record(compute);
             self.live.compute.record(compute);
         }
-        self.live
-            .sensor_to_command
-            .record(measured.sensor_to_command_ns);
+        if let Some(latency) = measured.sensor_to_command_ns {
+            self.live.sensor_to_command.record(latency);
+        }
         if let Some(row) = self.row.take() {
             self.recorder.row(row);
         }
@@ -336,19 +335,19 @@ impl Tick {
         self.publish();
     }
 
-    /// The law and the model on a usable sample, with what they leave to account, and the
-    /// clock where the computation started (when `timed`) and ended.
+    /// The law and the model on a usable sample, with what they leave to account, and
+    /// when `timed` the clock where the computation started and where it ended.
     fn control(
         &mut self,
         sample: &SensorSample,
         period_s: f64,
         timed: bool,
-    ) -> (TickOutcome, Option<u64>, u64) {
+    ) -> (TickOutcome, Option<(u64, u64)>) {
         let started = timed.then(now_ns);
         let outcome =
             self.controller
                 .tick(sample, sample.plant_time_s, period_s, self.pending.take());
-        let ended = now_ns();
+        let timing = started.map(|started| (started, now_ns()));
         if let Some(kind) = outcome.new_fault {
             self.recorder.event(Event::ModelFault {
                 tick: self.stats.counters.ticks,
@@ -373,7 +372,7 @@ impl Tick {
             self.weights.model_generation = self.controller.model_id();
             self.recorder.weights(&self.weights);
         }
-        (outcome, started, ended)
+        (outcome, timing)
     }
 
     /// The sensor fault: latched when the sample gets too old (logged once), cleared by
