@@ -267,6 +267,10 @@ impl Loop<'_> {
                 self.cfg.loop_.startup_timeout_ms
             };
             if (now - waiting_since) / 1_000_000 > limit_ms {
+                // The loop ends here: naming a failed connection is no tick's work.
+                if let Some(failed) = self.ep.failed_connections() {
+                    tracing::error!("{failed}: samples on it are lost");
+                }
                 return Err(match self.last_sequence {
                     Some(last) if started => DaemonError::PlantSilent {
                         last_sequence: last,

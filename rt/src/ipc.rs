@@ -7,11 +7,14 @@
 
 use core::fmt::Debug;
 use core::time::Duration;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{DegradationAction, DegradationCause, DegradationInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeVerifier};
 use iceoryx2::service::port_factory::PortFactory as _;
@@ -41,6 +44,11 @@ pub fn node_config() -> Config {
     config.global.service.cleanup_dead_nodes_on_open = false;
     config
 }
+
+/// [`Endpoint::failed_connections`]' bits: our samples to the peer's subscriber ...
+const OUTBOUND: u8 = 1;
+/// ... and the peer's samples to ours.
+const INBOUND: u8 = 2;
 
 /// Samples a subscriber can hold before the oldest is dropped.
 const SUBSCRIBER_BUFFER: usize = 8;
@@ -132,6 +140,9 @@ pub struct Endpoint<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySen
     listener: Listener<ipc::Service>,
     /// The listener's descriptor, for [`Endpoint::wait_until`]'s high-resolution timeout.
     listener_fd: i32,
+    /// The connections iceoryx2 could not make or found corrupted ([`OUTBOUND`],
+    /// [`INBOUND`] bits), set by the ports' degradation handlers.
+    degraded: Arc<AtomicU8>,
     // Dropped last: every port above borrows resources the node owns.
     _node: Node<ipc::Service>,
 }
@@ -237,6 +248,17 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
                 reason: format!("{e:?}"),
             }
         };
+        // iceoryx2 0.10 only warns of a connection it could not make (and tribo keeps its
+        // log at errors) and does not try it again until the peer's ports change: recorded
+        // here, for a side that gives up on a silent peer to say so.
+        let degraded = Arc::new(AtomicU8::new(0));
+        let on_degraded = |bit: u8| {
+            let degraded = Arc::clone(&degraded);
+            move |_: DegradationCause, _: &DegradationInfo| {
+                degraded.fetch_or(bit, Ordering::Relaxed);
+                DegradationAction::Warn
+            }
+        };
         let listener = in_event
             .listener_builder()
             .create()
@@ -244,10 +266,12 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
         let subscriber = in_service
             .subscriber_builder()
             .buffer_size(SUBSCRIBER_BUFFER)
+            .set_degradation_handler(on_degraded(INBOUND))
             .create()
             .map_err(|e| port_err(inp.0, "subscriber")(&e))?;
         let publisher = out_service
             .publisher_builder()
+            .set_degradation_handler(on_degraded(OUTBOUND))
             .create()
             .map_err(|e| port_err(out.0, "publisher")(&e))?;
         let notifier = out_event
@@ -268,7 +292,29 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
             subscriber,
             notifier,
             listener,
+            degraded,
             _node: node,
+        })
+    }
+
+    /// The connections to the peer iceoryx2 could not make, or found corrupted, since the
+    /// endpoint opened, in words (`None`: none). A sample on such a connection is lost,
+    /// and iceoryx2 0.10 does not try it again until the peer's ports change: for a side
+    /// that gives up on a silent peer to name the likely cause.
+    pub fn failed_connections(&self) -> Option<String> {
+        let bits = self.degraded.load(Ordering::Relaxed);
+        let mut failed = Vec::new();
+        if bits & OUTBOUND != 0 {
+            failed.push(format!("to the peer's subscriber of {}", self.out_name));
+        }
+        if bits & INBOUND != 0 {
+            failed.push(format!("from the peer's publisher of {}", self.in_name));
+        }
+        (!failed.is_empty()).then(|| {
+            format!(
+                "iceoryx2 could not connect (or found corrupted) the connection {}",
+                failed.join(" and ")
+            )
         })
     }
 
