@@ -33,9 +33,13 @@ use tribo_protocol::{
 /// Its creation timeout is 5 s, not 1 s: a port that opens a connection its peer is still
 /// creating waits that long for it, and when the wait runs out iceoryx2 0.10 only warns
 /// (its default degradation handler) and does not try that connection again until the
-/// peer's port list changes, so every sample is lost from then on. On a loaded 2-vCPU host
-/// (a test's pair at SCHED_FIFO beside a starting one) a second may not be enough: a rare
-/// start-up wedge (a sample 0 that never arrives) was seen there, and this is its likely cause.
+/// peer's port list changes, so every sample is lost from then on
+/// ([`Endpoint::failed_connections`] names it). On a host without RT throttling
+/// (`kernel.sched_rt_runtime_us` equal to its period, or -1), a loop spinning at
+/// SCHED_FIFO holds its CPU for as long as it spins (the supervision tests' stuck model
+/// does, 1.5 to about 3 s), and a process starting beside it can be held off that CPU
+/// mid-creation as long: a rare start-up wedge (a sample 0 that never arrives) was seen on
+/// such a host, and this is its likely cause.
 pub fn node_config() -> Config {
     let mut config = Config::global_config().clone();
     config.global.creation_timeout = Duration::from_secs(5);
