@@ -268,9 +268,7 @@ impl Loop<'_> {
             };
             if (now - waiting_since) / 1_000_000 > limit_ms {
                 // The loop ends here: naming a failed connection is no tick's work.
-                if let Some(failed) = self.ep.failed_connections() {
-                    tracing::error!("{failed}: samples on it are lost");
-                }
+                self.ep.log_failed_connections();
                 return Err(match self.last_sequence {
                     Some(last) if started => DaemonError::PlantSilent {
                         last_sequence: last,

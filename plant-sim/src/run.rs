@@ -322,7 +322,7 @@ fn answer_to(
             return Ok(None);
         }
         if now_ns() > deadline {
-            log_failed_connections(ep);
+            ep.log_failed_connections();
             return Err(RunError::AnswerTimeout {
                 sequence: n,
                 timeout_ms: cfg.answer_timeout_ms,
@@ -332,13 +332,6 @@ fn answer_to(
         if !spinning {
             ep.wait(Duration::from_millis(10))?;
         }
-    }
-}
-
-/// Names a connection iceoryx2 could not make, the likely cause of a silent daemon.
-fn log_failed_connections(ep: &PlantEndpoint) {
-    if let Some(failed) = ep.failed_connections() {
-        tracing::error!("{failed}: samples on it are lost");
     }
 }
 

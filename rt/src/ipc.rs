@@ -34,7 +34,7 @@ use tribo_protocol::{
 /// creating waits that long for it, and when the wait runs out iceoryx2 0.10 only warns
 /// (its default degradation handler) and does not try that connection again until the
 /// peer's port list changes, so every sample is lost from then on
-/// ([`Endpoint::failed_connections`] names it). On a host without RT throttling
+/// ([`Endpoint::log_failed_connections`] names it). On a host without RT throttling
 /// (`kernel.sched_rt_runtime_us` equal to its period, or -1), a loop spinning at
 /// SCHED_FIFO holds its CPU for as long as it spins (the supervision tests' stuck model
 /// does, 1.5 to about 3 s), and a process starting beside it can be held off that CPU
@@ -49,7 +49,7 @@ pub fn node_config() -> Config {
     config
 }
 
-/// [`Endpoint::failed_connections`]' bits: our samples to the peer's subscriber ...
+/// [`Endpoint::log_failed_connections`]' bits: our samples to the peer's subscriber ...
 const OUTBOUND: u8 = 1;
 /// ... and the peer's samples to ours.
 const INBOUND: u8 = 2;
@@ -301,11 +301,18 @@ impl<Out: Debug + ZeroCopySend + 'static, In: Debug + ZeroCopySend + 'static> En
         })
     }
 
-    /// The connections to the peer iceoryx2 could not make, or found corrupted, since the
-    /// endpoint opened, in words (`None`: none). A sample on such a connection is lost,
-    /// and iceoryx2 0.10 does not try it again until the peer's ports change: for a side
-    /// that gives up on a silent peer to name the likely cause.
-    pub fn failed_connections(&self) -> Option<String> {
+    /// Logs the connections to the peer iceoryx2 could not make, or found corrupted,
+    /// since the endpoint opened (nothing when there are none). A sample on such a
+    /// connection is lost, and iceoryx2 0.10 does not try it again until the peer's ports
+    /// change: for a side that gives up on a silent peer to name the likely cause.
+    pub fn log_failed_connections(&self) {
+        if let Some(failed) = self.failed_connections() {
+            tracing::error!("{failed}: samples on it are lost");
+        }
+    }
+
+    /// [`Endpoint::log_failed_connections`]' connections, in words (`None`: none).
+    fn failed_connections(&self) -> Option<String> {
         let bits = self.degraded.load(Ordering::Relaxed);
         let mut failed = Vec::new();
         if bits & OUTBOUND != 0 {
