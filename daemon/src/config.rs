@@ -265,6 +265,21 @@ struct RawModel {
     params: toml::Table,
     #[serde(default)]
     sha256: Option<String>,
+    #[serde(default)]
+    isolation: Isolation,
+    #[serde(default)]
+    host_budget_us: Option<f64>,
+}
+
+/// Where a model runs (`[friction_model] isolation`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Isolation {
+    /// In `tribod`, called on the loop's thread.
+    #[default]
+    None,
+    /// In a confined model host process per instance (`guard::host`).
+    Process,
 }
 
 #[derive(Debug, Deserialize)]
@@ -438,6 +453,11 @@ pub struct ModelConfig {
     pub params_toml: String,
     /// The pinned SHA-256 of the library, if any.
     pub sha256: Option<String>,
+    /// Where the model runs.
+    pub isolation: Isolation,
+    /// Under isolation, the longest the realtime loop waits for an estimate, ns (no
+    /// budget in lockstep).
+    pub host_budget_ns: u64,
 }
 
 /// How the loop runs (`[loop]`).
@@ -664,7 +684,7 @@ fn validate(file: &Path, src: &str, raw: Raw) -> Result<DaemonConfig, ConfigErro
     let friction_model = raw
         .friction_model
         .as_ref()
-        .and_then(|m| validate_model(&mut v, file, m));
+        .and_then(|m| validate_model(&mut v, file, m, loop_.rate_hz));
     let (trace, telemetry, summary) = validate_outputs(&mut v, &raw);
     let realtime = tribo_rt::realtime::RealtimeConfig::validate(&mut v, "realtime", &raw.realtime);
     let (faults, paths) = validate_faults(&mut v, &raw);
@@ -753,7 +773,19 @@ fn validate_loop(v: &mut Validator, l: &RawLoop) -> LoopConfig {
     }
 }
 
-fn validate_model(v: &mut Validator, file: &Path, m: &RawModel) -> Option<ModelConfig> {
+fn validate_model(
+    v: &mut Validator,
+    file: &Path,
+    m: &RawModel,
+    rate_hz: f64,
+) -> Option<ModelConfig> {
+    // Below the period: the loop must keep its rate whatever the host does. The default
+    // leaves most of the period to the rest of the tick.
+    let period_us = 1e6 / rate_hz;
+    let host_budget_us = match m.host_budget_us {
+        Some(b) => v.in_range("friction_model.host_budget_us", b, 1.0, 0.9 * period_us),
+        None => 0.3 * period_us,
+    };
     let params_toml = match toml::to_string(&m.params) {
         Ok(s) => s,
         Err(e) => {
@@ -774,6 +806,8 @@ fn validate_model(v: &mut Validator, file: &Path, m: &RawModel) -> Option<ModelC
             plugin,
             params_toml,
             sha256: m.sha256.clone(),
+            isolation: m.isolation,
+            host_budget_ns: (host_budget_us * 1e3) as u64,
         }),
         Err(message) => {
             v.problem("friction_model.plugin", message);

@@ -303,6 +303,18 @@ pub const READ_PARAMS: [&str; 1] = ["rulebase"];
 /// The parameter keys that name files the host writes.
 pub const WRITE_PARAMS: [&str; 1] = ["save_to"];
 
+/// The files `params` (resolved by [`ModelFiles::resolve`]) gives the model to read: what
+/// a model host may read besides its library.
+pub fn read_paths(params: &str) -> Vec<PathBuf> {
+    let Ok(table) = params.parse::<toml::Table>() else {
+        return Vec::new();
+    };
+    READ_PARAMS
+        .iter()
+        .filter_map(|key| table.get(*key)?.as_str().map(PathBuf::from))
+        .collect()
+}
+
 impl ModelFiles {
     /// Resolves the file parameters of `params` (TOML) against `dirs`.
     pub fn resolve(params: &str, dirs: &Dirs) -> Result<Self, FileError> {

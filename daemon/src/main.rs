@@ -31,7 +31,7 @@ use tribod::config::{DaemonConfig, Overrides};
 #[command(version)]
 struct Args {
     /// Config file (TOML).
-    #[arg(required_unless_present = "probe")]
+    #[arg(required_unless_present_any = ["probe", "model_host"])]
     config: Option<PathBuf>,
     /// Validate the config and load the plugin, then exit without starting the loop.
     #[arg(long)]
@@ -56,7 +56,12 @@ struct Args {
     /// (parameters on stdin). Run by tribod itself before it maps a library.
     #[arg(long, hide = true, requires = "probe_context")]
     probe: Option<PathBuf>,
-    /// The model context for `--probe`: nine comma-separated numbers.
+    /// A model host (`[friction_model] isolation = "process"`): confine this process, map
+    /// this staged library and serve one instance of it over the exchange on descriptor 3
+    /// (orders and parameters on stdin). Run by tribod itself.
+    #[arg(long, hide = true, requires = "probe_context")]
+    model_host: Option<PathBuf>,
+    /// The model context for `--probe` and `--model-host`: nine comma-separated numbers.
     #[arg(long, hide = true)]
     probe_context: Option<String>,
 }
@@ -69,6 +74,15 @@ fn cli() -> ExitCode {
     tribod::installed::record_at_start();
     tribo_rt::init_logging();
     let args: Args = tribo_cli_docs::parse(tribo_cli_docs::Section::Daemon);
+    if let (Some(file), Some(context)) = (&args.model_host, &args.probe_context) {
+        return match tribod::guard::preflight::parse_context(context) {
+            Ok(context) => tribod::guard::host::child::serve(file, &context),
+            Err(e) => {
+                tribo_rt::error_line!("tribod: --probe-context: {e}");
+                ExitCode::Usage
+            }
+        };
+    }
     if let (Some(file), Some(context)) = (&args.probe, &args.probe_context) {
         return match tribod::guard::preflight::parse_context(context) {
             Ok(context) => tribod::guard::preflight::probe(file, &context),

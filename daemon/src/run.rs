@@ -153,12 +153,11 @@ pub fn load_model(cfg: &DaemonConfig, dirs: &Dirs) -> Result<Option<Loaded>, Plu
             path: model.plugin.clone(),
             reason,
         })?;
-    let settings = preflight::Settings::locate(cfg.swap.trial_step).map_err(|reason| {
-        preflight::PreflightError::Trial {
+    let settings =
+        preflight::Settings::of(cfg).map_err(|reason| preflight::PreflightError::Trial {
             path: file.clone(),
             reason,
-        }
-    })?;
+        })?;
     let (library, trial) = preflight::load(
         &settings,
         &file,

@@ -183,6 +183,9 @@ counters! {
         sensor_faults => "tribo_faults" ["sensor"];
         /// Model calls over their time budget.
         model_overruns => "tribo_faults" ["model_overrun"];
+        /// Ticks whose estimate did not come back from the model's host within its budget
+        /// (`[friction_model] isolation = "process"`): each one a tick of fallback.
+        model_host_late => "tribo_faults" ["model_host_late"];
         /// Trace rows lost (queue full, or the file could not be written).
         lost_trace_rows => "tribo_lost" ["trace_row"];
         /// Events (to the log) and reports (to the control thread) lost to a full queue.

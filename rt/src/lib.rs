@@ -6,8 +6,11 @@
 //! ([`stats`]), MCAP recordings ([`recording`]), config-file conventions ([`config`]), logging, to the journal natively under systemd ([`logging`])
 //! and the one set of exit codes every binary uses ([`ExitCode`]).
 //!
+//! A call across processes with no syscall but its wake-ups ([`exchange`]), and the
+//! confinement of a process that runs untrusted code for its whole life ([`sandbox`]).
+//!
 //! Unsafe code is denied here and allowed only in the modules that call the C library
-//! (`clock`, `realtime`, `process`) and in the counting allocator (`audit`), each block with its
+//! (`clock`, `realtime`, `process`, `exchange`, `sandbox`) and in the counting allocator (`audit`), each block with its
 //! SAFETY comment.
 
 #![deny(unsafe_code)]
@@ -16,12 +19,14 @@ pub mod cleanup;
 pub mod clock;
 pub mod config;
 pub mod control;
+pub mod exchange;
 pub mod feed;
 pub mod ipc;
 pub mod logging;
 pub mod process;
 pub mod realtime;
 pub mod recording;
+pub mod sandbox;
 pub mod stats;
 pub mod wait;
 

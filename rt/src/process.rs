@@ -448,6 +448,176 @@ pub fn signal_name(signal: i32) -> String {
     }
 }
 
+/// A child process held by a pidfd: its end learnt from the kernel exactly, and a signal
+/// that can never reach another process that reused its pid.
+#[derive(Debug)]
+pub struct Pidfd {
+    pid: u32,
+    fd: std::os::fd::OwnedFd,
+}
+
+/// How a child ended, as `waitid` says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChildEnd {
+    /// `si_code`: `CLD_EXITED`, `CLD_KILLED` or `CLD_DUMPED`.
+    pub code: i32,
+    /// The exit status, or the signal.
+    pub status: i32,
+}
+
+impl ChildEnd {
+    /// True for an exit (with any status); false for a signal.
+    pub fn exited(&self) -> bool {
+        self.code == libc::CLD_EXITED
+    }
+}
+
+impl std::fmt::Display for ChildEnd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.code {
+            libc::CLD_EXITED => write!(f, "exited with status {}", self.status),
+            libc::CLD_DUMPED => write!(
+                f,
+                "was killed by {} (core dumped)",
+                signal_name(self.status)
+            ),
+            _ => write!(f, "was killed by {}", signal_name(self.status)),
+        }
+    }
+}
+
+impl Pidfd {
+    /// A pidfd of `pid`, an unreaped child of this process (so that its pid cannot have
+    /// been reused): only [`Pidfd::wait`] may reap it from now on.
+    pub fn open(pid: u32) -> std::io::Result<Self> {
+        use std::os::fd::FromRawFd;
+        // SAFETY: pidfd_open takes a pid and flags; returns a new descriptor or -1.
+        let fd = unsafe { libc::syscall(libc::SYS_pidfd_open, pid as libc::pid_t, 0) };
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        // SAFETY: a new descriptor, owned from here on.
+        let fd = unsafe { std::os::fd::OwnedFd::from_raw_fd(fd as i32) };
+        Ok(Self { pid, fd })
+    }
+
+    /// The child's pid.
+    pub fn pid(&self) -> u32 {
+        self.pid
+    }
+
+    /// Blocks until the child ends and reaps it.
+    pub fn wait(&self) -> std::io::Result<ChildEnd> {
+        use std::os::fd::AsRawFd;
+        loop {
+            // SAFETY: a zeroed siginfo_t is valid for waitid to fill.
+            let mut info: libc::siginfo_t = unsafe { core::mem::zeroed() };
+            // SAFETY: waitid(P_PIDFD) on our pidfd, `info` writable.
+            let rc = unsafe {
+                libc::waitid(
+                    libc::P_PIDFD,
+                    self.fd.as_raw_fd() as libc::id_t,
+                    &mut info,
+                    libc::WEXITED,
+                )
+            };
+            if rc == 0 {
+                return Ok(ChildEnd {
+                    code: info.si_code,
+                    // SAFETY: waitid filled a SIGCHLD siginfo, whose si_status is set.
+                    status: unsafe { info.si_status() },
+                });
+            }
+            let e = std::io::Error::last_os_error();
+            if e.raw_os_error() != Some(libc::EINTR) {
+                return Err(e);
+            }
+        }
+    }
+
+    /// Sends SIGKILL to the child (never to a process that took its pid after it).
+    pub fn kill(&self) -> std::io::Result<()> {
+        use std::os::fd::AsRawFd;
+        // SAFETY: pidfd_send_signal on our pidfd with a null info.
+        let rc = unsafe {
+            libc::syscall(
+                libc::SYS_pidfd_send_signal,
+                self.fd.as_raw_fd(),
+                libc::SIGKILL,
+                core::ptr::null::<libc::siginfo_t>(),
+                0u32,
+            )
+        };
+        if rc != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(())
+    }
+}
+
+/// Makes `fd` the child's descriptor `target` (it must not be one of the child's stdio)
+/// when `command` spawns; the parent's copy stays close-on-exec.
+pub fn hand_over_fd(command: &mut std::process::Command, fd: i32, target: i32) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: between fork and exec only dup2 or fcntl, both async-signal-safe; dup2 gives
+    // a copy without close-on-exec, and fcntl clears it on a descriptor already in place.
+    unsafe {
+        command.pre_exec(move || {
+            let rc = if fd == target {
+                libc::fcntl(target, libc::F_SETFD, 0)
+            } else {
+                libc::dup2(fd, target)
+            };
+            if rc < 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
+/// Moves process `pid` to `cpu` (if given), under SCHED_FIFO at `fifo_priority` with
+/// `SCHED_RESET_ON_FORK` (if given) or else five nice steps down; the first setting the
+/// kernel refuses, by name.
+pub fn place(pid: u32, cpu: Option<usize>, fifo_priority: Option<i32>) -> Result<(), String> {
+    let pid = pid as libc::pid_t;
+    if let Some(cpu) = cpu {
+        // SAFETY: a zeroed cpu_set_t with one CPU set, passed with its size.
+        let rc = unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            libc::sched_setaffinity(pid, size_of::<libc::cpu_set_t>(), &set)
+        };
+        if rc != 0 {
+            return Err(format!(
+                "sched_setaffinity to CPU {cpu}: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    let (what, rc) = match fifo_priority {
+        Some(priority) => {
+            let param = libc::sched_param {
+                sched_priority: priority,
+            };
+            // SAFETY: sched_setscheduler reads `param`.
+            let rc = unsafe {
+                libc::sched_setscheduler(pid, libc::SCHED_FIFO | libc::SCHED_RESET_ON_FORK, &param)
+            };
+            ("SCHED_FIFO", rc)
+        }
+        None => {
+            // SAFETY: setpriority takes integers.
+            let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, pid as libc::id_t, 5) };
+            ("nice 5", rc)
+        }
+    };
+    if rc != 0 {
+        return Err(format!("{what}: {}", std::io::Error::last_os_error()));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -167,6 +167,8 @@ impl Manager {
             plugin,
             params_toml,
             sha256,
+            isolation,
+            host_budget_ns,
         }) = &new.friction_model
         else {
             tracing::warn!(
@@ -174,6 +176,19 @@ impl Manager {
             );
             return;
         };
+        let hosting = |c: &DaemonConfig| {
+            c.friction_model
+                .as_ref()
+                .map(|m| (m.isolation, m.host_budget_ns))
+        };
+        if hosting(&self.cfg) != Some((*isolation, *host_budget_ns))
+            && self.cfg.friction_model.is_some()
+        {
+            tracing::warn!(
+                "SIGHUP: [friction_model] isolation and host_budget_us take a restart, not applied"
+            );
+            return;
+        }
         let order = Order {
             plugin: swap::absolute(plugin),
             params: Some(params_toml.clone()),

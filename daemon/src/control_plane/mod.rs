@@ -133,7 +133,7 @@ impl Manager {
             server,
             job: None,
             crash: start.crash,
-            preflight: preflight::Settings::locate(start.cfg.swap.trial_step),
+            preflight: preflight::Settings::of(&start.cfg),
             cfg: start.cfg,
             overrides: start.overrides,
             figures: start.live,

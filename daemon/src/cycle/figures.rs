@@ -272,6 +272,8 @@ impl Figures {
             1 => Some(EstimateError::Panicked),
             2 => Some(EstimateError::Failed),
             3 => Some(EstimateError::NonFinite),
+            4 => Some(EstimateError::Late),
+            5 => Some(EstimateError::HostEnded),
             _ => None,
         }
     }
@@ -284,6 +286,8 @@ impl Figures {
             Some(EstimateError::Panicked) => 1,
             Some(EstimateError::Failed) => 2,
             Some(EstimateError::NonFinite) => 3,
+            Some(EstimateError::Late) => 4,
+            Some(EstimateError::HostEnded) => 5,
         };
         self.model_fault.store(code, Ordering::Relaxed);
     }

@@ -25,6 +25,10 @@ use crate::config::ControlParams;
 mod commands;
 mod estimate;
 
+/// Late estimates in a row from a model host that latch its fault (outside probation,
+/// where the first one rolls back).
+pub const LATE_TICKS_TO_FAULT: u32 = 10;
+
 /// One model instance and its generation number (1 for the one configured at start-up).
 #[derive(Debug)]
 pub struct Slot {
@@ -393,6 +397,12 @@ pub struct Models {
     hold_adaptation: bool,
     /// Estimates over budget (counted always; acted on only in probation).
     pub overruns: u64,
+    /// Estimates a model host did not give within its budget (each a tick of fallback).
+    pub host_late: u64,
+    /// Late estimates in a row; at [`LATE_TICKS_TO_FAULT`] the fault latches.
+    late_in_row: u32,
+    /// The sign of the slip velocity at the last estimate the model gave.
+    last_slip_sign: f64,
     /// Reports lost to a full queue (their instances leaked, never destroyed here).
     pub lost_reports: u64,
 }
@@ -424,6 +434,9 @@ impl Models {
             last_raw_n: 0.0,
             hold_adaptation: false,
             overruns: 0,
+            host_late: 0,
+            late_in_row: 0,
+            last_slip_sign: 0.0,
             lost_reports: 0,
         }
     }

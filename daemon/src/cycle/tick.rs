@@ -445,6 +445,7 @@ impl Tick {
         let c = &mut self.stats.counters;
         c.lost_trace_rows = self.recorder.lost_rows();
         c.model_overruns = models.overruns;
+        c.model_host_late = models.host_late;
         c.lost_events = self.recorder.dropped_events + models.lost_reports;
         self.live.publish(&self.stats);
         self.live.publish_model_fault(self.controller.model_fault());

@@ -112,9 +112,20 @@ pub struct Settings {
     pub program: PathBuf,
     /// The longest any one step may take.
     pub step_limit: Duration,
+    /// Under `isolation = "process"`: the hosts a passed library is mapped in, instead of
+    /// this process.
+    pub hosts: Option<crate::guard::host::Settings>,
 }
 
 impl Settings {
+    /// The pre-flight as `cfg` asks for it (its step limit, and model hosts under
+    /// isolation).
+    pub fn of(cfg: &crate::config::DaemonConfig) -> Result<Self, TrialError> {
+        let mut settings = Self::locate(cfg.swap.trial_step)?;
+        settings.hosts = crate::guard::host::Settings::of(cfg, &settings.program);
+        Ok(settings)
+    }
+
     /// `tribod` with `step_limit`: this process when it is `tribod`, else the `tribod`
     /// binary beside it or one directory up (a test or benchmark using this crate).
     pub fn locate(step_limit: Duration) -> Result<Self, TrialError> {
@@ -124,6 +135,7 @@ impl Settings {
             return Ok(Self {
                 program: me,
                 step_limit,
+                hosts: None,
             });
         }
         me.ancestors()
@@ -134,6 +146,7 @@ impl Settings {
             .map(|program| Self {
                 program,
                 step_limit,
+                hosts: None,
             })
             .ok_or_else(|| {
                 TrialError::Spawn(format!(
@@ -154,6 +167,8 @@ pub struct TrialReport {
     pub findings: Vec<String>,
     /// The parameters the model was created with, its files resolved.
     pub files: ModelFiles,
+    /// What the child read of the descriptor.
+    pub described: Option<crate::guard::host::Described>,
 }
 
 /// Why a trial refused a library.
@@ -275,6 +290,7 @@ pub fn trial(
         host_refusal: None,
         step: None,
         findings: Vec::new(),
+        described: None,
         refusal: None,
         // Starting the child is not a step of the library's; it gets a longer limit.
         deadline: Instant::now() + settings.step_limit.max(Duration::from_secs(5)),
@@ -304,6 +320,7 @@ pub fn trial(
             cost: started.elapsed(),
             findings: talk.findings,
             files: talk.files,
+            described: talk.described,
         }),
         (code, None) => Err(TrialError::Exited {
             step,
@@ -321,6 +338,7 @@ struct Conversation<F> {
     host_refusal: Option<crate::files::FileError>,
     step: Option<Step>,
     findings: Vec<String>,
+    described: Option<crate::guard::host::Described>,
     refusal: Option<String>,
     /// The current step's end.
     deadline: Instant,
@@ -346,6 +364,7 @@ impl<F: FnOnce(&str) -> Result<ModelFiles, crate::files::FileError>> Conversatio
                             self.deadline = Instant::now() + step_limit;
                         }
                         "finding" => self.findings.push(rest.to_owned()),
+                        "described" => self.described = serde_json::from_str(rest).ok(),
                         "model" => self.give_params(child, rest),
                         "refused" => self.refusal = Some(rest.to_owned()),
                         _ => {}
@@ -404,7 +423,7 @@ fn wait_until(
 }
 
 /// The context as the child's argument: the nine fields in declaration order, exact.
-fn context_arg(c: &ModelContext) -> String {
+pub(crate) fn context_arg(c: &ModelContext) -> String {
     [
         c.mass_kg,
         c.stiffness_n_per_m,
@@ -479,6 +498,11 @@ pub fn probe(file: &Path, context: &ModelContext) -> ExitCode {
         Ok(library) => library,
         Err(e) => return refuse(e),
     };
+    let described = crate::guard::host::Described::of(&library);
+    println!(
+        "described {}",
+        serde_json::to_string(&described).expect("plain data")
+    );
     println!("model {}", library.name());
     let _ = std::io::stdout().flush();
     let mut params = String::new();
@@ -590,7 +614,19 @@ pub fn load(
     for finding in &report.findings {
         tracing::warn!(plugin = %path.display(), "pre-flight: {finding}");
     }
-    Ok((staged.map()?, report))
+    let Some(hosts) = &settings.hosts else {
+        return Ok((staged.map()?, report));
+    };
+    // Under isolation this process never maps it: hosts do, on the staged copy.
+    let described = report
+        .described
+        .clone()
+        .ok_or_else(|| PreflightError::Trial {
+            path: path.to_owned(),
+            reason: TrialError::Refused("the pre-flight child did not describe the library".into()),
+        })?;
+    let library = crate::guard::host::Spawner::library(hosts.clone(), staged, path, described);
+    Ok((library, report))
 }
 
 /// Why [`load`] refused a library.

@@ -5,6 +5,12 @@
 //! unloaded (`dlclose` is unsound with Rust's thread-local destructors), so a
 //! [`Library`] is a cheap `'static` handle. [`Instance`] owns one model instance and turns
 //! every status code into a typed error; its per-tick call allocates nothing.
+//!
+//! A library may also be mapped only elsewhere, in model host processes ([`remote`]):
+//! then [`Library::instantiate`] starts a host and its [`Instance`] forwards every call
+//! there, through the same methods.
+
+pub mod remote;
 
 use core::ffi::c_void;
 use std::path::{Path, PathBuf};
@@ -170,6 +176,14 @@ pub enum EstimateError {
     /// The estimate was NaN or infinite.
     #[error("the model returned a non-finite estimate")]
     NonFinite,
+    /// The model's host did not answer within its budget (an instance of a library
+    /// mapped elsewhere: [`remote`]).
+    #[error("the model's host did not answer within its budget")]
+    Late,
+    /// The model's host process has ended ([`remote`]); its end is logged by the host's
+    /// owner.
+    #[error("the model's host process has ended")]
+    HostEnded,
 }
 
 /// A failure of [`Instance::export_state_into`] or [`Instance::import_state_from`]: `Copy`
@@ -218,8 +232,8 @@ pub struct LoadCost {
 /// A loaded, checked plugin library.
 #[derive(Debug, Clone)]
 pub struct Library {
-    descriptor: &'static PluginDescriptor,
-    fns: Functions,
+    code: Code,
+    flags: u32,
     load_cost: LoadCost,
     path: PathBuf,
     loaded_from: PathBuf,
@@ -251,6 +265,15 @@ fn read_str(path: &Path, field: &'static str, s: StrRef) -> Result<String, LoadE
             path: path.to_owned(),
             field,
         })
+}
+
+/// Where a library's code runs.
+#[derive(Debug, Clone)]
+enum Code {
+    /// Mapped in this process.
+    Here(Functions),
+    /// Mapped only in model host processes, which this starts.
+    Elsewhere(std::sync::Arc<dyn remote::Spawner>),
 }
 
 /// The descriptor's functions, each checked non-null at load.
@@ -567,8 +590,8 @@ impl Library {
             }
         }
         Ok(Self {
-            descriptor,
-            fns: Functions::of(path, descriptor)?,
+            code: Code::Here(Functions::of(path, descriptor)?),
+            flags: descriptor.flags,
             load_cost: LoadCost::default(),
             path: path.to_owned(),
             loaded_from: file.to_owned(),
@@ -602,7 +625,7 @@ impl Library {
     /// True when the model's law depends on the controller's gains and reference (it must
     /// be re-created with the new [`ModelContext`] when they change).
     pub fn uses_gains(&self) -> bool {
-        self.descriptor.flags & model_flags::USES_GAINS != 0
+        self.flags & model_flags::USES_GAINS != 0
     }
     /// What loading it cost, stage by stage ([`Staged::copy`] and [`Staged::map`] measure
     /// it; zero for a library loaded in place).
@@ -615,7 +638,16 @@ impl Library {
     }
     /// True when the library can render a state as a document ([`Library::render_state`]).
     pub fn renders_state(&self) -> bool {
-        self.fns.render_state.is_some()
+        match &self.code {
+            Code::Here(fns) => fns.render_state.is_some(),
+            Code::Elsewhere(_) => self.flags & remote::RENDERS_STATE != 0,
+        }
+    }
+
+    /// True when this process maps the library's code; false for one mapped only in
+    /// model hosts ([`Library::elsewhere`]).
+    pub fn is_mapped_here(&self) -> bool {
+        matches!(self.code, Code::Here(_))
     }
 
     /// A document of an exported state (for the neuro-fuzzy model, a rulebase file), from
@@ -626,7 +658,11 @@ impl Library {
             operation: "render_state",
             message,
         };
-        let render = self.fns.render_state.ok_or_else(|| {
+        let fns = match &self.code {
+            Code::Here(fns) => fns,
+            Code::Elsewhere(spawner) => return spawner.render_state(state).map_err(fail),
+        };
+        let render = fns.render_state.ok_or_else(|| {
             fail("the model's state has no document (render_state is null)".into())
         })?;
         let mut out = vec![0u8; 64 * 1024];
@@ -668,7 +704,7 @@ impl Library {
 
     /// True when the model declares itself passive (`F(v) v >= 0`).
     pub fn is_passive(&self) -> bool {
-        self.descriptor.flags & model_flags::PASSIVE != 0
+        self.flags & model_flags::PASSIVE != 0
     }
 
     /// Creates an instance from a TOML parameter table (as text).
@@ -677,13 +713,25 @@ impl Library {
         params_toml: &str,
         context: &ModelContext,
     ) -> Result<Instance, CreateError> {
+        let fns = match &self.code {
+            Code::Here(fns) => *fns,
+            Code::Elsewhere(spawner) => {
+                let (remote, warnings) = spawner.instantiate(params_toml, context)?;
+                return Ok(Instance {
+                    library: self.clone(),
+                    backend: Backend::Elsewhere(remote),
+                    poisoned: false,
+                    warnings,
+                });
+            }
+        };
         let mut handle: *mut c_void = core::ptr::null_mut();
         let mut err = vec![0u8; 4096];
         let mut err_len = 0usize;
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: all pointers are valid for the lengths passed; the descriptor was checked.
         let rc = unsafe {
-            (self.fns.create)(
+            (fns.create)(
                 params_toml.as_ptr(),
                 params_toml.len(),
                 context,
@@ -699,7 +747,7 @@ impl Library {
         match rc {
             status::OK if !handle.is_null() => Ok(Instance {
                 library: self.clone(),
-                handle,
+                backend: Backend::Here { fns, handle },
                 poisoned: false,
                 warnings: message.lines().map(str::to_owned).collect(),
             }),
@@ -717,13 +765,22 @@ impl Library {
 #[derive(Debug)]
 pub struct Instance {
     library: Library,
-    handle: *mut c_void,
+    backend: Backend,
     poisoned: bool,
     warnings: Vec<String>,
 }
 
+/// Where an instance lives.
+#[derive(Debug)]
+enum Backend {
+    /// In this process: the library's functions and the model's handle.
+    Here { fns: Functions, handle: *mut c_void },
+    /// In a model host process.
+    Elsewhere(Box<dyn remote::Remote>),
+}
+
 // SAFETY: FrictionModel requires Send, so the instance may move between threads; it is
-// used from one thread at a time (&mut self).
+// used from one thread at a time (&mut self). A remote one is Send by its trait.
 unsafe impl Send for Instance {}
 
 impl Instance {
@@ -743,9 +800,13 @@ impl Instance {
         if self.poisoned {
             return 0;
         }
+        let (fns, handle) = match &self.backend {
+            Backend::Here { fns, handle } => (fns, *handle),
+            Backend::Elsewhere(remote) => return remote.diagnostics(out),
+        };
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `out` valid for its length.
-        unsafe { (self.library.fns.diagnostics)(self.handle, out.as_mut_ptr(), out.len()) }
+        unsafe { (fns.diagnostics)(handle, out.as_mut_ptr(), out.len()) }
     }
 
     /// True after a panic: the instance is never called again.
@@ -758,10 +819,18 @@ impl Instance {
         if self.poisoned {
             return Err(EstimateError::Panicked);
         }
+        let (fns, handle) = match &mut self.backend {
+            Backend::Here { fns, handle } => (&*fns, *handle),
+            Backend::Elsewhere(remote) => {
+                let result = remote.estimate(input);
+                self.poisoned |= result == Err(EstimateError::Panicked);
+                return result;
+            }
+        };
         let mut output = TickOutput::default();
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, input and output valid for their checked sizes.
-        let rc = unsafe { (self.library.fns.estimate)(self.handle, input, &mut output) };
+        let rc = unsafe { (fns.estimate)(handle, input, &mut output) };
         match rc {
             status::OK if output.friction_n.is_finite() => Ok(output.friction_n),
             status::OK => Err(EstimateError::NonFinite),
@@ -775,9 +844,17 @@ impl Instance {
 
     /// Back to the state right after create.
     pub fn reset(&mut self) -> Result<(), EstimateError> {
+        let (fns, handle) = match &mut self.backend {
+            Backend::Here { fns, handle } => (&*fns, *handle),
+            Backend::Elsewhere(remote) => {
+                let result = remote.reset();
+                self.poisoned |= result == Err(EstimateError::Panicked);
+                return result;
+            }
+        };
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live.
-        match unsafe { (self.library.fns.reset)(self.handle) } {
+        match unsafe { (fns.reset)(handle) } {
             status::OK => Ok(()),
             status::PANICKED => {
                 self.poisoned = true;
@@ -789,15 +866,18 @@ impl Instance {
 
     /// The text of the instance's last error or panic.
     pub fn last_error(&self) -> String {
+        let (fns, handle) = match &self.backend {
+            Backend::Here { fns, handle } => (fns, *handle),
+            Backend::Elsewhere(remote) => return remote.last_error(),
+        };
         let mut buf = vec![0u8; 1024];
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `buf` valid for its length.
-        let len =
-            unsafe { (self.library.fns.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
+        let len = unsafe { (fns.last_error)(handle, buf.as_mut_ptr(), buf.len()) };
         if len > buf.len() {
             buf.resize(len, 0);
             // SAFETY: as above, with the larger buffer.
-            unsafe { (self.library.fns.last_error)(self.handle, buf.as_mut_ptr(), buf.len()) };
+            unsafe { (fns.last_error)(handle, buf.as_mut_ptr(), buf.len()) };
         }
         buf.truncate(len);
         String::from_utf8_lossy(&buf).into_owned()
@@ -834,12 +914,18 @@ impl Instance {
         if self.poisoned {
             return Err(StateTransferError::Panicked);
         }
+        let (fns, handle) = match &mut self.backend {
+            Backend::Here { fns, handle } => (&*fns, *handle),
+            Backend::Elsewhere(remote) => {
+                let result = remote.export_state_into(buf);
+                self.poisoned |= result == Err(StateTransferError::Panicked);
+                return result;
+            }
+        };
         let mut len = 0usize;
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `buf` valid for its length.
-        let rc = unsafe {
-            (self.library.fns.export_state)(self.handle, buf.as_mut_ptr(), buf.len(), &mut len)
-        };
+        let rc = unsafe { (fns.export_state)(handle, buf.as_mut_ptr(), buf.len(), &mut len) };
         self.transfer_status(rc, len, buf.len())
     }
 
@@ -848,10 +934,17 @@ impl Instance {
         if self.poisoned {
             return Err(StateTransferError::Panicked);
         }
+        let (fns, handle) = match &mut self.backend {
+            Backend::Here { fns, handle } => (&*fns, *handle),
+            Backend::Elsewhere(remote) => {
+                let result = remote.import_state_from(state);
+                self.poisoned |= result == Err(StateTransferError::Panicked);
+                return result;
+            }
+        };
         let _call = crate::calls::ModelCall::enter();
         // SAFETY: the handle is live, `state` valid for its length.
-        let rc =
-            unsafe { (self.library.fns.import_state)(self.handle, state.as_ptr(), state.len()) };
+        let rc = unsafe { (fns.import_state)(handle, state.as_ptr(), state.len()) };
         self.transfer_status(rc, 0, 0).map(|_| ())
     }
 
@@ -884,9 +977,12 @@ impl Instance {
 
 impl Drop for Instance {
     fn drop(&mut self) {
-        let _call = crate::calls::ModelCall::enter();
-        // SAFETY: the handle is live and destroyed exactly once, here.
-        unsafe { (self.library.fns.destroy)(self.handle) };
+        // A remote instance ends with its host, when the box drops.
+        if let Backend::Here { fns, handle } = &self.backend {
+            let _call = crate::calls::ModelCall::enter();
+            // SAFETY: the handle is live and destroyed exactly once, here.
+            unsafe { (fns.destroy)(*handle) };
+        }
     }
 }
 

@@ -42,6 +42,7 @@ impl Models {
     pub fn estimate(&mut self, input: &TickInput, tick: u64) -> Estimate {
         let mut out = Estimate::default();
         let mut raw = None;
+        let mut held = false;
         // At most two rounds: the active model, and the previous one if probation rolls
         // back to it.
         for _ in 0..2 {
@@ -51,7 +52,24 @@ impl Models {
             if took_ns > self.budget_ns {
                 self.overruns += 1;
             }
+            if result == Err(EstimateError::Late) {
+                self.host_late += 1;
+                self.late_in_row += 1;
+            } else {
+                self.late_in_row = 0;
+            }
             let cause = match result {
+                // A model host's late answer: in probation it rolls back like an overrun;
+                // after, the loop holds on (below) until too many come in a row.
+                Err(EstimateError::Late) if self.probation_left > 0 => Some(Cause::Overrun {
+                    took_ns,
+                    budget_ns: self.budget_ns,
+                }),
+                Err(EstimateError::Late) if self.late_in_row < LATE_TICKS_TO_FAULT => {
+                    held = true;
+                    raw = Some(self.held_estimate(input));
+                    break;
+                }
                 Err(e) => Some(Cause::Fault(e)),
                 Ok(_) if self.probation_left > 0 && took_ns > self.budget_ns => {
                     Some(Cause::Overrun {
@@ -63,6 +81,7 @@ impl Models {
             };
             let Some(cause) = cause else {
                 raw = result.ok();
+                self.last_slip_sign = tribo_plugin_api::sgn(input.slip_velocity_m_per_s);
                 break;
             };
             if self.probation_left > 0 && self.roll_back(tick, Some(cause)).is_ok() {
@@ -86,7 +105,7 @@ impl Models {
             break;
         }
         self.probation_left = self.probation_left.saturating_sub(1);
-        out.fallback = self.active.as_ref().is_some_and(|s| s.fault.is_some());
+        out.fallback = held || self.active.as_ref().is_some_and(|s| s.fault.is_some());
         let Some(raw) = raw else {
             self.last_applied_n = 0.0;
             self.offset_ticks_left = 0;
@@ -110,6 +129,18 @@ impl Models {
         self.last_applied_n = value;
         out.value_n = value;
         out
+    }
+
+    /// A tick without the model host's answer: the last estimate while the slip keeps the
+    /// sign it had then (friction keeps its direction, so the last value stays the best
+    /// guess), PD only (0) once the sign changes, since a held value of the wrong sign
+    /// would push the block the way it already slips.
+    fn held_estimate(&self, input: &TickInput) -> f64 {
+        if tribo_plugin_api::sgn(input.slip_velocity_m_per_s) == self.last_slip_sign {
+            self.last_raw_n
+        } else {
+            0.0
+        }
     }
 
     /// Runs the shadow on this tick's input, after the actuator was served.
