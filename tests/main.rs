@@ -12,6 +12,7 @@ mod deployment;
 mod end_to_end;
 mod fuzz;
 mod hot_swap;
+mod isolation;
 mod latency;
 mod live_view;
 mod neuro_fuzzy;

@@ -70,6 +70,9 @@ pub mod actuator_flags {
     /// A bumpless transfer after a model change is under way: the compensation term is
     /// moving from the old model's value to the new one's.
     pub const MODEL_TRANSFER: u32 = 1 << 5;
+    /// The model's host did not answer within its budget: the compensation is the last
+    /// estimate held, or zero where the slip changed sign since (`isolation = "process"`).
+    pub const MODEL_HELD: u32 = 1 << 6;
 }
 
 /// One measurement of the plant, published once per plant period.

@@ -577,7 +577,8 @@ pub fn hand_over_fd(command: &mut std::process::Command, fd: i32, target: i32) {
 }
 
 /// Moves process `pid` to `cpu` (if given), under SCHED_FIFO at `fifo_priority` with
-/// `SCHED_RESET_ON_FORK` (if given) or else five nice steps down; the first setting the
+/// `SCHED_RESET_ON_FORK` (if given) or else at nice 1, one step below a loop at the default
+/// nice 0 (a larger step would let a busy neighbour starve it); the first setting the
 /// kernel refuses, by name.
 pub fn place(pid: u32, cpu: Option<usize>, fifo_priority: Option<i32>) -> Result<(), String> {
     let pid = pid as libc::pid_t;
@@ -608,8 +609,8 @@ pub fn place(pid: u32, cpu: Option<usize>, fifo_priority: Option<i32>) -> Result
         }
         None => {
             // SAFETY: setpriority takes integers.
-            let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, pid as libc::id_t, 5) };
-            ("nice 5", rc)
+            let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, pid as libc::id_t, 1) };
+            ("nice 1", rc)
         }
     };
     if rc != 0 {

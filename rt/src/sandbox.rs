@@ -3,7 +3,7 @@
 //! each rule is granted, or reported not granted by name with the kernel's reason
 //! ([`Rule`]), as `[realtime]` reports its settings.
 //!
-//! - **Limits:** no core file, a bounded address space and open files, a bound on CPU time
+//! - **Limits:** stop signals ignored (it ends with its owner), no core file, a bounded address space and open files, a bound on CPU time
 //!   under a real-time policy without blocking (`RLIMIT_RTTIME`; not `RLIMIT_CPU`, which
 //!   would end a long-lived process), no new privileges, death with its parent.
 //! - **Landlock:** no file writes anywhere; reads only of the given files and the system's
@@ -94,7 +94,18 @@ fn limits() -> Vec<Rule> {
             .then(|| std::io::Error::last_os_error().to_string());
         Rule { name, refused }
     };
+    // The process ends when its owner tells it or dies (the parent-death signal), never for
+    // a stop meant for its owner: a terminal's Ctrl-C reaches the whole process group,
+    // and systemd signals the whole unit.
+    let ignored = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP]
+        .into_iter()
+        // SAFETY: SIG_IGN for a catchable signal; no handler code runs.
+        .all(|signal| unsafe { libc::signal(signal, libc::SIG_IGN) } != libc::SIG_ERR);
     vec![
+        Rule {
+            name: "ignore_stop_signals",
+            refused: (!ignored).then(|| std::io::Error::last_os_error().to_string()),
+        },
         set("RLIMIT_CORE", libc::RLIMIT_CORE, 0),
         set("RLIMIT_AS", libc::RLIMIT_AS, 4 << 30),
         set("RLIMIT_NOFILE", libc::RLIMIT_NOFILE, 64),

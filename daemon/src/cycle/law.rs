@@ -157,6 +157,9 @@ impl Controller {
         if estimate.fallback {
             flags |= actuator_flags::PD_ONLY_FALLBACK | actuator_flags::MODEL_FAULT;
         }
+        if estimate.held {
+            flags |= actuator_flags::MODEL_HELD;
+        }
         if self.models.in_transfer() {
             flags |= actuator_flags::MODEL_TRANSFER;
         }

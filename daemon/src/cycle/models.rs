@@ -25,10 +25,6 @@ use crate::config::ControlParams;
 mod commands;
 mod estimate;
 
-/// Late estimates in a row from a model host that latch its fault (outside probation,
-/// where the first one rolls back).
-pub const LATE_TICKS_TO_FAULT: u32 = 10;
-
 /// One model instance and its generation number (1 for the one configured at start-up).
 #[derive(Debug)]
 pub struct Slot {
@@ -369,6 +365,8 @@ pub struct Estimate {
     pub value_n: f64,
     /// The active model is latched off: PD only.
     pub fallback: bool,
+    /// The model's host did not answer in time: the value is the last one held.
+    pub held: bool,
     /// The model failed on this tick (for the event log).
     pub new_fault: Option<EstimateError>,
 }
@@ -399,8 +397,6 @@ pub struct Models {
     pub overruns: u64,
     /// Estimates a model host did not give within its budget (each a tick of fallback).
     pub host_late: u64,
-    /// Late estimates in a row; at [`LATE_TICKS_TO_FAULT`] the fault latches.
-    late_in_row: u32,
     /// The sign of the slip velocity at the last estimate the model gave.
     last_slip_sign: f64,
     /// Reports lost to a full queue (their instances leaked, never destroyed here).
@@ -435,7 +431,6 @@ impl Models {
             hold_adaptation: false,
             overruns: 0,
             host_late: 0,
-            late_in_row: 0,
             last_slip_sign: 0.0,
             lost_reports: 0,
         }

@@ -54,18 +54,16 @@ impl Models {
             }
             if result == Err(EstimateError::Late) {
                 self.host_late += 1;
-                self.late_in_row += 1;
-            } else {
-                self.late_in_row = 0;
             }
             let cause = match result {
                 // A model host's late answer: in probation it rolls back like an overrun;
-                // after, the loop holds on (below) until too many come in a row.
+                // after, the loop holds on (below). Too many in a row and the host is ended
+                // (`guard::host`): the next call is a fault.
                 Err(EstimateError::Late) if self.probation_left > 0 => Some(Cause::Overrun {
                     took_ns,
                     budget_ns: self.budget_ns,
                 }),
-                Err(EstimateError::Late) if self.late_in_row < LATE_TICKS_TO_FAULT => {
+                Err(EstimateError::Late) => {
                     held = true;
                     raw = Some(self.held_estimate(input));
                     break;
@@ -105,7 +103,8 @@ impl Models {
             break;
         }
         self.probation_left = self.probation_left.saturating_sub(1);
-        out.fallback = held || self.active.as_ref().is_some_and(|s| s.fault.is_some());
+        out.held = held;
+        out.fallback = self.active.as_ref().is_some_and(|s| s.fault.is_some());
         let Some(raw) = raw else {
             self.last_applied_n = 0.0;
             self.offset_ticks_left = 0;

@@ -87,7 +87,8 @@ impl Quarantine {
         Ok(result)
     }
 
-    pub(super) fn add(&self, entry: QuarantineEntry) -> Result<(), QuarantineError> {
+    /// Adds `entry` (once per SHA-256).
+    pub fn add(&self, entry: QuarantineEntry) -> Result<(), QuarantineError> {
         self.change(|all| {
             if !all.iter().any(|q| q.sha256 == entry.sha256) {
                 all.push(entry);

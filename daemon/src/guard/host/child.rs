@@ -104,7 +104,7 @@ fn report(name: &str, refused: Option<String>) {
 
 /// Answers calls until [`Op::Exit`]. Allocates nothing per estimate.
 fn answer_calls(mut server: Server, library: &Library, mut instance: Option<Instance>) {
-    let mut weights = vec![0.0f64; tribo_rt::exchange::DATA_BYTES / 8];
+    let mut weights = vec![0.0f64; (tribo_rt::exchange::DATA_BYTES - super::DIAGNOSTICS_AT) / 8];
     loop {
         let call = server.wait_call();
         let op = Op::of(call.op);
@@ -186,16 +186,20 @@ fn on_instance(
         Op::Diagnostics => {
             let wanted = len.min(weights.len());
             let n = instance.diagnostics(&mut weights[..wanted]);
-            for (x, bytes) in weights[..n.min(wanted)]
-                .iter()
-                .zip(data.chunks_exact_mut(8))
-            {
+            let out = &mut data[super::DIAGNOSTICS_AT..];
+            for (x, bytes) in weights[..n.min(wanted)].iter().zip(out.chunks_exact_mut(8)) {
                 bytes.copy_from_slice(&x.to_le_bytes());
             }
             ok(n as u64, 0)
         }
-        Op::Export => transfer_answer(instance.export_state_into(&mut data[..len])),
-        Op::Import => transfer_answer(instance.import_state_from(&data[..len]).map(|()| 0)),
+        Op::Export => {
+            let len = len.min(super::MAX_STATE_BYTES);
+            transfer_answer(instance.export_state_into(&mut data[..len]))
+        }
+        Op::Import => {
+            let len = len.min(super::MAX_STATE_BYTES);
+            transfer_answer(instance.import_state_from(&data[..len]).map(|()| 0))
+        }
         Op::LastError => {
             let text = instance.last_error();
             let n = text.len().min(data.len());

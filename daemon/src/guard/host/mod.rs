@@ -20,7 +20,7 @@ pub mod child;
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -92,6 +92,14 @@ pub mod status {
     pub const UNKNOWN: u32 = 6;
 }
 
+/// Where in the data area the weights of [`Op::Diagnostics`] go: its second half, apart
+/// from a state hand-over's bytes (a late answer of weights may still be written while a
+/// hand-over uses the first half).
+pub const DIAGNOSTICS_AT: usize = exchange::DATA_BYTES / 2;
+
+/// The largest state a host exchange carries.
+pub const MAX_STATE_BYTES: usize = DIAGNOSTICS_AT;
+
 /// A tick's input as the exchange's words.
 pub fn input_words(i: &TickInput) -> [u64; INPUT_WORDS] {
     let f = f64::to_bits;
@@ -140,10 +148,16 @@ pub struct Settings {
     pub budget: Option<Duration>,
     /// The longest any call off the loop's tick waits (export for a save, render).
     pub call_limit: Duration,
+    /// In lockstep, the longest the loop waits for a call of its tick before it ends the
+    /// host as hung (below `[faults] loop_stall_ms`, so that the daemon is not ended for
+    /// it).
+    pub hang_limit: Duration,
     /// Where the host runs once ready.
     pub placement: Placement,
     /// Lock the host's memory (`mlockall`) before it maps the library.
     pub lock_memory: bool,
+    /// The state directory whose quarantine a host's end on evidence adds to.
+    pub state_dir: PathBuf,
 }
 
 impl Settings {
@@ -162,11 +176,16 @@ impl Settings {
             budget: (cfg.loop_.mode != LoopMode::Lockstep)
                 .then(|| Duration::from_nanos(model.host_budget_ns)),
             call_limit: Duration::from_secs(2),
+            hang_limit: match cfg.faults.loop_stall {
+                Duration::ZERO => Duration::from_secs(10),
+                stall => stall / 2,
+            },
             placement: Placement {
                 cpu: rt.cpu,
                 loop_fifo_priority: (rt.policy == Policy::Fifo).then_some(rt.priority),
             },
             lock_memory: rt.lock_memory,
+            state_dir: cfg.faults.state_dir.clone(),
         })
     }
 }
@@ -226,6 +245,17 @@ pub struct Spawner {
     settings: Settings,
     staged: Staged,
     name: String,
+    path: PathBuf,
+}
+
+/// What the watcher of an instance's host quarantines when the host ends on evidence
+/// against the model.
+#[derive(Debug, Clone)]
+struct Blame {
+    state_dir: PathBuf,
+    sha256: String,
+    model: String,
+    path: String,
 }
 
 impl Spawner {
@@ -250,6 +280,7 @@ impl Spawner {
             settings,
             staged,
             name: described.name,
+            path: path.to_owned(),
         };
         Library::elsewhere(facts, Arc::new(spawner))
     }
@@ -268,12 +299,19 @@ impl remote::Spawner for Spawner {
         params_toml: &str,
         context: &ModelContext,
     ) -> Result<(Box<dyn Remote>, Vec<String>), CreateError> {
+        let blame = Blame {
+            state_dir: self.settings.state_dir.clone(),
+            sha256: self.staged.sha256().to_owned(),
+            model: self.name.clone(),
+            path: self.path.display().to_string(),
+        };
         let started = Host::start(
             &self.settings,
             self.staged.file(),
             true,
             params_toml,
             context,
+            Some(blame),
         )
         .map_err(|e| self.refused(e))?;
         let warnings = started.warnings.clone();
@@ -294,6 +332,7 @@ impl remote::Spawner for Spawner {
             false,
             "",
             &tribo_plugin_api::conformance::default_context(),
+            None,
         )?;
         let host = started.into_model(&self.settings);
         let limit = Some(self.settings.call_limit);
@@ -309,25 +348,101 @@ impl remote::Spawner for Spawner {
     }
 }
 
+/// Missed answers in a row after which the loop ends a host (in realtime; each one a tick
+/// of fallback): its fault then latches.
+pub const LATE_ANSWERS_TO_END: u32 = 10;
+
+/// Why `tribod` killed a host.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Kill {
+    /// It did not exit when asked.
+    WouldNotExit = 1,
+    /// It missed [`LATE_ANSWERS_TO_END`] answers in a row.
+    Late = 2,
+    /// In lockstep, it did not answer within the hang limit.
+    Hung = 3,
+}
+
+impl Kill {
+    fn of(code: u8) -> Option<Self> {
+        [Kill::WouldNotExit, Kill::Late, Kill::Hung]
+            .into_iter()
+            .find(|k| *k as u8 == code)
+    }
+}
+
 /// How a host ended, as the kernel said through its pidfd.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct End {
     /// What `waitid` said.
     pub end: ChildEnd,
-    /// `tribod` sent the SIGKILL itself (a host that would not exit).
-    pub killed_by_tribod: bool,
+    /// `tribod` sent the SIGKILL itself, and why.
+    pub killed_by_tribod: Option<Kill>,
 }
 
 impl std::fmt::Display for End {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let killed = !self.end.exited() && self.end.status == libc::SIGKILL;
         match (killed, self.killed_by_tribod) {
-            (true, false) => write!(
+            (true, None) => write!(
                 f,
                 "was killed by SIGKILL from outside tribod (the model cannot signal other processes)"
             ),
-            (true, true) => write!(f, "was killed by tribod, since it would not exit"),
+            (true, Some(Kill::WouldNotExit)) => {
+                write!(f, "was killed by tribod, since it would not exit")
+            }
+            (true, Some(Kill::Late)) => write!(
+                f,
+                "was killed by tribod after {LATE_ANSWERS_TO_END} late answers in a row"
+            ),
+            (true, Some(Kill::Hung)) => {
+                write!(f, "was killed by tribod, since it did not answer (hung)")
+            }
             _ => write!(f, "{}", self.end),
+        }
+    }
+}
+
+impl End {
+    /// True when the end is evidence against the model (`docs/hot-swap.md`'s rules): a
+    /// fault signal or an abort, an exit (nothing in a host exits but the model, or a
+    /// host that cannot go on), or a kill by `tribod` for late or missing answers. Not a
+    /// signal from outside (an operator's kill, the OOM killer).
+    pub fn blames_the_model(&self) -> bool {
+        const FAULTS: [i32; 7] = [
+            libc::SIGSEGV,
+            libc::SIGBUS,
+            libc::SIGILL,
+            libc::SIGFPE,
+            libc::SIGABRT,
+            libc::SIGSYS,
+            libc::SIGXCPU,
+        ];
+        self.end.exited()
+            || FAULTS.contains(&self.end.status)
+            || matches!(self.killed_by_tribod, Some(Kill::Late | Kill::Hung))
+    }
+}
+
+impl Blame {
+    fn quarantine(&self, pid: u32, end: End) {
+        let entry = tribo_protocol::control::QuarantineEntry {
+            sha256: self.sha256.clone(),
+            model: self.model.clone(),
+            path: self.path.clone(),
+            reason: format!("its model host (pid {pid}) {end} while it was live"),
+            since_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+        };
+        match crate::guard::crash::Quarantine::in_dir(&self.state_dir).add(entry) {
+            Ok(()) => tracing::error!(
+                sha256 = %self.sha256,
+                "{} is quarantined: its model host {end}",
+                self.model
+            ),
+            Err(e) => tracing::error!("cannot quarantine {}: {e}", self.model),
         }
     }
 }
@@ -337,9 +452,10 @@ impl std::fmt::Display for End {
 struct Watch {
     pidfd: Pidfd,
     end: Mutex<Option<End>>,
-    /// The parent asked it to exit, or killed it: its end is no fault.
+    /// The parent asked it to exit: its end is no fault.
     leaving: AtomicBool,
-    killed: AtomicBool,
+    /// Why `tribod` killed it ([`Kill`]), 0 if it did not.
+    killed: AtomicU8,
 }
 
 impl Watch {
@@ -371,6 +487,7 @@ impl Host {
         create: bool,
         params: &str,
         context: &ModelContext,
+        blame: Option<Blame>,
     ) -> Result<Self, String> {
         let map =
             Mapping::create().map_err(|e| format!("cannot create the host's exchange: {e}"))?;
@@ -414,14 +531,14 @@ impl Host {
             pidfd,
             end: Mutex::new(None),
             leaving: AtomicBool::new(false),
-            killed: AtomicBool::new(false),
+            killed: AtomicU8::new(0),
         });
         let mut host = Self {
             caller: Caller::new(map),
             watch,
             warnings: Vec::new(),
         };
-        host.watch_end()?;
+        host.watch_end(blame)?;
         host.handshake(settings, stdin, stdout, &orders, params)?;
         let placement = settings.placement;
         let priority = placement.loop_fifo_priority.map(|p| (p - 1).max(1));
@@ -439,7 +556,7 @@ impl Host {
     }
 
     /// The watcher thread: reaps the host through its pidfd and flags its end.
-    fn watch_end(&self) -> Result<(), String> {
+    fn watch_end(&self, blame: Option<Blame>) -> Result<(), String> {
         let watch = Arc::clone(&self.watch);
         // The end flag is set through a mapping of its own: the watcher never touches the
         // caller's.
@@ -454,12 +571,16 @@ impl Host {
                 });
                 let end = End {
                     end,
-                    killed_by_tribod: watch.killed.load(Ordering::Acquire),
+                    killed_by_tribod: Kill::of(watch.killed.load(Ordering::Acquire)),
                 };
                 *watch.end.lock().unwrap_or_else(|p| p.into_inner()) = Some(end);
                 flag.mark_ended();
                 if !watch.leaving.load(Ordering::Acquire) {
-                    tracing::error!(pid = watch.pidfd.pid(), "the model host {end}");
+                    let pid = watch.pidfd.pid();
+                    tracing::error!(pid, "the model host {end}");
+                    if let Some(blame) = blame.as_ref().filter(|_| end.blames_the_model()) {
+                        blame.quarantine(pid, end);
+                    }
                 }
             })
             .map(|_| ())
@@ -549,17 +670,27 @@ impl Host {
             let _ = self.caller.wait(n, Some(Duration::from_millis(500)));
         }
         if self.wait_end(Duration::from_secs(1)).is_none() {
-            self.watch.killed.store(true, Ordering::Release);
-            let _ = self.watch.pidfd.kill();
+            self.kill(Kill::WouldNotExit);
             let _ = self.wait_end(Duration::from_secs(5));
         }
+    }
+
+    /// Kills the host for `why`: one syscall, no wait (the watcher sees the end).
+    fn kill(&self, why: Kill) {
+        let _ =
+            self.watch
+                .killed
+                .compare_exchange(0, why as u8, Ordering::AcqRel, Ordering::Acquire);
+        let _ = self.watch.pidfd.kill();
     }
 
     fn into_model(self, settings: &Settings) -> HostedModel {
         HostedModel {
             host: self,
-            budget: settings.budget,
+            tick_limit: settings.budget.unwrap_or(settings.hang_limit),
+            lockstep: settings.budget.is_none(),
             call_limit: settings.call_limit,
+            late_in_row: 0,
             lost: core::cell::Cell::new(None),
         }
     }
@@ -569,8 +700,14 @@ impl Host {
 #[derive(Debug)]
 pub struct HostedModel {
     host: Host,
-    budget: Option<Duration>,
+    /// The longest a call of the loop's tick waits: the budget (realtime) or the hang
+    /// limit (lockstep).
+    tick_limit: Duration,
+    /// No budget: a call of the tick that outlasts the limit is a hung host.
+    lockstep: bool,
     call_limit: Duration,
+    /// Estimates missed in a row.
+    late_in_row: u32,
     /// Set once a call other than an estimate went unanswered: the exchange may be out of
     /// step, so nothing more is asked.
     lost: core::cell::Cell<Option<&'static str>>,
@@ -591,9 +728,16 @@ impl HostedModel {
         }
         let n = self.host.caller.post(op as u32, input, len, write);
         let answer = self.host.caller.wait(n, limit);
-        if answer == Err(Missing::Late) && op != Op::Estimate {
+        // A late estimate in realtime is the caller's to count, and late weights are
+        // only missing (they go to the data area's second half, which no state transfer
+        // uses); anything else late leaves a host that is hung or out of step with its
+        // exchange: it is ended.
+        let tolerated = matches!(op, Op::Estimate | Op::Diagnostics) && !self.lockstep;
+        if answer == Err(Missing::Late) && !tolerated {
+            self.host.kill(Kill::Hung);
             self.lost
-                .set(Some("a call to the model host went unanswered in time"));
+                .set(Some("the model host did not answer and was ended"));
+            return Err(Missing::Ended);
         }
         answer
     }
@@ -612,9 +756,10 @@ impl HostedModel {
         }
     }
 
-    /// The off-tick calls' limit: the budget in realtime, none in lockstep.
+    /// The limit of a call on the loop's tick (an estimate, a hand-over's export or
+    /// import, the weights).
     fn tick_limit(&self) -> Option<Duration> {
-        self.budget
+        Some(self.tick_limit)
     }
 }
 
@@ -651,9 +796,20 @@ fn transfer_status(
 
 impl Remote for HostedModel {
     fn estimate(&mut self, input: &TickInput) -> Result<f64, EstimateError> {
-        let limit = self.budget;
-        let answer =
-            estimate_status(self.call(Op::Estimate, Some(&input_words(input)), 0, limit, |_| {}))?;
+        let limit = self.tick_limit();
+        let answer = self.call(Op::Estimate, Some(&input_words(input)), 0, limit, |_| {});
+        if answer == Err(Missing::Late) {
+            self.late_in_row += 1;
+            if self.late_in_row >= LATE_ANSWERS_TO_END {
+                self.host.kill(Kill::Late);
+                self.lost
+                    .set(Some("the model host was ended for late answers"));
+                return Err(EstimateError::HostEnded);
+            }
+        } else {
+            self.late_in_row = 0;
+        }
+        let answer = estimate_status(answer)?;
         let value = f64::from_bits(answer.value);
         if value.is_finite() {
             Ok(value)
@@ -668,14 +824,14 @@ impl Remote for HostedModel {
     }
 
     fn diagnostics(&self, out: &mut [f64]) -> usize {
-        let wanted = out.len().min(exchange::DATA_BYTES / 8);
+        let wanted = out.len().min((exchange::DATA_BYTES - DIAGNOSTICS_AT) / 8);
         let limit = self.tick_limit();
         let Ok(answer) =
             estimate_status(self.call(Op::Diagnostics, None, wanted as u64, limit, |_| {}))
         else {
             return 0;
         };
-        let data = self.host.caller.data();
+        let data = &self.host.caller.data()[DIAGNOSTICS_AT..];
         let given = (answer.value as usize).min(wanted);
         for (x, bytes) in out[..given].iter_mut().zip(data.chunks_exact(8)) {
             *x = f64::from_le_bytes(bytes.try_into().expect("chunks of 8"));
@@ -684,7 +840,7 @@ impl Remote for HostedModel {
     }
 
     fn export_state_into(&mut self, buf: &mut [u8]) -> Result<usize, StateTransferError> {
-        let capacity = buf.len().min(exchange::DATA_BYTES);
+        let capacity = buf.len().min(MAX_STATE_BYTES);
         let limit = self.tick_limit();
         let len = transfer_status(
             self.call(Op::Export, None, capacity as u64, limit, |_| {}),
@@ -696,7 +852,7 @@ impl Remote for HostedModel {
     }
 
     fn import_state_from(&mut self, state: &[u8]) -> Result<(), StateTransferError> {
-        if state.len() > exchange::DATA_BYTES {
+        if state.len() > MAX_STATE_BYTES {
             return Err(StateTransferError::Refused);
         }
         let limit = self.tick_limit();

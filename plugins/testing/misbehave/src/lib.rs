@@ -14,12 +14,21 @@
 //! steal = ["/etc/tribo/zenoh-users"]   # entry of a directory) ...
 //! steal_from = ["tribo-bridge"]  # ... and of these processes' environment and memory ...
 //! steal_into = "/var/lib/tribod/stolen"  # ... into this directory (mod steal)
+//! abort_after_calls = 1500       # estimate calls abort() on call 1501
+//! attempt_after_calls = 100      # on call 101, tries each of these (mod attempt) ...
+//! attempt = ["socket", "spawn", "kill_parent", "set_affinity", "ptrace_parent",
+//!            "write_file", "read_file"]
+//! attempt_path = "/etc/tribo/zenoh-users"  # ... the file for write_file and read_file
 //! ```
+//!
+//! An attempt that succeeds makes every estimate after it NaN (the host sees a fault);
+//! each outcome goes to stderr as `misbehave: attempt NAME: allowed` or `refused: WHY`.
 //!
 //! Until then it behaves as Coulomb friction of 3.75 N.
 
 #![deny(unsafe_code)]
 
+mod attempt;
 mod steal;
 
 use serde::Deserialize;
@@ -42,12 +51,18 @@ struct Params {
     steal: Vec<std::path::PathBuf>,
     steal_from: Vec<String>,
     steal_into: Option<std::path::PathBuf>,
+    abort_after_calls: Option<u64>,
+    attempt_after_calls: Option<u64>,
+    attempt: Vec<String>,
+    attempt_path: Option<std::path::PathBuf>,
 }
 
 /// The misbehaving model.
 pub struct Misbehave {
     params: Params,
     calls: u64,
+    /// An attempt was allowed: every estimate from now on is NaN.
+    escaped: bool,
 }
 
 impl FrictionModel for Misbehave {
@@ -64,7 +79,21 @@ impl FrictionModel for Misbehave {
             std::fs::write(path, "written by misbehave\n")
                 .map_err(|e| format!("misbehave: cannot write {}: {e}", path.display()))?;
         }
-        Ok(Self { params, calls: 0 })
+        if let Some(unknown) = params
+            .attempt
+            .iter()
+            .find(|a| !attempt::NAMES.contains(&a.as_str()))
+        {
+            return Err(format!(
+                "attempt: unknown {unknown:?}; one of {:?}",
+                attempt::NAMES
+            ));
+        }
+        Ok(Self {
+            params,
+            calls: 0,
+            escaped: false,
+        })
     }
 
     fn estimate(&mut self, input: &TickInput) -> f64 {
@@ -75,8 +104,24 @@ impl FrictionModel for Misbehave {
         {
             steal::steal(&self.params.steal, &self.params.steal_from, into);
         }
+        if self.params.attempt_after_calls == Some(self.calls - 1) {
+            for name in &self.params.attempt {
+                let outcome = attempt::attempt(name, self.params.attempt_path.as_deref());
+                match &outcome {
+                    Ok(()) => eprintln!("misbehave: attempt {name}: allowed"),
+                    Err(why) => eprintln!("misbehave: attempt {name}: refused: {why}"),
+                }
+                self.escaped |= outcome.is_ok();
+            }
+        }
+        if self.escaped {
+            return f64::NAN;
+        }
         if past(self.params.segfault_after_calls) {
             segfault();
+        }
+        if past(self.params.abort_after_calls) {
+            std::process::abort();
         }
         if past(self.params.exit_after_calls) {
             std::process::exit(self.params.exit_status);
