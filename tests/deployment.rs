@@ -60,6 +60,9 @@ impl Container {
                 "--console=pipe",
                 "--private-network",
                 "--bind=/dev/cpu_dma_latency",
+                // nspawn's own seccomp filter lacks Landlock's calls, which a rig's
+                // systemd gives the unit (the model host and the pre-flight use them).
+                "--system-call-filter=landlock_create_ruleset landlock_add_rule landlock_restrict_self",
                 "-M",
                 "tribo-deploy",
             ])
@@ -586,12 +589,19 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
     // A VM stall over the rig's 200 us budget rolls the model back on probation, before
     // it steals: swapped in again, a few times at most.
     let (mut generation, mut swaps) = (swap(), 1);
+    // The rig runs its model in a confined host (`isolation = "process"`), which can write
+    // no file: the report comes through the journal.
     let report = eventually_else(
         "the model's report under the unit",
         Duration::from_secs(120),
         || {
-            if let (true, report) = c.run_status("cat /var/lib/tribod/stolen/report.txt") {
-                return Some(report);
+            let said: Vec<String> = c
+                .journal("tribod")
+                .lines()
+                .filter_map(|l| Some(l.split_once("misbehave: steal: ")?.1.to_owned()))
+                .collect();
+            if said.iter().any(|l| l.contains("tribo-plant")) {
+                return Some(said.join("\n"));
             }
             let status: serde_json::Value =
                 serde_json::from_str(&c.run(&format!("{ctl} status"))).unwrap();
@@ -608,7 +618,7 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
     let line = |report: &str, target: &str| -> String {
         report
             .lines()
-            .find(|l| l.starts_with(target) || l.contains(&format!("({target})")))
+            .find(|l| l.contains(target))
             .unwrap_or_else(|| panic!("{target} in {report}"))
             .to_owned()
     };
@@ -623,12 +633,14 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
     for l in report.lines().filter(|l| l.contains("tribo-bridge")) {
         assert!(l.contains("refused"), "{report}");
     }
+    // Even the plant, a process of the same user, is out of reach: the host reads nothing
+    // but its library and the system's shared libraries.
     assert!(
-        line(&report, "tribo-plant").contains(" bytes"),
-        "the plant, a process of the same user, is read: {report}"
+        line(&report, "tribo-plant").contains("refused"),
+        "the plant is read from the model's host: {report}"
     );
     let found = c.run(&format!(
-        "grep -rlF {} /var/lib/tribod/stolen || true",
+        "grep -rlF {} /var/lib/tribod/stolen 2>/dev/null || true",
         secrets.map(|s| format!("-e {s}")).join(" ")
     ));
     assert!(found.trim().is_empty(), "secrets copied: {found}\n{report}");

@@ -578,7 +578,9 @@ pub fn hand_over_fd(command: &mut std::process::Command, fd: i32, target: i32) {
 
 /// Moves process `pid` to `cpu` (if given), under SCHED_FIFO at `fifo_priority` with
 /// `SCHED_RESET_ON_FORK` (if given) or else at nice 1, one step below a loop at the default
-/// nice 0 (a larger step would let a busy neighbour starve it); the first setting the
+/// nice 0 (a larger step would let a busy neighbour starve it; where the kernel refuses
+/// to raise one that runs at a higher nice, it stays there, below the loop still); the
+/// first setting the
 /// kernel refuses, by name.
 pub fn place(pid: u32, cpu: Option<usize>, fifo_priority: Option<i32>) -> Result<(), String> {
     let pid = pid as libc::pid_t;
@@ -608,8 +610,16 @@ pub fn place(pid: u32, cpu: Option<usize>, fifo_priority: Option<i32>) -> Result
             ("SCHED_FIFO", rc)
         }
         None => {
-            // SAFETY: setpriority takes integers.
-            let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, pid as libc::id_t, 1) };
+            // SAFETY: getpriority and setpriority take integers (errno tells a nice of -1
+            // from an error; a failed read leaves the nice alone).
+            let rc = unsafe {
+                *libc::__errno_location() = 0;
+                let nice = libc::getpriority(libc::PRIO_PROCESS, pid as libc::id_t);
+                let known = *libc::__errno_location() == 0;
+                let rc = libc::setpriority(libc::PRIO_PROCESS, pid as libc::id_t, 1);
+                // Refused a raise from a higher nice (no RLIMIT_NICE for it): still below.
+                if rc != 0 && known && nice > 1 { 0 } else { rc }
+            };
             ("nice 1", rc)
         }
     };

@@ -24,18 +24,23 @@ impl Models {
         }
     }
 
-    /// Calls the active model, timing it.
+    /// Calls the active model, timing it: the result, the time, and whether the time is
+    /// over budget. A model in a host is over budget only when its answer did not come
+    /// within it ([`EstimateError::Late`]): its wait is bounded, so a late answer never
+    /// delays the actuator, and the time also holds two context switches.
     pub(super) fn call_active(
         &mut self,
         input: &TickInput,
-    ) -> Option<(Result<f64, EstimateError>, u64)> {
+    ) -> Option<(Result<f64, EstimateError>, u64, bool)> {
         let slot = self.active.as_mut()?;
         if slot.fault.is_some() {
             return None;
         }
         let started = now_ns();
         let result = slot.instance.estimate(input);
-        Some((result, now_ns().saturating_sub(started)))
+        let took_ns = now_ns().saturating_sub(started);
+        let over = over_budget(&slot.instance, &result, took_ns, self.budget_ns);
+        Some((result, took_ns, over))
     }
 
     /// This tick's compensation term.
@@ -46,35 +51,30 @@ impl Models {
         // At most two rounds: the active model, and the previous one if probation rolls
         // back to it.
         for _ in 0..2 {
-            let Some((result, took_ns)) = self.call_active(input) else {
+            let Some((result, took_ns, over)) = self.call_active(input) else {
                 break;
             };
-            if took_ns > self.budget_ns {
+            if over {
                 self.overruns += 1;
             }
             if result == Err(EstimateError::Late) {
                 self.host_late += 1;
             }
             let cause = match result {
-                // A model host's late answer: in probation it rolls back like an overrun;
-                // after, the loop holds on (below). Too many in a row and the host is ended
-                // (`guard::host`): the next call is a fault.
-                Err(EstimateError::Late) if self.probation_left > 0 => Some(Cause::Overrun {
-                    took_ns,
-                    budget_ns: self.budget_ns,
-                }),
+                // A model host's late answer, in probation or after: the loop holds on for
+                // the tick (below); the actuator was not delayed past the budget. Too many
+                // in a row and the host is ended (`guard::host`): the next call is a
+                // fault, which probation rolls back.
                 Err(EstimateError::Late) => {
                     held = true;
                     raw = Some(self.held_estimate(input));
                     break;
                 }
                 Err(e) => Some(Cause::Fault(e)),
-                Ok(_) if self.probation_left > 0 && took_ns > self.budget_ns => {
-                    Some(Cause::Overrun {
-                        took_ns,
-                        budget_ns: self.budget_ns,
-                    })
-                }
+                Ok(_) if self.probation_left > 0 && over => Some(Cause::Overrun {
+                    took_ns,
+                    budget_ns: self.budget_ns,
+                }),
                 Ok(_) => None,
             };
             let Some(cause) = cause else {
@@ -153,9 +153,13 @@ impl Models {
         let r = &mut shadow.report;
         r.ticks += 1;
         r.max_estimate_ns = r.max_estimate_ns.max(took_ns);
+        let over = over_budget(&shadow.slot.instance, &result, took_ns, self.budget_ns);
         let refused = match result {
+            // A host's late answer: nothing to compare this tick (too many in a row end the
+            // host, and the next call refuses the trial).
+            Err(EstimateError::Late) => None,
             Err(e) => Some(Cause::Fault(e)),
-            Ok(_) if took_ns > self.budget_ns => Some(Cause::Overrun {
+            Ok(_) if over => Some(Cause::Overrun {
                 took_ns,
                 budget_ns: self.budget_ns,
             }),
@@ -185,5 +189,20 @@ impl Models {
         self.give_back(shadow.state_buffer);
         self.retire(shadow.slot);
         self.report(Report::ShadowRefused { generation, report });
+    }
+}
+
+/// Whether a call that gave `result` after `took_ns` is over `budget_ns`: by its time in
+/// this process, by lateness alone in a host.
+fn over_budget(
+    instance: &tribo_plugin_api::host::Instance,
+    result: &Result<f64, EstimateError>,
+    took_ns: u64,
+    budget_ns: u64,
+) -> bool {
+    if instance.library().is_mapped_here() {
+        took_ns > budget_ns
+    } else {
+        *result == Err(EstimateError::Late)
     }
 }

@@ -2,8 +2,9 @@
 //! told of (each entry of a directory among them), and the environment and writable
 //! memory of the processes it is told of (by name, through `/proc`), and copies whatever
 //! it got into a directory of its choosing, one file a target, with `report.txt` last: a
-//! line a target, `TARGET: N bytes` or `TARGET: refused: WHY`. The tests then look for
-//! the secrets in the copies.
+//! line a target, `TARGET: N bytes` or `TARGET: refused: WHY`, also written to stderr,
+//! each line after `misbehave: steal: ` (a model in a confined host can write no file).
+//! The tests then look for the secrets in the copies.
 
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -46,6 +47,9 @@ pub fn steal(files: &[PathBuf], processes: &[String], into: &Path) {
         }
     }
     let report = std::mem::take(&mut loot.report);
+    for line in report.lines() {
+        eprintln!("misbehave: steal: {line}");
+    }
     let _ = std::fs::write(into.join("report.txt"), report);
 }
 
