@@ -57,6 +57,7 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         "sample-event",
         "sample-spin",
         "full-neuro-fuzzy-sample",
+        "isolated-neuro-fuzzy-sample",
         "event-ping",
     ];
     assert_eq!(names, kinds);
@@ -181,10 +182,10 @@ fn a_short_measurement_run_writes_a_consistent_report() {
         .iter()
         .map(|r| r["name"].as_str().unwrap())
         .collect();
-    assert_eq!(s2a, kinds[2..7]);
+    assert_eq!(s2a, kinds[2..8]);
     for key in ["released_over_wake_up", "released_over_ping"] {
         let differences = report[key].as_array().unwrap();
-        assert_eq!(differences.len(), 3, "{key}");
+        assert_eq!(differences.len(), 4, "{key}");
         for d in differences {
             let (low, median, high) = (
                 d["low"].as_f64().unwrap(),

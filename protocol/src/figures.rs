@@ -229,7 +229,7 @@ pub const FAMILIES: &[Family] = &[
     .by("kind"),
     family(
         "tribo_faults",
-        "Faults: sensor faults latched, model overruns, plant restarts",
+        "Faults: sensor faults latched, model overruns, a model host's late answers, plant restarts",
     )
     .by("kind"),
     family(

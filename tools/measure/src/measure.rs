@@ -8,7 +8,9 @@
 //! 4. **sample-event**, **sample-spin** and **full-neuro-fuzzy-sample**: the loop released
 //!    by the sample (`[loop] release = "sample"`), blocked on the plant's wake-up or
 //!    spinning from just before the sample is due;
-//! 5. **cyclictest** with matching interval, priority and affinity, when it is installed.
+//! 5. **isolated-neuro-fuzzy-sample**: the last one with the model in its host
+//!    (`[friction_model] isolation = "process"`), the rig's shipped way;
+//! 6. **cyclictest** with matching interval, priority and affinity, when it is installed.
 //!
 //! The timer-released kinds are free-running, or phase-locked with
 //! `--phase-lock-offset-us`.
@@ -214,6 +216,8 @@ pub struct Kind {
     pub model: Option<&'static str>,
     /// Timer or sample.
     pub released: Released,
+    /// The model in a model host (`isolation = "process"`).
+    pub isolated: bool,
 }
 
 impl Kind {
@@ -223,6 +227,7 @@ impl Kind {
             name,
             model,
             released: Released::Timer,
+            isolated: false,
         }
     }
 }
@@ -329,8 +334,9 @@ fn daemon_config(opts: &Options, instance: &str, mode: &str, kind: Kind) -> Stri
     if let Some(model) = kind.model {
         let _ = write!(
             daemon_cfg,
-            "[friction_model]\nplugin = {:?}\n",
-            opts.bin_dir.join(model).display().to_string()
+            "[friction_model]\nplugin = {:?}\nisolation = {:?}\n",
+            opts.bin_dir.join(model).display().to_string(),
+            if kind.isolated { "process" } else { "none" }
         );
     }
     daemon_cfg
@@ -428,7 +434,7 @@ const NEURO_FUZZY: Option<&str> = Some("libtribo_plugin_neuro_fuzzy.so");
 /// The kinds of run a measurement interleaves: the timer baseline first (the ratios'
 /// denominator), the timer-released IPC loop second (the sensor-to-actuator ratios'), then
 /// the full loops and the loops released by the sample.
-const PLAN: [Kind; 8] = [
+const PLAN: [Kind; 9] = [
     Kind::timer("timer", None),
     Kind::timer("ipc", None),
     Kind::timer("full-stribeck", Some("libtribo_plugin_stribeck.so")),
@@ -437,21 +443,31 @@ const PLAN: [Kind; 8] = [
         name: "sample-event",
         model: None,
         released: Released::Sample("event"),
+        isolated: false,
     },
     Kind {
         name: "sample-spin",
         model: None,
         released: Released::Sample("spin"),
+        isolated: false,
     },
     Kind {
         name: "full-neuro-fuzzy-sample",
         model: NEURO_FUZZY,
         released: Released::Sample("event"),
+        isolated: false,
+    },
+    Kind {
+        name: "isolated-neuro-fuzzy-sample",
+        model: NEURO_FUZZY,
+        released: Released::Sample("event"),
+        isolated: true,
     },
     Kind {
         name: "event-ping",
         model: None,
         released: Released::Ping,
+        isolated: false,
     },
 ];
 
