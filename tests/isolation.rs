@@ -266,28 +266,24 @@ fn swaps_work_under_isolation_and_tribod_maps_no_model() {
             .model("neuro_fuzzy")
             .calm()
             .set("friction_model.params.law", "lyapunov")
+            .set("faults.state_dir", dir.path())
             .with(paths_in(dir.path()))
             .with(isolated("process")),
         2000,
     );
-    // A hand-over to a new instance in a new host, then a bumpless swap to Stribeck.
-    let answer = json(&ctl(
-        dir.path(),
-        &instance,
-        &[
-            "--timeout-ms",
-            "60000",
-            "swap",
-            &so("neuro_fuzzy"),
-            "--handover",
-        ],
-    ));
+    let ask = |args: &[&str]| json(&ctl(dir.path(), &instance, args));
+    // A hand-over to a new instance in a new host; adaptation held and resumed there.
+    let answer = ask(&[
+        "--timeout-ms",
+        "60000",
+        "swap",
+        &so("neuro_fuzzy"),
+        "--handover",
+    ]);
     assert_eq!(answer["handover"], true, "{answer}");
-    let saved = json(&ctl(
-        dir.path(),
-        &instance,
-        &["model", "save", "saved.toml"],
-    ));
+    assert_eq!(ask(&["model", "adapt", "off"])["adapting"], false);
+    assert_eq!(ask(&["model", "adapt", "on"])["adapting"], true);
+    let saved = ask(&["model", "save", "saved.toml"]);
     assert_eq!(saved["model"], "neuro-fuzzy", "{saved}");
     assert!(
         std::fs::read_to_string(dir.path().join("saved.toml"))
@@ -295,15 +291,47 @@ fn swaps_work_under_isolation_and_tribod_maps_no_model() {
             .contains("theta"),
         "{saved}"
     );
-    json(&ctl(
-        dir.path(),
-        &instance,
-        &["--timeout-ms", "60000", "swap", &so("stribeck")],
-    ));
+    // Stribeck after a shadow trial beside the active model, each in its host; then back.
+    let shadowed = ask(&[
+        "--timeout-ms",
+        "60000",
+        "swap",
+        &so("stribeck"),
+        "--shadow",
+        "500",
+    ]);
+    assert_eq!(shadowed["shadow"]["ticks"], 500, "{shadowed}");
     let s = status(&instance);
     assert_eq!(model_name(&s), Some("stribeck"), "{s:?}");
     assert_eq!(s.generation, 3, "{s:?}");
-    // Three libraries staged, none mapped by tribod itself.
+
+    // A SIGKILL from outside on the active model's host (the newest: the previous model's
+    // stays for a rollback, the first one's has ended): the loop goes on PD only, and the
+    // end says nothing against the model.
+    // Past its probation (2000 ticks), where a host's end would roll it back instead.
+    let swapped_at = ticks(&instance);
+    wait_for_ticks(dir.path(), &instance, swapped_at + 3000);
+    let hosts = eventually("two model hosts", WATCHDOG, || {
+        let hosts = hosts_of(daemon.pid());
+        (hosts.len() == 2).then_some(hosts)
+    });
+    kill(*hosts.iter().max().unwrap(), "KILL");
+    let fault = eventually_else(
+        "the host's end latched",
+        WATCHDOG,
+        || status(&instance).fault,
+        || format!("{hosts:?}\n{}", logs(dir.path())),
+    );
+    assert!(fault.contains("host"), "{fault}");
+    let at = ticks(&instance);
+    wait_for_ticks(dir.path(), &instance, at + 1000);
+    assert_eq!(status(&instance).quarantined, 0);
+    // Back to the previous model, whose host still runs: the fault is gone with it.
+    ask(&["rollback"]);
+    let s = status(&instance);
+    assert_eq!(model_name(&s), Some("neuro-fuzzy"), "{s:?}");
+    assert_eq!(s.fault, None, "{s:?}");
+    // Three libraries staged and tried, none mapped by tribod itself.
     assert_eq!(s.libraries_mapped, 0, "{s:?}");
     let maps = std::fs::read_to_string(format!("/proc/{}/maps", daemon.pid())).unwrap();
     assert!(
@@ -312,5 +340,36 @@ fn swaps_work_under_isolation_and_tribod_maps_no_model() {
     );
     let out = stop(daemon);
     assert!(out.status.success(), "{}", out.stderr);
+    assert!(
+        out.stderr
+            .contains("was killed by SIGKILL from outside tribod"),
+        "{}",
+        out.stderr
+    );
     drop(plant);
+}
+
+/// The model hosts `tribod` (pid `daemon`) runs: its children started with `--model-host`.
+fn hosts_of(daemon: u32) -> Vec<u32> {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+            let parent = stat
+                .rsplit_once(") ")
+                .and_then(|(_, rest)| rest.split(' ').nth(1)?.parse::<u32>().ok());
+            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            parent == Some(daemon) && cmdline.split(|&b| b == 0).any(|a| a == b"--model-host")
+        })
+        .collect()
+}
+
+fn kill(pid: u32, signal: &str) {
+    let done = std::process::Command::new("kill")
+        .args([&format!("-{signal}"), &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(done.success());
 }

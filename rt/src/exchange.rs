@@ -157,7 +157,7 @@ pub enum Missing {
 /// An answer: its status, `value` and `len`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Answer {
-    /// One of [`status`].
+    /// The status word ([`OK`], or the meaning the protocol on top gives it).
     pub status: u32,
     /// The value word (an estimate's bits, a count).
     pub value: u64,

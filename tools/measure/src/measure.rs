@@ -284,8 +284,9 @@ fn one_run_in<T>(
     let mut daemon_child = Command::new(opts.bin_dir.join("tribod"))
         .arg("daemon.toml")
         .current_dir(&dir)
-        // The crash memory beside the run's other files, as systemd's StateDirectory=.
-        .env("STATE_DIRECTORY", &dir)
+        // The crash memory beside the run's other files, as systemd's StateDirectory=
+        // (absolute: the daemon runs in `dir`, so a relative --out would name another).
+        .env("STATE_DIRECTORY", std::path::absolute(&dir)?)
         .stdin(Stdio::null())
         .stdout(log(&dir, "daemon.log")?)
         .stderr(log(&dir, "daemon.stderr")?)
@@ -736,7 +737,7 @@ fn text_histogram(runs: &[Run]) -> String {
         let p = &run.wake_up_ns;
         let _ = writeln!(
             s,
-            "# {:<24} count {:>9}  min {:>7} us  p50 {:>7} us  p99 {:>7} us  p99.9 {:>7} us  max {:>7} us",
+            "# {:<28} count {:>9}  min {:>7} us  p50 {:>7} us  p99 {:>7} us  p99.9 {:>7} us  max {:>7} us",
             run.name,
             p.count,
             p.min / 1000,
@@ -916,14 +917,14 @@ pub fn measure(
 pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Result {
     writeln!(
         f,
-        "{:<24} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10}",
+        "{:<28} {:>9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>10}",
         "wake-up", "ticks", "misses", "p50 us", "p99 us", "p99.9 us", "max us", "compute99"
     )?;
     for r in runs {
         let w = &r.wake_up_ns;
         writeln!(
             f,
-            "{:<24} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2}",
+            "{:<28} {:>9} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.2}",
             r.name,
             r.ticks,
             r.deadline_misses,
@@ -943,13 +944,13 @@ pub fn write_runs(f: &mut std::fmt::Formatter<'_>, runs: &[Run]) -> std::fmt::Re
     }
     writeln!(
         f,
-        "{:<24} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "{:<28} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
         "sensor-to-actuator", "commands", "min us", "p50 us", "p99 us", "p99.9 us", "max us"
     )?;
     for (r, p) in with_plant {
         writeln!(
             f,
-            "{:<24} {:>9} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+            "{:<28} {:>9} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
             r.name,
             p.count,
             p.min as f64 / 1e3,
@@ -972,7 +973,7 @@ fn write_ratios(f: &mut std::fmt::Formatter<'_>, ratios: &[Ratio]) -> std::fmt::
         };
         writeln!(
             f,
-            "  {:<24} {:.2} [{:.2}, {:.2}]{noise}",
+            "  {:<28} {:.2} [{:.2}, {:.2}]{noise}",
             r.name, r.median, r.low, r.high
         )?;
     }
@@ -987,7 +988,7 @@ fn write_differences(
     for d in differences {
         writeln!(
             f,
-            "  {:<24} {:+.1} [{:+.1}, {:+.1}]",
+            "  {:<28} {:+.1} [{:+.1}, {:+.1}]",
             d.name, d.median, d.low, d.high
         )?;
     }

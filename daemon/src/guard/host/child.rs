@@ -1,5 +1,5 @@
 //! The host's side (`tribod --model-host FILE --probe-context CONTEXT`, the exchange's
-//! memfd on descriptor 3, its [`Orders`](super::Orders) and the parameters on stdin).
+//! memfd on descriptor 3, its [`Orders`] and the parameters on stdin).
 //!
 //! In order: map the exchange; read the orders and the parameters; close every other
 //! descriptor; lock memory if asked; confine itself ([`tribo_rt::sandbox`]), naming each rule

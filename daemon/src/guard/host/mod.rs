@@ -4,7 +4,7 @@
 //!
 //! - [`Spawner`] starts a host per instance (`tribod --model-host FILE`, [`child::serve`])
 //!   on the staged copy the pre-flight tried. The host confines itself first
-//!   ([`confine`]), then maps the library and creates the instance, on the CPU the
+//!   ([`tribo_rt::sandbox`]), then maps the library and creates the instance, on the CPU the
 //!   control thread runs on; only once it is ready does `tribod` move it to the loop's
 //!   CPU, one priority below the loop ([`Placement`]).
 //! - [`HostedModel`] is the loop's side of the instance: one exchange per call through
