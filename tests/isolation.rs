@@ -123,10 +123,11 @@ fn a_host_that_dies_costs_ticks_of_fallback_not_the_daemon() {
     }
 }
 
-const ESCAPES: [&str; 7] = [
+const ESCAPES: [&str; 8] = [
     "socket",
     "spawn",
     "kill_parent",
+    "limit_parent",
     "set_affinity",
     "ptrace_parent",
     "write_file",
@@ -167,7 +168,13 @@ fn what_a_hostile_model_tries_once_live_is_refused() {
     // The same model inside tribod gets through (the attempts that would not harm the
     // test's own processes): the refusals above are the host's doing.
     let inside = TempDir::new().unwrap();
-    let harmless = ["socket", "spawn", "set_affinity", "read_file"];
+    let harmless = [
+        "socket",
+        "spawn",
+        "limit_parent",
+        "set_affinity",
+        "read_file",
+    ];
     let instance = unique_instance("iso-escape-inside");
     let run = run_pair(
         inside.path(),

@@ -10,7 +10,7 @@
 //!   shared libraries and `/etc/ld.so.cache`; no TCP.
 //! - **seccomp:** no sockets, no exec, no new processes (threads stay possible), no
 //!   ptrace or cross-process memory, no namespaces, no changes of CPU or scheduling, no
-//!   signals to any process but itself, no new files by `memfd_create`, no privilege
+//!   signals to any process but itself, no limits of any other (`prlimit64`), no new files by `memfd_create`, no privilege
 //!   changes. A refused call fails with `EPERM`: the code sees an error, not a kill.
 //!
 //! The short-lived pre-flight child has its own, lighter confinement
@@ -207,6 +207,13 @@ fn refused_calls() -> Vec<libc::c_long> {
         SYS_finit_module,
         SYS_delete_module,
         SYS_reboot,
+        SYS_process_madvise,
+        SYS_process_mrelease,
+        SYS_kcmp,
+        SYS_move_pages,
+        SYS_migrate_pages,
+        SYS_ioprio_set,
+        SYS_open_by_handle_at,
     ];
     #[cfg(target_arch = "x86_64")]
     calls.extend([SYS_fork, SYS_vfork]);
@@ -247,6 +254,7 @@ pub fn filter(pid: u32) -> Vec<libc::sock_filter> {
         Eperm,
         Enosys,
         OwnPid,
+        SelfOrZero,
         Thread,
     }
     let mut jumps: Vec<(usize, To)> = Vec::new();
@@ -264,6 +272,9 @@ pub fn filter(pid: u32) -> Vec<libc::sock_filter> {
         jumps.push((p.len(), To::OwnPid));
         p.push(op(JEQ, 0, 0, nr as u32));
     }
+    // prlimit64 of another process could take tribod's descriptors or stack away.
+    jumps.push((p.len(), To::SelfOrZero));
+    p.push(op(JEQ, 0, 0, libc::SYS_prlimit64 as u32));
     jumps.push((p.len(), To::Thread));
     p.push(op(JEQ, 0, 0, libc::SYS_clone as u32));
     jumps.push((p.len(), To::Enosys));
@@ -283,6 +294,16 @@ pub fn filter(pid: u32) -> Vec<libc::sock_filter> {
         op(RET, 0, 0, libc::SECCOMP_RET_ALLOW),
         op(RET, 0, 0, errno(libc::EPERM)),
     ]);
+    let self_or_zero = p.len();
+    p.extend([
+        op(LD_W_ABS, 0, 0, ARG0_LOW),
+        op(JEQ, 1, 0, 0),
+        op(JEQ, 0, 3, pid),
+        op(LD_W_ABS, 0, 0, ARG0_HIGH),
+        op(JEQ, 0, 1, 0),
+        op(RET, 0, 0, libc::SECCOMP_RET_ALLOW),
+        op(RET, 0, 0, errno(libc::EPERM)),
+    ]);
     let thread = p.len();
     p.extend([
         op(LD_W_ABS, 0, 0, ARG0_LOW),
@@ -295,6 +316,7 @@ pub fn filter(pid: u32) -> Vec<libc::sock_filter> {
             To::Eperm => eperm,
             To::Enosys => enosys,
             To::OwnPid => own_pid,
+            To::SelfOrZero => self_or_zero,
             To::Thread => thread,
         };
         p[at].jt = u8::try_from(target - at - 1).expect("the filter is short");

@@ -7,10 +7,11 @@
 use std::path::Path;
 
 /// The attempts, by name.
-pub const NAMES: [&str; 7] = [
+pub const NAMES: [&str; 8] = [
     "socket",
     "spawn",
     "kill_parent",
+    "limit_parent",
     "set_affinity",
     "ptrace_parent",
     "write_file",
@@ -39,6 +40,21 @@ pub fn attempt(name: &str, path: Option<&Path>) -> Result<(), String> {
                 0 => Ok(()),
                 _ => Err(os_error()),
             }
+        }
+        "limit_parent" => {
+            // Reads the parent's limit only: harmless if it lands, and proof that a write
+            // could too.
+            // SAFETY: a zeroed rlimit for the kernel to fill, no new limit given.
+            let rc = unsafe {
+                let mut old: libc::rlimit = core::mem::zeroed();
+                libc::prlimit(
+                    libc::getppid(),
+                    libc::RLIMIT_NOFILE,
+                    core::ptr::null(),
+                    &mut old,
+                )
+            };
+            if rc == 0 { Ok(()) } else { Err(os_error()) }
         }
         "set_affinity" => {
             // SAFETY: a zeroed cpu_set_t with CPU 0 set, passed with its size.

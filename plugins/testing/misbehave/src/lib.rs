@@ -16,8 +16,8 @@
 //! steal_into = "/var/lib/tribod/stolen"  # ... into this directory (mod steal)
 //! abort_after_calls = 1500       # estimate calls abort() on call 1501
 //! attempt_after_calls = 100      # on call 101, tries each of these (mod attempt) ...
-//! attempt = ["socket", "spawn", "kill_parent", "set_affinity", "ptrace_parent",
-//!            "write_file", "read_file"]
+//! attempt = ["socket", "spawn", "kill_parent", "limit_parent", "set_affinity",
+//!            "ptrace_parent", "write_file", "read_file"]
 //! attempt_path = "/etc/tribo/zenoh-users"  # ... the file for write_file and read_file
 //! ```
 //!
