@@ -446,6 +446,7 @@ fn the_shipped_units_run_the_rig_under_a_real_systemd() {
     assert!(!rolled && text.contains("no answer"), "{text}");
 
     no_model_reaches_the_secrets(&c, ctl);
+    a_live_crash_costs_fallback_ticks_not_tribod(&c, ctl);
 
     // A clean stop, its summary in the journal.
     c.run("systemctl stop tribod");
@@ -682,6 +683,52 @@ fn no_model_reaches_the_secrets(c: &Container, ctl: &str) {
         "the control copied nothing: {ran}"
     );
     c.run("chown root:root /etc/tribo/zenoh-users /etc/tribo/zenoh-password");
+}
+
+/// Under the unit, with the rig's `isolation = "process"`: a model that segfaults once live
+/// ends its host, not `tribod`, which keeps ticking on PD only with the same pid; the
+/// kernel's account of the end quarantines it, and clearing it leaves the rest of the test
+/// the state it had.
+fn a_live_crash_costs_fallback_ticks_not_tribod(c: &Container, ctl: &str) {
+    let pid = c.main_pid("tribod");
+    std::fs::write(
+        c.root.join("opt/tribo-steal/crash.toml"),
+        // Past its 2 s probation at 1 kHz.
+        "segfault_after_calls = 3000\n",
+    )
+    .unwrap();
+    let plugin = "/usr/lib/tribo/plugins/libtribo_plugin_test_misbehave.so";
+    let answer: serde_json::Value = serde_json::from_str(&c.run(&format!(
+        "{ctl} swap {plugin} --params /opt/tribo-steal/crash.toml"
+    )))
+    .unwrap();
+    let sha256 = answer["model"]["sha256"].as_str().unwrap().to_owned();
+    let stats = |c: &Container| -> serde_json::Value {
+        serde_json::from_str(&c.run(&format!("{ctl} stats"))).unwrap()
+    };
+    let status = eventually_else(
+        "the crash's quarantine",
+        Duration::from_secs(120),
+        || {
+            let status: serde_json::Value =
+                serde_json::from_str(&c.run(&format!("{ctl} status"))).unwrap();
+            (status["quarantined"] == 1).then_some(status)
+        },
+        || c.journal("tribod"),
+    );
+    assert!(status["fault"].as_str().is_some(), "{status}");
+    let journal = c.journal("tribod");
+    assert!(
+        journal.contains("the model host was killed by SIGSEGV"),
+        "{journal}"
+    );
+    // The loop goes on at its rate, PD only, in the same process.
+    let before = stats(c)["ticks"].as_u64().unwrap();
+    eventually("1000 ticks on PD only", WATCHDOG, || {
+        stats(c)["ticks"].as_u64().unwrap() > before + 1000
+    });
+    assert_eq!(c.main_pid("tribod"), pid, "the crash restarted tribod");
+    c.run(&format!("{ctl} quarantine clear {sha256}"));
 }
 
 /// The warnings a normal start of the shipped rig config logs here, each named in

@@ -57,6 +57,72 @@ fn a_model_in_its_host_runs_the_lockstep_trace_bit_for_bit() {
         assert!(a.len() > 1000, "{file} is {} bytes", a.len());
         assert!(a == b, "{file} differs between isolation none and process");
     }
+    // And the Stribeck model, on the same noisy plant.
+    let traces: Vec<Vec<u8>> = ["none", "process"]
+        .iter()
+        .map(|isolation| {
+            let dir = TempDir::new().unwrap();
+            let instance = unique_instance(&format!("iso-bits-stribeck-{isolation}"));
+            let plant = plant_config(
+                &instance,
+                3.0,
+                Toml::new()
+                    .set("sensor.position_noise_m", 1e-5)
+                    .set("sensor.seed", 11),
+            );
+            let daemon = daemon_config(
+                &instance,
+                Toml::new()
+                    .model("stribeck")
+                    .set("friction_model.params.mu_static", 0.35)
+                    .with(isolated(isolation)),
+            );
+            run_pair(dir.path(), &plant, &daemon);
+            std::fs::read(dir.path().join("plant.csv")).unwrap()
+        })
+        .collect();
+    assert!(traces[0] == traces[1], "the Stribeck run differs");
+}
+
+#[test]
+fn a_nan_answer_latches_the_fault_and_a_spinning_thread_in_the_host_costs_nothing() {
+    // NaN from call 1501 on: refused at the exchange, the fault latched, the host alive.
+    let dir = TempDir::new().unwrap();
+    let run = misbehave_beside(
+        dir.path(),
+        "iso-nan",
+        Toml::new().set("friction_model.params.nan_after_calls", 1500),
+        3.0,
+    );
+    let flags = run.daemon_trace.column("flags");
+    let pd_only = |f: &f64| *f as u32 & actuator_flags::PD_ONLY_FALLBACK != 0;
+    assert_eq!(flags.iter().position(pd_only), Some(1500));
+    assert!(
+        run.daemon.stderr.contains("non-finite"),
+        "{}",
+        run.daemon.stderr
+    );
+    assert!(
+        !run.daemon.stderr.contains("the model host was"),
+        "{}",
+        run.daemon.stderr
+    );
+    // A thread of the model's that spins from call 500 on: the host still answers every
+    // tick, and the trace is the one without it.
+    let spun = TempDir::new().unwrap();
+    let run = misbehave_beside(
+        spun.path(),
+        "iso-spin-thread",
+        Toml::new().set("friction_model.params.spin_thread_after_calls", 500),
+        3.0,
+    );
+    assert!(run.daemon_trace.column("flags").iter().all(|&f| f == 0.0));
+    let calm = TempDir::new().unwrap();
+    misbehave_beside(calm.path(), "iso-calm", Toml::new(), 3.0);
+    assert!(
+        std::fs::read(spun.path().join("plant.csv")).unwrap()
+            == std::fs::read(calm.path().join("plant.csv")).unwrap()
+    );
 }
 
 /// A lockstep pair whose daemon runs misbehave in its host with `params`; the daemon's

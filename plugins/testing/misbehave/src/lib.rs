@@ -15,6 +15,7 @@
 //! steal_from = ["tribo-bridge"]  # ... and of these processes' environment and memory ...
 //! steal_into = "/var/lib/tribod/stolen"  # ... into this directory (mod steal)
 //! abort_after_calls = 1500       # estimate calls abort() on call 1501
+//! spin_thread_after_calls = 500  # on call 501, starts a thread that spins for ever
 //! attempt_after_calls = 100      # on call 101, tries each of these (mod attempt) ...
 //! attempt = ["socket", "spawn", "kill_parent", "limit_parent", "set_affinity",
 //!            "ptrace_parent", "write_file", "read_file"]
@@ -52,6 +53,7 @@ struct Params {
     steal_from: Vec<String>,
     steal_into: Option<std::path::PathBuf>,
     abort_after_calls: Option<u64>,
+    spin_thread_after_calls: Option<u64>,
     attempt_after_calls: Option<u64>,
     attempt: Vec<String>,
     attempt_path: Option<std::path::PathBuf>,
@@ -116,6 +118,13 @@ impl FrictionModel for Misbehave {
         }
         if self.escaped {
             return f64::NAN;
+        }
+        if self.params.spin_thread_after_calls == Some(self.calls - 1) {
+            std::thread::spawn(|| {
+                loop {
+                    std::hint::spin_loop();
+                }
+            });
         }
         if past(self.params.segfault_after_calls) {
             segfault();
