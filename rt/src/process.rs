@@ -160,7 +160,7 @@ static IN_UNTRUSTED: OnceLock<fn() -> bool> = OnceLock::new();
 
 /// The signals a fault of code raises, and `abort`'s; each is recorded before it ends the
 /// process.
-const FATAL: [libc::c_int; 5] = [
+pub const FATAL: [libc::c_int; 5] = [
     libc::SIGSEGV,
     libc::SIGBUS,
     libc::SIGILL,

@@ -285,25 +285,25 @@ pub fn filter(pid: u32) -> Vec<libc::sock_filter> {
     let enosys = p.len();
     p.push(op(RET, 0, 0, errno(libc::ENOSYS)));
     // BPF jumps only forward: each check below ends in returns of its own.
+    // The first argument is this process (or, with `or_zero`, 0: "the caller"): allowed.
+    let arg0_is_self = |or_zero: bool| {
+        let mut check = vec![op(LD_W_ABS, 0, 0, ARG0_LOW)];
+        if or_zero {
+            check.push(op(JEQ, 1, 0, 0));
+        }
+        check.extend([
+            op(JEQ, 0, 3, pid),
+            op(LD_W_ABS, 0, 0, ARG0_HIGH),
+            op(JEQ, 0, 1, 0),
+            op(RET, 0, 0, libc::SECCOMP_RET_ALLOW),
+            op(RET, 0, 0, errno(libc::EPERM)),
+        ]);
+        check
+    };
     let own_pid = p.len();
-    p.extend([
-        op(LD_W_ABS, 0, 0, ARG0_LOW),
-        op(JEQ, 0, 3, pid),
-        op(LD_W_ABS, 0, 0, ARG0_HIGH),
-        op(JEQ, 0, 1, 0),
-        op(RET, 0, 0, libc::SECCOMP_RET_ALLOW),
-        op(RET, 0, 0, errno(libc::EPERM)),
-    ]);
+    p.extend(arg0_is_self(false));
     let self_or_zero = p.len();
-    p.extend([
-        op(LD_W_ABS, 0, 0, ARG0_LOW),
-        op(JEQ, 1, 0, 0),
-        op(JEQ, 0, 3, pid),
-        op(LD_W_ABS, 0, 0, ARG0_HIGH),
-        op(JEQ, 0, 1, 0),
-        op(RET, 0, 0, libc::SECCOMP_RET_ALLOW),
-        op(RET, 0, 0, errno(libc::EPERM)),
-    ]);
+    p.extend(arg0_is_self(true));
     let thread = p.len();
     p.extend([
         op(LD_W_ABS, 0, 0, ARG0_LOW),

@@ -258,30 +258,11 @@ pub fn trial(
     context: &ModelContext,
 ) -> Result<TrialReport, TrialError> {
     let started = Instant::now();
-    let mut child = Command::new(&settings.program)
-        .arg("--probe")
-        .arg(file)
-        .arg("--probe-context")
-        .arg(context_arg(context))
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .env_remove("NOTIFY_SOCKET")
-        .env_remove("WATCHDOG_USEC")
+    let mut child = child_command(&settings.program, "--probe", file, context)
         .spawn()
         .map_err(|e| TrialError::Spawn(format!("{}: {e}", settings.program.display())))?;
     let stdout = child.stdout.take().expect("stdout is piped");
-    let (lines, from_child) = mpsc::channel();
-    let reader = std::thread::Builder::new()
-        .name("tribod-preflight".into())
-        .spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if lines.send(line).is_err() {
-                    break;
-                }
-            }
-        })
+    let from_child = read_lines(stdout, "tribod-preflight")
         .map_err(|e| TrialError::Spawn(format!("cannot start the reader thread: {e}")))?;
     let mut talk = Conversation {
         stdin: child.stdin.take(),
@@ -297,8 +278,6 @@ pub fn trial(
     };
     let heard = talk.listen(&mut child, &from_child, settings.step_limit);
     let status = wait_until(&mut child, talk.deadline);
-    // Not joined: a grandchild could hold the pipe open; the thread ends when it closes.
-    drop(reader);
     if let Some(why) = talk.host_refusal {
         return Err(TrialError::Files(why));
     }
@@ -422,8 +401,52 @@ fn wait_until(
     }
 }
 
+/// `tribod` in one of its child roles (`--probe`, `--model-host`) on `file` in `context`:
+/// stdin and stdout piped, stderr shared, and none of systemd's notification variables
+/// (only the daemon itself speaks to systemd).
+pub(crate) fn child_command(
+    program: &Path,
+    role: &str,
+    file: &Path,
+    context: &ModelContext,
+) -> Command {
+    let mut command = Command::new(program);
+    command
+        .arg(role)
+        .arg(file)
+        .arg("--probe-context")
+        .arg(context_arg(context))
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .env_remove("NOTIFY_SOCKET")
+        .env_remove("WATCHDOG_USEC");
+    command
+}
+
+/// The lines a child writes to `stdout`, on a channel, read by a thread named `name`.
+/// The thread is never joined (a grandchild could hold the pipe open): it ends when the
+/// pipe closes or the receiver goes.
+pub(crate) fn read_lines(
+    stdout: std::process::ChildStdout,
+    name: &str,
+) -> std::io::Result<mpsc::Receiver<String>> {
+    let (lines, received) = mpsc::channel();
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if lines.send(line).is_err() {
+                    break;
+                }
+            }
+        })?;
+    Ok(received)
+}
+
 /// The context as the child's argument: the nine fields in declaration order, exact.
-pub(crate) fn context_arg(c: &ModelContext) -> String {
+fn context_arg(c: &ModelContext) -> String {
     [
         c.mass_kg,
         c.stiffness_n_per_m,

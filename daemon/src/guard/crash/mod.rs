@@ -43,7 +43,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use tribo_plugin_api::calls;
-use tribo_protocol::control::{CrashRecord, QuarantineEntry};
+use tribo_protocol::control::CrashRecord;
 use tribo_rt::process::Evidence;
 
 use durable::{Durable, read_or_set_aside, remove_abandoned_writes, unix_now, write_json};
@@ -125,16 +125,15 @@ impl CrashMemory {
         if let Some(crash) = memory.previous.as_ref().filter(|c| c.blamed) {
             memory
                 .quarantine
-                .add(QuarantineEntry {
-                    sha256: crash.sha256.clone().unwrap_or_default(),
-                    model: crash.model.clone().unwrap_or_default(),
-                    path: crash.path.clone().unwrap_or_default(),
-                    reason: format!(
+                .blame(
+                    crash.sha256.as_deref().unwrap_or_default(),
+                    crash.model.as_deref().unwrap_or_default(),
+                    crash.path.as_deref().unwrap_or_default(),
+                    format!(
                         "tribod (pid {}) ended abnormally while it was mapped, generation {}: {}",
                         crash.pid, crash.generation, crash.cause
                     ),
-                    since_unix_s: now,
-                })
+                )
                 .map_err(|e| e.to_string())?;
         }
         memory.write()?;

@@ -87,8 +87,26 @@ impl Quarantine {
         Ok(result)
     }
 
+    /// Quarantines the library `sha256` (model `model`, file `path`) from now, for
+    /// `reason`.
+    pub fn blame(
+        &self,
+        sha256: &str,
+        model: &str,
+        path: &str,
+        reason: String,
+    ) -> Result<(), QuarantineError> {
+        self.add(QuarantineEntry {
+            sha256: sha256.to_owned(),
+            model: model.to_owned(),
+            path: path.to_owned(),
+            reason,
+            since_unix_s: super::durable::unix_now(),
+        })
+    }
+
     /// Adds `entry` (once per SHA-256).
-    pub fn add(&self, entry: QuarantineEntry) -> Result<(), QuarantineError> {
+    pub(super) fn add(&self, entry: QuarantineEntry) -> Result<(), QuarantineError> {
         self.change(|all| {
             if !all.iter().any(|q| q.sha256 == entry.sha256) {
                 all.push(entry);

@@ -17,9 +17,8 @@
 
 pub mod child;
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
@@ -410,33 +409,24 @@ impl End {
     /// host that cannot go on), or a kill by `tribod` for late or missing answers. Not a
     /// signal from outside (an operator's kill, the OOM killer).
     pub fn blames_the_model(&self) -> bool {
-        const FAULTS: [i32; 7] = [
-            libc::SIGSEGV,
-            libc::SIGBUS,
-            libc::SIGILL,
-            libc::SIGFPE,
-            libc::SIGABRT,
-            libc::SIGSYS,
-            libc::SIGXCPU,
-        ];
+        // The signals of a fault in code, and those of the host's own filter and limit.
+        let signal = self.end.status;
         self.end.exited()
-            || FAULTS.contains(&self.end.status)
+            || tribo_rt::process::FATAL.contains(&signal)
+            || [libc::SIGSYS, libc::SIGXCPU].contains(&signal)
             || matches!(self.killed_by_tribod, Some(Kill::Late | Kill::Hung))
     }
 }
 
 impl Blame {
     fn quarantine(&self, pid: u32, end: End) {
-        let entry = tribo_protocol::control::QuarantineEntry {
-            sha256: self.sha256.clone(),
-            model: self.model.clone(),
-            path: self.path.clone(),
-            reason: format!("its model host (pid {pid}) {end} while it was live"),
-            since_unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs()),
-        };
-        match crate::guard::crash::Quarantine::in_dir(&self.state_dir).add(entry) {
+        let reason = format!("its model host (pid {pid}) {end} while it was live");
+        match crate::guard::crash::Quarantine::in_dir(&self.state_dir).blame(
+            &self.sha256,
+            &self.model,
+            &self.path,
+            reason,
+        ) {
             Ok(()) => tracing::error!(
                 sha256 = %self.sha256,
                 "{} is quarantined: its model host {end}",
@@ -496,17 +486,8 @@ impl Host {
             lock_memory: settings.lock_memory,
             reads: crate::files::read_paths(params),
         };
-        let mut command = Command::new(&settings.program);
-        command
-            .arg("--model-host")
-            .arg(file)
-            .arg("--probe-context")
-            .arg(super::preflight::context_arg(context))
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .env_remove("NOTIFY_SOCKET")
-            .env_remove("WATCHDOG_USEC");
+        let mut command =
+            super::preflight::child_command(&settings.program, "--model-host", file, context);
         let memfd = map.fd().expect("created here");
         tribo_rt::process::hand_over_fd(&mut command, memfd, child::EXCHANGE_FD);
         let mut child = command.spawn().map_err(|e| {
@@ -600,17 +581,7 @@ impl Host {
         let head = serde_json::to_string(orders).expect("plain data");
         let _ = writeln!(stdin, "{head}").and_then(|()| stdin.write_all(params.as_bytes()));
         drop(stdin);
-        let (lines, from_host) = mpsc::channel();
-        std::thread::Builder::new()
-            .name("tribod-host-words".into())
-            .spawn(move || {
-                for line in BufReader::new(stdout).lines() {
-                    let Ok(line) = line else { break };
-                    if lines.send(line).is_err() {
-                        break;
-                    }
-                }
-            })
+        let from_host = super::preflight::read_lines(stdout, "tribod-host-words")
             .map_err(|e| format!("cannot start the host's reader thread: {e}"))?;
         let deadline = Instant::now() + settings.start_limit;
         let pid = self.pid();
